@@ -1,0 +1,112 @@
+// Multi-head attention inside one window or grid group of SwapFusion, all agents together.
+//
+// One invocation per (query token, head, group). Tokens of a group are t = l*ws*ws + w1*ws + w2;
+// where they live in the [L, H, W] map depends on the partition (window: contiguous ws x ws
+// blocks, grid: dilated by H/ws). Scores are never stored: an online softmax keeps the running
+// max and sum, and masked keys (mask == 0) are skipped, which is exact since they would get
+// weight zero. The bias comes from the 3-D relative-position table.
+// qkv is [M, 3C] (q | k | v, head h in channels h*DH ..), out is [M, C].
+
+const DH4: u32 = {{DH4}}u; // dim_head / 4
+
+struct Params {
+    agents: u32,
+    height: u32,
+    width: u32,
+    window: u32,
+    heads: u32,
+    channels: u32,
+    grid_mode: u32,
+    scale: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> mask: array<f32>;
+@group(0) @binding(3) var<storage, read> table: array<f32>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+
+// Row of token t of group g in the [L*H*W] token-major map.
+fn token_row(g: u32, t: u32) -> u32 {
+    let ws = p.window;
+    let area = ws * ws;
+    let l = t / area;
+    let w1 = (t % area) / ws;
+    let w2 = t % ws;
+    let groups_x = p.width / ws;
+    let gx = g / groups_x;
+    let gy = g % groups_x;
+    var r: u32;
+    var c: u32;
+    if (p.grid_mode == 0u) {
+        r = gx * ws + w1;
+        c = gy * ws + w2;
+    } else {
+        r = w1 * (p.height / ws) + gx;
+        c = w2 * (p.width / ws) + gy;
+    }
+    return (l * p.height + r) * p.width + c;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let ws = p.window;
+    let area = ws * ws;
+    let tokens = p.agents * area;
+    let tq = gid.x;
+    let head = gid.y;
+    let group = gid.z;
+    if (tq >= tokens) {
+        return;
+    }
+    let c4 = p.channels / 4u;
+    let stride = 3u * c4;
+    let row_q = token_row(group, tq);
+
+    var q: array<vec4<f32>, DH4>;
+    for (var d = 0u; d < DH4; d++) {
+        q[d] = qkv[row_q * stride + head * DH4 + d] * p.scale;
+    }
+    let lq = i32(tq / area);
+    let w1q = i32((tq % area) / ws);
+    let w2q = i32(tq % ws);
+    let span = i32(2u * ws - 1u);
+    let iws = i32(ws);
+    let il = i32(p.agents);
+
+    var run_max = -3.0e38;
+    var run_sum = 0.0;
+    var acc: array<vec4<f32>, DH4>;
+    for (var tk = 0u; tk < tokens; tk++) {
+        let row_k = token_row(group, tk);
+        if (mask[row_k] == 0.0) {
+            continue;
+        }
+        let kbase = row_k * stride + c4 + head * DH4;
+        var s = 0.0;
+        for (var d = 0u; d < DH4; d++) {
+            s += dot(q[d], qkv[kbase + d]);
+        }
+        let lk = i32(tk / area);
+        let w1k = i32((tk % area) / ws);
+        let w2k = i32(tk % ws);
+        let rel = (lq - lk + il - 1) * span * span + (w1q - w1k + iws - 1) * span + (w2q - w2k + iws - 1);
+        s += table[u32(rel) * p.heads + head];
+
+        let new_max = max(run_max, s);
+        let correction = exp(run_max - new_max);
+        let weight = exp(s - new_max);
+        run_sum = run_sum * correction + weight;
+        let vbase = kbase + c4;
+        for (var d = 0u; d < DH4; d++) {
+            acc[d] = acc[d] * correction + weight * qkv[vbase + d];
+        }
+        run_max = new_max;
+    }
+    // A row with every key masked cannot happen (the ego's cells are always unmasked); write
+    // zeros rather than NaN if a caller's mask breaks that rule.
+    let inv = select(0.0, 1.0 / run_sum, run_sum > 0.0);
+    for (var d = 0u; d < DH4; d++) {
+        out[row_q * c4 + head * DH4 + d] = acc[d] * inv;
+    }
+}

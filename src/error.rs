@@ -1,0 +1,52 @@
+//! Library errors. Every variant names what is wrong, so a vehicle stack can log it as is.
+
+use thiserror::Error;
+
+#[derive(Debug, Error)]
+pub enum Error {
+    #[error(
+        "no GPU adapter found{detail}. On Linux install the software adapter with \
+         `apt-get install -y mesa-vulkan-drivers` (lavapipe), or set COBEVMOE_ADAPTER to one of the listed adapters"
+    )]
+    NoAdapter { detail: String },
+
+    #[error("could not open a device on adapter '{adapter}': {reason}")]
+    DeviceRequest { adapter: String, reason: String },
+
+    #[error("GPU error in {what}: {reason}")]
+    Gpu { what: String, reason: String },
+
+    #[error("weights file: {0}")]
+    WeightsFormat(String),
+
+    #[error("weights file: missing tensor '{0}'")]
+    MissingTensor(String),
+
+    #[error("weights file: tensor '{name}' has shape {actual:?}, expected {expected:?}")]
+    TensorShape {
+        name: String,
+        expected: Vec<usize>,
+        actual: Vec<usize>,
+    },
+
+    #[error("weights file: tensor '{name}' has dtype {dtype}")]
+    TensorDtype { name: String, dtype: String },
+
+    #[error("weights file: tensor '{name}': {reason}")]
+    TensorValue { name: String, reason: String },
+
+    #[error("model config: {0}")]
+    Config(String),
+
+    #[error("input: {0}")]
+    Input(String),
+
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+}
+
+pub type Result<T, E = Error> = std::result::Result<T, E>;

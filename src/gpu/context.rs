@@ -1,0 +1,382 @@
+//! The GPU context: one adapter, one device, one queue and the cache of compiled pipelines.
+//!
+//! Built once per process (or per engine) and shared: lavapipe compiles a pipeline on its first
+//! dispatch, so pipelines are keyed by shader and defines and never built twice.
+
+use std::collections::HashMap;
+use std::sync::{Arc, Mutex};
+
+use wgpu::util::DeviceExt;
+
+use super::shader::{Defines, ShaderSource};
+use crate::error::{Error, Result};
+
+/// Environment variable that forces an adapter: `software`, `gpu`, or part of an adapter's name.
+pub const ADAPTER_ENV: &str = "COBEVMOE_ADAPTER";
+
+/// Which adapter to open.
+#[derive(Clone, Debug, Default, PartialEq, Eq)]
+pub enum AdapterChoice {
+    /// A real GPU when one exists, else the software adapter; `COBEVMOE_ADAPTER` overrides.
+    #[default]
+    Auto,
+    /// The CPU (software) adapter, Mesa's lavapipe on Linux.
+    Software,
+    /// A hardware GPU; an error when there is none.
+    Gpu,
+    /// The first adapter whose name contains this text (case-insensitive).
+    Named(String),
+}
+
+impl AdapterChoice {
+    /// Parse the values accepted by `--adapter` and `COBEVMOE_ADAPTER`.
+    pub fn parse(text: &str) -> Self {
+        match text.trim().to_ascii_lowercase().as_str() {
+            "" | "auto" => AdapterChoice::Auto,
+            "software" | "cpu" | "lavapipe" | "llvmpipe" => AdapterChoice::Software,
+            "gpu" | "hardware" => AdapterChoice::Gpu,
+            _ => AdapterChoice::Named(text.trim().to_string()),
+        }
+    }
+}
+
+/// What to ask of the adapter. The switches turn features off even where the adapter has them,
+/// so the fallback kernels can be tested on any machine.
+#[derive(Clone, Debug)]
+pub struct ContextOptions {
+    pub adapter: AdapterChoice,
+    /// Use f16 weights natively when the adapter has SHADER_F16 (else they are widened to f32).
+    pub allow_f16: bool,
+    /// Use subgroup operations when the adapter has them.
+    pub allow_subgroups: bool,
+}
+
+impl Default for ContextOptions {
+    fn default() -> Self {
+        Self {
+            adapter: AdapterChoice::Auto,
+            allow_f16: true,
+            allow_subgroups: true,
+        }
+    }
+}
+
+pub struct GpuContext {
+    pub device: wgpu::Device,
+    pub queue: wgpu::Queue,
+    pub info: wgpu::AdapterInfo,
+    pub limits: wgpu::Limits,
+    pub features: wgpu::Features,
+    pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
+    uncaptured: Arc<Mutex<Vec<String>>>,
+}
+
+fn device_type_rank(t: wgpu::DeviceType) -> u32 {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => 0,
+        wgpu::DeviceType::IntegratedGpu => 1,
+        wgpu::DeviceType::VirtualGpu => 2,
+        wgpu::DeviceType::Other => 3,
+        wgpu::DeviceType::Cpu => 4,
+    }
+}
+
+fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?}, {:?})", info.name, info.backend, info.device_type)
+}
+
+impl GpuContext {
+    /// Open the adapter `choice` asks for, with every other option at its default.
+    pub fn new(choice: AdapterChoice) -> Result<Self> {
+        Self::with_options(ContextOptions {
+            adapter: choice,
+            ..ContextOptions::default()
+        })
+    }
+
+    pub fn with_options(options: ContextOptions) -> Result<Self> {
+        let mut choice = options.adapter.clone();
+        if choice == AdapterChoice::Auto {
+            if let Ok(value) = std::env::var(ADAPTER_ENV) {
+                choice = AdapterChoice::parse(&value);
+            }
+        }
+        // Compute needs Vulkan, Metal or DX12; the GL backend lacks storage-buffer guarantees.
+        let instance = wgpu::Instance::new(wgpu::InstanceDescriptor {
+            backends: wgpu::Backends::VULKAN | wgpu::Backends::METAL | wgpu::Backends::DX12,
+            ..wgpu::InstanceDescriptor::new_without_display_handle()
+        });
+        let mut adapters = pollster::block_on(instance.enumerate_adapters(wgpu::Backends::all()));
+        adapters.sort_by_key(|a| device_type_rank(a.get_info().device_type));
+        let listed: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
+        let found = match &choice {
+            AdapterChoice::Auto => adapters.into_iter().next(),
+            AdapterChoice::Software => adapters
+                .into_iter()
+                .find(|a| a.get_info().device_type == wgpu::DeviceType::Cpu),
+            AdapterChoice::Gpu => adapters.into_iter().find(|a| {
+                let t = a.get_info().device_type;
+                t != wgpu::DeviceType::Cpu && t != wgpu::DeviceType::Other
+            }),
+            AdapterChoice::Named(name) => {
+                let name = name.to_ascii_lowercase();
+                adapters
+                    .into_iter()
+                    .find(|a| a.get_info().name.to_ascii_lowercase().contains(&name))
+            }
+        };
+        let Some(adapter) = found else {
+            let wanted = match &choice {
+                AdapterChoice::Auto => String::new(),
+                AdapterChoice::Software => " of the software kind".to_string(),
+                AdapterChoice::Gpu => " of the hardware kind".to_string(),
+                AdapterChoice::Named(n) => format!(" named like '{n}'"),
+            };
+            let seen = if listed.is_empty() {
+                "none".to_string()
+            } else {
+                listed.join("; ")
+            };
+            return Err(Error::NoAdapter {
+                detail: format!("{wanted} (adapters seen: {seen})"),
+            });
+        };
+        Self::open(adapter, &options)
+    }
+
+    fn open(adapter: wgpu::Adapter, options: &ContextOptions) -> Result<Self> {
+        let info = adapter.get_info();
+        let mut wanted = wgpu::Features::TIMESTAMP_QUERY;
+        if options.allow_f16 {
+            wanted |= wgpu::Features::SHADER_F16;
+        }
+        if options.allow_subgroups {
+            wanted |= wgpu::Features::SUBGROUP;
+        }
+        let features = adapter.features() & wanted;
+        // Ask for everything the adapter offers: the kernel generator of DMoE needs large
+        // storage bindings, and the adapter's own limits are always grantable.
+        let limits = adapter.limits();
+        let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("cobevmoe"),
+            required_features: features,
+            required_limits: limits.clone(),
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::Performance,
+            trace: wgpu::Trace::Off,
+        }))
+        .map_err(|e| Error::DeviceRequest {
+            adapter: describe(&info),
+            reason: e.to_string(),
+        })?;
+        let uncaptured = Arc::new(Mutex::new(Vec::new()));
+        let sink = uncaptured.clone();
+        device.on_uncaptured_error(Arc::new(move |e: wgpu::Error| {
+            if let Ok(mut list) = sink.lock() {
+                list.push(e.to_string());
+            }
+        }));
+        Ok(Self {
+            device,
+            queue,
+            info,
+            limits,
+            features,
+            pipelines: Mutex::new(HashMap::new()),
+            uncaptured,
+        })
+    }
+
+    /// The adapter's name, backend and kind, for logs and the CLI.
+    pub fn adapter_description(&self) -> String {
+        describe(&self.info)
+    }
+
+    pub fn has_f16(&self) -> bool {
+        self.features.contains(wgpu::Features::SHADER_F16)
+    }
+
+    pub fn has_subgroups(&self) -> bool {
+        self.features.contains(wgpu::Features::SUBGROUP)
+    }
+
+    pub fn has_timestamps(&self) -> bool {
+        self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
+    }
+
+    /// A compiled pipeline for `source` with `defines`, from the cache when it was built before.
+    pub fn pipeline(
+        &self,
+        source: &ShaderSource,
+        defines: &Defines,
+    ) -> Result<Arc<wgpu::ComputePipeline>> {
+        let key = defines.key(source);
+        if let Some(p) = self.pipelines.lock().expect("pipeline cache").get(&key) {
+            return Ok(p.clone());
+        }
+        let text = defines.apply(source).map_err(|reason| Error::Gpu {
+            what: key.clone(),
+            reason,
+        })?;
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let module = self
+            .device
+            .create_shader_module(wgpu::ShaderModuleDescriptor {
+                label: Some(source.name),
+                source: wgpu::ShaderSource::Wgsl(text.into()),
+            });
+        let pipeline = self
+            .device
+            .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+                label: Some(&key),
+                layout: None,
+                module: &module,
+                entry_point: Some("main"),
+                compilation_options: Default::default(),
+                cache: None,
+            });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu {
+                what: format!("compiling {key}"),
+                reason: e.to_string(),
+            });
+        }
+        let pipeline = Arc::new(pipeline);
+        self.pipelines
+            .lock()
+            .expect("pipeline cache")
+            .insert(key, pipeline.clone());
+        Ok(pipeline)
+    }
+
+    /// How many distinct pipelines have been compiled (tests use it to show reuse).
+    pub fn pipeline_count(&self) -> usize {
+        self.pipelines.lock().expect("pipeline cache").len()
+    }
+
+    /// A storage buffer holding `data`.
+    pub fn storage_from<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
+        let bytes: &[u8] = bytemuck::cast_slice(data);
+        // wgpu rejects zero-sized bindings; keep at least one word.
+        let padded;
+        let contents = if bytes.len() < 4 {
+            padded = [0u8; 4];
+            &padded[..]
+        } else {
+            bytes
+        };
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents,
+                usage: wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_DST
+                    | wgpu::BufferUsages::COPY_SRC,
+            })
+    }
+
+    /// A zeroed storage buffer of `bytes` bytes.
+    pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4).next_multiple_of(4),
+            usage: wgpu::BufferUsages::STORAGE
+                | wgpu::BufferUsages::COPY_DST
+                | wgpu::BufferUsages::COPY_SRC,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// A uniform buffer holding one parameter block.
+    pub fn uniform<T: bytemuck::Pod>(&self, label: &str, params: &T) -> wgpu::Buffer {
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytemuck::bytes_of(params),
+                usage: wgpu::BufferUsages::UNIFORM,
+            })
+    }
+
+    /// A buffer the host can map for reading results back.
+    pub fn staging(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size: bytes.max(4).next_multiple_of(4),
+            usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Submit `encoder` and wait for the GPU, turning any error wgpu raised into ours.
+    pub fn submit_and_wait(&self, what: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        let index = self.queue.submit([encoder.finish()]);
+        self.device
+            .poll(wgpu::PollType::Wait {
+                submission_index: Some(index),
+                timeout: Some(std::time::Duration::from_secs(120)),
+            })
+            .map_err(|e| Error::Gpu {
+                what: what.to_string(),
+                reason: e.to_string(),
+            })?;
+        self.take_errors(what)
+    }
+
+    /// Report (and clear) errors wgpu raised outside any scope.
+    pub fn take_errors(&self, what: &str) -> Result<()> {
+        let mut list = self.uncaptured.lock().expect("error list");
+        if list.is_empty() {
+            return Ok(());
+        }
+        let reason = list.join("; ");
+        list.clear();
+        Err(Error::Gpu {
+            what: what.to_string(),
+            reason,
+        })
+    }
+
+    /// Map `staging` (already filled by a submitted copy) and return its first `bytes` bytes.
+    pub fn read_staging(&self, staging: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        staging.map_async(wgpu::MapMode::Read, ..bytes.max(4), move |r| {
+            let _ = tx.send(r);
+        });
+        self.device
+            .poll(wgpu::PollType::wait_indefinitely())
+            .map_err(|e| Error::Gpu {
+                what: "mapping a readback buffer".into(),
+                reason: e.to_string(),
+            })?;
+        rx.recv()
+            .map_err(|e| Error::Gpu {
+                what: "mapping a readback buffer".into(),
+                reason: e.to_string(),
+            })?
+            .map_err(|e| Error::Gpu {
+                what: "mapping a readback buffer".into(),
+                reason: e.to_string(),
+            })?;
+        let data = {
+            let view = staging.get_mapped_range(..bytes.max(4)).map_err(|e| Error::Gpu {
+                what: "reading a readback buffer".into(),
+                reason: e.to_string(),
+            })?;
+            view[..bytes as usize].to_vec()
+        };
+        staging.unmap();
+        Ok(data)
+    }
+
+    /// Copy `buffer` to the host as f32s. One submit: for tests and one-off reads, not frames.
+    pub fn read_f32(&self, buffer: &wgpu::Buffer, count: usize) -> Result<Vec<f32>> {
+        let bytes = (count * 4) as u64;
+        let staging = self.staging("readback", bytes);
+        let mut encoder = self.device.create_command_encoder(&Default::default());
+        encoder.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes.max(4));
+        self.submit_and_wait("readback", encoder)?;
+        let data = self.read_staging(&staging, bytes)?;
+        Ok(bytemuck::pod_collect_to_vec(&data))
+    }
+}

@@ -1,0 +1,9 @@
+//! Everything that talks to wgpu: adapter choice, the pipeline cache, buffers and the frame schedule.
+
+mod context;
+mod schedule;
+mod shader;
+
+pub use context::{AdapterChoice, ContextOptions, GpuContext, ADAPTER_ENV};
+pub use schedule::{Schedule, Step};
+pub use shader::{Defines, ShaderSource};

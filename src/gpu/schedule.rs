@@ -1,0 +1,119 @@
+//! A frame as a list of dispatches, built once at load and recorded into one compute pass.
+
+use std::sync::Arc;
+
+use super::context::GpuContext;
+use super::shader::{Defines, ShaderSource};
+use crate::error::Result;
+
+/// One dispatch: a pipeline, its bindings (fixed at load) and a grid size.
+pub struct Step {
+    pub label: String,
+    pipeline: Arc<wgpu::ComputePipeline>,
+    bind_group: wgpu::BindGroup,
+    workgroups: [u32; 3],
+}
+
+impl Step {
+    /// Build a step; `buffers` are bound at group 0 in binding order 0, 1, 2, ...
+    pub fn new(
+        ctx: &GpuContext,
+        label: impl Into<String>,
+        source: &ShaderSource,
+        defines: &Defines,
+        buffers: &[&wgpu::Buffer],
+        workgroups: [u32; 3],
+    ) -> Result<Step> {
+        let label = label.into();
+        let pipeline = ctx.pipeline(source, defines)?;
+        let layout = pipeline.get_bind_group_layout(0);
+        let entries: Vec<wgpu::BindGroupEntry> = buffers
+            .iter()
+            .enumerate()
+            .map(|(i, b)| wgpu::BindGroupEntry {
+                binding: i as u32,
+                resource: b.as_entire_binding(),
+            })
+            .collect();
+        let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let bind_group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some(&label),
+            layout: &layout,
+            entries: &entries,
+        });
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(crate::Error::Gpu {
+                what: format!("binding {label}"),
+                reason: e.to_string(),
+            });
+        }
+        let max = ctx.limits.max_compute_workgroups_per_dimension;
+        if workgroups.iter().any(|&w| w > max) {
+            return Err(crate::Error::Gpu {
+                what: label,
+                reason: format!("grid {workgroups:?} exceeds the adapter's limit of {max} per dimension"),
+            });
+        }
+        Ok(Step {
+            label,
+            pipeline,
+            bind_group,
+            workgroups,
+        })
+    }
+
+    pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        if self.workgroups.contains(&0) {
+            return;
+        }
+        pass.set_pipeline(&self.pipeline);
+        pass.set_bind_group(0, &self.bind_group, &[]);
+        pass.dispatch_workgroups(self.workgroups[0], self.workgroups[1], self.workgroups[2]);
+    }
+}
+
+/// The dispatches of a stage, in order. wgpu inserts the barriers between dependent dispatches
+/// of one pass, so a whole frame is one pass and one submission.
+#[derive(Default)]
+pub struct Schedule {
+    pub steps: Vec<Step>,
+}
+
+impl Schedule {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn push(&mut self, step: Step) {
+        self.steps.push(step);
+    }
+
+    pub fn extend(&mut self, other: Schedule) {
+        self.steps.extend(other.steps);
+    }
+
+    pub fn len(&self) -> usize {
+        self.steps.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.steps.is_empty()
+    }
+
+    pub fn record(&self, encoder: &mut wgpu::CommandEncoder) {
+        let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some("frame"),
+            timestamp_writes: None,
+        });
+        for step in &self.steps {
+            step.record(&mut pass);
+        }
+    }
+
+    /// Record, submit and wait: for tests of single ops.
+    pub fn run(&self, ctx: &GpuContext) -> Result<()> {
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        self.record(&mut encoder);
+        ctx.submit_and_wait("schedule", encoder)
+    }
+}

@@ -1,0 +1,74 @@
+//! WGSL sources and the small preprocessor that specialises them.
+//!
+//! Shaders stay plain `.wgsl` files. Shapes never get pasted into their source: the few values a
+//! kernel needs at compile time (a head width that sizes a register array, the storage type of
+//! the weights) are written `{{NAME}}` and replaced here, and each distinct set of defines is one
+//! entry in the pipeline cache.
+
+use std::collections::BTreeMap;
+
+/// A kernel's source, compiled in from `shaders/`.
+#[derive(Clone, Copy, Debug)]
+pub struct ShaderSource {
+    pub name: &'static str,
+    pub text: &'static str,
+}
+
+macro_rules! shader {
+    ($name:literal) => {
+        ShaderSource {
+            name: $name,
+            text: include_str!(concat!("../../shaders/", $name, ".wgsl")),
+        }
+    };
+}
+
+impl ShaderSource {
+    pub const LAYER_NORM: ShaderSource = shader!("layer_norm");
+    pub const GEMM: ShaderSource = shader!("gemm");
+    pub const ATTENTION: ShaderSource = shader!("attention");
+    pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
+    pub const TRANSPOSE: ShaderSource = shader!("transpose");
+}
+
+/// Compile-time values for one specialisation of a shader, kept sorted so the cache key is stable.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub struct Defines(BTreeMap<String, String>);
+
+impl Defines {
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    pub fn set(mut self, name: &str, value: impl ToString) -> Self {
+        self.0.insert(name.to_string(), value.to_string());
+        self
+    }
+
+    /// The cache key for `source` specialised with these defines.
+    pub fn key(&self, source: &ShaderSource) -> String {
+        let mut key = source.name.to_string();
+        for (k, v) in &self.0 {
+            key.push_str(&format!(";{k}={v}"));
+        }
+        key
+    }
+
+    /// Replace every `{{NAME}}`; a placeholder left without a value is a programming error that
+    /// is reported, not compiled.
+    pub fn apply(&self, source: &ShaderSource) -> Result<String, String> {
+        let mut text = source.text.to_string();
+        for (k, v) in &self.0 {
+            text = text.replace(&format!("{{{{{k}}}}}"), v);
+        }
+        if let Some(pos) = text.find("{{") {
+            let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
+            return Err(format!(
+                "shader '{}' has no value for {}",
+                source.name,
+                &text[pos..end]
+            ));
+        }
+        Ok(text)
+    }
+}

@@ -1,0 +1,102 @@
+//! The model config carried in the weights file's `config` metadata (REFERENCE.md section 9),
+//! with the official CoBEVT argument names.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, Result};
+
+/// SwapFusion arguments (`fax_fusion` in the official yaml).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FusionConfig {
+    pub input_dim: usize,
+    pub mlp_dim: usize,
+    pub agent_size: usize,
+    pub window_size: usize,
+    pub dim_head: usize,
+    pub depth: usize,
+    #[serde(default)]
+    pub mask: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelConfig {
+    pub max_cav: usize,
+    pub fax_fusion: FusionConfig,
+    /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
+    /// the camera encoder, which this runtime does not run).
+    pub bev_shape: [usize; 2],
+    /// Everything else the file carries (sttf, decoder, heads, dmoe, com_range, ...), kept for
+    /// the stages that read it.
+    #[serde(flatten)]
+    pub rest: serde_json::Map<String, serde_json::Value>,
+}
+
+impl ModelConfig {
+    pub fn from_json(text: &str) -> Result<Self> {
+        let config: ModelConfig = serde_json::from_str(text)
+            .map_err(|e| Error::Config(format!("cannot read the config metadata: {e}")))?;
+        config.validate()?;
+        Ok(config)
+    }
+
+    pub fn channels(&self) -> usize {
+        self.fax_fusion.input_dim
+    }
+    pub fn height(&self) -> usize {
+        self.bev_shape[0]
+    }
+    pub fn width(&self) -> usize {
+        self.bev_shape[1]
+    }
+    pub fn slots(&self) -> usize {
+        self.max_cav
+    }
+    pub fn heads(&self) -> usize {
+        self.fax_fusion.input_dim / self.fax_fusion.dim_head
+    }
+
+    /// Reject configs the kernels cannot run, naming the argument at fault.
+    pub fn validate(&self) -> Result<()> {
+        let f = &self.fax_fusion;
+        let bad = |what: String| Err(Error::Config(what));
+        if self.max_cav == 0 {
+            return bad("max_cav must be at least 1".into());
+        }
+        if f.agent_size != self.max_cav {
+            return bad(format!(
+                "fax_fusion.agent_size ({}) must equal max_cav ({}): the bias table spans the slots",
+                f.agent_size, self.max_cav
+            ));
+        }
+        if f.input_dim == 0 || f.input_dim % 4 != 0 {
+            return bad(format!(
+                "fax_fusion.input_dim ({}) must be a positive multiple of 4",
+                f.input_dim
+            ));
+        }
+        if f.dim_head == 0 || f.dim_head % 4 != 0 || f.input_dim % f.dim_head != 0 {
+            return bad(format!(
+                "fax_fusion.dim_head ({}) must be a multiple of 4 that divides input_dim ({})",
+                f.dim_head, f.input_dim
+            ));
+        }
+        if f.mlp_dim == 0 || f.mlp_dim % 4 != 0 {
+            return bad(format!(
+                "fax_fusion.mlp_dim ({}) must be a positive multiple of 4",
+                f.mlp_dim
+            ));
+        }
+        let [h, w] = self.bev_shape;
+        if f.window_size == 0 || h == 0 || w == 0 || h % f.window_size != 0 || w % f.window_size != 0
+        {
+            return bad(format!(
+                "bev_shape {h}x{w} must be a non-empty multiple of fax_fusion.window_size ({})",
+                f.window_size
+            ));
+        }
+        if f.depth == 0 {
+            return bad("fax_fusion.depth must be at least 1".into());
+        }
+        Ok(())
+    }
+}

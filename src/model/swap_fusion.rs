@@ -1,0 +1,361 @@
+//! SwapFusion, CoBEVT's fusion encoder (REFERENCE.md section 4):
+//! `depth` x [window attention, window FFN, grid attention, grid FFN], each `x = x + f(LN(x))`,
+//! then the head `F_c = Linear(LN(mean over slots))`.
+//!
+//! The GPU works on token-major maps [L, H*W, C]; the interface is channel-first [L, C, H, W].
+
+use crate::error::{Error, Result};
+use crate::gpu::{GpuContext, Schedule};
+use crate::model::{Matrix, ModelConfig, TensorData, Weights};
+use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
+use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
+use crate::ops::gemm::{gemm, gemm_ref, Epilogue, GemmWeight};
+use crate::ops::layer_norm::{layer_norm, layer_norm_ref};
+use crate::ops::transpose::{transpose, transpose_ref};
+
+const LN_EPS: f32 = 1e-5;
+
+pub struct Norm {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+}
+
+pub struct AttentionWeights {
+    pub norm: Norm,
+    pub to_qkv: Matrix,
+    pub to_out: Matrix,
+    /// [(2L-1)(2ws-1)^2, heads]
+    pub bias_table: Vec<f32>,
+}
+
+pub struct FeedForwardWeights {
+    pub norm: Norm,
+    pub fc1: Matrix,
+    pub fc1_bias: Vec<f32>,
+    pub fc2: Matrix,
+    pub fc2_bias: Vec<f32>,
+}
+
+pub struct BlockWeights {
+    pub window_attention: AttentionWeights,
+    pub window_ffd: FeedForwardWeights,
+    pub grid_attention: AttentionWeights,
+    pub grid_ffd: FeedForwardWeights,
+}
+
+pub struct SwapFusionWeights {
+    pub blocks: Vec<BlockWeights>,
+    pub head_norm: Norm,
+    pub head: Matrix,
+    pub head_bias: Vec<f32>,
+}
+
+fn norm(w: &Weights, prefix: &str, c: usize) -> Result<Norm> {
+    Ok(Norm {
+        gamma: w.f32(&format!("{prefix}.weight"), &[c])?,
+        beta: w.f32(&format!("{prefix}.bias"), &[c])?,
+    })
+}
+
+fn attention_weights(
+    w: &Weights,
+    prefix: &str,
+    config: &ModelConfig,
+    shape: &AttentionShape,
+) -> Result<AttentionWeights> {
+    let c = config.channels();
+    let table_name = format!("{prefix}.fn.relative_position_bias_table.weight");
+    let bias_table = w.f32(&table_name, &[shape.table_rows(), shape.heads])?;
+    // The checkpoint's index buffer must be the one we compute, or its table means something else.
+    let n = shape.tokens_per_group();
+    let index_name = format!("{prefix}.fn.relative_position_index");
+    if let Some(index) = w.optional_index(&index_name, &[n, n])? {
+        for i in 0..n {
+            for j in 0..n {
+                if index[i * n + j] != shape.relative_index(i, j) as i64 {
+                    return Err(Error::TensorValue {
+                        name: index_name,
+                        reason: format!(
+                            "entry ({i}, {j}) is {}, expected {}",
+                            index[i * n + j],
+                            shape.relative_index(i, j)
+                        ),
+                    });
+                }
+            }
+        }
+    }
+    Ok(AttentionWeights {
+        norm: norm(w, &format!("{prefix}.norm"), c)?,
+        to_qkv: w.matrix(&format!("{prefix}.fn.to_qkv.weight"), 3 * c, c)?,
+        to_out: w.matrix(&format!("{prefix}.fn.to_out.0.weight"), c, c)?,
+        bias_table,
+    })
+}
+
+fn ffd_weights(w: &Weights, prefix: &str, config: &ModelConfig) -> Result<FeedForwardWeights> {
+    let c = config.channels();
+    let hidden = config.fax_fusion.mlp_dim;
+    Ok(FeedForwardWeights {
+        norm: norm(w, &format!("{prefix}.norm"), c)?,
+        fc1: w.matrix(&format!("{prefix}.fn.net.0.weight"), hidden, c)?,
+        fc1_bias: w.f32(&format!("{prefix}.fn.net.0.bias"), &[hidden])?,
+        fc2: w.matrix(&format!("{prefix}.fn.net.3.weight"), c, hidden)?,
+        fc2_bias: w.f32(&format!("{prefix}.fn.net.3.bias"), &[c])?,
+    })
+}
+
+/// The attention geometry of one partition under `config`.
+pub fn attention_shape(config: &ModelConfig, partition: Partition) -> AttentionShape {
+    AttentionShape {
+        agents: config.slots(),
+        height: config.height(),
+        width: config.width(),
+        window: config.fax_fusion.window_size,
+        heads: config.heads(),
+        dim_head: config.fax_fusion.dim_head,
+        partition,
+    }
+}
+
+impl SwapFusionWeights {
+    /// Read and check every tensor under `prefix` (`fusion_net.` in a full model).
+    pub fn load(w: &Weights, prefix: &str) -> Result<Self> {
+        let config = &w.config;
+        let c = config.channels();
+        let window = attention_shape(config, Partition::Window);
+        let grid = attention_shape(config, Partition::Grid);
+        let blocks = (0..config.fax_fusion.depth)
+            .map(|j| {
+                let p = format!("{prefix}layers.{j}");
+                Ok(BlockWeights {
+                    window_attention: attention_weights(
+                        w,
+                        &format!("{p}.window_attention"),
+                        config,
+                        &window,
+                    )?,
+                    window_ffd: ffd_weights(w, &format!("{p}.window_ffd"), config)?,
+                    grid_attention: attention_weights(
+                        w,
+                        &format!("{p}.grid_attention"),
+                        config,
+                        &grid,
+                    )?,
+                    grid_ffd: ffd_weights(w, &format!("{p}.grid_ffd"), config)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(SwapFusionWeights {
+            blocks,
+            head_norm: norm(w, &format!("{prefix}mlp_head.2"), c)?,
+            head: w.matrix(&format!("{prefix}mlp_head.3.weight"), c, c)?,
+            head_bias: w.f32(&format!("{prefix}mlp_head.3.bias"), &[c])?,
+        })
+    }
+}
+
+/// CPU reference of the whole encoder. `x` is [L, C, H, W], `mask` [L, H, W]; returns F_c [C, H, W].
+pub fn swap_fusion_ref(
+    config: &ModelConfig,
+    w: &SwapFusionWeights,
+    x: &[f32],
+    mask: &[f32],
+) -> Vec<f32> {
+    let (l, c, hw) = (config.slots(), config.channels(), config.height() * config.width());
+    let rows = l * hw;
+    let hidden = config.fax_fusion.mlp_dim;
+    let mut t = transpose_ref(x, l, c, hw);
+    let attend = |t: &mut Vec<f32>, a: &AttentionWeights, partition| {
+        let y = layer_norm_ref(t, &a.norm.gamma, &a.norm.beta, c, LN_EPS);
+        let qkv = gemm_ref(&y, &a.to_qkv.to_f32(), None, rows, c, 3 * c, false, None);
+        let att = attention_ref(&attention_shape(config, partition), &qkv, mask, &a.bias_table);
+        *t = gemm_ref(&att, &a.to_out.to_f32(), None, rows, c, c, false, Some(t));
+    };
+    let feed = |t: &mut Vec<f32>, f: &FeedForwardWeights| {
+        let y = layer_norm_ref(t, &f.norm.gamma, &f.norm.beta, c, LN_EPS);
+        let h = gemm_ref(&y, &f.fc1.to_f32(), Some(&f.fc1_bias), rows, c, hidden, true, None);
+        *t = gemm_ref(&h, &f.fc2.to_f32(), Some(&f.fc2_bias), rows, hidden, c, false, Some(t));
+    };
+    for b in &w.blocks {
+        attend(&mut t, &b.window_attention, Partition::Window);
+        feed(&mut t, &b.window_ffd);
+        attend(&mut t, &b.grid_attention, Partition::Grid);
+        feed(&mut t, &b.grid_ffd);
+    }
+    let mean = agent_mean_ref(&t, l);
+    let y = layer_norm_ref(&mean, &w.head_norm.gamma, &w.head_norm.beta, c, LN_EPS);
+    let fc = gemm_ref(&y, &w.head.to_f32(), Some(&w.head_bias), hw, c, c, false, None);
+    transpose_ref(&fc, 1, hw, c)
+}
+
+fn upload_matrix(ctx: &GpuContext, label: &str, m: &Matrix) -> GemmWeight {
+    match &m.data {
+        TensorData::F16(bits) => GemmWeight::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim),
+        _ => GemmWeight::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
+    }
+}
+
+/// The encoder on the GPU: weights and scratch buffers made once; `schedule` is its part of a
+/// frame, reading `input` [L, C, H*W] and `mask` [L*H*W], writing `output` [C, H*W].
+pub struct SwapFusionGpu {
+    pub schedule: Schedule,
+    // Held so the bindings stay valid for the engine's lifetime.
+    _buffers: Vec<wgpu::Buffer>,
+    _weights: Vec<GemmWeight>,
+}
+
+impl SwapFusionGpu {
+    pub fn new(
+        ctx: &GpuContext,
+        config: &ModelConfig,
+        w: &SwapFusionWeights,
+        input: &wgpu::Buffer,
+        mask: &wgpu::Buffer,
+        output: &wgpu::Buffer,
+    ) -> Result<Self> {
+        let (l, c, hw) = (config.slots(), config.channels(), config.height() * config.width());
+        let rows = l * hw;
+        let hidden = config.fax_fusion.mlp_dim;
+        let f32s = |n: usize| (n * 4) as u64;
+        let x = ctx.storage("fusion.x", f32s(rows * c));
+        let normed = ctx.storage("fusion.normed", f32s(rows * c));
+        let qkv = ctx.storage("fusion.qkv", f32s(rows * 3 * c));
+        let attended = ctx.storage("fusion.attended", f32s(rows * c));
+        let ffn_hidden = ctx.storage("fusion.hidden", f32s(rows * hidden));
+        let mean = ctx.storage("fusion.mean", f32s(hw * c));
+        let mean_normed = ctx.storage("fusion.mean_normed", f32s(hw * c));
+        let head_out = ctx.storage("fusion.head_out", f32s(hw * c));
+        let no_bias = ctx.storage("fusion.no_bias", f32s(3 * c.max(hidden)));
+
+        let mut keep = Vec::new();
+        let mut weights = Vec::new();
+        let mut s = Schedule::new();
+        s.push(transpose(ctx, "fusion.to_tokens", input, &x, l, c, hw)?);
+
+        let mut attend = |s: &mut Schedule, name: &str, a: &AttentionWeights, part| -> Result<()> {
+            let gamma = ctx.storage_from(&format!("{name}.norm.weight"), &a.norm.gamma);
+            let beta = ctx.storage_from(&format!("{name}.norm.bias"), &a.norm.beta);
+            let table = ctx.storage_from(&format!("{name}.bias_table"), &a.bias_table);
+            let w_qkv = upload_matrix(ctx, &format!("{name}.to_qkv"), &a.to_qkv);
+            let w_out = upload_matrix(ctx, &format!("{name}.to_out"), &a.to_out);
+            let shape = attention_shape(config, part);
+            s.push(layer_norm(ctx, &format!("{name}.norm"), &x, &gamma, &beta, &normed, rows, c, LN_EPS)?);
+            s.push(gemm(ctx, &format!("{name}.to_qkv"), &normed, &w_qkv, &no_bias, &qkv, rows, Epilogue::NONE)?);
+            s.push(attention(ctx, &format!("{name}.attend"), &shape, &qkv, mask, &table, &attended)?);
+            let residual = Epilogue {
+                accumulate: true,
+                ..Epilogue::NONE
+            };
+            s.push(gemm(ctx, &format!("{name}.to_out"), &attended, &w_out, &no_bias, &x, rows, residual)?);
+            keep.extend([gamma, beta, table]);
+            weights.extend([w_qkv, w_out]);
+            Ok(())
+        };
+        let mut keep2 = Vec::new();
+        let mut weights2 = Vec::new();
+        let mut feed = |s: &mut Schedule, name: &str, f: &FeedForwardWeights| -> Result<()> {
+            let gamma = ctx.storage_from(&format!("{name}.norm.weight"), &f.norm.gamma);
+            let beta = ctx.storage_from(&format!("{name}.norm.bias"), &f.norm.beta);
+            let b1 = ctx.storage_from(&format!("{name}.net.0.bias"), &f.fc1_bias);
+            let b2 = ctx.storage_from(&format!("{name}.net.3.bias"), &f.fc2_bias);
+            let w1 = upload_matrix(ctx, &format!("{name}.net.0"), &f.fc1);
+            let w2 = upload_matrix(ctx, &format!("{name}.net.3"), &f.fc2);
+            s.push(layer_norm(ctx, &format!("{name}.norm"), &x, &gamma, &beta, &normed, rows, c, LN_EPS)?);
+            let expand = Epilogue {
+                bias: true,
+                gelu: true,
+                accumulate: false,
+            };
+            s.push(gemm(ctx, &format!("{name}.net.0"), &normed, &w1, &b1, &ffn_hidden, rows, expand)?);
+            let contract = Epilogue {
+                bias: true,
+                gelu: false,
+                accumulate: true,
+            };
+            s.push(gemm(ctx, &format!("{name}.net.3"), &ffn_hidden, &w2, &b2, &x, rows, contract)?);
+            keep2.extend([gamma, beta, b1, b2]);
+            weights2.extend([w1, w2]);
+            Ok(())
+        };
+        for (j, b) in w.blocks.iter().enumerate() {
+            let p = format!("fusion.layers.{j}");
+            attend(&mut s, &format!("{p}.window_attention"), &b.window_attention, Partition::Window)?;
+            feed(&mut s, &format!("{p}.window_ffd"), &b.window_ffd)?;
+            attend(&mut s, &format!("{p}.grid_attention"), &b.grid_attention, Partition::Grid)?;
+            feed(&mut s, &format!("{p}.grid_ffd"), &b.grid_ffd)?;
+        }
+        let gamma = ctx.storage_from("fusion.mlp_head.2.weight", &w.head_norm.gamma);
+        let beta = ctx.storage_from("fusion.mlp_head.2.bias", &w.head_norm.beta);
+        let head_bias = ctx.storage_from("fusion.mlp_head.3.bias", &w.head_bias);
+        let head = upload_matrix(ctx, "fusion.mlp_head.3", &w.head);
+        s.push(agent_mean(ctx, "fusion.agent_mean", &x, &mean, l, hw * c)?);
+        s.push(layer_norm(ctx, "fusion.mlp_head.2", &mean, &gamma, &beta, &mean_normed, hw, c, LN_EPS)?);
+        let with_bias = Epilogue {
+            bias: true,
+            ..Epilogue::NONE
+        };
+        s.push(gemm(ctx, "fusion.mlp_head.3", &mean_normed, &head, &head_bias, &head_out, hw, with_bias)?);
+        s.push(transpose(ctx, "fusion.to_channels", &head_out, output, 1, hw, c)?);
+
+        let mut buffers = vec![x, normed, qkv, attended, ffn_hidden, mean, mean_normed, head_out, no_bias, gamma, beta, head_bias];
+        buffers.extend(keep);
+        buffers.extend(keep2);
+        let mut all_weights = weights;
+        all_weights.extend(weights2);
+        all_weights.push(head);
+        Ok(SwapFusionGpu {
+            schedule: s,
+            _buffers: buffers,
+            _weights: all_weights,
+        })
+    }
+}
+
+/// A tensor the encoder reads: its name and shape, and whether it is the int64 index buffer.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub index: bool,
+}
+
+/// Every tensor of the encoder under `prefix`, in the official names: what a weights file must
+/// hold (the index buffers are optional) and what writers of test models produce.
+pub fn tensor_specs(config: &ModelConfig, prefix: &str) -> Vec<TensorSpec> {
+    let c = config.channels();
+    let hidden = config.fax_fusion.mlp_dim;
+    let window = attention_shape(config, Partition::Window);
+    let n = window.tokens_per_group();
+    let mut specs = Vec::new();
+    let mut add = |name: String, shape: Vec<usize>, index: bool| {
+        specs.push(TensorSpec { name, shape, index })
+    };
+    for j in 0..config.fax_fusion.depth {
+        for kind in ["window", "grid"] {
+            let a = format!("{prefix}layers.{j}.{kind}_attention");
+            add(format!("{a}.norm.weight"), vec![c], false);
+            add(format!("{a}.norm.bias"), vec![c], false);
+            add(format!("{a}.fn.to_qkv.weight"), vec![3 * c, c], false);
+            add(format!("{a}.fn.to_out.0.weight"), vec![c, c], false);
+            add(
+                format!("{a}.fn.relative_position_bias_table.weight"),
+                vec![window.table_rows(), window.heads],
+                false,
+            );
+            add(format!("{a}.fn.relative_position_index"), vec![n, n], true);
+            let f = format!("{prefix}layers.{j}.{kind}_ffd");
+            add(format!("{f}.norm.weight"), vec![c], false);
+            add(format!("{f}.norm.bias"), vec![c], false);
+            add(format!("{f}.fn.net.0.weight"), vec![hidden, c], false);
+            add(format!("{f}.fn.net.0.bias"), vec![hidden], false);
+            add(format!("{f}.fn.net.3.weight"), vec![c, hidden], false);
+            add(format!("{f}.fn.net.3.bias"), vec![c], false);
+        }
+    }
+    add(format!("{prefix}mlp_head.2.weight"), vec![c], false);
+    add(format!("{prefix}mlp_head.2.bias"), vec![c], false);
+    add(format!("{prefix}mlp_head.3.weight"), vec![c, c], false);
+    add(format!("{prefix}mlp_head.3.bias"), vec![c], false);
+    specs
+}

@@ -1,0 +1,191 @@
+//! Weights from a safetensors file: official tensor names, f32 or f16, every shape checked
+//! against the config before anything reaches the GPU.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use safetensors::{Dtype, SafeTensors};
+
+use super::config::ModelConfig;
+use crate::error::{Error, Result};
+
+#[derive(Clone, Debug)]
+pub enum TensorData {
+    F32(Vec<f32>),
+    /// f16 bit patterns, kept as stored so they can go to the GPU unchanged.
+    F16(Vec<u16>),
+    I64(Vec<i64>),
+}
+
+#[derive(Clone, Debug)]
+pub struct HostTensor {
+    pub shape: Vec<usize>,
+    pub data: TensorData,
+}
+
+/// A (out, in) linear weight as PyTorch stores it, in its file dtype.
+#[derive(Clone, Debug)]
+pub struct Matrix {
+    pub out_dim: usize,
+    pub in_dim: usize,
+    pub data: TensorData,
+}
+
+impl Matrix {
+    /// The values widened to f32 (exact for f16): what the CPU reference computes with.
+    pub fn to_f32(&self) -> Vec<f32> {
+        match &self.data {
+            TensorData::F32(v) => v.clone(),
+            TensorData::F16(v) => v.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect(),
+            TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
+        }
+    }
+}
+
+pub struct Weights {
+    pub config: ModelConfig,
+    tensors: HashMap<String, HostTensor>,
+    /// Tensors of a dtype the engine cannot use, by name: an error only when one is asked for.
+    unusable: HashMap<String, String>,
+}
+
+impl Weights {
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_bytes(&bytes)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let unreadable =
+            |e: safetensors::SafeTensorError| Error::WeightsFormat(format!("not a readable safetensors file ({e})"));
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(unreadable)?;
+        let config_text = meta
+            .metadata()
+            .as_ref()
+            .and_then(|m| m.get("config"))
+            .ok_or_else(|| Error::WeightsFormat("metadata has no 'config' entry".into()))?;
+        let config = ModelConfig::from_json(config_text)?;
+        let st = SafeTensors::deserialize(bytes).map_err(unreadable)?;
+        let mut tensors = HashMap::new();
+        let mut unusable = HashMap::new();
+        for (name, view) in st.tensors() {
+            let raw = view.data();
+            let data = match view.dtype() {
+                Dtype::F32 => TensorData::F32(bytemuck::pod_collect_to_vec(raw)),
+                Dtype::F16 => TensorData::F16(bytemuck::pod_collect_to_vec(raw)),
+                Dtype::I64 => TensorData::I64(bytemuck::pod_collect_to_vec(raw)),
+                other => {
+                    unusable.insert(name, format!("{other:?} (expected F32 or F16)"));
+                    continue;
+                }
+            };
+            let shape = view.shape().to_vec();
+            tensors.insert(name, HostTensor { shape, data });
+        }
+        Ok(Weights {
+            config,
+            tensors,
+            unusable,
+        })
+    }
+
+    pub fn contains(&self, name: &str) -> bool {
+        self.tensors.contains_key(name) || self.unusable.contains_key(name)
+    }
+
+    /// Names present in the file, sorted.
+    pub fn names(&self) -> Vec<String> {
+        let mut names: Vec<String> = self
+            .tensors
+            .keys()
+            .chain(self.unusable.keys())
+            .cloned()
+            .collect();
+        names.sort();
+        names
+    }
+
+    fn lookup(&self, name: &str, shape: &[usize]) -> Result<&HostTensor> {
+        if let Some(dtype) = self.unusable.get(name) {
+            return Err(Error::TensorDtype {
+                name: name.to_string(),
+                dtype: dtype.clone(),
+            });
+        }
+        let t = self
+            .tensors
+            .get(name)
+            .ok_or_else(|| Error::MissingTensor(name.to_string()))?;
+        if t.shape != shape {
+            return Err(Error::TensorShape {
+                name: name.to_string(),
+                expected: shape.to_vec(),
+                actual: t.shape.clone(),
+            });
+        }
+        Ok(t)
+    }
+
+    /// A floating-point tensor of exactly `shape`, in its file dtype, with every value finite.
+    pub fn float(&self, name: &str, shape: &[usize]) -> Result<&TensorData> {
+        let t = self.lookup(name, shape)?;
+        let finite = match &t.data {
+            TensorData::F32(v) => v.iter().all(|x| x.is_finite()),
+            TensorData::F16(v) => v.iter().all(|&b| half::f16::from_bits(b).is_finite()),
+            TensorData::I64(_) => {
+                return Err(Error::TensorDtype {
+                    name: name.to_string(),
+                    dtype: "I64".into(),
+                })
+            }
+        };
+        if !finite {
+            return Err(Error::TensorValue {
+                name: name.to_string(),
+                reason: "holds NaN or infinite values".into(),
+            });
+        }
+        Ok(&t.data)
+    }
+
+    /// A floating-point tensor widened to f32.
+    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        Ok(match self.float(name, shape)? {
+            TensorData::F32(v) => v.clone(),
+            TensorData::F16(v) => v.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect(),
+            TensorData::I64(_) => unreachable!("float() rejects integer tensors"),
+        })
+    }
+
+    /// A linear layer's (out, in) weight.
+    pub fn matrix(&self, name: &str, out_dim: usize, in_dim: usize) -> Result<Matrix> {
+        Ok(Matrix {
+            out_dim,
+            in_dim,
+            data: self.float(name, &[out_dim, in_dim])?.clone(),
+        })
+    }
+
+    /// An integer index buffer (int64 in PyTorch checkpoints), when the file has it.
+    pub fn optional_index(&self, name: &str, shape: &[usize]) -> Result<Option<Vec<i64>>> {
+        if !self.contains(name) {
+            return Ok(None);
+        }
+        let t = self.lookup(name, shape)?;
+        match &t.data {
+            TensorData::I64(v) => Ok(Some(v.clone())),
+            TensorData::F32(_) => Err(Error::TensorDtype {
+                name: name.to_string(),
+                dtype: "F32 (an index must be I64)".into(),
+            }),
+            TensorData::F16(_) => Err(Error::TensorDtype {
+                name: name.to_string(),
+                dtype: "F16 (an index must be I64)".into(),
+            }),
+        }
+    }
+}

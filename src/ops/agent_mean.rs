@@ -1,0 +1,49 @@
+//! Mean over agent slots (`shaders/agent_mean.wgsl`), the first step of the SwapFusion head.
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    slots: u32,
+    per_slot: u32,
+    _pad: [u32; 2],
+}
+
+/// `out` [P, C] = mean over l of `x` [L, P, C] (all slots, padded ones too, as CoBEVT does).
+pub fn agent_mean(
+    ctx: &GpuContext,
+    label: &str,
+    x: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+    slots: usize,
+    per_slot: usize,
+) -> Result<Step> {
+    debug_assert_eq!(per_slot % 4, 0);
+    let params = ctx.uniform(
+        label,
+        &Params {
+            slots: slots as u32,
+            per_slot: (per_slot / 4) as u32,
+            _pad: [0; 2],
+        },
+    );
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::AGENT_MEAN,
+        &Defines::new(),
+        &[&params, x, out],
+        super::grid_1d(per_slot / 4, 64),
+    )
+}
+
+pub fn agent_mean_ref(x: &[f32], slots: usize) -> Vec<f32> {
+    let per = x.len() / slots;
+    (0..per)
+        .map(|i| (0..slots).map(|l| x[l * per + i]).sum::<f32>() / slots as f32)
+        .collect()
+}

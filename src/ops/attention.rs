@@ -1,0 +1,167 @@
+//! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+/// How a group gathers its cells (REFERENCE.md section 4).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Partition {
+    /// Group (X, Y) holds rows X*ws + w1, columns Y*ws + w2: local windows.
+    Window,
+    /// Group (X, Y) holds rows w1*(H/ws) + X, columns w2*(W/ws) + Y: a dilated, global grid.
+    Grid,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct AttentionShape {
+    pub agents: usize,
+    pub height: usize,
+    pub width: usize,
+    pub window: usize,
+    pub heads: usize,
+    pub dim_head: usize,
+    pub partition: Partition,
+}
+
+impl AttentionShape {
+    pub fn channels(&self) -> usize {
+        self.heads * self.dim_head
+    }
+    pub fn tokens_per_group(&self) -> usize {
+        self.agents * self.window * self.window
+    }
+    pub fn groups(&self) -> usize {
+        (self.height / self.window) * (self.width / self.window)
+    }
+    /// Rows of the relative-position table: (2L-1)(2ws-1)^2.
+    pub fn table_rows(&self) -> usize {
+        (2 * self.agents - 1) * (2 * self.window - 1).pow(2)
+    }
+
+    /// The map row (in [L*H*W]) of token `t` of group `g`.
+    pub fn token_row(&self, g: usize, t: usize) -> usize {
+        let ws = self.window;
+        let (l, w1, w2) = (t / (ws * ws), (t % (ws * ws)) / ws, t % ws);
+        let (gx, gy) = (g / (self.width / ws), g % (self.width / ws));
+        let (r, c) = match self.partition {
+            Partition::Window => (gx * ws + w1, gy * ws + w2),
+            Partition::Grid => (
+                w1 * (self.height / ws) + gx,
+                w2 * (self.width / ws) + gy,
+            ),
+        };
+        (l * self.height + r) * self.width + c
+    }
+
+    /// Index into the bias table for query token i and key token j, as the official
+    /// `relative_position_index` buffer holds it.
+    pub fn relative_index(&self, i: usize, j: usize) -> usize {
+        let ws = self.window as isize;
+        let area = ws * ws;
+        let span = 2 * ws - 1;
+        let (i, j) = (i as isize, j as isize);
+        let (li, w1i, w2i) = (i / area, (i % area) / ws, i % ws);
+        let (lj, w1j, w2j) = (j / area, (j % area) / ws, j % ws);
+        let l = self.agents as isize;
+        ((li - lj + l - 1) * span * span + (w1i - w1j + ws - 1) * span + (w2i - w2j + ws - 1))
+            as usize
+    }
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    agents: u32,
+    height: u32,
+    width: u32,
+    window: u32,
+    heads: u32,
+    channels: u32,
+    grid_mode: u32,
+    scale: f32,
+}
+
+/// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` [M] is 0 for keys that
+/// must not be attended; `table` is the relative-position bias [(2L-1)(2ws-1)^2, heads].
+pub fn attention(
+    ctx: &GpuContext,
+    label: &str,
+    shape: &AttentionShape,
+    qkv: &wgpu::Buffer,
+    mask: &wgpu::Buffer,
+    table: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    let params = ctx.uniform(
+        label,
+        &Params {
+            agents: shape.agents as u32,
+            height: shape.height as u32,
+            width: shape.width as u32,
+            window: shape.window as u32,
+            heads: shape.heads as u32,
+            channels: shape.channels() as u32,
+            grid_mode: (shape.partition == Partition::Grid) as u32,
+            scale: (shape.dim_head as f32).powf(-0.5),
+        },
+    );
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::ATTENTION,
+        &Defines::new().set("DH4", shape.dim_head / 4),
+        &[&params, qkv, mask, table, out],
+        [
+            shape.tokens_per_group().div_ceil(64) as u32,
+            shape.heads as u32,
+            shape.groups() as u32,
+        ],
+    )
+}
+
+/// CPU reference, literally as the official module: gather a group, form the full score matrix
+/// `q k^T * scale + bias`, fill masked keys with -inf, softmax, multiply by v, scatter back.
+pub fn attention_ref(shape: &AttentionShape, qkv: &[f32], mask: &[f32], table: &[f32]) -> Vec<f32> {
+    let c = shape.channels();
+    let dh = shape.dim_head;
+    let n = shape.tokens_per_group();
+    let scale = (dh as f32).powf(-0.5);
+    let rows = shape.agents * shape.height * shape.width;
+    let mut out = vec![0.0f32; rows * c];
+    let mut sim = vec![0.0f32; n * n];
+    for g in 0..shape.groups() {
+        let tok: Vec<usize> = (0..n).map(|t| shape.token_row(g, t)).collect();
+        for h in 0..shape.heads {
+            for i in 0..n {
+                let q = &qkv[tok[i] * 3 * c + h * dh..][..dh];
+                for j in 0..n {
+                    let k = &qkv[tok[j] * 3 * c + c + h * dh..][..dh];
+                    let dot: f32 = q.iter().zip(k).map(|(a, b)| a * scale * b).sum();
+                    let s = dot + table[shape.relative_index(i, j) * shape.heads + h];
+                    sim[i * n + j] = if mask[tok[j]] == 0.0 {
+                        f32::NEG_INFINITY
+                    } else {
+                        s
+                    };
+                }
+                let row = &mut sim[i * n..(i + 1) * n];
+                let max = row.iter().cloned().fold(f32::NEG_INFINITY, f32::max);
+                let mut sum = 0.0f32;
+                for s in row.iter_mut() {
+                    *s = (*s - max).exp();
+                    sum += *s;
+                }
+                let o = &mut out[tok[i] * c + h * dh..][..dh];
+                for (j, &p) in row.iter().enumerate() {
+                    let v = &qkv[tok[j] * 3 * c + 2 * c + h * dh..][..dh];
+                    for d in 0..dh {
+                        o[d] += p / sum * v[d];
+                    }
+                }
+            }
+        }
+    }
+    out
+}

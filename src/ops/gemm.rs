@@ -1,0 +1,185 @@
+//! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+/// What happens to `A B` before it is stored.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Epilogue {
+    pub bias: bool,
+    pub gelu: bool,
+    /// `C += result`: the residual of a pre-norm block, fused into the projection.
+    pub accumulate: bool,
+}
+
+impl Epilogue {
+    pub const NONE: Epilogue = Epilogue {
+        bias: false,
+        gelu: false,
+        accumulate: false,
+    };
+
+    fn flags(self) -> u32 {
+        self.bias as u32 | (self.gelu as u32) << 1 | (self.accumulate as u32) << 2
+    }
+}
+
+/// A weight matrix on the GPU, stored [K, N] (input-major, the transpose of PyTorch's (out, in))
+/// so that a vec4 load reads four output columns. f16 storage is used as is where the adapter
+/// has SHADER_F16; the kernel accumulates in f32 either way.
+pub struct GemmWeight {
+    pub buffer: wgpu::Buffer,
+    pub k: usize,
+    pub n: usize,
+    pub f16: bool,
+}
+
+impl GemmWeight {
+    /// Upload a PyTorch-layout (out = n, in = k) matrix of f32 values, keeping f32.
+    pub fn from_torch_f32(ctx: &GpuContext, label: &str, w: &[f32], n: usize, k: usize) -> Self {
+        let kn = transpose_host(w, n, k);
+        GemmWeight {
+            buffer: ctx.storage_from(label, &kn),
+            k,
+            n,
+            f16: false,
+        }
+    }
+
+    /// Upload a PyTorch-layout matrix given as f16 bits: stored as f16 when the adapter can read
+    /// it, widened to f32 otherwise.
+    pub fn from_torch_f16(ctx: &GpuContext, label: &str, w: &[u16], n: usize, k: usize) -> Self {
+        let kn = transpose_host(w, n, k);
+        if ctx.has_f16() {
+            GemmWeight {
+                buffer: ctx.storage_from(label, &kn),
+                k,
+                n,
+                f16: true,
+            }
+        } else {
+            let wide: Vec<f32> = kn
+                .iter()
+                .map(|&b| half::f16::from_bits(b).to_f32())
+                .collect();
+            GemmWeight {
+                buffer: ctx.storage_from(label, &wide),
+                k,
+                n,
+                f16: false,
+            }
+        }
+    }
+}
+
+/// [rows, cols] row-major to [cols, rows].
+pub fn transpose_host<T: Copy + Default>(x: &[T], rows: usize, cols: usize) -> Vec<T> {
+    let mut out = vec![T::default(); x.len()];
+    for r in 0..rows {
+        for c in 0..cols {
+            out[c * rows + r] = x[r * cols + c];
+        }
+    }
+    out
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+}
+
+/// `c = epilogue(a @ w)` for `a` [m, k] f32; `bias` [n] is bound always and read only when the
+/// epilogue asks for it.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm(
+    ctx: &GpuContext,
+    label: &str,
+    a: &wgpu::Buffer,
+    w: &GemmWeight,
+    bias: &wgpu::Buffer,
+    c: &wgpu::Buffer,
+    m: usize,
+    epilogue: Epilogue,
+) -> Result<Step> {
+    if w.k % 4 != 0 || w.n % 4 != 0 {
+        return Err(crate::Error::Config(format!(
+            "{label}: linear layer {}x{} needs both sizes to be multiples of 4",
+            w.n, w.k
+        )));
+    }
+    let params = ctx.uniform(
+        label,
+        &Params {
+            m: m as u32,
+            n: w.n as u32,
+            k: w.k as u32,
+            flags: epilogue.flags(),
+        },
+    );
+    let defines = if w.f16 {
+        Defines::new()
+            .set("W", "f16")
+            .set("ENABLE_F16", "enable f16;")
+    } else {
+        Defines::new().set("W", "f32").set("ENABLE_F16", "")
+    };
+    // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
+    let groups_x = (w.n / 4).div_ceil(2).div_ceil(8);
+    let groups_y = m.div_ceil(4).div_ceil(8);
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::GEMM,
+        &defines,
+        &[&params, a, &w.buffer, bias, c],
+        [groups_x as u32, groups_y as u32, 1],
+    )
+}
+
+/// Exact GELU, `x * Phi(x)` with the error function, as torch.nn.GELU().
+pub fn gelu_ref(x: f32) -> f32 {
+    (0.5 * x as f64 * (1.0 + libm::erf(x as f64 / std::f64::consts::SQRT_2))) as f32
+}
+
+/// CPU reference: `c = epilogue(a @ w_t^T)` with `w_t` in PyTorch layout (out = n, in = k);
+/// `c_in` is the previous C for the accumulate epilogue.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_ref(
+    a: &[f32],
+    w_t: &[f32],
+    bias: Option<&[f32]>,
+    m: usize,
+    k: usize,
+    n: usize,
+    gelu: bool,
+    c_in: Option<&[f32]>,
+) -> Vec<f32> {
+    let mut c = vec![0.0f32; m * n];
+    for i in 0..m {
+        let row = &a[i * k..(i + 1) * k];
+        for j in 0..n {
+            let wrow = &w_t[j * k..(j + 1) * k];
+            let mut s = 0.0f32;
+            for t in 0..k {
+                s += row[t] * wrow[t];
+            }
+            if let Some(b) = bias {
+                s += b[j];
+            }
+            if gelu {
+                s = gelu_ref(s);
+            }
+            if let Some(prev) = c_in {
+                s += prev[i * n + j];
+            }
+            c[i * n + j] = s;
+        }
+    }
+    c
+}

@@ -1,0 +1,57 @@
+//! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`).
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    batch: u32,
+    rows: u32,
+    cols: u32,
+    _pad: u32,
+}
+
+/// `out` [batch, cols, rows] = transpose of each [rows, cols] matrix of `x`.
+pub fn transpose(
+    ctx: &GpuContext,
+    label: &str,
+    x: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+    batch: usize,
+    rows: usize,
+    cols: usize,
+) -> Result<Step> {
+    let params = ctx.uniform(
+        label,
+        &Params {
+            batch: batch as u32,
+            rows: rows as u32,
+            cols: cols as u32,
+            _pad: 0,
+        },
+    );
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::TRANSPOSE,
+        &Defines::new(),
+        &[&params, x, out],
+        super::grid_1d(batch * rows * cols, 64),
+    )
+}
+
+pub fn transpose_ref(x: &[f32], batch: usize, rows: usize, cols: usize) -> Vec<f32> {
+    let per = rows * cols;
+    let mut out = vec![0.0; x.len()];
+    for b in 0..batch {
+        for r in 0..rows {
+            for c in 0..cols {
+                out[b * per + c * rows + r] = x[b * per + r * cols + c];
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,142 @@
+//! Shared test support: one GPU context per test binary (lavapipe compiles each pipeline once),
+//! seeded random data, tolerance checks and a writer of random-weight model files.
+#![allow(dead_code)]
+
+use std::collections::HashMap;
+use std::sync::{Arc, OnceLock};
+
+use cobevmoe::model::swap_fusion::tensor_specs;
+use cobevmoe::model::ModelConfig;
+use cobevmoe::ops::attention::{AttentionShape, Partition};
+use cobevmoe::{AdapterChoice, GpuContext};
+use rand::rngs::SmallRng;
+use rand::{Rng, SeedableRng};
+
+pub fn ctx() -> Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let ctx = GpuContext::new(AdapterChoice::Auto).expect("a GPU adapter (install mesa-vulkan-drivers)");
+        eprintln!("adapter: {}", ctx.adapter_description());
+        Arc::new(ctx)
+    })
+    .clone()
+}
+
+pub fn rng(seed: u64) -> SmallRng {
+    SmallRng::seed_from_u64(seed)
+}
+
+pub fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
+    (0..n).map(|_| rng.random_range(-scale..scale)).collect()
+}
+
+/// Largest absolute difference; panics with the first offending index when above `tol`.
+pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let mut worst = (0usize, 0.0f32);
+    for (i, (g, w)) in got.iter().zip(want).enumerate() {
+        let d = (g - w).abs();
+        if !(d <= worst.1) {
+            worst = (i, if d.is_nan() { f32::INFINITY } else { d });
+        }
+    }
+    assert!(
+        worst.1 <= tol,
+        "{what}: max |diff| {} at {} (got {}, want {}), tolerance {tol}",
+        worst.1,
+        worst.0,
+        got[worst.0],
+        want[worst.0]
+    );
+}
+
+pub fn config(c: usize, hw: usize, slots: usize, depth: usize, window: usize, dim_head: usize, mlp: usize) -> ModelConfig {
+    let json = serde_json::json!({
+        "max_cav": slots,
+        "bev_shape": [hw, hw],
+        "fax_fusion": {
+            "input_dim": c, "mlp_dim": mlp, "agent_size": slots, "window_size": window,
+            "dim_head": dim_head, "depth": depth, "mask": true
+        },
+        "com_range": 70.0
+    });
+    ModelConfig::from_json(&json.to_string()).unwrap()
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+pub enum Storage {
+    F32,
+    F16,
+}
+
+/// A safetensors model with random weights of PyTorch-like scale for `config`. `edit` may change
+/// or drop tensors before writing (for the bad-weights tests).
+pub fn random_model_with(
+    config: &ModelConfig,
+    seed: u64,
+    storage: Storage,
+    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>),
+) -> Vec<u8> {
+    let mut rng = rng(seed);
+    let mut tensors = Vec::new();
+    for spec in tensor_specs(config, "fusion_net.") {
+        let n: usize = spec.shape.iter().product();
+        if spec.index {
+            let w = config.fax_fusion.window_size;
+            let shape = AttentionShape {
+                agents: config.slots(),
+                height: config.height(),
+                width: config.width(),
+                window: w,
+                heads: config.heads(),
+                dim_head: config.fax_fusion.dim_head,
+                partition: Partition::Window,
+            };
+            let t = shape.tokens_per_group();
+            let idx: Vec<i64> = (0..t * t).map(|k| shape.relative_index(k / t, k % t) as i64).collect();
+            tensors.push((spec.name, safetensors::Dtype::I64, spec.shape, bytemuck::cast_slice(&idx).to_vec()));
+            continue;
+        }
+        let values: Vec<f32> = if spec.name.ends_with("norm.weight") || spec.name.ends_with("mlp_head.2.weight") {
+            (0..n).map(|_| 1.0 + rng.random_range(-0.3..0.3)).collect()
+        } else if spec.shape.len() == 2 && !spec.name.contains("bias_table") {
+            let bound = 1.0 / (spec.shape[1] as f32).sqrt();
+            uniform(&mut rng, n, bound)
+        } else {
+            uniform(&mut rng, n, 0.5)
+        };
+        let (dtype, bytes) = match storage {
+            Storage::F32 => (safetensors::Dtype::F32, bytemuck::cast_slice(&values).to_vec()),
+            Storage::F16 => {
+                let h: Vec<u16> = values.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+                (safetensors::Dtype::F16, bytemuck::cast_slice(&h).to_vec())
+            }
+        };
+        tensors.push((spec.name, dtype, spec.shape, bytes));
+    }
+    edit(&mut tensors);
+    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
+        .iter()
+        .map(|(name, dtype, shape, bytes)| {
+            (name.clone(), safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).unwrap())
+        })
+        .collect();
+    let meta = HashMap::from([("config".to_string(), serde_json::to_string(config).unwrap())]);
+    safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+pub fn random_model(config: &ModelConfig, seed: u64, storage: Storage) -> Vec<u8> {
+    random_model_with(config, seed, storage, |_| {})
+}
+
+/// A [L, H, W] mask: slots below `real` are present (slot 0 fully, others with some cells cut
+/// off, as an ROI mask does at the edge of the ego map); the rest are padding.
+pub fn agent_mask(rng: &mut SmallRng, slots: usize, hw: usize, real: usize) -> Vec<f32> {
+    let mut mask = vec![0.0f32; slots * hw];
+    for l in 0..real {
+        for p in 0..hw {
+            mask[l * hw + p] = if l == 0 || rng.random_bool(0.75) { 1.0 } else { 0.0 };
+        }
+    }
+    mask
+}

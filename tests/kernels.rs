@@ -1,0 +1,180 @@
+//! Every kernel against its CPU reference on random inputs (small shapes, odd sizes to reach the
+//! ragged edges), on whatever adapter the machine has: lavapipe in CI.
+
+mod common;
+
+use cobevmoe::gpu::Schedule;
+use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
+use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
+use cobevmoe::ops::gemm::{gemm, gemm_ref, Epilogue, GemmWeight};
+use cobevmoe::ops::layer_norm::{layer_norm, layer_norm_ref};
+use cobevmoe::ops::transpose::{transpose, transpose_ref};
+use common::{assert_close, ctx, rng, uniform};
+
+fn run(step: cobevmoe::gpu::Step) {
+    let mut s = Schedule::new();
+    s.push(step);
+    s.run(&ctx()).unwrap();
+}
+
+#[test]
+fn layer_norm_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(1);
+    let (rows, cols) = (37, 32);
+    let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0).iter().map(|v| v + 1.5).collect();
+    let gamma = uniform(&mut r, cols, 1.0);
+    let beta = uniform(&mut r, cols, 1.0);
+    let (bx, bg, bb) = (ctx.storage_from("x", &x), ctx.storage_from("g", &gamma), ctx.storage_from("b", &beta));
+    let by = ctx.storage("y", (rows * cols * 4) as u64);
+    run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
+    let got = ctx.read_f32(&by, rows * cols).unwrap();
+    assert_close("layer_norm", &got, &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5), 1e-4);
+}
+
+fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let a = uniform(&mut r, m * k, 1.0);
+    let mut w_t = uniform(&mut r, n * k, 1.0); // PyTorch layout (out = n, in = k)
+    let bias = uniform(&mut r, n, 1.0);
+    let c0 = uniform(&mut r, m * n, 1.0);
+    let weight = if f16 {
+        let bits: Vec<u16> = w_t.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+        // The reference sees exactly the values the GPU reads.
+        w_t = bits.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect();
+        GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k)
+    } else {
+        GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k)
+    };
+    let (ba, bbias, bc) = (ctx.storage_from("a", &a), ctx.storage_from("bias", &bias), ctx.storage_from("c", &c0));
+    run(gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap());
+    let got = ctx.read_f32(&bc, m * n).unwrap();
+    let want = gemm_ref(
+        &a,
+        &w_t,
+        epilogue.bias.then_some(&bias[..]),
+        m,
+        k,
+        n,
+        epilogue.gelu,
+        epilogue.accumulate.then_some(&c0[..]),
+    );
+    assert_close(&format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16}"), &got, &want, 1e-4);
+}
+
+#[test]
+fn gemm_plain_and_ragged_edges() {
+    check_gemm(37, 20, 24, Epilogue::NONE, false, 2);
+    check_gemm(64, 128, 384, Epilogue::NONE, false, 3);
+    check_gemm(5, 8, 12, Epilogue::NONE, false, 4);
+}
+
+#[test]
+fn gemm_bias_gelu_and_residual_epilogues() {
+    let bias_gelu = Epilogue { bias: true, gelu: true, accumulate: false };
+    let residual = Epilogue { bias: true, gelu: false, accumulate: true };
+    check_gemm(41, 32, 64, bias_gelu, false, 5);
+    check_gemm(41, 64, 32, residual, false, 6);
+    check_gemm(33, 16, 8, Epilogue { accumulate: true, ..Epilogue::NONE }, false, 7);
+}
+
+#[test]
+fn gemm_with_f16_weights() {
+    let ctx = ctx();
+    // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
+    eprintln!("SHADER_F16: {}", ctx.has_f16());
+    check_gemm(37, 32, 24, Epilogue { bias: true, gelu: true, accumulate: false }, true, 8);
+    check_gemm(29, 64, 64, Epilogue { bias: true, gelu: false, accumulate: true }, true, 9);
+}
+
+fn check_attention(partition: Partition, real: usize, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let shape = AttentionShape { agents: 5, height: 8, width: 8, window: 4, heads: 2, dim_head: 8, partition };
+    let rows = shape.agents * shape.height * shape.width;
+    let c = shape.channels();
+    let qkv = uniform(&mut r, rows * 3 * c, 2.0);
+    let mask = common::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
+    let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
+    let (bq, bm, bt) = (ctx.storage_from("qkv", &qkv), ctx.storage_from("mask", &mask), ctx.storage_from("table", &table));
+    let bo = ctx.storage("out", (rows * c * 4) as u64);
+    run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+    let got = ctx.read_f32(&bo, rows * c).unwrap();
+    let want = attention_ref(&shape, &qkv, &mask, &table);
+    assert_close(&format!("attention {partition:?}, {real} real agents"), &got, &want, 1e-4);
+}
+
+#[test]
+fn window_attention_with_masked_keys_for_1_to_5_agents() {
+    for real in 1..=5 {
+        check_attention(Partition::Window, real, 10 + real as u64);
+    }
+}
+
+#[test]
+fn grid_attention_with_masked_keys_for_1_to_5_agents() {
+    for real in 1..=5 {
+        check_attention(Partition::Grid, real, 20 + real as u64);
+    }
+}
+
+#[test]
+fn masked_keys_change_nothing_when_their_values_change() {
+    // The contract the skipping relies on: a masked key's k and v never reach the output.
+    let ctx = ctx();
+    let mut r = rng(30);
+    let shape = AttentionShape { agents: 3, height: 8, width: 8, window: 4, heads: 2, dim_head: 8, partition: Partition::Window };
+    let (rows, c) = (shape.agents * 64, shape.channels());
+    let mut qkv = uniform(&mut r, rows * 3 * c, 2.0);
+    let mask = common::agent_mask(&mut r, 3, 64, 2);
+    let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
+    let out_of = |qkv: &[f32]| {
+        let (bq, bm, bt) = (ctx.storage_from("qkv", qkv), ctx.storage_from("mask", &mask), ctx.storage_from("table", &table));
+        let bo = ctx.storage("out", (rows * c * 4) as u64);
+        run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+        ctx.read_f32(&bo, rows * c).unwrap()
+    };
+    let before = out_of(&qkv);
+    for row in 0..rows {
+        if mask[row] == 0.0 {
+            for v in &mut qkv[row * 3 * c + c..(row + 1) * 3 * c] {
+                *v = 1e3;
+            }
+        }
+    }
+    let after = out_of(&qkv);
+    // Rows whose query is real keep their output exactly (padded rows' q did not change either).
+    assert_eq!(before, after);
+}
+
+#[test]
+fn agent_mean_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(40);
+    let (slots, per) = (5, 36 * 8);
+    let x = uniform(&mut r, slots * per, 2.0);
+    let (bx, bo) = (ctx.storage_from("x", &x), ctx.storage("o", (per * 4) as u64));
+    run(agent_mean(&ctx, "mean", &bx, &bo, slots, per).unwrap());
+    assert_close("agent_mean", &ctx.read_f32(&bo, per).unwrap(), &agent_mean_ref(&x, slots), 1e-5);
+}
+
+#[test]
+fn transpose_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(41);
+    let (b, rows, cols) = (3, 12, 20);
+    let x = uniform(&mut r, b * rows * cols, 2.0);
+    let (bx, bo) = (ctx.storage_from("x", &x), ctx.storage("o", (x.len() * 4) as u64));
+    run(transpose(&ctx, "t", &bx, &bo, b, rows, cols).unwrap());
+    assert_eq!(ctx.read_f32(&bo, x.len()).unwrap(), transpose_ref(&x, b, rows, cols));
+}
+
+#[test]
+fn pipelines_are_cached() {
+    let ctx = ctx();
+    check_gemm(8, 8, 8, Epilogue::NONE, false, 50);
+    let before = ctx.pipeline_count();
+    check_gemm(16, 8, 8, Epilogue::NONE, false, 51);
+    assert_eq!(ctx.pipeline_count(), before, "a second GEMM of the same kind compiled a new pipeline");
+}
