@@ -193,6 +193,29 @@ impl GpuContext {
         describe(&self.info)
     }
 
+    /// A few lines on what this context got: adapter, driver, features and the limits that
+    /// shape kernel choice.
+    pub fn report(&self) -> String {
+        let l = &self.limits;
+        let yes = |b: bool| if b { "yes" } else { "no" };
+        format!(
+            "adapter: {}\ndriver: {} {}\nfeatures: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}\n\
+             limits: storage binding {} MiB, buffer {} MiB, {} storage buffers per stage, {} invocations per workgroup",
+            self.adapter_description(),
+            self.info.driver,
+            self.info.driver_info,
+            yes(self.has_f16()),
+            yes(self.has_subgroups()),
+            self.info.subgroup_min_size,
+            self.info.subgroup_max_size,
+            yes(self.has_timestamps()),
+            l.max_storage_buffer_binding_size >> 20,
+            l.max_buffer_size >> 20,
+            l.max_storage_buffers_per_shader_stage,
+            l.max_compute_invocations_per_workgroup,
+        )
+    }
+
     pub fn has_f16(&self) -> bool {
         self.features.contains(wgpu::Features::SHADER_F16)
     }

@@ -40,6 +40,7 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
             worst = (i, if d.is_nan() { f32::INFINITY } else { d });
         }
     }
+    eprintln!("{what}: max |diff| {:.3e} (tolerance {tol:.0e})", worst.1);
     assert!(
         worst.1 <= tol,
         "{what}: max |diff| {} at {} (got {}, want {}), tolerance {tol}",

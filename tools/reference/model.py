@@ -1,0 +1,73 @@
+"""The whole CoBEVMoE inference path from a scene to segmentation, stage by stage."""
+import torch
+from torch import nn
+
+from . import geometry
+from .decoder import BevSegHead, NaiveDecoder
+from .dmoe import DMoE
+from .swap_fusion import SwapFusionEncoder
+
+
+class CoBEVMoE(nn.Module):
+    def __init__(self, cfg):
+        super().__init__()
+        self.cfg = cfg
+        fusion = cfg["fax_fusion"]
+        c = fusion["input_dim"]
+        self.fusion_net = SwapFusionEncoder(fusion)
+        d = cfg.get("dmoe")
+        self.dmoe = DMoE(c, cfg["max_cav"], d["latent_dim"], d["channel_attention"], d["norm"]) if d else None
+        dec = cfg["decoder"]
+        self.decoder = NaiveDecoder(dec["input_dim"], dec["num_ch_dec"])
+        self.seg_head = BevSegHead(cfg["target"], cfg["seg_head_dim"], cfg["output_class"],
+                                   cfg.get("output_class_static"))
+
+    def forward(self, features, poses=None, transforms=None):
+        """features [N, C, H, W] (agent 0 the ego); poses [N, 6] or transforms [N, 4, 4]."""
+        cfg = self.cfg
+        slots = cfg["max_cav"]
+        _, c, h, w = features.shape
+        dtype = features.dtype
+        if transforms is None:
+            transforms = geometry.agent_transforms(poses)
+        transforms = transforms.to(torch.float64)
+        kept, dropped = geometry.select_agents(transforms, cfg["com_range"], slots)
+        x = torch.zeros(slots, c, h, w, dtype=dtype)
+        x[:len(kept)] = features[kept]
+        t = torch.eye(4, dtype=torch.float64).repeat(slots, 1, 1)
+        t[:len(kept)] = transforms[kept]
+        cav_mask = torch.zeros(slots, dtype=dtype)
+        cav_mask[:len(kept)] = 1
+        sttf = cfg["sttf"]
+        cell = sttf["resolution"] * sttf["downsample_rate"]
+        affines = torch.stack([geometry.sttf_affine(t[i], h, w, cell) for i in range(slots)])
+        warped = geometry.sttf_warp(x, affines.to(dtype))
+        if sttf.get("use_roi_mask", True):
+            mask = geometry.roi_mask(affines.to(dtype), cav_mask, h, w, dtype)
+        else:
+            mask = cav_mask[:, None, None].expand(slots, h, w).clone()
+        f_c = self.fusion_net(warped, mask)
+        out = {"kept": kept, "dropped": dropped, "transforms": t, "affines": affines,
+               "cav_mask": cav_mask, "warped": warped, "roi_mask": mask, "f_c": f_c}
+        fused = f_c
+        if self.dmoe is not None:
+            moe = self.dmoe(warped, cav_mask, f_c)
+            out.update(moe)
+            fused = moe["fused"]
+        out["fused"] = fused
+        y = self.decoder(fused[None])
+        for name, logits in self.seg_head(y).items():
+            out[f"{name}_logits"] = logits[0]
+            out[f"{name}_prob"] = logits[0].softmax(dim=0)
+            out[f"{name}_map"] = logits[0].argmax(dim=0).to(torch.uint8)
+        return out
+
+
+def iou_per_class(pred, truth, classes):
+    """CoBEVT's per-frame IoU: a class absent from both prediction and truth scores 0."""
+    scores = []
+    for k in classes:
+        p, t = pred == k, truth == k
+        union = (p | t).sum().item()
+        scores.append((p & t).sum().item() / union if union else 0.0)
+    return scores

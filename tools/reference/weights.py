@@ -1,0 +1,54 @@
+"""Deterministic random weights and the safetensors files they go into."""
+import json
+
+import torch
+from scene import write_safetensors
+
+from .model import CoBEVMoE
+
+
+def seeded_model(cfg, seed):
+    """A CoBEVMoE with seeded weights where nothing is an identity by accident: biases, norm
+    affines and BatchNorm statistics all non-trivial."""
+    torch.manual_seed(seed)
+    model = CoBEVMoE(cfg)
+    g = torch.Generator().manual_seed(seed + 1)
+    u = lambda t, lo, hi: t.copy_(torch.rand(t.shape, generator=g, dtype=t.dtype) * (hi - lo) + lo)
+    with torch.no_grad():
+        for name, mod in model.named_modules():
+            if isinstance(mod, (torch.nn.LayerNorm, torch.nn.BatchNorm2d)):
+                u(mod.weight, 0.7, 1.3)
+                u(mod.bias, -0.2, 0.2)
+            if isinstance(mod, torch.nn.BatchNorm2d):
+                u(mod.running_mean, -0.2, 0.2)
+                u(mod.running_var, 0.6, 1.4)
+            if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and mod.bias is not None:
+                u(mod.bias, -0.1, 0.1)
+            if name.endswith("deconv"):
+                # Keep generated kernels at the scale of a trained conv, so experts stay O(1).
+                mod.weight.mul_(0.05)
+    return model.eval()
+
+
+def state_for_export(model, dtype):
+    """The state_dict as stored: floats in `dtype`, integer buffers as they are; BatchNorm's
+    num_batches_tracked is training bookkeeping and not exported."""
+    out = {}
+    for k, v in model.state_dict().items():
+        if k.endswith("num_batches_tracked"):
+            continue
+        out[k] = (v.to(dtype) if v.is_floating_point() else v).contiguous()
+    return out
+
+
+def save_model(model, cfg, path, dtype=torch.float32):
+    write_safetensors(path, state_for_export(model, dtype), {"config": json.dumps(cfg, sort_keys=True)})
+
+
+def load_rounded(model, dtype):
+    """Round the model's float weights through `dtype` (what a file of that dtype holds)."""
+    with torch.no_grad():
+        for v in model.state_dict().values():
+            if v.is_floating_point():
+                v.copy_(v.to(dtype).to(v.dtype))
+    return model

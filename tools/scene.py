@@ -1,0 +1,45 @@
+"""Write scene files (REFERENCE.md section 9): a safetensors container with format metadata.
+
+The writer lays the header out itself (sorted keys, tensors in name order) so that the same
+inputs always give the same bytes; the safetensors library orders metadata by hash.
+"""
+import json
+import struct
+
+import torch
+
+_DTYPES = {torch.float32: "F32", torch.float16: "F16", torch.float64: "F64",
+           torch.uint8: "U8", torch.int64: "I64", torch.int32: "I32"}
+
+
+def write_safetensors(path, tensors, metadata=None):
+    header = {}
+    if metadata:
+        header["__metadata__"] = {k: str(v) for k, v in sorted(metadata.items())}
+    blobs, offset = [], 0
+    for name in sorted(tensors):
+        t = tensors[name].contiguous()
+        data = t.numpy().tobytes() if t.dtype != torch.float16 else t.view(torch.int16).numpy().tobytes()
+        header[name] = {"dtype": _DTYPES[t.dtype], "shape": list(t.shape), "data_offsets": [offset, offset + len(data)]}
+        blobs.append(data)
+        offset += len(data)
+    text = json.dumps(header, separators=(",", ":"), sort_keys=False).encode()
+    text += b" " * (-len(text) % 8)
+    with open(path, "wb") as f:
+        f.write(struct.pack("<Q", len(text)))
+        f.write(text)
+        for b in blobs:
+            f.write(b)
+
+
+def save_scene(path, features, poses=None, transforms=None, gt_dynamic=None, gt_static=None):
+    tensors = {"features": features.to(torch.float32)}
+    if poses is not None:
+        tensors["poses"] = poses.to(torch.float32)
+    if transforms is not None:
+        tensors["transforms"] = transforms.to(torch.float32)
+    if gt_dynamic is not None:
+        tensors["gt_dynamic"] = gt_dynamic.to(torch.uint8)
+    if gt_static is not None:
+        tensors["gt_static"] = gt_static.to(torch.uint8)
+    write_safetensors(path, tensors, {"format": "cobevmoe-scene", "version": "1"})
