@@ -31,7 +31,11 @@ impl Engine {
     pub fn new(ctx: Arc<GpuContext>, weights: &Weights) -> Result<Self> {
         let config = weights.config.clone();
         let fusion_weights = SwapFusionWeights::load(weights, "fusion_net.")?;
-        let (l, c, hw) = (config.slots(), config.channels(), config.height() * config.width());
+        let (l, c, hw) = (
+            config.slots(),
+            config.channels(),
+            config.height() * config.width(),
+        );
         let features = ctx.storage("frame.features", (l * c * hw * 4) as u64);
         let mask = ctx.storage("frame.mask", (l * hw * 4) as u64);
         let fused = ctx.storage("frame.f_c", (c * hw * 4) as u64);

@@ -7,7 +7,17 @@ use cobevmoe::model::Weights;
 use cobevmoe::{Engine, Error};
 use common::{assert_close, config, ctx, random_model, random_model_with, rng, uniform, Storage};
 
-fn check_encoder(c: usize, hw: usize, slots: usize, depth: usize, window: usize, real: usize, storage: Storage, seed: u64) {
+#[allow(clippy::too_many_arguments)]
+fn check_encoder(
+    c: usize,
+    hw: usize,
+    slots: usize,
+    depth: usize,
+    window: usize,
+    real: usize,
+    storage: Storage,
+    seed: u64,
+) {
     let cfg = config(c, hw, slots, depth, window, 32.min(c), 2 * c);
     let weights = Weights::from_bytes(&random_model(&cfg, seed, storage)).unwrap();
     let engine = Engine::new(ctx(), &weights).unwrap();
@@ -17,10 +27,20 @@ fn check_encoder(c: usize, hw: usize, slots: usize, depth: usize, window: usize,
     let mut x = uniform(&mut r, slots * c * hw * hw, 1.0);
     x[real * c * hw * hw..].fill(0.0);
     let got = engine.fuse(&x, &mask).unwrap();
-    let want = swap_fusion_ref(&cfg, &SwapFusionWeights::load(&weights, "fusion_net.").unwrap(), &x, &mask);
+    let want = swap_fusion_ref(
+        &cfg,
+        &SwapFusionWeights::load(&weights, "fusion_net.").unwrap(),
+        &x,
+        &mask,
+    );
     let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
     eprintln!("F_c max |value| {scale}");
-    assert_close(&format!("encoder C={c} {hw}x{hw} L={slots} depth={depth}, {real} real"), &got, &want, 1e-4);
+    assert_close(
+        &format!("encoder C={c} {hw}x{hw} L={slots} depth={depth}, {real} real"),
+        &got,
+        &want,
+        1e-4,
+    );
 }
 
 #[test]
@@ -53,8 +73,15 @@ fn a_frame_is_one_schedule_reused() {
     let mask = common::agent_mask(&mut r, 3, 256, 3);
     let first = engine.fuse(&x, &mask).unwrap();
     let second = engine.fuse(&x, &mask).unwrap();
-    assert_eq!(first, second, "the same frame twice must give the same bits");
-    assert_eq!(ctx.pipeline_count(), pipelines, "running frames compiled pipelines");
+    assert_eq!(
+        first, second,
+        "the same frame twice must give the same bits"
+    );
+    assert_eq!(
+        ctx.pipeline_count(),
+        pipelines,
+        "running frames compiled pipelines"
+    );
     // In: 1 transpose; per block 2 x (norm, qkv, attention, out) + 2 x (norm, fc1, fc2); head: 4.
     assert_eq!(engine.dispatches_per_frame(), 1 + 14 + 4);
 }
@@ -62,15 +89,25 @@ fn a_frame_is_one_schedule_reused() {
 #[test]
 fn bad_frames_are_rejected() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
-    let engine = Engine::new(ctx(), &Weights::from_bytes(&random_model(&cfg, 500, Storage::F32)).unwrap()).unwrap();
+    let engine = Engine::new(
+        ctx(),
+        &Weights::from_bytes(&random_model(&cfg, 500, Storage::F32)).unwrap(),
+    )
+    .unwrap();
     let n = 3 * 32 * 256;
     let ones = vec![1.0; 3 * 256];
-    let err = engine.fuse(&vec![0.0; n - 1], &ones).unwrap_err().to_string();
+    let err = engine
+        .fuse(&vec![0.0; n - 1], &ones)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("features hold"), "{err}");
     let mut x = vec![0.0; n];
     x[5 * 256] = f32::NAN;
     let err = engine.fuse(&x, &ones).unwrap_err().to_string();
-    assert!(err.contains("non-finite value at slot 0, channel 5"), "{err}");
+    assert!(
+        err.contains("non-finite value at slot 0, channel 5"),
+        "{err}"
+    );
     let mut mask = ones.clone();
     mask[3] = 0.0;
     let err = engine.fuse(&vec![0.0; n], &mask).unwrap_err().to_string();
@@ -79,7 +116,9 @@ fn bad_frames_are_rejected() {
 
 // ---- weight errors: each names the tensor at fault ----
 
-fn load_error(edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>)) -> Error {
+fn load_error(
+    edit: impl FnOnce(&mut Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>),
+) -> Error {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let bytes = random_model_with(&cfg, 600, Storage::F32, edit);
     match Weights::from_bytes(&bytes) {
@@ -96,8 +135,14 @@ const QKV: &str = "fusion_net.layers.0.grid_attention.fn.to_qkv.weight";
 #[test]
 fn missing_tensor_is_named() {
     let err = load_error(|t| t.retain(|(n, ..)| n != QKV));
-    assert!(matches!(err, Error::MissingTensor(ref n) if n == QKV), "{err}");
-    assert_eq!(err.to_string(), format!("weights file: missing tensor '{QKV}'"));
+    assert!(
+        matches!(err, Error::MissingTensor(ref n) if n == QKV),
+        "{err}"
+    );
+    assert_eq!(
+        err.to_string(),
+        format!("weights file: missing tensor '{QKV}'")
+    );
 }
 
 #[test]
@@ -106,8 +151,15 @@ fn misshaped_tensor_is_named() {
         let e = t.iter_mut().find(|(n, ..)| n == QKV).unwrap();
         e.2 = vec![32, 96];
     });
-    assert!(matches!(err, Error::TensorShape { ref name, .. } if name == QKV), "{err}");
-    assert!(err.to_string().contains("shape [32, 96], expected [96, 32]"), "{err}");
+    assert!(
+        matches!(err, Error::TensorShape { ref name, .. } if name == QKV),
+        "{err}"
+    );
+    assert!(
+        err.to_string()
+            .contains("shape [32, 96], expected [96, 32]"),
+        "{err}"
+    );
 }
 
 #[test]
@@ -117,7 +169,10 @@ fn wrongly_typed_tensor_is_named() {
         let e = t.iter_mut().find(|(n, ..)| n == name).unwrap();
         e.1 = safetensors::Dtype::I32;
     });
-    assert!(matches!(err, Error::TensorDtype { name: ref n, .. } if n == name), "{err}");
+    assert!(
+        matches!(err, Error::TensorDtype { name: ref n, .. } if n == name),
+        "{err}"
+    );
     assert!(err.to_string().contains("I32"), "{err}");
     // An index buffer stored as floats is wrong too.
     let index = "fusion_net.layers.0.window_attention.fn.relative_position_index";
@@ -135,7 +190,10 @@ fn wrong_relative_position_index_is_named() {
         let e = t.iter_mut().find(|(n, ..)| n == index).unwrap();
         e.3[8..16].copy_from_slice(&7i64.to_le_bytes());
     });
-    assert!(matches!(err, Error::TensorValue { ref name, .. } if name == index), "{err}");
+    assert!(
+        matches!(err, Error::TensorValue { ref name, .. } if name == index),
+        "{err}"
+    );
 }
 
 #[test]
@@ -145,16 +203,29 @@ fn non_finite_weights_are_named() {
         let e = t.iter_mut().find(|(n, ..)| n == name).unwrap();
         e.3[0..4].copy_from_slice(&f32::NAN.to_le_bytes());
     });
-    assert!(err.to_string().contains(name) && err.to_string().contains("NaN"), "{err}");
+    assert!(
+        err.to_string().contains(name) && err.to_string().contains("NaN"),
+        "{err}"
+    );
 }
 
 #[test]
 fn files_that_are_not_models_are_rejected() {
-    let err = Weights::from_bytes(b"not a safetensors file").err().unwrap().to_string();
+    let err = Weights::from_bytes(b"not a safetensors file")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("not a readable safetensors file"), "{err}");
-    let no_config = safetensors::serialize(Vec::<(String, safetensors::tensor::TensorView)>::new(), None).unwrap();
+    let no_config = safetensors::serialize(
+        Vec::<(String, safetensors::tensor::TensorView)>::new(),
+        None,
+    )
+    .unwrap();
     let err = Weights::from_bytes(&no_config).err().unwrap().to_string();
     assert!(err.contains("no 'config'"), "{err}");
-    let err = Weights::open("/nonexistent/model.safetensors").err().unwrap().to_string();
+    let err = Weights::open("/nonexistent/model.safetensors")
+        .err()
+        .unwrap()
+        .to_string();
     assert!(err.contains("/nonexistent/model.safetensors"), "{err}");
 }

@@ -12,7 +12,9 @@ use common::{assert_close, ctx};
 use safetensors::SafeTensors;
 
 fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/golden").join(name)
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/golden")
+        .join(name)
 }
 
 struct Expected {
@@ -22,11 +24,15 @@ struct Expected {
 impl Expected {
     fn open(case: &str) -> Self {
         let path = golden(&format!("{case}.expected.safetensors"));
-        Expected { bytes: std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())) }
+        Expected {
+            bytes: std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display())),
+        }
     }
     fn f32(&self, name: &str) -> Vec<f32> {
         let st = SafeTensors::deserialize(&self.bytes).unwrap();
-        let t = st.tensor(name).unwrap_or_else(|e| panic!("golden tensor {name}: {e}"));
+        let t = st
+            .tensor(name)
+            .unwrap_or_else(|e| panic!("golden tensor {name}: {e}"));
         assert_eq!(t.dtype(), safetensors::Dtype::F32, "{name}");
         bytemuck::pod_collect_to_vec(t.data())
     }
@@ -46,7 +52,13 @@ fn check_fusion(engine: &Engine, case: &str, tol: f32) {
 #[test]
 fn tiny_model_fusion_matches_pytorch_on_every_scene() {
     let engine = engine_for(&golden("tiny.safetensors"));
-    for case in ["tiny_ego_only", "tiny_rot30", "tiny_rot90_135_edge", "tiny_five_agents", "tiny_transforms_padded"] {
+    for case in [
+        "tiny_ego_only",
+        "tiny_rot30",
+        "tiny_rot90_135_edge",
+        "tiny_five_agents",
+        "tiny_transforms_padded",
+    ] {
         check_fusion(&engine, case, 1e-4);
     }
 }

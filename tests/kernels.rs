@@ -22,14 +22,26 @@ fn layer_norm_matches_reference() {
     let ctx = ctx();
     let mut r = rng(1);
     let (rows, cols) = (37, 32);
-    let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0).iter().map(|v| v + 1.5).collect();
+    let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0)
+        .iter()
+        .map(|v| v + 1.5)
+        .collect();
     let gamma = uniform(&mut r, cols, 1.0);
     let beta = uniform(&mut r, cols, 1.0);
-    let (bx, bg, bb) = (ctx.storage_from("x", &x), ctx.storage_from("g", &gamma), ctx.storage_from("b", &beta));
+    let (bx, bg, bb) = (
+        ctx.storage_from("x", &x),
+        ctx.storage_from("g", &gamma),
+        ctx.storage_from("b", &beta),
+    );
     let by = ctx.storage("y", (rows * cols * 4) as u64);
     run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
     let got = ctx.read_f32(&by, rows * cols).unwrap();
-    assert_close("layer_norm", &got, &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5), 1e-4);
+    assert_close(
+        "layer_norm",
+        &got,
+        &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5),
+        1e-4,
+    );
 }
 
 fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
@@ -40,14 +52,24 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
     let bias = uniform(&mut r, n, 1.0);
     let c0 = uniform(&mut r, m * n, 1.0);
     let weight = if f16 {
-        let bits: Vec<u16> = w_t.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+        let bits: Vec<u16> = w_t
+            .iter()
+            .map(|&v| half::f16::from_f32(v).to_bits())
+            .collect();
         // The reference sees exactly the values the GPU reads.
-        w_t = bits.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect();
+        w_t = bits
+            .iter()
+            .map(|&b| half::f16::from_bits(b).to_f32())
+            .collect();
         GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k)
     } else {
         GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k)
     };
-    let (ba, bbias, bc) = (ctx.storage_from("a", &a), ctx.storage_from("bias", &bias), ctx.storage_from("c", &c0));
+    let (ba, bbias, bc) = (
+        ctx.storage_from("a", &a),
+        ctx.storage_from("bias", &bias),
+        ctx.storage_from("c", &c0),
+    );
     run(gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap());
     let got = ctx.read_f32(&bc, m * n).unwrap();
     let want = gemm_ref(
@@ -60,7 +82,12 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
         epilogue.gelu,
         epilogue.accumulate.then_some(&c0[..]),
     );
-    assert_close(&format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16}"), &got, &want, 1e-4);
+    assert_close(
+        &format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16}"),
+        &got,
+        &want,
+        1e-4,
+    );
 }
 
 #[test]
@@ -72,11 +99,29 @@ fn gemm_plain_and_ragged_edges() {
 
 #[test]
 fn gemm_bias_gelu_and_residual_epilogues() {
-    let bias_gelu = Epilogue { bias: true, gelu: true, accumulate: false };
-    let residual = Epilogue { bias: true, gelu: false, accumulate: true };
+    let bias_gelu = Epilogue {
+        bias: true,
+        gelu: true,
+        accumulate: false,
+    };
+    let residual = Epilogue {
+        bias: true,
+        gelu: false,
+        accumulate: true,
+    };
     check_gemm(41, 32, 64, bias_gelu, false, 5);
     check_gemm(41, 64, 32, residual, false, 6);
-    check_gemm(33, 16, 8, Epilogue { accumulate: true, ..Epilogue::NONE }, false, 7);
+    check_gemm(
+        33,
+        16,
+        8,
+        Epilogue {
+            accumulate: true,
+            ..Epilogue::NONE
+        },
+        false,
+        7,
+    );
 }
 
 #[test]
@@ -84,25 +129,64 @@ fn gemm_with_f16_weights() {
     let ctx = ctx();
     // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
     eprintln!("SHADER_F16: {}", ctx.has_f16());
-    check_gemm(37, 32, 24, Epilogue { bias: true, gelu: true, accumulate: false }, true, 8);
-    check_gemm(29, 64, 64, Epilogue { bias: true, gelu: false, accumulate: true }, true, 9);
+    check_gemm(
+        37,
+        32,
+        24,
+        Epilogue {
+            bias: true,
+            gelu: true,
+            accumulate: false,
+        },
+        true,
+        8,
+    );
+    check_gemm(
+        29,
+        64,
+        64,
+        Epilogue {
+            bias: true,
+            gelu: false,
+            accumulate: true,
+        },
+        true,
+        9,
+    );
 }
 
 fn check_attention(partition: Partition, real: usize, seed: u64) {
     let ctx = ctx();
     let mut r = rng(seed);
-    let shape = AttentionShape { agents: 5, height: 8, width: 8, window: 4, heads: 2, dim_head: 8, partition };
+    let shape = AttentionShape {
+        agents: 5,
+        height: 8,
+        width: 8,
+        window: 4,
+        heads: 2,
+        dim_head: 8,
+        partition,
+    };
     let rows = shape.agents * shape.height * shape.width;
     let c = shape.channels();
     let qkv = uniform(&mut r, rows * 3 * c, 2.0);
     let mask = common::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
-    let (bq, bm, bt) = (ctx.storage_from("qkv", &qkv), ctx.storage_from("mask", &mask), ctx.storage_from("table", &table));
+    let (bq, bm, bt) = (
+        ctx.storage_from("qkv", &qkv),
+        ctx.storage_from("mask", &mask),
+        ctx.storage_from("table", &table),
+    );
     let bo = ctx.storage("out", (rows * c * 4) as u64);
     run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
     let got = ctx.read_f32(&bo, rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
-    assert_close(&format!("attention {partition:?}, {real} real agents"), &got, &want, 1e-4);
+    assert_close(
+        &format!("attention {partition:?}, {real} real agents"),
+        &got,
+        &want,
+        1e-4,
+    );
 }
 
 #[test]
@@ -124,13 +208,25 @@ fn masked_keys_change_nothing_when_their_values_change() {
     // The contract the skipping relies on: a masked key's k and v never reach the output.
     let ctx = ctx();
     let mut r = rng(30);
-    let shape = AttentionShape { agents: 3, height: 8, width: 8, window: 4, heads: 2, dim_head: 8, partition: Partition::Window };
+    let shape = AttentionShape {
+        agents: 3,
+        height: 8,
+        width: 8,
+        window: 4,
+        heads: 2,
+        dim_head: 8,
+        partition: Partition::Window,
+    };
     let (rows, c) = (shape.agents * 64, shape.channels());
     let mut qkv = uniform(&mut r, rows * 3 * c, 2.0);
     let mask = common::agent_mask(&mut r, 3, 64, 2);
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
     let out_of = |qkv: &[f32]| {
-        let (bq, bm, bt) = (ctx.storage_from("qkv", qkv), ctx.storage_from("mask", &mask), ctx.storage_from("table", &table));
+        let (bq, bm, bt) = (
+            ctx.storage_from("qkv", qkv),
+            ctx.storage_from("mask", &mask),
+            ctx.storage_from("table", &table),
+        );
         let bo = ctx.storage("out", (rows * c * 4) as u64);
         run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
         ctx.read_f32(&bo, rows * c).unwrap()
@@ -154,9 +250,17 @@ fn agent_mean_matches_reference() {
     let mut r = rng(40);
     let (slots, per) = (5, 36 * 8);
     let x = uniform(&mut r, slots * per, 2.0);
-    let (bx, bo) = (ctx.storage_from("x", &x), ctx.storage("o", (per * 4) as u64));
+    let (bx, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage("o", (per * 4) as u64),
+    );
     run(agent_mean(&ctx, "mean", &bx, &bo, slots, per).unwrap());
-    assert_close("agent_mean", &ctx.read_f32(&bo, per).unwrap(), &agent_mean_ref(&x, slots), 1e-5);
+    assert_close(
+        "agent_mean",
+        &ctx.read_f32(&bo, per).unwrap(),
+        &agent_mean_ref(&x, slots),
+        1e-5,
+    );
 }
 
 #[test]
@@ -165,9 +269,15 @@ fn transpose_matches_reference() {
     let mut r = rng(41);
     let (b, rows, cols) = (3, 12, 20);
     let x = uniform(&mut r, b * rows * cols, 2.0);
-    let (bx, bo) = (ctx.storage_from("x", &x), ctx.storage("o", (x.len() * 4) as u64));
+    let (bx, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage("o", (x.len() * 4) as u64),
+    );
     run(transpose(&ctx, "t", &bx, &bo, b, rows, cols).unwrap());
-    assert_eq!(ctx.read_f32(&bo, x.len()).unwrap(), transpose_ref(&x, b, rows, cols));
+    assert_eq!(
+        ctx.read_f32(&bo, x.len()).unwrap(),
+        transpose_ref(&x, b, rows, cols)
+    );
 }
 
 #[test]
@@ -176,5 +286,63 @@ fn pipelines_are_cached() {
     check_gemm(8, 8, 8, Epilogue::NONE, false, 50);
     let before = ctx.pipeline_count();
     check_gemm(16, 8, 8, Epilogue::NONE, false, 51);
-    assert_eq!(ctx.pipeline_count(), before, "a second GEMM of the same kind compiled a new pipeline");
+    assert_eq!(
+        ctx.pipeline_count(),
+        before,
+        "a second GEMM of the same kind compiled a new pipeline"
+    );
+}
+
+#[test]
+fn an_unknown_adapter_is_a_clear_error() {
+    let err =
+        cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Named("no-such-adapter-xyz".into()))
+            .err()
+            .expect("no adapter has that name")
+            .to_string();
+    assert!(
+        err.contains("no GPU adapter found named like 'no-such-adapter-xyz'"),
+        "{err}"
+    );
+    assert!(err.contains("mesa-vulkan-drivers"), "{err}");
+}
+
+#[test]
+fn f16_weights_fall_back_to_f32_without_shader_f16() {
+    // A second device with SHADER_F16 switched off: f16 files are widened at load and the f32
+    // GEMM runs them, to the same results.
+    let ctx = cobevmoe::GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+        allow_f16: false,
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(!ctx.has_f16());
+    let mut r = rng(60);
+    let (m, k, n) = (19, 16, 24);
+    let a = uniform(&mut r, m * k, 1.0);
+    let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_bits())
+        .collect();
+    let w_t: Vec<f32> = bits
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
+    assert!(!weight.f16);
+    let (ba, bb, bc) = (
+        ctx.storage_from("a", &a),
+        ctx.storage("bias", (n * 4) as u64),
+        ctx.storage("c", (m * n * 4) as u64),
+    );
+    let mut s = Schedule::new();
+    s.push(gemm(&ctx, "gemm", &ba, &weight, &bb, &bc, m, Epilogue::NONE).unwrap());
+    s.run(&ctx).unwrap();
+    let want = gemm_ref(&a, &w_t, None, m, k, n, false, None);
+    assert_close(
+        "gemm, f16 widened",
+        &ctx.read_f32(&bc, m * n).unwrap(),
+        &want,
+        1e-4,
+    );
 }

@@ -15,7 +15,10 @@ use cobevmoe::{AdapterChoice, Engine, Error, GpuContext};
 const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
 
 #[derive(Parser)]
-#[command(version, about = "CoBEVMoE collaborative BEV perception on the GPU (wgpu)")]
+#[command(
+    version,
+    about = "CoBEVMoE collaborative BEV perception on the GPU (wgpu)"
+)]
 struct Args {
     /// Weights file (safetensors with a `config` metadata entry).
     #[arg(long, default_value = DEFAULT_WEIGHTS)]
@@ -75,7 +78,11 @@ fn run(args: &Args) -> cobevmoe::Result<()> {
     }
     let t = Instant::now();
     let engine = Engine::new(ctx.clone(), &weights)?;
-    println!("engine built in {:.1} ms ({} dispatches per frame)", ms(t), engine.dispatches_per_frame());
+    println!(
+        "engine built in {:.1} ms ({} dispatches per frame)",
+        ms(t),
+        engine.dispatches_per_frame()
+    );
 
     // Seeded features for every slot, ego and two collaborators real, the rest padding.
     let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());
@@ -99,14 +106,22 @@ fn run(args: &Args) -> cobevmoe::Result<()> {
     let fused_again = engine.fuse(&features, &mask)?;
     println!("warm frame: {:.1} ms", ms(t));
     let t = Instant::now();
-    let want = swap_fusion_ref(cfg, &SwapFusionWeights::load(&weights, "fusion_net.")?, &features, &mask);
+    let want = swap_fusion_ref(
+        cfg,
+        &SwapFusionWeights::load(&weights, "fusion_net.")?,
+        &features,
+        &mask,
+    );
     println!("CPU reference: {:.1} ms", ms(t));
     let worst = fused
         .iter()
         .zip(&want)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
-    println!("F_c max |GPU - CPU| = {worst:.2e}; repeat frame identical: {}", fused == fused_again);
+    println!(
+        "F_c max |GPU - CPU| = {worst:.2e}; repeat frame identical: {}",
+        fused == fused_again
+    );
     if worst > 1e-4 {
         return Err(Error::Gpu {
             what: "self-check".into(),

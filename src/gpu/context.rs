@@ -382,10 +382,12 @@ impl GpuContext {
                 reason: e.to_string(),
             })?;
         let data = {
-            let view = staging.get_mapped_range(..bytes.max(4)).map_err(|e| Error::Gpu {
-                what: "reading a readback buffer".into(),
-                reason: e.to_string(),
-            })?;
+            let view = staging
+                .get_mapped_range(..bytes.max(4))
+                .map_err(|e| Error::Gpu {
+                    what: "reading a readback buffer".into(),
+                    reason: e.to_string(),
+                })?;
             view[..bytes as usize].to_vec()
         };
         staging.unmap();

@@ -51,7 +51,9 @@ impl Step {
         if workgroups.iter().any(|&w| w > max) {
             return Err(crate::Error::Gpu {
                 what: label,
-                reason: format!("grid {workgroups:?} exceeds the adapter's limit of {max} per dimension"),
+                reason: format!(
+                    "grid {workgroups:?} exceeds the adapter's limit of {max} per dimension"
+                ),
             });
         }
         Ok(Step {

@@ -72,3 +72,29 @@ impl Defines {
         Ok(text)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const SRC: ShaderSource = ShaderSource {
+        name: "probe",
+        text: "const A: u32 = {{A}}u; var<private> x: {{T}};",
+    };
+
+    #[test]
+    fn defines_fill_placeholders_and_key_the_cache() {
+        let d = Defines::new().set("T", "f32").set("A", 4);
+        assert_eq!(
+            d.apply(&SRC).unwrap(),
+            "const A: u32 = 4u; var<private> x: f32;"
+        );
+        assert_eq!(d.key(&SRC), "probe;A=4;T=f32");
+    }
+
+    #[test]
+    fn a_missing_define_is_reported() {
+        let err = Defines::new().set("A", 1).apply(&SRC).unwrap_err();
+        assert!(err.contains("{{T}}"), "{err}");
+    }
+}

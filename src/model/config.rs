@@ -68,26 +68,33 @@ impl ModelConfig {
                 f.agent_size, self.max_cav
             ));
         }
-        if f.input_dim == 0 || f.input_dim % 4 != 0 {
+        if f.input_dim == 0 || !f.input_dim.is_multiple_of(4) {
             return bad(format!(
                 "fax_fusion.input_dim ({}) must be a positive multiple of 4",
                 f.input_dim
             ));
         }
-        if f.dim_head == 0 || f.dim_head % 4 != 0 || f.input_dim % f.dim_head != 0 {
+        if f.dim_head == 0
+            || !f.dim_head.is_multiple_of(4)
+            || !f.input_dim.is_multiple_of(f.dim_head)
+        {
             return bad(format!(
                 "fax_fusion.dim_head ({}) must be a multiple of 4 that divides input_dim ({})",
                 f.dim_head, f.input_dim
             ));
         }
-        if f.mlp_dim == 0 || f.mlp_dim % 4 != 0 {
+        if f.mlp_dim == 0 || !f.mlp_dim.is_multiple_of(4) {
             return bad(format!(
                 "fax_fusion.mlp_dim ({}) must be a positive multiple of 4",
                 f.mlp_dim
             ));
         }
         let [h, w] = self.bev_shape;
-        if f.window_size == 0 || h == 0 || w == 0 || h % f.window_size != 0 || w % f.window_size != 0
+        if f.window_size == 0
+            || h == 0
+            || w == 0
+            || h % f.window_size != 0
+            || w % f.window_size != 0
         {
             return bad(format!(
                 "bev_shape {h}x{w} must be a non-empty multiple of fax_fusion.window_size ({})",
@@ -98,5 +105,43 @@ impl ModelConfig {
             return bad("fax_fusion.depth must be at least 1".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn json(window: usize, agent_size: usize) -> String {
+        serde_json::json!({
+            "max_cav": 5, "bev_shape": [32, 32],
+            "fax_fusion": {"input_dim": 128, "mlp_dim": 256, "agent_size": agent_size,
+                           "window_size": window, "dim_head": 32, "depth": 3, "mask": true},
+            "com_range": 70.0
+        })
+        .to_string()
+    }
+
+    #[test]
+    fn the_opv2v_config_reads_and_keeps_other_sections() {
+        let c = ModelConfig::from_json(&json(8, 5)).unwrap();
+        assert_eq!(
+            (c.slots(), c.channels(), c.heads(), c.height()),
+            (5, 128, 4, 32)
+        );
+        assert_eq!(c.rest["com_range"], 70.0);
+    }
+
+    #[test]
+    fn configs_the_kernels_cannot_run_are_rejected_by_argument() {
+        let err = ModelConfig::from_json(&json(7, 5)).unwrap_err().to_string();
+        assert!(err.contains("window_size (7)"), "{err}");
+        let err = ModelConfig::from_json(&json(8, 4)).unwrap_err().to_string();
+        assert!(
+            err.contains("agent_size (4) must equal max_cav (5)"),
+            "{err}"
+        );
+        let err = ModelConfig::from_json("{}").unwrap_err().to_string();
+        assert!(err.contains("missing field"), "{err}");
     }
 }

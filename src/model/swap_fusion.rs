@@ -162,20 +162,47 @@ pub fn swap_fusion_ref(
     x: &[f32],
     mask: &[f32],
 ) -> Vec<f32> {
-    let (l, c, hw) = (config.slots(), config.channels(), config.height() * config.width());
+    let (l, c, hw) = (
+        config.slots(),
+        config.channels(),
+        config.height() * config.width(),
+    );
     let rows = l * hw;
     let hidden = config.fax_fusion.mlp_dim;
     let mut t = transpose_ref(x, l, c, hw);
     let attend = |t: &mut Vec<f32>, a: &AttentionWeights, partition| {
         let y = layer_norm_ref(t, &a.norm.gamma, &a.norm.beta, c, LN_EPS);
         let qkv = gemm_ref(&y, &a.to_qkv.to_f32(), None, rows, c, 3 * c, false, None);
-        let att = attention_ref(&attention_shape(config, partition), &qkv, mask, &a.bias_table);
+        let att = attention_ref(
+            &attention_shape(config, partition),
+            &qkv,
+            mask,
+            &a.bias_table,
+        );
         *t = gemm_ref(&att, &a.to_out.to_f32(), None, rows, c, c, false, Some(t));
     };
     let feed = |t: &mut Vec<f32>, f: &FeedForwardWeights| {
         let y = layer_norm_ref(t, &f.norm.gamma, &f.norm.beta, c, LN_EPS);
-        let h = gemm_ref(&y, &f.fc1.to_f32(), Some(&f.fc1_bias), rows, c, hidden, true, None);
-        *t = gemm_ref(&h, &f.fc2.to_f32(), Some(&f.fc2_bias), rows, hidden, c, false, Some(t));
+        let h = gemm_ref(
+            &y,
+            &f.fc1.to_f32(),
+            Some(&f.fc1_bias),
+            rows,
+            c,
+            hidden,
+            true,
+            None,
+        );
+        *t = gemm_ref(
+            &h,
+            &f.fc2.to_f32(),
+            Some(&f.fc2_bias),
+            rows,
+            hidden,
+            c,
+            false,
+            Some(t),
+        );
     };
     for b in &w.blocks {
         attend(&mut t, &b.window_attention, Partition::Window);
@@ -185,7 +212,16 @@ pub fn swap_fusion_ref(
     }
     let mean = agent_mean_ref(&t, l);
     let y = layer_norm_ref(&mean, &w.head_norm.gamma, &w.head_norm.beta, c, LN_EPS);
-    let fc = gemm_ref(&y, &w.head.to_f32(), Some(&w.head_bias), hw, c, c, false, None);
+    let fc = gemm_ref(
+        &y,
+        &w.head.to_f32(),
+        Some(&w.head_bias),
+        hw,
+        c,
+        c,
+        false,
+        None,
+    );
     transpose_ref(&fc, 1, hw, c)
 }
 
@@ -214,7 +250,11 @@ impl SwapFusionGpu {
         mask: &wgpu::Buffer,
         output: &wgpu::Buffer,
     ) -> Result<Self> {
-        let (l, c, hw) = (config.slots(), config.channels(), config.height() * config.width());
+        let (l, c, hw) = (
+            config.slots(),
+            config.channels(),
+            config.height() * config.width(),
+        );
         let rows = l * hw;
         let hidden = config.fax_fusion.mlp_dim;
         let f32s = |n: usize| (n * 4) as u64;
@@ -240,14 +280,50 @@ impl SwapFusionGpu {
             let w_qkv = upload_matrix(ctx, &format!("{name}.to_qkv"), &a.to_qkv);
             let w_out = upload_matrix(ctx, &format!("{name}.to_out"), &a.to_out);
             let shape = attention_shape(config, part);
-            s.push(layer_norm(ctx, &format!("{name}.norm"), &x, &gamma, &beta, &normed, rows, c, LN_EPS)?);
-            s.push(gemm(ctx, &format!("{name}.to_qkv"), &normed, &w_qkv, &no_bias, &qkv, rows, Epilogue::NONE)?);
-            s.push(attention(ctx, &format!("{name}.attend"), &shape, &qkv, mask, &table, &attended)?);
+            s.push(layer_norm(
+                ctx,
+                &format!("{name}.norm"),
+                &x,
+                &gamma,
+                &beta,
+                &normed,
+                rows,
+                c,
+                LN_EPS,
+            )?);
+            s.push(gemm(
+                ctx,
+                &format!("{name}.to_qkv"),
+                &normed,
+                &w_qkv,
+                &no_bias,
+                &qkv,
+                rows,
+                Epilogue::NONE,
+            )?);
+            s.push(attention(
+                ctx,
+                &format!("{name}.attend"),
+                &shape,
+                &qkv,
+                mask,
+                &table,
+                &attended,
+            )?);
             let residual = Epilogue {
                 accumulate: true,
                 ..Epilogue::NONE
             };
-            s.push(gemm(ctx, &format!("{name}.to_out"), &attended, &w_out, &no_bias, &x, rows, residual)?);
+            s.push(gemm(
+                ctx,
+                &format!("{name}.to_out"),
+                &attended,
+                &w_out,
+                &no_bias,
+                &x,
+                rows,
+                residual,
+            )?);
             keep.extend([gamma, beta, table]);
             weights.extend([w_qkv, w_out]);
             Ok(())
@@ -261,28 +337,66 @@ impl SwapFusionGpu {
             let b2 = ctx.storage_from(&format!("{name}.net.3.bias"), &f.fc2_bias);
             let w1 = upload_matrix(ctx, &format!("{name}.net.0"), &f.fc1);
             let w2 = upload_matrix(ctx, &format!("{name}.net.3"), &f.fc2);
-            s.push(layer_norm(ctx, &format!("{name}.norm"), &x, &gamma, &beta, &normed, rows, c, LN_EPS)?);
+            s.push(layer_norm(
+                ctx,
+                &format!("{name}.norm"),
+                &x,
+                &gamma,
+                &beta,
+                &normed,
+                rows,
+                c,
+                LN_EPS,
+            )?);
             let expand = Epilogue {
                 bias: true,
                 gelu: true,
                 accumulate: false,
             };
-            s.push(gemm(ctx, &format!("{name}.net.0"), &normed, &w1, &b1, &ffn_hidden, rows, expand)?);
+            s.push(gemm(
+                ctx,
+                &format!("{name}.net.0"),
+                &normed,
+                &w1,
+                &b1,
+                &ffn_hidden,
+                rows,
+                expand,
+            )?);
             let contract = Epilogue {
                 bias: true,
                 gelu: false,
                 accumulate: true,
             };
-            s.push(gemm(ctx, &format!("{name}.net.3"), &ffn_hidden, &w2, &b2, &x, rows, contract)?);
+            s.push(gemm(
+                ctx,
+                &format!("{name}.net.3"),
+                &ffn_hidden,
+                &w2,
+                &b2,
+                &x,
+                rows,
+                contract,
+            )?);
             keep2.extend([gamma, beta, b1, b2]);
             weights2.extend([w1, w2]);
             Ok(())
         };
         for (j, b) in w.blocks.iter().enumerate() {
             let p = format!("fusion.layers.{j}");
-            attend(&mut s, &format!("{p}.window_attention"), &b.window_attention, Partition::Window)?;
+            attend(
+                &mut s,
+                &format!("{p}.window_attention"),
+                &b.window_attention,
+                Partition::Window,
+            )?;
             feed(&mut s, &format!("{p}.window_ffd"), &b.window_ffd)?;
-            attend(&mut s, &format!("{p}.grid_attention"), &b.grid_attention, Partition::Grid)?;
+            attend(
+                &mut s,
+                &format!("{p}.grid_attention"),
+                &b.grid_attention,
+                Partition::Grid,
+            )?;
             feed(&mut s, &format!("{p}.grid_ffd"), &b.grid_ffd)?;
         }
         let gamma = ctx.storage_from("fusion.mlp_head.2.weight", &w.head_norm.gamma);
@@ -290,15 +404,55 @@ impl SwapFusionGpu {
         let head_bias = ctx.storage_from("fusion.mlp_head.3.bias", &w.head_bias);
         let head = upload_matrix(ctx, "fusion.mlp_head.3", &w.head);
         s.push(agent_mean(ctx, "fusion.agent_mean", &x, &mean, l, hw * c)?);
-        s.push(layer_norm(ctx, "fusion.mlp_head.2", &mean, &gamma, &beta, &mean_normed, hw, c, LN_EPS)?);
+        s.push(layer_norm(
+            ctx,
+            "fusion.mlp_head.2",
+            &mean,
+            &gamma,
+            &beta,
+            &mean_normed,
+            hw,
+            c,
+            LN_EPS,
+        )?);
         let with_bias = Epilogue {
             bias: true,
             ..Epilogue::NONE
         };
-        s.push(gemm(ctx, "fusion.mlp_head.3", &mean_normed, &head, &head_bias, &head_out, hw, with_bias)?);
-        s.push(transpose(ctx, "fusion.to_channels", &head_out, output, 1, hw, c)?);
+        s.push(gemm(
+            ctx,
+            "fusion.mlp_head.3",
+            &mean_normed,
+            &head,
+            &head_bias,
+            &head_out,
+            hw,
+            with_bias,
+        )?);
+        s.push(transpose(
+            ctx,
+            "fusion.to_channels",
+            &head_out,
+            output,
+            1,
+            hw,
+            c,
+        )?);
 
-        let mut buffers = vec![x, normed, qkv, attended, ffn_hidden, mean, mean_normed, head_out, no_bias, gamma, beta, head_bias];
+        let mut buffers = vec![
+            x,
+            normed,
+            qkv,
+            attended,
+            ffn_hidden,
+            mean,
+            mean_normed,
+            head_out,
+            no_bias,
+            gamma,
+            beta,
+            head_bias,
+        ];
         buffers.extend(keep);
         buffers.extend(keep2);
         let mut all_weights = weights;

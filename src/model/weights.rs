@@ -36,7 +36,10 @@ impl Matrix {
     pub fn to_f32(&self) -> Vec<f32> {
         match &self.data {
             TensorData::F32(v) => v.clone(),
-            TensorData::F16(v) => v.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect(),
+            TensorData::F16(v) => v
+                .iter()
+                .map(|&b| half::f16::from_bits(b).to_f32())
+                .collect(),
             TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
         }
     }
@@ -60,8 +63,9 @@ impl Weights {
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
-        let unreadable =
-            |e: safetensors::SafeTensorError| Error::WeightsFormat(format!("not a readable safetensors file ({e})"));
+        let unreadable = |e: safetensors::SafeTensorError| {
+            Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
+        };
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(unreadable)?;
         let config_text = meta
             .metadata()
@@ -156,7 +160,10 @@ impl Weights {
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         Ok(match self.float(name, shape)? {
             TensorData::F32(v) => v.clone(),
-            TensorData::F16(v) => v.iter().map(|&b| half::f16::from_bits(b).to_f32()).collect(),
+            TensorData::F16(v) => v
+                .iter()
+                .map(|&b| half::f16::from_bits(b).to_f32())
+                .collect(),
             TensorData::I64(_) => unreachable!("float() rejects integer tensors"),
         })
     }

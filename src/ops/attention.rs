@@ -47,10 +47,7 @@ impl AttentionShape {
         let (gx, gy) = (g / (self.width / ws), g % (self.width / ws));
         let (r, c) = match self.partition {
             Partition::Window => (gx * ws + w1, gy * ws + w2),
-            Partition::Grid => (
-                w1 * (self.height / ws) + gx,
-                w2 * (self.width / ws) + gy,
-            ),
+            Partition::Grid => (w1 * (self.height / ws) + gx, w2 * (self.width / ws) + gy),
         };
         (l * self.height + r) * self.width + c
     }

@@ -107,7 +107,7 @@ pub fn gemm(
     m: usize,
     epilogue: Epilogue,
 ) -> Result<Step> {
-    if w.k % 4 != 0 || w.n % 4 != 0 {
+    if !w.k.is_multiple_of(4) || !w.n.is_multiple_of(4) {
         return Err(crate::Error::Config(format!(
             "{label}: linear layer {}x{} needs both sizes to be multiples of 4",
             w.n, w.k

@@ -15,7 +15,8 @@ use rand::{Rng, SeedableRng};
 pub fn ctx() -> Arc<GpuContext> {
     static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
     CTX.get_or_init(|| {
-        let ctx = GpuContext::new(AdapterChoice::Auto).expect("a GPU adapter (install mesa-vulkan-drivers)");
+        let ctx = GpuContext::new(AdapterChoice::Auto)
+            .expect("a GPU adapter (install mesa-vulkan-drivers)");
         eprintln!("adapter: {}", ctx.adapter_description());
         Arc::new(ctx)
     })
@@ -35,9 +36,14 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
     assert_eq!(got.len(), want.len(), "{what}: length");
     let mut worst = (0usize, 0.0f32);
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        let d = (g - w).abs();
-        if !(d <= worst.1) {
-            worst = (i, if d.is_nan() { f32::INFINITY } else { d });
+        // NaN counts as the worst possible difference.
+        let d = if (g - w).is_nan() {
+            f32::INFINITY
+        } else {
+            (g - w).abs()
+        };
+        if d > worst.1 {
+            worst = (i, d);
         }
     }
     eprintln!("{what}: max |diff| {:.3e} (tolerance {tol:.0e})", worst.1);
@@ -51,7 +57,15 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
     );
 }
 
-pub fn config(c: usize, hw: usize, slots: usize, depth: usize, window: usize, dim_head: usize, mlp: usize) -> ModelConfig {
+pub fn config(
+    c: usize,
+    hw: usize,
+    slots: usize,
+    depth: usize,
+    window: usize,
+    dim_head: usize,
+    mlp: usize,
+) -> ModelConfig {
     let json = serde_json::json!({
         "max_cav": slots,
         "bev_shape": [hw, hw],
@@ -94,22 +108,36 @@ pub fn random_model_with(
                 partition: Partition::Window,
             };
             let t = shape.tokens_per_group();
-            let idx: Vec<i64> = (0..t * t).map(|k| shape.relative_index(k / t, k % t) as i64).collect();
-            tensors.push((spec.name, safetensors::Dtype::I64, spec.shape, bytemuck::cast_slice(&idx).to_vec()));
+            let idx: Vec<i64> = (0..t * t)
+                .map(|k| shape.relative_index(k / t, k % t) as i64)
+                .collect();
+            tensors.push((
+                spec.name,
+                safetensors::Dtype::I64,
+                spec.shape,
+                bytemuck::cast_slice(&idx).to_vec(),
+            ));
             continue;
         }
-        let values: Vec<f32> = if spec.name.ends_with("norm.weight") || spec.name.ends_with("mlp_head.2.weight") {
-            (0..n).map(|_| 1.0 + rng.random_range(-0.3..0.3)).collect()
-        } else if spec.shape.len() == 2 && !spec.name.contains("bias_table") {
-            let bound = 1.0 / (spec.shape[1] as f32).sqrt();
-            uniform(&mut rng, n, bound)
-        } else {
-            uniform(&mut rng, n, 0.5)
-        };
+        let values: Vec<f32> =
+            if spec.name.ends_with("norm.weight") || spec.name.ends_with("mlp_head.2.weight") {
+                (0..n).map(|_| 1.0 + rng.random_range(-0.3..0.3)).collect()
+            } else if spec.shape.len() == 2 && !spec.name.contains("bias_table") {
+                let bound = 1.0 / (spec.shape[1] as f32).sqrt();
+                uniform(&mut rng, n, bound)
+            } else {
+                uniform(&mut rng, n, 0.5)
+            };
         let (dtype, bytes) = match storage {
-            Storage::F32 => (safetensors::Dtype::F32, bytemuck::cast_slice(&values).to_vec()),
+            Storage::F32 => (
+                safetensors::Dtype::F32,
+                bytemuck::cast_slice(&values).to_vec(),
+            ),
             Storage::F16 => {
-                let h: Vec<u16> = values.iter().map(|&v| half::f16::from_f32(v).to_bits()).collect();
+                let h: Vec<u16> = values
+                    .iter()
+                    .map(|&v| half::f16::from_f32(v).to_bits())
+                    .collect();
                 (safetensors::Dtype::F16, bytemuck::cast_slice(&h).to_vec())
             }
         };
@@ -119,7 +147,10 @@ pub fn random_model_with(
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()
         .map(|(name, dtype, shape, bytes)| {
-            (name.clone(), safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).unwrap())
+            (
+                name.clone(),
+                safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).unwrap(),
+            )
         })
         .collect();
     let meta = HashMap::from([("config".to_string(), serde_json::to_string(config).unwrap())]);
@@ -136,7 +167,11 @@ pub fn agent_mask(rng: &mut SmallRng, slots: usize, hw: usize, real: usize) -> V
     let mut mask = vec![0.0f32; slots * hw];
     for l in 0..real {
         for p in 0..hw {
-            mask[l * hw + p] = if l == 0 || rng.random_bool(0.75) { 1.0 } else { 0.0 };
+            mask[l * hw + p] = if l == 0 || rng.random_bool(0.75) {
+                1.0
+            } else {
+                0.0
+            };
         }
     }
     mask

@@ -40,8 +40,11 @@ class CoBEVMoE(nn.Module):
         cav_mask[:len(kept)] = 1
         sttf = cfg["sttf"]
         cell = sttf["resolution"] * sttf["downsample_rate"]
+        # The features are warped in the transposed frame (C, W, H), so their affine's centre is
+        # taken from that frame's sizes; the ROI mask uses the plain (H, W) frame (section 3).
         affines = torch.stack([geometry.sttf_affine(t[i], h, w, cell) for i in range(slots)])
-        warped = geometry.sttf_warp(x, affines.to(dtype))
+        feature_affines = torch.stack([geometry.sttf_affine(t[i], w, h, cell) for i in range(slots)])
+        warped = geometry.sttf_warp(x, feature_affines.to(dtype))
         if sttf.get("use_roi_mask", True):
             mask = geometry.roi_mask(affines.to(dtype), cav_mask, h, w, dtype)
         else:
