@@ -72,7 +72,8 @@ impl Engine {
 
     /// SwapFusion on already-aligned agent maps: `features` [L, C, H, W] (padded slots zero) and
     /// `mask` [L, H, W] (1 where a slot's cell is real). Returns F_c [C, H, W].
-    pub fn fuse(&self, features: &[f32], mask: &[f32]) -> Result<Vec<f32>> {
+    /// Takes `&mut self`: a frame owns the engine's buffers until its result is read back.
+    pub fn fuse(&mut self, features: &[f32], mask: &[f32]) -> Result<Vec<f32>> {
         let (l, c, h, w) = (
             self.config.slots(),
             self.config.channels(),

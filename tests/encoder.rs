@@ -20,7 +20,7 @@ fn check_encoder(
 ) {
     let cfg = config(c, hw, slots, depth, window, 32.min(c), 2 * c);
     let weights = Weights::from_bytes(&random_model(&cfg, seed, storage)).unwrap();
-    let engine = Engine::new(ctx(), &weights).unwrap();
+    let mut engine = Engine::new(ctx(), &weights).unwrap();
     let mut r = rng(seed + 1);
     let mask = common::agent_mask(&mut r, slots, hw * hw, real);
     // Padded slots carry zero features, as the engine's callers send them.
@@ -66,7 +66,7 @@ fn a_frame_is_one_schedule_reused() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let weights = Weights::from_bytes(&random_model(&cfg, 400, Storage::F32)).unwrap();
     let ctx = ctx();
-    let engine = Engine::new(ctx.clone(), &weights).unwrap();
+    let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let pipelines = ctx.pipeline_count();
     let mut r = rng(401);
     let x = uniform(&mut r, 3 * 32 * 256, 1.0);
@@ -89,7 +89,7 @@ fn a_frame_is_one_schedule_reused() {
 #[test]
 fn bad_frames_are_rejected() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
-    let engine = Engine::new(
+    let mut engine = Engine::new(
         ctx(),
         &Weights::from_bytes(&random_model(&cfg, 500, Storage::F32)).unwrap(),
     )

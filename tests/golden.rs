@@ -43,7 +43,7 @@ fn engine_for(weights: &Path) -> Engine {
 }
 
 /// The fusion encoder on the reference's warped maps and ROI masks must give its F_c.
-fn check_fusion(engine: &Engine, case: &str, tol: f32) {
+fn check_fusion(engine: &mut Engine, case: &str, tol: f32) {
     let e = Expected::open(case);
     let got = engine.fuse(&e.f32("warped"), &e.f32("roi_mask")).unwrap();
     assert_close(&format!("{case}: F_c"), &got, &e.f32("f_c"), tol);
@@ -51,7 +51,7 @@ fn check_fusion(engine: &Engine, case: &str, tol: f32) {
 
 #[test]
 fn tiny_model_fusion_matches_pytorch_on_every_scene() {
-    let engine = engine_for(&golden("tiny.safetensors"));
+    let mut engine = engine_for(&golden("tiny.safetensors"));
     for case in [
         "tiny_ego_only",
         "tiny_rot30",
@@ -59,13 +59,13 @@ fn tiny_model_fusion_matches_pytorch_on_every_scene() {
         "tiny_five_agents",
         "tiny_transforms_padded",
     ] {
-        check_fusion(&engine, case, 1e-4);
+        check_fusion(&mut engine, case, 1e-4);
     }
 }
 
 #[test]
 fn default_model_fusion_matches_pytorch_full_size() {
     let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
-    let engine = engine_for(&weights);
-    check_fusion(&engine, "full_three_agents", 1e-3);
+    let mut engine = engine_for(&weights);
+    check_fusion(&mut engine, "full_three_agents", 1e-3);
 }

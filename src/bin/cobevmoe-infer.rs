@@ -77,7 +77,7 @@ fn run(args: &Args) -> cobevmoe::Result<()> {
         return Ok(());
     }
     let t = Instant::now();
-    let engine = Engine::new(ctx.clone(), &weights)?;
+    let mut engine = Engine::new(ctx.clone(), &weights)?;
     println!(
         "engine built in {:.1} ms ({} dispatches per frame)",
         ms(t),

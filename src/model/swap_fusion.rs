@@ -236,9 +236,167 @@ fn upload_matrix(ctx: &GpuContext, label: &str, m: &Matrix) -> GemmWeight {
 /// frame, reading `input` [L, C, H*W] and `mask` [L*H*W], writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,
-    // Held so the bindings stay valid for the engine's lifetime.
+    // Held so that the bindings stay valid for the engine's lifetime.
     _buffers: Vec<wgpu::Buffer>,
     _weights: Vec<GemmWeight>,
+}
+
+/// Scratch maps shared by every sub-layer (token-major), and what the schedule binds.
+struct Builder<'a> {
+    ctx: &'a GpuContext,
+    config: &'a ModelConfig,
+    rows: usize,
+    x: wgpu::Buffer,
+    normed: wgpu::Buffer,
+    qkv: wgpu::Buffer,
+    attended: wgpu::Buffer,
+    hidden: wgpu::Buffer,
+    no_bias: wgpu::Buffer,
+    schedule: Schedule,
+    buffers: Vec<wgpu::Buffer>,
+    weights: Vec<GemmWeight>,
+}
+
+const PLAIN: Epilogue = Epilogue::NONE;
+const RESIDUAL: Epilogue = Epilogue {
+    bias: false,
+    gelu: false,
+    accumulate: true,
+};
+const BIAS_GELU: Epilogue = Epilogue {
+    bias: true,
+    gelu: true,
+    accumulate: false,
+};
+const BIAS_RESIDUAL: Epilogue = Epilogue {
+    bias: true,
+    gelu: false,
+    accumulate: true,
+};
+const BIAS: Epilogue = Epilogue {
+    bias: true,
+    gelu: false,
+    accumulate: false,
+};
+
+impl Builder<'_> {
+    fn vector(&mut self, label: &str, values: &[f32]) -> wgpu::Buffer {
+        let b = self.ctx.storage_from(label, values);
+        self.buffers.push(b.clone());
+        b
+    }
+
+    fn matrix(&mut self, label: &str, m: &Matrix) -> usize {
+        self.weights.push(upload_matrix(self.ctx, label, m));
+        self.weights.len() - 1
+    }
+
+    /// `x = x + to_out(attention(to_qkv(LN(x))))` over window or grid groups.
+    fn attention(
+        &mut self,
+        name: &str,
+        a: &AttentionWeights,
+        part: Partition,
+        mask: &wgpu::Buffer,
+    ) -> Result<()> {
+        let (ctx, rows, c) = (self.ctx, self.rows, self.config.channels());
+        let gamma = self.vector(&format!("{name}.norm.weight"), &a.norm.gamma);
+        let beta = self.vector(&format!("{name}.norm.bias"), &a.norm.beta);
+        let table = self.vector(&format!("{name}.bias_table"), &a.bias_table);
+        let w_qkv = self.matrix(&format!("{name}.to_qkv"), &a.to_qkv);
+        let w_out = self.matrix(&format!("{name}.to_out"), &a.to_out);
+        let shape = attention_shape(self.config, part);
+        let steps = [
+            layer_norm(
+                ctx,
+                &format!("{name}.norm"),
+                &self.x,
+                &gamma,
+                &beta,
+                &self.normed,
+                rows,
+                c,
+                LN_EPS,
+            )?,
+            gemm(
+                ctx,
+                &format!("{name}.to_qkv"),
+                &self.normed,
+                &self.weights[w_qkv],
+                &self.no_bias,
+                &self.qkv,
+                rows,
+                PLAIN,
+            )?,
+            attention(
+                ctx,
+                &format!("{name}.attend"),
+                &shape,
+                &self.qkv,
+                mask,
+                &table,
+                &self.attended,
+            )?,
+            gemm(
+                ctx,
+                &format!("{name}.to_out"),
+                &self.attended,
+                &self.weights[w_out],
+                &self.no_bias,
+                &self.x,
+                rows,
+                RESIDUAL,
+            )?,
+        ];
+        steps.into_iter().for_each(|s| self.schedule.push(s));
+        Ok(())
+    }
+
+    /// `x = x + fc2(GELU(fc1(LN(x))))`.
+    fn feed_forward(&mut self, name: &str, f: &FeedForwardWeights) -> Result<()> {
+        let (ctx, rows, c) = (self.ctx, self.rows, self.config.channels());
+        let gamma = self.vector(&format!("{name}.norm.weight"), &f.norm.gamma);
+        let beta = self.vector(&format!("{name}.norm.bias"), &f.norm.beta);
+        let b1 = self.vector(&format!("{name}.net.0.bias"), &f.fc1_bias);
+        let b2 = self.vector(&format!("{name}.net.3.bias"), &f.fc2_bias);
+        let w1 = self.matrix(&format!("{name}.net.0"), &f.fc1);
+        let w2 = self.matrix(&format!("{name}.net.3"), &f.fc2);
+        let steps = [
+            layer_norm(
+                ctx,
+                &format!("{name}.norm"),
+                &self.x,
+                &gamma,
+                &beta,
+                &self.normed,
+                rows,
+                c,
+                LN_EPS,
+            )?,
+            gemm(
+                ctx,
+                &format!("{name}.net.0"),
+                &self.normed,
+                &self.weights[w1],
+                &b1,
+                &self.hidden,
+                rows,
+                BIAS_GELU,
+            )?,
+            gemm(
+                ctx,
+                &format!("{name}.net.3"),
+                &self.hidden,
+                &self.weights[w2],
+                &b2,
+                &self.x,
+                rows,
+                BIAS_RESIDUAL,
+            )?,
+        ];
+        steps.into_iter().for_each(|s| self.schedule.push(s));
+        Ok(())
+    }
 }
 
 impl SwapFusionGpu {
@@ -258,210 +416,90 @@ impl SwapFusionGpu {
         let rows = l * hw;
         let hidden = config.fax_fusion.mlp_dim;
         let f32s = |n: usize| (n * 4) as u64;
-        let x = ctx.storage("fusion.x", f32s(rows * c));
-        let normed = ctx.storage("fusion.normed", f32s(rows * c));
-        let qkv = ctx.storage("fusion.qkv", f32s(rows * 3 * c));
-        let attended = ctx.storage("fusion.attended", f32s(rows * c));
-        let ffn_hidden = ctx.storage("fusion.hidden", f32s(rows * hidden));
+        let mut b = Builder {
+            ctx,
+            config,
+            rows,
+            x: ctx.storage("fusion.x", f32s(rows * c)),
+            normed: ctx.storage("fusion.normed", f32s(rows * c)),
+            qkv: ctx.storage("fusion.qkv", f32s(rows * 3 * c)),
+            attended: ctx.storage("fusion.attended", f32s(rows * c)),
+            hidden: ctx.storage("fusion.hidden", f32s(rows * hidden)),
+            no_bias: ctx.storage("fusion.no_bias", f32s(3 * c.max(hidden))),
+            schedule: Schedule::new(),
+            buffers: Vec::new(),
+            weights: Vec::new(),
+        };
+        let x = b.x.clone();
+        b.schedule
+            .push(transpose(ctx, "fusion.to_tokens", input, &x, l, c, hw)?);
+        for (j, block) in w.blocks.iter().enumerate() {
+            let p = format!("fusion.layers.{j}");
+            b.attention(
+                &format!("{p}.window_attention"),
+                &block.window_attention,
+                Partition::Window,
+                mask,
+            )?;
+            b.feed_forward(&format!("{p}.window_ffd"), &block.window_ffd)?;
+            b.attention(
+                &format!("{p}.grid_attention"),
+                &block.grid_attention,
+                Partition::Grid,
+                mask,
+            )?;
+            b.feed_forward(&format!("{p}.grid_ffd"), &block.grid_ffd)?;
+        }
+        // Head: F_c = Linear(LN(mean over all slots)), back to channel-first.
         let mean = ctx.storage("fusion.mean", f32s(hw * c));
         let mean_normed = ctx.storage("fusion.mean_normed", f32s(hw * c));
         let head_out = ctx.storage("fusion.head_out", f32s(hw * c));
-        let no_bias = ctx.storage("fusion.no_bias", f32s(3 * c.max(hidden)));
-
-        let mut keep = Vec::new();
-        let mut weights = Vec::new();
-        let mut s = Schedule::new();
-        s.push(transpose(ctx, "fusion.to_tokens", input, &x, l, c, hw)?);
-
-        let mut attend = |s: &mut Schedule, name: &str, a: &AttentionWeights, part| -> Result<()> {
-            let gamma = ctx.storage_from(&format!("{name}.norm.weight"), &a.norm.gamma);
-            let beta = ctx.storage_from(&format!("{name}.norm.bias"), &a.norm.beta);
-            let table = ctx.storage_from(&format!("{name}.bias_table"), &a.bias_table);
-            let w_qkv = upload_matrix(ctx, &format!("{name}.to_qkv"), &a.to_qkv);
-            let w_out = upload_matrix(ctx, &format!("{name}.to_out"), &a.to_out);
-            let shape = attention_shape(config, part);
-            s.push(layer_norm(
+        let gamma = b.vector("fusion.mlp_head.2.weight", &w.head_norm.gamma);
+        let beta = b.vector("fusion.mlp_head.2.bias", &w.head_norm.beta);
+        let head_bias = b.vector("fusion.mlp_head.3.bias", &w.head_bias);
+        let head = b.matrix("fusion.mlp_head.3", &w.head);
+        let steps = [
+            agent_mean(ctx, "fusion.agent_mean", &x, &mean, l, hw * c)?,
+            layer_norm(
                 ctx,
-                &format!("{name}.norm"),
-                &x,
+                "fusion.mlp_head.2",
+                &mean,
                 &gamma,
                 &beta,
-                &normed,
-                rows,
+                &mean_normed,
+                hw,
                 c,
                 LN_EPS,
-            )?);
-            s.push(gemm(
+            )?,
+            gemm(
                 ctx,
-                &format!("{name}.to_qkv"),
-                &normed,
-                &w_qkv,
-                &no_bias,
-                &qkv,
-                rows,
-                Epilogue::NONE,
-            )?);
-            s.push(attention(
-                ctx,
-                &format!("{name}.attend"),
-                &shape,
-                &qkv,
-                mask,
-                &table,
-                &attended,
-            )?);
-            let residual = Epilogue {
-                accumulate: true,
-                ..Epilogue::NONE
-            };
-            s.push(gemm(
-                ctx,
-                &format!("{name}.to_out"),
-                &attended,
-                &w_out,
-                &no_bias,
-                &x,
-                rows,
-                residual,
-            )?);
-            keep.extend([gamma, beta, table]);
-            weights.extend([w_qkv, w_out]);
-            Ok(())
-        };
-        let mut keep2 = Vec::new();
-        let mut weights2 = Vec::new();
-        let mut feed = |s: &mut Schedule, name: &str, f: &FeedForwardWeights| -> Result<()> {
-            let gamma = ctx.storage_from(&format!("{name}.norm.weight"), &f.norm.gamma);
-            let beta = ctx.storage_from(&format!("{name}.norm.bias"), &f.norm.beta);
-            let b1 = ctx.storage_from(&format!("{name}.net.0.bias"), &f.fc1_bias);
-            let b2 = ctx.storage_from(&format!("{name}.net.3.bias"), &f.fc2_bias);
-            let w1 = upload_matrix(ctx, &format!("{name}.net.0"), &f.fc1);
-            let w2 = upload_matrix(ctx, &format!("{name}.net.3"), &f.fc2);
-            s.push(layer_norm(
-                ctx,
-                &format!("{name}.norm"),
-                &x,
-                &gamma,
-                &beta,
-                &normed,
-                rows,
-                c,
-                LN_EPS,
-            )?);
-            let expand = Epilogue {
-                bias: true,
-                gelu: true,
-                accumulate: false,
-            };
-            s.push(gemm(
-                ctx,
-                &format!("{name}.net.0"),
-                &normed,
-                &w1,
-                &b1,
-                &ffn_hidden,
-                rows,
-                expand,
-            )?);
-            let contract = Epilogue {
-                bias: true,
-                gelu: false,
-                accumulate: true,
-            };
-            s.push(gemm(
-                ctx,
-                &format!("{name}.net.3"),
-                &ffn_hidden,
-                &w2,
-                &b2,
-                &x,
-                rows,
-                contract,
-            )?);
-            keep2.extend([gamma, beta, b1, b2]);
-            weights2.extend([w1, w2]);
-            Ok(())
-        };
-        for (j, b) in w.blocks.iter().enumerate() {
-            let p = format!("fusion.layers.{j}");
-            attend(
-                &mut s,
-                &format!("{p}.window_attention"),
-                &b.window_attention,
-                Partition::Window,
-            )?;
-            feed(&mut s, &format!("{p}.window_ffd"), &b.window_ffd)?;
-            attend(
-                &mut s,
-                &format!("{p}.grid_attention"),
-                &b.grid_attention,
-                Partition::Grid,
-            )?;
-            feed(&mut s, &format!("{p}.grid_ffd"), &b.grid_ffd)?;
-        }
-        let gamma = ctx.storage_from("fusion.mlp_head.2.weight", &w.head_norm.gamma);
-        let beta = ctx.storage_from("fusion.mlp_head.2.bias", &w.head_norm.beta);
-        let head_bias = ctx.storage_from("fusion.mlp_head.3.bias", &w.head_bias);
-        let head = upload_matrix(ctx, "fusion.mlp_head.3", &w.head);
-        s.push(agent_mean(ctx, "fusion.agent_mean", &x, &mean, l, hw * c)?);
-        s.push(layer_norm(
-            ctx,
-            "fusion.mlp_head.2",
-            &mean,
-            &gamma,
-            &beta,
-            &mean_normed,
-            hw,
-            c,
-            LN_EPS,
-        )?);
-        let with_bias = Epilogue {
-            bias: true,
-            ..Epilogue::NONE
-        };
-        s.push(gemm(
-            ctx,
-            "fusion.mlp_head.3",
-            &mean_normed,
-            &head,
-            &head_bias,
-            &head_out,
-            hw,
-            with_bias,
-        )?);
-        s.push(transpose(
-            ctx,
-            "fusion.to_channels",
-            &head_out,
-            output,
-            1,
-            hw,
-            c,
-        )?);
-
-        let mut buffers = vec![
-            x,
-            normed,
-            qkv,
-            attended,
-            ffn_hidden,
+                "fusion.mlp_head.3",
+                &mean_normed,
+                &b.weights[head],
+                &head_bias,
+                &head_out,
+                hw,
+                BIAS,
+            )?,
+            transpose(ctx, "fusion.to_channels", &head_out, output, 1, hw, c)?,
+        ];
+        steps.into_iter().for_each(|s| b.schedule.push(s));
+        let mut buffers = b.buffers;
+        buffers.extend([
+            b.x,
+            b.normed,
+            b.qkv,
+            b.attended,
+            b.hidden,
+            b.no_bias,
             mean,
             mean_normed,
             head_out,
-            no_bias,
-            gamma,
-            beta,
-            head_bias,
-        ];
-        buffers.extend(keep);
-        buffers.extend(keep2);
-        let mut all_weights = weights;
-        all_weights.extend(weights2);
-        all_weights.push(head);
+        ]);
         Ok(SwapFusionGpu {
-            schedule: s,
+            schedule: b.schedule,
             _buffers: buffers,
-            _weights: all_weights,
+            _weights: b.weights,
         })
     }
 }
