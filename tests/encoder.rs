@@ -65,7 +65,9 @@ fn tiny_encoder_with_f16_weights_matches_reference() {
 fn a_frame_is_one_schedule_reused() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let weights = Weights::from_bytes(&random_model(&cfg, 400, Storage::F32)).unwrap();
-    let ctx = ctx();
+    // A context of its own: other tests compile pipelines on the shared one meanwhile.
+    let ctx =
+        std::sync::Arc::new(cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Auto).unwrap());
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let pipelines = ctx.pipeline_count();
     let mut r = rng(401);

@@ -283,13 +283,26 @@ fn transpose_matches_reference() {
 #[test]
 fn pipelines_are_cached() {
     let ctx = ctx();
-    check_gemm(8, 8, 8, Epilogue::NONE, false, 50);
-    let before = ctx.pipeline_count();
-    check_gemm(16, 8, 8, Epilogue::NONE, false, 51);
-    assert_eq!(
-        ctx.pipeline_count(),
-        before,
-        "a second GEMM of the same kind compiled a new pipeline"
+    let defines = cobevmoe::gpu::Defines::new().set("DH4", 2);
+    let first = ctx
+        .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
+        .unwrap();
+    let again = ctx
+        .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
+        .unwrap();
+    assert!(
+        std::sync::Arc::ptr_eq(&first, &again),
+        "the same kernel was compiled twice"
+    );
+    let other = ctx
+        .pipeline(
+            &cobevmoe::gpu::ShaderSource::ATTENTION,
+            &cobevmoe::gpu::Defines::new().set("DH4", 4),
+        )
+        .unwrap();
+    assert!(
+        !std::sync::Arc::ptr_eq(&first, &other),
+        "different defines must be different pipelines"
     );
 }
 
