@@ -1,25 +1,60 @@
 //! The engine: built once from a weights file on one GPU context, then run frame after frame.
-//! Every buffer, pipeline and bind group is made in `Engine::new`; a frame is uploads, one
-//! command submission and one readback.
+//! Every buffer, pipeline and bind group is made in `Engine::new`; a frame is a few uploads, one
+//! command submission and one readback of what was asked for.
 
 use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
+use crate::model::geometry::{feature_sampling, roi_sampling, select_agents, DropReason};
 use crate::model::swap_fusion::{SwapFusionGpu, SwapFusionWeights};
 use crate::model::{ModelConfig, Weights};
+use crate::ops::warp::{pack_maps, roi_mask, warp};
+use crate::scene::Scene;
+
+/// What a frame should read back besides the fused map.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct RunOptions {
+    /// Also return the warped slot maps and the ROI masks.
+    pub dump: bool,
+}
+
+/// The result of one frame.
+#[derive(Clone, Debug)]
+pub struct Frame {
+    /// The fused map [C, H, W] (today F_c; the decoder's input once DMoE lands).
+    pub fused: Vec<f32>,
+    /// F_c [C, H, W], SwapFusion's output.
+    pub f_c: Vec<f32>,
+    /// [L, C, H, W] with `RunOptions::dump`.
+    pub warped: Option<Vec<f32>>,
+    /// [L, H, W] with `RunOptions::dump`.
+    pub roi_mask: Option<Vec<f32>>,
+    /// Scene index of the agent in each used slot (slot 0 the ego).
+    pub kept: Vec<usize>,
+    /// Agents of the scene that got no slot, with the reason.
+    pub dropped: Vec<(usize, DropReason)>,
+}
 
 pub struct Engine {
     ctx: Arc<GpuContext>,
     config: ModelConfig,
-    features: wgpu::Buffer,
+    metres_per_cell: f64,
+    /// Agent maps as received, [L, C, H, W], padded slots zero.
+    raw: wgpu::Buffer,
+    /// Per-slot sampling maps of the warp and of the ROI mask (two vec4 each).
+    feature_maps: wgpu::Buffer,
+    roi_maps: wgpu::Buffer,
+    cav: wgpu::Buffer,
+    /// SwapFusion's inputs: aligned maps [L, C, H, W] and mask [L, H, W].
+    warped: wgpu::Buffer,
     mask: wgpu::Buffer,
-    fused: wgpu::Buffer,
+    f_c: wgpu::Buffer,
     readback: wgpu::Buffer,
-    /// The whole frame, in dispatch order.
-    schedule: Schedule,
-    _fusion: SwapFusionGpu,
+    /// STTF warp and ROI mask.
+    align: Schedule,
+    fusion: SwapFusionGpu,
 }
 
 impl Engine {
@@ -30,30 +65,63 @@ impl Engine {
 
     pub fn new(ctx: Arc<GpuContext>, weights: &Weights) -> Result<Self> {
         let config = weights.config.clone();
+        let metres_per_cell = config.metres_per_cell()?;
         let fusion_weights = SwapFusionWeights::load(weights, "fusion_net.")?;
-        let (l, c, hw) = (
+        let (l, c, h, w) = (
             config.slots(),
             config.channels(),
-            config.height() * config.width(),
+            config.height(),
+            config.width(),
         );
-        let features = ctx.storage("frame.features", (l * c * hw * 4) as u64);
-        let mask = ctx.storage("frame.mask", (l * hw * 4) as u64);
-        let fused = ctx.storage("frame.f_c", (c * hw * 4) as u64);
-        let readback = ctx.staging("frame.readback", (c * hw * 4) as u64);
-        let mut fusion =
-            SwapFusionGpu::new(&ctx, &config, &fusion_weights, &features, &mask, &fused)?;
-        let mut schedule = Schedule::new();
-        schedule.extend(std::mem::take(&mut fusion.schedule));
+        let map_bytes = (l * c * h * w * 4) as u64;
+        let mask_bytes = (l * h * w * 4) as u64;
+        let fused_bytes = (c * h * w * 4) as u64;
+        let raw = ctx.storage("frame.raw", map_bytes);
+        let feature_maps = ctx.storage("frame.feature_maps", (l * 32) as u64);
+        let roi_maps = ctx.storage("frame.roi_maps", (l * 32) as u64);
+        let cav = ctx.storage("frame.cav", (l * 4) as u64);
+        let warped = ctx.storage("frame.warped", map_bytes);
+        let mask = ctx.storage("frame.mask", mask_bytes);
+        let f_c = ctx.storage("frame.f_c", fused_bytes);
+        let readback = ctx.staging("frame.readback", fused_bytes + map_bytes + mask_bytes);
+        let mut align = Schedule::new();
+        align.push(warp(
+            &ctx,
+            "sttf.warp",
+            &raw,
+            &feature_maps,
+            &warped,
+            l,
+            c,
+            h,
+            w,
+        )?);
+        align.push(roi_mask(
+            &ctx,
+            "sttf.roi_mask",
+            &roi_maps,
+            &cav,
+            &mask,
+            l,
+            h,
+            w,
+        )?);
+        let fusion = SwapFusionGpu::new(&ctx, &config, &fusion_weights, &warped, &mask, &f_c)?;
         ctx.take_errors("building the engine")?;
         Ok(Engine {
             ctx,
             config,
-            features,
+            metres_per_cell,
+            raw,
+            feature_maps,
+            roi_maps,
+            cav,
+            warped,
             mask,
-            fused,
+            f_c,
             readback,
-            schedule,
-            _fusion: fusion,
+            align,
+            fusion,
         })
     }
 
@@ -65,14 +133,115 @@ impl Engine {
         &self.ctx
     }
 
-    /// Dispatches in one frame (all recorded into a single submission).
+    /// Dispatches in one frame of `run` (all recorded into a single submission).
     pub fn dispatches_per_frame(&self) -> usize {
-        self.schedule.len()
+        self.align.len() + self.fusion.schedule.len()
     }
 
-    /// SwapFusion on already-aligned agent maps: `features` [L, C, H, W] (padded slots zero) and
+    /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
+    /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
+    pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
+        scene.validate(&self.config)?;
+        let (l, c, h, w) = (
+            self.config.slots(),
+            self.config.channels(),
+            self.config.height(),
+            self.config.width(),
+        );
+        let transforms = scene.transforms();
+        let selection = select_agents(&transforms, self.config.com_range(), l);
+        let per_map = c * h * w;
+        let mut feature_maps = Vec::with_capacity(l);
+        let mut roi_maps = Vec::with_capacity(l);
+        let mut cav = vec![0.0f32; l];
+        for (slot, cav_flag) in cav.iter_mut().enumerate() {
+            // Padded slots keep the identity: their zero maps stay zero, their mask is cav = 0.
+            let t = selection
+                .kept
+                .get(slot)
+                .map_or(nalgebra::Matrix4::identity(), |&i| transforms[i]);
+            feature_maps.push(feature_sampling(&t, h, w, self.metres_per_cell));
+            let roi = if self.config.use_roi_mask() {
+                roi_sampling(&t, h, w, self.metres_per_cell)
+            } else {
+                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+            };
+            roi_maps.push(roi);
+            if let Some(&i) = selection.kept.get(slot) {
+                *cav_flag = 1.0;
+                let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
+                self.ctx
+                    .queue
+                    .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
+            }
+        }
+        let q = &self.ctx.queue;
+        q.write_buffer(
+            &self.feature_maps,
+            0,
+            bytemuck::cast_slice(&pack_maps(&feature_maps)),
+        );
+        q.write_buffer(
+            &self.roi_maps,
+            0,
+            bytemuck::cast_slice(&pack_maps(&roi_maps)),
+        );
+        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&cav));
+
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        let used = selection.kept.len();
+        if used < l {
+            encoder.clear_buffer(&self.raw, (used * per_map * 4) as u64, None);
+        }
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            self.align.record_into(&mut pass);
+            self.fusion.schedule.record_into(&mut pass);
+        }
+        let (f_c, warped, roi_mask) = self.read_back(encoder, options)?;
+        Ok(Frame {
+            fused: f_c.clone(),
+            f_c,
+            warped,
+            roi_mask,
+            kept: selection.kept,
+            dropped: selection.dropped,
+        })
+    }
+
+    /// Copy F_c (and with `dump` the warped maps and masks) into the staging buffer at the end
+    /// of `encoder`, submit it, and read the copies back.
+    #[allow(clippy::type_complexity)]
+    fn read_back(
+        &self,
+        mut encoder: wgpu::CommandEncoder,
+        options: RunOptions,
+    ) -> Result<(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)> {
+        let mut parts = vec![&self.f_c];
+        if options.dump {
+            parts.extend([&self.warped, &self.mask]);
+        }
+        let mut offset = 0;
+        for b in &parts {
+            encoder.copy_buffer_to_buffer(b, 0, &self.readback, offset, b.size());
+            offset += b.size();
+        }
+        self.ctx.submit_and_wait("frame", encoder)?;
+        let bytes = self.ctx.read_staging(&self.readback, offset)?;
+        let mut values: Vec<f32> = bytemuck::pod_collect_to_vec(&bytes);
+        let rest = values.split_off(self.f_c.size() as usize / 4);
+        let (warped, mask) = if options.dump {
+            let mut warped = rest;
+            let mask = warped.split_off(self.warped.size() as usize / 4);
+            (Some(warped), Some(mask))
+        } else {
+            (None, None)
+        };
+        Ok((values, warped, mask))
+    }
+
+    /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and
     /// `mask` [L, H, W] (1 where a slot's cell is real). Returns F_c [C, H, W].
-    /// Takes `&mut self`: a frame owns the engine's buffers until its result is read back.
     pub fn fuse(&mut self, features: &[f32], mask: &[f32]) -> Result<Vec<f32>> {
         let (l, c, h, w) = (
             self.config.slots(),
@@ -109,18 +278,11 @@ impl Engine {
                 "the ego slot's mask must be all ones (every query needs a key)".into(),
             ));
         }
-        self.ctx
-            .queue
-            .write_buffer(&self.features, 0, bytemuck::cast_slice(features));
-        self.ctx
-            .queue
-            .write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
-        let bytes = (c * h * w * 4) as u64;
+        let q = &self.ctx.queue;
+        q.write_buffer(&self.warped, 0, bytemuck::cast_slice(features));
+        q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-        self.schedule.record(&mut encoder);
-        encoder.copy_buffer_to_buffer(&self.fused, 0, &self.readback, 0, bytes);
-        self.ctx.submit_and_wait("frame", encoder)?;
-        let data = self.ctx.read_staging(&self.readback, bytes)?;
-        Ok(bytemuck::pod_collect_to_vec(&data))
+        self.fusion.schedule.record(&mut encoder);
+        Ok(self.read_back(encoder, RunOptions::default())?.0)
     }
 }

@@ -38,6 +38,9 @@ pub enum Error {
     #[error("model config: {0}")]
     Config(String),
 
+    #[error("scene: {0}")]
+    Scene(String),
+
     #[error("input: {0}")]
     Input(String),
 

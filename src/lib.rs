@@ -9,7 +9,9 @@ pub mod error;
 pub mod gpu;
 pub mod model;
 pub mod ops;
+pub mod scene;
 
-pub use engine::Engine;
+pub use engine::{Engine, Frame, RunOptions};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
+pub use scene::{Placement, Scene};

@@ -359,3 +359,68 @@ fn f16_weights_fall_back_to_f32_without_shader_f16() {
         1e-4,
     );
 }
+
+fn random_transform(r: &mut rand::rngs::SmallRng) -> nalgebra::Matrix4<f64> {
+    use rand::Rng;
+    let yaw: f64 = r.random_range(-180.0..180.0);
+    let pose = [
+        r.random_range(-40.0..40.0),
+        r.random_range(-40.0..40.0),
+        0.0,
+        0.0,
+        yaw,
+        0.0,
+    ];
+    cobevmoe::model::geometry::agent_to_ego(&[[0.0; 6], pose])[1]
+}
+
+#[test]
+fn warp_and_roi_mask_match_reference_on_random_transforms() {
+    use cobevmoe::model::geometry::{feature_sampling, roi_sampling};
+    use cobevmoe::ops::warp::{pack_maps, roi_mask, roi_mask_ref, warp, warp_ref};
+    let ctx = ctx();
+    let mut r = rng(70);
+    let (l, c, h, w) = (4, 6, 16, 12); // not square: the transposed frame must be handled
+    let mut transforms = vec![nalgebra::Matrix4::identity()];
+    transforms.extend((1..l).map(|_| random_transform(&mut r)));
+    let fmaps: Vec<_> = transforms
+        .iter()
+        .map(|t| feature_sampling(t, h, w, 3.125))
+        .collect();
+    let rmaps: Vec<_> = transforms
+        .iter()
+        .map(|t| roi_sampling(t, h, w, 3.125))
+        .collect();
+    let cav = vec![1.0, 1.0, 0.0, 1.0];
+    let src = uniform(&mut r, l * c * h * w, 1.0);
+    let (bs, bf, br, bc) = (
+        ctx.storage_from("src", &src),
+        ctx.storage_from("fmaps", &pack_maps(&fmaps)),
+        ctx.storage_from("rmaps", &pack_maps(&rmaps)),
+        ctx.storage_from("cav", &cav),
+    );
+    let (bd, bm) = (
+        ctx.storage("dst", (src.len() * 4) as u64),
+        ctx.storage("mask", (l * h * w * 4) as u64),
+    );
+    let mut s = Schedule::new();
+    s.push(warp(&ctx, "warp", &bs, &bf, &bd, l, c, h, w).unwrap());
+    s.push(roi_mask(&ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
+    s.run(&ctx).unwrap();
+    assert_close(
+        "warp",
+        &ctx.read_f32(&bd, src.len()).unwrap(),
+        &warp_ref(&src, &fmaps, c, h, w),
+        1e-4,
+    );
+    let mask = ctx.read_f32(&bm, l * h * w).unwrap();
+    assert_eq!(mask, roi_mask_ref(&rmaps, &cav, h, w), "ROI mask");
+    assert!(
+        mask[..h * w].iter().all(|&m| m == 1.0),
+        "the ego's mask is all ones"
+    );
+    assert!(
+        mask[2 * h * w..3 * h * w].iter().all(|&m| m == 0.0),
+        "a padded slot's mask is zero"
+    );
+}

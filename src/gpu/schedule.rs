@@ -102,13 +102,19 @@ impl Schedule {
         self.steps.is_empty()
     }
 
+    /// Record into a pass of its own.
     pub fn record(&self, encoder: &mut wgpu::CommandEncoder) {
         let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
             label: Some("frame"),
             timestamp_writes: None,
         });
+        self.record_into(&mut pass);
+    }
+
+    /// Record into an open pass, after whatever it already holds.
+    pub fn record_into(&self, pass: &mut wgpu::ComputePass<'_>) {
         for step in &self.steps {
-            step.record(&mut pass);
+            step.record(pass);
         }
     }
 

@@ -29,6 +29,8 @@ impl ShaderSource {
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
+    pub const WARP: ShaderSource = shader!("warp");
+    pub const ROI_MASK: ShaderSource = shader!("roi_mask");
 }
 
 /// Compile-time values for one specialisation of a shader, kept sorted so the cache key is stable.

@@ -55,6 +55,41 @@ impl ModelConfig {
         self.fax_fusion.input_dim / self.fax_fusion.dim_head
     }
 
+    /// Metres per BEV cell: `sttf.resolution * sttf.downsample_rate` (0.390625 * 8 for OPV2V).
+    pub fn metres_per_cell(&self) -> Result<f64> {
+        let sttf = self
+            .rest
+            .get("sttf")
+            .ok_or_else(|| Error::Config("no 'sttf' section".into()))?;
+        let num = |k: &str| {
+            sttf.get(k)
+                .and_then(|v| v.as_f64())
+                .ok_or_else(|| Error::Config(format!("sttf.{k} is missing or not a number")))
+        };
+        let cell = num("resolution")? * num("downsample_rate")?;
+        if !(cell.is_finite() && cell > 0.0) {
+            return Err(Error::Config(format!("sttf gives {cell} metres per cell")));
+        }
+        Ok(cell)
+    }
+
+    /// Whether the ROI mask is used (else every cell of a real slot counts).
+    pub fn use_roi_mask(&self) -> bool {
+        self.rest
+            .get("sttf")
+            .and_then(|s| s.get("use_roi_mask"))
+            .and_then(|v| v.as_bool())
+            .unwrap_or(true)
+    }
+
+    /// Communication range in metres (70 when the file does not say).
+    pub fn com_range(&self) -> f64 {
+        self.rest
+            .get("com_range")
+            .and_then(|v| v.as_f64())
+            .unwrap_or(70.0)
+    }
+
     /// Reject configs the kernels cannot run, naming the argument at fault.
     pub fn validate(&self) -> Result<()> {
         let f = &self.fax_fusion;
@@ -104,6 +139,7 @@ impl ModelConfig {
         if f.depth == 0 {
             return bad("fax_fusion.depth must be at least 1".into());
         }
+        self.metres_per_cell()?;
         Ok(())
     }
 }
@@ -117,7 +153,8 @@ mod tests {
             "max_cav": 5, "bev_shape": [32, 32],
             "fax_fusion": {"input_dim": 128, "mlp_dim": 256, "agent_size": agent_size,
                            "window_size": window, "dim_head": 32, "depth": 3, "mask": true},
-            "com_range": 70.0
+            "com_range": 70.0,
+            "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true}
         })
         .to_string()
     }

@@ -6,6 +6,7 @@ pub mod attention;
 pub mod gemm;
 pub mod layer_norm;
 pub mod transpose;
+pub mod warp;
 
 /// A grid for `invocations` one-dimensional work items in workgroups of `size`, folded into a
 /// second dimension when it would pass the 65535-per-dimension limit. Kernels rebuild the index

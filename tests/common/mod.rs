@@ -73,7 +73,8 @@ pub fn config(
             "input_dim": c, "mlp_dim": mlp, "agent_size": slots, "window_size": window,
             "dim_head": dim_head, "depth": depth, "mask": true
         },
-        "com_range": 70.0
+        "com_range": 70.0,
+        "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true}
     });
     ModelConfig::from_json(&json.to_string()).unwrap()
 }

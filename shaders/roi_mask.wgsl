@@ -1,0 +1,34 @@
+// ROI mask: which ego cells each slot's warped map covers, by a nearest-neighbour warp of a map
+// of ones (in the plain frame, as CoBEVT does), times the slot's cav mask. One invocation per
+// (slot, pixel); round() is round-half-to-even, as grid_sample's nearest mode.
+
+struct Params {
+    slots: u32,
+    height: u32,
+    width: u32,
+    _pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> maps: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> cav: array<f32>;
+@group(0) @binding(3) var<storage, read_write> mask: array<f32>;
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
+    let i = gid.x + gid.y * groups.x * 64u;
+    let area = p.height * p.width;
+    if (i >= p.slots * area) {
+        return;
+    }
+    let slot = i / area;
+    let pixel = i % area;
+    let row = f32(pixel / p.width);
+    let col = f32(pixel % p.width);
+    let a = maps[2u * slot];
+    let b = maps[2u * slot + 1u];
+    let sr = round(a.x * row + a.y * col + a.z);
+    let sc = round(b.x * row + b.y * col + b.z);
+    let inside = sr >= 0.0 && sr <= f32(p.height - 1u) && sc >= 0.0 && sc <= f32(p.width - 1u);
+    mask[i] = select(0.0, cav[slot], inside);
+}

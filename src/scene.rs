@@ -1,0 +1,332 @@
+//! One frame of input: the agents' BEV maps and where the agents are (REFERENCE.md section 9).
+//! Built in memory by a vehicle stack, or read from a `scene.bin` safetensors file; validated
+//! against the model before it reaches the GPU, every fault with its own message.
+
+use std::path::Path;
+
+use nalgebra::Matrix4;
+use safetensors::{Dtype, SafeTensorError, SafeTensors};
+
+use crate::error::{Error, Result};
+use crate::model::geometry::{agent_to_ego, rigidity_error, MAX_METRES};
+use crate::model::ModelConfig;
+
+pub const FORMAT_TAG: &str = "cobevmoe-scene";
+pub const FORMAT_VERSION: &str = "1";
+
+/// Where the agents are.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Placement {
+    /// `[x, y, z, roll, yaw, pitch]` per agent, metres and degrees, in the world frame.
+    Poses(Vec<[f64; 6]>),
+    /// Agent -> ego transforms; the ego's (index 0) is the identity.
+    Transforms(Vec<Matrix4<f64>>),
+}
+
+#[derive(Clone, Debug)]
+pub struct Scene {
+    /// [N, C, H, W], agent 0 the ego.
+    pub features: Vec<f32>,
+    /// (N, C, H, W)
+    pub shape: [usize; 4],
+    pub placement: Placement,
+    /// Ground-truth class maps [S, S], when the scene has them.
+    pub gt_dynamic: Option<GroundTruth>,
+    pub gt_static: Option<GroundTruth>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GroundTruth {
+    pub size: [usize; 2],
+    pub classes: Vec<u8>,
+}
+
+fn bad(msg: impl Into<String>) -> Error {
+    Error::Scene(msg.into())
+}
+
+impl Scene {
+    /// A scene from maps already in memory. `features` is [N, C, H, W] row-major.
+    pub fn new(features: Vec<f32>, shape: [usize; 4], placement: Placement) -> Result<Self> {
+        if features.len() != shape.iter().product::<usize>() {
+            return Err(bad(format!(
+                "features hold {} values, shape {shape:?} needs {}",
+                features.len(),
+                shape.iter().product::<usize>()
+            )));
+        }
+        Ok(Scene {
+            features,
+            shape,
+            placement,
+            gt_dynamic: None,
+            gt_static: None,
+        })
+    }
+
+    pub fn agents(&self) -> usize {
+        self.shape[0]
+    }
+
+    /// Agent -> ego transforms of every agent (computed from poses in f64).
+    pub fn transforms(&self) -> Vec<Matrix4<f64>> {
+        match &self.placement {
+            Placement::Poses(p) if !p.is_empty() => agent_to_ego(p),
+            Placement::Poses(_) => Vec::new(),
+            Placement::Transforms(t) => t.clone(),
+        }
+    }
+
+    /// The scene as a `scene.bin` file's bytes (f32 features and placement, u8 ground truth).
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        use safetensors::tensor::TensorView;
+        let f32_bytes = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
+        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![(
+            "features".into(),
+            Dtype::F32,
+            self.shape.to_vec(),
+            f32_bytes(&self.features),
+        )];
+        match &self.placement {
+            Placement::Poses(p) => {
+                let v: Vec<f32> = p.iter().flatten().map(|&x| x as f32).collect();
+                tensors.push(("poses".into(), Dtype::F32, vec![p.len(), 6], f32_bytes(&v)));
+            }
+            Placement::Transforms(t) => {
+                // Row-major, as the file format stores [N, 4, 4].
+                let v: Vec<f32> = t
+                    .iter()
+                    .flat_map(|m| m.transpose().iter().map(|&x| x as f32).collect::<Vec<_>>())
+                    .collect();
+                tensors.push((
+                    "transforms".into(),
+                    Dtype::F32,
+                    vec![t.len(), 4, 4],
+                    f32_bytes(&v),
+                ));
+            }
+        }
+        for (name, gt) in [
+            ("gt_dynamic", &self.gt_dynamic),
+            ("gt_static", &self.gt_static),
+        ] {
+            if let Some(gt) = gt {
+                tensors.push((name.into(), Dtype::U8, gt.size.to_vec(), gt.classes.clone()));
+            }
+        }
+        let views = tensors
+            .iter()
+            .map(|(n, d, s, b)| {
+                TensorView::new(*d, s.clone(), b)
+                    .map(|v| (n.clone(), v))
+                    .map_err(|e| bad(format!("cannot store '{n}': {e}")))
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let meta = std::collections::HashMap::from([
+            ("format".to_string(), FORMAT_TAG.to_string()),
+            ("version".to_string(), FORMAT_VERSION.to_string()),
+        ]);
+        safetensors::serialize(views, Some(meta)).map_err(|e| bad(format!("cannot serialise: {e}")))
+    }
+
+    pub fn open(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|source| Error::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_bytes(&bytes)
+    }
+
+    pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        let unreadable = |e: SafeTensorError| match e {
+            SafeTensorError::HeaderTooSmall
+            | SafeTensorError::InvalidHeaderLength
+            | SafeTensorError::MetadataIncompleteBuffer => bad(format!(
+                "the file is truncated ({} bytes; {e})",
+                bytes.len()
+            )),
+            e => bad(format!("not a safetensors file ({e})")),
+        };
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(unreadable)?;
+        let info = meta.metadata().clone().unwrap_or_default();
+        match info.get("format").map(String::as_str) {
+            Some(FORMAT_TAG) => {}
+            Some(other) => {
+                return Err(bad(format!(
+                    "format tag is '{other}', expected '{FORMAT_TAG}'"
+                )))
+            }
+            None => {
+                return Err(bad(format!(
+                    "no 'format' metadata (expected '{FORMAT_TAG}')"
+                )))
+            }
+        }
+        match info.get("version").map(String::as_str) {
+            Some(FORMAT_VERSION) => {}
+            Some(v) => {
+                return Err(bad(format!(
+                "format version '{v}' is not supported (this build reads version {FORMAT_VERSION})"
+            )))
+            }
+            None => return Err(bad("no 'version' metadata")),
+        }
+        let st = SafeTensors::deserialize(bytes).map_err(unreadable)?;
+        let names = st.names();
+        let get = |name: &str| st.tensor(name).ok();
+
+        let features = get("features").ok_or_else(|| bad("no 'features' tensor"))?;
+        let fshape: [usize; 4] = features.shape().try_into().map_err(|_| {
+            bad(format!(
+                "'features' has shape {:?}, expected [N, C, H, W]",
+                features.shape()
+            ))
+        })?;
+        let feature_values = floats("features", &features)?;
+        let n = fshape[0];
+
+        let placement = match (get("poses"), get("transforms")) {
+            (Some(_), Some(_)) => return Err(bad("both 'poses' and 'transforms' given; give one")),
+            (None, None) => return Err(bad("neither 'poses' nor 'transforms' given")),
+            (Some(p), None) => {
+                if p.shape() != [n, 6] {
+                    return Err(bad(format!(
+                        "'poses' has shape {:?}, expected [{n}, 6] (one per agent)",
+                        p.shape()
+                    )));
+                }
+                let v = doubles("poses", &p)?;
+                Placement::Poses(v.chunks(6).map(|c| c.try_into().unwrap()).collect())
+            }
+            (None, Some(t)) => {
+                if t.shape() != [n, 4, 4] {
+                    return Err(bad(format!(
+                        "'transforms' has shape {:?}, expected [{n}, 4, 4] (one per agent)",
+                        t.shape()
+                    )));
+                }
+                let v = doubles("transforms", &t)?;
+                Placement::Transforms(v.chunks(16).map(Matrix4::from_row_slice).collect())
+            }
+        };
+        let mut scene = Scene::new(feature_values, fshape, placement)?;
+        scene.gt_dynamic = get("gt_dynamic")
+            .map(|t| class_map("gt_dynamic", &t))
+            .transpose()?;
+        scene.gt_static = get("gt_static")
+            .map(|t| class_map("gt_static", &t))
+            .transpose()?;
+        if let Some(extra) = names
+            .iter()
+            .find(|n| !["features", "poses", "transforms", "gt_dynamic", "gt_static"].contains(n))
+        {
+            return Err(bad(format!("unknown tensor '{extra}'")));
+        }
+        Ok(scene)
+    }
+
+    /// Check the scene against the model: shapes, agent count, finite values, rigid motions.
+    pub fn validate(&self, config: &ModelConfig) -> Result<()> {
+        let [n, c, h, w] = self.shape;
+        if n == 0 {
+            return Err(bad("the scene has no agents (agent 0 must be the ego)"));
+        }
+        let (mc, mh, mw) = (config.channels(), config.height(), config.width());
+        if [c, h, w] != [mc, mh, mw] {
+            return Err(bad(format!(
+                "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
+            )));
+        }
+        if let Some(i) = self.features.iter().position(|v| !v.is_finite()) {
+            return Err(bad(format!(
+                "features of agent {} hold a non-finite value (channel {}, cell {})",
+                i / (c * h * w),
+                i / (h * w) % c,
+                i % (h * w)
+            )));
+        }
+        match &self.placement {
+            Placement::Poses(p) => {
+                if p.len() != n {
+                    return Err(bad(format!("{} poses for {n} agents", p.len())));
+                }
+                for (i, pose) in p.iter().enumerate() {
+                    if pose.iter().any(|v| !v.is_finite()) {
+                        return Err(bad(format!(
+                            "pose of agent {i} holds NaN or infinite values"
+                        )));
+                    }
+                    if pose[..3].iter().any(|v| v.abs() > MAX_METRES)
+                        || pose[3..].iter().any(|v| v.abs() > 1e5)
+                    {
+                        return Err(bad(format!(
+                            "pose of agent {i} is out of any plausible range: {pose:?}"
+                        )));
+                    }
+                }
+            }
+            Placement::Transforms(t) => {
+                if t.len() != n {
+                    return Err(bad(format!("{} transforms for {n} agents", t.len())));
+                }
+                for (i, m) in t.iter().enumerate() {
+                    if let Some(why) = rigidity_error(m) {
+                        return Err(bad(format!(
+                            "transform of agent {i} is not a rigid motion: {why}"
+                        )));
+                    }
+                }
+                if (t[0] - Matrix4::identity()).abs().max() > 1e-5 {
+                    return Err(bad("transform of agent 0 (the ego) must be the identity"));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+fn floats(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<f32>> {
+    match t.dtype() {
+        Dtype::F32 => Ok(bytemuck::pod_collect_to_vec(t.data())),
+        Dtype::F16 => Ok(bytemuck::pod_collect_to_vec::<u8, u16>(t.data())
+            .into_iter()
+            .map(|b| half::f16::from_bits(b).to_f32())
+            .collect()),
+        d => Err(bad(format!(
+            "'{name}' has dtype {d:?}, expected F32 or F16"
+        ))),
+    }
+}
+
+fn doubles(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<f64>> {
+    match t.dtype() {
+        Dtype::F64 => Ok(bytemuck::pod_collect_to_vec(t.data())),
+        Dtype::F32 => Ok(bytemuck::pod_collect_to_vec::<u8, f32>(t.data())
+            .into_iter()
+            .map(f64::from)
+            .collect()),
+        d => Err(bad(format!(
+            "'{name}' has dtype {d:?}, expected F32 or F64"
+        ))),
+    }
+}
+
+fn class_map(name: &str, t: &safetensors::tensor::TensorView) -> Result<GroundTruth> {
+    if t.dtype() != Dtype::U8 {
+        return Err(bad(format!(
+            "'{name}' has dtype {:?}, expected U8",
+            t.dtype()
+        )));
+    }
+    let size: [usize; 2] = t.shape().try_into().map_err(|_| {
+        bad(format!(
+            "'{name}' has shape {:?}, expected [S, S]",
+            t.shape()
+        ))
+    })?;
+    Ok(GroundTruth {
+        size,
+        classes: t.data().to_vec(),
+    })
+}

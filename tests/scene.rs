@@ -1,0 +1,537 @@
+//! Scene input: the file format and its validation, agent selection, and the STTF warp of the
+//! engine, analytically and against the PyTorch goldens.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use cobevmoe::model::geometry::DropReason;
+use cobevmoe::model::Weights;
+use cobevmoe::{Engine, Placement, RunOptions, Scene};
+use common::{assert_close, ctx, rng, uniform};
+use nalgebra::Matrix4;
+use safetensors::{Dtype, SafeTensors};
+
+fn golden(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/golden")
+        .join(name)
+}
+
+fn tiny_engine() -> Engine {
+    Engine::new(ctx(), &Weights::open(golden("tiny.safetensors")).unwrap()).unwrap()
+}
+
+fn expected(case: &str) -> Vec<u8> {
+    std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap()
+}
+
+fn tensor_f32(bytes: &[u8], name: &str) -> Vec<f32> {
+    let st = SafeTensors::deserialize(bytes).unwrap();
+    bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data())
+}
+
+// ---------- goldens ----------
+
+#[test]
+fn golden_scenes_warp_mask_and_fuse_like_pytorch() {
+    let mut engine = tiny_engine();
+    for case in [
+        "tiny_ego_only",
+        "tiny_rot30",
+        "tiny_rot90_135_edge",
+        "tiny_five_agents",
+        "tiny_transforms_padded",
+    ] {
+        let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+        let frame = engine.run(&scene, RunOptions { dump: true }).unwrap();
+        let e = expected(case);
+        let st = SafeTensors::deserialize(&e).unwrap();
+        let kept: Vec<i64> = bytemuck::pod_collect_to_vec(st.tensor("kept").unwrap().data());
+        assert_eq!(
+            frame.kept,
+            kept.iter().map(|&k| k as usize).collect::<Vec<_>>(),
+            "{case}: kept agents"
+        );
+        let want = tensor_f32(&e, "warped");
+        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        assert_close(
+            &format!("{case}: warped"),
+            frame.warped.as_ref().unwrap(),
+            &want,
+            1e-4 * scale,
+        );
+        assert_eq!(
+            frame.roi_mask.as_ref().unwrap(),
+            &tensor_f32(&e, "roi_mask"),
+            "{case}: ROI mask"
+        );
+        assert_close(
+            &format!("{case}: F_c"),
+            &frame.f_c,
+            &tensor_f32(&e, "f_c"),
+            1e-4,
+        );
+    }
+}
+
+#[test]
+fn full_size_golden_scene_matches_pytorch() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let mut engine = Engine::load(ctx(), weights).unwrap();
+    let scene = Scene::open(golden("full_three_agents.scene.bin")).unwrap();
+    let frame = engine.run(&scene, RunOptions { dump: true }).unwrap();
+    let e = expected("full_three_agents");
+    let want = tensor_f32(&e, "warped");
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert_close(
+        "full: warped",
+        frame.warped.as_ref().unwrap(),
+        &want,
+        1e-4 * scale,
+    );
+    assert_eq!(
+        frame.roi_mask.as_ref().unwrap(),
+        &tensor_f32(&e, "roi_mask"),
+        "full: ROI mask"
+    );
+    assert_close("full: F_c", &frame.f_c, &tensor_f32(&e, "f_c"), 1e-3);
+}
+
+// ---------- analytic cases ----------
+
+const C: usize = 32;
+const HW: usize = 16;
+
+fn scene_with(transforms: Vec<Matrix4<f64>>, seed: u64) -> Scene {
+    let n = transforms.len();
+    let mut r = rng(seed);
+    Scene::new(
+        uniform(&mut r, n * C * HW * HW, 1.0),
+        [n, C, HW, HW],
+        Placement::Transforms(transforms),
+    )
+    .unwrap()
+}
+
+fn yaw_shift(yaw_deg: f64, x: f64, y: f64) -> Matrix4<f64> {
+    let (s, c) = yaw_deg.to_radians().sin_cos();
+    #[rustfmt::skip]
+    let m = Matrix4::new(c, -s, 0.0, x, s, c, 0.0, y, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0);
+    m
+}
+
+/// Slot `slot` of the warped dump, one channel.
+fn plane(frame: &cobevmoe::Frame, slot: usize, channel: usize) -> Vec<f32> {
+    let area = HW * HW;
+    frame.warped.as_ref().unwrap()[(slot * C + channel) * area..][..area].to_vec()
+}
+
+fn source_plane(scene: &Scene, agent: usize, channel: usize) -> Vec<f32> {
+    let area = HW * HW;
+    scene.features[(agent * C + channel) * area..][..area].to_vec()
+}
+
+#[test]
+fn identity_leaves_maps_unchanged_and_masks_whole() {
+    let mut engine = tiny_engine();
+    let scene = scene_with(vec![Matrix4::identity(), Matrix4::identity()], 1);
+    let frame = engine.run(&scene, RunOptions { dump: true }).unwrap();
+    let warped = frame.warped.unwrap();
+    assert_eq!(
+        &warped[..2 * C * HW * HW],
+        &scene.features[..],
+        "identity warp"
+    );
+    assert!(
+        warped[2 * C * HW * HW..].iter().all(|&v| v == 0.0),
+        "padded slot"
+    );
+    let mask = frame.roi_mask.unwrap();
+    assert!(
+        mask[..2 * HW * HW].iter().all(|&m| m == 1.0)
+            && mask[2 * HW * HW..].iter().all(|&m| m == 0.0)
+    );
+}
+
+/// `map` shifted so that out[r][c] = map[r - dr][c - dc], zeros where that falls outside.
+fn shifted(map: &[f32], dr: i64, dc: i64) -> Vec<f32> {
+    let n = HW as i64;
+    (0..n * n)
+        .map(|i| {
+            let (r, c) = (i / n - dr, i % n - dc);
+            if (0..n).contains(&r) && (0..n).contains(&c) {
+                map[(r * n + c) as usize]
+            } else {
+                0.0
+            }
+        })
+        .collect()
+}
+
+fn rot90(map: &[f32], k: usize) -> Vec<f32> {
+    let mut m = map.to_vec();
+    for _ in 0..k {
+        m = (0..HW * HW)
+            .map(|i| m[(i % HW) * HW + (HW - 1 - i / HW)])
+            .collect();
+    }
+    m
+}
+
+#[test]
+fn whole_cell_shifts_move_the_map_exactly() {
+    let mut engine = tiny_engine();
+    // 1 and 2 cells (3.125 m each) along x, then along y: four exact shifts, no interpolation.
+    for (x, y) in [(3.125, 0.0), (6.25, 0.0), (0.0, 3.125), (0.0, -6.25)] {
+        let scene = scene_with(vec![Matrix4::identity(), yaw_shift(0.0, x, y)], 2);
+        let frame = engine.run(&scene, RunOptions { dump: true }).unwrap();
+        let (got, src) = (plane(&frame, 1, 3), source_plane(&scene, 1, 3));
+        let cells = ((x + y) / 3.125) as i64;
+        let hits: Vec<(i64, i64)> = [(cells, 0), (-cells, 0), (0, cells), (0, -cells)]
+            .into_iter()
+            .filter(|&(dr, dc)| shifted(&src, dr, dc) == got)
+            .collect();
+        assert_eq!(
+            hits.len(),
+            1,
+            "a shift of ({x}, {y}) m is not an exact {cells}-cell shift of the map"
+        );
+    }
+}
+
+#[test]
+fn quarter_turns_permute_the_map_exactly() {
+    let mut engine = tiny_engine();
+    for yaw in [90.0, -90.0, 180.0] {
+        let scene = scene_with(vec![Matrix4::identity(), yaw_shift(yaw, 0.0, 0.0)], 3);
+        let frame = engine.run(&scene, RunOptions { dump: true }).unwrap();
+        let (got, src) = (plane(&frame, 1, 5), source_plane(&scene, 1, 5));
+        // The centre of rotation is (W/2, H/2) = (8, 8), not the map's middle (7.5, 7.5), so a
+        // quarter turn is a rotation of the array plus a shift of at most one cell.
+        let exact = (1..4).any(|k| {
+            let rotated = rot90(&src, k);
+            (-1..=1).any(|dr| (-1..=1).any(|dc| shifted(&rotated, dr, dc) == got))
+        });
+        assert!(
+            exact,
+            "a {yaw} degree turn is not an exact permutation of the map"
+        );
+    }
+}
+
+#[test]
+fn an_agent_200_m_away_is_dropped_and_reported() {
+    let mut engine = tiny_engine();
+    let scene = scene_with(
+        vec![
+            Matrix4::identity(),
+            yaw_shift(0.0, 200.0, 0.0),
+            yaw_shift(30.0, 10.0, 4.0),
+        ],
+        4,
+    );
+    let frame = engine.run(&scene, RunOptions::default()).unwrap();
+    assert_eq!(frame.kept, vec![0, 2]);
+    assert!(
+        matches!(frame.dropped[..], [(1, DropReason::OutOfRange { distance })] if (distance - 200.0).abs() < 1e-9)
+    );
+}
+
+#[test]
+fn more_agents_than_slots_keeps_the_nearest() {
+    let mut engine = tiny_engine(); // 3 slots
+    let far = |d: f64| yaw_shift(0.0, d, 0.0);
+    let scene = scene_with(
+        vec![
+            Matrix4::identity(),
+            far(50.0),
+            far(10.0),
+            far(30.0),
+            far(20.0),
+        ],
+        5,
+    );
+    let frame = engine.run(&scene, RunOptions::default()).unwrap();
+    assert_eq!(frame.kept, vec![0, 2, 4], "the nearest two, in scene order");
+    let dropped: Vec<usize> = frame.dropped.iter().map(|d| d.0).collect();
+    assert_eq!(dropped, vec![1, 3]);
+    assert!(frame
+        .dropped
+        .iter()
+        .all(|d| matches!(d.1, DropReason::TooManyAgents { .. })));
+}
+
+#[test]
+fn poses_and_transforms_give_the_same_frame() {
+    let mut engine = tiny_engine();
+    let poses = vec![
+        [120.0, -40.0, 1.7, 0.0, 20.0, 0.0],
+        [128.0, -35.0, 1.7, 0.0, 65.0, 0.0],
+    ];
+    let mut r = rng(6);
+    let features = uniform(&mut r, 2 * C * HW * HW, 1.0);
+    let by_pose = Scene::new(
+        features.clone(),
+        [2, C, HW, HW],
+        Placement::Poses(poses.clone()),
+    )
+    .unwrap();
+    let by_transform = Scene::new(
+        features,
+        [2, C, HW, HW],
+        Placement::Transforms(by_pose.transforms()),
+    )
+    .unwrap();
+    let a = engine.run(&by_pose, RunOptions::default()).unwrap();
+    let b = engine.run(&by_transform, RunOptions::default()).unwrap();
+    assert_eq!(a.f_c, b.f_c);
+}
+
+#[test]
+fn a_scene_survives_its_file_format() {
+    let scene = scene_with(vec![Matrix4::identity(), yaw_shift(30.0, 5.0, 1.0)], 7);
+    let back = Scene::from_bytes(&scene.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.features, scene.features);
+    let (Placement::Transforms(a), Placement::Transforms(b)) = (&back.placement, &scene.placement)
+    else {
+        panic!()
+    };
+    assert!(a.iter().zip(b).all(|(x, y)| (x - y).abs().max() < 1e-6));
+}
+
+// ---------- invalid scenes: each its own message ----------
+
+type Tensors = Vec<(String, Dtype, Vec<usize>, Vec<u8>)>;
+
+fn valid_tensors() -> Tensors {
+    let mut r = rng(9);
+    let features = uniform(&mut r, 2 * C * HW * HW, 1.0);
+    let poses: Vec<f32> = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 10.0, 2.0, 0.0, 0.0, 30.0, 0.0];
+    vec![
+        (
+            "features".into(),
+            Dtype::F32,
+            vec![2, C, HW, HW],
+            bytemuck::cast_slice(&features).to_vec(),
+        ),
+        (
+            "poses".into(),
+            Dtype::F32,
+            vec![2, 6],
+            bytemuck::cast_slice(&poses).to_vec(),
+        ),
+    ]
+}
+
+fn write(tensors: &Tensors, meta: &[(&str, &str)]) -> Vec<u8> {
+    let views: Vec<_> = tensors
+        .iter()
+        .map(|(n, d, s, b)| {
+            (
+                n.clone(),
+                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
+            )
+        })
+        .collect();
+    let meta = meta
+        .iter()
+        .map(|(k, v)| (k.to_string(), v.to_string()))
+        .collect();
+    safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+const META: &[(&str, &str)] = &[("format", "cobevmoe-scene"), ("version", "1")];
+
+/// The error a scene file gives, at reading or at running.
+fn scene_error(bytes: &[u8]) -> String {
+    match Scene::from_bytes(bytes) {
+        Err(e) => e.to_string(),
+        Ok(scene) => tiny_engine()
+            .run(&scene, RunOptions::default())
+            .expect_err("the scene was accepted")
+            .to_string(),
+    }
+}
+
+fn edited(edit: impl FnOnce(&mut Tensors)) -> String {
+    let mut t = valid_tensors();
+    edit(&mut t);
+    scene_error(&write(&t, META))
+}
+
+fn set_f32(t: &mut Tensors, name: &str, index: usize, value: f32) {
+    let e = t.iter_mut().find(|e| e.0 == name).unwrap();
+    e.3[index * 4..index * 4 + 4].copy_from_slice(&value.to_le_bytes());
+}
+
+#[test]
+fn the_valid_baseline_runs() {
+    let scene = Scene::from_bytes(&write(&valid_tensors(), META)).unwrap();
+    tiny_engine().run(&scene, RunOptions::default()).unwrap();
+}
+
+#[test]
+fn not_a_safetensors_file() {
+    let err = scene_error(b"\x10\x00\x00\x00\x00\x00\x00\x00{not json at all}");
+    assert!(err.starts_with("scene: not a safetensors file"), "{err}");
+}
+
+#[test]
+fn truncated_file() {
+    let bytes = write(&valid_tensors(), META);
+    let err = scene_error(&bytes[..bytes.len() / 2]);
+    assert!(err.starts_with("scene: the file is truncated"), "{err}");
+    let err = scene_error(&bytes[..5]);
+    assert!(err.starts_with("scene: the file is truncated"), "{err}");
+}
+
+#[test]
+fn wrong_format_tag_or_version() {
+    let t = valid_tensors();
+    let err = scene_error(&write(&t, &[("format", "other-thing"), ("version", "1")]));
+    assert_eq!(
+        err,
+        "scene: format tag is 'other-thing', expected 'cobevmoe-scene'"
+    );
+    let err = scene_error(&write(
+        &t,
+        &[("format", "cobevmoe-scene"), ("version", "7")],
+    ));
+    assert_eq!(
+        err,
+        "scene: format version '7' is not supported (this build reads version 1)"
+    );
+    let err = scene_error(&write(&t, &[("version", "1")]));
+    assert_eq!(
+        err,
+        "scene: no 'format' metadata (expected 'cobevmoe-scene')"
+    );
+}
+
+#[test]
+fn wrong_dtype() {
+    let err = edited(|t| t[0].1 = Dtype::I32);
+    assert_eq!(err, "scene: 'features' has dtype I32, expected F32 or F16");
+    let err = edited(|t| t[1] = ("poses".into(), Dtype::I32, vec![2, 6], vec![0; 48]));
+    assert_eq!(err, "scene: 'poses' has dtype I32, expected F32 or F64");
+}
+
+#[test]
+fn feature_shape_that_disagrees_with_the_model() {
+    let err = edited(|t| t[0].2 = vec![2, C, HW / 2, HW * 2]);
+    assert_eq!(
+        err,
+        format!("scene: features are [2, {C}, 8, 32], the model takes [N, {C}, {HW}, {HW}]")
+    );
+    let err = edited(|t| t[1].2 = vec![3, 4]);
+    assert!(
+        err.contains("'poses' has shape [3, 4], expected [2, 6]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn zero_agents() {
+    let err = edited(|t| {
+        t[0] = ("features".into(), Dtype::F32, vec![0, C, HW, HW], vec![]);
+        t[1] = ("poses".into(), Dtype::F32, vec![0, 6], vec![]);
+    });
+    assert_eq!(
+        err,
+        "scene: the scene has no agents (agent 0 must be the ego)"
+    );
+}
+
+#[test]
+fn nan_or_inf_features() {
+    let err = edited(|t| set_f32(t, "features", C * HW * HW + 3 * HW * HW + 17, f32::NAN));
+    assert_eq!(
+        err,
+        "scene: features of agent 1 hold a non-finite value (channel 3, cell 17)"
+    );
+    let err = edited(|t| set_f32(t, "features", 5, f32::INFINITY));
+    assert_eq!(
+        err,
+        "scene: features of agent 0 hold a non-finite value (channel 0, cell 5)"
+    );
+}
+
+#[test]
+fn non_finite_or_implausible_poses() {
+    let err = edited(|t| set_f32(t, "poses", 10, f32::NAN));
+    assert_eq!(err, "scene: pose of agent 1 holds NaN or infinite values");
+    let err = edited(|t| set_f32(t, "poses", 6, 3.0e30));
+    assert!(
+        err.starts_with("scene: pose of agent 1 is out of any plausible range"),
+        "{err}"
+    );
+}
+
+fn with_transforms(ts: &[Matrix4<f64>]) -> String {
+    edited(|t| {
+        let v: Vec<f32> = ts
+            .iter()
+            .flat_map(|m| m.transpose().iter().map(|&x| x as f32).collect::<Vec<_>>())
+            .collect();
+        t[1] = (
+            "transforms".into(),
+            Dtype::F32,
+            vec![2, 4, 4],
+            bytemuck::cast_slice(&v).to_vec(),
+        );
+    })
+}
+
+#[test]
+fn transforms_that_are_not_rigid() {
+    let mut scaled = yaw_shift(30.0, 5.0, 0.0);
+    scaled[(0, 0)] *= 2.0;
+    let err = with_transforms(&[Matrix4::identity(), scaled]);
+    assert!(
+        err.starts_with(
+            "scene: transform of agent 1 is not a rigid motion: rotation part is not orthonormal"
+        ),
+        "{err}"
+    );
+    let mut mirrored = Matrix4::identity();
+    mirrored[(1, 1)] = -1.0;
+    let err = with_transforms(&[Matrix4::identity(), mirrored]);
+    assert_eq!(err, "scene: transform of agent 1 is not a rigid motion: rotation part is a reflection (determinant -1)");
+    let mut projective = yaw_shift(0.0, 1.0, 0.0);
+    projective[(3, 0)] = 0.5;
+    let err = with_transforms(&[Matrix4::identity(), projective]);
+    assert!(err.contains("last row is"), "{err}");
+    let mut nan = yaw_shift(0.0, 1.0, 0.0);
+    nan[(0, 3)] = f64::NAN;
+    let err = with_transforms(&[Matrix4::identity(), nan]);
+    assert_eq!(
+        err,
+        "scene: transform of agent 1 is not a rigid motion: holds NaN or infinite values"
+    );
+    let err = with_transforms(&[yaw_shift(10.0, 0.0, 0.0), Matrix4::identity()]);
+    assert_eq!(
+        err,
+        "scene: transform of agent 0 (the ego) must be the identity"
+    );
+}
+
+#[test]
+fn placement_missing_or_doubled() {
+    let err = edited(|t| {
+        t.pop();
+    });
+    assert_eq!(err, "scene: neither 'poses' nor 'transforms' given");
+    let err = edited(|t| {
+        let eye: Vec<f32> = (0..32)
+            .map(|i| if i % 5 == 0 { 1.0 } else { 0.0 })
+            .collect();
+        t.push((
+            "transforms".into(),
+            Dtype::F32,
+            vec![2, 4, 4],
+            bytemuck::cast_slice(&eye).to_vec(),
+        ));
+    });
+    assert_eq!(err, "scene: both 'poses' and 'transforms' given; give one");
+}
