@@ -1,4 +1,5 @@
-// C[M, N] = A[M, K] B[K, N] with a fused epilogue: + bias[N], then exact GELU, then += C.
+// C[M, N] = A[M, K] B[K, N] with a fused epilogue: + bias[N], then an activation (exact GELU,
+// ReLU or sigmoid), then += C.
 //
 // Register-blocked tiling: each invocation owns a 4-row x 8-column block of C in registers and
 // walks K four at a time, so every loaded vec4 of A feeds 8 FMAs and every vec4 of B feeds 16.
@@ -11,7 +12,8 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual)
+    // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
+    // bit 4: sigmoid
     flags: u32,
 }
 
@@ -83,6 +85,12 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             }
             if ((p.flags & 2u) != 0u) {
                 v = gelu(v);
+            }
+            if ((p.flags & 8u) != 0u) {
+                v = max(v, vec4<f32>(0.0));
+            }
+            if ((p.flags & 16u) != 0u) {
+                v = 1.0 / (1.0 + exp(-v));
             }
             let idx = row * n4 + col;
             if ((p.flags & 4u) != 0u) {

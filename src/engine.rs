@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
+use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu, DmoeWeights};
 use crate::model::geometry::{feature_sampling, roi_sampling, select_agents, DropReason};
 use crate::model::swap_fusion::{SwapFusionGpu, SwapFusionWeights};
 use crate::model::{ModelConfig, Weights};
@@ -16,17 +17,23 @@ use crate::scene::Scene;
 /// What a frame should read back besides the fused map.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct RunOptions {
-    /// Also return the warped slot maps and the ROI masks.
+    /// Also return the warped slot maps, the ROI masks and F_c.
     pub dump: bool,
+    /// Run DMoE's per-expert path and return the experts, PCD and DEML.
+    pub diagnostics: bool,
 }
 
 /// The result of one frame.
 #[derive(Clone, Debug)]
 pub struct Frame {
-    /// The fused map [C, H, W] (today F_c; the decoder's input once DMoE lands).
+    /// The fused map [C, H, W], the decoder's input: DMoE's output, or F_c without DMoE.
     pub fused: Vec<f32>,
-    /// F_c [C, H, W], SwapFusion's output.
-    pub f_c: Vec<f32>,
+    /// F_c [C, H, W], SwapFusion's output, with `RunOptions::dump` or `diagnostics`.
+    pub f_c: Option<Vec<f32>>,
+    /// The DMoE gate a~ [L] (zero for padded slots), when the model has DMoE.
+    pub gate: Option<Vec<f32>>,
+    /// With `RunOptions::diagnostics` on a DMoE model.
+    pub diagnostics: Option<Diagnostics>,
     /// [L, C, H, W] with `RunOptions::dump`.
     pub warped: Option<Vec<f32>>,
     /// [L, H, W] with `RunOptions::dump`.
@@ -55,6 +62,7 @@ pub struct Engine {
     /// STTF warp and ROI mask.
     align: Schedule,
     fusion: SwapFusionGpu,
+    dmoe: Option<DmoeGpu>,
 }
 
 impl Engine {
@@ -83,7 +91,6 @@ impl Engine {
         let warped = ctx.storage("frame.warped", map_bytes);
         let mask = ctx.storage("frame.mask", mask_bytes);
         let f_c = ctx.storage("frame.f_c", fused_bytes);
-        let readback = ctx.staging("frame.readback", fused_bytes + map_bytes + mask_bytes);
         let mut align = Schedule::new();
         align.push(warp(
             &ctx,
@@ -107,6 +114,13 @@ impl Engine {
             w,
         )?);
         let fusion = SwapFusionGpu::new(&ctx, &config, &fusion_weights, &warped, &mask, &f_c)?;
+        let dmoe = match DmoeWeights::load(weights)? {
+            Some(w) => Some(DmoeGpu::new(&ctx, &config, &w, &warped, &cav, &f_c)?),
+            None => None,
+        };
+        let readback_bytes =
+            map_bytes * if dmoe.is_some() { 2 } else { 1 } + mask_bytes + 2 * fused_bytes + 64;
+        let readback = ctx.staging("frame.readback", readback_bytes);
         ctx.take_errors("building the engine")?;
         Ok(Engine {
             ctx,
@@ -122,7 +136,13 @@ impl Engine {
             readback,
             align,
             fusion,
+            dmoe,
         })
+    }
+
+    /// Whether the model has the DMoE stage (else it runs as plain CoBEVT).
+    pub fn has_dmoe(&self) -> bool {
+        self.dmoe.is_some()
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -135,7 +155,11 @@ impl Engine {
 
     /// Dispatches in one frame of `run` (all recorded into a single submission).
     pub fn dispatches_per_frame(&self) -> usize {
-        self.align.len() + self.fusion.schedule.len()
+        let dmoe = self
+            .dmoe
+            .as_ref()
+            .map_or(0, |d| d.prefix.len() + d.linear.len() + d.suffix.len());
+        self.align.len() + self.fusion.schedule.len() + dmoe
     }
 
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
@@ -197,11 +221,54 @@ impl Engine {
             let mut pass = encoder.begin_compute_pass(&Default::default());
             self.align.record_into(&mut pass);
             self.fusion.schedule.record_into(&mut pass);
+            if let Some(d) = &self.dmoe {
+                d.prefix.record_into(&mut pass);
+                if options.diagnostics {
+                    d.per_expert.record_into(&mut pass);
+                } else {
+                    d.linear.record_into(&mut pass);
+                }
+                d.suffix.record_into(&mut pass);
+            }
         }
-        let (f_c, warped, roi_mask) = self.read_back(encoder, options)?;
+        // Read back only what was asked for, in one copy list after the pass.
+        let fused_buffer = self.dmoe.as_ref().map_or(&self.f_c, |d| &d.fused);
+        let mut wanted = vec![fused_buffer];
+        let want_f_c = options.dump || options.diagnostics;
+        if want_f_c {
+            wanted.push(&self.f_c);
+        }
+        if options.dump {
+            wanted.extend([&self.warped, &self.mask]);
+        }
+        if let Some(d) = &self.dmoe {
+            wanted.push(&d.gate);
+            if options.diagnostics {
+                wanted.push(&d.experts);
+            }
+        }
+        let mut parts = self.read_back(encoder, &wanted)?.into_iter();
+        let fused = parts.next().expect("fused map");
+        let f_c = if want_f_c { parts.next() } else { None };
+        let (warped, roi_mask) = if options.dump {
+            (parts.next(), parts.next())
+        } else {
+            (None, None)
+        };
+        let gate = if self.dmoe.is_some() {
+            parts.next()
+        } else {
+            None
+        };
+        let diagnostics = match (options.diagnostics, parts.next(), &f_c) {
+            (true, Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, used, c)),
+            _ => None,
+        };
         Ok(Frame {
-            fused: f_c.clone(),
+            fused,
             f_c,
+            gate,
+            diagnostics,
             warped,
             roi_mask,
             kept: selection.kept,
@@ -209,35 +276,28 @@ impl Engine {
         })
     }
 
-    /// Copy F_c (and with `dump` the warped maps and masks) into the staging buffer at the end
-    /// of `encoder`, submit it, and read the copies back.
-    #[allow(clippy::type_complexity)]
+    /// Copy `buffers` into the staging buffer at the end of `encoder`, submit it, and read
+    /// the copies back, one vector per buffer.
     fn read_back(
         &self,
         mut encoder: wgpu::CommandEncoder,
-        options: RunOptions,
-    ) -> Result<(Vec<f32>, Option<Vec<f32>>, Option<Vec<f32>>)> {
-        let mut parts = vec![&self.f_c];
-        if options.dump {
-            parts.extend([&self.warped, &self.mask]);
-        }
+        buffers: &[&wgpu::Buffer],
+    ) -> Result<Vec<Vec<f32>>> {
         let mut offset = 0;
-        for b in &parts {
+        for b in buffers {
             encoder.copy_buffer_to_buffer(b, 0, &self.readback, offset, b.size());
             offset += b.size();
         }
         self.ctx.submit_and_wait("frame", encoder)?;
         let bytes = self.ctx.read_staging(&self.readback, offset)?;
-        let mut values: Vec<f32> = bytemuck::pod_collect_to_vec(&bytes);
-        let rest = values.split_off(self.f_c.size() as usize / 4);
-        let (warped, mask) = if options.dump {
-            let mut warped = rest;
-            let mask = warped.split_off(self.warped.size() as usize / 4);
-            (Some(warped), Some(mask))
-        } else {
-            (None, None)
-        };
-        Ok((values, warped, mask))
+        let mut out = Vec::with_capacity(buffers.len());
+        let mut start = 0usize;
+        for b in buffers {
+            let end = start + b.size() as usize;
+            out.push(bytemuck::pod_collect_to_vec(&bytes[start..end]));
+            start = end;
+        }
+        Ok(out)
     }
 
     /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and
@@ -283,6 +343,6 @@ impl Engine {
         q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
-        Ok(self.read_back(encoder, RunOptions::default())?.0)
+        Ok(self.read_back(encoder, &[&self.f_c])?.remove(0))
     }
 }

@@ -6,7 +6,7 @@ mod common;
 use cobevmoe::gpu::Schedule;
 use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
 use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
-use cobevmoe::ops::gemm::{gemm, gemm_ref, Epilogue, GemmWeight};
+use cobevmoe::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
 use cobevmoe::ops::layer_norm::{layer_norm, layer_norm_ref};
 use cobevmoe::ops::transpose::{transpose, transpose_ref};
 use common::{assert_close, ctx, rng, uniform};
@@ -79,7 +79,7 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
         m,
         k,
         n,
-        epilogue.gelu,
+        epilogue.activation,
         epilogue.accumulate.then_some(&c0[..]),
     );
     assert_close(
@@ -101,12 +101,12 @@ fn gemm_plain_and_ragged_edges() {
 fn gemm_bias_gelu_and_residual_epilogues() {
     let bias_gelu = Epilogue {
         bias: true,
-        gelu: true,
+        activation: Activation::Gelu,
         accumulate: false,
     };
     let residual = Epilogue {
         bias: true,
-        gelu: false,
+        activation: Activation::None,
         accumulate: true,
     };
     check_gemm(41, 32, 64, bias_gelu, false, 5);
@@ -125,6 +125,24 @@ fn gemm_bias_gelu_and_residual_epilogues() {
 }
 
 #[test]
+fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
+    // The DMoE's small layers: one row (a pooled vector) or L rows.
+    let relu = Epilogue {
+        bias: true,
+        activation: Activation::Relu,
+        accumulate: false,
+    };
+    let sigmoid = Epilogue {
+        bias: true,
+        activation: Activation::Sigmoid,
+        accumulate: false,
+    };
+    check_gemm(1, 32, 8, relu, false, 12);
+    check_gemm(5, 128, 128, relu, false, 13);
+    check_gemm(1, 8, 32, sigmoid, false, 14);
+}
+
+#[test]
 fn gemm_with_f16_weights() {
     let ctx = ctx();
     // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
@@ -135,7 +153,7 @@ fn gemm_with_f16_weights() {
         24,
         Epilogue {
             bias: true,
-            gelu: true,
+            activation: Activation::Gelu,
             accumulate: false,
         },
         true,
@@ -147,7 +165,7 @@ fn gemm_with_f16_weights() {
         64,
         Epilogue {
             bias: true,
-            gelu: false,
+            activation: Activation::None,
             accumulate: true,
         },
         true,
@@ -351,7 +369,7 @@ fn f16_weights_fall_back_to_f32_without_shader_f16() {
     let mut s = Schedule::new();
     s.push(gemm(&ctx, "gemm", &ba, &weight, &bb, &bc, m, Epilogue::NONE).unwrap());
     s.run(&ctx).unwrap();
-    let want = gemm_ref(&a, &w_t, None, m, k, n, false, None);
+    let want = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
     assert_close(
         "gemm, f16 widened",
         &ctx.read_f32(&bc, m * n).unwrap(),
@@ -423,4 +441,149 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
         mask[2 * h * w..3 * h * w].iter().all(|&m| m == 0.0),
         "a padded slot's mask is zero"
     );
+}
+
+mod dmoe_kernels {
+    use super::*;
+    use cobevmoe::ops::dmoe::*;
+
+    #[test]
+    fn spatial_mean_matches_reference() {
+        let ctx = ctx();
+        let mut r = rng(80);
+        let (rows, area) = (70, 36);
+        let x = uniform(&mut r, rows * area, 2.0);
+        let (bx, bo) = (
+            ctx.storage_from("x", &x),
+            ctx.storage("o", (rows * 4) as u64),
+        );
+        run(spatial_mean(&ctx, "mean", &bx, &bo, rows, area).unwrap());
+        assert_close(
+            "spatial_mean",
+            &ctx.read_f32(&bo, rows).unwrap(),
+            &spatial_mean_ref(&x, area),
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn gate_matches_reference_for_1_to_5_real_agents() {
+        let ctx = ctx();
+        let mut r = rng(81);
+        let (l, c) = (5, 24);
+        for real in 1..=5 {
+            let pooled = uniform(&mut r, c, 2.0);
+            let w = uniform(&mut r, l * c, 1.0);
+            let b = uniform(&mut r, l, 1.0);
+            let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
+            let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
+            let out = ctx.storage("gate", (l * 4) as u64);
+            run(gate(
+                &ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c,
+            )
+            .unwrap());
+            let got = ctx.read_f32(&out, l).unwrap();
+            assert_close(
+                &format!("gate, {real} real"),
+                &got,
+                &gate_ref(&pooled, &w, &b, &cav),
+                1e-6,
+            );
+            assert!(
+                got[real..].iter().all(|&a| a == 0.0),
+                "padded slots get exactly zero weight"
+            );
+            assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            if real == 1 {
+                assert_eq!(got[0], 1.0, "a lone ego gets weight one");
+            }
+        }
+    }
+
+    #[test]
+    fn gated_sum_matches_reference_with_and_without_residual() {
+        let ctx = ctx();
+        let mut r = rng(82);
+        let (k, n) = (5, 64);
+        let gate = vec![0.3, 0.0, 0.5, 0.2, 0.0];
+        let x = uniform(&mut r, k * n, 1.0);
+        let base = uniform(&mut r, n, 1.0);
+        let (bg, bx, bb) = (
+            ctx.storage_from("g", &gate),
+            ctx.storage_from("x", &x),
+            ctx.storage_from("b", &base),
+        );
+        for residual in [false, true] {
+            let bo = ctx.storage("o", (n * 4) as u64);
+            run(gated_sum(&ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual).unwrap());
+            let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]));
+            assert_close(
+                &format!("gated_sum residual={residual}"),
+                &ctx.read_f32(&bo, n).unwrap(),
+                &want,
+                1e-6,
+            );
+        }
+    }
+
+    #[test]
+    fn dynamic_conv_matches_reference_for_every_expert_in_one_dispatch() {
+        let ctx = ctx();
+        let mut r = rng(83);
+        let (k, c, h, w) = (3, 8, 7, 9);
+        let x = uniform(&mut r, c * h * w, 1.0);
+        let torch_w = uniform(&mut r, k * c * c * 9, 0.3); // [K, out, in, 3, 3]
+        let index = kernel_layout(c);
+        let permuted: Vec<f32> = (0..k)
+            .flat_map(|e| {
+                index
+                    .iter()
+                    .map(|&old| torch_w[e * c * c * 9 + old])
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let enabled = vec![1.0, 0.0, 1.0];
+        let (bx, bw, be) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("w", &permuted),
+            ctx.storage_from("e", &enabled),
+        );
+        for residual in [false, true] {
+            let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
+            run(dynamic_conv(&ctx, "conv", &bx, &bw, &be, &bo, k, c, h, w, residual).unwrap());
+            let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
+            let want = dynamic_conv_ref(&x, &torch_w, &enabled, c, h, w, residual);
+            assert_close(
+                &format!("dynamic_conv residual={residual}"),
+                &got,
+                &want,
+                1e-4,
+            );
+        }
+    }
+
+    #[test]
+    fn channel_affine_matches_reference() {
+        let ctx = ctx();
+        let mut r = rng(84);
+        let (c, area) = (12, 20);
+        let x = uniform(&mut r, c * area, 2.0);
+        let (g, s, t) = (
+            uniform(&mut r, c, 1.0),
+            uniform(&mut r, c, 1.0),
+            uniform(&mut r, c, 1.0),
+        );
+        let bufs = [&x[..], &g, &s, &t].map(|v| ctx.storage_from("in", v));
+        let out = ctx.storage("o", (c * area * 4) as u64);
+        run(channel_affine(
+            &ctx, "affine", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, c, area,
+        )
+        .unwrap());
+        assert_close(
+            "channel_affine",
+            &ctx.read_f32(&out, c * area).unwrap(),
+            &channel_affine_ref(&x, &g, &s, &t),
+            1e-5,
+        );
+    }
 }

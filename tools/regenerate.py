@@ -36,7 +36,11 @@ def around(ego, offsets):
 
 
 def features(gen, n, c, h, w):
-    return (torch.rand(n, c, h, w, generator=gen, dtype=torch.float64) * 2 - 1).to(torch.float32)
+    """Agent maps in [-1, 1] plus a per-agent, per-channel offset: like real BEV features, each
+    agent's pooled vector z_k differs, so its generated expert does too."""
+    noise = torch.rand(n, c, h, w, generator=gen, dtype=torch.float64) * 2 - 1
+    offset = torch.rand(n, c, 1, 1, generator=gen, dtype=torch.float64) * 2 - 1
+    return (noise + offset).to(torch.float32)
 
 
 def ground_truth(gen, size, classes):

@@ -31,6 +31,11 @@ impl ShaderSource {
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
     pub const WARP: ShaderSource = shader!("warp");
     pub const ROI_MASK: ShaderSource = shader!("roi_mask");
+    pub const SPATIAL_MEAN: ShaderSource = shader!("spatial_mean");
+    pub const GATE: ShaderSource = shader!("gate");
+    pub const GATED_SUM: ShaderSource = shader!("gated_sum");
+    pub const DYNAMIC_CONV: ShaderSource = shader!("dynamic_conv");
+    pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
 }
 
 /// Compile-time values for one specialisation of a shader, kept sorted so the cache key is stable.

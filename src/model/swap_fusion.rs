@@ -9,7 +9,7 @@ use crate::gpu::{GpuContext, Schedule};
 use crate::model::{Matrix, ModelConfig, TensorData, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
-use crate::ops::gemm::{gemm, gemm_ref, Epilogue, GemmWeight};
+use crate::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
 use crate::ops::layer_norm::{layer_norm, layer_norm_ref};
 use crate::ops::transpose::{transpose, transpose_ref};
 
@@ -172,14 +172,32 @@ pub fn swap_fusion_ref(
     let mut t = transpose_ref(x, l, c, hw);
     let attend = |t: &mut Vec<f32>, a: &AttentionWeights, partition| {
         let y = layer_norm_ref(t, &a.norm.gamma, &a.norm.beta, c, LN_EPS);
-        let qkv = gemm_ref(&y, &a.to_qkv.to_f32(), None, rows, c, 3 * c, false, None);
+        let qkv = gemm_ref(
+            &y,
+            &a.to_qkv.to_f32(),
+            None,
+            rows,
+            c,
+            3 * c,
+            Activation::None,
+            None,
+        );
         let att = attention_ref(
             &attention_shape(config, partition),
             &qkv,
             mask,
             &a.bias_table,
         );
-        *t = gemm_ref(&att, &a.to_out.to_f32(), None, rows, c, c, false, Some(t));
+        *t = gemm_ref(
+            &att,
+            &a.to_out.to_f32(),
+            None,
+            rows,
+            c,
+            c,
+            Activation::None,
+            Some(t),
+        );
     };
     let feed = |t: &mut Vec<f32>, f: &FeedForwardWeights| {
         let y = layer_norm_ref(t, &f.norm.gamma, &f.norm.beta, c, LN_EPS);
@@ -190,7 +208,7 @@ pub fn swap_fusion_ref(
             rows,
             c,
             hidden,
-            true,
+            Activation::Gelu,
             None,
         );
         *t = gemm_ref(
@@ -200,7 +218,7 @@ pub fn swap_fusion_ref(
             rows,
             hidden,
             c,
-            false,
+            Activation::None,
             Some(t),
         );
     };
@@ -219,7 +237,7 @@ pub fn swap_fusion_ref(
         hw,
         c,
         c,
-        false,
+        Activation::None,
         None,
     );
     transpose_ref(&fc, 1, hw, c)
@@ -260,22 +278,22 @@ struct Builder<'a> {
 const PLAIN: Epilogue = Epilogue::NONE;
 const RESIDUAL: Epilogue = Epilogue {
     bias: false,
-    gelu: false,
+    activation: Activation::None,
     accumulate: true,
 };
 const BIAS_GELU: Epilogue = Epilogue {
     bias: true,
-    gelu: true,
+    activation: Activation::Gelu,
     accumulate: false,
 };
 const BIAS_RESIDUAL: Epilogue = Epilogue {
     bias: true,
-    gelu: false,
+    activation: Activation::None,
     accumulate: true,
 };
 const BIAS: Epilogue = Epilogue {
     bias: true,
-    gelu: false,
+    activation: Activation::None,
     accumulate: false,
 };
 

@@ -5,11 +5,33 @@ use bytemuck::{Pod, Zeroable};
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
+/// The activation applied after the bias.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Activation {
+    #[default]
+    None,
+    /// Exact GELU, with the error function.
+    Gelu,
+    Relu,
+    Sigmoid,
+}
+
+impl Activation {
+    pub fn apply(self, x: f32) -> f32 {
+        match self {
+            Activation::None => x,
+            Activation::Gelu => gelu_ref(x),
+            Activation::Relu => x.max(0.0),
+            Activation::Sigmoid => (1.0 / (1.0 + (-(x as f64)).exp())) as f32,
+        }
+    }
+}
+
 /// What happens to `A B` before it is stored.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Epilogue {
     pub bias: bool,
-    pub gelu: bool,
+    pub activation: Activation,
     /// `C += result`: the residual of a pre-norm block, fused into the projection.
     pub accumulate: bool,
 }
@@ -17,12 +39,18 @@ pub struct Epilogue {
 impl Epilogue {
     pub const NONE: Epilogue = Epilogue {
         bias: false,
-        gelu: false,
+        activation: Activation::None,
         accumulate: false,
     };
 
     fn flags(self) -> u32 {
-        self.bias as u32 | (self.gelu as u32) << 1 | (self.accumulate as u32) << 2
+        let act = match self.activation {
+            Activation::None => 0,
+            Activation::Gelu => 1 << 1,
+            Activation::Relu => 1 << 3,
+            Activation::Sigmoid => 1 << 4,
+        };
+        self.bias as u32 | act | (self.accumulate as u32) << 2
     }
 }
 
@@ -69,6 +97,55 @@ impl GemmWeight {
                 k,
                 n,
                 f16: false,
+            }
+        }
+    }
+}
+
+impl GemmWeight {
+    /// Upload a matrix already in [K, N] order (a transposed-conv weight reshaped to
+    /// (in, out * kh * kw) is one), f32 or f16 bits.
+    pub fn from_kn(
+        ctx: &GpuContext,
+        label: &str,
+        data: &crate::model::TensorData,
+        k: usize,
+        n: usize,
+    ) -> Self {
+        use crate::model::TensorData;
+        match data {
+            TensorData::F16(bits) if ctx.has_f16() => GemmWeight {
+                buffer: ctx.storage_from(label, bits),
+                k,
+                n,
+                f16: true,
+            },
+            TensorData::F16(bits) => {
+                let wide: Vec<f32> = bits
+                    .iter()
+                    .map(|&b| half::f16::from_bits(b).to_f32())
+                    .collect();
+                GemmWeight {
+                    buffer: ctx.storage_from(label, &wide),
+                    k,
+                    n,
+                    f16: false,
+                }
+            }
+            TensorData::F32(v) => GemmWeight {
+                buffer: ctx.storage_from(label, v),
+                k,
+                n,
+                f16: false,
+            },
+            TensorData::I64(v) => {
+                let wide: Vec<f32> = v.iter().map(|&x| x as f32).collect();
+                GemmWeight {
+                    buffer: ctx.storage_from(label, &wide),
+                    k,
+                    n,
+                    f16: false,
+                }
             }
         }
     }
@@ -157,7 +234,7 @@ pub fn gemm_ref(
     m: usize,
     k: usize,
     n: usize,
-    gelu: bool,
+    activation: Activation,
     c_in: Option<&[f32]>,
 ) -> Vec<f32> {
     let mut c = vec![0.0f32; m * n];
@@ -172,9 +249,7 @@ pub fn gemm_ref(
             if let Some(b) = bias {
                 s += b[j];
             }
-            if gelu {
-                s = gelu_ref(s);
-            }
+            s = activation.apply(s);
             if let Some(prev) = c_in {
                 s += prev[i * n + j];
             }

@@ -3,6 +3,7 @@
 
 pub mod agent_mean;
 pub mod attention;
+pub mod dmoe;
 pub mod gemm;
 pub mod layer_norm;
 pub mod transpose;

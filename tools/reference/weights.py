@@ -25,8 +25,12 @@ def seeded_model(cfg, seed):
             if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and mod.bias is not None:
                 u(mod.bias, -0.1, 0.1)
             if name.endswith("deconv"):
-                # Keep generated kernels at the scale of a trained conv, so experts stay O(1).
-                mod.weight.mul_(0.05)
+                # Generated kernels at the scale of a trained 3x3 conv (std ~ 1/sqrt(9 C)), and
+                # driven by the latent rather than the shared bias, so experts differ.
+                latent, cc = mod.weight.shape[0], mod.weight.shape[1]
+                a = (3.0 / (latent * 9 * cc ** 0.5)) ** 0.5
+                u(mod.weight, -a, a)
+                u(mod.bias, -0.1 * a, 0.1 * a)
     return model.eval()
 
 
