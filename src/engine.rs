@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
+use crate::model::decoder::{DecoderGpu, DecoderWeights};
 use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu, DmoeWeights};
 use crate::model::geometry::{feature_sampling, roi_sampling, select_agents, DropReason};
 use crate::model::swap_fusion::{SwapFusionGpu, SwapFusionWeights};
@@ -21,6 +22,22 @@ pub struct RunOptions {
     pub dump: bool,
     /// Run DMoE's per-expert path and return the experts, PCD and DEML.
     pub diagnostics: bool,
+    /// Also return the per-class probabilities (the class maps always come back).
+    pub probabilities: bool,
+}
+
+/// One segmentation head's result.
+#[derive(Clone, Debug)]
+pub struct Segmentation {
+    /// `dynamic` (0 background, 1 vehicle) or `static` (0 background, 1 road, 2 lane).
+    pub name: &'static str,
+    pub classes: usize,
+    /// Side of the square output map.
+    pub size: usize,
+    /// Argmax class per cell [S, S].
+    pub map: Vec<u8>,
+    /// Softmax probabilities [classes, S, S], with `RunOptions::probabilities`.
+    pub prob: Option<Vec<f32>>,
 }
 
 /// The result of one frame.
@@ -38,6 +55,8 @@ pub struct Frame {
     pub warped: Option<Vec<f32>>,
     /// [L, H, W] with `RunOptions::dump`.
     pub roi_mask: Option<Vec<f32>>,
+    /// The heads' outputs, in the order of the model's heads.
+    pub segmentation: Vec<Segmentation>,
     /// Scene index of the agent in each used slot (slot 0 the ego).
     pub kept: Vec<usize>,
     /// Agents of the scene that got no slot, with the reason.
@@ -63,6 +82,7 @@ pub struct Engine {
     align: Schedule,
     fusion: SwapFusionGpu,
     dmoe: Option<DmoeGpu>,
+    decoder: DecoderGpu,
 }
 
 impl Engine {
@@ -118,8 +138,20 @@ impl Engine {
             Some(w) => Some(DmoeGpu::new(&ctx, &config, &w, &warped, &cav, &f_c)?),
             None => None,
         };
-        let readback_bytes =
-            map_bytes * if dmoe.is_some() { 2 } else { 1 } + mask_bytes + 2 * fused_bytes + 64;
+        let decoder_weights = DecoderWeights::load(weights)?;
+        let fused_buffer = dmoe.as_ref().map_or(&f_c, |d| &d.fused);
+        let decoder = DecoderGpu::new(&ctx, &config, &decoder_weights, fused_buffer)?;
+        let head_bytes: u64 = decoder
+            .heads
+            .iter()
+            .map(|h| h.prob.size() + h.map.size())
+            .sum();
+        // Room for every output a frame can ask for.
+        let readback_bytes = map_bytes * if dmoe.is_some() { 2 } else { 1 }
+            + mask_bytes
+            + 2 * fused_bytes
+            + head_bytes
+            + (l * 4) as u64;
         let readback = ctx.staging("frame.readback", readback_bytes);
         ctx.take_errors("building the engine")?;
         Ok(Engine {
@@ -137,6 +169,7 @@ impl Engine {
             align,
             fusion,
             dmoe,
+            decoder,
         })
     }
 
@@ -159,7 +192,7 @@ impl Engine {
             .dmoe
             .as_ref()
             .map_or(0, |d| d.prefix.len() + d.linear.len() + d.suffix.len());
-        self.align.len() + self.fusion.schedule.len() + dmoe
+        self.align.len() + self.fusion.schedule.len() + dmoe + self.decoder.schedule.len()
     }
 
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
@@ -230,6 +263,7 @@ impl Engine {
                 }
                 d.suffix.record_into(&mut pass);
             }
+            self.decoder.schedule.record_into(&mut pass);
         }
         // Read back only what was asked for, in one copy list after the pass.
         let fused_buffer = self.dmoe.as_ref().map_or(&self.f_c, |d| &d.fused);
@@ -247,28 +281,51 @@ impl Engine {
                 wanted.push(&d.experts);
             }
         }
+        for h in &self.decoder.heads {
+            wanted.push(&h.map);
+            if options.probabilities {
+                wanted.push(&h.prob);
+            }
+        }
         let mut parts = self.read_back(encoder, &wanted)?.into_iter();
-        let fused = parts.next().expect("fused map");
-        let f_c = if want_f_c { parts.next() } else { None };
+        let mut next = || parts.next().expect("one readback per buffer");
+        let fused = floats(&next());
+        let f_c = want_f_c.then(|| floats(&next()));
         let (warped, roi_mask) = if options.dump {
-            (parts.next(), parts.next())
+            (Some(floats(&next())), Some(floats(&next())))
         } else {
             (None, None)
         };
-        let gate = if self.dmoe.is_some() {
-            parts.next()
-        } else {
-            None
+        let (gate, experts) = match &self.dmoe {
+            Some(_) => (
+                Some(floats(&next())),
+                options.diagnostics.then(|| floats(&next())),
+            ),
+            None => (None, None),
         };
-        let diagnostics = match (options.diagnostics, parts.next(), &f_c) {
-            (true, Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, used, c)),
+        let diagnostics = match (experts, &f_c) {
+            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, used, c)),
             _ => None,
         };
+        let size = self.decoder.size;
+        let segmentation = self
+            .decoder
+            .heads
+            .iter()
+            .map(|h| Segmentation {
+                name: h.head.name,
+                classes: h.head.classes,
+                size,
+                map: next(),
+                prob: options.probabilities.then(|| floats(&next())),
+            })
+            .collect();
         Ok(Frame {
             fused,
             f_c,
             gate,
             diagnostics,
+            segmentation,
             warped,
             roi_mask,
             kept: selection.kept,
@@ -282,7 +339,7 @@ impl Engine {
         &self,
         mut encoder: wgpu::CommandEncoder,
         buffers: &[&wgpu::Buffer],
-    ) -> Result<Vec<Vec<f32>>> {
+    ) -> Result<Vec<Vec<u8>>> {
         let mut offset = 0;
         for b in buffers {
             encoder.copy_buffer_to_buffer(b, 0, &self.readback, offset, b.size());
@@ -294,7 +351,7 @@ impl Engine {
         let mut start = 0usize;
         for b in buffers {
             let end = start + b.size() as usize;
-            out.push(bytemuck::pod_collect_to_vec(&bytes[start..end]));
+            out.push(bytes[start..end].to_vec());
             start = end;
         }
         Ok(out)
@@ -343,6 +400,10 @@ impl Engine {
         q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
-        Ok(self.read_back(encoder, &[&self.f_c])?.remove(0))
+        Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))
     }
+}
+
+fn floats(bytes: &[u8]) -> Vec<f32> {
+    bytemuck::pod_collect_to_vec(bytes)
 }

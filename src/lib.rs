@@ -11,7 +11,7 @@ pub mod model;
 pub mod ops;
 pub mod scene;
 
-pub use engine::{Engine, Frame, RunOptions};
+pub use engine::{Engine, Frame, RunOptions, Segmentation};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
 pub use scene::{Placement, Scene};

@@ -443,6 +443,58 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
     );
 }
 
+#[test]
+fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
+    use cobevmoe::ops::conv::{
+        conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape,
+    };
+    let ctx = ctx();
+    let mut r = rng(90);
+    // 6 in, 5 out (padded to 8, like the segmentation heads), 10 x 12 output from a 5 x 6 input.
+    let (ci, co, h, w) = (6, 5, 10, 12);
+    for upsample in [false, true] {
+        let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
+        let x = uniform(&mut r, ci * ih * iw, 1.0);
+        let torch_w = uniform(&mut r, co * ci * 9, 0.4);
+        let bias = uniform(&mut r, co, 0.5);
+        let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co);
+        let padded = kb.len();
+        let flags = ConvFlags {
+            bias: true,
+            relu: true,
+            upsample,
+            ..Default::default()
+        };
+        let shape = ConvShape {
+            sets: 1,
+            in_channels: ci,
+            out_channels: padded,
+            height: h,
+            width: w,
+        };
+        let (bx, bw, bb, one) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("w", &kw),
+            ctx.storage_from("b", &kb),
+            ctx.storage_from("one", &[1.0f32]),
+        );
+        let bo = ctx.storage("o", (padded * h * w * 4) as u64);
+        run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap());
+        let got = ctx.read_f32(&bo, padded * h * w).unwrap();
+        let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
+        assert_close(
+            &format!("conv upsample={upsample}"),
+            &got[..co * h * w],
+            &want,
+            1e-4,
+        );
+        assert!(
+            got[co * h * w..].iter().all(|&v| v == 0.0),
+            "padding channels stay zero"
+        );
+    }
+}
+
 mod dmoe_kernels {
     use super::*;
     use cobevmoe::ops::dmoe::*;
@@ -528,17 +580,18 @@ mod dmoe_kernels {
 
     #[test]
     fn dynamic_conv_matches_reference_for_every_expert_in_one_dispatch() {
+        use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, kernel_layout, ConvFlags, ConvShape};
         let ctx = ctx();
         let mut r = rng(83);
         let (k, c, h, w) = (3, 8, 7, 9);
         let x = uniform(&mut r, c * h * w, 1.0);
         let torch_w = uniform(&mut r, k * c * c * 9, 0.3); // [K, out, in, 3, 3]
-        let index = kernel_layout(c);
+        let index = kernel_layout(c, c, c);
         let permuted: Vec<f32> = (0..k)
             .flat_map(|e| {
                 index
                     .iter()
-                    .map(|&old| torch_w[e * c * c * 9 + old])
+                    .map(|i| torch_w[e * c * c * 9 + i.unwrap()])
                     .collect::<Vec<_>>()
             })
             .collect();
@@ -548,13 +601,25 @@ mod dmoe_kernels {
             ctx.storage_from("w", &permuted),
             ctx.storage_from("e", &enabled),
         );
+        let no_bias = ctx.storage("b", (c * 4) as u64);
+        let shape = ConvShape {
+            sets: k,
+            in_channels: c,
+            out_channels: c,
+            height: h,
+            width: w,
+        };
         for residual in [false, true] {
+            let flags = ConvFlags {
+                residual,
+                ..Default::default()
+            };
             let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
-            run(dynamic_conv(&ctx, "conv", &bx, &bw, &be, &bo, k, c, h, w, residual).unwrap());
+            run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap());
             let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
-            let want = dynamic_conv_ref(&x, &torch_w, &enabled, c, h, w, residual);
+            let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
             assert_close(
-                &format!("dynamic_conv residual={residual}"),
+                &format!("dynamic conv residual={residual}"),
                 &got,
                 &want,
                 1e-4,
@@ -585,5 +650,34 @@ mod dmoe_kernels {
             &channel_affine_ref(&x, &g, &s, &t),
             1e-5,
         );
+    }
+}
+
+#[test]
+fn segmentation_softmax_and_argmax_match_reference() {
+    use cobevmoe::ops::segmentation::{segmentation, segmentation_ref};
+    let ctx = ctx();
+    let mut r = rng(95);
+    let (channels, area) = (8, 64);
+    let mut logits = uniform(&mut r, channels * area, 4.0);
+    logits[2 * area + 5] = logits[3 * area + 5]; // a tie between classes 0 and 1 of the head at 2
+    logits[4 * area + 5] = logits[3 * area + 5] - 1.0;
+    let bl = ctx.storage_from("logits", &logits);
+    for (classes, start) in [(2, 0), (3, 2)] {
+        let (bp, bm) = (
+            ctx.storage("prob", (classes * area * 4) as u64),
+            ctx.storage("map", area as u64),
+        );
+        run(segmentation(&ctx, "seg", &bl, &bp, &bm, classes, start, area).unwrap());
+        let (want_p, want_m) = segmentation_ref(&logits, classes, start, area);
+        assert_close(
+            "softmax",
+            &ctx.read_f32(&bp, classes * area).unwrap(),
+            &want_p,
+            1e-6,
+        );
+        let words = ctx.read_f32(&bm, area / 4).unwrap();
+        let map: Vec<u8> = bytemuck::cast_slice::<f32, u8>(&words).to_vec();
+        assert_eq!(map, want_m, "argmax, classes {start}..{}", start + classes);
     }
 }

@@ -34,7 +34,8 @@ impl ShaderSource {
     pub const SPATIAL_MEAN: ShaderSource = shader!("spatial_mean");
     pub const GATE: ShaderSource = shader!("gate");
     pub const GATED_SUM: ShaderSource = shader!("gated_sum");
-    pub const DYNAMIC_CONV: ShaderSource = shader!("dynamic_conv");
+    pub const CONV3X3: ShaderSource = shader!("conv3x3");
+    pub const SEGMENTATION: ShaderSource = shader!("segmentation");
     pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
 }
 

@@ -13,9 +13,8 @@
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
 use crate::model::{Matrix, ModelConfig, TensorData, Weights};
-use crate::ops::dmoe::{
-    channel_affine, dynamic_conv, gate, gated_sum, kernel_layout, spatial_mean,
-};
+use crate::ops::conv::{conv3x3, kernel_layout, ConvFlags, ConvShape};
+use crate::ops::dmoe::{channel_affine, gate, gated_sum, spatial_mean};
 use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
 
 const BN_EPS: f64 = 1e-5;
@@ -102,7 +101,10 @@ impl DmoeWeights {
         }
         let p = "dmoe.kernel_generator";
         let deconv = w.float(&format!("{p}.deconv.weight"), &[latent, c * c, 3, 3])?;
-        let index = kernel_layout(c);
+        let index: Vec<usize> = kernel_layout(c, c, c)
+            .into_iter()
+            .map(|i| i.expect("square, unpadded"))
+            .collect();
         let generator = match deconv {
             TensorData::F16(bits) => TensorData::F16(permute(bits, latent, &index)),
             other => TensorData::F32(permute(
@@ -235,6 +237,18 @@ impl DmoeGpu {
         let f_res = ctx.storage("dmoe.f_res", f32s(c * area));
         let fused = ctx.storage("dmoe.fused", f32s(c * area));
         let one = vector("dmoe.one", &[1.0]);
+        let no_bias = ctx.storage("dmoe.no_bias", f32s(c));
+        let conv = |sets| ConvShape {
+            sets,
+            in_channels: c,
+            out_channels: c,
+            height: h,
+            width: wd,
+        };
+        let residual = ConvFlags {
+            residual: true,
+            ..Default::default()
+        };
 
         let mlp0 = upload(ctx, "dmoe.mlp.0", &w.mlp0);
         let mlp2 = upload(ctx, "dmoe.mlp.2", &w.mlp2);
@@ -322,18 +336,16 @@ impl DmoeGpu {
             1,
             BIAS,
         )?);
-        linear.push(dynamic_conv(
+        linear.push(conv3x3(
             ctx,
             "dmoe.conv_mixed",
+            conv(1),
+            residual,
             f_c,
             &kernel_mix,
             &one,
+            &no_bias,
             &f_res,
-            1,
-            c,
-            h,
-            wd,
-            true,
         )?);
 
         // Per-expert path: every W_k, every E_k in one dispatch, then F_res = F_c + sum a~_k E_k.
@@ -348,18 +360,16 @@ impl DmoeGpu {
             l,
             BIAS,
         )?);
-        per_expert.push(dynamic_conv(
+        per_expert.push(conv3x3(
             ctx,
             "dmoe.experts",
+            conv(l),
+            ConvFlags::default(),
             f_c,
             &kernels_all,
             cav,
+            &no_bias,
             &experts,
-            l,
-            c,
-            h,
-            wd,
-            false,
         )?);
         per_expert.push(gated_sum(
             ctx,
@@ -385,6 +395,7 @@ impl DmoeGpu {
             kernels_all,
             f_res.clone(),
             one,
+            no_bias,
             b0,
             b2,
             gen_bias,

@@ -1,6 +1,7 @@
 //! The model: its config and weights, then one module per stage of the paper's pipeline.
 
 pub mod config;
+pub mod decoder;
 pub mod dmoe;
 pub mod geometry;
 pub mod swap_fusion;

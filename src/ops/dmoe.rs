@@ -1,6 +1,7 @@
 //! The DMoE kernels: spatial pooling (`spatial_mean.wgsl`), the gate (`gate.wgsl`), gated sums
-//! (`gated_sum.wgsl`), the batched dynamic convolution (`dynamic_conv.wgsl`) and the per-channel
-//! affine of channel attention and BatchNorm (`channel_affine.wgsl`), each with its CPU reference.
+//! (`gated_sum.wgsl`) and the per-channel affine of channel attention and BatchNorm
+//! (`channel_affine.wgsl`), each with its CPU reference. The experts' batched dynamic
+//! convolution is `ops::conv`.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -149,125 +150,6 @@ pub fn gated_sum_ref(gate: &[f32], x: &[f32], base: Option<&[f32]>) -> Vec<f32> 
             v
         })
         .collect()
-}
-
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct ConvParams {
-    experts: u32,
-    channels: u32,
-    height: u32,
-    width: u32,
-    residual: u32,
-    _pad: [u32; 3],
-}
-
-/// `out` [K, C, H, W] = conv3x3(`x` [C, H, W], W_k) for every enabled expert, in one dispatch;
-/// `kernels` [K, C_in, 3, 3, C_out]; with `residual`, x is added (F_res = F_c + conv).
-#[allow(clippy::too_many_arguments)]
-pub fn dynamic_conv(
-    ctx: &GpuContext,
-    label: &str,
-    x: &wgpu::Buffer,
-    kernels: &wgpu::Buffer,
-    enabled: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    experts: usize,
-    channels: usize,
-    height: usize,
-    width: usize,
-    residual: bool,
-) -> Result<Step> {
-    debug_assert_eq!(channels % 4, 0);
-    let p = ctx.uniform(
-        label,
-        &ConvParams {
-            experts: experts as u32,
-            channels: channels as u32,
-            height: height as u32,
-            width: width as u32,
-            residual: residual as u32,
-            _pad: [0; 3],
-        },
-    );
-    Step::new(
-        ctx,
-        label,
-        &ShaderSource::DYNAMIC_CONV,
-        &Defines::new(),
-        &[&p, x, kernels, enabled, out],
-        [
-            (height * width).div_ceil(64) as u32,
-            (channels / 4) as u32,
-            experts as u32,
-        ],
-    )
-}
-
-/// CPU reference: plain 3x3 convolution with zero padding; `w` [K, C_out, C_in, 3, 3] in
-/// PyTorch's conv layout (independent of the kernel's permuted layout).
-pub fn dynamic_conv_ref(
-    x: &[f32],
-    w: &[f32],
-    enabled: &[f32],
-    channels: usize,
-    height: usize,
-    width: usize,
-    residual: bool,
-) -> Vec<f32> {
-    let area = height * width;
-    let experts = enabled.len();
-    let mut out = vec![0.0f32; experts * channels * area];
-    for k in 0..experts {
-        if enabled[k] == 0.0 {
-            if residual {
-                out[k * channels * area..(k + 1) * channels * area].copy_from_slice(x);
-            }
-            continue;
-        }
-        for o in 0..channels {
-            for r in 0..height {
-                for c in 0..width {
-                    let mut v = 0.0f64;
-                    for i in 0..channels {
-                        for ky in 0..3 {
-                            for kx in 0..3 {
-                                let (rr, cc) =
-                                    (r as isize + ky as isize - 1, c as isize + kx as isize - 1);
-                                if rr >= 0 && rr < height as isize && cc >= 0 && cc < width as isize
-                                {
-                                    let wi =
-                                        (((k * channels + o) * channels + i) * 3 + ky) * 3 + kx;
-                                    v += w[wi] as f64
-                                        * x[i * area + rr as usize * width + cc as usize] as f64;
-                                }
-                            }
-                        }
-                    }
-                    if residual {
-                        v += x[o * area + r * width + c] as f64;
-                    }
-                    out[(k * channels + o) * area + r * width + c] = v as f32;
-                }
-            }
-        }
-    }
-    out
-}
-
-/// Permute a generated kernel's columns from PyTorch's (out, in, ky, kx) to the kernel's
-/// (in, ky, kx, out): `index[new] = old`.
-pub fn kernel_layout(channels: usize) -> Vec<usize> {
-    let c = channels;
-    let mut index = vec![0; c * c * 9];
-    for o in 0..c {
-        for i in 0..c {
-            for t in 0..9 {
-                index[(i * 9 + t) * c + o] = (o * c + i) * 9 + t;
-            }
-        }
-    }
-    index
 }
 
 /// `out` [C, area] = x * gain[c] * scale[c] + shift[c].

@@ -3,9 +3,11 @@
 
 pub mod agent_mean;
 pub mod attention;
+pub mod conv;
 pub mod dmoe;
 pub mod gemm;
 pub mod layer_norm;
+pub mod segmentation;
 pub mod transpose;
 pub mod warp;
 

@@ -74,7 +74,11 @@ pub fn config(
             "dim_head": dim_head, "depth": depth, "mask": true
         },
         "com_range": 70.0,
-        "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true}
+        "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true},
+        "decoder": {"input_dim": c, "num_layer": 1, "num_ch_dec": [8]},
+        "seg_head_dim": 8,
+        "target": "dynamic",
+        "output_class": 2
     });
     ModelConfig::from_json(&json.to_string()).unwrap()
 }
@@ -144,6 +148,59 @@ pub fn random_model_with(
         };
         tensors.push((spec.name, dtype, spec.shape, bytes));
     }
+    // A one-stage decoder (c -> 8 channels) and the dynamic head, from the config above.
+    let c = config.channels();
+    let mut float = |name: String, shape: Vec<usize>, lo: f32, hi: f32| {
+        let n: usize = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| rng.random_range(lo..hi)).collect();
+        tensors.push((
+            name,
+            safetensors::Dtype::F32,
+            shape,
+            bytemuck::cast_slice(&v).to_vec(),
+        ));
+    };
+    for (k, cin) in [(0, c), (3, 8)] {
+        let a = (6.0 / (cin * 9) as f32).sqrt();
+        float(
+            format!("decoder.decoder.{k}.weight"),
+            vec![8, cin, 3, 3],
+            -a,
+            a,
+        );
+        float(format!("decoder.decoder.{k}.bias"), vec![8], -0.1, 0.1);
+        float(
+            format!("decoder.decoder.{}.weight", k + 1),
+            vec![8],
+            0.7,
+            1.3,
+        );
+        float(
+            format!("decoder.decoder.{}.bias", k + 1),
+            vec![8],
+            -0.2,
+            0.2,
+        );
+        float(
+            format!("decoder.decoder.{}.running_mean", k + 1),
+            vec![8],
+            -0.2,
+            0.2,
+        );
+        float(
+            format!("decoder.decoder.{}.running_var", k + 1),
+            vec![8],
+            0.6,
+            1.4,
+        );
+    }
+    float(
+        "seg_head.dynamic_head.weight".into(),
+        vec![2, 8, 3, 3],
+        -0.3,
+        0.3,
+    );
+    float("seg_head.dynamic_head.bias".into(), vec![2], -0.1, 0.1);
     edit(&mut tensors);
     let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
         .iter()

@@ -24,6 +24,12 @@ def seeded_model(cfg, seed):
                 u(mod.running_var, 0.6, 1.4)
             if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and mod.bias is not None:
                 u(mod.bias, -0.1, 0.1)
+            if isinstance(mod, torch.nn.Conv2d):
+                # He-uniform, so activations keep their scale through the ReLU stack and the
+                # heads' class maps vary over the map instead of following their biases.
+                fan_in = mod.weight[0].numel()
+                a = (6.0 / fan_in) ** 0.5
+                u(mod.weight, -a, a)
             if name.endswith("deconv"):
                 # Generated kernels at the scale of a trained 3x3 conv (std ~ 1/sqrt(9 C)), and
                 # driven by the latent rather than the shared bias, so experts differ.

@@ -1,0 +1,353 @@
+//! The decoder and segmentation heads (REFERENCE.md section 5): per stage
+//! conv3x3 -> BN -> ReLU -> nearest x2 -> conv3x3 -> BN -> ReLU, then a 3x3 conv per head,
+//! softmax and argmax. BatchNorms are folded into the convs at load, the upsample into the
+//! second conv's input read, and both heads into one conv over their stacked output channels.
+
+use crate::error::{Error, Result};
+use crate::gpu::{GpuContext, Schedule};
+use crate::model::{ModelConfig, Weights};
+use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
+use crate::ops::segmentation::segmentation;
+
+const BN_EPS: f64 = 1e-5;
+
+/// One 3x3 conv in the kernel's layout: weights [in, 3, 3, out padded to 4], bias [out padded].
+pub struct Conv {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub weights: Vec<f32>,
+    pub bias: Vec<f32>,
+}
+
+impl Conv {
+    pub fn padded_out(&self) -> usize {
+        self.bias.len()
+    }
+}
+
+/// A segmentation head: its name in the outputs, class count and first channel in the stacked
+/// head logits.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Head {
+    pub name: &'static str,
+    pub classes: usize,
+    pub start: usize,
+}
+
+pub struct DecoderWeights {
+    /// Two convs per stage, BatchNorm folded.
+    pub convs: Vec<Conv>,
+    pub heads: Vec<Head>,
+    /// Both heads stacked into one conv.
+    pub head_conv: Conv,
+}
+
+fn usize_list(v: &serde_json::Value, what: &str) -> Result<Vec<usize>> {
+    v.as_array()
+        .and_then(|a| {
+            a.iter()
+                .map(|x| x.as_u64().map(|x| x as usize))
+                .collect::<Option<Vec<_>>>()
+        })
+        .ok_or_else(|| Error::Config(format!("{what} must be a list of integers")))
+}
+
+fn get_usize(cfg: &ModelConfig, path: &[&str]) -> Result<usize> {
+    let mut v = cfg.rest.get(path[0]);
+    for p in &path[1..] {
+        v = v.and_then(|x| x.get(p));
+    }
+    v.and_then(|x| x.as_u64())
+        .map(|x| x as usize)
+        .ok_or_else(|| Error::Config(format!("{} is missing or not an integer", path.join("."))))
+}
+
+/// A conv (and optionally the BatchNorm after it) from the file, folded and laid out.
+fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -> Result<Conv> {
+    let mut weight = w.f32(&format!("{conv}.weight"), &[cout, cin, 3, 3])?;
+    let mut bias = w.f32(&format!("{conv}.bias"), &[cout])?;
+    if let Some(bn) = bn {
+        let g = w.f32(&format!("{bn}.weight"), &[cout])?;
+        let b = w.f32(&format!("{bn}.bias"), &[cout])?;
+        let mean = w.f32(&format!("{bn}.running_mean"), &[cout])?;
+        let var = w.f32(&format!("{bn}.running_var"), &[cout])?;
+        for o in 0..cout {
+            let s = g[o] as f64 / (var[o] as f64 + BN_EPS).sqrt();
+            for v in &mut weight[o * cin * 9..(o + 1) * cin * 9] {
+                *v = (*v as f64 * s) as f32;
+            }
+            bias[o] = ((bias[o] as f64 - mean[o] as f64) * s + b[o] as f64) as f32;
+        }
+    }
+    let (weights, bias) = conv_weights_for_kernel(&weight, &bias, cin, cout);
+    Ok(Conv {
+        in_channels: cin,
+        out_channels: cout,
+        weights,
+        bias,
+    })
+}
+
+impl DecoderWeights {
+    pub fn load(w: &Weights) -> Result<Self> {
+        let cfg = &w.config;
+        let dec = cfg
+            .rest
+            .get("decoder")
+            .ok_or_else(|| Error::Config("no 'decoder' section".into()))?;
+        let input_dim = get_usize(cfg, &["decoder", "input_dim"])?;
+        let layers = get_usize(cfg, &["decoder", "num_layer"])?;
+        let ch = usize_list(
+            dec.get("num_ch_dec").unwrap_or(&serde_json::Value::Null),
+            "decoder.num_ch_dec",
+        )?;
+        if ch.len() != layers || layers == 0 {
+            return Err(Error::Config(format!(
+                "decoder.num_ch_dec has {} entries for num_layer {layers}",
+                ch.len()
+            )));
+        }
+        if input_dim != cfg.channels() {
+            return Err(Error::Config(format!(
+                "decoder.input_dim ({input_dim}) must equal the fused channels ({})",
+                cfg.channels()
+            )));
+        }
+        // Stages run from the deepest (num_ch_dec[L-1]) to the shallowest (num_ch_dec[0]).
+        let mut convs = Vec::new();
+        let mut cin = input_dim;
+        for (s, &cout) in ch.iter().rev().enumerate() {
+            let k = 6 * s;
+            convs.push(conv_bn(
+                w,
+                &format!("decoder.decoder.{k}"),
+                Some(&format!("decoder.decoder.{}", k + 1)),
+                cin,
+                cout,
+            )?);
+            convs.push(conv_bn(
+                w,
+                &format!("decoder.decoder.{}", k + 3),
+                Some(&format!("decoder.decoder.{}", k + 4)),
+                cout,
+                cout,
+            )?);
+            cin = cout;
+        }
+        let seg_dim = get_usize(cfg, &["seg_head_dim"])?;
+        if seg_dim != cin {
+            return Err(Error::Config(format!(
+                "seg_head_dim ({seg_dim}) must equal the decoder's last channels ({cin})"
+            )));
+        }
+        let target = cfg
+            .rest
+            .get("target")
+            .and_then(|v| v.as_str())
+            .unwrap_or("dynamic");
+        let classes = get_usize(cfg, &["output_class"])?;
+        let static_classes = if target == "both" {
+            get_usize(cfg, &["output_class_static"]).unwrap_or(classes)
+        } else {
+            classes
+        };
+        let names: Vec<(&'static str, usize)> = match target {
+            "dynamic" => vec![("dynamic", classes)],
+            "static" => vec![("static", classes)],
+            "both" => vec![("dynamic", classes), ("static", static_classes)],
+            other => {
+                return Err(Error::Config(format!(
+                    "target '{other}' is not dynamic, static or both"
+                )))
+            }
+        };
+        // Stack the live heads' weights into one conv (PyTorch layout, then the kernel's).
+        let total: usize = names.iter().map(|n| n.1).sum();
+        let (mut weight, mut bias, mut heads) = (Vec::new(), Vec::new(), Vec::new());
+        for (name, n) in names {
+            let key = format!("seg_head.{name}_head");
+            weight.extend(w.f32(&format!("{key}.weight"), &[n, seg_dim, 3, 3])?);
+            bias.extend(w.f32(&format!("{key}.bias"), &[n])?);
+            heads.push(Head {
+                name,
+                classes: n,
+                start: heads.iter().map(|h: &Head| h.classes).sum(),
+            });
+        }
+        let (weights, bias) = conv_weights_for_kernel(&weight, &bias, seg_dim, total);
+        Ok(DecoderWeights {
+            convs,
+            heads,
+            head_conv: Conv {
+                in_channels: seg_dim,
+                out_channels: total,
+                weights,
+                bias,
+            },
+        })
+    }
+}
+
+/// One head's outputs on the GPU.
+pub struct HeadGpu {
+    pub head: Head,
+    /// [classes, S, S]
+    pub prob: wgpu::Buffer,
+    /// [S, S] u8 (packed four to a word)
+    pub map: wgpu::Buffer,
+}
+
+pub struct DecoderGpu {
+    pub schedule: Schedule,
+    pub heads: Vec<HeadGpu>,
+    /// Output side S (the grid times 2^stages).
+    pub size: usize,
+    _keep: Vec<wgpu::Buffer>,
+}
+
+impl DecoderGpu {
+    /// The decoder reading `input` [C, H, W].
+    pub fn new(
+        ctx: &GpuContext,
+        config: &ModelConfig,
+        w: &DecoderWeights,
+        input: &wgpu::Buffer,
+    ) -> Result<Self> {
+        let (mut h, mut wd) = (config.height(), config.width());
+        let stages = w.convs.len() / 2;
+        let (out_h, out_w) = (h << stages, wd << stages);
+        if out_h != out_w {
+            return Err(Error::Config(format!(
+                "the decoder output {out_h}x{out_w} must be square"
+            )));
+        }
+        // Ping-pong buffers big enough for every stage's output.
+        let mut largest = 0;
+        for (s, pair) in w.convs.chunks(2).enumerate() {
+            let a = (h << s) * (wd << s);
+            largest = largest
+                .max(pair[0].padded_out() * a)
+                .max(pair[1].padded_out() * a * 4);
+        }
+        let ping = ctx.storage("decoder.ping", (largest * 4) as u64);
+        let pong = ctx.storage("decoder.pong", (largest * 4) as u64);
+        let one = ctx.storage_from("decoder.one", &[1.0f32]);
+        let mut keep = vec![ping.clone(), pong.clone(), one.clone()];
+        let mut schedule = Schedule::new();
+        let mut src = input.clone();
+        let mut conv_step = |label: String,
+                             conv: &Conv,
+                             src: &wgpu::Buffer,
+                             dst: &wgpu::Buffer,
+                             height,
+                             width,
+                             upsample,
+                             relu|
+         -> Result<()> {
+            let weights = ctx.storage_from(&format!("{label}.weight"), &conv.weights);
+            let bias = ctx.storage_from(&format!("{label}.bias"), &conv.bias);
+            let shape = ConvShape {
+                sets: 1,
+                in_channels: conv.in_channels,
+                out_channels: conv.padded_out(),
+                height,
+                width,
+            };
+            let flags = ConvFlags {
+                bias: true,
+                relu,
+                upsample,
+                residual: false,
+            };
+            schedule.push(conv3x3(
+                ctx, &label, shape, flags, src, &weights, &one, &bias, dst,
+            )?);
+            keep.extend([weights, bias]);
+            Ok(())
+        };
+        for (s, pair) in w.convs.chunks(2).enumerate() {
+            // conv, BN, ReLU at the stage's input size, then (upsample fused) conv, BN, ReLU at twice it.
+            conv_step(
+                format!("decoder.stage{s}.conv0"),
+                &pair[0],
+                &src,
+                &ping,
+                h,
+                wd,
+                false,
+                true,
+            )?;
+            h *= 2;
+            wd *= 2;
+            conv_step(
+                format!("decoder.stage{s}.conv1"),
+                &pair[1],
+                &ping,
+                &pong,
+                h,
+                wd,
+                true,
+                true,
+            )?;
+            src = pong.clone();
+        }
+        let area = h * wd;
+        let logits = ctx.storage("heads.logits", (w.head_conv.padded_out() * area * 4) as u64);
+        conv_step(
+            "heads.conv".into(),
+            &w.head_conv,
+            &src,
+            &logits,
+            h,
+            wd,
+            false,
+            false,
+        )?;
+        let mut heads = Vec::new();
+        for head in &w.heads {
+            let prob = ctx.storage(
+                &format!("{}.prob", head.name),
+                (head.classes * area * 4) as u64,
+            );
+            let map = ctx.storage(&format!("{}.map", head.name), area as u64);
+            schedule.push(segmentation(
+                ctx,
+                &format!("{}.softmax_argmax", head.name),
+                &logits,
+                &prob,
+                &map,
+                head.classes,
+                head.start,
+                area,
+            )?);
+            heads.push(HeadGpu {
+                head: head.clone(),
+                prob,
+                map,
+            });
+        }
+        keep.push(logits);
+        Ok(DecoderGpu {
+            schedule,
+            heads,
+            size: h,
+            _keep: keep,
+        })
+    }
+}
+
+/// IoU of one class as CoBEVT scores it per frame: zero when the class is absent from the
+/// prediction or from the truth, else |P and T| / |P or T|.
+pub fn iou(pred: &[u8], truth: &[u8], class: u8) -> f64 {
+    let (mut inter, mut p, mut t) = (0usize, 0usize, 0usize);
+    for (&a, &b) in pred.iter().zip(truth) {
+        let (ia, ib) = (a == class, b == class);
+        p += ia as usize;
+        t += ib as usize;
+        inter += (ia && ib) as usize;
+    }
+    if p == 0 || t == 0 {
+        return 0.0;
+    }
+    inter as f64 / (p + t - inter) as f64
+}

@@ -1,0 +1,195 @@
+//! 3x3 convolutions (`shaders/conv3x3.wgsl`): the DMoE experts (a batch of generated weight
+//! sets in one dispatch) and the decoder and heads (fixed weights, BatchNorm folded, the nearest
+//! x2 upsample fused into the input read).
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct ConvFlags {
+    /// Add the input map (needs in == out channels): F_res = F_c + conv(F_c).
+    pub residual: bool,
+    pub bias: bool,
+    pub relu: bool,
+    /// Read the input as its nearest x2 upsampling (input is half the output size).
+    pub upsample: bool,
+}
+
+impl ConvFlags {
+    fn bits(self) -> u32 {
+        self.residual as u32
+            | (self.bias as u32) << 1
+            | (self.relu as u32) << 2
+            | (self.upsample as u32) << 3
+    }
+}
+
+#[derive(Clone, Copy, Debug)]
+pub struct ConvShape {
+    /// Weight sets (experts) in one dispatch.
+    pub sets: usize,
+    pub in_channels: usize,
+    /// A multiple of 4 (pad the weights with zero output channels).
+    pub out_channels: usize,
+    /// Output size.
+    pub height: usize,
+    pub width: usize,
+}
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    sets: u32,
+    in_channels: u32,
+    out_channels: u32,
+    height: u32,
+    width: u32,
+    flags: u32,
+    _pad: [u32; 2],
+}
+
+/// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
+/// [K, C_in, 3, 3, C_out] (see [`kernel_layout`]); `bias` [C_out] read when `flags.bias`.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3(
+    ctx: &GpuContext,
+    label: &str,
+    shape: ConvShape,
+    flags: ConvFlags,
+    x: &wgpu::Buffer,
+    weights: &wgpu::Buffer,
+    enabled: &wgpu::Buffer,
+    bias: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    if shape.out_channels % 4 != 0
+        || (flags.upsample && (shape.height % 2 != 0 || shape.width % 2 != 0))
+    {
+        return Err(crate::Error::Config(format!(
+            "{label}: unsupported convolution {shape:?} {flags:?}"
+        )));
+    }
+    let params = ctx.uniform(
+        label,
+        &Params {
+            sets: shape.sets as u32,
+            in_channels: shape.in_channels as u32,
+            out_channels: shape.out_channels as u32,
+            height: shape.height as u32,
+            width: shape.width as u32,
+            flags: flags.bits(),
+            _pad: [0; 2],
+        },
+    );
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::CONV3X3,
+        &Defines::new(),
+        &[&params, x, weights, enabled, bias, out],
+        [
+            (shape.height * shape.width).div_ceil(64) as u32,
+            (shape.out_channels / 4) as u32,
+            shape.sets as u32,
+        ],
+    )
+}
+
+/// Where each weight of the kernel's (in, ky, kx, out_padded) layout comes from in PyTorch's
+/// (out, in, ky, kx): `index[new] = Some(old)`, `None` for a padding output channel.
+pub fn kernel_layout(
+    in_channels: usize,
+    out_channels: usize,
+    out_padded: usize,
+) -> Vec<Option<usize>> {
+    let mut index = vec![None; in_channels * 9 * out_padded];
+    for o in 0..out_channels {
+        for i in 0..in_channels {
+            for t in 0..9 {
+                index[(i * 9 + t) * out_padded + o] = Some((o * in_channels + i) * 9 + t);
+            }
+        }
+    }
+    index
+}
+
+/// Conv weights [out, in, 3, 3] and bias to the kernel's layout, `out` padded to a multiple of 4.
+pub fn conv_weights_for_kernel(
+    w: &[f32],
+    bias: &[f32],
+    in_channels: usize,
+    out_channels: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let padded = out_channels.next_multiple_of(4);
+    let weights = kernel_layout(in_channels, out_channels, padded)
+        .into_iter()
+        .map(|i| i.map_or(0.0, |i| w[i]))
+        .collect();
+    let mut b = bias.to_vec();
+    b.resize(padded, 0.0);
+    (weights, b)
+}
+
+/// CPU reference: plain 3x3 convolution in PyTorch's layout, `w` [K, C_out, C_in, 3, 3],
+/// `x` [C_in, h, w] (half size when upsampling).
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_ref(
+    x: &[f32],
+    w: &[f32],
+    bias: Option<&[f32]>,
+    enabled: &[f32],
+    in_channels: usize,
+    out_channels: usize,
+    height: usize,
+    width: usize,
+    flags: ConvFlags,
+) -> Vec<f32> {
+    let s = flags.upsample as usize;
+    let (in_w, in_area) = (width >> s, (height >> s) * (width >> s));
+    let area = height * width;
+    let mut out = vec![0.0f32; enabled.len() * out_channels * area];
+    for (k, &on) in enabled.iter().enumerate() {
+        for o in 0..out_channels {
+            for r in 0..height {
+                for c in 0..width {
+                    let mut v = 0.0f64;
+                    if on != 0.0 {
+                        v = bias.map_or(0.0, |b| b[o] as f64);
+                        for i in 0..in_channels {
+                            for ky in 0..3 {
+                                for kx in 0..3 {
+                                    let (rr, cc) = (
+                                        r as isize + ky as isize - 1,
+                                        c as isize + kx as isize - 1,
+                                    );
+                                    if rr >= 0
+                                        && rr < height as isize
+                                        && cc >= 0
+                                        && cc < width as isize
+                                    {
+                                        let src = (rr as usize >> s) * in_w + (cc as usize >> s);
+                                        let wi = (((k * out_channels + o) * in_channels + i) * 3
+                                            + ky)
+                                            * 3
+                                            + kx;
+                                        v += w[wi] as f64 * x[i * in_area + src] as f64;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    if flags.relu {
+                        v = v.max(0.0);
+                    }
+                    if flags.residual {
+                        v += x[o * area + r * width + c] as f64;
+                    }
+                    out[(k * out_channels + o) * area + r * width + c] = v as f32;
+                }
+            }
+        }
+    }
+    out
+}

@@ -1,0 +1,78 @@
+//! Softmax and argmax of a segmentation head (`shaders/segmentation.wgsl`).
+
+use bytemuck::{Pod, Zeroable};
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+#[repr(C)]
+#[derive(Clone, Copy, Pod, Zeroable)]
+struct Params {
+    classes: u32,
+    start: u32,
+    area: u32,
+    _pad: u32,
+}
+
+/// `prob` [classes, area] and the packed u8 `map` [area] of the head whose logits are channels
+/// `start .. start + classes` of `logits` [_, area]; area a multiple of 4, classes <= 255.
+#[allow(clippy::too_many_arguments)]
+pub fn segmentation(
+    ctx: &GpuContext,
+    label: &str,
+    logits: &wgpu::Buffer,
+    prob: &wgpu::Buffer,
+    map: &wgpu::Buffer,
+    classes: usize,
+    start: usize,
+    area: usize,
+) -> Result<Step> {
+    if area % 4 != 0 || classes == 0 || classes > 255 {
+        return Err(crate::Error::Config(format!(
+            "{label}: {classes} classes over {area} cells is not supported"
+        )));
+    }
+    let params = ctx.uniform(
+        label,
+        &Params {
+            classes: classes as u32,
+            start: start as u32,
+            area: area as u32,
+            _pad: 0,
+        },
+    );
+    Step::new(
+        ctx,
+        label,
+        &ShaderSource::SEGMENTATION,
+        &Defines::new(),
+        &[&params, logits, prob, map],
+        super::grid_1d(area / 4, 64),
+    )
+}
+
+/// CPU reference: softmax over classes and the first-maximum argmax, per pixel.
+pub fn segmentation_ref(
+    logits: &[f32],
+    classes: usize,
+    start: usize,
+    area: usize,
+) -> (Vec<f32>, Vec<u8>) {
+    let mut prob = vec![0.0f32; classes * area];
+    let mut map = vec![0u8; area];
+    for px in 0..area {
+        let v = |k: usize| logits[(start + k) * area + px] as f64;
+        let mut best = 0;
+        for k in 1..classes {
+            if v(k) > v(best) {
+                best = k;
+            }
+        }
+        let total: f64 = (0..classes).map(|k| (v(k) - v(best)).exp()).sum();
+        for k in 0..classes {
+            prob[k * area + px] = ((v(k) - v(best)).exp() / total) as f32;
+        }
+        map[px] = best as u8;
+    }
+    (prob, map)
+}

@@ -1,0 +1,93 @@
+//! The decoder and heads, end to end from the scene file to the class maps, against the goldens.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use cobevmoe::model::decoder::iou;
+use cobevmoe::model::Weights;
+use cobevmoe::{Engine, RunOptions, Scene};
+use common::{assert_close, ctx};
+use safetensors::SafeTensors;
+
+fn golden(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/golden")
+        .join(name)
+}
+
+fn check(engine: &mut Engine, case: &str, tol: f32) {
+    let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+    let frame = engine
+        .run(
+            &scene,
+            RunOptions {
+                probabilities: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    let bytes = std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    assert_eq!(frame.segmentation.len(), 2, "dynamic and static heads");
+    for seg in &frame.segmentation {
+        let prob: Vec<f32> =
+            bytemuck::pod_collect_to_vec(st.tensor(&format!("{}_prob", seg.name)).unwrap().data());
+        let map = st
+            .tensor(&format!("{}_map", seg.name))
+            .unwrap()
+            .data()
+            .to_vec();
+        assert_eq!(seg.size * seg.size, map.len(), "{case}: map size");
+        assert_close(
+            &format!("{case}: {} probabilities", seg.name),
+            seg.prob.as_ref().unwrap(),
+            &prob,
+            tol,
+        );
+        let same = seg.map.iter().zip(&map).filter(|(a, b)| a == b).count();
+        let agree = same as f64 / map.len() as f64;
+        eprintln!(
+            "{case}: {} map agrees on {:.4} % of cells",
+            seg.name,
+            100.0 * agree
+        );
+        assert!(
+            agree >= 0.999,
+            "{case}: {} map agrees on only {agree}",
+            seg.name
+        );
+    }
+}
+
+#[test]
+fn tiny_goldens_end_to_end() {
+    let mut engine =
+        Engine::new(ctx(), &Weights::open(golden("tiny.safetensors")).unwrap()).unwrap();
+    for case in [
+        "tiny_ego_only",
+        "tiny_rot30",
+        "tiny_rot90_135_edge",
+        "tiny_five_agents",
+        "tiny_transforms_padded",
+    ] {
+        check(&mut engine, case, 1e-4);
+    }
+}
+
+#[test]
+fn full_size_golden_end_to_end() {
+    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let mut engine = Engine::load(ctx(), weights).unwrap();
+    check(&mut engine, "full_three_agents", 1e-3);
+}
+
+#[test]
+fn iou_scores_as_cobevt() {
+    let truth = [0u8, 1, 1, 0, 2, 2];
+    let pred = [0u8, 1, 0, 0, 2, 1];
+    assert!((iou(&pred, &truth, 1) - 1.0 / 3.0).abs() < 1e-12);
+    assert!((iou(&pred, &truth, 2) - 0.5).abs() < 1e-12);
+    assert_eq!(iou(&pred, &truth, 3), 0.0, "absent from both");
+    assert_eq!(iou(&[0, 0], &[1, 1], 1), 0.0, "absent from the prediction");
+}
