@@ -6,8 +6,8 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule};
-use crate::model::decoder::{DecoderGpu, DecoderWeights};
+use crate::gpu::{GpuContext, Schedule, StageTimer};
+use crate::model::decoder::{iou, DecoderGpu, DecoderWeights};
 use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu, DmoeWeights};
 use crate::model::geometry::{feature_sampling, roi_sampling, select_agents, DropReason};
 use crate::model::swap_fusion::{SwapFusionGpu, SwapFusionWeights};
@@ -26,6 +26,14 @@ pub struct RunOptions {
     pub probabilities: bool,
 }
 
+/// Per-frame IoU, as CoBEVT scores it, for the classes whose truth the scene carries.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Iou {
+    pub vehicle: Option<f64>,
+    pub road: Option<f64>,
+    pub lane: Option<f64>,
+}
+
 /// One segmentation head's result.
 #[derive(Clone, Debug)]
 pub struct Segmentation {
@@ -38,6 +46,8 @@ pub struct Segmentation {
     pub map: Vec<u8>,
     /// Softmax probabilities [classes, S, S], with `RunOptions::probabilities`.
     pub prob: Option<Vec<f32>>,
+    /// The head's logits [classes, S, S], with `RunOptions::dump`.
+    pub logits: Option<Vec<f32>>,
 }
 
 /// The result of one frame.
@@ -57,6 +67,10 @@ pub struct Frame {
     pub roi_mask: Option<Vec<f32>>,
     /// The heads' outputs, in the order of the model's heads.
     pub segmentation: Vec<Segmentation>,
+    /// GPU time per stage in milliseconds, where the adapter has timestamps.
+    pub stage_ms: Vec<(&'static str, f64)>,
+    /// IoU against the scene's ground truth, when it has some.
+    pub iou: Option<Iou>,
     /// Scene index of the agent in each used slot (slot 0 the ego).
     pub kept: Vec<usize>,
     /// Agents of the scene that got no slot, with the reason.
@@ -83,6 +97,7 @@ pub struct Engine {
     fusion: SwapFusionGpu,
     dmoe: Option<DmoeGpu>,
     decoder: DecoderGpu,
+    timer: Option<StageTimer>,
 }
 
 impl Engine {
@@ -141,17 +156,18 @@ impl Engine {
         let decoder_weights = DecoderWeights::load(weights)?;
         let fused_buffer = dmoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, &decoder_weights, fused_buffer)?;
-        let head_bytes: u64 = decoder
-            .heads
-            .iter()
-            .map(|h| h.prob.size() + h.map.size())
-            .sum();
-        // Room for every output a frame can ask for.
-        let readback_bytes = map_bytes * if dmoe.is_some() { 2 } else { 1 }
-            + mask_bytes
-            + 2 * fused_bytes
-            + head_bytes
-            + (l * 4) as u64;
+        let timer = StageTimer::new(&ctx, 4);
+        // Room for every output a frame can ask for, all at once.
+        let mut readable: Vec<&wgpu::Buffer> = vec![&f_c, &warped, &mask, &decoder.logits];
+        readable.push(dmoe.as_ref().map_or(&f_c, |d| &d.fused));
+        if let Some(d) = &dmoe {
+            readable.extend([&d.gate, &d.experts]);
+        }
+        readable.extend(decoder.heads.iter().flat_map(|h| [&h.prob, &h.map]));
+        if let Some(t) = &timer {
+            readable.push(&t.resolved);
+        }
+        let readback_bytes: u64 = readable.iter().map(|b| b.size()).sum();
         let readback = ctx.staging("frame.readback", readback_bytes);
         ctx.take_errors("building the engine")?;
         Ok(Engine {
@@ -170,6 +186,7 @@ impl Engine {
             fusion,
             dmoe,
             decoder,
+            timer,
         })
     }
 
@@ -199,6 +216,7 @@ impl Engine {
     /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
         scene.validate(&self.config)?;
+        self.check_ground_truth(scene)?;
         let (l, c, h, w) = (
             self.config.slots(),
             self.config.channels(),
@@ -250,20 +268,31 @@ impl Engine {
         if used < l {
             encoder.clear_buffer(&self.raw, (used * per_map * 4) as u64, None);
         }
-        {
-            let mut pass = encoder.begin_compute_pass(&Default::default());
-            self.align.record_into(&mut pass);
-            self.fusion.schedule.record_into(&mut pass);
-            if let Some(d) = &self.dmoe {
-                d.prefix.record_into(&mut pass);
-                if options.diagnostics {
-                    d.per_expert.record_into(&mut pass);
-                } else {
-                    d.linear.record_into(&mut pass);
-                }
-                d.suffix.record_into(&mut pass);
+        // The stages in order, each its own pass (timestamped where the adapter can).
+        let mut stages: Vec<(&'static str, Vec<&Schedule>)> = vec![
+            ("warp", vec![&self.align]),
+            ("swap_fusion", vec![&self.fusion.schedule]),
+        ];
+        if let Some(d) = &self.dmoe {
+            let path = if options.diagnostics {
+                &d.per_expert
+            } else {
+                &d.linear
+            };
+            stages.push(("dmoe", vec![&d.prefix, path, &d.suffix]));
+        }
+        stages.push(("decoder", vec![&self.decoder.schedule]));
+        for (i, (name, schedules)) in stages.iter().enumerate() {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(name),
+                timestamp_writes: self.timer.as_ref().map(|t| t.writes(i)),
+            });
+            for s in schedules {
+                s.record_into(&mut pass);
             }
-            self.decoder.schedule.record_into(&mut pass);
+        }
+        if let Some(t) = &self.timer {
+            t.resolve(&mut encoder);
         }
         // Read back only what was asked for, in one copy list after the pass.
         let fused_buffer = self.dmoe.as_ref().map_or(&self.f_c, |d| &d.fused);
@@ -287,6 +316,12 @@ impl Engine {
                 wanted.push(&h.prob);
             }
         }
+        if options.dump {
+            wanted.push(&self.decoder.logits);
+        }
+        if let Some(t) = &self.timer {
+            wanted.push(&t.resolved);
+        }
         let mut parts = self.read_back(encoder, &wanted)?.into_iter();
         let mut next = || parts.next().expect("one readback per buffer");
         let fused = floats(&next());
@@ -308,7 +343,7 @@ impl Engine {
             _ => None,
         };
         let size = self.decoder.size;
-        let segmentation = self
+        let mut segmentation: Vec<Segmentation> = self
             .decoder
             .heads
             .iter()
@@ -318,9 +353,28 @@ impl Engine {
                 size,
                 map: next(),
                 prob: options.probabilities.then(|| floats(&next())),
+                logits: None,
             })
             .collect();
+        if options.dump {
+            let logits = floats(&next());
+            let area = size * size;
+            for (seg, head) in segmentation.iter_mut().zip(&self.decoder.heads) {
+                let start = head.head.start * area;
+                seg.logits = Some(logits[start..start + head.head.classes * area].to_vec());
+            }
+        }
+        let stage_ms = match &self.timer {
+            Some(t) => {
+                let ms = t.millis(&next());
+                stages.iter().map(|s| s.0).zip(ms).collect()
+            }
+            None => Vec::new(),
+        };
+        let iou = self.iou(scene, &segmentation);
         Ok(Frame {
+            stage_ms,
+            iou,
             fused,
             f_c,
             gate,
@@ -401,6 +455,45 @@ impl Engine {
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
         Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))
+    }
+}
+
+impl Engine {
+    /// IoU of the predicted maps against the scene's ground truth (vehicle from the dynamic
+    /// head, road and lane from the static one).
+    fn iou(&self, scene: &Scene, segmentation: &[Segmentation]) -> Option<Iou> {
+        let mut out = Iou::default();
+        let mut any = false;
+        for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
+            let Some(gt) = gt else { continue };
+            let Some(pred) = segmentation.iter().find(|s| s.name == name) else {
+                continue;
+            };
+            any = true;
+            if name == "dynamic" {
+                out.vehicle = Some(iou(&pred.map, &gt.classes, 1));
+            } else {
+                out.road = Some(iou(&pred.map, &gt.classes, 1));
+                out.lane = Some(iou(&pred.map, &gt.classes, 2));
+            }
+        }
+        any.then_some(out)
+    }
+
+    /// Ground truth must cover the model's output map.
+    fn check_ground_truth(&self, scene: &Scene) -> Result<()> {
+        let size = self.decoder.size;
+        for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
+            if let Some(gt) = gt {
+                if gt.size != [size, size] {
+                    return Err(Error::Scene(format!(
+                        "'gt_{name}' is {}x{}, the model predicts {size}x{size}",
+                        gt.size[0], gt.size[1]
+                    )));
+                }
+            }
+        }
+        Ok(())
     }
 }
 

@@ -9,9 +9,11 @@ pub mod error;
 pub mod gpu;
 pub mod model;
 pub mod ops;
+pub mod output;
+pub mod picture;
 pub mod scene;
 
-pub use engine::{Engine, Frame, RunOptions, Segmentation};
+pub use engine::{Engine, Frame, Iou, RunOptions, Segmentation};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
 pub use scene::{Placement, Scene};

@@ -23,6 +23,7 @@ fn check(engine: &mut Engine, case: &str, tol: f32) {
             &scene,
             RunOptions {
                 probabilities: true,
+                dump: true,
                 ..Default::default()
             },
         )
@@ -43,6 +44,15 @@ fn check(engine: &mut Engine, case: &str, tol: f32) {
             &format!("{case}: {} probabilities", seg.name),
             seg.prob.as_ref().unwrap(),
             &prob,
+            tol,
+        );
+        let logits: Vec<f32> = bytemuck::pod_collect_to_vec(
+            st.tensor(&format!("{}_logits", seg.name)).unwrap().data(),
+        );
+        assert_close(
+            &format!("{case}: {} logits", seg.name),
+            seg.logits.as_ref().unwrap(),
+            &logits,
             tol,
         );
         let same = seg.map.iter().zip(&map).filter(|(a, b)| a == b).count();

@@ -4,6 +4,7 @@
   tests/golden/tiny.safetensors        the tiny test model (f32)
   tests/golden/<case>.scene.bin        golden scenes
   tests/golden/<case>.expected.safetensors   the reference's tensors at every stage
+  samples/three_cars.scene.bin         the sample scene of the README's first command
 
 Run from the repository root:  tools/.venv/bin/python tools/regenerate.py
 """
@@ -45,6 +46,21 @@ def features(gen, n, c, h, w):
 
 def ground_truth(gen, size, classes):
     return torch.randint(0, classes, (size, size), generator=gen, dtype=torch.int64).to(torch.uint8)
+
+
+def drawn_ground_truth(size):
+    """A readable BEV layout for the sample: a crossroads with lane markings and a few cars."""
+    static = torch.zeros(size, size, dtype=torch.uint8)
+    dynamic = torch.zeros(size, size, dtype=torch.uint8)
+    mid, half = size // 2, size // 10
+    static[mid - half:mid + half, :] = 1
+    static[:, mid - half:mid + half] = 1
+    for k in range(0, size, 12):
+        static[mid, k:k + 6] = 2
+        static[k:k + 6, mid] = 2
+    for r, c in [(mid - half // 2, size // 5), (mid + half // 2, 3 * size // 4), (size // 6, mid + half // 2)]:
+        dynamic[r - 3:r + 3, c - 6:c + 6] = 1
+    return dynamic, static
 
 
 def expected(model, scene):
@@ -116,6 +132,13 @@ def main():
     write_case(full, FULL, "full_three_agents", dict(
         features=features(gen, 3, c, h, w), poses=around(ego, [(15.0, -4.0, 30.0), (-25.0, 35.0, 135.0)]),
         gt_dynamic=ground_truth(gen, out_size, 2), gt_static=ground_truth(gen, out_size, 3)))
+
+    # The sample: three cars at a crossroads, one more beyond range (it is dropped and reported).
+    os.makedirs(os.path.join(ROOT, "samples"), exist_ok=True)
+    gt_dynamic, gt_static = drawn_ground_truth(out_size)
+    save_scene(os.path.join(ROOT, "samples", "three_cars.scene.bin"), features(gen, 4, c, h, w),
+               poses=around(ego, [(12.0, 3.5, 0.0), (-20.0, -3.5, 180.0), (95.0, 0.0, 90.0)]),
+               gt_dynamic=gt_dynamic, gt_static=gt_static)
 
 
 if __name__ == "__main__":

@@ -333,7 +333,15 @@ impl GpuContext {
 
     /// Submit `encoder` and wait for the GPU, turning any error wgpu raised into ours.
     pub fn submit_and_wait(&self, what: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        // A scope of our own: a validation error here is this caller's, never another thread's.
+        let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let index = self.queue.submit([encoder.finish()]);
+        if let Some(e) = pollster::block_on(scope.pop()) {
+            return Err(Error::Gpu {
+                what: what.to_string(),
+                reason: e.to_string(),
+            });
+        }
         self.device
             .poll(wgpu::PollType::Wait {
                 submission_index: Some(index),

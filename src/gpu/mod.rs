@@ -3,7 +3,9 @@
 mod context;
 mod schedule;
 mod shader;
+mod timer;
 
 pub use context::{AdapterChoice, ContextOptions, GpuContext, ADAPTER_ENV};
 pub use schedule::{Schedule, Step};
 pub use shader::{Defines, ShaderSource};
+pub use timer::StageTimer;

@@ -202,6 +202,8 @@ pub struct DecoderGpu {
     pub heads: Vec<HeadGpu>,
     /// Output side S (the grid times 2^stages).
     pub size: usize,
+    /// Both heads' logits stacked [channels padded to 4, S, S].
+    pub logits: wgpu::Buffer,
     _keep: Vec<wgpu::Buffer>,
 }
 
@@ -326,11 +328,12 @@ impl DecoderGpu {
                 map,
             });
         }
-        keep.push(logits);
+        keep.push(logits.clone());
         Ok(DecoderGpu {
             schedule,
             heads,
             size: h,
+            logits,
             _keep: keep,
         })
     }

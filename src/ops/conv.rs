@@ -64,8 +64,8 @@ pub fn conv3x3(
     bias: &wgpu::Buffer,
     out: &wgpu::Buffer,
 ) -> Result<Step> {
-    if shape.out_channels % 4 != 0
-        || (flags.upsample && (shape.height % 2 != 0 || shape.width % 2 != 0))
+    if !shape.out_channels.is_multiple_of(4)
+        || (flags.upsample && (!shape.height.is_multiple_of(2) || !shape.width.is_multiple_of(2)))
     {
         return Err(crate::Error::Config(format!(
             "{label}: unsupported convolution {shape:?} {flags:?}"

@@ -27,7 +27,7 @@ pub fn segmentation(
     start: usize,
     area: usize,
 ) -> Result<Step> {
-    if area % 4 != 0 || classes == 0 || classes > 255 {
+    if !area.is_multiple_of(4) || classes == 0 || classes > 255 {
         return Err(crate::Error::Config(format!(
             "{label}: {classes} classes over {area} cells is not supported"
         )));

@@ -1,0 +1,174 @@
+//! Pictures a person looks at: the BEV segmentation around the ego (ground truth beside it when
+//! the scene has some), and the experts' activation maps with their gate weights.
+
+use crate::engine::{Frame, Segmentation};
+use crate::error::{Error, Result};
+use crate::scene::Scene;
+
+const BACKGROUND: [u8; 3] = [28, 30, 34];
+const ROAD: [u8; 3] = [92, 96, 104];
+const LANE: [u8; 3] = [236, 200, 64];
+const VEHICLE: [u8; 3] = [222, 56, 48];
+const GAP: [u8; 3] = [255, 255, 255];
+
+struct Image {
+    width: usize,
+    height: usize,
+    rgb: Vec<u8>,
+}
+
+impl Image {
+    fn new(width: usize, height: usize, fill: [u8; 3]) -> Self {
+        Image {
+            width,
+            height,
+            rgb: fill.repeat(width * height),
+        }
+    }
+    fn put(&mut self, x: usize, y: usize, c: [u8; 3]) {
+        if x < self.width && y < self.height {
+            let i = 3 * (y * self.width + x);
+            self.rgb[i..i + 3].copy_from_slice(&c);
+        }
+    }
+    fn png(&self) -> Result<Vec<u8>> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, self.width as u32, self.height as u32);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        let fail = |e: png::EncodingError| Error::Gpu {
+            what: "writing a PNG".into(),
+            reason: e.to_string(),
+        };
+        let mut w = enc.write_header().map_err(fail)?;
+        w.write_image_data(&self.rgb).map_err(fail)?;
+        w.finish().map_err(fail)?;
+        Ok(out)
+    }
+}
+
+/// Colour per cell: the static classes as the ground, vehicles on top.
+fn colours(size: usize, dynamic: Option<&[u8]>, statics: Option<&[u8]>) -> Vec<[u8; 3]> {
+    (0..size * size)
+        .map(|i| {
+            if dynamic.is_some_and(|d| d[i] == 1) {
+                return VEHICLE;
+            }
+            match statics.map(|s| s[i]) {
+                Some(1) => ROAD,
+                Some(2) => LANE,
+                _ => BACKGROUND,
+            }
+        })
+        .collect()
+}
+
+fn draw_panel(img: &mut Image, x0: usize, size: usize, scale: usize, cells: &[[u8; 3]]) {
+    for y in 0..size * scale {
+        for x in 0..size * scale {
+            img.put(x0 + x, y, cells[(y / scale) * size + x / scale]);
+        }
+    }
+    // The ego sits at the centre of its own BEV map: outline it.
+    let (c, r) = (x0 + size * scale / 2, size * scale / 2);
+    let half = 4 * scale;
+    let (left, top) = (c.saturating_sub(half), r.saturating_sub(half));
+    for d in 0..=2 * half {
+        for (x, y) in [
+            (left + d, top),
+            (left + d, r + half),
+            (left, top + d),
+            (c + half, top + d),
+        ] {
+            img.put(x, y, GAP);
+        }
+    }
+}
+
+/// The segmentation picture: prediction, then ground truth when the scene has it.
+pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
+    let head = |name: &str| {
+        frame
+            .segmentation
+            .iter()
+            .find(|s| s.name == name)
+            .map(|s: &Segmentation| &s.map[..])
+    };
+    let size = frame.segmentation.first().map_or(0, |s| s.size);
+    if size == 0 {
+        return Err(Error::Input("the frame has no segmentation to draw".into()));
+    }
+    let scale = (512 / size).max(1);
+    let mut panels = vec![colours(size, head("dynamic"), head("static"))];
+    let gt_d = scene
+        .gt_dynamic
+        .as_ref()
+        .filter(|g| g.size == [size, size])
+        .map(|g| &g.classes[..]);
+    let gt_s = scene
+        .gt_static
+        .as_ref()
+        .filter(|g| g.size == [size, size])
+        .map(|g| &g.classes[..]);
+    if gt_d.is_some() || gt_s.is_some() {
+        panels.push(colours(size, gt_d, gt_s));
+    }
+    let side = size * scale;
+    let mut img = Image::new(panels.len() * (side + 8) - 8, side, GAP);
+    for (i, p) in panels.iter().enumerate() {
+        draw_panel(&mut img, i * (side + 8), size, scale, p);
+    }
+    img.png()
+}
+
+/// Diverging blue-white-red for t in [-1, 1].
+fn diverging(t: f32) -> [u8; 3] {
+    let t = t.clamp(-1.0, 1.0);
+    let (full, fade) = (255.0, 255.0 * (1.0 - t.abs()));
+    if t >= 0.0 {
+        [full as u8, fade as u8, fade as u8]
+    } else {
+        [fade as u8, fade as u8, full as u8]
+    }
+}
+
+/// The experts' activation maps (mean over channels, one shared colour scale), each with a bar
+/// below whose length is its gate weight.
+pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec<u8>> {
+    let (Some(d), Some(gate)) = (&frame.diagnostics, &frame.gate) else {
+        return Err(Error::Input("the frame has no diagnostics to draw".into()));
+    };
+    let k = d.activation.len() / (height * width);
+    let scale = (256 / height.max(width)).max(1);
+    let (pw, ph, bar) = (width * scale, height * scale, 24);
+    let peak = d.activation.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+    let mut img = Image::new((k.max(1)) * (pw + 8), ph + bar + 8, GAP);
+    // Slot e holds expert e: kept agents fill the first slots.
+    for (e, (map, &weight)) in d.activation.chunks(height * width).zip(gate).enumerate() {
+        let x0 = e * (pw + 8);
+        for y in 0..ph {
+            for x in 0..pw {
+                img.put(
+                    x0 + x,
+                    y,
+                    diverging(map[(y / scale) * width + x / scale] / peak),
+                );
+            }
+        }
+        let len = (weight.clamp(0.0, 1.0) * pw as f32).round() as usize;
+        for y in ph + 8..ph + 8 + bar {
+            for x in 0..pw {
+                img.put(
+                    x0 + x,
+                    y,
+                    if x < len {
+                        [40, 120, 220]
+                    } else {
+                        [220, 220, 220]
+                    },
+                );
+            }
+        }
+    }
+    img.png()
+}

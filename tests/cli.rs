@@ -1,0 +1,173 @@
+//! The command-line tool: outputs, exit statuses, help, and that bad input leaves nothing behind.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use safetensors::SafeTensors;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn infer(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+fn temp_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("cobevmoe-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn text(o: &Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
+#[test]
+fn golden_scene_through_the_cli_gives_the_golden_maps() {
+    let out = temp_dir("golden");
+    let o = infer(&[
+        repo("tests/golden/tiny_rot30.scene.bin").to_str().unwrap(),
+        "--weights",
+        repo("tests/golden/tiny.safetensors").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--png",
+        "--diagnostics",
+        "--dump",
+    ]);
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    for needle in [
+        "adapter:",
+        "slots hold [0, 1]",
+        "gate: [",
+        "time:",
+        "IoU: vehicle",
+        "PCD",
+        "[1/1]",
+    ] {
+        assert!(log.contains(needle), "the report lacks '{needle}':\n{log}");
+    }
+    let bytes = std::fs::read(out.join("tiny_rot30.out.safetensors")).unwrap();
+    let got = SafeTensors::deserialize(&bytes).unwrap();
+    let want_bytes = std::fs::read(repo("tests/golden/tiny_rot30.expected.safetensors")).unwrap();
+    let want = SafeTensors::deserialize(&want_bytes).unwrap();
+    for name in ["dynamic_map", "static_map"] {
+        let (g, w) = (got.tensor(name).unwrap(), want.tensor(name).unwrap());
+        let agree = g
+            .data()
+            .iter()
+            .zip(w.data())
+            .filter(|(a, b)| a == b)
+            .count() as f64
+            / w.data().len() as f64;
+        assert!(agree >= 0.999, "{name}: {agree}");
+    }
+    for name in [
+        "fused",
+        "dynamic_prob",
+        "static_prob",
+        "gate",
+        "warped",
+        "roi_mask",
+        "f_c",
+        "experts",
+        "pcd",
+        "deml",
+    ] {
+        assert!(got.tensor(name).is_ok(), "the output lacks {name}");
+    }
+    for png in ["tiny_rot30.png", "tiny_rot30.experts.png"] {
+        let data = std::fs::read(out.join(png)).unwrap();
+        assert_eq!(&data[1..4], b"PNG", "{png}");
+    }
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn a_malformed_scene_exits_2_with_one_line_and_no_output() {
+    let out = temp_dir("bad");
+    let bad = out.with_extension("scene.bin");
+    std::fs::write(&bad, b"definitely not a scene").unwrap();
+    let o = infer(&[
+        bad.to_str().unwrap(),
+        "--weights",
+        repo("tests/golden/tiny.safetensors").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    let errors: Vec<String> = String::from_utf8_lossy(&o.stderr)
+        .lines()
+        .filter(|l| l.starts_with("cobevmoe-infer:"))
+        .map(String::from)
+        .collect();
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    assert!(errors[0].contains("not a safetensors file"), "{errors:?}");
+    let left: Vec<_> = std::fs::read_dir(&out)
+        .map(|d| d.collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "files were left behind: {left:?}");
+    let _ = std::fs::remove_file(&bad);
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn good_scenes_still_run_beside_a_bad_one() {
+    let out = temp_dir("mixed");
+    let o = infer(&[
+        repo("tests/golden/tiny_ego_only.scene.bin")
+            .to_str()
+            .unwrap(),
+        "/nonexistent/scene.bin",
+        "--weights",
+        repo("tests/golden/tiny.safetensors").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(out.join("tiny_ego_only.out.safetensors").exists());
+    assert!(text(&o).contains("[2/2] /nonexistent/scene.bin"));
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
+fn usage_errors_exit_2() {
+    assert_eq!(infer(&[]).status.code(), Some(2));
+    assert_eq!(infer(&["--no-such-flag"]).status.code(), Some(2));
+    let o = infer(&[
+        "x.scene.bin",
+        "--weights",
+        "/nonexistent/weights.safetensors",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("/nonexistent/weights.safetensors"));
+}
+
+#[test]
+fn help_documents_every_option() {
+    let o = infer(&["--help"]);
+    assert!(o.status.success());
+    let help = text(&o);
+    for flag in [
+        "--weights",
+        "--out",
+        "--png",
+        "--dump",
+        "--diagnostics",
+        "--adapter",
+        "--info",
+        "--check",
+        "Exit status",
+    ] {
+        assert!(help.contains(flag), "--help does not mention {flag}");
+    }
+}
