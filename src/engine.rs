@@ -7,11 +7,11 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule, StageTimer};
-use crate::model::decoder::{iou, DecoderGpu, DecoderWeights};
-use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu, DmoeWeights};
-use crate::model::geometry::{feature_sampling, roi_sampling, select_agents, DropReason};
-use crate::model::swap_fusion::{SwapFusionGpu, SwapFusionWeights};
-use crate::model::{ModelConfig, Weights};
+use crate::model::decoder::{iou, DecoderGpu};
+use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu};
+use crate::model::geometry::{plan_frame, DropReason};
+use crate::model::swap_fusion::SwapFusionGpu;
+use crate::model::{ModelConfig, ModelWeights, Weights};
 use crate::ops::warp::{pack_maps, roi_mask, warp};
 use crate::scene::Scene;
 
@@ -80,7 +80,6 @@ pub struct Frame {
 pub struct Engine {
     ctx: Arc<GpuContext>,
     config: ModelConfig,
-    metres_per_cell: f64,
     /// Agent maps as received, [L, C, H, W], padded slots zero.
     raw: wgpu::Buffer,
     /// Per-slot sampling maps of the warp and of the ROI mask (two vec4 each).
@@ -108,8 +107,9 @@ impl Engine {
 
     pub fn new(ctx: Arc<GpuContext>, weights: &Weights) -> Result<Self> {
         let config = weights.config.clone();
-        let metres_per_cell = config.metres_per_cell()?;
-        let fusion_weights = SwapFusionWeights::load(weights, "fusion_net.")?;
+        // Every tensor is read and checked on the host before anything reaches the GPU.
+        let model = ModelWeights::load(weights)?;
+        let fusion_weights = &model.fusion;
         let (l, c, h, w) = (
             config.slots(),
             config.channels(),
@@ -149,11 +149,11 @@ impl Engine {
             w,
         )?);
         let fusion = SwapFusionGpu::new(&ctx, &config, &fusion_weights, &warped, &mask, &f_c)?;
-        let dmoe = match DmoeWeights::load(weights)? {
+        let dmoe = match &model.dmoe {
             Some(w) => Some(DmoeGpu::new(&ctx, &config, &w, &warped, &cav, &f_c)?),
             None => None,
         };
-        let decoder_weights = DecoderWeights::load(weights)?;
+        let decoder_weights = &model.decoder;
         let fused_buffer = dmoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, &decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
@@ -173,7 +173,6 @@ impl Engine {
         Ok(Engine {
             ctx,
             config,
-            metres_per_cell,
             raw,
             feature_maps,
             roi_maps,
@@ -215,7 +214,7 @@ impl Engine {
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
     /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
-        scene.validate(&self.config)?;
+        let plan = plan_frame(&self.config, scene)?;
         self.check_ground_truth(scene)?;
         let (l, c, h, w) = (
             self.config.slots(),
@@ -223,45 +222,26 @@ impl Engine {
             self.config.height(),
             self.config.width(),
         );
-        let transforms = scene.transforms();
-        let selection = select_agents(&transforms, self.config.com_range(), l);
         let per_map = c * h * w;
-        let mut feature_maps = Vec::with_capacity(l);
-        let mut roi_maps = Vec::with_capacity(l);
-        let mut cav = vec![0.0f32; l];
-        for (slot, cav_flag) in cav.iter_mut().enumerate() {
-            // Padded slots keep the identity: their zero maps stay zero, their mask is cav = 0.
-            let t = selection
-                .kept
-                .get(slot)
-                .map_or(nalgebra::Matrix4::identity(), |&i| transforms[i]);
-            feature_maps.push(feature_sampling(&t, h, w, self.metres_per_cell));
-            let roi = if self.config.use_roi_mask() {
-                roi_sampling(&t, h, w, self.metres_per_cell)
-            } else {
-                [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
-            };
-            roi_maps.push(roi);
-            if let Some(&i) = selection.kept.get(slot) {
-                *cav_flag = 1.0;
-                let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
-                self.ctx
-                    .queue
-                    .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
-            }
+        for (slot, &i) in plan.selection.kept.iter().enumerate() {
+            let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
+            self.ctx
+                .queue
+                .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
         }
         let q = &self.ctx.queue;
         q.write_buffer(
             &self.feature_maps,
             0,
-            bytemuck::cast_slice(&pack_maps(&feature_maps)),
+            bytemuck::cast_slice(&pack_maps(&plan.feature_maps)),
         );
         q.write_buffer(
             &self.roi_maps,
             0,
-            bytemuck::cast_slice(&pack_maps(&roi_maps)),
+            bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
         );
-        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&cav));
+        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
+        let selection = plan.selection;
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         let used = selection.kept.len();
@@ -351,7 +331,7 @@ impl Engine {
                 name: h.head.name,
                 classes: h.head.classes,
                 size,
-                map: next(),
+                map: next().chunks(4).map(|w| w[0]).collect(),
                 prob: options.probabilities.then(|| floats(&next())),
                 logits: None,
             })

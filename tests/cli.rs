@@ -171,3 +171,24 @@ fn help_documents_every_option() {
         assert!(help.contains(flag), "--help does not mention {flag}");
     }
 }
+
+#[test]
+fn no_adapter_at_all_exits_1_and_says_how_to_install_one() {
+    // An empty Vulkan driver list: what a machine without any GPU driver looks like.
+    let o = Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .arg(repo("tests/golden/tiny_ego_only.scene.bin"))
+        .args([
+            "--weights",
+            repo("tests/golden/tiny.safetensors").to_str().unwrap(),
+        ])
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(1), "{}", text(&o));
+    assert!(
+        text(&o).contains("no GPU adapter found") && text(&o).contains("mesa-vulkan-drivers"),
+        "{}",
+        text(&o)
+    );
+}

@@ -5,6 +5,7 @@
   tests/golden/<case>.scene.bin        golden scenes
   tests/golden/<case>.expected.safetensors   the reference's tensors at every stage
   samples/three_cars.scene.bin         the sample scene of the README's first command
+  fuzz/micro.safetensors, fuzz/corpus/*  the fuzz targets' model and seed inputs
 
 Run from the repository root:  tools/.venv/bin/python tools/regenerate.py
 """
@@ -17,7 +18,7 @@ import torch
 
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from reference.config import FULL, TINY  # noqa: E402
+from reference.config import FULL, MICRO, TINY  # noqa: E402
 from reference.weights import load_rounded, save_model, seeded_model  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
@@ -91,6 +92,7 @@ def write_case(model, cfg, name, scene):
 
 def main():
     torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
+    fuzz_seeds()
     os.makedirs(GOLDEN, exist_ok=True)
     os.makedirs(WEIGHTS, exist_ok=True)
 
@@ -139,6 +141,27 @@ def main():
     save_scene(os.path.join(ROOT, "samples", "three_cars.scene.bin"), features(gen, 4, c, h, w),
                poses=around(ego, [(12.0, 3.5, 0.0), (-20.0, -3.5, 180.0), (95.0, 0.0, 90.0)]),
                gt_dynamic=gt_dynamic, gt_static=gt_static)
+
+
+def fuzz_seeds():
+    """Small valid inputs for the fuzz targets to mutate, and the micro model they check against."""
+    fuzz = os.path.join(ROOT, "fuzz")
+    for d in ("corpus/scene", "corpus/weights"):
+        os.makedirs(os.path.join(fuzz, d), exist_ok=True)
+    micro = seeded_model(MICRO, 3)
+    save_model(micro, MICRO, os.path.join(fuzz, "micro.safetensors"), torch.float32)
+    save_model(micro, MICRO, os.path.join(fuzz, "corpus", "weights", "micro_f16.safetensors"), torch.float16)
+    gen = torch.Generator().manual_seed(9)
+    c, (h, w) = MICRO["fax_fusion"]["input_dim"], MICRO["bev_shape"]
+    scene_dir = os.path.join(fuzz, "corpus", "scene")
+    save_scene(os.path.join(scene_dir, "poses.bin"), features(gen, 2, c, h, w),
+               poses=around([10.0, 5.0, 0.0, 0.0, 45.0, 0.0], [(5.0, 1.0, 30.0)]))
+    save_scene(os.path.join(scene_dir, "three_agents_one_far.bin"), features(gen, 3, c, h, w),
+               poses=around([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [(3.0, 0.0, 90.0), (300.0, 0.0, 0.0)]))
+    out = h * 2 ** MICRO["decoder"]["num_layer"]
+    save_scene(os.path.join(scene_dir, "transforms_gt.bin"), features(gen, 2, c, h, w),
+               transforms=torch.stack([torch.eye(4, dtype=torch.float64), torch.eye(4, dtype=torch.float64)]),
+               gt_dynamic=ground_truth(gen, out, 2), gt_static=ground_truth(gen, out, 3))
 
 
 if __name__ == "__main__":

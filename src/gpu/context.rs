@@ -216,6 +216,13 @@ impl GpuContext {
         )
     }
 
+    /// Live GPU buffers and their bytes, as wgpu's own counters see them: a long run's
+    /// memory must stay flat.
+    pub fn buffer_usage(&self) -> (isize, isize) {
+        let c = self.device.get_internal_counters();
+        (c.hal.buffers.read(), c.hal.buffer_memory.read())
+    }
+
     pub fn has_f16(&self) -> bool {
         self.features.contains(wgpu::Features::SHADER_F16)
     }

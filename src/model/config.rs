@@ -139,6 +139,28 @@ impl ModelConfig {
         if f.depth == 0 {
             return bad("fax_fusion.depth must be at least 1".into());
         }
+        // Bounds far beyond any real model, so that a corrupt file cannot ask for absurd
+        // allocations (or overflow a size computation) before a tensor is even read.
+        for (name, value, max) in [
+            ("max_cav", self.max_cav, 64),
+            ("fax_fusion.input_dim", f.input_dim, 4096),
+            ("fax_fusion.mlp_dim", f.mlp_dim, 65536),
+            ("fax_fusion.window_size", f.window_size, 64),
+            ("fax_fusion.depth", f.depth, 64),
+            ("bev_shape[0]", h, 1024),
+            ("bev_shape[1]", w, 1024),
+        ] {
+            if value > max {
+                return bad(format!("{name} is {value}, beyond the supported {max}"));
+            }
+        }
+        let map_bytes = (self.max_cav * f.input_dim.max(f.mlp_dim) * h * w * 4) as u64;
+        if map_bytes > 1 << 32 {
+            return bad(format!(
+                "one [max_cav, channels, H, W] map would take {} MiB",
+                map_bytes >> 20
+            ));
+        }
         self.metres_per_cell()?;
         Ok(())
     }

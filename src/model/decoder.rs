@@ -101,6 +101,18 @@ impl DecoderWeights {
             dec.get("num_ch_dec").unwrap_or(&serde_json::Value::Null),
             "decoder.num_ch_dec",
         )?;
+        if layers > 6 || (cfg.height().max(cfg.width()) << layers) > 2048 {
+            return Err(Error::Config(format!(
+                "decoder.num_layer {layers} would upsample {}x{} beyond 2048 cells a side",
+                cfg.height(),
+                cfg.width()
+            )));
+        }
+        if ch.iter().any(|&c| c == 0 || c > 4096) {
+            return Err(Error::Config(format!(
+                "decoder.num_ch_dec {ch:?} must lie in 1..=4096"
+            )));
+        }
         if ch.len() != layers || layers == 0 {
             return Err(Error::Config(format!(
                 "decoder.num_ch_dec has {} entries for num_layer {layers}",
@@ -193,7 +205,7 @@ pub struct HeadGpu {
     pub head: Head,
     /// [classes, S, S]
     pub prob: wgpu::Buffer,
-    /// [S, S] u8 (packed four to a word)
+    /// [S, S] u32 class per cell
     pub map: wgpu::Buffer,
 }
 
@@ -311,7 +323,7 @@ impl DecoderGpu {
                 &format!("{}.prob", head.name),
                 (head.classes * area * 4) as u64,
             );
-            let map = ctx.storage(&format!("{}.map", head.name), area as u64);
+            let map = ctx.storage(&format!("{}.map", head.name), (area * 4) as u64);
             schedule.push(segmentation(
                 ctx,
                 &format!("{}.softmax_argmax", head.name),

@@ -3,6 +3,47 @@
 
 use nalgebra::{Matrix3, Matrix4};
 
+use crate::error::Result;
+use crate::model::ModelConfig;
+use crate::scene::Scene;
+
+/// The host's part of a frame: which agent goes in which slot, and each slot's sampling maps
+/// and cav flag. Validates the scene first.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FramePlan {
+    pub selection: Selection,
+    pub feature_maps: Vec<SamplingMap>,
+    pub roi_maps: Vec<SamplingMap>,
+    pub cav: Vec<f32>,
+}
+
+pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
+    scene.validate(config)?;
+    let (l, h, w) = (config.slots(), config.height(), config.width());
+    let cell = config.metres_per_cell()?;
+    let transforms = scene.transforms();
+    let selection = select_agents(&transforms, config.com_range(), l);
+    let mut plan = FramePlan {
+        feature_maps: Vec::with_capacity(l),
+        roi_maps: Vec::with_capacity(l),
+        cav: vec![0.0; l],
+        selection,
+    };
+    for slot in 0..l {
+        // Padded slots keep the identity: their zero maps stay zero, their mask is cav = 0.
+        let kept = plan.selection.kept.get(slot);
+        let t = kept.map_or(Matrix4::identity(), |&i| transforms[i]);
+        plan.feature_maps.push(feature_sampling(&t, h, w, cell));
+        plan.roi_maps.push(if config.use_roi_mask() {
+            roi_sampling(&t, h, w, cell)
+        } else {
+            [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
+        });
+        plan.cav[slot] = kept.is_some() as u8 as f32;
+    }
+    Ok(plan)
+}
+
 /// Agent -> world for a pose `[x, y, z, roll, yaw, pitch]` (metres, degrees, CARLA frame).
 pub fn pose_matrix(pose: &[f64; 6]) -> Matrix4<f64> {
     let [x, y, z, roll, yaw, pitch] = *pose;

@@ -9,3 +9,23 @@ pub mod weights;
 
 pub use config::{FusionConfig, ModelConfig};
 pub use weights::{HostTensor, Matrix, TensorData, Weights};
+
+use crate::error::Result;
+
+/// Every stage's weights, read and checked on the host (no GPU needed): what `Engine::new`
+/// uploads, and what the weights fuzz target exercises.
+pub struct ModelWeights {
+    pub fusion: swap_fusion::SwapFusionWeights,
+    pub dmoe: Option<dmoe::DmoeWeights>,
+    pub decoder: decoder::DecoderWeights,
+}
+
+impl ModelWeights {
+    pub fn load(w: &Weights) -> Result<Self> {
+        Ok(ModelWeights {
+            fusion: swap_fusion::SwapFusionWeights::load(w, "fusion_net.")?,
+            dmoe: dmoe::DmoeWeights::load(w)?,
+            decoder: decoder::DecoderWeights::load(w)?,
+        })
+    }
+}

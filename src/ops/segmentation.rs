@@ -14,8 +14,8 @@ struct Params {
     _pad: u32,
 }
 
-/// `prob` [classes, area] and the packed u8 `map` [area] of the head whose logits are channels
-/// `start .. start + classes` of `logits` [_, area]; area a multiple of 4, classes <= 255.
+/// `prob` [classes, area] and the class `map` [area] (u32 per cell) of the head whose logits are
+/// channels `start .. start + classes` of `logits` [_, area]; classes <= 255.
 #[allow(clippy::too_many_arguments)]
 pub fn segmentation(
     ctx: &GpuContext,
@@ -47,7 +47,7 @@ pub fn segmentation(
         &ShaderSource::SEGMENTATION,
         &Defines::new(),
         &[&params, logits, prob, map],
-        super::grid_1d(area / 4, 64),
+        super::grid_1d(area, 64),
     )
 }
 

@@ -23,6 +23,22 @@ pub fn ctx() -> Arc<GpuContext> {
     .clone()
 }
 
+/// A context with SHADER_F16 and subgroups switched off, for the fallback paths.
+pub fn fallback_ctx() -> Arc<GpuContext> {
+    static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
+    CTX.get_or_init(|| {
+        let ctx = GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+            allow_f16: false,
+            allow_subgroups: false,
+            ..Default::default()
+        })
+        .expect("a GPU adapter (install mesa-vulkan-drivers)");
+        assert!(!ctx.has_f16() && !ctx.has_subgroups());
+        Arc::new(ctx)
+    })
+    .clone()
+}
+
 pub fn rng(seed: u64) -> SmallRng {
     SmallRng::seed_from_u64(seed)
 }

@@ -29,3 +29,19 @@ FULL = {
     "output_class_static": 3,
     "dmoe": {"latent_dim": 128, "channel_attention": True, "norm": True},
 }
+
+# A micro model for the fuzz targets' seeds: every stage present, a few kilobytes.
+MICRO = {
+    "max_cav": 2,
+    "bev_shape": [8, 8],
+    "com_range": 70.0,
+    "fax_fusion": {"input_dim": 8, "mlp_dim": 8, "agent_size": 2, "window_size": 4,
+                   "dim_head": 4, "depth": 1, "mask": True, "drop_out": 0.0},
+    "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": True},
+    "decoder": {"input_dim": 8, "num_layer": 1, "num_ch_dec": [4]},
+    "seg_head_dim": 4,
+    "target": "both",
+    "output_class": 2,
+    "output_class_static": 3,
+    "dmoe": {"latent_dim": 4, "channel_attention": True, "norm": True},
+}

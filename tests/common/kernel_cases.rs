@@ -1,0 +1,682 @@
+// The kernel cases, shared by `tests/kernels.rs` (the adapter's best features) and
+// `tests/kernels_fallback.rs` (f16 and subgroups switched off). The including file defines
+// `ctx()`.
+
+use cobevmoe::gpu::Schedule;
+use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
+use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
+use cobevmoe::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
+use cobevmoe::ops::layer_norm::{layer_norm, layer_norm_ref};
+use cobevmoe::ops::transpose::{transpose, transpose_ref};
+use common::{assert_close, rng, uniform};
+
+fn run(step: cobevmoe::gpu::Step) {
+    let mut s = Schedule::new();
+    s.push(step);
+    s.run(&ctx()).unwrap();
+}
+
+#[test]
+fn layer_norm_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(1);
+    let (rows, cols) = (37, 32);
+    let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0)
+        .iter()
+        .map(|v| v + 1.5)
+        .collect();
+    let gamma = uniform(&mut r, cols, 1.0);
+    let beta = uniform(&mut r, cols, 1.0);
+    let (bx, bg, bb) = (
+        ctx.storage_from("x", &x),
+        ctx.storage_from("g", &gamma),
+        ctx.storage_from("b", &beta),
+    );
+    let by = ctx.storage("y", (rows * cols * 4) as u64);
+    run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
+    let got = ctx.read_f32(&by, rows * cols).unwrap();
+    assert_close(
+        "layer_norm",
+        &got,
+        &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5),
+        1e-4,
+    );
+}
+
+fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let a = uniform(&mut r, m * k, 1.0);
+    let mut w_t = uniform(&mut r, n * k, 1.0); // PyTorch layout (out = n, in = k)
+    let bias = uniform(&mut r, n, 1.0);
+    let c0 = uniform(&mut r, m * n, 1.0);
+    let weight = if f16 {
+        let bits: Vec<u16> = w_t
+            .iter()
+            .map(|&v| half::f16::from_f32(v).to_bits())
+            .collect();
+        // The reference sees exactly the values the GPU reads.
+        w_t = bits
+            .iter()
+            .map(|&b| half::f16::from_bits(b).to_f32())
+            .collect();
+        GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k)
+    } else {
+        GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k)
+    };
+    let (ba, bbias, bc) = (
+        ctx.storage_from("a", &a),
+        ctx.storage_from("bias", &bias),
+        ctx.storage_from("c", &c0),
+    );
+    run(gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap());
+    let got = ctx.read_f32(&bc, m * n).unwrap();
+    let want = gemm_ref(
+        &a,
+        &w_t,
+        epilogue.bias.then_some(&bias[..]),
+        m,
+        k,
+        n,
+        epilogue.activation,
+        epilogue.accumulate.then_some(&c0[..]),
+    );
+    assert_close(
+        &format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16}"),
+        &got,
+        &want,
+        1e-4,
+    );
+}
+
+#[test]
+fn gemm_plain_and_ragged_edges() {
+    check_gemm(37, 20, 24, Epilogue::NONE, false, 2);
+    check_gemm(64, 128, 384, Epilogue::NONE, false, 3);
+    check_gemm(5, 8, 12, Epilogue::NONE, false, 4);
+}
+
+#[test]
+fn gemm_bias_gelu_and_residual_epilogues() {
+    let bias_gelu = Epilogue {
+        bias: true,
+        activation: Activation::Gelu,
+        accumulate: false,
+    };
+    let residual = Epilogue {
+        bias: true,
+        activation: Activation::None,
+        accumulate: true,
+    };
+    check_gemm(41, 32, 64, bias_gelu, false, 5);
+    check_gemm(41, 64, 32, residual, false, 6);
+    check_gemm(
+        33,
+        16,
+        8,
+        Epilogue {
+            accumulate: true,
+            ..Epilogue::NONE
+        },
+        false,
+        7,
+    );
+}
+
+#[test]
+fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
+    // The DMoE's small layers: one row (a pooled vector) or L rows.
+    let relu = Epilogue {
+        bias: true,
+        activation: Activation::Relu,
+        accumulate: false,
+    };
+    let sigmoid = Epilogue {
+        bias: true,
+        activation: Activation::Sigmoid,
+        accumulate: false,
+    };
+    check_gemm(1, 32, 8, relu, false, 12);
+    check_gemm(5, 128, 128, relu, false, 13);
+    check_gemm(1, 8, 32, sigmoid, false, 14);
+}
+
+#[test]
+fn gemm_with_f16_weights() {
+    let ctx = ctx();
+    // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
+    eprintln!("SHADER_F16: {}", ctx.has_f16());
+    check_gemm(
+        37,
+        32,
+        24,
+        Epilogue {
+            bias: true,
+            activation: Activation::Gelu,
+            accumulate: false,
+        },
+        true,
+        8,
+    );
+    check_gemm(
+        29,
+        64,
+        64,
+        Epilogue {
+            bias: true,
+            activation: Activation::None,
+            accumulate: true,
+        },
+        true,
+        9,
+    );
+}
+
+fn check_attention(partition: Partition, real: usize, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let shape = AttentionShape {
+        agents: 5,
+        height: 8,
+        width: 8,
+        window: 4,
+        heads: 2,
+        dim_head: 8,
+        partition,
+    };
+    let rows = shape.agents * shape.height * shape.width;
+    let c = shape.channels();
+    let qkv = uniform(&mut r, rows * 3 * c, 2.0);
+    let mask = common::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
+    let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
+    let (bq, bm, bt) = (
+        ctx.storage_from("qkv", &qkv),
+        ctx.storage_from("mask", &mask),
+        ctx.storage_from("table", &table),
+    );
+    let bo = ctx.storage("out", (rows * c * 4) as u64);
+    run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+    let got = ctx.read_f32(&bo, rows * c).unwrap();
+    let want = attention_ref(&shape, &qkv, &mask, &table);
+    assert_close(
+        &format!("attention {partition:?}, {real} real agents"),
+        &got,
+        &want,
+        1e-4,
+    );
+}
+
+#[test]
+fn window_attention_with_masked_keys_for_1_to_5_agents() {
+    for real in 1..=5 {
+        check_attention(Partition::Window, real, 10 + real as u64);
+    }
+}
+
+#[test]
+fn grid_attention_with_masked_keys_for_1_to_5_agents() {
+    for real in 1..=5 {
+        check_attention(Partition::Grid, real, 20 + real as u64);
+    }
+}
+
+#[test]
+fn masked_keys_change_nothing_when_their_values_change() {
+    // The contract the skipping relies on: a masked key's k and v never reach the output.
+    let ctx = ctx();
+    let mut r = rng(30);
+    let shape = AttentionShape {
+        agents: 3,
+        height: 8,
+        width: 8,
+        window: 4,
+        heads: 2,
+        dim_head: 8,
+        partition: Partition::Window,
+    };
+    let (rows, c) = (shape.agents * 64, shape.channels());
+    let mut qkv = uniform(&mut r, rows * 3 * c, 2.0);
+    let mask = common::agent_mask(&mut r, 3, 64, 2);
+    let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
+    let out_of = |qkv: &[f32]| {
+        let (bq, bm, bt) = (
+            ctx.storage_from("qkv", qkv),
+            ctx.storage_from("mask", &mask),
+            ctx.storage_from("table", &table),
+        );
+        let bo = ctx.storage("out", (rows * c * 4) as u64);
+        run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+        ctx.read_f32(&bo, rows * c).unwrap()
+    };
+    let before = out_of(&qkv);
+    for row in 0..rows {
+        if mask[row] == 0.0 {
+            for v in &mut qkv[row * 3 * c + c..(row + 1) * 3 * c] {
+                *v = 1e3;
+            }
+        }
+    }
+    let after = out_of(&qkv);
+    // Rows whose query is real keep their output exactly (padded rows' q did not change either).
+    assert_eq!(before, after);
+}
+
+#[test]
+fn agent_mean_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(40);
+    let (slots, per) = (5, 36 * 8);
+    let x = uniform(&mut r, slots * per, 2.0);
+    let (bx, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage("o", (per * 4) as u64),
+    );
+    run(agent_mean(&ctx, "mean", &bx, &bo, slots, per).unwrap());
+    assert_close(
+        "agent_mean",
+        &ctx.read_f32(&bo, per).unwrap(),
+        &agent_mean_ref(&x, slots),
+        1e-5,
+    );
+}
+
+#[test]
+fn transpose_matches_reference() {
+    let ctx = ctx();
+    let mut r = rng(41);
+    let (b, rows, cols) = (3, 12, 20);
+    let x = uniform(&mut r, b * rows * cols, 2.0);
+    let (bx, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage("o", (x.len() * 4) as u64),
+    );
+    run(transpose(&ctx, "t", &bx, &bo, b, rows, cols).unwrap());
+    assert_eq!(
+        ctx.read_f32(&bo, x.len()).unwrap(),
+        transpose_ref(&x, b, rows, cols)
+    );
+}
+
+#[test]
+fn pipelines_are_cached() {
+    let ctx = ctx();
+    let defines = cobevmoe::gpu::Defines::new().set("DH4", 2);
+    let first = ctx
+        .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
+        .unwrap();
+    let again = ctx
+        .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
+        .unwrap();
+    assert!(
+        std::sync::Arc::ptr_eq(&first, &again),
+        "the same kernel was compiled twice"
+    );
+    let other = ctx
+        .pipeline(
+            &cobevmoe::gpu::ShaderSource::ATTENTION,
+            &cobevmoe::gpu::Defines::new().set("DH4", 4),
+        )
+        .unwrap();
+    assert!(
+        !std::sync::Arc::ptr_eq(&first, &other),
+        "different defines must be different pipelines"
+    );
+}
+
+#[test]
+fn an_unknown_adapter_is_a_clear_error() {
+    let err =
+        cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Named("no-such-adapter-xyz".into()))
+            .err()
+            .expect("no adapter has that name")
+            .to_string();
+    assert!(
+        err.contains("no GPU adapter found named like 'no-such-adapter-xyz'"),
+        "{err}"
+    );
+    assert!(err.contains("mesa-vulkan-drivers"), "{err}");
+}
+
+#[test]
+fn f16_weights_fall_back_to_f32_without_shader_f16() {
+    // A second device with SHADER_F16 switched off: f16 files are widened at load and the f32
+    // GEMM runs them, to the same results.
+    let ctx = cobevmoe::GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+        allow_f16: false,
+        ..Default::default()
+    })
+    .unwrap();
+    assert!(!ctx.has_f16());
+    let mut r = rng(60);
+    let (m, k, n) = (19, 16, 24);
+    let a = uniform(&mut r, m * k, 1.0);
+    let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_bits())
+        .collect();
+    let w_t: Vec<f32> = bits
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
+    assert!(!weight.f16);
+    let (ba, bb, bc) = (
+        ctx.storage_from("a", &a),
+        ctx.storage("bias", (n * 4) as u64),
+        ctx.storage("c", (m * n * 4) as u64),
+    );
+    let mut s = Schedule::new();
+    s.push(gemm(&ctx, "gemm", &ba, &weight, &bb, &bc, m, Epilogue::NONE).unwrap());
+    s.run(&ctx).unwrap();
+    let want = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
+    assert_close(
+        "gemm, f16 widened",
+        &ctx.read_f32(&bc, m * n).unwrap(),
+        &want,
+        1e-4,
+    );
+}
+
+fn random_transform(r: &mut rand::rngs::SmallRng) -> nalgebra::Matrix4<f64> {
+    use rand::Rng;
+    let yaw: f64 = r.random_range(-180.0..180.0);
+    let pose = [
+        r.random_range(-40.0..40.0),
+        r.random_range(-40.0..40.0),
+        0.0,
+        0.0,
+        yaw,
+        0.0,
+    ];
+    cobevmoe::model::geometry::agent_to_ego(&[[0.0; 6], pose])[1]
+}
+
+#[test]
+fn warp_and_roi_mask_match_reference_on_random_transforms() {
+    use cobevmoe::model::geometry::{feature_sampling, roi_sampling};
+    use cobevmoe::ops::warp::{pack_maps, roi_mask, roi_mask_ref, warp, warp_ref};
+    let ctx = ctx();
+    let mut r = rng(70);
+    let (l, c, h, w) = (4, 6, 16, 12); // not square: the transposed frame must be handled
+    let mut transforms = vec![nalgebra::Matrix4::identity()];
+    transforms.extend((1..l).map(|_| random_transform(&mut r)));
+    let fmaps: Vec<_> = transforms
+        .iter()
+        .map(|t| feature_sampling(t, h, w, 3.125))
+        .collect();
+    let rmaps: Vec<_> = transforms
+        .iter()
+        .map(|t| roi_sampling(t, h, w, 3.125))
+        .collect();
+    let cav = vec![1.0, 1.0, 0.0, 1.0];
+    let src = uniform(&mut r, l * c * h * w, 1.0);
+    let (bs, bf, br, bc) = (
+        ctx.storage_from("src", &src),
+        ctx.storage_from("fmaps", &pack_maps(&fmaps)),
+        ctx.storage_from("rmaps", &pack_maps(&rmaps)),
+        ctx.storage_from("cav", &cav),
+    );
+    let (bd, bm) = (
+        ctx.storage("dst", (src.len() * 4) as u64),
+        ctx.storage("mask", (l * h * w * 4) as u64),
+    );
+    let mut s = Schedule::new();
+    s.push(warp(&ctx, "warp", &bs, &bf, &bd, l, c, h, w).unwrap());
+    s.push(roi_mask(&ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
+    s.run(&ctx).unwrap();
+    assert_close(
+        "warp",
+        &ctx.read_f32(&bd, src.len()).unwrap(),
+        &warp_ref(&src, &fmaps, c, h, w),
+        1e-4,
+    );
+    let mask = ctx.read_f32(&bm, l * h * w).unwrap();
+    assert_eq!(mask, roi_mask_ref(&rmaps, &cav, h, w), "ROI mask");
+    assert!(
+        mask[..h * w].iter().all(|&m| m == 1.0),
+        "the ego's mask is all ones"
+    );
+    assert!(
+        mask[2 * h * w..3 * h * w].iter().all(|&m| m == 0.0),
+        "a padded slot's mask is zero"
+    );
+}
+
+#[test]
+fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
+    use cobevmoe::ops::conv::{
+        conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape,
+    };
+    let ctx = ctx();
+    let mut r = rng(90);
+    // 6 in, 5 out (padded to 8, like the segmentation heads), 10 x 12 output from a 5 x 6 input.
+    let (ci, co, h, w) = (6, 5, 10, 12);
+    for upsample in [false, true] {
+        let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
+        let x = uniform(&mut r, ci * ih * iw, 1.0);
+        let torch_w = uniform(&mut r, co * ci * 9, 0.4);
+        let bias = uniform(&mut r, co, 0.5);
+        let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co);
+        let padded = kb.len();
+        let flags = ConvFlags {
+            bias: true,
+            relu: true,
+            upsample,
+            ..Default::default()
+        };
+        let shape = ConvShape {
+            sets: 1,
+            in_channels: ci,
+            out_channels: padded,
+            height: h,
+            width: w,
+        };
+        let (bx, bw, bb, one) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("w", &kw),
+            ctx.storage_from("b", &kb),
+            ctx.storage_from("one", &[1.0f32]),
+        );
+        let bo = ctx.storage("o", (padded * h * w * 4) as u64);
+        run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap());
+        let got = ctx.read_f32(&bo, padded * h * w).unwrap();
+        let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
+        assert_close(
+            &format!("conv upsample={upsample}"),
+            &got[..co * h * w],
+            &want,
+            1e-4,
+        );
+        assert!(
+            got[co * h * w..].iter().all(|&v| v == 0.0),
+            "padding channels stay zero"
+        );
+    }
+}
+
+mod dmoe_kernels {
+    use super::*;
+    use cobevmoe::ops::dmoe::*;
+
+    #[test]
+    fn spatial_mean_matches_reference() {
+        let ctx = ctx();
+        let mut r = rng(80);
+        let (rows, area) = (70, 36);
+        let x = uniform(&mut r, rows * area, 2.0);
+        let (bx, bo) = (
+            ctx.storage_from("x", &x),
+            ctx.storage("o", (rows * 4) as u64),
+        );
+        run(spatial_mean(&ctx, "mean", &bx, &bo, rows, area).unwrap());
+        assert_close(
+            "spatial_mean",
+            &ctx.read_f32(&bo, rows).unwrap(),
+            &spatial_mean_ref(&x, area),
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn gate_matches_reference_for_1_to_5_real_agents() {
+        let ctx = ctx();
+        let mut r = rng(81);
+        let (l, c) = (5, 24);
+        for real in 1..=5 {
+            let pooled = uniform(&mut r, c, 2.0);
+            let w = uniform(&mut r, l * c, 1.0);
+            let b = uniform(&mut r, l, 1.0);
+            let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
+            let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
+            let out = ctx.storage("gate", (l * 4) as u64);
+            run(gate(
+                &ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c,
+            )
+            .unwrap());
+            let got = ctx.read_f32(&out, l).unwrap();
+            assert_close(
+                &format!("gate, {real} real"),
+                &got,
+                &gate_ref(&pooled, &w, &b, &cav),
+                1e-6,
+            );
+            assert!(
+                got[real..].iter().all(|&a| a == 0.0),
+                "padded slots get exactly zero weight"
+            );
+            assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+            if real == 1 {
+                assert_eq!(got[0], 1.0, "a lone ego gets weight one");
+            }
+        }
+    }
+
+    #[test]
+    fn gated_sum_matches_reference_with_and_without_residual() {
+        let ctx = ctx();
+        let mut r = rng(82);
+        let (k, n) = (5, 64);
+        let gate = vec![0.3, 0.0, 0.5, 0.2, 0.0];
+        let x = uniform(&mut r, k * n, 1.0);
+        let base = uniform(&mut r, n, 1.0);
+        let (bg, bx, bb) = (
+            ctx.storage_from("g", &gate),
+            ctx.storage_from("x", &x),
+            ctx.storage_from("b", &base),
+        );
+        for residual in [false, true] {
+            let bo = ctx.storage("o", (n * 4) as u64);
+            run(gated_sum(&ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual).unwrap());
+            let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]));
+            assert_close(
+                &format!("gated_sum residual={residual}"),
+                &ctx.read_f32(&bo, n).unwrap(),
+                &want,
+                1e-6,
+            );
+        }
+    }
+
+    #[test]
+    fn dynamic_conv_matches_reference_for_every_expert_in_one_dispatch() {
+        use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, kernel_layout, ConvFlags, ConvShape};
+        let ctx = ctx();
+        let mut r = rng(83);
+        let (k, c, h, w) = (3, 8, 7, 9);
+        let x = uniform(&mut r, c * h * w, 1.0);
+        let torch_w = uniform(&mut r, k * c * c * 9, 0.3); // [K, out, in, 3, 3]
+        let index = kernel_layout(c, c, c);
+        let permuted: Vec<f32> = (0..k)
+            .flat_map(|e| {
+                index
+                    .iter()
+                    .map(|i| torch_w[e * c * c * 9 + i.unwrap()])
+                    .collect::<Vec<_>>()
+            })
+            .collect();
+        let enabled = vec![1.0, 0.0, 1.0];
+        let (bx, bw, be) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("w", &permuted),
+            ctx.storage_from("e", &enabled),
+        );
+        let no_bias = ctx.storage("b", (c * 4) as u64);
+        let shape = ConvShape {
+            sets: k,
+            in_channels: c,
+            out_channels: c,
+            height: h,
+            width: w,
+        };
+        for residual in [false, true] {
+            let flags = ConvFlags {
+                residual,
+                ..Default::default()
+            };
+            let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
+            run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap());
+            let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
+            let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
+            assert_close(
+                &format!("dynamic conv residual={residual}"),
+                &got,
+                &want,
+                1e-4,
+            );
+        }
+    }
+
+    #[test]
+    fn channel_affine_matches_reference() {
+        let ctx = ctx();
+        let mut r = rng(84);
+        let (c, area) = (12, 20);
+        let x = uniform(&mut r, c * area, 2.0);
+        let (g, s, t) = (
+            uniform(&mut r, c, 1.0),
+            uniform(&mut r, c, 1.0),
+            uniform(&mut r, c, 1.0),
+        );
+        let bufs = [&x[..], &g, &s, &t].map(|v| ctx.storage_from("in", v));
+        let out = ctx.storage("o", (c * area * 4) as u64);
+        run(channel_affine(
+            &ctx, "affine", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, c, area,
+        )
+        .unwrap());
+        assert_close(
+            "channel_affine",
+            &ctx.read_f32(&out, c * area).unwrap(),
+            &channel_affine_ref(&x, &g, &s, &t),
+            1e-5,
+        );
+    }
+}
+
+#[test]
+fn segmentation_softmax_and_argmax_match_reference() {
+    use cobevmoe::ops::segmentation::{segmentation, segmentation_ref};
+    let ctx = ctx();
+    let mut r = rng(95);
+    let (channels, area) = (8, 64);
+    let mut logits = uniform(&mut r, channels * area, 4.0);
+    logits[2 * area + 5] = logits[3 * area + 5]; // a tie between classes 0 and 1 of the head at 2
+    logits[4 * area + 5] = logits[3 * area + 5] - 1.0;
+    let bl = ctx.storage_from("logits", &logits);
+    for (classes, start) in [(2, 0), (3, 2)] {
+        let (bp, bm) = (
+            ctx.storage("prob", (classes * area * 4) as u64),
+            ctx.storage("map", (area * 4) as u64),
+        );
+        run(segmentation(&ctx, "seg", &bl, &bp, &bm, classes, start, area).unwrap());
+        let (want_p, want_m) = segmentation_ref(&logits, classes, start, area);
+        assert_close(
+            "softmax",
+            &ctx.read_f32(&bp, classes * area).unwrap(),
+            &want_p,
+            1e-6,
+        );
+        let words = ctx.read_f32(&bm, area).unwrap();
+        let map: Vec<u8> = words.iter().map(|w| w.to_bits() as u8).collect();
+        assert_eq!(map, want_m, "argmax, classes {start}..{}", start + classes);
+    }
+}

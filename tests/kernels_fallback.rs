@@ -1,0 +1,11 @@
+//! The same kernel cases as `tests/kernels.rs`, on a context with SHADER_F16 and subgroups
+//! switched off: the fallback paths an adapter without them takes (f16 weights widened to f32,
+//! kernels without subgroup operations) must pass the very same tests.
+
+mod common;
+
+fn ctx() -> std::sync::Arc<cobevmoe::GpuContext> {
+    common::fallback_ctx()
+}
+
+include!("common/kernel_cases.rs");

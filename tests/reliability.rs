@@ -1,0 +1,300 @@
+//! Hostile inputs, long runs and device trouble: nothing panics, nothing drifts, every fault
+//! is an error that names it.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use cobevmoe::model::geometry::plan_frame;
+use cobevmoe::model::{ModelWeights, Weights};
+use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
+use common::{rng, uniform};
+use rand::Rng;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn micro() -> Weights {
+    Weights::open(repo("fuzz/micro.safetensors")).unwrap()
+}
+
+/// What the fuzz targets run, for the replay and mutation tests below.
+fn scene_path(bytes: &[u8], weights: &Weights) {
+    if let Ok(scene) = Scene::from_bytes(bytes) {
+        let _ = plan_frame(&weights.config, &scene);
+        let _ = scene.to_bytes();
+    }
+}
+
+fn weights_path(bytes: &[u8]) {
+    if let Ok(w) = Weights::from_bytes(bytes) {
+        let _ = ModelWeights::load(&w);
+    }
+}
+
+fn files(dir: &str) -> Vec<Vec<u8>> {
+    let mut out = Vec::new();
+    for d in [
+        format!("fuzz/corpus/{dir}"),
+        format!("fuzz/regressions/{dir}"),
+    ] {
+        if let Ok(entries) = std::fs::read_dir(repo(&d)) {
+            for e in entries.flatten() {
+                out.push(std::fs::read(e.path()).unwrap());
+            }
+        }
+    }
+    out
+}
+
+#[test]
+fn the_fuzz_corpus_and_its_regressions_replay_without_panic() {
+    let w = micro();
+    let scenes = files("scene");
+    let weights = files("weights");
+    assert!(
+        !scenes.is_empty() && !weights.is_empty(),
+        "the corpus is in fuzz/corpus"
+    );
+    scenes.iter().for_each(|b| scene_path(b, &w));
+    weights.iter().for_each(|b| weights_path(b));
+}
+
+#[test]
+fn mutated_scenes_and_weights_never_panic() {
+    // A deterministic miniature of the fuzz targets: flipped bytes, cut files, spliced lengths.
+    let w = micro();
+    let mut r = rng(1000);
+    let seeds: Vec<Vec<u8>> = files("scene");
+    let weight_seed = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
+    for round in 0..600 {
+        let (base, is_scene) = if round % 3 == 2 {
+            (&weight_seed, false)
+        } else {
+            (&seeds[round % seeds.len()], true)
+        };
+        let mut b = base.clone();
+        match round % 4 {
+            0 => b.truncate(r.random_range(0..b.len())),
+            1 => {
+                for _ in 0..r.random_range(1..8) {
+                    let i = r.random_range(0..b.len());
+                    b[i] ^= 1 << r.random_range(0..8);
+                }
+            }
+            2 => {
+                // A header length field far beyond the file.
+                let n: u64 = r.random_range(0..u64::MAX);
+                b[..8].copy_from_slice(&n.to_le_bytes());
+            }
+            _ => {
+                // Corrupt inside the JSON header, where shapes and offsets live.
+                let header =
+                    (u64::from_le_bytes(b[..8].try_into().unwrap()) as usize).min(b.len() - 8);
+                let i = 8 + r.random_range(0..header.max(1));
+                b[i] = b"0123456789[],:\"-e".as_slice()[r.random_range(0..17)];
+            }
+        }
+        if is_scene {
+            scene_path(&b, &w);
+        } else {
+            weights_path(&b);
+        }
+    }
+}
+
+#[test]
+fn oversized_and_truncated_headers_are_named() {
+    let good = std::fs::read(repo("fuzz/corpus/scene/poses.bin")).unwrap();
+    let mut huge = good.clone();
+    huge[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let err = Scene::from_bytes(&huge).unwrap_err().to_string();
+    assert!(err.starts_with("scene:"), "{err}");
+    let err = Scene::from_bytes(&good[..3]).unwrap_err().to_string();
+    assert!(err.contains("truncated"), "{err}");
+    let weights = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
+    let mut huge = weights.clone();
+    huge[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
+    let err = Weights::from_bytes(&huge).err().unwrap().to_string();
+    assert!(err.contains("not a readable safetensors file"), "{err}");
+    let err = Weights::from_bytes(&weights[..weights.len() - 10])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("not a readable safetensors file"), "{err}");
+}
+
+#[test]
+fn weights_of_another_config_are_named() {
+    // The tiny model's tensors under the full model's config: the first tensor read mismatches.
+    let tiny = std::fs::read(repo("tests/golden/tiny.safetensors")).unwrap();
+    let full = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
+    let st = safetensors::SafeTensors::deserialize(&tiny).unwrap();
+    let meta = std::collections::HashMap::from([(
+        "config".to_string(),
+        serde_json::to_string(&full.config).unwrap(),
+    )]);
+    let relabelled = safetensors::serialize(st.tensors(), Some(meta)).unwrap();
+    let err = ModelWeights::load(&Weights::from_bytes(&relabelled).unwrap())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("fusion_net.layers.0.window_attention") && err.contains("shape"),
+        "{err}"
+    );
+}
+
+#[test]
+fn absurd_configs_are_rejected_before_any_allocation() {
+    let w = micro();
+    let mut cfg = serde_json::to_value(&w.config).unwrap();
+    cfg["bev_shape"] = serde_json::json!([1_000_000, 8]);
+    let err = cobevmoe::model::ModelConfig::from_json(&cfg.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("bev_shape"), "{err}");
+    let mut cfg = serde_json::to_value(&w.config).unwrap();
+    cfg["decoder"]["num_layer"] = serde_json::json!(20);
+    let weights = Weights::from_bytes(&{
+        let bytes = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
+        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
+        let meta = std::collections::HashMap::from([("config".to_string(), cfg.to_string())]);
+        safetensors::serialize(st.tensors(), Some(meta)).unwrap()
+    })
+    .unwrap();
+    let err = ModelWeights::load(&weights).err().unwrap().to_string();
+    assert!(err.contains("num_layer"), "{err}");
+}
+
+fn tiny_scene(r: &mut rand::rngs::SmallRng, agents: usize) -> Scene {
+    let poses = (0..agents)
+        .map(|i| {
+            let far = if i == 4 { 120.0 } else { 0.0 }; // a fifth agent lies beyond range
+            [
+                r.random_range(-30.0..30.0) + far,
+                r.random_range(-30.0..30.0),
+                0.0,
+                0.0,
+                r.random_range(-180.0..180.0),
+                0.0,
+            ]
+        })
+        .collect();
+    Scene::new(
+        uniform(r, agents * 32 * 16 * 16, 1.0),
+        [agents, 32, 16, 16],
+        Placement::Poses(poses),
+    )
+    .unwrap()
+}
+
+fn rss_kib() -> u64 {
+    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
+    statm
+        .split_whitespace()
+        .nth(1)
+        .and_then(|p| p.parse::<u64>().ok())
+        .unwrap_or(0)
+        * 4
+}
+
+fn soak(frames: usize) {
+    // A context of its own, so that other tests' buffers do not show in its counters.
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let mut engine = Engine::new(
+        ctx.clone(),
+        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
+    )
+    .unwrap();
+    let mut r = rng(2000);
+    let reference_scene = tiny_scene(&mut r, 3);
+    let first = engine.run(&reference_scene, RunOptions::default()).unwrap();
+    // Warm up allocator pools before the baseline.
+    for agents in 1..=5 {
+        engine
+            .run(&tiny_scene(&mut r, agents), RunOptions::default())
+            .unwrap();
+    }
+    let (buffers0, bytes0) = ctx.buffer_usage();
+    let rss0 = rss_kib();
+    for i in 0..frames {
+        let agents = 1 + r.random_range(0..5usize);
+        let frame = engine
+            .run(&tiny_scene(&mut r, agents), RunOptions::default())
+            .unwrap();
+        assert_eq!(frame.kept.len() + frame.dropped.len(), agents);
+        if i % 50 == 0 {
+            let again = engine.run(&reference_scene, RunOptions::default()).unwrap();
+            assert_eq!(
+                again.fused, first.fused,
+                "frame {i}: the repeated frame changed"
+            );
+            assert_eq!(again.segmentation[0].map, first.segmentation[0].map);
+        }
+    }
+    let (buffers1, bytes1) = ctx.buffer_usage();
+    let rss1 = rss_kib();
+    eprintln!(
+        "soak: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0} -> {rss1} KiB"
+    );
+    assert_eq!((buffers0, bytes0), (buffers1, bytes1), "GPU buffers grew");
+    assert!(
+        rss1 <= rss0 + 16 * 1024,
+        "host memory grew from {rss0} to {rss1} KiB"
+    );
+}
+
+#[test]
+fn soak_short() {
+    soak(200);
+}
+
+#[test]
+#[ignore = "long: cargo test --release --test reliability soak_long -- --ignored"]
+fn soak_long() {
+    soak(5000);
+}
+
+#[test]
+fn a_lost_device_is_an_error_not_a_hang() {
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let mut engine = Engine::new(
+        ctx.clone(),
+        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
+    )
+    .unwrap();
+    let scene = Scene::open(repo("tests/golden/tiny_rot30.scene.bin")).unwrap();
+    engine.run(&scene, RunOptions::default()).unwrap();
+    ctx.device.destroy();
+    let started = std::time::Instant::now();
+    let err = engine
+        .run(&scene, RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        started.elapsed().as_secs() < 30,
+        "it took {:?}",
+        started.elapsed()
+    );
+    assert!(err.starts_with("GPU error"), "{err}");
+}
+
+#[test]
+fn the_micro_model_runs_end_to_end() {
+    let mut engine = Engine::new(common::ctx(), &micro()).unwrap();
+    let scene = Scene::open(repo("fuzz/corpus/scene/three_agents_one_far.bin")).unwrap();
+    let frame = engine
+        .run(
+            &scene,
+            RunOptions {
+                diagnostics: true,
+                ..Default::default()
+            },
+        )
+        .unwrap();
+    assert_eq!(frame.kept, vec![0, 1]);
+    assert_eq!(frame.dropped.len(), 1);
+}
