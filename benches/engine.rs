@@ -1,0 +1,276 @@
+//! `cargo bench --bench engine [-- --json PATH] [--quick]`: per-kernel GFLOP/s and GB/s, per-stage
+//! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
+//! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Instant;
+
+use cobevmoe::gpu::{Schedule, Step};
+use cobevmoe::model::{swap_fusion::attention_shape, Weights};
+use cobevmoe::ops::attention::{attention, Partition};
+use cobevmoe::ops::conv::{conv3x3, ConvFlags, ConvShape};
+use cobevmoe::ops::gemm::{gemm, Epilogue, GemmWeight};
+use cobevmoe::ops::warp::warp;
+use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
+
+fn repo(p: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+/// Median seconds per dispatch of `make()` repeated `reps` times in one submission.
+fn time_kernel(ctx: &GpuContext, reps: usize, rounds: usize, make: &dyn Fn() -> Step) -> f64 {
+    let mut s = Schedule::new();
+    for _ in 0..reps {
+        s.push(make());
+    }
+    s.run(ctx).unwrap(); // compile and warm
+    let mut times: Vec<f64> = (0..rounds)
+        .map(|_| {
+            let t = Instant::now();
+            s.run(ctx).unwrap();
+            t.elapsed().as_secs_f64() / reps as f64
+        })
+        .collect();
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+struct Row {
+    name: String,
+    seconds: f64,
+    flops: f64,
+    bytes: f64,
+}
+
+fn peak_rss_mib() -> f64 {
+    let s = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    s.lines()
+        .find(|l| l.starts_with("VmHWM:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<f64>().ok())
+        .unwrap_or(0.0)
+        / 1024.0
+}
+
+fn with_agents(base: &Scene, agents: usize) -> Scene {
+    let n = base.agents();
+    let per = base.features.len() / n;
+    let Placement::Poses(poses) = &base.placement else {
+        panic!("the sample has poses")
+    };
+    let mut f = Vec::with_capacity(agents * per);
+    let mut p = Vec::new();
+    for i in 0..agents {
+        f.extend_from_slice(&base.features[(i % n) * per..(i % n + 1) * per]);
+        let mut pose = poses[i % n];
+        if i >= n {
+            pose[0] += 4.0 * i as f64; // copies a few metres on, within range
+        }
+        p.push(pose);
+    }
+    let [_, c, h, w] = base.shape;
+    Scene::new(f, [agents, c, h, w], Placement::Poses(p)).unwrap()
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let json = args
+        .iter()
+        .position(|a| a == "--json")
+        .map(|i| args[i + 1].clone());
+    let quick = args.iter().any(|a| a == "--quick");
+    let (reps, rounds) = if quick { (2, 3) } else { (4, 5) };
+
+    // Cold start: a fresh context (no pipeline in our cache; Mesa's disk cache may be warm).
+    let t = Instant::now();
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let weights = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
+    let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
+    let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();
+    let three = with_agents(&base, 3);
+    engine.run(&three, RunOptions::default()).unwrap();
+    let cold = t.elapsed().as_secs_f64();
+    let cfg = weights.config.clone();
+    println!("adapter: {}", ctx.adapter_description());
+    println!(
+        "cold start (context, load, build, first frame): {:.0} ms",
+        cold * 1e3
+    );
+
+    // End to end and per stage (GPU timestamps), median over frames.
+    let mut frames = serde_json::Map::new();
+    println!("\nframes (ms, median of {rounds}):");
+    println!("agents         warp  swap_fusion         dmoe      decoder   total(wall)");
+    for agents in [1usize, 3, 5] {
+        let scene = with_agents(&base, agents);
+        engine.run(&scene, RunOptions::default()).unwrap();
+        let mut runs = Vec::new();
+        for _ in 0..rounds {
+            let t = Instant::now();
+            let f = engine.run(&scene, RunOptions::default()).unwrap();
+            runs.push((t.elapsed().as_secs_f64() * 1e3, f.stage_ms));
+        }
+        runs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let (total, stages) = &runs[runs.len() / 2];
+        let get = |n: &str| stages.iter().find(|s| s.0 == n).map_or(f64::NAN, |s| s.1);
+        println!(
+            "{agents:>6} {:>12.1} {:>12.1} {:>12.1} {:>12.1} {:>12.1}",
+            get("warp"),
+            get("swap_fusion"),
+            get("dmoe"),
+            get("decoder"),
+            total
+        );
+        frames.insert(
+            agents.to_string(),
+            serde_json::json!({"warp": get("warp"), "swap_fusion": get("swap_fusion"), "dmoe": get("dmoe"), "decoder": get("decoder"), "total": total}),
+        );
+    }
+    let (buffers, gpu_bytes) = ctx.buffer_usage();
+
+    // Kernels at the model's shapes.
+    let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());
+    let rows = l * hw;
+    let mut table = Vec::new();
+    let zeros = |n: usize| ctx.storage("bench", (n * 4) as u64);
+    for (name, m, k, n, f16) in [
+        ("gemm qkv 5120x128x384 f32", rows, c, 3 * c, false),
+        ("gemm qkv 5120x128x384 f16 weights", rows, c, 3 * c, true),
+        ("gemm ffn 5120x128x256", rows, c, 2 * c, false),
+        ("gemm ffn 5120x256x128", rows, 2 * c, c, false),
+        ("generator 1x128x147456 f16", 1, 128, c * c * 9, true),
+    ] {
+        let (a, bias, out) = (zeros(m * k), zeros(n), zeros(m * n));
+        let w = if f16 {
+            GemmWeight::from_torch_f16(&ctx, "w", &vec![0u16; n * k], n, k)
+        } else {
+            GemmWeight::from_torch_f32(&ctx, "w", &vec![0.0; n * k], n, k)
+        };
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            gemm(&ctx, "g", &a, &w, &bias, &out, m, Epilogue::NONE).unwrap()
+        });
+        let wbytes = if f16 { 2.0 } else { 4.0 };
+        table.push(Row {
+            name: name.into(),
+            seconds: s,
+            flops: 2.0 * (m * n * k) as f64,
+            bytes: 4.0 * (m * k + m * n) as f64 + wbytes * (k * n) as f64,
+        });
+    }
+    let qkv = zeros(rows * 3 * c);
+    let att_out = zeros(rows * c);
+    for real in [1usize, 3, 5] {
+        let mut mask = vec![0.0f32; rows];
+        mask[..real * hw].fill(1.0);
+        let mask = ctx.storage_from("mask", &mask);
+        let shape = attention_shape(&cfg, Partition::Window);
+        let table_b = zeros(shape.table_rows() * shape.heads);
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            attention(&ctx, "a", &shape, &qkv, &mask, &table_b, &att_out).unwrap()
+        });
+        let keys = (real * shape.window * shape.window) as f64;
+        let flops = (shape.heads * rows) as f64 * keys * shape.dim_head as f64 * 4.0;
+        table.push(Row {
+            name: format!("attention window, {real} of {l} real"),
+            seconds: s,
+            flops,
+            bytes: 4.0 * (rows * 4 * c) as f64,
+        });
+    }
+    for (name, cin, cout, side, up) in [
+        (
+            "conv 128->128 at 64x64 (upsampled input)",
+            128,
+            128,
+            64,
+            true,
+        ),
+        ("conv 64->32 at 128x128", 64, 32, 128, false),
+        (
+            "conv 32->32 at 256x256 (upsampled input)",
+            32,
+            32,
+            256,
+            true,
+        ),
+        ("dmoe expert conv 128->128 at 32x32", 128, 128, 32, false),
+    ] {
+        let in_side = if up { side / 2 } else { side };
+        let (x, w, b, out) = (
+            zeros(cin * in_side * in_side),
+            zeros(cin * 9 * cout),
+            zeros(cout),
+            zeros(cout * side * side),
+        );
+        let one = ctx.storage_from("one", &[1.0f32]);
+        let shape = ConvShape {
+            sets: 1,
+            in_channels: cin,
+            out_channels: cout,
+            height: side,
+            width: side,
+        };
+        let flags = ConvFlags {
+            bias: true,
+            relu: true,
+            upsample: up,
+            residual: false,
+        };
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            conv3x3(&ctx, "c", shape, flags, &x, &w, &one, &b, &out).unwrap()
+        });
+        table.push(Row {
+            name: name.into(),
+            seconds: s,
+            flops: 2.0 * (cin * cout * 9 * side * side) as f64,
+            bytes: 4.0 * (cin * in_side * in_side + cin * cout * 9 + cout * side * side) as f64,
+        });
+    }
+    {
+        let h = cfg.height();
+        let (src, maps, dst) = (zeros(l * c * hw), zeros(l * 8), zeros(l * c * hw));
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            warp(&ctx, "w", &src, &maps, &dst, l, c, h, h).unwrap()
+        });
+        table.push(Row {
+            name: format!("warp {l}x{c}x{h}x{h}"),
+            seconds: s,
+            flops: (l * c * hw * 8) as f64,
+            bytes: 8.0 * (l * c * hw) as f64,
+        });
+    }
+    println!("\nkernels (median per dispatch):");
+    println!(
+        "{:<44} {:>10} {:>10} {:>9}",
+        "kernel", "ms", "GFLOP/s", "GB/s"
+    );
+    let mut kernels = Vec::new();
+    for r in &table {
+        println!(
+            "{:<44} {:>10.3} {:>10.1} {:>9.2}",
+            r.name,
+            r.seconds * 1e3,
+            r.flops / r.seconds / 1e9,
+            r.bytes / r.seconds / 1e9
+        );
+        kernels.push(serde_json::json!({"name": r.name, "ms": r.seconds * 1e3, "gflops": r.flops / r.seconds / 1e9, "gbps": r.bytes / r.seconds / 1e9}));
+    }
+    println!(
+        "\nmemory: peak host RSS {:.0} MiB; GPU {buffers} buffers, {:.1} MiB",
+        peak_rss_mib(),
+        gpu_bytes as f64 / (1 << 20) as f64
+    );
+    if let Some(path) = json {
+        let doc = serde_json::json!({
+            "adapter": ctx.adapter_description(),
+            "cold_start_ms": cold * 1e3,
+            "frames": frames,
+            "kernels": kernels,
+            "peak_rss_mib": peak_rss_mib(),
+            "gpu_buffer_mib": gpu_bytes as f64 / (1 << 20) as f64,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+        println!("wrote {path}");
+    }
+}

@@ -1,0 +1,126 @@
+"""PyTorch side of the benchmarks: the same model, weights and scenes as the engine, through the
+reference (float32, eager, 2 threads), timed per stage and end to end; with --engine JSON it also
+prints engine/PyTorch ratios from the engine bench's output.
+
+  cargo bench --bench engine -- --json target/bench-engine.json
+  tools/.venv/bin/python tools/bench_torch.py --engine target/bench-engine.json
+
+(`tools/bench.sh` runs both.)
+"""
+import argparse
+import json
+import os
+import statistics
+import sys
+import time
+
+import torch
+from safetensors.torch import load_file
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from reference import geometry  # noqa: E402
+from reference.model import CoBEVMoE  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def load_model(path):
+    with open(path, "rb") as f:
+        header_len = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(header_len))
+    cfg = json.loads(header["__metadata__"]["config"])
+    model = CoBEVMoE(cfg)
+    state = {k: v.to(torch.float32) if v.is_floating_point() else v for k, v in load_file(path).items()}
+    model.load_state_dict(state, strict=False)
+    return model.eval(), cfg
+
+
+def load_scene(path):
+    t = load_file(path)
+    return t["features"].to(torch.float32), t.get("poses"), t.get("transforms")
+
+
+def stages(model, features, poses, transforms):
+    """One frame, stage by stage (the reference's forward, split so each stage can be timed)."""
+    cfg = model.cfg
+    times = {}
+    t0 = time.perf_counter()
+    slots = cfg["max_cav"]
+    _, c, h, w = features.shape
+    tr = geometry.agent_transforms(poses.double()) if transforms is None else transforms.double()
+    kept, _ = geometry.select_agents(tr, cfg["com_range"], slots)
+    x = torch.zeros(slots, c, h, w)
+    x[:len(kept)] = features[kept]
+    t = torch.eye(4, dtype=torch.float64).repeat(slots, 1, 1)
+    t[:len(kept)] = tr[kept]
+    cav = torch.zeros(slots)
+    cav[:len(kept)] = 1
+    cell = cfg["sttf"]["resolution"] * cfg["sttf"]["downsample_rate"]
+    aff = torch.stack([geometry.sttf_affine(t[i], h, w, cell) for i in range(slots)]).float()
+    faff = torch.stack([geometry.sttf_affine(t[i], w, h, cell) for i in range(slots)]).float()
+    warped = geometry.sttf_warp(x, faff)
+    mask = geometry.roi_mask(aff, cav, h, w, torch.float32)
+    t1 = time.perf_counter()
+    f_c = model.fusion_net(warped, mask)
+    t2 = time.perf_counter()
+    fused = model.dmoe(warped, cav, f_c, diagnostics=False)["fused"] if model.dmoe is not None else f_c
+    t3 = time.perf_counter()
+    y = model.decoder(fused[None])
+    for name, logits in model.seg_head(y).items():
+        logits[0].softmax(dim=0)
+        logits[0].argmax(dim=0)
+    t4 = time.perf_counter()
+    times.update(warp=t1 - t0, swap_fusion=t2 - t1, dmoe=t3 - t2, decoder=t4 - t3, total=t4 - t0)
+    return times
+
+
+def bench(model, scene, reps):
+    with torch.no_grad():
+        stages(model, *scene)  # warm-up
+        runs = [stages(model, *scene) for _ in range(reps)]
+    return {k: statistics.median(r[k] for r in runs) * 1e3 for k in runs[0]}
+
+
+def scene_with_agents(path, agents):
+    features, poses, transforms = load_scene(path)
+    n = features.shape[0]
+    idx = [i % n for i in range(agents)]
+    f = features[idx].clone()
+    p = poses[idx].clone() if poses is not None else None
+    if p is not None:
+        for i in range(n, agents):  # extra agents: copies shifted a few metres, within range
+            p[i, 0] += 4.0 * i
+    return f, p, None if p is not None else transforms[idx]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--weights", default=os.path.join(ROOT, "weights", "cobevmoe-opv2v.safetensors"))
+    ap.add_argument("--scene", default=os.path.join(ROOT, "samples", "three_cars.scene.bin"))
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--engine", help="the engine bench's JSON, for the ratio table")
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    model, _ = load_model(a.weights)
+    results = {}
+    for agents in (1, 3, 5):
+        results[agents] = bench(model, scene_with_agents(a.scene, agents), a.reps)
+    print(f"PyTorch {torch.__version__} eager, float32, {a.threads} threads, median of {a.reps} (ms):")
+    keys = ["warp", "swap_fusion", "dmoe", "decoder", "total"]
+    print("agents " + " ".join(f"{k:>12}" for k in keys))
+    for agents, r in results.items():
+        print(f"{agents:>6} " + " ".join(f"{r[k]:>12.1f}" for k in keys))
+    if a.engine:
+        with open(a.engine) as f:
+            engine = json.load(f)
+        print("\nengine / PyTorch time ratio (below 1: the engine is faster):")
+        print("agents " + " ".join(f"{k:>12}" for k in keys))
+        for agents, r in results.items():
+            e = engine["frames"][str(agents)]
+            print(f"{agents:>6} " + " ".join(f"{e[k] / r[k]:>12.2f}" for k in keys))
+        print(f"(engine on: {engine['adapter']})")
+
+
+if __name__ == "__main__":
+    main()
