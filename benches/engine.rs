@@ -80,6 +80,11 @@ fn main() {
         .position(|a| a == "--json")
         .map(|i| args[i + 1].clone());
     let quick = args.iter().any(|a| a == "--quick");
+    // `--only WORD`: just the kernels whose name contains WORD (no frames).
+    let only = args
+        .iter()
+        .position(|a| a == "--only")
+        .map(|i| args[i + 1].clone());
     let (reps, rounds) = if quick { (2, 3) } else { (4, 5) };
 
     // Cold start: a fresh context (no pipeline in our cache; Mesa's disk cache may be warm).
@@ -102,7 +107,8 @@ fn main() {
     let mut frames = serde_json::Map::new();
     println!("\nframes (ms, median of {rounds}):");
     println!("agents         warp  swap_fusion         dmoe      decoder   total(wall)");
-    for agents in [1usize, 3, 5] {
+    let agent_counts: &[usize] = if only.is_some() { &[] } else { &[1, 3, 5] };
+    for &agents in agent_counts {
         let scene = with_agents(&base, agents);
         engine.run(&scene, RunOptions::default()).unwrap();
         let mut runs = Vec::new();
@@ -239,6 +245,9 @@ fn main() {
             flops: (l * c * hw * 8) as f64,
             bytes: 8.0 * (l * c * hw) as f64,
         });
+    }
+    if let Some(word) = &only {
+        table.retain(|r| r.name.contains(word.as_str()));
     }
     println!("\nkernels (median per dispatch):");
     println!(

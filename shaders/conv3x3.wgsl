@@ -5,7 +5,7 @@
 // heads (one fixed set, BatchNorm folded in at load).
 // With UPSAMPLE the input is the half-size map and is read as its nearest x2 upsampling, so the
 // decoder never stores the upsampled map.
-// Weights are laid out [in, ky, kx, out] so one vec4 load gives four output channels; one
+// Weights are laid out [ky, kx, in, out] so one vec4 load gives four output channels; one
 // invocation per (4 output channels, output pixel, weight set). Sets whose enable flag is zero
 // write zeros (padded DMoE slots).
 
@@ -23,7 +23,7 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;             // [C_in, h, w]
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, C_in, 3, 3, C_out/4]
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4]
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
 @group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
 @group(0) @binding(5) var<storage, read_write> out: array<f32>;     // [K, C_out, H, W]
@@ -58,7 +58,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             }
             let src = (u32(r) >> shift) * in_w + (u32(c) >> shift);
             for (var i = 0u; i < p.in_channels; i++) {
-                acc += x[i * in_area + src] * weights[wbase + (i * 9u + t) * c4 + o4];
+                acc += x[i * in_area + src] * weights[wbase + (t * p.in_channels + i) * c4 + o4];
             }
         }
     }

@@ -148,14 +148,14 @@ impl Engine {
             h,
             w,
         )?);
-        let fusion = SwapFusionGpu::new(&ctx, &config, &fusion_weights, &warped, &mask, &f_c)?;
+        let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &warped, &mask, &f_c)?;
         let dmoe = match &model.dmoe {
-            Some(w) => Some(DmoeGpu::new(&ctx, &config, &w, &warped, &cav, &f_c)?),
+            Some(w) => Some(DmoeGpu::new(&ctx, &config, w, &warped, &cav, &f_c)?),
             None => None,
         };
         let decoder_weights = &model.decoder;
         let fused_buffer = dmoe.as_ref().map_or(&f_c, |d| &d.fused);
-        let decoder = DecoderGpu::new(&ctx, &config, &decoder_weights, fused_buffer)?;
+        let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
         // Room for every output a frame can ask for, all at once.
         let mut readable: Vec<&wgpu::Buffer> = vec![&f_c, &warped, &mask, &decoder.logits];

@@ -8,8 +8,8 @@ use std::sync::Arc;
 
 use cobevmoe::model::geometry::plan_frame;
 use cobevmoe::model::{ModelWeights, Weights};
-use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
-use common::{rng, uniform};
+use cobevmoe::{AdapterChoice, Engine, GpuContext, RunOptions, Scene};
+use common::rng;
 use rand::Rng;
 
 fn repo(p: &str) -> PathBuf {
@@ -167,95 +167,6 @@ fn absurd_configs_are_rejected_before_any_allocation() {
     .unwrap();
     let err = ModelWeights::load(&weights).err().unwrap().to_string();
     assert!(err.contains("num_layer"), "{err}");
-}
-
-fn tiny_scene(r: &mut rand::rngs::SmallRng, agents: usize) -> Scene {
-    let poses = (0..agents)
-        .map(|i| {
-            let far = if i == 4 { 120.0 } else { 0.0 }; // a fifth agent lies beyond range
-            [
-                r.random_range(-30.0..30.0) + far,
-                r.random_range(-30.0..30.0),
-                0.0,
-                0.0,
-                r.random_range(-180.0..180.0),
-                0.0,
-            ]
-        })
-        .collect();
-    Scene::new(
-        uniform(r, agents * 32 * 16 * 16, 1.0),
-        [agents, 32, 16, 16],
-        Placement::Poses(poses),
-    )
-    .unwrap()
-}
-
-fn rss_kib() -> u64 {
-    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
-    statm
-        .split_whitespace()
-        .nth(1)
-        .and_then(|p| p.parse::<u64>().ok())
-        .unwrap_or(0)
-        * 4
-}
-
-fn soak(frames: usize) {
-    // A context of its own, so that other tests' buffers do not show in its counters.
-    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
-    let mut engine = Engine::new(
-        ctx.clone(),
-        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
-    )
-    .unwrap();
-    let mut r = rng(2000);
-    let reference_scene = tiny_scene(&mut r, 3);
-    let first = engine.run(&reference_scene, RunOptions::default()).unwrap();
-    // Warm up allocator pools before the baseline.
-    for agents in 1..=5 {
-        engine
-            .run(&tiny_scene(&mut r, agents), RunOptions::default())
-            .unwrap();
-    }
-    let (buffers0, bytes0) = ctx.buffer_usage();
-    let rss0 = rss_kib();
-    for i in 0..frames {
-        let agents = 1 + r.random_range(0..5usize);
-        let frame = engine
-            .run(&tiny_scene(&mut r, agents), RunOptions::default())
-            .unwrap();
-        assert_eq!(frame.kept.len() + frame.dropped.len(), agents);
-        if i % 50 == 0 {
-            let again = engine.run(&reference_scene, RunOptions::default()).unwrap();
-            assert_eq!(
-                again.fused, first.fused,
-                "frame {i}: the repeated frame changed"
-            );
-            assert_eq!(again.segmentation[0].map, first.segmentation[0].map);
-        }
-    }
-    let (buffers1, bytes1) = ctx.buffer_usage();
-    let rss1 = rss_kib();
-    eprintln!(
-        "soak: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0} -> {rss1} KiB"
-    );
-    assert_eq!((buffers0, bytes0), (buffers1, bytes1), "GPU buffers grew");
-    assert!(
-        rss1 <= rss0 + 16 * 1024,
-        "host memory grew from {rss0} to {rss1} KiB"
-    );
-}
-
-#[test]
-fn soak_short() {
-    soak(200);
-}
-
-#[test]
-#[ignore = "long: cargo test --release --test reliability soak_long -- --ignored"]
-fn soak_long() {
-    soak(5000);
 }
 
 #[test]

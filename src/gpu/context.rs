@@ -231,6 +231,15 @@ impl GpuContext {
         self.features.contains(wgpu::Features::SUBGROUP)
     }
 
+    /// The subgroup size to specialise subgroup kernels for, where those are the fast path: a
+    /// software adapter (where loads are costly and shuffles cheap) with subgroups of one fixed
+    /// size that divides 32. GPUs keep the tiled kernels, which win there.
+    pub fn fast_subgroup_size(&self) -> Option<u32> {
+        let (lo, hi) = (self.info.subgroup_min_size, self.info.subgroup_max_size);
+        let software = self.info.device_type == wgpu::DeviceType::Cpu;
+        (self.has_subgroups() && software && lo == hi && lo >= 4 && 32 % lo == 0).then_some(lo)
+    }
+
     pub fn has_timestamps(&self) -> bool {
         self.features.contains(wgpu::Features::TIMESTAMP_QUERY)
     }

@@ -4,6 +4,11 @@
 //! kernel needs at compile time (a head width that sizes a register array, the storage type of
 //! the weights) are written `{{NAME}}` and replaced here, and each distinct set of defines is one
 //! entry in the pipeline cache.
+//!
+//! One more directive, for kernels whose speed depends on registers: lines between
+//! `//#unroll VAR COUNT` and `//#end` are repeated COUNT times with `$VAR` replaced by 0, 1, ...
+//! Shader compilers (lavapipe's among them) keep a private array in registers only when every
+//! index is a constant; unrolled text guarantees that.
 
 use std::collections::BTreeMap;
 
@@ -26,6 +31,7 @@ macro_rules! shader {
 impl ShaderSource {
     pub const LAYER_NORM: ShaderSource = shader!("layer_norm");
     pub const GEMM: ShaderSource = shader!("gemm");
+    pub const GEMM_SUBGROUP: ShaderSource = shader!("gemm_subgroup");
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
@@ -35,6 +41,7 @@ impl ShaderSource {
     pub const GATE: ShaderSource = shader!("gate");
     pub const GATED_SUM: ShaderSource = shader!("gated_sum");
     pub const CONV3X3: ShaderSource = shader!("conv3x3");
+    pub const CONV3X3_SUBGROUP: ShaderSource = shader!("conv3x3_subgroup");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
     pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
 }
@@ -69,6 +76,7 @@ impl Defines {
         for (k, v) in &self.0 {
             text = text.replace(&format!("{{{{{k}}}}}"), v);
         }
+        let text = unroll(&text).map_err(|e| format!("shader '{}': {e}", source.name))?;
         if let Some(pos) = text.find("{{") {
             let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
             return Err(format!(
@@ -79,6 +87,46 @@ impl Defines {
         }
         Ok(text)
     }
+}
+
+/// Expand `//#unroll VAR COUNT` ... `//#end` blocks (not nested).
+fn unroll(text: &str) -> Result<String, String> {
+    if !text.contains("//#unroll") {
+        return Ok(text.to_string());
+    }
+    let mut out = String::with_capacity(text.len() * 2);
+    let mut lines = text.lines();
+    while let Some(line) = lines.next() {
+        let Some(spec) = line.trim().strip_prefix("//#unroll ") else {
+            out.push_str(line);
+            out.push('\n');
+            continue;
+        };
+        let mut parts = spec.split_whitespace();
+        let (Some(var), Some(count)) = (parts.next(), parts.next()) else {
+            return Err(format!("bad unroll directive '{line}'"));
+        };
+        let count: usize = count
+            .trim_end_matches('u')
+            .parse()
+            .map_err(|_| format!("unroll count '{count}' is not a number"))?;
+        let mut body = Vec::new();
+        loop {
+            match lines.next() {
+                Some(l) if l.trim() == "//#end" => break,
+                Some(l) => body.push(l),
+                None => return Err(format!("'{line}' has no //#end")),
+            }
+        }
+        let token = format!("${var}");
+        for i in 0..count {
+            for l in &body {
+                out.push_str(&l.replace(&token, &i.to_string()));
+                out.push('\n');
+            }
+        }
+    }
+    Ok(out)
 }
 
 #[cfg(test)]
@@ -98,6 +146,16 @@ mod tests {
             "const A: u32 = 4u; var<private> x: f32;"
         );
         assert_eq!(d.key(&SRC), "probe;A=4;T=f32");
+    }
+
+    #[test]
+    fn unroll_repeats_a_block_with_its_index() {
+        let src = ShaderSource {
+            name: "probe",
+            text: "a\n//#unroll I {{N}}\nx[$I] = $I;\n//#end\nb",
+        };
+        let text = Defines::new().set("N", 3).apply(&src).unwrap();
+        assert_eq!(text, "a\nx[0] = 0;\nx[1] = 1;\nx[2] = 2;\nb\n");
     }
 
     #[test]

@@ -51,7 +51,9 @@ struct Params {
 }
 
 /// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
-/// [K, C_in, 3, 3, C_out] (see [`kernel_layout`]); `bias` [C_out] read when `flags.bias`.
+/// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]); `bias` [C_out] read when `flags.bias`.
+/// Where subgroups are the fast path and C_in is a multiple of 4 this is an implicit GEMM
+/// (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3(
     ctx: &GpuContext,
@@ -83,12 +85,28 @@ pub fn conv3x3(
             _pad: [0; 2],
         },
     );
+    let buffers = [&params, x, weights, enabled, bias, out];
+    if let (Some(sg), true) = (
+        ctx.fast_subgroup_size(),
+        shape.in_channels.is_multiple_of(4),
+    ) {
+        let tiles_x = (shape.out_channels / 4).div_ceil(2 * sg as usize);
+        let tiles_y = (shape.height * shape.width).div_ceil(32);
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::CONV3X3_SUBGROUP,
+            &Defines::new().set("SG", sg).set("PER_LANE", 32 / sg),
+            &buffers,
+            [tiles_x as u32, tiles_y as u32, shape.sets as u32],
+        );
+    }
     Step::new(
         ctx,
         label,
         &ShaderSource::CONV3X3,
         &Defines::new(),
-        &[&params, x, weights, enabled, bias, out],
+        &buffers,
         [
             (shape.height * shape.width).div_ceil(64) as u32,
             (shape.out_channels / 4) as u32,
@@ -97,8 +115,10 @@ pub fn conv3x3(
     )
 }
 
-/// Where each weight of the kernel's (in, ky, kx, out_padded) layout comes from in PyTorch's
-/// (out, in, ky, kx): `index[new] = Some(old)`, `None` for a padding output channel.
+/// Where each weight of the kernels' (ky, kx, in, out_padded) layout comes from in PyTorch's
+/// (out, in, ky, kx): `index[new] = Some(old)`, `None` for a padding output channel. Tap-major,
+/// so that four consecutive input channels of one tap are four consecutive rows of the
+/// implicit GEMM's B.
 pub fn kernel_layout(
     in_channels: usize,
     out_channels: usize,
@@ -108,7 +128,7 @@ pub fn kernel_layout(
     for o in 0..out_channels {
         for i in 0..in_channels {
             for t in 0..9 {
-                index[(i * 9 + t) * out_padded + o] = Some((o * in_channels + i) * 9 + t);
+                index[(t * in_channels + i) * out_padded + o] = Some((o * in_channels + i) * 9 + t);
             }
         }
     }

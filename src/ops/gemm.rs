@@ -206,6 +206,20 @@ pub fn gemm(
     } else {
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
+    let buffers = [&params, a, &w.buffer, bias, c];
+    if let Some(sg) = ctx.fast_subgroup_size() {
+        // One subgroup per workgroup, 32 rows x 8 * SG columns each.
+        let groups_x = (w.n / 4).div_ceil(2 * sg as usize);
+        let groups_y = m.div_ceil(32);
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::GEMM_SUBGROUP,
+            &defines.set("SG", sg).set("PER_LANE", 32 / sg),
+            &buffers,
+            [groups_x as u32, groups_y as u32, 1],
+        );
+    }
     // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
     let groups_x = (w.n / 4).div_ceil(2).div_ceil(8);
     let groups_y = m.div_ceil(4).div_ceil(8);
@@ -214,7 +228,7 @@ pub fn gemm(
         label,
         &ShaderSource::GEMM,
         &defines,
-        &[&params, a, &w.buffer, bias, c],
+        &buffers,
         [groups_x as u32, groups_y as u32, 1],
     )
 }

@@ -1,0 +1,132 @@
+// 3x3 convolution as an implicit GEMM, for adapters where subgroup shuffles are cheap and loads
+// are not (lavapipe): C[pixel, out] = sum_k A[pixel, k] B[k, out] with k = (tap, in channel),
+// A read straight from the input map (zero padding, optional nearest x2 upsample of the input)
+// and B the weights in [ky, kx, in, out] order. Same contract and flags as conv3x3.wgsl; the
+// input channels are a multiple of 4.
+//
+// A workgroup is one subgroup of SG lanes and owns 32 output pixels x 8 * SG output channels;
+// each lane keeps 32 pixels x 8 channels in registers, loads four input channels of its share
+// of the pixels per step, and takes the other pixels' values by subgroupShuffle (the structure
+// of gemm_subgroup.wgsl). Register loops are unrolled so every index is a constant.
+
+const SG: u32 = {{SG}}u;
+const ROWS: u32 = 32u;
+const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
+
+struct Params {
+    sets: u32,
+    in_channels: u32,
+    out_channels: u32,
+    height: u32, // of the output
+    width: u32,
+    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input
+    flags: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;             // [C_in, h, w]
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4]
+@group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
+@group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
+@group(0) @binding(5) var<storage, read_write> out: array<f32>;     // [K, C_out, H, W]
+
+fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
+    var v = acc;
+    if (on && (p.flags & 2u) != 0u) {
+        v += bias[o4];
+    }
+    if ((p.flags & 4u) != 0u) {
+        v = max(v, vec4<f32>(0.0));
+    }
+    let obase = (k * p.out_channels + o4 * 4u) * area + pixel;
+    for (var e = 0u; e < 4u; e++) {
+        var s = v[e];
+        if ((p.flags & 1u) != 0u) {
+            s += x[(o4 * 4u + e) * area + pixel];
+        }
+        out[obase + e * area] = s;
+    }
+}
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let area = p.height * p.width;
+    let c4 = p.out_channels / 4u;
+    let up = (p.flags & 8u) != 0u;
+    let shift = select(0u, 1u, up);
+    let in_w = p.width >> shift;
+    let in_area = (p.height >> shift) * in_w;
+    let pix0 = wg.y * ROWS;
+    let k = wg.z;
+    let col0 = (wg.x * SG + lane) * 2u;
+    let cl0 = min(col0, c4 - 1u);
+    let cl1 = min(col0 + 1u, c4 - 1u);
+    let on = enabled[k] != 0.0;
+
+    // This lane's share of the tile's pixels, clamped into the map.
+    var my_row: array<i32, PER_LANE>;
+    var my_col: array<i32, PER_LANE>;
+    //#unroll J {{PER_LANE}}
+    {
+        let px = min(pix0 + lane + $Ju * SG, area - 1u);
+        my_row[$J] = i32(px / p.width);
+        my_col[$J] = i32(px % p.width);
+    }
+    //#end
+
+    var acc: array<array<vec4<f32>, 2>, ROWS>;
+    if (on) {
+        let wbase = k * 9u * p.in_channels * c4;
+        for (var t = 0u; t < 9u; t++) {
+            let dy = i32(t / 3u) - 1;
+            let dx = i32(t % 3u) - 1;
+            var src: array<u32, PER_LANE>;
+            var inside: array<bool, PER_LANE>;
+            //#unroll J {{PER_LANE}}
+            {
+                let r = my_row[$J] + dy;
+                let c = my_col[$J] + dx;
+                inside[$J] = r >= 0 && r < i32(p.height) && c >= 0 && c < i32(p.width);
+                src[$J] = select(0u, (u32(max(r, 0)) >> shift) * in_w + (u32(max(c, 0)) >> shift), inside[$J]);
+            }
+            //#end
+            for (var i = 0u; i < p.in_channels; i += 4u) {
+                var mine: array<vec4<f32>, PER_LANE>;
+                //#unroll J {{PER_LANE}}
+                if (inside[$J]) {
+                    let s = src[$J] + i * in_area;
+                    mine[$J] = vec4<f32>(x[s], x[s + in_area], x[s + 2u * in_area], x[s + 3u * in_area]);
+                }
+                //#end
+                let kr = wbase + (t * p.in_channels + i) * c4;
+                let b00 = weights[kr + cl0];
+                let b01 = weights[kr + c4 + cl0];
+                let b02 = weights[kr + 2u * c4 + cl0];
+                let b03 = weights[kr + 3u * c4 + cl0];
+                let b10 = weights[kr + cl1];
+                let b11 = weights[kr + c4 + cl1];
+                let b12 = weights[kr + 2u * c4 + cl1];
+                let b13 = weights[kr + 3u * c4 + cl1];
+                //#unroll R 32
+                {
+                    let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
+                    acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
+                    acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+                }
+                //#end
+            }
+        }
+    }
+    //#unroll R 32
+    if (pix0 + $Ru < area) {
+        if (col0 < c4) {
+            finish(acc[$R][0], col0, pix0 + $Ru, area, k, on);
+        }
+        if (col0 + 1u < c4) {
+            finish(acc[$R][1], col0 + 1u, pix0 + $Ru, area, k, on);
+        }
+    }
+    //#end
+}

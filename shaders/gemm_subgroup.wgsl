@@ -1,0 +1,105 @@
+// C[M, N] = A[M, K] B[K, N] + epilogue, for adapters whose loads are expensive and whose
+// subgroup shuffles are register moves (lavapipe: every storage load is a per-lane loop there).
+//
+// A workgroup is one subgroup of SG lanes and owns a 32-row x (8 * SG)-column tile of C. Each
+// lane keeps 32 rows x 8 columns in registers. Per four steps of K, a lane loads 32 / SG vec4s
+// of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes each
+// row's A values from the lane that loaded them with subgroupShuffle. ~85 FMAs per vec4 loaded.
+// Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.
+// Same epilogue flags as gemm.wgsl. K and N are multiples of 4; M is arbitrary. Needs the
+// SUBGROUP feature (naga takes the subgroup builtins without an enable directive).
+{{ENABLE_F16}}
+
+const SG: u32 = {{SG}}u;
+const ROWS: u32 = 32u;
+const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    flags: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<{{W}}>>;
+@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
+
+fn erf_approx(x: vec4<f32>) -> vec4<f32> {
+    let s = sign(x);
+    let ax = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * ax);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return s * (1.0 - poly * exp(-ax * ax));
+}
+
+fn epilogue(v_in: vec4<f32>, col: u32, idx: u32) -> vec4<f32> {
+    var v = v_in;
+    if ((p.flags & 1u) != 0u) {
+        v += bias[col];
+    }
+    if ((p.flags & 2u) != 0u) {
+        v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
+    }
+    if ((p.flags & 8u) != 0u) {
+        v = max(v, vec4<f32>(0.0));
+    }
+    if ((p.flags & 16u) != 0u) {
+        v = 1.0 / (1.0 + exp(-v));
+    }
+    if ((p.flags & 4u) != 0u) {
+        v += c[idx];
+    }
+    return v;
+}
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let n4 = p.n / 4u;
+    let k4 = p.k / 4u;
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x * SG + lane) * 2u;
+    // Lanes past the edge clamp their loads and skip their stores, but keep shuffling.
+    let cl0 = min(col0, n4 - 1u);
+    let cl1 = min(col0 + 1u, n4 - 1u);
+    var my_rows: array<u32, PER_LANE>;
+    //#unroll J {{PER_LANE}}
+    my_rows[$J] = min(row0 + lane + $Ju * SG, p.m - 1u) * k4;
+    //#end
+    var acc: array<array<vec4<f32>, 2>, ROWS>;
+    for (var kk = 0u; kk < k4; kk++) {
+        var mine: array<vec4<f32>, PER_LANE>;
+        //#unroll J {{PER_LANE}}
+        mine[$J] = a[my_rows[$J] + kk];
+        //#end
+        let k0 = kk * 4u * n4;
+        let b00 = vec4<f32>(b[k0 + cl0]);
+        let b01 = vec4<f32>(b[k0 + n4 + cl0]);
+        let b02 = vec4<f32>(b[k0 + 2u * n4 + cl0]);
+        let b03 = vec4<f32>(b[k0 + 3u * n4 + cl0]);
+        let b10 = vec4<f32>(b[k0 + cl1]);
+        let b11 = vec4<f32>(b[k0 + n4 + cl1]);
+        let b12 = vec4<f32>(b[k0 + 2u * n4 + cl1]);
+        let b13 = vec4<f32>(b[k0 + 3u * n4 + cl1]);
+        //#unroll R 32
+        {
+            let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
+            acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
+            acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+        }
+        //#end
+    }
+    //#unroll R 32
+    if (row0 + $Ru < p.m) {
+        let base = (row0 + $Ru) * n4;
+        if (col0 < n4) {
+            c[base + col0] = epilogue(acc[$R][0], col0, base + col0);
+        }
+        if (col0 + 1u < n4) {
+            c[base + col0 + 1u] = epilogue(acc[$R][1], col0 + 1u, base + col0 + 1u);
+        }
+    }
+    //#end
+}
