@@ -33,6 +33,7 @@ impl ShaderSource {
     pub const GEMM: ShaderSource = shader!("gemm");
     pub const GEMM_SUBGROUP: ShaderSource = shader!("gemm_subgroup");
     pub const ATTENTION: ShaderSource = shader!("attention");
+    pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
     pub const WARP: ShaderSource = shader!("warp");

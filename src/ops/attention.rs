@@ -104,12 +104,29 @@ pub fn attention(
             scale: (shape.dim_head as f32).powf(-0.5),
         },
     );
+    let buffers = [&params, qkv, mask, table, out];
+    let dh4 = shape.dim_head / 4;
+    if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| dh4 <= sg as usize) {
+        // One subgroup of queries per workgroup, sharing every key's loads.
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::ATTENTION_SUBGROUP,
+            &Defines::new().set("DH4", dh4).set("SG", sg),
+            &buffers,
+            [
+                shape.tokens_per_group().div_ceil(sg as usize) as u32,
+                shape.heads as u32,
+                shape.groups() as u32,
+            ],
+        );
+    }
     Step::new(
         ctx,
         label,
         &ShaderSource::ATTENTION,
-        &Defines::new().set("DH4", shape.dim_head / 4),
-        &[&params, qkv, mask, table, out],
+        &Defines::new().set("DH4", dh4),
+        &buffers,
         [
             shape.tokens_per_group().div_ceil(64) as u32,
             shape.heads as u32,
