@@ -77,31 +77,47 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var run_max = -3.0e38;
     var run_sum = 0.0;
     var acc: array<vec4<f32>, DH4>;
-    for (var tk = 0u; tk < tokens; tk++) {
-        let row_k = token_row(group, tk);
-        if (mask[row_k] == 0.0) {
-            continue;
+    // Keys in (l, w1, w2) order, their map rows and bias indices stepped without divisions.
+    let gx = group / (p.width / ws);
+    let gy = group % (p.width / ws);
+    var r0 = gx * ws;
+    var dr = 1u;
+    var c0 = gy * ws;
+    var dc = 1u;
+    if (p.grid_mode != 0u) {
+        r0 = gx;
+        dr = p.height / ws;
+        c0 = gy;
+        dc = p.width / ws;
+    }
+    for (var lk = 0u; lk < p.agents; lk++) {
+        let slot_base = lk * p.height * p.width;
+        let rel_l = (lq - i32(lk) + il - 1) * span * span;
+        for (var w1k = 0u; w1k < ws; w1k++) {
+            let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;
+            let rel_lw1 = rel_l + (w1q - i32(w1k) + iws - 1) * span + w2q + iws - 1;
+            for (var w2k = 0u; w2k < ws; w2k++) {
+                let row_k = row_base + w2k * dc;
+                if (mask[row_k] == 0.0) {
+                    continue;
+                }
+                let kbase = row_k * stride + c4 + head * DH4;
+                var s = 0.0;
+                for (var d = 0u; d < DH4; d++) {
+                    s += dot(q[d], qkv[kbase + d]);
+                }
+                s += table[u32(rel_lw1 - i32(w2k)) * p.heads + head];
+                let new_max = max(run_max, s);
+                let correction = exp(run_max - new_max);
+                let weight = exp(s - new_max);
+                run_sum = run_sum * correction + weight;
+                let vbase = kbase + c4;
+                for (var d = 0u; d < DH4; d++) {
+                    acc[d] = acc[d] * correction + weight * qkv[vbase + d];
+                }
+                run_max = new_max;
+            }
         }
-        let kbase = row_k * stride + c4 + head * DH4;
-        var s = 0.0;
-        for (var d = 0u; d < DH4; d++) {
-            s += dot(q[d], qkv[kbase + d]);
-        }
-        let lk = i32(tk / area);
-        let w1k = i32((tk % area) / ws);
-        let w2k = i32(tk % ws);
-        let rel = (lq - lk + il - 1) * span * span + (w1q - w1k + iws - 1) * span + (w2q - w2k + iws - 1);
-        s += table[u32(rel) * p.heads + head];
-
-        let new_max = max(run_max, s);
-        let correction = exp(run_max - new_max);
-        let weight = exp(s - new_max);
-        run_sum = run_sum * correction + weight;
-        let vbase = kbase + c4;
-        for (var d = 0u; d < DH4; d++) {
-            acc[d] = acc[d] * correction + weight * qkv[vbase + d];
-        }
-        run_max = new_max;
     }
     // A row with every key masked cannot happen (the ego's cells are always unmasked); write
     // zeros rather than NaN if a caller's mask breaks that rule.
