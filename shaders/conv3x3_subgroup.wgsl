@@ -4,14 +4,16 @@
 // and B the weights in [ky, kx, in, out] order. Same contract and flags as conv3x3.wgsl; the
 // input channels are a multiple of 4.
 //
-// A workgroup is one subgroup of SG lanes and owns 32 output pixels x 8 * SG output channels;
-// each lane keeps 32 pixels x 8 channels in registers, loads four input channels of its share
+// A workgroup is one subgroup of SG lanes and owns 32 output pixels x 4 * COLS * SG output
+// channels; each lane keeps 32 pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
+// with few channels, where wider tiles would leave lanes idle), loads four input channels of its share
 // of the pixels per step, and takes the other pixels' values by subgroupShuffle (the structure
 // of gemm_subgroup.wgsl). Register loops are unrolled so every index is a constant.
 
 const SG: u32 = {{SG}}u;
 const ROWS: u32 = 32u;
 const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
+const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
 struct Params {
     sets: u32,
@@ -60,9 +62,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let in_area = (p.height >> shift) * in_w;
     let pix0 = wg.y * ROWS;
     let k = wg.z;
-    let col0 = (wg.x * SG + lane) * 2u;
+    let col0 = (wg.x * SG + lane) * COLS;
     let cl0 = min(col0, c4 - 1u);
-    let cl1 = min(col0 + 1u, c4 - 1u);
+    let cl1 = min(col0 + COLS - 1u, c4 - 1u);
     let on = enabled[k] != 0.0;
 
     // This lane's share of the tile's pixels, clamped into the map.
@@ -113,7 +115,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 {
                     let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
                     acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
-                    acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+                    if (COLS == 2u) {
+                        acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+                    }
                 }
                 //#end
             }
@@ -124,7 +128,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         if (col0 < c4) {
             finish(acc[$R][0], col0, pix0 + $Ru, area, k, on);
         }
-        if (col0 + 1u < c4) {
+        if (COLS == 2u && col0 + 1u < c4) {
             finish(acc[$R][1], col0 + 1u, pix0 + $Ru, area, k, on);
         }
     }

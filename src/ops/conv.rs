@@ -90,13 +90,22 @@ pub fn conv3x3(
         ctx.fast_subgroup_size(),
         shape.in_channels.is_multiple_of(4),
     ) {
-        let tiles_x = (shape.out_channels / 4).div_ceil(2 * sg as usize);
+        // Two vec4 columns per lane, or one where the map has too few channels to fill them.
+        let cols = if shape.out_channels / 4 >= 2 * sg as usize {
+            2
+        } else {
+            1
+        };
+        let tiles_x = (shape.out_channels / 4).div_ceil(cols * sg as usize);
         let tiles_y = (shape.height * shape.width).div_ceil(32);
         return Step::new(
             ctx,
             label,
             &ShaderSource::CONV3X3_SUBGROUP,
-            &Defines::new().set("SG", sg).set("PER_LANE", 32 / sg),
+            &Defines::new()
+                .set("SG", sg)
+                .set("PER_LANE", 32 / sg)
+                .set("COLS", cols),
             &buffers,
             [tiles_x as u32, tiles_y as u32, shape.sets as u32],
         );

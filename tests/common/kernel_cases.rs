@@ -451,9 +451,9 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     let mut r = rng(90);
     // 5 out (padded to 8, like the segmentation heads), 10 x 12 output from a 5 x 6 input; 6 in
     // takes the direct kernel everywhere, 8 and 36 the implicit GEMM where subgroups are fast
-    // (36 out: more than one tile of channels on an 8-lane subgroup).
+    // (36 out: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile).
     let (h, w) = (10, 12);
-    for (ci, co, upsample) in [(6, 5, false), (6, 5, true), (8, 5, false), (8, 5, true), (8, 36, true)] {
+    for (ci, co, upsample) in [(6, 5, false), (6, 5, true), (8, 5, false), (8, 5, true), (8, 36, true), (12, 72, true)] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
         let torch_w = uniform(&mut r, co * ci * 9, 0.4);
