@@ -5,10 +5,11 @@
 // A workgroup is one subgroup: SG queries of one (group, head). The key loop is the same for
 // every lane, so each key's k and v are loaded once per subgroup - lane d loads vec4 d of them
 // (d < dim_head / 4 <= SG) - and every lane takes the pieces by subgroupShuffle: two vec4
-// loads per key per lane instead of 2 * dim_head / 4. Register loops are unrolled.
+// loads per key per lane instead of 2 * dim_head / 4, shared by the lane's QPL queries.
 
 const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
 const SG: u32 = {{SG}}u;
+const QPL: u32 = 2u; // queries per lane (the key loop below is written out for two)
 
 struct Params {
     agents: u32,
@@ -55,28 +56,41 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let tokens = p.agents * area;
     let head = wg.y;
     let group = wg.z;
-    // Lanes past the last query compute a copy of it (they must keep shuffling) and store nothing.
-    let tq_raw = wg.x * SG + lane;
-    let tq = min(tq_raw, tokens - 1u);
     let c4 = p.channels / 4u;
     let stride = 3u * c4;
-    let row_q = token_row(group, tq);
-    var q: array<vec4<f32>, DH4>;
-    //#unroll D {{DH4}}
-    q[$D] = qkv[row_q * stride + head * DH4 + $Du] * p.scale;
-    //#end
-    let lq = i32(tq / area);
-    let w1q = i32((tq % area) / ws);
-    let w2q = i32(tq % ws);
     let span = i32(2u * ws - 1u);
     let iws = i32(ws);
     let il = i32(p.agents);
     let piece = lane % DH4;
 
-    var run_max = -3.0e38;
-    var run_sum = 0.0;
-    var acc: array<vec4<f32>, DH4>;
-    // Keys in (l, w1, w2) order, their map rows and bias indices stepped without divisions.
+    // QPL queries per lane (lane + SG * j): each key's loads and shuffles serve them all. Lanes
+    // past the last query compute a copy of it (they must keep shuffling) and store nothing.
+    var tq_raw: array<u32, QPL>;
+    var row_q: array<u32, QPL>;
+    var rel_q: array<i32, QPL>; // the query's part of the bias index
+    var q: array<array<vec4<f32>, DH4>, QPL>;
+    //#unroll J 2
+    {
+        tq_raw[$J] = wg.x * SG * QPL + $Ju * SG + lane;
+        let tq = min(tq_raw[$J], tokens - 1u);
+        row_q[$J] = token_row(group, tq);
+        rel_q[$J] = (i32(tq / area) + il - 1) * span * span + (i32((tq % area) / ws) + iws - 1) * span + i32(tq % ws) + iws - 1;
+    }
+    //#end
+    let qbase0 = row_q[0] * stride + head * DH4;
+    let qbase1 = row_q[1] * stride + head * DH4;
+    //#unroll D {{DH4}}
+    q[0][$D] = qkv[qbase0 + $Du] * p.scale;
+    q[1][$D] = qkv[qbase1 + $Du] * p.scale;
+    //#end
+
+    var run_max: array<f32, QPL>;
+    var run_sum: array<f32, QPL>;
+    var acc: array<array<vec4<f32>, DH4>, QPL>;
+    //#unroll J 2
+    run_max[$J] = -3.0e38;
+    //#end
+    // Keys in (l, w1, w2) order, their map rows and bias offsets stepped without divisions.
     let gx = group / (p.width / ws);
     let gy = group % (p.width / ws);
     var r0 = gx * ws;
@@ -91,10 +105,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     }
     for (var lk = 0u; lk < p.agents; lk++) {
         let slot_base = lk * p.height * p.width;
-        let rel_l = (lq - i32(lk) + il - 1) * span * span;
         for (var w1k = 0u; w1k < ws; w1k++) {
             let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;
-            let rel_lw1 = rel_l + (w1q - i32(w1k) + iws - 1) * span + w2q + iws - 1;
+            let rel_k1 = i32(lk) * span * span + i32(w1k) * span;
             for (var w2k = 0u; w2k < ws; w2k++) {
                 let row_k = row_base + w2k * dc;
                 if (mask[row_k] == 0.0) {
@@ -103,26 +116,53 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let kbase = row_k * stride + c4 + head * DH4;
                 let kpiece = qkv[kbase + piece];
                 let vpiece = qkv[kbase + c4 + piece];
-                var s = 0.0;
+                var kd: array<vec4<f32>, DH4>;
+                var vd: array<vec4<f32>, DH4>;
                 //#unroll D {{DH4}}
-                s += dot(q[$D], subgroupShuffle(kpiece, $Du));
+                kd[$D] = subgroupShuffle(kpiece, $Du);
+                vd[$D] = subgroupShuffle(vpiece, $Du);
                 //#end
-                s += table[u32(rel_lw1 - i32(w2k)) * p.heads + head];
-                let new_max = max(run_max, s);
-                let correction = exp(run_max - new_max);
-                let weight = exp(s - new_max);
-                run_sum = run_sum * correction + weight;
-                //#unroll D {{DH4}}
-                acc[$D] = acc[$D] * correction + weight * subgroupShuffle(vpiece, $Du);
-                //#end
-                run_max = new_max;
+                let rel_k = rel_k1 + i32(w2k);
+                // One block per query of the lane (QPL = 2), so that every index stays constant.
+                {
+                    var s = table[u32(rel_q[0] - rel_k) * p.heads + head];
+                    //#unroll D {{DH4}}
+                    s += dot(q[0][$D], kd[$D]);
+                    //#end
+                    let new_max = max(run_max[0], s);
+                    let correction = exp(run_max[0] - new_max);
+                    let weight = exp(s - new_max);
+                    run_sum[0] = run_sum[0] * correction + weight;
+                    //#unroll D {{DH4}}
+                    acc[0][$D] = acc[0][$D] * correction + weight * vd[$D];
+                    //#end
+                    run_max[0] = new_max;
+                }
+                {
+                    var s = table[u32(rel_q[1] - rel_k) * p.heads + head];
+                    //#unroll D {{DH4}}
+                    s += dot(q[1][$D], kd[$D]);
+                    //#end
+                    let new_max = max(run_max[1], s);
+                    let correction = exp(run_max[1] - new_max);
+                    let weight = exp(s - new_max);
+                    run_sum[1] = run_sum[1] * correction + weight;
+                    //#unroll D {{DH4}}
+                    acc[1][$D] = acc[1][$D] * correction + weight * vd[$D];
+                    //#end
+                    run_max[1] = new_max;
+                }
             }
         }
     }
-    if (tq_raw < tokens) {
-        let inv = select(0.0, 1.0 / run_sum, run_sum > 0.0);
-        //#unroll D {{DH4}}
-        out[row_q * c4 + head * DH4 + $Du] = acc[$D] * inv;
-        //#end
+    let inv0 = select(0.0, 1.0 / run_sum[0], run_sum[0] > 0.0);
+    let inv1 = select(0.0, 1.0 / run_sum[1], run_sum[1] > 0.0);
+    //#unroll D {{DH4}}
+    if (tq_raw[0] < tokens) {
+        out[row_q[0] * c4 + head * DH4 + $Du] = acc[0][$D] * inv0;
     }
+    if (tq_raw[1] < tokens) {
+        out[row_q[1] * c4 + head * DH4 + $Du] = acc[1][$D] * inv1;
+    }
+    //#end
 }

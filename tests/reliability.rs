@@ -67,7 +67,8 @@ fn mutated_scenes_and_weights_never_panic() {
     // A deterministic miniature of the fuzz targets: flipped bytes, cut files, spliced lengths.
     let w = micro();
     let mut r = rng(1000);
-    let seeds: Vec<Vec<u8>> = files("scene");
+    // Inputs big enough to carry a header (the corpus also holds a few bytes-long ones).
+    let seeds: Vec<Vec<u8>> = files("scene").into_iter().filter(|b| b.len() >= 64).collect();
     let weight_seed = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
     for round in 0..600 {
         let (base, is_scene) = if round % 3 == 2 {

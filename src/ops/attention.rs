@@ -67,6 +67,10 @@ impl AttentionShape {
     }
 }
 
+/// Queries each lane of the subgroup kernel carries, sharing every key's loads and shuffles
+/// (fixed in `attention_subgroup.wgsl`).
+const QUERIES_PER_LANE: usize = 2;
+
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
 struct Params {
@@ -115,7 +119,9 @@ pub fn attention(
             &Defines::new().set("DH4", dh4).set("SG", sg),
             &buffers,
             [
-                shape.tokens_per_group().div_ceil(sg as usize) as u32,
+                shape
+                    .tokens_per_group()
+                    .div_ceil(QUERIES_PER_LANE * sg as usize) as u32,
                 shape.heads as u32,
                 shape.groups() as u32,
             ],
