@@ -10,6 +10,10 @@
 const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
 const SG: u32 = {{SG}}u;
 const QPL: u32 = 2u; // queries per lane (the key loop below is written out for two)
+// When the window is SG wide and the tiles hold whole rows of queries, lane i's query sits in
+// column i of its window row, so the bias a key needs in each lane is one of 2 ws - 1 values
+// along a table row: two loads per key row, then shuffles, instead of one gather per key.
+const BIAS_SHUFFLE: bool = {{BIAS_SHUFFLE}};
 
 struct Params {
     agents: u32,
@@ -108,6 +112,15 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         for (var w1k = 0u; w1k < ws; w1k++) {
             let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;
             let rel_k1 = i32(lk) * span * span + i32(w1k) * span;
+            let top = i32(arrayLength(&table) / p.heads) - 1;
+            var lo: array<f32, QPL>;
+            var hi: array<f32, QPL>;
+            if (BIAS_SHUFFLE) {
+                //#unroll J 2
+                lo[$J] = table[u32(clamp(rel_q[$J] - rel_k1 - iws + 1, 0, top)) * p.heads + head];
+                hi[$J] = table[u32(clamp(rel_q[$J] - rel_k1 + 1, 0, top)) * p.heads + head];
+                //#end
+            }
             for (var w2k = 0u; w2k < ws; w2k++) {
                 let row_k = row_base + w2k * dc;
                 if (mask[row_k] == 0.0) {
@@ -125,7 +138,15 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let rel_k = rel_k1 + i32(w2k);
                 // One block per query of the lane (QPL = 2), so that every index stays constant.
                 {
-                    var s = table[u32(rel_q[0] - rel_k) * p.heads + head];
+                    var s: f32;
+                    if (BIAS_SHUFFLE) {
+                        let e = i32(lane) - i32(w2k);
+                        let from_lo = subgroupShuffle(lo[0], u32(clamp(e + iws - 1, 0, iws - 1)));
+                        let from_hi = subgroupShuffle(hi[0], u32(clamp(e - 1, 0, iws - 1)));
+                        s = select(from_hi, from_lo, e <= 0);
+                    } else {
+                        s = table[u32(rel_q[0] - rel_k) * p.heads + head];
+                    }
                     //#unroll D {{DH4}}
                     s += dot(q[0][$D], kd[$D]);
                     //#end
@@ -139,7 +160,15 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     run_max[0] = new_max;
                 }
                 {
-                    var s = table[u32(rel_q[1] - rel_k) * p.heads + head];
+                    var s: f32;
+                    if (BIAS_SHUFFLE) {
+                        let e = i32(lane) - i32(w2k);
+                        let from_lo = subgroupShuffle(lo[1], u32(clamp(e + iws - 1, 0, iws - 1)));
+                        let from_hi = subgroupShuffle(hi[1], u32(clamp(e - 1, 0, iws - 1)));
+                        s = select(from_hi, from_lo, e <= 0);
+                    } else {
+                        s = table[u32(rel_q[1] - rel_k) * p.heads + head];
+                    }
                     //#unroll D {{DH4}}
                     s += dot(q[1][$D], kd[$D]);
                     //#end

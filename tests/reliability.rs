@@ -68,7 +68,10 @@ fn mutated_scenes_and_weights_never_panic() {
     let w = micro();
     let mut r = rng(1000);
     // Inputs big enough to carry a header (the corpus also holds a few bytes-long ones).
-    let seeds: Vec<Vec<u8>> = files("scene").into_iter().filter(|b| b.len() >= 64).collect();
+    let seeds: Vec<Vec<u8>> = files("scene")
+        .into_iter()
+        .filter(|b| b.len() >= 64)
+        .collect();
     let weight_seed = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
     for round in 0..600 {
         let (base, is_scene) = if round % 3 == 2 {

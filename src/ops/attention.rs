@@ -116,7 +116,11 @@ pub fn attention(
             ctx,
             label,
             &ShaderSource::ATTENTION_SUBGROUP,
-            &Defines::new().set("DH4", dh4).set("SG", sg),
+            &Defines::new().set("DH4", dh4).set("SG", sg).set(
+                "BIAS_SHUFFLE",
+                shape.window == sg as usize
+                    && shape.tokens_per_group() % (QUERIES_PER_LANE * sg as usize) == 0,
+            ),
             &buffers,
             [
                 shape

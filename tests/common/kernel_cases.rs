@@ -173,8 +173,6 @@ fn gemm_with_f16_weights() {
 }
 
 fn check_attention(partition: Partition, real: usize, seed: u64) {
-    let ctx = ctx();
-    let mut r = rng(seed);
     let shape = AttentionShape {
         agents: 5,
         height: 8,
@@ -184,6 +182,13 @@ fn check_attention(partition: Partition, real: usize, seed: u64) {
         dim_head: 8,
         partition,
     };
+    check_attention_shape(shape, real, seed);
+}
+
+fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
+    let ctx = ctx();
+    let mut r = rng(seed);
+    let partition = shape.partition;
     let rows = shape.agents * shape.height * shape.width;
     let c = shape.channels();
     let qkv = uniform(&mut r, rows * 3 * c, 2.0);
@@ -204,6 +209,16 @@ fn check_attention(partition: Partition, real: usize, seed: u64) {
         &want,
         1e-4,
     );
+}
+
+#[test]
+fn attention_with_windows_as_wide_as_a_subgroup() {
+    // Window 8 (the OPV2V one) and 32 channels: on 8-lane subgroups this takes the kernel's
+    // shuffled-bias path, and a 16 x 16 map gives more than one window per side.
+    for (partition, real, seed) in [(Partition::Window, 2, 60), (Partition::Grid, 3, 61)] {
+        let shape = AttentionShape { agents: 3, height: 16, width: 16, window: 8, heads: 2, dim_head: 16, partition };
+        check_attention_shape(shape, real, seed);
+    }
 }
 
 #[test]
