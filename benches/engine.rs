@@ -201,6 +201,7 @@ fn main() {
             true,
         ),
         ("dmoe expert conv 128->128 at 32x32", 128, 128, 32, false),
+        ("heads conv 32->8 (5 classes) at 256x256", 32, 8, 256, false),
     ] {
         let in_side = if up { side / 2 } else { side };
         let (x, w, b, out) = (
@@ -231,6 +232,19 @@ fn main() {
             seconds: s,
             flops: 2.0 * (cin * cout * 9 * side * side) as f64,
             bytes: 4.0 * (cin * in_side * in_side + cin * cout * 9 + cout * side * side) as f64,
+        });
+    }
+    {
+        let (x, g, b, y) = (zeros(rows * c), zeros(c), zeros(c), zeros(rows * c));
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            cobevmoe::ops::layer_norm::layer_norm(&ctx, "ln", &x, &g, &b, &y, rows, c, 1e-5)
+                .unwrap()
+        });
+        table.push(Row {
+            name: format!("layer_norm {rows}x{c}"),
+            seconds: s,
+            flops: (rows * c * 8) as f64,
+            bytes: 8.0 * (rows * c) as f64,
         });
     }
     {

@@ -119,7 +119,9 @@ pub fn attention(
             &Defines::new().set("DH4", dh4).set("SG", sg).set(
                 "BIAS_SHUFFLE",
                 shape.window == sg as usize
-                    && shape.tokens_per_group() % (QUERIES_PER_LANE * sg as usize) == 0,
+                    && shape
+                        .tokens_per_group()
+                        .is_multiple_of(QUERIES_PER_LANE * sg as usize),
             ),
             &buffers,
             [
