@@ -172,8 +172,9 @@ fn main() {
         let mask = ctx.storage_from("mask", &mask);
         let shape = attention_shape(&cfg, Partition::Window);
         let table_b = zeros(shape.table_rows() * shape.heads);
+        let slots = ctx.storage_from("key_slots", &[real as u32]);
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            attention(&ctx, "a", &shape, &qkv, &mask, &table_b, &att_out).unwrap()
+            attention(&ctx, "a", &shape, &qkv, &mask, &slots, &table_b, &att_out).unwrap()
         });
         let keys = (real * shape.window * shape.window) as f64;
         let flops = (shape.heads * rows) as f64 * keys * shape.dim_head as f64 * 4.0;

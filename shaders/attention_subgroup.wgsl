@@ -31,6 +31,8 @@ struct Params {
 @group(0) @binding(2) var<storage, read> mask: array<f32>;
 @group(0) @binding(3) var<storage, read> table: array<f32>;
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+// Keys live only in slots 0 .. key_slots[0] (written per frame; the mask is zero beyond).
+@group(0) @binding(5) var<storage, read> key_slots: array<u32>;
 
 fn token_row(g: u32, t: u32) -> u32 {
     let ws = p.window;
@@ -107,7 +109,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         c0 = gy;
         dc = p.width / ws;
     }
-    for (var lk = 0u; lk < p.agents; lk++) {
+    let key_agents = min(p.agents, key_slots[0]);
+    for (var lk = 0u; lk < key_agents; lk++) {
         let slot_base = lk * p.height * p.width;
         for (var w1k = 0u; w1k < ws; w1k++) {
             let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;

@@ -89,6 +89,8 @@ pub struct Engine {
     /// SwapFusion's inputs: aligned maps [L, C, H, W] and mask [L, H, W].
     warped: wgpu::Buffer,
     mask: wgpu::Buffer,
+    /// How many leading slots hold agents (one u32): attention stops its key loops there.
+    key_slots: wgpu::Buffer,
     f_c: wgpu::Buffer,
     readback: wgpu::Buffer,
     /// STTF warp and ROI mask.
@@ -125,6 +127,7 @@ impl Engine {
         let cav = ctx.storage("frame.cav", (l * 4) as u64);
         let warped = ctx.storage("frame.warped", map_bytes);
         let mask = ctx.storage("frame.mask", mask_bytes);
+        let key_slots = ctx.storage_from("frame.key_slots", &[l as u32]);
         let f_c = ctx.storage("frame.f_c", fused_bytes);
         let mut align = Schedule::new();
         align.push(warp(
@@ -148,7 +151,15 @@ impl Engine {
             h,
             w,
         )?);
-        let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &warped, &mask, &f_c)?;
+        let fusion = SwapFusionGpu::new(
+            &ctx,
+            &config,
+            fusion_weights,
+            &warped,
+            &mask,
+            &key_slots,
+            &f_c,
+        )?;
         let dmoe = match &model.dmoe {
             Some(w) => Some(DmoeGpu::new(&ctx, &config, w, &warped, &cav, &f_c)?),
             None => None,
@@ -179,6 +190,7 @@ impl Engine {
             cav,
             warped,
             mask,
+            key_slots,
             f_c,
             readback,
             align,
@@ -241,6 +253,8 @@ impl Engine {
             bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
         );
         q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
+        let used = plan.selection.kept.len() as u32;
+        q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&used));
         let selection = plan.selection;
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
@@ -432,6 +446,12 @@ impl Engine {
         let q = &self.ctx.queue;
         q.write_buffer(&self.warped, 0, bytemuck::cast_slice(features));
         q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
+        // Slots after the last one with any unmasked cell hold no key.
+        let key_slots = (0..l)
+            .rev()
+            .find(|&s| mask[s * h * w..(s + 1) * h * w].iter().any(|&m| m != 0.0))
+            .map_or(1, |s| s + 1) as u32;
+        q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&key_slots));
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
         Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))

@@ -251,7 +251,8 @@ fn upload_matrix(ctx: &GpuContext, label: &str, m: &Matrix) -> GemmWeight {
 }
 
 /// The encoder on the GPU: weights and scratch buffers made once; `schedule` is its part of a
-/// frame, reading `input` [L, C, H*W] and `mask` [L*H*W], writing `output` [C, H*W].
+/// frame, reading `input` [L, C, H*W], `mask` [L*H*W] and `key_slots` (one u32: slots past it
+/// hold no key), writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,
     // Held so that the bindings stay valid for the engine's lifetime.
@@ -316,6 +317,7 @@ impl Builder<'_> {
         a: &AttentionWeights,
         part: Partition,
         mask: &wgpu::Buffer,
+        key_slots: &wgpu::Buffer,
     ) -> Result<()> {
         let (ctx, rows, c) = (self.ctx, self.rows, self.config.channels());
         let gamma = self.vector(&format!("{name}.norm.weight"), &a.norm.gamma);
@@ -352,6 +354,7 @@ impl Builder<'_> {
                 &shape,
                 &self.qkv,
                 mask,
+                key_slots,
                 &table,
                 &self.attended,
             )?,
@@ -424,6 +427,7 @@ impl SwapFusionGpu {
         w: &SwapFusionWeights,
         input: &wgpu::Buffer,
         mask: &wgpu::Buffer,
+        key_slots: &wgpu::Buffer,
         output: &wgpu::Buffer,
     ) -> Result<Self> {
         let (l, c, hw) = (
@@ -458,6 +462,7 @@ impl SwapFusionGpu {
                 &block.window_attention,
                 Partition::Window,
                 mask,
+                key_slots,
             )?;
             b.feed_forward(&format!("{p}.window_ffd"), &block.window_ffd)?;
             b.attention(
@@ -465,6 +470,7 @@ impl SwapFusionGpu {
                 &block.grid_attention,
                 Partition::Grid,
                 mask,
+                key_slots,
             )?;
             b.feed_forward(&format!("{p}.grid_ffd"), &block.grid_ffd)?;
         }

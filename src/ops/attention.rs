@@ -86,12 +86,16 @@ struct Params {
 
 /// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` [M] is 0 for keys that
 /// must not be attended; `table` is the relative-position bias [(2L-1)(2ws-1)^2, heads].
+/// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
+/// mask is zero beyond, as for padded slots), so the key loops stop there - exact, and on
+/// lavapipe a masked key costs nearly what a live one does.
 pub fn attention(
     ctx: &GpuContext,
     label: &str,
     shape: &AttentionShape,
     qkv: &wgpu::Buffer,
     mask: &wgpu::Buffer,
+    key_slots: &wgpu::Buffer,
     table: &wgpu::Buffer,
     out: &wgpu::Buffer,
 ) -> Result<Step> {
@@ -108,7 +112,7 @@ pub fn attention(
             scale: (shape.dim_head as f32).powf(-0.5),
         },
     );
-    let buffers = [&params, qkv, mask, table, out];
+    let buffers = [&params, qkv, mask, table, out, key_slots];
     let dh4 = shape.dim_head / 4;
     if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| dh4 <= sg as usize) {
         // One subgroup of queries per workgroup, sharing every key's loads.

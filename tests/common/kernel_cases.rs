@@ -200,9 +200,15 @@ fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
         ctx.storage_from("table", &table),
     );
     let bo = ctx.storage("out", (rows * c * 4) as u64);
-    run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+    let all_slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
+    run(attention(&ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap());
     let got = ctx.read_f32(&bo, rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
+    // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
+    let real_slots = ctx.storage_from("key_slots", &[real as u32]);
+    let bo2 = ctx.storage("out", (rows * c * 4) as u64);
+    run(attention(&ctx, "attention", &shape, &bq, &bm, &real_slots, &bt, &bo2).unwrap());
+    assert_eq!(ctx.read_f32(&bo2, rows * c).unwrap(), got, "key_slots = {real}");
     assert_close(
         &format!("attention {partition:?}, {real} real agents"),
         &got,
@@ -260,7 +266,8 @@ fn masked_keys_change_nothing_when_their_values_change() {
             ctx.storage_from("table", &table),
         );
         let bo = ctx.storage("out", (rows * c * 4) as u64);
-        run(attention(&ctx, "attention", &shape, &bq, &bm, &bt, &bo).unwrap());
+        let slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
+        run(attention(&ctx, "attention", &shape, &bq, &bm, &slots, &bt, &bo).unwrap());
         ctx.read_f32(&bo, rows * c).unwrap()
     };
     let before = out_of(&qkv);
