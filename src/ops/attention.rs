@@ -89,6 +89,7 @@ struct Params {
 /// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
 /// mask is zero beyond, as for padded slots), so the key loops stop there - exact, and on
 /// lavapipe a masked key costs nearly what a live one does.
+#[allow(clippy::too_many_arguments)]
 pub fn attention(
     ctx: &GpuContext,
     label: &str,
