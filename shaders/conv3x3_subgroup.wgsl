@@ -12,7 +12,11 @@
 
 const SG: u32 = {{SG}}u;
 const ROWS: u32 = 32u;
-const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
+// Lanes that share one pixel tile: SG, or fewer for maps with fewer vec4 channels than lanes
+// (the heads), where the subgroup then works on SG / CG pixel tiles side by side.
+const CG: u32 = {{CG}}u;
+const GROUPS: u32 = SG / CG;
+const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / CG
 const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
 struct Params {
@@ -60,9 +64,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let shift = select(0u, 1u, up);
     let in_w = p.width >> shift;
     let in_area = (p.height >> shift) * in_w;
-    let pix0 = wg.y * ROWS;
+    let group = lane / CG;
+    let lane_in = lane % CG;
+    let pix0 = (wg.y * GROUPS + group) * ROWS;
     let k = wg.z;
-    let col0 = (wg.x * SG + lane) * COLS;
+    let col0 = (wg.x * CG + lane_in) * COLS;
     let cl0 = min(col0, c4 - 1u);
     let cl1 = min(col0 + COLS - 1u, c4 - 1u);
     let on = enabled[k] != 0.0;
@@ -72,7 +78,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var my_col: array<i32, PER_LANE>;
     //#unroll J {{PER_LANE}}
     {
-        let px = min(pix0 + lane + $Ju * SG, area - 1u);
+        let px = min(pix0 + lane_in + $Ju * CG, area - 1u);
         my_row[$J] = i32(px / p.width);
         my_col[$J] = i32(px % p.width);
     }
@@ -113,7 +119,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let b13 = weights[kr + 3u * c4 + cl1];
                 //#unroll R 32
                 {
-                    let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
+                    let av = subgroupShuffle(mine[$Ru / CG], group * CG + $Ru % CG);
                     acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
                     if (COLS == 2u) {
                         acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;

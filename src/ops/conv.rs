@@ -96,15 +96,24 @@ pub fn conv3x3(
         } else {
             1
         };
-        let tiles_x = (shape.out_channels / 4).div_ceil(cols * sg as usize);
-        let tiles_y = (shape.height * shape.width).div_ceil(32);
+        // Narrow maps (fewer vec4 channels than lanes): lane groups on side-by-side pixel tiles.
+        let c4 = shape.out_channels / 4;
+        let sg = sg as usize;
+        let cg = if cols == 1 && c4 < sg && sg % c4 == 0 {
+            c4
+        } else {
+            sg
+        };
+        let tiles_x = c4.div_ceil(cols * cg);
+        let tiles_y = (shape.height * shape.width).div_ceil(32 * (sg / cg));
         return Step::new(
             ctx,
             label,
             &ShaderSource::CONV3X3_SUBGROUP,
             &Defines::new()
                 .set("SG", sg)
-                .set("PER_LANE", 32 / sg)
+                .set("CG", cg)
+                .set("PER_LANE", 32 / cg)
                 .set("COLS", cols),
             &buffers,
             [tiles_x as u32, tiles_y as u32, shape.sets as u32],
