@@ -99,7 +99,7 @@ pub fn conv3x3(
         // Narrow maps (fewer vec4 channels than lanes): lane groups on side-by-side pixel tiles.
         let c4 = shape.out_channels / 4;
         let sg = sg as usize;
-        let cg = if cols == 1 && c4 < sg && sg % c4 == 0 {
+        let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
             c4
         } else {
             sg
