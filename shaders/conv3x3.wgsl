@@ -9,24 +9,7 @@
 // invocation per (4 output channels, output pixel, weight set). Sets whose enable flag is zero
 // write zeros (padded DMoE slots).
 
-struct Params {
-    sets: u32,
-    in_channels: u32,
-    out_channels: u32,
-    height: u32, // of the output
-    width: u32,
-    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input
-    flags: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;             // [C_in, h, w]
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4]
-@group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
-@group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
-@group(0) @binding(5) var<storage, read_write> out: array<f32>;     // [K, C_out, H, W]
+//#include conv3x3_common
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {

@@ -19,24 +19,7 @@ const GROUPS: u32 = SG / CG;
 const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / CG
 const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
-struct Params {
-    sets: u32,
-    in_channels: u32,
-    out_channels: u32,
-    height: u32, // of the output
-    width: u32,
-    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input
-    flags: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;             // [C_in, h, w]
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4]
-@group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
-@group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
-@group(0) @binding(5) var<storage, read_write> out: array<f32>;     // [K, C_out, H, W]
+//#include conv3x3_common
 
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
     var v = acc;

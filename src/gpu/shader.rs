@@ -5,7 +5,8 @@
 //! the weights) are written `{{NAME}}` and replaced here, and each distinct set of defines is one
 //! entry in the pipeline cache.
 //!
-//! One more directive, for kernels whose speed depends on registers: lines between
+//! `//#include NAME` pulls in `shaders/NAME.wgsl` (see `INCLUDES`), for what kernel variants
+//! share. One more directive, for kernels whose speed depends on registers: lines between
 //! `//#unroll VAR COUNT` and `//#end` are repeated COUNT times with `$VAR` replaced by 0, 1, ...
 //! Shader compilers (lavapipe's among them) keep a private array in registers only when every
 //! index is a constant; unrolled text guarantees that.
@@ -26,6 +27,40 @@ macro_rules! shader {
             text: include_str!(concat!("../../shaders/", $name, ".wgsl")),
         }
     };
+}
+
+/// Files other shaders include with `//#include NAME`.
+const INCLUDES: &[(&str, &str)] = &[
+    (
+        "attention_common",
+        include_str!("../../shaders/attention_common.wgsl"),
+    ),
+    (
+        "conv3x3_common",
+        include_str!("../../shaders/conv3x3_common.wgsl"),
+    ),
+];
+
+/// Replace `//#include NAME` lines with the named file (one level, no nesting).
+fn include(text: &str) -> Result<String, String> {
+    if !text.contains("//#include") {
+        return Ok(text.to_string());
+    }
+    let mut out = String::with_capacity(text.len() * 2);
+    for line in text.lines() {
+        match line.trim().strip_prefix("//#include ") {
+            Some(name) => {
+                let body = INCLUDES
+                    .iter()
+                    .find(|(n, _)| *n == name.trim())
+                    .ok_or_else(|| format!("no shader to include named '{}'", name.trim()))?;
+                out.push_str(body.1);
+            }
+            None => out.push_str(line),
+        }
+        out.push('\n');
+    }
+    Ok(out)
 }
 
 impl ShaderSource {
@@ -73,7 +108,8 @@ impl Defines {
     /// Replace every `{{NAME}}`; a placeholder left without a value is a programming error that
     /// is reported, not compiled.
     pub fn apply(&self, source: &ShaderSource) -> Result<String, String> {
-        let mut text = source.text.to_string();
+        let mut text =
+            include(source.text).map_err(|e| format!("shader '{}': {e}", source.name))?;
         for (k, v) in &self.0 {
             text = text.replace(&format!("{{{{{k}}}}}"), v);
         }

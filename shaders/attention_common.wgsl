@@ -1,0 +1,43 @@
+// The parameters, bindings and token addressing shared by attention.wgsl and
+// attention_subgroup.wgsl (pulled in with `//#include attention_common`).
+
+struct Params {
+    agents: u32,
+    height: u32,
+    width: u32,
+    window: u32,
+    heads: u32,
+    channels: u32,
+    grid_mode: u32,
+    scale: f32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> mask: array<f32>;
+@group(0) @binding(3) var<storage, read> table: array<f32>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+// Keys live only in slots 0 .. key_slots[0] (written per frame; the mask is zero beyond).
+@group(0) @binding(5) var<storage, read> key_slots: array<u32>;
+
+// Row of token t of group g in the [L*H*W] token-major map.
+fn token_row(g: u32, t: u32) -> u32 {
+    let ws = p.window;
+    let area = ws * ws;
+    let l = t / area;
+    let w1 = (t % area) / ws;
+    let w2 = t % ws;
+    let groups_x = p.width / ws;
+    let gx = g / groups_x;
+    let gy = g % groups_x;
+    var r: u32;
+    var c: u32;
+    if (p.grid_mode == 0u) {
+        r = gx * ws + w1;
+        c = gy * ws + w2;
+    } else {
+        r = w1 * (p.height / ws) + gx;
+        c = w2 * (p.width / ws) + gy;
+    }
+    return (l * p.height + r) * p.width + c;
+}
