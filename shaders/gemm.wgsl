@@ -4,39 +4,13 @@
 // Register-blocked tiling: each invocation owns a 4-row x 8-column block of C in registers and
 // walks K four at a time, so every loaded vec4 of A feeds 8 FMAs and every vec4 of B feeds 16.
 // No shared memory: it works on every adapter (the subgroup and shared-memory variants are
-// chosen per adapter elsewhere). A, C are f32; B (the weights) is {{W}}, read as vec4.
+// chosen per adapter elsewhere). B is read as vec4.
 // K and N are multiples of 4; M is arbitrary.
 {{ENABLE_F16}}
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
-    // bit 4: sigmoid
-    flags: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> b: array<vec4<{{W}}>>;
-@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
+//#include gemm_common
 
 const ROWS: u32 = 4u;
-
-// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): WGSL has no erf builtin.
-fn erf_approx(x: vec4<f32>) -> vec4<f32> {
-    let s = sign(x);
-    let ax = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * ax);
-    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
-    return s * (1.0 - poly * exp(-ax * ax));
-}
-
-fn gelu(x: vec4<f32>) -> vec4<f32> {
-    return 0.5 * x * (1.0 + erf_approx(x * 0.70710678118654752));
-}
 
 @compute @workgroup_size(8, 8)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
@@ -79,24 +53,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (col >= n4) {
                 break;
             }
-            var v = acc[i][h];
-            if ((p.flags & 1u) != 0u) {
-                v += bias[col];
-            }
-            if ((p.flags & 2u) != 0u) {
-                v = gelu(v);
-            }
-            if ((p.flags & 8u) != 0u) {
-                v = max(v, vec4<f32>(0.0));
-            }
-            if ((p.flags & 16u) != 0u) {
-                v = 1.0 / (1.0 + exp(-v));
-            }
             let idx = row * n4 + col;
-            if ((p.flags & 4u) != 0u) {
-                v += c[idx];
-            }
-            c[idx] = v;
+            c[idx] = epilogue(acc[i][h], col, idx);
         }
     }
 }

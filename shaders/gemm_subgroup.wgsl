@@ -14,46 +14,7 @@ const SG: u32 = {{SG}}u;
 const ROWS: u32 = 32u;
 const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
 
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> b: array<vec4<{{W}}>>;
-@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
-
-fn erf_approx(x: vec4<f32>) -> vec4<f32> {
-    let s = sign(x);
-    let ax = abs(x);
-    let t = 1.0 / (1.0 + 0.3275911 * ax);
-    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
-    return s * (1.0 - poly * exp(-ax * ax));
-}
-
-fn epilogue(v_in: vec4<f32>, col: u32, idx: u32) -> vec4<f32> {
-    var v = v_in;
-    if ((p.flags & 1u) != 0u) {
-        v += bias[col];
-    }
-    if ((p.flags & 2u) != 0u) {
-        v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
-    }
-    if ((p.flags & 8u) != 0u) {
-        v = max(v, vec4<f32>(0.0));
-    }
-    if ((p.flags & 16u) != 0u) {
-        v = 1.0 / (1.0 + exp(-v));
-    }
-    if ((p.flags & 4u) != 0u) {
-        v += c[idx];
-    }
-    return v;
-}
+//#include gemm_common
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {

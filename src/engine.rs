@@ -394,15 +394,8 @@ impl Engine {
             offset += b.size();
         }
         self.ctx.submit_and_wait("frame", encoder)?;
-        let bytes = self.ctx.read_staging(&self.readback, offset)?;
-        let mut out = Vec::with_capacity(buffers.len());
-        let mut start = 0usize;
-        for b in buffers {
-            let end = start + b.size() as usize;
-            out.push(bytes[start..end].to_vec());
-            start = end;
-        }
-        Ok(out)
+        let sizes: Vec<u64> = buffers.iter().map(|b| b.size()).collect();
+        self.ctx.read_staging_parts(&self.readback, &sizes)
     }
 
     /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and

@@ -2,19 +2,13 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::golden;
 
 use cobevmoe::model::decoder::iou;
 use cobevmoe::model::Weights;
 use cobevmoe::{Engine, RunOptions, Scene};
-use common::{assert_close, ctx};
+use common::{assert_close, ctx, repo};
 use safetensors::SafeTensors;
-
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/golden")
-        .join(name)
-}
 
 fn check(engine: &mut Engine, case: &str, tol: f32) {
     let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
@@ -87,7 +81,7 @@ fn tiny_goldens_end_to_end() {
 
 #[test]
 fn full_size_golden_end_to_end() {
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
     check(&mut engine, "full_three_agents", 1e-3);
 }

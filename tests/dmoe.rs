@@ -2,27 +2,12 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::{golden, repo, tensor_f32};
 
 use cobevmoe::model::Weights;
 use cobevmoe::{Engine, RunOptions, Scene};
 use common::{assert_close, ctx};
 use safetensors::SafeTensors;
-
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/golden")
-        .join(name)
-}
-
-fn tensor(bytes: &[u8], name: &str) -> Vec<f32> {
-    let st = SafeTensors::deserialize(bytes).unwrap();
-    bytemuck::pod_collect_to_vec(
-        st.tensor(name)
-            .unwrap_or_else(|e| panic!("{name}: {e}"))
-            .data(),
-    )
-}
 
 const TINY_CASES: [&str; 5] = [
     "tiny_ego_only",
@@ -35,8 +20,8 @@ const TINY_CASES: [&str; 5] = [
 fn check_case(engine: &mut Engine, case: &str, tol: f32) {
     let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
     let e = std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap();
-    let want_gate = tensor(&e, "gate");
-    let want_fused = tensor(&e, "fused");
+    let want_gate = tensor_f32(&e, "gate");
+    let want_fused = tensor_f32(&e, "fused");
     // Linear path (the default).
     let linear = engine.run(&scene, RunOptions::default()).unwrap();
     assert_close(
@@ -77,10 +62,13 @@ fn check_case(engine: &mut Engine, case: &str, tol: f32) {
     assert_close(
         &format!("{case}: experts"),
         &d.experts,
-        &tensor(&e, "experts"),
+        &tensor_f32(&e, "experts"),
         tol,
     );
-    let (pcd, deml) = (tensor(&e, "pcd")[0] as f64, tensor(&e, "deml")[0] as f64);
+    let (pcd, deml) = (
+        tensor_f32(&e, "pcd")[0] as f64,
+        tensor_f32(&e, "deml")[0] as f64,
+    );
     assert!(
         (d.pcd - pcd).abs() <= tol as f64,
         "{case}: PCD {} vs {pcd}",
@@ -116,7 +104,7 @@ fn tiny_goldens_in_both_paths() {
 
 #[test]
 fn full_size_golden_in_both_paths() {
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
     check_case(&mut engine, "full_three_agents", 1e-3);
 }
@@ -174,5 +162,10 @@ fn a_file_without_dmoe_runs_as_plain_cobevt() {
     assert!(frame.gate.is_none());
     assert_eq!(&frame.fused, frame.f_c.as_ref().unwrap(), "fused = F_c");
     let e = std::fs::read(golden("tiny_rot30.expected.safetensors")).unwrap();
-    assert_close("plain CoBEVT: F_c", &frame.fused, &tensor(&e, "f_c"), 1e-4);
+    assert_close(
+        "plain CoBEVT: F_c",
+        &frame.fused,
+        &tensor_f32(&e, "f_c"),
+        1e-4,
+    );
 }

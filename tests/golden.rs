@@ -4,18 +4,14 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::golden;
+
+use std::path::Path;
 
 use cobevmoe::model::Weights;
 use cobevmoe::Engine;
-use common::{assert_close, ctx};
+use common::{assert_close, ctx, repo};
 use safetensors::SafeTensors;
-
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/golden")
-        .join(name)
-}
 
 struct Expected {
     bytes: Vec<u8>,
@@ -65,7 +61,7 @@ fn tiny_model_fusion_matches_pytorch_on_every_scene() {
 
 #[test]
 fn default_model_fusion_matches_pytorch_full_size() {
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = engine_for(&weights);
     check_fusion(&mut engine, "full_three_agents", 1e-3);
 }

@@ -3,7 +3,8 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::repo;
+
 use std::sync::Arc;
 
 use cobevmoe::model::geometry::plan_frame;
@@ -11,10 +12,6 @@ use cobevmoe::model::{ModelWeights, Weights};
 use cobevmoe::{AdapterChoice, Engine, GpuContext, RunOptions, Scene};
 use common::rng;
 use rand::Rng;
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 fn micro() -> Weights {
     Weights::open(repo("fuzz/micro.safetensors")).unwrap()

@@ -3,7 +3,7 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::{expected, golden, repo, tensor_f32};
 
 use cobevmoe::model::geometry::DropReason;
 use cobevmoe::model::Weights;
@@ -12,23 +12,8 @@ use common::{assert_close, ctx, rng, uniform};
 use nalgebra::Matrix4;
 use safetensors::{Dtype, SafeTensors};
 
-fn golden(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/golden")
-        .join(name)
-}
-
 fn tiny_engine() -> Engine {
     Engine::new(ctx(), &Weights::open(golden("tiny.safetensors")).unwrap()).unwrap()
-}
-
-fn expected(case: &str) -> Vec<u8> {
-    std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap()
-}
-
-fn tensor_f32(bytes: &[u8], name: &str) -> Vec<f32> {
-    let st = SafeTensors::deserialize(bytes).unwrap();
-    bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data())
 }
 
 // ---------- goldens ----------
@@ -85,7 +70,7 @@ fn golden_scenes_warp_mask_and_fuse_like_pytorch() {
 
 #[test]
 fn full_size_golden_scene_matches_pytorch() {
-    let weights = Path::new(env!("CARGO_MANIFEST_DIR")).join("weights/cobevmoe-opv2v.safetensors");
+    let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
     let scene = Scene::open(golden("full_three_agents.scene.bin")).unwrap();
     let frame = engine

@@ -5,17 +5,14 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
+use common::repo;
+
 use std::sync::Arc;
 
 use cobevmoe::model::Weights;
 use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
 use common::{rng, uniform};
 use rand::Rng;
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 fn tiny_scene(r: &mut rand::rngs::SmallRng, agents: usize) -> Scene {
     let poses = (0..agents)

@@ -386,36 +386,42 @@ impl GpuContext {
 
     /// Map `staging` (already filled by a submitted copy) and return its first `bytes` bytes.
     pub fn read_staging(&self, staging: &wgpu::Buffer, bytes: u64) -> Result<Vec<u8>> {
+        Ok(self.read_staging_parts(staging, &[bytes])?.remove(0))
+    }
+
+    /// Map `staging` and copy out consecutive parts of the given sizes, each once.
+    pub fn read_staging_parts(
+        &self,
+        staging: &wgpu::Buffer,
+        sizes: &[u64],
+    ) -> Result<Vec<Vec<u8>>> {
+        let failed = |e: &dyn std::fmt::Display| Error::Gpu {
+            what: "reading back a frame".into(),
+            reason: e.to_string(),
+        };
+        let total: u64 = sizes.iter().sum::<u64>().max(4);
         let (tx, rx) = std::sync::mpsc::channel();
-        staging.map_async(wgpu::MapMode::Read, ..bytes.max(4), move |r| {
+        staging.map_async(wgpu::MapMode::Read, ..total, move |r| {
             let _ = tx.send(r);
         });
         self.device
             .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| Error::Gpu {
-                what: "mapping a readback buffer".into(),
-                reason: e.to_string(),
-            })?;
-        rx.recv()
-            .map_err(|e| Error::Gpu {
-                what: "mapping a readback buffer".into(),
-                reason: e.to_string(),
-            })?
-            .map_err(|e| Error::Gpu {
-                what: "mapping a readback buffer".into(),
-                reason: e.to_string(),
-            })?;
-        let data = {
-            let view = staging
-                .get_mapped_range(..bytes.max(4))
-                .map_err(|e| Error::Gpu {
-                    what: "reading a readback buffer".into(),
-                    reason: e.to_string(),
-                })?;
-            view[..bytes as usize].to_vec()
+            .map_err(|e| failed(&e))?;
+        rx.recv().map_err(|e| failed(&e))?.map_err(|e| failed(&e))?;
+        let parts = {
+            let view = staging.get_mapped_range(..total).map_err(|e| failed(&e))?;
+            let mut start = 0usize;
+            sizes
+                .iter()
+                .map(|&n| {
+                    let part = view[start..start + n as usize].to_vec();
+                    start += n as usize;
+                    part
+                })
+                .collect()
         };
         staging.unmap();
-        Ok(data)
+        Ok(parts)
     }
 
     /// Copy `buffer` to the host as f32s. One submit: for tests and one-off reads, not frames.

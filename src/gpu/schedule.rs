@@ -90,10 +90,6 @@ impl Schedule {
         self.steps.push(step);
     }
 
-    pub fn extend(&mut self, other: Schedule) {
-        self.steps.extend(other.steps);
-    }
-
     pub fn len(&self) -> usize {
         self.steps.len()
     }

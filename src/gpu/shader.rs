@@ -36,6 +36,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/attention_common.wgsl"),
     ),
     (
+        "gemm_common",
+        include_str!("../../shaders/gemm_common.wgsl"),
+    ),
+    (
         "conv3x3_common",
         include_str!("../../shaders/conv3x3_common.wgsl"),
     ),

@@ -166,13 +166,6 @@ impl DmoeWeights {
     }
 }
 
-fn upload(ctx: &GpuContext, label: &str, m: &Matrix) -> GemmWeight {
-    match &m.data {
-        TensorData::F16(bits) => GemmWeight::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim),
-        _ => GemmWeight::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
-    }
-}
-
 /// The DMoE stage on the GPU. It reads the warped slots, the cav mask and F_c; `prefix`, then
 /// `linear` or `per_expert`, then `suffix` make the stage of a frame.
 pub struct DmoeGpu {
@@ -250,8 +243,8 @@ impl DmoeGpu {
             ..Default::default()
         };
 
-        let mlp0 = upload(ctx, "dmoe.mlp.0", &w.mlp0);
-        let mlp2 = upload(ctx, "dmoe.mlp.2", &w.mlp2);
+        let mlp0 = GemmWeight::from_matrix(ctx, "dmoe.mlp.0", &w.mlp0);
+        let mlp2 = GemmWeight::from_matrix(ctx, "dmoe.mlp.2", &w.mlp2);
         let generator = GemmWeight::from_kn(ctx, "dmoe.deconv", &w.generator, latent, taps);
         let (b0, b2) = (
             vector("dmoe.mlp.0.bias", &w.mlp0_bias),
@@ -410,8 +403,8 @@ impl DmoeGpu {
                 let squeezed = ctx.storage("dmoe.ca.hidden", f32s(r4));
                 let gain = ctx.storage("dmoe.ca.gain", f32s(c));
                 let (fc0, fc2) = (
-                    upload(ctx, "dmoe.ca.fc.0", &ca.fc0),
-                    upload(ctx, "dmoe.ca.fc.2", &ca.fc2),
+                    GemmWeight::from_matrix(ctx, "dmoe.ca.fc.0", &ca.fc0),
+                    GemmWeight::from_matrix(ctx, "dmoe.ca.fc.2", &ca.fc2),
                 );
                 let (fb0, fb2) = (
                     vector("dmoe.ca.fc.0.bias", &ca.fc0_bias),

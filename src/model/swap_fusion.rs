@@ -6,7 +6,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
-use crate::model::{Matrix, ModelConfig, TensorData, Weights};
+use crate::model::{Matrix, ModelConfig, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
 use crate::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
@@ -243,13 +243,6 @@ pub fn swap_fusion_ref(
     transpose_ref(&fc, 1, hw, c)
 }
 
-fn upload_matrix(ctx: &GpuContext, label: &str, m: &Matrix) -> GemmWeight {
-    match &m.data {
-        TensorData::F16(bits) => GemmWeight::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim),
-        _ => GemmWeight::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
-    }
-}
-
 /// The encoder on the GPU: weights and scratch buffers made once; `schedule` is its part of a
 /// frame, reading `input` [L, C, H*W], `mask` [L*H*W] and `key_slots` (one u32: slots past it
 /// hold no key), writing `output` [C, H*W].
@@ -306,7 +299,8 @@ impl Builder<'_> {
     }
 
     fn matrix(&mut self, label: &str, m: &Matrix) -> usize {
-        self.weights.push(upload_matrix(self.ctx, label, m));
+        self.weights
+            .push(GemmWeight::from_matrix(self.ctx, label, m));
         self.weights.len() - 1
     }
 

@@ -103,6 +103,16 @@ impl GemmWeight {
 }
 
 impl GemmWeight {
+    /// Upload a linear layer's (out, in) weight in its file dtype.
+    pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::model::Matrix) -> Self {
+        match &m.data {
+            crate::model::TensorData::F16(bits) => {
+                Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim)
+            }
+            _ => Self::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
+        }
+    }
+
     /// Upload a matrix already in [K, N] order (a transposed-conv weight reshaped to
     /// (in, out * kh * kw) is one), f32 or f16 bits.
     pub fn from_kn(

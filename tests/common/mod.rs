@@ -12,6 +12,32 @@ use cobevmoe::{AdapterChoice, GpuContext};
 use rand::rngs::SmallRng;
 use rand::{Rng, SeedableRng};
 
+/// A path inside the repository.
+pub fn repo(p: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+/// A file of `tests/golden/` (written by `tools/regenerate.py`).
+pub fn golden(name: &str) -> std::path::PathBuf {
+    repo("tests/golden").join(name)
+}
+
+/// The bytes of a golden case's expected tensors.
+pub fn expected(case: &str) -> Vec<u8> {
+    let path = golden(&format!("{case}.expected.safetensors"));
+    std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()))
+}
+
+/// An f32 tensor of a safetensors file's bytes, by name.
+pub fn tensor_f32(bytes: &[u8], name: &str) -> Vec<f32> {
+    let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
+    let t = st
+        .tensor(name)
+        .unwrap_or_else(|e| panic!("tensor {name}: {e}"));
+    assert_eq!(t.dtype(), safetensors::Dtype::F32, "{name}");
+    bytemuck::pod_collect_to_vec(t.data())
+}
+
 pub fn ctx() -> Arc<GpuContext> {
     static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
     CTX.get_or_init(|| {

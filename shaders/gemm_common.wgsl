@@ -1,0 +1,47 @@
+// The parameters, bindings, GELU and epilogue shared by gemm.wgsl and gemm_subgroup.wgsl
+// (pulled in with `//#include gemm_common`). A, C are f32; B (the weights) is {{W}}.
+
+struct Params {
+    m: u32,
+    n: u32,
+    k: u32,
+    // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
+    // bit 4: sigmoid
+    flags: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> b: array<vec4<{{W}}>>;
+@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
+
+// erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): WGSL has no erf builtin.
+fn erf_approx(x: vec4<f32>) -> vec4<f32> {
+    let s = sign(x);
+    let ax = abs(x);
+    let t = 1.0 / (1.0 + 0.3275911 * ax);
+    let poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))));
+    return s * (1.0 - poly * exp(-ax * ax));
+}
+
+// The fused epilogue for output vec4 `idx` (column `col` of vec4s): bias, activation, residual.
+fn epilogue(v_in: vec4<f32>, col: u32, idx: u32) -> vec4<f32> {
+    var v = v_in;
+    if ((p.flags & 1u) != 0u) {
+        v += bias[col];
+    }
+    if ((p.flags & 2u) != 0u) {
+        v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
+    }
+    if ((p.flags & 8u) != 0u) {
+        v = max(v, vec4<f32>(0.0));
+    }
+    if ((p.flags & 16u) != 0u) {
+        v = 1.0 / (1.0 + exp(-v));
+    }
+    if ((p.flags & 4u) != 0u) {
+        v += c[idx];
+    }
+    return v;
+}
