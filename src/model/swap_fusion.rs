@@ -5,7 +5,7 @@
 //! The GPU works on token-major maps [L, H*W, C]; the interface is channel-first [L, C, H, W].
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule};
+use crate::gpu::{GpuContext, Schedule, Step};
 use crate::model::{Matrix, ModelConfig, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
@@ -304,6 +304,24 @@ impl Builder<'_> {
         self.weights.len() - 1
     }
 
+    /// `normed = LN(x)`, the pre-norm of every sub-layer.
+    fn pre_norm(&mut self, name: &str, norm: &Norm) -> Result<Step> {
+        let gamma = self.vector(&format!("{name}.norm.weight"), &norm.gamma);
+        let beta = self.vector(&format!("{name}.norm.bias"), &norm.beta);
+        let (rows, c) = (self.rows, self.config.channels());
+        layer_norm(
+            self.ctx,
+            &format!("{name}.norm"),
+            &self.x,
+            &gamma,
+            &beta,
+            &self.normed,
+            rows,
+            c,
+            LN_EPS,
+        )
+    }
+
     /// `x = x + to_out(attention(to_qkv(LN(x))))` over window or grid groups.
     fn attention(
         &mut self,
@@ -313,25 +331,14 @@ impl Builder<'_> {
         mask: &wgpu::Buffer,
         key_slots: &wgpu::Buffer,
     ) -> Result<()> {
-        let (ctx, rows, c) = (self.ctx, self.rows, self.config.channels());
-        let gamma = self.vector(&format!("{name}.norm.weight"), &a.norm.gamma);
-        let beta = self.vector(&format!("{name}.norm.bias"), &a.norm.beta);
+        let (ctx, rows) = (self.ctx, self.rows);
+        let norm = &a.norm;
         let table = self.vector(&format!("{name}.bias_table"), &a.bias_table);
         let w_qkv = self.matrix(&format!("{name}.to_qkv"), &a.to_qkv);
         let w_out = self.matrix(&format!("{name}.to_out"), &a.to_out);
         let shape = attention_shape(self.config, part);
         let steps = [
-            layer_norm(
-                ctx,
-                &format!("{name}.norm"),
-                &self.x,
-                &gamma,
-                &beta,
-                &self.normed,
-                rows,
-                c,
-                LN_EPS,
-            )?,
+            self.pre_norm(name, norm)?,
             gemm(
                 ctx,
                 &format!("{name}.to_qkv"),
@@ -369,25 +376,14 @@ impl Builder<'_> {
 
     /// `x = x + fc2(GELU(fc1(LN(x))))`.
     fn feed_forward(&mut self, name: &str, f: &FeedForwardWeights) -> Result<()> {
-        let (ctx, rows, c) = (self.ctx, self.rows, self.config.channels());
-        let gamma = self.vector(&format!("{name}.norm.weight"), &f.norm.gamma);
-        let beta = self.vector(&format!("{name}.norm.bias"), &f.norm.beta);
+        let (ctx, rows) = (self.ctx, self.rows);
+        let norm = &f.norm;
         let b1 = self.vector(&format!("{name}.net.0.bias"), &f.fc1_bias);
         let b2 = self.vector(&format!("{name}.net.3.bias"), &f.fc2_bias);
         let w1 = self.matrix(&format!("{name}.net.0"), &f.fc1);
         let w2 = self.matrix(&format!("{name}.net.3"), &f.fc2);
         let steps = [
-            layer_norm(
-                ctx,
-                &format!("{name}.norm"),
-                &self.x,
-                &gamma,
-                &beta,
-                &self.normed,
-                rows,
-                c,
-                LN_EPS,
-            )?,
+            self.pre_norm(name, norm)?,
             gemm(
                 ctx,
                 &format!("{name}.net.0"),
