@@ -187,7 +187,7 @@ fn main() {
     }
     for (name, cin, cout, side, up) in [
         (
-            "conv 128->128 at 64x64 (upsampled input)",
+            "conv 128->128 at 64x64 (upsampled input, 2x2 sub-pixel taps)",
             128,
             128,
             64,
@@ -195,7 +195,7 @@ fn main() {
         ),
         ("conv 64->32 at 128x128", 64, 32, 128, false),
         (
-            "conv 32->32 at 256x256 (upsampled input)",
+            "conv 32->32 at 256x256 (upsampled input, 2x2 sub-pixel taps)",
             32,
             32,
             256,
@@ -205,9 +205,11 @@ fn main() {
         ("heads conv 32->8 (5 classes) at 256x256", 32, 8, 256, false),
     ] {
         let in_side = if up { side / 2 } else { side };
+        // An upsampled input is convolved as four 2x2 convs (ops::conv::subpixel_layout).
+        let taps = if up { 4 } else { 9 };
         let (x, w, b, out) = (
             zeros(cin * in_side * in_side),
-            zeros(cin * 9 * cout),
+            zeros(cin * 16 * cout),
             zeros(cout),
             zeros(cout * side * side),
         );
@@ -231,8 +233,11 @@ fn main() {
         table.push(Row {
             name: name.into(),
             seconds: s,
-            flops: 2.0 * (cin * cout * 9 * side * side) as f64,
-            bytes: 4.0 * (cin * in_side * in_side + cin * cout * 9 + cout * side * side) as f64,
+            flops: 2.0 * (cin * cout * taps * side * side) as f64,
+            bytes: 4.0
+                * (cin * in_side * in_side
+                    + cin * cout * if up { 16 } else { 9 }
+                    + cout * side * side) as f64,
         });
     }
     {

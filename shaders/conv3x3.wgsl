@@ -3,8 +3,9 @@
 //                (+ in[o, p] when residual), then ReLU when asked.
 // Serves the DMoE experts (one weight set per expert, generated per frame) and the decoder and
 // heads (one fixed set, BatchNorm folded in at load).
-// With UPSAMPLE the input is the half-size map and is read as its nearest x2 upsampling, so the
-// decoder never stores the upsampled map.
+// With UPSAMPLE the input is the half-size map and the conv is of its nearest x2 upsampling,
+// computed as the 2x2 conv of ops::conv::subpixel_layout that this output cell's parity selects
+// (4 taps instead of 9; the decoder never stores the upsampled map).
 // Weights are laid out [ky, kx, in, out] so one vec4 load gives four output channels; one
 // invocation per (4 output channels, output pixel, weight set). Sets whose enable flag is zero
 // write zeros (padded DMoE slots).
@@ -23,23 +24,30 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     let up = (p.flags & 8u) != 0u;
     let shift = select(0u, 1u, up);
+    let in_h = p.height >> shift;
     let in_w = p.width >> shift;
-    let in_area = (p.height >> shift) * in_w;
+    let in_area = in_h * in_w;
     let row = i32(pixel / p.width);
     let col = i32(pixel % p.width);
+    // 3x3 taps around (row, col), or the 2x2 taps of this cell's parity around (row, col) / 2.
+    let taps = select(9u, 4u, up);
+    let side = select(3u, 2u, up);
+    let parity = select(0u, u32(row % 2) * 2u + u32(col % 2), up);
+    let base_r = select(row - 1, (row >> 1u) + (row % 2) - 1, up);
+    let base_c = select(col - 1, (col >> 1u) + (col % 2) - 1, up);
     var acc = vec4<f32>(0.0);
     if (enabled[k] != 0.0) {
         if ((p.flags & 2u) != 0u) {
             acc = bias[o4];
         }
-        let wbase = k * p.in_channels * 9u * c4;
-        for (var t = 0u; t < 9u; t++) {
-            let r = row + i32(t / 3u) - 1;
-            let c = col + i32(t % 3u) - 1;
-            if (r < 0 || r >= i32(p.height) || c < 0 || c >= i32(p.width)) {
+        let wbase = select(k, k * 4u + parity, up) * taps * p.in_channels * c4;
+        for (var t = 0u; t < taps; t++) {
+            let r = base_r + i32(t / side);
+            let c = base_c + i32(t % side);
+            if (r < 0 || r >= i32(in_h) || c < 0 || c >= i32(in_w)) {
                 continue;
             }
-            let src = (u32(r) >> shift) * in_w + (u32(c) >> shift);
+            let src = u32(r) * in_w + u32(c);
             for (var i = 0u; i < p.in_channels; i++) {
                 acc += x[i * in_area + src] * weights[wbase + (t * p.in_channels + i) * c4 + o4];
             }

@@ -1,8 +1,9 @@
 // 3x3 convolution as an implicit GEMM, for adapters where subgroup shuffles are cheap and loads
 // are not (lavapipe): C[pixel, out] = sum_k A[pixel, k] B[k, out] with k = (tap, in channel),
-// A read straight from the input map (zero padding, optional nearest x2 upsample of the input)
-// and B the weights in [ky, kx, in, out] order. Same contract and flags as conv3x3.wgsl; the
-// input channels are a multiple of 4.
+// A read straight from the input map (zero padding) and B the weights in [ky, kx, in, out]
+// order. Same contract and flags as conv3x3.wgsl; the input channels are a multiple of 4.
+// With UPSAMPLE (a conv of the nearest x2 upsampled input) a workgroup takes one output parity
+// and the 2x2 taps of ops::conv::subpixel_layout on the input itself: 4 taps instead of 9.
 //
 // A workgroup is one subgroup of SG lanes and owns 32 output pixels x 4 * COLS * SG output
 // channels; each lane keeps 32 pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
@@ -44,51 +45,61 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let area = p.height * p.width;
     let c4 = p.out_channels / 4u;
     let up = (p.flags & 8u) != 0u;
+    // The pixels a workgroup walks: the output map, or (UPSAMPLE) the input-sized grid of one
+    // output parity. Taps read the input, which has the grid's size in both cases.
     let shift = select(0u, 1u, up);
-    let in_w = p.width >> shift;
-    let in_area = (p.height >> shift) * in_w;
+    let grid_h = p.height >> shift;
+    let grid_w = p.width >> shift;
+    let grid_area = grid_h * grid_w;
+    let taps = select(9u, 4u, up);
+    let side = select(3u, 2u, up);
+    let parity = select(0u, wg.z % 4u, up);
+    let k = select(wg.z, wg.z / 4u, up);
+    let py = parity / 2u;
+    let px = parity % 2u;
+    let oy = select(-1, i32(py) - 1, up);
+    let ox = select(-1, i32(px) - 1, up);
     let group = lane / CG;
     let lane_in = lane % CG;
     let pix0 = (wg.y * GROUPS + group) * ROWS;
-    let k = wg.z;
     let col0 = (wg.x * CG + lane_in) * COLS;
     let cl0 = min(col0, c4 - 1u);
     let cl1 = min(col0 + COLS - 1u, c4 - 1u);
     let on = enabled[k] != 0.0;
 
-    // This lane's share of the tile's pixels, clamped into the map.
+    // This lane's share of the tile's pixels, clamped into the grid.
     var my_row: array<i32, PER_LANE>;
     var my_col: array<i32, PER_LANE>;
     //#unroll J {{PER_LANE}}
     {
-        let px = min(pix0 + lane_in + $Ju * CG, area - 1u);
-        my_row[$J] = i32(px / p.width);
-        my_col[$J] = i32(px % p.width);
+        let q = min(pix0 + lane_in + $Ju * CG, grid_area - 1u);
+        my_row[$J] = i32(q / grid_w);
+        my_col[$J] = i32(q % grid_w);
     }
     //#end
 
     var acc: array<array<vec4<f32>, 2>, ROWS>;
     if (on) {
-        let wbase = k * 9u * p.in_channels * c4;
-        for (var t = 0u; t < 9u; t++) {
-            let dy = i32(t / 3u) - 1;
-            let dx = i32(t % 3u) - 1;
+        let wbase = (select(k, k * 4u + parity, up)) * taps * p.in_channels * c4;
+        for (var t = 0u; t < taps; t++) {
+            let dy = oy + i32(t / side);
+            let dx = ox + i32(t % side);
             var src: array<u32, PER_LANE>;
             var inside: array<bool, PER_LANE>;
             //#unroll J {{PER_LANE}}
             {
                 let r = my_row[$J] + dy;
                 let c = my_col[$J] + dx;
-                inside[$J] = r >= 0 && r < i32(p.height) && c >= 0 && c < i32(p.width);
-                src[$J] = select(0u, (u32(max(r, 0)) >> shift) * in_w + (u32(max(c, 0)) >> shift), inside[$J]);
+                inside[$J] = r >= 0 && r < i32(grid_h) && c >= 0 && c < i32(grid_w);
+                src[$J] = select(0u, u32(max(r, 0)) * grid_w + u32(max(c, 0)), inside[$J]);
             }
             //#end
             for (var i = 0u; i < p.in_channels; i += 4u) {
                 var mine: array<vec4<f32>, PER_LANE>;
                 //#unroll J {{PER_LANE}}
                 if (inside[$J]) {
-                    let s = src[$J] + i * in_area;
-                    mine[$J] = vec4<f32>(x[s], x[s + in_area], x[s + 2u * in_area], x[s + 3u * in_area]);
+                    let s = src[$J] + i * grid_area;
+                    mine[$J] = vec4<f32>(x[s], x[s + grid_area], x[s + 2u * grid_area], x[s + 3u * grid_area]);
                 }
                 //#end
                 let kr = wbase + (t * p.in_channels + i) * c4;
@@ -113,12 +124,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
     }
     //#unroll R 32
-    if (pix0 + $Ru < area) {
+    if (pix0 + $Ru < grid_area) {
+        var pixel = pix0 + $Ru;
+        if (up) {
+            pixel = ((pixel / grid_w) * 2u + py) * p.width + (pixel % grid_w) * 2u + px;
+        }
         if (col0 < c4) {
-            finish(acc[$R][0], col0, pix0 + $Ru, area, k, on);
+            finish(acc[$R][0], col0, pixel, area, k, on);
         }
         if (COLS == 2u && col0 + 1u < c4) {
-            finish(acc[$R][1], col0 + 1u, pix0 + $Ru, area, k, on);
+            finish(acc[$R][1], col0 + 1u, pixel, area, k, on);
         }
     }
     //#end

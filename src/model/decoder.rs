@@ -11,7 +11,7 @@ use crate::ops::segmentation::segmentation;
 
 const BN_EPS: f64 = 1e-5;
 
-/// One 3x3 conv in the kernel's layout: weights [in, 3, 3, out padded to 4], bias [out padded].
+/// One 3x3 conv, BatchNorm folded in: weights in PyTorch's [out, in, 3, 3], bias [out].
 pub struct Conv {
     pub in_channels: usize,
     pub out_channels: usize,
@@ -21,7 +21,18 @@ pub struct Conv {
 
 impl Conv {
     pub fn padded_out(&self) -> usize {
-        self.bias.len()
+        self.out_channels.next_multiple_of(4)
+    }
+
+    /// Weights and bias in the kernel's layout, which depends on whether the input is upsampled.
+    pub fn kernel_weights(&self, upsample: bool) -> (Vec<f32>, Vec<f32>) {
+        conv_weights_for_kernel(
+            &self.weights,
+            &self.bias,
+            self.in_channels,
+            self.out_channels,
+            upsample,
+        )
     }
 }
 
@@ -79,11 +90,10 @@ fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -
             bias[o] = ((bias[o] as f64 - mean[o] as f64) * s + b[o] as f64) as f32;
         }
     }
-    let (weights, bias) = conv_weights_for_kernel(&weight, &bias, cin, cout);
     Ok(Conv {
         in_channels: cin,
         out_channels: cout,
-        weights,
+        weights: weight,
         bias,
     })
 }
@@ -186,14 +196,13 @@ impl DecoderWeights {
                 start: heads.iter().map(|h: &Head| h.classes).sum(),
             });
         }
-        let (weights, bias) = conv_weights_for_kernel(&weight, &bias, seg_dim, total);
         Ok(DecoderWeights {
             convs,
             heads,
             head_conv: Conv {
                 in_channels: seg_dim,
                 out_channels: total,
-                weights,
+                weights: weight,
                 bias,
             },
         })
@@ -258,8 +267,9 @@ impl DecoderGpu {
                              upsample,
                              relu|
          -> Result<()> {
-            let weights = ctx.storage_from(&format!("{label}.weight"), &conv.weights);
-            let bias = ctx.storage_from(&format!("{label}.bias"), &conv.bias);
+            let (weights, bias) = conv.kernel_weights(upsample);
+            let weights = ctx.storage_from(&format!("{label}.weight"), &weights);
+            let bias = ctx.storage_from(&format!("{label}.bias"), &bias);
             let shape = ConvShape {
                 sets: 1,
                 in_channels: conv.in_channels,

@@ -51,7 +51,8 @@ struct Params {
 }
 
 /// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
-/// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]); `bias` [C_out] read when `flags.bias`.
+/// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]; [K, 4, 2, 2, C_in, C_out] with an upsampled
+/// input, see [`subpixel_layout`]); `bias` [C_out] read when `flags.bias`.
 /// Where subgroups are the fast path and C_in is a multiple of 4 this is an implicit GEMM
 /// (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
 #[allow(clippy::too_many_arguments)]
@@ -105,7 +106,13 @@ pub fn conv3x3(
             sg
         };
         let tiles_x = c4.div_ceil(cols * cg);
-        let tiles_y = (shape.height * shape.width).div_ceil(32 * (sg / cg));
+        // With an upsampled input each workgroup takes one output parity: an input-sized grid.
+        let (grid, parities) = if flags.upsample {
+            (shape.height * shape.width / 4, 4)
+        } else {
+            (shape.height * shape.width, 1)
+        };
+        let tiles_y = grid.div_ceil(32 * (sg / cg));
         return Step::new(
             ctx,
             label,
@@ -116,7 +123,7 @@ pub fn conv3x3(
                 .set("PER_LANE", 32 / cg)
                 .set("COLS", cols),
             &buffers,
-            [tiles_x as u32, tiles_y as u32, shape.sets as u32],
+            [tiles_x as u32, tiles_y as u32, (shape.sets * parities) as u32],
         );
     }
     Step::new(
@@ -153,21 +160,58 @@ pub fn kernel_layout(
     index
 }
 
-/// Conv weights [out, in, 3, 3] and bias to the kernel's layout, `out` padded to a multiple of 4.
+/// Conv weights [out, in, 3, 3] and bias to the kernel's layout, `out` padded to a multiple of 4:
+/// [3, 3, in, out] taps, or with `upsample` the sub-pixel layout of [`subpixel_layout`].
 pub fn conv_weights_for_kernel(
     w: &[f32],
     bias: &[f32],
     in_channels: usize,
     out_channels: usize,
+    upsample: bool,
 ) -> (Vec<f32>, Vec<f32>) {
     let padded = out_channels.next_multiple_of(4);
-    let weights = kernel_layout(in_channels, out_channels, padded)
-        .into_iter()
-        .map(|i| i.map_or(0.0, |i| w[i]))
-        .collect();
+    let weights = if upsample {
+        subpixel_layout(w, in_channels, out_channels, padded)
+    } else {
+        kernel_layout(in_channels, out_channels, padded)
+            .into_iter()
+            .map(|i| i.map_or(0.0, |i| w[i]))
+            .collect()
+    };
     let mut b = bias.to_vec();
     b.resize(padded, 0.0);
     (weights, b)
+}
+
+/// A 3x3 conv of a nearest x2 upsampled map, as four 2x2 convs of the map itself, one per
+/// output parity (py, px): output row 2i + py, tap ky reads upsampled row 2i + py + ky - 1, which
+/// is input row i + floor((py + ky - 1) / 2), so for py = 0 tap 0 reads row i - 1 and taps 1, 2
+/// both read row i (for py = 1: taps 0, 1 row i, tap 2 row i + 1). Taps that read the same input
+/// cell are summed here, once; the zero padding of the upsampled map is exactly the zero padding
+/// of the input. 16 instead of 36 multiply-adds per (in, out) pair and output cell.
+/// Layout [py, px, ty, tx, in, out_padded]; tap (ty, tx) reads input offset (py - 1 + ty, px - 1 + tx).
+pub fn subpixel_layout(
+    w: &[f32],
+    in_channels: usize,
+    out_channels: usize,
+    out_padded: usize,
+) -> Vec<f32> {
+    let mut folded = vec![0.0f64; 16 * in_channels * out_padded];
+    for o in 0..out_channels {
+        for i in 0..in_channels {
+            for (ky, kx) in (0..3).flat_map(|ky| (0..3).map(move |kx| (ky, kx))) {
+                let v = w[((o * in_channels + i) * 3 + ky) * 3 + kx] as f64;
+                for (py, px) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
+                    // The input offset of this tap, shifted to 0 or 1.
+                    let ty = (py + ky + 1) / 2 - py;
+                    let tx = (px + kx + 1) / 2 - px;
+                    let t = ((py * 2 + px) * 2 + ty) * 2 + tx;
+                    folded[(t * in_channels + i) * out_padded + o] += v;
+                }
+            }
+        }
+    }
+    folded.into_iter().map(|v| v as f32).collect()
 }
 
 /// CPU reference: plain 3x3 convolution in PyTorch's layout, `w` [K, C_out, C_in, 3, 3],

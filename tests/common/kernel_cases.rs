@@ -474,13 +474,23 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     // 5 out (padded to 8, like the segmentation heads), 10 x 12 output from a 5 x 6 input; 6 in
     // takes the direct kernel everywhere, 8 and 36 the implicit GEMM where subgroups are fast
     // (36 out: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile).
-    let (h, w) = (10, 12);
-    for (ci, co, upsample) in [(6, 5, false), (6, 5, true), (8, 5, false), (8, 5, true), (8, 36, true), (12, 72, true)] {
+    // Upsampled inputs run as four 2x2 sub-pixel convs, checked here against the plain 3x3 conv
+    // of the upsampled map; 18 x 22 gives each parity several pixel tiles, the last one ragged.
+    for (ci, co, upsample, h, w) in [
+        (6, 5, false, 10, 12),
+        (6, 5, true, 10, 12),
+        (8, 5, false, 10, 12),
+        (8, 5, true, 10, 12),
+        (8, 36, true, 10, 12),
+        (12, 72, true, 10, 12),
+        (8, 8, true, 18, 22),
+        (6, 12, true, 18, 22),
+    ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
         let torch_w = uniform(&mut r, co * ci * 9, 0.4);
         let bias = uniform(&mut r, co, 0.5);
-        let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co);
+        let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co, upsample);
         let padded = kb.len();
         let flags = ConvFlags {
             bias: true,
