@@ -1,18 +1,20 @@
 // C[M, N] = A[M, K] B[K, N] + epilogue, for adapters whose loads are expensive and whose
 // subgroup shuffles are register moves (lavapipe: every storage load is a per-lane loop there).
 //
-// A workgroup is one subgroup of SG lanes and owns a 32-row x (8 * SG)-column tile of C. Each
-// lane keeps 32 rows x 8 columns in registers. Per four steps of K, a lane loads 32 / SG vec4s
-// of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes each
-// row's A values from the lane that loaded them with subgroupShuffle. ~85 FMAs per vec4 loaded.
+// A workgroup is one subgroup of SG lanes and owns a ROWS x (8 * SG)-column tile of C. Each
+// lane keeps ROWS rows x 8 columns in registers. Per four steps of K, a lane loads ROWS / SG
+// vec4s of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes
+// each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 32, ~85
+// FMAs per vec4 loaded; a product with few rows (the DMoE generator, a matrix-vector product)
+// takes ROWS = M rounded up to a power of two, so no lane multiplies rows that do not exist.
 // Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.
 // Same epilogue flags as gemm.wgsl. K and N are multiples of 4; M is arbitrary. Needs the
 // SUBGROUP feature (naga takes the subgroup builtins without an enable directive).
 {{ENABLE_F16}}
 
 const SG: u32 = {{SG}}u;
-const ROWS: u32 = 32u;
-const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / SG
+const ROWS: u32 = {{ROWS}}u;
+const PER_LANE: u32 = {{PER_LANE}}u; // ceil(ROWS / SG)
 
 //#include gemm_common
 
@@ -44,7 +46,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let b11 = vec4<f32>(b[k0 + n4 + cl1]);
         let b12 = vec4<f32>(b[k0 + 2u * n4 + cl1]);
         let b13 = vec4<f32>(b[k0 + 3u * n4 + cl1]);
-        //#unroll R 32
+        //#unroll R {{ROWS}}
         {
             let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
             acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
@@ -52,7 +54,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
     }
-    //#unroll R 32
+    //#unroll R {{ROWS}}
     if (row0 + $Ru < p.m) {
         let base = (row0 + $Ru) * n4;
         if (col0 < n4) {

@@ -202,9 +202,9 @@ pub fn subpixel_layout(
             for (ky, kx) in (0..3).flat_map(|ky| (0..3).map(move |kx| (ky, kx))) {
                 let v = w[((o * in_channels + i) * 3 + ky) * 3 + kx] as f64;
                 for (py, px) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                    // The input offset of this tap, shifted to 0 or 1.
-                    let ty = (py + ky + 1) / 2 - py;
-                    let tx = (px + kx + 1) / 2 - px;
+                    // The input offset floor((py + ky - 1) / 2), shifted by 1 - py to 0 or 1.
+                    let ty = (py + ky).div_ceil(2) - py;
+                    let tx = (px + kx).div_ceil(2) - px;
                     let t = ((py * 2 + px) * 2 + ty) * 2 + tx;
                     folded[(t * in_channels + i) * out_padded + o] += v;
                 }

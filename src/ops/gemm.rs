@@ -218,14 +218,19 @@ pub fn gemm(
     };
     let buffers = [&params, a, &w.buffer, bias, c];
     if let Some(sg) = ctx.fast_subgroup_size() {
-        // One subgroup per workgroup, 32 rows x 8 * SG columns each.
+        // One subgroup per workgroup, 32 rows x 8 * SG columns each, or fewer rows for a
+        // product with fewer than 32.
+        let rows = m.clamp(1, 32).next_power_of_two();
         let groups_x = (w.n / 4).div_ceil(2 * sg as usize);
-        let groups_y = m.div_ceil(32);
+        let groups_y = m.div_ceil(rows);
         return Step::new(
             ctx,
             label,
             &ShaderSource::GEMM_SUBGROUP,
-            &defines.set("SG", sg).set("PER_LANE", 32 / sg),
+            &defines
+                .set("SG", sg)
+                .set("ROWS", rows)
+                .set("PER_LANE", rows.div_ceil(sg as usize)),
             &buffers,
             [groups_x as u32, groups_y as u32, 1],
         );

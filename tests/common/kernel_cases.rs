@@ -94,6 +94,9 @@ fn gemm_plain_and_ragged_edges() {
     check_gemm(37, 20, 24, Epilogue::NONE, false, 2);
     check_gemm(64, 128, 384, Epilogue::NONE, false, 3);
     check_gemm(5, 8, 12, Epilogue::NONE, false, 4);
+    // Products with few rows take tiles of 1 to 16 rows where subgroups are the fast path.
+    check_gemm(3, 16, 136, Epilogue::NONE, false, 7);
+    check_gemm(12, 24, 72, Epilogue::NONE, false, 8);
 }
 
 #[test]
