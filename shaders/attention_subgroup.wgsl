@@ -2,14 +2,17 @@
 // are not (lavapipe). Same contract as attention.wgsl: online softmax, masked keys skipped,
 // the 3-D relative-position bias from the table.
 //
-// A workgroup is one subgroup: SG queries of one (group, head). The key loop is the same for
-// every lane, so each key's k and v are loaded once per subgroup - lane d loads vec4 d of them
-// (d < dim_head / 4 <= SG) - and every lane takes the pieces by subgroupShuffle: two vec4
-// loads per key per lane instead of 2 * dim_head / 4, shared by the lane's QPL queries.
+// A workgroup is one subgroup: SG * QPL queries of one (group, head), QPL per lane. The key loop
+// is the same for every lane, so each key's k and v are loaded once per subgroup - lane d loads
+// vec4 d of them (d < dim_head / 4 <= SG) - and every lane takes the pieces by subgroupShuffle:
+// two vec4 loads per key per lane instead of 2 * dim_head / 4, shared by the lane's QPL queries.
+// Keys go a key row (WS keys: one window row of one agent) at a time: all the row's scores
+// first, then one rescale of the running sums per row instead of one per key.
 
 const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
 const SG: u32 = {{SG}}u;
-const QPL: u32 = 2u; // queries per lane (the key loop below is written out for two)
+const QPL: u32 = {{QPL}}u; // queries per lane
+const WS: u32 = {{WS}}u; // the window side, p.window
 // When the window is SG wide and the tiles hold whole rows of queries, lane i's query sits in
 // column i of its window row, so the bias a key needs in each lane is one of 2 ws - 1 values
 // along a table row: two loads per key row, then shuffles, instead of one gather per key.
@@ -19,7 +22,7 @@ const BIAS_SHUFFLE: bool = {{BIAS_SHUFFLE}};
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
-    let ws = p.window;
+    let ws = WS;
     let area = ws * ws;
     let tokens = p.agents * area;
     let head = wg.y;
@@ -37,25 +40,23 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var row_q: array<u32, QPL>;
     var rel_q: array<i32, QPL>; // the query's part of the bias index
     var q: array<array<vec4<f32>, DH4>, QPL>;
-    //#unroll J 2
+    //#unroll J {{QPL}}
     {
         tq_raw[$J] = wg.x * SG * QPL + $Ju * SG + lane;
         let tq = min(tq_raw[$J], tokens - 1u);
         row_q[$J] = token_row(group, tq);
         rel_q[$J] = (i32(tq / area) + il - 1) * span * span + (i32((tq % area) / ws) + iws - 1) * span + i32(tq % ws) + iws - 1;
+        let qbase = row_q[$J] * stride + head * DH4;
+        //#unroll D {{DH4}}
+        q[$J][$D] = qkv[qbase + $Du] * p.scale;
+        //#end
     }
-    //#end
-    let qbase0 = row_q[0] * stride + head * DH4;
-    let qbase1 = row_q[1] * stride + head * DH4;
-    //#unroll D {{DH4}}
-    q[0][$D] = qkv[qbase0 + $Du] * p.scale;
-    q[1][$D] = qkv[qbase1 + $Du] * p.scale;
     //#end
 
     var run_max: array<f32, QPL>;
     var run_sum: array<f32, QPL>;
     var acc: array<array<vec4<f32>, DH4>, QPL>;
-    //#unroll J 2
+    //#unroll J {{QPL}}
     run_max[$J] = -3.0e38;
     //#end
     // Keys in (l, w1, w2) order, their map rows and bias offsets stepped without divisions.
@@ -71,92 +72,118 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         c0 = gy;
         dc = p.width / ws;
     }
+    let top = i32(arrayLength(&table) / p.heads) - 1;
     let key_agents = min(p.agents, key_slots[0]);
     for (var lk = 0u; lk < key_agents; lk++) {
         let slot_base = lk * p.height * p.width;
         for (var w1k = 0u; w1k < ws; w1k++) {
             let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;
             let rel_k1 = i32(lk) * span * span + i32(w1k) * span;
-            let top = i32(arrayLength(&table) / p.heads) - 1;
             var lo: array<f32, QPL>;
             var hi: array<f32, QPL>;
             if (BIAS_SHUFFLE) {
-                //#unroll J 2
+                //#unroll J {{QPL}}
                 lo[$J] = table[u32(clamp(rel_q[$J] - rel_k1 - iws + 1, 0, top)) * p.heads + head];
                 hi[$J] = table[u32(clamp(rel_q[$J] - rel_k1 + 1, 0, top)) * p.heads + head];
                 //#end
             }
-            for (var w2k = 0u; w2k < ws; w2k++) {
-                let row_k = row_base + w2k * dc;
-                if (mask[row_k] == 0.0) {
-                    continue;
-                }
-                let kbase = row_k * stride + c4 + head * DH4;
-                let kpiece = qkv[kbase + piece];
-                let vpiece = qkv[kbase + c4 + piece];
-                var kd: array<vec4<f32>, DH4>;
-                var vd: array<vec4<f32>, DH4>;
-                //#unroll D {{DH4}}
-                kd[$D] = subgroupShuffle(kpiece, $Du);
-                vd[$D] = subgroupShuffle(vpiece, $Du);
-                //#end
-                let rel_k = rel_k1 + i32(w2k);
-                // One block per query of the lane (QPL = 2), so that every index stays constant.
-                {
-                    var s: f32;
-                    if (BIAS_SHUFFLE) {
-                        let e = i32(lane) - i32(w2k);
-                        let from_lo = subgroupShuffle(lo[0], u32(clamp(e + iws - 1, 0, iws - 1)));
-                        let from_hi = subgroupShuffle(hi[0], u32(clamp(e - 1, 0, iws - 1)));
-                        s = select(from_hi, from_lo, e <= 0);
-                    } else {
-                        s = table[u32(rel_q[0] - rel_k) * p.heads + head];
+
+            // The row's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
+            var live: array<bool, WS>;
+            var any_live = false;
+            var s: array<array<f32, WS>, QPL>;
+            //#unroll K {{WS}}
+            {
+                let row_k = row_base + $Ku * dc;
+                live[$K] = mask[row_k] != 0.0;
+                if (live[$K]) {
+                    any_live = true;
+                    let kpiece = qkv[row_k * stride + c4 + head * DH4 + piece];
+                    var kd: array<vec4<f32>, DH4>;
+                    //#unroll D {{DH4}}
+                    kd[$D] = subgroupShuffle(kpiece, $Du);
+                    //#end
+                    //#unroll J {{QPL}}
+                    {
+                        var e: f32;
+                        if (BIAS_SHUFFLE) {
+                            let off = i32(lane) - $K;
+                            let from_lo = subgroupShuffle(lo[$J], u32(clamp(off + iws - 1, 0, iws - 1)));
+                            let from_hi = subgroupShuffle(hi[$J], u32(clamp(off - 1, 0, iws - 1)));
+                            e = select(from_hi, from_lo, off <= 0);
+                        } else {
+                            e = table[u32(rel_q[$J] - rel_k1 - $K) * p.heads + head];
+                        }
+                        //#unroll D {{DH4}}
+                        e += dot(q[$J][$D], kd[$D]);
+                        //#end
+                        s[$J][$K] = e;
                     }
-                    //#unroll D {{DH4}}
-                    s += dot(q[0][$D], kd[$D]);
                     //#end
-                    let new_max = max(run_max[0], s);
-                    let correction = exp(run_max[0] - new_max);
-                    let weight = exp(s - new_max);
-                    run_sum[0] = run_sum[0] * correction + weight;
-                    //#unroll D {{DH4}}
-                    acc[0][$D] = acc[0][$D] * correction + weight * vd[$D];
-                    //#end
-                    run_max[0] = new_max;
-                }
-                {
-                    var s: f32;
-                    if (BIAS_SHUFFLE) {
-                        let e = i32(lane) - i32(w2k);
-                        let from_lo = subgroupShuffle(lo[1], u32(clamp(e + iws - 1, 0, iws - 1)));
-                        let from_hi = subgroupShuffle(hi[1], u32(clamp(e - 1, 0, iws - 1)));
-                        s = select(from_hi, from_lo, e <= 0);
-                    } else {
-                        s = table[u32(rel_q[1] - rel_k) * p.heads + head];
-                    }
-                    //#unroll D {{DH4}}
-                    s += dot(q[1][$D], kd[$D]);
-                    //#end
-                    let new_max = max(run_max[1], s);
-                    let correction = exp(run_max[1] - new_max);
-                    let weight = exp(s - new_max);
-                    run_sum[1] = run_sum[1] * correction + weight;
-                    //#unroll D {{DH4}}
-                    acc[1][$D] = acc[1][$D] * correction + weight * vd[$D];
-                    //#end
-                    run_max[1] = new_max;
                 }
             }
+            //#end
+            if (!any_live) {
+                continue;
+            }
+
+            // One rescale per row: new running max, weights of the row's keys, running sums.
+            var wt: array<array<f32, WS>, QPL>;
+            //#unroll J {{QPL}}
+            {
+                var m = run_max[$J];
+                //#unroll K {{WS}}
+                if (live[$K]) {
+                    m = max(m, s[$J][$K]);
+                }
+                //#end
+                let correction = exp(run_max[$J] - m);
+                var sum = run_sum[$J] * correction;
+                //#unroll K {{WS}}
+                wt[$J][$K] = select(0.0, exp(s[$J][$K] - m), live[$K]);
+                sum += wt[$J][$K];
+                //#end
+                run_sum[$J] = sum;
+                run_max[$J] = m;
+                //#unroll D {{DH4}}
+                acc[$J][$D] *= correction;
+                //#end
+            }
+            //#end
+
+            // acc_j += sum over the row's live keys of wt[j][w2] v_w2, dimension piece by piece so
+            // that each accumulator takes the whole row's keys in one chain.
+            var vp: array<vec4<f32>, WS>;
+            //#unroll K {{WS}}
+            if (live[$K]) {
+                vp[$K] = qkv[(row_base + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece];
+            }
+            //#end
+            //#unroll D {{DH4}}
+            {
+                var vd: array<vec4<f32>, WS>;
+                //#unroll K {{WS}}
+                vd[$K] = subgroupShuffle(vp[$K], $Du);
+                //#end
+                //#unroll J {{QPL}}
+                {
+                    var a = acc[$J][$D];
+                    //#unroll K {{WS}}
+                    a += wt[$J][$K] * vd[$K];
+                    //#end
+                    acc[$J][$D] = a;
+                }
+                //#end
+            }
+            //#end
         }
     }
-    let inv0 = select(0.0, 1.0 / run_sum[0], run_sum[0] > 0.0);
-    let inv1 = select(0.0, 1.0 / run_sum[1], run_sum[1] > 0.0);
-    //#unroll D {{DH4}}
-    if (tq_raw[0] < tokens) {
-        out[row_q[0] * c4 + head * DH4 + $Du] = acc[0][$D] * inv0;
-    }
-    if (tq_raw[1] < tokens) {
-        out[row_q[1] * c4 + head * DH4 + $Du] = acc[1][$D] * inv1;
+    //#unroll J {{QPL}}
+    if (tq_raw[$J] < tokens) {
+        let inv = select(0.0, 1.0 / run_sum[$J], run_sum[$J] > 0.0);
+        //#unroll D {{DH4}}
+        out[row_q[$J] * c4 + head * DH4 + $Du] = acc[$J][$D] * inv;
+        //#end
     }
     //#end
 }

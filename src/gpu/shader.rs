@@ -130,7 +130,7 @@ impl Defines {
     }
 }
 
-/// Expand `//#unroll VAR COUNT` ... `//#end` blocks (not nested).
+/// Expand `//#unroll VAR COUNT` ... `//#end` blocks; a block may hold blocks of other variables.
 fn unroll(text: &str) -> Result<String, String> {
     if !text.contains("//#unroll") {
         return Ok(text.to_string());
@@ -151,20 +151,31 @@ fn unroll(text: &str) -> Result<String, String> {
             .trim_end_matches('u')
             .parse()
             .map_err(|_| format!("unroll count '{count}' is not a number"))?;
-        let mut body = Vec::new();
+        // The body up to the matching //#end, inner blocks included.
+        let mut body = String::new();
+        let mut depth = 1;
         loop {
             match lines.next() {
-                Some(l) if l.trim() == "//#end" => break,
-                Some(l) => body.push(l),
+                Some(l) if l.trim() == "//#end" => {
+                    depth -= 1;
+                    if depth == 0 {
+                        break;
+                    }
+                    body.push_str(l);
+                }
+                Some(l) => {
+                    if l.trim().starts_with("//#unroll ") {
+                        depth += 1;
+                    }
+                    body.push_str(l);
+                }
                 None => return Err(format!("'{line}' has no //#end")),
             }
+            body.push('\n');
         }
         let token = format!("${var}");
         for i in 0..count {
-            for l in &body {
-                out.push_str(&l.replace(&token, &i.to_string()));
-                out.push('\n');
-            }
+            out.push_str(&unroll(&body.replace(&token, &i.to_string()))?);
         }
     }
     Ok(out)
@@ -197,6 +208,19 @@ mod tests {
         };
         let text = Defines::new().set("N", 3).apply(&src).unwrap();
         assert_eq!(text, "a\nx[0] = 0;\nx[1] = 1;\nx[2] = 2;\nb\n");
+    }
+
+    #[test]
+    fn unroll_blocks_nest() {
+        let src = ShaderSource {
+            name: "probe",
+            text: "//#unroll I 2\n//#unroll J 2\nx[$I][$J] = $I$J;\n//#end\ny[$I];\n//#end",
+        };
+        let text = Defines::new().apply(&src).unwrap();
+        assert_eq!(
+            text,
+            "x[0][0] = 00;\nx[0][1] = 01;\ny[0];\nx[1][0] = 10;\nx[1][1] = 11;\ny[1];\n"
+        );
     }
 
     #[test]

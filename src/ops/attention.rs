@@ -67,9 +67,8 @@ impl AttentionShape {
     }
 }
 
-/// Queries each lane of the subgroup kernel carries, sharing every key's loads and shuffles
-/// (fixed in `attention_subgroup.wgsl`).
-const QUERIES_PER_LANE: usize = 2;
+/// Queries each lane of the subgroup kernel carries, sharing every key's loads and shuffles.
+const QUERIES_PER_LANE: usize = 4;
 
 #[repr(C)]
 #[derive(Clone, Copy, Pod, Zeroable)]
@@ -121,13 +120,18 @@ pub fn attention(
             ctx,
             label,
             &ShaderSource::ATTENTION_SUBGROUP,
-            &Defines::new().set("DH4", dh4).set("SG", sg).set(
-                "BIAS_SHUFFLE",
-                shape.window == sg as usize
-                    && shape
-                        .tokens_per_group()
-                        .is_multiple_of(QUERIES_PER_LANE * sg as usize),
-            ),
+            &Defines::new()
+                .set("DH4", dh4)
+                .set("SG", sg)
+                .set("QPL", QUERIES_PER_LANE)
+                .set("WS", shape.window)
+                .set(
+                    "BIAS_SHUFFLE",
+                    shape.window == sg as usize
+                        && shape
+                            .tokens_per_group()
+                            .is_multiple_of(QUERIES_PER_LANE * sg as usize),
+                ),
             &buffers,
             [
                 shape
