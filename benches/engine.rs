@@ -1,4 +1,4 @@
-//! `cargo bench --bench engine [-- --json PATH] [--quick]`: per-kernel GFLOP/s and GB/s, per-stage
+//! `cargo bench --bench engine [-- --json PATH] [--quick] [--frames] [--profile] [--only WORD]`: per-kernel GFLOP/s and GB/s, per-stage
 //! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
 //! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
 
@@ -134,6 +134,45 @@ fn main() {
         );
     }
     let (buffers, gpu_bytes) = ctx.buffer_usage();
+    if args.iter().any(|a| a == "--profile") {
+        // Every dispatch of a 3-agent frame, in a pass of its own; summed by label with the
+        // layer numbers taken out (median of `rounds` profiles).
+        let mut runs: Vec<Vec<(String, f64)>> = Vec::new();
+        for _ in 0..rounds {
+            match engine.profile_dispatches(&three).unwrap() {
+                Some(p) => runs.push(p),
+                None => break,
+            }
+        }
+        if let Some(first) = runs.first() {
+            let mut groups: Vec<(String, f64, usize)> = Vec::new();
+            for (i, (label, _)) in first.iter().enumerate() {
+                let mut t: Vec<f64> = runs.iter().map(|r| r[i].1).collect();
+                t.sort_by(f64::total_cmp);
+                let key: String = if label.starts_with("decoder") {
+                    label.clone()
+                } else {
+                    label.chars().filter(|c| !c.is_ascii_digit()).collect()
+                };
+                match groups.iter_mut().find(|g| g.0 == key) {
+                    Some(g) => {
+                        g.1 += t[t.len() / 2];
+                        g.2 += 1;
+                    }
+                    None => groups.push((key, t[t.len() / 2], 1)),
+                }
+            }
+            let total: f64 = groups.iter().map(|g| g.1).sum();
+            println!("\nprofile, 3 agents (ms summed over the dispatches of each kind):");
+            for (key, ms, n) in &groups {
+                println!("{key:<50} {n:>3} x {:>8.2} = {ms:>8.2}", ms / *n as f64);
+            }
+            println!("{:<50} {:>8.2}", "sum", total);
+        }
+    }
+    if args.iter().any(|a| a == "--frames") {
+        return; // `--frames`: the end-to-end part only
+    }
 
     // Kernels at the model's shapes.
     let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());

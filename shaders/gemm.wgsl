@@ -53,7 +53,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (col >= n4) {
                 break;
             }
-            let idx = row * n4 + col;
+            let idx = row * p.c_stride4 + p.c_offset4 + col;
             c[idx] = epilogue(acc[i][h], col, idx);
         }
     }

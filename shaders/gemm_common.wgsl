@@ -8,6 +8,12 @@ struct Params {
     // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
     // bit 4: sigmoid
     flags: u32,
+    // C's row stride and first column, in vec4s: a product may fill a column range of a wider
+    // matrix (the k, v part of qkv).
+    c_stride4: u32,
+    c_offset4: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -25,7 +31,8 @@ fn erf_approx(x: vec4<f32>) -> vec4<f32> {
     return s * (1.0 - poly * exp(-ax * ax));
 }
 
-// The fused epilogue for output vec4 `idx` (column `col` of vec4s): bias, activation, residual.
+// The fused epilogue for output vec4 `idx` of C (column `col` of this product's vec4s): bias,
+// activation, residual.
 fn epilogue(v_in: vec4<f32>, col: u32, idx: u32) -> vec4<f32> {
     var v = v_in;
     if ((p.flags & 1u) != 0u) {

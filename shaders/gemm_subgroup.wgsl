@@ -56,7 +56,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     }
     //#unroll R {{ROWS}}
     if (row0 + $Ru < p.m) {
-        let base = (row0 + $Ru) * n4;
+        let base = (row0 + $Ru) * p.c_stride4 + p.c_offset4;
         if (col0 < n4) {
             c[base + col0] = epilogue(acc[$R][0], col0, base + col0);
         }

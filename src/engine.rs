@@ -255,6 +255,7 @@ impl Engine {
         q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
         let used = plan.selection.kept.len() as u32;
         q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&used));
+        self.fusion.set_key_slots(&self.ctx, used as usize);
         let selection = plan.selection;
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
@@ -445,6 +446,7 @@ impl Engine {
             .find(|&s| mask[s * h * w..(s + 1) * h * w].iter().any(|&m| m != 0.0))
             .map_or(1, |s| s + 1) as u32;
         q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&key_slots));
+        self.fusion.set_key_slots(&self.ctx, key_slots as usize);
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
         Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))
@@ -452,6 +454,39 @@ impl Engine {
 }
 
 impl Engine {
+    /// GPU milliseconds of every dispatch of a frame of `scene` (linear DMoE path), each
+    /// recorded in a pass of its own between two timestamps: for benchmarks, not for frames
+    /// (one pass per dispatch). `None` where the adapter has no timestamps.
+    pub fn profile_dispatches(&mut self, scene: &Scene) -> Result<Option<Vec<(String, f64)>>> {
+        if !self.ctx.has_timestamps() {
+            return Ok(None);
+        }
+        self.run(scene, RunOptions::default())?; // uploads this scene's inputs
+        let mut steps: Vec<&crate::gpu::Step> = self.align.steps.iter().collect();
+        steps.extend(&self.fusion.schedule.steps);
+        if let Some(d) = &self.dmoe {
+            steps.extend(d.prefix.steps.iter().chain(&d.linear.steps).chain(&d.suffix.steps));
+        }
+        steps.extend(&self.decoder.schedule.steps);
+        let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        for (i, step) in steps.iter().enumerate() {
+            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(&step.label),
+                timestamp_writes: Some(timer.writes(i)),
+            });
+            step.record(&mut pass);
+        }
+        timer.resolve(&mut encoder);
+        let staging = self.ctx.staging("profile", timer.resolved.size());
+        encoder.copy_buffer_to_buffer(&timer.resolved, 0, &staging, 0, timer.resolved.size());
+        self.ctx.submit_and_wait("profile", encoder)?;
+        let ms = timer.millis(&self.ctx.read_staging(&staging, timer.resolved.size())?);
+        Ok(Some(
+            steps.iter().map(|s| s.label.clone()).zip(ms).collect(),
+        ))
+    }
+
     /// IoU of the predicted maps against the scene's ground truth (vehicle from the dynamic
     /// head, road and lane from the static one).
     fn iou(&self, scene: &Scene, segmentation: &[Segmentation]) -> Option<Iou> {

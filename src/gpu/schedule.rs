@@ -12,6 +12,8 @@ pub struct Step {
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
+    /// A grid written per frame instead of `workgroups` (three u32s, INDIRECT usage).
+    indirect: Option<wgpu::Buffer>,
 }
 
 impl Step {
@@ -61,10 +63,24 @@ impl Step {
             pipeline,
             bind_group,
             workgroups,
+            indirect: None,
         })
     }
 
+    /// Take the grid from `args` at each frame (written there by the frame's uploads, never
+    /// larger than the grid this step was built with, so the kernel's bounds still hold).
+    pub fn indirect(mut self, args: &wgpu::Buffer) -> Step {
+        self.indirect = Some(args.clone());
+        self
+    }
+
     pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        if let Some(args) = &self.indirect {
+            pass.set_pipeline(&self.pipeline);
+            pass.set_bind_group(0, &self.bind_group, &[]);
+            pass.dispatch_workgroups_indirect(args, 0);
+            return;
+        }
         if self.workgroups.contains(&0) {
             return;
         }

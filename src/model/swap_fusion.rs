@@ -9,7 +9,7 @@ use crate::gpu::{GpuContext, Schedule, Step};
 use crate::model::{Matrix, ModelConfig, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
-use crate::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
+use crate::ops::gemm::{gemm, gemm_grid, gemm_ref, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
 use crate::ops::layer_norm::{layer_norm, layer_norm_ref};
 use crate::ops::transpose::{transpose, transpose_ref};
 
@@ -248,6 +248,11 @@ pub fn swap_fusion_ref(
 /// hold no key), writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,
+    /// The grid of the k, v projections, written per frame by [`SwapFusionGpu::set_key_slots`].
+    kv_grid: wgpu::Buffer,
+    rows: usize,
+    hw: usize,
+    channels: usize,
     // Held so that the bindings stay valid for the engine's lifetime.
     _buffers: Vec<wgpu::Buffer>,
     _weights: Vec<GemmWeight>,
@@ -264,6 +269,7 @@ struct Builder<'a> {
     attended: wgpu::Buffer,
     hidden: wgpu::Buffer,
     no_bias: wgpu::Buffer,
+    kv_grid: wgpu::Buffer,
     schedule: Schedule,
     buffers: Vec<wgpu::Buffer>,
     weights: Vec<GemmWeight>,
@@ -334,20 +340,42 @@ impl Builder<'_> {
         let (ctx, rows) = (self.ctx, self.rows);
         let norm = &a.norm;
         let table = self.vector(&format!("{name}.bias_table"), &a.bias_table);
-        let w_qkv = self.matrix(&format!("{name}.to_qkv"), &a.to_qkv);
+        // q for every slot; k and v only for the slots that hold agents (REFERENCE.md section
+        // 4: a padded slot's keys are all masked), over a grid written per frame.
+        let c = self.config.channels();
+        let w_q = self.matrix(&format!("{name}.to_qkv.q"), &a.to_qkv.rows(0..c));
+        let w_kv = self.matrix(&format!("{name}.to_qkv.kv"), &a.to_qkv.rows(c..3 * c));
         let w_out = self.matrix(&format!("{name}.to_out"), &a.to_out);
         let shape = attention_shape(self.config, part);
         let steps = [
             self.pre_norm(name, norm)?,
-            gemm(
+            gemm_to(
                 ctx,
-                &format!("{name}.to_qkv"),
+                &format!("{name}.to_q"),
                 &self.normed,
-                &self.weights[w_qkv],
+                &self.weights[w_q],
                 &self.no_bias,
                 &self.qkv,
                 rows,
                 PLAIN,
+                GemmOutput {
+                    columns: Some((3 * c, 0)),
+                    indirect: None,
+                },
+            )?,
+            gemm_to(
+                ctx,
+                &format!("{name}.to_kv"),
+                &self.normed,
+                &self.weights[w_kv],
+                &self.no_bias,
+                &self.qkv,
+                rows,
+                PLAIN,
+                GemmOutput {
+                    columns: Some((3 * c, c)),
+                    indirect: Some(&self.kv_grid),
+                },
             )?,
             attention(
                 ctx,
@@ -438,6 +466,7 @@ impl SwapFusionGpu {
             attended: ctx.storage("fusion.attended", f32s(rows * c)),
             hidden: ctx.storage("fusion.hidden", f32s(rows * hidden)),
             no_bias: ctx.storage("fusion.no_bias", f32s(3 * c.max(hidden))),
+            kv_grid: ctx.indirect_args("fusion.kv_grid"),
             schedule: Schedule::new(),
             buffers: Vec::new(),
             weights: Vec::new(),
@@ -510,11 +539,26 @@ impl SwapFusionGpu {
             mean_normed,
             head_out,
         ]);
-        Ok(SwapFusionGpu {
+        let fusion = SwapFusionGpu {
             schedule: b.schedule,
+            kv_grid: b.kv_grid,
+            rows,
+            hw,
+            channels: c,
             _buffers: buffers,
             _weights: b.weights,
-        })
+        };
+        fusion.set_key_slots(ctx, l);
+        Ok(fusion)
+    }
+
+    /// Keys live in slots `0..slots` this frame (what `key_slots` holds): the k, v projections
+    /// cover just their rows.
+    pub fn set_key_slots(&self, ctx: &GpuContext, slots: usize) {
+        let slots = slots.clamp(1, self.rows / self.hw);
+        let grid = gemm_grid(ctx, self.rows, slots * self.hw, 2 * self.channels);
+        ctx.queue
+            .write_buffer(&self.kv_grid, 0, bytemuck::cast_slice(&grid));
     }
 }
 

@@ -43,6 +43,21 @@ impl Matrix {
             TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
         }
     }
+
+    /// Output rows `range` of this layer: a linear layer of its own (q or k, v of to_qkv).
+    pub fn rows(&self, range: std::ops::Range<usize>) -> Matrix {
+        let span = range.start * self.in_dim..range.end * self.in_dim;
+        let data = match &self.data {
+            TensorData::F32(v) => TensorData::F32(v[span].to_vec()),
+            TensorData::F16(v) => TensorData::F16(v[span].to_vec()),
+            TensorData::I64(v) => TensorData::I64(v[span].to_vec()),
+        };
+        Matrix {
+            out_dim: range.len(),
+            in_dim: self.in_dim,
+            data,
+        }
+    }
 }
 
 pub struct Weights {

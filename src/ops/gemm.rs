@@ -179,10 +179,50 @@ struct Params {
     n: u32,
     k: u32,
     flags: u32,
+    c_stride4: u32,
+    c_offset4: u32,
+    _pad: [u32; 2],
 }
 
-/// `c = epilogue(a @ w)` for `a` [m, k] f32; `bias` [n] is bound always and read only when the
-/// epilogue asks for it.
+/// Where a product's rows go in C, and how many of them a frame computes.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct GemmOutput<'a> {
+    /// C's row length (a multiple of 4) and the product's first column in it (a multiple of 4);
+    /// `None`: C is exactly [m, n].
+    pub columns: Option<(usize, usize)>,
+    /// A grid written per frame (see [`gemm_grid`]), so that a frame computes only the first
+    /// rows it needs (the keys of the slots that hold agents); `None`: all `m` rows.
+    pub indirect: Option<&'a wgpu::Buffer>,
+}
+
+/// The workgroup grid that computes the first `m` rows of a product built for `built_m` rows
+/// and `n` columns on this adapter: what an indirect [`GemmOutput`] holds for a frame.
+pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 3] {
+    if let Some(sg) = ctx.fast_subgroup_size() {
+        // One subgroup per workgroup, 32 rows x 8 * SG columns each, or fewer rows for a
+        // product with fewer than 32.
+        [
+            (n / 4).div_ceil(2 * sg as usize) as u32,
+            m.div_ceil(subgroup_rows(built_m)) as u32,
+            1,
+        ]
+    } else {
+        // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
+        [
+            (n / 4).div_ceil(2).div_ceil(8) as u32,
+            m.div_ceil(4).div_ceil(8) as u32,
+            1,
+        ]
+    }
+}
+
+fn subgroup_rows(m: usize) -> usize {
+    m.clamp(1, 32).next_power_of_two()
+}
+
+
+/// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` [n] is bound always and read
+/// only when the epilogue asks for it.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(
     ctx: &GpuContext,
@@ -194,9 +234,31 @@ pub fn gemm(
     m: usize,
     epilogue: Epilogue,
 ) -> Result<Step> {
-    if !w.k.is_multiple_of(4) || !w.n.is_multiple_of(4) {
+    gemm_to(ctx, label, a, w, bias, c, m, epilogue, GemmOutput::default())
+}
+
+/// [`gemm`] into a column range of a wider C, or over a per-frame number of rows.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_to(
+    ctx: &GpuContext,
+    label: &str,
+    a: &wgpu::Buffer,
+    w: &GemmWeight,
+    bias: &wgpu::Buffer,
+    c: &wgpu::Buffer,
+    m: usize,
+    epilogue: Epilogue,
+    output: GemmOutput,
+) -> Result<Step> {
+    let (stride, offset) = output.columns.unwrap_or((w.n, 0));
+    if !w.k.is_multiple_of(4)
+        || !w.n.is_multiple_of(4)
+        || !stride.is_multiple_of(4)
+        || !offset.is_multiple_of(4)
+        || offset + w.n > stride
+    {
         return Err(crate::Error::Config(format!(
-            "{label}: linear layer {}x{} needs both sizes to be multiples of 4",
+            "{label}: linear layer {}x{} into columns {offset}.. of {stride}: sizes must be multiples of 4 and fit",
             w.n, w.k
         )));
     }
@@ -207,6 +269,9 @@ pub fn gemm(
             n: w.n as u32,
             k: w.k as u32,
             flags: epilogue.flags(),
+            c_stride4: (stride / 4) as u32,
+            c_offset4: (offset / 4) as u32,
+            _pad: [0; 2],
         },
     );
     let defines = if w.f16 {
@@ -217,35 +282,22 @@ pub fn gemm(
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
     let buffers = [&params, a, &w.buffer, bias, c];
-    if let Some(sg) = ctx.fast_subgroup_size() {
-        // One subgroup per workgroup, 32 rows x 8 * SG columns each, or fewer rows for a
-        // product with fewer than 32.
-        let rows = m.clamp(1, 32).next_power_of_two();
-        let groups_x = (w.n / 4).div_ceil(2 * sg as usize);
-        let groups_y = m.div_ceil(rows);
-        return Step::new(
-            ctx,
-            label,
-            &ShaderSource::GEMM_SUBGROUP,
-            &defines
+    let grid = gemm_grid(ctx, m, m, w.n);
+    let step = match ctx.fast_subgroup_size() {
+        Some(sg) => {
+            let rows = subgroup_rows(m);
+            let defines = defines
                 .set("SG", sg)
                 .set("ROWS", rows)
-                .set("PER_LANE", rows.div_ceil(sg as usize)),
-            &buffers,
-            [groups_x as u32, groups_y as u32, 1],
-        );
-    }
-    // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
-    let groups_x = (w.n / 4).div_ceil(2).div_ceil(8);
-    let groups_y = m.div_ceil(4).div_ceil(8);
-    Step::new(
-        ctx,
-        label,
-        &ShaderSource::GEMM,
-        &defines,
-        &buffers,
-        [groups_x as u32, groups_y as u32, 1],
-    )
+                .set("PER_LANE", rows.div_ceil(sg as usize));
+            Step::new(ctx, label, &ShaderSource::GEMM_SUBGROUP, &defines, &buffers, grid)?
+        }
+        None => Step::new(ctx, label, &ShaderSource::GEMM, &defines, &buffers, grid)?,
+    };
+    Ok(match output.indirect {
+        Some(args) => step.indirect(args),
+        None => step,
+    })
 }
 
 /// Exact GELU, `x * Phi(x)` with the error function, as torch.nn.GELU().

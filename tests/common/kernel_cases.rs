@@ -100,6 +100,59 @@ fn gemm_plain_and_ragged_edges() {
 }
 
 #[test]
+fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
+    // The k, v projection of SwapFusion: columns 8..24 of a 32-wide C, accumulate epilogue,
+    // only the first `needed` of 80 rows (an indirect grid); everything else of C stays as it was.
+    use cobevmoe::ops::gemm::{gemm_grid, gemm_to, GemmOutput};
+    let ctx = ctx();
+    let mut r = rng(9);
+    let (m, k, n, stride, offset) = (80, 12, 16, 32, 8);
+    let a = uniform(&mut r, m * k, 1.0);
+    let w_t = uniform(&mut r, n * k, 1.0);
+    let c0 = uniform(&mut r, m * stride, 1.0);
+    let weight = GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k);
+    let (ba, bc, no_bias) = (
+        ctx.storage_from("a", &a),
+        ctx.storage_from("c", &c0),
+        ctx.storage("bias", (n * 4) as u64),
+    );
+    let grid = ctx.indirect_args("grid");
+    let residual = Epilogue {
+        accumulate: true,
+        ..Epilogue::NONE
+    };
+    let output = GemmOutput {
+        columns: Some((stride, offset)),
+        indirect: Some(&grid),
+    };
+    let mut s = cobevmoe::gpu::Schedule::new();
+    s.push(gemm_to(&ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output).unwrap());
+    for needed in [m, 37, 32] {
+        ctx.queue.write_buffer(&bc, 0, bytemuck::cast_slice(&c0));
+        let g = gemm_grid(&ctx, m, needed, n);
+        ctx.queue.write_buffer(&grid, 0, bytemuck::cast_slice(&g));
+        s.run(&ctx).unwrap();
+        let got = ctx.read_f32(&bc, m * stride).unwrap();
+        let product = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
+        // Rows past `needed` may be computed too (whole tiles), never rows of another range.
+        let tile_end = needed.next_multiple_of(32).min(m);
+        for row in 0..m {
+            for col in 0..stride {
+                let before = c0[row * stride + col];
+                let v = got[row * stride + col];
+                let inside = (offset..offset + n).contains(&col);
+                if inside && row < needed {
+                    let want = before + product[row * n + col - offset];
+                    assert!((v - want).abs() < 1e-4, "row {row} col {col}: {v} vs {want}");
+                } else if !inside || row >= tile_end {
+                    assert_eq!(v, before, "row {row} col {col} must not change");
+                }
+            }
+        }
+    }
+}
+
+#[test]
 fn gemm_bias_gelu_and_residual_epilogues() {
     let bias_gelu = Epilogue {
         bias: true,
