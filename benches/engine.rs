@@ -225,11 +225,20 @@ fn main() {
         });
     }
     for (name, cin, cout, side, up) in [
+        ("conv 128->128 at 32x32", 128, 128, 32, false),
         (
             "conv 128->128 at 64x64 (upsampled input, 2x2 sub-pixel taps)",
             128,
             128,
             64,
+            true,
+        ),
+        ("conv 128->64 at 64x64", 128, 64, 64, false),
+        (
+            "conv 64->64 at 128x128 (upsampled input, 2x2 sub-pixel taps)",
+            64,
+            64,
+            128,
             true,
         ),
         ("conv 64->32 at 128x128", 64, 32, 128, false),

@@ -465,7 +465,13 @@ impl Engine {
         let mut steps: Vec<&crate::gpu::Step> = self.align.steps.iter().collect();
         steps.extend(&self.fusion.schedule.steps);
         if let Some(d) = &self.dmoe {
-            steps.extend(d.prefix.steps.iter().chain(&d.linear.steps).chain(&d.suffix.steps));
+            steps.extend(
+                d.prefix
+                    .steps
+                    .iter()
+                    .chain(&d.linear.steps)
+                    .chain(&d.suffix.steps),
+            );
         }
         steps.extend(&self.decoder.schedule.steps);
         let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");

@@ -82,6 +82,7 @@ impl ShaderSource {
     pub const GATED_SUM: ShaderSource = shader!("gated_sum");
     pub const CONV3X3: ShaderSource = shader!("conv3x3");
     pub const CONV3X3_SUBGROUP: ShaderSource = shader!("conv3x3_subgroup");
+    pub const CONV3X3_ROWS: ShaderSource = shader!("conv3x3_rows");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
     pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
 }

@@ -9,7 +9,9 @@ use crate::gpu::{GpuContext, Schedule, Step};
 use crate::model::{Matrix, ModelConfig, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
-use crate::ops::gemm::{gemm, gemm_grid, gemm_ref, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
+use crate::ops::gemm::{
+    gemm, gemm_grid, gemm_ref, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight,
+};
 use crate::ops::layer_norm::{layer_norm, layer_norm_ref};
 use crate::ops::transpose::{transpose, transpose_ref};
 

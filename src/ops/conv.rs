@@ -53,7 +53,8 @@ struct Params {
 /// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
 /// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]; [K, 4, 2, 2, C_in, C_out] with an upsampled
 /// input, see [`subpixel_layout`]); `bias` [C_out] read when `flags.bias`.
-/// Where subgroups are the fast path and C_in is a multiple of 4 this is an implicit GEMM
+/// Where subgroups are the fast path this is a row-strip stencil for maps of at most 64
+/// channels (`conv3x3_rows.wgsl`) or an implicit GEMM where C_in is a multiple of 4
 /// (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3(
@@ -87,6 +88,43 @@ pub fn conv3x3(
         },
     );
     let buffers = [&params, x, weights, enabled, bias, out];
+    let (grid_h, grid_w) = if flags.upsample {
+        (shape.height / 2, shape.width / 2)
+    } else {
+        (shape.height, shape.width)
+    };
+    // Maps with few channels for their size (the decoder's last stages, the heads): strips of a
+    // row, where each loaded input value serves every tap (measured on lavapipe: 1.2-1.8x the
+    // implicit GEMM there, about even at 128 channels).
+    let strips = !flags.residual
+        && grid_w.is_multiple_of(4)
+        && shape.in_channels <= 64
+        && shape.out_channels <= 64;
+    if let (Some(sg), true) = (ctx.fast_subgroup_size(), strips) {
+        let sg = sg as usize;
+        // Output channels per lane: as many as the registers take.
+        let ocb = shape.out_channels.min(if flags.upsample { 16 } else { 32 });
+        let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::CONV3X3_ROWS,
+            &Defines::new()
+                .set("SG", sg)
+                .set("OCB", ocb)
+                .set("OC4", ocb / 4)
+                .set("UP", flags.upsample)
+                .set("NW", weights_per_channel)
+                .set("WPL", weights_per_channel.div_ceil(sg))
+                .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
+            &buffers,
+            [
+                (grid_h * grid_w / 4).div_ceil(sg) as u32,
+                shape.out_channels.div_ceil(ocb) as u32,
+                shape.sets as u32,
+            ],
+        );
+    }
     if let (Some(sg), true) = (
         ctx.fast_subgroup_size(),
         shape.in_channels.is_multiple_of(4),
@@ -123,7 +161,11 @@ pub fn conv3x3(
                 .set("PER_LANE", 32 / cg)
                 .set("COLS", cols),
             &buffers,
-            [tiles_x as u32, tiles_y as u32, (shape.sets * parities) as u32],
+            [
+                tiles_x as u32,
+                tiles_y as u32,
+                (shape.sets * parities) as u32,
+            ],
         );
     }
     Step::new(

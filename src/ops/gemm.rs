@@ -220,7 +220,6 @@ fn subgroup_rows(m: usize) -> usize {
     m.clamp(1, 32).next_power_of_two()
 }
 
-
 /// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` [n] is bound always and read
 /// only when the epilogue asks for it.
 #[allow(clippy::too_many_arguments)]
@@ -234,7 +233,17 @@ pub fn gemm(
     m: usize,
     epilogue: Epilogue,
 ) -> Result<Step> {
-    gemm_to(ctx, label, a, w, bias, c, m, epilogue, GemmOutput::default())
+    gemm_to(
+        ctx,
+        label,
+        a,
+        w,
+        bias,
+        c,
+        m,
+        epilogue,
+        GemmOutput::default(),
+    )
 }
 
 /// [`gemm`] into a column range of a wider C, or over a per-frame number of rows.
@@ -290,7 +299,14 @@ pub fn gemm_to(
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
-            Step::new(ctx, label, &ShaderSource::GEMM_SUBGROUP, &defines, &buffers, grid)?
+            Step::new(
+                ctx,
+                label,
+                &ShaderSource::GEMM_SUBGROUP,
+                &defines,
+                &buffers,
+                grid,
+            )?
         }
         None => Step::new(ctx, label, &ShaderSource::GEMM, &defines, &buffers, grid)?,
     };

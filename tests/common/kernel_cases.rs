@@ -527,9 +527,11 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     };
     let ctx = ctx();
     let mut r = rng(90);
-    // 5 out (padded to 8, like the segmentation heads), 10 x 12 output from a 5 x 6 input; 6 in
-    // takes the direct kernel everywhere, 8 and 36 the implicit GEMM where subgroups are fast
-    // (36 out: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile).
+    // Where subgroups are fast: maps of at most 64 channels on grids 4k cells wide take the
+    // row-strip kernel, other maps with 4k input channels the implicit GEMM (36 out on a 6-wide
+    // grid: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile),
+    // the rest (6 in on a 6-wide grid) the direct kernel, which every adapter has. 5 out is
+    // padded to 8, like the segmentation heads.
     // Upsampled inputs run as four 2x2 sub-pixel convs, checked here against the plain 3x3 conv
     // of the upsampled map; 18 x 22 gives each parity several pixel tiles, the last one ragged.
     for (ci, co, upsample, h, w) in [
@@ -539,8 +541,15 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
         (8, 5, true, 10, 12),
         (8, 36, true, 10, 12),
         (12, 72, true, 10, 12),
+        (8, 72, false, 10, 12),
         (8, 8, true, 18, 22),
         (6, 12, true, 18, 22),
+        // Grids 4k cells wide and at most 64 channels: the row-strip kernel where subgroups are
+        // fast (36 and 40 out: a ragged last block of output channels).
+        (6, 12, true, 12, 16),
+        (8, 36, false, 6, 20),
+        (4, 8, true, 8, 8),
+        (8, 40, true, 10, 24),
     ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);

@@ -1,0 +1,165 @@
+// 3x3 convolution as a direct stencil over strips of a row, for adapters where loads are
+// expensive (lavapipe) and the map has few output channels for its size (the decoder's last
+// stages and the heads), where the implicit GEMM of conv3x3_subgroup.wgsl loads each input
+// value once per tap. Same contract, weights layout and flags as conv3x3.wgsl, residual aside.
+//
+// A lane owns a strip of 4 consecutive cells of one row of the input-sized grid and OCB output
+// channels, in vec4 accumulators that run along the strip. Per input channel it loads the
+// strip's 3-row neighbourhood as nine aligned vec4s (three per row), builds the column-shifted
+// vectors with swizzles, and then every tap is one vec4 FMA per output channel: each loaded
+// value serves all nine taps. Weights are the same in every lane of a workgroup.
+// With UPSAMPLE the grid is the input map and a lane produces the 2 x 8 output cells above its
+// strip: one accumulator set per output parity, the 2x2 taps of ops::conv::subpixel_layout.
+// Needs the grid's width to be a multiple of 4.
+
+const SG: u32 = {{SG}}u;
+const OCB: u32 = {{OCB}}u; // output channels per lane, a multiple of 4
+const OC4: u32 = OCB / 4u;
+const UP: bool = {{UP}};
+// One accumulator set per output parity (only the first is used without UPSAMPLE).
+const PAR: u32 = 4u;
+// The weights one input channel needs, NW = taps x OC4 vec4s, are loaded spread over the
+// lanes (WPL each) and taken from each other by subgroupShuffle: loads are per-lane loops on
+// lavapipe even where every lane reads the same address.
+const NW: u32 = {{NW}}u;
+const WPL: u32 = {{WPL}}u;
+
+struct Params {
+    sets: u32,
+    in_channels: u32,
+    out_channels: u32,
+    height: u32, // of the output
+    width: u32,
+    flags: u32, // as conv3x3_common.wgsl; bit 0 (residual) is not taken here
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;       // [C_in, h, w / 4]
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // see conv3x3_common.wgsl
+@group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
+@group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out / 4]
+@group(0) @binding(5) var<storage, read_write> out: array<vec4<f32>>; // [K, C_out, H, W / 4]
+
+fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {
+    var v = v_in;
+    if ((p.flags & 2u) != 0u) {
+        v += vec4<f32>(bias[o / 4u][o % 4u]);
+    }
+    if ((p.flags & 4u) != 0u) {
+        v = max(v, vec4<f32>(0.0));
+    }
+    return v;
+}
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let shift = select(0u, 1u, UP);
+    let grid_h = p.height >> shift;
+    let grid_w4 = (p.width >> shift) / 4u;
+    let strips = grid_h * grid_w4;
+    let strip_raw = wg.x * SG + lane;
+    let strip = min(strip_raw, strips - 1u);
+    let r = strip / grid_w4;
+    let cb = strip % grid_w4;
+    let o0 = wg.y * OCB;
+    let k = wg.z;
+    let c4 = p.out_channels / 4u;
+    let taps = select(9u, 16u, UP); // per weight set: 9, or 4 parities x 4
+    let on = enabled[k] != 0.0;
+
+    var acc: array<array<vec4<f32>, OCB>, PAR>;
+    if (on) {
+        for (var i = 0u; i < p.in_channels; i++) {
+            // s[3 * row + shift]: the strip's cells moved by (row - 1, shift - 1), zero outside.
+            var s: array<vec4<f32>, 9>;
+            //#unroll Y 3
+            {
+                let rr = i32(r) + $Y - 1;
+                if (rr >= 0 && rr < i32(grid_h)) {
+                    let base = (i * grid_h + u32(rr)) * grid_w4 + cb;
+                    let cur = x[base];
+                    var prev = vec4<f32>(0.0);
+                    var next = vec4<f32>(0.0);
+                    if (cb > 0u) {
+                        prev = x[base - 1u];
+                    }
+                    if (cb + 1u < grid_w4) {
+                        next = x[base + 1u];
+                    }
+                    s[$Y * 3 + 0] = vec4<f32>(prev.w, cur.xyz);
+                    s[$Y * 3 + 1] = cur;
+                    s[$Y * 3 + 2] = vec4<f32>(cur.yzw, next.x);
+                }
+            }
+            //#end
+            // This lane's share of the channel's weights: entry n = tap * OC4 + o4.
+            var wl: array<vec4<f32>, {{WPL_MAX}}>; // sized for either branch below
+            //#unroll J {{WPL}}
+            {
+                let n = min($Ju * SG + lane, NW - 1u);
+                // (clamped: the last block of channels may be partly past the end)
+                wl[$J] = weights[((k * taps + n / OC4) * p.in_channels + i) * c4 + min(o0 / 4u + n % OC4, c4 - 1u)];
+            }
+            //#end
+            if (UP) {
+                // Parity (py, px), tap (ty, tx) reads row py + ty, shift px + tx of s.
+                //#unroll P 4
+                //#unroll T 4
+                {
+                    let sv = s[($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)];
+                    //#unroll O {{OC4}}
+                    {
+                        let wv = subgroupShuffle(wl[(($P * 4 + $T) * OC4 + $O) / SG], (($P * 4 + $T) * OC4 + $O) % SG);
+                        acc[$P][$O * 4 + 0] += sv * wv.x;
+                        acc[$P][$O * 4 + 1] += sv * wv.y;
+                        acc[$P][$O * 4 + 2] += sv * wv.z;
+                        acc[$P][$O * 4 + 3] += sv * wv.w;
+                    }
+                    //#end
+                }
+                //#end
+                //#end
+            } else {
+                //#unroll T 9
+                {
+                    let sv = s[$T];
+                    //#unroll O {{OC4}}
+                    {
+                        let wv = subgroupShuffle(wl[($T * OC4 + $O) / SG], ($T * OC4 + $O) % SG);
+                        acc[0][$O * 4 + 0] += sv * wv.x;
+                        acc[0][$O * 4 + 1] += sv * wv.y;
+                        acc[0][$O * 4 + 2] += sv * wv.z;
+                        acc[0][$O * 4 + 3] += sv * wv.w;
+                    }
+                    //#end
+                }
+                //#end
+            }
+        }
+    }
+    if (strip_raw >= strips) {
+        return;
+    }
+    let out_w4 = p.width / 4u;
+    //#unroll O {{OCB}}
+    if (o0 + $Ou < p.out_channels) {
+        let o = o0 + $Ou;
+        let plane = (k * p.out_channels + o) * p.height;
+        if (UP) {
+            //#unroll Y 2
+            {
+                let a0 = select(vec4<f32>(0.0), finish(acc[$Y * 2][$O], o), on);
+                let a1 = select(vec4<f32>(0.0), finish(acc[$Y * 2 + 1][$O], o), on);
+                let row = (plane + 2u * r + $Yu) * out_w4 + 2u * cb;
+                out[row] = vec4<f32>(a0.x, a1.x, a0.y, a1.y);
+                out[row + 1u] = vec4<f32>(a0.z, a1.z, a0.w, a1.w);
+            }
+            //#end
+        } else {
+            out[(plane + r) * out_w4 + cb] = select(vec4<f32>(0.0), finish(acc[0][$O], o), on);
+        }
+    }
+    //#end
+}
