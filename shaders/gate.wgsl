@@ -1,6 +1,6 @@
 // The DMoE gate, literally as the paper writes it: g = W mean(F_c) + b, a = softmax(g), then a
 // second softmax over the real slots only (masked ones get -inf, so exactly zero weight).
-// Tiny (L x C): one invocation.
+// Tiny (L x C, C a multiple of 4): one invocation.
 
 struct Params {
     slots: u32,
@@ -10,8 +10,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> pooled: array<f32>;   // [C]
-@group(0) @binding(2) var<storage, read> weight: array<f32>;   // [L, C]
+@group(0) @binding(1) var<storage, read> pooled: array<vec4<f32>>; // [C]
+@group(0) @binding(2) var<storage, read> weight: array<vec4<f32>>; // [L, C]
 @group(0) @binding(3) var<storage, read> bias: array<f32>;     // [L]
 @group(0) @binding(4) var<storage, read> cav: array<f32>;      // [L]
 @group(0) @binding(5) var<storage, read_write> gate: array<f32>; // [L]
@@ -21,8 +21,9 @@ fn main() {
     var g_max = -3.0e38;
     for (var k = 0u; k < p.slots; k++) {
         var g = bias[k];
-        for (var c = 0u; c < p.channels; c++) {
-            g += weight[k * p.channels + c] * pooled[c];
+        let c4 = p.channels / 4u;
+        for (var c = 0u; c < c4; c++) {
+            g += dot(weight[k * c4 + c], pooled[c]);
         }
         gate[k] = g;
         g_max = max(g_max, g);

@@ -1,4 +1,5 @@
-//! LayerNorm over channels of a token-major map (`shaders/layer_norm.wgsl`).
+//! LayerNorm over channels of a token-major map (`shaders/layer_norm.wgsl`, and
+//! `layer_norm_subgroup.wgsl` where subgroups are the fast path).
 
 use bytemuck::{Pod, Zeroable};
 
@@ -37,12 +38,31 @@ pub fn layer_norm(
             _pad: 0,
         },
     );
+    let buffers = [&params, x, gamma, beta, y];
+    if let Some(sg) = ctx
+        .fast_subgroup_size()
+        .filter(|&sg| cols.is_multiple_of(4 * sg as usize))
+    {
+        // One subgroup per workgroup, a row spread over its lanes, 32 rows per workgroup.
+        const ROWS_PER_WORKGROUP: usize = 32;
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::LAYER_NORM_SUBGROUP,
+            &Defines::new()
+                .set("SG", sg)
+                .set("CPL", cols / (4 * sg as usize))
+                .set("RPW", ROWS_PER_WORKGROUP),
+            &buffers,
+            [rows.div_ceil(ROWS_PER_WORKGROUP) as u32, 1, 1],
+        );
+    }
     Step::new(
         ctx,
         label,
         &ShaderSource::LAYER_NORM,
         &Defines::new(),
-        &[&params, x, gamma, beta, y],
+        &buffers,
         super::grid_1d(rows, 64),
     )
 }

@@ -20,27 +20,30 @@ fn run(step: cobevmoe::gpu::Step) {
 fn layer_norm_matches_reference() {
     let ctx = ctx();
     let mut r = rng(1);
-    let (rows, cols) = (37, 32);
-    let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0)
-        .iter()
-        .map(|v| v + 1.5)
-        .collect();
-    let gamma = uniform(&mut r, cols, 1.0);
-    let beta = uniform(&mut r, cols, 1.0);
-    let (bx, bg, bb) = (
-        ctx.storage_from("x", &x),
-        ctx.storage_from("g", &gamma),
-        ctx.storage_from("b", &beta),
-    );
-    let by = ctx.storage("y", (rows * cols * 4) as u64);
-    run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
-    let got = ctx.read_f32(&by, rows * cols).unwrap();
-    assert_close(
-        "layer_norm",
-        &got,
-        &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5),
-        1e-4,
-    );
+    // 37 rows: a ragged last workgroup; 128 columns: several vec4s per lane where rows are
+    // spread over a subgroup; 20: too narrow for that, the per-row kernel.
+    for (rows, cols) in [(37, 32), (70, 128), (9, 20)] {
+        let x: Vec<f32> = uniform(&mut r, rows * cols, 3.0)
+            .iter()
+            .map(|v| v + 1.5)
+            .collect();
+        let gamma = uniform(&mut r, cols, 1.0);
+        let beta = uniform(&mut r, cols, 1.0);
+        let (bx, bg, bb) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("g", &gamma),
+            ctx.storage_from("b", &beta),
+        );
+        let by = ctx.storage("y", (rows * cols * 4) as u64);
+        run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
+        let got = ctx.read_f32(&by, rows * cols).unwrap();
+        assert_close(
+            &format!("layer_norm {rows}x{cols}"),
+            &got,
+            &layer_norm_ref(&x, &gamma, &beta, cols, 1e-5),
+            1e-4,
+        );
+    }
 }
 
 fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
