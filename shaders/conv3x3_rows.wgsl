@@ -3,19 +3,21 @@
 // stages and the heads), where the implicit GEMM of conv3x3_subgroup.wgsl loads each input
 // value once per tap. Same contract, weights layout and flags as conv3x3.wgsl, residual aside.
 //
-// A lane owns a strip of 4 consecutive cells of one row of the input-sized grid and OCB output
-// channels, in vec4 accumulators that run along the strip. Per input channel it loads the
-// strip's 3-row neighbourhood as nine aligned vec4s (three per row), builds the column-shifted
-// vectors with swizzles, and then every tap is one vec4 FMA per output channel: each loaded
-// value serves all nine taps. Weights are the same in every lane of a workgroup.
+// A lane owns a strip of 4 * STRIPS consecutive cells of one row of the input-sized grid and OCB
+// output channels, in vec4 accumulators that run along the strip. Per input channel it loads the
+// strip's 3-row neighbourhood as aligned vec4s (STRIPS + 2 per row), builds the column-shifted
+// vectors with swizzles, and then every tap is one vec4 FMA per output channel and vec4 of the
+// strip: each loaded value serves all nine taps. Weights are the same in every lane of a
+// workgroup.
 // With UPSAMPLE the grid is the input map and a lane produces the 2 x 8 output cells above its
 // strip: one accumulator set per output parity, the 2x2 taps of ops::conv::subpixel_layout.
-// Needs the grid's width to be a multiple of 4.
+// Needs the grid's width to be a multiple of 4 * STRIPS.
 
 const SG: u32 = {{SG}}u;
 const OCB: u32 = {{OCB}}u; // output channels per lane, a multiple of 4
 const OC4: u32 = OCB / 4u;
 const UP: bool = {{UP}};
+const STRIPS: u32 = {{STRIPS}}u; // vec4s of the row per lane
 // One accumulator set per output parity (only the first is used without UPSAMPLE).
 const PAR: u32 = 4u;
 // The weights one input channel needs, NW = taps x OC4 vec4s, are loaded spread over the
@@ -58,39 +60,50 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let shift = select(0u, 1u, UP);
     let grid_h = p.height >> shift;
     let grid_w4 = (p.width >> shift) / 4u;
-    let strips = grid_h * grid_w4;
+    let blocks_w = grid_w4 / STRIPS;
+    let strips = grid_h * blocks_w;
     let strip_raw = wg.x * SG + lane;
     let strip = min(strip_raw, strips - 1u);
-    let r = strip / grid_w4;
-    let cb = strip % grid_w4;
+    let r = strip / blocks_w;
+    let cb = (strip % blocks_w) * STRIPS; // first vec4 column of the lane's strip
     let o0 = wg.y * OCB;
     let k = wg.z;
     let c4 = p.out_channels / 4u;
     let taps = select(9u, 16u, UP); // per weight set: 9, or 4 parities x 4
     let on = enabled[k] != 0.0;
 
-    var acc: array<array<vec4<f32>, OCB>, PAR>;
+    var acc: array<array<array<vec4<f32>, STRIPS>, OCB>, PAR>;
     if (on) {
         for (var i = 0u; i < p.in_channels; i++) {
-            // s[3 * row + shift]: the strip's cells moved by (row - 1, shift - 1), zero outside.
-            var s: array<vec4<f32>, 9>;
+            // s[(3 * row + shift) * STRIPS + q]: vec4 q of the strip moved by (row - 1, shift - 1),
+            // zero outside the map.
+            var s: array<vec4<f32>, 9 * STRIPS>;
             //#unroll Y 3
             {
                 let rr = i32(r) + $Y - 1;
                 if (rr >= 0 && rr < i32(grid_h)) {
                     let base = (i * grid_h + u32(rr)) * grid_w4 + cb;
-                    let cur = x[base];
-                    var prev = vec4<f32>(0.0);
-                    var next = vec4<f32>(0.0);
+                    // raw[j]: vec4 column cb - 1 + j of the row.
+                    var raw: array<vec4<f32>, STRIPS + 2u>;
                     if (cb > 0u) {
-                        prev = x[base - 1u];
+                        raw[0] = x[base - 1u];
                     }
-                    if (cb + 1u < grid_w4) {
-                        next = x[base + 1u];
+                    //#unroll Q {{STRIPS}}
+                    raw[$Q + 1] = x[base + $Qu];
+                    //#end
+                    if (cb + STRIPS < grid_w4) {
+                        raw[STRIPS + 1u] = x[base + STRIPS];
                     }
-                    s[$Y * 3 + 0] = vec4<f32>(prev.w, cur.xyz);
-                    s[$Y * 3 + 1] = cur;
-                    s[$Y * 3 + 2] = vec4<f32>(cur.yzw, next.x);
+                    //#unroll Q {{STRIPS}}
+                    {
+                        let prev = raw[$Q];
+                        let cur = raw[$Q + 1];
+                        let next = raw[$Q + 2];
+                        s[($Y * 3 + 0) * {{STRIPS}} + $Q] = vec4<f32>(prev.w, cur.xyz);
+                        s[($Y * 3 + 1) * {{STRIPS}} + $Q] = cur;
+                        s[($Y * 3 + 2) * {{STRIPS}} + $Q] = vec4<f32>(cur.yzw, next.x);
+                    }
+                    //#end
                 }
             }
             //#end
@@ -108,14 +121,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 //#unroll P 4
                 //#unroll T 4
                 {
-                    let sv = s[($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)];
                     //#unroll O {{OC4}}
                     {
                         let wv = subgroupShuffle(wl[(($P * 4 + $T) * OC4 + $O) / SG], (($P * 4 + $T) * OC4 + $O) % SG);
-                        acc[$P][$O * 4 + 0] += sv * wv.x;
-                        acc[$P][$O * 4 + 1] += sv * wv.y;
-                        acc[$P][$O * 4 + 2] += sv * wv.z;
-                        acc[$P][$O * 4 + 3] += sv * wv.w;
+                        //#unroll Q {{STRIPS}}
+                        {
+                            let sv = s[(($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)) * {{STRIPS}} + $Q];
+                            acc[$P][$O * 4 + 0][$Q] += sv * wv.x;
+                            acc[$P][$O * 4 + 1][$Q] += sv * wv.y;
+                            acc[$P][$O * 4 + 2][$Q] += sv * wv.z;
+                            acc[$P][$O * 4 + 3][$Q] += sv * wv.w;
+                        }
+                        //#end
                     }
                     //#end
                 }
@@ -124,14 +141,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             } else {
                 //#unroll T 9
                 {
-                    let sv = s[$T];
                     //#unroll O {{OC4}}
                     {
                         let wv = subgroupShuffle(wl[($T * OC4 + $O) / SG], ($T * OC4 + $O) % SG);
-                        acc[0][$O * 4 + 0] += sv * wv.x;
-                        acc[0][$O * 4 + 1] += sv * wv.y;
-                        acc[0][$O * 4 + 2] += sv * wv.z;
-                        acc[0][$O * 4 + 3] += sv * wv.w;
+                        //#unroll Q {{STRIPS}}
+                        {
+                            let sv = s[$T * {{STRIPS}} + $Q];
+                            acc[0][$O * 4 + 0][$Q] += sv * wv.x;
+                            acc[0][$O * 4 + 1][$Q] += sv * wv.y;
+                            acc[0][$O * 4 + 2][$Q] += sv * wv.z;
+                            acc[0][$O * 4 + 3][$Q] += sv * wv.w;
+                        }
+                        //#end
                     }
                     //#end
                 }
@@ -149,16 +170,20 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let plane = (k * p.out_channels + o) * p.height;
         if (UP) {
             //#unroll Y 2
+            //#unroll Q {{STRIPS}}
             {
-                let a0 = select(vec4<f32>(0.0), finish(acc[$Y * 2][$O], o), on);
-                let a1 = select(vec4<f32>(0.0), finish(acc[$Y * 2 + 1][$O], o), on);
-                let row = (plane + 2u * r + $Yu) * out_w4 + 2u * cb;
+                let a0 = select(vec4<f32>(0.0), finish(acc[$Y * 2][$O][$Q], o), on);
+                let a1 = select(vec4<f32>(0.0), finish(acc[$Y * 2 + 1][$O][$Q], o), on);
+                let row = (plane + 2u * r + $Yu) * out_w4 + 2u * (cb + $Qu);
                 out[row] = vec4<f32>(a0.x, a1.x, a0.y, a1.y);
                 out[row + 1u] = vec4<f32>(a0.z, a1.z, a0.w, a1.w);
             }
             //#end
+            //#end
         } else {
-            out[(plane + r) * out_w4 + cb] = select(vec4<f32>(0.0), finish(acc[0][$O], o), on);
+            //#unroll Q {{STRIPS}}
+            out[(plane + r) * out_w4 + cb + $Qu] = select(vec4<f32>(0.0), finish(acc[0][$O][$Q], o), on);
+            //#end
         }
     }
     //#end

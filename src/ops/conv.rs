@@ -104,6 +104,13 @@ pub fn conv3x3(
         let sg = sg as usize;
         // Output channels per lane: as many as the registers take.
         let ocb = shape.out_channels.min(if flags.upsample { 16 } else { 32 });
+        // Two vec4s of the row per lane where that pays on lavapipe (measured): upsampled maps
+        // and the heads, not 32 channels at full size.
+        let strips_per_lane = if (flags.upsample || ocb <= 8) && grid_w.is_multiple_of(8) {
+            2
+        } else {
+            1
+        };
         let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
         return Step::new(
             ctx,
@@ -114,12 +121,13 @@ pub fn conv3x3(
                 .set("OCB", ocb)
                 .set("OC4", ocb / 4)
                 .set("UP", flags.upsample)
+                .set("STRIPS", strips_per_lane)
                 .set("NW", weights_per_channel)
                 .set("WPL", weights_per_channel.div_ceil(sg))
                 .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
             &buffers,
             [
-                (grid_h * grid_w / 4).div_ceil(sg) as u32,
+                (grid_h * grid_w / (4 * strips_per_lane)).div_ceil(sg) as u32,
                 shape.out_channels.div_ceil(ocb) as u32,
                 shape.sets as u32,
             ],

@@ -553,6 +553,10 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
         (8, 36, false, 6, 20),
         (4, 8, true, 8, 8),
         (8, 40, true, 10, 24),
+        // Grids 8k wide: two vec4s of a row per lane (upsampled, or at most 8 channels).
+        (8, 20, true, 6, 32),
+        (12, 8, false, 5, 16),
+        (6, 5, false, 7, 24),
     ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
