@@ -294,7 +294,7 @@ impl DmoeGpu {
             l,
             BIAS,
         )?);
-        prefix.push(gate(
+        let gate_steps = gate(
             ctx,
             "dmoe.gate",
             &pooled_fc,
@@ -304,7 +304,8 @@ impl DmoeGpu {
             &gate_out,
             l,
             c,
-        )?);
+        )?;
+        gate_steps.into_iter().for_each(|s| prefix.push(s));
 
         // Linear path: h_mix = sum a~_k h_k; W = h_mix D + b; F_res = F_c + conv(F_c, W).
         let mut linear = Schedule::new();

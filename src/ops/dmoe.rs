@@ -56,7 +56,8 @@ pub fn spatial_mean_ref(x: &[f32], area: usize) -> Vec<f32> {
         .collect()
 }
 
-/// `gate` [L] = softmax over real slots of softmax(W pooled + b) (the paper's double softmax).
+/// `gate` [L] = softmax over real slots of softmax(W pooled + b) (the paper's double softmax):
+/// two dispatches, see `shaders/gate.wgsl`.
 #[allow(clippy::too_many_arguments)]
 pub fn gate(
     ctx: &GpuContext,
@@ -68,16 +69,24 @@ pub fn gate(
     out: &wgpu::Buffer,
     slots: usize,
     channels: usize,
-) -> Result<Step> {
+) -> Result<[Step; 2]> {
+    if !channels.is_multiple_of(4) {
+        return Err(crate::Error::Config(format!(
+            "{label}: {channels} channels, the gate needs a multiple of 4"
+        )));
+    }
     let p = params(ctx, label, [slots as u32, channels as u32, 0, 0]);
-    Step::new(
-        ctx,
-        label,
-        &ShaderSource::GATE,
-        &Defines::new(),
-        &[&p, pooled, weight, bias, cav, out],
-        [1, 1, 1],
-    )
+    let stage = |n: u32, name: &str| {
+        Step::new(
+            ctx,
+            name,
+            &ShaderSource::GATE,
+            &Defines::new().set("STAGE", n),
+            &[&p, pooled, weight, bias, cav, out],
+            [1, 1, 1],
+        )
+    };
+    Ok([stage(1, label)?, stage(2, &format!("{label}.masked"))?])
 }
 
 /// CPU reference of the gate, in f64; `weight` is [L, C] as PyTorch stores it.

@@ -635,10 +635,11 @@ mod dmoe_kernels {
             let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
             let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
             let out = ctx.storage("gate", (l * 4) as u64);
-            run(gate(
-                &ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c,
-            )
-            .unwrap());
+            let mut s = cobevmoe::gpu::Schedule::new();
+            for step in gate(&ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c).unwrap() {
+                s.push(step);
+            }
+            s.run(&ctx).unwrap();
             let got = ctx.read_f32(&out, l).unwrap();
             assert_close(
                 &format!("gate, {real} real"),
