@@ -135,8 +135,8 @@ fn main() {
     }
     let (buffers, gpu_bytes) = ctx.buffer_usage();
     if args.iter().any(|a| a == "--profile") {
-        // Every dispatch of a 3-agent frame, in a pass of its own; summed by label with the
-        // layer numbers taken out (median of `rounds` profiles).
+        // Every dispatch of a 3-agent frame, in a pass of its own; summed by label over the
+        // SwapFusion blocks (median of `rounds` profiles).
         let mut runs: Vec<Vec<(String, f64)>> = Vec::new();
         for _ in 0..rounds {
             match engine.profile_dispatches(&three).unwrap() {
@@ -149,11 +149,20 @@ fn main() {
             for (i, (label, _)) in first.iter().enumerate() {
                 let mut t: Vec<f64> = runs.iter().map(|r| r[i].1).collect();
                 t.sort_by(f64::total_cmp);
-                let key: String = if label.starts_with("decoder") {
-                    label.clone()
-                } else {
-                    label.chars().filter(|c| !c.is_ascii_digit()).collect()
-                };
+                // "fusion.layers.2.grid_ffd.net.0" -> "fusion.layers.*.grid_ffd.net.0"
+                let parts: Vec<&str> = label.split('.').collect();
+                let key = parts
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| {
+                        if i > 0 && parts[i - 1] == "layers" {
+                            "*"
+                        } else {
+                            p
+                        }
+                    })
+                    .collect::<Vec<_>>()
+                    .join(".");
                 match groups.iter_mut().find(|g| g.0 == key) {
                     Some(g) => {
                         g.1 += t[t.len() / 2];
@@ -179,12 +188,60 @@ fn main() {
     let rows = l * hw;
     let mut table = Vec::new();
     let zeros = |n: usize| ctx.storage("bench", (n * 4) as u64);
-    for (name, m, k, n, f16) in [
-        ("gemm qkv 5120x128x384 f32", rows, c, 3 * c, false),
-        ("gemm qkv 5120x128x384 f16 weights", rows, c, 3 * c, true),
-        ("gemm ffn 5120x128x256", rows, c, 2 * c, false),
-        ("gemm ffn 5120x256x128", rows, 2 * c, c, false),
-        ("generator 1x128x147456 f16", 1, 128, c * c * 9, true),
+    let bias_gelu = Epilogue {
+        bias: true,
+        activation: cobevmoe::ops::gemm::Activation::Gelu,
+        accumulate: false,
+    };
+    for (name, m, k, n, f16, epilogue) in [
+        (
+            "gemm qkv 5120x128x384 f32",
+            rows,
+            c,
+            3 * c,
+            false,
+            Epilogue::NONE,
+        ),
+        (
+            "gemm qkv 5120x128x384 f16 weights",
+            rows,
+            c,
+            3 * c,
+            true,
+            Epilogue::NONE,
+        ),
+        (
+            "gemm ffn 5120x128x256",
+            rows,
+            c,
+            2 * c,
+            false,
+            Epilogue::NONE,
+        ),
+        (
+            "gemm ffn 5120x128x256 + bias, GELU",
+            rows,
+            c,
+            2 * c,
+            false,
+            bias_gelu,
+        ),
+        (
+            "gemm ffn 5120x256x128",
+            rows,
+            2 * c,
+            c,
+            false,
+            Epilogue::NONE,
+        ),
+        (
+            "generator 1x128x147456 f16",
+            1,
+            128,
+            c * c * 9,
+            true,
+            Epilogue::NONE,
+        ),
     ] {
         let (a, bias, out) = (zeros(m * k), zeros(n), zeros(m * n));
         let w = if f16 {
@@ -193,7 +250,7 @@ fn main() {
             GemmWeight::from_torch_f32(&ctx, "w", &vec![0.0; n * k], n, k)
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            gemm(&ctx, "g", &a, &w, &bias, &out, m, Epilogue::NONE).unwrap()
+            gemm(&ctx, "g", &a, &w, &bias, &out, m, epilogue).unwrap()
         });
         let wbytes = if f16 { 2.0 } else { 4.0 };
         table.push(Row {

@@ -84,6 +84,7 @@ impl ShaderSource {
     pub const CONV3X3_SUBGROUP: ShaderSource = shader!("conv3x3_subgroup");
     pub const CONV3X3_ROWS: ShaderSource = shader!("conv3x3_rows");
     pub const LAYER_NORM_SUBGROUP: ShaderSource = shader!("layer_norm_subgroup");
+    pub const GEMV_SUBGROUP: ShaderSource = shader!("gemv_subgroup");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
     pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
 }

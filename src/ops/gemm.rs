@@ -291,6 +291,34 @@ pub fn gemm_to(
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
     let buffers = [&params, a, &w.buffer, bias, c];
+    // A few rows against f16 weights (the DMoE generator): weight loads decide, 8 halves a load.
+    if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| {
+        w.f16
+            && m <= 8
+            && output.indirect.is_none()
+            && w.n.is_multiple_of(8)
+            && (w.k / 4).is_multiple_of(sg as usize)
+    }) {
+        const COLS8: usize = 2;
+        let rows = m.next_power_of_two();
+        return Step::new(
+            ctx,
+            label,
+            &ShaderSource::GEMV_SUBGROUP,
+            &Defines::new()
+                .set("W", "u32")
+                .set("ENABLE_F16", "")
+                .set("SG", sg)
+                .set("ROWS", rows)
+                .set("COLS8", COLS8),
+            &buffers,
+            [
+                (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
+                m.div_ceil(rows) as u32,
+                1,
+            ],
+        );
+    }
     let grid = gemm_grid(ctx, m, m, w.n);
     let step = match ctx.fast_subgroup_size() {
         Some(sg) => {

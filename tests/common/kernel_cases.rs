@@ -229,6 +229,15 @@ fn gemm_with_f16_weights() {
         true,
         9,
     );
+    // Few rows against f16 weights (the DMoE generator's shape, small): packed-half loads where
+    // subgroups are fast; 1, 3 and 5 rows, a ragged last column tile (N = 136), bias.
+    let bias = Epilogue {
+        bias: true,
+        ..Epilogue::NONE
+    };
+    check_gemm(1, 64, 136, bias, true, 10);
+    check_gemm(3, 32, 40, bias, true, 11);
+    check_gemm(5, 96, 264, Epilogue::NONE, true, 12);
 }
 
 fn check_attention(partition: Partition, real: usize, seed: u64) {

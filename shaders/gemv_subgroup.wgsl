@@ -1,0 +1,81 @@
+// C[M, N] = A[M, K] B[K, N] + epilogue for products with few rows (M <= 8: the DMoE kernel
+// generator, 1 x 128 x 147456) and f16 weights, on adapters where loads are expensive and
+// subgroup shuffles cheap (lavapipe). Such a product is bound by its weight loads: B is read
+// as packed pairs of halves, 8 columns per vec4<u32> load, twice what vec4<f16> gives, and
+// widened with unpack2x16float (no SHADER_F16 needed). A is read once per SG vec4s of K,
+// spread over the lanes, and passed round by subgroupShuffle.
+// K / 4 is a multiple of SG and N a multiple of 8. Same epilogue flags as gemm.wgsl.
+
+const SG: u32 = {{SG}}u;
+const ROWS: u32 = {{ROWS}}u; // M rounded up to a power of two, at most 8
+const COLS8: u32 = {{COLS8}}u; // vec4<u32> (8 columns) per lane
+
+//#include gemm_common
+
+fn widen(u: u32) -> vec2<f32> {
+    return unpack2x16float(u);
+}
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let n8 = p.n / 8u;
+    let k4 = p.k / 4u;
+    let row0 = wg.y * ROWS;
+    let col0 = (wg.x * SG + lane) * COLS8;
+    // Lanes past the edge clamp their loads and skip their stores, but keep shuffling.
+    var cl: array<u32, COLS8>;
+    //#unroll C {{COLS8}}
+    cl[$C] = min(col0 + $Cu, n8 - 1u);
+    //#end
+    var my_row: array<u32, ROWS>;
+    //#unroll R {{ROWS}}
+    my_row[$R] = min(row0 + $Ru, p.m - 1u) * k4;
+    //#end
+    var acc: array<array<vec4<f32>, 2 * COLS8>, ROWS>;
+    for (var kb = 0u; kb < k4; kb += SG) {
+        var mine: array<vec4<f32>, ROWS>;
+        //#unroll R {{ROWS}}
+        mine[$R] = a[my_row[$R] + kb + lane];
+        //#end
+        //#unroll L {{SG}}
+        {
+            let k0 = (kb + $Lu) * 4u;
+            //#unroll C {{COLS8}}
+            {
+                let u0 = b[k0 * n8 + cl[$C]];
+                let u1 = b[(k0 + 1u) * n8 + cl[$C]];
+                let u2 = b[(k0 + 2u) * n8 + cl[$C]];
+                let u3 = b[(k0 + 3u) * n8 + cl[$C]];
+                let lo0 = vec4<f32>(widen(u0.x), widen(u0.y));
+                let hi0 = vec4<f32>(widen(u0.z), widen(u0.w));
+                let lo1 = vec4<f32>(widen(u1.x), widen(u1.y));
+                let hi1 = vec4<f32>(widen(u1.z), widen(u1.w));
+                let lo2 = vec4<f32>(widen(u2.x), widen(u2.y));
+                let hi2 = vec4<f32>(widen(u2.z), widen(u2.w));
+                let lo3 = vec4<f32>(widen(u3.x), widen(u3.y));
+                let hi3 = vec4<f32>(widen(u3.z), widen(u3.w));
+                //#unroll R {{ROWS}}
+                {
+                    let av = subgroupShuffle(mine[$R], $Lu);
+                    acc[$R][2 * $C] += av.x * lo0 + av.y * lo1 + av.z * lo2 + av.w * lo3;
+                    acc[$R][2 * $C + 1] += av.x * hi0 + av.y * hi1 + av.z * hi2 + av.w * hi3;
+                }
+                //#end
+            }
+            //#end
+        }
+        //#end
+    }
+    //#unroll R {{ROWS}}
+    if (row0 + $Ru < p.m) {
+        let base = (row0 + $Ru) * p.c_stride4 + p.c_offset4;
+        //#unroll C {{COLS8}}
+        if (col0 + $Cu < n8) {
+            let c0 = 2u * (col0 + $Cu);
+            c[base + c0] = epilogue(acc[$R][2 * $C], c0, base + c0);
+            c[base + c0 + 1u] = epilogue(acc[$R][2 * $C + 1], c0 + 1u, base + c0 + 1u);
+        }
+        //#end
+    }
+    //#end
+}
