@@ -360,15 +360,21 @@ fn main() {
     }
     {
         let h = cfg.height();
-        let (src, maps, dst) = (zeros(l * c * hw), zeros(l * 8), zeros(l * c * hw));
+        let (src, maps, dst, tokens) = (
+            zeros(l * c * hw),
+            zeros(l * 8),
+            zeros(l * c * hw),
+            zeros(l * c * hw),
+        );
+        let all = ctx.storage_from("used", &[l as u32]);
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            warp(&ctx, "w", &src, &maps, &dst, l, c, h, h).unwrap()
+            warp(&ctx, "w", &src, &maps, &all, &dst, &tokens, l, c, h, h).unwrap()
         });
         table.push(Row {
             name: format!("warp {l}x{c}x{h}x{h}"),
             seconds: s,
             flops: (l * c * hw * 8) as f64,
-            bytes: 8.0 * (l * c * hw) as f64,
+            bytes: 12.0 * (l * c * hw) as f64,
         });
     }
     if let Some(word) = &only {

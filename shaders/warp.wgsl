@@ -2,6 +2,8 @@
 // align_corners semantics (pixel centres at integer coordinates) and zeros outside the map.
 // The host folds CoBEVT's transpose-and-flip into one map per slot: destination (row, col) ->
 // source (row, col), rows `a` and `b` of a 2x3 matrix. One invocation per (slot, pixel).
+// It writes the map twice: channel-first for the DMoE and the outputs, token-major for
+// SwapFusion (so no transpose follows). Slots past `used[0]` hold no agent: zeros, no taps.
 
 struct Params {
     slots: u32,
@@ -14,7 +16,9 @@ struct Params {
 @group(0) @binding(1) var<storage, read> src: array<f32>;
 // per slot: vec4(a0, a1, a2, _), vec4(b0, b1, b2, _)
 @group(0) @binding(2) var<storage, read> maps: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read_write> dst: array<f32>;
+@group(0) @binding(3) var<storage, read_write> dst: array<f32>;            // [L, C, H, W]
+@group(0) @binding(4) var<storage, read_write> tokens: array<vec4<f32>>;  // [L, H, W, C]
+@group(0) @binding(5) var<storage, read> used: array<u32>;                // slots with agents
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -50,13 +54,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             n++;
         }
     }
+    if (slot >= used[0]) {
+        n = 0u;
+    }
     let base = slot * p.channels * area;
-    for (var c = 0u; c < p.channels; c++) {
-        let plane = base + c * area;
-        var v = 0.0;
-        for (var t = 0u; t < n; t++) {
-            v += wts[t] * src[plane + offs[t]];
+    let token = (slot * area + pixel) * (p.channels / 4u);
+    for (var c4 = 0u; c4 < p.channels / 4u; c4++) {
+        var v = vec4<f32>(0.0);
+        for (var e = 0u; e < 4u; e++) {
+            let plane = base + (c4 * 4u + e) * area;
+            var s = 0.0;
+            for (var t = 0u; t < n; t++) {
+                s += wts[t] * src[plane + offs[t]];
+            }
+            dst[plane + pixel] = s;
+            v[e] = s;
         }
-        dst[plane + pixel] = v;
+        tokens[token + c4] = v;
     }
 }

@@ -129,13 +129,18 @@ impl Engine {
         let mask = ctx.storage("frame.mask", mask_bytes);
         let key_slots = ctx.storage_from("frame.key_slots", &[l as u32]);
         let f_c = ctx.storage("frame.f_c", fused_bytes);
+        let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &mask, &key_slots, &f_c)?;
+        // The warp writes the maps channel-first (`warped`, for the DMoE and the outputs) and
+        // token-major (SwapFusion's input).
         let mut align = Schedule::new();
         align.push(warp(
             &ctx,
             "sttf.warp",
             &raw,
             &feature_maps,
+            &key_slots,
             &warped,
+            fusion.tokens(),
             l,
             c,
             h,
@@ -151,15 +156,6 @@ impl Engine {
             h,
             w,
         )?);
-        let fusion = SwapFusionGpu::new(
-            &ctx,
-            &config,
-            fusion_weights,
-            &warped,
-            &mask,
-            &key_slots,
-            &f_c,
-        )?;
         let dmoe = match &model.dmoe {
             Some(w) => Some(DmoeGpu::new(&ctx, &config, w, &warped, &cav, &f_c)?),
             None => None,
@@ -228,8 +224,7 @@ impl Engine {
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
         let plan = plan_frame(&self.config, scene)?;
         self.check_ground_truth(scene)?;
-        let (l, c, h, w) = (
-            self.config.slots(),
+        let (c, h, w) = (
             self.config.channels(),
             self.config.height(),
             self.config.width(),
@@ -259,10 +254,8 @@ impl Engine {
         let selection = plan.selection;
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
         let used = selection.kept.len();
-        if used < l {
-            encoder.clear_buffer(&self.raw, (used * per_map * 4) as u64, None);
-        }
         // The stages in order, each its own pass (timestamped where the adapter can).
         let mut stages: Vec<(&'static str, Vec<&Schedule>)> = vec![
             ("warp", vec![&self.align]),
@@ -439,6 +432,8 @@ impl Engine {
         }
         let q = &self.ctx.queue;
         q.write_buffer(&self.warped, 0, bytemuck::cast_slice(features));
+        let tokens = crate::ops::transpose::transpose_ref(features, l, c, h * w);
+        q.write_buffer(self.fusion.tokens(), 0, bytemuck::cast_slice(&tokens));
         q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
         // Slots after the last one with any unmasked cell hold no key.
         let key_slots = (0..l)

@@ -84,9 +84,10 @@ fn a_frame_is_one_schedule_reused() {
         pipelines,
         "running frames compiled pipelines"
     );
-    // Warp and ROI mask; in: 1 transpose; per block 2 x (norm, q, kv, attention, out) + 2 x (norm,
-    // fc1, fc2); head: 4; decoder: 2 convs per stage (1 stage), the heads conv, one softmax-argmax.
-    assert_eq!(engine.dispatches_per_frame(), 2 + 1 + 16 + 4 + 2 + 1 + 1);
+    // Warp (it writes SwapFusion's token-major input too) and ROI mask; per block 2 x (norm, q,
+    // kv, attention, out) + 2 x (norm, fc1, fc2); head: 4; decoder: 2 convs per stage (1 stage),
+    // the heads conv, one softmax-argmax.
+    assert_eq!(engine.dispatches_per_frame(), 2 + 16 + 4 + 2 + 1 + 1);
 }
 
 #[test]

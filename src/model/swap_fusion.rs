@@ -246,12 +246,14 @@ pub fn swap_fusion_ref(
 }
 
 /// The encoder on the GPU: weights and scratch buffers made once; `schedule` is its part of a
-/// frame, reading `input` [L, C, H*W], `mask` [L*H*W] and `key_slots` (one u32: slots past it
-/// hold no key), writing `output` [C, H*W].
+/// frame, reading [`SwapFusionGpu::tokens`] (the frame's maps token-major, [L*H*W, C], written
+/// before it: by the warp), `mask` [L*H*W] and `key_slots` (one u32: slots past it hold no key),
+/// writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,
     /// The grid of the k, v projections, written per frame by [`SwapFusionGpu::set_key_slots`].
     kv_grid: wgpu::Buffer,
+    tokens: wgpu::Buffer,
     rows: usize,
     hw: usize,
     channels: usize,
@@ -445,7 +447,6 @@ impl SwapFusionGpu {
         ctx: &GpuContext,
         config: &ModelConfig,
         w: &SwapFusionWeights,
-        input: &wgpu::Buffer,
         mask: &wgpu::Buffer,
         key_slots: &wgpu::Buffer,
         output: &wgpu::Buffer,
@@ -474,8 +475,6 @@ impl SwapFusionGpu {
             weights: Vec::new(),
         };
         let x = b.x.clone();
-        b.schedule
-            .push(transpose(ctx, "fusion.to_tokens", input, &x, l, c, hw)?);
         for (j, block) in w.blocks.iter().enumerate() {
             let p = format!("fusion.layers.{j}");
             b.attention(
@@ -530,6 +529,7 @@ impl SwapFusionGpu {
         ];
         steps.into_iter().for_each(|s| b.schedule.push(s));
         let mut buffers = b.buffers;
+        let tokens = b.x.clone();
         buffers.extend([
             b.x,
             b.normed,
@@ -544,6 +544,7 @@ impl SwapFusionGpu {
         let fusion = SwapFusionGpu {
             schedule: b.schedule,
             kv_grid: b.kv_grid,
+            tokens,
             rows,
             hw,
             channels: c,
@@ -552,6 +553,11 @@ impl SwapFusionGpu {
         };
         fusion.set_key_slots(ctx, l);
         Ok(fusion)
+    }
+
+    /// The residual stream [L*H*W, C], token-major: a frame's input maps go here.
+    pub fn tokens(&self) -> &wgpu::Buffer {
+        &self.tokens
     }
 
     /// Keys live in slots `0..slots` this frame (what `key_slots` holds): the k, v projections

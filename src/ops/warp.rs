@@ -25,19 +25,28 @@ pub fn pack_maps(maps: &[SamplingMap]) -> Vec<[f32; 4]> {
         .collect()
 }
 
-/// `dst` [L, C, H, W] = `src` resampled through each slot's map (bilinear, zeros outside).
+/// `dst` [L, C, H, W] = `src` resampled through each slot's map (bilinear, zeros outside), and
+/// the same values token-major in `tokens` [L, H, W, C]; slots from `used[0]` on (one u32,
+/// written per frame) are zero. `channels` is a multiple of 4.
 #[allow(clippy::too_many_arguments)]
 pub fn warp(
     ctx: &GpuContext,
     label: &str,
     src: &wgpu::Buffer,
     maps: &wgpu::Buffer,
+    used: &wgpu::Buffer,
     dst: &wgpu::Buffer,
+    tokens: &wgpu::Buffer,
     slots: usize,
     channels: usize,
     height: usize,
     width: usize,
 ) -> Result<Step> {
+    if !channels.is_multiple_of(4) {
+        return Err(crate::Error::Config(format!(
+            "{label}: {channels} channels, the warp needs a multiple of 4"
+        )));
+    }
     let params = ctx.uniform(
         label,
         &Params {
@@ -52,7 +61,7 @@ pub fn warp(
         label,
         &ShaderSource::WARP,
         &Defines::new(),
-        &[&params, src, maps, dst],
+        &[&params, src, maps, dst, tokens, used],
         super::grid_1d(slots * height * width, 64),
     )
 }

@@ -487,7 +487,7 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
     use cobevmoe::ops::warp::{pack_maps, roi_mask, roi_mask_ref, warp, warp_ref};
     let ctx = ctx();
     let mut r = rng(70);
-    let (l, c, h, w) = (4, 6, 16, 12); // not square: the transposed frame must be handled
+    let (l, c, h, w) = (4, 8, 16, 12); // not square: the transposed frame must be handled
     let mut transforms = vec![nalgebra::Matrix4::identity()];
     transforms.extend((1..l).map(|_| random_transform(&mut r)));
     let fmaps: Vec<_> = transforms
@@ -506,20 +506,43 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
         ctx.storage_from("rmaps", &pack_maps(&rmaps)),
         ctx.storage_from("cav", &cav),
     );
-    let (bd, bm) = (
+    let (bd, bt, bm) = (
         ctx.storage("dst", (src.len() * 4) as u64),
+        ctx.storage("tokens", (src.len() * 4) as u64),
         ctx.storage("mask", (l * h * w * 4) as u64),
     );
+    let all = ctx.storage_from("used", &[l as u32]);
     let mut s = Schedule::new();
-    s.push(warp(&ctx, "warp", &bs, &bf, &bd, l, c, h, w).unwrap());
+    s.push(warp(&ctx, "warp", &bs, &bf, &all, &bd, &bt, l, c, h, w).unwrap());
     s.push(roi_mask(&ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
     s.run(&ctx).unwrap();
-    assert_close(
-        "warp",
-        &ctx.read_f32(&bd, src.len()).unwrap(),
-        &warp_ref(&src, &fmaps, c, h, w),
-        1e-4,
+    let want = warp_ref(&src, &fmaps, c, h, w);
+    let first = ctx.read_f32(&bd, src.len()).unwrap();
+    assert_close("warp", &first, &want, 1e-4);
+    // The token-major copy holds the same values, [L, H, W, C].
+    let tokens = ctx.read_f32(&bt, src.len()).unwrap();
+    let (area, maps) = (h * w, l);
+    let want_tokens: Vec<f32> = (0..maps * area * c)
+        .map(|i| {
+            let (token, ch) = (i / c, i % c);
+            want[((token / area) * c + ch) * area + token % area]
+        })
+        .collect();
+    assert_close("warp tokens", &tokens, &want_tokens, 1e-4);
+    // Slots from `used` on are zero in both layouts, whatever their input.
+    let two = ctx.storage_from("used", &[2u32]);
+    let mut s = Schedule::new();
+    s.push(warp(&ctx, "warp", &bs, &bf, &two, &bd, &bt, l, c, h, w).unwrap());
+    s.run(&ctx).unwrap();
+    let (got, tokens) = (
+        ctx.read_f32(&bd, src.len()).unwrap(),
+        ctx.read_f32(&bt, src.len()).unwrap(),
     );
+    assert_eq!(got[..2 * c * area], first[..2 * c * area]);
+    assert!(got[2 * c * area..]
+        .iter()
+        .chain(&tokens[2 * c * area..])
+        .all(|&v| v == 0.0));
     let mask = ctx.read_f32(&bm, l * h * w).unwrap();
     assert_eq!(mask, roi_mask_ref(&rmaps, &cav, h, w), "ROI mask");
     assert!(
