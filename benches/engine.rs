@@ -180,7 +180,12 @@ fn main() {
         }
     }
     if args.iter().any(|a| a == "--frames") {
-        return; // `--frames`: the end-to-end part only
+        // `--frames`: the end-to-end part only
+        if let Some(path) = json {
+            let doc = serde_json::json!({"adapter": ctx.adapter_description(), "frames": frames});
+            std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+        }
+        return;
     }
 
     // Kernels at the model's shapes.

@@ -100,7 +100,13 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--engine", help="the engine bench's JSON, for the ratio table")
+    ap.add_argument("--json", help="also write this run's medians here")
+    ap.add_argument("--compare", nargs=2, metavar=("ENGINE_GLOB", "TORCH_GLOB"),
+                    help="no run: the table of interleaved rounds already written (see tools/bench.sh)")
     a = ap.parse_args()
+    if a.compare:
+        compare(*a.compare)
+        return
     torch.set_num_threads(a.threads)
     model, _ = load_model(a.weights)
     results = {}
@@ -120,6 +126,39 @@ def main():
             e = engine["frames"][str(agents)]
             print(f"{agents:>6} " + " ".join(f"{e[k] / r[k]:>12.2f}" for k in keys))
         print(f"(engine on: {engine['adapter']})")
+    if a.json:
+        with open(a.json, "w") as f:
+            json.dump({"torch": torch.__version__, "threads": a.threads,
+                       "frames": {str(k): v for k, v in results.items()}}, f, indent=1)
+
+
+KEYS = ["warp", "swap_fusion", "dmoe", "decoder", "total"]
+
+
+def compare(engine_glob, torch_glob):
+    """Median over rounds of each side's per-round medians, and their ratio: rounds alternate
+    between the two programs, so both see the same slow and quiet spells of a shared machine."""
+    import glob
+    sides = {}
+    for name, pattern in (("engine", engine_glob), ("torch", torch_glob)):
+        docs = [json.load(open(p)) for p in sorted(glob.glob(pattern))]
+        if not docs:
+            sys.exit(f"no files match {pattern}")
+        sides[name] = docs
+    rounds = min(len(sides["engine"]), len(sides["torch"]))
+    med = {name: {agents: {k: statistics.median(d["frames"][agents][k] for d in docs)
+                           for k in KEYS}
+                  for agents in ("1", "3", "5")}
+           for name, docs in sides.items()}
+    t = sides["torch"][0]
+    print(f"{rounds} interleaved rounds; per round the median of the frames; here the median of the rounds (ms)")
+    print(f"engine on: {sides['engine'][0]['adapter']}; PyTorch {t['torch']} eager, float32, {t['threads']} threads")
+    print("agents side    " + " ".join(f"{k:>12}" for k in KEYS))
+    for agents in ("1", "3", "5"):
+        for name in ("engine", "torch"):
+            print(f"{agents:>6} {name:<7}" + " ".join(f"{med[name][agents][k]:>12.1f}" for k in KEYS))
+        print(f"{agents:>6} {'ratio':<7}" + " ".join(
+            f"{med['engine'][agents][k] / med['torch'][agents][k]:>12.2f}" for k in KEYS))
 
 
 if __name__ == "__main__":

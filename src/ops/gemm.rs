@@ -103,10 +103,13 @@ impl GemmWeight {
 }
 
 impl GemmWeight {
-    /// Upload a linear layer's (out, in) weight in its file dtype.
+    /// Upload a linear layer's (out, in) weight in its file dtype, except that f16 is widened
+    /// (exactly) to f32 on adapters where f32 weights multiply faster: on lavapipe the GEMMs are
+    /// bound by arithmetic, not by weight bytes, and the f16 conversion costs (measured: qkv
+    /// 5120 x 128 x 384 at 42 GFLOP/s with f32 weights, 39 with f16).
     pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::model::Matrix) -> Self {
         match &m.data {
-            crate::model::TensorData::F16(bits) => {
+            crate::model::TensorData::F16(bits) if ctx.fast_subgroup_size().is_none() => {
                 Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim)
             }
             _ => Self::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
