@@ -18,7 +18,9 @@ fn repo(p: &str) -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
-/// Median seconds per dispatch of `make()` repeated `reps` times in one submission.
+/// Seconds per dispatch of `make()` repeated `reps` times in one submission: the fastest of
+/// `rounds` submissions (on a shared machine the other tenants only ever add time, so the
+/// fastest round is the steadiest figure for what a kernel can do; frames use medians).
 fn time_kernel(ctx: &GpuContext, reps: usize, rounds: usize, make: &dyn Fn() -> Step) -> f64 {
     let mut s = Schedule::new();
     for _ in 0..reps {
@@ -33,7 +35,7 @@ fn time_kernel(ctx: &GpuContext, reps: usize, rounds: usize, make: &dyn Fn() -> 
         })
         .collect();
     times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
+    times[0]
 }
 
 struct Row {
@@ -198,33 +200,29 @@ fn main() {
         activation: cobevmoe::ops::gemm::Activation::Gelu,
         accumulate: false,
     };
+    let residual = Epilogue {
+        accumulate: true,
+        ..Epilogue::NONE
+    };
+    let bias_residual = Epilogue {
+        bias: true,
+        accumulate: true,
+        ..Epilogue::NONE
+    };
+    let kv_rows = 3 * hw; // the k, v projection of a 3-agent frame
     for (name, m, k, n, f16, epilogue) in [
+        ("gemm q 5120x128x128", rows, c, c, false, Epilogue::NONE),
         (
-            "gemm qkv 5120x128x384 f32",
-            rows,
-            c,
-            3 * c,
-            false,
-            Epilogue::NONE,
-        ),
-        (
-            "gemm qkv 5120x128x384 f16 weights",
-            rows,
-            c,
-            3 * c,
-            true,
-            Epilogue::NONE,
-        ),
-        (
-            "gemm ffn 5120x128x256",
-            rows,
+            "gemm kv 3072x128x256 (3 agents)",
+            kv_rows,
             c,
             2 * c,
             false,
             Epilogue::NONE,
         ),
+        ("gemm out 5120x128x128 +=", rows, c, c, false, residual),
         (
-            "gemm ffn 5120x128x256 + bias, GELU",
+            "gemm fc1 5120x128x256 +b, GELU",
             rows,
             c,
             2 * c,
@@ -232,15 +230,31 @@ fn main() {
             bias_gelu,
         ),
         (
-            "gemm ffn 5120x256x128",
+            "gemm fc2 5120x256x128 +b, +=",
             rows,
             2 * c,
             c,
             false,
+            bias_residual,
+        ),
+        (
+            "gemm qkv 5120x128x384",
+            rows,
+            c,
+            3 * c,
+            false,
             Epilogue::NONE,
         ),
         (
-            "generator 1x128x147456 f16",
+            "gemm qkv 5120x128x384, f16 weights",
+            rows,
+            c,
+            3 * c,
+            true,
+            Epilogue::NONE,
+        ),
+        (
+            "generator 1x128x147456 f16 (GEMV)",
             1,
             128,
             c * c * 9,

@@ -31,13 +31,19 @@ fn erf_approx(x: vec4<f32>) -> vec4<f32> {
     return s * (1.0 - poly * exp(-ax * ax));
 }
 
-// The fused epilogue for output vec4 `idx` of C (column `col` of this product's vec4s): bias,
-// activation, residual.
-fn epilogue(v_in: vec4<f32>, col: u32, idx: u32) -> vec4<f32> {
-    var v = v_in;
+// The bias of output vec4 column `col`, or zero: loaded once per column by the kernels, not once
+// per output (every load is a per-lane loop on lavapipe).
+fn bias_of(col: u32) -> vec4<f32> {
     if ((p.flags & 1u) != 0u) {
-        v += bias[col];
+        return bias[col];
     }
+    return vec4<f32>(0.0);
+}
+
+// The fused epilogue for output vec4 `idx` of C, with its column's `bias_of`: bias, activation,
+// residual.
+fn epilogue(v_in: vec4<f32>, b: vec4<f32>, idx: u32) -> vec4<f32> {
+    var v = v_in + b;
     if ((p.flags & 2u) != 0u) {
         v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
     }

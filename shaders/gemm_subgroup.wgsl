@@ -54,14 +54,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
     }
+    let bias0 = bias_of(cl0);
+    let bias1 = bias_of(cl1);
     //#unroll R {{ROWS}}
     if (row0 + $Ru < p.m) {
         let base = (row0 + $Ru) * p.c_stride4 + p.c_offset4;
         if (col0 < n4) {
-            c[base + col0] = epilogue(acc[$R][0], col0, base + col0);
+            c[base + col0] = epilogue(acc[$R][0], bias0, base + col0);
         }
         if (col0 + 1u < n4) {
-            c[base + col0 + 1u] = epilogue(acc[$R][1], col0 + 1u, base + col0 + 1u);
+            c[base + col0 + 1u] = epilogue(acc[$R][1], bias1, base + col0 + 1u);
         }
     }
     //#end

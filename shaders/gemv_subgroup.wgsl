@@ -66,14 +66,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
     }
+    var bs: array<vec4<f32>, 2 * COLS8>;
+    //#unroll C {{COLS8}}
+    bs[2 * $C] = bias_of(2u * cl[$C]);
+    bs[2 * $C + 1] = bias_of(2u * cl[$C] + 1u);
+    //#end
     //#unroll R {{ROWS}}
     if (row0 + $Ru < p.m) {
         let base = (row0 + $Ru) * p.c_stride4 + p.c_offset4;
         //#unroll C {{COLS8}}
         if (col0 + $Cu < n8) {
             let c0 = 2u * (col0 + $Cu);
-            c[base + c0] = epilogue(acc[$R][2 * $C], c0, base + c0);
-            c[base + c0 + 1u] = epilogue(acc[$R][2 * $C + 1], c0 + 1u, base + c0 + 1u);
+            c[base + c0] = epilogue(acc[$R][2 * $C], bs[2 * $C], base + c0);
+            c[base + c0 + 1u] = epilogue(acc[$R][2 * $C + 1], bs[2 * $C + 1], base + c0 + 1u);
         }
         //#end
     }
