@@ -40,11 +40,20 @@ def load_scene(path):
     return t["features"].to(torch.float32), t.get("poses"), t.get("transforms")
 
 
-def stages(model, features, poses, transforms):
-    """One frame, stage by stage (the reference's forward, split so each stage can be timed)."""
+def clock(device):
+    """Wall time after the device has finished what it was given (CUDA runs asynchronously)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+    return time.perf_counter()
+
+
+def stages(model, features, poses, transforms, device=torch.device("cpu")):
+    """One frame, stage by stage (the reference's forward, split so each stage can be timed).
+    The warp stage (geometry and the warp itself) runs on the CPU and hands its maps to
+    `device`; on a GPU that stage is small next to the rest (on the CPU it is all there is)."""
     cfg = model.cfg
     times = {}
-    t0 = time.perf_counter()
+    t0 = clock(device)
     slots = cfg["max_cav"]
     _, c, h, w = features.shape
     tr = geometry.agent_transforms(poses.double()) if transforms is None else transforms.double()
@@ -58,26 +67,27 @@ def stages(model, features, poses, transforms):
     cell = cfg["sttf"]["resolution"] * cfg["sttf"]["downsample_rate"]
     aff = torch.stack([geometry.sttf_affine(t[i], h, w, cell) for i in range(slots)]).float()
     faff = torch.stack([geometry.sttf_affine(t[i], w, h, cell) for i in range(slots)]).float()
-    warped = geometry.sttf_warp(x, faff)
-    mask = geometry.roi_mask(aff, cav, h, w, torch.float32)
-    t1 = time.perf_counter()
+    warped = geometry.sttf_warp(x, faff).to(device)
+    mask = geometry.roi_mask(aff, cav, h, w, torch.float32).to(device)
+    cav = cav.to(device)
+    t1 = clock(device)
     f_c = model.fusion_net(warped, mask)
-    t2 = time.perf_counter()
+    t2 = clock(device)
     fused = model.dmoe(warped, cav, f_c, diagnostics=False)["fused"] if model.dmoe is not None else f_c
-    t3 = time.perf_counter()
+    t3 = clock(device)
     y = model.decoder(fused[None])
     for name, logits in model.seg_head(y).items():
         logits[0].softmax(dim=0)
         logits[0].argmax(dim=0)
-    t4 = time.perf_counter()
+    t4 = clock(device)
     times.update(warp=t1 - t0, swap_fusion=t2 - t1, dmoe=t3 - t2, decoder=t4 - t3, total=t4 - t0)
     return times
 
 
-def bench(model, scene, reps):
+def bench(model, scene, reps, device):
     with torch.no_grad():
-        stages(model, *scene)  # warm-up
-        runs = [stages(model, *scene) for _ in range(reps)]
+        stages(model, *scene, device)  # warm-up
+        runs = [stages(model, *scene, device) for _ in range(reps)]
     return {k: statistics.median(r[k] for r in runs) * 1e3 for k in runs[0]}
 
 
@@ -99,6 +109,7 @@ def main():
     ap.add_argument("--scene", default=os.path.join(ROOT, "samples", "three_cars.scene.bin"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--device", default="cpu", help="cpu, or cuda for PyTorch CUDA eager beside a GPU run")
     ap.add_argument("--engine", help="the engine bench's JSON, for the ratio table")
     ap.add_argument("--json", help="also write this run's medians here")
     ap.add_argument("--compare", nargs=2, metavar=("ENGINE_GLOB", "TORCH_GLOB"),
@@ -108,11 +119,14 @@ def main():
         compare(*a.compare)
         return
     torch.set_num_threads(a.threads)
+    device = torch.device(a.device)
     model, _ = load_model(a.weights)
+    model = model.to(device)
     results = {}
     for agents in (1, 3, 5):
-        results[agents] = bench(model, scene_with_agents(a.scene, agents), a.reps)
-    print(f"PyTorch {torch.__version__} eager, float32, {a.threads} threads, median of {a.reps} (ms):")
+        results[agents] = bench(model, scene_with_agents(a.scene, agents), a.reps, device)
+    where = f"{a.threads} threads" if device.type == "cpu" else torch.cuda.get_device_name(device)
+    print(f"PyTorch {torch.__version__} eager, float32, {where}, median of {a.reps} (ms):")
     keys = ["warp", "swap_fusion", "dmoe", "decoder", "total"]
     print("agents " + " ".join(f"{k:>12}" for k in keys))
     for agents, r in results.items():
@@ -128,7 +142,7 @@ def main():
         print(f"(engine on: {engine['adapter']})")
     if a.json:
         with open(a.json, "w") as f:
-            json.dump({"torch": torch.__version__, "threads": a.threads,
+            json.dump({"torch": torch.__version__, "threads": a.threads, "where": where,
                        "frames": {str(k): v for k, v in results.items()}}, f, indent=1)
 
 
@@ -152,7 +166,7 @@ def compare(engine_glob, torch_glob):
            for name, docs in sides.items()}
     t = sides["torch"][0]
     print(f"{rounds} interleaved rounds; per round the median of the frames; here the median of the rounds (ms)")
-    print(f"engine on: {sides['engine'][0]['adapter']}; PyTorch {t['torch']} eager, float32, {t['threads']} threads")
+    print(f"engine on: {sides['engine'][0]['adapter']}; PyTorch {t['torch']} eager, float32, {t['where']}")
     print("agents side    " + " ".join(f"{k:>12}" for k in KEYS))
     for agents in ("1", "3", "5"):
         for name in ("engine", "torch"):
