@@ -4,7 +4,7 @@
 // A workgroup is one subgroup of SG lanes and owns a ROWS x (8 * SG)-column tile of C. Each
 // lane keeps ROWS rows x 8 columns in registers. Per four steps of K, a lane loads ROWS / SG
 // vec4s of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes
-// each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 32, ~85
+// each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 64, ~128
 // FMAs per vec4 loaded; a product with few rows (the DMoE generator, a matrix-vector product)
 // takes ROWS = M rounded up to a power of two, so no lane multiplies rows that do not exist.
 // Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.

@@ -202,8 +202,8 @@ pub struct GemmOutput<'a> {
 /// and `n` columns on this adapter: what an indirect [`GemmOutput`] holds for a frame.
 pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 3] {
     if let Some(sg) = ctx.fast_subgroup_size() {
-        // One subgroup per workgroup, 32 rows x 8 * SG columns each, or fewer rows for a
-        // product with fewer than 32.
+        // One subgroup per workgroup, 64 rows x 8 * SG columns each, or fewer rows for a
+        // product with fewer than 64.
         [
             (n / 4).div_ceil(2 * sg as usize) as u32,
             m.div_ceil(subgroup_rows(built_m)) as u32,
@@ -219,8 +219,10 @@ pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 
     }
 }
 
+/// Rows of C per subgroup workgroup: 64 (measured on lavapipe: ~10 % faster than 32, 128 slower),
+/// or M rounded up to a power of two for a product with fewer.
 fn subgroup_rows(m: usize) -> usize {
-    m.clamp(1, 32).next_power_of_two()
+    m.clamp(1, 64).next_power_of_two()
 }
 
 /// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` [n] is bound always and read
