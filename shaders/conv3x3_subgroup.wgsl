@@ -5,14 +5,14 @@
 // With UPSAMPLE (a conv of the nearest x2 upsampled input) a workgroup takes one output parity
 // and the 2x2 taps of ops::conv::subpixel_layout on the input itself: 4 taps instead of 9.
 //
-// A workgroup is one subgroup of SG lanes and owns 32 output pixels x 4 * COLS * SG output
-// channels; each lane keeps 32 pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
+// A workgroup is one subgroup of SG lanes and owns ROWS (64) output pixels x 4 * COLS * SG output
+// channels; each lane keeps ROWS pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
 // with few channels, where wider tiles would leave lanes idle), loads four input channels of its share
 // of the pixels per step, and takes the other pixels' values by subgroupShuffle (the structure
 // of gemm_subgroup.wgsl). Register loops are unrolled so every index is a constant.
 
 const SG: u32 = {{SG}}u;
-const ROWS: u32 = 32u;
+const ROWS: u32 = {{ROWS}}u;
 // Lanes that share one pixel tile: SG, or fewer for maps with fewer vec4 channels than lanes
 // (the heads), where the subgroup then works on SG / CG pixel tiles side by side.
 const CG: u32 = {{CG}}u;
@@ -111,7 +111,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let b11 = weights[kr + c4 + cl1];
                 let b12 = weights[kr + 2u * c4 + cl1];
                 let b13 = weights[kr + 3u * c4 + cl1];
-                //#unroll R 32
+                //#unroll R {{ROWS}}
                 {
                     let av = subgroupShuffle(mine[$Ru / CG], group * CG + $Ru % CG);
                     acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
@@ -123,7 +123,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             }
         }
     }
-    //#unroll R 32
+    //#unroll R {{ROWS}}
     if (pix0 + $Ru < grid_area) {
         var pixel = pix0 + $Ru;
         if (up) {

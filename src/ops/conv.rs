@@ -158,7 +158,9 @@ pub fn conv3x3(
         } else {
             (shape.height * shape.width, 1)
         };
-        let tiles_y = grid.div_ceil(32 * (sg / cg));
+        // 64 output pixels per tile (measured on lavapipe: ~10 % faster than 32).
+        const ROWS: usize = 64;
+        let tiles_y = grid.div_ceil(ROWS * (sg / cg));
         return Step::new(
             ctx,
             label,
@@ -166,7 +168,8 @@ pub fn conv3x3(
             &Defines::new()
                 .set("SG", sg)
                 .set("CG", cg)
-                .set("PER_LANE", 32 / cg)
+                .set("ROWS", ROWS)
+                .set("PER_LANE", ROWS / cg)
                 .set("COLS", cols),
             &buffers,
             [
