@@ -304,7 +304,8 @@ pub fn gemm_to(
             && w.n.is_multiple_of(8)
             && (w.k / 4).is_multiple_of(sg as usize)
     }) {
-        const COLS8: usize = 2;
+        // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
+        const COLS8: usize = 1;
         let rows = m.next_power_of_two();
         return Step::new(
             ctx,
