@@ -11,6 +11,8 @@
 // write zeros (padded DMoE slots).
 
 //#include conv3x3_common
+@group(0) @binding(1) var<storage, read> x: array<f32>;         // [C_in, h, w]
+@group(0) @binding(5) var<storage, read_write> out: array<f32>; // [K, C_out, H, W]
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>) {

@@ -26,22 +26,9 @@ const PAR: u32 = 4u;
 const NW: u32 = {{NW}}u;
 const WPL: u32 = {{WPL}}u;
 
-struct Params {
-    sets: u32,
-    in_channels: u32,
-    out_channels: u32,
-    height: u32, // of the output
-    width: u32,
-    flags: u32, // as conv3x3_common.wgsl; bit 0 (residual) is not taken here
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;       // [C_in, h, w / 4]
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // see conv3x3_common.wgsl
-@group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
-@group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out / 4]
+//#include conv3x3_common
+// Flag bit 0 (residual) is not taken here.
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;         // [C_in, h, w / 4]
 @group(0) @binding(5) var<storage, read_write> out: array<vec4<f32>>; // [K, C_out, H, W / 4]
 
 fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {

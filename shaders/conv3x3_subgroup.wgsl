@@ -21,6 +21,8 @@ const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / CG
 const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
 //#include conv3x3_common
+@group(0) @binding(1) var<storage, read> x: array<f32>;         // [C_in, h, w]
+@group(0) @binding(5) var<storage, read_write> out: array<f32>; // [K, C_out, H, W]
 
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
     var v = acc;

@@ -43,6 +43,10 @@ const INCLUDES: &[(&str, &str)] = &[
         "conv3x3_common",
         include_str!("../../shaders/conv3x3_common.wgsl"),
     ),
+    (
+        "layer_norm_common",
+        include_str!("../../shaders/layer_norm_common.wgsl"),
+    ),
 ];
 
 /// Replace `//#include NAME` lines with the named file (one level, no nesting).
