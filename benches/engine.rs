@@ -399,7 +399,7 @@ fn main() {
     if let Some(word) = &only {
         table.retain(|r| r.name.contains(word.as_str()));
     }
-    println!("\nkernels (median per dispatch):");
+    println!("\nkernels (per dispatch, fastest of {rounds} rounds):");
     println!(
         "{:<44} {:>10} {:>10} {:>9}",
         "kernel", "ms", "GFLOP/s", "GB/s"
