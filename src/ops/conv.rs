@@ -54,8 +54,8 @@ struct Params {
 /// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]; [K, 4, 2, 2, C_in, C_out] with an upsampled
 /// input, see [`subpixel_layout`]); `bias` [C_out] read when `flags.bias`.
 /// Where subgroups are the fast path this is a row-strip stencil for maps of at most 64
-/// channels (`conv3x3_rows.wgsl`) or an implicit GEMM where C_in is a multiple of 4
-/// (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
+/// channels and for upsampled maps (`conv3x3_rows.wgsl`) or an implicit GEMM where C_in is a
+/// multiple of 4 (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
 #[allow(clippy::too_many_arguments)]
 pub fn conv3x3(
     ctx: &GpuContext,
@@ -93,13 +93,13 @@ pub fn conv3x3(
     } else {
         (shape.height, shape.width)
     };
-    // Maps with few channels for their size (the decoder's last stages, the heads): strips of a
-    // row, where each loaded input value serves every tap (measured on lavapipe: 1.2-1.8x the
-    // implicit GEMM there, about even at 128 channels).
+    // Maps with few channels for their size (the decoder's last stages, the heads) and convs of
+    // upsampled maps: strips of a row, where each loaded input value serves every tap (measured
+    // on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128 channels upsampled, slower
+    // at 128 channels otherwise).
     let strips = !flags.residual
         && grid_w.is_multiple_of(4)
-        && shape.in_channels <= 64
-        && shape.out_channels <= 64;
+        && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
     if let (Some(sg), true) = (ctx.fast_subgroup_size(), strips) {
         let sg = sg as usize;
         // Output channels per lane: as many as the registers take.

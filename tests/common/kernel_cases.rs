@@ -563,8 +563,8 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     };
     let ctx = ctx();
     let mut r = rng(90);
-    // Where subgroups are fast: maps of at most 64 channels on grids 4k cells wide take the
-    // row-strip kernel, other maps with 4k input channels the implicit GEMM (36 out on a 6-wide
+    // Where subgroups are fast: maps of at most 64 channels and upsampled maps, on grids 4k cells
+    // wide, take the row-strip kernel, other maps with 4k input channels the implicit GEMM (36 out on a 6-wide
     // grid: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile),
     // the rest (6 in on a 6-wide grid) the direct kernel, which every adapter has. 5 out is
     // padded to 8, like the segmentation heads.
