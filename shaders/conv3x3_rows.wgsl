@@ -15,7 +15,7 @@
 
 const SG: u32 = {{SG}}u;
 const OCB: u32 = {{OCB}}u; // output channels per lane, a multiple of 4
-const OC4: u32 = OCB / 4u;
+const OC4: u32 = {{OC4}}u; // OCB / 4
 const UP: bool = {{UP}};
 const STRIPS: u32 = {{STRIPS}}u; // vec4s of the row per lane
 // One accumulator set per output parity (only the first is used without UPSAMPLE).

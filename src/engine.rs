@@ -89,8 +89,6 @@ pub struct Engine {
     /// SwapFusion's inputs: aligned maps [L, C, H, W] and mask [L, H, W].
     warped: wgpu::Buffer,
     mask: wgpu::Buffer,
-    /// How many leading slots hold agents (one u32): attention stops its key loops there.
-    key_slots: wgpu::Buffer,
     f_c: wgpu::Buffer,
     readback: wgpu::Buffer,
     /// STTF warp and ROI mask.
@@ -127,6 +125,8 @@ impl Engine {
         let cav = ctx.storage("frame.cav", (l * 4) as u64);
         let warped = ctx.storage("frame.warped", map_bytes);
         let mask = ctx.storage("frame.mask", mask_bytes);
+        // How many leading slots hold agents (one u32, written per frame by
+        // `SwapFusionGpu::set_key_slots`): the warp and the attention key loops stop there.
         let key_slots = ctx.storage_from("frame.key_slots", &[l as u32]);
         let f_c = ctx.storage("frame.f_c", fused_bytes);
         let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &mask, &key_slots, &f_c)?;
@@ -186,7 +186,6 @@ impl Engine {
             cav,
             warped,
             mask,
-            key_slots,
             f_c,
             readback,
             align,
@@ -248,14 +247,12 @@ impl Engine {
             bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
         );
         q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
-        let used = plan.selection.kept.len() as u32;
-        q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&used));
-        self.fusion.set_key_slots(&self.ctx, used as usize);
+        // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
+        let used = plan.selection.kept.len();
+        self.fusion.set_key_slots(&self.ctx, used);
         let selection = plan.selection;
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-        // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
-        let used = selection.kept.len();
         // The stages in order, each its own pass (timestamped where the adapter can).
         let mut stages: Vec<(&'static str, Vec<&Schedule>)> = vec![
             ("warp", vec![&self.align]),
@@ -439,9 +436,8 @@ impl Engine {
         let key_slots = (0..l)
             .rev()
             .find(|&s| mask[s * h * w..(s + 1) * h * w].iter().any(|&m| m != 0.0))
-            .map_or(1, |s| s + 1) as u32;
-        q.write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&key_slots));
-        self.fusion.set_key_slots(&self.ctx, key_slots as usize);
+            .map_or(1, |s| s + 1);
+        self.fusion.set_key_slots(&self.ctx, key_slots);
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         self.fusion.schedule.record(&mut encoder);
         Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))

@@ -130,12 +130,7 @@ impl Scene {
     }
 
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_bytes(&bytes)
+        Self::from_bytes(&crate::error::read_file(path.as_ref())?)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {

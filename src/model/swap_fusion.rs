@@ -251,7 +251,9 @@ pub fn swap_fusion_ref(
 /// writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,
-    /// The grid of the k, v projections, written per frame by [`SwapFusionGpu::set_key_slots`].
+    /// Written per frame by [`SwapFusionGpu::set_key_slots`]: the slots that hold keys (read by
+    /// the attention kernels, and by the engine's warp) and the grid of the k, v projections.
+    key_slots: wgpu::Buffer,
     kv_grid: wgpu::Buffer,
     tokens: wgpu::Buffer,
     rows: usize,
@@ -543,6 +545,7 @@ impl SwapFusionGpu {
         ]);
         let fusion = SwapFusionGpu {
             schedule: b.schedule,
+            key_slots: key_slots.clone(),
             kv_grid: b.kv_grid,
             tokens,
             rows,
@@ -560,10 +563,12 @@ impl SwapFusionGpu {
         &self.tokens
     }
 
-    /// Keys live in slots `0..slots` this frame (what `key_slots` holds): the k, v projections
-    /// cover just their rows.
+    /// Keys live in slots `0..slots` this frame: writes `key_slots`, and the grid of the k, v
+    /// projections so that they cover just those slots' rows.
     pub fn set_key_slots(&self, ctx: &GpuContext, slots: usize) {
         let slots = slots.clamp(1, self.rows / self.hw);
+        ctx.queue
+            .write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&(slots as u32)));
         let grid = gemm_grid(ctx, self.rows, slots * self.hw, 2 * self.channels);
         ctx.queue
             .write_buffer(&self.kv_grid, 0, bytemuck::cast_slice(&grid));

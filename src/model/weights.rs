@@ -31,10 +31,10 @@ pub struct Matrix {
     pub data: TensorData,
 }
 
-impl Matrix {
-    /// The values widened to f32 (exact for f16): what the CPU reference computes with.
+impl TensorData {
+    /// The values widened to f32 (exact for f16).
     pub fn to_f32(&self) -> Vec<f32> {
-        match &self.data {
+        match self {
             TensorData::F32(v) => v.clone(),
             TensorData::F16(v) => v
                 .iter()
@@ -42,6 +42,13 @@ impl Matrix {
                 .collect(),
             TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
         }
+    }
+}
+
+impl Matrix {
+    /// The values widened to f32 (exact for f16): what the CPU reference computes with.
+    pub fn to_f32(&self) -> Vec<f32> {
+        self.data.to_f32()
     }
 
     /// Output rows `range` of this layer: a linear layer of its own (q or k, v of to_qkv).
@@ -69,12 +76,7 @@ pub struct Weights {
 
 impl Weights {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        let path = path.as_ref();
-        let bytes = std::fs::read(path).map_err(|source| Error::Io {
-            path: path.display().to_string(),
-            source,
-        })?;
-        Self::from_bytes(&bytes)
+        Self::from_bytes(&crate::error::read_file(path.as_ref())?)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
@@ -173,14 +175,7 @@ impl Weights {
 
     /// A floating-point tensor widened to f32.
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
-        Ok(match self.float(name, shape)? {
-            TensorData::F32(v) => v.clone(),
-            TensorData::F16(v) => v
-                .iter()
-                .map(|&b| half::f16::from_bits(b).to_f32())
-                .collect(),
-            TensorData::I64(_) => unreachable!("float() rejects integer tensors"),
-        })
+        Ok(self.float(name, shape)?.to_f32())
     }
 
     /// A linear layer's (out, in) weight.

@@ -88,96 +88,85 @@ pub fn conv3x3(
         },
     );
     let buffers = [&params, x, weights, enabled, bias, out];
-    let (grid_h, grid_w) = if flags.upsample {
-        (shape.height / 2, shape.width / 2)
+    // The cells a kernel walks: the output map, or with an upsampled input the input-sized grid
+    // of each output parity (four of them).
+    let (grid_h, grid_w, parities) = if flags.upsample {
+        (shape.height / 2, shape.width / 2, 4)
     } else {
-        (shape.height, shape.width)
+        (shape.height, shape.width, 1)
     };
-    // Maps with few channels for their size (the decoder's last stages, the heads) and convs of
-    // upsampled maps: strips of a row, where each loaded input value serves every tap (measured
-    // on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128 channels upsampled, slower
-    // at 128 channels otherwise).
-    let strips = !flags.residual
-        && grid_w.is_multiple_of(4)
-        && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
-    if let (Some(sg), true) = (ctx.fast_subgroup_size(), strips) {
+    if let Some(sg) = ctx.fast_subgroup_size() {
         let sg = sg as usize;
-        // Output channels per lane: as many as the registers take.
-        let ocb = shape.out_channels.min(if flags.upsample { 16 } else { 32 });
-        // Two vec4s of the row per lane where that pays on lavapipe (measured): upsampled maps
-        // and the heads, not 32 channels at full size.
-        let strips_per_lane = if (flags.upsample || ocb <= 8) && grid_w.is_multiple_of(8) {
-            2
-        } else {
-            1
-        };
-        let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
-        return Step::new(
-            ctx,
-            label,
-            &ShaderSource::CONV3X3_ROWS,
-            &Defines::new()
-                .set("SG", sg)
-                .set("OCB", ocb)
-                .set("OC4", ocb / 4)
-                .set("UP", flags.upsample)
-                .set("STRIPS", strips_per_lane)
-                .set("NW", weights_per_channel)
-                .set("WPL", weights_per_channel.div_ceil(sg))
-                .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
-            &buffers,
-            [
-                (grid_h * grid_w / (4 * strips_per_lane)).div_ceil(sg) as u32,
-                shape.out_channels.div_ceil(ocb) as u32,
-                shape.sets as u32,
-            ],
-        );
-    }
-    if let (Some(sg), true) = (
-        ctx.fast_subgroup_size(),
-        shape.in_channels.is_multiple_of(4),
-    ) {
-        // Two vec4 columns per lane, or one where the map has too few channels to fill them.
-        let cols = if shape.out_channels / 4 >= 2 * sg as usize {
-            2
-        } else {
-            1
-        };
-        // Narrow maps (fewer vec4 channels than lanes): lane groups on side-by-side pixel tiles.
-        let c4 = shape.out_channels / 4;
-        let sg = sg as usize;
-        let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
-            c4
-        } else {
-            sg
-        };
-        let tiles_x = c4.div_ceil(cols * cg);
-        // With an upsampled input each workgroup takes one output parity: an input-sized grid.
-        let (grid, parities) = if flags.upsample {
-            (shape.height * shape.width / 4, 4)
-        } else {
-            (shape.height * shape.width, 1)
-        };
-        // 64 output pixels per tile (measured on lavapipe: ~10 % faster than 32).
-        const ROWS: usize = 64;
-        let tiles_y = grid.div_ceil(ROWS * (sg / cg));
-        return Step::new(
-            ctx,
-            label,
-            &ShaderSource::CONV3X3_SUBGROUP,
-            &Defines::new()
-                .set("SG", sg)
-                .set("CG", cg)
-                .set("ROWS", ROWS)
-                .set("PER_LANE", ROWS / cg)
-                .set("COLS", cols),
-            &buffers,
-            [
-                tiles_x as u32,
-                tiles_y as u32,
-                (shape.sets * parities) as u32,
-            ],
-        );
+        // Maps with few channels for their size (the decoder's last stages, the heads) and
+        // convs of upsampled maps: strips of a row, where each loaded input value serves every
+        // tap (measured on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128 channels
+        // upsampled, slower at 128 channels otherwise).
+        let strips = !flags.residual
+            && grid_w.is_multiple_of(4)
+            && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
+        if strips {
+            // Output channels per lane: as many as the registers take.
+            let ocb = shape.out_channels.min(if flags.upsample { 16 } else { 32 });
+            // Two vec4s of the row per lane where that pays on lavapipe (measured): upsampled
+            // maps and the heads, not 32 channels at full size.
+            let strips_per_lane = if (flags.upsample || ocb <= 8) && grid_w.is_multiple_of(8) {
+                2
+            } else {
+                1
+            };
+            let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
+            return Step::new(
+                ctx,
+                label,
+                &ShaderSource::CONV3X3_ROWS,
+                &Defines::new()
+                    .set("SG", sg)
+                    .set("OCB", ocb)
+                    .set("OC4", ocb / 4)
+                    .set("UP", flags.upsample)
+                    .set("STRIPS", strips_per_lane)
+                    .set("NW", weights_per_channel)
+                    .set("WPL", weights_per_channel.div_ceil(sg))
+                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
+                &buffers,
+                [
+                    (grid_h * grid_w / (4 * strips_per_lane)).div_ceil(sg) as u32,
+                    shape.out_channels.div_ceil(ocb) as u32,
+                    shape.sets as u32,
+                ],
+            );
+        }
+        if shape.in_channels.is_multiple_of(4) {
+            // The implicit GEMM: two vec4 columns per lane, or one where the map has too few
+            // channels to fill them; narrow maps (fewer vec4 channels than lanes) put lane
+            // groups on side-by-side pixel tiles.
+            let c4 = shape.out_channels / 4;
+            let cols = if c4 >= 2 * sg { 2 } else { 1 };
+            let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
+                c4
+            } else {
+                sg
+            };
+            // 64 output pixels per tile (measured on lavapipe: ~10 % faster than 32).
+            const ROWS: usize = 64;
+            return Step::new(
+                ctx,
+                label,
+                &ShaderSource::CONV3X3_SUBGROUP,
+                &Defines::new()
+                    .set("SG", sg)
+                    .set("CG", cg)
+                    .set("ROWS", ROWS)
+                    .set("PER_LANE", ROWS / cg)
+                    .set("COLS", cols),
+                &buffers,
+                [
+                    c4.div_ceil(cols * cg) as u32,
+                    (grid_h * grid_w).div_ceil(ROWS * (sg / cg)) as u32,
+                    (shape.sets * parities) as u32,
+                ],
+            );
+        }
     }
     Step::new(
         ctx,

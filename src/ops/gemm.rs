@@ -67,42 +67,15 @@ pub struct GemmWeight {
 impl GemmWeight {
     /// Upload a PyTorch-layout (out = n, in = k) matrix of f32 values, keeping f32.
     pub fn from_torch_f32(ctx: &GpuContext, label: &str, w: &[f32], n: usize, k: usize) -> Self {
-        let kn = transpose_host(w, n, k);
-        GemmWeight {
-            buffer: ctx.storage_from(label, &kn),
-            k,
-            n,
-            f16: false,
-        }
+        Self::f32_kn(ctx, label, &transpose_host(w, n, k), k, n)
     }
 
     /// Upload a PyTorch-layout matrix given as f16 bits: stored as f16 when the adapter can read
     /// it, widened to f32 otherwise.
     pub fn from_torch_f16(ctx: &GpuContext, label: &str, w: &[u16], n: usize, k: usize) -> Self {
-        let kn = transpose_host(w, n, k);
-        if ctx.has_f16() {
-            GemmWeight {
-                buffer: ctx.storage_from(label, &kn),
-                k,
-                n,
-                f16: true,
-            }
-        } else {
-            let wide: Vec<f32> = kn
-                .iter()
-                .map(|&b| half::f16::from_bits(b).to_f32())
-                .collect();
-            GemmWeight {
-                buffer: ctx.storage_from(label, &wide),
-                k,
-                n,
-                f16: false,
-            }
-        }
+        Self::f16_kn(ctx, label, &transpose_host(w, n, k), k, n)
     }
-}
 
-impl GemmWeight {
     /// Upload a linear layer's (out, in) weight in its file dtype, except that f16 is widened
     /// (exactly) to f32 on adapters where f32 weights multiply faster: on lavapipe the GEMMs are
     /// bound by arithmetic, not by weight bytes, and the f16 conversion costs (measured: qkv
@@ -117,7 +90,8 @@ impl GemmWeight {
     }
 
     /// Upload a matrix already in [K, N] order (a transposed-conv weight reshaped to
-    /// (in, out * kh * kw) is one), f32 or f16 bits.
+    /// (in, out * kh * kw) is one), f16 bits as [`GemmWeight::from_torch_f16`] keeps them, any
+    /// other dtype widened to f32.
     pub fn from_kn(
         ctx: &GpuContext,
         label: &str,
@@ -125,41 +99,31 @@ impl GemmWeight {
         k: usize,
         n: usize,
     ) -> Self {
-        use crate::model::TensorData;
         match data {
-            TensorData::F16(bits) if ctx.has_f16() => GemmWeight {
-                buffer: ctx.storage_from(label, bits),
-                k,
-                n,
-                f16: true,
-            },
-            TensorData::F16(bits) => {
-                let wide: Vec<f32> = bits
-                    .iter()
-                    .map(|&b| half::f16::from_bits(b).to_f32())
-                    .collect();
-                GemmWeight {
-                    buffer: ctx.storage_from(label, &wide),
-                    k,
-                    n,
-                    f16: false,
-                }
-            }
-            TensorData::F32(v) => GemmWeight {
-                buffer: ctx.storage_from(label, v),
-                k,
-                n,
-                f16: false,
-            },
-            TensorData::I64(v) => {
-                let wide: Vec<f32> = v.iter().map(|&x| x as f32).collect();
-                GemmWeight {
-                    buffer: ctx.storage_from(label, &wide),
-                    k,
-                    n,
-                    f16: false,
-                }
-            }
+            crate::model::TensorData::F16(bits) => Self::f16_kn(ctx, label, bits, k, n),
+            other => Self::f32_kn(ctx, label, &other.to_f32(), k, n),
+        }
+    }
+
+    fn f32_kn(ctx: &GpuContext, label: &str, kn: &[f32], k: usize, n: usize) -> Self {
+        GemmWeight {
+            buffer: ctx.storage_from(label, kn),
+            k,
+            n,
+            f16: false,
+        }
+    }
+
+    fn f16_kn(ctx: &GpuContext, label: &str, kn: &[u16], k: usize, n: usize) -> Self {
+        if !ctx.has_f16() {
+            let wide = crate::model::TensorData::F16(kn.to_vec()).to_f32();
+            return Self::f32_kn(ctx, label, &wide, k, n);
+        }
+        GemmWeight {
+            buffer: ctx.storage_from(label, kn),
+            k,
+            n,
+            f16: true,
         }
     }
 }
