@@ -41,18 +41,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     var run_sum = 0.0;
     var acc: array<vec4<f32>, DH4>;
     // Keys in (l, w1, w2) order, their map rows and bias indices stepped without divisions.
-    let gx = group / (p.width / ws);
-    let gy = group % (p.width / ws);
-    var r0 = gx * ws;
-    var dr = 1u;
-    var c0 = gy * ws;
-    var dc = 1u;
-    if (p.grid_mode != 0u) {
-        r0 = gx;
-        dr = p.height / ws;
-        c0 = gy;
-        dc = p.width / ws;
-    }
+    let walk = key_walk(group);
+    let r0 = walk.r0;
+    let dr = walk.dr;
+    let c0 = walk.c0;
+    let dc = walk.dc;
     let key_agents = min(p.agents, key_slots[0]);
     for (var lk = 0u; lk < key_agents; lk++) {
         let slot_base = lk * p.height * p.width;

@@ -41,3 +41,22 @@ fn token_row(g: u32, t: u32) -> u32 {
     }
     return (l * p.height + r) * p.width + c;
 }
+
+// Where a group's keys lie: key (l, w1, w2) sits at map row r0 + w1 * dr, column c0 + w2 * dc
+// of slot l (both kernels step through them without divisions).
+struct KeyWalk {
+    r0: u32,
+    dr: u32,
+    c0: u32,
+    dc: u32,
+}
+
+fn key_walk(g: u32) -> KeyWalk {
+    let ws = p.window;
+    let gx = g / (p.width / ws);
+    let gy = g % (p.width / ws);
+    if (p.grid_mode != 0u) {
+        return KeyWalk(gx, p.height / ws, gy, p.width / ws);
+    }
+    return KeyWalk(gx * ws, 1u, gy * ws, 1u);
+}

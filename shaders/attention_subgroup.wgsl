@@ -60,18 +60,11 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     run_max[$J] = -3.0e38;
     //#end
     // Keys in (l, w1, w2) order, their map rows and bias offsets stepped without divisions.
-    let gx = group / (p.width / ws);
-    let gy = group % (p.width / ws);
-    var r0 = gx * ws;
-    var dr = 1u;
-    var c0 = gy * ws;
-    var dc = 1u;
-    if (p.grid_mode != 0u) {
-        r0 = gx;
-        dr = p.height / ws;
-        c0 = gy;
-        dc = p.width / ws;
-    }
+    let walk = key_walk(group);
+    let r0 = walk.r0;
+    let dr = walk.dr;
+    let c0 = walk.c0;
+    let dc = walk.dc;
     let top = i32(arrayLength(&table) / p.heads) - 1;
     let key_agents = min(p.agents, key_slots[0]);
     for (var lk = 0u; lk < key_agents; lk++) {

@@ -14,6 +14,8 @@ struct Params {
 @group(0) @binding(2) var<storage, read> cav: array<f32>;
 @group(0) @binding(3) var<storage, read_write> mask: array<f32>;
 
+//#include sttf_common
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = gid.x + gid.y * groups.x * 64u;
@@ -23,12 +25,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let slot = i / area;
     let pixel = i % area;
-    let row = f32(pixel / p.width);
-    let col = f32(pixel % p.width);
-    let a = maps[2u * slot];
-    let b = maps[2u * slot + 1u];
-    let sr = round(a.x * row + a.y * col + a.z);
-    let sc = round(b.x * row + b.y * col + b.z);
+    let src_cell = round(source_cell(maps[2u * slot], maps[2u * slot + 1u], pixel, p.width));
+    let sr = src_cell.x;
+    let sc = src_cell.y;
     let inside = sr >= 0.0 && sr <= f32(p.height - 1u) && sc >= 0.0 && sc <= f32(p.width - 1u);
     mask[i] = select(0.0, cav[slot], inside);
 }

@@ -20,6 +20,8 @@ struct Params {
 @group(0) @binding(4) var<storage, read_write> tokens: array<vec4<f32>>;  // [L, H, W, C]
 @group(0) @binding(5) var<storage, read> used: array<u32>;                // slots with agents
 
+//#include sttf_common
+
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
     let i = gid.x + gid.y * groups.x * 64u;
@@ -29,12 +31,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     let slot = i / area;
     let pixel = i % area;
-    let row = f32(pixel / p.width);
-    let col = f32(pixel % p.width);
-    let a = maps[2u * slot];
-    let b = maps[2u * slot + 1u];
-    let sr = a.x * row + a.y * col + a.z;
-    let sc = b.x * row + b.y * col + b.z;
+    let src_cell = source_cell(maps[2u * slot], maps[2u * slot + 1u], pixel, p.width);
+    let sr = src_cell.x;
+    let sc = src_cell.y;
     let r0 = floor(sr);
     let c0 = floor(sc);
     let fr = sr - r0;

@@ -47,6 +47,10 @@ const INCLUDES: &[(&str, &str)] = &[
         "layer_norm_common",
         include_str!("../../shaders/layer_norm_common.wgsl"),
     ),
+    (
+        "sttf_common",
+        include_str!("../../shaders/sttf_common.wgsl"),
+    ),
 ];
 
 /// Replace `//#include NAME` lines with the named file (one level, no nesting).
