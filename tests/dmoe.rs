@@ -150,15 +150,7 @@ fn a_file_without_dmoe_runs_as_plain_cobevt() {
     let mut engine = Engine::new(ctx(), &Weights::from_bytes(&plain).unwrap()).unwrap();
     assert!(!engine.has_dmoe());
     let scene = Scene::open(golden("tiny_rot30.scene.bin")).unwrap();
-    let frame = engine
-        .run(
-            &scene,
-            RunOptions {
-                dump: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let frame = common::run_dumped(&mut engine, &scene);
     assert!(frame.gate.is_none());
     assert_eq!(&frame.fused, frame.f_c.as_ref().unwrap(), "fused = F_c");
     let e = std::fs::read(golden("tiny_rot30.expected.safetensors")).unwrap();

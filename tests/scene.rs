@@ -29,15 +29,7 @@ fn golden_scenes_warp_mask_and_fuse_like_pytorch() {
         "tiny_transforms_padded",
     ] {
         let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
-        let frame = engine
-            .run(
-                &scene,
-                RunOptions {
-                    dump: true,
-                    ..Default::default()
-                },
-            )
-            .unwrap();
+        let frame = common::run_dumped(&mut engine, &scene);
         let e = expected(case);
         let st = SafeTensors::deserialize(&e).unwrap();
         let kept: Vec<i64> = bytemuck::pod_collect_to_vec(st.tensor("kept").unwrap().data());
@@ -46,26 +38,32 @@ fn golden_scenes_warp_mask_and_fuse_like_pytorch() {
             kept.iter().map(|&k| k as usize).collect::<Vec<_>>(),
             "{case}: kept agents"
         );
-        let want = tensor_f32(&e, "warped");
-        let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-        assert_close(
-            &format!("{case}: warped"),
-            frame.warped.as_ref().unwrap(),
-            &want,
-            1e-4 * scale,
-        );
-        assert_eq!(
-            frame.roi_mask.as_ref().unwrap(),
-            &tensor_f32(&e, "roi_mask"),
-            "{case}: ROI mask"
-        );
-        assert_close(
-            &format!("{case}: F_c"),
-            frame.f_c.as_ref().unwrap(),
-            &tensor_f32(&e, "f_c"),
-            1e-4,
-        );
+        check_warp_mask_and_f_c(case, &frame, &e, 1e-4);
     }
+}
+
+/// Warped maps (to 1e-4 of their largest magnitude), ROI mask (exactly) and F_c (to `f_c_tol`)
+/// of a dumped frame against the reference's tensors.
+fn check_warp_mask_and_f_c(case: &str, frame: &cobevmoe::Frame, e: &[u8], f_c_tol: f32) {
+    let want = tensor_f32(e, "warped");
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+    assert_close(
+        &format!("{case}: warped"),
+        frame.warped.as_ref().unwrap(),
+        &want,
+        1e-4 * scale,
+    );
+    assert_eq!(
+        frame.roi_mask.as_ref().unwrap(),
+        &tensor_f32(e, "roi_mask"),
+        "{case}: ROI mask"
+    );
+    assert_close(
+        &format!("{case}: F_c"),
+        frame.f_c.as_ref().unwrap(),
+        &tensor_f32(e, "f_c"),
+        f_c_tol,
+    );
 }
 
 #[test]
@@ -73,35 +71,9 @@ fn full_size_golden_scene_matches_pytorch() {
     let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
     let scene = Scene::open(golden("full_three_agents.scene.bin")).unwrap();
-    let frame = engine
-        .run(
-            &scene,
-            RunOptions {
-                dump: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let frame = common::run_dumped(&mut engine, &scene);
     let e = expected("full_three_agents");
-    let want = tensor_f32(&e, "warped");
-    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs()));
-    assert_close(
-        "full: warped",
-        frame.warped.as_ref().unwrap(),
-        &want,
-        1e-4 * scale,
-    );
-    assert_eq!(
-        frame.roi_mask.as_ref().unwrap(),
-        &tensor_f32(&e, "roi_mask"),
-        "full: ROI mask"
-    );
-    assert_close(
-        "full: F_c",
-        frame.f_c.as_ref().unwrap(),
-        &tensor_f32(&e, "f_c"),
-        1e-3,
-    );
+    check_warp_mask_and_f_c("full", &frame, &e, 1e-3);
 }
 
 // ---------- analytic cases ----------
@@ -142,15 +114,7 @@ fn source_plane(scene: &Scene, agent: usize, channel: usize) -> Vec<f32> {
 fn identity_leaves_maps_unchanged_and_masks_whole() {
     let mut engine = tiny_engine();
     let scene = scene_with(vec![Matrix4::identity(), Matrix4::identity()], 1);
-    let frame = engine
-        .run(
-            &scene,
-            RunOptions {
-                dump: true,
-                ..Default::default()
-            },
-        )
-        .unwrap();
+    let frame = common::run_dumped(&mut engine, &scene);
     let warped = frame.warped.unwrap();
     assert_eq!(
         &warped[..2 * C * HW * HW],
@@ -199,15 +163,7 @@ fn whole_cell_shifts_move_the_map_exactly() {
     // 1 and 2 cells (3.125 m each) along x, then along y: four exact shifts, no interpolation.
     for (x, y) in [(3.125, 0.0), (6.25, 0.0), (0.0, 3.125), (0.0, -6.25)] {
         let scene = scene_with(vec![Matrix4::identity(), yaw_shift(0.0, x, y)], 2);
-        let frame = engine
-            .run(
-                &scene,
-                RunOptions {
-                    dump: true,
-                    ..Default::default()
-                },
-            )
-            .unwrap();
+        let frame = common::run_dumped(&mut engine, &scene);
         let (got, src) = (plane(&frame, 1, 3), source_plane(&scene, 1, 3));
         let cells = ((x + y) / 3.125) as i64;
         let hits: Vec<(i64, i64)> = [(cells, 0), (-cells, 0), (0, cells), (0, -cells)]
@@ -227,15 +183,7 @@ fn quarter_turns_permute_the_map_exactly() {
     let mut engine = tiny_engine();
     for yaw in [90.0, -90.0, 180.0] {
         let scene = scene_with(vec![Matrix4::identity(), yaw_shift(yaw, 0.0, 0.0)], 3);
-        let frame = engine
-            .run(
-                &scene,
-                RunOptions {
-                    dump: true,
-                    ..Default::default()
-                },
-            )
-            .unwrap();
+        let frame = common::run_dumped(&mut engine, &scene);
         let (got, src) = (plane(&frame, 1, 5), source_plane(&scene, 1, 5));
         // The centre of rotation is (W/2, H/2) = (8, 8), not the map's middle (7.5, 7.5), so a
         // quarter turn is a rotation of the array plus a shift of at most one cell.

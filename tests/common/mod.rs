@@ -38,6 +38,15 @@ pub fn tensor_f32(bytes: &[u8], name: &str) -> Vec<f32> {
     bytemuck::pod_collect_to_vec(t.data())
 }
 
+/// A frame of `scene` with every intermediate read back (`RunOptions::dump`).
+pub fn run_dumped(engine: &mut cobevmoe::Engine, scene: &cobevmoe::Scene) -> cobevmoe::Frame {
+    let options = cobevmoe::RunOptions {
+        dump: true,
+        ..Default::default()
+    };
+    engine.run(scene, options).unwrap()
+}
+
 pub fn ctx() -> Arc<GpuContext> {
     static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
     CTX.get_or_init(|| {
