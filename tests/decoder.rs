@@ -68,13 +68,7 @@ fn check(engine: &mut Engine, case: &str, tol: f32) {
 fn tiny_goldens_end_to_end() {
     let mut engine =
         Engine::new(ctx(), &Weights::open(golden("tiny.safetensors")).unwrap()).unwrap();
-    for case in [
-        "tiny_ego_only",
-        "tiny_rot30",
-        "tiny_rot90_135_edge",
-        "tiny_five_agents",
-        "tiny_transforms_padded",
-    ] {
+    for case in common::TINY_CASES {
         check(&mut engine, case, 1e-4);
     }
 }

@@ -9,14 +9,6 @@ use cobevmoe::{Engine, RunOptions, Scene};
 use common::{assert_close, ctx};
 use safetensors::SafeTensors;
 
-const TINY_CASES: [&str; 5] = [
-    "tiny_ego_only",
-    "tiny_rot30",
-    "tiny_rot90_135_edge",
-    "tiny_five_agents",
-    "tiny_transforms_padded",
-];
-
 fn check_case(engine: &mut Engine, case: &str, tol: f32) {
     let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
     let e = std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap();
@@ -97,7 +89,7 @@ fn tiny_goldens_in_both_paths() {
     let mut engine =
         Engine::new(ctx(), &Weights::open(golden("tiny.safetensors")).unwrap()).unwrap();
     assert!(engine.has_dmoe());
-    for case in TINY_CASES {
+    for case in common::TINY_CASES {
         check_case(&mut engine, case, 1e-4);
     }
 }

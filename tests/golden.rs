@@ -48,13 +48,7 @@ fn check_fusion(engine: &mut Engine, case: &str, tol: f32) {
 #[test]
 fn tiny_model_fusion_matches_pytorch_on_every_scene() {
     let mut engine = engine_for(&golden("tiny.safetensors"));
-    for case in [
-        "tiny_ego_only",
-        "tiny_rot30",
-        "tiny_rot90_135_edge",
-        "tiny_five_agents",
-        "tiny_transforms_padded",
-    ] {
+    for case in common::TINY_CASES {
         check_fusion(&mut engine, case, 1e-4);
     }
 }

@@ -21,13 +21,7 @@ fn tiny_engine() -> Engine {
 #[test]
 fn golden_scenes_warp_mask_and_fuse_like_pytorch() {
     let mut engine = tiny_engine();
-    for case in [
-        "tiny_ego_only",
-        "tiny_rot30",
-        "tiny_rot90_135_edge",
-        "tiny_five_agents",
-        "tiny_transforms_padded",
-    ] {
+    for case in common::TINY_CASES {
         let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
         let frame = common::run_dumped(&mut engine, &scene);
         let e = expected(case);

@@ -38,6 +38,15 @@ pub fn tensor_f32(bytes: &[u8], name: &str) -> Vec<f32> {
     bytemuck::pod_collect_to_vec(t.data())
 }
 
+/// The golden scenes of the tiny model (`tools/regenerate.py` writes them).
+pub const TINY_CASES: [&str; 5] = [
+    "tiny_ego_only",
+    "tiny_rot30",
+    "tiny_rot90_135_edge",
+    "tiny_five_agents",
+    "tiny_transforms_padded",
+];
+
 /// A frame of `scene` with every intermediate read back (`RunOptions::dump`).
 pub fn run_dumped(engine: &mut cobevmoe::Engine, scene: &cobevmoe::Scene) -> cobevmoe::Frame {
     let options = cobevmoe::RunOptions {
