@@ -12,6 +12,7 @@ use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu};
 use crate::model::geometry::{plan_frame, DropReason};
 use crate::model::swap_fusion::SwapFusionGpu;
 use crate::model::{ModelConfig, ModelWeights, Weights};
+use crate::ops::transpose::transpose;
 use crate::ops::warp::{pack_maps, roi_mask, warp};
 use crate::scene::Scene;
 
@@ -93,6 +94,8 @@ pub struct Engine {
     readback: wgpu::Buffer,
     /// STTF warp and ROI mask.
     align: Schedule,
+    /// `fuse`'s alternative to the warp: the given maps to SwapFusion's token-major input.
+    to_tokens: Schedule,
     fusion: SwapFusionGpu,
     dmoe: Option<DmoeGpu>,
     decoder: DecoderGpu,
@@ -130,6 +133,16 @@ impl Engine {
         let key_slots = ctx.storage_from("frame.key_slots", &[l as u32]);
         let f_c = ctx.storage("frame.f_c", fused_bytes);
         let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &mask, &key_slots, &f_c)?;
+        let mut to_tokens = Schedule::new();
+        to_tokens.push(transpose(
+            &ctx,
+            "fuse.to_tokens",
+            &warped,
+            fusion.tokens(),
+            l,
+            c,
+            h * w,
+        )?);
         // The warp writes the maps channel-first (`warped`, for the DMoE and the outputs) and
         // token-major (SwapFusion's input).
         let mut align = Schedule::new();
@@ -189,6 +202,7 @@ impl Engine {
             f_c,
             readback,
             align,
+            to_tokens,
             fusion,
             dmoe,
             decoder,
@@ -429,8 +443,6 @@ impl Engine {
         }
         let q = &self.ctx.queue;
         q.write_buffer(&self.warped, 0, bytemuck::cast_slice(features));
-        let tokens = crate::ops::transpose::transpose_ref(features, l, c, h * w);
-        q.write_buffer(self.fusion.tokens(), 0, bytemuck::cast_slice(&tokens));
         q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
         // Slots after the last one with any unmasked cell hold no key.
         let key_slots = (0..l)
@@ -439,7 +451,10 @@ impl Engine {
             .map_or(1, |s| s + 1);
         self.fusion.set_key_slots(&self.ctx, key_slots);
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-        self.fusion.schedule.record(&mut encoder);
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        self.to_tokens.record_into(&mut pass);
+        self.fusion.schedule.record_into(&mut pass);
+        drop(pass);
         Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))
     }
 }
