@@ -9,7 +9,7 @@ use std::time::Instant;
 use cobevmoe::gpu::{Schedule, Step};
 use cobevmoe::model::{swap_fusion::attention_shape, Weights};
 use cobevmoe::ops::attention::{attention, Partition};
-use cobevmoe::ops::conv::{conv3x3, ConvFlags, ConvShape};
+use cobevmoe::ops::conv::{conv3x3, ConvFlags, ConvShape, PaddingMode};
 use cobevmoe::ops::gemm::{gemm, Epilogue, GemmWeight};
 use cobevmoe::ops::warp::warp;
 use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
@@ -108,7 +108,7 @@ fn main() {
     // End to end and per stage (GPU timestamps), median over frames.
     let mut frames = serde_json::Map::new();
     println!("\nframes (ms, median of {rounds}):");
-    println!("agents         warp  swap_fusion         dmoe      decoder   total(wall)");
+    println!("agents         warp  swap_fusion        comoe      decoder   total(wall)");
     let agent_counts: &[usize] = if only.is_some() { &[] } else { &[1, 3, 5] };
     for &agents in agent_counts {
         let scene = with_agents(&base, agents);
@@ -126,13 +126,13 @@ fn main() {
             "{agents:>6} {:>12.1} {:>12.1} {:>12.1} {:>12.1} {:>12.1}",
             get("warp"),
             get("swap_fusion"),
-            get("dmoe"),
+            get("comoe"),
             get("decoder"),
             total
         );
         frames.insert(
             agents.to_string(),
-            serde_json::json!({"warp": get("warp"), "swap_fusion": get("swap_fusion"), "dmoe": get("dmoe"), "decoder": get("decoder"), "total": total}),
+            serde_json::json!({"warp": get("warp"), "swap_fusion": get("swap_fusion"), "comoe": get("comoe"), "decoder": get("decoder"), "total": total}),
         );
     }
     let (buffers, gpu_bytes) = ctx.buffer_usage();
@@ -199,14 +199,20 @@ fn main() {
         bias: true,
         activation: cobevmoe::ops::gemm::Activation::Gelu,
         accumulate: false,
+        accumulate_first: false,
+        row_bias: false,
     };
     let residual = Epilogue {
         accumulate: true,
+        accumulate_first: false,
+        row_bias: false,
         ..Epilogue::NONE
     };
     let bias_residual = Epilogue {
         bias: true,
         accumulate: true,
+        accumulate_first: false,
+        row_bias: false,
         ..Epilogue::NONE
     };
     let kv_rows = 3 * hw; // the k, v projection of a 3-agent frame
@@ -325,7 +331,13 @@ fn main() {
             256,
             true,
         ),
-        ("dmoe expert conv 128->128 at 32x32", 128, 128, 32, false),
+        (
+            "comoe expert conv 128->128 at 32x32 (reflect padding)",
+            128,
+            128,
+            32,
+            false,
+        ),
         ("heads conv 32->8 (5 classes) at 256x256", 32, 8, 256, false),
     ] {
         let in_side = if up { side / 2 } else { side };
@@ -349,7 +361,12 @@ fn main() {
             bias: true,
             relu: true,
             upsample: up,
-            residual: false,
+            padding: if name.starts_with("comoe") {
+                PaddingMode::Reflect
+            } else {
+                PaddingMode::Zeros
+            },
+            ..Default::default()
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
             conv3x3(&ctx, "c", shape, flags, &x, &w, &one, &b, &out).unwrap()

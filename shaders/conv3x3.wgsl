@@ -1,4 +1,5 @@
-// 3x3 convolutions, stride 1, zero padding 1, for a batch of weight sets in one dispatch:
+// 3x3 convolutions, stride 1, padding 1 (zeros, or the mode in flags bits 4-5), for a batch of
+// weight sets in one dispatch:
 // out[k, o, p] = bias[o] + sum_{i, ky, kx} in[i, p + (ky-1, kx-1)] W_k[i, ky, kx, o]
 //                (+ in[o, p] when residual), then ReLU when asked.
 // Serves the DMoE experts (one weight set per expert, generated per frame) and the decoder and
@@ -44,9 +45,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         let wbase = select(k, k * 4u + parity, up) * taps * p.in_channels * c4;
         for (var t = 0u; t < taps; t++) {
-            let r = base_r + i32(t / side);
-            let c = base_c + i32(t % side);
-            if (r < 0 || r >= i32(in_h) || c < 0 || c >= i32(in_w)) {
+            let r = padded_index(base_r + i32(t / side), i32(in_h));
+            let c = padded_index(base_c + i32(t % side), i32(in_w));
+            if (r < 0 || c < 0) {
                 continue;
             }
             let src = u32(r) * in_w + u32(c);

@@ -8,7 +8,8 @@ struct Params {
     out_channels: u32,
     height: u32, // of the output
     width: u32,
-    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input
+    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input;
+    // bits 4-5: padding mode (0 zeros, 1 reflect, 2 replicate, 3 circular)
     flags: u32,
     _pad0: u32,
     _pad1: u32,
@@ -18,3 +19,26 @@ struct Params {
 @group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4], upsampling [K, 4, 2, 2, C_in, C_out/4]
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
 @group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
+
+// Where padded index `i` of an axis of length `n` reads, as torch's F.pad names the modes
+// (reflect: index -1 is 1; replicate: clamped; circular: wrapped), or -1 for a zero (mode 0).
+// One cell of padding on each side (n >= 2 for reflect).
+fn padded_index(i: i32, n: i32) -> i32 {
+    if (i >= 0 && i < n) {
+        return i;
+    }
+    switch ((p.flags >> 4u) & 3u) {
+        case 1u: {
+            return select(2 * (n - 1) - i, -i, i < 0);
+        }
+        case 2u: {
+            return clamp(i, 0, n - 1);
+        }
+        case 3u: {
+            return select(i - n, i + n, i < 0);
+        }
+        default: {
+            return -1;
+        }
+    }
+}

@@ -1,6 +1,6 @@
 // 3x3 convolution as an implicit GEMM, for adapters where subgroup shuffles are cheap and loads
 // are not (lavapipe): C[pixel, out] = sum_k A[pixel, k] B[k, out] with k = (tap, in channel),
-// A read straight from the input map (zero padding) and B the weights in [ky, kx, in, out]
+// A read straight from the input map (padding as flags bits 4-5 say) and B the weights in [ky, kx, in, out]
 // order. Same contract and flags as conv3x3.wgsl; the input channels are a multiple of 4.
 // With UPSAMPLE (a conv of the nearest x2 upsampled input) a workgroup takes one output parity
 // and the 2x2 taps of ops::conv::subpixel_layout on the input itself: 4 taps instead of 9.
@@ -90,9 +90,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var inside: array<bool, PER_LANE>;
             //#unroll J {{PER_LANE}}
             {
-                let r = my_row[$J] + dy;
-                let c = my_col[$J] + dx;
-                inside[$J] = r >= 0 && r < i32(grid_h) && c >= 0 && c < i32(grid_w);
+                let r = padded_index(my_row[$J] + dy, i32(grid_h));
+                let c = padded_index(my_col[$J] + dx, i32(grid_w));
+                inside[$J] = r >= 0 && c >= 0;
                 src[$J] = select(0u, u32(max(r, 0)) * grid_w + u32(max(c, 0)), inside[$J]);
             }
             //#end

@@ -1,13 +1,13 @@
-// out[j] = base[j] (when residual) + sum_k gate[k] * x[k, j], for x [K, n] and gate [K].
-// Serves both DMoE sums: the mixed latent sum_k a~_k h_k and F_res = F_c + sum_k a~_k E_k.
-// Slots with gate exactly zero (padded, dropped) are skipped, which is exact.
+// out[j] = base[j] (when residual) + scale * sum_k gate[k] * x[k, j], for x [K, n], gate [K].
+// Serves both CoMoE sums: the mixed latent sum_k a_k h_k and F_res = F_c + w_res sum_k a_k E_k.
+// Slots whose gate is exactly zero (padded, with the published fill value) are skipped: exact.
 
 struct Params {
     experts: u32,
     // vec4s per expert
     n4: u32,
     residual: u32,
-    _pad: u32,
+    scale: f32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -23,14 +23,15 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         return;
     }
     var v = vec4<f32>(0.0);
-    if (p.residual != 0u) {
-        v = base[j];
-    }
     for (var k = 0u; k < p.experts; k++) {
         let a = gate[k];
         if (a != 0.0) {
             v += a * x[k * p.n4 + j];
         }
+    }
+    v *= p.scale;
+    if (p.residual != 0u) {
+        v += base[j];
     }
     out[j] = v;
 }

@@ -6,7 +6,8 @@ struct Params {
     n: u32,
     k: u32,
     // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
-    // bit 4: sigmoid
+    // bit 4: sigmoid, bit 5: add C before the activation (a partial product in C), bit 6: the
+    // bias is per row of C (a 1x1 conv's output channel), not per column
     flags: u32,
     // C's row stride and first column, in vec4s: a product may fill a column range of a wider
     // matrix (the k, v part of qkv).
@@ -34,16 +35,23 @@ fn erf_approx(x: vec4<f32>) -> vec4<f32> {
 // The bias of output vec4 column `col`, or zero: loaded once per column by the kernels, not once
 // per output (every load is a per-lane loop on lavapipe).
 fn bias_of(col: u32) -> vec4<f32> {
-    if ((p.flags & 1u) != 0u) {
+    if ((p.flags & 65u) == 1u) {
         return bias[col];
     }
     return vec4<f32>(0.0);
 }
 
-// The fused epilogue for output vec4 `idx` of C, with its column's `bias_of`: bias, activation,
-// residual.
+// The fused epilogue for output vec4 `idx` of C, with its column's `bias_of`: bias, a partial
+// product already in C, activation, residual.
 fn epilogue(v_in: vec4<f32>, b: vec4<f32>, idx: u32) -> vec4<f32> {
     var v = v_in + b;
+    if ((p.flags & 64u) != 0u) {
+        let row = idx / p.c_stride4;
+        v += vec4<f32>(bias[row / 4u][row % 4u]);
+    }
+    if ((p.flags & 32u) != 0u) {
+        v += c[idx];
+    }
     if ((p.flags & 2u) != 0u) {
         v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
     }

@@ -1,11 +1,12 @@
-// Mean over the spatial cells of channel-first maps: out[r] = mean_p x[r, p] for x [rows, area].
-// One invocation per (map, channel) row: the pooled vectors z_k of the DMoE and of F_c.
+// Mean over the spatial cells of channel-first maps: out[offset + r] = mean_p x[r, p] for
+// x [rows, area]. One invocation per (map, channel) row: CoMoE's pooled F_c and the
+// FusionModule's squeeze over the L slot maps and F_res (written side by side).
 
 struct Params {
     rows: u32,
     area: u32,
-    _pad0: u32,
-    _pad1: u32,
+    offset: u32,
+    _pad: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -23,5 +24,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     for (var i = 0u; i < n4; i++) {
         sum += x[r * n4 + i];
     }
-    out[r] = (sum.x + sum.y + sum.z + sum.w) / f32(p.area);
+    out[p.offset + r] = (sum.x + sum.y + sum.z + sum.w) / f32(p.area);
 }

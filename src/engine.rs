@@ -6,9 +6,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, StageTimer};
+use crate::gpu::{GpuContext, Schedule, StageTimer, Step};
+use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
-use crate::model::dmoe::{diagnostics, Diagnostics, DmoeGpu};
 use crate::model::geometry::{plan_frame, DropReason};
 use crate::model::swap_fusion::SwapFusionGpu;
 use crate::model::{ModelConfig, ModelWeights, Weights};
@@ -21,7 +21,7 @@ use crate::scene::Scene;
 pub struct RunOptions {
     /// Also return the warped slot maps, the ROI masks and F_c.
     pub dump: bool,
-    /// Run DMoE's per-expert path and return the experts, PCD and DEML.
+    /// Run CoMoE's per-expert path and return the experts, PCD and DEML.
     pub diagnostics: bool,
     /// Also return the per-class probabilities (the class maps always come back).
     pub probabilities: bool,
@@ -54,13 +54,19 @@ pub struct Segmentation {
 /// The result of one frame.
 #[derive(Clone, Debug)]
 pub struct Frame {
-    /// The fused map [C, H, W], the decoder's input: DMoE's output, or F_c without DMoE.
+    /// The fused map [C, H, W], the decoder's input: the FusionModule's output, or F_c for a
+    /// plain CoBEVT model.
     pub fused: Vec<f32>,
     /// F_c [C, H, W], SwapFusion's output, with `RunOptions::dump` or `diagnostics`.
     pub f_c: Option<Vec<f32>>,
-    /// The DMoE gate a~ [L] (zero for padded slots), when the model has DMoE.
+    /// The CoMoE gate a [L] (zero for padded slots with the published fill value), when the
+    /// model has CoMoE.
     pub gate: Option<Vec<f32>>,
-    /// With `RunOptions::diagnostics` on a DMoE model.
+    /// The FusionModule's squeeze-excitation weights [L + 1] (the slot maps, then F_res).
+    pub se_weights: Option<Vec<f32>>,
+    /// F_res [C, H, W], CoMoE's output, with `RunOptions::dump`.
+    pub f_res: Option<Vec<f32>>,
+    /// With `RunOptions::diagnostics` on a CoMoE model.
     pub diagnostics: Option<Diagnostics>,
     /// [L, C, H, W] with `RunOptions::dump`.
     pub warped: Option<Vec<f32>>,
@@ -97,7 +103,7 @@ pub struct Engine {
     /// `fuse`'s alternative to the warp: the given maps to SwapFusion's token-major input.
     to_tokens: Schedule,
     fusion: SwapFusionGpu,
-    dmoe: Option<DmoeGpu>,
+    comoe: Option<ComoeGpu>,
     decoder: DecoderGpu,
     timer: Option<StageTimer>,
 }
@@ -169,19 +175,27 @@ impl Engine {
             h,
             w,
         )?);
-        let dmoe = match &model.dmoe {
-            Some(w) => Some(DmoeGpu::new(&ctx, &config, w, &warped, &cav, &f_c)?),
+        let comoe = match &model.comoe {
+            Some(w) => {
+                let input = ComoeInputs {
+                    warped: &warped,
+                    cav: &cav,
+                    used: &key_slots,
+                    f_c: &f_c,
+                };
+                Some(ComoeGpu::new(&ctx, &config, w, input)?)
+            }
             None => None,
         };
         let decoder_weights = &model.decoder;
-        let fused_buffer = dmoe.as_ref().map_or(&f_c, |d| &d.fused);
+        let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
         // Room for every output a frame can ask for, all at once.
         let mut readable: Vec<&wgpu::Buffer> = vec![&f_c, &warped, &mask, &decoder.logits];
-        readable.push(dmoe.as_ref().map_or(&f_c, |d| &d.fused));
-        if let Some(d) = &dmoe {
-            readable.extend([&d.gate, &d.experts]);
+        readable.push(comoe.as_ref().map_or(&f_c, |d| &d.fused));
+        if let Some(d) = &comoe {
+            readable.extend([&d.gate, &d.se_weights, &d.f_res, &d.experts]);
         }
         readable.extend(decoder.heads.iter().flat_map(|h| [&h.prob, &h.map]));
         if let Some(t) = &timer {
@@ -204,15 +218,15 @@ impl Engine {
             align,
             to_tokens,
             fusion,
-            dmoe,
+            comoe,
             decoder,
             timer,
         })
     }
 
-    /// Whether the model has the DMoE stage (else it runs as plain CoBEVT).
-    pub fn has_dmoe(&self) -> bool {
-        self.dmoe.is_some()
+    /// Whether the model has CoMoE and the FusionModule (else it runs as plain CoBEVT).
+    pub fn has_comoe(&self) -> bool {
+        self.comoe.is_some()
     }
 
     pub fn config(&self) -> &ModelConfig {
@@ -225,11 +239,9 @@ impl Engine {
 
     /// Dispatches in one frame of `run` (all recorded into a single submission).
     pub fn dispatches_per_frame(&self) -> usize {
-        let dmoe = self
-            .dmoe
-            .as_ref()
-            .map_or(0, |d| d.prefix.len() + d.linear.len() + d.suffix.len());
-        self.align.len() + self.fusion.schedule.len() + dmoe + self.decoder.schedule.len()
+        let l = self.config.slots();
+        let comoe = self.comoe.as_ref().map_or(0, |d| d.steps(l, false).count());
+        self.align.len() + self.fusion.schedule.len() + comoe + self.decoder.schedule.len()
     }
 
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
@@ -268,33 +280,31 @@ impl Engine {
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         // The stages in order, each its own pass (timestamped where the adapter can).
-        let mut stages: Vec<(&'static str, Vec<&Schedule>)> = vec![
-            ("warp", vec![&self.align]),
-            ("swap_fusion", vec![&self.fusion.schedule]),
-        ];
-        if let Some(d) = &self.dmoe {
-            let path = if options.diagnostics {
-                &d.per_expert
-            } else {
-                &d.linear
-            };
-            stages.push(("dmoe", vec![&d.prefix, path, &d.suffix]));
+        fn steps(s: &Schedule) -> Vec<&Step> {
+            s.steps.iter().collect()
         }
-        stages.push(("decoder", vec![&self.decoder.schedule]));
-        for (i, (name, schedules)) in stages.iter().enumerate() {
+        let mut stages: Vec<(&'static str, Vec<&Step>)> = vec![
+            ("warp", steps(&self.align)),
+            ("swap_fusion", steps(&self.fusion.schedule)),
+        ];
+        if let Some(d) = &self.comoe {
+            stages.push(("comoe", d.steps(used, options.diagnostics).collect()));
+        }
+        stages.push(("decoder", steps(&self.decoder.schedule)));
+        for (i, (name, steps)) in stages.iter().enumerate() {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(name),
                 timestamp_writes: self.timer.as_ref().map(|t| t.writes(i)),
             });
-            for s in schedules {
-                s.record_into(&mut pass);
+            for s in steps {
+                s.record(&mut pass);
             }
         }
         if let Some(t) = &self.timer {
             t.resolve(&mut encoder);
         }
         // Read back only what was asked for, in one copy list after the pass.
-        let fused_buffer = self.dmoe.as_ref().map_or(&self.f_c, |d| &d.fused);
+        let fused_buffer = self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused);
         let mut wanted = vec![fused_buffer];
         let want_f_c = options.dump || options.diagnostics;
         if want_f_c {
@@ -303,8 +313,11 @@ impl Engine {
         if options.dump {
             wanted.extend([&self.warped, &self.mask]);
         }
-        if let Some(d) = &self.dmoe {
-            wanted.push(&d.gate);
+        if let Some(d) = &self.comoe {
+            wanted.extend([&d.gate, &d.se_weights]);
+            if options.dump {
+                wanted.push(&d.f_res);
+            }
             if options.diagnostics {
                 wanted.push(&d.experts);
             }
@@ -330,15 +343,19 @@ impl Engine {
         } else {
             (None, None)
         };
-        let (gate, experts) = match &self.dmoe {
-            Some(_) => (
-                Some(floats(&next())),
-                options.diagnostics.then(|| floats(&next())),
-            ),
-            None => (None, None),
+        let (gate, se_weights, f_res, experts) = match &self.comoe {
+            Some(_) => {
+                let gate = floats(&next());
+                let mut se = floats(&next());
+                se.truncate(self.config.slots() + 1);
+                let f_res = options.dump.then(|| floats(&next()));
+                let experts = options.diagnostics.then(|| floats(&next()));
+                (Some(gate), Some(se), f_res, experts)
+            }
+            None => (None, None, None, None),
         };
         let diagnostics = match (experts, &f_c) {
-            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, used, c)),
+            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &plan.cav, c)),
             _ => None,
         };
         let size = self.decoder.size;
@@ -377,6 +394,8 @@ impl Engine {
             fused,
             f_c,
             gate,
+            se_weights,
+            f_res,
             diagnostics,
             segmentation,
             warped,
@@ -460,24 +479,19 @@ impl Engine {
 }
 
 impl Engine {
-    /// GPU milliseconds of every dispatch of a frame of `scene` (linear DMoE path), each
+    /// GPU milliseconds of every dispatch of a frame of `scene` (linear CoMoE path), each
     /// recorded in a pass of its own between two timestamps: for benchmarks, not for frames
     /// (one pass per dispatch). `None` where the adapter has no timestamps.
     pub fn profile_dispatches(&mut self, scene: &Scene) -> Result<Option<Vec<(String, f64)>>> {
         if !self.ctx.has_timestamps() {
             return Ok(None);
         }
-        self.run(scene, RunOptions::default())?; // uploads this scene's inputs
+        // Uploads this scene's inputs.
+        let used = self.run(scene, RunOptions::default())?.kept.len();
         let mut steps: Vec<&crate::gpu::Step> = self.align.steps.iter().collect();
         steps.extend(&self.fusion.schedule.steps);
-        if let Some(d) = &self.dmoe {
-            steps.extend(
-                d.prefix
-                    .steps
-                    .iter()
-                    .chain(&d.linear.steps)
-                    .chain(&d.suffix.steps),
-            );
+        if let Some(d) = &self.comoe {
+            steps.extend(d.steps(used, false));
         }
         steps.extend(&self.decoder.schedule.steps);
         let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");

@@ -58,6 +58,12 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
     if let Some(g) = &frame.gate {
         t.push(("gate".into(), Dtype::F32, vec![l], f32_bytes(g)));
     }
+    if let Some(v) = &frame.se_weights {
+        t.push(("se_weights".into(), Dtype::F32, vec![l + 1], f32_bytes(v)));
+    }
+    if let Some(v) = &frame.f_res {
+        t.push(("f_res".into(), Dtype::F32, vec![c, h, w], f32_bytes(v)));
+    }
     if let Some(v) = &frame.warped {
         t.push(("warped".into(), Dtype::F32, vec![l, c, h, w], f32_bytes(v)));
     }

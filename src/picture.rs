@@ -1,5 +1,5 @@
 //! Pictures a person looks at: the BEV segmentation around the ego (ground truth beside it when
-//! the scene has some), and the experts' activation maps with their gate weights.
+//! the scene has some), and the experts' activation maps with their gate and SE weights.
 
 use crate::engine::{Frame, Segmentation};
 use crate::error::{Error, Result};
@@ -132,19 +132,29 @@ fn diverging(t: f32) -> [u8; 3] {
     }
 }
 
-/// The experts' activation maps (mean over channels, one shared colour scale), each with a bar
-/// below whose length is its gate weight.
+/// The experts of the slots with agents: each one's activation map (mean over channels, one
+/// shared colour scale) over two bars, its gate weight (blue) and the FusionModule's SE weight
+/// of its slot's map (orange); a last column holds F_res's SE weight.
 pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec<u8>> {
-    let (Some(d), Some(gate)) = (&frame.diagnostics, &frame.gate) else {
+    let (Some(d), Some(gate), Some(se)) = (&frame.diagnostics, &frame.gate, &frame.se_weights)
+    else {
         return Err(Error::Input("the frame has no diagnostics to draw".into()));
     };
     let k = d.activation.len() / (height * width);
     let scale = (256 / height.max(width)).max(1);
-    let (pw, ph, bar) = (width * scale, height * scale, 24);
+    let (pw, ph, bar) = (width * scale, height * scale, 16);
     let peak = d.activation.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
-    let mut img = Image::new((k.max(1)) * (pw + 8), ph + bar + 8, GAP);
-    // Slot e holds expert e: kept agents fill the first slots.
-    for (e, (map, &weight)) in d.activation.chunks(height * width).zip(gate).enumerate() {
+    let mut img = Image::new((k + 1) * (pw + 8), ph + 2 * (bar + 8), GAP);
+    let bar_at = |img: &mut Image, x0: usize, y0: usize, value: f32, colour: [u8; 3]| {
+        let len = (value.clamp(0.0, 1.0) * pw as f32).round() as usize;
+        for y in y0..y0 + bar {
+            for x in 0..pw {
+                img.put(x0 + x, y, if x < len { colour } else { [220, 220, 220] });
+            }
+        }
+    };
+    // The kept agents fill the first slots, so expert e is slot e's.
+    for (e, map) in d.activation.chunks(height * width).enumerate() {
         let x0 = e * (pw + 8);
         for y in 0..ph {
             for x in 0..pw {
@@ -155,20 +165,16 @@ pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec
                 );
             }
         }
-        let len = (weight.clamp(0.0, 1.0) * pw as f32).round() as usize;
-        for y in ph + 8..ph + 8 + bar {
-            for x in 0..pw {
-                img.put(
-                    x0 + x,
-                    y,
-                    if x < len {
-                        [40, 120, 220]
-                    } else {
-                        [220, 220, 220]
-                    },
-                );
-            }
-        }
+        bar_at(&mut img, x0, ph + 8, gate[e], [40, 120, 220]);
+        bar_at(&mut img, x0, ph + bar + 16, se[e], [230, 140, 30]);
     }
+    let x0 = k * (pw + 8);
+    bar_at(
+        &mut img,
+        x0,
+        ph + bar + 16,
+        se[se.len() - 1],
+        [230, 140, 30],
+    );
     img.png()
 }

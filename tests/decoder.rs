@@ -77,7 +77,7 @@ fn tiny_goldens_end_to_end() {
 fn full_size_golden_end_to_end() {
     let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
-    check(&mut engine, "full_three_agents", 1e-3);
+    check(&mut engine, "full_agents_3", 1e-3);
 }
 
 #[test]

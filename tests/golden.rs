@@ -57,5 +57,5 @@ fn tiny_model_fusion_matches_pytorch_on_every_scene() {
 fn default_model_fusion_matches_pytorch_full_size() {
     let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = engine_for(&weights);
-    check_fusion(&mut engine, "full_three_agents", 1e-3);
+    check_fusion(&mut engine, "full_agents_3", 1e-3);
 }

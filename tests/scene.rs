@@ -64,9 +64,9 @@ fn check_warp_mask_and_f_c(case: &str, frame: &cobevmoe::Frame, e: &[u8], f_c_to
 fn full_size_golden_scene_matches_pytorch() {
     let weights = repo("weights/cobevmoe-opv2v.safetensors");
     let mut engine = Engine::load(ctx(), weights).unwrap();
-    let scene = Scene::open(golden("full_three_agents.scene.bin")).unwrap();
+    let scene = Scene::open(golden("full_agents_3.scene.bin")).unwrap();
     let frame = common::run_dumped(&mut engine, &scene);
-    let e = expected("full_three_agents");
+    let e = expected("full_agents_3");
     check_warp_mask_and_f_c("full", &frame, &e, 1e-3);
 }
 

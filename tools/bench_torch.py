@@ -19,6 +19,7 @@ from safetensors.torch import load_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference import geometry  # noqa: E402
+from reference.comoe import comoe_fusion  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -73,14 +74,17 @@ def stages(model, features, poses, transforms, device=torch.device("cpu")):
     t1 = clock(device)
     f_c = model.fusion_net(warped, mask)
     t2 = clock(device)
-    fused = model.dmoe(warped, cav, f_c, diagnostics=False)["fused"] if model.dmoe is not None else f_c
+    if model.comoe is not None:  # CoMoE and FusionModule together: the "comoe" stage
+        fused = comoe_fusion(model.comoe, model.fusion_module, warped, cav, f_c, diagnostics=False)["fused"]
+    else:
+        fused = f_c
     t3 = clock(device)
     y = model.decoder(fused[None])
     for name, logits in model.seg_head(y).items():
         logits[0].softmax(dim=0)
         logits[0].argmax(dim=0)
     t4 = clock(device)
-    times.update(warp=t1 - t0, swap_fusion=t2 - t1, dmoe=t3 - t2, decoder=t4 - t3, total=t4 - t0)
+    times.update(warp=t1 - t0, swap_fusion=t2 - t1, comoe=t3 - t2, decoder=t4 - t3, total=t4 - t0)
     return times
 
 
@@ -127,7 +131,7 @@ def main():
         results[agents] = bench(model, scene_with_agents(a.scene, agents), a.reps, device)
     where = f"{a.threads} threads" if device.type == "cpu" else torch.cuda.get_device_name(device)
     print(f"PyTorch {torch.__version__} eager, float32, {where}, median of {a.reps} (ms):")
-    keys = ["warp", "swap_fusion", "dmoe", "decoder", "total"]
+    keys = KEYS
     print("agents " + " ".join(f"{k:>12}" for k in keys))
     for agents, r in results.items():
         print(f"{agents:>6} " + " ".join(f"{r[k]:>12.1f}" for k in keys))
@@ -146,7 +150,9 @@ def main():
                        "frames": {str(k): v for k, v in results.items()}}, f, indent=1)
 
 
-KEYS = ["warp", "swap_fusion", "dmoe", "decoder", "total"]
+# "comoe" is CoMoE and FusionModule together (every expert of the L slots is computed, as the
+# released model does; no diagnostics).
+KEYS = ["warp", "swap_fusion", "comoe", "decoder", "total"]
 
 
 def compare(engine_glob, torch_glob):

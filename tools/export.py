@@ -1,6 +1,6 @@
 """Export seeded random weights for a config as a safetensors model file.
 
-  tools/.venv/bin/python tools/export.py {tiny,full} SEED OUT.safetensors [--f16]
+  tools/.venv/bin/python tools/export.py {tiny,tiny_static,full} SEED OUT.safetensors [--f16]
 
 `tools/regenerate.py` uses the same functions for the shipped files; this is for making more.
 """
@@ -11,18 +11,20 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from reference.config import FULL, TINY  # noqa: E402
+from reference.config import FULL, TINY, TINY_STATIC  # noqa: E402
 from reference.weights import save_model, seeded_model  # noqa: E402
+
+CONFIGS = {"tiny": TINY, "tiny_static": TINY_STATIC, "full": FULL}
 
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("config", choices=["tiny", "full"])
+    p.add_argument("config", choices=list(CONFIGS))
     p.add_argument("seed", type=int)
     p.add_argument("out")
     p.add_argument("--f16", action="store_true", help="store floats as f16 (default f32)")
     a = p.parse_args(argv)
-    cfg = TINY if a.config == "tiny" else FULL
+    cfg = CONFIGS[a.config]
     save_model(seeded_model(cfg, a.seed), cfg, a.out, torch.float16 if a.f16 else torch.float32)
     print(f"wrote {a.out}")
 

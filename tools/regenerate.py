@@ -1,7 +1,9 @@
 """Regenerate every generated artefact in one go, deterministically:
 
-  weights/cobevmoe-opv2v.safetensors   the default model (full OPV2V config, f16)
+  weights/cobevmoe-opv2v.safetensors   the default model (full OPV2V config, f16), made through
+                                       tools/convert.py from a checkpoint and config.yaml
   tests/golden/tiny.safetensors        the tiny test model (f32)
+  tests/golden/tiny_static.safetensors the tiny model's static-pool variant (f32)
   tests/golden/<case>.scene.bin        golden scenes
   tests/golden/<case>.expected.safetensors   the reference's tensors at every stage
   samples/three_cars.scene.bin         the sample scene of the README's first command
@@ -13,13 +15,17 @@ import json
 import math
 import os
 import sys
+import tempfile
 
 import torch
+import yaml
+from safetensors.torch import load_file
 
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from reference.config import FULL, MICRO, TINY  # noqa: E402
-from reference.weights import load_rounded, save_model, seeded_model  # noqa: E402
+import convert  # noqa: E402
+from reference.config import FULL, MICRO, TINY, TINY_STATIC  # noqa: E402
+from reference.weights import load_rounded, save_model, seeded_model, state_for_export  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -64,12 +70,21 @@ def drawn_ground_truth(size):
     return dynamic, static
 
 
-def expected(model, scene):
+# The expected tensors per case. Tiny models: every stage. Full model: what the engine outputs
+# (and F_c, F_res) but not the per-slot maps and logits, which would make the files large.
+TINY_KEEP = ["warped", "roi_mask", "f_c", "gate", "experts", "f_res", "se_weights", "fused",
+             "transforms", "dynamic_logits", "dynamic_prob", "static_logits", "static_prob"]
+# Full-size cases are big: what every one is tested on, and the rest in full_agents_3 only.
+FULL_KEEP = ["gate", "se_weights", "fused", "transforms", "dynamic_prob", "static_prob"]
+
+# Files earlier versions wrote that no longer exist.
+OBSOLETE = ["full_three_agents.scene.bin", "full_three_agents.expected.safetensors"]
+
+
+def expected(model, scene, keep):
     with torch.no_grad():
         out = model(scene["features"].to(torch.float64),
                     poses=scene.get("poses"), transforms=scene.get("transforms"))
-    keep = ["warped", "roi_mask", "f_c", "gate", "experts", "f_res", "fused", "transforms",
-            "dynamic_logits", "dynamic_prob", "static_logits", "static_prob"]
     t = {k: out[k].to(torch.float32).contiguous() for k in keep if k in out}
     for k in ["dynamic_map", "static_map"]:
         if k in out:
@@ -79,23 +94,39 @@ def expected(model, scene):
             t[k] = out[k].reshape(1).to(torch.float32)
     t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
     meta = {"dropped": json.dumps(out["dropped"])}
-    return t, meta
+    return t, meta, out
 
 
-def write_case(model, cfg, name, scene):
-    scene_path = os.path.join(GOLDEN, f"{name}.scene.bin")
-    save_scene(scene_path, **scene)
-    tensors, meta = expected(model, scene)
+def write_case(model, name, scene, keep=TINY_KEEP, dtype=torch.float32):
+    """The scene file and the reference's tensors for it. With f16 storage the reference reads
+    the features as the file holds them."""
+    if dtype != torch.float32:
+        scene = dict(scene, features=scene["features"].to(dtype).to(torch.float32))
+    tensors, meta, out = expected(model, scene, keep)
+    check_case(name, out)
+    save_scene(os.path.join(GOLDEN, f"{name}.scene.bin"), dtype=dtype, **scene)
     write_safetensors(os.path.join(GOLDEN, f"{name}.expected.safetensors"), tensors, meta)
-    print(f"{name}: kept {tensors['kept'].tolist()}, dropped {meta['dropped']}")
+    gate = ", ".join(f"{v:.4f}" for v in out["gate"].tolist())
+    print(f"{name}: kept {tensors['kept'].tolist()}, dropped {meta['dropped']}, gate [{gate}], "
+          f"pcd {float(out['pcd']):.6f}, deml {float(out['deml']):.6f}")
 
 
-def main():
-    torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
-    fuzz_seeds()
-    os.makedirs(GOLDEN, exist_ok=True)
-    os.makedirs(WEIGHTS, exist_ok=True)
+def check_case(name, out):
+    """What makes a golden case worth having: the class maps vary over the map, the gate does not
+    weigh the real slots alike, and the experts differ."""
+    for k in ("dynamic_map", "static_map"):
+        if k in out and int(out[k].unique().numel()) < 2:
+            raise SystemExit(f"{name}: {k} is constant; change the seeds")
+    real = int(out["cav_mask"].sum())
+    gate = out["gate"][:real]
+    if real > 1 and float(gate.max() - gate.min()) < 1e-3:
+        raise SystemExit(f"{name}: the gate weighs the real slots alike; change the seeds")
+    e = out["experts_all"]
+    if any(torch.allclose(e[i], e[j]) for i in range(len(e)) for j in range(i + 1, len(e))):
+        raise SystemExit(f"{name}: two experts are equal; change the seeds")
 
+
+def tiny_cases():
     tiny = seeded_model(TINY, 1)
     save_model(tiny, TINY, os.path.join(GOLDEN, "tiny.safetensors"), torch.float32)
     tiny = tiny.double()
@@ -121,21 +152,105 @@ def main():
                                                                              [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)])),
     }
     for name, scene in cases.items():
-        write_case(tiny, TINY, name, scene)
+        write_case(tiny, name, scene)
 
-    full = seeded_model(FULL, 2)
-    save_model(full, FULL, os.path.join(WEIGHTS, "cobevmoe-opv2v.safetensors"), torch.float16)
+
+def tiny_static_cases():
+    """The tiny model's other CoMoE branches (static pooling, zero padding, no residual, padded
+    slots with a non-zero gate weight, an SE width of 42)."""
+    model = seeded_model(TINY_STATIC, 12)
+    save_model(model, TINY_STATIC, os.path.join(GOLDEN, "tiny_static.safetensors"), torch.float32)
+    model = model.double()
+    c, (h, w) = TINY_STATIC["fax_fusion"]["input_dim"], TINY_STATIC["bev_shape"]
+    out_size = h * 2 ** TINY_STATIC["decoder"]["num_layer"]
+    gen = torch.Generator().manual_seed(10)
+    ego = [120.0, -40.0, 1.7, 0.0, 20.0, 0.0]
+    write_case(model, "tiny_static_rot30", dict(
+        features=features(gen, 2, c, h, w), poses=around(ego, [(10.0, -6.0, 30.0)]),
+        gt_dynamic=ground_truth(gen, out_size, 2), gt_static=ground_truth(gen, out_size, 3)))
+    write_case(model, "tiny_static_five_agents", dict(
+        features=features(gen, 5, c, h, w),
+        poses=around(ego, [(80.0, 0.0, 0.0), (20.0, 3.0, 30.0), (6.25, -3.125, 90.0), (-30.0, 10.0, 135.0)])))
+
+
+def fake_camera_tensors():
+    """A few tensors of the camera encoder and FAX stages, as a full official checkpoint holds
+    them: the converter drops and lists them."""
+    return {"encoder.encoder.conv1.weight": torch.zeros(64, 3, 7, 7),
+            "encoder.encoder.bn1.weight": torch.ones(64),
+            "encoder.encoder.bn1.bias": torch.zeros(64),
+            "encoder.encoder.layer1.0.conv1.weight": torch.zeros(64, 64, 3, 3),
+            "fax.bev_embedding.learned_features": torch.zeros(128, 32, 32),
+            "fax.self_attn.relative_position_bias_table": torch.zeros(3969, 4)}
+
+
+def full_model(path):
+    """The shipped default model, made the way a user makes theirs: a checkpoint as the official
+    trainer saves it and its config.yaml, through tools/convert.py with --f16."""
+    model = seeded_model(FULL, 6)
+    with tempfile.TemporaryDirectory() as d:
+        ckpt, hyp = os.path.join(d, "net_epoch_bestval.pth"), os.path.join(d, "config.yaml")
+        torch.save(dict(model.state_dict(), **fake_camera_tensors()), ckpt)
+        with open(hyp, "w") as f:
+            yaml.safe_dump(convert.official_hypes(FULL), f, sort_keys=False)
+        if convert.main([ckpt, hyp, path, "--f16"]) != 0:
+            raise SystemExit("convert refused the full model")
     # The golden sees exactly the weights the f16 file holds.
-    full = load_rounded(full, torch.float16).double()
+    model = load_rounded(model, torch.float16)
+    written = load_file(path)
+    with open(path, "rb") as f:
+        header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+    if json.loads(header["__metadata__"]["config"]) != FULL:
+        raise SystemExit("the converted config differs from FULL")
+    want = state_for_export(model, torch.float16)
+    if set(written) != set(want) or any(not torch.equal(written[k], want[k]) for k in want):
+        raise SystemExit("the converted tensors differ from the seeded model's")
+    return model.double()
+
+
+def full_cases():
+    full = full_model(os.path.join(WEIGHTS, "cobevmoe-opv2v.safetensors"))
     c, (h, w) = FULL["fax_fusion"]["input_dim"], FULL["bev_shape"]
     out_size = h * 2 ** FULL["decoder"]["num_layer"]
-    gen = torch.Generator().manual_seed(8)
+    gen = torch.Generator().manual_seed(13)
     ego = [-35.0, 210.0, 1.9, 0.0, -110.0, 0.0]
-    write_case(full, FULL, "full_three_agents", dict(
-        features=features(gen, 3, c, h, w), poses=around(ego, [(15.0, -4.0, 30.0), (-25.0, 35.0, 135.0)]),
-        gt_dynamic=ground_truth(gen, out_size, 2), gt_static=ground_truth(gen, out_size, 3)))
+    # 1 to 5 agents in the 5 slots, all within com_range; rotations and offsets vary.
+    offsets = {
+        1: [],
+        2: [(15.0, -4.0, 30.0)],
+        3: [(15.0, -4.0, 30.0), (-25.0, 35.0, 135.0)],
+        4: [(22.0, 6.5, -45.0), (-18.0, -20.0, 90.0), (41.0, 12.0, 180.0)],
+        5: [(12.0, -3.0, 15.0), (-30.0, 8.0, -60.0), (5.0, 28.0, 120.0), (-45.0, -35.0, 200.0)],
+    }
+    for n, offs in offsets.items():
+        scene = dict(features=features(gen, n, c, h, w), poses=around(ego, offs))
+        keep = FULL_KEEP
+        if n == 3:  # the fusion test feeds these to the engine, and it scores IoU
+            keep = FULL_KEEP + ["warped", "roi_mask", "f_c", "f_res", "dynamic_logits", "static_logits"]
+            scene.update(gt_dynamic=ground_truth(gen, out_size, 2), gt_static=ground_truth(gen, out_size, 3))
+        write_case(full, f"full_agents_{n}", scene, keep, torch.float16)
+    return out_size
+
+
+def main():
+    torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
+    os.makedirs(GOLDEN, exist_ok=True)
+    os.makedirs(WEIGHTS, exist_ok=True)
+    for name in OBSOLETE:
+        if os.path.exists(os.path.join(GOLDEN, name)):
+            os.remove(os.path.join(GOLDEN, name))
+    fuzz_seeds()
+    tiny_cases()
+    tiny_static_cases()
+    out_size = full_cases()
 
     # The sample: three cars at a crossroads, one more beyond range (it is dropped and reported).
+    c, (h, w) = FULL["fax_fusion"]["input_dim"], FULL["bev_shape"]
+    gen = torch.Generator().manual_seed(8)
+    # The draws of the earlier full_three_agents case came first from this generator; making them
+    # again keeps the sample's bytes as they were.
+    features(gen, 3, c, h, w), ground_truth(gen, out_size, 2), ground_truth(gen, out_size, 3)
+    ego = [-35.0, 210.0, 1.9, 0.0, -110.0, 0.0]
     os.makedirs(os.path.join(ROOT, "samples"), exist_ok=True)
     gt_dynamic, gt_static = drawn_ground_truth(out_size)
     save_scene(os.path.join(ROOT, "samples", "three_cars.scene.bin"), features(gen, 4, c, h, w),

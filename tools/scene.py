@@ -32,8 +32,12 @@ def write_safetensors(path, tensors, metadata=None):
             f.write(b)
 
 
-def save_scene(path, features, poses=None, transforms=None, gt_dynamic=None, gt_static=None):
-    tensors = {"features": features.to(torch.float32)}
+def save_scene(path, features, poses=None, transforms=None, gt_dynamic=None, gt_static=None,
+               dtype=torch.float32):
+    """`dtype` is the features' storage type, f32 or f16 (REFERENCE.md section 9)."""
+    if dtype not in (torch.float32, torch.float16):
+        raise ValueError(f"scene features are f32 or f16, not {dtype}")
+    tensors = {"features": features.to(dtype)}
     if poses is not None:
         tensors["poses"] = poses.to(torch.float32)
     if transforms is not None:

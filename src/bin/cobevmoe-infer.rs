@@ -23,7 +23,7 @@ const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
     version,
     about = "CoBEVMoE collaborative BEV segmentation on the GPU (wgpu)",
     long_about = "Fuses the BEV feature maps of several agents (the scene file's `features`, placed by \
-                  `poses` or `transforms`) into the ego's frame with SwapFusion and DMoE, decodes \
+                  `poses` or `transforms`) into the ego's frame with SwapFusion, CoMoE's dynamic experts and the FusionModule, decodes \
                   vehicle, road and lane maps, and writes <scene>.out.safetensors per scene. \
                   See docs/scene-format.md for the input format.",
     after_help = "Exit status: 0 success, 2 bad input or usage, 1 engine failure."
@@ -41,10 +41,10 @@ struct Args {
     /// the scene has some; with --diagnostics also <scene>.experts.png.
     #[arg(long)]
     png: bool,
-    /// Also write the warped agent maps, ROI masks and F_c into the output file.
+    /// Also write the warped agent maps, ROI masks, F_c and F_res into the output file.
     #[arg(long)]
     dump: bool,
-    /// Run DMoE expert by expert and write the experts, PCD and DEML.
+    /// Run CoMoE expert by expert and write the experts, PCD and DEML.
     #[arg(long)]
     diagnostics: bool,
     /// Adapter: auto, software, gpu, or part of an adapter's name (or set COBEVMOE_ADAPTER).
@@ -142,10 +142,10 @@ fn run(args: &Args) -> Result<u8, Failure> {
     let t = Instant::now();
     let mut engine = Engine::new(ctx.clone(), &weights).map_err(bad_input)?;
     println!(
-        "engine: built in {:.0} ms, {} dispatches per frame, DMoE {}",
+        "engine: built in {:.0} ms, {} dispatches per frame, CoMoE + FusionModule {}",
         ms(t),
         engine.dispatches_per_frame(),
-        if engine.has_dmoe() {
+        if engine.has_comoe() {
             "on"
         } else {
             "off (plain CoBEVT)"
@@ -232,6 +232,10 @@ fn report(frame: &Frame, scene: &Scene, wall: f64) {
     if let Some(g) = &frame.gate {
         let g: Vec<String> = g.iter().map(|a| format!("{a:.3}")).collect();
         println!("  gate: [{}]", g.join(", "));
+    }
+    if let Some(v) = &frame.se_weights {
+        let v: Vec<String> = v.iter().map(|a| format!("{a:.3}")).collect();
+        println!("  SE weights (slot maps, then F_res): [{}]", v.join(", "));
     }
     if frame.stage_ms.is_empty() {
         println!("  time: {wall:.1} ms (the adapter has no GPU timestamps)");

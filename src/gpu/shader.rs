@@ -94,7 +94,9 @@ impl ShaderSource {
     pub const LAYER_NORM_SUBGROUP: ShaderSource = shader!("layer_norm_subgroup");
     pub const GEMV_SUBGROUP: ShaderSource = shader!("gemv_subgroup");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
-    pub const CHANNEL_AFFINE: ShaderSource = shader!("channel_affine");
+    pub const COMOE_POOL: ShaderSource = shader!("comoe_pool");
+    pub const SLOT_LINEAR: ShaderSource = shader!("slot_linear");
+    pub const FUSION_WEIGHTS: ShaderSource = shader!("fusion_weights");
 }
 
 /// Compile-time values for one specialisation of a shader, kept sorted so the cache key is stable.

@@ -4,6 +4,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, Result};
+use crate::ops::comoe::Pooling;
+use crate::ops::conv::PaddingMode;
 
 /// SwapFusion arguments (`fax_fusion` in the official yaml).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -18,14 +20,84 @@ pub struct FusionConfig {
     pub mask: bool,
 }
 
+/// How CoMoE pools a slot map (`pool_type`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoolType {
+    /// A 3-D average pool over (C, H, W) jointly.
+    Dynamic,
+    /// Adaptive average pooling of H, W per channel.
+    Static,
+}
+
+/// CoMoE's arguments (`comoe` in the released yaml), every one of them.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ComoeConfig {
+    pub feature_dim: usize,
+    pub mlp_input_dim: usize,
+    pub mlp_hidden_dim: usize,
+    pub latent_dim: usize,
+    pub kernel_size: usize,
+    pub pool_type: PoolType,
+    pub pool_kernel_size: usize,
+    pub pool_stride: usize,
+    pub padding_mode: PaddingMode,
+    pub mask_fill_value: f64,
+    pub use_residual: bool,
+    pub residual_weight: f64,
+}
+
+impl ComoeConfig {
+    pub fn pooling(&self) -> Pooling {
+        match self.pool_type {
+            PoolType::Dynamic => Pooling::Dynamic {
+                kernel: self.pool_kernel_size,
+                stride: self.pool_stride,
+            },
+            PoolType::Static => Pooling::Static {
+                size: self.pool_kernel_size,
+            },
+        }
+    }
+
+    /// The factor on the experts' sum in F_res (1 when F_res is the sum itself).
+    pub fn moe_scale(&self) -> f32 {
+        if self.use_residual {
+            self.residual_weight as f32
+        } else {
+            1.0
+        }
+    }
+}
+
+/// The FusionModule's arguments (`fusion_module` in the released yaml).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FusionModuleConfig {
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub attention_reduction: usize,
+}
+
+impl FusionModuleConfig {
+    /// Hidden width of the squeeze-excitation over the L + 1 maps: (L + 1) C / r, floored.
+    pub fn attention_channels(&self, slots: usize) -> usize {
+        (slots + 1) * self.in_channels / self.attention_reduction
+    }
+}
+
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
     pub max_cav: usize,
     pub fax_fusion: FusionConfig,
+    /// CoBEVMoE's expert fusion; without it (and `fusion_module`) the model is plain CoBEVT.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub comoe: Option<ComoeConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fusion_module: Option<FusionModuleConfig>,
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
     /// the camera encoder, which this runtime does not run).
     pub bev_shape: [usize; 2],
-    /// Everything else the file carries (sttf, decoder, heads, dmoe, com_range, ...), kept for
+    /// Everything else the file carries (sttf, decoder, heads, com_range, ...), kept for
     /// the stages that read it.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
@@ -162,9 +234,131 @@ impl ModelConfig {
             ));
         }
         self.metres_per_cell()?;
+        self.validate_comoe()
+    }
+
+    /// CoMoE and the FusionModule come together, and must fit the maps they fuse.
+    fn validate_comoe(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Config(what));
+        if self.rest.contains_key("dmoe") {
+            return bad(DMOE_REPLACED.into());
+        }
+        let (c, [h, w], l) = (self.channels(), self.bev_shape, self.max_cav);
+        let (m, f) = match (&self.comoe, &self.fusion_module) {
+            (None, None) => return Ok(()),
+            (Some(m), Some(f)) => (m, f),
+            (Some(_), None) => return bad(
+                "the config has 'comoe' but no 'fusion_module': the released model always has both"
+                    .into(),
+            ),
+            (None, Some(_)) => return bad(
+                "the config has 'fusion_module' but no 'comoe': the released model always has both"
+                    .into(),
+            ),
+        };
+        if m.feature_dim != c {
+            return bad(format!(
+                "comoe.feature_dim ({}) must equal the fused maps' channels, fax_fusion.input_dim ({c})",
+                m.feature_dim
+            ));
+        }
+        if m.kernel_size % 2 == 0 {
+            return bad(format!(
+                "comoe.kernel_size ({}) must be odd to keep the map's size",
+                m.kernel_size
+            ));
+        }
+        if m.kernel_size != 3 {
+            return bad(format!(
+                "comoe.kernel_size {} is not supported: this engine's expert convolution is 3x3 (the published value)",
+                m.kernel_size
+            ));
+        }
+        let pooled = m.pooling().output(c, h, w).ok_or_else(|| {
+            Error::Config(format!(
+                "comoe: a {:?} pool of kernel {} and stride {} does not fit a [{c}, {h}, {w}] map",
+                m.pool_type, m.pool_kernel_size, m.pool_stride
+            ))
+        })?;
+        let flat: usize = pooled.iter().product();
+        if flat != m.mlp_input_dim {
+            return bad(format!(
+                "comoe: the {:?} pool of a [{c}, {h}, {w}] map (kernel {}, stride {}) gives {} = {flat} values, but mlp_input_dim is {}: the released model cannot run this config either",
+                m.pool_type,
+                m.pool_kernel_size,
+                m.pool_stride,
+                pooled.map(|d| d.to_string()).join(" x "),
+                m.mlp_input_dim
+            ));
+        }
+        if m.mlp_hidden_dim == 0 || m.latent_dim == 0 || !m.latent_dim.is_multiple_of(4) {
+            return bad(format!(
+                "comoe: mlp_hidden_dim ({}) must be positive and latent_dim ({}) a positive multiple of 4",
+                m.mlp_hidden_dim, m.latent_dim
+            ));
+        }
+        for (name, value) in [
+            ("mlp_input_dim", m.mlp_input_dim),
+            ("mlp_hidden_dim", m.mlp_hidden_dim),
+            ("latent_dim", m.latent_dim),
+        ] {
+            if value > 65536 {
+                return bad(format!(
+                    "comoe.{name} is {value}, beyond the supported 65536"
+                ));
+            }
+        }
+        for (name, value) in [
+            ("mask_fill_value", m.mask_fill_value),
+            ("residual_weight", m.residual_weight),
+        ] {
+            if !value.is_finite() || value.abs() > f32::MAX as f64 {
+                return bad(format!("comoe.{name} ({value}) must be a finite f32"));
+            }
+        }
+        if m.padding_mode == PaddingMode::Reflect && (h < 2 || w < 2) {
+            return bad(format!(
+                "comoe.padding_mode reflect needs maps of at least 2 x 2 cells, not {h} x {w}"
+            ));
+        }
+        if f.in_channels != c {
+            return bad(format!(
+                "fusion_module.in_channels ({}) must equal the maps' channels ({c})",
+                f.in_channels
+            ));
+        }
+        if f.attention_reduction == 0 || f.attention_channels(l) == 0 {
+            return bad(format!(
+                "fusion_module.attention_reduction ({}) leaves no channel of (max_cav + 1) * in_channels = {}",
+                f.attention_reduction,
+                (l + 1) * c
+            ));
+        }
+        if f.out_channels == 0 || f.out_channels > 4096 {
+            return bad(format!(
+                "fusion_module.out_channels ({}) must be in 1..=4096",
+                f.out_channels
+            ));
+        }
+        let decoder_in = self
+            .rest
+            .get("decoder")
+            .and_then(|d| d.get("input_dim"))
+            .and_then(|v| v.as_u64());
+        if let Some(d) = decoder_in {
+            if d as usize != f.out_channels {
+                return bad(format!(
+                    "fusion_module.out_channels ({}) must equal decoder.input_dim ({d}): the decoder reads the FusionModule's output",
+                    f.out_channels
+                ));
+            }
+        }
         Ok(())
     }
 }
+
+/// Why a file of the earlier `dmoe` variant no longer loads.
+pub const DMOE_REPLACED: &str = "this file holds the 'dmoe' variant (an earlier reading of the CoBEVMoE paper), which no released checkpoint uses: the engine now runs CoBEVMoE as its authors released it ('comoe' and 'fusion_module'); convert a released checkpoint with tools/convert.py, or regenerate the file with tools/regenerate.py";
 
 #[cfg(test)]
 mod tests {
@@ -189,6 +383,92 @@ mod tests {
             (5, 128, 4, 32)
         );
         assert_eq!(c.rest["com_range"], 70.0);
+    }
+
+    fn with_comoe(edit: impl Fn(&mut serde_json::Value)) -> Result<ModelConfig> {
+        let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+        v["decoder"] =
+            serde_json::json!({"input_dim": 128, "num_layer": 3, "num_ch_dec": [32, 64, 128]});
+        v["comoe"] = serde_json::json!({
+            "feature_dim": 128, "mlp_input_dim": 256, "mlp_hidden_dim": 512, "latent_dim": 128,
+            "kernel_size": 3, "pool_type": "dynamic", "pool_kernel_size": 8, "pool_stride": 8,
+            "padding_mode": "reflect", "mask_fill_value": -1e9, "use_residual": true,
+            "residual_weight": 1.0});
+        v["fusion_module"] =
+            serde_json::json!({"in_channels": 128, "out_channels": 128, "attention_reduction": 4});
+        edit(&mut v);
+        ModelConfig::from_json(&v.to_string())
+    }
+
+    #[test]
+    fn the_published_comoe_config_reads_with_every_option_typed() {
+        let c = with_comoe(|_| {}).unwrap();
+        let m = c.comoe.as_ref().unwrap();
+        assert_eq!(
+            m.pooling(),
+            Pooling::Dynamic {
+                kernel: 8,
+                stride: 8
+            }
+        );
+        assert_eq!(m.padding_mode, PaddingMode::Reflect);
+        assert_eq!((m.mask_fill_value, m.moe_scale()), (-1e9, 1.0));
+        assert_eq!(c.fusion_module.as_ref().unwrap().attention_channels(5), 192);
+        for (mode, want) in [
+            ("constant", PaddingMode::Zeros),
+            ("replicate", PaddingMode::Replicate),
+            ("circular", PaddingMode::Circular),
+        ] {
+            let c = with_comoe(|v| v["comoe"]["padding_mode"] = mode.into()).unwrap();
+            assert_eq!(c.comoe.unwrap().padding_mode, want);
+        }
+        let c = with_comoe(|v| v["comoe"]["use_residual"] = false.into()).unwrap();
+        assert_eq!(c.comoe.unwrap().moe_scale(), 1.0);
+    }
+
+    #[test]
+    fn comoe_configs_that_cannot_run_are_refused_naming_the_numbers() {
+        // The published cobevmoe_static.yaml: a static pool of 8 gives 128 * 8 * 8 values.
+        let err = with_comoe(|v| v["comoe"]["pool_type"] = "static".into())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("8192") && err.contains("mlp_input_dim is 256"),
+            "{err}"
+        );
+        let err = with_comoe(|v| v["comoe"]["kernel_size"] = 4.into())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("kernel_size (4) must be odd"), "{err}");
+        let err = with_comoe(|v| v["comoe"]["pool_type"] = "max".into())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("max") && err.contains("dynamic"), "{err}");
+        let err = with_comoe(|v| v["comoe"]["feature_dim"] = 64.into())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("feature_dim (64)"), "{err}");
+        let err = with_comoe(|v| {
+            v.as_object_mut().unwrap().remove("fusion_module");
+        })
+        .unwrap_err()
+        .to_string();
+        assert!(err.contains("no 'fusion_module'"), "{err}");
+        let err = with_comoe(|v| v["fusion_module"]["out_channels"] = 64.into())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("decoder.input_dim (128)"), "{err}");
+        let err = with_comoe(|v| v["comoe"]["residual_weight"] = "one".into())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("residual_weight") || err.contains("invalid type"),
+            "{err}"
+        );
+        let err = with_comoe(|v| v["dmoe"] = serde_json::json!({}))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("'dmoe' variant"), "{err}");
     }
 
     #[test]

@@ -281,7 +281,7 @@ impl DecoderGpu {
                 bias: true,
                 relu,
                 upsample,
-                residual: false,
+                ..Default::default()
             };
             schedule.push(conv3x3(
                 ctx, &label, shape, flags, src, &weights, &one, &bias, dst,

@@ -1,13 +1,13 @@
 //! The model: its config and weights, then one module per stage of the paper's pipeline.
 
+pub mod comoe;
 pub mod config;
 pub mod decoder;
-pub mod dmoe;
 pub mod geometry;
 pub mod swap_fusion;
 pub mod weights;
 
-pub use config::{FusionConfig, ModelConfig};
+pub use config::{ComoeConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType};
 pub use weights::{HostTensor, Matrix, TensorData, Weights};
 
 use crate::error::Result;
@@ -16,7 +16,7 @@ use crate::error::Result;
 /// uploads, and what the weights fuzz target exercises.
 pub struct ModelWeights {
     pub fusion: swap_fusion::SwapFusionWeights,
-    pub dmoe: Option<dmoe::DmoeWeights>,
+    pub comoe: Option<comoe::ComoeWeights>,
     pub decoder: decoder::DecoderWeights,
 }
 
@@ -24,7 +24,7 @@ impl ModelWeights {
     pub fn load(w: &Weights) -> Result<Self> {
         Ok(ModelWeights {
             fusion: swap_fusion::SwapFusionWeights::load(w, "fusion_net.")?,
-            dmoe: dmoe::DmoeWeights::load(w)?,
+            comoe: comoe::ComoeWeights::load(w)?,
             decoder: decoder::DecoderWeights::load(w)?,
         })
     }

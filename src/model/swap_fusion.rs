@@ -286,21 +286,29 @@ const RESIDUAL: Epilogue = Epilogue {
     bias: false,
     activation: Activation::None,
     accumulate: true,
+    accumulate_first: false,
+    row_bias: false,
 };
 const BIAS_GELU: Epilogue = Epilogue {
     bias: true,
     activation: Activation::Gelu,
     accumulate: false,
+    accumulate_first: false,
+    row_bias: false,
 };
 const BIAS_RESIDUAL: Epilogue = Epilogue {
     bias: true,
     activation: Activation::None,
     accumulate: true,
+    accumulate_first: false,
+    row_bias: false,
 };
 const BIAS: Epilogue = Epilogue {
     bias: true,
     activation: Activation::None,
     accumulate: false,
+    accumulate_first: false,
+    row_bias: false,
 };
 
 impl Builder<'_> {

@@ -1,11 +1,55 @@
-//! 3x3 convolutions (`shaders/conv3x3.wgsl`): the DMoE experts (a batch of generated weight
-//! sets in one dispatch) and the decoder and heads (fixed weights, BatchNorm folded, the nearest
-//! x2 upsample fused into the input read).
+//! 3x3 convolutions (`shaders/conv3x3*.wgsl`): the CoMoE experts (a batch of generated weight
+//! sets in one dispatch, padded as the config says) and the decoder and heads (fixed weights,
+//! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
 use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
+
+/// How a convolution reads outside its input, as torch's `F.pad` names the modes (one cell on
+/// each side for a 3x3 kernel).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PaddingMode {
+    /// Zeros (`constant`, value 0, in torch's terms).
+    #[default]
+    #[serde(rename = "constant")]
+    Zeros,
+    /// Mirrored without repeating the edge: the cell left of column 0 is column 1.
+    Reflect,
+    /// The edge cell repeated.
+    Replicate,
+    /// Wrapped around: the cell left of column 0 is the last column.
+    Circular,
+}
+
+impl PaddingMode {
+    /// The value of the kernels' flag bits 4-5 (`padded_index` in `conv3x3_common.wgsl`).
+    fn code(self) -> u32 {
+        match self {
+            PaddingMode::Zeros => 0,
+            PaddingMode::Reflect => 1,
+            PaddingMode::Replicate => 2,
+            PaddingMode::Circular => 3,
+        }
+    }
+
+    /// Where padded index `i` of an axis of length `n` reads, `None` for a zero.
+    pub fn index(self, i: isize, n: isize) -> Option<usize> {
+        if (0..n).contains(&i) {
+            return Some(i as usize);
+        }
+        let j = match self {
+            PaddingMode::Zeros => return None,
+            PaddingMode::Reflect if i < 0 => -i,
+            PaddingMode::Reflect => 2 * (n - 1) - i,
+            PaddingMode::Replicate => i.clamp(0, n - 1),
+            PaddingMode::Circular => i.rem_euclid(n),
+        };
+        Some(j as usize)
+    }
+}
 
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct ConvFlags {
@@ -15,6 +59,8 @@ pub struct ConvFlags {
     pub relu: bool,
     /// Read the input as its nearest x2 upsampling (input is half the output size).
     pub upsample: bool,
+    /// What lies outside the input (zeros only with `upsample`).
+    pub padding: PaddingMode,
 }
 
 impl ConvFlags {
@@ -23,6 +69,7 @@ impl ConvFlags {
             | (self.bias as u32) << 1
             | (self.relu as u32) << 2
             | (self.upsample as u32) << 3
+            | self.padding.code() << 4
     }
 }
 
@@ -70,6 +117,9 @@ pub fn conv3x3(
 ) -> Result<Step> {
     if !shape.out_channels.is_multiple_of(4)
         || (flags.upsample && (!shape.height.is_multiple_of(2) || !shape.width.is_multiple_of(2)))
+        || (flags.upsample && flags.padding != PaddingMode::Zeros)
+        // Reflecting one cell needs two (torch: padding < size).
+        || (flags.padding == PaddingMode::Reflect && (shape.height < 2 || shape.width < 2))
     {
         return Err(crate::Error::Config(format!(
             "{label}: unsupported convolution {shape:?} {flags:?}"
@@ -102,6 +152,7 @@ pub fn conv3x3(
         // tap (measured on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128 channels
         // upsampled, slower at 128 channels otherwise).
         let strips = !flags.residual
+            && flags.padding == PaddingMode::Zeros
             && grid_w.is_multiple_of(4)
             && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
         if strips {
@@ -284,16 +335,13 @@ pub fn conv3x3_ref(
                         for i in 0..in_channels {
                             for ky in 0..3 {
                                 for kx in 0..3 {
-                                    let (rr, cc) = (
-                                        r as isize + ky as isize - 1,
-                                        c as isize + kx as isize - 1,
-                                    );
-                                    if rr >= 0
-                                        && rr < height as isize
-                                        && cc >= 0
-                                        && cc < width as isize
-                                    {
-                                        let src = (rr as usize >> s) * in_w + (cc as usize >> s);
+                                    let pad = flags.padding;
+                                    let rr =
+                                        pad.index(r as isize + ky as isize - 1, height as isize);
+                                    let cc =
+                                        pad.index(c as isize + kx as isize - 1, width as isize);
+                                    if let (Some(rr), Some(cc)) = (rr, cc) {
+                                        let src = (rr >> s) * in_w + (cc >> s);
                                         let wi = (((k * out_channels + o) * in_channels + i) * 3
                                             + ky)
                                             * 3

@@ -34,6 +34,12 @@ pub struct Epilogue {
     pub activation: Activation,
     /// `C += result`: the residual of a pre-norm block, fused into the projection.
     pub accumulate: bool,
+    /// `C = activation(A B + bias + C)`: C holds a partial product of the same output (the
+    /// FusionModule's conv, whose input maps come in two buffers).
+    pub accumulate_first: bool,
+    /// The bias is per row of C, not per column: C [out, area] is a 1x1 conv's channel-first
+    /// output, `bias` [m] (a multiple of 4 long).
+    pub row_bias: bool,
 }
 
 impl Epilogue {
@@ -41,6 +47,8 @@ impl Epilogue {
         bias: false,
         activation: Activation::None,
         accumulate: false,
+        accumulate_first: false,
+        row_bias: false,
     };
 
     fn flags(self) -> u32 {
@@ -50,7 +58,11 @@ impl Epilogue {
             Activation::Relu => 1 << 3,
             Activation::Sigmoid => 1 << 4,
         };
-        self.bias as u32 | act | (self.accumulate as u32) << 2
+        self.bias as u32
+            | act
+            | (self.accumulate as u32) << 2
+            | (self.accumulate_first as u32) << 5
+            | (self.row_bias as u32) << 6
     }
 }
 
@@ -102,6 +114,17 @@ impl GemmWeight {
         match data {
             crate::model::TensorData::F16(bits) => Self::f16_kn(ctx, label, bits, k, n),
             other => Self::f32_kn(ctx, label, &other.to_f32(), k, n),
+        }
+    }
+
+    /// The first `k` rows of a stack of f32 maps [rows, n] as B: a 1x1 convolution over
+    /// channel-first maps is `C [out, area] = A [out, k] B [k, area]`.
+    pub fn maps(buffer: &wgpu::Buffer, k: usize, n: usize) -> Self {
+        GemmWeight {
+            buffer: buffer.clone(),
+            k,
+            n,
+            f16: false,
         }
     }
 

@@ -3,8 +3,8 @@
 
 pub mod agent_mean;
 pub mod attention;
+pub mod comoe;
 pub mod conv;
-pub mod dmoe;
 pub mod gemm;
 pub mod layer_norm;
 pub mod segmentation;

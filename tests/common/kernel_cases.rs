@@ -122,6 +122,8 @@ fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
     let grid = ctx.indirect_args("grid");
     let residual = Epilogue {
         accumulate: true,
+        accumulate_first: false,
+        row_bias: false,
         ..Epilogue::NONE
     };
     let output = GemmOutput {
@@ -162,11 +164,15 @@ fn gemm_bias_gelu_and_residual_epilogues() {
         bias: true,
         activation: Activation::Gelu,
         accumulate: false,
+        accumulate_first: false,
+        row_bias: false,
     };
     let residual = Epilogue {
         bias: true,
         activation: Activation::None,
         accumulate: true,
+        accumulate_first: false,
+        row_bias: false,
     };
     check_gemm(41, 32, 64, bias_gelu, false, 5);
     check_gemm(41, 64, 32, residual, false, 6);
@@ -176,6 +182,8 @@ fn gemm_bias_gelu_and_residual_epilogues() {
         8,
         Epilogue {
             accumulate: true,
+            accumulate_first: false,
+            row_bias: false,
             ..Epilogue::NONE
         },
         false,
@@ -190,11 +198,15 @@ fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
         bias: true,
         activation: Activation::Relu,
         accumulate: false,
+        accumulate_first: false,
+        row_bias: false,
     };
     let sigmoid = Epilogue {
         bias: true,
         activation: Activation::Sigmoid,
         accumulate: false,
+        accumulate_first: false,
+        row_bias: false,
     };
     check_gemm(1, 32, 8, relu, false, 12);
     check_gemm(5, 128, 128, relu, false, 13);
@@ -214,6 +226,8 @@ fn gemm_with_f16_weights() {
             bias: true,
             activation: Activation::Gelu,
             accumulate: false,
+            accumulate_first: false,
+            row_bias: false,
         },
         true,
         8,
@@ -226,6 +240,8 @@ fn gemm_with_f16_weights() {
             bias: true,
             activation: Activation::None,
             accumulate: true,
+            accumulate_first: false,
+            row_bias: false,
         },
         true,
         9,
@@ -633,66 +649,136 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     }
 }
 
-mod dmoe_kernels {
+mod comoe_kernels {
     use super::*;
-    use cobevmoe::ops::dmoe::*;
+    use cobevmoe::ops::comoe::*;
 
     #[test]
-    fn spatial_mean_matches_reference() {
+    fn spatial_mean_matches_reference_at_an_offset() {
         let ctx = ctx();
         let mut r = rng(80);
-        let (rows, area) = (70, 36);
+        let (rows, area, offset) = (70, 36, 5);
         let x = uniform(&mut r, rows * area, 2.0);
         let (bx, bo) = (
             ctx.storage_from("x", &x),
-            ctx.storage("o", (rows * 4) as u64),
+            ctx.storage_from("o", &vec![7.0f32; rows + offset]),
         );
-        run(spatial_mean(&ctx, "mean", &bx, &bo, rows, area).unwrap());
+        run(spatial_mean(&ctx, "mean", &bx, &bo, rows, area, offset).unwrap());
+        let got = ctx.read_f32(&bo, rows + offset).unwrap();
+        assert!(got[..offset].iter().all(|&v| v == 7.0), "before the offset: untouched");
         assert_close(
             "spatial_mean",
-            &ctx.read_f32(&bo, rows).unwrap(),
+            &got[offset..],
             &spatial_mean_ref(&x, area),
             1e-5,
         );
     }
 
     #[test]
-    fn gate_matches_reference_for_1_to_5_real_agents() {
+    fn both_poolings_match_reference_and_skip_padded_slots() {
+        let ctx = ctx();
+        let mut r = rng(85);
+        // The published dynamic pool ([128, 32, 32] by 8, stride 8) at a small size, a ragged
+        // one (stride below the kernel, sizes that leave cells over), and adaptive pools whose
+        // bins overlap (10 -> 4, 7 -> 3) or are single cells.
+        let (l, c, h, w) = (3, 16, 10, 7);
+        let cases = [
+            Pooling::Dynamic { kernel: 4, stride: 4 },
+            Pooling::Dynamic { kernel: 3, stride: 2 },
+            Pooling::Static { size: 4 },
+            Pooling::Static { size: 3 },
+            Pooling::Static { size: 1 },
+        ];
+        let mut x = uniform(&mut r, l * c * h * w, 1.5);
+        x[2 * c * h * w..].iter_mut().for_each(|v| *v = 0.0); // slot 2 padded: a zero map
+        let cav = [1.0f32, 1.0, 0.0];
+        let (bx, bc) = (ctx.storage_from("x", &x), ctx.storage_from("cav", &cav));
+        for pooling in cases {
+            let out: usize = pooling.output(c, h, w).unwrap().iter().product();
+            let bz = ctx.storage_from("z", &vec![9.0f32; l * out]);
+            run(pool(&ctx, "pool", pooling, &bx, &bc, &bz, l, [c, h, w]).unwrap());
+            let got = ctx.read_f32(&bz, l * out).unwrap();
+            assert_close(
+                &format!("{pooling:?}"),
+                &got,
+                &pool_ref(pooling, &x, [c, h, w]),
+                1e-5,
+            );
+            assert!(got[2 * out..].iter().all(|&v| v == 0.0), "padded slot: z = 0");
+        }
+        assert_eq!(
+            Pooling::Dynamic { kernel: 8, stride: 8 }.output(128, 32, 32),
+            Some([16, 4, 4]),
+            "the published pool gives mlp_input_dim 256"
+        );
+        assert_eq!(Pooling::Static { size: 8 }.output(128, 32, 32), Some([128, 8, 8]));
+    }
+
+    #[test]
+    fn per_slot_linear_layers_match_reference_in_one_dispatch() {
+        let ctx = ctx();
+        let mut r = rng(86);
+        for (l, out, inp, relu) in [(5, 13, 7, false), (3, 64, 16, true), (2, 4, 8, true)] {
+            let x = uniform(&mut r, l * inp, 1.0);
+            let w = uniform(&mut r, l * out * inp, 0.5);
+            let b = uniform(&mut r, l * out, 0.5);
+            let bufs = [&x[..], &w, &b].map(|v| ctx.storage_from("in", v));
+            let bo = ctx.storage("o", (l * out * 4) as u64);
+            run(slot_linear(
+                &ctx, "fc", &bufs[0], &bufs[1], &bufs[2], &bo, l, [out, inp], relu,
+            )
+            .unwrap());
+            assert_close(
+                &format!("slot_linear {l}x{out}x{inp} relu={relu}"),
+                &ctx.read_f32(&bo, l * out).unwrap(),
+                &slot_linear_ref(&x, &w, &b, [out, inp], relu),
+                1e-5,
+            );
+        }
+    }
+
+    #[test]
+    fn masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill() {
         let ctx = ctx();
         let mut r = rng(81);
         let (l, c) = (5, 24);
-        for real in 1..=5 {
-            let pooled = uniform(&mut r, c, 2.0);
-            let w = uniform(&mut r, l * c, 1.0);
-            let b = uniform(&mut r, l, 1.0);
-            let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
-            let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
-            let out = ctx.storage("gate", (l * 4) as u64);
-            let mut s = cobevmoe::gpu::Schedule::new();
-            for step in gate(&ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c).unwrap() {
-                s.push(step);
-            }
-            s.run(&ctx).unwrap();
-            let got = ctx.read_f32(&out, l).unwrap();
-            assert_close(
-                &format!("gate, {real} real"),
-                &got,
-                &gate_ref(&pooled, &w, &b, &cav),
-                1e-6,
-            );
-            assert!(
-                got[real..].iter().all(|&a| a == 0.0),
-                "padded slots get exactly zero weight"
-            );
-            assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-6);
-            if real == 1 {
-                assert_eq!(got[0], 1.0, "a lone ego gets weight one");
+        for fill in [-1e9f32, -2.0, 0.0] {
+            for real in 1..=5 {
+                let pooled = uniform(&mut r, c, 2.0);
+                let w = uniform(&mut r, l * c, 1.0);
+                let b = uniform(&mut r, l, 1.0);
+                let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
+                let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
+                let out = ctx.storage("gate", (l * 4) as u64);
+                run(gate(
+                    &ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c, fill,
+                )
+                .unwrap());
+                let got = ctx.read_f32(&out, l).unwrap();
+                assert_close(
+                    &format!("gate, {real} real, fill {fill}"),
+                    &got,
+                    &gate_ref(&pooled, &w, &b, &cav, fill),
+                    1e-6,
+                );
+                assert!((got.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+                if fill == -1e9 {
+                    assert!(
+                        got[real..].iter().all(|&a| a == 0.0),
+                        "with the published fill, padded slots get exactly zero weight"
+                    );
+                    if real == 1 {
+                        assert_eq!(got[0], 1.0, "a lone ego gets weight one");
+                    }
+                } else if real < l {
+                    assert!(got[real..].iter().all(|&a| a > 0.0), "fill {fill}: weight > 0");
+                }
             }
         }
     }
 
     #[test]
-    fn gated_sum_matches_reference_with_and_without_residual() {
+    fn gated_sum_matches_reference_with_scale_and_residual() {
         let ctx = ctx();
         let mut r = rng(82);
         let (k, n) = (5, 64);
@@ -704,12 +790,12 @@ mod dmoe_kernels {
             ctx.storage_from("x", &x),
             ctx.storage_from("b", &base),
         );
-        for residual in [false, true] {
+        for (residual, scale) in [(false, 1.0), (true, 1.0), (true, 0.75), (false, 0.5)] {
             let bo = ctx.storage("o", (n * 4) as u64);
-            run(gated_sum(&ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual).unwrap());
-            let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]));
+            run(gated_sum(&ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual, scale).unwrap());
+            let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]), scale);
             assert_close(
-                &format!("gated_sum residual={residual}"),
+                &format!("gated_sum residual={residual} scale={scale}"),
                 &ctx.read_f32(&bo, n).unwrap(),
                 &want,
                 1e-6,
@@ -718,77 +804,138 @@ mod dmoe_kernels {
     }
 
     #[test]
-    fn dynamic_conv_matches_reference_for_every_expert_in_one_dispatch() {
-        use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, kernel_layout, ConvFlags, ConvShape};
+    fn fusion_weights_scale_each_map_block_and_keep_only_used_slots() {
         let ctx = ctx();
-        let mut r = rng(83);
-        let (k, c, h, w) = (3, 8, 7, 9);
-        let x = uniform(&mut r, c * h * w, 1.0);
-        let torch_w = uniform(&mut r, k * c * c * 9, 0.3); // [K, out, in, 3, 3]
-        let index = kernel_layout(c, c, c);
-        let permuted: Vec<f32> = (0..k)
-            .flat_map(|e| {
-                index
-                    .iter()
-                    .map(|i| torch_w[e * c * c * 9 + i.unwrap()])
-                    .collect::<Vec<_>>()
-            })
-            .collect();
-        let enabled = vec![1.0, 0.0, 1.0];
-        let (bx, bw, be) = (
-            ctx.storage_from("x", &x),
-            ctx.storage_from("w", &permuted),
-            ctx.storage_from("e", &enabled),
-        );
-        let no_bias = ctx.storage("b", (c * 4) as u64);
-        let shape = ConvShape {
-            sets: k,
-            in_channels: c,
-            out_channels: c,
-            height: h,
-            width: w,
-        };
-        for residual in [false, true] {
-            let flags = ConvFlags {
-                residual,
-                ..Default::default()
-            };
-            let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
-            run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap());
-            let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
-            let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
-            assert_close(
-                &format!("dynamic conv residual={residual}"),
-                &got,
-                &want,
-                1e-4,
+        let mut r = rng(87);
+        let (out, l, c) = (6, 4, 8);
+        let w = uniform(&mut r, out * (l + 1) * c, 1.0);
+        let v = uniform(&mut r, l + 1, 1.0);
+        let (bw, bv) = (ctx.storage_from("w", &w), ctx.storage_from("v", &v));
+        for used in 1..=l {
+            let bu = ctx.storage_from("used", &[used as u32]);
+            let (ba, bf) = (
+                ctx.storage("a", (out * l * c * 4) as u64),
+                ctx.storage("f", (out * c * 4) as u64),
             );
+            run(fusion_weights(&ctx, "fw", &bw, &bv, &bu, &ba, &bf, out, l, c).unwrap());
+            let (want_a, want_f) = fusion_weights_ref(&w, &v, used, l, c);
+            assert_close(
+                &format!("slot weights, {used} used"),
+                &ctx.read_f32(&ba, out * used * c).unwrap(),
+                &want_a,
+                0.0,
+            );
+            assert_close("F_res weights", &ctx.read_f32(&bf, out * c).unwrap(), &want_f, 0.0);
         }
     }
 
     #[test]
-    fn channel_affine_matches_reference() {
+    fn one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first() {
+        use cobevmoe::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
         let ctx = ctx();
-        let mut r = rng(84);
-        let (c, area) = (12, 20);
-        let x = uniform(&mut r, c * area, 2.0);
-        let (g, s, t) = (
-            uniform(&mut r, c, 1.0),
-            uniform(&mut r, c, 1.0),
-            uniform(&mut r, c, 1.0),
-        );
-        let bufs = [&x[..], &g, &s, &t].map(|v| ctx.storage_from("in", v));
-        let out = ctx.storage("o", (c * area * 4) as u64);
-        run(channel_affine(
-            &ctx, "affine", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, c, area,
-        )
-        .unwrap());
-        assert_close(
-            "channel_affine",
-            &ctx.read_f32(&out, c * area).unwrap(),
-            &channel_affine_ref(&x, &g, &s, &t),
-            1e-5,
-        );
+        let mut r = rng(88);
+        // fused = ReLU(A_x X + A_f F + b): X the first 2 of 3 stacked maps, F another buffer.
+        // 10 output channels: a ragged last tile of rows, a bias padded to 12.
+        let (out, c, area) = (10, 8, 36);
+        let maps = uniform(&mut r, 3 * c * area, 1.0);
+        let f = uniform(&mut r, c * area, 1.0);
+        let (ax, af) = (uniform(&mut r, out * 2 * c, 0.5), uniform(&mut r, out * c, 0.5));
+        let b = uniform(&mut r, 12, 0.5);
+        let bufs = [&maps[..], &f, &ax, &af, &b].map(|v| ctx.storage_from("in", v));
+        let bo = ctx.storage("o", (out * area * 4) as u64);
+        let none = Epilogue::NONE;
+        let finish = Epilogue {
+            bias: true,
+            activation: Activation::Relu,
+            accumulate_first: true,
+            row_bias: true,
+            ..Epilogue::NONE
+        };
+        let x_part = GemmWeight::maps(&bufs[0], 2 * c, area);
+        let f_part = GemmWeight::maps(&bufs[1], c, area);
+        run(gemm(&ctx, "x", &bufs[2], &x_part, &bufs[4], &bo, out, none).unwrap());
+        run(gemm(&ctx, "f", &bufs[3], &f_part, &bufs[4], &bo, out, finish).unwrap());
+        // gemm_ref takes B in PyTorch's (n, k) layout: the maps transposed.
+        let t = |m: &[f32], k: usize| cobevmoe::ops::gemm::transpose_host(m, k, area);
+        let px = gemm_ref(&ax, &t(&maps[..2 * c * area], 2 * c), None, out, 2 * c, area, Activation::None, None);
+        let pf = gemm_ref(&af, &t(&f, c), None, out, c, area, Activation::None, None);
+        let want: Vec<f32> = (0..out * area)
+            .map(|i| (px[i] + pf[i] + b[i / area]).max(0.0))
+            .collect();
+        assert_close("1x1 conv over two map buffers", &ctx.read_f32(&bo, out * area).unwrap(), &want, 1e-4);
+    }
+
+    #[test]
+    fn dynamic_conv_matches_reference_for_every_expert_and_padding_mode() {
+        use cobevmoe::ops::conv::{
+            conv3x3, conv3x3_ref, kernel_layout, ConvFlags, ConvShape, PaddingMode,
+        };
+        let ctx = ctx();
+        let mut r = rng(83);
+        // 8 channels: the implicit GEMM where subgroups are fast (the row-strip kernel takes
+        // zero padding only); 6: the direct kernel everywhere.
+        for (k, c, h, w) in [(3, 8, 7, 9), (2, 12, 5, 8), (3, 32, 16, 16)] {
+            let x = uniform(&mut r, c * h * w, 1.0);
+            let torch_w = uniform(&mut r, k * c * c * 9, 0.3); // [K, out, in, 3, 3]
+            let index = kernel_layout(c, c, c);
+            let permuted: Vec<f32> = (0..k)
+                .flat_map(|e| {
+                    index
+                        .iter()
+                        .map(|i| torch_w[e * c * c * 9 + i.unwrap()])
+                        .collect::<Vec<_>>()
+                })
+                .collect();
+            let mut enabled = vec![1.0; k];
+            enabled[1] = 0.0;
+            let (bx, bw, be) = (
+                ctx.storage_from("x", &x),
+                ctx.storage_from("w", &permuted),
+                ctx.storage_from("e", &enabled),
+            );
+            let no_bias = ctx.storage("b", (c * 4) as u64);
+            let shape = ConvShape {
+                sets: k,
+                in_channels: c,
+                out_channels: c,
+                height: h,
+                width: w,
+            };
+            for padding in [
+                PaddingMode::Zeros,
+                PaddingMode::Reflect,
+                PaddingMode::Replicate,
+                PaddingMode::Circular,
+            ] {
+                for residual in [false, true] {
+                    let flags = ConvFlags {
+                        residual,
+                        padding,
+                        ..Default::default()
+                    };
+                    let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
+                    run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap());
+                    let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
+                    let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
+                    assert_close(
+                        &format!("dynamic conv {c}ch {padding:?} residual={residual}"),
+                        &got,
+                        &want,
+                        1e-4,
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn padding_modes_read_where_torch_pad_does() {
+        use cobevmoe::ops::conv::PaddingMode::*;
+        // Axis of 5: index -1 and 5 are the cells just outside.
+        assert_eq!((Reflect.index(-1, 5), Reflect.index(5, 5)), (Some(1), Some(3)));
+        assert_eq!((Replicate.index(-1, 5), Replicate.index(5, 5)), (Some(0), Some(4)));
+        assert_eq!((Circular.index(-1, 5), Circular.index(5, 5)), (Some(4), Some(0)));
+        assert_eq!((Zeros.index(-1, 5), Zeros.index(2, 5)), (None, Some(2)));
     }
 }
 

@@ -1,4 +1,23 @@
-"""The model configs we export: a tiny one for fast tests and the full OPV2V one."""
+"""The model configs we export: the tiny test models, the full OPV2V one and the fuzz micro model.
+
+Key names are the official model arguments' (`model.args` of the config.yaml); `bev_shape` and
+`com_range` are ours (REFERENCE.md section 9). `comoe` and `fusion_module` are the released
+CoBEVMoE's (section 6); a config without them is plain CoBEVT.
+"""
+
+
+def comoe(feature_dim, mlp_input_dim, mlp_hidden_dim, latent_dim, pool_type, pool_kernel_size,
+          pool_stride, padding_mode, use_residual, residual_weight, mask_fill_value=-1e9, kernel_size=3):
+    return {"feature_dim": feature_dim, "mlp_input_dim": mlp_input_dim, "mlp_hidden_dim": mlp_hidden_dim,
+            "latent_dim": latent_dim, "kernel_size": kernel_size, "pool_type": pool_type,
+            "pool_kernel_size": pool_kernel_size, "pool_stride": pool_stride, "padding_mode": padding_mode,
+            "mask_fill_value": float(mask_fill_value), "use_residual": use_residual,
+            "residual_weight": float(residual_weight)}
+
+
+def fusion_module(in_channels, out_channels, attention_reduction):
+    return {"in_channels": in_channels, "out_channels": out_channels, "attention_reduction": attention_reduction}
+
 
 TINY = {
     "max_cav": 3,
@@ -12,9 +31,21 @@ TINY = {
     "target": "both",
     "output_class": 2,
     "output_class_static": 3,
-    "dmoe": {"latent_dim": 32, "channel_attention": True, "norm": True},
+    # dynamic pool 8/8: [32, 16, 16] -> [4, 2, 2] = 16 values per slot
+    "comoe": comoe(32, 16, 64, 32, "dynamic", 8, 8, "reflect", True, 0.75),
+    "fusion_module": fusion_module(32, 32, 4),
 }
 
+# The tiny model's other branches: static pooling ([32, 16, 16] -> [32, 2, 2] = 128), zero
+# padding, no residual, a mask fill small enough that padded slots keep a non-zero gate weight,
+# and an SE width (4 * 32 / 3 = 42) that is not a multiple of 4.
+TINY_STATIC = {
+    **TINY,
+    "comoe": comoe(32, 128, 64, 32, "static", 2, 2, "constant", False, 1.0, mask_fill_value=-2.0),
+    "fusion_module": fusion_module(32, 32, 3),
+}
+
+# The published values (cobevmoe.yaml of the released code).
 FULL = {
     "max_cav": 5,
     "bev_shape": [32, 32],
@@ -27,7 +58,9 @@ FULL = {
     "target": "both",
     "output_class": 2,
     "output_class_static": 3,
-    "dmoe": {"latent_dim": 128, "channel_attention": True, "norm": True},
+    # dynamic pool 8/8: [128, 32, 32] -> [16, 4, 4] = 256 values per slot
+    "comoe": comoe(128, 256, 512, 128, "dynamic", 8, 8, "reflect", True, 1.0),
+    "fusion_module": fusion_module(128, 128, 4),
 }
 
 # A micro model for the fuzz targets' seeds: every stage present, a few kilobytes.
@@ -43,5 +76,7 @@ MICRO = {
     "target": "both",
     "output_class": 2,
     "output_class_static": 3,
-    "dmoe": {"latent_dim": 4, "channel_attention": True, "norm": True},
+    # dynamic pool 4/4: [8, 8, 8] -> [2, 2, 2] = 8 values per slot
+    "comoe": comoe(8, 8, 8, 4, "dynamic", 4, 4, "replicate", True, 1.0),
+    "fusion_module": fusion_module(8, 8, 2),
 }

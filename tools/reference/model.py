@@ -3,8 +3,8 @@ import torch
 from torch import nn
 
 from . import geometry
+from .comoe import CoMoE, FusionModule, comoe_fusion
 from .decoder import BevSegHead, NaiveDecoder
-from .dmoe import DMoE
 from .swap_fusion import SwapFusionEncoder
 
 
@@ -13,10 +13,17 @@ class CoBEVMoE(nn.Module):
         super().__init__()
         self.cfg = cfg
         fusion = cfg["fax_fusion"]
-        c = fusion["input_dim"]
         self.fusion_net = SwapFusionEncoder(fusion)
-        d = cfg.get("dmoe")
-        self.dmoe = DMoE(c, cfg["max_cav"], d["latent_dim"], d["channel_attention"], d["norm"]) if d else None
+        # CoBEVMoE when the config has `comoe` (it then needs `fusion_module` too, as the released
+        # model builds both); without it, plain CoBEVT: the decoder reads F_c.
+        if cfg.get("comoe"):
+            if not cfg.get("fusion_module"):
+                raise ValueError("a config with comoe needs fusion_module as well")
+            self.comoe = CoMoE(cfg["comoe"], cfg["max_cav"])
+            self.fusion_module = FusionModule(cfg["fusion_module"], cfg["max_cav"])
+        else:
+            self.comoe = None
+            self.fusion_module = None
         dec = cfg["decoder"]
         self.decoder = NaiveDecoder(dec["input_dim"], dec["num_ch_dec"])
         self.seg_head = BevSegHead(cfg["target"], cfg["seg_head_dim"], cfg["output_class"],
@@ -53,8 +60,8 @@ class CoBEVMoE(nn.Module):
         out = {"kept": kept, "dropped": dropped, "transforms": t, "affines": affines,
                "cav_mask": cav_mask, "warped": warped, "roi_mask": mask, "f_c": f_c}
         fused = f_c
-        if self.dmoe is not None:
-            moe = self.dmoe(warped, cav_mask, f_c)
+        if self.comoe is not None:
+            moe = comoe_fusion(self.comoe, self.fusion_module, warped, cav_mask, f_c)
             out.update(moe)
             fused = moe["fused"]
         out["fused"] = fused

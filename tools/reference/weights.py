@@ -9,7 +9,8 @@ from .model import CoBEVMoE
 
 def seeded_model(cfg, seed):
     """A CoBEVMoE with seeded weights where nothing is an identity by accident: biases, norm
-    affines and BatchNorm statistics all non-trivial."""
+    affines and BatchNorm statistics (the decoder's and FusionModule's) all non-trivial; convs
+    (FusionModule's 1x1 convs included) He-uniform, so the input reaches the logits."""
     torch.manual_seed(seed)
     model = CoBEVMoE(cfg)
     g = torch.Generator().manual_seed(seed + 1)
@@ -30,11 +31,19 @@ def seeded_model(cfg, seed):
                 fan_in = mod.weight[0].numel()
                 a = (6.0 / fan_in) ** 0.5
                 u(mod.weight, -a, a)
+            if isinstance(mod, torch.nn.Linear) and name.startswith("comoe."):
+                # The per-slot MLPs and the gate He-uniform as well, so each slot's latent
+                # follows its pooled map (not only its MLP's biases) and the gate's logits
+                # spread beyond a near-uniform softmax.
+                a = (6.0 / mod.weight.shape[1]) ** 0.5
+                u(mod.weight, -a, a)
             if name.endswith("deconv"):
-                # Generated kernels at the scale of a trained 3x3 conv (std ~ 1/sqrt(9 C)), and
-                # driven by the latent rather than the shared bias, so experts differ.
-                latent, cc = mod.weight.shape[0], mod.weight.shape[1]
-                a = (3.0 / (latent * 9 * cc ** 0.5)) ** 0.5
+                # Generated kernels at the scale of a trained k x k conv (std ~ 1/sqrt(k k C)), and
+                # driven by the latent rather than the shared bias, so experts differ. The bound
+                # would give that scale for latents of unit size; the seeded MLPs give latents of
+                # std 0.1 to 1, hence the factor 3 (experts then of the order of F_c).
+                latent, cc, taps = mod.weight.shape[0], mod.weight.shape[1], mod.weight[0, 0].numel()
+                a = 3.0 * (3.0 / (latent * taps * cc ** 0.5)) ** 0.5
                 u(mod.weight, -a, a)
                 u(mod.bias, -0.1 * a, 0.1 * a)
     return model.eval()

@@ -1,0 +1,661 @@
+//! CoMoE and the FusionModule, as the CoBEVMoE authors released them (REFERENCE.md section 6;
+//! godk0509/CoBEVMoE `opencood/models/cobevmoe.py`).
+//!
+//! Released forward, per frame (X_k the warped slot maps, m the cav mask, F_c SwapFusion's map):
+//! `z_k = pool(X_k)`, `h_k = mlplist[k](z_k)` (one MLP per slot), `W_k = deconv(h_k)` reshaped
+//! to a 3x3 kernel, `E_k = conv(pad(F_c), W_k)`, `a = softmax(gate(mean F_c) m + (1 - m) fill)`,
+//! `F_res = F_c + w_res sum_k a_k E_k`; then the FusionModule: S = [X_0 .. X_{L-1}, F_res],
+//! `v = sigmoid(se.3(ReLU(se.1(mean S))))`, `fused = ReLU(BN(conv1x1(v * S)))`.
+//!
+//! Two schedules compute F_res. The default is the linear path: the experts share pad(F_c) and
+//! the a_k sum to 1, so `sum_k a_k E_k = conv(pad(F_c), reshape((sum_k a_k h_k) D + b))`: one
+//! generator product and one convolution. The per-expert path (diagnostics) generates every
+//! W_k, convolves all L experts in one dispatch (padded ones too: DEML counts them) and takes
+//! the gated sum. Padded slots' maps are zero, so the FusionModule's conv skips their columns.
+
+use crate::error::{Error, Result};
+use crate::gpu::{GpuContext, Schedule, Step};
+use crate::model::config::{ComoeConfig, FusionModuleConfig};
+use crate::model::{Matrix, ModelConfig, TensorData, Weights};
+use crate::ops::comoe::{fusion_weights, gate, gated_sum, pool, slot_linear, spatial_mean};
+use crate::ops::conv::{conv3x3, kernel_layout, ConvFlags, ConvShape};
+use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
+
+const BN_EPS: f64 = 1e-5;
+
+pub struct ComoeWeights {
+    pub config: ComoeConfig,
+    pub module: FusionModuleConfig,
+    /// `mlplist.{k}.fc1` of every slot, [L, hidden, P] and [L, hidden].
+    pub fc1: Vec<f32>,
+    pub fc1_bias: Vec<f32>,
+    /// `mlplist.{k}.fc2`, [L, latent, hidden] and [L, latent].
+    pub fc2: Vec<f32>,
+    pub fc2_bias: Vec<f32>,
+    /// The transposed-conv weight as a [latent, C*C*9] matrix, columns in the dynamic-conv
+    /// kernel's (tap, in, out) order (`ops::conv::kernel_layout`); still in its file dtype.
+    pub generator: TensorData,
+    /// [C*C*9] in the same column order (each output channel's bias repeated over its taps).
+    pub generator_bias: Vec<f32>,
+    /// `moe.gate`: [L, C] and [L].
+    pub gate: Vec<f32>,
+    pub gate_bias: Vec<f32>,
+    /// `se.1`, padded to a multiple of 4 hidden units with zero rows (exact: ReLU(0) = 0).
+    pub se1: Matrix,
+    pub se1_bias: Vec<f32>,
+    /// `se.3`, [L+1 padded to 4, hidden padded to 4]: zero rows and columns.
+    pub se3: Matrix,
+    pub se3_bias: Vec<f32>,
+    /// The 1x1 conv with its BatchNorm folded in: [out, (L+1) C] and [out].
+    pub conv: Vec<f32>,
+    pub conv_bias: Vec<f32>,
+}
+
+/// A matrix zero-padded to `rows` x `cols` (f32).
+fn padded(m: Matrix, rows: usize, cols: usize) -> Matrix {
+    let v = m.to_f32();
+    let mut out = vec![0.0; rows * cols];
+    for r in 0..m.out_dim {
+        out[r * cols..r * cols + m.in_dim].copy_from_slice(&v[r * m.in_dim..(r + 1) * m.in_dim]);
+    }
+    Matrix {
+        out_dim: rows,
+        in_dim: cols,
+        data: TensorData::F32(out),
+    }
+}
+
+fn permute<T: Copy>(data: &[T], rows: usize, index: &[usize]) -> Vec<T> {
+    let n = index.len();
+    let mut out = Vec::with_capacity(data.len());
+    for r in 0..rows {
+        let row = &data[r * n..(r + 1) * n];
+        out.extend(index.iter().map(|&old| row[old]));
+    }
+    out
+}
+
+impl ComoeWeights {
+    /// The `comoe.*` and `fusion_module.*` tensors, or `None` for a plain CoBEVT model (no
+    /// `comoe` in the config, no such tensor in the file).
+    pub fn load(w: &Weights) -> Result<Option<Self>> {
+        let names = w.names();
+        if names.iter().any(|n| n.starts_with("dmoe.")) {
+            return Err(Error::Config(crate::model::config::DMOE_REPLACED.into()));
+        }
+        let cfg = &w.config;
+        let (Some(config), Some(module)) = (&cfg.comoe, &cfg.fusion_module) else {
+            if let Some(n) = names
+                .iter()
+                .find(|n| n.starts_with("comoe.") || n.starts_with("fusion_module."))
+            {
+                return Err(Error::Config(format!(
+                    "the file holds {n} but its config has no 'comoe' and 'fusion_module' sections"
+                )));
+            }
+            return Ok(None);
+        };
+        let (c, l) = (cfg.channels(), cfg.slots());
+        let (p, hidden, latent) = (
+            config.mlp_input_dim,
+            config.mlp_hidden_dim,
+            config.latent_dim,
+        );
+        // Grown tensor by tensor: sizes come from the config, which is only trusted once the
+        // tensors' shapes agree with it.
+        let (mut fc1, mut fc1_bias, mut fc2, mut fc2_bias) = (vec![], vec![], vec![], vec![]);
+        for k in 0..l {
+            let name = |layer: &str, part: &str| format!("comoe.mlplist.{k}.{layer}.{part}");
+            fc1.extend(w.f32(&name("fc1", "weight"), &[hidden, p])?);
+            fc1_bias.extend(w.f32(&name("fc1", "bias"), &[hidden])?);
+            fc2.extend(w.f32(&name("fc2", "weight"), &[latent, hidden])?);
+            fc2_bias.extend(w.f32(&name("fc2", "bias"), &[latent])?);
+        }
+
+        let g = "comoe.kernel_generator.deconv";
+        let deconv = w.float(&format!("{g}.weight"), &[latent, c * c, 3, 3])?;
+        let index: Vec<usize> = kernel_layout(c, c, c)
+            .into_iter()
+            .map(|i| i.expect("square, unpadded"))
+            .collect();
+        let generator = match deconv {
+            TensorData::F16(bits) => TensorData::F16(permute(bits, latent, &index)),
+            other => TensorData::F32(permute(&other.to_f32(), latent, &index)),
+        };
+        let bias = w.f32(&format!("{g}.bias"), &[c * c])?;
+        let generator_bias = index.iter().map(|&old| bias[old / 9]).collect();
+
+        let maps = l + 1;
+        let att = module.attention_channels(l);
+        let (att4, maps4) = (att.next_multiple_of(4), maps.next_multiple_of(4));
+        let conv1x1 = |name: &str, out: usize, inp: usize| -> Result<Matrix> {
+            Ok(Matrix {
+                out_dim: out,
+                in_dim: inp,
+                data: w.float(name, &[out, inp, 1, 1])?.clone(),
+            })
+        };
+        let mut se1_bias = w.f32("fusion_module.se.1.bias", &[att])?;
+        se1_bias.resize(att4, 0.0);
+        let mut se3_bias = w.f32("fusion_module.se.3.bias", &[maps])?;
+        se3_bias.resize(maps4, 0.0);
+
+        // conv then BatchNorm (eval): y = s (W x + b - mean) + beta, s = gamma / sqrt(var + eps).
+        let out = module.out_channels;
+        let conv = conv1x1("fusion_module.conv.weight", out, maps * c)?.to_f32();
+        let conv_b = w.f32("fusion_module.conv.bias", &[out])?;
+        let bn = |part: &str| w.f32(&format!("fusion_module.bn.{part}"), &[out]);
+        let (gamma, beta, mean, var) = (
+            bn("weight")?,
+            bn("bias")?,
+            bn("running_mean")?,
+            bn("running_var")?,
+        );
+        if let Some(o) = var.iter().position(|&v| v < 0.0) {
+            return Err(Error::TensorValue {
+                name: "fusion_module.bn.running_var".into(),
+                reason: format!("channel {o} has a negative variance ({})", var[o]),
+            });
+        }
+        let scale: Vec<f64> = (0..out)
+            .map(|o| gamma[o] as f64 / (var[o] as f64 + BN_EPS).sqrt())
+            .collect();
+        let row = maps * c;
+        let folded = (0..out * row)
+            .map(|i| (conv[i] as f64 * scale[i / row]) as f32)
+            .collect();
+        let conv_bias = (0..out)
+            .map(|o| ((conv_b[o] as f64 - mean[o] as f64) * scale[o] + beta[o] as f64) as f32)
+            .collect();
+
+        Ok(Some(ComoeWeights {
+            config: config.clone(),
+            module: module.clone(),
+            fc1,
+            fc1_bias,
+            fc2,
+            fc2_bias,
+            generator,
+            generator_bias,
+            gate: w.f32("comoe.moe.gate.weight", &[l, c])?,
+            gate_bias: w.f32("comoe.moe.gate.bias", &[l])?,
+            se1: padded(
+                conv1x1("fusion_module.se.1.weight", att, maps * c)?,
+                att4,
+                maps * c,
+            ),
+            se1_bias,
+            se3: padded(
+                conv1x1("fusion_module.se.3.weight", maps, att)?,
+                maps4,
+                att4,
+            ),
+            se3_bias,
+            conv: folded,
+            conv_bias,
+        }))
+    }
+}
+
+/// The CoMoE + FusionModule stage on the GPU. It reads the warped slots, the cav mask, the
+/// number of slots with agents and F_c; `prefix`, then `linear` or `per_expert`, then the
+/// FusionModule (`module`, and the slot product built for this frame's agent count) make the
+/// stage of a frame.
+pub struct ComoeGpu {
+    pub prefix: Schedule,
+    pub linear: Schedule,
+    pub per_expert: Schedule,
+    pub module: Schedule,
+    /// The FusionModule conv over the slot maps, for 1..=L slots with agents; the F_res part
+    /// that finishes it is `finish`.
+    slot_conv: Vec<Step>,
+    finish: Step,
+    /// a [L]
+    pub gate: wgpu::Buffer,
+    /// E_k [L, C, H, W], written by the per-expert path only.
+    pub experts: wgpu::Buffer,
+    pub f_res: wgpu::Buffer,
+    /// The SE weights v [L+1] (slots, then F_res), padded to a multiple of 4.
+    pub se_weights: wgpu::Buffer,
+    /// The stage's output [out_channels, H, W]: what the decoder reads.
+    pub fused: wgpu::Buffer,
+}
+
+const BIAS: Epilogue = Epilogue {
+    bias: true,
+    ..Epilogue::NONE
+};
+const BIAS_RELU: Epilogue = Epilogue {
+    bias: true,
+    activation: Activation::Relu,
+    ..Epilogue::NONE
+};
+const BIAS_SIGMOID: Epilogue = Epilogue {
+    bias: true,
+    activation: Activation::Sigmoid,
+    ..Epilogue::NONE
+};
+
+/// The GPU buffers a CoMoE stage reads: the frame's warped slot maps [L, C, H, W], cav mask
+/// [L], slots-with-agents count (one u32) and F_c [C, H, W].
+pub struct ComoeInputs<'a> {
+    pub warped: &'a wgpu::Buffer,
+    pub cav: &'a wgpu::Buffer,
+    pub used: &'a wgpu::Buffer,
+    pub f_c: &'a wgpu::Buffer,
+}
+
+impl ComoeGpu {
+    pub fn new(
+        ctx: &GpuContext,
+        config: &ModelConfig,
+        w: &ComoeWeights,
+        input: ComoeInputs,
+    ) -> Result<Self> {
+        let (l, c, h, wd) = (
+            config.slots(),
+            config.channels(),
+            config.height(),
+            config.width(),
+        );
+        let m = &w.config;
+        let (area, latent, taps) = (h * wd, m.latent_dim, c * c * 9);
+        let (hidden, out) = (m.mlp_hidden_dim, w.module.out_channels);
+        let f32s = |n: usize| (n * 4) as u64;
+        let vector = |label: &str, v: &[f32]| ctx.storage_from(label, v);
+        let ComoeInputs {
+            warped,
+            cav,
+            used,
+            f_c,
+        } = input;
+
+        let z = ctx.storage("comoe.z", f32s(l * m.mlp_input_dim));
+        let pooled_fc = ctx.storage("comoe.pooled_f_c", f32s(c));
+        let hid = ctx.storage("comoe.mlp.hidden", f32s(l * hidden));
+        let latents = ctx.storage("comoe.h", f32s(l * latent));
+        let gate_out = ctx.storage("comoe.gate", f32s(l));
+        let mixed = ctx.storage("comoe.h_mix", f32s(latent));
+        let kernel_mix = ctx.storage("comoe.kernel_mix", f32s(taps));
+        let kernels_all = ctx.storage("comoe.kernels", f32s(l * taps));
+        let experts = ctx.storage("comoe.experts", f32s(l * c * area));
+        let f_res = ctx.storage("comoe.f_res", f32s(c * area));
+        let fused = ctx.storage("fusion_module.fused", f32s(out * area));
+        let ones = vector("comoe.all_slots", &vec![1.0; l]);
+        let no_bias = ctx.storage("comoe.no_bias", f32s(c));
+        let conv = |sets| ConvShape {
+            sets,
+            in_channels: c,
+            out_channels: c,
+            height: h,
+            width: wd,
+        };
+        let expert_conv = ConvFlags {
+            padding: m.padding_mode,
+            ..Default::default()
+        };
+        let scale = m.moe_scale();
+
+        let generator = GemmWeight::from_kn(ctx, "comoe.deconv", &w.generator, latent, taps);
+        let gen_bias = vector("comoe.deconv.bias", &w.generator_bias);
+        // The linear path generates w_res * W_mix directly: its bias scales with it.
+        let scaled: Vec<f32> = w.generator_bias.iter().map(|b| b * scale).collect();
+        let gen_bias_scaled = vector("comoe.deconv.bias_scaled", &scaled);
+
+        // z_k, h_k = mlplist[k](z_k), and the gate from mean_hw F_c.
+        let mut prefix = Schedule::new();
+        prefix.push(pool(
+            ctx,
+            "comoe.pool",
+            m.pooling(),
+            warped,
+            cav,
+            &z,
+            l,
+            [c, h, wd],
+        )?);
+        prefix.push(spatial_mean(
+            ctx,
+            "comoe.pool_f_c",
+            f_c,
+            &pooled_fc,
+            c,
+            area,
+            0,
+        )?);
+        prefix.push(slot_linear(
+            ctx,
+            "comoe.mlplist.fc1",
+            &z,
+            &vector("comoe.mlplist.fc1.weight", &w.fc1),
+            &vector("comoe.mlplist.fc1.bias", &w.fc1_bias),
+            &hid,
+            l,
+            [hidden, m.mlp_input_dim],
+            true,
+        )?);
+        prefix.push(slot_linear(
+            ctx,
+            "comoe.mlplist.fc2",
+            &hid,
+            &vector("comoe.mlplist.fc2.weight", &w.fc2),
+            &vector("comoe.mlplist.fc2.bias", &w.fc2_bias),
+            &latents,
+            l,
+            [latent, hidden],
+            false,
+        )?);
+        prefix.push(gate(
+            ctx,
+            "comoe.moe.gate",
+            &pooled_fc,
+            &vector("comoe.moe.gate.weight", &w.gate),
+            &vector("comoe.moe.gate.bias", &w.gate_bias),
+            cav,
+            &gate_out,
+            l,
+            c,
+            m.mask_fill_value as f32,
+        )?);
+
+        // Linear path: h_mix = w_res sum a_k h_k; W = h_mix D + w_res b; one conv of pad(F_c).
+        let mut linear = Schedule::new();
+        linear.push(gated_sum(
+            ctx,
+            "comoe.mix_latent",
+            &gate_out,
+            &latents,
+            &latents,
+            &mixed,
+            l,
+            latent,
+            false,
+            scale,
+        )?);
+        linear.push(gemm(
+            ctx,
+            "comoe.generate_mixed",
+            &mixed,
+            &generator,
+            &gen_bias_scaled,
+            &kernel_mix,
+            1,
+            BIAS,
+        )?);
+        linear.push(conv3x3(
+            ctx,
+            "comoe.conv_mixed",
+            conv(1),
+            ConvFlags {
+                residual: m.use_residual,
+                ..expert_conv
+            },
+            f_c,
+            &kernel_mix,
+            &ones,
+            &no_bias,
+            &f_res,
+        )?);
+
+        // Per-expert path: every W_k, every E_k in one dispatch, then the gated sum.
+        let mut per_expert = Schedule::new();
+        per_expert.push(gemm(
+            ctx,
+            "comoe.generate",
+            &latents,
+            &generator,
+            &gen_bias,
+            &kernels_all,
+            l,
+            BIAS,
+        )?);
+        per_expert.push(conv3x3(
+            ctx,
+            "comoe.experts",
+            conv(l),
+            expert_conv,
+            f_c,
+            &kernels_all,
+            &ones,
+            &no_bias,
+            &experts,
+        )?);
+        per_expert.push(gated_sum(
+            ctx,
+            "comoe.gated_sum",
+            &gate_out,
+            &experts,
+            f_c,
+            &f_res,
+            l,
+            c * area,
+            m.use_residual,
+            scale,
+        )?);
+
+        // FusionModule: squeeze-excitation over [X_0 .. X_{L-1}, F_res], this frame's conv
+        // weights (v folded in), then the conv as two products into `fused`.
+        let maps = l + 1;
+        let squeezed = ctx.storage("fusion_module.squeeze", f32s(maps * c));
+        let se_hidden = ctx.storage("fusion_module.se.hidden", f32s(w.se1.out_dim));
+        let se_weights = ctx.storage("fusion_module.se.v", f32s(w.se3.out_dim));
+        let (se1, se3) = (
+            GemmWeight::from_matrix(ctx, "fusion_module.se.1", &w.se1),
+            GemmWeight::from_matrix(ctx, "fusion_module.se.3", &w.se3),
+        );
+        let a_slots = ctx.storage("fusion_module.conv.slots", f32s(out * l * c));
+        let a_res = ctx.storage("fusion_module.conv.f_res", f32s(out * c));
+        let conv_w = vector("fusion_module.conv.weight", &w.conv);
+        let mut row_bias = w.conv_bias.clone();
+        row_bias.resize(out.next_multiple_of(4), 0.0);
+        let conv_b = vector("fusion_module.conv.bias", &row_bias);
+        let mut module = Schedule::new();
+        module.push(spatial_mean(
+            ctx,
+            "fusion_module.squeeze_slots",
+            warped,
+            &squeezed,
+            l * c,
+            area,
+            0,
+        )?);
+        module.push(spatial_mean(
+            ctx,
+            "fusion_module.squeeze_f_res",
+            &f_res,
+            &squeezed,
+            c,
+            area,
+            l * c,
+        )?);
+        module.push(gemm(
+            ctx,
+            "fusion_module.se.1",
+            &squeezed,
+            &se1,
+            &vector("fusion_module.se.1.bias", &w.se1_bias),
+            &se_hidden,
+            1,
+            BIAS_RELU,
+        )?);
+        module.push(gemm(
+            ctx,
+            "fusion_module.se.3",
+            &se_hidden,
+            &se3,
+            &vector("fusion_module.se.3.bias", &w.se3_bias),
+            &se_weights,
+            1,
+            BIAS_SIGMOID,
+        )?);
+        module.push(fusion_weights(
+            ctx,
+            "fusion_module.conv_weights",
+            &conv_w,
+            &se_weights,
+            used,
+            &a_slots,
+            &a_res,
+            out,
+            l,
+            c,
+        )?);
+        // fused = A_slots X[..used]; then fused = ReLU(A_res F_res + b + fused).
+        let slot_conv = (1..=l)
+            .map(|n| {
+                gemm(
+                    ctx,
+                    &format!("fusion_module.conv_slots.{n}"),
+                    &a_slots,
+                    &GemmWeight::maps(warped, n * c, area),
+                    &conv_b,
+                    &fused,
+                    out,
+                    Epilogue::NONE,
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        let finish = gemm(
+            ctx,
+            "fusion_module.conv_f_res",
+            &a_res,
+            &GemmWeight::maps(&f_res, c, area),
+            &conv_b,
+            &fused,
+            out,
+            Epilogue {
+                bias: true,
+                activation: Activation::Relu,
+                accumulate_first: true,
+                row_bias: true,
+                ..Epilogue::NONE
+            },
+        )?;
+        Ok(ComoeGpu {
+            prefix,
+            linear,
+            per_expert,
+            module,
+            slot_conv,
+            finish,
+            gate: gate_out,
+            experts,
+            f_res,
+            se_weights,
+            fused,
+        })
+    }
+
+    /// The stage's dispatches for a frame with `used` slots holding agents.
+    pub fn steps(&self, used: usize, per_expert: bool) -> impl Iterator<Item = &Step> {
+        let path = if per_expert {
+            &self.per_expert
+        } else {
+            &self.linear
+        };
+        let slots = &self.slot_conv[used.clamp(1, self.slot_conv.len()) - 1];
+        self.prefix
+            .steps
+            .iter()
+            .chain(&path.steps)
+            .chain(&self.module.steps)
+            .chain([slots, &self.finish])
+    }
+}
+
+/// The diagnostics of one frame, from the experts of all L slots and F_c (host, f64).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Diagnostics {
+    /// E_k of the slots that hold agents, in slot order [K, C, H, W].
+    pub experts: Vec<f32>,
+    /// Per-expert activation maps: mean over channels of E_k, [K, H, W].
+    pub activation: Vec<f32>,
+    /// 1 - mean over pairs of real experts of cos(mean_hw E_i, mean_hw E_j); 0 for fewer than 2.
+    pub pcd: f64,
+    /// The released DEML (its `improved_triplet_loss`, margin 0.5, weight 1).
+    pub deml: f64,
+    /// (d_pos, d_neg) per slot, padded slots included (d_neg is infinite for one slot).
+    pub deml_terms: Vec<(f64, f64)>,
+}
+
+/// `experts` [L, C, H, W] (every slot), `f_c` [C, H, W], `cav` [L].
+pub fn diagnostics(experts: &[f32], f_c: &[f32], cav: &[f32], channels: usize) -> Diagnostics {
+    let d = f_c.len();
+    let area = d / channels;
+    let l = cav.len();
+    let e = |i: usize| &experts[i * d..(i + 1) * d];
+    let real: Vec<usize> = (0..l).filter(|&k| cav[k] > 0.0).collect();
+    let means: Vec<Vec<f64>> = real
+        .iter()
+        .map(|&i| {
+            e(i).chunks(area)
+                .map(|p| p.iter().map(|&v| v as f64).sum::<f64>() / area as f64)
+                .collect()
+        })
+        .collect();
+    let cos = |a: &[f64], b: &[f64]| {
+        let dot: f64 = a.iter().zip(b).map(|(x, y)| x * y).sum();
+        let (na, nb) = (
+            a.iter().map(|x| x * x).sum::<f64>().sqrt(),
+            b.iter().map(|x| x * x).sum::<f64>().sqrt(),
+        );
+        dot / (na * nb).max(1e-8)
+    };
+    let mut sims = Vec::new();
+    for i in 0..means.len() {
+        for j in i + 1..means.len() {
+            sims.push(cos(&means[i], &means[j]));
+        }
+    }
+    let pcd = if sims.is_empty() {
+        0.0
+    } else {
+        1.0 - sims.iter().sum::<f64>() / sims.len() as f64
+    };
+    // The released loss: mean squared distances over D = C H W; the hard negative is the
+    // nearest other slot's expert, padded slots included; averaged over the real slots.
+    let dist = |a: &[f32], b: &[f32]| {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (*x as f64 - *y as f64).powi(2))
+            .sum::<f64>()
+            / d as f64
+    };
+    let deml_terms: Vec<(f64, f64)> = (0..l)
+        .map(|i| {
+            let d_pos = dist(e(i), f_c);
+            let d_neg = (0..l)
+                .filter(|&j| j != i)
+                .map(|j| dist(e(i), e(j)))
+                .fold(f64::INFINITY, f64::min);
+            (d_pos, d_neg)
+        })
+        .collect();
+    let margin = 0.5;
+    let valid: f64 = cav.iter().map(|&m| (m > 0.0) as u8 as f64).sum::<f64>() + 1e-6;
+    let (pos, neg) = (0..l)
+        .filter(|&k| cav[k] > 0.0)
+        .fold((0.0, 0.0), |(p, n), k| {
+            let (d_pos, d_neg) = deml_terms[k];
+            (p + d_pos, n + (d_pos - d_neg + margin).max(0.0))
+        });
+    let deml = pos / valid + neg / valid;
+    let mut activation = vec![0.0f32; real.len() * area];
+    let mut kept = Vec::with_capacity(real.len() * d);
+    for (n, &i) in real.iter().enumerate() {
+        let map = &mut activation[n * area..(n + 1) * area];
+        for plane in e(i).chunks(area) {
+            for (a, &v) in map.iter_mut().zip(plane) {
+                *a += v / channels as f32;
+            }
+        }
+        kept.extend_from_slice(e(i));
+    }
+    Diagnostics {
+        experts: kept,
+        activation,
+        pcd,
+        deml,
+        deml_terms,
+    }
+}

@@ -1,0 +1,344 @@
+//! CoMoE and the FusionModule, as the CoBEVMoE authors released them, against the PyTorch
+//! goldens (`tools/regenerate.py`), in both paths; the gate's guarantees; files of other kinds.
+
+mod common;
+
+use common::{assert_close, ctx, golden, repo, tensor_f32};
+
+use cobevmoe::model::Weights;
+use cobevmoe::{Engine, Frame, RunOptions, Scene};
+use safetensors::SafeTensors;
+
+/// Largest |got - want| over the largest |want|: the error relative to the tensor's scale.
+fn assert_relative(what: &str, got: &[f32], want: &[f32], tol: f64) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(0.0f64, |m, &w| m.max(w.abs() as f64));
+    let diff = got.iter().zip(want).fold(0.0f64, |m, (&g, &w)| {
+        let d = (g as f64 - w as f64).abs();
+        if d.is_nan() {
+            f64::INFINITY
+        } else {
+            m.max(d)
+        }
+    });
+    let rel = diff / scale.max(1e-30);
+    eprintln!("{what}: max |diff| {diff:.3e}, relative {rel:.3e} (tolerance {tol:.0e})");
+    assert!(rel <= tol, "{what}: relative error {rel} > {tol}");
+}
+
+fn assert_scalar(what: &str, got: f64, want: f64, tol: f64) {
+    let rel = (got - want).abs() / want.abs().max(1e-12);
+    eprintln!("{what}: {got:.8} against {want:.8} (relative {rel:.2e})");
+    assert!(
+        rel <= tol || (got - want).abs() <= 1e-12,
+        "{what}: {got} vs {want}"
+    );
+}
+
+fn map_agreement(got: &[u8], want: &[u8]) -> f64 {
+    let same = got.iter().zip(want).filter(|(a, b)| a == b).count();
+    same as f64 / want.len() as f64
+}
+
+/// Which expected tensors a case carries beyond the common set.
+#[derive(Clone, Copy)]
+struct Extra {
+    experts: bool,
+}
+
+fn check_case(engine: &mut Engine, case: &str, extra: Extra) {
+    let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+    let e = std::fs::read(golden(&format!("{case}.expected.safetensors"))).unwrap();
+    let want = |name: &str| tensor_f32(&e, name);
+    let st = SafeTensors::deserialize(&e).unwrap();
+    let options = |diagnostics| RunOptions {
+        dump: true,
+        diagnostics,
+        probabilities: true,
+    };
+    // Linear path (the default), then the per-expert path with the diagnostics.
+    let linear = engine.run(&scene, options(false)).unwrap();
+    let per = engine.run(&scene, options(true)).unwrap();
+    for (path, f) in [("linear", &linear), ("per expert", &per)] {
+        let what = |t: &str| format!("{case} ({path}): {t}");
+        assert_close(&what("gate"), f.gate.as_ref().unwrap(), &want("gate"), 1e-5);
+        if st.tensor("f_res").is_ok() {
+            assert_relative(
+                &what("F_res"),
+                f.f_res.as_ref().unwrap(),
+                &want("f_res"),
+                1e-4,
+            );
+        }
+        assert_close(
+            &what("SE weights"),
+            f.se_weights.as_ref().unwrap(),
+            &want("se_weights"),
+            1e-5,
+        );
+        assert_relative(&what("fused"), &f.fused, &want("fused"), 1e-4);
+        check_heads(f, &e, &st, &what(""));
+    }
+    assert_relative(
+        &format!("{case}: linear against per expert, fused"),
+        &linear.fused,
+        &per.fused,
+        1e-5,
+    );
+    assert_relative(
+        &format!("{case}: linear against per expert, F_res"),
+        linear.f_res.as_ref().unwrap(),
+        per.f_res.as_ref().unwrap(),
+        1e-5,
+    );
+    let d = per.diagnostics.as_ref().unwrap();
+    assert_scalar(&format!("{case}: PCD"), d.pcd, want("pcd")[0] as f64, 1e-4);
+    assert_scalar(
+        &format!("{case}: DEML"),
+        d.deml,
+        want("deml")[0] as f64,
+        1e-4,
+    );
+    if extra.experts {
+        assert_relative(
+            &format!("{case}: experts"),
+            &d.experts,
+            &want("experts"),
+            1e-4,
+        );
+    }
+    assert_eq!(
+        d.experts.len(),
+        per.kept.len() * per.f_c.as_ref().unwrap().len(),
+        "{case}: experts of the real slots only"
+    );
+}
+
+fn check_heads(f: &Frame, e: &[u8], st: &SafeTensors, what: &str) {
+    for s in &f.segmentation {
+        let prob = format!("{}_prob", s.name);
+        assert_close(
+            &format!("{what}{prob}"),
+            s.prob.as_ref().unwrap(),
+            &tensor_f32(e, &prob),
+            1e-4,
+        );
+        let want_map = st.tensor(&format!("{}_map", s.name)).unwrap();
+        let agree = map_agreement(&s.map, want_map.data());
+        eprintln!("{what}{} map: {:.4} % equal", s.name, 100.0 * agree);
+        assert!(agree >= 0.999, "{what}{} map: {agree}", s.name);
+    }
+}
+
+const TINY_STATIC_CASES: [&str; 2] = ["tiny_static_rot30", "tiny_static_five_agents"];
+const FULL_CASES: [&str; 5] = [
+    "full_agents_1",
+    "full_agents_2",
+    "full_agents_3",
+    "full_agents_4",
+    "full_agents_5",
+];
+
+#[test]
+fn tiny_goldens_in_both_paths_reflect_padding_dynamic_pool() {
+    let mut engine = Engine::load(ctx(), golden("tiny.safetensors")).unwrap();
+    assert!(engine.has_comoe());
+    for case in common::TINY_CASES {
+        check_case(&mut engine, case, Extra { experts: true });
+    }
+}
+
+#[test]
+fn tiny_static_goldens_constant_padding_static_pool_no_residual_soft_fill() {
+    let mut engine = Engine::load(ctx(), golden("tiny_static.safetensors")).unwrap();
+    let m = engine.config().comoe.clone().unwrap();
+    assert_eq!(
+        (m.pool_type, m.padding_mode, m.use_residual),
+        (
+            cobevmoe::model::PoolType::Static,
+            cobevmoe::ops::conv::PaddingMode::Zeros,
+            false
+        )
+    );
+    for case in TINY_STATIC_CASES {
+        check_case(&mut engine, case, Extra { experts: true });
+    }
+}
+
+/// The default model is the released architecture at full size, made as a user would: a
+/// trainer's state_dict and config.yaml converted by tools/convert.py (f16).
+#[test]
+fn converted_full_size_model_on_1_to_5_agents_in_both_paths() {
+    let mut engine = Engine::load(ctx(), repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
+    assert!(engine.has_comoe());
+    for (n, case) in FULL_CASES.iter().enumerate() {
+        let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+        assert_eq!(scene.agents(), n + 1, "{case}");
+        check_case(&mut engine, case, Extra { experts: false });
+    }
+}
+
+#[test]
+fn the_gate_gives_a_lone_ego_everything_and_padding_nothing() {
+    let mut engine = Engine::load(ctx(), golden("tiny.safetensors")).unwrap();
+    let alone = Scene::open(golden("tiny_ego_only.scene.bin")).unwrap();
+    let gate = engine
+        .run(&alone, RunOptions::default())
+        .unwrap()
+        .gate
+        .unwrap();
+    assert_eq!(gate, vec![1.0, 0.0, 0.0]);
+    let padded = Scene::open(golden("tiny_transforms_padded.scene.bin")).unwrap();
+    let gate = engine
+        .run(&padded, RunOptions::default())
+        .unwrap()
+        .gate
+        .unwrap();
+    assert_eq!(gate[2], 0.0, "the padded slot, fill -1e9");
+    // A soft fill value (-2) gives the padded slot a share, as the released code does.
+    let mut soft = Engine::load(ctx(), golden("tiny_static.safetensors")).unwrap();
+    let scene = Scene::open(golden("tiny_static_rot30.scene.bin")).unwrap();
+    let gate = soft
+        .run(&scene, RunOptions::default())
+        .unwrap()
+        .gate
+        .unwrap();
+    assert!(gate[2] > 0.0, "fill -2: {gate:?}");
+}
+
+/// The tiny model's file with its tensors and config changed by `edit`.
+fn edited_tiny(
+    keep: impl Fn(&str) -> bool,
+    extra: Vec<(String, Vec<f32>, Vec<usize>)>,
+    config: impl Fn(&mut serde_json::Value),
+) -> Vec<u8> {
+    let bytes = std::fs::read(golden("tiny.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let mut meta = meta.metadata().clone().unwrap();
+    let mut cfg: serde_json::Value = serde_json::from_str(&meta["config"]).unwrap();
+    config(&mut cfg);
+    meta.insert("config".into(), cfg.to_string());
+    let raw: Vec<(String, Vec<u8>, Vec<usize>)> = extra
+        .into_iter()
+        .map(|(n, v, s)| (n, bytemuck::cast_slice(&v).to_vec(), s))
+        .collect();
+    let mut views: Vec<(String, safetensors::tensor::TensorView)> =
+        st.tensors().into_iter().filter(|(n, _)| keep(n)).collect();
+    for (n, b, s) in &raw {
+        views.push((
+            n.clone(),
+            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap(),
+        ));
+    }
+    safetensors::serialize(views, Some(meta)).unwrap()
+}
+
+#[test]
+fn a_file_without_comoe_runs_as_plain_cobevt() {
+    let plain = edited_tiny(
+        |n| !n.starts_with("comoe.") && !n.starts_with("fusion_module."),
+        vec![],
+        |c| {
+            let o = c.as_object_mut().unwrap();
+            o.remove("comoe");
+            o.remove("fusion_module");
+        },
+    );
+    let mut engine = Engine::new(ctx(), &Weights::from_bytes(&plain).unwrap()).unwrap();
+    assert!(!engine.has_comoe());
+    let scene = Scene::open(golden("tiny_rot30.scene.bin")).unwrap();
+    let frame = common::run_dumped(&mut engine, &scene);
+    assert!(frame.gate.is_none() && frame.se_weights.is_none());
+    assert_eq!(&frame.fused, frame.f_c.as_ref().unwrap(), "fused = F_c");
+    let e = std::fs::read(golden("tiny_rot30.expected.safetensors")).unwrap();
+    assert_close(
+        "plain CoBEVT: F_c",
+        &frame.fused,
+        &tensor_f32(&e, "f_c"),
+        1e-4,
+    );
+}
+
+fn load_error(bytes: &[u8]) -> String {
+    match Weights::from_bytes(bytes).and_then(|w| Engine::new(ctx(), &w)) {
+        Ok(_) => panic!("the file loaded"),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn files_of_the_old_dmoe_variant_or_half_a_comoe_are_refused_by_name() {
+    // A dmoe.* tensor: one clear error saying what changed.
+    let old = edited_tiny(
+        |_| true,
+        vec![("dmoe.gate.weight".into(), vec![0.0; 96], vec![3, 32])],
+        |_| {},
+    );
+    let err = load_error(&old);
+    assert!(
+        err.contains("'dmoe' variant") && err.contains("comoe"),
+        "{err}"
+    );
+    // The old config section alone.
+    let old = edited_tiny(
+        |_| true,
+        vec![],
+        |c| {
+            c["dmoe"] = serde_json::json!({"latent_dim": 32});
+        },
+    );
+    assert!(load_error(&old).contains("'dmoe' variant"));
+    // comoe tensors without their config.
+    let headless = edited_tiny(
+        |_| true,
+        vec![],
+        |c| {
+            c.as_object_mut().unwrap().remove("comoe");
+        },
+    );
+    let err = load_error(&headless);
+    assert!(err.contains("has 'fusion_module' but no 'comoe'"), "{err}");
+    let tensors_only = edited_tiny(
+        |_| true,
+        vec![],
+        |c| {
+            let o = c.as_object_mut().unwrap();
+            o.remove("comoe");
+            o.remove("fusion_module");
+        },
+    );
+    let err = load_error(&tensors_only);
+    assert!(
+        err.contains("comoe.") && err.contains("no 'comoe'"),
+        "{err}"
+    );
+    // A missing per-slot MLP tensor, named.
+    let missing = edited_tiny(|n| n != "comoe.mlplist.2.fc1.bias", vec![], |_| {});
+    let err = load_error(&missing);
+    assert!(err.contains("comoe.mlplist.2.fc1.bias"), "{err}");
+    // A pool that does not give mlp_input_dim values (the published cobevmoe_static.yaml).
+    let mismatch = edited_tiny(
+        |_| true,
+        vec![],
+        |c| {
+            c["comoe"]["pool_type"] = "static".into();
+            c["comoe"]["pool_kernel_size"] = 8.into();
+        },
+    );
+    let err = load_error(&mismatch);
+    assert!(
+        err.contains("2048") && err.contains("mlp_input_dim is 16"),
+        "{err}"
+    );
+    // Unknown option values are named by serde.
+    let bad_mode = edited_tiny(
+        |_| true,
+        vec![],
+        |c| {
+            c["comoe"]["padding_mode"] = "mirror".into();
+        },
+    );
+    let err = load_error(&bad_mode);
+    assert!(err.contains("mirror") && err.contains("reflect"), "{err}");
+}
