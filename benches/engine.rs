@@ -1,5 +1,7 @@
 //! `cargo bench --bench engine [-- --json PATH] [--quick] [--frames] [--profile] [--only WORD]`: per-kernel GFLOP/s and GB/s, per-stage
 //! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
+//! `-- --cold`: the first frame's dispatches one by one, compilation included (run it with an
+//! empty `MESA_SHADER_CACHE_DIR`), then exit.
 //! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
 
 use std::path::Path;
@@ -96,6 +98,26 @@ fn main() {
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();
     let three = with_agents(&base, 3);
+    if args.iter().any(|a| a == "--cold") {
+        let built = t.elapsed().as_secs_f64();
+        let t = Instant::now();
+        let Some(mut p) = engine.profile_dispatches(&three, false).unwrap() else {
+            println!("the adapter has no timestamps");
+            return;
+        };
+        println!(
+            "context + load + build {:.0} ms; first frame, one pass per dispatch, {:.0} ms wall",
+            built * 1e3,
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        let total: f64 = p.iter().map(|d| d.1).sum();
+        p.sort_by(|a, b| b.1.total_cmp(&a.1));
+        println!("GPU time of the first dispatches, {total:.0} ms in all; the slowest:");
+        for (label, ms) in p.iter().take(25) {
+            println!("{label:<48} {ms:>10.1} ms");
+        }
+        return;
+    }
     engine.run(&three, RunOptions::default()).unwrap();
     let cold = t.elapsed().as_secs_f64();
     let cfg = weights.config.clone();
@@ -141,7 +163,7 @@ fn main() {
         // SwapFusion blocks (median of `rounds` profiles).
         let mut runs: Vec<Vec<(String, f64)>> = Vec::new();
         for _ in 0..rounds {
-            match engine.profile_dispatches(&three).unwrap() {
+            match engine.profile_dispatches(&three, true).unwrap() {
                 Some(p) => runs.push(p),
                 None => break,
             }

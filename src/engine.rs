@@ -9,7 +9,7 @@ use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule, StageTimer, Step};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
-use crate::model::geometry::{plan_frame, DropReason};
+use crate::model::geometry::{plan_frame, DropReason, FramePlan};
 use crate::model::swap_fusion::SwapFusionGpu;
 use crate::model::{ModelConfig, ModelWeights, Weights};
 use crate::ops::transpose::transpose;
@@ -59,7 +59,7 @@ pub struct Frame {
     pub fused: Vec<f32>,
     /// F_c [C, H, W], SwapFusion's output, with `RunOptions::dump` or `diagnostics`.
     pub f_c: Option<Vec<f32>>,
-    /// The CoMoE gate a [L] (zero for padded slots with the published fill value), when the
+    /// The CoMoE gate a `[L]` (zero for padded slots with the published fill value), when the
     /// model has CoMoE.
     pub gate: Option<Vec<f32>>,
     /// The FusionModule's squeeze-excitation weights [L + 1] (the slot maps, then F_res).
@@ -247,36 +247,10 @@ impl Engine {
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
     /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
-        let plan = plan_frame(&self.config, scene)?;
-        self.check_ground_truth(scene)?;
-        let (c, h, w) = (
-            self.config.channels(),
-            self.config.height(),
-            self.config.width(),
-        );
-        let per_map = c * h * w;
-        for (slot, &i) in plan.selection.kept.iter().enumerate() {
-            let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
-            self.ctx
-                .queue
-                .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
-        }
-        let q = &self.ctx.queue;
-        q.write_buffer(
-            &self.feature_maps,
-            0,
-            bytemuck::cast_slice(&pack_maps(&plan.feature_maps)),
-        );
-        q.write_buffer(
-            &self.roi_maps,
-            0,
-            bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
-        );
-        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
-        // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
+        let plan = self.upload(scene)?;
+        let c = self.config.channels();
         let used = plan.selection.kept.len();
-        self.fusion.set_key_slots(&self.ctx, used);
-        let selection = plan.selection;
+        let selection = plan.selection.clone();
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         // The stages in order, each its own pass (timestamped where the adapter can).
@@ -387,6 +361,22 @@ impl Engine {
             }
             None => Vec::new(),
         };
+        // Whatever the input, a result holding NaN or infinity is a failure, never an output.
+        let probabilities = segmentation.iter().filter_map(|s| s.prob.as_deref());
+        for (what, values) in [("the fused map", &fused[..])]
+            .into_iter()
+            .chain(probabilities.map(|p| ("the class probabilities", p)))
+        {
+            if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+                return Err(Error::Gpu {
+                    what: "the frame".into(),
+                    reason: format!(
+                        "{what} holds a non-finite value ({}) at index {i}: no result is returned",
+                        values[i]
+                    ),
+                });
+            }
+        }
         let iou = self.iou(scene, &segmentation);
         Ok(Frame {
             stage_ms,
@@ -479,15 +469,50 @@ impl Engine {
 }
 
 impl Engine {
+    /// Validate `scene`, plan its frame and write its inputs to the GPU.
+    fn upload(&mut self, scene: &Scene) -> Result<FramePlan> {
+        let plan = check_scene(&self.config, scene)?;
+        let per_map = self.config.channels() * self.config.height() * self.config.width();
+        let q = &self.ctx.queue;
+        for (slot, &i) in plan.selection.kept.iter().enumerate() {
+            let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
+            q.write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
+        }
+        q.write_buffer(
+            &self.feature_maps,
+            0,
+            bytemuck::cast_slice(&pack_maps(&plan.feature_maps)),
+        );
+        q.write_buffer(
+            &self.roi_maps,
+            0,
+            bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
+        );
+        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
+        // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
+        self.fusion
+            .set_key_slots(&self.ctx, plan.selection.kept.len());
+        Ok(plan)
+    }
+
     /// GPU milliseconds of every dispatch of a frame of `scene` (linear CoMoE path), each
     /// recorded in a pass of its own between two timestamps: for benchmarks, not for frames
     /// (one pass per dispatch). `None` where the adapter has no timestamps.
-    pub fn profile_dispatches(&mut self, scene: &Scene) -> Result<Option<Vec<(String, f64)>>> {
+    /// With `warm_up` false and an empty shader cache, the first dispatch of each pipeline
+    /// includes its compilation (lavapipe compiles at first launch): the cold-start profile.
+    pub fn profile_dispatches(
+        &mut self,
+        scene: &Scene,
+        warm_up: bool,
+    ) -> Result<Option<Vec<(String, f64)>>> {
         if !self.ctx.has_timestamps() {
             return Ok(None);
         }
-        // Uploads this scene's inputs.
-        let used = self.run(scene, RunOptions::default())?.kept.len();
+        let used = if warm_up {
+            self.run(scene, RunOptions::default())?.kept.len()
+        } else {
+            self.upload(scene)?.selection.kept.len()
+        };
         let mut steps: Vec<&crate::gpu::Step> = self.align.steps.iter().collect();
         steps.extend(&self.fusion.schedule.steps);
         if let Some(d) = &self.comoe {
@@ -533,22 +558,25 @@ impl Engine {
         }
         any.then_some(out)
     }
+}
 
-    /// Ground truth must cover the model's output map.
-    fn check_ground_truth(&self, scene: &Scene) -> Result<()> {
-        let size = self.decoder.size;
-        for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
-            if let Some(gt) = gt {
-                if gt.size != [size, size] {
-                    return Err(Error::Scene(format!(
-                        "'gt_{name}' is {}x{}, the model predicts {size}x{size}",
-                        gt.size[0], gt.size[1]
-                    )));
-                }
+/// Everything about `scene` that can be checked against the model without a GPU: its own
+/// validity, its frame plan, and ground truth of the size the model predicts. `Engine::run`
+/// calls it; a batch tool can call it first, before building an engine.
+pub fn check_scene(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
+    let plan = plan_frame(config, scene)?;
+    let size = config.output_size()?;
+    for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
+        if let Some(gt) = gt {
+            if gt.size != [size, size] {
+                return Err(Error::Scene(format!(
+                    "'gt_{name}' is {}x{}, the model predicts {size}x{size}",
+                    gt.size[0], gt.size[1]
+                )));
             }
         }
-        Ok(())
     }
+    Ok(plan)
 }
 
 fn floats(bytes: &[u8]) -> Vec<f32> {

@@ -4,11 +4,8 @@ use thiserror::Error;
 
 #[derive(Debug, Error)]
 pub enum Error {
-    #[error(
-        "no GPU adapter found{detail}. On Linux install the software adapter with \
-         `apt-get install -y mesa-vulkan-drivers` (lavapipe), or set COBEVMOE_ADAPTER to one of the listed adapters"
-    )]
-    NoAdapter { detail: String },
+    #[error("no GPU adapter found{detail}. {hint}")]
+    NoAdapter { detail: String, hint: String },
 
     #[error("could not open a device on adapter '{adapter}': {reason}")]
     DeviceRequest { adapter: String, reason: String },
@@ -53,11 +50,3 @@ pub enum Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
-
-/// The whole of a file, or an [`Error::Io`] naming it.
-pub(crate) fn read_file(path: &std::path::Path) -> Result<Vec<u8>> {
-    std::fs::read(path).map_err(|source| Error::Io {
-        path: path.display().to_string(),
-        source,
-    })
-}

@@ -12,8 +12,19 @@ pub mod ops;
 pub mod output;
 pub mod picture;
 pub mod scene;
+pub mod tensor_file;
 
-pub use engine::{Engine, Frame, Iou, RunOptions, Segmentation};
+pub use engine::{check_scene, Engine, Frame, Iou, RunOptions, Segmentation};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
 pub use scene::{Placement, Scene};
+
+/// The shipped default model, by absolute path: found from any working directory, and from a
+/// crate that depends on this one by path or git (the file lives beside these sources).
+pub const DEFAULT_MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/weights/cobevmoe-opv2v.safetensors"
+);
+
+/// The sample scene of the README, by absolute path (as [`DEFAULT_MODEL`]).
+pub const SAMPLE_SCENE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/samples/three_cars.scene.bin");

@@ -1,23 +1,25 @@
 //! The per-scene output file (REFERENCE.md section 9), written whole or not at all.
 
-use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use safetensors::tensor::TensorView;
 use safetensors::Dtype;
 
 use crate::engine::Frame;
 use crate::error::{Error, Result};
 use crate::model::ModelConfig;
 
-/// `<stem>.out.safetensors` for a scene path: `drive/three_cars.scene.bin` -> `three_cars`.
+/// `<stem>.out.safetensors` for a scene path: `drive/three_cars.scene.bin` -> `three_cars`,
+/// `drive/.bin` -> `scene` (never a hidden name).
 pub fn output_name(scene: &Path) -> String {
     let name = scene
         .file_name()
         .map_or("scene".into(), |n| n.to_string_lossy().into_owned());
     let stem = name.strip_suffix(".bin").unwrap_or(&name);
     let stem = stem.strip_suffix(".scene").unwrap_or(stem);
+    // Never a hidden file: `.bin` or `.x.scene.bin` would start the output's name with a dot.
+    let stem = stem.trim_start_matches('.');
+    let stem = if stem.is_empty() { "scene" } else { stem };
     format!("{stem}.out.safetensors")
 }
 
@@ -94,55 +96,82 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
             f32_bytes(&[d.deml as f32]),
         ));
     }
-    let views = t
-        .iter()
-        .map(|(n, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (n.clone(), v)))
-        .collect::<std::result::Result<Vec<_>, _>>()
-        .map_err(|e| Error::Gpu {
-            what: "packing the output".into(),
-            reason: e.to_string(),
-        })?;
     let dropped: Vec<String> = frame
         .dropped
         .iter()
         .map(|(i, why)| format!("{i}: {why}"))
         .collect();
-    let meta = HashMap::from([
+    let meta = std::collections::BTreeMap::from([
         ("kept".to_string(), format!("{:?}", frame.kept)),
         ("dropped".to_string(), format!("{dropped:?}")),
     ]);
-    safetensors::serialize(views, Some(meta)).map_err(|e| Error::Gpu {
-        what: "packing the output".into(),
-        reason: e.to_string(),
-    })
+    Ok(crate::tensor_file::write(t, &meta))
+}
+
+/// The temporary file beside `path` that its bytes go to first.
+fn partial_path(path: &Path) -> PathBuf {
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    dir.join(format!(
+        ".{}.partial-{}",
+        path.file_name()
+            .map_or("out".into(), |n| n.to_string_lossy().into_owned()),
+        std::process::id()
+    ))
 }
 
 /// Write `bytes` to `path` atomically: a temporary file beside it, synced, then renamed, so a
 /// reader never sees half a file and a failure leaves nothing behind.
 pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    let io = |source| Error::Io {
+    write_together(&[(path.to_path_buf(), bytes.to_vec())])
+}
+
+/// Write several files as one: every one to its temporary file first, then all renamed into
+/// place. If any step fails, the files of this call that were already in place and every
+/// temporary file are removed: all of them are written or none (an older file at one of the
+/// paths is replaced only when all succeed).
+pub fn write_together(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
+    let fail = |path: &Path, source| Error::Io {
         path: path.display().to_string(),
         source,
     };
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    let tmp: PathBuf = dir.join(format!(
-        ".{}.partial-{}",
-        path.file_name()
-            .map_or("out".into(), |n| n.to_string_lossy().into_owned()),
-        std::process::id()
-    ));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(io(e));
+    for (path, _) in files {
+        if path.is_dir() {
+            return Err(fail(
+                path,
+                std::io::Error::new(
+                    std::io::ErrorKind::IsADirectory,
+                    "a folder is in the way of this output file",
+                ),
+            ));
+        }
+    }
+    let temps: Vec<PathBuf> = files.iter().map(|(p, _)| partial_path(p)).collect();
+    let cleanup = |placed: &[PathBuf]| {
+        temps.iter().chain(placed).for_each(|p| {
+            let _ = std::fs::remove_file(p);
+        })
+    };
+    for ((path, bytes), tmp) in files.iter().zip(&temps) {
+        let written = (|| {
+            let mut f = std::fs::File::create(tmp)?;
+            f.write_all(bytes)?;
+            f.sync_all()
+        })();
+        if let Err(e) = written {
+            cleanup(&[]);
+            return Err(fail(path, e));
+        }
+    }
+    let mut placed = Vec::new();
+    for ((path, _), tmp) in files.iter().zip(&temps) {
+        if let Err(e) = std::fs::rename(tmp, path) {
+            cleanup(&placed);
+            return Err(fail(path, e));
+        }
+        placed.push(path.clone());
     }
     Ok(())
 }

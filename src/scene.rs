@@ -13,6 +13,15 @@ use crate::model::ModelConfig;
 
 pub const FORMAT_TAG: &str = "cobevmoe-scene";
 pub const FORMAT_VERSION: &str = "1";
+/// The largest feature magnitude a scene may hold. Real BEV features are O(1-100); this bound
+/// keeps every sum of squares and product in a frame far inside f32 (3e38 would overflow the
+/// LayerNorm's variance and turn the fused map into NaN).
+pub const MAX_FEATURE: f32 = 1.0e6;
+/// The classes of the ground-truth maps, as CoBEVT scores them.
+pub const DYNAMIC_CLASSES: [&str; 2] = ["background", "vehicle"];
+pub const STATIC_CLASSES: [&str; 3] = ["background", "road", "lane"];
+/// The largest scene file read: 2 GiB (a full-size scene of five agents' maps is 2.6 MB).
+pub const MAX_SCENE_BYTES: u64 = 2 << 30;
 
 /// Where the agents are.
 #[derive(Clone, Debug, PartialEq)]
@@ -79,7 +88,6 @@ impl Scene {
 
     /// The scene as a `scene.bin` file's bytes (f32 features and placement, u8 ground truth).
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
-        use safetensors::tensor::TensorView;
         let f32_bytes = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
         let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![(
             "features".into(),
@@ -114,26 +122,21 @@ impl Scene {
                 tensors.push((name.into(), Dtype::U8, gt.size.to_vec(), gt.classes.clone()));
             }
         }
-        let views = tensors
-            .iter()
-            .map(|(n, d, s, b)| {
-                TensorView::new(*d, s.clone(), b)
-                    .map(|v| (n.clone(), v))
-                    .map_err(|e| bad(format!("cannot store '{n}': {e}")))
-            })
-            .collect::<Result<Vec<_>>>()?;
-        let meta = std::collections::HashMap::from([
+        let meta = std::collections::BTreeMap::from([
             ("format".to_string(), FORMAT_TAG.to_string()),
             ("version".to_string(), FORMAT_VERSION.to_string()),
         ]);
-        safetensors::serialize(views, Some(meta)).map_err(|e| bad(format!("cannot serialise: {e}")))
+        Ok(crate::tensor_file::write(tensors, &meta))
     }
 
+    /// Read a `scene.bin` file (a regular file of at most [`MAX_SCENE_BYTES`]).
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_bytes(&crate::error::read_file(path.as_ref())?)
+        let bytes = crate::tensor_file::read(path.as_ref(), MAX_SCENE_BYTES, Error::Scene)?;
+        Self::from_bytes(&bytes)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        crate::tensor_file::check_layout(bytes).map_err(bad)?;
         let unreadable = |e: SafeTensorError| match e {
             SafeTensorError::HeaderTooSmall
             | SafeTensorError::InvalidHeaderLength
@@ -240,6 +243,35 @@ impl Scene {
                 i / (h * w) % c,
                 i % (h * w)
             )));
+        }
+        if let Some(i) = self.features.iter().position(|v| v.abs() > MAX_FEATURE) {
+            return Err(bad(format!(
+                "features of agent {} hold {:e} (channel {}, cell {}): beyond the supported magnitude {MAX_FEATURE:e} (docs/scene-format.md)",
+                i / (c * h * w),
+                self.features[i],
+                i / (h * w) % c,
+                i % (h * w)
+            )));
+        }
+        for (name, gt, classes) in [
+            ("gt_dynamic", &self.gt_dynamic, &DYNAMIC_CLASSES[..]),
+            ("gt_static", &self.gt_static, &STATIC_CLASSES[..]),
+        ] {
+            let Some(gt) = gt else { continue };
+            if let Some(i) = gt.classes.iter().position(|&k| k as usize >= classes.len()) {
+                return Err(bad(format!(
+                    "'{name}' holds class {} at row {}, column {}: its classes are {}",
+                    gt.classes[i],
+                    i / gt.size[1].max(1),
+                    i % gt.size[1].max(1),
+                    classes
+                        .iter()
+                        .enumerate()
+                        .map(|(k, n)| format!("{k} ({n})"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                )));
+            }
         }
         match &self.placement {
             Placement::Poses(p) => {

@@ -1,34 +1,12 @@
 //! The command-line tool: outputs, exit statuses, help, and that bad input leaves nothing behind.
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
-
 use safetensors::SafeTensors;
 
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
+mod common;
 
-fn infer(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
-        .args(args)
-        .output()
-        .expect("the binary runs")
-}
+use std::process::Command;
 
-fn temp_dir(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("cobevmoe-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
-}
-
-fn text(o: &Output) -> String {
-    format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    )
-}
+use common::{infer, repo, temp_dir, text};
 
 #[test]
 fn golden_scene_through_the_cli_gives_the_golden_maps() {
@@ -135,7 +113,17 @@ fn good_scenes_still_run_beside_a_bad_one() {
     ]);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(out.join("tiny_ego_only.out.safetensors").exists());
-    assert!(text(&o).contains("[2/2] /nonexistent/scene.bin"));
+    // The bad scene is refused in the check before the engine is built, and named at the end.
+    assert!(
+        text(&o).contains("done: 1 of 2 scenes written, 1 failed"),
+        "{}",
+        text(&o)
+    );
+    assert!(
+        text(&o).contains("  /nonexistent/scene.bin: "),
+        "{}",
+        text(&o)
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 

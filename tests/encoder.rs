@@ -219,7 +219,7 @@ fn files_that_are_not_models_are_rejected() {
         .err()
         .unwrap()
         .to_string();
-    assert!(err.contains("not a readable safetensors file"), "{err}");
+    assert!(err.contains("not a safetensors file"), "{err}");
     let no_config = safetensors::serialize(
         Vec::<(String, safetensors::tensor::TensorView)>::new(),
         None,

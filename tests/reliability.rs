@@ -119,12 +119,12 @@ fn oversized_and_truncated_headers_are_named() {
     let mut huge = weights.clone();
     huge[..8].copy_from_slice(&(1u64 << 40).to_le_bytes());
     let err = Weights::from_bytes(&huge).err().unwrap().to_string();
-    assert!(err.contains("not a readable safetensors file"), "{err}");
+    assert!(err.contains("not a safetensors file"), "{err}");
     let err = Weights::from_bytes(&weights[..weights.len() - 10])
         .err()
         .unwrap()
         .to_string();
-    assert!(err.contains("not a readable safetensors file"), "{err}");
+    assert!(err.contains("truncated") && err.contains("holds"), "{err}");
 }
 
 #[test]

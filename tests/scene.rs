@@ -206,7 +206,7 @@ fn an_agent_200_m_away_is_dropped_and_reported() {
     let frame = engine.run(&scene, RunOptions::default()).unwrap();
     assert_eq!(frame.kept, vec![0, 2]);
     assert!(
-        matches!(frame.dropped[..], [(1, DropReason::OutOfRange { distance })] if (distance - 200.0).abs() < 1e-9)
+        matches!(frame.dropped[..], [(1, DropReason::OutOfRange { distance, .. })] if (distance - 200.0).abs() < 1e-9)
     );
 }
 

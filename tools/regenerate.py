@@ -13,6 +13,7 @@ Run from the repository root:  tools/.venv/bin/python tools/regenerate.py
 """
 import json
 import math
+import struct
 import os
 import sys
 import tempfile
@@ -277,6 +278,54 @@ def fuzz_seeds():
     save_scene(os.path.join(scene_dir, "transforms_gt.bin"), features(gen, 2, c, h, w),
                transforms=torch.stack([torch.eye(4, dtype=torch.float64), torch.eye(4, dtype=torch.float64)]),
                gt_dynamic=ground_truth(gen, out, 2), gt_static=ground_truth(gen, out, 3))
+    hostile_seeds(micro, gen, scene_dir, os.path.join(fuzz, "corpus", "weights"))
+
+
+def hostile_seeds(micro, gen, scene_dir, weights_dir):
+    """Files a hostile user made (issue 13): each must be refused with its own message, or run
+    with the fault reported; none may panic. The fuzz targets start from them too."""
+    c, (h, w) = MICRO["fax_fusion"]["input_dim"], MICRO["bev_shape"]
+    out = h * 2 ** MICRO["decoder"]["num_layer"]
+    name = lambda n: os.path.join(scene_dir, f"hostile_{n}.bin")
+    two = lambda: features(gen, 2, c, h, w)
+    poses = around([0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [(5.0, 1.0, 30.0)])
+    huge = two()
+    huge[1, 2, 3, 4] = 3e38
+    save_scene(name("huge_feature"), huge, poses=poses)
+    tilted = poses.clone()
+    tilted[1, 5] = 90.0  # pitch
+    save_scene(name("tilted"), two(), poses=tilted)
+    save_scene(name("at_70_001m"), two(), poses=torch.tensor([[0.0] * 6, [70.001, 0, 0, 0, 0, 0]], dtype=torch.float64))
+    gt = ground_truth(gen, out, 2)
+    gt[3, 3] = 7
+    save_scene(name("gt_class_7"), two(), poses=poses, gt_dynamic=gt)
+    save_scene(name("trailing"), two(), poses=poses)
+    with open(name("trailing"), "ab") as f:
+        f.write(bytes(12))
+    # A header that names `features` twice (the second entry points at the same bytes).
+    save_scene(name("duplicate_features"), two(), poses=poses)
+    with open(name("duplicate_features"), "rb") as f:
+        data = f.read()
+    n = struct.unpack("<Q", data[:8])[0]
+    header = data[8:8 + n].decode().rstrip(" ")
+    start = header.index('"features":')
+    end = header.index("}", start) + 1
+    doubled = (header[:end] + "," + header[start:]).encode()
+    doubled += b" " * (-len(doubled) % 8)
+    with open(name("duplicate_features"), "wb") as f:
+        f.write(struct.pack("<Q", len(doubled)) + doubled + data[8 + n:])
+    # Weights: a negative BatchNorm variance, com_range as a string, a tensor of the old dmoe.
+    state = state_for_export(micro, torch.float32)
+    bad_var = dict(state)
+    bad_var["decoder.decoder.1.running_var"] = -torch.ones_like(state["decoder.decoder.1.running_var"])
+    cfg = json.dumps(MICRO, sort_keys=True)
+    write_safetensors(os.path.join(weights_dir, "hostile_negative_variance.safetensors"), bad_var, {"config": cfg})
+    as_text = dict(MICRO, com_range="70")
+    write_safetensors(os.path.join(weights_dir, "hostile_com_range_text.safetensors"), state,
+                      {"config": json.dumps(as_text, sort_keys=True)})
+    old = dict(state)
+    old["dmoe.gate.weight"] = torch.zeros(MICRO["max_cav"], c)
+    write_safetensors(os.path.join(weights_dir, "hostile_dmoe_tensor.safetensors"), old, {"config": cfg})
 
 
 if __name__ == "__main__":

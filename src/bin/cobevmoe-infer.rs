@@ -1,8 +1,9 @@
 //! cobevmoe-infer: run CoBEVMoE on scene files.
 //!
 //! Exit status: 0 on success, 2 for bad input or usage (a malformed scene or weights file, a
-//! missing path), 1 for an engine failure (no adapter, a GPU error, an output that cannot be
-//! written). Outputs are written whole or not at all.
+//! missing path, colliding output names), 1 for an engine failure (no adapter, a GPU error, an
+//! output that cannot be written); over several scenes, the worst. Every scene is attempted;
+//! a scene's outputs are written together or not at all.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -12,9 +13,9 @@ use std::time::Instant;
 use clap::Parser;
 use cobevmoe::model::swap_fusion::{swap_fusion_ref, SwapFusionWeights};
 use cobevmoe::model::Weights;
-use cobevmoe::output::{output_bytes, output_name, write_atomically};
+use cobevmoe::output::{output_bytes, output_name, write_together};
 use cobevmoe::picture::{diagnostics_png, segmentation_png};
-use cobevmoe::{AdapterChoice, Engine, Error, Frame, GpuContext, RunOptions, Scene};
+use cobevmoe::{check_scene, AdapterChoice, Engine, Error, Frame, GpuContext, RunOptions, Scene};
 
 const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
 
@@ -26,7 +27,14 @@ const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
                   `poses` or `transforms`) into the ego's frame with SwapFusion, CoMoE's dynamic experts and the FusionModule, decodes \
                   vehicle, road and lane maps, and writes <scene>.out.safetensors per scene. \
                   See docs/scene-format.md for the input format.",
-    after_help = "Exit status: 0 success, 2 bad input or usage, 1 engine failure."
+    after_help = "Outputs: STEM.out.safetensors per scene in --out (STEM: the scene's file name \
+                  without .scene.bin or .bin), with --png also STEM.png and STEM.experts.png. \
+                  Two scenes whose outputs would have the same name are refused before any work. \
+                  Every scene is checked against the model first, then each valid one is run; \
+                  a scene's files are written together or not at all, a failed scene never stops \
+                  the others, and the run ends with a summary of what failed and why.\n\n\
+                  Exit status: the worst over the scenes: 0 success, 2 bad input or usage, \
+                  1 engine failure."
 )]
 struct Args {
     /// Scene files (scene.bin, format version 1). Many scenes share one engine.
@@ -37,8 +45,9 @@ struct Args {
     /// Folder for the outputs (created when missing).
     #[arg(long, default_value = "out")]
     out: PathBuf,
-    /// Also write <scene>.png: the segmentation around the ego, ground truth beside it when
-    /// the scene has some; with --diagnostics also <scene>.experts.png.
+    /// Also write STEM.png: the segmentation around the ego, ground truth beside it when the
+    /// scene has some; with --diagnostics also STEM.experts.png (the experts, their gate and SE
+    /// weights).
     #[arg(long)]
     png: bool,
     /// Also write the warped agent maps, ROI masks, F_c and F_res into the output file.
@@ -102,7 +111,36 @@ fn weights_path(args: &Args) -> PathBuf {
         return here;
     }
     // Run from elsewhere: the model shipped beside the sources this binary was built from.
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(DEFAULT_WEIGHTS)
+    PathBuf::from(cobevmoe::DEFAULT_MODEL)
+}
+
+/// `message` for `path`, prefixed with the path unless it already names it.
+fn about(path: &Path, message: &str) -> String {
+    let shown = path.display().to_string();
+    if message.starts_with(&shown) {
+        message.to_string()
+    } else {
+        format!("{shown}: {message}")
+    }
+}
+
+/// Refuse, before any work, a list in which two scenes would write the same output file.
+fn check_output_names(scenes: &[PathBuf]) -> Result<(), Failure> {
+    let mut seen: std::collections::HashMap<String, &PathBuf> = Default::default();
+    for p in scenes {
+        let name = output_name(p);
+        if let Some(first) = seen.insert(name.clone(), p) {
+            return Err(Failure {
+                status: 2,
+                message: format!(
+                    "{} and {} would both write {name}: rename one, or run them with different --out folders",
+                    first.display(),
+                    p.display()
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 fn run(args: &Args) -> Result<u8, Failure> {
@@ -112,8 +150,32 @@ fn run(args: &Args) -> Result<u8, Failure> {
             message: "no scene given (try --help)".into(),
         });
     }
+    if args.out.exists() && !args.out.is_dir() {
+        return Err(Failure {
+            status: 2,
+            message: format!("--out {} is a file, not a folder", args.out.display()),
+        });
+    }
+    check_output_names(&args.scenes)?;
     let path = weights_path(args);
     let weights = Weights::open(&path).map_err(bad_input)?;
+    let cfg = &weights.config;
+    // Every scene is read and checked against the model before an engine is built.
+    let mut failed: Vec<(PathBuf, Failure)> = Vec::new();
+    let mut ready = Vec::new();
+    for p in &args.scenes {
+        match Scene::open(p).and_then(|s| check_scene(cfg, &s)) {
+            Ok(_) => ready.push(p.clone()),
+            Err(e) => {
+                let f = bad_input(e);
+                eprintln!("cobevmoe-infer: {}", about(p, &f.message));
+                failed.push((p.clone(), f));
+            }
+        }
+    }
+    if ready.is_empty() && !args.info && !args.check {
+        return Ok(summary(args.scenes.len(), &failed));
+    }
     let ctx =
         Arc::new(GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?);
     println!(
@@ -124,7 +186,6 @@ fn run(args: &Args) -> Result<u8, Failure> {
             format!("adapter: {}", ctx.adapter_description())
         }
     );
-    let cfg = &weights.config;
     println!(
         "model: {} ({} slots, C={}, {}x{}, SwapFusion depth {}, window {}, {} heads)",
         path.display(),
@@ -137,6 +198,8 @@ fn run(args: &Args) -> Result<u8, Failure> {
         cfg.heads()
     );
     if args.info {
+        let text = serde_json::to_string_pretty(cfg).unwrap_or_else(|e| e.to_string());
+        println!("model config:\n{text}");
         return Ok(0);
     }
     let t = Instant::now();
@@ -163,19 +226,34 @@ fn run(args: &Args) -> Result<u8, Failure> {
         diagnostics: args.diagnostics,
         probabilities: true,
     };
-    let mut worst = 0u8;
-    let total = args.scenes.len();
-    for (i, scene_path) in args.scenes.iter().enumerate() {
+    let total = ready.len();
+    for (i, scene_path) in ready.iter().enumerate() {
         println!("[{}/{total}] {}", i + 1, scene_path.display());
         if let Err(f) = one_scene(&mut engine, args, options, scene_path) {
-            eprintln!("cobevmoe-infer: {}: {}", scene_path.display(), f.message);
-            worst = worst.max(f.status);
-            if f.status == 1 {
-                break; // the engine itself failed: later scenes would too
-            }
+            eprintln!("cobevmoe-infer: {}", about(scene_path, &f.message));
+            failed.push((scene_path.clone(), f));
         }
     }
-    Ok(worst)
+    Ok(summary(args.scenes.len(), &failed))
+}
+
+/// The closing lines of a run over several scenes, and the exit status: the worst of them.
+fn summary(total: usize, failed: &[(PathBuf, Failure)]) -> u8 {
+    if failed.is_empty() {
+        if total > 1 {
+            println!("done: all {total} scenes written");
+        }
+        return 0;
+    }
+    println!(
+        "done: {} of {total} scenes written, {} failed:",
+        total - failed.len(),
+        failed.len()
+    );
+    for (p, f) in failed {
+        println!("  {}", about(p, &f.message));
+    }
+    failed.iter().map(|(_, f)| f.status).max().unwrap_or(0)
 }
 
 fn one_scene(
@@ -189,32 +267,35 @@ fn one_scene(
     let frame = engine.run(&scene, options).map_err(engine_failure)?;
     let wall = ms(t);
     report(&frame, &scene, wall);
+    if first_frame() && wall > 2000.0 {
+        println!(
+            "  (the first frame compiled the engine's kernels: the software adapter compiles each \
+             on first use, {:.1} s here; Mesa keeps them in its shader cache for later runs)",
+            wall / 1e3
+        );
+    }
     let cfg = engine.config();
-    let out = args.out.join(output_name(path));
-    // Everything is prepared in memory before the first byte is written.
-    let bytes = output_bytes(&frame, cfg).map_err(engine_failure)?;
-    let pictures = if args.png {
-        let stem = output_name(path)
-            .trim_end_matches(".out.safetensors")
-            .to_string();
-        let mut p = vec![(
+    let name = output_name(path);
+    // Everything is prepared in memory, then written as one: the whole set or nothing.
+    let mut files = vec![(
+        args.out.join(&name),
+        output_bytes(&frame, cfg).map_err(engine_failure)?,
+    )];
+    if args.png {
+        let stem = name.trim_end_matches(".out.safetensors");
+        files.push((
             args.out.join(format!("{stem}.png")),
             segmentation_png(&frame, &scene).map_err(engine_failure)?,
-        )];
+        ));
         if frame.diagnostics.is_some() {
-            p.push((
+            files.push((
                 args.out.join(format!("{stem}.experts.png")),
                 diagnostics_png(&frame, cfg.height(), cfg.width()).map_err(engine_failure)?,
             ));
         }
-        p
-    } else {
-        Vec::new()
-    };
-    write_atomically(&out, &bytes).map_err(engine_failure)?;
-    println!("  wrote {}", out.display());
-    for (p, data) in pictures {
-        write_atomically(&p, &data).map_err(engine_failure)?;
+    }
+    write_together(&files).map_err(engine_failure)?;
+    for (p, _) in &files {
         println!("  wrote {}", p.display());
     }
     Ok(())
@@ -300,6 +381,12 @@ fn self_check(engine: &mut Engine, weights: &Weights) -> Result<u8, Failure> {
     }
     println!("self-check passed");
     Ok(0)
+}
+
+/// True once per process: for the note on the first frame's compile time.
+fn first_frame() -> bool {
+    static SEEN: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+    !SEEN.swap(true, std::sync::atomic::Ordering::Relaxed)
 }
 
 fn ms(t: Instant) -> f64 {

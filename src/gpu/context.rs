@@ -138,8 +138,24 @@ impl GpuContext {
             } else {
                 listed.join("; ")
             };
+            const INSTALL: &str = "On Linux install the software adapter with \
+                `apt-get install -y mesa-vulkan-drivers` (lavapipe)";
+            let hint = match (&choice, listed.is_empty()) {
+                (_, true) => INSTALL.to_string(),
+                (AdapterChoice::Gpu, false) => "This machine has only the adapters listed, none \
+                    a hardware GPU: run on the software adapter with --adapter software (or \
+                    auto, or COBEVMOE_ADAPTER=software), or install the GPU's Vulkan driver"
+                    .to_string(),
+                (AdapterChoice::Software, false) => {
+                    format!("{INSTALL}, or use one of the adapters listed")
+                }
+                _ => "Name one of the adapters listed (part of its name is enough), or use \
+                    auto"
+                    .to_string(),
+            };
             return Err(Error::NoAdapter {
                 detail: format!("{wanted} (adapters seen: {seen})"),
+                hint,
             });
         };
         Self::open(adapter, &options)

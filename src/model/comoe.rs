@@ -35,9 +35,9 @@ pub struct ComoeWeights {
     /// The transposed-conv weight as a [latent, C*C*9] matrix, columns in the dynamic-conv
     /// kernel's (tap, in, out) order (`ops::conv::kernel_layout`); still in its file dtype.
     pub generator: TensorData,
-    /// [C*C*9] in the same column order (each output channel's bias repeated over its taps).
+    /// `[C*C*9]` in the same column order (each output channel's bias repeated over its taps).
     pub generator_bias: Vec<f32>,
-    /// `moe.gate`: [L, C] and [L].
+    /// `moe.gate`: [L, C] and `[L]`.
     pub gate: Vec<f32>,
     pub gate_bias: Vec<f32>,
     /// `se.1`, padded to a multiple of 4 hidden units with zero rows (exact: ReLU(0) = 0).
@@ -46,7 +46,7 @@ pub struct ComoeWeights {
     /// `se.3`, [L+1 padded to 4, hidden padded to 4]: zero rows and columns.
     pub se3: Matrix,
     pub se3_bias: Vec<f32>,
-    /// The 1x1 conv with its BatchNorm folded in: [out, (L+1) C] and [out].
+    /// The 1x1 conv with its BatchNorm folded in: [out, (L+1) C] and `[out]`.
     pub conv: Vec<f32>,
     pub conv_bias: Vec<f32>,
 }
@@ -145,18 +145,8 @@ impl ComoeWeights {
         let conv = conv1x1("fusion_module.conv.weight", out, maps * c)?.to_f32();
         let conv_b = w.f32("fusion_module.conv.bias", &[out])?;
         let bn = |part: &str| w.f32(&format!("fusion_module.bn.{part}"), &[out]);
-        let (gamma, beta, mean, var) = (
-            bn("weight")?,
-            bn("bias")?,
-            bn("running_mean")?,
-            bn("running_var")?,
-        );
-        if let Some(o) = var.iter().position(|&v| v < 0.0) {
-            return Err(Error::TensorValue {
-                name: "fusion_module.bn.running_var".into(),
-                reason: format!("channel {o} has a negative variance ({})", var[o]),
-            });
-        }
+        let (gamma, beta, mean) = (bn("weight")?, bn("bias")?, bn("running_mean")?);
+        let var = w.variances("fusion_module.bn.running_var", out)?;
         let scale: Vec<f64> = (0..out)
             .map(|o| gamma[o] as f64 / (var[o] as f64 + BN_EPS).sqrt())
             .collect();
@@ -210,7 +200,7 @@ pub struct ComoeGpu {
     /// that finishes it is `finish`.
     slot_conv: Vec<Step>,
     finish: Step,
-    /// a [L]
+    /// a `[L]`
     pub gate: wgpu::Buffer,
     /// E_k [L, C, H, W], written by the per-expert path only.
     pub experts: wgpu::Buffer,
@@ -237,7 +227,7 @@ const BIAS_SIGMOID: Epilogue = Epilogue {
 };
 
 /// The GPU buffers a CoMoE stage reads: the frame's warped slot maps [L, C, H, W], cav mask
-/// [L], slots-with-agents count (one u32) and F_c [C, H, W].
+/// `[L]`, slots-with-agents count (one u32) and F_c [C, H, W].
 pub struct ComoeInputs<'a> {
     pub warped: &'a wgpu::Buffer,
     pub cav: &'a wgpu::Buffer,
@@ -578,7 +568,7 @@ pub struct Diagnostics {
     pub deml_terms: Vec<(f64, f64)>,
 }
 
-/// `experts` [L, C, H, W] (every slot), `f_c` [C, H, W], `cav` [L].
+/// `experts` [L, C, H, W] (every slot), `f_c` [C, H, W], `cav` `[L]`.
 pub fn diagnostics(experts: &[f32], f_c: &[f32], cav: &[f32], channels: usize) -> Diagnostics {
     let d = f_c.len();
     let area = d / channels;

@@ -94,10 +94,13 @@ pub struct ModelConfig {
     pub comoe: Option<ComoeConfig>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fusion_module: Option<FusionModuleConfig>,
+    /// Communication range in metres (x-y distance to the ego); 70 when the file does not say.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub com_range: Option<f64>,
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
     /// the camera encoder, which this runtime does not run).
     pub bev_shape: [usize; 2],
-    /// Everything else the file carries (sttf, decoder, heads, com_range, ...), kept for
+    /// Everything else the file carries (sttf, decoder, heads, ...), kept for
     /// the stages that read it.
     #[serde(flatten)]
     pub rest: serde_json::Map<String, serde_json::Value>,
@@ -154,12 +157,25 @@ impl ModelConfig {
             .unwrap_or(true)
     }
 
+    /// Side of the square maps the decoder predicts: the BEV grid upsampled `num_layer` times.
+    pub fn output_size(&self) -> Result<usize> {
+        let layers = self
+            .rest
+            .get("decoder")
+            .and_then(|d| d.get("num_layer"))
+            .and_then(|v| v.as_u64())
+            .ok_or_else(|| Error::Config("decoder.num_layer is missing or not a count".into()))?;
+        if layers > 6 {
+            return Err(Error::Config(format!(
+                "decoder.num_layer {layers} is beyond the supported 6"
+            )));
+        }
+        Ok(self.height() << layers)
+    }
+
     /// Communication range in metres (70 when the file does not say).
     pub fn com_range(&self) -> f64 {
-        self.rest
-            .get("com_range")
-            .and_then(|v| v.as_f64())
-            .unwrap_or(70.0)
+        self.com_range.unwrap_or(70.0)
     }
 
     /// Reject configs the kernels cannot run, naming the argument at fault.
@@ -234,6 +250,13 @@ impl ModelConfig {
             ));
         }
         self.metres_per_cell()?;
+        if let Some(r) = self.com_range {
+            if !(r.is_finite() && r > 0.0) {
+                return bad(format!(
+                    "com_range ({r}) must be a positive number of metres"
+                ));
+            }
+        }
         self.validate_comoe()
     }
 
@@ -382,7 +405,8 @@ mod tests {
             (c.slots(), c.channels(), c.heads(), c.height()),
             (5, 128, 4, 32)
         );
-        assert_eq!(c.rest["com_range"], 70.0);
+        assert_eq!(c.com_range(), 70.0);
+        assert!(c.rest.contains_key("sttf"));
     }
 
     fn with_comoe(edit: impl Fn(&mut serde_json::Value)) -> Result<ModelConfig> {
@@ -469,6 +493,22 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("'dmoe' variant"), "{err}");
+    }
+
+    #[test]
+    fn com_range_is_a_positive_number_or_refused() {
+        let with = |v: serde_json::Value| {
+            let mut c: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+            c["com_range"] = v;
+            ModelConfig::from_json(&c.to_string())
+        };
+        assert_eq!(with(50.0.into()).unwrap().com_range(), 50.0);
+        let err = with("70".into()).unwrap_err().to_string();
+        assert!(err.contains("invalid type: string \"70\""), "{err}");
+        let err = with((-5.0).into()).unwrap_err().to_string();
+        assert!(err.contains("com_range (-5)"), "{err}");
+        let err = with(0.0.into()).unwrap_err().to_string();
+        assert!(err.contains("com_range (0)"), "{err}");
     }
 
     #[test]

@@ -11,7 +11,7 @@ use crate::ops::segmentation::segmentation;
 
 const BN_EPS: f64 = 1e-5;
 
-/// One 3x3 conv, BatchNorm folded in: weights in PyTorch's [out, in, 3, 3], bias [out].
+/// One 3x3 conv, BatchNorm folded in: weights in PyTorch's [out, in, 3, 3], bias `[out]`.
 pub struct Conv {
     pub in_channels: usize,
     pub out_channels: usize,
@@ -81,7 +81,7 @@ fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -
         let g = w.f32(&format!("{bn}.weight"), &[cout])?;
         let b = w.f32(&format!("{bn}.bias"), &[cout])?;
         let mean = w.f32(&format!("{bn}.running_mean"), &[cout])?;
-        let var = w.f32(&format!("{bn}.running_var"), &[cout])?;
+        let var = w.variances(&format!("{bn}.running_var"), cout)?;
         for o in 0..cout {
             let s = g[o] as f64 / (var[o] as f64 + BN_EPS).sqrt();
             for v in &mut weight[o * cin * 9..(o + 1) * cin * 9] {

@@ -76,26 +76,44 @@ pub fn agent_to_ego(poses: &[[f64; 6]]) -> Vec<Matrix4<f64>> {
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum DropReason {
     /// Farther than the model's communication range (x-y distance to the ego, metres).
-    OutOfRange { distance: f64 },
+    OutOfRange { distance: f64, range: f64 },
     /// Within range, but the slots were taken by nearer agents.
     TooManyAgents { distance: f64 },
+    /// Its ground plane is tilted against the ego's by more than [`MAX_TILT_DEGREES`]: a BEV
+    /// map seen that steeply has no meaningful footprint in the ego's (degrees).
+    Tilted { degrees: f64 },
 }
+
+/// The largest angle between an agent's up axis and the ego's for which its BEV map is warped
+/// in: road grades stay far below it, a vehicle on its side (90 degrees) is past it.
+pub const MAX_TILT_DEGREES: f64 = 30.0;
 
 impl std::fmt::Display for DropReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // Distances with millimetres: 70.001 m must not read as the range itself.
         match self {
-            DropReason::OutOfRange { distance } => {
-                write!(f, "{distance:.1} m away, beyond the communication range")
-            }
+            DropReason::OutOfRange { distance, range } => write!(
+                f,
+                "{distance:.3} m away, beyond the communication range of {range} m"
+            ),
             DropReason::TooManyAgents { distance } => {
-                write!(f, "{distance:.1} m away, all slots taken by nearer agents")
+                write!(f, "{distance:.3} m away, all slots taken by nearer agents")
             }
+            DropReason::Tilted { degrees } => write!(
+                f,
+                "tilted {degrees:.1} degrees against the ego's ground plane (at most {MAX_TILT_DEGREES} are warped in)"
+            ),
         }
     }
 }
 
-/// Which agents fill the slots: the ego, then those within range, the nearest when there are
-/// more than slots. Slots keep the scene's order.
+/// The angle between an agent's up axis and the ego's, from its agent -> ego transform.
+pub fn tilt_degrees(t: &Matrix4<f64>) -> f64 {
+    t[(2, 2)].clamp(-1.0, 1.0).acos().to_degrees()
+}
+
+/// Which agents fill the slots: the ego, then those within range and not tilted past
+/// [`MAX_TILT_DEGREES`], the nearest when there are more than slots. Slots keep the scene's order.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Selection {
     pub kept: Vec<usize>,
@@ -115,8 +133,17 @@ pub fn select_agents(transforms: &[Matrix4<f64>], com_range: f64, slots: usize) 
     let mut dropped = Vec::new();
     for i in order {
         let d = distance(&transforms[i]);
-        if d > com_range {
-            dropped.push((i, DropReason::OutOfRange { distance: d }));
+        let tilt = tilt_degrees(&transforms[i]);
+        if tilt > MAX_TILT_DEGREES {
+            dropped.push((i, DropReason::Tilted { degrees: tilt }));
+        } else if d > com_range {
+            dropped.push((
+                i,
+                DropReason::OutOfRange {
+                    distance: d,
+                    range: com_range,
+                },
+            ));
         } else if kept.len() < slots {
             kept.push(i);
         } else {

@@ -247,7 +247,7 @@ pub fn swap_fusion_ref(
 
 /// The encoder on the GPU: weights and scratch buffers made once; `schedule` is its part of a
 /// frame, reading [`SwapFusionGpu::tokens`] (the frame's maps token-major, [L*H*W, C], written
-/// before it: by the warp), `mask` [L*H*W] and `key_slots` (one u32: slots past it hold no key),
+/// before it: by the warp), `mask` `[L*H*W]` and `key_slots` (one u32: slots past it hold no key),
 /// writing `output` [C, H*W].
 pub struct SwapFusionGpu {
     pub schedule: Schedule,

@@ -67,6 +67,9 @@ impl Matrix {
     }
 }
 
+/// The largest weights file read: 8 GiB (the full model in f16 is 48 MB).
+pub const MAX_WEIGHTS_BYTES: u64 = 8 << 30;
+
 pub struct Weights {
     pub config: ModelConfig,
     tensors: HashMap<String, HostTensor>,
@@ -75,11 +78,15 @@ pub struct Weights {
 }
 
 impl Weights {
+    /// Read a weights file (a regular file of at most [`MAX_WEIGHTS_BYTES`]).
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
-        Self::from_bytes(&crate::error::read_file(path.as_ref())?)
+        let bytes =
+            crate::tensor_file::read(path.as_ref(), MAX_WEIGHTS_BYTES, Error::WeightsFormat)?;
+        Self::from_bytes(&bytes)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
+        crate::tensor_file::check_layout(bytes).map_err(Error::WeightsFormat)?;
         let unreadable = |e: safetensors::SafeTensorError| {
             Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
         };
@@ -100,7 +107,10 @@ impl Weights {
                 Dtype::F16 => TensorData::F16(bytemuck::pod_collect_to_vec(raw)),
                 Dtype::I64 => TensorData::I64(bytemuck::pod_collect_to_vec(raw)),
                 other => {
-                    unusable.insert(name, format!("{other:?} (expected F32 or F16)"));
+                    unusable.insert(
+                        name,
+                        format!("{other:?} (floats must be F32 or F16, indices I64)"),
+                    );
                     continue;
                 }
             };
@@ -176,6 +186,19 @@ impl Weights {
     /// A floating-point tensor widened to f32.
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>> {
         Ok(self.float(name, shape)?.to_f32())
+    }
+
+    /// A BatchNorm's `running_var` `[n]`: finite and never negative (a variance below zero is a
+    /// corrupt file; folded as if valid it would turn whole maps into one class).
+    pub fn variances(&self, name: &str, n: usize) -> Result<Vec<f32>> {
+        let v = self.f32(name, &[n])?;
+        if let Some(i) = v.iter().position(|&x| x < 0.0) {
+            return Err(Error::TensorValue {
+                name: name.to_string(),
+                reason: format!("channel {i} has the negative variance {}", v[i]),
+            });
+        }
+        Ok(v)
     }
 
     /// A linear layer's (out, in) weight.

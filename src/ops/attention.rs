@@ -40,7 +40,7 @@ impl AttentionShape {
         (2 * self.agents - 1) * (2 * self.window - 1).pow(2)
     }
 
-    /// The map row (in [L*H*W]) of token `t` of group `g`.
+    /// The map row (in `[L*H*W]`) of token `t` of group `g`.
     pub fn token_row(&self, g: usize, t: usize) -> usize {
         let ws = self.window;
         let (l, w1, w2) = (t / (ws * ws), (t % (ws * ws)) / ws, t % ws);
@@ -83,7 +83,7 @@ struct Params {
     scale: f32,
 }
 
-/// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` [M] is 0 for keys that
+/// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` `[M]` is 0 for keys that
 /// must not be attended; `table` is the relative-position bias [(2L-1)(2ws-1)^2, heads].
 /// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
 /// mask is zero beyond, as for padded slots), so the key loops stop there - exact, and on

@@ -265,7 +265,7 @@ struct GateParams {
     _pad: u32,
 }
 
-/// `gate` [L] = softmax(g m + (1 - m) fill) with g = `weight` `pooled` + `bias` and m = `cav`.
+/// `gate` `[L]` = softmax(g m + (1 - m) fill) with g = `weight` `pooled` + `bias` and m = `cav`.
 #[allow(clippy::too_many_arguments)]
 pub fn gate(
     ctx: &GpuContext,
@@ -333,7 +333,7 @@ struct GatedSumParams {
     scale: f32,
 }
 
-/// `out` [n] = (`base` when `residual`) + `scale` sum_k gate[k] x[k, :], `x` [experts, n],
+/// `out` `[n]` = (`base` when `residual`) + `scale` sum_k `gate[k] x[k, :]`, `x` [experts, n],
 /// n % 4 == 0.
 #[allow(clippy::too_many_arguments)]
 pub fn gated_sum(

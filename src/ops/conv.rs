@@ -99,7 +99,7 @@ struct Params {
 
 /// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
 /// [K, 3, 3, C_in, C_out] (see [`kernel_layout`]; [K, 4, 2, 2, C_in, C_out] with an upsampled
-/// input, see [`subpixel_layout`]); `bias` [C_out] read when `flags.bias`.
+/// input, see [`subpixel_layout`]); `bias` `[C_out]` read when `flags.bias`.
 /// Where subgroups are the fast path this is a row-strip stencil for maps of at most 64
 /// channels and for upsampled maps (`conv3x3_rows.wgsl`) or an implicit GEMM where C_in is a
 /// multiple of 4 (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
@@ -198,8 +198,9 @@ pub fn conv3x3(
             } else {
                 sg
             };
-            // 64 output pixels per tile (measured on lavapipe: ~10 % faster than 32).
-            const ROWS: usize = 64;
+            // 32 output pixels per tile: 64 ran ~10 % faster on lavapipe, but its unrolled tile
+            // (512 live floats a lane) took LLVM 21 s to compile against 5 s (the cold first frame).
+            const ROWS: usize = 32;
             return Step::new(
                 ctx,
                 label,

@@ -38,7 +38,7 @@ pub struct Epilogue {
     /// FusionModule's conv, whose input maps come in two buffers).
     pub accumulate_first: bool,
     /// The bias is per row of C, not per column: C [out, area] is a 1x1 conv's channel-first
-    /// output, `bias` [m] (a multiple of 4 long).
+    /// output, `bias` `[m]` (a multiple of 4 long).
     pub row_bias: bool,
 }
 
@@ -206,13 +206,14 @@ pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 
     }
 }
 
-/// Rows of C per subgroup workgroup: 64 (measured on lavapipe: ~10 % faster than 32, 128 slower),
-/// or M rounded up to a power of two for a product with fewer.
+/// Rows of C per subgroup workgroup: 32, or M rounded up to a power of two for a product with
+/// fewer. 64 measured ~10 % faster on lavapipe, but its unrolled tile took LLVM 14 s to compile
+/// against 4 s (the cold first frame; ../shared/notes: 32 rows give 44-50 GFLOP/s).
 fn subgroup_rows(m: usize) -> usize {
-    m.clamp(1, 64).next_power_of_two()
+    m.clamp(1, 32).next_power_of_two()
 }
 
-/// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` [n] is bound always and read
+/// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` `[n]` is bound always and read
 /// only when the epilogue asks for it.
 #[allow(clippy::too_many_arguments)]
 pub fn gemm(

@@ -14,7 +14,7 @@ struct Params {
     _pad: u32,
 }
 
-/// `prob` [classes, area] and the class `map` [area] (u32 per cell) of the head whose logits are
+/// `prob` [classes, area] and the class `map` `[area]` (u32 per cell) of the head whose logits are
 /// channels `start .. start + classes` of `logits` [_, area]; classes <= 255.
 #[allow(clippy::too_many_arguments)]
 pub fn segmentation(

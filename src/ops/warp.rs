@@ -66,7 +66,7 @@ pub fn warp(
     )
 }
 
-/// `mask` [L, H, W] = cav[l] where slot l's nearest-warped map of ones covers the cell.
+/// `mask` [L, H, W] = `cav[l]` where slot l's nearest-warped map of ones covers the cell.
 #[allow(clippy::too_many_arguments)]
 pub fn roi_mask(
     ctx: &GpuContext,

@@ -441,7 +441,16 @@ fn an_unknown_adapter_is_a_clear_error() {
         err.contains("no GPU adapter found named like 'no-such-adapter-xyz'"),
         "{err}"
     );
-    assert!(err.contains("mesa-vulkan-drivers"), "{err}");
+    assert!(err.contains("Name one of the adapters listed"), "{err}");
+    // Asking for a hardware GPU where only the software adapter exists points to it, rather
+    // than to installing what is already there.
+    if let Err(e) = cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Gpu) {
+        let err = e.to_string();
+        assert!(
+            err.contains("--adapter software") && !err.contains("apt-get"),
+            "{err}"
+        );
+    }
 }
 
 #[test]

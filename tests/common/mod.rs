@@ -17,6 +17,31 @@ pub fn repo(p: &str) -> std::path::PathBuf {
     std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
 }
 
+/// Run the command-line tool with `args`.
+pub fn infer(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .args(args)
+        .output()
+        .expect("the binary runs")
+}
+
+/// A fresh path under the temporary folder (nothing there yet).
+pub fn temp_dir(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("cobevmoe-test-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    let _ = std::fs::remove_file(&d);
+    d
+}
+
+/// A command's standard output and error together.
+pub fn text(o: &std::process::Output) -> String {
+    format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    )
+}
+
 /// A file of `tests/golden/` (written by `tools/regenerate.py`).
 pub fn golden(name: &str) -> std::path::PathBuf {
     repo("tests/golden").join(name)
