@@ -1,7 +1,7 @@
 // 3x3 convolutions, stride 1, padding 1 (zeros, or the mode in flags bits 4-5), for a batch of
 // weight sets in one dispatch:
 // out[k, o, p] = bias[o] + sum_{i, ky, kx} in[i, p + (ky-1, kx-1)] W_k[i, ky, kx, o]
-//                (+ in[o, p] when residual), then ReLU when asked.
+//                then ReLU when asked, then + in[o, p] when residual (F_res = F_c + conv).
 // Serves the DMoE experts (one weight set per expert, generated per frame) and the decoder and
 // heads (one fixed set, BatchNorm folded in at load).
 // With UPSAMPLE the input is the half-size map and the conv is of its nearest x2 upsampling,

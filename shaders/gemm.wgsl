@@ -3,8 +3,8 @@
 //
 // Register-blocked tiling: each invocation owns a 4-row x 8-column block of C in registers and
 // walks K four at a time, so every loaded vec4 of A feeds 8 FMAs and every vec4 of B feeds 16.
-// No shared memory: it works on every adapter (the subgroup and shared-memory variants are
-// chosen per adapter elsewhere). B is read as vec4.
+// No shared memory and no subgroups: it works on every adapter (gemm_subgroup.wgsl is the
+// software adapter's variant, chosen in ops::gemm). B is read as vec4.
 // K and N are multiples of 4; M is arbitrary.
 {{ENABLE_F16}}
 

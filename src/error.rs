@@ -41,6 +41,10 @@ pub enum Error {
     #[error("input: {0}")]
     Input(String),
 
+    /// An output could not be made (a picture that does not encode).
+    #[error("output: {0}")]
+    Output(String),
+
     #[error("{path}: {source}")]
     Io {
         path: String,

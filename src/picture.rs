@@ -36,10 +36,7 @@ impl Image {
         let mut enc = png::Encoder::new(&mut out, self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
-        let fail = |e: png::EncodingError| Error::Gpu {
-            what: "writing a PNG".into(),
-            reason: e.to_string(),
-        };
+        let fail = |e: png::EncodingError| Error::Output(format!("encoding a PNG: {e}"));
         let mut w = enc.write_header().map_err(fail)?;
         w.write_image_data(&self.rgb).map_err(fail)?;
         w.finish().map_err(fail)?;

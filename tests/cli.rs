@@ -180,3 +180,17 @@ fn no_adapter_at_all_exits_1_and_says_how_to_install_one() {
         text(&o)
     );
 }
+
+#[test]
+fn no_loader_warning_without_a_runtime_dir() {
+    // Mesa's loader warns on every device open without XDG_RUNTIME_DIR; the tool gives itself
+    // a private one, so a new user's first run prints no "error:" line that is not an error.
+    let o = Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .args(["--info"])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
+}

@@ -72,6 +72,37 @@ pub struct GpuContext {
     uncaptured: Arc<Mutex<Vec<String>>>,
 }
 
+/// Mesa's Vulkan loader prints "error: XDG_RUNTIME_DIR is invalid or not set in the
+/// environment" on every device open without one, which a new user reads as a failure. Give the
+/// process a private one (mode 700 under the temporary folder, one per user) when none is set. Once, before
+/// the first instance: the variable is set while no other thread of ours reads the environment.
+fn ensure_runtime_dir() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_some_and(|v| !v.is_empty()) {
+            return;
+        }
+        // One folder per user, reused by every run (not one left behind per process).
+        #[cfg(unix)]
+        let owner = {
+            use std::os::unix::fs::MetadataExt;
+            std::fs::metadata("/proc/self").map_or(std::process::id(), |m| m.uid())
+        };
+        #[cfg(not(unix))]
+        let owner = std::process::id();
+        let dir = std::env::temp_dir().join(format!("cobevmoe-runtime-{owner}"));
+        if std::fs::create_dir_all(&dir).is_err() {
+            return;
+        }
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+        }
+        std::env::set_var("XDG_RUNTIME_DIR", &dir);
+    });
+}
+
 fn device_type_rank(t: wgpu::DeviceType) -> u32 {
     match t {
         wgpu::DeviceType::DiscreteGpu => 0,
@@ -96,6 +127,7 @@ impl GpuContext {
     }
 
     pub fn with_options(options: ContextOptions) -> Result<Self> {
+        ensure_runtime_dir();
         let mut choice = options.adapter.clone();
         if choice == AdapterChoice::Auto {
             if let Ok(value) = std::env::var(ADAPTER_ENV) {

@@ -1,7 +1,8 @@
 //! The decoder and segmentation heads (REFERENCE.md section 5): per stage
 //! conv3x3 -> BN -> ReLU -> nearest x2 -> conv3x3 -> BN -> ReLU, then a 3x3 conv per head,
-//! softmax and argmax. BatchNorms are folded into the convs at load, the upsample into the
-//! second conv's input read, and both heads into one conv over their stacked output channels.
+//! softmax and argmax. BatchNorms are folded into the convs at load; the conv of the upsampled
+//! map runs as four 2x2 sub-pixel convs of the stage's map (`ops::conv::subpixel_layout`, the
+//! upsampled map is never stored); both heads are one conv over their stacked output channels.
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
@@ -290,7 +291,8 @@ impl DecoderGpu {
             Ok(())
         };
         for (s, pair) in w.convs.chunks(2).enumerate() {
-            // conv, BN, ReLU at the stage's input size, then (upsample fused) conv, BN, ReLU at twice it.
+            // conv, BN, ReLU at the stage's input size, then the conv of its x2 upsampling (four
+            // sub-pixel 2x2 convs of the map), BN, ReLU at twice it.
             conv_step(
                 format!("decoder.stage{s}.conv0"),
                 &pair[0],
