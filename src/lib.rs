@@ -11,7 +11,9 @@ pub mod model;
 pub mod ops;
 pub mod output;
 pub mod picture;
+pub mod pose;
 pub mod scene;
+pub mod tensor;
 pub mod tensor_file;
 
 pub use engine::{check_scene, Engine, Frame, Iou, RunOptions, Segmentation};

@@ -8,8 +8,7 @@ use nalgebra::Matrix4;
 use safetensors::{Dtype, SafeTensorError, SafeTensors};
 
 use crate::error::{Error, Result};
-use crate::model::geometry::{agent_to_ego, rigidity_error, MAX_METRES};
-use crate::model::ModelConfig;
+use crate::pose::{agent_to_ego, rigidity_error, MAX_METRES};
 
 pub const FORMAT_TAG: &str = "cobevmoe-scene";
 pub const FORMAT_VERSION: &str = "1";
@@ -224,17 +223,13 @@ impl Scene {
         Ok(scene)
     }
 
-    /// Check the scene against the model: shapes, agent count, finite values, rigid motions.
-    pub fn validate(&self, config: &ModelConfig) -> Result<()> {
+    /// Everything about the scene that holds whatever the model: agents, finite and bounded
+    /// features, ground-truth classes, placements. `model::geometry::plan_frame` adds the
+    /// checks against the model.
+    pub fn check(&self) -> Result<()> {
         let [n, c, h, w] = self.shape;
         if n == 0 {
             return Err(bad("the scene has no agents (agent 0 must be the ego)"));
-        }
-        let (mc, mh, mw) = (config.channels(), config.height(), config.width());
-        if [c, h, w] != [mc, mh, mw] {
-            return Err(bad(format!(
-                "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
-            )));
         }
         if let Some(i) = self.features.iter().position(|v| !v.is_finite()) {
             return Err(bad(format!(

@@ -5,6 +5,10 @@ use nalgebra::{Matrix3, Matrix4};
 
 use crate::error::Result;
 use crate::model::ModelConfig;
+pub use crate::ops::warp::SamplingMap;
+pub use crate::pose::{
+    agent_to_ego, pose_matrix, rigidity_error, tilt_degrees, MAX_METRES, MAX_TILT_DEGREES,
+};
 use crate::scene::Scene;
 
 /// The host's part of a frame: which agent goes in which slot, and each slot's sampling maps
@@ -18,7 +22,14 @@ pub struct FramePlan {
 }
 
 pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
-    scene.validate(config)?;
+    scene.check()?;
+    let [n, c, h, w] = scene.shape;
+    let (mc, mh, mw) = (config.channels(), config.height(), config.width());
+    if [c, h, w] != [mc, mh, mw] {
+        return Err(crate::Error::Scene(format!(
+            "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
+        )));
+    }
     let (l, h, w) = (config.slots(), config.height(), config.width());
     let cell = config.metres_per_cell()?;
     let transforms = scene.transforms();
@@ -44,34 +55,6 @@ pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     Ok(plan)
 }
 
-/// Agent -> world for a pose `[x, y, z, roll, yaw, pitch]` (metres, degrees, CARLA frame).
-pub fn pose_matrix(pose: &[f64; 6]) -> Matrix4<f64> {
-    let [x, y, z, roll, yaw, pitch] = *pose;
-    let (sr, cr) = roll.to_radians().sin_cos();
-    let (sy, cy) = yaw.to_radians().sin_cos();
-    let (sp, cp) = pitch.to_radians().sin_cos();
-    #[rustfmt::skip]
-    let m = Matrix4::new(
-        cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr, x,
-        sy * cp, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr, y,
-        sp,      -cp * sr,                cp * cr,                 z,
-        0.0,     0.0,                     0.0,                     1.0,
-    );
-    m
-}
-
-/// `T_i = inv(M(ego)) M(agent_i)` for every agent; the ego's pose is `poses[0]`.
-pub fn agent_to_ego(poses: &[[f64; 6]]) -> Vec<Matrix4<f64>> {
-    let ego = pose_matrix(&poses[0]);
-    // A rigid transform's inverse is exact from its parts: R^T and -R^T t.
-    let r = ego.fixed_view::<3, 3>(0, 0).transpose();
-    let t = -(r * ego.fixed_view::<3, 1>(0, 3));
-    let mut ego_inv = Matrix4::identity();
-    ego_inv.fixed_view_mut::<3, 3>(0, 0).copy_from(&r);
-    ego_inv.fixed_view_mut::<3, 1>(0, 3).copy_from(&t);
-    poses.iter().map(|p| ego_inv * pose_matrix(p)).collect()
-}
-
 /// Why an agent of the scene got no slot.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum DropReason {
@@ -83,10 +66,6 @@ pub enum DropReason {
     /// map seen that steeply has no meaningful footprint in the ego's (degrees).
     Tilted { degrees: f64 },
 }
-
-/// The largest angle between an agent's up axis and the ego's for which its BEV map is warped
-/// in: road grades stay far below it, a vehicle on its side (90 degrees) is past it.
-pub const MAX_TILT_DEGREES: f64 = 30.0;
 
 impl std::fmt::Display for DropReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -105,11 +84,6 @@ impl std::fmt::Display for DropReason {
             ),
         }
     }
-}
-
-/// The angle between an agent's up axis and the ego's, from its agent -> ego transform.
-pub fn tilt_degrees(t: &Matrix4<f64>) -> f64 {
-    t[(2, 2)].clamp(-1.0, 1.0).acos().to_degrees()
 }
 
 /// Which agents fill the slots: the ego, then those within range and not tilted past
@@ -180,10 +154,6 @@ pub fn sttf_affine(
     )
 }
 
-/// Where the warp kernels sample: destination (row, col) -> source (row, col) in the plain
-/// [H, W] map, as `[[a, b, c], [d, e, f]]` applied to (row, col, 1).
-pub type SamplingMap = [[f64; 3]; 2];
-
 /// The bilinear feature warp of CoBEVT, which works in a transposed and flipped frame: view the
 /// map as (W, H), reverse the last axis, warp with A built for that frame, undo both. Folded
 /// here into one map on the plain frame, so the kernel needs no transposes.
@@ -228,36 +198,3 @@ pub fn roi_sampling(
 fn affine_inverse(a: &Matrix3<f64>) -> Matrix3<f64> {
     a.try_inverse().unwrap_or_else(Matrix3::zeros)
 }
-
-/// Why a transform is not a rigid motion, if it is not (tolerances fit f32 storage).
-pub fn rigidity_error(t: &Matrix4<f64>) -> Option<String> {
-    if t.iter().any(|v| !v.is_finite()) {
-        return Some("holds NaN or infinite values".into());
-    }
-    let bottom = [t[(3, 0)], t[(3, 1)], t[(3, 2)], t[(3, 3)]];
-    if bottom
-        .iter()
-        .zip([0.0, 0.0, 0.0, 1.0])
-        .any(|(v, w)| (v - w).abs() > 1e-6)
-    {
-        return Some(format!("last row is {bottom:?}, not [0, 0, 0, 1]"));
-    }
-    let r = t.fixed_view::<3, 3>(0, 0);
-    let err = (r.transpose() * r - Matrix3::identity()).abs().max();
-    if err > 1e-3 {
-        return Some(format!(
-            "rotation part is not orthonormal (|R^T R - I| = {err:.2e})"
-        ));
-    }
-    if r.determinant() < 0.0 {
-        return Some("rotation part is a reflection (determinant -1)".into());
-    }
-    let shift = t[(0, 3)].hypot(t[(1, 3)]).hypot(t[(2, 3)]);
-    if shift > MAX_METRES {
-        return Some(format!("translation of {shift:.3e} m is beyond any scene"));
-    }
-    None
-}
-
-/// Coordinates beyond this many metres are rejected as corrupt rather than dropped as far away.
-pub const MAX_METRES: f64 = 1.0e6;

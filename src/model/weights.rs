@@ -8,64 +8,7 @@ use safetensors::{Dtype, SafeTensors};
 
 use super::config::ModelConfig;
 use crate::error::{Error, Result};
-
-#[derive(Clone, Debug)]
-pub enum TensorData {
-    F32(Vec<f32>),
-    /// f16 bit patterns, kept as stored so they can go to the GPU unchanged.
-    F16(Vec<u16>),
-    I64(Vec<i64>),
-}
-
-#[derive(Clone, Debug)]
-pub struct HostTensor {
-    pub shape: Vec<usize>,
-    pub data: TensorData,
-}
-
-/// A (out, in) linear weight as PyTorch stores it, in its file dtype.
-#[derive(Clone, Debug)]
-pub struct Matrix {
-    pub out_dim: usize,
-    pub in_dim: usize,
-    pub data: TensorData,
-}
-
-impl TensorData {
-    /// The values widened to f32 (exact for f16).
-    pub fn to_f32(&self) -> Vec<f32> {
-        match self {
-            TensorData::F32(v) => v.clone(),
-            TensorData::F16(v) => v
-                .iter()
-                .map(|&b| half::f16::from_bits(b).to_f32())
-                .collect(),
-            TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
-        }
-    }
-}
-
-impl Matrix {
-    /// The values widened to f32 (exact for f16): what the CPU reference computes with.
-    pub fn to_f32(&self) -> Vec<f32> {
-        self.data.to_f32()
-    }
-
-    /// Output rows `range` of this layer: a linear layer of its own (q or k, v of to_qkv).
-    pub fn rows(&self, range: std::ops::Range<usize>) -> Matrix {
-        let span = range.start * self.in_dim..range.end * self.in_dim;
-        let data = match &self.data {
-            TensorData::F32(v) => TensorData::F32(v[span].to_vec()),
-            TensorData::F16(v) => TensorData::F16(v[span].to_vec()),
-            TensorData::I64(v) => TensorData::I64(v[span].to_vec()),
-        };
-        Matrix {
-            out_dim: range.len(),
-            in_dim: self.in_dim,
-            data,
-        }
-    }
-}
+pub use crate::tensor::{HostTensor, Matrix, TensorData};
 
 /// The largest weights file read: 8 GiB (the full model in f16 is 48 MB).
 pub const MAX_WEIGHTS_BYTES: u64 = 8 << 30;

@@ -92,9 +92,9 @@ impl GemmWeight {
     /// (exactly) to f32 on adapters where f32 weights multiply faster: on lavapipe the GEMMs are
     /// bound by arithmetic, not by weight bytes, and the f16 conversion costs (measured: qkv
     /// 5120 x 128 x 384 at 42 GFLOP/s with f32 weights, 39 with f16).
-    pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::model::Matrix) -> Self {
+    pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::tensor::Matrix) -> Self {
         match &m.data {
-            crate::model::TensorData::F16(bits) if ctx.fast_subgroup_size().is_none() => {
+            crate::tensor::TensorData::F16(bits) if ctx.fast_subgroup_size().is_none() => {
                 Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim)
             }
             _ => Self::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
@@ -107,12 +107,12 @@ impl GemmWeight {
     pub fn from_kn(
         ctx: &GpuContext,
         label: &str,
-        data: &crate::model::TensorData,
+        data: &crate::tensor::TensorData,
         k: usize,
         n: usize,
     ) -> Self {
         match data {
-            crate::model::TensorData::F16(bits) => Self::f16_kn(ctx, label, bits, k, n),
+            crate::tensor::TensorData::F16(bits) => Self::f16_kn(ctx, label, bits, k, n),
             other => Self::f32_kn(ctx, label, &other.to_f32(), k, n),
         }
     }
@@ -139,7 +139,7 @@ impl GemmWeight {
 
     fn f16_kn(ctx: &GpuContext, label: &str, kn: &[u16], k: usize, n: usize) -> Self {
         if !ctx.has_f16() {
-            let wide = crate::model::TensorData::F16(kn.to_vec()).to_f32();
+            let wide = crate::tensor::TensorData::F16(kn.to_vec()).to_f32();
             return Self::f32_kn(ctx, label, &wide, k, n);
         }
         GemmWeight {

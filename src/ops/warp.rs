@@ -3,7 +3,6 @@
 use bytemuck::{Pod, Zeroable};
 
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::model::geometry::SamplingMap;
 use crate::Result;
 
 #[repr(C)]
@@ -14,6 +13,10 @@ struct Params {
     c: u32,
     d: u32,
 }
+
+/// Where the warp kernels sample: destination (row, col) -> source (row, col) in the plain
+/// [H, W] map, as `[[a, b, c], [d, e, f]]` applied to (row, col, 1).
+pub type SamplingMap = [[f64; 3]; 2];
 
 /// The per-slot sampling maps as the kernels read them: two vec4 per slot.
 pub fn pack_maps(maps: &[SamplingMap]) -> Vec<[f32; 4]> {
