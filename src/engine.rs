@@ -1,12 +1,12 @@
 //! The engine: built once from a weights file on one GPU context, then run frame after frame.
 //! Every buffer, pipeline and bind group is made in `Engine::new`; a frame is a few uploads, one
-//! command submission and one readback of what was asked for.
+//! command submission and one readback of what was asked for (a typed `gpu::ReadPlan`).
 
 use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, StageTimer, Step};
+use crate::gpu::{GpuContext, ReadPlan, Schedule, StageTimer, Step};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
@@ -192,16 +192,23 @@ impl Engine {
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
         // Room for every output a frame can ask for, all at once.
-        let mut readable: Vec<&wgpu::Buffer> = vec![&f_c, &warped, &mask, &decoder.logits];
-        readable.push(comoe.as_ref().map_or(&f_c, |d| &d.fused));
+        let mut everything = ReadPlan::new();
+        for b in [&f_c, &warped, &mask, &decoder.logits, fused_buffer] {
+            everything.add(b);
+        }
         if let Some(d) = &comoe {
-            readable.extend([&d.gate, &d.se_weights, &d.f_res, &d.experts]);
+            for b in [&d.gate, &d.se_weights, &d.f_res, &d.experts] {
+                everything.add(b);
+            }
         }
-        readable.extend(decoder.heads.iter().flat_map(|h| [&h.prob, &h.map]));
+        for h in &decoder.heads {
+            everything.add(&h.prob);
+            everything.add(&h.map);
+        }
         if let Some(t) = &timer {
-            readable.push(&t.resolved);
+            everything.add(&t.resolved);
         }
-        let readback_bytes: u64 = readable.iter().map(|b| b.size()).sum();
+        let readback_bytes = everything.bytes();
         let readback = ctx.staging("frame.readback", readback_bytes);
         ctx.take_errors("building the engine")?;
         Ok(Engine {
@@ -278,53 +285,48 @@ impl Engine {
             t.resolve(&mut encoder);
         }
         // Read back only what was asked for, in one copy list after the pass.
-        let fused_buffer = self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused);
-        let mut wanted = vec![fused_buffer];
-        let want_f_c = options.dump || options.diagnostics;
-        if want_f_c {
-            wanted.push(&self.f_c);
-        }
-        if options.dump {
-            wanted.extend([&self.warped, &self.mask]);
-        }
-        if let Some(d) = &self.comoe {
-            wanted.extend([&d.gate, &d.se_weights]);
-            if options.dump {
-                wanted.push(&d.f_res);
-            }
-            if options.diagnostics {
-                wanted.push(&d.experts);
-            }
-        }
-        for h in &self.decoder.heads {
-            wanted.push(&h.map);
-            if options.probabilities {
-                wanted.push(&h.prob);
-            }
-        }
-        if options.dump {
-            wanted.push(&self.decoder.logits);
-        }
-        if let Some(t) = &self.timer {
-            wanted.push(&t.resolved);
-        }
-        let mut parts = self.read_back(encoder, &wanted)?.into_iter();
-        let mut next = || parts.next().expect("one readback per buffer");
-        let fused = floats(&next());
-        let f_c = want_f_c.then(|| floats(&next()));
-        let (warped, roi_mask) = if options.dump {
-            (Some(floats(&next())), Some(floats(&next())))
-        } else {
-            (None, None)
-        };
-        let (gate, se_weights, f_res, experts) = match &self.comoe {
-            Some(_) => {
-                let gate = floats(&next());
-                let mut se = floats(&next());
-                se.truncate(self.config.slots() + 1);
-                let f_res = options.dump.then(|| floats(&next()));
-                let experts = options.diagnostics.then(|| floats(&next()));
-                (Some(gate), Some(se), f_res, experts)
+        let dump = options.dump;
+        let mut plan_out = ReadPlan::new();
+        let fused_h = plan_out.add(self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused));
+        let f_c_h = plan_out.add_if(dump || options.diagnostics, &self.f_c);
+        let warped_h = plan_out.add_if(dump, &self.warped);
+        let mask_h = plan_out.add_if(dump, &self.mask);
+        let comoe_h = self.comoe.as_ref().map(|d| {
+            (
+                plan_out.add(&d.gate),
+                plan_out.add(&d.se_weights),
+                plan_out.add_if(dump, &d.f_res),
+                plan_out.add_if(options.diagnostics, &d.experts),
+            )
+        });
+        let heads_h: Vec<_> = self
+            .decoder
+            .heads
+            .iter()
+            .map(|h| {
+                (
+                    plan_out.add(&h.map),
+                    plan_out.add_if(options.probabilities, &h.prob),
+                )
+            })
+            .collect();
+        let logits_h = plan_out.add_if(dump, &self.decoder.logits);
+        let timer_h = self.timer.as_ref().map(|t| plan_out.add(&t.resolved));
+        let back = plan_out.submit(&self.ctx, "frame", encoder, &self.readback)?;
+        let fused = back.f32(fused_h);
+        let f_c = f_c_h.map(|h| back.f32(h));
+        let (warped, roi_mask) = (warped_h.map(|h| back.f32(h)), mask_h.map(|h| back.f32(h)));
+        let slots = self.config.slots();
+        let (gate, se_weights, f_res, experts) = match comoe_h {
+            Some((g, se, f, e)) => {
+                let mut se = back.f32(se);
+                se.truncate(slots + 1);
+                (
+                    Some(back.f32(g)),
+                    Some(se),
+                    f.map(|h| back.f32(h)),
+                    e.map(|h| back.f32(h)),
+                )
             }
             None => (None, None, None, None),
         };
@@ -333,33 +335,31 @@ impl Engine {
             _ => None,
         };
         let size = self.decoder.size;
-        let mut segmentation: Vec<Segmentation> = self
+        let area = size * size;
+        let logits = logits_h.map(|h| back.f32(h));
+        let segmentation: Vec<Segmentation> = self
             .decoder
             .heads
             .iter()
-            .map(|h| Segmentation {
+            .zip(&heads_h)
+            .map(|(h, &(map, prob))| Segmentation {
                 name: h.head.name,
                 classes: h.head.classes,
                 size,
-                map: next().chunks(4).map(|w| w[0]).collect(),
-                prob: options.probabilities.then(|| floats(&next())),
-                logits: None,
+                map: back.bytes(map).chunks(4).map(|w| w[0]).collect(),
+                prob: prob.map(|p| back.f32(p)),
+                logits: logits.as_ref().map(|l| {
+                    let start = h.head.start * area;
+                    l[start..start + h.head.classes * area].to_vec()
+                }),
             })
             .collect();
-        if options.dump {
-            let logits = floats(&next());
-            let area = size * size;
-            for (seg, head) in segmentation.iter_mut().zip(&self.decoder.heads) {
-                let start = head.head.start * area;
-                seg.logits = Some(logits[start..start + head.head.classes * area].to_vec());
-            }
-        }
-        let stage_ms = match &self.timer {
-            Some(t) => {
-                let ms = t.millis(&next());
+        let stage_ms = match (&self.timer, timer_h) {
+            (Some(t), Some(h)) => {
+                let ms = t.millis(back.bytes(h));
                 stages.iter().map(|s| s.0).zip(ms).collect()
             }
-            None => Vec::new(),
+            _ => Vec::new(),
         };
         // Whatever the input, a result holding NaN or infinity is a failure, never an output.
         let probabilities = segmentation.iter().filter_map(|s| s.prob.as_deref());
@@ -393,23 +393,6 @@ impl Engine {
             kept: selection.kept,
             dropped: selection.dropped,
         })
-    }
-
-    /// Copy `buffers` into the staging buffer at the end of `encoder`, submit it, and read
-    /// the copies back, one vector per buffer.
-    fn read_back(
-        &self,
-        mut encoder: wgpu::CommandEncoder,
-        buffers: &[&wgpu::Buffer],
-    ) -> Result<Vec<Vec<u8>>> {
-        let mut offset = 0;
-        for b in buffers {
-            encoder.copy_buffer_to_buffer(b, 0, &self.readback, offset, b.size());
-            offset += b.size();
-        }
-        self.ctx.submit_and_wait("frame", encoder)?;
-        let sizes: Vec<u64> = buffers.iter().map(|b| b.size()).collect();
-        self.ctx.read_staging_parts(&self.readback, &sizes)
     }
 
     /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and
@@ -464,7 +447,11 @@ impl Engine {
         self.to_tokens.record_into(&mut pass);
         self.fusion.schedule.record_into(&mut pass);
         drop(pass);
-        Ok(floats(&self.read_back(encoder, &[&self.f_c])?[0]))
+        let mut plan = ReadPlan::new();
+        let f_c = plan.add(&self.f_c);
+        Ok(plan
+            .submit(&self.ctx, "fusion frame", encoder, &self.readback)?
+            .f32(f_c))
     }
 }
 
@@ -577,8 +564,4 @@ pub fn check_scene(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
         }
     }
     Ok(plan)
-}
-
-fn floats(bytes: &[u8]) -> Vec<f32> {
-    bytemuck::pod_collect_to_vec(bytes)
 }

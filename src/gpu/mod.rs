@@ -1,11 +1,13 @@
 //! Everything that talks to wgpu: adapter choice, the pipeline cache, buffers and the frame schedule.
 
 mod context;
+mod readback;
 mod schedule;
 mod shader;
 mod timer;
 
 pub use context::{AdapterChoice, ContextOptions, GpuContext, ADAPTER_ENV};
+pub use readback::{Handle, ReadPlan, Readback};
 pub use schedule::{Schedule, Step};
 pub use shader::{Defines, ShaderSource};
 pub use timer::StageTimer;

@@ -976,3 +976,24 @@ fn segmentation_softmax_and_argmax_match_reference() {
         assert_eq!(map, want_m, "argmax, classes {start}..{}", start + classes);
     }
 }
+
+#[test]
+fn a_read_plan_returns_each_buffer_by_its_handle() {
+    use cobevmoe::gpu::ReadPlan;
+    let ctx = ctx();
+    let (a, b, c) = (
+        ctx.storage_from("a", &[1.0f32, 2.0]),
+        ctx.storage_from("b", &[3.0f32]),
+        ctx.storage_from("c", &[4.0f32, 5.0, 6.0]),
+    );
+    let mut plan = ReadPlan::new();
+    let hc = plan.add(&c);
+    let skipped = plan.add_if(false, &b);
+    let ha = plan.add(&a);
+    assert!(skipped.is_none());
+    let staging = ctx.staging("staging", plan.bytes());
+    let encoder = ctx.device.create_command_encoder(&Default::default());
+    let back = plan.submit(&ctx, "read plan", encoder, &staging).unwrap();
+    assert_eq!(back.f32(ha), vec![1.0, 2.0]);
+    assert_eq!(back.f32(hc), vec![4.0, 5.0, 6.0]);
+}
