@@ -61,12 +61,38 @@ impl Default for ContextOptions {
     }
 }
 
+/// Which family of kernels this context runs, and how weights are stored for them: chosen once
+/// when the context opens (`GpuContext::profile`, printed by `--info`), never per kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Profile {
+    /// Kernels that need nothing but WGSL compute: any adapter, and every GPU until a GPU tier
+    /// (shared-memory tiling) is added.
+    Portable,
+    /// A software adapter with one fixed subgroup size (lavapipe: 8): one subgroup per
+    /// workgroup, register tiles, operands shared by `subgroupShuffle` (there every storage
+    /// load is a per-lane loop and a shuffle a register move); linear layers' f16 weights are
+    /// widened to f32 at load (faster there, exact).
+    SoftwareSubgroup { size: u32 },
+}
+
+impl std::fmt::Display for Profile {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Profile::Portable => write!(f, "portable"),
+            Profile::SoftwareSubgroup { size } => {
+                write!(f, "software-subgroup (subgroups of {size})")
+            }
+        }
+    }
+}
+
 pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
+    profile: Profile,
     pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
@@ -225,12 +251,25 @@ impl GpuContext {
                 list.push(e.to_string());
             }
         }));
+        let (lo, hi) = (info.subgroup_min_size, info.subgroup_max_size);
+        let software = info.device_type == wgpu::DeviceType::Cpu;
+        let profile = if features.contains(wgpu::Features::SUBGROUP)
+            && software
+            && lo == hi
+            && lo >= 4
+            && 32 % lo == 0
+        {
+            Profile::SoftwareSubgroup { size: lo }
+        } else {
+            Profile::Portable
+        };
         Ok(Self {
             device,
             queue,
             info,
             limits,
             features,
+            profile,
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
         })
@@ -247,9 +286,10 @@ impl GpuContext {
         let l = &self.limits;
         let yes = |b: bool| if b { "yes" } else { "no" };
         format!(
-            "adapter: {}\ndriver: {} {}\nfeatures: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}\n\
+            "adapter: {}\nkernel profile: {}\ndriver: {} {}\nfeatures: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}\n\
              limits: storage binding {} MiB, buffer {} MiB, {} storage buffers per stage, {} invocations per workgroup",
             self.adapter_description(),
+            self.profile,
             self.info.driver,
             self.info.driver_info,
             yes(self.has_f16()),
@@ -279,13 +319,17 @@ impl GpuContext {
         self.features.contains(wgpu::Features::SUBGROUP)
     }
 
-    /// The subgroup size to specialise subgroup kernels for, where those are the fast path: a
-    /// software adapter (where loads are costly and shuffles cheap) with subgroups of one fixed
-    /// size that divides 32. GPUs keep the tiled kernels, which win there.
+    /// The kernel profile chosen at start-up (see [`Profile`]).
+    pub fn profile(&self) -> Profile {
+        self.profile
+    }
+
+    /// The subgroup size of the software-subgroup profile, `None` on the portable one.
     pub fn fast_subgroup_size(&self) -> Option<u32> {
-        let (lo, hi) = (self.info.subgroup_min_size, self.info.subgroup_max_size);
-        let software = self.info.device_type == wgpu::DeviceType::Cpu;
-        (self.has_subgroups() && software && lo == hi && lo >= 4 && 32 % lo == 0).then_some(lo)
+        match self.profile {
+            Profile::SoftwareSubgroup { size } => Some(size),
+            Profile::Portable => None,
+        }
     }
 
     pub fn has_timestamps(&self) -> bool {

@@ -6,7 +6,7 @@ mod schedule;
 mod shader;
 mod timer;
 
-pub use context::{AdapterChoice, ContextOptions, GpuContext, ADAPTER_ENV};
+pub use context::{AdapterChoice, ContextOptions, GpuContext, Profile, ADAPTER_ENV};
 pub use readback::{Handle, ReadPlan, Readback};
 pub use schedule::{Schedule, Step};
 pub use shader::{Defines, ShaderSource};

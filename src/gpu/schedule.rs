@@ -9,6 +9,8 @@ use crate::error::Result;
 /// One dispatch: a pipeline, its bindings (fixed at load) and a grid size.
 pub struct Step {
     pub label: String,
+    /// The shader it runs (`ShaderSource::name`): which kernel variant a profile chose.
+    pub kernel: &'static str,
     pipeline: Arc<wgpu::ComputePipeline>,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
@@ -60,6 +62,7 @@ impl Step {
         }
         Ok(Step {
             label,
+            kernel: source.name,
             pipeline,
             bind_group,
             workgroups,

@@ -16,6 +16,19 @@ fn run(step: cobevmoe::gpu::Step) {
     s.run(&ctx()).unwrap();
 }
 
+/// Run `step` after checking that the context's profile chose the kernel the case is for:
+/// `software` on the software-subgroup profile, `portable` on the portable one.
+fn run_variant(step: cobevmoe::gpu::Step, software: &str, portable: &str) {
+    let want = match ctx().profile() {
+        cobevmoe::gpu::Profile::SoftwareSubgroup { .. } => software,
+        cobevmoe::gpu::Profile::Portable => portable,
+    };
+    assert_eq!(step.kernel, want, "{}: the variant this case is for", step.label);
+    let mut s = Schedule::new();
+    s.push(step);
+    s.run(&ctx()).unwrap();
+}
+
 #[test]
 fn layer_norm_matches_reference() {
     let ctx = ctx();
@@ -35,7 +48,14 @@ fn layer_norm_matches_reference() {
             ctx.storage_from("b", &beta),
         );
         let by = ctx.storage("y", (rows * cols * 4) as u64);
-        run(layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap());
+        // Rows spread over a subgroup where a row is a whole number of vec4s per lane.
+        let spread = cols % 32 == 0;
+        let software = if spread { "layer_norm_subgroup" } else { "layer_norm" };
+        run_variant(
+            layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
+            software,
+            "layer_norm",
+        );
         let got = ctx.read_f32(&by, rows * cols).unwrap();
         assert_close(
             &format!("layer_norm {rows}x{cols}"),
@@ -72,7 +92,14 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
         ctx.storage_from("bias", &bias),
         ctx.storage_from("c", &c0),
     );
-    run(gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap());
+    // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path.
+    let gemv = weight.f16 && m <= 8 && n % 8 == 0 && (k / 4) % 8 == 0;
+    let software = if gemv { "gemv_subgroup" } else { "gemm_subgroup" };
+    run_variant(
+        gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
+        software,
+        "gemm",
+    );
     let got = ctx.read_f32(&bc, m * n).unwrap();
     let want = gemm_ref(
         &a,
@@ -139,9 +166,9 @@ fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
         s.run(&ctx).unwrap();
         let got = ctx.read_f32(&bc, m * stride).unwrap();
         let product = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
-        // Rows past `needed` may be computed too (whole tiles of up to 64 rows), never columns
-        // of another range.
-        let tile_end = needed.next_multiple_of(64).min(m);
+        // Rows past `needed` may be computed too (whole tiles of 32 rows), never columns of
+        // another range.
+        let tile_end = needed.next_multiple_of(32).min(m);
         for row in 0..m {
             for col in 0..stride {
                 let before = c0[row * stride + col];
@@ -286,7 +313,11 @@ fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
     );
     let bo = ctx.storage("out", (rows * c * 4) as u64);
     let all_slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
-    run(attention(&ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap());
+    run_variant(
+        attention(&ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap(),
+        "attention_subgroup",
+        "attention",
+    );
     let got = ctx.read_f32(&bo, rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
     // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
@@ -589,32 +620,38 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     let ctx = ctx();
     let mut r = rng(90);
     // Where subgroups are fast: maps of at most 64 channels and upsampled maps, on grids 4k cells
-    // wide, take the row-strip kernel, other maps with 4k input channels the implicit GEMM (36 out on a 6-wide
-    // grid: one vec4 column per lane over two tiles; 72: two columns per lane, a ragged tile),
-    // the rest (6 in on a 6-wide grid) the direct kernel, which every adapter has. 5 out is
-    // padded to 8, like the segmentation heads.
+    // wide, take the row-strip kernel, other maps with 4k input channels the implicit GEMM (36
+    // out on a 6-wide grid: one vec4 column per lane over two tiles; 72: two columns per lane, a
+    // ragged tile), the rest (6 in on a 6- or 11-wide grid) the direct kernel, which every
+    // adapter has; the last column of the cases says which, and each case checks it ran. 5 out
+    // is padded to 8, like the segmentation heads.
     // Upsampled inputs run as four 2x2 sub-pixel convs, checked here against the plain 3x3 conv
     // of the upsampled map; 18 x 22 gives each parity several pixel tiles, the last one ragged.
-    for (ci, co, upsample, h, w) in [
-        (6, 5, false, 10, 12),
-        (6, 5, true, 10, 12),
-        (8, 5, false, 10, 12),
-        (8, 5, true, 10, 12),
-        (8, 36, true, 10, 12),
-        (12, 72, true, 10, 12),
-        (8, 72, false, 10, 12),
-        (8, 8, true, 18, 22),
-        (6, 12, true, 18, 22),
+    // The last column: the kernel the case is for where subgroups are the fast path (the
+    // portable profile runs conv3x3 for every case).
+    const DIRECT: &str = "conv3x3";
+    const GEMM: &str = "conv3x3_subgroup";
+    const ROWS: &str = "conv3x3_rows";
+    for (ci, co, upsample, h, w, variant) in [
+        (6, 5, false, 10, 12, ROWS),
+        (6, 5, true, 10, 12, DIRECT),
+        (8, 5, false, 10, 12, ROWS),
+        (8, 5, true, 10, 12, GEMM),
+        (8, 36, true, 10, 12, GEMM),
+        (12, 72, true, 10, 12, GEMM),
+        (8, 72, false, 10, 12, GEMM),
+        (8, 8, true, 18, 22, GEMM),
+        (6, 12, true, 18, 22, DIRECT),
         // Grids 4k cells wide and at most 64 channels: the row-strip kernel where subgroups are
         // fast (36 and 40 out: a ragged last block of output channels).
-        (6, 12, true, 12, 16),
-        (8, 36, false, 6, 20),
-        (4, 8, true, 8, 8),
-        (8, 40, true, 10, 24),
+        (6, 12, true, 12, 16, ROWS),
+        (8, 36, false, 6, 20, ROWS),
+        (4, 8, true, 8, 8, ROWS),
+        (8, 40, true, 10, 24, ROWS),
         // Grids 8k wide: two vec4s of a row per lane (upsampled, or at most 8 channels).
-        (8, 20, true, 6, 32),
-        (12, 8, false, 5, 16),
-        (6, 5, false, 7, 24),
+        (8, 20, true, 6, 32, ROWS),
+        (12, 8, false, 5, 16, ROWS),
+        (6, 5, false, 7, 24, ROWS),
     ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
@@ -642,7 +679,11 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
             ctx.storage_from("one", &[1.0f32]),
         );
         let bo = ctx.storage("o", (padded * h * w * 4) as u64);
-        run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap());
+        run_variant(
+            conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap(),
+            variant,
+            DIRECT,
+        );
         let got = ctx.read_f32(&bo, padded * h * w).unwrap();
         let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
         assert_close(
