@@ -49,7 +49,7 @@ fn layer_norm_matches_reference() {
         );
         let by = ctx.storage("y", (rows * cols * 4) as u64);
         // Rows spread over a subgroup where a row is a whole number of vec4s per lane.
-        let spread = cols % 32 == 0;
+        let spread = cols.is_multiple_of(32);
         let software = if spread { "layer_norm_subgroup" } else { "layer_norm" };
         run_variant(
             layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
@@ -93,7 +93,7 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
         ctx.storage_from("c", &c0),
     );
     // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path.
-    let gemv = weight.f16 && m <= 8 && n % 8 == 0 && (k / 4) % 8 == 0;
+    let gemv = weight.f16 && m <= 8 && n.is_multiple_of(8) && (k / 4).is_multiple_of(8);
     let software = if gemv { "gemv_subgroup" } else { "gemm_subgroup" };
     run_variant(
         gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
