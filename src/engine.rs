@@ -552,7 +552,7 @@ impl Engine {
 /// calls it; a batch tool can call it first, before building an engine.
 pub fn check_scene(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     let plan = plan_frame(config, scene)?;
-    let size = config.output_size()?;
+    let size = config.output_size();
     for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
         if let Some(gt) = gt {
             if gt.size != [size, size] {

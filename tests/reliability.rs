@@ -159,15 +159,11 @@ fn absurd_configs_are_rejected_before_any_allocation() {
     assert!(err.contains("bev_shape"), "{err}");
     let mut cfg = serde_json::to_value(&w.config).unwrap();
     cfg["decoder"]["num_layer"] = serde_json::json!(20);
-    let weights = Weights::from_bytes(&{
-        let bytes = std::fs::read(repo("fuzz/micro.safetensors")).unwrap();
-        let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-        let meta = std::collections::HashMap::from([("config".to_string(), cfg.to_string())]);
-        safetensors::serialize(st.tensors(), Some(meta)).unwrap()
-    })
-    .unwrap();
-    let err = ModelWeights::load(&weights).err().unwrap().to_string();
-    assert!(err.contains("num_layer"), "{err}");
+    // The config is validated once, as the file is read: before any tensor is.
+    let err = cobevmoe::model::ModelConfig::from_json(&cfg.to_string())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("num_layer 20"), "{err}");
 }
 
 #[test]

@@ -85,10 +85,54 @@ impl FusionModuleConfig {
     }
 }
 
+/// The spatial transform's arguments (`sttf`): metres per BEV pixel of the camera model's
+/// 256 x 256 output and its downsampling to the fused grid.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SttfConfig {
+    pub resolution: f64,
+    pub downsample_rate: f64,
+    #[serde(default = "yes")]
+    pub use_roi_mask: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// The decoder's arguments (`decoder`, NaiveDecoder).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DecoderConfig {
+    pub input_dim: usize,
+    pub num_layer: usize,
+    /// Channels per stage, shallowest first (the stages run from the last entry to the first).
+    pub num_ch_dec: Vec<usize>,
+}
+
+/// Which segmentation heads are live (`target`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Target {
+    Dynamic,
+    Static,
+    Both,
+}
+
+/// The model's arguments, as the official `model.args` names them (plus `bev_shape`,
+/// `output_class_static` and `com_range`, which the official code takes from elsewhere), every
+/// one typed and validated once, in [`ModelConfig::from_json`].
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelConfig {
     pub max_cav: usize,
     pub fax_fusion: FusionConfig,
+    pub sttf: SttfConfig,
+    pub decoder: DecoderConfig,
+    pub seg_head_dim: usize,
+    pub target: Target,
+    /// Classes of the live head(s); with `target` both, the dynamic head's.
+    pub output_class: usize,
+    /// The static head's classes with `target` both (default: `output_class`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub output_class_static: Option<usize>,
     /// CoBEVMoE's expert fusion; without it (and `fusion_module`) the model is plain CoBEVT.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub comoe: Option<ComoeConfig>,
@@ -100,10 +144,10 @@ pub struct ModelConfig {
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
     /// the camera encoder, which this runtime does not run).
     pub bev_shape: [usize; 2],
-    /// Everything else the file carries (sttf, decoder, heads, ...), kept for
-    /// the stages that read it.
+    /// Arguments of stages this runtime does not run (the camera encoder's, until it does),
+    /// kept as the file has them and never read.
     #[serde(flatten)]
-    pub rest: serde_json::Map<String, serde_json::Value>,
+    pub other: serde_json::Map<String, serde_json::Value>,
 }
 
 impl ModelConfig {
@@ -131,46 +175,31 @@ impl ModelConfig {
     }
 
     /// Metres per BEV cell: `sttf.resolution * sttf.downsample_rate` (0.390625 * 8 for OPV2V).
-    pub fn metres_per_cell(&self) -> Result<f64> {
-        let sttf = self
-            .rest
-            .get("sttf")
-            .ok_or_else(|| Error::Config("no 'sttf' section".into()))?;
-        let num = |k: &str| {
-            sttf.get(k)
-                .and_then(|v| v.as_f64())
-                .ok_or_else(|| Error::Config(format!("sttf.{k} is missing or not a number")))
-        };
-        let cell = num("resolution")? * num("downsample_rate")?;
-        if !(cell.is_finite() && cell > 0.0) {
-            return Err(Error::Config(format!("sttf gives {cell} metres per cell")));
-        }
-        Ok(cell)
+    pub fn metres_per_cell(&self) -> f64 {
+        self.sttf.resolution * self.sttf.downsample_rate
     }
 
     /// Whether the ROI mask is used (else every cell of a real slot counts).
     pub fn use_roi_mask(&self) -> bool {
-        self.rest
-            .get("sttf")
-            .and_then(|s| s.get("use_roi_mask"))
-            .and_then(|v| v.as_bool())
-            .unwrap_or(true)
+        self.sttf.use_roi_mask
     }
 
     /// Side of the square maps the decoder predicts: the BEV grid upsampled `num_layer` times.
-    pub fn output_size(&self) -> Result<usize> {
-        let layers = self
-            .rest
-            .get("decoder")
-            .and_then(|d| d.get("num_layer"))
-            .and_then(|v| v.as_u64())
-            .ok_or_else(|| Error::Config("decoder.num_layer is missing or not a count".into()))?;
-        if layers > 6 {
-            return Err(Error::Config(format!(
-                "decoder.num_layer {layers} is beyond the supported 6"
-            )));
+    pub fn output_size(&self) -> usize {
+        self.height() << self.decoder.num_layer
+    }
+
+    /// The live heads: name and classes, in the order of their stacked logits.
+    pub fn heads_classes(&self) -> Vec<(&'static str, usize)> {
+        let n = self.output_class;
+        match self.target {
+            Target::Dynamic => vec![("dynamic", n)],
+            Target::Static => vec![("static", n)],
+            Target::Both => vec![
+                ("dynamic", n),
+                ("static", self.output_class_static.unwrap_or(n)),
+            ],
         }
-        Ok(self.height() << layers)
     }
 
     /// Communication range in metres (70 when the file does not say).
@@ -249,7 +278,14 @@ impl ModelConfig {
                 map_bytes >> 20
             ));
         }
-        self.metres_per_cell()?;
+        let cell = self.metres_per_cell();
+        if !(cell.is_finite() && cell > 0.0) {
+            return bad(format!(
+                "sttf gives {cell} metres per cell (resolution {} x downsample_rate {})",
+                self.sttf.resolution, self.sttf.downsample_rate
+            ));
+        }
+        self.validate_decoder()?;
         if let Some(r) = self.com_range {
             if !(r.is_finite() && r > 0.0) {
                 return bad(format!(
@@ -260,10 +296,55 @@ impl ModelConfig {
         self.validate_comoe()
     }
 
+    /// The decoder and heads must fit the fused map and each other.
+    fn validate_decoder(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Config(what));
+        let d = &self.decoder;
+        let (layers, ch) = (d.num_layer, &d.num_ch_dec);
+        if layers == 0 || layers > 6 || (self.height().max(self.width()) << layers) > 2048 {
+            return bad(format!(
+                "decoder.num_layer {layers} must be 1..=6 and keep the {}x{} grid within 2048 cells a side",
+                self.height(),
+                self.width()
+            ));
+        }
+        if ch.len() != layers {
+            return bad(format!(
+                "decoder.num_ch_dec has {} entries for num_layer {layers}",
+                ch.len()
+            ));
+        }
+        if ch.iter().any(|&c| c == 0 || c > 4096) {
+            return bad(format!("decoder.num_ch_dec {ch:?} must lie in 1..=4096"));
+        }
+        let fused = self
+            .fusion_module
+            .as_ref()
+            .map_or(self.channels(), |f| f.out_channels);
+        if d.input_dim != fused {
+            return bad(format!(
+                "decoder.input_dim ({}) must equal the fused channels ({fused})",
+                d.input_dim
+            ));
+        }
+        if self.seg_head_dim != ch[0] {
+            return bad(format!(
+                "seg_head_dim ({}) must equal the decoder's last channels ({})",
+                self.seg_head_dim, ch[0]
+            ));
+        }
+        for (name, n) in self.heads_classes() {
+            if n == 0 || n > 255 {
+                return bad(format!("the {name} head's {n} classes must lie in 1..=255"));
+            }
+        }
+        Ok(())
+    }
+
     /// CoMoE and the FusionModule come together, and must fit the maps they fuse.
     fn validate_comoe(&self) -> Result<()> {
         let bad = |what: String| Err(Error::Config(what));
-        if self.rest.contains_key("dmoe") {
+        if self.other.contains_key("dmoe") {
             return bad(DMOE_REPLACED.into());
         }
         let (c, [h, w], l) = (self.channels(), self.bev_shape, self.max_cav);
@@ -363,18 +444,11 @@ impl ModelConfig {
                 f.out_channels
             ));
         }
-        let decoder_in = self
-            .rest
-            .get("decoder")
-            .and_then(|d| d.get("input_dim"))
-            .and_then(|v| v.as_u64());
-        if let Some(d) = decoder_in {
-            if d as usize != f.out_channels {
-                return bad(format!(
-                    "fusion_module.out_channels ({}) must equal decoder.input_dim ({d}): the decoder reads the FusionModule's output",
-                    f.out_channels
-                ));
-            }
+        if f.out_channels != self.decoder.input_dim {
+            return bad(format!(
+                "fusion_module.out_channels ({}) must equal decoder.input_dim ({}): the decoder reads the FusionModule's output",
+                f.out_channels, self.decoder.input_dim
+            ));
         }
         Ok(())
     }
@@ -393,20 +467,23 @@ mod tests {
             "fax_fusion": {"input_dim": 128, "mlp_dim": 256, "agent_size": agent_size,
                            "window_size": window, "dim_head": 32, "depth": 3, "mask": true},
             "com_range": 70.0,
-            "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true}
+            "sttf": {"resolution": 0.390625, "downsample_rate": 8, "use_roi_mask": true},
+            "decoder": {"input_dim": 128, "num_layer": 3, "num_ch_dec": [32, 64, 128]},
+            "seg_head_dim": 32, "target": "both", "output_class": 2, "output_class_static": 3
         })
         .to_string()
     }
 
     #[test]
-    fn the_opv2v_config_reads_and_keeps_other_sections() {
+    fn the_opv2v_config_reads_typed() {
         let c = ModelConfig::from_json(&json(8, 5)).unwrap();
         assert_eq!(
             (c.slots(), c.channels(), c.heads(), c.height()),
             (5, 128, 4, 32)
         );
         assert_eq!(c.com_range(), 70.0);
-        assert!(c.rest.contains_key("sttf"));
+        assert_eq!((c.metres_per_cell(), c.output_size()), (3.125, 256));
+        assert_eq!(c.heads_classes(), vec![("dynamic", 2), ("static", 3)]);
     }
 
     fn with_comoe(edit: impl Fn(&mut serde_json::Value)) -> Result<ModelConfig> {

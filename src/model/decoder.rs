@@ -54,26 +54,6 @@ pub struct DecoderWeights {
     pub head_conv: Conv,
 }
 
-fn usize_list(v: &serde_json::Value, what: &str) -> Result<Vec<usize>> {
-    v.as_array()
-        .and_then(|a| {
-            a.iter()
-                .map(|x| x.as_u64().map(|x| x as usize))
-                .collect::<Option<Vec<_>>>()
-        })
-        .ok_or_else(|| Error::Config(format!("{what} must be a list of integers")))
-}
-
-fn get_usize(cfg: &ModelConfig, path: &[&str]) -> Result<usize> {
-    let mut v = cfg.rest.get(path[0]);
-    for p in &path[1..] {
-        v = v.and_then(|x| x.get(p));
-    }
-    v.and_then(|x| x.as_u64())
-        .map(|x| x as usize)
-        .ok_or_else(|| Error::Config(format!("{} is missing or not an integer", path.join("."))))
-}
-
 /// A conv (and optionally the BatchNorm after it) from the file, folded and laid out.
 fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -> Result<Conv> {
     let mut weight = w.f32(&format!("{conv}.weight"), &[cout, cin, 3, 3])?;
@@ -100,42 +80,10 @@ fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -
 }
 
 impl DecoderWeights {
+    /// The decoder's and heads' tensors; their sizes come from the config, checked there.
     pub fn load(w: &Weights) -> Result<Self> {
         let cfg = &w.config;
-        let dec = cfg
-            .rest
-            .get("decoder")
-            .ok_or_else(|| Error::Config("no 'decoder' section".into()))?;
-        let input_dim = get_usize(cfg, &["decoder", "input_dim"])?;
-        let layers = get_usize(cfg, &["decoder", "num_layer"])?;
-        let ch = usize_list(
-            dec.get("num_ch_dec").unwrap_or(&serde_json::Value::Null),
-            "decoder.num_ch_dec",
-        )?;
-        if layers > 6 || (cfg.height().max(cfg.width()) << layers) > 2048 {
-            return Err(Error::Config(format!(
-                "decoder.num_layer {layers} would upsample {}x{} beyond 2048 cells a side",
-                cfg.height(),
-                cfg.width()
-            )));
-        }
-        if ch.iter().any(|&c| c == 0 || c > 4096) {
-            return Err(Error::Config(format!(
-                "decoder.num_ch_dec {ch:?} must lie in 1..=4096"
-            )));
-        }
-        if ch.len() != layers || layers == 0 {
-            return Err(Error::Config(format!(
-                "decoder.num_ch_dec has {} entries for num_layer {layers}",
-                ch.len()
-            )));
-        }
-        if input_dim != cfg.channels() {
-            return Err(Error::Config(format!(
-                "decoder.input_dim ({input_dim}) must equal the fused channels ({})",
-                cfg.channels()
-            )));
-        }
+        let (input_dim, ch) = (cfg.decoder.input_dim, &cfg.decoder.num_ch_dec);
         // Stages run from the deepest (num_ch_dec[L-1]) to the shallowest (num_ch_dec[0]).
         let mut convs = Vec::new();
         let mut cin = input_dim;
@@ -157,33 +105,8 @@ impl DecoderWeights {
             )?);
             cin = cout;
         }
-        let seg_dim = get_usize(cfg, &["seg_head_dim"])?;
-        if seg_dim != cin {
-            return Err(Error::Config(format!(
-                "seg_head_dim ({seg_dim}) must equal the decoder's last channels ({cin})"
-            )));
-        }
-        let target = cfg
-            .rest
-            .get("target")
-            .and_then(|v| v.as_str())
-            .unwrap_or("dynamic");
-        let classes = get_usize(cfg, &["output_class"])?;
-        let static_classes = if target == "both" {
-            get_usize(cfg, &["output_class_static"]).unwrap_or(classes)
-        } else {
-            classes
-        };
-        let names: Vec<(&'static str, usize)> = match target {
-            "dynamic" => vec![("dynamic", classes)],
-            "static" => vec![("static", classes)],
-            "both" => vec![("dynamic", classes), ("static", static_classes)],
-            other => {
-                return Err(Error::Config(format!(
-                    "target '{other}' is not dynamic, static or both"
-                )))
-            }
-        };
+        let seg_dim = cfg.seg_head_dim;
+        let names = cfg.heads_classes();
         // Stack the live heads' weights into one conv (PyTorch layout, then the kernel's).
         let total: usize = names.iter().map(|n| n.1).sum();
         let (mut weight, mut bias, mut heads) = (Vec::new(), Vec::new(), Vec::new());

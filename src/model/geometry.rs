@@ -31,7 +31,7 @@ pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
         )));
     }
     let (l, h, w) = (config.slots(), config.height(), config.width());
-    let cell = config.metres_per_cell()?;
+    let cell = config.metres_per_cell();
     let transforms = scene.transforms();
     let selection = select_agents(&transforms, config.com_range(), l);
     let mut plan = FramePlan {
