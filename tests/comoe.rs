@@ -212,26 +212,23 @@ fn edited_tiny(
     extra: Vec<(String, Vec<f32>, Vec<usize>)>,
     config: impl Fn(&mut serde_json::Value),
 ) -> Vec<u8> {
-    let bytes = std::fs::read(golden("tiny.safetensors")).unwrap();
-    let st = SafeTensors::deserialize(&bytes).unwrap();
-    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
-    let mut meta = meta.metadata().clone().unwrap();
-    let mut cfg: serde_json::Value = serde_json::from_str(&meta["config"]).unwrap();
-    config(&mut cfg);
-    meta.insert("config".into(), cfg.to_string());
-    let raw: Vec<(String, Vec<u8>, Vec<usize>)> = extra
-        .into_iter()
-        .map(|(n, v, s)| (n, bytemuck::cast_slice(&v).to_vec(), s))
-        .collect();
-    let mut views: Vec<(String, safetensors::tensor::TensorView)> =
-        st.tensors().into_iter().filter(|(n, _)| keep(n)).collect();
-    for (n, b, s) in &raw {
-        views.push((
-            n.clone(),
-            safetensors::tensor::TensorView::new(safetensors::Dtype::F32, s.clone(), b).unwrap(),
+    let (mut tensors, mut meta) =
+        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
+    tensors.retain(|t| keep(&t.0));
+    for (n, v, s) in extra {
+        tensors.push((
+            n,
+            safetensors::Dtype::F32,
+            s,
+            bytemuck::cast_slice(&v).to_vec(),
         ));
     }
-    safetensors::serialize(views, Some(meta)).unwrap()
+    for (_, v) in meta.iter_mut().filter(|(k, _)| k == "config") {
+        let mut cfg: serde_json::Value = serde_json::from_str(v).unwrap();
+        config(&mut cfg);
+        *v = cfg.to_string();
+    }
+    common::write_tensors(tensors, &meta)
 }
 
 #[test]

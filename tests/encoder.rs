@@ -220,11 +220,7 @@ fn files_that_are_not_models_are_rejected() {
         .unwrap()
         .to_string();
     assert!(err.contains("not a safetensors file"), "{err}");
-    let no_config = safetensors::serialize(
-        Vec::<(String, safetensors::tensor::TensorView)>::new(),
-        None,
-    )
-    .unwrap();
+    let no_config = common::write_tensors(Vec::new(), &[]);
     let err = Weights::from_bytes(&no_config).err().unwrap().to_string();
     assert!(err.contains("no 'config'"), "{err}");
     let err = Weights::open("/nonexistent/model.safetensors")

@@ -228,29 +228,21 @@ fn edited_model(
     edit_tensor: Option<(&str, f32)>,
     edit_config: impl Fn(&mut serde_json::Value),
 ) -> Vec<u8> {
-    let bytes = std::fs::read(golden("tiny.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&bytes).unwrap();
-    let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes).unwrap();
-    let mut meta = meta.metadata().clone().unwrap();
-    let mut cfg: serde_json::Value = serde_json::from_str(&meta["config"]).unwrap();
-    edit_config(&mut cfg);
-    meta.insert("config".into(), cfg.to_string());
-    let tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)> = st
-        .tensors()
-        .into_iter()
-        .map(|(n, v)| {
-            let mut data = v.data().to_vec();
-            if let Some((name, value)) = edit_tensor {
-                if n == name {
-                    for c in data.chunks_mut(4) {
-                        c.copy_from_slice(&value.to_le_bytes());
-                    }
-                }
+    let (mut tensors, mut meta) =
+        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
+    if let Some((name, value)) = edit_tensor {
+        for t in tensors.iter_mut().filter(|t| t.0 == name) {
+            for c in t.3.chunks_mut(4) {
+                c.copy_from_slice(&value.to_le_bytes());
             }
-            (n, v.dtype(), v.shape().to_vec(), data)
-        })
-        .collect();
-    cobevmoe::tensor_file::write(tensors, &meta.into_iter().collect())
+        }
+    }
+    for (_, v) in meta.iter_mut().filter(|(k, _)| k == "config") {
+        let mut cfg: serde_json::Value = serde_json::from_str(v).unwrap();
+        edit_config(&mut cfg);
+        *v = cfg.to_string();
+    }
+    common::write_tensors(tensors, &meta)
 }
 
 // 5c. A negative BatchNorm variance.

@@ -132,12 +132,12 @@ fn weights_of_another_config_are_named() {
     // The tiny model's tensors under the full model's config: the first tensor read mismatches.
     let tiny = std::fs::read(repo("tests/golden/tiny.safetensors")).unwrap();
     let full = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
-    let st = safetensors::SafeTensors::deserialize(&tiny).unwrap();
-    let meta = std::collections::HashMap::from([(
+    let (tensors, _) = common::read_tensors(&tiny);
+    let meta = [(
         "config".to_string(),
         serde_json::to_string(&full.config).unwrap(),
-    )]);
-    let relabelled = safetensors::serialize(st.tensors(), Some(meta)).unwrap();
+    )];
+    let relabelled = common::write_tensors(tensors, &meta);
     let err = ModelWeights::load(&Weights::from_bytes(&relabelled).unwrap())
         .err()
         .unwrap()

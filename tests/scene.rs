@@ -151,44 +151,46 @@ fn rot90(map: &[f32], k: usize) -> Vec<f32> {
     m
 }
 
+// The directions below are the official STTF's (the engine matches the PyTorch reference on
+// the golden scenes, rotations and shifts included): a collaborator ahead of the ego (+x) has
+// its map moved up (towards row 0) in the ego's, one at +y to the right (higher columns).
+
 #[test]
-fn whole_cell_shifts_move_the_map_exactly() {
+fn whole_cell_shifts_move_the_map_exactly_and_in_the_pinned_direction() {
     let mut engine = tiny_engine();
-    // 1 and 2 cells (3.125 m each) along x, then along y: four exact shifts, no interpolation.
-    for (x, y) in [(3.125, 0.0), (6.25, 0.0), (0.0, 3.125), (0.0, -6.25)] {
+    // 1 and 2 cells (3.125 m each) along x, then along y: exact shifts, no interpolation.
+    for (x, y, want) in [
+        (3.125, 0.0, (-1, 0)),
+        (6.25, 0.0, (-2, 0)),
+        (0.0, 3.125, (0, 1)),
+        (0.0, -6.25, (0, -2)),
+    ] {
         let scene = scene_with(vec![Matrix4::identity(), yaw_shift(0.0, x, y)], 2);
         let frame = common::run_dumped(&mut engine, &scene);
         let (got, src) = (plane(&frame, 1, 3), source_plane(&scene, 1, 3));
-        let cells = ((x + y) / 3.125) as i64;
-        let hits: Vec<(i64, i64)> = [(cells, 0), (-cells, 0), (0, cells), (0, -cells)]
-            .into_iter()
-            .filter(|&(dr, dc)| shifted(&src, dr, dc) == got)
-            .collect();
-        assert_eq!(
-            hits.len(),
-            1,
-            "a shift of ({x}, {y}) m is not an exact {cells}-cell shift of the map"
+        let (dr, dc) = want;
+        assert!(
+            shifted(&src, dr, dc) == got,
+            "a shift of ({x}, {y}) m must move the map by {dr} rows and {dc} columns"
         );
     }
 }
 
 #[test]
-fn quarter_turns_permute_the_map_exactly() {
+fn quarter_turns_permute_the_map_exactly_and_in_the_pinned_direction() {
     let mut engine = tiny_engine();
-    for yaw in [90.0, -90.0, 180.0] {
+    // (yaw, quarter turns of `rot90`, then the shift): the centre of rotation is (W/2, H/2) =
+    // (8, 8), not the map's middle (7.5, 7.5), so a quarter turn also shifts by one cell.
+    for (yaw, k, dr, dc) in [(90.0, 3, -1, 0), (-90.0, 1, 0, 1), (180.0, 2, -1, 1)] {
         let scene = scene_with(vec![Matrix4::identity(), yaw_shift(yaw, 0.0, 0.0)], 3);
         let frame = common::run_dumped(&mut engine, &scene);
         let (got, src) = (plane(&frame, 1, 5), source_plane(&scene, 1, 5));
-        // The centre of rotation is (W/2, H/2) = (8, 8), not the map's middle (7.5, 7.5), so a
-        // quarter turn is a rotation of the array plus a shift of at most one cell.
-        let exact = (1..4).any(|k| {
-            let rotated = rot90(&src, k);
-            (-1..=1).any(|dr| (-1..=1).any(|dc| shifted(&rotated, dr, dc) == got))
-        });
         assert!(
-            exact,
-            "a {yaw} degree turn is not an exact permutation of the map"
+            shifted(&rot90(&src, k), dr, dc) == got,
+            "a {yaw} degree turn must be {k} quarter turns then a ({dr}, {dc}) shift"
         );
+        // And not the opposite turn.
+        assert!(shifted(&rot90(&src, 4 - k), dr, dc) != got || k == 2);
     }
 }
 
@@ -297,20 +299,11 @@ fn valid_tensors() -> Tensors {
 }
 
 fn write(tensors: &Tensors, meta: &[(&str, &str)]) -> Vec<u8> {
-    let views: Vec<_> = tensors
-        .iter()
-        .map(|(n, d, s, b)| {
-            (
-                n.clone(),
-                safetensors::tensor::TensorView::new(*d, s.clone(), b).unwrap(),
-            )
-        })
-        .collect();
-    let meta = meta
+    let meta: Vec<(String, String)> = meta
         .iter()
         .map(|(k, v)| (k.to_string(), v.to_string()))
         .collect();
-    safetensors::serialize(views, Some(meta)).unwrap()
+    common::write_tensors(tensors.clone(), &meta)
 }
 
 const META: &[(&str, &str)] = &[("format", "cobevmoe-scene"), ("version", "1")];

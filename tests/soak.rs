@@ -36,14 +36,12 @@ fn tiny_scene(r: &mut rand::rngs::SmallRng, agents: usize) -> Scene {
     .unwrap()
 }
 
-fn rss_kib() -> u64 {
-    let statm = std::fs::read_to_string("/proc/self/statm").unwrap_or_default();
-    statm
-        .split_whitespace()
-        .nth(1)
-        .and_then(|p| p.parse::<u64>().ok())
-        .unwrap_or(0)
-        * 4
+/// This process's resident memory in KiB, from /proc (Linux). Where /proc is missing the
+/// memory check cannot be made: that is said, never passed silently.
+fn rss_kib() -> Option<u64> {
+    let statm = std::fs::read_to_string("/proc/self/statm").ok()?;
+    let pages: u64 = statm.split_whitespace().nth(1)?.parse().ok()?;
+    Some(pages * 4)
 }
 
 fn soak(frames: usize) {
@@ -83,13 +81,16 @@ fn soak(frames: usize) {
     let (buffers1, bytes1) = ctx.buffer_usage();
     let rss1 = rss_kib();
     eprintln!(
-        "soak: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0} -> {rss1} KiB"
+        "soak: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0:?} -> {rss1:?} KiB"
     );
     assert_eq!((buffers0, bytes0), (buffers1, bytes1), "GPU buffers grew");
-    assert!(
-        rss1 <= rss0 + 16 * 1024,
-        "host memory grew from {rss0} to {rss1} KiB"
-    );
+    match (rss0, rss1) {
+        (Some(a), Some(b)) => assert!(b <= a + 16 * 1024, "host memory grew from {a} to {b} KiB"),
+        _ if cfg!(target_os = "linux") => {
+            panic!("no /proc/self/statm: the memory check cannot run")
+        }
+        _ => eprintln!("soak: host memory not checked (no /proc on this system)"),
+    }
 }
 
 #[test]

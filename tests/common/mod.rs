@@ -2,7 +2,6 @@
 //! seeded random data, tolerance checks and a writer of random-weight model files.
 #![allow(dead_code)]
 
-use std::collections::HashMap;
 use std::sync::{Arc, OnceLock};
 
 use cobevmoe::model::swap_fusion::tensor_specs;
@@ -287,17 +286,39 @@ pub fn random_model_with(
     );
     float("seg_head.dynamic_head.bias".into(), vec![2], -0.1, 0.1);
     edit(&mut tensors);
-    let views: Vec<(String, safetensors::tensor::TensorView)> = tensors
-        .iter()
-        .map(|(name, dtype, shape, bytes)| {
-            (
-                name.clone(),
-                safetensors::tensor::TensorView::new(*dtype, shape.clone(), bytes).unwrap(),
-            )
-        })
+    let meta = [("config".to_string(), serde_json::to_string(config).unwrap())];
+    write_tensors(tensors, &meta)
+}
+
+/// A safetensors file's bytes: the one writer of the tests (the runtime's own, deterministic).
+pub fn write_tensors(
+    tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
+    meta: &[(String, String)],
+) -> Vec<u8> {
+    cobevmoe::tensor_file::write(tensors, &meta.iter().cloned().collect())
+}
+
+/// The tensors and metadata of a safetensors file, owned, for tests that edit a file.
+pub fn read_tensors(
+    bytes: &[u8],
+) -> (
+    Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
+    Vec<(String, String)>,
+) {
+    let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
+    let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
+    let tensors = st
+        .tensors()
+        .into_iter()
+        .map(|(n, v)| (n, v.dtype(), v.shape().to_vec(), v.data().to_vec()))
         .collect();
-    let meta = HashMap::from([("config".to_string(), serde_json::to_string(config).unwrap())]);
-    safetensors::serialize(views, Some(meta)).unwrap()
+    let meta = meta
+        .metadata()
+        .clone()
+        .unwrap_or_default()
+        .into_iter()
+        .collect();
+    (tensors, meta)
 }
 
 pub fn random_model(config: &ModelConfig, seed: u64, storage: Storage) -> Vec<u8> {
