@@ -290,21 +290,16 @@ pub fn random_model_with(
     write_tensors(tensors, &meta)
 }
 
+/// A tensor to write or read back: name, dtype, shape, little-endian bytes.
+pub type Tensor = cobevmoe::tensor_file::Tensor;
+
 /// A safetensors file's bytes: the one writer of the tests (the runtime's own, deterministic).
-pub fn write_tensors(
-    tensors: Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
-    meta: &[(String, String)],
-) -> Vec<u8> {
+pub fn write_tensors(tensors: Vec<Tensor>, meta: &[(String, String)]) -> Vec<u8> {
     cobevmoe::tensor_file::write(tensors, &meta.iter().cloned().collect())
 }
 
 /// The tensors and metadata of a safetensors file, owned, for tests that edit a file.
-pub fn read_tensors(
-    bytes: &[u8],
-) -> (
-    Vec<(String, safetensors::Dtype, Vec<usize>, Vec<u8>)>,
-    Vec<(String, String)>,
-) {
+pub fn read_tensors(bytes: &[u8]) -> (Vec<Tensor>, Vec<(String, String)>) {
     let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
     let (_, meta) = safetensors::SafeTensors::read_metadata(bytes).unwrap();
     let tensors = st
