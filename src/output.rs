@@ -1,4 +1,4 @@
-//! The per-scene output file (REFERENCE.md section 9), written whole or not at all.
+//! The per-scene output file (docs/numerics.md section 9), written whole or not at all.
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

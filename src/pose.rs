@@ -1,4 +1,4 @@
-//! Poses and rigid transforms (REFERENCE.md section 2), in f64 with nalgebra only: the pose
+//! Poses and rigid transforms (docs/numerics.md section 2), in f64 with nalgebra only: the pose
 //! matrix of an OPV2V `lidar_pose`, agent -> ego transforms, rigidity and tilt checks.
 
 use nalgebra::{Matrix3, Matrix4};

@@ -1,4 +1,4 @@
-//! One frame of input: the agents' BEV maps and where the agents are (REFERENCE.md section 9).
+//! One frame of input: the agents' BEV maps and where the agents are (docs/numerics.md section 9).
 //! Built in memory by a vehicle stack, or read from a `scene.bin` safetensors file; validated
 //! against the model before it reaches the GPU, every fault with its own message.
 

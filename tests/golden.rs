@@ -1,6 +1,6 @@
 //! Golden-output regression tests: the engine against tensors the PyTorch reference in `tools/`
 //! computed (in float64) for the scenes in `tests/golden/` (`tools/regenerate.py` makes them).
-//! Tolerances are REFERENCE.md section 8: 1e-4 with f32 weights, 1e-3 with f16 weights.
+//! Tolerances are docs/numerics.md section 8: 1e-4 with f32 weights, 1e-3 with f16 weights.
 
 mod common;
 

@@ -139,7 +139,7 @@ def check_comoe(cfg, problems):
 
 
 def config_from_yaml(hypes, with_comoe, notes=None):
-    """Our config (REFERENCE.md section 9) from the official config.yaml; raises ConversionError."""
+    """Our config (docs/numerics.md section 9) from the official config.yaml; raises ConversionError."""
     notes = [] if notes is None else notes
     args = hypes["model"]["args"]
     required = ("max_cav", "fax_fusion", "sttf", "decoder", "seg_head_dim", "target", "output_class")
@@ -215,7 +215,7 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
     out = {}
     for k, ref in expected.items():
         if k not in state:
-            if k in index_keys:  # a buffer we compute; REFERENCE.md section 4
+            if k in index_keys:  # a buffer we compute; docs/numerics.md section 4
                 out[k] = ref
                 notes.append(f"{k} not in the checkpoint: computed")
             continue
@@ -225,7 +225,7 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
         elif v.is_floating_point() != ref.is_floating_point():
             problems.append(f"tensor {k} has dtype {v.dtype}, expected {'a float' if ref.is_floating_point() else 'an integer'} type")
         elif k in index_keys and not torch.equal(v.to(torch.int64), ref):
-            problems.append(f"tensor {k} differs from the index REFERENCE.md section 4 defines")
+            problems.append(f"tensor {k} differs from the index docs/numerics.md section 4 defines")
         else:
             out[k] = v.detach().to(dtype) if v.is_floating_point() else v.detach().to(torch.int64)
     if problems:

@@ -1,4 +1,4 @@
-"""Write scene files (REFERENCE.md section 9): a safetensors container with format metadata.
+"""Write scene files (docs/numerics.md section 9): a safetensors container with format metadata.
 
 The writer lays the header out itself (sorted keys, tensors in name order) so that the same
 inputs always give the same bytes; the safetensors library orders metadata by hash.
@@ -34,7 +34,7 @@ def write_safetensors(path, tensors, metadata=None):
 
 def save_scene(path, features, poses=None, transforms=None, gt_dynamic=None, gt_static=None,
                dtype=torch.float32):
-    """`dtype` is the features' storage type, f32 or f16 (REFERENCE.md section 9)."""
+    """`dtype` is the features' storage type, f32 or f16 (docs/numerics.md section 9)."""
     if dtype not in (torch.float32, torch.float16):
         raise ValueError(f"scene features are f32 or f16, not {dtype}")
     tensors = {"features": features.to(dtype)}

@@ -1,4 +1,4 @@
-"""Tests of the Python side: exported names and shapes against REFERENCE.md, the converter's
+"""Tests of the Python side: exported names and shapes against docs/numerics.md, the converter's
 strictness, and the reference's own invariants and literal checks of CoMoE, FusionModule, DEML
 and PCD. Run: tools/.venv/bin/python -m unittest discover -s tools -p "test_*.py"
 """
@@ -26,7 +26,7 @@ from reference.weights import load_rounded, seeded_model, state_for_export  # no
 
 
 def official_keys(cfg):
-    """The tensor list of REFERENCE.md sections 4-6, written out from the text, with shapes."""
+    """The tensor list of docs/numerics.md sections 4-6, written out from the text, with shapes."""
     f = cfg["fax_fusion"]
     c, mlp, l, ws = f["input_dim"], f["mlp_dim"], f["agent_size"], f["window_size"]
     heads, n = c // f["dim_head"], l * ws * ws
@@ -399,7 +399,7 @@ def hand_pad(x, p, mode):
 
 
 class Reference(unittest.TestCase):
-    """The reference against literal computations written from REFERENCE.md section 6."""
+    """The reference against literal computations written from docs/numerics.md section 6."""
 
     def run_model(self, cfg, seed, agents):
         model = seeded_model(cfg, seed).double()
@@ -456,7 +456,7 @@ class Reference(unittest.TestCase):
         self.assertAlmostEqual(float(out["gate"].sum()), 1.0, places=12)
 
     def test_moe_is_the_conv_with_the_gate_mixed_kernel(self):
-        # REFERENCE.md section 6: the experts share pad(F_c), so F_moe = conv(pad(F_c), sum a_k W_k),
+        # docs/numerics.md section 6: the experts share pad(F_c), so F_moe = conv(pad(F_c), sum a_k W_k),
         # and sum a_k W_k = reshape((sum a_k h_k) D + b) since the a_k sum to 1.
         for cfg, seed, agents in ((TINY, 1, 3), (TINY, 2, 2), (TINY_STATIC, 12, 2)):
             model, out = self.run_model(cfg, seed, agents)

@@ -1,4 +1,4 @@
-//! CoMoE and the FusionModule, as the CoBEVMoE authors released them (REFERENCE.md section 6;
+//! CoMoE and the FusionModule, as the CoBEVMoE authors released them (docs/numerics.md section 6;
 //! godk0509/CoBEVMoE `opencood/models/cobevmoe.py`).
 //!
 //! Released forward, per frame (X_k the warped slot maps, m the cav mask, F_c SwapFusion's map):

@@ -1,4 +1,4 @@
-//! The model config carried in the weights file's `config` metadata (REFERENCE.md section 9),
+//! The model config carried in the weights file's `config` metadata (docs/numerics.md section 9),
 //! with the official CoBEVT argument names.
 
 use serde::{Deserialize, Serialize};

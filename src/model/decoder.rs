@@ -1,4 +1,4 @@
-//! The decoder and segmentation heads (REFERENCE.md section 5): per stage
+//! The decoder and segmentation heads (docs/numerics.md section 5): per stage
 //! conv3x3 -> BN -> ReLU -> nearest x2 -> conv3x3 -> BN -> ReLU, then a 3x3 conv per head,
 //! softmax and argmax. BatchNorms are folded into the convs at load; the conv of the upsampled
 //! map runs as four 2x2 sub-pixel convs of the stage's map (`ops::conv::subpixel_layout`, the

@@ -1,5 +1,5 @@
 //! Poses, agent-to-ego transforms, agent selection and the STTF sampling maps
-//! (REFERENCE.md sections 2 and 3), all in f64 on the host.
+//! (docs/numerics.md sections 2 and 3), all in f64 on the host.
 
 use nalgebra::{Matrix3, Matrix4};
 

@@ -1,4 +1,4 @@
-//! SwapFusion, CoBEVT's fusion encoder (REFERENCE.md section 4):
+//! SwapFusion, CoBEVT's fusion encoder (docs/numerics.md section 4):
 //! `depth` x [window attention, window FFN, grid attention, grid FFN], each `x = x + f(LN(x))`,
 //! then the head `F_c = Linear(LN(mean over slots))`.
 //!
@@ -354,7 +354,7 @@ impl Builder<'_> {
         let (ctx, rows) = (self.ctx, self.rows);
         let norm = &a.norm;
         let table = self.vector(&format!("{name}.bias_table"), &a.bias_table);
-        // q for every slot; k and v only for the slots that hold agents (REFERENCE.md section
+        // q for every slot; k and v only for the slots that hold agents (docs/numerics.md section
         // 4: a padded slot's keys are all masked), over a grid written per frame.
         let c = self.config.channels();
         let w_q = self.matrix(&format!("{name}.to_qkv.q"), &a.to_qkv.rows(0..c));

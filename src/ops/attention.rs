@@ -5,7 +5,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-/// How a group gathers its cells (REFERENCE.md section 4).
+/// How a group gathers its cells (docs/numerics.md section 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Partition {
     /// Group (X, Y) holds rows X*ws + w1, columns Y*ws + w2: local windows.

@@ -1,4 +1,4 @@
-"""CoMoE and FusionModule, as the CoBEVMoE authors released them (REFERENCE.md section 6).
+"""CoMoE and FusionModule, as the CoBEVMoE authors released them (docs/numerics.md section 6).
 
 Written from the specification. Attribute names are chosen so the state_dict keys are the
 official ones: `comoe.mlplist.{k}.fc1/fc2`, `comoe.moe.gate`, `comoe.kernel_generator.deconv`,
@@ -155,7 +155,7 @@ class FusionModule(nn.Module):
 
 
 def comoe_fusion(comoe, fusion_module, warped, cav_mask, f_c, diagnostics=True):
-    """CoMoE then FusionModule: the dict of every stage (REFERENCE.md section 6)."""
+    """CoMoE then FusionModule: the dict of every stage (docs/numerics.md section 6)."""
     out = comoe(warped, cav_mask, f_c)
     fused, v = fusion_module(warped, out["f_res"])
     out["se_weights"] = v

@@ -1,7 +1,7 @@
 """The model configs we export: the tiny test models, the full OPV2V one and the fuzz micro model.
 
 Key names are the official model arguments' (`model.args` of the config.yaml); `bev_shape` and
-`com_range` are ours (REFERENCE.md section 9). `comoe` and `fusion_module` are the released
+`com_range` are ours (docs/numerics.md section 9). `comoe` and `fusion_module` are the released
 CoBEVMoE's (section 6); a config without them is plain CoBEVT.
 """
 

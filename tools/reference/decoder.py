@@ -1,4 +1,4 @@
-"""NaiveDecoder and the segmentation heads (REFERENCE.md section 5), official key layout."""
+"""NaiveDecoder and the segmentation heads (docs/numerics.md section 5), official key layout."""
 import torch.nn.functional as F
 from torch import nn
 

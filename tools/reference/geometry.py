@@ -1,4 +1,4 @@
-"""Poses, agent-to-ego transforms, the STTF warp and the ROI mask (REFERENCE.md sections 2, 3)."""
+"""Poses, agent-to-ego transforms, the STTF warp and the ROI mask (docs/numerics.md sections 2, 3)."""
 import math
 
 import torch

@@ -1,4 +1,4 @@
-"""SwapFusion (REFERENCE.md section 4) with the official module names, so the state_dict keys are
+"""SwapFusion (docs/numerics.md section 4) with the official module names, so the state_dict keys are
 `layers.{j}.{window,grid}_{attention,ffd}.*` and `mlp_head.{2,3}.*`."""
 import torch
 from torch import nn
