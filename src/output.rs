@@ -108,18 +108,14 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
     Ok(crate::tensor_file::write(t, &meta))
 }
 
-/// The temporary file beside `path` that its bytes go to first.
-fn partial_path(path: &Path) -> PathBuf {
+/// The temporary file beside `path` that its bytes go to first: a short name of its own (a
+/// name built from the output's could pass the file system's limit where the output's does not).
+fn partial_path(path: &Path, index: usize) -> PathBuf {
     let dir = path
         .parent()
         .filter(|p| !p.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    dir.join(format!(
-        ".{}.partial-{}",
-        path.file_name()
-            .map_or("out".into(), |n| n.to_string_lossy().into_owned()),
-        std::process::id()
-    ))
+    dir.join(format!(".cobevmoe-partial-{}-{index}", std::process::id()))
 }
 
 /// Write `bytes` to `path` atomically: a temporary file beside it, synced, then renamed, so a
@@ -148,7 +144,11 @@ pub fn write_together(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
             ));
         }
     }
-    let temps: Vec<PathBuf> = files.iter().map(|(p, _)| partial_path(p)).collect();
+    let temps: Vec<PathBuf> = files
+        .iter()
+        .enumerate()
+        .map(|(i, (p, _))| partial_path(p, i))
+        .collect();
     let cleanup = |placed: &[PathBuf]| {
         temps.iter().chain(placed).for_each(|p| {
             let _ = std::fs::remove_file(p);
@@ -156,6 +156,7 @@ pub fn write_together(files: &[(PathBuf, Vec<u8>)]) -> Result<()> {
     };
     for ((path, bytes), tmp) in files.iter().zip(&temps) {
         let written = (|| {
+            // A leftover of a killed run with the same process id is replaced.
             let mut f = std::fs::File::create(tmp)?;
             f.write_all(bytes)?;
             f.sync_all()

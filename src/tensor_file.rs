@@ -48,8 +48,8 @@ pub fn read(path: &Path, max_bytes: u64, fault: fn(String) -> Error) -> Result<V
         if n <= size.saturating_sub(8) && n <= MAX_HEADER {
             (&mut file).take(n).read_to_end(&mut bytes).map_err(io)?;
             if let Ok(end) = data_end(&bytes[8..]) {
-                let want = 8 + n + end;
-                if want != size {
+                let want = (8 + n).checked_add(end);
+                if want != Some(size) {
                     return Err(fault(size_mismatch(want, size)));
                 }
             }
@@ -68,7 +68,13 @@ fn header_len(bytes: &[u8]) -> Option<u64> {
     Some(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?))
 }
 
-fn size_mismatch(want: u64, size: u64) -> String {
+/// Why a file of `size` bytes is not the `want` its header describes (`None`: beyond u64).
+fn size_mismatch(want: Option<u64>, size: u64) -> String {
+    let Some(want) = want else {
+        return format!(
+            "the header's data offsets run past any file (beyond 2^64 bytes); the file holds {size}"
+        );
+    };
     if size < want {
         format!("the file is truncated: its header describes {want} bytes, the file holds {size}")
     } else {
@@ -125,6 +131,7 @@ fn data_end(header: &[u8]) -> std::result::Result<u64, String> {
             .and_then(|o| o.as_array())
             .filter(|o| o.len() == 2)
             .and_then(|o| Some((o[0].as_u64()?, o[1].as_u64()?)))
+            .filter(|(a, b)| a <= b)
             .ok_or_else(|| format!("tensor '{name}' has no valid data_offsets"))?;
         end = end.max(offsets.1);
     }
@@ -152,8 +159,8 @@ pub fn check_layout(bytes: &[u8]) -> std::result::Result<(), String> {
         ));
     }
     let end = data_end(&bytes[8..8 + n as usize])?;
-    let want = 8 + n + end;
-    if want != size {
+    let want = (8 + n).checked_add(end);
+    if want != Some(size) {
         return Err(size_mismatch(want, size));
     }
     Ok(())

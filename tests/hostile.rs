@@ -481,3 +481,117 @@ fn the_hostile_fuzz_seeds_get_their_messages() {
         assert!(err.contains(want), "{name}: {err}");
     }
 }
+
+// Found by a second review: offsets that overflow, colliding picture names, late --out errors,
+// --info on broken weights, long names.
+#[test]
+fn data_offsets_past_any_file_are_named_not_overflowed() {
+    let bytes = two_agents().to_bytes().unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header = std::str::from_utf8(&bytes[8..8 + n]).unwrap();
+    let start = header.find(r#""features":"#).unwrap();
+    let offsets = start + header[start..].find("data_offsets").unwrap();
+    let open = offsets + header[offsets..].find('[').unwrap();
+    let close = open + header[open..].find(']').unwrap();
+    let edited = format!(
+        "{}[0,{}]{}",
+        &header[..open],
+        u64::MAX,
+        &header[close + 1..]
+    );
+    let mut text = edited.trim_end().as_bytes().to_vec();
+    text.resize(text.len().next_multiple_of(8), b' ');
+    let mut file = (text.len() as u64).to_le_bytes().to_vec();
+    file.extend_from_slice(&text);
+    file.extend_from_slice(&bytes[8 + n..]);
+    let err = Scene::from_bytes(&file).unwrap_err().to_string();
+    assert!(err.contains("run past any file"), "{err}");
+}
+
+#[test]
+fn picture_names_that_collide_and_scenes_given_twice_are_refused() {
+    let root = temp_dir("png-collide");
+    let x = write_scene(&root, "x.scene.bin", &two_agents());
+    let xe = write_scene(&root, "x.experts.scene.bin", &two_agents());
+    let out = root.join("out");
+    let o = infer(&[
+        x.to_str().unwrap(),
+        xe.to_str().unwrap(),
+        "--weights",
+        &tiny(),
+        "--png",
+        "--diagnostics",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(t.contains("would both write x.experts.png"), "{t}");
+    assert!(!out.exists());
+    let o = infer(&[
+        x.to_str().unwrap(),
+        x.to_str().unwrap(),
+        "--weights",
+        &tiny(),
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("is given twice"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn an_unusable_out_folder_is_refused_before_the_engine_is_built() {
+    let root = temp_dir("late-out");
+    let p = write_scene(&root, "s.scene.bin", &two_agents());
+    std::fs::write(root.join("file"), b"x").unwrap();
+    let under_a_file = root.join("file").join("sub");
+    let o = infer(&[
+        p.to_str().unwrap(),
+        "--weights",
+        &tiny(),
+        "--out",
+        under_a_file.to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(
+        t.contains("cannot make the folder") && !t.contains("engine: built"),
+        "{t}"
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn info_checks_every_tensor() {
+    let (mut tensors, meta) =
+        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
+    tensors.retain(|t| t.0 != "comoe.moe.gate.bias");
+    let root = temp_dir("info-broken");
+    std::fs::create_dir_all(&root).unwrap();
+    let w = root.join("broken.safetensors");
+    std::fs::write(&w, common::write_tensors(tensors, &meta)).unwrap();
+    let o = infer(&["--info", "--weights", w.to_str().unwrap()]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(t.contains("comoe.moe.gate.bias"), "{t}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn a_long_scene_name_writes_its_outputs() {
+    let root = temp_dir("long-name");
+    let name = format!("{}.scene.bin", "n".repeat(225));
+    let p = write_scene(&root, &name, &two_agents());
+    let out = root.join("out");
+    let o = infer(&[
+        p.to_str().unwrap(),
+        "--weights",
+        &tiny(),
+        "--png",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(0), "{}", text(&o));
+    assert_eq!(files_in(&out).len(), 2, "{:?}", files_in(&out));
+    let _ = std::fs::remove_dir_all(&root);
+}

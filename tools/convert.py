@@ -15,6 +15,7 @@ are dropped and listed by prefix with their counts. Floats are stored as f32, or
 """
 import argparse
 import json
+import math
 import os
 import sys
 from collections import Counter
@@ -45,8 +46,10 @@ class ConversionError(Exception):
 
 
 def _int(section, key, value, problems):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or int(value) != value:
-        problems.append(f"model.args.{section}.{key} must be an integer, got {value!r}")
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+            or int(value) != value:
+        where = f"{section}.{key}" if section else key
+        problems.append(f"model.args.{where} must be an integer, got {value!r}")
         return value
     return int(value)
 
@@ -109,6 +112,13 @@ def check_comoe(cfg, problems):
     k = m["kernel_size"]
     if k < 1 or k % 2 == 0:
         problems.append(f"model.args.comoe.kernel_size must be odd, got {k}")
+    elif k != 3:
+        problems.append(f"model.args.comoe.kernel_size {k}: the engine's expert convolution is 3x3 "
+                        "(the published value); it refuses other sizes, so this file would not run")
+    for key in COMOE_FLOATS:
+        v = m[key]
+        if not isinstance(v, float) or not math.isfinite(v) or abs(v) > 3.4e38:
+            problems.append(f"model.args.comoe.{key} must be a finite f32, got {v!r}")
     if m["padding_mode"] not in PADDING_MODES:
         problems.append(f"model.args.comoe.padding_mode {m['padding_mode']!r} is not one of {', '.join(PADDING_MODES)}")
     elif m["padding_mode"] == "reflect" and k // 2 >= min(h, w):
@@ -163,6 +173,18 @@ def config_from_yaml(hypes, with_comoe, notes=None):
     }
     if "output_class_static" in args:  # ours: a "both" model with its own static class count
         cfg["output_class_static"] = args["output_class_static"]
+    # Counts must be counts: a string such as "3" is refused here, not by the engine later.
+    for key in ("max_cav", "seg_head_dim", "output_class", "output_class_static"):
+        if key in cfg:
+            cfg[key] = _int("", key, cfg[key], problems)
+    for key in ("input_dim", "mlp_dim", "agent_size", "window_size", "dim_head", "depth"):
+        if key in cfg["fax_fusion"]:
+            cfg["fax_fusion"][key] = _int("fax_fusion", key, cfg["fax_fusion"][key], problems)
+    for key in ("input_dim", "num_layer"):
+        if key in cfg["decoder"]:
+            cfg["decoder"][key] = _int("decoder", key, cfg["decoder"][key], problems)
+    if cfg["target"] not in ("dynamic", "static", "both"):
+        problems.append(f"model.args.target {cfg['target']!r} is not dynamic, static or both")
     if with_comoe:
         cfg["comoe"] = comoe_section(args["comoe"], problems, notes)
         cfg["fusion_module"] = fusion_module_section(args["fusion_module"], problems, notes)
@@ -228,6 +250,7 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
             problems.append(f"tensor {k} differs from the index docs/numerics.md section 4 defines")
         else:
             out[k] = v.detach().to(dtype) if v.is_floating_point() else v.detach().to(torch.int64)
+            problems += value_problems(k, v, out[k])
     if problems:
         raise ConversionError(problems)
     counters = sorted(k for k in state if k in bn_counters)
@@ -235,6 +258,22 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
         notes.append(f"ignored {len(counters)} BatchNorm num_batches_tracked counters (training bookkeeping)")
     dropped = sorted(k for k in state if not k.startswith(RUN_PREFIXES))
     return {k: v.contiguous() for k, v in out.items()}, cfg, dropped
+
+
+def value_problems(name, original, stored):
+    """What the engine would refuse in a tensor's values: NaN or infinity (also from an f16
+    overflow), a negative BatchNorm variance."""
+    if not original.is_floating_point():
+        return []
+    problems = []
+    if not torch.isfinite(original).all():
+        problems.append(f"tensor {name} holds NaN or infinite values")
+    elif not torch.isfinite(stored).all():
+        problems.append(f"tensor {name} holds values beyond f16 (largest |x| "
+                        f"{original.abs().max().item():.3g}): convert without --f16")
+    if name.endswith("running_var") and (original < 0).any():
+        problems.append(f"tensor {name} holds a negative variance ({original.min().item():.3g})")
+    return problems
 
 
 def by_prefix(keys):
@@ -273,9 +312,21 @@ def main(argv=None):
     p.add_argument("out")
     p.add_argument("--f16", action="store_true", help="store floats as f16 (default f32)")
     a = p.parse_args(argv)
-    state = torch.load(a.checkpoint, map_location="cpu", weights_only=True)
-    with open(a.config) as f:
-        hypes = yaml.safe_load(f)
+    fail = lambda why: (print(f"convert: refused, nothing written: {why}", file=sys.stderr), 2)[1]
+    try:
+        state = torch.load(a.checkpoint, map_location="cpu", weights_only=True)
+    except Exception as e:  # a missing, unreadable or foreign file: one message, exit 2
+        return fail(f"{a.checkpoint}: not a readable PyTorch checkpoint ({type(e).__name__}: {e})")
+    if not isinstance(state, dict):
+        return fail(f"{a.checkpoint}: holds a {type(state).__name__}, not a state_dict")
+    try:
+        with open(a.config) as f:
+            hypes = yaml.safe_load(f)
+    except (OSError, yaml.YAMLError) as e:
+        return fail(f"{a.config}: not a readable YAML config ({e})")
+    out_dir = os.path.dirname(os.path.abspath(a.out))
+    if os.path.isdir(a.out) or not os.path.isdir(out_dir):
+        return fail(f"{a.out}: the output must be a file in an existing folder")
     notes = []
     dtype = torch.float16 if a.f16 else torch.float32
     try:
@@ -285,7 +336,18 @@ def main(argv=None):
         for line in e.problems:
             print(f"  {line}", file=sys.stderr)
         return 2
-    write_safetensors(a.out, tensors, {"config": json.dumps(cfg, sort_keys=True)})
+    except (KeyError, TypeError, ValueError, ZeroDivisionError, AttributeError) as e:
+        # A config whose values are of the wrong kind (a string for a count, a zero stride).
+        return fail(f"{a.config}: an argument of the wrong type or value ({type(e).__name__}: {e})")
+    # Written beside the target and renamed: an interrupted run leaves no half file.
+    partial = os.path.join(out_dir, f".convert-partial-{os.getpid()}")
+    try:
+        write_safetensors(partial, tensors, {"config": json.dumps(cfg, sort_keys=True, allow_nan=False)})
+        os.replace(partial, a.out)
+    except OSError as e:
+        if os.path.exists(partial):
+            os.remove(partial)
+        return fail(f"{a.out}: {e}")
     kind = "CoBEVMoE (CoMoE + FusionModule)" if cfg.get("comoe") else "CoBEVT"
     stages = ", ".join(f"{p} ({n})" for p, n in by_prefix(tensors))
     print(f"wrote {len(tensors)} tensors, {kind}, {'f16' if a.f16 else 'f32'}, to {a.out}: {stages}")

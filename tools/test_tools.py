@@ -224,6 +224,53 @@ class Convert(unittest.TestCase):
             self.assertIn("missing tensor: decoder.decoder.3.bias", stderr)
             self.assertFalse(os.path.exists(out + "2"))
 
+    def test_files_that_are_not_checkpoints_get_a_message_not_a_traceback(self):
+        with tempfile.TemporaryDirectory() as d:
+            ckpt, hyp = write_checkpoint(d, self.state, self.hypes)
+            out = os.path.join(d, "out.safetensors")
+            garbage = os.path.join(d, "garbage.pth")
+            with open(garbage, "wb") as f:
+                f.write(b"not a checkpoint")
+            bare = os.path.join(d, "bare.pth")
+            torch.save(torch.zeros(3), bare)
+            bad_types = os.path.join(d, "bad.yaml")
+            hypes = copy.deepcopy(self.hypes)
+            hypes["model"]["args"]["max_cav"] = "3"
+            with open(bad_types, "w") as f:
+                yaml.safe_dump(hypes, f)
+            for argv, want in [
+                ([os.path.join(d, "missing.pth"), hyp, out], "not a readable PyTorch checkpoint"),
+                ([garbage, hyp, out], "not a readable PyTorch checkpoint"),
+                ([bare, hyp, out], "not a state_dict"),
+                ([ckpt, os.path.join(d, "missing.yaml"), out], "not a readable YAML config"),
+                ([ckpt, hyp, d], "must be a file in an existing folder"),
+                ([ckpt, hyp, os.path.join(d, "no", "such", "out.safetensors")], "existing folder"),
+                ([ckpt, bad_types, out], "model.args.max_cav must be an integer"),
+            ]:
+                rc, _, stderr = run_main(argv)
+                self.assertEqual(rc, 2, (argv, stderr))
+                self.assertIn(want, stderr)
+                self.assertFalse(os.path.exists(out))
+            self.assertEqual([f for f in os.listdir(d) if f.startswith(".convert-partial")], [])
+
+    def test_values_the_engine_refuses_are_refused_here(self):
+        state = dict(self.state)
+        state["decoder.decoder.1.running_var"] = -torch.ones_like(state["decoder.decoder.1.running_var"])
+        with self.assertRaisesRegex(convert.ConversionError, "negative variance"):
+            convert.convert(state, self.hypes)
+        state = dict(self.state)
+        w = state["decoder.decoder.0.weight"].clone()
+        w[0, 0, 0, 0] = float("nan")
+        state["decoder.decoder.0.weight"] = w
+        with self.assertRaisesRegex(convert.ConversionError, "NaN or infinite"):
+            convert.convert(state, self.hypes)
+        state = dict(self.state)
+        w = state["decoder.decoder.0.weight"].clone()
+        w[0, 0, 0, 0] = 1e5
+        state["decoder.decoder.0.weight"] = w
+        with self.assertRaisesRegex(convert.ConversionError, "beyond f16"):
+            convert.convert(state, self.hypes, torch.float16)
+
     def test_a_missing_key_is_rejected_by_name(self):
         del self.state["fusion_net.layers.1.grid_ffd.fn.net.3.bias"]
         with self.assertRaisesRegex(convert.ConversionError, "missing tensor: fusion_net.layers.1.grid_ffd.fn.net.3.bias"):
@@ -351,6 +398,16 @@ class ConvertCoBEVMoE(unittest.TestCase):
         with self.assertRaises(convert.ConversionError) as e:
             convert.convert(state, hypes)
         self.assertRegex(str(e.exception), "128\\*8\\*8 = 8192 values per slot, but mlp_input_dim is 256")
+
+    def test_a_kernel_size_the_engine_does_not_run_and_non_finite_options_are_refused(self):
+        state = {"comoe.moe.gate.weight": torch.zeros(5, 128), "fusion_module.conv.weight": torch.zeros(128, 768, 1, 1)}
+        for key, value, want in [("kernel_size", 5, "expert convolution is 3x3"),
+                                 ("residual_weight", float("nan"), "residual_weight must be a finite f32"),
+                                 ("mask_fill_value", float("-inf"), "mask_fill_value must be a finite f32")]:
+            hypes = official_yaml(FULL)
+            hypes["model"]["args"]["comoe"][key] = value
+            with self.assertRaisesRegex(convert.ConversionError, want):
+                convert.convert(state, hypes)
 
     def test_the_published_static_config_is_refused(self):
         hypes = official_yaml(FULL)

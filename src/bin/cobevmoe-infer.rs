@@ -124,22 +124,68 @@ fn about(path: &Path, message: &str) -> String {
     }
 }
 
-/// Refuse, before any work, a list in which two scenes would write the same output file.
-fn check_output_names(scenes: &[PathBuf]) -> Result<(), Failure> {
-    let mut seen: std::collections::HashMap<String, &PathBuf> = Default::default();
-    for p in scenes {
-        let name = output_name(p);
-        if let Some(first) = seen.insert(name.clone(), p) {
-            return Err(Failure {
-                status: 2,
-                message: format!(
-                    "{} and {} would both write {name}: rename one, or run them with different --out folders",
-                    first.display(),
-                    p.display()
-                ),
-            });
+/// The names of the files a scene's run writes into `--out`.
+fn output_files(scene: &Path, args: &Args) -> Vec<String> {
+    let name = output_name(scene);
+    let stem = name.trim_end_matches(".out.safetensors").to_string();
+    let mut files = vec![name];
+    if args.png {
+        files.push(format!("{stem}.png"));
+        if args.diagnostics {
+            files.push(format!("{stem}.experts.png"));
         }
     }
+    files
+}
+
+/// Refuse, before any work, a list in which a scene is given twice, or two scenes would write
+/// a file of the same name (`x` and `x.experts` both write `x.experts.png` with --png
+/// --diagnostics), or an output would replace the weights file.
+fn check_output_names(args: &Args, weights: &Path) -> Result<(), Failure> {
+    let refuse = |message: String| Failure { status: 2, message };
+    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    };
+    let mut seen: std::collections::HashMap<String, &PathBuf> = Default::default();
+    for p in &args.scenes {
+        for name in output_files(p, args) {
+            if let Some(first) = seen.insert(name.clone(), p) {
+                return Err(refuse(if same(first, p) {
+                    format!("{} is given twice", p.display())
+                } else {
+                    format!(
+                        "{} and {} would both write {name}: rename one, or run them with different --out folders",
+                        first.display(),
+                        p.display()
+                    )
+                }));
+            }
+            if same(&args.out.join(&name), weights) {
+                return Err(refuse(format!(
+                    "the output {name} of {} would replace the weights file {}",
+                    p.display(),
+                    weights.display()
+                )));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Make `--out` (or find it) and prove it takes files, before an engine is built.
+fn prepare_out(out: &Path) -> Result<(), Failure> {
+    let refuse = |message: String| Failure { status: 2, message };
+    std::fs::create_dir_all(out).map_err(|e| {
+        refuse(format!(
+            "--out {}: cannot make the folder: {e}",
+            out.display()
+        ))
+    })?;
+    let probe = out.join(format!(".cobevmoe-probe-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .map_err(|e| refuse(format!("--out {}: cannot write there: {e}", out.display())))?;
+    let _ = std::fs::remove_file(&probe);
     Ok(())
 }
 
@@ -156,8 +202,8 @@ fn run(args: &Args) -> Result<u8, Failure> {
             message: format!("--out {} is a file, not a folder", args.out.display()),
         });
     }
-    check_output_names(&args.scenes)?;
     let path = weights_path(args);
+    check_output_names(args, &path)?;
     let weights = Weights::open(&path).map_err(bad_input)?;
     let cfg = &weights.config;
     // Every scene is read and checked against the model before an engine is built.
@@ -175,6 +221,9 @@ fn run(args: &Args) -> Result<u8, Failure> {
     }
     if ready.is_empty() && !args.info && !args.check {
         return Ok(summary(args.scenes.len(), &failed));
+    }
+    if !args.info && !args.check {
+        prepare_out(&args.out)?;
     }
     let ctx =
         Arc::new(GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?);
@@ -200,7 +249,10 @@ fn run(args: &Args) -> Result<u8, Failure> {
     if args.info {
         let text = serde_json::to_string_pretty(cfg).unwrap_or_else(|e| e.to_string());
         println!("model config:\n{text}");
-        return Ok(0);
+        // Every tensor, as a run would check it: --info on a broken file says so.
+        cobevmoe::model::ModelWeights::load(&weights).map_err(bad_input)?;
+        println!("weights: every tensor present, shaped as the config says, finite");
+        return Ok(summary(args.scenes.len(), &failed));
     }
     let t = Instant::now();
     let mut engine = Engine::new(ctx.clone(), &weights).map_err(bad_input)?;
@@ -217,10 +269,9 @@ fn run(args: &Args) -> Result<u8, Failure> {
     if args.check {
         return self_check(&mut engine, &weights);
     }
-    std::fs::create_dir_all(&args.out).map_err(|e| Failure {
-        status: 1,
-        message: format!("{}: {e}", args.out.display()),
-    })?;
+    if args.diagnostics && !engine.has_comoe() {
+        println!("note: --diagnostics asks for the experts, and this model has no CoMoE stage");
+    }
     let options = RunOptions {
         dump: args.dump,
         diagnostics: args.diagnostics,
