@@ -25,7 +25,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     if (pixel >= area || o4 >= c4 || k >= p.sets) {
         return;
     }
-    let up = (p.flags & 8u) != 0u;
+    let up = (p.flags & FLAG_UPSAMPLE) != 0u;
     let shift = select(0u, 1u, up);
     let in_h = p.height >> shift;
     let in_w = p.width >> shift;
@@ -40,7 +40,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let base_c = select(col - 1, (col >> 1u) + (col % 2) - 1, up);
     var acc = vec4<f32>(0.0);
     if (enabled[k] != 0.0) {
-        if ((p.flags & 2u) != 0u) {
+        if ((p.flags & FLAG_BIAS) != 0u) {
             acc = bias[o4];
         }
         let wbase = select(k, k * 4u + parity, up) * taps * p.in_channels * c4;
@@ -56,13 +56,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             }
         }
     }
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         acc = max(acc, vec4<f32>(0.0));
     }
     let obase = (k * p.out_channels + o4 * 4u) * area + pixel;
     for (var e = 0u; e < 4u; e++) {
         var v = acc[e];
-        if ((p.flags & 1u) != 0u) {
+        if ((p.flags & FLAG_RESIDUAL) != 0u) {
             v += x[(o4 * 4u + e) * area + pixel];
         }
         out[obase + e * area] = v;

@@ -8,12 +8,19 @@ struct Params {
     out_channels: u32,
     height: u32, // of the output
     width: u32,
-    // bit 0: residual, bit 1: bias, bit 2: ReLU, bit 3: nearest x2 upsample of the input;
-    // bits 4-5: padding mode (0 zeros, 1 reflect, 2 replicate, 3 circular)
+    // FLAG_* bits below; bits PADDING_SHIFT.. the padding mode (0 zeros, 1 reflect,
+    // 2 replicate, 3 circular)
     flags: u32,
     _pad0: u32,
     _pad1: u32,
 }
+
+// The flag bits, defined here once (ops::conv::FLAGS must agree: a test reads these lines).
+const FLAG_RESIDUAL: u32 = 1u;
+const FLAG_BIAS: u32 = 2u;
+const FLAG_RELU: u32 = 4u;
+const FLAG_UPSAMPLE: u32 = 8u;
+const PADDING_SHIFT: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4], upsampling [K, 4, 2, 2, C_in, C_out/4]
@@ -27,7 +34,7 @@ fn padded_index(i: i32, n: i32) -> i32 {
     if (i >= 0 && i < n) {
         return i;
     }
-    switch ((p.flags >> 4u) & 3u) {
+    switch ((p.flags >> PADDING_SHIFT) & 3u) {
         case 1u: {
             return select(2 * (n - 1) - i, -i, i < 0);
         }

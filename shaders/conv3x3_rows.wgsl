@@ -33,10 +33,10 @@ const WPL: u32 = {{WPL}}u;
 
 fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {
     var v = v_in;
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_BIAS) != 0u) {
         v += vec4<f32>(bias[o / 4u][o % 4u]);
     }
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         v = max(v, vec4<f32>(0.0));
     }
     return v;

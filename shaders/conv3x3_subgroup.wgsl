@@ -26,16 +26,16 @@ const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
     var v = acc;
-    if (on && (p.flags & 2u) != 0u) {
+    if (on && (p.flags & FLAG_BIAS) != 0u) {
         v += bias[o4];
     }
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         v = max(v, vec4<f32>(0.0));
     }
     let obase = (k * p.out_channels + o4 * 4u) * area + pixel;
     for (var e = 0u; e < 4u; e++) {
         var s = v[e];
-        if ((p.flags & 1u) != 0u) {
+        if ((p.flags & FLAG_RESIDUAL) != 0u) {
             s += x[(o4 * 4u + e) * area + pixel];
         }
         out[obase + e * area] = s;
@@ -46,7 +46,7 @@ fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let area = p.height * p.width;
     let c4 = p.out_channels / 4u;
-    let up = (p.flags & 8u) != 0u;
+    let up = (p.flags & FLAG_UPSAMPLE) != 0u;
     // The pixels a workgroup walks: the output map, or (UPSAMPLE) the input-sized grid of one
     // output parity. Taps read the input, which has the grid's size in both cases.
     let shift = select(0u, 1u, up);

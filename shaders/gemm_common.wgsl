@@ -5,9 +5,7 @@ struct Params {
     m: u32,
     n: u32,
     k: u32,
-    // bit 0: add bias, bit 1: GELU, bit 2: accumulate into C (residual), bit 3: ReLU,
-    // bit 4: sigmoid, bit 5: add C before the activation (a partial product in C), bit 6: the
-    // bias is per row of C (a 1x1 conv's output channel), not per column
+    // FLAG_* bits below
     flags: u32,
     // C's row stride and first column, in vec4s: a product may fill a column range of a wider
     // matrix (the k, v part of qkv).
@@ -16,6 +14,18 @@ struct Params {
     _pad0: u32,
     _pad1: u32,
 }
+
+// The flag bits, defined here once (ops::gemm::FLAGS must agree: a test reads these lines).
+const FLAG_BIAS: u32 = 1u;
+const FLAG_GELU: u32 = 2u;
+// C += result: the residual of a pre-norm block
+const FLAG_ACCUMULATE: u32 = 4u;
+const FLAG_RELU: u32 = 8u;
+const FLAG_SIGMOID: u32 = 16u;
+// C holds a partial product of this output, added before the activation
+const FLAG_ACCUMULATE_FIRST: u32 = 32u;
+// the bias is per row of C (a 1x1 conv's output channel), not per column
+const FLAG_ROW_BIAS: u32 = 64u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
@@ -35,7 +45,7 @@ fn erf_approx(x: vec4<f32>) -> vec4<f32> {
 // The bias of output vec4 column `col`, or zero: loaded once per column by the kernels, not once
 // per output (every load is a per-lane loop on lavapipe).
 fn bias_of(col: u32) -> vec4<f32> {
-    if ((p.flags & 65u) == 1u) {
+    if ((p.flags & (FLAG_BIAS | FLAG_ROW_BIAS)) == FLAG_BIAS) {
         return bias[col];
     }
     return vec4<f32>(0.0);
@@ -45,23 +55,23 @@ fn bias_of(col: u32) -> vec4<f32> {
 // product already in C, activation, residual.
 fn epilogue(v_in: vec4<f32>, b: vec4<f32>, idx: u32) -> vec4<f32> {
     var v = v_in + b;
-    if ((p.flags & 64u) != 0u) {
+    if ((p.flags & FLAG_ROW_BIAS) != 0u) {
         let row = idx / p.c_stride4;
         v += vec4<f32>(bias[row / 4u][row % 4u]);
     }
-    if ((p.flags & 32u) != 0u) {
+    if ((p.flags & FLAG_ACCUMULATE_FIRST) != 0u) {
         v += c[idx];
     }
-    if ((p.flags & 2u) != 0u) {
+    if ((p.flags & FLAG_GELU) != 0u) {
         v = 0.5 * v * (1.0 + erf_approx(v * 0.70710678118654752));
     }
-    if ((p.flags & 8u) != 0u) {
+    if ((p.flags & FLAG_RELU) != 0u) {
         v = max(v, vec4<f32>(0.0));
     }
-    if ((p.flags & 16u) != 0u) {
+    if ((p.flags & FLAG_SIGMOID) != 0u) {
         v = 1.0 / (1.0 + exp(-v));
     }
-    if ((p.flags & 4u) != 0u) {
+    if ((p.flags & FLAG_ACCUMULATE) != 0u) {
         v += c[idx];
     }
     return v;

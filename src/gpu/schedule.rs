@@ -18,9 +18,131 @@ pub struct Step {
     indirect: Option<wgpu::Buffer>,
 }
 
+/// A kernel's parameter block (binding 0, `p`): a `#[repr(C)]` struct of 4-byte scalars whose
+/// fields are the WGSL `Params` struct's, by name and in order. Declare one with
+/// [`kernel_params!`](crate::kernel_params); [`Step::build`] checks it against the shader.
+pub trait KernelParams: bytemuck::Pod {
+    const FIELDS: &'static [&'static str];
+}
+
+/// Declare a kernel's parameter block: the struct and its field list for [`KernelParams`].
+/// Fields whose names start with `_` are padding and are not compared with the shader's.
+#[macro_export]
+macro_rules! kernel_params {
+    ($(#[doc = $doc:literal])* $vis:vis struct $name:ident { $($field:ident : $ty:ty),* $(,)? }) => {
+        $(#[doc = $doc])*
+        #[repr(C)]
+        #[derive(Clone, Copy, bytemuck::Pod, bytemuck::Zeroable)]
+        $vis struct $name {
+            $(pub $field: $ty),*
+        }
+        impl $crate::gpu::KernelParams for $name {
+            const FIELDS: &'static [&'static str] = &[$(stringify!($field)),*];
+        }
+    };
+}
+
+/// The `@binding(N) var<...> NAME` declarations of a WGSL source, in binding order.
+pub fn shader_bindings(text: &str) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let Some(rest) = line.trim().strip_prefix("@group(0) @binding(") else {
+            continue;
+        };
+        let Some((n, decl)) = rest.split_once(')') else {
+            continue;
+        };
+        let name = decl
+            .split_once('>')
+            .map_or("", |(_, r)| r)
+            .trim()
+            .split(|c: char| c == ':' || c.is_whitespace())
+            .next()
+            .unwrap_or("");
+        if let Ok(n) = n.parse() {
+            out.push((n, name.to_string()));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The field names of the WGSL `struct Params { ... }`, padding (`_...`) left out, and the
+/// number of fields in all.
+pub fn shader_params(text: &str) -> Option<(Vec<String>, usize)> {
+    let start = text.find("struct Params {")?;
+    let body = &text[start + "struct Params {".len()..];
+    let body = &body[..body.find('}')?];
+    let fields: Vec<String> = body
+        .lines()
+        .map(|l| l.split("//").next().unwrap_or("").trim())
+        .filter(|l| !l.is_empty())
+        .filter_map(|l| l.split_once(':').map(|(n, _)| n.trim().to_string()))
+        .collect();
+    let all = fields.len();
+    Some((
+        fields.into_iter().filter(|f| !f.starts_with('_')).collect(),
+        all,
+    ))
+}
+
 impl Step {
-    /// Build a step; `buffers` are bound at group 0 in binding order 0, 1, 2, ...
-    pub fn new(
+    /// Build a step from its parameter block and its named bindings: `params` is uploaded and
+    /// bound at 0 (`p`), `bindings` at 1, 2, ... Both are checked against the shader: the
+    /// parameter fields by name and order, every binding by name, so a misordered or
+    /// mismatched binding is an error at load, never a wrong result.
+    pub fn build<P: KernelParams>(
+        ctx: &GpuContext,
+        label: impl Into<String>,
+        source: &ShaderSource,
+        defines: &Defines,
+        params: &P,
+        bindings: &[(&str, &wgpu::Buffer)],
+        workgroups: [u32; 3],
+    ) -> Result<Step> {
+        let label = label.into();
+        let wrong = |why: String| crate::Error::Gpu {
+            what: format!("building {label} ({})", source.name),
+            reason: why,
+        };
+        let text = defines.apply(source).map_err(wrong)?;
+        let (fields, all) = shader_params(&text)
+            .ok_or_else(|| wrong("the shader has no `struct Params`".into()))?;
+        let ours: Vec<&str> = P::FIELDS
+            .iter()
+            .copied()
+            .filter(|f| !f.starts_with('_'))
+            .collect();
+        if fields != ours || std::mem::size_of::<P>() != 4 * all {
+            return Err(wrong(format!(
+                "parameters {ours:?} ({} bytes) against the shader's {fields:?} ({all} fields)",
+                std::mem::size_of::<P>()
+            )));
+        }
+        let declared = shader_bindings(&text);
+        let given: Vec<(u32, String)> = std::iter::once((0, "p".to_string()))
+            .chain(
+                bindings
+                    .iter()
+                    .enumerate()
+                    .map(|(i, (n, _))| (i as u32 + 1, n.to_string())),
+            )
+            .collect();
+        if declared != given {
+            return Err(wrong(format!(
+                "bindings {given:?} against the shader's {declared:?}"
+            )));
+        }
+        let uniform = ctx.uniform(&label, params);
+        let buffers: Vec<&wgpu::Buffer> = std::iter::once(&uniform)
+            .chain(bindings.iter().map(|(_, b)| *b))
+            .collect();
+        Self::new(ctx, label, source, defines, &buffers, workgroups)
+    }
+
+    /// A step from positional buffers, bound at group 0 in binding order 0, 1, 2, ... (what
+    /// [`Step::build`] makes once it has checked them).
+    fn new(
         ctx: &GpuContext,
         label: impl Into<String>,
         source: &ShaderSource,

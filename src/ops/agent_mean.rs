@@ -1,16 +1,14 @@
 //! Mean over agent slots (`shaders/agent_mean.wgsl`), the first step of the SwapFusion head.
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    slots: u32,
-    per_slot: u32,
-    _pad: [u32; 2],
+crate::kernel_params! {
+    struct Params {
+        slots: u32,
+        per_slot: u32,
+        _pad: [u32; 2],
+    }
 }
 
 /// `out` [P, C] = mean over l of `x` [L, P, C] (all slots, padded ones too, as CoBEVT does).
@@ -23,20 +21,18 @@ pub fn agent_mean(
     per_slot: usize,
 ) -> Result<Step> {
     debug_assert_eq!(per_slot % 4, 0);
-    let params = ctx.uniform(
-        label,
-        &Params {
-            slots: slots as u32,
-            per_slot: (per_slot / 4) as u32,
-            _pad: [0; 2],
-        },
-    );
-    Step::new(
+    let params = Params {
+        slots: slots as u32,
+        per_slot: (per_slot / 4) as u32,
+        _pad: [0; 2],
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::AGENT_MEAN,
         &Defines::new(),
-        &[&params, x, out],
+        &params,
+        &[("x", x), ("out", out)],
         super::grid_1d(per_slot / 4, 64),
     )
 }

@@ -1,7 +1,5 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
@@ -70,17 +68,17 @@ impl AttentionShape {
 /// Queries each lane of the subgroup kernel carries, sharing every key's loads and shuffles.
 const QUERIES_PER_LANE: usize = 4;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    agents: u32,
-    height: u32,
-    width: u32,
-    window: u32,
-    heads: u32,
-    channels: u32,
-    grid_mode: u32,
-    scale: f32,
+crate::kernel_params! {
+    struct Params {
+        agents: u32,
+        height: u32,
+        width: u32,
+        window: u32,
+        heads: u32,
+        channels: u32,
+        grid_mode: u32,
+        scale: f32,
+    }
 }
 
 /// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` `[M]` is 0 for keys that
@@ -99,24 +97,27 @@ pub fn attention(
     table: &wgpu::Buffer,
     out: &wgpu::Buffer,
 ) -> Result<Step> {
-    let params = ctx.uniform(
-        label,
-        &Params {
-            agents: shape.agents as u32,
-            height: shape.height as u32,
-            width: shape.width as u32,
-            window: shape.window as u32,
-            heads: shape.heads as u32,
-            channels: shape.channels() as u32,
-            grid_mode: (shape.partition == Partition::Grid) as u32,
-            scale: (shape.dim_head as f32).powf(-0.5),
-        },
-    );
-    let buffers = [&params, qkv, mask, table, out, key_slots];
+    let params = Params {
+        agents: shape.agents as u32,
+        height: shape.height as u32,
+        width: shape.width as u32,
+        window: shape.window as u32,
+        heads: shape.heads as u32,
+        channels: shape.channels() as u32,
+        grid_mode: (shape.partition == Partition::Grid) as u32,
+        scale: (shape.dim_head as f32).powf(-0.5),
+    };
+    let bindings = [
+        ("qkv", qkv),
+        ("mask", mask),
+        ("table", table),
+        ("out", out),
+        ("key_slots", key_slots),
+    ];
     let dh4 = shape.dim_head / 4;
     if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| dh4 <= sg as usize) {
         // One subgroup of queries per workgroup, sharing every key's loads.
-        return Step::new(
+        return Step::build(
             ctx,
             label,
             &ShaderSource::ATTENTION_SUBGROUP,
@@ -132,7 +133,8 @@ pub fn attention(
                             .tokens_per_group()
                             .is_multiple_of(QUERIES_PER_LANE * sg as usize),
                 ),
-            &buffers,
+            &params,
+            &bindings,
             [
                 shape
                     .tokens_per_group()
@@ -142,12 +144,13 @@ pub fn attention(
             ],
         );
     }
-    Step::new(
+    Step::build(
         ctx,
         label,
         &ShaderSource::ATTENTION,
         &Defines::new().set("DH4", dh4),
-        &buffers,
+        &params,
+        &bindings,
         [
             shape.tokens_per_group().div_ceil(64) as u32,
             shape.heads as u32,

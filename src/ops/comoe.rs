@@ -4,18 +4,16 @@
 //! FusionModule's per-frame conv weights (`fusion_weights.wgsl`). The experts' batched dynamic
 //! convolution is `ops::conv`; the FusionModule's 1x1 conv and squeeze-excitation are `ops::gemm`.
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::{Error, Result};
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct MeanParams {
-    rows: u32,
-    area: u32,
-    offset: u32,
-    _pad: u32,
+crate::kernel_params! {
+    struct MeanParams {
+        rows: u32,
+        area: u32,
+        offset: u32,
+        _pad: u32,
+    }
 }
 
 /// `out[offset + r]` = mean over `area` cells of row r of `x` [rows, area] (area % 4 == 0).
@@ -33,21 +31,19 @@ pub fn spatial_mean(
             "{label}: maps of {area} cells, the mean needs a multiple of 4"
         )));
     }
-    let p = ctx.uniform(
-        label,
-        &MeanParams {
-            rows: rows as u32,
-            area: area as u32,
-            offset: offset as u32,
-            _pad: 0,
-        },
-    );
-    Step::new(
+    let p = MeanParams {
+        rows: rows as u32,
+        area: area as u32,
+        offset: offset as u32,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::SPATIAL_MEAN,
         &Defines::new(),
-        &[&p, x, out],
+        &p,
+        &[("x", x), ("out", out)],
         [rows.div_ceil(64) as u32, 1, 1],
     )
 }
@@ -98,19 +94,19 @@ impl Pooling {
     }
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct PoolParams {
-    slots: u32,
-    channels: u32,
-    height: u32,
-    width: u32,
-    kernel: u32,
-    stride: u32,
-    out_c: u32,
-    out_h: u32,
-    out_w: u32,
-    _pad: [u32; 3],
+crate::kernel_params! {
+    struct PoolParams {
+        slots: u32,
+        channels: u32,
+        height: u32,
+        width: u32,
+        kernel: u32,
+        stride: u32,
+        out_c: u32,
+        out_h: u32,
+        out_w: u32,
+        _pad: [u32; 3],
+    }
 }
 
 /// `z` [L, P] = each slot's map of `x` [L, C, H, W] pooled and flattened (c, y, x); slots whose
@@ -135,27 +131,25 @@ pub fn pool(
         Pooling::Dynamic { kernel, stride } => (kernel, stride, false),
         Pooling::Static { .. } => (0, 0, true),
     };
-    let p = ctx.uniform(
-        label,
-        &PoolParams {
-            slots: slots as u32,
-            channels: c as u32,
-            height: h as u32,
-            width: w as u32,
-            kernel: kernel as u32,
-            stride: stride as u32,
-            out_c: out[0] as u32,
-            out_h: out[1] as u32,
-            out_w: out[2] as u32,
-            _pad: [0; 3],
-        },
-    );
-    Step::new(
+    let p = PoolParams {
+        slots: slots as u32,
+        channels: c as u32,
+        height: h as u32,
+        width: w as u32,
+        kernel: kernel as u32,
+        stride: stride as u32,
+        out_c: out[0] as u32,
+        out_h: out[1] as u32,
+        out_w: out[2] as u32,
+        _pad: [0; 3],
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::COMOE_POOL,
         &Defines::new().set("STATIC", is_static),
-        &[&p, x, cav, z],
+        &p,
+        &[("x", x), ("cav", cav), ("z", z)],
         [
             (slots * out.iter().product::<usize>()).div_ceil(64) as u32,
             1,
@@ -190,13 +184,13 @@ pub fn pool_ref(pooling: Pooling, x: &[f32], dims: [usize; 3]) -> Vec<f32> {
     z
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct SlotLinearParams {
-    slots: u32,
-    in_dim: u32,
-    out_dim: u32,
-    relu: u32,
+crate::kernel_params! {
+    struct SlotLinearParams {
+        slots: u32,
+        in_dim: u32,
+        out_dim: u32,
+        relu: u32,
+    }
 }
 
 /// `out[k]` = (ReLU) `w[k] x[k] + bias[k]` for every slot k in one dispatch: `x` [L, in],
@@ -213,21 +207,19 @@ pub fn slot_linear(
     [out_dim, in_dim]: [usize; 2],
     relu: bool,
 ) -> Result<Step> {
-    let p = ctx.uniform(
-        label,
-        &SlotLinearParams {
-            slots: slots as u32,
-            in_dim: in_dim as u32,
-            out_dim: out_dim as u32,
-            relu: relu as u32,
-        },
-    );
-    Step::new(
+    let p = SlotLinearParams {
+        slots: slots as u32,
+        in_dim: in_dim as u32,
+        out_dim: out_dim as u32,
+        relu: relu as u32,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::SLOT_LINEAR,
         &Defines::new(),
-        &[&p, x, w, bias, out],
+        &p,
+        &[("x", x), ("w", w), ("bias", bias), ("out", out)],
         [(slots * out_dim).div_ceil(64) as u32, 1, 1],
     )
 }
@@ -256,13 +248,13 @@ pub fn slot_linear_ref(
     out
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct GateParams {
-    slots: u32,
-    channels: u32,
-    fill: f32,
-    _pad: u32,
+crate::kernel_params! {
+    struct GateParams {
+        slots: u32,
+        channels: u32,
+        fill: f32,
+        _pad: u32,
+    }
 }
 
 /// `gate` `[L]` = softmax(g m + (1 - m) fill) with g = `weight` `pooled` + `bias` and m = `cav`.
@@ -284,21 +276,25 @@ pub fn gate(
             "{label}: {channels} channels, the gate needs a multiple of 4"
         )));
     }
-    let p = ctx.uniform(
-        label,
-        &GateParams {
-            slots: slots as u32,
-            channels: channels as u32,
-            fill,
-            _pad: 0,
-        },
-    );
-    Step::new(
+    let p = GateParams {
+        slots: slots as u32,
+        channels: channels as u32,
+        fill,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::GATE,
         &Defines::new(),
-        &[&p, pooled, weight, bias, cav, out],
+        &p,
+        &[
+            ("pooled", pooled),
+            ("weight", weight),
+            ("bias", bias),
+            ("cav", cav),
+            ("gate", out),
+        ],
         [1, 1, 1],
     )
 }
@@ -324,13 +320,13 @@ pub fn gate_ref(pooled: &[f32], weight: &[f32], bias: &[f32], cav: &[f32], fill:
     e.into_iter().map(|x| (x / s) as f32).collect()
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct GatedSumParams {
-    experts: u32,
-    n4: u32,
-    residual: u32,
-    scale: f32,
+crate::kernel_params! {
+    struct GatedSumParams {
+        experts: u32,
+        n4: u32,
+        residual: u32,
+        scale: f32,
+    }
 }
 
 /// `out` `[n]` = (`base` when `residual`) + `scale` sum_k `gate[k] x[k, :]`, `x` [experts, n],
@@ -353,21 +349,19 @@ pub fn gated_sum(
             "{label}: {n} values per expert, the sum needs a multiple of 4"
         )));
     }
-    let p = ctx.uniform(
-        label,
-        &GatedSumParams {
-            experts: experts as u32,
-            n4: (n / 4) as u32,
-            residual: residual as u32,
-            scale,
-        },
-    );
-    Step::new(
+    let p = GatedSumParams {
+        experts: experts as u32,
+        n4: (n / 4) as u32,
+        residual: residual as u32,
+        scale,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::GATED_SUM,
         &Defines::new(),
-        &[&p, gate, x, base, out],
+        &p,
+        &[("gate", gate), ("x", x), ("base", base), ("out", out)],
         super::grid_1d(n / 4, 64),
     )
 }
@@ -386,13 +380,13 @@ pub fn gated_sum_ref(gate: &[f32], x: &[f32], base: Option<&[f32]>, scale: f32) 
         .collect()
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct FusionWeightsParams {
-    out_dim: u32,
-    slots: u32,
-    channels: u32,
-    _pad: u32,
+crate::kernel_params! {
+    struct FusionWeightsParams {
+        out_dim: u32,
+        slots: u32,
+        channels: u32,
+        _pad: u32,
+    }
 }
 
 /// This frame's FusionModule conv weights: `w` [out, (L+1) C] with input block j scaled by
@@ -411,21 +405,25 @@ pub fn fusion_weights(
     slots: usize,
     channels: usize,
 ) -> Result<Step> {
-    let p = ctx.uniform(
-        label,
-        &FusionWeightsParams {
-            out_dim: out_dim as u32,
-            slots: slots as u32,
-            channels: channels as u32,
-            _pad: 0,
-        },
-    );
-    Step::new(
+    let p = FusionWeightsParams {
+        out_dim: out_dim as u32,
+        slots: slots as u32,
+        channels: channels as u32,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::FUSION_WEIGHTS,
         &Defines::new(),
-        &[&p, w, v, used, a_slots, a_res],
+        &p,
+        &[
+            ("w", w),
+            ("v", v),
+            ("used", used),
+            ("a_slots", a_slots),
+            ("a_res", a_res),
+        ],
         super::grid_1d(out_dim * (slots + 1) * channels, 64),
     )
 }

@@ -2,8 +2,6 @@
 //! sets in one dispatch, padded as the config says) and the decoder and heads (fixed weights,
 //! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
@@ -63,13 +61,58 @@ pub struct ConvFlags {
     pub padding: PaddingMode,
 }
 
+/// The flag bits of `shaders/conv3x3_common.wgsl`, under its names (the unit test below holds
+/// this table to the shader's `const` lines).
+pub const FLAGS: [(&str, u32); 5] = [
+    ("FLAG_RESIDUAL", 1),
+    ("FLAG_BIAS", 2),
+    ("FLAG_RELU", 4),
+    ("FLAG_UPSAMPLE", 8),
+    ("PADDING_SHIFT", 4),
+];
+
+fn flag(name: &str) -> u32 {
+    FLAGS
+        .iter()
+        .find(|f| f.0 == name)
+        .expect("a flag of the table")
+        .1
+}
+
 impl ConvFlags {
     fn bits(self) -> u32 {
-        self.residual as u32
-            | (self.bias as u32) << 1
-            | (self.relu as u32) << 2
-            | (self.upsample as u32) << 3
-            | self.padding.code() << 4
+        let on = |b: bool, name| if b { flag(name) } else { 0 };
+        on(self.residual, "FLAG_RESIDUAL")
+            | on(self.bias, "FLAG_BIAS")
+            | on(self.relu, "FLAG_RELU")
+            | on(self.upsample, "FLAG_UPSAMPLE")
+            | self.padding.code() << flag("PADDING_SHIFT")
+    }
+}
+
+/// `const NAME: u32 = Vu;` lines of a WGSL source, for the tests that hold Rust's flag tables
+/// to the shaders'.
+pub fn wgsl_u32_consts(text: &str) -> Vec<(String, u32)> {
+    text.lines()
+        .filter_map(|l| {
+            let rest = l.trim().strip_prefix("const ")?;
+            let (name, value) = rest.split_once(": u32 = ")?;
+            let v = value.trim().trim_end_matches(';').trim_end_matches('u');
+            Some((name.to_string(), v.parse().ok()?))
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_flag_table_is_the_shaders() {
+        let wgsl = super::wgsl_u32_consts(include_str!("../../shaders/conv3x3_common.wgsl"));
+        let ours: Vec<(String, u32)> = super::FLAGS
+            .iter()
+            .map(|(n, v)| (n.to_string(), *v))
+            .collect();
+        assert_eq!(wgsl, ours);
     }
 }
 
@@ -85,16 +128,16 @@ pub struct ConvShape {
     pub width: usize,
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    sets: u32,
-    in_channels: u32,
-    out_channels: u32,
-    height: u32,
-    width: u32,
-    flags: u32,
-    _pad: [u32; 2],
+crate::kernel_params! {
+    struct Params {
+        sets: u32,
+        in_channels: u32,
+        out_channels: u32,
+        height: u32,
+        width: u32,
+        flags: u32,
+        _pad: [u32; 2],
+    }
 }
 
 /// `out` [K, C_out, H, W] = conv3x3 of `x` with each enabled weight set of `weights`
@@ -125,19 +168,22 @@ pub fn conv3x3(
             "{label}: unsupported convolution {shape:?} {flags:?}"
         )));
     }
-    let params = ctx.uniform(
-        label,
-        &Params {
-            sets: shape.sets as u32,
-            in_channels: shape.in_channels as u32,
-            out_channels: shape.out_channels as u32,
-            height: shape.height as u32,
-            width: shape.width as u32,
-            flags: flags.bits(),
-            _pad: [0; 2],
-        },
-    );
-    let buffers = [&params, x, weights, enabled, bias, out];
+    let params = Params {
+        sets: shape.sets as u32,
+        in_channels: shape.in_channels as u32,
+        out_channels: shape.out_channels as u32,
+        height: shape.height as u32,
+        width: shape.width as u32,
+        flags: flags.bits(),
+        _pad: [0; 2],
+    };
+    let bindings = [
+        ("x", x),
+        ("weights", weights),
+        ("enabled", enabled),
+        ("bias", bias),
+        ("out", out),
+    ];
     // The cells a kernel walks: the output map, or with an upsampled input the input-sized grid
     // of each output parity (four of them).
     let (grid_h, grid_w, parities) = if flags.upsample {
@@ -166,7 +212,7 @@ pub fn conv3x3(
                 1
             };
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
-            return Step::new(
+            return Step::build(
                 ctx,
                 label,
                 &ShaderSource::CONV3X3_ROWS,
@@ -179,7 +225,8 @@ pub fn conv3x3(
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
                     .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
-                &buffers,
+                &params,
+                &bindings,
                 [
                     (grid_h * grid_w / (4 * strips_per_lane)).div_ceil(sg) as u32,
                     shape.out_channels.div_ceil(ocb) as u32,
@@ -201,7 +248,7 @@ pub fn conv3x3(
             // 32 output pixels per tile: 64 ran ~10 % faster on lavapipe, but its unrolled tile
             // (512 live floats a lane) took LLVM 21 s to compile against 5 s (the cold first frame).
             const ROWS: usize = 32;
-            return Step::new(
+            return Step::build(
                 ctx,
                 label,
                 &ShaderSource::CONV3X3_SUBGROUP,
@@ -211,7 +258,8 @@ pub fn conv3x3(
                     .set("ROWS", ROWS)
                     .set("PER_LANE", ROWS / cg)
                     .set("COLS", cols),
-                &buffers,
+                &params,
+                &bindings,
                 [
                     c4.div_ceil(cols * cg) as u32,
                     (grid_h * grid_w).div_ceil(ROWS * (sg / cg)) as u32,
@@ -220,12 +268,13 @@ pub fn conv3x3(
             );
         }
     }
-    Step::new(
+    Step::build(
         ctx,
         label,
         &ShaderSource::CONV3X3,
         &Defines::new(),
-        &buffers,
+        &params,
+        &bindings,
         [
             (shape.height * shape.width).div_ceil(64) as u32,
             (shape.out_channels / 4) as u32,

@@ -1,7 +1,5 @@
 //! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
@@ -26,6 +24,18 @@ impl Activation {
         }
     }
 }
+
+/// The flag bits of `shaders/gemm_common.wgsl`, under its names (a unit test holds this table
+/// to the shader's `const` lines).
+pub const FLAGS: [(&str, u32); 7] = [
+    ("FLAG_BIAS", 1),
+    ("FLAG_GELU", 2),
+    ("FLAG_ACCUMULATE", 4),
+    ("FLAG_RELU", 8),
+    ("FLAG_SIGMOID", 16),
+    ("FLAG_ACCUMULATE_FIRST", 32),
+    ("FLAG_ROW_BIAS", 64),
+];
 
 /// What happens to `A B` before it is stored.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -52,17 +62,24 @@ impl Epilogue {
     };
 
     fn flags(self) -> u32 {
-        let act = match self.activation {
-            Activation::None => 0,
-            Activation::Gelu => 1 << 1,
-            Activation::Relu => 1 << 3,
-            Activation::Sigmoid => 1 << 4,
+        let on = |b: bool, name: &str| {
+            if b {
+                FLAGS
+                    .iter()
+                    .find(|f| f.0 == name)
+                    .expect("a flag of the table")
+                    .1
+            } else {
+                0
+            }
         };
-        self.bias as u32
-            | act
-            | (self.accumulate as u32) << 2
-            | (self.accumulate_first as u32) << 5
-            | (self.row_bias as u32) << 6
+        on(self.bias, "FLAG_BIAS")
+            | on(self.activation == Activation::Gelu, "FLAG_GELU")
+            | on(self.accumulate, "FLAG_ACCUMULATE")
+            | on(self.activation == Activation::Relu, "FLAG_RELU")
+            | on(self.activation == Activation::Sigmoid, "FLAG_SIGMOID")
+            | on(self.accumulate_first, "FLAG_ACCUMULATE_FIRST")
+            | on(self.row_bias, "FLAG_ROW_BIAS")
     }
 }
 
@@ -162,16 +179,16 @@ pub fn transpose_host<T: Copy + Default>(x: &[T], rows: usize, cols: usize) -> V
     out
 }
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    m: u32,
-    n: u32,
-    k: u32,
-    flags: u32,
-    c_stride4: u32,
-    c_offset4: u32,
-    _pad: [u32; 2],
+crate::kernel_params! {
+    struct Params {
+        m: u32,
+        n: u32,
+        k: u32,
+        flags: u32,
+        c_stride4: u32,
+        c_offset4: u32,
+        _pad: [u32; 2],
+    }
 }
 
 /// Where a product's rows go in C, and how many of them a frame computes.
@@ -264,18 +281,15 @@ pub fn gemm_to(
             w.n, w.k
         )));
     }
-    let params = ctx.uniform(
-        label,
-        &Params {
-            m: m as u32,
-            n: w.n as u32,
-            k: w.k as u32,
-            flags: epilogue.flags(),
-            c_stride4: (stride / 4) as u32,
-            c_offset4: (offset / 4) as u32,
-            _pad: [0; 2],
-        },
-    );
+    let params = Params {
+        m: m as u32,
+        n: w.n as u32,
+        k: w.k as u32,
+        flags: epilogue.flags(),
+        c_stride4: (stride / 4) as u32,
+        c_offset4: (offset / 4) as u32,
+        _pad: [0; 2],
+    };
     let defines = if w.f16 {
         Defines::new()
             .set("W", "f16")
@@ -283,7 +297,7 @@ pub fn gemm_to(
     } else {
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
-    let buffers = [&params, a, &w.buffer, bias, c];
+    let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
     // A few rows against f16 weights (the DMoE generator): weight loads decide, 8 halves a load.
     if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| {
         w.f16
@@ -295,7 +309,7 @@ pub fn gemm_to(
         // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
         const COLS8: usize = 1;
         let rows = m.next_power_of_two();
-        return Step::new(
+        return Step::build(
             ctx,
             label,
             &ShaderSource::GEMV_SUBGROUP,
@@ -305,7 +319,8 @@ pub fn gemm_to(
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("COLS8", COLS8),
-            &buffers,
+            &params,
+            &bindings,
             [
                 (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
                 m.div_ceil(rows) as u32,
@@ -321,16 +336,25 @@ pub fn gemm_to(
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
-            Step::new(
+            Step::build(
                 ctx,
                 label,
                 &ShaderSource::GEMM_SUBGROUP,
                 &defines,
-                &buffers,
+                &params,
+                &bindings,
                 grid,
             )?
         }
-        None => Step::new(ctx, label, &ShaderSource::GEMM, &defines, &buffers, grid)?,
+        None => Step::build(
+            ctx,
+            label,
+            &ShaderSource::GEMM,
+            &defines,
+            &params,
+            &bindings,
+            grid,
+        )?,
     };
     Ok(match output.indirect {
         Some(args) => step.indirect(args),
@@ -376,4 +400,18 @@ pub fn gemm_ref(
         }
     }
     c
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_flag_table_is_the_shaders() {
+        let text = include_str!("../../shaders/gemm_common.wgsl");
+        let wgsl = crate::ops::conv::wgsl_u32_consts(text);
+        let ours: Vec<(String, u32)> = super::FLAGS
+            .iter()
+            .map(|(n, v)| (n.to_string(), *v))
+            .collect();
+        assert_eq!(wgsl, ours);
+    }
 }

@@ -1,18 +1,16 @@
 //! LayerNorm over channels of a token-major map (`shaders/layer_norm.wgsl`, and
 //! `layer_norm_subgroup.wgsl` where subgroups are the fast path).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    rows: u32,
-    cols: u32,
-    eps: f32,
-    _pad: u32,
+crate::kernel_params! {
+    struct Params {
+        rows: u32,
+        cols: u32,
+        eps: f32,
+        _pad: u32,
+    }
 }
 
 /// `y = LayerNorm(x) * gamma + beta` row by row; `x`, `y` are [rows, cols], cols a multiple of 4.
@@ -29,23 +27,20 @@ pub fn layer_norm(
     eps: f32,
 ) -> Result<Step> {
     debug_assert_eq!(cols % 4, 0);
-    let params = ctx.uniform(
-        label,
-        &Params {
-            rows: rows as u32,
-            cols: cols as u32,
-            eps,
-            _pad: 0,
-        },
-    );
-    let buffers = [&params, x, gamma, beta, y];
+    let params = Params {
+        rows: rows as u32,
+        cols: cols as u32,
+        eps,
+        _pad: 0,
+    };
+    let bindings = [("x", x), ("gamma", gamma), ("beta", beta), ("y", y)];
     if let Some(sg) = ctx
         .fast_subgroup_size()
         .filter(|&sg| cols.is_multiple_of(4 * sg as usize))
     {
         // One subgroup per workgroup, a row spread over its lanes, 32 rows per workgroup.
         const ROWS_PER_WORKGROUP: usize = 32;
-        return Step::new(
+        return Step::build(
             ctx,
             label,
             &ShaderSource::LAYER_NORM_SUBGROUP,
@@ -53,16 +48,18 @@ pub fn layer_norm(
                 .set("SG", sg)
                 .set("CPL", cols / (4 * sg as usize))
                 .set("RPW", ROWS_PER_WORKGROUP),
-            &buffers,
+            &params,
+            &bindings,
             [rows.div_ceil(ROWS_PER_WORKGROUP) as u32, 1, 1],
         );
     }
-    Step::new(
+    Step::build(
         ctx,
         label,
         &ShaderSource::LAYER_NORM,
         &Defines::new(),
-        &buffers,
+        &params,
+        &bindings,
         super::grid_1d(rows, 64),
     )
 }

@@ -1,17 +1,15 @@
 //! Softmax and argmax of a segmentation head (`shaders/segmentation.wgsl`).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    classes: u32,
-    start: u32,
-    area: u32,
-    _pad: u32,
+crate::kernel_params! {
+    struct Params {
+        classes: u32,
+        start: u32,
+        area: u32,
+        _pad: u32,
+    }
 }
 
 /// `prob` [classes, area] and the class `map` `[area]` (u32 per cell) of the head whose logits are
@@ -32,21 +30,19 @@ pub fn segmentation(
             "{label}: {classes} classes over {area} cells is not supported"
         )));
     }
-    let params = ctx.uniform(
-        label,
-        &Params {
-            classes: classes as u32,
-            start: start as u32,
-            area: area as u32,
-            _pad: 0,
-        },
-    );
-    Step::new(
+    let params = Params {
+        classes: classes as u32,
+        start: start as u32,
+        area: area as u32,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::SEGMENTATION,
         &Defines::new(),
-        &[&params, logits, prob, map],
+        &params,
+        &[("logits", logits), ("prob", prob), ("map", map)],
         super::grid_1d(area, 64),
     )
 }

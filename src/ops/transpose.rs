@@ -1,17 +1,15 @@
 //! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    batch: u32,
-    rows: u32,
-    cols: u32,
-    _pad: u32,
+crate::kernel_params! {
+    struct Params {
+        batch: u32,
+        rows: u32,
+        cols: u32,
+        _pad: u32,
+    }
 }
 
 /// `out` [batch, cols, rows] = transpose of each [rows, cols] matrix of `x`.
@@ -24,21 +22,19 @@ pub fn transpose(
     rows: usize,
     cols: usize,
 ) -> Result<Step> {
-    let params = ctx.uniform(
-        label,
-        &Params {
-            batch: batch as u32,
-            rows: rows as u32,
-            cols: cols as u32,
-            _pad: 0,
-        },
-    );
-    Step::new(
+    let params = Params {
+        batch: batch as u32,
+        rows: rows as u32,
+        cols: cols as u32,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::TRANSPOSE,
         &Defines::new(),
-        &[&params, x, out],
+        &params,
+        &[("x", x), ("out", out)],
         super::grid_1d(batch * rows * cols, 64),
     )
 }

@@ -1,17 +1,24 @@
 //! The STTF feature warp (`shaders/warp.wgsl`) and the ROI mask (`shaders/roi_mask.wgsl`).
 
-use bytemuck::{Pod, Zeroable};
-
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
 use crate::Result;
 
-#[repr(C)]
-#[derive(Clone, Copy, Pod, Zeroable)]
-struct Params {
-    a: u32,
-    b: u32,
-    c: u32,
-    d: u32,
+crate::kernel_params! {
+    struct WarpParams {
+        slots: u32,
+        channels: u32,
+        height: u32,
+        width: u32,
+    }
+}
+
+crate::kernel_params! {
+    struct RoiParams {
+        slots: u32,
+        height: u32,
+        width: u32,
+        _pad: u32,
+    }
 }
 
 /// Where the warp kernels sample: destination (row, col) -> source (row, col) in the plain
@@ -50,21 +57,25 @@ pub fn warp(
             "{label}: {channels} channels, the warp needs a multiple of 4"
         )));
     }
-    let params = ctx.uniform(
-        label,
-        &Params {
-            a: slots as u32,
-            b: channels as u32,
-            c: height as u32,
-            d: width as u32,
-        },
-    );
-    Step::new(
+    let params = WarpParams {
+        slots: slots as u32,
+        channels: channels as u32,
+        height: height as u32,
+        width: width as u32,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::WARP,
         &Defines::new(),
-        &[&params, src, maps, dst, tokens, used],
+        &params,
+        &[
+            ("src", src),
+            ("maps", maps),
+            ("dst", dst),
+            ("tokens", tokens),
+            ("used", used),
+        ],
         super::grid_1d(slots * height * width, 64),
     )
 }
@@ -81,21 +92,19 @@ pub fn roi_mask(
     height: usize,
     width: usize,
 ) -> Result<Step> {
-    let params = ctx.uniform(
-        label,
-        &Params {
-            a: slots as u32,
-            b: height as u32,
-            c: width as u32,
-            d: 0,
-        },
-    );
-    Step::new(
+    let params = RoiParams {
+        slots: slots as u32,
+        height: height as u32,
+        width: width as u32,
+        _pad: 0,
+    };
+    Step::build(
         ctx,
         label,
         &ShaderSource::ROI_MASK,
         &Defines::new(),
-        &[&params, maps, cav, mask],
+        &params,
+        &[("maps", maps), ("cav", cav), ("mask", mask)],
         super::grid_1d(slots * height * width, 64),
     )
 }

@@ -1038,3 +1038,30 @@ fn a_read_plan_returns_each_buffer_by_its_handle() {
     assert_eq!(back.f32(ha), vec![1.0, 2.0]);
     assert_eq!(back.f32(hc), vec![4.0, 5.0, 6.0]);
 }
+
+#[test]
+fn steps_are_checked_against_their_shaders_parameters_and_bindings() {
+    use cobevmoe::gpu::{Defines, ShaderSource, Step};
+    let ctx = ctx();
+    let (x, out) = (ctx.storage("x", 16), ctx.storage("out", 16));
+    cobevmoe::kernel_params! {
+        struct TransposeParams { batch: u32, rows: u32, cols: u32, _pad: u32 }
+    }
+    cobevmoe::kernel_params! {
+        struct Misnamed { batch: u32, cols: u32, rows: u32, _pad: u32 }
+    }
+    let good = TransposeParams { batch: 1, rows: 2, cols: 2, _pad: 0 };
+    let src = &ShaderSource::TRANSPOSE;
+    let step = |bindings: &[(&str, &wgpu::Buffer)]| {
+        Step::build(&ctx, "t", src, &Defines::new(), &good, bindings, [1, 1, 1])
+    };
+    assert!(step(&[("x", &x), ("out", &out)]).is_ok());
+    let err = step(&[("out", &out), ("x", &x)]).err().unwrap().to_string();
+    assert!(err.contains("bindings"), "{err}");
+    let bad = Misnamed { batch: 1, cols: 2, rows: 2, _pad: 0 };
+    let err = Step::build(&ctx, "t", src, &Defines::new(), &bad, &[("x", &x), ("out", &out)], [1, 1, 1])
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("parameters"), "{err}");
+}
