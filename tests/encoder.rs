@@ -229,3 +229,30 @@ fn files_that_are_not_models_are_rejected() {
         .to_string();
     assert!(err.contains("/nonexistent/model.safetensors"), "{err}");
 }
+
+/// The tensors the loaders read (recorded by running them on `Weights::recorder`) are exactly
+/// the tensors the PyTorch reference exports, by name and shape, for every shipped model.
+#[test]
+fn the_loaders_read_exactly_the_reference_models_tensors() {
+    for file in [
+        "tests/golden/tiny.safetensors",
+        "tests/golden/tiny_static.safetensors",
+        "weights/cobevmoe-opv2v.safetensors",
+        "fuzz/micro.safetensors",
+    ] {
+        let bytes = std::fs::read(common::repo(file)).unwrap();
+        let config = Weights::from_bytes(&bytes).unwrap().config;
+        let mut specs: Vec<(String, Vec<usize>)> =
+            cobevmoe::model::ModelWeights::tensor_specs(&config)
+                .unwrap()
+                .into_iter()
+                .map(|s| (s.name, s.shape))
+                .collect();
+        let (tensors, _) = common::read_tensors(&bytes);
+        let mut stored: Vec<(String, Vec<usize>)> =
+            tensors.into_iter().map(|t| (t.0, t.2)).collect();
+        specs.sort();
+        stored.sort();
+        assert_eq!(specs, stored, "{file}");
+    }
+}

@@ -118,7 +118,7 @@ impl ComoeWeights {
             .into_iter()
             .map(|i| i.expect("square, unpadded"))
             .collect();
-        let generator = match deconv {
+        let generator = match &*deconv {
             TensorData::F16(bits) => TensorData::F16(permute(bits, latent, &index)),
             other => TensorData::F32(permute(&other.to_f32(), latent, &index)),
         };
@@ -132,7 +132,7 @@ impl ComoeWeights {
             Ok(Matrix {
                 out_dim: out,
                 in_dim: inp,
-                data: w.float(name, &[out, inp, 1, 1])?.clone(),
+                data: w.float(name, &[out, inp, 1, 1])?.into_owned(),
             })
         };
         let mut se1_bias = w.f32("fusion_module.se.1.bias", &[att])?;

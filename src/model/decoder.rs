@@ -149,7 +149,6 @@ pub struct DecoderGpu {
     pub size: usize,
     /// Both heads' logits stacked [channels padded to 4, S, S].
     pub logits: wgpu::Buffer,
-    _keep: Vec<wgpu::Buffer>,
 }
 
 impl DecoderGpu {
@@ -179,7 +178,7 @@ impl DecoderGpu {
         let ping = ctx.storage("decoder.ping", (largest * 4) as u64);
         let pong = ctx.storage("decoder.pong", (largest * 4) as u64);
         let one = ctx.storage_from("decoder.one", &[1.0f32]);
-        let mut keep = vec![ping.clone(), pong.clone(), one.clone()];
+        // Every buffer a step reads lives as long as its bind group: nothing else is kept.
         let mut schedule = Schedule::new();
         let mut src = input.clone();
         let mut conv_step = |label: String,
@@ -210,7 +209,6 @@ impl DecoderGpu {
             schedule.push(conv3x3(
                 ctx, &label, shape, flags, src, &weights, &one, &bias, dst,
             )?);
-            keep.extend([weights, bias]);
             Ok(())
         };
         for (s, pair) in w.convs.chunks(2).enumerate() {
@@ -275,13 +273,11 @@ impl DecoderGpu {
                 map,
             });
         }
-        keep.push(logits.clone());
         Ok(DecoderGpu {
             schedule,
             heads,
             size: h,
             logits,
-            _keep: keep,
         })
     }
 }

@@ -8,7 +8,7 @@ pub mod swap_fusion;
 pub mod weights;
 
 pub use config::{ComoeConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType};
-pub use weights::{HostTensor, Matrix, TensorData, Weights};
+pub use weights::{HostTensor, Matrix, TensorData, TensorSpec, Weights};
 
 use crate::error::Result;
 
@@ -21,6 +21,13 @@ pub struct ModelWeights {
 }
 
 impl ModelWeights {
+    /// Every tensor of every stage the engine runs, for `config`, as the loaders read them.
+    pub fn tensor_specs(config: &ModelConfig) -> Result<Vec<TensorSpec>> {
+        let recorder = Weights::recorder(config.clone());
+        Self::load(&recorder)?;
+        Ok(recorder.recorded())
+    }
+
     pub fn load(w: &Weights) -> Result<Self> {
         Ok(ModelWeights {
             fusion: swap_fusion::SwapFusionWeights::load(w, "fusion_net.")?,

@@ -6,6 +6,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule, Step};
+use crate::model::weights::TensorSpec;
 use crate::model::{Matrix, ModelConfig, Weights};
 use crate::ops::agent_mean::{agent_mean, agent_mean_ref};
 use crate::ops::attention::{attention, attention_ref, AttentionShape, Partition};
@@ -583,50 +584,11 @@ impl SwapFusionGpu {
     }
 }
 
-/// A tensor the encoder reads: its name and shape, and whether it is the int64 index buffer.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct TensorSpec {
-    pub name: String,
-    pub shape: Vec<usize>,
-    pub index: bool,
-}
-
-/// Every tensor of the encoder under `prefix`, in the official names: what a weights file must
-/// hold (the index buffers are optional) and what writers of test models produce.
+/// Every tensor of the encoder under `prefix`, in the official names, as its loader reads them
+/// (the index buffers are optional): what a weights file must hold, and what writers of test
+/// models produce.
 pub fn tensor_specs(config: &ModelConfig, prefix: &str) -> Vec<TensorSpec> {
-    let c = config.channels();
-    let hidden = config.fax_fusion.mlp_dim;
-    let window = attention_shape(config, Partition::Window);
-    let n = window.tokens_per_group();
-    let mut specs = Vec::new();
-    let mut add = |name: String, shape: Vec<usize>, index: bool| {
-        specs.push(TensorSpec { name, shape, index })
-    };
-    for j in 0..config.fax_fusion.depth {
-        for kind in ["window", "grid"] {
-            let a = format!("{prefix}layers.{j}.{kind}_attention");
-            add(format!("{a}.norm.weight"), vec![c], false);
-            add(format!("{a}.norm.bias"), vec![c], false);
-            add(format!("{a}.fn.to_qkv.weight"), vec![3 * c, c], false);
-            add(format!("{a}.fn.to_out.0.weight"), vec![c, c], false);
-            add(
-                format!("{a}.fn.relative_position_bias_table.weight"),
-                vec![window.table_rows(), window.heads],
-                false,
-            );
-            add(format!("{a}.fn.relative_position_index"), vec![n, n], true);
-            let f = format!("{prefix}layers.{j}.{kind}_ffd");
-            add(format!("{f}.norm.weight"), vec![c], false);
-            add(format!("{f}.norm.bias"), vec![c], false);
-            add(format!("{f}.fn.net.0.weight"), vec![hidden, c], false);
-            add(format!("{f}.fn.net.0.bias"), vec![hidden], false);
-            add(format!("{f}.fn.net.3.weight"), vec![c, hidden], false);
-            add(format!("{f}.fn.net.3.bias"), vec![c], false);
-        }
-    }
-    add(format!("{prefix}mlp_head.2.weight"), vec![c], false);
-    add(format!("{prefix}mlp_head.2.bias"), vec![c], false);
-    add(format!("{prefix}mlp_head.3.weight"), vec![c, c], false);
-    add(format!("{prefix}mlp_head.3.bias"), vec![c], false);
-    specs
+    let recorder = Weights::recorder(config.clone());
+    SwapFusionWeights::load(&recorder, prefix).expect("a recorder answers every lookup");
+    recorder.recorded()
 }

@@ -1,6 +1,7 @@
 //! Weights from a safetensors file: official tensor names, f32 or f16, every shape checked
 //! against the config before anything reaches the GPU.
 
+use std::borrow::Cow;
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -13,11 +14,21 @@ pub use crate::tensor::{HostTensor, Matrix, TensorData};
 /// The largest weights file read: 8 GiB (the full model in f16 is 48 MB).
 pub const MAX_WEIGHTS_BYTES: u64 = 8 << 30;
 
+/// A tensor a stage reads: its name, shape, and whether it is an optional index buffer.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TensorSpec {
+    pub name: String,
+    pub shape: Vec<usize>,
+    pub index: bool,
+}
+
 pub struct Weights {
     pub config: ModelConfig,
     tensors: HashMap<String, HostTensor>,
     /// Tensors of a dtype the engine cannot use, by name: an error only when one is asked for.
     unusable: HashMap<String, String>,
+    /// Set for a [`Weights::recorder`]: the lookups made.
+    recording: Option<std::cell::RefCell<Vec<TensorSpec>>>,
 }
 
 impl Weights {
@@ -64,6 +75,44 @@ impl Weights {
             config,
             tensors,
             unusable,
+            recording: None,
+        })
+    }
+
+    /// A source that holds no tensor and answers every lookup with zeros of the asked shape,
+    /// recording the name and shape: a stage's loader run on it lists the tensors that stage
+    /// needs (`recorded`), so the list can never drift from the loader.
+    pub fn recorder(config: ModelConfig) -> Self {
+        Weights {
+            config,
+            tensors: HashMap::new(),
+            unusable: HashMap::new(),
+            recording: Some(std::cell::RefCell::new(Vec::new())),
+        }
+    }
+
+    /// The tensors a recorder was asked for, in the order asked.
+    pub fn recorded(&self) -> Vec<TensorSpec> {
+        self.recording
+            .as_ref()
+            .map_or_else(Vec::new, |r| r.borrow().clone())
+    }
+
+    fn record(&self, name: &str, shape: &[usize], index: bool) -> Option<HostTensor> {
+        let list = self.recording.as_ref()?;
+        list.borrow_mut().push(TensorSpec {
+            name: name.to_string(),
+            shape: shape.to_vec(),
+            index,
+        });
+        let n = shape.iter().product();
+        Some(HostTensor {
+            shape: shape.to_vec(),
+            data: if index {
+                TensorData::I64(vec![0; n])
+            } else {
+                TensorData::F32(vec![0.0; n])
+            },
         })
     }
 
@@ -83,7 +132,10 @@ impl Weights {
         names
     }
 
-    fn lookup(&self, name: &str, shape: &[usize]) -> Result<&HostTensor> {
+    fn lookup(&self, name: &str, shape: &[usize]) -> Result<Cow<'_, HostTensor>> {
+        if let Some(zeros) = self.record(name, shape, false) {
+            return Ok(Cow::Owned(zeros));
+        }
         if let Some(dtype) = self.unusable.get(name) {
             return Err(Error::TensorDtype {
                 name: name.to_string(),
@@ -101,11 +153,11 @@ impl Weights {
                 actual: t.shape.clone(),
             });
         }
-        Ok(t)
+        Ok(Cow::Borrowed(t))
     }
 
     /// A floating-point tensor of exactly `shape`, in its file dtype, with every value finite.
-    pub fn float(&self, name: &str, shape: &[usize]) -> Result<&TensorData> {
+    pub fn float(&self, name: &str, shape: &[usize]) -> Result<Cow<'_, TensorData>> {
         let t = self.lookup(name, shape)?;
         let finite = match &t.data {
             TensorData::F32(v) => v.iter().all(|x| x.is_finite()),
@@ -123,7 +175,10 @@ impl Weights {
                 reason: "holds NaN or infinite values".into(),
             });
         }
-        Ok(&t.data)
+        Ok(match t {
+            Cow::Borrowed(t) => Cow::Borrowed(&t.data),
+            Cow::Owned(t) => Cow::Owned(t.data),
+        })
     }
 
     /// A floating-point tensor widened to f32.
@@ -149,13 +204,13 @@ impl Weights {
         Ok(Matrix {
             out_dim,
             in_dim,
-            data: self.float(name, &[out_dim, in_dim])?.clone(),
+            data: self.float(name, &[out_dim, in_dim])?.into_owned(),
         })
     }
 
     /// An integer index buffer (int64 in PyTorch checkpoints), when the file has it.
     pub fn optional_index(&self, name: &str, shape: &[usize]) -> Result<Option<Vec<i64>>> {
-        if !self.contains(name) {
+        if self.record(name, shape, true).is_some() || !self.contains(name) {
             return Ok(None);
         }
         let t = self.lookup(name, shape)?;
