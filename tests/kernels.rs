@@ -3,8 +3,4 @@
 
 mod common;
 
-fn ctx() -> std::sync::Arc<cobevmoe::GpuContext> {
-    common::ctx()
-}
-
-include!("common/kernel_cases.rs");
+kernel_tests!(common::ctx);

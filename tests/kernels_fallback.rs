@@ -4,8 +4,4 @@
 
 mod common;
 
-fn ctx() -> std::sync::Arc<cobevmoe::GpuContext> {
-    common::fallback_ctx()
-}
-
-include!("common/kernel_cases.rs");
+kernel_tests!(common::fallback_ctx);

@@ -1,37 +1,43 @@
-// The kernel cases, shared by `tests/kernels.rs` (the adapter's best features) and
-// `tests/kernels_fallback.rs` (f16 and subgroups switched off). The including file defines
-// `ctx()`.
+//! The kernel cases: every kernel against its CPU reference on random inputs (small shapes,
+//! odd sizes to reach the ragged edges), each a function of the context it runs on.
+//! [`kernel_tests!`] makes one `#[test]` of each for a binary: `tests/kernels.rs` (the adapter's
+//! best features) and `tests/kernels_fallback.rs` (f16 and subgroups switched off).
 
+use super::{assert_close, rng, uniform};
 use cobevmoe::gpu::Schedule;
 use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
 use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
 use cobevmoe::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
 use cobevmoe::ops::layer_norm::{layer_norm, layer_norm_ref};
 use cobevmoe::ops::transpose::{transpose, transpose_ref};
-use common::{assert_close, rng, uniform};
 
-fn run(step: cobevmoe::gpu::Step) {
+/// The context a case runs on: the binary's (`kernel_tests!` passes it).
+pub type Ctx = std::sync::Arc<cobevmoe::GpuContext>;
+
+fn run(ctx: &Ctx, step: cobevmoe::gpu::Step) {
     let mut s = Schedule::new();
     s.push(step);
-    s.run(&ctx()).unwrap();
+    s.run(ctx).unwrap();
 }
 
 /// Run `step` after checking that the context's profile chose the kernel the case is for:
 /// `software` on the software-subgroup profile, `portable` on the portable one.
-fn run_variant(step: cobevmoe::gpu::Step, software: &str, portable: &str) {
-    let want = match ctx().profile() {
+fn run_variant(ctx: &Ctx, step: cobevmoe::gpu::Step, software: &str, portable: &str) {
+    let want = match ctx.profile() {
         cobevmoe::gpu::Profile::SoftwareSubgroup { .. } => software,
         cobevmoe::gpu::Profile::Portable => portable,
     };
-    assert_eq!(step.kernel, want, "{}: the variant this case is for", step.label);
+    assert_eq!(
+        step.kernel, want,
+        "{}: the variant this case is for",
+        step.label
+    );
     let mut s = Schedule::new();
     s.push(step);
-    s.run(&ctx()).unwrap();
+    s.run(ctx).unwrap();
 }
 
-#[test]
-fn layer_norm_matches_reference() {
-    let ctx = ctx();
+pub fn layer_norm_matches_reference(ctx: &Ctx) {
     let mut r = rng(1);
     // 37 rows: a ragged last workgroup; 128 columns: several vec4s per lane where rows are
     // spread over a subgroup; 20: too narrow for that, the per-row kernel.
@@ -50,9 +56,14 @@ fn layer_norm_matches_reference() {
         let by = ctx.storage("y", (rows * cols * 4) as u64);
         // Rows spread over a subgroup where a row is a whole number of vec4s per lane.
         let spread = cols.is_multiple_of(32);
-        let software = if spread { "layer_norm_subgroup" } else { "layer_norm" };
+        let software = if spread {
+            "layer_norm_subgroup"
+        } else {
+            "layer_norm"
+        };
         run_variant(
-            layer_norm(&ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
+            ctx,
+            layer_norm(ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
             software,
             "layer_norm",
         );
@@ -66,8 +77,7 @@ fn layer_norm_matches_reference() {
     }
 }
 
-fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
-    let ctx = ctx();
+fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
     let mut r = rng(seed);
     let a = uniform(&mut r, m * k, 1.0);
     let mut w_t = uniform(&mut r, n * k, 1.0); // PyTorch layout (out = n, in = k)
@@ -83,9 +93,9 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
             .iter()
             .map(|&b| half::f16::from_bits(b).to_f32())
             .collect();
-        GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k)
+        GemmWeight::from_torch_f16(ctx, "w", &bits, n, k)
     } else {
-        GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k)
+        GemmWeight::from_torch_f32(ctx, "w", &w_t, n, k)
     };
     let (ba, bbias, bc) = (
         ctx.storage_from("a", &a),
@@ -94,9 +104,14 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
     );
     // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path.
     let gemv = weight.f16 && m <= 8 && n.is_multiple_of(8) && (k / 4).is_multiple_of(8);
-    let software = if gemv { "gemv_subgroup" } else { "gemm_subgroup" };
+    let software = if gemv {
+        "gemv_subgroup"
+    } else {
+        "gemm_subgroup"
+    };
     run_variant(
-        gemm(&ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
+        ctx,
+        gemm(ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
         software,
         "gemm",
     );
@@ -119,28 +134,25 @@ fn check_gemm(m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed:
     );
 }
 
-#[test]
-fn gemm_plain_and_ragged_edges() {
-    check_gemm(37, 20, 24, Epilogue::NONE, false, 2);
-    check_gemm(64, 128, 384, Epilogue::NONE, false, 3);
-    check_gemm(5, 8, 12, Epilogue::NONE, false, 4);
+pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
+    check_gemm(ctx, 37, 20, 24, Epilogue::NONE, false, 2);
+    check_gemm(ctx, 64, 128, 384, Epilogue::NONE, false, 3);
+    check_gemm(ctx, 5, 8, 12, Epilogue::NONE, false, 4);
     // Products with few rows take tiles of 1 to 16 rows where subgroups are the fast path.
-    check_gemm(3, 16, 136, Epilogue::NONE, false, 7);
-    check_gemm(12, 24, 72, Epilogue::NONE, false, 8);
+    check_gemm(ctx, 3, 16, 136, Epilogue::NONE, false, 7);
+    check_gemm(ctx, 12, 24, 72, Epilogue::NONE, false, 8);
 }
 
-#[test]
-fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
+pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The k, v projection of SwapFusion: columns 8..24 of a 32-wide C, accumulate epilogue,
     // only the first `needed` of 80 rows (an indirect grid); everything else of C stays as it was.
     use cobevmoe::ops::gemm::{gemm_grid, gemm_to, GemmOutput};
-    let ctx = ctx();
     let mut r = rng(9);
     let (m, k, n, stride, offset) = (80, 12, 16, 32, 8);
     let a = uniform(&mut r, m * k, 1.0);
     let w_t = uniform(&mut r, n * k, 1.0);
     let c0 = uniform(&mut r, m * stride, 1.0);
-    let weight = GemmWeight::from_torch_f32(&ctx, "w", &w_t, n, k);
+    let weight = GemmWeight::from_torch_f32(ctx, "w", &w_t, n, k);
     let (ba, bc, no_bias) = (
         ctx.storage_from("a", &a),
         ctx.storage_from("c", &c0),
@@ -158,12 +170,17 @@ fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
         indirect: Some(&grid),
     };
     let mut s = cobevmoe::gpu::Schedule::new();
-    s.push(gemm_to(&ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output).unwrap());
+    s.push(
+        gemm_to(
+            ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output,
+        )
+        .unwrap(),
+    );
     for needed in [m, 37, 32] {
         ctx.queue.write_buffer(&bc, 0, bytemuck::cast_slice(&c0));
-        let g = gemm_grid(&ctx, m, needed, n);
+        let g = gemm_grid(ctx, m, needed, n);
         ctx.queue.write_buffer(&grid, 0, bytemuck::cast_slice(&g));
-        s.run(&ctx).unwrap();
+        s.run(ctx).unwrap();
         let got = ctx.read_f32(&bc, m * stride).unwrap();
         let product = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
         // Rows past `needed` may be computed too (whole tiles of 32 rows), never columns of
@@ -176,7 +193,10 @@ fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
                 let inside = (offset..offset + n).contains(&col);
                 if inside && row < needed {
                     let want = before + product[row * n + col - offset];
-                    assert!((v - want).abs() < 1e-4, "row {row} col {col}: {v} vs {want}");
+                    assert!(
+                        (v - want).abs() < 1e-4,
+                        "row {row} col {col}: {v} vs {want}"
+                    );
                 } else if !inside || row >= tile_end {
                     assert_eq!(v, before, "row {row} col {col} must not change");
                 }
@@ -185,8 +205,7 @@ fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
     }
 }
 
-#[test]
-fn gemm_bias_gelu_and_residual_epilogues() {
+pub fn gemm_bias_gelu_and_residual_epilogues(ctx: &Ctx) {
     let bias_gelu = Epilogue {
         bias: true,
         activation: Activation::Gelu,
@@ -201,9 +220,10 @@ fn gemm_bias_gelu_and_residual_epilogues() {
         accumulate_first: false,
         row_bias: false,
     };
-    check_gemm(41, 32, 64, bias_gelu, false, 5);
-    check_gemm(41, 64, 32, residual, false, 6);
+    check_gemm(ctx, 41, 32, 64, bias_gelu, false, 5);
+    check_gemm(ctx, 41, 64, 32, residual, false, 6);
     check_gemm(
+        ctx,
         33,
         16,
         8,
@@ -218,8 +238,7 @@ fn gemm_bias_gelu_and_residual_epilogues() {
     );
 }
 
-#[test]
-fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
+pub fn gemm_relu_and_sigmoid_epilogues_with_single_rows(ctx: &Ctx) {
     // The DMoE's small layers: one row (a pooled vector) or L rows.
     let relu = Epilogue {
         bias: true,
@@ -235,17 +254,16 @@ fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
         accumulate_first: false,
         row_bias: false,
     };
-    check_gemm(1, 32, 8, relu, false, 12);
-    check_gemm(5, 128, 128, relu, false, 13);
-    check_gemm(1, 8, 32, sigmoid, false, 14);
+    check_gemm(ctx, 1, 32, 8, relu, false, 12);
+    check_gemm(ctx, 5, 128, 128, relu, false, 13);
+    check_gemm(ctx, 1, 8, 32, sigmoid, false, 14);
 }
 
-#[test]
-fn gemm_with_f16_weights() {
-    let ctx = ctx();
+pub fn gemm_with_f16_weights(ctx: &Ctx) {
     // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
     eprintln!("SHADER_F16: {}", ctx.has_f16());
     check_gemm(
+        ctx,
         37,
         32,
         24,
@@ -260,6 +278,7 @@ fn gemm_with_f16_weights() {
         8,
     );
     check_gemm(
+        ctx,
         29,
         64,
         64,
@@ -279,12 +298,12 @@ fn gemm_with_f16_weights() {
         bias: true,
         ..Epilogue::NONE
     };
-    check_gemm(1, 64, 136, bias, true, 10);
-    check_gemm(3, 32, 40, bias, true, 11);
-    check_gemm(5, 96, 264, Epilogue::NONE, true, 12);
+    check_gemm(ctx, 1, 64, 136, bias, true, 10);
+    check_gemm(ctx, 3, 32, 40, bias, true, 11);
+    check_gemm(ctx, 5, 96, 264, Epilogue::NONE, true, 12);
 }
 
-fn check_attention(partition: Partition, real: usize, seed: u64) {
+fn check_attention(ctx: &Ctx, partition: Partition, real: usize, seed: u64) {
     let shape = AttentionShape {
         agents: 5,
         height: 8,
@@ -294,17 +313,16 @@ fn check_attention(partition: Partition, real: usize, seed: u64) {
         dim_head: 8,
         partition,
     };
-    check_attention_shape(shape, real, seed);
+    check_attention_shape(ctx, shape, real, seed);
 }
 
-fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
-    let ctx = ctx();
+fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u64) {
     let mut r = rng(seed);
     let partition = shape.partition;
     let rows = shape.agents * shape.height * shape.width;
     let c = shape.channels();
     let qkv = uniform(&mut r, rows * 3 * c, 2.0);
-    let mask = common::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
+    let mask = super::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
     let (bq, bm, bt) = (
         ctx.storage_from("qkv", &qkv),
@@ -314,7 +332,8 @@ fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
     let bo = ctx.storage("out", (rows * c * 4) as u64);
     let all_slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
     run_variant(
-        attention(&ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap(),
+        ctx,
+        attention(ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap(),
         "attention_subgroup",
         "attention",
     );
@@ -323,8 +342,15 @@ fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
     // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
     let real_slots = ctx.storage_from("key_slots", &[real as u32]);
     let bo2 = ctx.storage("out", (rows * c * 4) as u64);
-    run(attention(&ctx, "attention", &shape, &bq, &bm, &real_slots, &bt, &bo2).unwrap());
-    assert_eq!(ctx.read_f32(&bo2, rows * c).unwrap(), got, "key_slots = {real}");
+    run(
+        ctx,
+        attention(ctx, "attention", &shape, &bq, &bm, &real_slots, &bt, &bo2).unwrap(),
+    );
+    assert_eq!(
+        ctx.read_f32(&bo2, rows * c).unwrap(),
+        got,
+        "key_slots = {real}"
+    );
     assert_close(
         &format!("attention {partition:?}, {real} real agents"),
         &got,
@@ -333,34 +359,37 @@ fn check_attention_shape(shape: AttentionShape, real: usize, seed: u64) {
     );
 }
 
-#[test]
-fn attention_with_windows_as_wide_as_a_subgroup() {
+pub fn attention_with_windows_as_wide_as_a_subgroup(ctx: &Ctx) {
     // Window 8 (the OPV2V one) and 32 channels: on 8-lane subgroups this takes the kernel's
     // shuffled-bias path, and a 16 x 16 map gives more than one window per side.
     for (partition, real, seed) in [(Partition::Window, 2, 60), (Partition::Grid, 3, 61)] {
-        let shape = AttentionShape { agents: 3, height: 16, width: 16, window: 8, heads: 2, dim_head: 16, partition };
-        check_attention_shape(shape, real, seed);
+        let shape = AttentionShape {
+            agents: 3,
+            height: 16,
+            width: 16,
+            window: 8,
+            heads: 2,
+            dim_head: 16,
+            partition,
+        };
+        check_attention_shape(ctx, shape, real, seed);
     }
 }
 
-#[test]
-fn window_attention_with_masked_keys_for_1_to_5_agents() {
+pub fn window_attention_with_masked_keys_for_1_to_5_agents(ctx: &Ctx) {
     for real in 1..=5 {
-        check_attention(Partition::Window, real, 10 + real as u64);
+        check_attention(ctx, Partition::Window, real, 10 + real as u64);
     }
 }
 
-#[test]
-fn grid_attention_with_masked_keys_for_1_to_5_agents() {
+pub fn grid_attention_with_masked_keys_for_1_to_5_agents(ctx: &Ctx) {
     for real in 1..=5 {
-        check_attention(Partition::Grid, real, 20 + real as u64);
+        check_attention(ctx, Partition::Grid, real, 20 + real as u64);
     }
 }
 
-#[test]
-fn masked_keys_change_nothing_when_their_values_change() {
+pub fn masked_keys_change_nothing_when_their_values_change(ctx: &Ctx) {
     // The contract the skipping relies on: a masked key's k and v never reach the output.
-    let ctx = ctx();
     let mut r = rng(30);
     let shape = AttentionShape {
         agents: 3,
@@ -373,7 +402,7 @@ fn masked_keys_change_nothing_when_their_values_change() {
     };
     let (rows, c) = (shape.agents * 64, shape.channels());
     let mut qkv = uniform(&mut r, rows * 3 * c, 2.0);
-    let mask = common::agent_mask(&mut r, 3, 64, 2);
+    let mask = super::agent_mask(&mut r, 3, 64, 2);
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
     let out_of = |qkv: &[f32]| {
         let (bq, bm, bt) = (
@@ -383,7 +412,10 @@ fn masked_keys_change_nothing_when_their_values_change() {
         );
         let bo = ctx.storage("out", (rows * c * 4) as u64);
         let slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
-        run(attention(&ctx, "attention", &shape, &bq, &bm, &slots, &bt, &bo).unwrap());
+        run(
+            ctx,
+            attention(ctx, "attention", &shape, &bq, &bm, &slots, &bt, &bo).unwrap(),
+        );
         ctx.read_f32(&bo, rows * c).unwrap()
     };
     let before = out_of(&qkv);
@@ -399,9 +431,7 @@ fn masked_keys_change_nothing_when_their_values_change() {
     assert_eq!(before, after);
 }
 
-#[test]
-fn agent_mean_matches_reference() {
-    let ctx = ctx();
+pub fn agent_mean_matches_reference(ctx: &Ctx) {
     let mut r = rng(40);
     let (slots, per) = (5, 36 * 8);
     let x = uniform(&mut r, slots * per, 2.0);
@@ -409,7 +439,7 @@ fn agent_mean_matches_reference() {
         ctx.storage_from("x", &x),
         ctx.storage("o", (per * 4) as u64),
     );
-    run(agent_mean(&ctx, "mean", &bx, &bo, slots, per).unwrap());
+    run(ctx, agent_mean(ctx, "mean", &bx, &bo, slots, per).unwrap());
     assert_close(
         "agent_mean",
         &ctx.read_f32(&bo, per).unwrap(),
@@ -418,9 +448,7 @@ fn agent_mean_matches_reference() {
     );
 }
 
-#[test]
-fn transpose_matches_reference() {
-    let ctx = ctx();
+pub fn transpose_matches_reference(ctx: &Ctx) {
     let mut r = rng(41);
     let (b, rows, cols) = (3, 12, 20);
     let x = uniform(&mut r, b * rows * cols, 2.0);
@@ -428,16 +456,14 @@ fn transpose_matches_reference() {
         ctx.storage_from("x", &x),
         ctx.storage("o", (x.len() * 4) as u64),
     );
-    run(transpose(&ctx, "t", &bx, &bo, b, rows, cols).unwrap());
+    run(ctx, transpose(ctx, "t", &bx, &bo, b, rows, cols).unwrap());
     assert_eq!(
         ctx.read_f32(&bo, x.len()).unwrap(),
         transpose_ref(&x, b, rows, cols)
     );
 }
 
-#[test]
-fn pipelines_are_cached() {
-    let ctx = ctx();
+pub fn pipelines_are_cached(ctx: &Ctx) {
     let defines = cobevmoe::gpu::Defines::new().set("DH4", 2);
     let first = ctx
         .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
@@ -461,8 +487,7 @@ fn pipelines_are_cached() {
     );
 }
 
-#[test]
-fn an_unknown_adapter_is_a_clear_error() {
+pub fn an_unknown_adapter_is_a_clear_error(_ctx: &Ctx) {
     let err =
         cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Named("no-such-adapter-xyz".into()))
             .err()
@@ -484,8 +509,7 @@ fn an_unknown_adapter_is_a_clear_error() {
     }
 }
 
-#[test]
-fn f16_weights_fall_back_to_f32_without_shader_f16() {
+pub fn f16_weights_fall_back_to_f32_without_shader_f16(_ctx: &Ctx) {
     // A second device with SHADER_F16 switched off: f16 files are widened at load and the f32
     // GEMM runs them, to the same results.
     let ctx = cobevmoe::GpuContext::with_options(cobevmoe::gpu::ContextOptions {
@@ -538,11 +562,9 @@ fn random_transform(r: &mut rand::rngs::SmallRng) -> nalgebra::Matrix4<f64> {
     cobevmoe::model::geometry::agent_to_ego(&[[0.0; 6], pose])[1]
 }
 
-#[test]
-fn warp_and_roi_mask_match_reference_on_random_transforms() {
+pub fn warp_and_roi_mask_match_reference_on_random_transforms(ctx: &Ctx) {
     use cobevmoe::model::geometry::{feature_sampling, roi_sampling};
     use cobevmoe::ops::warp::{pack_maps, roi_mask, roi_mask_ref, warp, warp_ref};
-    let ctx = ctx();
     let mut r = rng(70);
     let (l, c, h, w) = (4, 8, 16, 12); // not square: the transposed frame must be handled
     let mut transforms = vec![nalgebra::Matrix4::identity()];
@@ -570,9 +592,9 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
     );
     let all = ctx.storage_from("used", &[l as u32]);
     let mut s = Schedule::new();
-    s.push(warp(&ctx, "warp", &bs, &bf, &all, &bd, &bt, l, c, h, w).unwrap());
-    s.push(roi_mask(&ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
-    s.run(&ctx).unwrap();
+    s.push(warp(ctx, "warp", &bs, &bf, &all, &bd, &bt, l, c, h, w).unwrap());
+    s.push(roi_mask(ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
+    s.run(ctx).unwrap();
     let want = warp_ref(&src, &fmaps, c, h, w);
     let first = ctx.read_f32(&bd, src.len()).unwrap();
     assert_close("warp", &first, &want, 1e-4);
@@ -589,8 +611,8 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
     // Slots from `used` on are zero in both layouts, whatever their input.
     let two = ctx.storage_from("used", &[2u32]);
     let mut s = Schedule::new();
-    s.push(warp(&ctx, "warp", &bs, &bf, &two, &bd, &bt, l, c, h, w).unwrap());
-    s.run(&ctx).unwrap();
+    s.push(warp(ctx, "warp", &bs, &bf, &two, &bd, &bt, l, c, h, w).unwrap());
+    s.run(ctx).unwrap();
     let (got, tokens) = (
         ctx.read_f32(&bd, src.len()).unwrap(),
         ctx.read_f32(&bt, src.len()).unwrap(),
@@ -612,12 +634,10 @@ fn warp_and_roi_mask_match_reference_on_random_transforms() {
     );
 }
 
-#[test]
-fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
+pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
     use cobevmoe::ops::conv::{
         conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape,
     };
-    let ctx = ctx();
     let mut r = rng(90);
     // Where subgroups are fast: maps of at most 64 channels and upsampled maps, on grids 4k cells
     // wide, take the row-strip kernel, other maps with 4k input channels the implicit GEMM (36
@@ -680,7 +700,8 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
         );
         let bo = ctx.storage("o", (padded * h * w * 4) as u64);
         run_variant(
-            conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap(),
+            ctx,
+            conv3x3(ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap(),
             variant,
             DIRECT,
         );
@@ -699,13 +720,11 @@ fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
     }
 }
 
-mod comoe_kernels {
+pub mod comoe_kernels {
     use super::*;
     use cobevmoe::ops::comoe::*;
 
-    #[test]
-    fn spatial_mean_matches_reference_at_an_offset() {
-        let ctx = ctx();
+    pub fn spatial_mean_matches_reference_at_an_offset(ctx: &Ctx) {
         let mut r = rng(80);
         let (rows, area, offset) = (70, 36, 5);
         let x = uniform(&mut r, rows * area, 2.0);
@@ -713,9 +732,15 @@ mod comoe_kernels {
             ctx.storage_from("x", &x),
             ctx.storage_from("o", &vec![7.0f32; rows + offset]),
         );
-        run(spatial_mean(&ctx, "mean", &bx, &bo, rows, area, offset).unwrap());
+        run(
+            ctx,
+            spatial_mean(ctx, "mean", &bx, &bo, rows, area, offset).unwrap(),
+        );
         let got = ctx.read_f32(&bo, rows + offset).unwrap();
-        assert!(got[..offset].iter().all(|&v| v == 7.0), "before the offset: untouched");
+        assert!(
+            got[..offset].iter().all(|&v| v == 7.0),
+            "before the offset: untouched"
+        );
         assert_close(
             "spatial_mean",
             &got[offset..],
@@ -724,17 +749,21 @@ mod comoe_kernels {
         );
     }
 
-    #[test]
-    fn both_poolings_match_reference_and_skip_padded_slots() {
-        let ctx = ctx();
+    pub fn both_poolings_match_reference_and_skip_padded_slots(ctx: &Ctx) {
         let mut r = rng(85);
         // The published dynamic pool ([128, 32, 32] by 8, stride 8) at a small size, a ragged
         // one (stride below the kernel, sizes that leave cells over), and adaptive pools whose
         // bins overlap (10 -> 4, 7 -> 3) or are single cells.
         let (l, c, h, w) = (3, 16, 10, 7);
         let cases = [
-            Pooling::Dynamic { kernel: 4, stride: 4 },
-            Pooling::Dynamic { kernel: 3, stride: 2 },
+            Pooling::Dynamic {
+                kernel: 4,
+                stride: 4,
+            },
+            Pooling::Dynamic {
+                kernel: 3,
+                stride: 2,
+            },
             Pooling::Static { size: 4 },
             Pooling::Static { size: 3 },
             Pooling::Static { size: 1 },
@@ -746,7 +775,10 @@ mod comoe_kernels {
         for pooling in cases {
             let out: usize = pooling.output(c, h, w).unwrap().iter().product();
             let bz = ctx.storage_from("z", &vec![9.0f32; l * out]);
-            run(pool(&ctx, "pool", pooling, &bx, &bc, &bz, l, [c, h, w]).unwrap());
+            run(
+                ctx,
+                pool(ctx, "pool", pooling, &bx, &bc, &bz, l, [c, h, w]).unwrap(),
+            );
             let got = ctx.read_f32(&bz, l * out).unwrap();
             assert_close(
                 &format!("{pooling:?}"),
@@ -754,19 +786,27 @@ mod comoe_kernels {
                 &pool_ref(pooling, &x, [c, h, w]),
                 1e-5,
             );
-            assert!(got[2 * out..].iter().all(|&v| v == 0.0), "padded slot: z = 0");
+            assert!(
+                got[2 * out..].iter().all(|&v| v == 0.0),
+                "padded slot: z = 0"
+            );
         }
         assert_eq!(
-            Pooling::Dynamic { kernel: 8, stride: 8 }.output(128, 32, 32),
+            Pooling::Dynamic {
+                kernel: 8,
+                stride: 8
+            }
+            .output(128, 32, 32),
             Some([16, 4, 4]),
             "the published pool gives mlp_input_dim 256"
         );
-        assert_eq!(Pooling::Static { size: 8 }.output(128, 32, 32), Some([128, 8, 8]));
+        assert_eq!(
+            Pooling::Static { size: 8 }.output(128, 32, 32),
+            Some([128, 8, 8])
+        );
     }
 
-    #[test]
-    fn per_slot_linear_layers_match_reference_in_one_dispatch() {
-        let ctx = ctx();
+    pub fn per_slot_linear_layers_match_reference_in_one_dispatch(ctx: &Ctx) {
         let mut r = rng(86);
         for (l, out, inp, relu) in [(5, 13, 7, false), (3, 64, 16, true), (2, 4, 8, true)] {
             let x = uniform(&mut r, l * inp, 1.0);
@@ -774,10 +814,21 @@ mod comoe_kernels {
             let b = uniform(&mut r, l * out, 0.5);
             let bufs = [&x[..], &w, &b].map(|v| ctx.storage_from("in", v));
             let bo = ctx.storage("o", (l * out * 4) as u64);
-            run(slot_linear(
-                &ctx, "fc", &bufs[0], &bufs[1], &bufs[2], &bo, l, [out, inp], relu,
-            )
-            .unwrap());
+            run(
+                ctx,
+                slot_linear(
+                    ctx,
+                    "fc",
+                    &bufs[0],
+                    &bufs[1],
+                    &bufs[2],
+                    &bo,
+                    l,
+                    [out, inp],
+                    relu,
+                )
+                .unwrap(),
+            );
             assert_close(
                 &format!("slot_linear {l}x{out}x{inp} relu={relu}"),
                 &ctx.read_f32(&bo, l * out).unwrap(),
@@ -787,9 +838,7 @@ mod comoe_kernels {
         }
     }
 
-    #[test]
-    fn masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill() {
-        let ctx = ctx();
+    pub fn masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill(ctx: &Ctx) {
         let mut r = rng(81);
         let (l, c) = (5, 24);
         for fill in [-1e9f32, -2.0, 0.0] {
@@ -800,10 +849,13 @@ mod comoe_kernels {
                 let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
                 let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
                 let out = ctx.storage("gate", (l * 4) as u64);
-                run(gate(
-                    &ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c, fill,
-                )
-                .unwrap());
+                run(
+                    ctx,
+                    gate(
+                        ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c, fill,
+                    )
+                    .unwrap(),
+                );
                 let got = ctx.read_f32(&out, l).unwrap();
                 assert_close(
                     &format!("gate, {real} real, fill {fill}"),
@@ -821,15 +873,16 @@ mod comoe_kernels {
                         assert_eq!(got[0], 1.0, "a lone ego gets weight one");
                     }
                 } else if real < l {
-                    assert!(got[real..].iter().all(|&a| a > 0.0), "fill {fill}: weight > 0");
+                    assert!(
+                        got[real..].iter().all(|&a| a > 0.0),
+                        "fill {fill}: weight > 0"
+                    );
                 }
             }
         }
     }
 
-    #[test]
-    fn gated_sum_matches_reference_with_scale_and_residual() {
-        let ctx = ctx();
+    pub fn gated_sum_matches_reference_with_scale_and_residual(ctx: &Ctx) {
         let mut r = rng(82);
         let (k, n) = (5, 64);
         let gate = vec![0.3, 0.0, 0.5, 0.2, 0.0];
@@ -842,7 +895,10 @@ mod comoe_kernels {
         );
         for (residual, scale) in [(false, 1.0), (true, 1.0), (true, 0.75), (false, 0.5)] {
             let bo = ctx.storage("o", (n * 4) as u64);
-            run(gated_sum(&ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual, scale).unwrap());
+            run(
+                ctx,
+                gated_sum(ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual, scale).unwrap(),
+            );
             let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]), scale);
             assert_close(
                 &format!("gated_sum residual={residual} scale={scale}"),
@@ -853,9 +909,7 @@ mod comoe_kernels {
         }
     }
 
-    #[test]
-    fn fusion_weights_scale_each_map_block_and_keep_only_used_slots() {
-        let ctx = ctx();
+    pub fn fusion_weights_scale_each_map_block_and_keep_only_used_slots(ctx: &Ctx) {
         let mut r = rng(87);
         let (out, l, c) = (6, 4, 8);
         let w = uniform(&mut r, out * (l + 1) * c, 1.0);
@@ -867,7 +921,10 @@ mod comoe_kernels {
                 ctx.storage("a", (out * l * c * 4) as u64),
                 ctx.storage("f", (out * c * 4) as u64),
             );
-            run(fusion_weights(&ctx, "fw", &bw, &bv, &bu, &ba, &bf, out, l, c).unwrap());
+            run(
+                ctx,
+                fusion_weights(ctx, "fw", &bw, &bv, &bu, &ba, &bf, out, l, c).unwrap(),
+            );
             let (want_a, want_f) = fusion_weights_ref(&w, &v, used, l, c);
             assert_close(
                 &format!("slot weights, {used} used"),
@@ -875,21 +932,27 @@ mod comoe_kernels {
                 &want_a,
                 0.0,
             );
-            assert_close("F_res weights", &ctx.read_f32(&bf, out * c).unwrap(), &want_f, 0.0);
+            assert_close(
+                "F_res weights",
+                &ctx.read_f32(&bf, out * c).unwrap(),
+                &want_f,
+                0.0,
+            );
         }
     }
 
-    #[test]
-    fn one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first() {
+    pub fn one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first(ctx: &Ctx) {
         use cobevmoe::ops::gemm::{gemm, gemm_ref, Activation, Epilogue, GemmWeight};
-        let ctx = ctx();
         let mut r = rng(88);
         // fused = ReLU(A_x X + A_f F + b): X the first 2 of 3 stacked maps, F another buffer.
         // 10 output channels: a ragged last tile of rows, a bias padded to 12.
         let (out, c, area) = (10, 8, 36);
         let maps = uniform(&mut r, 3 * c * area, 1.0);
         let f = uniform(&mut r, c * area, 1.0);
-        let (ax, af) = (uniform(&mut r, out * 2 * c, 0.5), uniform(&mut r, out * c, 0.5));
+        let (ax, af) = (
+            uniform(&mut r, out * 2 * c, 0.5),
+            uniform(&mut r, out * c, 0.5),
+        );
         let b = uniform(&mut r, 12, 0.5);
         let bufs = [&maps[..], &f, &ax, &af, &b].map(|v| ctx.storage_from("in", v));
         let bo = ctx.storage("o", (out * area * 4) as u64);
@@ -903,24 +966,42 @@ mod comoe_kernels {
         };
         let x_part = GemmWeight::maps(&bufs[0], 2 * c, area);
         let f_part = GemmWeight::maps(&bufs[1], c, area);
-        run(gemm(&ctx, "x", &bufs[2], &x_part, &bufs[4], &bo, out, none).unwrap());
-        run(gemm(&ctx, "f", &bufs[3], &f_part, &bufs[4], &bo, out, finish).unwrap());
+        run(
+            ctx,
+            gemm(ctx, "x", &bufs[2], &x_part, &bufs[4], &bo, out, none).unwrap(),
+        );
+        run(
+            ctx,
+            gemm(ctx, "f", &bufs[3], &f_part, &bufs[4], &bo, out, finish).unwrap(),
+        );
         // gemm_ref takes B in PyTorch's (n, k) layout: the maps transposed.
         let t = |m: &[f32], k: usize| cobevmoe::ops::gemm::transpose_host(m, k, area);
-        let px = gemm_ref(&ax, &t(&maps[..2 * c * area], 2 * c), None, out, 2 * c, area, Activation::None, None);
+        let px = gemm_ref(
+            &ax,
+            &t(&maps[..2 * c * area], 2 * c),
+            None,
+            out,
+            2 * c,
+            area,
+            Activation::None,
+            None,
+        );
         let pf = gemm_ref(&af, &t(&f, c), None, out, c, area, Activation::None, None);
         let want: Vec<f32> = (0..out * area)
             .map(|i| (px[i] + pf[i] + b[i / area]).max(0.0))
             .collect();
-        assert_close("1x1 conv over two map buffers", &ctx.read_f32(&bo, out * area).unwrap(), &want, 1e-4);
+        assert_close(
+            "1x1 conv over two map buffers",
+            &ctx.read_f32(&bo, out * area).unwrap(),
+            &want,
+            1e-4,
+        );
     }
 
-    #[test]
-    fn dynamic_conv_matches_reference_for_every_expert_and_padding_mode() {
+    pub fn dynamic_conv_matches_reference_for_every_expert_and_padding_mode(ctx: &Ctx) {
         use cobevmoe::ops::conv::{
             conv3x3, conv3x3_ref, kernel_layout, ConvFlags, ConvShape, PaddingMode,
         };
-        let ctx = ctx();
         let mut r = rng(83);
         // 8 channels: the implicit GEMM where subgroups are fast (the row-strip kernel takes
         // zero padding only); 6: the direct kernel everywhere.
@@ -964,7 +1045,10 @@ mod comoe_kernels {
                         ..Default::default()
                     };
                     let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
-                    run(conv3x3(&ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap());
+                    run(
+                        ctx,
+                        conv3x3(ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap(),
+                    );
                     let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
                     let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
                     assert_close(
@@ -978,21 +1062,27 @@ mod comoe_kernels {
         }
     }
 
-    #[test]
-    fn padding_modes_read_where_torch_pad_does() {
+    pub fn padding_modes_read_where_torch_pad_does(_ctx: &Ctx) {
         use cobevmoe::ops::conv::PaddingMode::*;
         // Axis of 5: index -1 and 5 are the cells just outside.
-        assert_eq!((Reflect.index(-1, 5), Reflect.index(5, 5)), (Some(1), Some(3)));
-        assert_eq!((Replicate.index(-1, 5), Replicate.index(5, 5)), (Some(0), Some(4)));
-        assert_eq!((Circular.index(-1, 5), Circular.index(5, 5)), (Some(4), Some(0)));
+        assert_eq!(
+            (Reflect.index(-1, 5), Reflect.index(5, 5)),
+            (Some(1), Some(3))
+        );
+        assert_eq!(
+            (Replicate.index(-1, 5), Replicate.index(5, 5)),
+            (Some(0), Some(4))
+        );
+        assert_eq!(
+            (Circular.index(-1, 5), Circular.index(5, 5)),
+            (Some(4), Some(0))
+        );
         assert_eq!((Zeros.index(-1, 5), Zeros.index(2, 5)), (None, Some(2)));
     }
 }
 
-#[test]
-fn segmentation_softmax_and_argmax_match_reference() {
+pub fn segmentation_softmax_and_argmax_match_reference(ctx: &Ctx) {
     use cobevmoe::ops::segmentation::{segmentation, segmentation_ref};
-    let ctx = ctx();
     let mut r = rng(95);
     let (channels, area) = (8, 64);
     let mut logits = uniform(&mut r, channels * area, 4.0);
@@ -1004,7 +1094,10 @@ fn segmentation_softmax_and_argmax_match_reference() {
             ctx.storage("prob", (classes * area * 4) as u64),
             ctx.storage("map", (area * 4) as u64),
         );
-        run(segmentation(&ctx, "seg", &bl, &bp, &bm, classes, start, area).unwrap());
+        run(
+            ctx,
+            segmentation(ctx, "seg", &bl, &bp, &bm, classes, start, area).unwrap(),
+        );
         let (want_p, want_m) = segmentation_ref(&logits, classes, start, area);
         assert_close(
             "softmax",
@@ -1018,10 +1111,8 @@ fn segmentation_softmax_and_argmax_match_reference() {
     }
 }
 
-#[test]
-fn a_read_plan_returns_each_buffer_by_its_handle() {
+pub fn a_read_plan_returns_each_buffer_by_its_handle(ctx: &Ctx) {
     use cobevmoe::gpu::ReadPlan;
-    let ctx = ctx();
     let (a, b, c) = (
         ctx.storage_from("a", &[1.0f32, 2.0]),
         ctx.storage_from("b", &[3.0f32]),
@@ -1034,15 +1125,13 @@ fn a_read_plan_returns_each_buffer_by_its_handle() {
     assert!(skipped.is_none());
     let staging = ctx.staging("staging", plan.bytes());
     let encoder = ctx.device.create_command_encoder(&Default::default());
-    let back = plan.submit(&ctx, "read plan", encoder, &staging).unwrap();
+    let back = plan.submit(ctx, "read plan", encoder, &staging).unwrap();
     assert_eq!(back.f32(ha), vec![1.0, 2.0]);
     assert_eq!(back.f32(hc), vec![4.0, 5.0, 6.0]);
 }
 
-#[test]
-fn steps_are_checked_against_their_shaders_parameters_and_bindings() {
+pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx) {
     use cobevmoe::gpu::{Defines, ShaderSource, Step};
-    let ctx = ctx();
     let (x, out) = (ctx.storage("x", 16), ctx.storage("out", 16));
     cobevmoe::kernel_params! {
         struct TransposeParams { batch: u32, rows: u32, cols: u32, _pad: u32 }
@@ -1050,18 +1139,160 @@ fn steps_are_checked_against_their_shaders_parameters_and_bindings() {
     cobevmoe::kernel_params! {
         struct Misnamed { batch: u32, cols: u32, rows: u32, _pad: u32 }
     }
-    let good = TransposeParams { batch: 1, rows: 2, cols: 2, _pad: 0 };
+    let good = TransposeParams {
+        batch: 1,
+        rows: 2,
+        cols: 2,
+        _pad: 0,
+    };
     let src = &ShaderSource::TRANSPOSE;
     let step = |bindings: &[(&str, &wgpu::Buffer)]| {
-        Step::build(&ctx, "t", src, &Defines::new(), &good, bindings, [1, 1, 1])
+        Step::build(ctx, "t", src, &Defines::new(), &good, bindings, [1, 1, 1])
     };
     assert!(step(&[("x", &x), ("out", &out)]).is_ok());
     let err = step(&[("out", &out), ("x", &x)]).err().unwrap().to_string();
     assert!(err.contains("bindings"), "{err}");
-    let bad = Misnamed { batch: 1, cols: 2, rows: 2, _pad: 0 };
-    let err = Step::build(&ctx, "t", src, &Defines::new(), &bad, &[("x", &x), ("out", &out)], [1, 1, 1])
-        .err()
-        .unwrap()
-        .to_string();
+    let bad = Misnamed {
+        batch: 1,
+        cols: 2,
+        rows: 2,
+        _pad: 0,
+    };
+    let err = Step::build(
+        ctx,
+        "t",
+        src,
+        &Defines::new(),
+        &bad,
+        &[("x", &x), ("out", &out)],
+        [1, 1, 1],
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(err.contains("parameters"), "{err}");
+}
+
+/// One `#[test]` per kernel case, each on the context `$ctx()` gives: `tests/kernels.rs` runs
+/// them on the adapter's default profile, `tests/kernels_fallback.rs` on the portable one.
+#[macro_export]
+macro_rules! kernel_tests {
+    ($ctx:path) => {
+        #[test]
+        fn layer_norm_matches_reference() {
+            common::kernel_cases::layer_norm_matches_reference(&$ctx());
+        }
+        #[test]
+        fn gemm_plain_and_ragged_edges() {
+            common::kernel_cases::gemm_plain_and_ragged_edges(&$ctx());
+        }
+        #[test]
+        fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
+            common::kernel_cases::gemm_into_a_column_range_over_a_per_frame_number_of_rows(&$ctx());
+        }
+        #[test]
+        fn gemm_bias_gelu_and_residual_epilogues() {
+            common::kernel_cases::gemm_bias_gelu_and_residual_epilogues(&$ctx());
+        }
+        #[test]
+        fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
+            common::kernel_cases::gemm_relu_and_sigmoid_epilogues_with_single_rows(&$ctx());
+        }
+        #[test]
+        fn gemm_with_f16_weights() {
+            common::kernel_cases::gemm_with_f16_weights(&$ctx());
+        }
+        #[test]
+        fn attention_with_windows_as_wide_as_a_subgroup() {
+            common::kernel_cases::attention_with_windows_as_wide_as_a_subgroup(&$ctx());
+        }
+        #[test]
+        fn window_attention_with_masked_keys_for_1_to_5_agents() {
+            common::kernel_cases::window_attention_with_masked_keys_for_1_to_5_agents(&$ctx());
+        }
+        #[test]
+        fn grid_attention_with_masked_keys_for_1_to_5_agents() {
+            common::kernel_cases::grid_attention_with_masked_keys_for_1_to_5_agents(&$ctx());
+        }
+        #[test]
+        fn masked_keys_change_nothing_when_their_values_change() {
+            common::kernel_cases::masked_keys_change_nothing_when_their_values_change(&$ctx());
+        }
+        #[test]
+        fn agent_mean_matches_reference() {
+            common::kernel_cases::agent_mean_matches_reference(&$ctx());
+        }
+        #[test]
+        fn transpose_matches_reference() {
+            common::kernel_cases::transpose_matches_reference(&$ctx());
+        }
+        #[test]
+        fn pipelines_are_cached() {
+            common::kernel_cases::pipelines_are_cached(&$ctx());
+        }
+        #[test]
+        fn an_unknown_adapter_is_a_clear_error() {
+            common::kernel_cases::an_unknown_adapter_is_a_clear_error(&$ctx());
+        }
+        #[test]
+        fn f16_weights_fall_back_to_f32_without_shader_f16() {
+            common::kernel_cases::f16_weights_fall_back_to_f32_without_shader_f16(&$ctx());
+        }
+        #[test]
+        fn warp_and_roi_mask_match_reference_on_random_transforms() {
+            common::kernel_cases::warp_and_roi_mask_match_reference_on_random_transforms(&$ctx());
+        }
+        #[test]
+        fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
+            common::kernel_cases::decoder_conv_with_bias_relu_upsample_and_padded_outputs(&$ctx());
+        }
+        #[test]
+        fn spatial_mean_matches_reference_at_an_offset() {
+            common::kernel_cases::comoe_kernels::spatial_mean_matches_reference_at_an_offset(&$ctx());
+        }
+        #[test]
+        fn both_poolings_match_reference_and_skip_padded_slots() {
+            common::kernel_cases::comoe_kernels::both_poolings_match_reference_and_skip_padded_slots(&$ctx());
+        }
+        #[test]
+        fn per_slot_linear_layers_match_reference_in_one_dispatch() {
+            common::kernel_cases::comoe_kernels::per_slot_linear_layers_match_reference_in_one_dispatch(&$ctx());
+        }
+        #[test]
+        fn masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill() {
+            common::kernel_cases::comoe_kernels::masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill(&$ctx());
+        }
+        #[test]
+        fn gated_sum_matches_reference_with_scale_and_residual() {
+            common::kernel_cases::comoe_kernels::gated_sum_matches_reference_with_scale_and_residual(&$ctx());
+        }
+        #[test]
+        fn fusion_weights_scale_each_map_block_and_keep_only_used_slots() {
+            common::kernel_cases::comoe_kernels::fusion_weights_scale_each_map_block_and_keep_only_used_slots(&$ctx());
+        }
+        #[test]
+        fn one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first() {
+            common::kernel_cases::comoe_kernels::one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first(&$ctx());
+        }
+        #[test]
+        fn dynamic_conv_matches_reference_for_every_expert_and_padding_mode() {
+            common::kernel_cases::comoe_kernels::dynamic_conv_matches_reference_for_every_expert_and_padding_mode(&$ctx());
+        }
+        #[test]
+        fn padding_modes_read_where_torch_pad_does() {
+            common::kernel_cases::comoe_kernels::padding_modes_read_where_torch_pad_does(&$ctx());
+        }
+        #[test]
+        fn segmentation_softmax_and_argmax_match_reference() {
+            common::kernel_cases::segmentation_softmax_and_argmax_match_reference(&$ctx());
+        }
+        #[test]
+        fn a_read_plan_returns_each_buffer_by_its_handle() {
+            common::kernel_cases::a_read_plan_returns_each_buffer_by_its_handle(&$ctx());
+        }
+        #[test]
+        fn steps_are_checked_against_their_shaders_parameters_and_bindings() {
+            common::kernel_cases::steps_are_checked_against_their_shaders_parameters_and_bindings(&$ctx());
+        }
+    };
 }

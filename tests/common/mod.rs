@@ -4,6 +4,8 @@
 
 use std::sync::{Arc, OnceLock};
 
+pub mod kernel_cases;
+
 use cobevmoe::model::swap_fusion::tensor_specs;
 use cobevmoe::model::ModelConfig;
 use cobevmoe::ops::attention::{AttentionShape, Partition};
