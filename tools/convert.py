@@ -64,15 +64,23 @@ def _float(section, key, value, problems):
         return value
 
 
+def has_keys(section, raw, keys, problems, notes):
+    """Whether model.args.<section> holds every key the released model reads (a problem names
+    the missing ones); keys it does not read are noted and ignored."""
+    missing = [k for k in keys if k not in raw]
+    if missing:
+        problems.append(f"model.args.{section} lacks " + ", ".join(missing))
+        return False
+    extra = sorted(k for k in raw if k not in keys)
+    if extra:
+        notes.append(f"model.args.{section}: ignored keys the released model does not read: " + ", ".join(extra))
+    return True
+
+
 def comoe_section(raw, problems, notes):
     """The 12 official arguments, with canonical types."""
-    missing = [k for k in COMOE_KEYS if k not in raw]
-    if missing:
-        problems.append("model.args.comoe lacks " + ", ".join(missing))
+    if not has_keys("comoe", raw, COMOE_KEYS, problems, notes):
         return None
-    extra = sorted(k for k in raw if k not in COMOE_KEYS)
-    if extra:
-        notes.append("model.args.comoe: ignored keys the released model does not read: " + ", ".join(extra))
     out = {k: _int("comoe", k, raw[k], problems) for k in COMOE_INTS}
     out.update({k: _float("comoe", k, raw[k], problems) for k in COMOE_FLOATS})
     out["pool_type"] = raw["pool_type"]
@@ -90,13 +98,8 @@ def comoe_section(raw, problems, notes):
 
 
 def fusion_module_section(raw, problems, notes):
-    missing = [k for k in FUSION_MODULE_KEYS if k not in raw]
-    if missing:
-        problems.append("model.args.fusion_module lacks " + ", ".join(missing))
+    if not has_keys("fusion_module", raw, FUSION_MODULE_KEYS, problems, notes):
         return None
-    extra = sorted(k for k in raw if k not in FUSION_MODULE_KEYS)
-    if extra:
-        notes.append("model.args.fusion_module: ignored keys the released model does not read: " + ", ".join(extra))
     return {k: _int("fusion_module", k, raw[k], problems) for k in FUSION_MODULE_KEYS}
 
 
