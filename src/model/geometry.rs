@@ -76,7 +76,10 @@ impl std::fmt::Display for DropReason {
                 "{distance:.3} m away, beyond the communication range of {range} m"
             ),
             DropReason::TooManyAgents { distance } => {
-                write!(f, "{distance:.3} m away, all slots taken by nearer agents")
+                write!(
+                    f,
+                    "{distance:.3} m away, all slots taken by nearer agents (or as near, earlier in the scene)"
+                )
             }
             DropReason::Tilted { degrees } => write!(
                 f,
