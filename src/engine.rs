@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, ReadPlan, Schedule, StageTimer, Step};
+use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Step};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
@@ -191,27 +191,10 @@ impl Engine {
         let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
-        // Room for every output a frame can ask for, all at once.
-        let mut everything = ReadPlan::new();
-        for b in [&f_c, &warped, &mask, &decoder.logits, fused_buffer] {
-            everything.add(b);
-        }
-        if let Some(d) = &comoe {
-            for b in [&d.gate, &d.se_weights, &d.f_res, &d.experts] {
-                everything.add(b);
-            }
-        }
-        for h in &decoder.heads {
-            everything.add(&h.prob);
-            everything.add(&h.map);
-        }
-        if let Some(t) = &timer {
-            everything.add(&t.resolved);
-        }
-        let readback_bytes = everything.bytes();
-        let readback = ctx.staging("frame.readback", readback_bytes);
+        // Sized below, from the plan of a frame that asks for everything.
+        let readback = ctx.staging("frame.readback", 4);
         ctx.take_errors("building the engine")?;
-        Ok(Engine {
+        let mut engine = Engine {
             ctx,
             config,
             raw,
@@ -228,7 +211,15 @@ impl Engine {
             comoe,
             decoder,
             timer,
-        })
+        };
+        let everything = RunOptions {
+            dump: true,
+            diagnostics: true,
+            probabilities: true,
+        };
+        let bytes = engine.read_plan(everything).0.bytes();
+        engine.readback = engine.ctx.staging("frame.readback", bytes);
+        Ok(engine)
     }
 
     /// Whether the model has CoMoE and the FusionModule (else it runs as plain CoBEVT).
@@ -254,10 +245,9 @@ impl Engine {
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
     /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
-        let plan = self.upload(scene)?;
+        let FramePlan { selection, cav, .. } = self.upload(scene)?;
         let c = self.config.channels();
-        let used = plan.selection.kept.len();
-        let selection = plan.selection.clone();
+        let used = selection.kept.len();
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         // The stages in order, each its own pass (timestamped where the adapter can).
@@ -285,39 +275,16 @@ impl Engine {
             t.resolve(&mut encoder);
         }
         // Read back only what was asked for, in one copy list after the pass.
-        let dump = options.dump;
-        let mut plan_out = ReadPlan::new();
-        let fused_h = plan_out.add(self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused));
-        let f_c_h = plan_out.add_if(dump || options.diagnostics, &self.f_c);
-        let warped_h = plan_out.add_if(dump, &self.warped);
-        let mask_h = plan_out.add_if(dump, &self.mask);
-        let comoe_h = self.comoe.as_ref().map(|d| {
-            (
-                plan_out.add(&d.gate),
-                plan_out.add(&d.se_weights),
-                plan_out.add_if(dump, &d.f_res),
-                plan_out.add_if(options.diagnostics, &d.experts),
-            )
-        });
-        let heads_h: Vec<_> = self
-            .decoder
-            .heads
-            .iter()
-            .map(|h| {
-                (
-                    plan_out.add(&h.map),
-                    plan_out.add_if(options.probabilities, &h.prob),
-                )
-            })
-            .collect();
-        let logits_h = plan_out.add_if(dump, &self.decoder.logits);
-        let timer_h = self.timer.as_ref().map(|t| plan_out.add(&t.resolved));
+        let (plan_out, reads) = self.read_plan(options);
         let back = plan_out.submit(&self.ctx, "frame", encoder, &self.readback)?;
-        let fused = back.f32(fused_h);
-        let f_c = f_c_h.map(|h| back.f32(h));
-        let (warped, roi_mask) = (warped_h.map(|h| back.f32(h)), mask_h.map(|h| back.f32(h)));
+        let fused = back.f32(reads.fused);
+        let f_c = reads.f_c.map(|h| back.f32(h));
+        let (warped, roi_mask) = (
+            reads.warped.map(|h| back.f32(h)),
+            reads.mask.map(|h| back.f32(h)),
+        );
         let slots = self.config.slots();
-        let (gate, se_weights, f_res, experts) = match comoe_h {
+        let (gate, se_weights, f_res, experts) = match reads.comoe {
             Some((g, se, f, e)) => {
                 let mut se = back.f32(se);
                 se.truncate(slots + 1);
@@ -331,17 +298,17 @@ impl Engine {
             None => (None, None, None, None),
         };
         let diagnostics = match (experts, &f_c) {
-            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &plan.cav, c)),
+            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &cav, c)),
             _ => None,
         };
         let size = self.decoder.size;
         let area = size * size;
-        let logits = logits_h.map(|h| back.f32(h));
+        let logits = reads.logits.map(|h| back.f32(h));
         let segmentation: Vec<Segmentation> = self
             .decoder
             .heads
             .iter()
-            .zip(&heads_h)
+            .zip(&reads.heads)
             .map(|(h, &(map, prob))| Segmentation {
                 name: h.head.name,
                 classes: h.head.classes,
@@ -354,7 +321,7 @@ impl Engine {
                 }),
             })
             .collect();
-        let stage_ms = match (&self.timer, timer_h) {
+        let stage_ms = match (&self.timer, reads.timer) {
             (Some(t), Some(h)) => {
                 let ms = t.millis(back.bytes(h));
                 stages.iter().map(|s| s.0).zip(ms).collect()
@@ -455,7 +422,56 @@ impl Engine {
     }
 }
 
+/// Where each part a frame asked for lies in its readback.
+struct FrameReads {
+    fused: Handle,
+    f_c: Option<Handle>,
+    warped: Option<Handle>,
+    mask: Option<Handle>,
+    /// gate, SE weights, F_res (dump), experts (diagnostics)
+    comoe: Option<(Handle, Handle, Option<Handle>, Option<Handle>)>,
+    /// class map, probabilities
+    heads: Vec<(Handle, Option<Handle>)>,
+    logits: Option<Handle>,
+    timer: Option<Handle>,
+}
+
 impl Engine {
+    /// What a frame with `options` reads back: one list, which also sizes the staging buffer
+    /// (the plan of a frame that asks for everything).
+    fn read_plan(&self, options: RunOptions) -> (ReadPlan<'_>, FrameReads) {
+        let dump = options.dump;
+        let mut plan = ReadPlan::new();
+        let reads = FrameReads {
+            fused: plan.add(self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused)),
+            f_c: plan.add_if(dump || options.diagnostics, &self.f_c),
+            warped: plan.add_if(dump, &self.warped),
+            mask: plan.add_if(dump, &self.mask),
+            comoe: self.comoe.as_ref().map(|d| {
+                (
+                    plan.add(&d.gate),
+                    plan.add(&d.se_weights),
+                    plan.add_if(dump, &d.f_res),
+                    plan.add_if(options.diagnostics, &d.experts),
+                )
+            }),
+            heads: self
+                .decoder
+                .heads
+                .iter()
+                .map(|h| {
+                    (
+                        plan.add(&h.map),
+                        plan.add_if(options.probabilities, &h.prob),
+                    )
+                })
+                .collect(),
+            logits: plan.add_if(dump, &self.decoder.logits),
+            timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
+        };
+        (plan, reads)
+    }
+
     /// Validate `scene`, plan its frame and write its inputs to the GPU.
     fn upload(&mut self, scene: &Scene) -> Result<FramePlan> {
         let plan = check_scene(&self.config, scene)?;

@@ -118,12 +118,6 @@ fn partial_path(path: &Path, index: usize) -> PathBuf {
     dir.join(format!(".cobevmoe-partial-{}-{index}", std::process::id()))
 }
 
-/// Write `bytes` to `path` atomically: a temporary file beside it, synced, then renamed, so a
-/// reader never sees half a file and a failure leaves nothing behind.
-pub fn write_atomically(path: &Path, bytes: &[u8]) -> Result<()> {
-    write_together(&[(path.to_path_buf(), bytes.to_vec())])
-}
-
 /// Write several files as one: every one to its temporary file first, then all renamed into
 /// place. If any step fails, the files of this call that were already in place and every
 /// temporary file are removed: all of them are written or none (an older file at one of the

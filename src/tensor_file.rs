@@ -60,7 +60,7 @@ pub fn read(path: &Path, max_bytes: u64, fault: fn(String) -> Error) -> Result<V
         .take(size - bytes.len() as u64)
         .read_to_end(&mut bytes)
         .map_err(io)?;
-    check_layout(&bytes).map_err(fault)?;
+    // The whole layout is checked by the reader of the bytes (`check_layout`).
     Ok(bytes)
 }
 

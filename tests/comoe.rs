@@ -210,25 +210,19 @@ fn the_gate_gives_a_lone_ego_everything_and_padding_nothing() {
 fn edited_tiny(
     keep: impl Fn(&str) -> bool,
     extra: Vec<(String, Vec<f32>, Vec<usize>)>,
-    config: impl Fn(&mut serde_json::Value),
+    config: impl FnOnce(&mut serde_json::Value),
 ) -> Vec<u8> {
-    let (mut tensors, mut meta) =
-        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
-    tensors.retain(|t| keep(&t.0));
-    for (n, v, s) in extra {
-        tensors.push((
-            n,
-            safetensors::Dtype::F32,
-            s,
-            bytemuck::cast_slice(&v).to_vec(),
-        ));
-    }
-    for (_, v) in meta.iter_mut().filter(|(k, _)| k == "config") {
-        let mut cfg: serde_json::Value = serde_json::from_str(v).unwrap();
-        config(&mut cfg);
-        *v = cfg.to_string();
-    }
-    common::write_tensors(tensors, &meta)
+    common::edited_golden(
+        "tiny.safetensors",
+        |tensors| {
+            tensors.retain(|t| keep(&t.0));
+            for (n, v, s) in extra {
+                let bytes = bytemuck::cast_slice(&v).to_vec();
+                tensors.push((n, safetensors::Dtype::F32, s, bytes));
+            }
+        },
+        config,
+    )
 }
 
 #[test]

@@ -226,23 +226,22 @@ fn tilted_agents_are_dropped_with_their_reason() {
 /// The tiny model's file with one tensor's values changed, or its config edited.
 fn edited_model(
     edit_tensor: Option<(&str, f32)>,
-    edit_config: impl Fn(&mut serde_json::Value),
+    edit_config: impl FnOnce(&mut serde_json::Value),
 ) -> Vec<u8> {
-    let (mut tensors, mut meta) =
-        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
-    if let Some((name, value)) = edit_tensor {
-        for t in tensors.iter_mut().filter(|t| t.0 == name) {
-            for c in t.3.chunks_mut(4) {
-                c.copy_from_slice(&value.to_le_bytes());
+    common::edited_golden(
+        "tiny.safetensors",
+        |tensors| {
+            let Some((name, value)) = edit_tensor else {
+                return;
+            };
+            for t in tensors.iter_mut().filter(|t| t.0 == name) {
+                for c in t.3.chunks_mut(4) {
+                    c.copy_from_slice(&value.to_le_bytes());
+                }
             }
-        }
-    }
-    for (_, v) in meta.iter_mut().filter(|(k, _)| k == "config") {
-        let mut cfg: serde_json::Value = serde_json::from_str(v).unwrap();
-        edit_config(&mut cfg);
-        *v = cfg.to_string();
-    }
-    common::write_tensors(tensors, &meta)
+        },
+        edit_config,
+    )
 }
 
 // 5c. A negative BatchNorm variance.
@@ -563,13 +562,15 @@ fn an_unusable_out_folder_is_refused_before_the_engine_is_built() {
 
 #[test]
 fn info_checks_every_tensor() {
-    let (mut tensors, meta) =
-        common::read_tensors(&std::fs::read(golden("tiny.safetensors")).unwrap());
-    tensors.retain(|t| t.0 != "comoe.moe.gate.bias");
+    let broken = common::edited_golden(
+        "tiny.safetensors",
+        |t| t.retain(|t| t.0 != "comoe.moe.gate.bias"),
+        |_| {},
+    );
     let root = temp_dir("info-broken");
     std::fs::create_dir_all(&root).unwrap();
     let w = root.join("broken.safetensors");
-    std::fs::write(&w, common::write_tensors(tensors, &meta)).unwrap();
+    std::fs::write(&w, broken).unwrap();
     let o = infer(&["--info", "--weights", w.to_str().unwrap()]);
     let t = text(&o);
     assert_eq!(o.status.code(), Some(2), "{t}");

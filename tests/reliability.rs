@@ -130,14 +130,12 @@ fn oversized_and_truncated_headers_are_named() {
 #[test]
 fn weights_of_another_config_are_named() {
     // The tiny model's tensors under the full model's config: the first tensor read mismatches.
-    let tiny = std::fs::read(repo("tests/golden/tiny.safetensors")).unwrap();
     let full = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
-    let (tensors, _) = common::read_tensors(&tiny);
-    let meta = [(
-        "config".to_string(),
-        serde_json::to_string(&full.config).unwrap(),
-    )];
-    let relabelled = common::write_tensors(tensors, &meta);
+    let relabelled = common::edited_golden(
+        "tiny.safetensors",
+        |_| {},
+        |c| *c = serde_json::to_value(&full.config).unwrap(),
+    );
     let err = ModelWeights::load(&Weights::from_bytes(&relabelled).unwrap())
         .err()
         .unwrap()

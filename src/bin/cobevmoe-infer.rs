@@ -326,21 +326,21 @@ fn one_scene(
         );
     }
     let cfg = engine.config();
-    let name = output_name(path);
+    // The names check_output_names vetted: the output file, then the pictures.
+    let names = output_files(path, args);
     // Everything is prepared in memory, then written as one: the whole set or nothing.
     let mut files = vec![(
-        args.out.join(&name),
+        args.out.join(&names[0]),
         output_bytes(&frame, cfg).map_err(engine_failure)?,
     )];
     if args.png {
-        let stem = name.trim_end_matches(".out.safetensors");
         files.push((
-            args.out.join(format!("{stem}.png")),
+            args.out.join(&names[1]),
             segmentation_png(&frame, &scene).map_err(engine_failure)?,
         ));
         if frame.diagnostics.is_some() {
             files.push((
-                args.out.join(format!("{stem}.experts.png")),
+                args.out.join(&names[2]),
                 diagnostics_png(&frame, cfg.height(), cfg.width()).map_err(engine_failure)?,
             ));
         }

@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 
 use wgpu::util::DeviceExt;
 
-use super::shader::{Defines, ShaderSource};
+use super::shader::{Defines, ShaderInterface, ShaderSource};
 use crate::error::{Error, Result};
 
 /// Environment variable that forces an adapter: `software`, `gpu`, or part of an adapter's name.
@@ -86,6 +86,9 @@ impl std::fmt::Display for Profile {
     }
 }
 
+/// A compiled pipeline and the interface its source declares.
+type CompiledShader = (Arc<wgpu::ComputePipeline>, Arc<ShaderInterface>);
+
 pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
@@ -93,7 +96,7 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
     profile: Profile,
-    pipelines: Mutex<HashMap<String, Arc<wgpu::ComputePipeline>>>,
+    pipelines: Mutex<HashMap<String, CompiledShader>>,
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
 }
@@ -337,11 +340,7 @@ impl GpuContext {
     }
 
     /// A compiled pipeline for `source` with `defines`, from the cache when it was built before.
-    pub fn pipeline(
-        &self,
-        source: &ShaderSource,
-        defines: &Defines,
-    ) -> Result<Arc<wgpu::ComputePipeline>> {
+    pub fn pipeline(&self, source: &ShaderSource, defines: &Defines) -> Result<CompiledShader> {
         let key = defines.key(source);
         if let Some(p) = self.pipelines.lock().expect("pipeline cache").get(&key) {
             return Ok(p.clone());
@@ -355,7 +354,7 @@ impl GpuContext {
             .device
             .create_shader_module(wgpu::ShaderModuleDescriptor {
                 label: Some(source.name),
-                source: wgpu::ShaderSource::Wgsl(text.into()),
+                source: wgpu::ShaderSource::Wgsl(text.as_str().into()),
             });
         let pipeline = self
             .device
@@ -373,12 +372,12 @@ impl GpuContext {
                 reason: e.to_string(),
             });
         }
-        let pipeline = Arc::new(pipeline);
+        let compiled = (Arc::new(pipeline), Arc::new(ShaderInterface::parse(&text)));
         self.pipelines
             .lock()
             .expect("pipeline cache")
-            .insert(key, pipeline.clone());
-        Ok(pipeline)
+            .insert(key, compiled.clone());
+        Ok(compiled)
     }
 
     /// How many distinct pipelines have been compiled (tests use it to show reuse).

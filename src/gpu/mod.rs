@@ -8,6 +8,6 @@ mod timer;
 
 pub use context::{AdapterChoice, ContextOptions, GpuContext, Profile, ADAPTER_ENV};
 pub use readback::{Handle, ReadPlan, Readback};
-pub use schedule::{shader_bindings, shader_params, KernelParams, Schedule, Step};
-pub use shader::{Defines, ShaderSource};
+pub use schedule::{KernelParams, Schedule, Step};
+pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};
 pub use timer::StageTimer;

@@ -42,50 +42,6 @@ macro_rules! kernel_params {
     };
 }
 
-/// The `@binding(N) var<...> NAME` declarations of a WGSL source, in binding order.
-pub fn shader_bindings(text: &str) -> Vec<(u32, String)> {
-    let mut out = Vec::new();
-    for line in text.lines() {
-        let Some(rest) = line.trim().strip_prefix("@group(0) @binding(") else {
-            continue;
-        };
-        let Some((n, decl)) = rest.split_once(')') else {
-            continue;
-        };
-        let name = decl
-            .split_once('>')
-            .map_or("", |(_, r)| r)
-            .trim()
-            .split(|c: char| c == ':' || c.is_whitespace())
-            .next()
-            .unwrap_or("");
-        if let Ok(n) = n.parse() {
-            out.push((n, name.to_string()));
-        }
-    }
-    out.sort();
-    out
-}
-
-/// The field names of the WGSL `struct Params { ... }`, padding (`_...`) left out, and the
-/// number of fields in all.
-pub fn shader_params(text: &str) -> Option<(Vec<String>, usize)> {
-    let start = text.find("struct Params {")?;
-    let body = &text[start + "struct Params {".len()..];
-    let body = &body[..body.find('}')?];
-    let fields: Vec<String> = body
-        .lines()
-        .map(|l| l.split("//").next().unwrap_or("").trim())
-        .filter(|l| !l.is_empty())
-        .filter_map(|l| l.split_once(':').map(|(n, _)| n.trim().to_string()))
-        .collect();
-    let all = fields.len();
-    Some((
-        fields.into_iter().filter(|f| !f.starts_with('_')).collect(),
-        all,
-    ))
-}
-
 impl Step {
     /// Build a step from its parameter block and its named bindings: `params` is uploaded and
     /// bound at 0 (`p`), `bindings` at 1, 2, ... Both are checked against the shader: the
@@ -105,8 +61,11 @@ impl Step {
             what: format!("building {label} ({})", source.name),
             reason: why,
         };
-        let text = defines.apply(source).map_err(wrong)?;
-        let (fields, all) = shader_params(&text)
+        // The shader's interface was read once, when its pipeline was compiled.
+        let (pipeline, shader) = ctx.pipeline(source, defines)?;
+        let (fields, all) = shader
+            .params
+            .clone()
             .ok_or_else(|| wrong("the shader has no `struct Params`".into()))?;
         let ours: Vec<&str> = P::FIELDS
             .iter()
@@ -119,7 +78,6 @@ impl Step {
                 std::mem::size_of::<P>()
             )));
         }
-        let declared = shader_bindings(&text);
         let given: Vec<(u32, String)> = std::iter::once((0, "p".to_string()))
             .chain(
                 bindings
@@ -128,30 +86,29 @@ impl Step {
                     .map(|(i, (n, _))| (i as u32 + 1, n.to_string())),
             )
             .collect();
-        if declared != given {
+        if shader.bindings != given {
             return Err(wrong(format!(
-                "bindings {given:?} against the shader's {declared:?}"
+                "bindings {given:?} against the shader's {:?}",
+                shader.bindings
             )));
         }
         let uniform = ctx.uniform(&label, params);
         let buffers: Vec<&wgpu::Buffer> = std::iter::once(&uniform)
             .chain(bindings.iter().map(|(_, b)| *b))
             .collect();
-        Self::new(ctx, label, source, defines, &buffers, workgroups)
+        Self::new(ctx, label, source.name, pipeline, &buffers, workgroups)
     }
 
     /// A step from positional buffers, bound at group 0 in binding order 0, 1, 2, ... (what
     /// [`Step::build`] makes once it has checked them).
     fn new(
         ctx: &GpuContext,
-        label: impl Into<String>,
-        source: &ShaderSource,
-        defines: &Defines,
+        label: String,
+        kernel: &'static str,
+        pipeline: Arc<wgpu::ComputePipeline>,
         buffers: &[&wgpu::Buffer],
         workgroups: [u32; 3],
     ) -> Result<Step> {
-        let label = label.into();
-        let pipeline = ctx.pipeline(source, defines)?;
         let layout = pipeline.get_bind_group_layout(0);
         let entries: Vec<wgpu::BindGroupEntry> = buffers
             .iter()
@@ -184,7 +141,7 @@ impl Step {
         }
         Ok(Step {
             label,
-            kernel: source.name,
+            kernel,
             pipeline,
             bind_group,
             workgroups,

@@ -99,6 +99,68 @@ impl ShaderSource {
     pub const FUSION_WEIGHTS: ShaderSource = shader!("fusion_weights");
 }
 
+/// What a specialised shader declares for its callers: the fields of its `struct Params`
+/// (padding `_...` left out, and the count of all) and its `@binding`s by number and name.
+/// Read once per pipeline; `Step::build` holds each step's parameters and bindings to it.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ShaderInterface {
+    pub params: Option<(Vec<String>, usize)>,
+    pub bindings: Vec<(u32, String)>,
+}
+
+impl ShaderInterface {
+    pub fn parse(text: &str) -> Self {
+        ShaderInterface {
+            params: shader_params(text),
+            bindings: shader_bindings(text),
+        }
+    }
+}
+
+/// The `@binding(N) var<...> NAME` declarations of a WGSL source, in binding order.
+pub fn shader_bindings(text: &str) -> Vec<(u32, String)> {
+    let mut out = Vec::new();
+    for line in text.lines() {
+        let Some(rest) = line.trim().strip_prefix("@group(0) @binding(") else {
+            continue;
+        };
+        let Some((n, decl)) = rest.split_once(')') else {
+            continue;
+        };
+        let name = decl
+            .split_once('>')
+            .map_or("", |(_, r)| r)
+            .trim()
+            .split(|c: char| c == ':' || c.is_whitespace())
+            .next()
+            .unwrap_or("");
+        if let Ok(n) = n.parse() {
+            out.push((n, name.to_string()));
+        }
+    }
+    out.sort();
+    out
+}
+
+/// The field names of the WGSL `struct Params { ... }`, padding (`_...`) left out, and the
+/// number of fields in all.
+pub fn shader_params(text: &str) -> Option<(Vec<String>, usize)> {
+    let start = text.find("struct Params {")?;
+    let body = &text[start + "struct Params {".len()..];
+    let body = &body[..body.find('}')?];
+    let fields: Vec<String> = body
+        .lines()
+        .map(|l| l.split("//").next().unwrap_or("").trim())
+        .filter(|l| !l.is_empty())
+        .filter_map(|l| l.split_once(':').map(|(n, _)| n.trim().to_string()))
+        .collect();
+    let all = fields.len();
+    Some((
+        fields.into_iter().filter(|f| !f.starts_with('_')).collect(),
+        all,
+    ))
+}
+
 /// Compile-time values for one specialisation of a shader, kept sorted so the cache key is stable.
 #[derive(Clone, Debug, Default, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub struct Defines(BTreeMap<String, String>);

@@ -289,8 +289,12 @@ impl ComoeGpu {
         let generator = GemmWeight::from_kn(ctx, "comoe.deconv", &w.generator, latent, taps);
         let gen_bias = vector("comoe.deconv.bias", &w.generator_bias);
         // The linear path generates w_res * W_mix directly: its bias scales with it.
-        let scaled: Vec<f32> = w.generator_bias.iter().map(|b| b * scale).collect();
-        let gen_bias_scaled = vector("comoe.deconv.bias_scaled", &scaled);
+        let gen_bias_scaled = if scale == 1.0 {
+            gen_bias.clone()
+        } else {
+            let scaled: Vec<f32> = w.generator_bias.iter().map(|b| b * scale).collect();
+            vector("comoe.deconv.bias_scaled", &scaled)
+        };
 
         // z_k, h_k = mlplist[k](z_k), and the gate from mean_hw F_c.
         let mut prefix = Schedule::new();

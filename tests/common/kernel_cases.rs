@@ -467,10 +467,12 @@ pub fn pipelines_are_cached(ctx: &Ctx) {
     let defines = cobevmoe::gpu::Defines::new().set("DH4", 2);
     let first = ctx
         .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
-        .unwrap();
+        .unwrap()
+        .0;
     let again = ctx
         .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
-        .unwrap();
+        .unwrap()
+        .0;
     assert!(
         std::sync::Arc::ptr_eq(&first, &again),
         "the same kernel was compiled twice"
@@ -480,7 +482,8 @@ pub fn pipelines_are_cached(ctx: &Ctx) {
             &cobevmoe::gpu::ShaderSource::ATTENTION,
             &cobevmoe::gpu::Defines::new().set("DH4", 4),
         )
-        .unwrap();
+        .unwrap()
+        .0;
     assert!(
         !std::sync::Arc::ptr_eq(&first, &other),
         "different defines must be different pipelines"
@@ -719,6 +722,10 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         );
     }
 }
+
+// The CoMoE cases by their plain names, for kernel_tests!.
+#[allow(unused_imports)]
+pub use comoe_kernels::*;
 
 pub mod comoe_kernels {
     use super::*;
@@ -1178,121 +1185,14 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        #[test]
-        fn layer_norm_matches_reference() {
-            common::kernel_cases::layer_norm_matches_reference(&$ctx());
-        }
-        #[test]
-        fn gemm_plain_and_ragged_edges() {
-            common::kernel_cases::gemm_plain_and_ragged_edges(&$ctx());
-        }
-        #[test]
-        fn gemm_into_a_column_range_over_a_per_frame_number_of_rows() {
-            common::kernel_cases::gemm_into_a_column_range_over_a_per_frame_number_of_rows(&$ctx());
-        }
-        #[test]
-        fn gemm_bias_gelu_and_residual_epilogues() {
-            common::kernel_cases::gemm_bias_gelu_and_residual_epilogues(&$ctx());
-        }
-        #[test]
-        fn gemm_relu_and_sigmoid_epilogues_with_single_rows() {
-            common::kernel_cases::gemm_relu_and_sigmoid_epilogues_with_single_rows(&$ctx());
-        }
-        #[test]
-        fn gemm_with_f16_weights() {
-            common::kernel_cases::gemm_with_f16_weights(&$ctx());
-        }
-        #[test]
-        fn attention_with_windows_as_wide_as_a_subgroup() {
-            common::kernel_cases::attention_with_windows_as_wide_as_a_subgroup(&$ctx());
-        }
-        #[test]
-        fn window_attention_with_masked_keys_for_1_to_5_agents() {
-            common::kernel_cases::window_attention_with_masked_keys_for_1_to_5_agents(&$ctx());
-        }
-        #[test]
-        fn grid_attention_with_masked_keys_for_1_to_5_agents() {
-            common::kernel_cases::grid_attention_with_masked_keys_for_1_to_5_agents(&$ctx());
-        }
-        #[test]
-        fn masked_keys_change_nothing_when_their_values_change() {
-            common::kernel_cases::masked_keys_change_nothing_when_their_values_change(&$ctx());
-        }
-        #[test]
-        fn agent_mean_matches_reference() {
-            common::kernel_cases::agent_mean_matches_reference(&$ctx());
-        }
-        #[test]
-        fn transpose_matches_reference() {
-            common::kernel_cases::transpose_matches_reference(&$ctx());
-        }
-        #[test]
-        fn pipelines_are_cached() {
-            common::kernel_cases::pipelines_are_cached(&$ctx());
-        }
-        #[test]
-        fn an_unknown_adapter_is_a_clear_error() {
-            common::kernel_cases::an_unknown_adapter_is_a_clear_error(&$ctx());
-        }
-        #[test]
-        fn f16_weights_fall_back_to_f32_without_shader_f16() {
-            common::kernel_cases::f16_weights_fall_back_to_f32_without_shader_f16(&$ctx());
-        }
-        #[test]
-        fn warp_and_roi_mask_match_reference_on_random_transforms() {
-            common::kernel_cases::warp_and_roi_mask_match_reference_on_random_transforms(&$ctx());
-        }
-        #[test]
-        fn decoder_conv_with_bias_relu_upsample_and_padded_outputs() {
-            common::kernel_cases::decoder_conv_with_bias_relu_upsample_and_padded_outputs(&$ctx());
-        }
-        #[test]
-        fn spatial_mean_matches_reference_at_an_offset() {
-            common::kernel_cases::comoe_kernels::spatial_mean_matches_reference_at_an_offset(&$ctx());
-        }
-        #[test]
-        fn both_poolings_match_reference_and_skip_padded_slots() {
-            common::kernel_cases::comoe_kernels::both_poolings_match_reference_and_skip_padded_slots(&$ctx());
-        }
-        #[test]
-        fn per_slot_linear_layers_match_reference_in_one_dispatch() {
-            common::kernel_cases::comoe_kernels::per_slot_linear_layers_match_reference_in_one_dispatch(&$ctx());
-        }
-        #[test]
-        fn masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill() {
-            common::kernel_cases::comoe_kernels::masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill(&$ctx());
-        }
-        #[test]
-        fn gated_sum_matches_reference_with_scale_and_residual() {
-            common::kernel_cases::comoe_kernels::gated_sum_matches_reference_with_scale_and_residual(&$ctx());
-        }
-        #[test]
-        fn fusion_weights_scale_each_map_block_and_keep_only_used_slots() {
-            common::kernel_cases::comoe_kernels::fusion_weights_scale_each_map_block_and_keep_only_used_slots(&$ctx());
-        }
-        #[test]
-        fn one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first() {
-            common::kernel_cases::comoe_kernels::one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first(&$ctx());
-        }
-        #[test]
-        fn dynamic_conv_matches_reference_for_every_expert_and_padding_mode() {
-            common::kernel_cases::comoe_kernels::dynamic_conv_matches_reference_for_every_expert_and_padding_mode(&$ctx());
-        }
-        #[test]
-        fn padding_modes_read_where_torch_pad_does() {
-            common::kernel_cases::comoe_kernels::padding_modes_read_where_torch_pad_does(&$ctx());
-        }
-        #[test]
-        fn segmentation_softmax_and_argmax_match_reference() {
-            common::kernel_cases::segmentation_softmax_and_argmax_match_reference(&$ctx());
-        }
-        #[test]
-        fn a_read_plan_returns_each_buffer_by_its_handle() {
-            common::kernel_cases::a_read_plan_returns_each_buffer_by_its_handle(&$ctx());
-        }
-        #[test]
-        fn steps_are_checked_against_their_shaders_parameters_and_bindings() {
-            common::kernel_cases::steps_are_checked_against_their_shaders_parameters_and_bindings(&$ctx());
-        }
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings);
+    };
+    (@each $ctx:path; $($case:ident),*) => {
+        $(
+            #[test]
+            fn $case() {
+                common::kernel_cases::$case(&$ctx());
+            }
+        )*
     };
 }

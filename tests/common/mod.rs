@@ -300,6 +300,23 @@ pub fn write_tensors(tensors: Vec<Tensor>, meta: &[(String, String)]) -> Vec<u8>
     cobevmoe::tensor_file::write(tensors, &meta.iter().cloned().collect())
 }
 
+/// A golden model file (`tests/golden/NAME`) with its tensors and its config changed: the one
+/// way the tests make a bad or altered weights file.
+pub fn edited_golden(
+    name: &str,
+    tensors: impl FnOnce(&mut Vec<Tensor>),
+    config: impl FnOnce(&mut serde_json::Value),
+) -> Vec<u8> {
+    let (mut all, mut meta) = read_tensors(&std::fs::read(golden(name)).unwrap());
+    tensors(&mut all);
+    if let Some((_, v)) = meta.iter_mut().find(|(k, _)| k == "config") {
+        let mut cfg: serde_json::Value = serde_json::from_str(v).unwrap();
+        config(&mut cfg);
+        *v = cfg.to_string();
+    }
+    write_tensors(all, &meta)
+}
+
 /// The tensors and metadata of a safetensors file, owned, for tests that edit a file.
 pub fn read_tensors(bytes: &[u8]) -> (Vec<Tensor>, Vec<(String, String)>) {
     let st = safetensors::SafeTensors::deserialize(bytes).unwrap();
