@@ -31,6 +31,10 @@ const WPL: u32 = {{WPL}}u;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;         // [C_in, h, w / 4]
 @group(0) @binding(5) var<storage, read_write> out: array<vec4<f32>>; // [K, C_out, H, W / 4]
 
+// The finished accumulators on their way to the epilogue: PARITIES (4 with UP, else 1) x OCB x
+// STRIPS vec4s per lane.
+var<workgroup> staged: array<vec4<f32>, {{PARITIES}}u * OCB * STRIPS * SG>;
+
 fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {
     var v = v_in;
     if ((p.flags & FLAG_BIAS) != 0u) {
@@ -150,28 +154,40 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     if (strip_raw >= strips) {
         return;
     }
-    let out_w4 = p.width / 4u;
+    // Out through workgroup memory (each lane its own slots) to an epilogue compiled once, in
+    // loops with run-time trip counts (see gemm_subgroup.wgsl: unrolled, it cost LLVM seconds).
     //#unroll O {{OCB}}
-    if (o0 + $Ou < p.out_channels) {
-        let o = o0 + $Ou;
-        let plane = (k * p.out_channels + o) * p.height;
+    //#unroll Q {{STRIPS}}
+    {
+        staged[($Ou * STRIPS + $Qu) * SG + lane] = acc[0][$O][$Q];
         if (UP) {
-            //#unroll Y 2
-            //#unroll Q {{STRIPS}}
-            {
-                let a0 = select(vec4<f32>(0.0), finish(acc[$Y * 2][$O][$Q], o), on);
-                let a1 = select(vec4<f32>(0.0), finish(acc[$Y * 2 + 1][$O][$Q], o), on);
-                let row = (plane + 2u * r + $Yu) * out_w4 + 2u * (cb + $Qu);
-                out[row] = vec4<f32>(a0.x, a1.x, a0.y, a1.y);
-                out[row + 1u] = vec4<f32>(a0.z, a1.z, a0.w, a1.w);
-            }
-            //#end
-            //#end
-        } else {
-            //#unroll Q {{STRIPS}}
-            out[(plane + r) * out_w4 + cb + $Qu] = select(vec4<f32>(0.0), finish(acc[0][$O][$Q], o), on);
+            //#unroll P 3
+            staged[((($Pu + 1u) * OCB + $Ou) * STRIPS + $Qu) * SG + lane] = acc[$P + 1][$O][$Q];
             //#end
         }
     }
     //#end
+    //#end
+    let out_w4 = p.width / 4u;
+    let oc_here = select(0u, min(OCB, p.out_channels - o0), o0 < p.out_channels);
+    for (var oo = 0u; oo < oc_here; oo++) {
+        let o = o0 + oo;
+        let plane = (k * p.out_channels + o) * p.height;
+        for (var q = 0u; q < STRIPS; q++) {
+            if (UP) {
+                for (var y = 0u; y < 2u; y++) {
+                    let v0 = staged[((2u * y * OCB + oo) * STRIPS + q) * SG + lane];
+                    let v1 = staged[(((2u * y + 1u) * OCB + oo) * STRIPS + q) * SG + lane];
+                    let a0 = select(vec4<f32>(0.0), finish(v0, o), on);
+                    let a1 = select(vec4<f32>(0.0), finish(v1, o), on);
+                    let row = (plane + 2u * r + y) * out_w4 + 2u * (cb + q);
+                    out[row] = vec4<f32>(a0.x, a1.x, a0.y, a1.y);
+                    out[row + 1u] = vec4<f32>(a0.z, a1.z, a0.w, a1.w);
+                }
+            } else {
+                let v = staged[(oo * STRIPS + q) * SG + lane];
+                out[(plane + r) * out_w4 + cb + q] = select(vec4<f32>(0.0), finish(v, o), on);
+            }
+        }
+    }
 }

@@ -5,7 +5,7 @@
 // With UPSAMPLE (a conv of the nearest x2 upsampled input) a workgroup takes one output parity
 // and the 2x2 taps of ops::conv::subpixel_layout on the input itself: 4 taps instead of 9.
 //
-// A workgroup is one subgroup of SG lanes and owns ROWS (64) output pixels x 4 * COLS * SG output
+// A workgroup is one subgroup of SG lanes and owns ROWS (32) output pixels x 4 * COLS * SG output
 // channels; each lane keeps ROWS pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
 // with few channels, where wider tiles would leave lanes idle), loads four input channels of its share
 // of the pixels per step, and takes the other pixels' values by subgroupShuffle (the structure
@@ -23,6 +23,9 @@ const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 //#include conv3x3_common
 @group(0) @binding(1) var<storage, read> x: array<f32>;         // [C_in, h, w]
 @group(0) @binding(5) var<storage, read_write> out: array<f32>; // [K, C_out, H, W]
+
+// The finished tile on its way to the epilogue.
+var<workgroup> staged: array<vec4<f32>, 2u * ROWS * SG>;
 
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
     var v = acc;
@@ -125,18 +128,23 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             }
         }
     }
+    // Out through workgroup memory (each lane its own slots) to an epilogue compiled once:
+    // unrolled per register row it took LLVM seconds on lavapipe (see gemm_subgroup.wgsl).
     //#unroll R {{ROWS}}
-    if (pix0 + $Ru < grid_area) {
-        var pixel = pix0 + $Ru;
+    staged[2u * $Ru * SG + lane] = acc[$R][0];
+    staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
+    //#end
+    let rows_here = select(0u, min(ROWS, grid_area - pix0), pix0 < grid_area);
+    for (var r = 0u; r < rows_here; r++) {
+        var pixel = pix0 + r;
         if (up) {
             pixel = ((pixel / grid_w) * 2u + py) * p.width + (pixel % grid_w) * 2u + px;
         }
         if (col0 < c4) {
-            finish(acc[$R][0], col0, pixel, area, k, on);
+            finish(staged[2u * r * SG + lane], col0, pixel, area, k, on);
         }
         if (COLS == 2u && col0 + 1u < c4) {
-            finish(acc[$R][1], col0 + 1u, pixel, area, k, on);
+            finish(staged[(2u * r + 1u) * SG + lane], col0 + 1u, pixel, area, k, on);
         }
     }
-    //#end
 }

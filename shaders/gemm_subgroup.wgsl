@@ -4,8 +4,8 @@
 // A workgroup is one subgroup of SG lanes and owns a ROWS x (8 * SG)-column tile of C. Each
 // lane keeps ROWS rows x 8 columns in registers. Per four steps of K, a lane loads ROWS / SG
 // vec4s of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes
-// each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 64, ~128
-// FMAs per vec4 loaded; a product with few rows (the DMoE generator, a matrix-vector product)
+// each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 32 and SG = 8,
+// 256 vec4 FMAs per 12 vec4s loaded; a product with few rows (the DMoE generator, a matrix-vector product)
 // takes ROWS = M rounded up to a power of two, so no lane multiplies rows that do not exist.
 // Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.
 // Same epilogue flags as gemm.wgsl. K and N are multiples of 4; M is arbitrary. Needs the
@@ -17,6 +17,9 @@ const ROWS: u32 = {{ROWS}}u;
 const PER_LANE: u32 = {{PER_LANE}}u; // ceil(ROWS / SG)
 
 //#include gemm_common
+
+// The finished tile on its way to the epilogue (8 KiB at 32 rows and 8 lanes).
+var<workgroup> staged: array<vec4<f32>, 2u * ROWS * SG>;
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
@@ -54,17 +57,24 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
     }
+    // The tile leaves through workgroup memory (each lane its own slots, so no barrier) and the
+    // epilogue runs in a loop: unrolled per register row, its flag branches and per-lane store
+    // loops made LLVM take 4.6 s to compile this kernel on lavapipe (0.5 s this way; the cold
+    // first frame). A run-time trip count keeps the loop rolled.
+    //#unroll R {{ROWS}}
+    staged[2u * $Ru * SG + lane] = acc[$R][0];
+    staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
+    //#end
     let bias0 = bias_of(cl0);
     let bias1 = bias_of(cl1);
-    //#unroll R {{ROWS}}
-    if (row0 + $Ru < p.m) {
-        let base = (row0 + $Ru) * p.c_stride4 + p.c_offset4;
+    let rows_here = select(0u, min(ROWS, p.m - row0), row0 < p.m);
+    for (var r = 0u; r < rows_here; r++) {
+        let base = (row0 + r) * p.c_stride4 + p.c_offset4;
         if (col0 < n4) {
-            c[base + col0] = epilogue(acc[$R][0], bias0, base + col0);
+            c[base + col0] = epilogue(staged[2u * r * SG + lane], bias0, base + col0);
         }
         if (col0 + 1u < n4) {
-            c[base + col0 + 1u] = epilogue(acc[$R][1], bias1, base + col0 + 1u);
+            c[base + col0 + 1u] = epilogue(staged[(2u * r + 1u) * SG + lane], bias1, base + col0 + 1u);
         }
     }
-    //#end
 }

@@ -86,6 +86,11 @@ impl std::fmt::Display for Profile {
     }
 }
 
+/// Workgroup memory the software-subgroup kernels stage their finished register tile through
+/// (the epilogue runs once, not once per unrolled row): 2 x 32 rows of vec4s per lane, and no
+/// more in any of them.
+const SUBGROUP_STAGING_BYTES_PER_LANE: u32 = 2 * 32 * 16;
+
 /// A compiled pipeline and the interface its source declares.
 type CompiledShader = (Arc<wgpu::ComputePipeline>, Arc<ShaderInterface>);
 
@@ -261,6 +266,7 @@ impl GpuContext {
             && lo == hi
             && lo >= 4
             && 32 % lo == 0
+            && limits.max_compute_workgroup_storage_size >= SUBGROUP_STAGING_BYTES_PER_LANE * lo
         {
             Profile::SoftwareSubgroup { size: lo }
         } else {

@@ -202,15 +202,14 @@ pub fn conv3x3(
             && grid_w.is_multiple_of(4)
             && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
         if strips {
-            // Output channels per lane: as many as the registers take.
-            let ocb = shape.out_channels.min(if flags.upsample { 16 } else { 32 });
-            // Two vec4s of the row per lane where that pays on lavapipe (measured): upsampled
-            // maps and the heads, not 32 channels at full size.
-            let strips_per_lane = if (flags.upsample || ocb <= 8) && grid_w.is_multiple_of(8) {
-                2
-            } else {
-                1
-            };
+            // Eight output channels and two vec4s of the row per lane, for every map: one
+            // pipeline with the heads' (the cold first frame compiles each pipeline, seconds on
+            // lavapipe). Measured there: 16 channels ran the upsampled layers ~15 % faster but
+            // took LLVM 3.4 s to compile against 0.9 (4 parities x 16 channels x 2 vec4s is 512
+            // live floats a lane); 32 channels and one vec4 ran 64->32 at 128x128 in 15 ms
+            // against 21 and is one more pipeline (0.6 s).
+            let ocb = shape.out_channels.min(8);
+            let strips_per_lane = if grid_w.is_multiple_of(8) { 2 } else { 1 };
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
             return Step::build(
                 ctx,
@@ -224,7 +223,8 @@ pub fn conv3x3(
                     .set("STRIPS", strips_per_lane)
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
-                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
+                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
+                    .set("PARITIES", if flags.upsample { 4 } else { 1 }),
                 &params,
                 &bindings,
                 [
@@ -246,7 +246,8 @@ pub fn conv3x3(
                 sg
             };
             // 32 output pixels per tile: 64 ran ~10 % faster on lavapipe, but its unrolled tile
-            // (512 live floats a lane) took LLVM 21 s to compile against 5 s (the cold first frame).
+            // (512 live floats a lane) took LLVM 21 s to compile against 5.4 s at 32 (0.6 s since
+            // the epilogue is staged), and the cold first frame holds every compile.
             const ROWS: usize = 32;
             return Step::build(
                 ctx,

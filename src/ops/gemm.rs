@@ -224,8 +224,9 @@ pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 
 }
 
 /// Rows of C per subgroup workgroup: 32, or M rounded up to a power of two for a product with
-/// fewer. 64 measured ~10 % faster on lavapipe, but its unrolled tile took LLVM 14 s to compile
-/// against 4 s (the cold first frame; ../shared/notes: 32 rows give 44-50 GFLOP/s).
+/// fewer. 64 measured ~10 % faster on lavapipe, but its unrolled tile (512 live floats a lane)
+/// took LLVM 14 s to compile against 4.6 s at 32 (0.5 s since the epilogue leaves the unrolled
+/// code: gemm_subgroup.wgsl), and the cold first frame holds every compile (BENCHMARKS.md).
 fn subgroup_rows(m: usize) -> usize {
     m.clamp(1, 32).next_power_of_two()
 }
