@@ -403,6 +403,94 @@ fn main() {
                     + cout * side * side) as f64,
         });
     }
+    // The camera encoder's convs at 512 x 512 images, one agent's 4 cameras per dispatch
+    // (ResNet34 layers, then FAX's bottleneck and downsample convs).
+    for (name, cin, cout, side, (k, st, pad)) in [
+        (
+            "resnet conv1 7x7/2 4->64 at 512 (4 images)",
+            4,
+            64,
+            512,
+            (7, 2, 3),
+        ),
+        (
+            "resnet layer1 3x3 64->64 at 128 (4 images)",
+            64,
+            64,
+            128,
+            (3, 1, 1),
+        ),
+        (
+            "resnet layer2 3x3/2 64->128 at 128 (4 images)",
+            64,
+            128,
+            128,
+            (3, 2, 1),
+        ),
+        (
+            "resnet layer2 3x3 128->128 at 64 (4 images)",
+            128,
+            128,
+            64,
+            (3, 1, 1),
+        ),
+        (
+            "resnet layer2 1x1/2 64->128 at 128 (4 images)",
+            64,
+            128,
+            128,
+            (1, 2, 0),
+        ),
+        (
+            "resnet layer3 3x3 256->256 at 32 (4 images)",
+            256,
+            256,
+            32,
+            (3, 1, 1),
+        ),
+        (
+            "resnet layer4 3x3 512->512 at 16 (4 images)",
+            512,
+            512,
+            16,
+            (3, 1, 1),
+        ),
+        ("fax bottleneck 1x1 128->32 at 128", 128, 32, 128, (1, 1, 0)),
+        ("fax bottleneck 3x3 32->32 at 128", 32, 32, 128, (3, 1, 1)),
+    ] {
+        use cobevmoe::ops::conv2d::{conv2d, Conv2dFlags, Conv2dShape};
+        let images = if name.contains("4 images") { 4 } else { 1 };
+        let shape = Conv2dShape {
+            images,
+            in_channels: cin,
+            out_channels: cout,
+            in_height: side,
+            in_width: side,
+            kernel: k,
+            stride: st,
+            padding: pad,
+        };
+        let (x, w, b, out) = (
+            zeros(images * cin * side * side),
+            zeros(k * k * cin * cout),
+            zeros(cout),
+            zeros(shape.out_len()),
+        );
+        let flags = Conv2dFlags {
+            bias: true,
+            relu: true,
+            add: false,
+        };
+        let s = time_kernel(&ctx, reps, rounds, &|| {
+            conv2d(&ctx, "c", shape, flags, &x, &w, &b, &out).unwrap()
+        });
+        table.push(Row {
+            name: name.into(),
+            seconds: s,
+            flops: 2.0 * shape.macs() as f64,
+            bytes: 4.0 * (images * cin * side * side + k * k * cin * cout + shape.out_len()) as f64,
+        });
+    }
     {
         let (x, g, b, y) = (zeros(rows * c), zeros(c), zeros(c), zeros(rows * c));
         let s = time_kernel(&ctx, reps, rounds, &|| {

@@ -44,6 +44,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/conv3x3_common.wgsl"),
     ),
     (
+        "conv2d_common",
+        include_str!("../../shaders/conv2d_common.wgsl"),
+    ),
+    (
         "layer_norm_common",
         include_str!("../../shaders/layer_norm_common.wgsl"),
     ),
@@ -97,6 +101,9 @@ impl ShaderSource {
     pub const COMOE_POOL: ShaderSource = shader!("comoe_pool");
     pub const SLOT_LINEAR: ShaderSource = shader!("slot_linear");
     pub const FUSION_WEIGHTS: ShaderSource = shader!("fusion_weights");
+    pub const CONV2D: ShaderSource = shader!("conv2d");
+    pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
+    pub const MAX_POOL: ShaderSource = shader!("max_pool");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

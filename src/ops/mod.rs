@@ -5,6 +5,7 @@ pub mod agent_mean;
 pub mod attention;
 pub mod comoe;
 pub mod conv;
+pub mod conv2d;
 pub mod gemm;
 pub mod layer_norm;
 pub mod segmentation;

@@ -1185,7 +1185,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1195,4 +1195,75 @@ macro_rules! kernel_tests {
             }
         )*
     };
+}
+
+/// The camera encoder's convs: every kernel size, stride and padding ResNet34 and FAX use, with
+/// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
+/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane).
+pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
+    use cobevmoe::ops::conv2d::{conv2d, conv2d_ref, conv2d_weights, Conv2dFlags, Conv2dShape};
+    let mut r = rng(120);
+    for (images, ci, co, (h, w), (k, s, pad), add) in [
+        (2, 4, 8, (19, 23), (7, 2, 3), false),
+        (1, 8, 36, (11, 9), (3, 1, 1), true),
+        (3, 8, 16, (13, 10), (3, 2, 1), false),
+        (2, 12, 72, (9, 14), (1, 1, 0), true),
+        (2, 8, 4, (15, 8), (1, 2, 0), false),
+        (1, 16, 20, (6, 7), (3, 2, 1), true),
+    ] {
+        let shape = Conv2dShape {
+            images,
+            in_channels: ci,
+            out_channels: co,
+            in_height: h,
+            in_width: w,
+            kernel: k,
+            stride: s,
+            padding: pad,
+        };
+        let x = uniform(&mut r, images * ci * h * w, 1.0);
+        let torch_w = uniform(&mut r, co * ci * k * k, 0.3);
+        let bias = uniform(&mut r, co, 0.5);
+        let prior = uniform(&mut r, shape.out_len(), 1.0);
+        let flags = Conv2dFlags {
+            bias: true,
+            relu: true,
+            add,
+        };
+        let (bx, bw, bb, bo) = (
+            ctx.storage_from("x", &x),
+            ctx.storage_from("w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
+            ctx.storage_from("b", &bias),
+            ctx.storage_from("o", &prior),
+        );
+        let step = conv2d(ctx, "conv2d", shape, flags, &bx, &bw, &bb, &bo).unwrap();
+        run_variant(ctx, step, "conv2d_subgroup", "conv2d");
+        let got = ctx.read_f32(&bo, shape.out_len()).unwrap();
+        let want = conv2d_ref(&x, &torch_w, &bias, &prior, shape, flags);
+        assert_close(&format!("conv2d {shape:?} add={add}"), &got, &want, 1e-4);
+    }
+}
+
+/// ResNet's 3x3/2 max-pool with padding 1 on odd and even sizes, and a 2x2/2 one.
+pub fn max_pool_matches_reference_at_the_edges(ctx: &Ctx) {
+    use cobevmoe::ops::conv2d::{max_pool, max_pool_ref, pool_out_size};
+    let mut r = rng(121);
+    for (planes, (h, w), (k, s, pad)) in [(3, (9, 12), (3, 2, 1)), (2, (8, 7), (2, 2, 0))] {
+        let x = uniform(&mut r, planes * h * w, 2.0);
+        let (oh, ow) = pool_out_size((h, w), k, s, pad);
+        let (bx, bo) = (
+            ctx.storage_from("x", &x),
+            ctx.storage("o", (planes * oh * ow * 4) as u64),
+        );
+        run(
+            ctx,
+            max_pool(ctx, "pool", planes, (h, w), (k, s, pad), &bx, &bo).unwrap(),
+        );
+        let got = ctx.read_f32(&bo, planes * oh * ow).unwrap();
+        assert_eq!(
+            got,
+            max_pool_ref(&x, planes, (h, w), (k, s, pad)),
+            "max-pool {k}/{s}"
+        );
+    }
 }

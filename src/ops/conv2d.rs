@@ -1,0 +1,366 @@
+//! General 2-D convolutions and max-pooling (`shaders/conv2d*.wgsl`, `shaders/max_pool.wgsl`):
+//! the camera encoder's ResNet and FAX convs, any square kernel, stride and zero padding, over a
+//! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+/// A conv over a batch of images; channels multiples of 4 (pad with zero channels).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Conv2dShape {
+    pub images: usize,
+    pub in_channels: usize,
+    pub out_channels: usize,
+    pub in_height: usize,
+    pub in_width: usize,
+    pub kernel: usize,
+    pub stride: usize,
+    pub padding: usize,
+}
+
+impl Conv2dShape {
+    /// Output height and width, as torch computes them.
+    pub fn out_size(&self) -> (usize, usize) {
+        let o = |n: usize| (n + 2 * self.padding - self.kernel) / self.stride + 1;
+        (o(self.in_height), o(self.in_width))
+    }
+
+    pub fn out_len(&self) -> usize {
+        let (h, w) = self.out_size();
+        self.images * self.out_channels * h * w
+    }
+
+    /// Multiply-adds of one dispatch (for GFLOP/s figures: twice this).
+    pub fn macs(&self) -> usize {
+        self.out_len() * self.in_channels * self.kernel * self.kernel
+    }
+}
+
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Conv2dFlags {
+    pub bias: bool,
+    pub relu: bool,
+    /// Add what the output buffer holds before the activation (a residual branch written
+    /// there first).
+    pub add: bool,
+}
+
+/// The flag bits of `shaders/conv2d_common.wgsl` (a unit test holds this table to its lines).
+pub const FLAGS: [(&str, u32); 3] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2), ("FLAG_ADD", 4)];
+
+impl Conv2dFlags {
+    fn bits(self) -> u32 {
+        let on = |b: bool, name: &str| {
+            if b {
+                FLAGS.iter().find(|f| f.0 == name).expect("a flag").1
+            } else {
+                0
+            }
+        };
+        on(self.bias, "FLAG_BIAS") | on(self.relu, "FLAG_RELU") | on(self.add, "FLAG_ADD")
+    }
+}
+
+crate::kernel_params! {
+    struct Params {
+        images: u32,
+        in_channels: u32,
+        out_channels: u32,
+        in_height: u32,
+        in_width: u32,
+        out_height: u32,
+        out_width: u32,
+        kernel: u32,
+        stride: u32,
+        padding: u32,
+        flags: u32,
+        _pad: u32,
+    }
+}
+
+/// `out` [images, C_out, H_out, W_out] = conv of `x` [images, C_in, H, W] with `weights` in
+/// the layout of [`conv2d_weights`] and `bias` [C_out] (bound always, read with `flags.bias`).
+#[allow(clippy::too_many_arguments)]
+pub fn conv2d(
+    ctx: &GpuContext,
+    label: &str,
+    shape: Conv2dShape,
+    flags: Conv2dFlags,
+    x: &wgpu::Buffer,
+    weights: &wgpu::Buffer,
+    bias: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    if !shape.in_channels.is_multiple_of(4)
+        || !shape.out_channels.is_multiple_of(4)
+        || shape.kernel == 0
+        || shape.stride == 0
+        || shape.in_height + 2 * shape.padding < shape.kernel
+        || shape.in_width + 2 * shape.padding < shape.kernel
+    {
+        return Err(crate::Error::Config(format!(
+            "{label}: conv {shape:?}: channels must be multiples of 4 and the kernel fit"
+        )));
+    }
+    let (oh, ow) = shape.out_size();
+    let params = Params {
+        images: shape.images as u32,
+        in_channels: shape.in_channels as u32,
+        out_channels: shape.out_channels as u32,
+        in_height: shape.in_height as u32,
+        in_width: shape.in_width as u32,
+        out_height: oh as u32,
+        out_width: ow as u32,
+        kernel: shape.kernel as u32,
+        stride: shape.stride as u32,
+        padding: shape.padding as u32,
+        flags: flags.bits(),
+        _pad: 0,
+    };
+    let bindings = [("x", x), ("weights", weights), ("bias", bias), ("out", out)];
+    let c4 = shape.out_channels / 4;
+    if let Some(sg) = ctx.fast_subgroup_size() {
+        let sg = sg as usize;
+        // Two vec4 columns per lane, or one where the map has too few channels to fill them;
+        // fewer vec4 channels than lanes put lane groups on side-by-side pixel tiles. 32 pixels
+        // a tile, as conv3x3_subgroup (the compile time of larger register tiles).
+        let cols = if c4 >= 2 * sg { 2 } else { 1 };
+        let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
+            c4
+        } else {
+            sg
+        };
+        const ROWS: usize = 32;
+        return Step::build(
+            ctx,
+            label,
+            &ShaderSource::CONV2D_SUBGROUP,
+            &Defines::new()
+                .set("SG", sg)
+                .set("CG", cg)
+                .set("ROWS", ROWS)
+                .set("PER_LANE", ROWS / cg)
+                .set("COLS", cols),
+            &params,
+            &bindings,
+            [
+                c4.div_ceil(cols * cg) as u32,
+                (oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
+                shape.images as u32,
+            ],
+        );
+    }
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::CONV2D,
+        &Defines::new(),
+        &params,
+        &bindings,
+        [
+            (oh * ow).div_ceil(64) as u32,
+            c4 as u32,
+            shape.images as u32,
+        ],
+    )
+}
+
+/// Torch's conv weight [out, in, k, k] to the kernels' [k, k, in_padded, out_padded] (padded
+/// channels zero; `in_padded`, `out_padded` at least `in`, `out`).
+pub fn conv2d_weights(
+    w: &[f32],
+    out_channels: usize,
+    in_channels: usize,
+    kernel: usize,
+    in_padded: usize,
+    out_padded: usize,
+) -> Vec<f32> {
+    assert_eq!(w.len(), out_channels * in_channels * kernel * kernel);
+    let taps = kernel * kernel;
+    let mut laid = vec![0.0f32; taps * in_padded * out_padded];
+    for o in 0..out_channels {
+        for i in 0..in_channels {
+            for t in 0..taps {
+                laid[(t * in_padded + i) * out_padded + o] = w[(o * in_channels + i) * taps + t];
+            }
+        }
+    }
+    laid
+}
+
+/// BatchNorm (eval: running statistics) after a conv, folded into its weights [out, ...] and
+/// bias: w' = w g / sqrt(var + eps), b' = beta + (b - mean) g / sqrt(var + eps). In f64.
+pub fn fold_batch_norm(
+    w: &mut [f32],
+    bias: &mut [f32],
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+) {
+    let out = bias.len();
+    let per = w.len() / out;
+    for o in 0..out {
+        let s = gamma[o] as f64 / (var[o] as f64 + eps).sqrt();
+        for v in &mut w[o * per..(o + 1) * per] {
+            *v = (*v as f64 * s) as f32;
+        }
+        bias[o] = (beta[o] as f64 + (bias[o] as f64 - mean[o] as f64) * s) as f32;
+    }
+}
+
+/// CPU reference in torch's layout: `x` [images, in, h, w], `w` [out, in, k, k]; `prior` is
+/// what the output buffer held (read with `flags.add`).
+pub fn conv2d_ref(
+    x: &[f32],
+    w: &[f32],
+    bias: &[f32],
+    prior: &[f32],
+    shape: Conv2dShape,
+    flags: Conv2dFlags,
+) -> Vec<f32> {
+    let s = shape;
+    let (oh, ow) = s.out_size();
+    let (ci, co, k) = (s.in_channels, s.out_channels, s.kernel);
+    let mut out = vec![0.0f32; s.out_len()];
+    for n in 0..s.images {
+        for o in 0..co {
+            for y in 0..oh {
+                for xx in 0..ow {
+                    let mut v = if flags.bias { bias[o] as f64 } else { 0.0 };
+                    for i in 0..ci {
+                        for ky in 0..k {
+                            let r = (y * s.stride + ky) as isize - s.padding as isize;
+                            if r < 0 || r >= s.in_height as isize {
+                                continue;
+                            }
+                            for kx in 0..k {
+                                let c = (xx * s.stride + kx) as isize - s.padding as isize;
+                                if c < 0 || c >= s.in_width as isize {
+                                    continue;
+                                }
+                                let src = ((n * ci + i) * s.in_height + r as usize) * s.in_width
+                                    + c as usize;
+                                v += x[src] as f64 * w[((o * ci + i) * k + ky) * k + kx] as f64;
+                            }
+                        }
+                    }
+                    let at = ((n * co + o) * oh + y) * ow + xx;
+                    if flags.add {
+                        v += prior[at] as f64;
+                    }
+                    if flags.relu {
+                        v = v.max(0.0);
+                    }
+                    out[at] = v as f32;
+                }
+            }
+        }
+    }
+    out
+}
+
+crate::kernel_params! {
+    struct PoolParams {
+        planes: u32,
+        in_height: u32,
+        in_width: u32,
+        out_height: u32,
+        out_width: u32,
+        kernel: u32,
+        stride: u32,
+        padding: u32,
+    }
+}
+
+/// Max-pooling of `x` [planes, h, w] (planes = images x channels) into `out`, as torch's
+/// `max_pool2d(kernel, stride, padding)` (padded cells never win).
+#[allow(clippy::too_many_arguments)]
+pub fn max_pool(
+    ctx: &GpuContext,
+    label: &str,
+    planes: usize,
+    (height, width): (usize, usize),
+    (kernel, stride, padding): (usize, usize, usize),
+    x: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    if kernel == 0 || stride == 0 || 2 * padding > kernel || height + 2 * padding < kernel {
+        return Err(crate::Error::Config(format!(
+            "{label}: max-pool {kernel}/{stride} padding {padding} of {height}x{width}"
+        )));
+    }
+    let (oh, ow) = pool_out_size((height, width), kernel, stride, padding);
+    let params = PoolParams {
+        planes: planes as u32,
+        in_height: height as u32,
+        in_width: width as u32,
+        out_height: oh as u32,
+        out_width: ow as u32,
+        kernel: kernel as u32,
+        stride: stride as u32,
+        padding: padding as u32,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::MAX_POOL,
+        &Defines::new(),
+        &params,
+        &[("x", x), ("out", out)],
+        super::grid_1d(planes * oh * ow, 64),
+    )
+}
+
+pub fn pool_out_size(
+    (height, width): (usize, usize),
+    kernel: usize,
+    stride: usize,
+    padding: usize,
+) -> (usize, usize) {
+    let o = |n: usize| (n + 2 * padding - kernel) / stride + 1;
+    (o(height), o(width))
+}
+
+/// CPU reference of [`max_pool`].
+pub fn max_pool_ref(
+    x: &[f32],
+    planes: usize,
+    (height, width): (usize, usize),
+    (kernel, stride, padding): (usize, usize, usize),
+) -> Vec<f32> {
+    let (oh, ow) = pool_out_size((height, width), kernel, stride, padding);
+    let mut out = vec![f32::MIN; planes * oh * ow];
+    for pl in 0..planes {
+        for y in 0..oh {
+            for xx in 0..ow {
+                let o = &mut out[(pl * oh + y) * ow + xx];
+                for ky in 0..kernel {
+                    for kx in 0..kernel {
+                        let r = (y * stride + ky) as isize - padding as isize;
+                        let c = (xx * stride + kx) as isize - padding as isize;
+                        if (0..height as isize).contains(&r) && (0..width as isize).contains(&c) {
+                            *o = o.max(x[(pl * height + r as usize) * width + c as usize]);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_flag_table_is_the_shaders() {
+        let wgsl =
+            super::super::conv::wgsl_u32_consts(include_str!("../../shaders/conv2d_common.wgsl"));
+        let ours: Vec<(String, u32)> = super::FLAGS
+            .iter()
+            .map(|(n, v)| (n.to_string(), *v))
+            .collect();
+        assert_eq!(wgsl, ours);
+    }
+}
