@@ -104,6 +104,7 @@ impl ShaderSource {
     pub const CONV2D: ShaderSource = shader!("conv2d");
     pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
+    pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

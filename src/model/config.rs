@@ -30,6 +30,45 @@ pub enum PoolType {
     Static,
 }
 
+/// The camera encoder's ResNet (`encoder` in the official yaml): which ResNet, the image size
+/// the model takes, and which layers' outputs FAX reads.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EncoderConfig {
+    pub num_layers: usize,
+    pub image_height: usize,
+    pub image_width: usize,
+    pub id_pick: Vec<usize>,
+    /// Whether training started from ImageNet weights; no bearing on inference.
+    #[serde(default)]
+    pub pretrained: bool,
+}
+
+impl EncoderConfig {
+    fn validate(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Config(what));
+        if self.num_layers != 34 {
+            return bad(format!(
+                "encoder.num_layers is {}: only ResNet34 (the released models') is supported",
+                self.num_layers
+            ));
+        }
+        if self.id_pick.is_empty() || self.id_pick.iter().any(|&i| i > 3) {
+            return bad(format!(
+                "encoder.id_pick {:?} must name ResNet layers 0..=3",
+                self.id_pick
+            ));
+        }
+        let ok = |n: usize| (32..=4096).contains(&n) && n.is_multiple_of(32);
+        if !ok(self.image_height) || !ok(self.image_width) {
+            return bad(format!(
+                "encoder image size {}x{} must be multiples of 32 (ResNet's strides), 32..=4096",
+                self.image_height, self.image_width
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// CoMoE's arguments (`comoe` in the released yaml), every one of them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ComoeConfig {
@@ -141,6 +180,10 @@ pub struct ModelConfig {
     /// Communication range in metres (x-y distance to the ego); 70 when the file does not say.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub com_range: Option<f64>,
+    /// The camera encoder's ResNet (`encoder` in the official yaml); FAX's arguments stay in
+    /// `other` until the engine runs it.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub encoder: Option<EncoderConfig>,
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
     /// the camera encoder, which this runtime does not run).
     pub bev_shape: [usize; 2],
@@ -286,6 +329,7 @@ impl ModelConfig {
             ));
         }
         self.validate_decoder()?;
+        self.validate_encoder()?;
         if let Some(r) = self.com_range {
             if !(r.is_finite() && r > 0.0) {
                 return bad(format!(
@@ -297,6 +341,12 @@ impl ModelConfig {
     }
 
     /// The decoder and heads must fit the fused map and each other.
+    fn validate_encoder(&self) -> Result<()> {
+        self.encoder
+            .as_ref()
+            .map_or(Ok(()), EncoderConfig::validate)
+    }
+
     fn validate_decoder(&self) -> Result<()> {
         let bad = |what: String| Err(Error::Config(what));
         let d = &self.decoder;

@@ -8,6 +8,7 @@ use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
 use crate::model::{ModelConfig, Weights};
 use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
+use crate::ops::conv2d::fold_batch_norm;
 use crate::ops::segmentation::segmentation;
 
 const BN_EPS: f64 = 1e-5;
@@ -59,17 +60,15 @@ fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -
     let mut weight = w.f32(&format!("{conv}.weight"), &[cout, cin, 3, 3])?;
     let mut bias = w.f32(&format!("{conv}.bias"), &[cout])?;
     if let Some(bn) = bn {
-        let g = w.f32(&format!("{bn}.weight"), &[cout])?;
-        let b = w.f32(&format!("{bn}.bias"), &[cout])?;
-        let mean = w.f32(&format!("{bn}.running_mean"), &[cout])?;
-        let var = w.variances(&format!("{bn}.running_var"), cout)?;
-        for o in 0..cout {
-            let s = g[o] as f64 / (var[o] as f64 + BN_EPS).sqrt();
-            for v in &mut weight[o * cin * 9..(o + 1) * cin * 9] {
-                *v = (*v as f64 * s) as f32;
-            }
-            bias[o] = ((bias[o] as f64 - mean[o] as f64) * s + b[o] as f64) as f32;
-        }
+        fold_batch_norm(
+            &mut weight,
+            &mut bias,
+            &w.f32(&format!("{bn}.weight"), &[cout])?,
+            &w.f32(&format!("{bn}.bias"), &[cout])?,
+            &w.f32(&format!("{bn}.running_mean"), &[cout])?,
+            &w.variances(&format!("{bn}.running_var"), cout)?,
+            BN_EPS,
+        );
     }
     Ok(Conv {
         in_channels: cin,

@@ -3,11 +3,14 @@
 pub mod comoe;
 pub mod config;
 pub mod decoder;
+pub mod encoder;
 pub mod geometry;
 pub mod swap_fusion;
 pub mod weights;
 
-pub use config::{ComoeConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType};
+pub use config::{
+    ComoeConfig, EncoderConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType,
+};
 pub use weights::{HostTensor, Matrix, TensorData, TensorSpec, Weights};
 
 use crate::error::Result;

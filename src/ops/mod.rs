@@ -7,6 +7,7 @@ pub mod comoe;
 pub mod conv;
 pub mod conv2d;
 pub mod gemm;
+pub mod image;
 pub mod layer_norm;
 pub mod segmentation;
 pub mod transpose;

@@ -1185,7 +1185,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1264,6 +1264,39 @@ pub fn max_pool_matches_reference_at_the_edges(ctx: &Ctx) {
             got,
             max_pool_ref(&x, planes, (h, w), (k, s, pad)),
             "max-pool {k}/{s}"
+        );
+    }
+}
+
+/// Camera images to the encoder's input: at the model's size (the normalised bytes exactly,
+/// the fourth channel zero) and resized up and down (bilinear, half-pixel centres).
+pub fn image_prep_normalises_and_resizes_as_the_reference(ctx: &Ctx) {
+    use cobevmoe::ops::image::{image_prep, image_prep_ref, pack_bytes};
+    use rand::Rng;
+    let mut r = rng(122);
+    for (images, src, dst) in [
+        (2, (6, 10), (6, 10)),
+        (1, (7, 9), (12, 10)),
+        (3, (16, 16), (8, 6)),
+    ] {
+        let bytes: Vec<u8> = (0..images * src.0 * src.1 * 3)
+            .map(|_| r.random())
+            .collect();
+        let n = images * 4 * dst.0 * dst.1;
+        let (bs, bo) = (
+            ctx.storage_from("src", &pack_bytes(&bytes)),
+            ctx.storage_from("o", &vec![9.0f32; n]),
+        );
+        run(
+            ctx,
+            image_prep(ctx, "prep", images, src, dst, &bs, &bo).unwrap(),
+        );
+        let got = ctx.read_f32(&bo, n).unwrap();
+        assert_close(
+            &format!("image prep {src:?} -> {dst:?}"),
+            &got,
+            &image_prep_ref(&bytes, images, src, dst),
+            2e-6,
         );
     }
 }
