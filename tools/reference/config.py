@@ -80,3 +80,41 @@ MICRO = {
     "comoe": comoe(8, 8, 8, 4, "dynamic", 4, 4, "replicate", True, 1.0),
     "fusion_module": fusion_module(8, 8, 2),
 }
+
+
+# The camera encoder (docs/numerics.md section 7), official names (`model.args.encoder`, `.fax`).
+def encoder(image_height, image_width, num_layers=34, id_pick=(1, 2, 3)):
+    return {"num_layers": num_layers, "image_height": image_height, "image_width": image_width,
+            "id_pick": list(id_pick)}
+
+
+def fax(dim, heads, dim_head, q_win_size, feat_win_size, image_height, image_width, bev_height,
+        bev_width, self_attn_dim_head, window_size, middle=(2, 2, 2), bev_embedding_flag=(True, False, False),
+        h_meters=100.0, w_meters=100.0, upsample_scales=(2, 4, 8)):
+    levels = len(middle)
+    return {"dim": [dim] * levels, "middle": list(middle),
+            "bev_embedding": {"sigma": 1.0, "bev_height": bev_height, "bev_width": bev_width,
+                              "h_meters": float(h_meters), "w_meters": float(w_meters), "offset": 0.0,
+                              "upsample_scales": list(upsample_scales)},
+            "cross_view": {"image_height": image_height, "image_width": image_width,
+                           "no_image_features": False, "skip": True, "heads": [heads] * levels,
+                           "dim_head": [dim_head] * levels, "qkv_bias": True},
+            "cross_view_swap": {"rel_pos_emb": False, "q_win_size": [list(w) for w in q_win_size],
+                                "feat_win_size": [list(w) for w in feat_win_size],
+                                "bev_embedding_flag": list(bev_embedding_flag)},
+            "self_attn": {"dim_head": self_attn_dim_head, "dropout": 0.0, "window_size": window_size}}
+
+
+# The published values (corpbevt.yaml and cobevmoe.yaml alike; self_attn dropout 0.1 there,
+# inert at inference): 512 x 512 images, ResNet34 levels 64, 32, 16; BEV 128, 64, 32.
+ENCODER_OPV2V = encoder(512, 512)
+FAX_OPV2V = fax(128, 4, 32, [[16, 16], [16, 16], [32, 32]], [[8, 8], [8, 8], [16, 16]], 512, 512, 256, 256, 32, 32)
+FAX_OPV2V["self_attn"]["dropout"] = 0.1
+
+# The tiny model from 64 x 64 images (ResNet18 levels 8, 4, 2): BEV 64, 32, 16 in 4x4, 2x2, 2x2
+# windows against image windows of 2, 2 and 1 (4x4, 2x2, 2x2 of them); [32, 16, 16] maps.
+TINY_CAMERA = {
+    **TINY,
+    "encoder": encoder(64, 64, num_layers=18),
+    "fax": fax(32, 2, 16, [[16, 16], [16, 16], [8, 8]], [[2, 2], [2, 2], [1, 1]], 64, 64, 128, 128, 16, 16),
+}

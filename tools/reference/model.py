@@ -5,6 +5,7 @@ from torch import nn
 from . import geometry
 from .comoe import CoMoE, FusionModule, comoe_fusion
 from .decoder import BevSegHead, NaiveDecoder
+from .encoder import FAXModule, ResnetEncoder, encode_scene
 from .swap_fusion import SwapFusionEncoder
 
 
@@ -12,6 +13,16 @@ class CoBEVMoE(nn.Module):
     def __init__(self, cfg):
         super().__init__()
         self.cfg = cfg
+        # The camera encoder when the config has `encoder` and `fax` (section 7); without them the
+        # model starts from BEV features.
+        if cfg.get("encoder") or cfg.get("fax"):
+            if not (cfg.get("encoder") and cfg.get("fax")):
+                raise ValueError("a config with encoder needs fax as well, and the reverse")
+            self.encoder = ResnetEncoder(cfg["encoder"])
+            self.fax = FAXModule(cfg["fax"], self.encoder.output_shapes)
+        else:
+            self.encoder = None
+            self.fax = None
         fusion = cfg["fax_fusion"]
         self.fusion_net = SwapFusionEncoder(fusion)
         # CoBEVMoE when the config has `comoe` (it then needs `fusion_module` too, as the released
@@ -29,9 +40,22 @@ class CoBEVMoE(nn.Module):
         self.seg_head = BevSegHead(cfg["target"], cfg["seg_head_dim"], cfg["output_class"],
                                    cfg.get("output_class_static"))
 
-    def forward(self, features, poses=None, transforms=None):
-        """features [N, C, H, W] (agent 0 the ego); poses [N, 6] or transforms [N, 4, 4]."""
+    def forward(self, features=None, poses=None, transforms=None, images=None, intrinsics=None,
+                extrinsics=None, trace=None):
+        """features [N, C, H, W] (agent 0 the ego), or camera input for every agent: images
+        [N, M, Hi, Wi, 3] u8, intrinsics [N, M, 3, 3], extrinsics [N, M, 4, 4] (section 7; the
+        encoder's stages go into `trace` when given, its output into out["bev"]); poses [N, 6]
+        or transforms [N, 4, 4]."""
         cfg = self.cfg
+        bev = None
+        if images is not None:
+            if features is not None:
+                raise ValueError("give features or images, not both")
+            if self.encoder is None:
+                raise ValueError("this model has no camera encoder (no encoder/fax config): it runs from BEV features")
+            features = bev = encode_scene(self.encoder, self.fax, images, intrinsics, extrinsics, trace)
+        elif features is None:
+            raise ValueError("give features or images")
         slots = cfg["max_cav"]
         _, c, h, w = features.shape
         dtype = features.dtype
@@ -59,6 +83,8 @@ class CoBEVMoE(nn.Module):
         f_c = self.fusion_net(warped, mask)
         out = {"kept": kept, "dropped": dropped, "transforms": t, "affines": affines,
                "cav_mask": cav_mask, "warped": warped, "roi_mask": mask, "f_c": f_c}
+        if bev is not None:
+            out["bev"] = bev
         fused = f_c
         if self.comoe is not None:
             moe = comoe_fusion(self.comoe, self.fusion_module, warped, cav_mask, f_c)
