@@ -1,17 +1,22 @@
 """Convert an official CoBEVMoE or CoBEVT checkpoint to our safetensors weights.
 
-  tools/.venv/bin/python tools/convert.py CHECKPOINT.pth CONFIG.yaml OUT.safetensors [--f16]
+  tools/.venv/bin/python tools/convert.py CHECKPOINT.pth CONFIG.yaml OUT.safetensors [--f16] [--bev-only]
 
 CHECKPOINT is the state_dict the official trainer saves (net_epoch*.pth; a `module.` prefix and a
 {'state_dict': ...} wrapper are accepted), CONFIG the config.yaml of its log folder. A checkpoint
 with `comoe.*` and `fusion_module.*` tensors (and model.args.comoe, model.args.fusion_module in
 its config) is CoBEVMoE as its authors released it; one without is plain CoBEVT.
 
-Key checking is strict where the official loader is not: every tensor of the stages this runtime
-runs (fusion_net, comoe, fusion_module, decoder, seg_head) must be present with its exact shape,
-and no unknown tensor may appear under those prefixes; every problem is named, exit status 2,
-nothing written. Tensors of the stages it does not run (the camera encoder, fax, anything else)
-are dropped and listed by prefix with their counts. Floats are stored as f32, or f16 with --f16.
+A checkpoint with the camera encoder's tensors (`encoder.*`, `fax.*`) keeps them, with the
+`encoder` and `fax` sections of model.args in the written config (docs/numerics.md section 7);
+`--bev-only` drops them instead (a model that runs from BEV features only).
+
+Key checking is strict where the official loader is not: every tensor of the stages kept
+(fusion_net, comoe, fusion_module, decoder, seg_head, and encoder, fax) must be present with its
+exact shape, and no unknown tensor may appear under those prefixes; every problem is named, exit
+status 2, nothing written. Other tensors (ResNet's unused classifier `encoder.encoder.fc.*`,
+anything else) are dropped and listed by prefix with their counts. Floats are stored as f32, or
+f16 with --f16.
 """
 import argparse
 import json
@@ -25,12 +30,15 @@ import yaml
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference.comoe import PADDING_MODES, flattened_pool_size, pooled_shape  # noqa: E402
+from reference.encoder import RESNET_BLOCKS, resnet_level_shapes  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
 from reference.swap_fusion import relative_position_index  # noqa: E402
 from reference.weights import state_for_export  # noqa: E402
 from scene import write_safetensors  # noqa: E402
 
 RUN_PREFIXES = ("fusion_net.", "comoe.", "fusion_module.", "decoder.", "seg_head.")
+CAMERA_PREFIXES = ("encoder.", "fax.")
+UNUSED_CLASSIFIER = "encoder.encoder.fc."  # torchvision's fc: the official encoder never runs it
 
 COMOE_INTS = ("feature_dim", "mlp_input_dim", "mlp_hidden_dim", "latent_dim", "kernel_size",
               "pool_kernel_size", "pool_stride")
@@ -97,6 +105,173 @@ def comoe_section(raw, problems, notes):
     return out
 
 
+ENCODER_KEYS = ("num_layers", "image_height", "image_width", "id_pick")
+FAX_KEYS = ("dim", "middle", "bev_embedding", "cross_view", "cross_view_swap", "self_attn")
+BEV_EMBEDDING_KEYS = ("sigma", "bev_height", "bev_width", "h_meters", "w_meters", "offset", "upsample_scales")
+CROSS_VIEW_KEYS = ("image_height", "image_width", "no_image_features", "skip", "heads", "dim_head", "qkv_bias")
+CROSS_VIEW_SWAP_KEYS = ("rel_pos_emb", "q_win_size", "feat_win_size", "bev_embedding_flag")
+SELF_ATTN_KEYS = ("dim_head", "dropout", "window_size")
+
+
+def _bool(section, key, value, problems):
+    if isinstance(value, bool) or value in (0, 1):
+        return bool(value)
+    problems.append(f"model.args.{section}.{key} must be true or false, got {value!r}")
+    return value
+
+
+def _list(section, key, value, length, item, problems):
+    """A list of `length` values, each read by item(section, key[i], value, problems)."""
+    if not isinstance(value, (list, tuple)) or len(value) != length:
+        problems.append(f"model.args.{section}.{key} must be a list of {length}, got {value!r}")
+        return None
+    return [item(section, f"{key}[{i}]", v, problems) for i, v in enumerate(value)]
+
+
+def _pair(section, key, value, problems):
+    return _list(section, key, value, 2, _int, problems)
+
+
+def _int_list(section, key, value, problems):
+    if not isinstance(value, (list, tuple)) or not value:
+        problems.append(f"model.args.{section}.{key} must be a list of integers, got {value!r}")
+        return None
+    return [_int(section, f"{key}[{i}]", v, problems) for i, v in enumerate(value)]
+
+
+def _subsection(section, raw, keys, problems, notes, quiet=()):
+    """has_keys for a mapping that may not be one; keys in `quiet` are dropped without a note
+    (the official code reads them, but running the model does not need them)."""
+    if not isinstance(raw, dict):
+        problems.append(f"model.args.{section} must be a mapping, got {raw!r}")
+        return False
+    return has_keys(section, {k: v for k, v in raw.items() if k not in quiet}, keys, problems, notes)
+
+
+def encoder_section(raw, problems, notes):
+    """The ResNet's arguments; `pretrained` (how training started) is not needed to run it."""
+    if not _subsection("encoder", raw, ENCODER_KEYS, problems, notes, quiet=("pretrained",)):
+        return None
+    out = {k: _int("encoder", k, raw[k], problems) for k in ("num_layers", "image_height", "image_width")}
+    ids = raw["id_pick"]
+    if not isinstance(ids, (list, tuple)) or not ids:
+        problems.append(f"model.args.encoder.id_pick must be a list of ResNet levels, got {ids!r}")
+        return out
+    out["id_pick"] = [_int("encoder", f"id_pick[{i}]", v, problems) for i, v in enumerate(ids)]
+    return out
+
+
+def fax_section(raw, levels, problems, notes):
+    """FAX's arguments with canonical types; `levels` is the encoder's id_pick length. The
+    official trainer saves `backbone_output_shape` (derived from the encoder) into the config:
+    it is returned apart to be checked, not kept."""
+    if not _subsection("fax", raw, FAX_KEYS, problems, notes, quiet=("backbone_output_shape",)):
+        return None, None
+    out = {"dim": _list("fax", "dim", raw["dim"], levels, _int, problems),
+           "middle": _list("fax", "middle", raw["middle"], levels, _int, problems)}
+    parts = (("bev_embedding", BEV_EMBEDDING_KEYS), ("cross_view", CROSS_VIEW_KEYS),
+             ("cross_view_swap", CROSS_VIEW_SWAP_KEYS), ("self_attn", SELF_ATTN_KEYS))
+    for part, keys in parts:
+        if not _subsection(f"fax.{part}", raw[part], keys, problems, notes):
+            return None, None
+    b, cv, sw, sa = (raw[p] for p, _ in parts)
+    where = lambda p: f"fax.{p}"
+    out["bev_embedding"] = {
+        **{k: _int(where("bev_embedding"), k, b[k], problems) for k in ("bev_height", "bev_width")},
+        **{k: _float(where("bev_embedding"), k, b[k], problems) for k in ("sigma", "h_meters", "w_meters", "offset")},
+        "upsample_scales": _int_list(where("bev_embedding"), "upsample_scales", b["upsample_scales"], problems)}
+    out["cross_view"] = {
+        **{k: _int(where("cross_view"), k, cv[k], problems) for k in ("image_height", "image_width")},
+        **{k: _bool(where("cross_view"), k, cv[k], problems) for k in ("no_image_features", "skip", "qkv_bias")},
+        **{k: _list(where("cross_view"), k, cv[k], levels, _int, problems) for k in ("heads", "dim_head")}}
+    out["cross_view_swap"] = {
+        "rel_pos_emb": _bool(where("cross_view_swap"), "rel_pos_emb", sw["rel_pos_emb"], problems),
+        **{k: _list(where("cross_view_swap"), k, sw[k], levels, _pair, problems) for k in ("q_win_size", "feat_win_size")},
+        "bev_embedding_flag": _list(where("cross_view_swap"), "bev_embedding_flag", sw["bev_embedding_flag"],
+                                    levels, _bool, problems)}
+    out["self_attn"] = {"dim_head": _int(where("self_attn"), "dim_head", sa["dim_head"], problems),
+                        "dropout": _float(where("self_attn"), "dropout", sa["dropout"], problems),
+                        "window_size": _int(where("self_attn"), "window_size", sa["window_size"], problems)}
+    if out["cross_view_swap"]["rel_pos_emb"]:
+        notes.append("model.args.fax.cross_view_swap.rel_pos_emb is true: the official add_rel_pos_emb adds nothing")
+    return out, raw.get("backbone_output_shape")
+
+
+def check_camera(cfg, saved_shapes, problems):
+    """What the official ResNet and FAX need of their arguments to run at all, and that their
+    output is the map the rest of the model takes."""
+    enc, fax = cfg["encoder"], cfg["fax"]
+    if enc["num_layers"] not in RESNET_BLOCKS:
+        problems.append(f"model.args.encoder.num_layers {enc['num_layers']}: only ResNet "
+                        f"{' and '.join(map(str, sorted(RESNET_BLOCKS)))} (basic blocks) are supported")
+    if min(enc["image_height"], enc["image_width"]) < 32:
+        problems.append(f"model.args.encoder: images of {enc['image_height']} x {enc['image_width']} are too small for the ResNet")
+        return
+    if len(set(enc["id_pick"])) != len(enc["id_pick"]) or not all(0 <= i <= 3 for i in enc["id_pick"]):
+        problems.append(f"model.args.encoder.id_pick {enc['id_pick']} must name distinct ResNet levels 0 to 3")
+        return
+    shapes = resnet_level_shapes(enc)
+    if saved_shapes is not None:
+        saved = [list(s)[-3:] if isinstance(s, (list, tuple)) else s for s in saved_shapes]
+        if saved != [list(s) for s in shapes]:
+            problems.append(f"model.args.fax.backbone_output_shape {saved} differs from the encoder's levels "
+                            f"{[list(s) for s in shapes]} (channels, height, width)")
+    dims, bev = fax["dim"], fax["bev_embedding"]
+    scales = bev["upsample_scales"]
+    if any(d < 4 or d % 4 for d in dims):
+        problems.append(f"model.args.fax.dim {dims}: every level's width must be a multiple of 4 "
+                        "(its Bottleneck blocks narrow it to a quarter and widen it back)")
+    elif len(set(dims)) != 1:
+        problems.append(f"model.args.fax.dim {dims}: the downsample block gives dim[i] // 4 * 4 channels, "
+                        "so every level must have the same width")
+    if dims[-1] != cfg["fax_fusion"]["input_dim"]:
+        problems.append(f"model.args.fax.dim[-1] {dims[-1]} differs from fax_fusion.input_dim {cfg['fax_fusion']['input_dim']}")
+    if any(m < 0 for m in fax["middle"]):
+        problems.append(f"model.args.fax.middle {fax['middle']} must count blocks (0 or more)")
+    if any(v < 1 for v in scales) or bev["h_meters"] == 0 or bev["w_meters"] == 0:
+        problems.append(f"model.args.fax.bev_embedding: upsample_scales {scales} must be positive and h_meters, "
+                        "w_meters non-zero")
+        return
+    h, w = bev["bev_height"] // scales[0], bev["bev_width"] // scales[0]
+    cv, sw = fax["cross_view"], fax["cross_view_swap"]
+    for i, (c, fh, fw) in enumerate(shapes):
+        if i > 0:
+            if h % 2 or w % 2:
+                problems.append(f"model.args.fax: the BEV of level {i - 1} ({h} x {w}) must be even for the "
+                                "downsample's PixelUnshuffle(2)")
+                return
+            h, w = h // 2, w // 2
+        qh, qw = sw["q_win_size"][i]
+        kh, kw = sw["feat_win_size"][i]
+        if min(qh, qw, kh, kw) < 1 or h % qh or w % qw:
+            problems.append(f"model.args.fax.cross_view_swap.q_win_size[{i}] {[qh, qw]} must divide level {i}'s "
+                            f"BEV of {h} x {w} (feat_win_size[{i}] {[kh, kw]} positive)")
+            continue
+        q_windows, k_windows = (h // qh) * (w // qw), -(-fh // kh) * -(-fw // kw)
+        if q_windows != k_windows:
+            problems.append(f"model.args.fax.cross_view_swap at level {i}: {h // qh} x {w // qw} = {q_windows} "
+                            f"BEV windows of {qh} x {qw} but {-(-fh // kh)} x {-(-fw // kw)} = {k_windows} image "
+                            f"windows of {kh} x {kw} over the {fh} x {fw} ResNet level: the counts must be equal")
+        if sw["bev_embedding_flag"][i]:
+            if i >= len(scales):
+                problems.append(f"model.args.fax: level {i} has a BEV embedding but upsample_scales has no grid {i}")
+            elif (bev["bev_height"] // scales[i], bev["bev_width"] // scales[i]) != (h, w):
+                problems.append(f"model.args.fax: level {i}'s BEV embedding grid (bev / upsample_scales[{i}] = "
+                                f"{bev['bev_height'] // scales[i]} x {bev['bev_width'] // scales[i]}) differs from its "
+                                f"BEV of {h} x {w}")
+        if cv["heads"][i] < 1 or cv["dim_head"][i] < 1:
+            problems.append(f"model.args.fax.cross_view: heads[{i}] and dim_head[{i}] must be positive")
+    sa = fax["self_attn"]
+    if sa["dim_head"] < 1 or dims[-1] % sa["dim_head"]:
+        problems.append(f"model.args.fax.self_attn.dim_head {sa['dim_head']} must divide fax.dim[-1] {dims[-1]}")
+    if h * w != sa["window_size"] ** 2:
+        problems.append(f"model.args.fax.self_attn.window_size {sa['window_size']}: its relative position bias "
+                        f"covers {sa['window_size']}^2 tokens, the final BEV has {h} x {w}")
+    if [h, w] != cfg["bev_shape"]:
+        problems.append(f"the camera encoder gives {h} x {w} maps, but bev_height / downsample_rate x bev_width / "
+                        f"downsample_rate is {cfg['bev_shape'][0]} x {cfg['bev_shape'][1]}")
+
+
 def fusion_module_section(raw, problems, notes):
     if not has_keys("fusion_module", raw, FUSION_MODULE_KEYS, problems, notes):
         return None
@@ -151,7 +326,7 @@ def check_comoe(cfg, problems):
         problems.append(f"model.args.fusion_module.attention_reduction {r} leaves no squeeze-excitation channel")
 
 
-def config_from_yaml(hypes, with_comoe, notes=None):
+def config_from_yaml(hypes, with_comoe, notes=None, with_camera=False):
     """Our config (docs/numerics.md section 9) from the official config.yaml; raises ConversionError."""
     notes = [] if notes is None else notes
     args = hypes["model"]["args"]
@@ -193,13 +368,27 @@ def config_from_yaml(hypes, with_comoe, notes=None):
         cfg["fusion_module"] = fusion_module_section(args["fusion_module"], problems, notes)
         if not problems:
             check_comoe(cfg, problems)
+    if with_camera:
+        for section in ("encoder", "fax"):
+            if section not in args:
+                problems.append(f"the checkpoint holds the camera encoder's tensors but the config has no model.args.{section}")
+        if problems:
+            raise ConversionError(problems)
+        cfg["encoder"] = encoder_section(args["encoder"], problems, notes)
+        if problems:
+            raise ConversionError(problems)
+        levels = len(cfg["encoder"]["id_pick"])
+        cfg["fax"], saved_shapes = fax_section(args["fax"], levels, problems, notes)
+        if not problems:
+            check_camera(cfg, saved_shapes, problems)
     if problems:
         raise ConversionError(problems)
     return cfg
 
 
-def convert(state, hypes, dtype=torch.float32, notes=None):
-    """Returns (tensors to write, config, dropped key names). Raises ConversionError."""
+def convert(state, hypes, dtype=torch.float32, notes=None, bev_only=False):
+    """Returns (tensors to write, config, dropped key names). Raises ConversionError. The camera
+    encoder's tensors are kept when the checkpoint has them, unless bev_only."""
     notes = [] if notes is None else notes
     if "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]
@@ -228,14 +417,22 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
             problems.append(f"the checkpoint holds {section}.* tensors but the config has no model.args.{section}")
         if has_config and not has_tensors:
             problems.append(f"the config has model.args.{section} but the checkpoint holds no {section}.* tensors")
+    has_camera = {p: any(k.startswith(p) for k in state) for p in CAMERA_PREFIXES}
+    with_camera = any(has_camera.values()) and not bev_only
+    if with_camera and not all(has_camera.values()):
+        have, lack = (p for p in CAMERA_PREFIXES if has_camera[p]), (p for p in CAMERA_PREFIXES if not has_camera[p])
+        problems.append(f"the checkpoint holds {next(have)}* tensors but no {next(lack)}* ones: the camera encoder "
+                        "needs both (--bev-only drops them)")
     if problems:
         raise ConversionError(problems)
-    cfg = config_from_yaml(hypes, bool(args.get("comoe")), notes)
+    cfg = config_from_yaml(hypes, bool(args.get("comoe")), notes, with_camera)
+    run_prefixes = RUN_PREFIXES + (CAMERA_PREFIXES if with_camera else ())
+    kept = lambda k: k.startswith(run_prefixes) and not k.startswith(UNUSED_CLASSIFIER)
     expected = state_for_export(CoBEVMoE(cfg), torch.float32)
     bn_counters = {k[:-len("running_mean")] + "num_batches_tracked" for k in expected if k.endswith(".running_mean")}
     index_keys = {k for k in expected if k.endswith(".relative_position_index")}
     missing = sorted(k for k in expected if k not in state and k not in index_keys)
-    unexpected = sorted(k for k in state if k.startswith(RUN_PREFIXES) and k not in expected and k not in bn_counters)
+    unexpected = sorted(k for k in state if kept(k) and k not in expected and k not in bn_counters)
     problems = [f"missing tensor: {k}" for k in missing] + [f"unexpected tensor: {k}" for k in unexpected]
     out = {}
     for k, ref in expected.items():
@@ -259,7 +456,9 @@ def convert(state, hypes, dtype=torch.float32, notes=None):
     counters = sorted(k for k in state if k in bn_counters)
     if counters:
         notes.append(f"ignored {len(counters)} BatchNorm num_batches_tracked counters (training bookkeeping)")
-    dropped = sorted(k for k in state if not k.startswith(RUN_PREFIXES))
+    dropped = sorted(k for k in state if not kept(k) and k not in bn_counters)
+    if with_camera and any(k.startswith(UNUSED_CLASSIFIER) for k in dropped):
+        notes.append(f"dropped {UNUSED_CLASSIFIER}* (the ResNet's classifier, which the encoder never runs)")
     return {k: v.contiguous() for k, v in out.items()}, cfg, dropped
 
 
@@ -292,12 +491,17 @@ def official_hypes(cfg):
     if "output_class_static" in cfg:
         args["output_class_static"] = cfg["output_class_static"]
     args["compression"] = 0
-    args["encoder"] = {"num_layers": 34, "pretrained": True, "image_width": 512, "image_height": 512, "id_pick": [1, 2, 3]}
+    if cfg.get("encoder"):
+        args["encoder"] = dict(cfg["encoder"], pretrained=False)
+        args["fax"] = json.loads(json.dumps(cfg["fax"]))
+    else:
+        # what the official configs hold; read only for bev_height and bev_width
+        args["encoder"] = {"num_layers": 34, "pretrained": True, "image_width": 512, "image_height": 512, "id_pick": [1, 2, 3]}
     rate = cfg["sttf"]["downsample_rate"]
-    args["fax"] = {"dim": [cfg["fax_fusion"]["input_dim"]] * 3, "middle": [2, 2, 2],
+    args.setdefault("fax", {"dim": [cfg["fax_fusion"]["input_dim"]] * 3, "middle": [2, 2, 2],
                    "bev_embedding": {"sigma": 1.0, "bev_height": cfg["bev_shape"][0] * rate,
                                      "bev_width": cfg["bev_shape"][1] * rate, "h_meters": 100,
-                                     "w_meters": 100, "offset": 0.0, "upsample_scales": [2, 4, 8]}}
+                                     "w_meters": 100, "offset": 0.0, "upsample_scales": [2, 4, 8]}})
     for section in ("comoe", "fusion_module"):
         if cfg.get(section):
             args[section] = dict(cfg[section])
@@ -308,12 +512,33 @@ def official_hypes(cfg):
     return hypes
 
 
+class _TrainerYamlLoader(yaml.SafeLoader):
+    """yaml.safe_load, plus the two Python tags the official trainer's config.yaml holds: it is
+    written with yaml.dump after the model was built, and FAX's constructor had added
+    `fax.backbone_output_shape`, a list of torch.Size. Both are read as plain lists."""
+
+
+_TrainerYamlLoader.add_constructor("tag:yaml.org,2002:python/tuple",
+                                   lambda loader, node: loader.construct_sequence(node, deep=True))
+# torch.Size(sizes): the tag's one argument is the tuple of sizes
+_TrainerYamlLoader.add_constructor("tag:yaml.org,2002:python/object/apply:torch.Size",
+                                   lambda loader, node: list(loader.construct_sequence(node, deep=True)[0]))
+
+
+def load_hypes(stream):
+    """The trainer's config.yaml (or any YAML) without running anything it names."""
+    hypes = yaml.load(stream, Loader=_TrainerYamlLoader)  # noqa: S506 (a SafeLoader subclass)
+    return hypes
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("checkpoint")
     p.add_argument("config")
     p.add_argument("out")
     p.add_argument("--f16", action="store_true", help="store floats as f16 (default f32)")
+    p.add_argument("--bev-only", action="store_true",
+                   help="drop the camera encoder (encoder.*, fax.*): a model that runs from BEV features")
     a = p.parse_args(argv)
     fail = lambda why: (print(f"convert: refused, nothing written: {why}", file=sys.stderr), 2)[1]
     try:
@@ -324,7 +549,7 @@ def main(argv=None):
         return fail(f"{a.checkpoint}: holds a {type(state).__name__}, not a state_dict")
     try:
         with open(a.config) as f:
-            hypes = yaml.safe_load(f)
+            hypes = load_hypes(f)
     except (OSError, yaml.YAMLError) as e:
         return fail(f"{a.config}: not a readable YAML config ({e})")
     out_dir = os.path.dirname(os.path.abspath(a.out))
@@ -333,7 +558,7 @@ def main(argv=None):
     notes = []
     dtype = torch.float16 if a.f16 else torch.float32
     try:
-        tensors, cfg, dropped = convert(state, hypes, dtype, notes)
+        tensors, cfg, dropped = convert(state, hypes, dtype, notes, bev_only=a.bev_only)
     except ConversionError as e:
         print("convert: refused, nothing written:", file=sys.stderr)
         for line in e.problems:
@@ -352,6 +577,7 @@ def main(argv=None):
             os.remove(partial)
         return fail(f"{a.out}: {e}")
     kind = "CoBEVMoE (CoMoE + FusionModule)" if cfg.get("comoe") else "CoBEVT"
+    kind += ", from images (camera encoder)" if cfg.get("encoder") else ", from BEV features"
     stages = ", ".join(f"{p} ({n})" for p, n in by_prefix(tensors))
     print(f"wrote {len(tensors)} tensors, {kind}, {'f16' if a.f16 else 'f32'}, to {a.out}: {stages}")
     if dropped:

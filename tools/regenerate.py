@@ -176,7 +176,8 @@ def tiny_static_cases():
 
 def fake_camera_tensors():
     """A few tensors of the camera encoder and FAX stages, as a full official checkpoint holds
-    them: the converter drops and lists them."""
+    them: with --bev-only the converter drops and lists them (the default model runs from BEV
+    features)."""
     return {"encoder.encoder.conv1.weight": torch.zeros(64, 3, 7, 7),
             "encoder.encoder.bn1.weight": torch.ones(64),
             "encoder.encoder.bn1.bias": torch.zeros(64),
@@ -194,7 +195,7 @@ def full_model(path):
         torch.save(dict(model.state_dict(), **fake_camera_tensors()), ckpt)
         with open(hyp, "w") as f:
             yaml.safe_dump(convert.official_hypes(FULL), f, sort_keys=False)
-        if convert.main([ckpt, hyp, path, "--f16"]) != 0:
+        if convert.main([ckpt, hyp, path, "--f16", "--bev-only"]) != 0:
             raise SystemExit("convert refused the full model")
     # The golden sees exactly the weights the f16 file holds.
     model = load_rounded(model, torch.float16)

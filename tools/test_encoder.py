@@ -1,22 +1,28 @@
-"""Tests of the camera encoder's reference (docs/numerics.md section 7): key
+"""Tests of the camera encoder's reference (docs/numerics.md section 7) and its conversion: key
 names and shapes written out from torchvision's and the official layout, shapes, determinism,
 and literal computations (the image-plane embedding of a toy camera, the window and grid
 index maps, the BEV grid's corners, one window's cross-attention by loops). The comparison with
 the official code itself needs einops and torchvision and is not run here.
 Run: tools/.venv/bin/python -m unittest discover -s tools -p "test_*.py"
 """
+import copy
 import math
 import os
 import sys
+import tempfile
 import unittest
 
 import torch
+import yaml
+from safetensors.torch import load_file
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import convert  # noqa: E402
 from reference import encoder as enc  # noqa: E402
 from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, TINY_CAMERA  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
-from reference.weights import seeded_model, state_for_export  # noqa: E402
+from reference.weights import load_rounded, seeded_model, state_for_export  # noqa: E402
+from test_tools import read_config, run_main  # noqa: E402
 
 
 def resnet_keys(num_layers):
@@ -313,6 +319,117 @@ class Model(unittest.TestCase):
             CoBEVMoE(TINY_CAMERA)(torch.zeros(1, 32, 16, 16), images=images, intrinsics=k, extrinsics=e, poses=poses)
         with self.assertRaisesRegex(ValueError, "intrinsics"):
             enc.encode_scene(None, None, images, k[:, :3], e)
+
+
+def trainer_yaml(hypes):
+    """The config.yaml as the official trainer writes it: yaml.dump after the model was built, so
+    fax holds backbone_output_shape as torch.Size objects."""
+    hypes = copy.deepcopy(hypes)
+    shapes = enc.resnet_level_shapes(hypes["model"]["args"]["encoder"])
+    hypes["model"]["args"]["fax"]["backbone_output_shape"] = [torch.Size([1, 1, 4, *s]) for s in shapes]
+    return yaml.dump(hypes)
+
+
+class ConvertCamera(unittest.TestCase):
+    """A camera checkpoint (encoder.*, fax.*) as the official trainer saves it, tiny sizes."""
+
+    def setUp(self):
+        self.model = seeded_model(TINY_CAMERA, 5)
+        self.state = {k: v.clone() for k, v in self.model.state_dict().items()}
+        self.state["encoder.encoder.fc.weight"] = torch.zeros(1000, 512)
+        self.state["encoder.encoder.fc.bias"] = torch.zeros(1000)
+        self.hypes = convert.official_hypes(TINY_CAMERA)
+
+    def convert_files(self, extra=()):
+        d = tempfile.mkdtemp()
+        ckpt, hyp, out = (os.path.join(d, n) for n in ("net_epoch_bestval.pth", "config.yaml", "m.safetensors"))
+        torch.save(self.state, ckpt)
+        with open(hyp, "w") as f:
+            f.write(trainer_yaml(self.hypes))
+        return (*run_main([ckpt, hyp, out, *extra]), out)
+
+    def test_kept_with_the_config_sections_and_the_classifier_dropped(self):
+        rc, stdout, stderr, out = self.convert_files()
+        self.assertEqual(rc, 0, stderr)
+        self.assertIn("from images", stdout)
+        self.assertIn("encoder.encoder.fc.", stdout)
+        cfg = read_config(out)
+        self.assertEqual(cfg, TINY_CAMERA)
+        tensors = load_file(out)
+        want = state_for_export(self.model, torch.float32)
+        self.assertEqual(set(tensors), set(want))
+        self.assertTrue(all(torch.equal(tensors[k], want[k]) for k in want))
+        loaded = CoBEVMoE(cfg).double().eval()
+        loaded.load_state_dict(tensors, strict=False)
+        scene = camera_scene(1, 64, 2)
+        with torch.no_grad():
+            a = enc.encode_scene(loaded.encoder, loaded.fax, *scene)
+            b = enc.encode_scene(self.model.double().encoder, self.model.fax, *scene)
+        self.assertTrue(torch.equal(a, b))
+
+    def test_f16_and_bev_only(self):
+        rc, _, stderr, out = self.convert_files(["--f16"])
+        self.assertEqual(rc, 0, stderr)
+        tensors = load_file(out)
+        want = state_for_export(load_rounded(seeded_model(TINY_CAMERA, 5), torch.float16), torch.float16)
+        self.assertEqual(tensors["encoder.encoder.conv1.weight"].dtype, torch.float16)
+        self.assertTrue(all(torch.equal(tensors[k], want[k]) for k in want))
+        rc, stdout, stderr, out = self.convert_files(["--bev-only"])
+        self.assertEqual(rc, 0, stderr)
+        self.assertNotIn("encoder", read_config(out))
+        self.assertFalse(any(k.startswith(("encoder.", "fax.")) for k in load_file(out)))
+        self.assertIn("from BEV features", stdout)
+
+    def test_missing_and_one_sided_camera_tensors_are_named(self):
+        del self.state["fax.cross_views.1.img_embed.weight"]
+        self.state["fax.cross_views.1.bev_embed.weight"] = torch.zeros(32, 2, 1, 1)
+        with self.assertRaises(convert.ConversionError) as e:
+            convert.convert(self.state, self.hypes)
+        self.assertIn("missing tensor: fax.cross_views.1.img_embed.weight", str(e.exception))
+        self.assertIn("unexpected tensor: fax.cross_views.1.bev_embed.weight", str(e.exception))
+        state = {k: v for k, v in self.state.items() if not k.startswith("fax.")}
+        with self.assertRaisesRegex(convert.ConversionError, "holds encoder.\\* tensors but no fax.\\*"):
+            convert.convert(state, self.hypes)
+        del self.hypes["model"]["args"]["fax"]
+        with self.assertRaisesRegex(convert.ConversionError, "no model.args.fax"):
+            convert.convert(self.state, self.hypes)
+
+    def refused(self, edit, *wants):
+        hypes = copy.deepcopy(self.hypes)
+        edit(hypes["model"]["args"])
+        with self.assertRaises(convert.ConversionError) as e:
+            convert.convert(self.state, hypes)
+        for want in wants:
+            self.assertIn(want, str(e.exception))
+
+    def test_configs_the_official_code_cannot_run_are_refused_naming_the_numbers(self):
+        swap = lambda key, i, v: lambda a: a["fax"]["cross_view_swap"][key].__setitem__(i, v)
+        self.refused(swap("feat_win_size", 1, [1, 1]),
+                     "at level 1: 2 x 2 = 4 BEV windows of 16 x 16 but 4 x 4 = 16 image windows of 1 x 1 over the 4 x 4 ResNet level")
+        self.refused(swap("q_win_size", 0, [12, 16]), "q_win_size[0] [12, 16] must divide level 0's BEV of 64 x 64")
+        self.refused(lambda a: a["fax"].update(dim=[32, 32, 64]), "every level must have the same width")
+        self.refused(lambda a: a["fax"].update(dim=[30, 30, 30]), "multiple of 4")
+        self.refused(lambda a: a["fax"]["self_attn"].update(window_size=8), "window_size 8", "16 x 16")
+        self.refused(lambda a: a["fax"]["bev_embedding"].update(upsample_scales=[4, 8, 16]),
+                     "the camera encoder gives 8 x 8 maps, but bev_height / downsample_rate x bev_width / downsample_rate is 16 x 16")
+        self.refused(lambda a: a["encoder"].update(num_layers=50), "num_layers 50")
+        self.refused(lambda a: a["encoder"].update(id_pick=[1, 2]), "model.args.fax.dim must be a list of 2")
+        self.refused(swap("bev_embedding_flag", 2, "yes"), "bev_embedding_flag[2] must be true or false")
+        self.refused(lambda a: a["fax"].update(backbone_output_shape=[[1, 1, 4, 128, 8, 8]] * 3),
+                     "backbone_output_shape")
+        self.refused(lambda a: a["fax"].pop("self_attn"), "model.args.fax lacks self_attn")
+
+    def test_the_published_camera_config_reads(self):
+        args = convert.official_hypes(FULL)["model"]["args"]
+        args["encoder"] = dict(ENCODER_OPV2V, pretrained=True)
+        args["fax"] = copy.deepcopy(FAX_OPV2V)
+        hypes = convert.load_hypes(trainer_yaml({"model": {"args": args}}))
+        self.assertIsInstance(hypes["model"]["args"]["fax"]["backbone_output_shape"][0], list)
+        cfg = convert.config_from_yaml(hypes, True, with_camera=True)
+        self.assertEqual(cfg["fax"], FAX_OPV2V)
+        self.assertEqual(cfg["encoder"], ENCODER_OPV2V)
+        with self.assertRaises(yaml.YAMLError):  # still no arbitrary Python objects
+            convert.load_hypes("x: !!python/object/apply:os.system ['true']")
 
 
 if __name__ == "__main__":

@@ -116,6 +116,7 @@ residual_weight: 0.1
 
 
 def camera_tensors():
+    """A few camera-encoder tensors, not a whole encoder: only --bev-only converts them (by dropping)."""
     return {"encoder.encoder.conv1.weight": torch.zeros(64, 3, 7, 7),
             "encoder.encoder.bn1.weight": torch.ones(64),
             "fax.bev_embedding.learned_features": torch.zeros(128, 32, 32)}
@@ -197,16 +198,21 @@ class Convert(unittest.TestCase):
 
     def setUp(self):
         self.state = {k: v.clone() for k, v in seeded_model(COBEVT, 3).state_dict().items()}
-        self.state["encoder.resnet.conv1.weight"] = torch.zeros(64, 3, 7, 7)
-        self.state["fax.bev_embedding.learned_features"] = torch.zeros(128, 32, 32)
         self.hypes = official_yaml(COBEVT)
 
     def test_a_complete_checkpoint_converts_and_lists_what_it_drops(self):
-        tensors, cfg, dropped = convert.convert(self.state, self.hypes)
+        self.state["encoder.resnet.conv1.weight"] = torch.zeros(64, 3, 7, 7)
+        self.state["fax.bev_embedding.learned_features"] = torch.zeros(128, 32, 32)
+        self.state["naive_compressor.x"] = torch.zeros(1)
+        tensors, cfg, dropped = convert.convert(self.state, self.hypes, bev_only=True)
         self.assertEqual(set(tensors), set(official_keys(COBEVT)))
         self.assertEqual(cfg["bev_shape"], [32, 32])
         self.assertNotIn("comoe", cfg)
-        self.assertEqual(dropped, ["encoder.resnet.conv1.weight", "fax.bev_embedding.learned_features"])
+        self.assertNotIn("encoder", cfg)
+        self.assertEqual(dropped, ["encoder.resnet.conv1.weight", "fax.bev_embedding.learned_features", "naive_compressor.x"])
+        # without --bev-only the camera tensors are kept, and need the full encoder and fax config
+        with self.assertRaisesRegex(convert.ConversionError, "model.args.fax lacks dim, middle, cross_view"):
+            convert.convert(self.state, self.hypes)
 
     def test_end_to_end_through_files(self):
         with tempfile.TemporaryDirectory() as d:
@@ -309,7 +315,7 @@ class ConvertCoBEVMoE(unittest.TestCase):
 
     def setUp(self):
         self.model = seeded_model(TINY, 5)
-        self.state = {k: v.clone() for k, v in self.model.state_dict().items()} | camera_tensors()
+        self.state = {k: v.clone() for k, v in self.model.state_dict().items()}
         self.hypes = official_yaml(TINY)
 
     def outputs(self, model, cfg=TINY):
@@ -349,9 +355,10 @@ class ConvertCoBEVMoE(unittest.TestCase):
 
     def test_dropped_stages_are_listed_by_prefix_with_counts(self):
         with tempfile.TemporaryDirectory() as d:
-            ckpt, hyp = write_checkpoint(d, self.state, self.hypes)
-            rc, stdout, _ = run_main([ckpt, hyp, os.path.join(d, "m.safetensors")])
+            ckpt, hyp = write_checkpoint(d, self.state | camera_tensors(), self.hypes)
+            rc, stdout, _ = run_main([ckpt, hyp, os.path.join(d, "m.safetensors"), "--bev-only"])
         self.assertEqual(rc, 0)
+        self.assertIn("from BEV features", stdout)
         self.assertIn("dropped 3 tensors", stdout)
         self.assertIn("  encoder. (2)", stdout)
         self.assertIn("  fax. (1)", stdout)
