@@ -4,7 +4,7 @@
 
 use std::path::Path;
 
-use nalgebra::Matrix4;
+use nalgebra::{Matrix3, Matrix4};
 use safetensors::{Dtype, SafeTensorError, SafeTensors};
 
 use crate::error::{Error, Result};
@@ -31,12 +31,79 @@ pub enum Placement {
     Transforms(Vec<Matrix4<f64>>),
 }
 
+/// Camera input for every agent (docs/scene-format.md): exactly what the official model is fed.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Cameras {
+    /// [N, M, H, W, 3] u8 RGB, agent 0 the ego.
+    pub images: Vec<u8>,
+    /// (N, M, H, W)
+    pub shape: [usize; 4],
+    /// Per camera (agent-major), in pixels, used as given.
+    pub intrinsics: Vec<Matrix3<f64>>,
+    /// Per camera, camera to vehicle (REFERENCE section 7 says which vehicle).
+    pub extrinsics: Vec<Matrix4<f64>>,
+}
+
+/// The largest camera image side a scene may hold.
+pub const MAX_IMAGE_SIDE: usize = 8192;
+
+impl Cameras {
+    /// Shapes agree, intrinsics finite and invertible, extrinsics rigid motions.
+    fn check(&self) -> Result<()> {
+        let [n, m, h, w] = self.shape;
+        if m == 0 || h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
+            return Err(bad(format!(
+                "'images' are {m} cameras of {h} x {w} per agent: at least one camera, sides 1..={MAX_IMAGE_SIDE}"
+            )));
+        }
+        if self.images.len() != n * m * h * w * 3 {
+            return Err(bad(format!(
+                "'images' hold {} bytes, [{n}, {m}, {h}, {w}, 3] needs {}",
+                self.images.len(),
+                n * m * h * w * 3
+            )));
+        }
+        if self.intrinsics.len() != n * m || self.extrinsics.len() != n * m {
+            return Err(bad(format!(
+                "{} intrinsics and {} extrinsics for {n} agents of {m} cameras",
+                self.intrinsics.len(),
+                self.extrinsics.len()
+            )));
+        }
+        for (k, (i, e)) in self.intrinsics.iter().zip(&self.extrinsics).enumerate() {
+            let (agent, camera) = (k / m, k % m);
+            if i.iter().any(|v| !v.is_finite()) {
+                return Err(bad(format!(
+                    "intrinsics of agent {agent}, camera {camera} hold NaN or infinite values"
+                )));
+            }
+            // Singular relative to the matrix's own scale (the encoder takes its inverse).
+            let scale = i.abs().max().max(f64::MIN_POSITIVE);
+            if i.determinant().abs() <= 1e-9 * scale.powi(3) {
+                return Err(bad(format!(
+                    "intrinsics of agent {agent}, camera {camera} are singular (determinant {:e}): {:?}",
+                    i.determinant(),
+                    i.transpose().as_slice()
+                )));
+            }
+            if let Some(why) = rigidity_error(e) {
+                return Err(bad(format!(
+                    "extrinsics of agent {agent}, camera {camera} are not a rigid motion: {why}"
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct Scene {
-    /// [N, C, H, W], agent 0 the ego.
+    /// [N, C, H, W], agent 0 the ego; empty when the scene gives camera input instead.
     pub features: Vec<f32>,
-    /// (N, C, H, W)
+    /// (N, C, H, W); (N, 0, 0, 0) for a camera scene.
     pub shape: [usize; 4],
+    /// The agents' cameras, when the scene gives images instead of BEV maps.
+    pub cameras: Option<Cameras>,
     pub placement: Placement,
     /// Ground-truth class maps [S, S], when the scene has them.
     pub gt_dynamic: Option<GroundTruth>,
@@ -66,6 +133,21 @@ impl Scene {
         Ok(Scene {
             features,
             shape,
+            cameras: None,
+            placement,
+            gt_dynamic: None,
+            gt_static: None,
+        })
+    }
+
+    /// A scene of camera input: each agent's images with their calibrations.
+    pub fn from_cameras(cameras: Cameras, placement: Placement) -> Result<Self> {
+        let n = cameras.shape[0];
+        cameras.check()?;
+        Ok(Scene {
+            features: Vec::new(),
+            shape: [n, 0, 0, 0],
+            cameras: Some(cameras),
             placement,
             gt_dynamic: None,
             gt_static: None,
@@ -88,12 +170,49 @@ impl Scene {
     /// The scene as a `scene.bin` file's bytes (f32 features and placement, u8 ground truth).
     pub fn to_bytes(&self) -> Result<Vec<u8>> {
         let f32_bytes = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
-        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = vec![(
-            "features".into(),
-            Dtype::F32,
-            self.shape.to_vec(),
-            f32_bytes(&self.features),
-        )];
+        let f64_bytes = |v: &[f64]| bytemuck::cast_slice::<f64, u8>(v).to_vec();
+        let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = match &self.cameras {
+            None => vec![(
+                "features".into(),
+                Dtype::F32,
+                self.shape.to_vec(),
+                f32_bytes(&self.features),
+            )],
+            Some(c) => {
+                let [n, m, h, w] = c.shape;
+                // Row-major matrices, as the file stores them.
+                let rows3: Vec<f64> = c
+                    .intrinsics
+                    .iter()
+                    .flat_map(|k| k.transpose().as_slice().to_vec())
+                    .collect();
+                let rows4: Vec<f64> = c
+                    .extrinsics
+                    .iter()
+                    .flat_map(|e| e.transpose().as_slice().to_vec())
+                    .collect();
+                vec![
+                    (
+                        "images".into(),
+                        Dtype::U8,
+                        vec![n, m, h, w, 3],
+                        c.images.clone(),
+                    ),
+                    (
+                        "intrinsics".into(),
+                        Dtype::F64,
+                        vec![n, m, 3, 3],
+                        f64_bytes(&rows3),
+                    ),
+                    (
+                        "extrinsics".into(),
+                        Dtype::F64,
+                        vec![n, m, 4, 4],
+                        f64_bytes(&rows4),
+                    ),
+                ]
+            }
+        };
         match &self.placement {
             Placement::Poses(p) => {
                 let v: Vec<f32> = p.iter().flatten().map(|&x| x as f32).collect();
@@ -173,14 +292,31 @@ impl Scene {
         let names = st.names();
         let get = |name: &str| st.tensor(name).ok();
 
-        let features = get("features").ok_or_else(|| bad("no 'features' tensor"))?;
-        let fshape: [usize; 4] = features.shape().try_into().map_err(|_| {
-            bad(format!(
-                "'features' has shape {:?}, expected [N, C, H, W]",
-                features.shape()
-            ))
-        })?;
-        let feature_values = floats("features", &features)?;
+        let (feature_values, fshape, cameras) = match (get("features"), get("images")) {
+            (Some(_), Some(_)) => {
+                return Err(bad(
+                    "both 'features' and 'images' given: a scene holds BEV maps or camera input, not both",
+                ))
+            }
+            (None, None) => {
+                return Err(bad(
+                    "neither 'features' nor camera input ('images', 'intrinsics', 'extrinsics') given",
+                ))
+            }
+            (Some(features), None) => {
+                let fshape: [usize; 4] = features.shape().try_into().map_err(|_| {
+                    bad(format!(
+                        "'features' has shape {:?}, expected [N, C, H, W]",
+                        features.shape()
+                    ))
+                })?;
+                (floats("features", &features)?, fshape, None)
+            }
+            (None, Some(images)) => {
+                let c = cameras(&images, get("intrinsics"), get("extrinsics"))?;
+                (Vec::new(), [c.shape[0], 0, 0, 0], Some(c))
+            }
+        };
         let n = fshape[0];
 
         let placement = match (get("poses"), get("transforms")) {
@@ -207,17 +343,29 @@ impl Scene {
                 Placement::Transforms(v.chunks(16).map(Matrix4::from_row_slice).collect())
             }
         };
-        let mut scene = Scene::new(feature_values, fshape, placement)?;
+        let mut scene = match cameras {
+            None => Scene::new(feature_values, fshape, placement)?,
+            Some(c) => Scene::from_cameras(c, placement)?,
+        };
         scene.gt_dynamic = get("gt_dynamic")
             .map(|t| class_map("gt_dynamic", &t))
             .transpose()?;
         scene.gt_static = get("gt_static")
             .map(|t| class_map("gt_static", &t))
             .transpose()?;
-        if let Some(extra) = names
-            .iter()
-            .find(|n| !["features", "poses", "transforms", "gt_dynamic", "gt_static"].contains(n))
-        {
+        if let Some(extra) = names.iter().find(|n| {
+            ![
+                "features",
+                "images",
+                "intrinsics",
+                "extrinsics",
+                "poses",
+                "transforms",
+                "gt_dynamic",
+                "gt_static",
+            ]
+            .contains(n)
+        }) {
             return Err(bad(format!("unknown tensor '{extra}'")));
         }
         Ok(scene)
@@ -230,6 +378,9 @@ impl Scene {
         let [n, c, h, w] = self.shape;
         if n == 0 {
             return Err(bad("the scene has no agents (agent 0 must be the ego)"));
+        }
+        if let Some(cameras) = &self.cameras {
+            cameras.check()?;
         }
         if let Some(i) = self.features.iter().position(|v| !v.is_finite()) {
             return Err(bad(format!(
@@ -332,6 +483,59 @@ fn doubles(name: &str, t: &safetensors::tensor::TensorView) -> Result<Vec<f64>> 
             "'{name}' has dtype {d:?}, expected F32 or F64"
         ))),
     }
+}
+
+/// The camera tensors: `images` [N, M, H, W, 3] u8 with `intrinsics` [N, M, 3, 3] and
+/// `extrinsics` [N, M, 4, 4] (f32 or f64, row-major).
+fn cameras(
+    images: &safetensors::tensor::TensorView,
+    intrinsics: Option<safetensors::tensor::TensorView>,
+    extrinsics: Option<safetensors::tensor::TensorView>,
+) -> Result<Cameras> {
+    if images.dtype() != Dtype::U8 {
+        return Err(bad(format!(
+            "'images' has dtype {:?}, expected U8 (RGB bytes)",
+            images.dtype()
+        )));
+    }
+    let [n, m, h, w, three]: [usize; 5] = images.shape().try_into().map_err(|_| {
+        bad(format!(
+            "'images' has shape {:?}, expected [N, M, H, W, 3]",
+            images.shape()
+        ))
+    })?;
+    if three != 3 {
+        return Err(bad(format!(
+            "'images' has {three} channels, expected 3 (RGB)"
+        )));
+    }
+    let (Some(k), Some(e)) = (intrinsics, extrinsics) else {
+        return Err(bad(
+            "camera input needs 'images', 'intrinsics' and 'extrinsics' together",
+        ));
+    };
+    for (name, t, side) in [("intrinsics", &k, 3), ("extrinsics", &e, 4)] {
+        if t.shape() != [n, m, side, side] {
+            return Err(bad(format!(
+                "'{name}' has shape {:?}, expected [{n}, {m}, {side}, {side}] (one per camera)",
+                t.shape()
+            )));
+        }
+    }
+    let cameras = Cameras {
+        images: images.data().to_vec(),
+        shape: [n, m, h, w],
+        intrinsics: doubles("intrinsics", &k)?
+            .chunks(9)
+            .map(Matrix3::from_row_slice)
+            .collect(),
+        extrinsics: doubles("extrinsics", &e)?
+            .chunks(16)
+            .map(Matrix4::from_row_slice)
+            .collect(),
+    };
+    cameras.check()?;
+    Ok(cameras)
 }
 
 fn class_map(name: &str, t: &safetensors::tensor::TensorView) -> Result<GroundTruth> {

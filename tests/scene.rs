@@ -500,3 +500,173 @@ fn placement_missing_or_doubled() {
     });
     assert_eq!(err, "scene: both 'poses' and 'transforms' given; give one");
 }
+
+// ---------- camera input ----------
+
+/// A valid camera scene of `n` agents with 4 cameras of 8 x 12 pixels: plausible intrinsics,
+/// cameras turned by 90 degrees about the vertical, poses in a row.
+fn camera_scene(n: usize) -> Scene {
+    use cobevmoe::scene::Cameras;
+    use nalgebra::Matrix3;
+    let m = 4;
+    let k = Matrix3::new(30.0, 0.0, 6.0, 0.0, 30.0, 4.0, 0.0, 0.0, 1.0);
+    let extrinsic = |c: usize| {
+        let a = c as f64 * std::f64::consts::FRAC_PI_2;
+        let mut e = Matrix4::identity();
+        e[(0, 0)] = a.cos();
+        e[(0, 1)] = -a.sin();
+        e[(1, 0)] = a.sin();
+        e[(1, 1)] = a.cos();
+        e[(2, 3)] = 1.5;
+        e
+    };
+    let cameras = Cameras {
+        images: (0..n * m * 8 * 12 * 3)
+            .map(|i| (i * 7 % 251) as u8)
+            .collect(),
+        shape: [n, m, 8, 12],
+        intrinsics: vec![k; n * m],
+        extrinsics: (0..n * m).map(|i| extrinsic(i % m)).collect(),
+    };
+    let poses = (0..n)
+        .map(|i| [10.0 * i as f64, 0.0, 0.0, 0.0, 0.0, 0.0])
+        .collect();
+    Scene::from_cameras(cameras, Placement::Poses(poses)).unwrap()
+}
+
+/// `camera_scene(2)` as a file with one tensor replaced (or removed with `None`) or added.
+fn camera_file_with(name: &str, tensor: Option<common::Tensor>) -> Vec<u8> {
+    let (mut tensors, meta) = common::read_tensors(&camera_scene(2).to_bytes().unwrap());
+    tensors.retain(|t| t.0 != name);
+    tensors.extend(tensor);
+    common::write_tensors(tensors, &meta)
+}
+
+fn f64_tensor(name: &str, shape: Vec<usize>, values: &[f64]) -> common::Tensor {
+    (
+        name.into(),
+        Dtype::F64,
+        shape,
+        bytemuck::cast_slice(values).to_vec(),
+    )
+}
+
+#[test]
+fn a_camera_scene_reads_back_as_written() {
+    let scene = camera_scene(3);
+    let back = Scene::from_bytes(&scene.to_bytes().unwrap()).unwrap();
+    assert_eq!(back.cameras, scene.cameras);
+    assert_eq!(back.agents(), 3);
+    assert!(back.features.is_empty());
+}
+
+#[test]
+fn every_camera_input_fault_has_its_own_message() {
+    let mut k = vec![0.0f64; 2 * 4 * 9];
+    for c in 0..8 {
+        k[c * 9..c * 9 + 9].copy_from_slice(&[30.0, 0.0, 6.0, 0.0, 30.0, 4.0, 0.0, 0.0, 1.0]);
+    }
+    let mut singular = k.clone();
+    singular[5 * 9..5 * 9 + 9].copy_from_slice(&[30.0, 0.0, 6.0, 60.0, 0.0, 12.0, 0.0, 0.0, 0.0]);
+    let mut nan = k.clone();
+    nan[9 + 4] = f64::NAN;
+    let mut e = vec![0.0f64; 2 * 4 * 16];
+    for c in 0..8 {
+        for d in 0..4 {
+            e[c * 16 + d * 5] = 1.0;
+        }
+    }
+    let mut sheared = e.clone();
+    sheared[3 * 16 + 1] = 0.5;
+    let cases: Vec<(Vec<u8>, &str)> = vec![
+        (
+            camera_file_with(
+                "features",
+                Some(("features".into(), Dtype::F32, vec![2, 1, 1, 1], vec![0; 8])),
+            ),
+            "both 'features' and 'images'",
+        ),
+        (
+            camera_file_with("images", None),
+            "neither 'features' nor camera input",
+        ),
+        (
+            camera_file_with(
+                "images",
+                Some((
+                    "images".into(),
+                    Dtype::F32,
+                    vec![2, 4, 8, 12, 3],
+                    vec![0; 2 * 4 * 8 * 12 * 3 * 4],
+                )),
+            ),
+            "'images' has dtype F32, expected U8",
+        ),
+        (
+            camera_file_with(
+                "images",
+                Some((
+                    "images".into(),
+                    Dtype::U8,
+                    vec![2, 4, 8, 12, 4],
+                    vec![0; 2 * 4 * 8 * 12 * 4],
+                )),
+            ),
+            "'images' has 4 channels, expected 3",
+        ),
+        (
+            camera_file_with(
+                "images",
+                Some((
+                    "images".into(),
+                    Dtype::U8,
+                    vec![2, 8, 12, 3],
+                    vec![0; 2 * 8 * 12 * 3],
+                )),
+            ),
+            "expected [N, M, H, W, 3]",
+        ),
+        (
+            camera_file_with("intrinsics", None),
+            "'images', 'intrinsics' and 'extrinsics' together",
+        ),
+        (
+            camera_file_with(
+                "intrinsics",
+                Some(f64_tensor("intrinsics", vec![2, 3, 3, 3], &k[..54])),
+            ),
+            "'intrinsics' has shape [2, 3, 3, 3], expected [2, 4, 3, 3]",
+        ),
+        (
+            camera_file_with(
+                "intrinsics",
+                Some(f64_tensor("intrinsics", vec![2, 4, 3, 3], &singular)),
+            ),
+            "intrinsics of agent 1, camera 1 are singular",
+        ),
+        (
+            camera_file_with(
+                "intrinsics",
+                Some(f64_tensor("intrinsics", vec![2, 4, 3, 3], &nan)),
+            ),
+            "intrinsics of agent 0, camera 1 hold NaN",
+        ),
+        (
+            camera_file_with(
+                "extrinsics",
+                Some(f64_tensor("extrinsics", vec![2, 4, 4, 4], &sheared)),
+            ),
+            "extrinsics of agent 0, camera 3 are not a rigid motion",
+        ),
+    ];
+    for (bytes, want) in cases {
+        let err = Scene::from_bytes(&bytes).unwrap_err().to_string();
+        assert!(err.contains(want), "expected '{want}' in: {err}");
+    }
+    // Well-formed camera input against a model without a camera encoder: named, not a panic.
+    let err = tiny_engine()
+        .run(&camera_scene(2), RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("the model has no camera encoder"), "{err}");
+}
