@@ -30,7 +30,7 @@ import yaml
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference.comoe import PADDING_MODES, flattened_pool_size, pooled_shape  # noqa: E402
-from reference.encoder import RESNET_BLOCKS, resnet_level_shapes  # noqa: E402
+from reference.encoder import resnet_level_shapes  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
 from reference.swap_fusion import relative_position_index  # noqa: E402
 from reference.weights import state_for_export  # noqa: E402
@@ -201,11 +201,13 @@ def check_camera(cfg, saved_shapes, problems):
     """What the official ResNet and FAX need of their arguments to run at all, and that their
     output is the map the rest of the model takes."""
     enc, fax = cfg["encoder"], cfg["fax"]
-    if enc["num_layers"] not in RESNET_BLOCKS:
-        problems.append(f"model.args.encoder.num_layers {enc['num_layers']}: only ResNet "
-                        f"{' and '.join(map(str, sorted(RESNET_BLOCKS)))} (basic blocks) are supported")
-    if min(enc["image_height"], enc["image_width"]) < 32:
-        problems.append(f"model.args.encoder: images of {enc['image_height']} x {enc['image_width']} are too small for the ResNet")
+    if enc["num_layers"] != 34:
+        problems.append(f"model.args.encoder.num_layers {enc['num_layers']}: the engine runs ResNet34 only "
+                        "(the released models'; the reference has ResNet18 too)")
+    h, w = enc["image_height"], enc["image_width"]
+    if not all(32 <= n <= 4096 and n % 32 == 0 for n in (h, w)):
+        problems.append(f"model.args.encoder: images of {h} x {w} must be multiples of 32 (the ResNet's strides), "
+                        "32 to 4096, as the engine requires")
         return
     if len(set(enc["id_pick"])) != len(enc["id_pick"]) or not all(0 <= i <= 3 for i in enc["id_pick"]):
         problems.append(f"model.args.encoder.id_pick {enc['id_pick']} must name distinct ResNet levels 0 to 3")

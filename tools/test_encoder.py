@@ -130,7 +130,7 @@ class Layout(unittest.TestCase):
 
     def test_the_camera_model_exports_both_stages_and_the_bev_model_neither(self):
         keys = state_for_export(CoBEVMoE(TINY_CAMERA), torch.float32)
-        want = {k: s for k, s in resnet_keys(18).items() if not k.endswith("num_batches_tracked")}
+        want = {k: s for k, s in resnet_keys(34).items() if not k.endswith("num_batches_tracked")}
         want |= {k: s for k, s in fax_keys(TINY_CAMERA, [128, 256, 512]).items() if not k.endswith("num_batches_tracked")}
         self.assertEqual({k: tuple(v.shape) for k, v in keys.items() if k.startswith(("encoder.", "fax."))}, want)
         self.assertFalse(any(k.startswith(("encoder.", "fax.")) for k in state_for_export(CoBEVMoE(FULL), torch.float32)))
@@ -333,9 +333,13 @@ def trainer_yaml(hypes):
 class ConvertCamera(unittest.TestCase):
     """A camera checkpoint (encoder.*, fax.*) as the official trainer saves it, tiny sizes."""
 
+    @classmethod
+    def setUpClass(cls):
+        cls.model = seeded_model(TINY_CAMERA, 5)  # shared, never changed: each test edits a copy
+        cls.rounded = state_for_export(load_rounded(seeded_model(TINY_CAMERA, 5), torch.float16), torch.float16)
+
     def setUp(self):
-        self.model = seeded_model(TINY_CAMERA, 5)
-        self.state = {k: v.clone() for k, v in self.model.state_dict().items()}
+        self.state = dict(self.model.state_dict())
         self.state["encoder.encoder.fc.weight"] = torch.zeros(1000, 512)
         self.state["encoder.encoder.fc.bias"] = torch.zeros(1000)
         self.hypes = convert.official_hypes(TINY_CAMERA)
@@ -362,16 +366,17 @@ class ConvertCamera(unittest.TestCase):
         loaded = CoBEVMoE(cfg).double().eval()
         loaded.load_state_dict(tensors, strict=False)
         scene = camera_scene(1, 64, 2)
+        original = copy.deepcopy(self.model).double()
         with torch.no_grad():
             a = enc.encode_scene(loaded.encoder, loaded.fax, *scene)
-            b = enc.encode_scene(self.model.double().encoder, self.model.fax, *scene)
+            b = enc.encode_scene(original.encoder, original.fax, *scene)
         self.assertTrue(torch.equal(a, b))
 
     def test_f16_and_bev_only(self):
         rc, _, stderr, out = self.convert_files(["--f16"])
         self.assertEqual(rc, 0, stderr)
         tensors = load_file(out)
-        want = state_for_export(load_rounded(seeded_model(TINY_CAMERA, 5), torch.float16), torch.float16)
+        want = self.rounded
         self.assertEqual(tensors["encoder.encoder.conv1.weight"].dtype, torch.float16)
         self.assertTrue(all(torch.equal(tensors[k], want[k]) for k in want))
         rc, stdout, stderr, out = self.convert_files(["--bev-only"])
@@ -412,7 +417,8 @@ class ConvertCamera(unittest.TestCase):
         self.refused(lambda a: a["fax"]["self_attn"].update(window_size=8), "window_size 8", "16 x 16")
         self.refused(lambda a: a["fax"]["bev_embedding"].update(upsample_scales=[4, 8, 16]),
                      "the camera encoder gives 8 x 8 maps, but bev_height / downsample_rate x bev_width / downsample_rate is 16 x 16")
-        self.refused(lambda a: a["encoder"].update(num_layers=50), "num_layers 50")
+        self.refused(lambda a: a["encoder"].update(num_layers=18), "num_layers 18: the engine runs ResNet34 only")
+        self.refused(lambda a: a["encoder"].update(image_height=80), "80 x 64 must be multiples of 32")
         self.refused(lambda a: a["encoder"].update(id_pick=[1, 2]), "model.args.fax.dim must be a list of 2")
         self.refused(swap("bev_embedding_flag", 2, "yes"), "bev_embedding_flag[2] must be true or false")
         self.refused(lambda a: a["fax"].update(backbone_output_shape=[[1, 1, 4, 128, 8, 8]] * 3),

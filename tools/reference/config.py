@@ -111,10 +111,10 @@ ENCODER_OPV2V = encoder(512, 512)
 FAX_OPV2V = fax(128, 4, 32, [[16, 16], [16, 16], [32, 32]], [[8, 8], [8, 8], [16, 16]], 512, 512, 256, 256, 32, 32)
 FAX_OPV2V["self_attn"]["dropout"] = 0.1
 
-# The tiny model from 64 x 64 images (ResNet18 levels 8, 4, 2): BEV 64, 32, 16 in 4x4, 2x2, 2x2
+# The tiny model from 64 x 64 images (ResNet34 levels 8, 4, 2): BEV 64, 32, 16 in 4x4, 2x2, 2x2
 # windows against image windows of 2, 2 and 1 (4x4, 2x2, 2x2 of them); [32, 16, 16] maps.
 TINY_CAMERA = {
     **TINY,
-    "encoder": encoder(64, 64, num_layers=18),
+    "encoder": encoder(64, 64),
     "fax": fax(32, 2, 16, [[16, 16], [16, 16], [8, 8]], [[2, 2], [2, 2], [1, 1]], 64, 64, 128, 128, 16, 16),
 }
