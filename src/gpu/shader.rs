@@ -105,6 +105,9 @@ impl ShaderSource {
     pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
     pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
+    pub const BN_RELU: ShaderSource = shader!("bn_relu");
+    pub const PIXEL_UNSHUFFLE: ShaderSource = shader!("pixel_unshuffle");
+    pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

@@ -1185,7 +1185,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1296,6 +1296,96 @@ pub fn image_prep_normalises_and_resizes_as_the_reference(ctx: &Ctx) {
             &format!("image prep {src:?} -> {dst:?}"),
             &got,
             &image_prep_ref(&bytes, images, src, dst),
+            2e-6,
+        );
+    }
+}
+
+/// FAX's standalone BatchNorm + ReLU and PixelUnshuffle(2) against their references.
+pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
+    use cobevmoe::ops::fax::{bn_relu, bn_relu_ref, pixel_unshuffle, pixel_unshuffle_ref};
+    let mut r = rng(123);
+    let (batch, c, area) = (3, 5, 14);
+    let x = uniform(&mut r, batch * c * area, 2.0);
+    let (scale, shift) = (uniform(&mut r, c, 1.5), uniform(&mut r, c, 0.5));
+    let (bx, bs, bt, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage_from("s", &scale),
+        ctx.storage_from("t", &shift),
+        ctx.storage("o", (x.len() * 4) as u64),
+    );
+    run(
+        ctx,
+        bn_relu(ctx, "bn", (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
+    );
+    let want = bn_relu_ref(&x, c, area, &scale, &shift);
+    assert_close("bn_relu", &ctx.read_f32(&bo, x.len()).unwrap(), &want, 1e-6);
+    assert!(
+        want.contains(&0.0) && want.iter().any(|&v| v > 0.5),
+        "both sides of the ReLU"
+    );
+    let dims = (2, 3, 6, 10);
+    let x = uniform(&mut r, 2 * 3 * 6 * 10, 1.0);
+    let (bx, bo) = (
+        ctx.storage_from("x", &x),
+        ctx.storage("o", (x.len() * 4) as u64),
+    );
+    run(
+        ctx,
+        pixel_unshuffle(ctx, "unshuffle", dims, &bx, &bo).unwrap(),
+    );
+    assert_eq!(
+        ctx.read_f32(&bo, x.len()).unwrap(),
+        pixel_unshuffle_ref(&x, dims)
+    );
+}
+
+/// The camera-relative embeddings: per-camera rays written channel-first, and a shared BEV grid
+/// written token-major onto a per-agent base (each agent's cameras share it).
+pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
+    use cobevmoe::ops::fax::{camera_embed, camera_embed_ref, EmbedShape};
+    let mut r = rng(124);
+    for shape in [
+        EmbedShape {
+            groups: 6,
+            pixels: 35,
+            dim: 12,
+            inputs: 4,
+            shared_dirs: false,
+            token_major: None,
+        },
+        EmbedShape {
+            groups: 6,
+            pixels: 35,
+            dim: 12,
+            inputs: 2,
+            shared_dirs: true,
+            token_major: Some(3),
+        },
+    ] {
+        let dir_sets = if shape.shared_dirs { 1 } else { shape.groups };
+        let dirs = uniform(&mut r, dir_sets * shape.pixels * shape.inputs, 20.0);
+        let w = uniform(&mut r, shape.dim * shape.inputs, 0.5);
+        let b = uniform(&mut r, shape.dim, 0.5);
+        let cam = uniform(&mut r, shape.groups * shape.dim, 1.0);
+        let base = uniform(
+            &mut r,
+            shape.groups.div_ceil(3) * shape.pixels * shape.dim,
+            1.0,
+        );
+        let n = shape.groups * shape.pixels * shape.dim;
+        let bufs = [&dirs, &w, &b, &cam, &base].map(|v| ctx.storage_from("in", v));
+        let bo = ctx.storage("o", (n * 4) as u64);
+        let step = camera_embed(
+            ctx, "embed", shape, &bufs[0], &bufs[1], &bufs[2], &bufs[3], &bufs[4], &bo,
+        )
+        .unwrap();
+        run(ctx, step);
+        let want = camera_embed_ref(shape, &dirs, &w, &b, &cam, &base);
+        assert_close(
+            &format!("camera embed {shape:?}"),
+            &ctx.read_f32(&bo, n).unwrap(),
+            &want,
             2e-6,
         );
     }

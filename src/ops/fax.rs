@@ -1,0 +1,277 @@
+//! The small kernels of FAX (the camera encoder's cross-view transformer): a standalone
+//! BatchNorm + ReLU (`shaders/bn_relu.wgsl`), PixelUnshuffle (`shaders/pixel_unshuffle.wgsl`)
+//! and the camera-relative embeddings (`shaders/camera_embed.wgsl`), each with its CPU reference.
+
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::Result;
+
+crate::kernel_params! {
+    struct BnParams {
+        total: u32,
+        area: u32,
+        channels: u32,
+        _pad: u32,
+    }
+}
+
+/// `out` = ReLU(x * scale[c] + shift[c]) over channel-first maps [batch, C, area].
+#[allow(clippy::too_many_arguments)]
+pub fn bn_relu(
+    ctx: &GpuContext,
+    label: &str,
+    (batch, channels, area): (usize, usize, usize),
+    x: &wgpu::Buffer,
+    scale: &wgpu::Buffer,
+    shift: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    let total = batch * channels * area;
+    let params = BnParams {
+        total: total as u32,
+        area: area as u32,
+        channels: channels as u32,
+        _pad: 0,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::BN_RELU,
+        &Defines::new(),
+        &params,
+        &[("x", x), ("scale", scale), ("shift", shift), ("out", out)],
+        super::grid_1d(total, 64),
+    )
+}
+
+/// A BatchNorm's eval-mode scale and shift per channel, in f64: y = x s + t with
+/// s = g / sqrt(var + eps), t = beta - mean s.
+pub fn batch_norm_affine(
+    gamma: &[f32],
+    beta: &[f32],
+    mean: &[f32],
+    var: &[f32],
+    eps: f64,
+) -> (Vec<f32>, Vec<f32>) {
+    (0..gamma.len())
+        .map(|c| {
+            let s = gamma[c] as f64 / (var[c] as f64 + eps).sqrt();
+            (s as f32, (beta[c] as f64 - mean[c] as f64 * s) as f32)
+        })
+        .unzip()
+}
+
+pub fn bn_relu_ref(
+    x: &[f32],
+    channels: usize,
+    area: usize,
+    scale: &[f32],
+    shift: &[f32],
+) -> Vec<f32> {
+    x.iter()
+        .enumerate()
+        .map(|(i, &v)| {
+            let c = (i / area) % channels;
+            (v as f64 * scale[c] as f64 + shift[c] as f64).max(0.0) as f32
+        })
+        .collect()
+}
+
+crate::kernel_params! {
+    struct UnshuffleParams {
+        batch: u32,
+        channels: u32,
+        height: u32,
+        width: u32,
+    }
+}
+
+/// torch's PixelUnshuffle(2) of `x` [batch, C, H, W] (H, W even) into `out` [batch, 4C, H/2, W/2].
+pub fn pixel_unshuffle(
+    ctx: &GpuContext,
+    label: &str,
+    (batch, channels, height, width): (usize, usize, usize, usize),
+    x: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    if !height.is_multiple_of(2) || !width.is_multiple_of(2) {
+        return Err(crate::Error::Config(format!(
+            "{label}: PixelUnshuffle(2) of a {height} x {width} map: the sides must be even"
+        )));
+    }
+    let params = UnshuffleParams {
+        batch: batch as u32,
+        channels: channels as u32,
+        height: height as u32,
+        width: width as u32,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::PIXEL_UNSHUFFLE,
+        &Defines::new(),
+        &params,
+        &[("x", x), ("out", out)],
+        super::grid_1d(batch * channels * height * width, 64),
+    )
+}
+
+pub fn pixel_unshuffle_ref(
+    x: &[f32],
+    (batch, channels, height, width): (usize, usize, usize, usize),
+) -> Vec<f32> {
+    let (h2, w2) = (height / 2, width / 2);
+    let mut out = vec![0.0; x.len()];
+    for b in 0..batch {
+        for c in 0..channels {
+            for y in 0..height {
+                for xx in 0..width {
+                    let co = c * 4 + (y % 2) * 2 + xx % 2;
+                    out[((b * 4 * channels + co) * h2 + y / 2) * w2 + xx / 2] =
+                        x[((b * channels + c) * height + y) * width + xx];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// The flag bits of `shaders/camera_embed.wgsl` (a unit test holds this table to its lines).
+pub const EMBED_FLAGS: [(&str, u32); 2] = [("FLAG_SHARED_DIRS", 1), ("FLAG_TOKEN_MAJOR", 2)];
+
+/// What a camera embedding computes and where it writes (see `shaders/camera_embed.wgsl`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EmbedShape {
+    /// Cameras (all agents').
+    pub groups: usize,
+    pub pixels: usize,
+    pub dim: usize,
+    /// Entries of each cell's direction vector: 4 (image plane) or 2 (BEV grid).
+    pub inputs: usize,
+    /// One direction set for all groups (the BEV grid) rather than one per group.
+    pub shared_dirs: bool,
+    /// Token-major output plus `base[g / base_div]`; channel-first without.
+    pub token_major: Option<usize>,
+}
+
+crate::kernel_params! {
+    struct EmbedParams {
+        groups: u32,
+        pixels: u32,
+        dim: u32,
+        inputs: u32,
+        base_div: u32,
+        flags: u32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+/// The normalised embedding `W dir + bias - cam[g]` of every (group, cell); see
+/// [`EmbedShape`]. `base` is bound always, read only token-major.
+#[allow(clippy::too_many_arguments)]
+pub fn camera_embed(
+    ctx: &GpuContext,
+    label: &str,
+    shape: EmbedShape,
+    dirs: &wgpu::Buffer,
+    weights: &wgpu::Buffer,
+    bias: &wgpu::Buffer,
+    cam: &wgpu::Buffer,
+    base: &wgpu::Buffer,
+    out: &wgpu::Buffer,
+) -> Result<Step> {
+    if !(1..=4).contains(&shape.inputs) {
+        return Err(crate::Error::Config(format!(
+            "{label}: an embedding of {}-vectors (1 to 4)",
+            shape.inputs
+        )));
+    }
+    let flag = |n: &str| EMBED_FLAGS.iter().find(|f| f.0 == n).expect("a flag").1;
+    let params = EmbedParams {
+        groups: shape.groups as u32,
+        pixels: shape.pixels as u32,
+        dim: shape.dim as u32,
+        inputs: shape.inputs as u32,
+        base_div: shape.token_major.unwrap_or(1).max(1) as u32,
+        flags: if shape.shared_dirs {
+            flag("FLAG_SHARED_DIRS")
+        } else {
+            0
+        } | if shape.token_major.is_some() {
+            flag("FLAG_TOKEN_MAJOR")
+        } else {
+            0
+        },
+        _pad0: 0,
+        _pad1: 0,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::CAMERA_EMBED,
+        &Defines::new(),
+        &params,
+        &[
+            ("dirs", dirs),
+            ("weights", weights),
+            ("bias", bias),
+            ("cam", cam),
+            ("base", base),
+            ("out", out),
+        ],
+        super::grid_1d(shape.groups * shape.pixels, 64),
+    )
+}
+
+/// CPU reference of [`camera_embed`], in f64.
+pub fn camera_embed_ref(
+    shape: EmbedShape,
+    dirs: &[f32],
+    weights: &[f32],
+    bias: &[f32],
+    cam: &[f32],
+    base: &[f32],
+) -> Vec<f32> {
+    let (g_n, px, d, k) = (shape.groups, shape.pixels, shape.dim, shape.inputs);
+    let mut out = vec![0.0f32; g_n * px * d];
+    for g in 0..g_n {
+        for p in 0..px {
+            let dir = &dirs[((if shape.shared_dirs { 0 } else { g }) * px + p) * k..][..k];
+            let e: Vec<f64> = (0..d)
+                .map(|c| {
+                    (0..k)
+                        .map(|j| weights[c * k + j] as f64 * dir[j] as f64)
+                        .sum::<f64>()
+                        + bias[c] as f64
+                        - cam[g * d + c] as f64
+                })
+                .collect();
+            let norm = e.iter().map(|v| v * v).sum::<f64>().sqrt() + 1e-7;
+            for c in 0..d {
+                let v = e[c] / norm;
+                match shape.token_major {
+                    Some(div) => {
+                        out[(g * px + p) * d + c] =
+                            (v + base[((g / div) * px + p) * d + c] as f64) as f32
+                    }
+                    None => out[(g * d + c) * px + p] = v as f32,
+                }
+            }
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_flag_table_is_the_shaders() {
+        let wgsl =
+            super::super::conv::wgsl_u32_consts(include_str!("../../shaders/camera_embed.wgsl"));
+        let ours: Vec<(String, u32)> = super::EMBED_FLAGS
+            .iter()
+            .map(|(n, v)| (n.to_string(), *v))
+            .collect();
+        assert_eq!(wgsl, ours);
+    }
+}
