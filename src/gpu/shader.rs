@@ -108,6 +108,7 @@ impl ShaderSource {
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
     pub const PIXEL_UNSHUFFLE: ShaderSource = shader!("pixel_unshuffle");
     pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
+    pub const CROSS_ATTENTION: ShaderSource = shader!("cross_attention");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

@@ -6,6 +6,7 @@ pub mod attention;
 pub mod comoe;
 pub mod conv;
 pub mod conv2d;
+pub mod cross_attention;
 pub mod fax;
 pub mod gemm;
 pub mod image;

@@ -1185,7 +1185,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1384,6 +1384,54 @@ pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
         let want = camera_embed_ref(shape, &dirs, &w, &b, &cam, &base);
         assert_close(
             &format!("camera embed {shape:?}"),
+            &ctx.read_f32(&bo, n).unwrap(),
+            &want,
+            2e-6,
+        );
+    }
+}
+
+/// FAX's cross-view attention: window and grid (dilated) key partitions, one or several query
+/// cameras (averaged), square and non-square window pairings.
+pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
+    use cobevmoe::ops::cross_attention::{cross_attention, cross_attention_ref, CrossShape};
+    let mut r = rng(125);
+    for (q_cams, bev, q_win, feat, k_win, grid) in [
+        (3, (8, 12), (4, 4), (6, 9), (3, 3), false),
+        (1, (8, 12), (4, 4), (6, 9), (3, 3), true),
+        (2, (8, 12), (2, 6), (8, 4), (2, 2), true),
+        (1, (8, 12), (2, 6), (8, 4), (2, 2), false),
+    ] {
+        let s = CrossShape {
+            agents: 2,
+            q_cams,
+            k_cams: 3,
+            heads: 2,
+            dim_head: 8,
+            bev,
+            q_win,
+            feat,
+            k_win,
+            grid,
+        };
+        let row = s.heads * s.dim_head;
+        let q = uniform(&mut r, s.agents * q_cams * bev.0 * bev.1 * row, 1.5);
+        let k = uniform(&mut r, s.agents * s.k_cams * feat.0 * feat.1 * row, 1.5);
+        let v = uniform(&mut r, k.len(), 1.0);
+        let n = s.agents * bev.0 * bev.1 * row;
+        let (bq, bk, bv, bo) = (
+            ctx.storage_from("q", &q),
+            ctx.storage_from("k", &k),
+            ctx.storage_from("v", &v),
+            ctx.storage("o", (n * 4) as u64),
+        );
+        run(
+            ctx,
+            cross_attention(ctx, "cross", s, (&bq, &bk, &bv), &bo).unwrap(),
+        );
+        let want = cross_attention_ref(s, &q, &k, &v);
+        assert_close(
+            &format!("cross attention {s:?}"),
             &ctx.read_f32(&bo, n).unwrap(),
             &want,
             2e-6,
