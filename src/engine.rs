@@ -9,6 +9,7 @@ use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Step};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
+use crate::model::encoder::{EncoderGpu, EncoderWeights};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
 use crate::model::swap_fusion::SwapFusionGpu;
 use crate::model::{ModelConfig, ModelWeights, Weights};
@@ -72,6 +73,9 @@ pub struct Frame {
     pub warped: Option<Vec<f32>>,
     /// [L, H, W] with `RunOptions::dump`.
     pub roi_mask: Option<Vec<f32>>,
+    /// The camera encoder's map of each kept agent [kept, C, H, W] (slot order, before the
+    /// warp), with `RunOptions::dump` on a camera scene.
+    pub bev: Option<Vec<f32>>,
     /// The heads' outputs, in the order of the model's heads.
     pub segmentation: Vec<Segmentation>,
     /// GPU time per stage in milliseconds, where the adapter has timestamps.
@@ -106,6 +110,10 @@ pub struct Engine {
     comoe: Option<ComoeGpu>,
     decoder: DecoderGpu,
     timer: Option<StageTimer>,
+    /// The camera encoder's weights, and its GPU side, built at the first camera frame for
+    /// that frame's camera layout (rebuilt only if a later frame has another).
+    encoder_weights: Option<EncoderWeights>,
+    encoder: Option<EncoderGpu>,
 }
 
 impl Engine {
@@ -188,6 +196,14 @@ impl Engine {
             None => None,
         };
         let decoder_weights = &model.decoder;
+        if let Some(e) = &model.encoder {
+            if e.output_shape() != [c, h, w] {
+                return Err(Error::Config(format!(
+                    "the camera encoder gives {:?} maps, the fusion takes [{c}, {h}, {w}]",
+                    e.output_shape()
+                )));
+            }
+        }
         let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
@@ -211,6 +227,8 @@ impl Engine {
             comoe,
             decoder,
             timer,
+            encoder_weights: model.encoder,
+            encoder: None,
         };
         let everything = RunOptions {
             dump: true,
@@ -250,6 +268,13 @@ impl Engine {
         let used = selection.kept.len();
 
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        let camera_frame = scene.cameras.is_some();
+        if camera_frame {
+            // Camera input: each kept agent's map encoded into its slot of `raw` first.
+            if let Some(e) = &self.encoder {
+                e.record(&mut encoder, used, &self.raw, 0);
+            }
+        }
         // The stages in order, each its own pass (timestamped where the adapter can).
         fn steps(s: &Schedule) -> Vec<&Step> {
             s.steps.iter().collect()
@@ -345,7 +370,16 @@ impl Engine {
             }
         }
         let iou = self.iou(scene, &segmentation);
+        let bev = match reads.bev {
+            Some(h) if camera_frame => {
+                let mut maps = back.f32(h);
+                maps.truncate(used * c * self.config.height() * self.config.width());
+                Some(maps)
+            }
+            _ => None,
+        };
         Ok(Frame {
+            bev,
             stage_ms,
             iou,
             fused,
@@ -434,6 +468,8 @@ struct FrameReads {
     heads: Vec<(Handle, Option<Handle>)>,
     logits: Option<Handle>,
     timer: Option<Handle>,
+    /// The encoder's maps of the kept agents (in `raw`), with dump on a camera model.
+    bev: Option<Handle>,
 }
 
 impl Engine {
@@ -468,6 +504,7 @@ impl Engine {
                 .collect(),
             logits: plan.add_if(dump, &self.decoder.logits),
             timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
+            bev: plan.add_if(dump && self.encoder_weights.is_some(), &self.raw),
         };
         (plan, reads)
     }
@@ -476,11 +513,44 @@ impl Engine {
     fn upload(&mut self, scene: &Scene) -> Result<FramePlan> {
         let plan = check_scene(&self.config, scene)?;
         let per_map = self.config.channels() * self.config.height() * self.config.width();
-        let q = &self.ctx.queue;
-        for (slot, &i) in plan.selection.kept.iter().enumerate() {
-            let bytes = bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
-            q.write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
+        match &scene.cameras {
+            // The kept agents' cameras: the frame encodes them into `raw` (see `run`).
+            Some(cameras) => {
+                let weights = self
+                    .encoder_weights
+                    .as_ref()
+                    .expect("checked by plan_frame");
+                let [_, m, h, w] = cameras.shape;
+                if self
+                    .encoder
+                    .as_ref()
+                    .is_none_or(|e| e.cams != m || e.source != (h, w))
+                {
+                    self.encoder = None; // its buffers go before the new ones are made
+                    self.encoder = Some(EncoderGpu::new(
+                        &self.ctx,
+                        weights,
+                        m,
+                        (h, w),
+                        self.config.slots(),
+                    )?);
+                }
+                let gpu = self.encoder.as_ref().expect("built above");
+                for (slot, &i) in plan.selection.kept.iter().enumerate() {
+                    gpu.write(&self.ctx, weights, cameras, i, slot)?;
+                }
+            }
+            None => {
+                for (slot, &i) in plan.selection.kept.iter().enumerate() {
+                    let bytes =
+                        bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
+                    self.ctx
+                        .queue
+                        .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
+                }
+            }
         }
+        let q = &self.ctx.queue;
         q.write_buffer(
             &self.feature_maps,
             0,

@@ -24,8 +24,9 @@ from safetensors.torch import load_file
 
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import camera_goldens  # noqa: E402
 import convert  # noqa: E402
-from reference.config import FULL, MICRO, TINY, TINY_STATIC  # noqa: E402
+from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, MICRO, TINY, TINY_STATIC  # noqa: E402
 from reference.weights import load_rounded, save_model, seeded_model, state_for_export  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
@@ -174,40 +175,38 @@ def tiny_static_cases():
         poses=around(ego, [(80.0, 0.0, 0.0), (20.0, 3.0, 30.0), (6.25, -3.125, 90.0), (-30.0, 10.0, 135.0)])))
 
 
-def fake_camera_tensors():
-    """A few tensors of the camera encoder and FAX stages, as a full official checkpoint holds
-    them: with --bev-only the converter drops and lists them (the default model runs from BEV
-    features)."""
-    return {"encoder.encoder.conv1.weight": torch.zeros(64, 3, 7, 7),
-            "encoder.encoder.bn1.weight": torch.ones(64),
-            "encoder.encoder.bn1.bias": torch.zeros(64),
-            "encoder.encoder.layer1.0.conv1.weight": torch.zeros(64, 64, 3, 3),
-            "fax.bev_embedding.learned_features": torch.zeros(128, 32, 32),
-            "fax.self_attn.relative_position_bias_table": torch.zeros(3969, 4)}
+# The shipped model: the full OPV2V fusion path and the published camera encoder.
+FULL_CAMERA = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
 
 
 def full_model(path):
     """The shipped default model, made the way a user makes theirs: a checkpoint as the official
-    trainer saves it and its config.yaml, through tools/convert.py with --f16."""
-    model = seeded_model(FULL, 6)
+    trainer saves it and its config.yaml, through tools/convert.py with --f16. The fusion path
+    is seeded as it always was (the full goldens' weights); the camera encoder has its own seed.
+    Returns the reference model with exactly the file's (f16) weights, in f64."""
+    fusion = seeded_model(FULL, 6)
+    model = seeded_model(FULL_CAMERA, 16)
+    state = dict(model.state_dict())
+    state.update({k: v for k, v in fusion.state_dict().items()})
+    model.load_state_dict(state)
     with tempfile.TemporaryDirectory() as d:
         ckpt, hyp = os.path.join(d, "net_epoch_bestval.pth"), os.path.join(d, "config.yaml")
-        torch.save(dict(model.state_dict(), **fake_camera_tensors()), ckpt)
+        torch.save(model.state_dict(), ckpt)
         with open(hyp, "w") as f:
-            yaml.safe_dump(convert.official_hypes(FULL), f, sort_keys=False)
-        if convert.main([ckpt, hyp, path, "--f16", "--bev-only"]) != 0:
+            yaml.safe_dump(convert.official_hypes(FULL_CAMERA), f, sort_keys=False)
+        if convert.main([ckpt, hyp, path, "--f16"]) != 0:
             raise SystemExit("convert refused the full model")
     # The golden sees exactly the weights the f16 file holds.
     model = load_rounded(model, torch.float16)
     written = load_file(path)
     with open(path, "rb") as f:
         header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
-    if json.loads(header["__metadata__"]["config"]) != FULL:
-        raise SystemExit("the converted config differs from FULL")
+    if json.loads(header["__metadata__"]["config"]) != FULL_CAMERA:
+        raise SystemExit("the converted config differs from FULL_CAMERA")
     want = state_for_export(model, torch.float16)
     if set(written) != set(want) or any(not torch.equal(written[k], want[k]) for k in want):
         raise SystemExit("the converted tensors differ from the seeded model's")
-    return model.double()
+    return model.double().eval()
 
 
 def full_cases():
@@ -245,6 +244,7 @@ def main():
     tiny_cases()
     tiny_static_cases()
     out_size = full_cases()
+    camera_goldens.main()  # after full_cases: it borrows the default model's ResNet
 
     # The sample: three cars at a crossroads, one more beyond range (it is dropped and reported).
     c, (h, w) = FULL["fax_fusion"]["input_dim"], FULL["bev_shape"]

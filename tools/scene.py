@@ -32,12 +32,20 @@ def write_safetensors(path, tensors, metadata=None):
             f.write(b)
 
 
-def save_scene(path, features, poses=None, transforms=None, gt_dynamic=None, gt_static=None,
-               dtype=torch.float32):
-    """`dtype` is the features' storage type, f32 or f16 (docs/numerics.md section 9)."""
+def save_scene(path, features=None, poses=None, transforms=None, gt_dynamic=None, gt_static=None,
+               dtype=torch.float32, images=None, intrinsics=None, extrinsics=None):
+    """`dtype` is the features' storage type, f32 or f16 (docs/numerics.md section 9). Camera
+    input instead of features: images [N, M, H, W, 3] u8 RGB, intrinsics [N, M, 3, 3] and
+    extrinsics [N, M, 4, 4] (camera to vehicle), both stored f64."""
     if dtype not in (torch.float32, torch.float16):
         raise ValueError(f"scene features are f32 or f16, not {dtype}")
-    tensors = {"features": features.to(dtype)}
+    if (features is None) == (images is None):
+        raise ValueError("a scene holds features or camera images, one of them")
+    if features is not None:
+        tensors = {"features": features.to(dtype)}
+    else:
+        tensors = {"images": images.to(torch.uint8), "intrinsics": intrinsics.to(torch.float64),
+                   "extrinsics": extrinsics.to(torch.float64)}
     if poses is not None:
         tensors["poses"] = poses.to(torch.float32)
     if transforms is not None:

@@ -69,6 +69,167 @@ impl EncoderConfig {
     }
 }
 
+/// FAX's arguments (`fax` in the official yaml), official names; per-level lists have one entry
+/// per ResNet level the encoder picks.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FaxConfig {
+    pub dim: Vec<usize>,
+    pub middle: Vec<usize>,
+    pub bev_embedding: BevEmbeddingConfig,
+    pub cross_view: CrossViewConfig,
+    pub cross_view_swap: CrossViewSwapConfig,
+    pub self_attn: SelfAttnConfig,
+    /// The trainer's record of the ResNet levels' shapes (checked by tools/convert.py).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub backbone_output_shape: Option<serde_json::Value>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct BevEmbeddingConfig {
+    pub sigma: f64,
+    pub bev_height: usize,
+    pub bev_width: usize,
+    pub h_meters: f64,
+    pub w_meters: f64,
+    pub offset: f64,
+    pub upsample_scales: Vec<usize>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CrossViewConfig {
+    pub image_height: usize,
+    pub image_width: usize,
+    #[serde(default)]
+    pub no_image_features: bool,
+    #[serde(default = "yes")]
+    pub skip: bool,
+    pub heads: Vec<usize>,
+    pub dim_head: Vec<usize>,
+    pub qkv_bias: bool,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CrossViewSwapConfig {
+    /// The official `add_rel_pos_emb` returns its input: no effect either way.
+    #[serde(default)]
+    pub rel_pos_emb: bool,
+    pub q_win_size: Vec<[usize; 2]>,
+    pub feat_win_size: Vec<[usize; 2]>,
+    pub bev_embedding_flag: Vec<bool>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SelfAttnConfig {
+    pub dim_head: usize,
+    pub window_size: usize,
+    /// Inert at inference.
+    #[serde(default)]
+    pub dropout: f64,
+}
+
+impl FaxConfig {
+    pub fn levels(&self) -> usize {
+        self.middle.len()
+    }
+
+    /// The BEV size at level `i`.
+    pub fn bev_size(&self, i: usize) -> (usize, usize) {
+        let s = self.bev_embedding.upsample_scales[i];
+        (
+            self.bev_embedding.bev_height / s,
+            self.bev_embedding.bev_width / s,
+        )
+    }
+
+    /// Everything the engine relies on, against the ResNet levels' (channels, h, w).
+    pub fn validate(&self, levels: &[(usize, (usize, usize))]) -> Result<()> {
+        let bad = |what: String| Err(Error::Config(what));
+        let n = self.levels();
+        let per_level = [
+            ("dim", self.dim.len()),
+            ("cross_view.heads", self.cross_view.heads.len()),
+            ("cross_view.dim_head", self.cross_view.dim_head.len()),
+            (
+                "cross_view_swap.q_win_size",
+                self.cross_view_swap.q_win_size.len(),
+            ),
+            (
+                "cross_view_swap.feat_win_size",
+                self.cross_view_swap.feat_win_size.len(),
+            ),
+            (
+                "cross_view_swap.bev_embedding_flag",
+                self.cross_view_swap.bev_embedding_flag.len(),
+            ),
+            (
+                "bev_embedding.upsample_scales",
+                self.bev_embedding.upsample_scales.len(),
+            ),
+        ];
+        if n != levels.len() {
+            return bad(format!(
+                "fax.middle has {n} levels, the encoder picks {} ResNet layers",
+                levels.len()
+            ));
+        }
+        if let Some((name, len)) = per_level.iter().find(|(_, len)| *len < n) {
+            return bad(format!("fax.{name} has {len} entries for {n} levels"));
+        }
+        let d = self.dim[0];
+        if d == 0 || !d.is_multiple_of(16) || self.dim.iter().any(|&x| x != d) {
+            return bad(format!(
+                "fax.dim {:?}: one width, a multiple of 16, at every level",
+                self.dim
+            ));
+        }
+        for (i, &(_, feat)) in levels.iter().enumerate() {
+            let (bh, bw) = self.bev_size(i);
+            let (heads, dh) = (self.cross_view.heads[i], self.cross_view.dim_head[i]);
+            if heads * dh == 0 || !dh.is_multiple_of(4) || dh > 64 {
+                return bad(format!(
+                    "fax level {i}: {heads} heads of {dh}: dim_head a multiple of 4, at most 64"
+                ));
+            }
+            let shape = crate::ops::cross_attention::CrossShape {
+                agents: 1,
+                q_cams: 1,
+                k_cams: 1,
+                heads,
+                dim_head: dh,
+                bev: (bh, bw),
+                q_win: self.cross_view_swap.q_win_size[i].into(),
+                feat,
+                k_win: self.cross_view_swap.feat_win_size[i].into(),
+                grid: false,
+            };
+            shape
+                .check()
+                .or_else(|why| bad(format!("fax level {i}: {why}")))?;
+            if i + 1 < n && self.bev_size(i + 1) != (bh / 2, bw / 2) {
+                return bad(format!(
+                    "fax level {}: the BEV map must halve at each level ({bh} x {bw} -> {:?})",
+                    i + 1,
+                    self.bev_size(i + 1)
+                ));
+            }
+        }
+        let (bh, bw) = self.bev_size(n - 1);
+        let sa = &self.self_attn;
+        if sa.window_size != bh
+            || bh != bw
+            || sa.dim_head == 0
+            || !d.is_multiple_of(sa.dim_head)
+            || !sa.dim_head.is_multiple_of(4)
+        {
+            return bad(format!(
+                "fax.self_attn: window {} over the last {bh} x {bw} BEV map with dim_head {} (the window must be the square map, dim_head divide {d})",
+                sa.window_size, sa.dim_head
+            ));
+        }
+        Ok(())
+    }
+}
+
 /// CoMoE's arguments (`comoe` in the released yaml), every one of them.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ComoeConfig {
@@ -180,10 +341,12 @@ pub struct ModelConfig {
     /// Communication range in metres (x-y distance to the ego); 70 when the file does not say.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub com_range: Option<f64>,
-    /// The camera encoder's ResNet (`encoder` in the official yaml); FAX's arguments stay in
-    /// `other` until the engine runs it.
+    /// The camera encoder's ResNet (`encoder` in the official yaml).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub encoder: Option<EncoderConfig>,
+    /// The camera encoder's cross-view transformer (`fax`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fax: Option<FaxConfig>,
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
     /// the camera encoder, which this runtime does not run).
     pub bev_shape: [usize; 2],

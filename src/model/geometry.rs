@@ -24,22 +24,20 @@ pub struct FramePlan {
 pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     scene.check()?;
     if let Some(cameras) = &scene.cameras {
-        let [_, m, ih, iw] = cameras.shape;
-        return Err(crate::Error::Scene(match &config.encoder {
-            None => format!(
+        if config.encoder.is_none() {
+            let [_, m, ih, iw] = cameras.shape;
+            return Err(crate::Error::Scene(format!(
                 "the scene gives camera input ({m} images of {ih} x {iw} per agent) but the model has no camera encoder (no encoder.* / fax.* tensors): give it the agents' BEV maps as 'features', or use a model converted with its encoder"
-            ),
-            Some(_) => format!(
-                "the scene gives camera input ({m} images of {ih} x {iw} per agent); this build runs the encoder's ResNet but not yet its FAX stage, so it cannot turn images into BEV maps: give the agents' maps as 'features'"
-            ),
-        }));
-    }
-    let [n, c, h, w] = scene.shape;
-    let (mc, mh, mw) = (config.channels(), config.height(), config.width());
-    if [c, h, w] != [mc, mh, mw] {
-        return Err(crate::Error::Scene(format!(
-            "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
-        )));
+            )));
+        }
+    } else {
+        let [n, c, h, w] = scene.shape;
+        let (mc, mh, mw) = (config.channels(), config.height(), config.width());
+        if [c, h, w] != [mc, mh, mw] {
+            return Err(crate::Error::Scene(format!(
+                "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
+            )));
+        }
     }
     let (l, h, w) = (config.slots(), config.height(), config.width());
     let cell = config.metres_per_cell();

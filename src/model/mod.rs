@@ -9,7 +9,7 @@ pub mod swap_fusion;
 pub mod weights;
 
 pub use config::{
-    ComoeConfig, EncoderConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType,
+    ComoeConfig, EncoderConfig, FaxConfig, FusionConfig, FusionModuleConfig, ModelConfig, PoolType,
 };
 pub use weights::{HostTensor, Matrix, TensorData, TensorSpec, Weights};
 
@@ -21,6 +21,8 @@ pub struct ModelWeights {
     pub fusion: swap_fusion::SwapFusionWeights,
     pub comoe: Option<comoe::ComoeWeights>,
     pub decoder: decoder::DecoderWeights,
+    /// The camera encoder, when the model has one.
+    pub encoder: Option<encoder::EncoderWeights>,
 }
 
 impl ModelWeights {
@@ -36,6 +38,7 @@ impl ModelWeights {
             fusion: swap_fusion::SwapFusionWeights::load(w, "fusion_net.")?,
             comoe: comoe::ComoeWeights::load(w)?,
             decoder: decoder::DecoderWeights::load(w)?,
+            encoder: encoder::EncoderWeights::load(w)?,
         })
     }
 }

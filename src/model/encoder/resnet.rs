@@ -16,6 +16,15 @@ const BN_EPS: f64 = 1e-5;
 pub const BLOCKS: [usize; 4] = [3, 4, 6, 3];
 pub const CHANNELS: [usize; 4] = [64, 128, 256, 512];
 
+/// The (channels, (h, w)) of the ResNet layers `cfg.id_pick` names, at the model's image size.
+pub fn picked_levels(cfg: &crate::model::EncoderConfig) -> Vec<(usize, (usize, usize))> {
+    let sizes = ResnetWeights::layer_sizes((cfg.image_height, cfg.image_width));
+    cfg.id_pick
+        .iter()
+        .map(|&i| (CHANNELS[i], sizes[i]))
+        .collect()
+}
+
 /// A conv with its BatchNorm folded in: weights in torch's [out, in, k, k], bias [out].
 #[derive(Clone, Debug)]
 pub struct ConvBn {

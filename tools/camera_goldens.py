@@ -1,0 +1,133 @@
+"""The camera goldens (docs/numerics.md section 7), written into tests/golden/:
+
+  tiny_camera.safetensors                 the tiny model with a camera encoder (f32), less its
+                                          ResNet34: that is the shipped default model's (ResNet's
+                                          weights do not depend on the image size, and 87 MB of
+                                          f32 would not be a small golden); the tests take it
+                                          from weights/cobevmoe-opv2v.safetensors
+  tiny_camera_agents_<n>.scene.bin        camera scenes of 1 to 3 agents, 4 cameras each
+  tiny_camera_agents_<n>.expected.safetensors   the reference's BEV maps, every stage of the
+                                          encoder for the first agent, and the frame's outputs
+  tiny_camera_resized.scene.bin / .expected      images not at the model's size
+
+Run from the repository root:  tools/.venv/bin/python tools/camera_goldens.py
+(tools/regenerate.py runs it too.)
+"""
+import json
+import math
+import os
+import sys
+
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from reference.config import TINY_CAMERA  # noqa: E402
+from reference.weights import save_model, seeded_model  # noqa: E402
+from safetensors.torch import load_file  # noqa: E402
+from scene import save_scene, write_safetensors  # noqa: E402
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GOLDEN = os.path.join(ROOT, "tests", "golden")
+DEFAULT_MODEL = os.path.join(ROOT, "weights", "cobevmoe-opv2v.safetensors")
+RESNET = "encoder.encoder."
+
+
+def cameras(n, m, height, width, gen):
+    """Plausible calibrations: pinhole intrinsics for the image size (varied a little per
+    camera), and camera-to-vehicle extrinsics of m cameras around the roof, the first facing
+    forward (camera axes x right, y down, z forward; vehicle x forward, y left, z up)."""
+    k = torch.zeros(n, m, 3, 3, dtype=torch.float64)
+    e = torch.zeros(n, m, 4, 4, dtype=torch.float64)
+    forward = torch.tensor([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]], dtype=torch.float64)
+    for a in range(n):
+        for c in range(m):
+            jitter = lambda: float(torch.rand((), generator=gen, dtype=torch.float64)) * 0.1 - 0.05
+            f = 0.6 * width * (1.0 + jitter())
+            k[a, c] = torch.tensor([[f, 0.0, width / 2 * (1 + jitter())], [0.0, f, height / 2 * (1 + jitter())],
+                                    [0.0, 0.0, 1.0]], dtype=torch.float64)
+            yaw = 2 * math.pi * c / m + jitter()
+            cy, sy = math.cos(yaw), math.sin(yaw)
+            rz = torch.tensor([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]], dtype=torch.float64)
+            e[a, c, :3, :3] = rz @ forward
+            e[a, c, :3, 3] = rz @ torch.tensor([1.2 + jitter(), 0.1 * a, 1.7], dtype=torch.float64)
+            e[a, c, 3, 3] = 1.0
+    return k, e
+
+
+def images(n, m, height, width, gen):
+    """Smooth colour fields with noise: every channel and region of the image differs."""
+    y = torch.linspace(0, 1, height, dtype=torch.float64)[:, None]
+    x = torch.linspace(0, 1, width, dtype=torch.float64)[None, :]
+    out = torch.zeros(n, m, height, width, 3, dtype=torch.float64)
+    for a in range(n):
+        for c in range(m):
+            for ch in range(3):
+                ph = torch.rand(2, generator=gen, dtype=torch.float64) * 6.28
+                out[a, c, :, :, ch] = 127 + 80 * torch.sin(5 * x + ph[0] + ch) * torch.cos(4 * y + ph[1] + a)
+    out += torch.rand(out.shape, generator=gen, dtype=torch.float64) * 40 - 20
+    return out.clamp(0, 255).round().to(torch.uint8)
+
+
+def poses(n):
+    ego = [10.0, -20.0, 1.9, 0.0, 30.0, 0.0]
+    out = [ego]
+    for a in range(1, n):
+        out.append([ego[0] + 9.0 * a, ego[1] - 4.0 * a, 1.9, 0.0, ego[4] + 25.0 * a, 0.0])
+    return torch.tensor(out, dtype=torch.float64)
+
+
+def write_case(model, name, n, size, gen, stages):
+    m = 4
+    imgs = images(n, m, *size, gen)
+    k, e = cameras(n, m, *size, gen)
+    p = poses(n)
+    trace = {}
+    with torch.no_grad():
+        out = model(images=imgs, intrinsics=k, extrinsics=e, poses=p, trace=trace)
+    t = {"bev": out["bev"].to(torch.float32).contiguous()}
+    for key in ["fused", "gate", "dynamic_prob", "static_prob"]:
+        t[key] = out[key].to(torch.float32).contiguous()
+    for key in ["dynamic_map", "static_map"]:
+        t[key] = out[key].contiguous()
+    if stages:
+        # The first agent's stages, for finding which one a difference starts in.
+        for key, v in trace.items():
+            first = v[:m] if key in ("input",) or key.startswith("resnet.") or v.shape[0] == n * m else v[:1]
+            t[f"trace.{key}"] = first.to(torch.float32).contiguous()
+    t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
+    save_scene(os.path.join(GOLDEN, f"{name}.scene.bin"), images=imgs, intrinsics=k, extrinsics=e, poses=p)
+    write_safetensors(os.path.join(GOLDEN, f"{name}.expected.safetensors"), t,
+                      {"dropped": json.dumps(out["dropped"])})
+    bev = out["bev"]
+    print(f"{name}: bev {tuple(bev.shape)} |max| {float(bev.abs().max()):.3f} std {float(bev.std()):.3f}, "
+          f"gate {[round(v, 4) for v in out['gate'].tolist()]}")
+
+
+def main():
+    torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
+    os.makedirs(GOLDEN, exist_ok=True)
+    model = seeded_model(TINY_CAMERA, 31)
+    # The default model's ResNet34, as its file holds it (f16 values).
+    resnet = {k: v.to(torch.float32) for k, v in load_file(DEFAULT_MODEL).items() if k.startswith(RESNET)}
+    state = model.state_dict()
+    if set(resnet) != {k for k in state if k.startswith(RESNET) and not k.endswith("num_batches_tracked")}:
+        raise SystemExit("the default model's ResNet tensors differ from the tiny camera model's")
+    state.update(resnet)
+    model.load_state_dict(state)
+    path = os.path.join(GOLDEN, "tiny_camera.safetensors")
+    save_model(model, TINY_CAMERA, path, torch.float32)
+    # Written without the borrowed ResNet (the tests put the default model's back).
+    kept = {k: v for k, v in load_file(path).items() if not k.startswith(RESNET)}
+    with open(path, "rb") as f:
+        header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+    write_safetensors(path, kept, header["__metadata__"])
+    model = model.double().eval()
+    gen = torch.Generator().manual_seed(32)
+    size = (TINY_CAMERA["encoder"]["image_height"], TINY_CAMERA["encoder"]["image_width"])
+    for n in (1, 2, 3):
+        write_case(model, f"tiny_camera_agents_{n}", n, size, gen, stages=(n == 1))
+    write_case(model, "tiny_camera_resized", 2, (48, 80), gen, stages=False)
+
+
+if __name__ == "__main__":
+    main()
