@@ -77,6 +77,95 @@ fn with_agents(base: &Scene, agents: usize) -> Scene {
     Scene::new(f, [agents, c, h, w], Placement::Poses(p)).unwrap()
 }
 
+/// `--encoder`: the camera encoder of the default model for one agent (4 cameras, 512 x 512),
+/// every dispatch timed on its own (fastest of `rounds`), summed per stage as
+/// tools/bench_torch.py --encoder reports PyTorch's; GFLOP/s of the convs.
+fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
+    use cobevmoe::model::encoder::{fax::FaxGpu, resnet::ResnetGpu, EncoderWeights};
+    let w = EncoderWeights::load(weights)
+        .unwrap()
+        .expect("the default model has an encoder");
+    let cams = 4;
+    let resnet = ResnetGpu::new(ctx, &w.resnet, cams, w.image).unwrap();
+    let fax = FaxGpu::new(ctx, &w.fax, cams, &resnet.features).unwrap();
+    // Which stage a dispatch belongs to, by its label.
+    let stage = |label: &str| -> String {
+        if let Some(rest) = label.strip_prefix("resnet.") {
+            return format!("resnet.{}", rest.split('.').next().unwrap_or(""));
+        }
+        if label.starts_with("fax.self_attn") || label == "fax.bev_t" {
+            return "fax.self_attn".into();
+        }
+        let level = label.split('.').nth(1).unwrap_or("?");
+        let part = if label.contains(".layers.") {
+            "bottlenecks"
+        } else if label.contains(".downsample") {
+            "downsample"
+        } else if label.contains(".attend") && label.ends_with(".attend") {
+            "attention"
+        } else {
+            "cross_view (rest)"
+        };
+        format!("fax.{level}.{part}")
+    };
+    let mut totals: Vec<(String, f64)> = Vec::new();
+    let mut conv_secs = 0.0f64;
+    let steps: Vec<&Step> = resnet
+        .schedule
+        .steps
+        .iter()
+        .chain(&fax.schedule.steps)
+        .collect();
+    // Warm every pipeline once.
+    {
+        let mut enc = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = enc.begin_compute_pass(&Default::default());
+            for s in &steps {
+                s.record(&mut pass);
+            }
+        }
+        ctx.submit_and_wait("warm", enc).unwrap();
+    }
+    for s in &steps {
+        let mut best = f64::INFINITY;
+        for _ in 0..rounds.max(2) {
+            let t = Instant::now();
+            let mut enc = ctx.device.create_command_encoder(&Default::default());
+            {
+                let mut pass = enc.begin_compute_pass(&Default::default());
+                s.record(&mut pass);
+            }
+            ctx.submit_and_wait("step", enc).unwrap();
+            best = best.min(t.elapsed().as_secs_f64());
+        }
+        let name = stage(&s.label);
+        match totals.iter_mut().find(|t| t.0 == name) {
+            Some(t) => t.1 += best,
+            None => totals.push((name, best)),
+        }
+        if s.label.starts_with("resnet.") && s.kernel.starts_with("conv2d") {
+            conv_secs += best;
+        }
+    }
+    println!(
+        "camera encoder, one agent (4 cameras, {} x {}), ms per stage:",
+        w.image.0, w.image.1
+    );
+    let sum: f64 = totals.iter().map(|t| t.1).sum();
+    for (name, secs) in &totals {
+        println!("{name:<32} {:>10.1}", secs * 1e3);
+    }
+    println!("{:<32} {:>10.1}", "total", sum * 1e3);
+    let flops = 2.0 * w.resnet.conv_macs(cams, w.image) as f64;
+    println!(
+        "ResNet convs: {:.1} GFLOP in {:.0} ms, {:.1} GFLOP/s",
+        flops / 1e9,
+        conv_secs * 1e3,
+        flops / conv_secs / 1e9
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let json = args
@@ -98,6 +187,10 @@ fn main() {
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();
     let three = with_agents(&base, 3);
+    if args.iter().any(|a| a == "--encoder") {
+        encoder_stages(&ctx, &weights, rounds);
+        return;
+    }
     if args.iter().any(|a| a == "--cold") {
         let built = t.elapsed().as_secs_f64();
         let t = Instant::now();

@@ -396,6 +396,51 @@ impl Engine {
         })
     }
 
+    /// The camera encoder alone: each agent of `cameras` to its BEV map, [N, C, H, W] (N at most
+    /// the model's slots), in one submission. A vehicle encodes its own cameras and sends the
+    /// map; the ego fuses the maps it receives with its own through [`Engine::run`] on a
+    /// features scene.
+    pub fn encode(&mut self, cameras: &crate::scene::Cameras) -> Result<Vec<f32>> {
+        let weights = self.encoder_weights.as_ref().ok_or_else(|| {
+            Error::Scene("the model has no camera encoder (no encoder.* / fax.* tensors)".into())
+        })?;
+        cameras.check()?;
+        let [n, m, h, w] = cameras.shape;
+        let slots = self.config.slots();
+        if n == 0 || n > slots {
+            return Err(Error::Scene(format!(
+                "{n} agents' cameras: one call encodes 1 to {slots} (the model's slots)"
+            )));
+        }
+        if self
+            .encoder
+            .as_ref()
+            .is_none_or(|e| e.cams != m || e.source != (h, w))
+        {
+            self.encoder = None;
+            self.encoder = Some(EncoderGpu::new(&self.ctx, weights, m, (h, w), slots)?);
+        }
+        let gpu = self.encoder.as_ref().expect("built above");
+        for agent in 0..n {
+            gpu.write(&self.ctx, weights, cameras, agent, agent)?;
+        }
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        gpu.record(&mut encoder, n, &self.raw, 0);
+        let mut plan = ReadPlan::new();
+        let maps = plan.add(&self.raw);
+        let mut out = plan
+            .submit(&self.ctx, "encoding", encoder, &self.readback)?
+            .f32(maps);
+        out.truncate(n * (gpu.map_bytes() / 4) as usize);
+        if let Some(i) = out.iter().position(|v| !v.is_finite()) {
+            return Err(Error::Gpu {
+                what: "encoding".into(),
+                reason: format!("the BEV maps hold a non-finite value at index {i}"),
+            });
+        }
+        Ok(out)
+    }
+
     /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and
     /// `mask` [L, H, W] (1 where a slot's cell is real). Returns F_c [C, H, W].
     pub fn fuse(&mut self, features: &[f32], mask: &[f32]) -> Result<Vec<f32>> {

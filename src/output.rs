@@ -72,6 +72,10 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
     if let Some(v) = &frame.roi_mask {
         t.push(("roi_mask".into(), Dtype::F32, vec![l, h, w], f32_bytes(v)));
     }
+    if let Some(v) = &frame.bev {
+        let n = v.len() / (c * h * w);
+        t.push(("bev".into(), Dtype::F32, vec![n, c, h, w], f32_bytes(v)));
+    }
     if let (Some(v), true) = (&frame.f_c, frame.warped.is_some()) {
         t.push(("f_c".into(), Dtype::F32, vec![c, h, w], f32_bytes(v)));
     }

@@ -82,7 +82,37 @@ fn draw_panel(img: &mut Image, x0: usize, size: usize, scale: usize, cells: &[[u
     }
 }
 
-/// The segmentation picture: prediction, then ground truth when the scene has it.
+/// The ego's camera images in a 2-column grid filling a `side` x `side` panel (nearest sampling,
+/// aspect kept), for camera scenes.
+fn draw_cameras(img: &mut Image, x0: usize, side: usize, scene: &Scene) {
+    let Some(c) = &scene.cameras else { return };
+    let [_, m, h, w] = c.shape;
+    let cols = 2.min(m).max(1);
+    let rows = m.div_ceil(cols);
+    let cell = (side / cols).min(side / rows);
+    let scale = (h.max(w) as f64 / cell as f64).max(1e-9);
+    for k in 0..m {
+        let (cx, cy) = (x0 + (k % cols) * cell, (k / cols) * cell);
+        let (th, tw) = ((h as f64 / scale) as usize, (w as f64 / scale) as usize);
+        for y in 0..th.saturating_sub(2) {
+            for x in 0..tw.saturating_sub(2) {
+                let (sy, sx) = (
+                    ((y as f64 * scale) as usize).min(h - 1),
+                    ((x as f64 * scale) as usize).min(w - 1),
+                );
+                let i = ((k * h + sy) * w + sx) * 3;
+                img.put(
+                    cx + x,
+                    cy + y,
+                    [c.images[i], c.images[i + 1], c.images[i + 2]],
+                );
+            }
+        }
+    }
+}
+
+/// The segmentation picture: the ego's camera images for a camera scene, the prediction, then
+/// the ground truth when the scene has it.
 pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
     let head = |name: &str| {
         frame
@@ -111,9 +141,11 @@ pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
         panels.push(colours(size, gt_d, gt_s));
     }
     let side = size * scale;
-    let mut img = Image::new(panels.len() * (side + 8) - 8, side, GAP);
+    let first = usize::from(scene.cameras.is_some());
+    let mut img = Image::new((first + panels.len()) * (side + 8) - 8, side, GAP);
+    draw_cameras(&mut img, 0, side, scene);
     for (i, p) in panels.iter().enumerate() {
-        draw_panel(&mut img, i * (side + 8), size, scale, p);
+        draw_panel(&mut img, (first + i) * (side + 8), size, scale, p);
     }
     img.png()
 }

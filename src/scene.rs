@@ -49,7 +49,7 @@ pub const MAX_IMAGE_SIDE: usize = 8192;
 
 impl Cameras {
     /// Shapes agree, intrinsics finite and invertible, extrinsics rigid motions.
-    fn check(&self) -> Result<()> {
+    pub fn check(&self) -> Result<()> {
         let [n, m, h, w] = self.shape;
         if m == 0 || h == 0 || w == 0 || h > MAX_IMAGE_SIDE || w > MAX_IMAGE_SIDE {
             return Err(bad(format!(

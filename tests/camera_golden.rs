@@ -20,12 +20,35 @@ fn relative(got: &[f32], want: &[f32]) -> f64 {
 
 fn check_case(engine: &mut Engine, case: &str, tol: f64) {
     let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+    check_scene(engine, &scene, case, tol);
+}
+
+/// The first `n` agents of a camera scene.
+fn first_agents(scene: &Scene, n: usize) -> Scene {
+    use cobevmoe::scene::Cameras;
+    use cobevmoe::Placement;
+    let c = scene.cameras.as_ref().unwrap();
+    let [_, m, h, w] = c.shape;
+    let cameras = Cameras {
+        images: c.images[..n * m * h * w * 3].to_vec(),
+        shape: [n, m, h, w],
+        intrinsics: c.intrinsics[..n * m].to_vec(),
+        extrinsics: c.extrinsics[..n * m].to_vec(),
+    };
+    let placement = match &scene.placement {
+        Placement::Poses(p) => Placement::Poses(p[..n].to_vec()),
+        Placement::Transforms(t) => Placement::Transforms(t[..n].to_vec()),
+    };
+    Scene::from_cameras(cameras, placement).unwrap()
+}
+
+fn check_scene(engine: &mut Engine, scene: &Scene, case: &str, tol: f64) {
     let options = RunOptions {
         dump: true,
         probabilities: true,
         ..Default::default()
     };
-    let frame = engine.run(&scene, options).unwrap();
+    let frame = engine.run(scene, options).unwrap();
     let e = expected(case);
     let bev = relative(
         frame.bev.as_ref().expect("a camera frame dumps its maps"),
@@ -71,4 +94,41 @@ fn images_of_another_size_are_resized_as_the_reference_does() {
     let weights = common::tiny_camera_weights();
     let mut engine = Engine::new(ctx(), &weights).unwrap();
     check_case(&mut engine, "tiny_camera_resized", 1e-4);
+}
+
+#[test]
+fn encode_gives_each_agent_its_map_as_the_reference() {
+    let weights = common::tiny_camera_weights();
+    let mut engine = Engine::new(ctx(), &weights).unwrap();
+    let case = "tiny_camera_agents_3";
+    let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
+    let maps = engine.encode(scene.cameras.as_ref().unwrap()).unwrap();
+    let rel = relative(&maps, &tensor_f32(&expected(case), "bev"));
+    assert!(rel <= 1e-4, "encode: bev relative difference {rel:e}");
+    // The maps are the agents' own: a features scene of them fuses as the camera scene does.
+    let [n, _, _, _] = scene.cameras.as_ref().unwrap().shape;
+    let c = engine.config().channels();
+    let (h, w) = (engine.config().height(), engine.config().width());
+    let features = Scene::new(maps, [n, c, h, w], scene.placement.clone()).unwrap();
+    let from_maps = engine.run(&features, RunOptions::default()).unwrap();
+    let from_cameras = engine.run(&scene, RunOptions::default()).unwrap();
+    assert!(relative(&from_maps.fused, &from_cameras.fused) <= 1e-6);
+}
+
+/// The default model at its full configuration (four 512 x 512 cameras per agent, seeded
+/// weights converted by tools/convert.py) on the first 1 to 3 agents of the sample camera
+/// scene: the acceptance cases of the camera track. About 6 s of encoder per agent on the
+/// software adapter.
+#[test]
+fn full_size_camera_scenes_match_pytorch() {
+    let mut engine = Engine::load(ctx(), cobevmoe::DEFAULT_MODEL).unwrap();
+    let sample = Scene::open(common::repo("samples/three_cars_cameras.scene.bin")).unwrap();
+    for n in 1..=3 {
+        check_scene(
+            &mut engine,
+            &first_agents(&sample, n),
+            &format!("full_camera_agents_{n}"),
+            1e-4,
+        );
+    }
 }

@@ -116,6 +116,9 @@ def main():
     ap.add_argument("--device", default="cpu", help="cpu, or cuda for PyTorch CUDA eager beside a GPU run")
     ap.add_argument("--engine", help="the engine bench's JSON, for the ratio table")
     ap.add_argument("--json", help="also write this run's medians here")
+    ap.add_argument("--encoder", action="store_true",
+                    help="the camera encoder alone, per stage, one agent of 4 cameras at the model's size "
+                         "(beside `cargo bench --bench engine -- --encoder`)")
     ap.add_argument("--compare", nargs=2, metavar=("ENGINE_GLOB", "TORCH_GLOB"),
                     help="no run: the table of interleaved rounds already written (see tools/bench.sh)")
     a = ap.parse_args()
@@ -125,6 +128,9 @@ def main():
     torch.set_num_threads(a.threads)
     device = torch.device(a.device)
     model, _ = load_model(a.weights)
+    if a.encoder:
+        encoder_stages(model, a.reps)
+        return
     model = model.to(device)
     results = {}
     for agents in (1, 3, 5):
@@ -148,6 +154,54 @@ def main():
         with open(a.json, "w") as f:
             json.dump({"torch": torch.__version__, "threads": a.threads, "where": where,
                        "frames": {str(k): v for k, v in results.items()}}, f, indent=1)
+
+
+def encoder_stages(model, reps):
+    """The reference encoder (ResNet34 and FAX, float32 eager) on one agent's 4 random cameras,
+    each stage timed alone on its own input (fastest of `reps`), named as the engine's bench
+    names them."""
+    enc, fax = model.encoder, model.fax
+    cfg = enc.cfg
+    h, w = cfg["image_height"], cfg["image_width"]
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(4, 3, h, w, generator=gen)
+    eye = torch.eye(4).expand(1, 4, 4, 4).clone()
+    k = torch.tensor([[300.0, 0, w / 2], [0, 300.0, h / 2], [0, 0, 1]]).expand(1, 4, 3, 3)
+    times = {}
+
+    def timed(name, fn, *args):
+        best = float("inf")
+        with torch.no_grad():
+            for _ in range(reps):
+                t = time.perf_counter()
+                out = fn(*args)
+                best = min(best, time.perf_counter() - t)
+        times[name] = times.get(name, 0.0) + best * 1e3
+        return out
+
+    r = enc.encoder
+    y = timed("resnet.conv1", lambda t: torch.relu(r.bn1(r.conv1(t))), x)
+    y = timed("resnet.maxpool", lambda t: torch.nn.functional.max_pool2d(t, 3, 2, 1), y)
+    levels = []
+    for i in range(1, 5):
+        y = timed(f"resnet.layer{i}", getattr(r, f"layer{i}"), y)
+        levels.append(y)
+    feats = [levels[i] for i in cfg["id_pick"]]
+    i_inv = torch.linalg.inv(k)
+    bev = fax.bev_embedding.learned_features[None]
+    for i, cv in enumerate(fax.cross_views):
+        world = getattr(fax.bev_embedding, f"grid{i}").to(torch.float32)
+        f = feats[i][None]
+        bev = timed(f"fax.{i}.cross_view", lambda b: cv(b, world, f, i_inv, eye), bev)
+        bev = timed(f"fax.{i}.bottlenecks", fax.layers[i], bev)
+        if i < len(fax.downsample_layers):
+            bev = timed(f"fax.{i}.downsample", fax.downsample_layers[i], bev)
+    timed("fax.self_attn", fax.self_attn, bev)
+    print(f"PyTorch {torch.__version__} eager, float32, {torch.get_num_threads()} threads; "
+          f"one agent's 4 cameras at {h} x {w}, ms per stage (fastest of {reps}):")
+    for name, ms in times.items():
+        print(f"{name:<32} {ms:>10.1f}")
+    print(f"{'total':<32} {sum(times.values()):>10.1f}")
 
 
 # "comoe" is CoMoE and FusionModule together (every expert of the L slots is computed, as the

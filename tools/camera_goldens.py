@@ -9,6 +9,11 @@
   tiny_camera_agents_<n>.expected.safetensors   the reference's BEV maps, every stage of the
                                           encoder for the first agent, and the frame's outputs
   tiny_camera_resized.scene.bin / .expected      images not at the model's size
+  full_camera_agents_<n>.expected.safetensors    the default model at its full configuration
+                                          (four 512 x 512 images per agent) on the first n
+                                          agents (1 to 3) of the sample camera scene
+  samples/three_cars_cameras.scene.bin    the sample camera scene of the README, also the
+                                          full-size goldens' input (one 9 MB file, not three)
 
 Run from the repository root:  tools/.venv/bin/python tools/camera_goldens.py
 (tools/regenerate.py runs it too.)
@@ -21,7 +26,8 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from reference.config import TINY_CAMERA  # noqa: E402
+from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, TINY_CAMERA  # noqa: E402
+from reference.model import CoBEVMoE  # noqa: E402
 from reference.weights import save_model, seeded_model  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
@@ -76,11 +82,15 @@ def poses(n):
     return torch.tensor(out, dtype=torch.float64)
 
 
-def write_case(model, name, n, size, gen, stages):
+def write_case(model, name, n, size, gen, stages, inputs=None, scene_path=None):
+    """The scene (unless `scene_path` is None with `inputs` given: the scene is written
+    elsewhere) and the reference's tensors for it. `inputs`: (images, intrinsics, extrinsics,
+    poses) to take the first n agents of, instead of drawing new ones."""
     m = 4
-    imgs = images(n, m, *size, gen)
-    k, e = cameras(n, m, *size, gen)
-    p = poses(n)
+    if inputs is None:
+        imgs, (k, e), p = images(n, m, *size, gen), cameras(n, m, *size, gen), poses(n)
+    else:
+        imgs, k, e, p = (t[:n] for t in inputs)
     trace = {}
     with torch.no_grad():
         out = model(images=imgs, intrinsics=k, extrinsics=e, poses=p, trace=trace)
@@ -95,12 +105,28 @@ def write_case(model, name, n, size, gen, stages):
             first = v[:m] if key in ("input",) or key.startswith("resnet.") or v.shape[0] == n * m else v[:1]
             t[f"trace.{key}"] = first.to(torch.float32).contiguous()
     t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
-    save_scene(os.path.join(GOLDEN, f"{name}.scene.bin"), images=imgs, intrinsics=k, extrinsics=e, poses=p)
+    if inputs is None:
+        save_scene(os.path.join(GOLDEN, f"{name}.scene.bin"), images=imgs, intrinsics=k, extrinsics=e, poses=p)
     write_safetensors(os.path.join(GOLDEN, f"{name}.expected.safetensors"), t,
                       {"dropped": json.dumps(out["dropped"])})
     bev = out["bev"]
     print(f"{name}: bev {tuple(bev.shape)} |max| {float(bev.abs().max()):.3f} std {float(bev.std()):.3f}, "
           f"gate {[round(v, 4) for v in out['gate'].tolist()]}")
+
+
+def default_model():
+    """The reference model holding exactly the default model file's weights, in f64."""
+    cfg = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
+    with open(DEFAULT_MODEL, "rb") as f:
+        header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+    if json.loads(header["__metadata__"]["config"]) != cfg:
+        raise SystemExit("the default model's config is not the full camera configuration")
+    model = CoBEVMoE(cfg).double().eval()
+    state = {k: v.to(torch.float64) for k, v in load_file(DEFAULT_MODEL).items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not k.endswith("num_batches_tracked") for k in missing):
+        raise SystemExit(f"the default model's tensors do not fit: missing {missing}, unexpected {unexpected}")
+    return model
 
 
 def main():
@@ -127,6 +153,15 @@ def main():
     for n in (1, 2, 3):
         write_case(model, f"tiny_camera_agents_{n}", n, size, gen, stages=(n == 1))
     write_case(model, "tiny_camera_resized", 2, (48, 80), gen, stages=False)
+    full = default_model()
+    size = (ENCODER_OPV2V["image_height"], ENCODER_OPV2V["image_width"])
+    gen = torch.Generator().manual_seed(33)
+    inputs = (images(3, 4, *size, gen), *cameras(3, 4, *size, gen), poses(3))
+    os.makedirs(os.path.join(ROOT, "samples"), exist_ok=True)
+    save_scene(os.path.join(ROOT, "samples", "three_cars_cameras.scene.bin"), images=inputs[0],
+               intrinsics=inputs[1], extrinsics=inputs[2], poses=inputs[3])
+    for n in (1, 2, 3):
+        write_case(full, f"full_camera_agents_{n}", n, size, gen, stages=False, inputs=inputs)
 
 
 if __name__ == "__main__":

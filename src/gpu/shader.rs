@@ -109,6 +109,7 @@ impl ShaderSource {
     pub const PIXEL_UNSHUFFLE: ShaderSource = shader!("pixel_unshuffle");
     pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
     pub const CROSS_ATTENTION: ShaderSource = shader!("cross_attention");
+    pub const CROSS_ATTENTION_SUBGROUP: ShaderSource = shader!("cross_attention_subgroup");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

@@ -175,6 +175,12 @@ impl FaxConfig {
         if let Some((name, len)) = per_level.iter().find(|(_, len)| *len < n) {
             return bad(format!("fax.{name} has {len} entries for {n} levels"));
         }
+        if !self.cross_view.skip {
+            return bad(
+                "fax.cross_view.skip false is not supported (the released models keep the skips)"
+                    .into(),
+            );
+        }
         let d = self.dim[0];
         if d == 0 || !d.is_multiple_of(16) || self.dim.iter().any(|&x| x != d) {
             return bad(format!(

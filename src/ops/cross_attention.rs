@@ -119,6 +119,33 @@ pub fn cross_attention(
         _pad0: 0,
         _pad1: 0,
     };
+    let dh4 = s.dim_head / 4;
+    if let Some(sg) = ctx
+        .fast_subgroup_size()
+        .filter(|&sg| dh4 <= sg as usize && matches!(s.q_cams, 1 | 2 | 4))
+    {
+        // QPL = 4 query rows a lane: 4 / q_cams cells with all their cameras.
+        let cells_per_group = sg as usize * 4 / s.q_cams;
+        let per_window = s.q_win.0 * s.q_win.1;
+        let windows = (s.bev.0 / s.q_win.0) * (s.bev.1 / s.q_win.1);
+        return Step::build(
+            ctx,
+            label,
+            &ShaderSource::CROSS_ATTENTION_SUBGROUP,
+            &Defines::new()
+                .set("SG", sg)
+                .set("DH4", dh4)
+                .set("QC", s.q_cams)
+                .set("CPL", 4 / s.q_cams),
+            &params,
+            &[("q", q), ("k", k), ("v", v), ("out", out)],
+            [
+                per_window.div_ceil(cells_per_group) as u32,
+                s.heads as u32,
+                (s.agents * windows) as u32,
+            ],
+        );
+    }
     Step::build(
         ctx,
         label,

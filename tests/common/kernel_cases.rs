@@ -1398,6 +1398,7 @@ pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
     let mut r = rng(125);
     for (q_cams, bev, q_win, feat, k_win, grid) in [
         (3, (8, 12), (4, 4), (6, 9), (3, 3), false),
+        (4, (8, 12), (4, 4), (6, 9), (3, 3), false),
         (1, (8, 12), (4, 4), (6, 9), (3, 3), true),
         (2, (8, 12), (2, 6), (8, 4), (2, 2), true),
         (1, (8, 12), (2, 6), (8, 4), (2, 2), false),

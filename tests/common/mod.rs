@@ -359,8 +359,13 @@ pub fn agent_mask(rng: &mut SmallRng, slots: usize, hw: usize, real: usize) -> V
 /// ResNet34 put back (tools/camera_goldens.py borrows it: ResNet's weights do not depend on
 /// the image size, and its 87 MB of f32 would not be a small golden).
 pub fn tiny_camera_weights() -> cobevmoe::model::Weights {
-    let (mut tensors, meta) = read_tensors(&std::fs::read(golden("tiny_camera.safetensors")).unwrap());
+    let (mut tensors, meta) =
+        read_tensors(&std::fs::read(golden("tiny_camera.safetensors")).unwrap());
     let (default, _) = read_tensors(&std::fs::read(repo(cobevmoe::DEFAULT_MODEL)).unwrap());
-    tensors.extend(default.into_iter().filter(|t| t.0.starts_with("encoder.encoder.")));
+    tensors.extend(
+        default
+            .into_iter()
+            .filter(|t| t.0.starts_with("encoder.encoder.")),
+    );
     cobevmoe::model::Weights::from_bytes(&write_tensors(tensors, &meta)).unwrap()
 }

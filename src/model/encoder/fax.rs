@@ -622,11 +622,6 @@ impl FaxGpu {
                 )?);
                 // Mean over cameras before the projection (it is affine: the same values), then
                 // the skip, already in z (the BEV map, then the window stage's output).
-                if !cfg.cross_view.skip {
-                    return Err(Error::Config(
-                        "fax.cross_view.skip false is not supported".into(),
-                    ));
-                }
                 s.push(linear(
                     format!("{tag}.proj"),
                     &at.proj,

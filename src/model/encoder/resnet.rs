@@ -195,6 +195,22 @@ impl ResnetWeights {
         })
     }
 
+    /// Multiply-adds of every conv for `images` of `hw` (benchmarks' FLOP counts: twice this).
+    pub fn conv_macs(&self, images: usize, hw: (usize, usize)) -> usize {
+        let mut macs = self.stem.shape(images, hw).macs();
+        let stem_hw = self.stem.shape(images, hw).out_size();
+        let mut size = pool_out_size(stem_hw, 3, 2, 1);
+        for block in self.layers.iter().flatten() {
+            let out = block.conv1.shape(images, size).out_size();
+            macs += block.conv1.shape(images, size).macs() + block.conv2.shape(images, out).macs();
+            if let Some(d) = &block.downsample {
+                macs += d.shape(images, size).macs();
+            }
+            size = out;
+        }
+        macs
+    }
+
     /// Each layer's output size for images of `hw`: 1/4 (layer1) to 1/32 (layer4).
     pub fn layer_sizes(hw: (usize, usize)) -> Vec<(usize, usize)> {
         let stem = (hw.0.div_ceil(2), hw.1.div_ceil(2));

@@ -1,0 +1,184 @@
+// FAX's cross-view attention for adapters where subgroup shuffles are cheap and loads are not
+// (lavapipe). Same contract as cross_attention.wgsl.
+//
+// A workgroup is one subgroup: QPL query rows per lane, all of one (agent, window, head), so
+// every lane walks the same keys (every camera's keys of the paired window or grid cell); each
+// key's k and v are loaded once per subgroup, lane d loading vec4 d (d < DH4 <= SG), and taken
+// by every lane with subgroupShuffle. A lane's QPL rows are QPL / QC BEV cells times the QC
+// query cameras of each (QC = q_cams: 1, 2 or 4), so the mean over cameras stays in the lane.
+// Keys go KR at a time: their scores first, then one rescale of the running sums.
+
+const SG: u32 = {{SG}}u;
+const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
+const QPL: u32 = 4u;
+const QC: u32 = {{QC}}u; // query cameras per cell
+const CPL: u32 = QPL / QC; // cells per lane
+const KR: u32 = 8u;
+
+struct Params {
+    agents: u32,
+    q_cams: u32,
+    k_cams: u32,
+    heads: u32,
+    bev_height: u32,
+    bev_width: u32,
+    q_win_h: u32,
+    q_win_w: u32,
+    feat_height: u32,
+    feat_width: u32,
+    k_win_h: u32,
+    k_win_w: u32,
+    grid: u32,
+    scale: f32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let cells = p.bev_height * p.bev_width;
+    let windows_w = p.bev_width / p.q_win_w;
+    let windows = (p.bev_height / p.q_win_h) * windows_w;
+    let window = wg.z % windows;
+    let agent = wg.z / windows;
+    let head = wg.y;
+    let per_window = p.q_win_h * p.q_win_w;
+    let row4 = p.heads * DH4;
+    let piece = lane % DH4;
+
+    // This lane's cells (clamped copies past the window's end are computed, not stored).
+    var cell: array<u32, CPL>;
+    var live: array<bool, CPL>;
+    //#unroll J {{CPL}}
+    {
+        let c = wg.x * SG * CPL + lane * CPL + $Ju;
+        live[$J] = c < per_window;
+        let cw = min(c, per_window - 1u);
+        let y = (window / windows_w) * p.q_win_h + cw / p.q_win_w;
+        let x = (window % windows_w) * p.q_win_w + cw % p.q_win_w;
+        cell[$J] = y * p.bev_width + x;
+    }
+    //#end
+    // Query t: cell t / QC, camera t % QC.
+    var qv: array<array<vec4<f32>, DH4>, QPL>;
+    //#unroll T 4
+    {
+        let base = ((agent * QC + $Tu % QC) * cells + cell[$Tu / QC]) * row4 + head * DH4;
+        //#unroll D {{DH4}}
+        qv[$T][$D] = q[base + $Du] * p.scale;
+        //#end
+    }
+    //#end
+
+    // The paired key window (or grid cell).
+    let kwin_w = p.feat_width / p.k_win_w;
+    let kx = window / kwin_w;
+    let ky = window % kwin_w;
+    let steps_h = p.feat_height / p.k_win_h;
+    let per_cam = p.k_win_h * p.k_win_w;
+    let total = p.k_cams * per_cam;
+    let feat_area = p.feat_height * p.feat_width;
+
+    var run_max: array<f32, QPL>;
+    var run_sum: array<f32, QPL>;
+    var acc: array<array<vec4<f32>, DH4>, QPL>;
+    //#unroll T 4
+    run_max[$T] = -3.0e38;
+    //#end
+    for (var k0 = 0u; k0 < total; k0 += KR) {
+        var rows: array<u32, KR>;
+        var ok: array<bool, KR>;
+        //#unroll K 8
+        {
+            let key = min(k0 + $Ku, total - 1u);
+            ok[$K] = k0 + $Ku < total;
+            let cam = key / per_cam;
+            let i = (key % per_cam) / p.k_win_w;
+            let j = key % p.k_win_w;
+            let r = select(kx * p.k_win_h + i, i * steps_h + kx, p.grid != 0u);
+            let col = select(ky * p.k_win_w + j, j * kwin_w + ky, p.grid != 0u);
+            rows[$K] = ((agent * p.k_cams + cam) * feat_area + r * p.feat_width + col) * row4 + head * DH4;
+        }
+        //#end
+        var s: array<array<f32, KR>, QPL>;
+        //#unroll K 8
+        {
+            let kpiece = k[rows[$K] + piece];
+            var kd: array<vec4<f32>, DH4>;
+            //#unroll D {{DH4}}
+            kd[$D] = subgroupShuffle(kpiece, $Du);
+            //#end
+            //#unroll T 4
+            {
+                var e = 0.0;
+                //#unroll D {{DH4}}
+                e += dot(qv[$T][$D], kd[$D]);
+                //#end
+                s[$T][$K] = select(-3.0e38, e, ok[$K]);
+            }
+            //#end
+        }
+        //#end
+        var wt: array<array<f32, KR>, QPL>;
+        //#unroll T 4
+        {
+            var m = run_max[$T];
+            //#unroll K 8
+            m = max(m, s[$T][$K]);
+            //#end
+            let correction = exp(run_max[$T] - m);
+            var sum = run_sum[$T] * correction;
+            //#unroll K 8
+            wt[$T][$K] = select(0.0, exp(s[$T][$K] - m), ok[$K]);
+            sum += wt[$T][$K];
+            //#end
+            run_sum[$T] = sum;
+            run_max[$T] = m;
+            //#unroll D {{DH4}}
+            acc[$T][$D] *= correction;
+            //#end
+        }
+        //#end
+        var vp: array<vec4<f32>, KR>;
+        //#unroll K 8
+        vp[$K] = v[rows[$K] + piece];
+        //#end
+        //#unroll D {{DH4}}
+        {
+            var vd: array<vec4<f32>, KR>;
+            //#unroll K 8
+            vd[$K] = subgroupShuffle(vp[$K], $Du);
+            //#end
+            //#unroll T 4
+            {
+                var a = acc[$T][$D];
+                //#unroll K 8
+                a += wt[$T][$K] * vd[$K];
+                //#end
+                acc[$T][$D] = a;
+            }
+            //#end
+        }
+        //#end
+    }
+    //#unroll J {{CPL}}
+    if (live[$J]) {
+        let base = (agent * cells + cell[$J]) * row4 + head * DH4;
+        //#unroll D {{DH4}}
+        {
+            var total_v = vec4<f32>(0.0);
+            //#unroll C {{QC}}
+            total_v += acc[$Ju * QC + $Cu][$D] / run_sum[$Ju * QC + $Cu];
+            //#end
+            out[base + $Du] = total_v / f32(QC);
+        }
+        //#end
+    }
+    //#end
+}
