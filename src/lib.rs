@@ -30,3 +30,9 @@ pub const DEFAULT_MODEL: &str = concat!(
 
 /// The sample scene of the README, by absolute path (as [`DEFAULT_MODEL`]).
 pub const SAMPLE_SCENE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/samples/three_cars.scene.bin");
+
+/// The sample camera scene of the README (three cars, four 512 x 512 cameras each).
+pub const SAMPLE_CAMERA_SCENE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/samples/three_cars_cameras.scene.bin"
+);

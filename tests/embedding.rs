@@ -17,4 +17,14 @@ fn the_readme_example_runs_from_any_working_directory() {
     let frame = engine.run(&scene, RunOptions::default()).unwrap();
     assert_eq!(frame.kept, vec![0, 1, 2]);
     assert_eq!(frame.fused.len(), 128 * 32 * 32);
+
+    // The camera lines.
+    let cameras = Scene::open(cobevmoe::SAMPLE_CAMERA_SCENE).unwrap();
+    let cams = cameras.cameras.as_ref().expect("a camera scene");
+    let maps = engine.encode(cams).unwrap();
+    let c = engine.config();
+    let shape = [cams.shape[0], c.channels(), c.height(), c.width()];
+    let received = Scene::new(maps, shape, cameras.placement.clone()).unwrap();
+    let frame = engine.run(&received, RunOptions::default()).unwrap();
+    assert_eq!(frame.kept, vec![0, 1, 2]);
 }

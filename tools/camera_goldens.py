@@ -114,6 +114,23 @@ def write_case(model, name, n, size, gen, stages, inputs=None, scene_path=None):
           f"gate {[round(v, 4) for v in out['gate'].tolist()]}")
 
 
+def sharpen(model):
+    """Seeded weights whose attention is not near-uniform: with plain He-uniform weights every
+    FAX softmax is almost flat and the outputs hardly depend on the keys (so on the cameras'
+    geometry), which no golden could then check. Queries and keys x3 (scores x9), and the BEV
+    prior at 0.2 of its seeded scale so that each camera's positional embedding (unit length)
+    weighs in its queries. Deterministic; applied before the weights are saved."""
+    with torch.no_grad():
+        for name, mod in model.named_modules():
+            if name.startswith("fax.") and (name.endswith("to_q.1") or name.endswith("to_k.1")):
+                mod.weight.mul_(3.0)
+        qkv = model.fax.self_attn.to_qkv.weight
+        d = qkv.shape[1]
+        qkv[:2 * d].mul_(3.0)
+        model.fax.bev_embedding.learned_features.mul_(0.2)
+    return model
+
+
 def default_model():
     """The reference model holding exactly the default model file's weights, in f64."""
     cfg = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
@@ -132,7 +149,7 @@ def default_model():
 def main():
     torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
     os.makedirs(GOLDEN, exist_ok=True)
-    model = seeded_model(TINY_CAMERA, 31)
+    model = sharpen(seeded_model(TINY_CAMERA, 31))
     # The default model's ResNet34, as its file holds it (f16 values).
     resnet = {k: v.to(torch.float32) for k, v in load_file(DEFAULT_MODEL).items() if k.startswith(RESNET)}
     state = model.state_dict()

@@ -185,7 +185,7 @@ def full_model(path):
     is seeded as it always was (the full goldens' weights); the camera encoder has its own seed.
     Returns the reference model with exactly the file's (f16) weights, in f64."""
     fusion = seeded_model(FULL, 6)
-    model = seeded_model(FULL_CAMERA, 16)
+    model = camera_goldens.sharpen(seeded_model(FULL_CAMERA, 16))
     state = dict(model.state_dict())
     state.update({k: v for k, v in fusion.state_dict().items()})
     model.load_state_dict(state)
