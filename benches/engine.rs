@@ -110,6 +110,7 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
     };
     let mut totals: Vec<(String, f64)> = Vec::new();
     let mut conv_secs = 0.0f64;
+    let mut each: Vec<(String, f64)> = Vec::new();
     let steps: Vec<&Step> = resnet
         .schedule
         .steps
@@ -139,6 +140,7 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
             ctx.submit_and_wait("step", enc).unwrap();
             best = best.min(t.elapsed().as_secs_f64());
         }
+        each.push((s.label.clone(), best));
         let name = stage(&s.label);
         match totals.iter_mut().find(|t| t.0 == name) {
             Some(t) => t.1 += best,
@@ -157,6 +159,11 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
         println!("{name:<32} {:>10.1}", secs * 1e3);
     }
     println!("{:<32} {:>10.1}", "total", sum * 1e3);
+    each.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("the slowest dispatches outside ResNet:");
+    for (label, secs) in each.iter().filter(|e| !e.0.starts_with("resnet.")).take(12) {
+        println!("  {label:<40} {:>8.1}", secs * 1e3);
+    }
     let flops = 2.0 * w.resnet.conv_macs(cams, w.image) as f64;
     println!(
         "ResNet convs: {:.1} GFLOP in {:.0} ms, {:.1} GFLOP/s",

@@ -194,3 +194,46 @@ fn no_loader_warning_without_a_runtime_dir() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
 }
+
+/// A camera scene end to end: the report says the images were resized, `--dump` writes the
+/// encoder's maps, and the picture holds the ego's cameras beside the prediction.
+#[test]
+fn a_camera_scene_through_the_cli_with_its_maps_and_cameras() {
+    let out = temp_dir("camera");
+    let weights = temp_dir("camera-weights").with_extension("safetensors");
+    std::fs::write(&weights, common::tiny_camera_bytes()).unwrap();
+    let o = infer(&[
+        repo("tests/golden/tiny_camera_resized.scene.bin")
+            .to_str()
+            .unwrap(),
+        "--weights",
+        weights.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--png",
+        "--dump",
+    ]);
+    let log = text(&o);
+    assert!(o.status.success(), "{log}");
+    assert!(
+        log.contains("cameras: 4 images of 48 x 80 per agent, encoded for the 2 kept; resized to the model's 64 x 64"),
+        "{log}"
+    );
+    let bytes = std::fs::read(out.join("tiny_camera_resized.out.safetensors")).unwrap();
+    let got = SafeTensors::deserialize(&bytes).unwrap();
+    let bev = got.tensor("bev").unwrap();
+    assert_eq!(bev.shape(), [2, 32, 16, 16]);
+    let want = std::fs::read(repo(
+        "tests/golden/tiny_camera_resized.expected.safetensors",
+    ))
+    .unwrap();
+    let want: Vec<f32> = common::tensor_f32(&want, "bev");
+    let got: Vec<f32> = bytemuck::pod_collect_to_vec(bev.data());
+    common::assert_close("bev", &got, &want, 1e-4);
+    // The picture: the cameras' panel, then the prediction (no ground truth): two panels of
+    // 128 cells x 4 px, 8 px apart.
+    let png = std::fs::read(out.join("tiny_camera_resized.png")).unwrap();
+    let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
+    assert_eq!(width, 2 * 512 + 8, "camera panel beside the maps");
+    let _ = std::fs::remove_file(&weights);
+}

@@ -317,7 +317,16 @@ fn one_scene(
     let t = Instant::now();
     let frame = engine.run(&scene, options).map_err(engine_failure)?;
     let wall = ms(t);
-    report(&frame, &scene, wall);
+    report(
+        &frame,
+        &scene,
+        wall,
+        engine
+            .config()
+            .encoder
+            .as_ref()
+            .map(|e| (e.image_height, e.image_width)),
+    );
     if first_frame() && wall > 2000.0 {
         println!(
             "  (the first frame compiled the engine's kernels: the software adapter compiles each \
@@ -352,12 +361,26 @@ fn one_scene(
     Ok(())
 }
 
-fn report(frame: &Frame, scene: &Scene, wall: f64) {
+fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, usize)>) {
     println!(
         "  agents: {} in the scene, slots hold {:?}",
         scene.agents(),
         frame.kept
     );
+    if let Some(c) = &scene.cameras {
+        let [_, m, h, w] = c.shape;
+        let resized = match model_image {
+            Some(size) if size != (h, w) => format!(
+                "; resized to the model's {} x {} (fidelity is defined at the model's size)",
+                size.0, size.1
+            ),
+            _ => String::new(),
+        };
+        println!(
+            "  cameras: {m} images of {h} x {w} per agent, encoded for the {} kept{resized}",
+            frame.kept.len()
+        );
+    }
     for (i, why) in &frame.dropped {
         println!("  dropped agent {i}: {why}");
     }

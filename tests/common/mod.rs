@@ -359,6 +359,11 @@ pub fn agent_mask(rng: &mut SmallRng, slots: usize, hw: usize, real: usize) -> V
 /// ResNet34 put back (tools/camera_goldens.py borrows it: ResNet's weights do not depend on
 /// the image size, and its 87 MB of f32 would not be a small golden).
 pub fn tiny_camera_weights() -> cobevmoe::model::Weights {
+    cobevmoe::model::Weights::from_bytes(&tiny_camera_bytes()).unwrap()
+}
+
+/// [`tiny_camera_weights`] as a file's bytes.
+pub fn tiny_camera_bytes() -> Vec<u8> {
     let (mut tensors, meta) =
         read_tensors(&std::fs::read(golden("tiny_camera.safetensors")).unwrap());
     let (default, _) = read_tensors(&std::fs::read(repo(cobevmoe::DEFAULT_MODEL)).unwrap());
@@ -367,5 +372,5 @@ pub fn tiny_camera_weights() -> cobevmoe::model::Weights {
             .into_iter()
             .filter(|t| t.0.starts_with("encoder.encoder.")),
     );
-    cobevmoe::model::Weights::from_bytes(&write_tensors(tensors, &meta)).unwrap()
+    write_tensors(tensors, &meta)
 }
