@@ -23,7 +23,7 @@ const FLAG_TOKEN_MAJOR: u32 = 2u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> dirs: array<f32>;    // [g or 1, pixels, K]
-@group(0) @binding(2) var<storage, read> weights: array<f32>; // [dim, K]
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [dim], K padded to 4 with zeros
 @group(0) @binding(3) var<storage, read> bias: array<f32>;    // [dim]
 @group(0) @binding(4) var<storage, read> cam: array<f32>;     // [g, dim]
 @group(0) @binding(5) var<storage, read> base: array<f32>;    // [g / base_div, pixels, dim] (TOKEN_MAJOR)
@@ -45,17 +45,13 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     }
     var norm2 = 0.0;
     for (var c = 0u; c < p.dim; c++) {
-        let w = vec4<f32>(weights[c * p.inputs], weights[c * p.inputs + min(1u, p.inputs - 1u)],
-                          weights[c * p.inputs + min(2u, p.inputs - 1u)], weights[c * p.inputs + min(3u, p.inputs - 1u)]);
-        let e = dot(w, dir) + bias[c] - cam[g * p.dim + c];
+        let e = dot(weights[c], dir) + bias[c] - cam[g * p.dim + c];
         norm2 += e * e;
     }
     let inv = 1.0 / (sqrt(norm2) + 1e-7);
     let token = (p.flags & FLAG_TOKEN_MAJOR) != 0u;
     for (var c = 0u; c < p.dim; c++) {
-        let w = vec4<f32>(weights[c * p.inputs], weights[c * p.inputs + min(1u, p.inputs - 1u)],
-                          weights[c * p.inputs + min(2u, p.inputs - 1u)], weights[c * p.inputs + min(3u, p.inputs - 1u)]);
-        let e = (dot(w, dir) + bias[c] - cam[g * p.dim + c]) * inv;
+        let e = (dot(weights[c], dir) + bias[c] - cam[g * p.dim + c]) * inv;
         if (token) {
             out[(g * p.pixels + pix) * p.dim + c] = e + base[((g / p.base_div) * p.pixels + pix) * p.dim + c];
         } else {

@@ -167,7 +167,8 @@ crate::kernel_params! {
 }
 
 /// The normalised embedding `W dir + bias - cam[g]` of every (group, cell); see
-/// [`EmbedShape`]. `base` is bound always, read only token-major.
+/// [`EmbedShape`]. `weights` as [`embed_weights`] lays them out; `base` is bound always, read
+/// only token-major.
 #[allow(clippy::too_many_arguments)]
 pub fn camera_embed(
     ctx: &GpuContext,
@@ -223,7 +224,16 @@ pub fn camera_embed(
     )
 }
 
-/// CPU reference of [`camera_embed`], in f64.
+/// A 1x1 conv's weight [dim, K] as the kernel reads it: one vec4 per channel, K padded to 4.
+pub fn embed_weights(w: &[f32], dim: usize, inputs: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; dim * 4];
+    for c in 0..dim {
+        out[c * 4..c * 4 + inputs].copy_from_slice(&w[c * inputs..(c + 1) * inputs]);
+    }
+    out
+}
+
+/// CPU reference of [`camera_embed`] (`weights` [dim, K]), in f64.
 pub fn camera_embed_ref(
     shape: EmbedShape,
     dirs: &[f32],

@@ -1343,7 +1343,7 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
 /// The camera-relative embeddings: per-camera rays written channel-first, and a shared BEV grid
 /// written token-major onto a per-agent base (each agent's cameras share it).
 pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
-    use cobevmoe::ops::fax::{camera_embed, camera_embed_ref, EmbedShape};
+    use cobevmoe::ops::fax::{camera_embed, camera_embed_ref, embed_weights, EmbedShape};
     let mut r = rng(124);
     for shape in [
         EmbedShape {
@@ -1374,7 +1374,8 @@ pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
             1.0,
         );
         let n = shape.groups * shape.pixels * shape.dim;
-        let bufs = [&dirs, &w, &b, &cam, &base].map(|v| ctx.storage_from("in", v));
+        let laid = embed_weights(&w, shape.dim, shape.inputs);
+        let bufs = [&dirs, &laid, &b, &cam, &base].map(|v| ctx.storage_from("in", v));
         let bo = ctx.storage("o", (n * 4) as u64);
         let step = camera_embed(
             ctx, "embed", shape, &bufs[0], &bufs[1], &bufs[2], &bufs[3], &bufs[4], &bo,

@@ -17,7 +17,9 @@ use crate::model::{FaxConfig, Weights};
 use crate::ops::attention::{attention, AttentionShape, Partition};
 use crate::ops::conv2d::{conv2d, conv2d_weights, fold_batch_norm, Conv2dFlags, Conv2dShape};
 use crate::ops::cross_attention::{cross_attention, CrossShape};
-use crate::ops::fax::{batch_norm_affine, bn_relu, camera_embed, pixel_unshuffle, EmbedShape};
+use crate::ops::fax::{
+    batch_norm_affine, bn_relu, camera_embed, embed_weights, pixel_unshuffle, EmbedShape,
+};
 use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
 use crate::ops::layer_norm::layer_norm;
 use crate::ops::transpose::transpose;
@@ -403,7 +405,10 @@ impl FaxGpu {
                 &format!("{l}.img_embed"),
                 img,
                 &ray,
-                &up(&format!("{l}.img_embed.w"), &lw.img_embed),
+                &up(
+                    &format!("{l}.img_embed.w"),
+                    &embed_weights(&lw.img_embed, d, 4),
+                ),
                 &zeros_d,
                 &centre,
                 &zeros_d,
@@ -519,7 +524,7 @@ impl FaxGpu {
                         &format!("{l}.bev_embed"),
                         shape,
                         &grid,
-                        &up("w", bw_),
+                        &up("w", &embed_weights(bw_, d, 2)),
                         &up("b", bb),
                         &centre,
                         &z,
