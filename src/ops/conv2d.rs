@@ -79,7 +79,7 @@ crate::kernel_params! {
 }
 
 /// `out` [images, C_out, H_out, W_out] = conv of `x` [images, C_in, H, W] with `weights` in
-/// the layout of [`conv2d_weights`] and `bias` [C_out] (bound always, read with `flags.bias`).
+/// the layout of [`conv2d_weights`] and `bias` `[C_out]` (bound always, read with `flags.bias`).
 #[allow(clippy::too_many_arguments)]
 pub fn conv2d(
     ctx: &GpuContext,

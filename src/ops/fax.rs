@@ -14,7 +14,7 @@ crate::kernel_params! {
     }
 }
 
-/// `out` = ReLU(x * scale[c] + shift[c]) over channel-first maps [batch, C, area].
+/// `out = ReLU(x * scale[c] + shift[c])` over channel-first maps [batch, C, area].
 #[allow(clippy::too_many_arguments)]
 pub fn bn_relu(
     ctx: &GpuContext,

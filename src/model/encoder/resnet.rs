@@ -25,7 +25,7 @@ pub fn picked_levels(cfg: &crate::model::EncoderConfig) -> Vec<(usize, (usize, u
         .collect()
 }
 
-/// A conv with its BatchNorm folded in: weights in torch's [out, in, k, k], bias [out].
+/// A conv with its BatchNorm folded in: weights in torch's [out, in, k, k], bias `[out]`.
 #[derive(Clone, Debug)]
 pub struct ConvBn {
     pub in_channels: usize,
