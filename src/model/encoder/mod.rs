@@ -74,6 +74,19 @@ impl EncoderGpu {
     ) -> Result<Self> {
         let words = (cams * source.0 * source.1 * 3).div_ceil(4);
         let slot_bytes = (words * 4) as u64;
+        let limit = ctx
+            .limits
+            .max_buffer_size
+            .min(ctx.limits.max_storage_buffer_binding_size as u64);
+        if slot_bytes * capacity as u64 > limit {
+            return Err(Error::Scene(format!(
+                "{cams} camera images of {} x {} per agent need {} MiB for {capacity} agents; this adapter's buffers hold at most {} MiB",
+                source.0,
+                source.1,
+                (slot_bytes * capacity as u64) >> 20,
+                limit >> 20
+            )));
+        }
         let uploads = ctx.storage("encoder.uploads", slot_bytes * capacity as u64);
         let images = ctx.storage("encoder.images", slot_bytes);
         let resnet = ResnetGpu::new(ctx, &w.resnet, cams, w.image)?;
