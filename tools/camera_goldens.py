@@ -101,7 +101,12 @@ def write_case(model, name, n, size, gen, stages, inputs=None, scene_path=None):
         t[key] = out[key].contiguous()
     if stages:
         # The first agent's stages, for finding which one a difference starts in.
+        # (the per-level outputs only: the stages inside a level would triple the file)
+        keep = lambda key: key in ("input", "fax.self_attn") or key.startswith("resnet.") or \
+            key.split(".")[-1] in ("key", "value", "cross_view", "downsample")
         for key, v in trace.items():
+            if not keep(key):
+                continue
             first = v[:m] if key in ("input",) or key.startswith("resnet.") or v.shape[0] == n * m else v[:1]
             t[f"trace.{key}"] = first.to(torch.float32).contiguous()
     t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
