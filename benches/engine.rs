@@ -576,10 +576,14 @@ fn main() {
             zeros(cout),
             zeros(shape.out_len()),
         );
+        // ResNet's maps are channel-blocked; FAX's convs channel-first.
+        let blocked = name.starts_with("resnet");
         let flags = Conv2dFlags {
             bias: true,
             relu: true,
             add: false,
+            in_blocked: blocked,
+            out_blocked: blocked,
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
             conv2d(&ctx, "c", shape, flags, &x, &w, &b, &out).unwrap()

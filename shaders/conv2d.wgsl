@@ -19,7 +19,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let in_area = p.in_height * p.in_width;
     let top = i32((pixel / p.out_width) * p.stride) - i32(p.padding);
     let left = i32((pixel % p.out_width) * p.stride) - i32(p.padding);
-    let x0 = image * p.in_channels * in_area;
+    // (in units of x's elements: floats, or vec4s of four channels)
+    let x0 = image * select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
     var acc = vec4<f32>(0.0);
     for (var t = 0u; t < p.kernel * p.kernel; t++) {
         let r = top + i32(t / p.kernel);
@@ -28,9 +29,17 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             continue;
         }
         let src = x0 + u32(r) * p.in_width + u32(c);
+//#if {{IN_BLOCKED}}
+        for (var i = 0u; i < p.in_channels; i += 4u) {
+            let xv = x[src + (i / 4u) * in_area];
+            let w0 = (t * p.in_channels + i) * c4 + o4;
+            acc += xv.x * weights[w0] + xv.y * weights[w0 + c4] + xv.z * weights[w0 + 2u * c4] + xv.w * weights[w0 + 3u * c4];
+        }
+//#else
         for (var i = 0u; i < p.in_channels; i++) {
             acc += x[src + i * in_area] * weights[(t * p.in_channels + i) * c4 + o4];
         }
+//#endif
     }
     finish(acc, o4, pixel, image);
 }

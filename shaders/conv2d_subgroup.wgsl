@@ -33,7 +33,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let col0 = (wg.x * CG + lane_in) * COLS;
     let cl0 = min(col0, c4 - 1u);
     let cl1 = min(col0 + COLS - 1u, c4 - 1u);
-    let x0 = image * p.in_channels * in_area;
+    // (in units of x's elements: floats, or vec4s of four channels)
+    let x0 = image * select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
 
     // Where tap (0, 0) of this lane's share of the tile's pixels reads (pixels clamped into
     // the map: the copies past its end are computed and never stored).
@@ -66,8 +67,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var mine: array<vec4<f32>, PER_LANE>;
             //#unroll J {{PER_LANE}}
             if (inside[$J]) {
+//#if {{IN_BLOCKED}}
+                mine[$J] = x[src[$J] + (i / 4u) * in_area];
+//#else
                 let s = src[$J] + i * in_area;
                 mine[$J] = vec4<f32>(x[s], x[s + in_area], x[s + 2u * in_area], x[s + 3u * in_area]);
+//#endif
             }
             //#end
             let kr = (t * p.in_channels + i) * c4;

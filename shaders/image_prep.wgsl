@@ -1,5 +1,5 @@
 // Camera images to the encoder's input: u8 RGB [images, Hs, Ws, 3] (four bytes a word) to f32
-// [images, 4, H, W]: x / 255, then per channel (x - mean) / std; the fourth channel is zero
+// [images, 4, H, W] (or channel-blocked [images, 1, H, W, 4]): x / 255, then per channel (x - mean) / std; the fourth channel is zero
 // (the first conv takes input channels in fours). An image of another size than the model's is
 // resized bilinearly with half-pixel centres (torch's interpolate, align_corners=False) on the
 // way; at the model's size every sample lands on a pixel and the values pass unchanged.
@@ -21,7 +21,11 @@ struct Params {
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> src: array<u32>;
-@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+//#if {{BLOCKED}}
+@group(0) @binding(2) var<storage, read_write> out: array<vec4<f32>>; // [images, 1, H, W, 4]
+//#else
+@group(0) @binding(2) var<storage, read_write> out: array<f32>;       // [images, 4, H, W]
+//#endif
 
 fn byte_at(i: u32) -> f32 {
     return f32((src[i / 4u] >> (8u * (i % 4u))) & 255u);
@@ -53,6 +57,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let base = n * 4u * area + y * p.width + x;
     let mean = vec3<f32>(p.mean_r, p.mean_g, p.mean_b);
     let inv_std = vec3<f32>(p.inv_std_r, p.inv_std_g, p.inv_std_b);
+    var px = vec4<f32>(0.0);
     for (var c = 0u; c < 3u; c++) {
         let a = byte_at((row0 + u32(tx.x)) * 3u + c);
         let b = byte_at((row0 + u32(tx.y)) * 3u + c);
@@ -61,7 +66,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let top = a + (b - a) * tx.z;
         let bottom = d + (e - d) * tx.z;
         let v = (top + (bottom - top) * ty.z) / 255.0;
-        out[base + c * area] = (v - mean[c]) * inv_std[c];
+        px[c] = (v - mean[c]) * inv_std[c];
     }
+//#if {{BLOCKED}}
+    out[n * area + y * p.width + x] = px;
+//#else
+    out[base] = px.x;
+    out[base + area] = px.y;
+    out[base + 2u * area] = px.z;
     out[base + 3u * area] = 0.0;
+//#endif
 }

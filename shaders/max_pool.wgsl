@@ -1,6 +1,7 @@
 // Max-pooling, a square window of any size, stride and padding (padded cells never win, as in
 // torch's max_pool2d): out[n, c, y, x] = max over the window at (y*s - pad, x*s - pad).
-// One invocation per output cell; channels are planes of the batch.
+// One invocation per output cell; channels are planes of the batch, or (T = vec4<f32>) groups of
+// four channels of a channel-blocked map, pooled together.
 
 struct Params {
     planes: u32, // images x channels
@@ -14,8 +15,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> x: array<f32>;
-@group(0) @binding(2) var<storage, read_write> out: array<f32>;
+@group(0) @binding(1) var<storage, read> x: array<{{T}}>;
+@group(0) @binding(2) var<storage, read_write> out: array<{{T}}>;
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -28,7 +29,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let top = i32(((i % area) / p.out_width) * p.stride) - i32(p.padding);
     let left = i32((i % p.out_width) * p.stride) - i32(p.padding);
     let base = plane * p.in_height * p.in_width;
-    var m = -3.4028235e38;
+    var m = {{T}}(-3.4028235e38);
     for (var ky = 0u; ky < p.kernel; ky++) {
         let r = top + i32(ky);
         if (r < 0 || r >= i32(p.in_height)) {

@@ -6,6 +6,7 @@ mod common;
 
 use cobevmoe::gpu::Schedule;
 use cobevmoe::model::encoder::resnet::{ResnetGpu, ResnetWeights};
+use cobevmoe::ops::conv2d::{from_blocked, to_blocked};
 use cobevmoe::ops::image::{image_prep, pack_bytes};
 use cobevmoe::Scene;
 use common::{assert_close, ctx, expected, golden, rng, tensor_f32, uniform};
@@ -31,14 +32,22 @@ fn resnet34_matches_its_cpu_reference_layer_by_layer() {
         x[(n * 4 + 3) * area..(n * 4 + 4) * area].fill(0.0);
     }
     let gpu = ResnetGpu::new(&ctx, &resnet, images, hw).unwrap();
+    // The GPU side takes and gives channel-blocked maps.
+    let blocked = to_blocked(&x, images, 4, area);
     ctx.queue
-        .write_buffer(&gpu.input, 0, bytemuck::cast_slice(&x));
+        .write_buffer(&gpu.input, 0, bytemuck::cast_slice(&blocked));
     gpu.schedule.run(&ctx).unwrap();
     let want = resnet.reference(&x, images, hw);
     let sizes = ResnetWeights::layer_sizes(hw);
     for (k, ((buf, c, size), want)) in gpu.features.iter().zip(&want).enumerate() {
         assert_eq!(*size, sizes[resnet.id_pick[k]], "layer size");
-        let got = ctx.read_f32(buf, images * c * size.0 * size.1).unwrap();
+        let area = size.0 * size.1;
+        let got = from_blocked(
+            &ctx.read_f32(buf, images * c * area).unwrap(),
+            images,
+            *c,
+            area,
+        );
         let scale = largest(want);
         assert!(scale > 0.1, "a layer of non-trivial values ({scale})");
         assert_close(
@@ -61,12 +70,17 @@ fn image_preparation_and_resnet_match_the_pytorch_trace() {
     let gpu = ResnetGpu::new(&ctx, &resnet, m, (h, w)).unwrap();
     let src = ctx.storage_from("images", &pack_bytes(&cams.images[..m * h * w * 3]));
     let mut s = Schedule::new();
-    s.push(image_prep(&ctx, "prep", m, (h, w), (h, w), &src, &gpu.input).unwrap());
+    s.push(image_prep(&ctx, "prep", true, m, (h, w), (h, w), &src, &gpu.input).unwrap());
     s.run(&ctx).unwrap();
     gpu.schedule.run(&ctx).unwrap();
     let e = expected(case);
     // The prepared input: the reference's three channels, the kernel's zero fourth.
-    let input = ctx.read_f32(&gpu.input, m * 4 * h * w).unwrap();
+    let input = from_blocked(
+        &ctx.read_f32(&gpu.input, m * 4 * h * w).unwrap(),
+        m,
+        4,
+        h * w,
+    );
     let want = tensor_f32(&e, "trace.input");
     for n in 0..m {
         let got = &input[n * 4 * h * w..(n * 4 + 3) * h * w];
@@ -80,7 +94,8 @@ fn image_preparation_and_resnet_match_the_pytorch_trace() {
     for (k, (buf, c, size)) in gpu.features.iter().enumerate() {
         let name = format!("trace.resnet.layer{}", resnet.id_pick[k] + 1);
         let want = tensor_f32(&e, &name);
-        let got = ctx.read_f32(buf, m * c * size.0 * size.1).unwrap();
+        let area = size.0 * size.1;
+        let got = from_blocked(&ctx.read_f32(buf, m * c * area).unwrap(), m, *c, area);
         assert_close(&name, &got, &want, 1e-5 * largest(&want));
     }
 }

@@ -205,6 +205,7 @@ impl Defines {
         for (k, v) in &self.0 {
             text = text.replace(&format!("{{{{{k}}}}}"), v);
         }
+        let text = conditional(&text).map_err(|e| format!("shader '{}': {e}", source.name))?;
         let text = unroll(&text).map_err(|e| format!("shader '{}': {e}", source.name))?;
         if let Some(pos) = text.find("{{") {
             let end = text[pos..].find("}}").map_or(text.len(), |e| pos + e + 2);
@@ -216,6 +217,41 @@ impl Defines {
         }
         Ok(text)
     }
+}
+
+/// Keep or drop `//#if true|false` ... `//#else` ... `//#endif` blocks (the condition is a define,
+/// `//#if {{NAME}}`): for variants whose code would not type-check in the other variant (a
+/// binding that holds vec4s in one and scalars in the other). Blocks nest.
+fn conditional(text: &str) -> Result<String, String> {
+    if !text.contains("//#if ") {
+        return Ok(text.to_string());
+    }
+    let mut out = String::with_capacity(text.len());
+    // One entry per open block: whether its current branch is kept.
+    let mut keep: Vec<bool> = Vec::new();
+    for line in text.lines() {
+        let t = line.trim();
+        if let Some(cond) = t.strip_prefix("//#if ") {
+            let on = match cond.trim() {
+                "true" => true,
+                "false" => false,
+                other => return Err(format!("//#if takes true or false, not '{other}'")),
+            };
+            keep.push(on);
+        } else if t == "//#else" {
+            let top = keep.last_mut().ok_or("//#else without //#if")?;
+            *top = !*top;
+        } else if t == "//#endif" {
+            keep.pop().ok_or("//#endif without //#if")?;
+        } else if keep.iter().all(|&k| k) {
+            out.push_str(line);
+            out.push('\n');
+        }
+    }
+    if !keep.is_empty() {
+        return Err("//#if without //#endif".into());
+    }
+    Ok(out)
 }
 
 /// Expand `//#unroll VAR COUNT` ... `//#end` blocks; a block may hold blocks of other variables.
@@ -296,6 +332,31 @@ mod tests {
         };
         let text = Defines::new().set("N", 3).apply(&src).unwrap();
         assert_eq!(text, "a\nx[0] = 0;\nx[1] = 1;\nx[2] = 2;\nb\n");
+    }
+
+    #[test]
+    fn conditional_blocks_keep_one_branch_and_nest() {
+        let src = ShaderSource {
+            name: "probe",
+            text: "a\n//#if {{X}}\nx\n//#if {{Y}}\nxy\n//#endif\n//#else\nnot x\n//#endif\nb",
+        };
+        let on = Defines::new()
+            .set("X", true)
+            .set("Y", false)
+            .apply(&src)
+            .unwrap();
+        assert_eq!(on, "a\nx\nb\n");
+        let off = Defines::new()
+            .set("X", false)
+            .set("Y", true)
+            .apply(&src)
+            .unwrap();
+        assert_eq!(off, "a\nnot x\nb\n");
+        let bad = ShaderSource {
+            name: "probe",
+            text: "//#if maybe\n//#endif",
+        };
+        assert!(Defines::new().apply(&bad).is_err());
     }
 
     #[test]

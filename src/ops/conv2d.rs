@@ -43,6 +43,36 @@ pub struct Conv2dFlags {
     /// Add what the output buffer holds before the activation (a residual branch written
     /// there first).
     pub add: bool,
+    /// The input, or the output, is channel-blocked ([`to_blocked`]) rather than channel-first.
+    pub in_blocked: bool,
+    pub out_blocked: bool,
+}
+
+/// A channel-first map [n, c, area] as the kernels' channel-blocked layout [n, c/4, area, 4]
+/// (`c` a multiple of 4): four channels of a cell side by side, one vec4.
+pub fn to_blocked(x: &[f32], n: usize, c: usize, area: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; x.len()];
+    for b in 0..n {
+        for ch in 0..c {
+            for p in 0..area {
+                out[((b * (c / 4) + ch / 4) * area + p) * 4 + ch % 4] = x[(b * c + ch) * area + p];
+            }
+        }
+    }
+    out
+}
+
+/// The inverse of [`to_blocked`].
+pub fn from_blocked(x: &[f32], n: usize, c: usize, area: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; x.len()];
+    for b in 0..n {
+        for ch in 0..c {
+            for p in 0..area {
+                out[(b * c + ch) * area + p] = x[((b * (c / 4) + ch / 4) * area + p) * 4 + ch % 4];
+            }
+        }
+    }
+    out
 }
 
 /// The flag bits of `shaders/conv2d_common.wgsl` (a unit test holds this table to its lines).
@@ -140,7 +170,9 @@ pub fn conv2d(
                 .set("CG", cg)
                 .set("ROWS", ROWS)
                 .set("PER_LANE", ROWS / cg)
-                .set("COLS", cols),
+                .set("COLS", cols)
+                .set("IN_BLOCKED", flags.in_blocked)
+                .set("OUT_BLOCKED", flags.out_blocked),
             &params,
             &bindings,
             [
@@ -154,7 +186,9 @@ pub fn conv2d(
         ctx,
         label,
         &ShaderSource::CONV2D,
-        &Defines::new(),
+        &Defines::new()
+            .set("IN_BLOCKED", flags.in_blocked)
+            .set("OUT_BLOCKED", flags.out_blocked),
         &params,
         &bindings,
         [
@@ -275,11 +309,13 @@ crate::kernel_params! {
 }
 
 /// Max-pooling of `x` [planes, h, w] (planes = images x channels) into `out`, as torch's
-/// `max_pool2d(kernel, stride, padding)` (padded cells never win).
+/// `max_pool2d(kernel, stride, padding)` (padded cells never win). With `blocked` the maps are
+/// channel-blocked and `planes` counts groups of four channels.
 #[allow(clippy::too_many_arguments)]
 pub fn max_pool(
     ctx: &GpuContext,
     label: &str,
+    blocked: bool,
     planes: usize,
     (height, width): (usize, usize),
     (kernel, stride, padding): (usize, usize, usize),
@@ -306,7 +342,7 @@ pub fn max_pool(
         ctx,
         label,
         &ShaderSource::MAX_POOL,
-        &Defines::new(),
+        &Defines::new().set("T", if blocked { "vec4<f32>" } else { "f32" }),
         &params,
         &[("x", x), ("out", out)],
         super::grid_1d(planes * oh * ow, 64),

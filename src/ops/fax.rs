@@ -15,10 +15,12 @@ crate::kernel_params! {
 }
 
 /// `out = ReLU(x * scale[c] + shift[c])` over channel-first maps [batch, C, area].
+/// With `blocked` the maps are channel-blocked ([`super::conv2d::to_blocked`]).
 #[allow(clippy::too_many_arguments)]
 pub fn bn_relu(
     ctx: &GpuContext,
     label: &str,
+    blocked: bool,
     (batch, channels, area): (usize, usize, usize),
     x: &wgpu::Buffer,
     scale: &wgpu::Buffer,
@@ -36,7 +38,7 @@ pub fn bn_relu(
         ctx,
         label,
         &ShaderSource::BN_RELU,
-        &Defines::new(),
+        &Defines::new().set("BLOCKED", blocked),
         &params,
         &[("x", x), ("scale", scale), ("shift", shift), ("out", out)],
         super::grid_1d(total, 64),

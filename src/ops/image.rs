@@ -26,10 +26,13 @@ crate::kernel_params! {
 }
 
 /// `out` [images, 4, height, width] from `src` [images, src_h, src_w, 3] u8 (packed into u32
-/// words, the byte count padded to a multiple of 4).
+/// words, the byte count padded to a multiple of 4); with `blocked` channel-blocked
+/// [images, 1, height, width, 4] (`ops::conv2d::to_blocked`).
+#[allow(clippy::too_many_arguments)]
 pub fn image_prep(
     ctx: &GpuContext,
     label: &str,
+    blocked: bool,
     images: usize,
     (src_h, src_w): (usize, usize),
     (height, width): (usize, usize),
@@ -54,7 +57,7 @@ pub fn image_prep(
         ctx,
         label,
         &ShaderSource::IMAGE_PREP,
-        &Defines::new(),
+        &Defines::new().set("BLOCKED", blocked),
         &params,
         &[("src", src), ("out", out)],
         super::grid_1d(images * height * width, 64),

@@ -1199,17 +1199,22 @@ macro_rules! kernel_tests {
 
 /// The camera encoder's convs: every kernel size, stride and padding ResNet34 and FAX use, with
 /// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
-/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane).
+/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane); maps
+/// channel-first or channel-blocked on either side.
 pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
-    use cobevmoe::ops::conv2d::{conv2d, conv2d_ref, conv2d_weights, Conv2dFlags, Conv2dShape};
+    use cobevmoe::ops::conv2d::{
+        conv2d, conv2d_ref, conv2d_weights, from_blocked, to_blocked, Conv2dFlags, Conv2dShape,
+    };
     let mut r = rng(120);
-    for (images, ci, co, (h, w), (k, s, pad), add) in [
-        (2, 4, 8, (19, 23), (7, 2, 3), false),
-        (1, 8, 36, (11, 9), (3, 1, 1), true),
-        (3, 8, 16, (13, 10), (3, 2, 1), false),
-        (2, 12, 72, (9, 14), (1, 1, 0), true),
-        (2, 8, 4, (15, 8), (1, 2, 0), false),
-        (1, 16, 20, (6, 7), (3, 2, 1), true),
+    for (images, ci, co, (h, w), (k, s, pad), add, (in_blocked, out_blocked)) in [
+        (2, 4, 8, (19, 23), (7, 2, 3), false, (false, false)),
+        (2, 4, 8, (19, 23), (7, 2, 3), false, (true, true)),
+        (1, 8, 36, (11, 9), (3, 1, 1), true, (false, false)),
+        (1, 8, 36, (11, 9), (3, 1, 1), true, (true, true)),
+        (3, 8, 16, (13, 10), (3, 2, 1), false, (true, false)),
+        (2, 12, 72, (9, 14), (1, 1, 0), true, (false, true)),
+        (2, 8, 4, (15, 8), (1, 2, 0), false, (true, true)),
+        (1, 16, 20, (6, 7), (3, 2, 1), true, (false, false)),
     ] {
         let shape = Conv2dShape {
             images,
@@ -1229,41 +1234,74 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             bias: true,
             relu: true,
             add,
+            in_blocked,
+            out_blocked,
+        };
+        let (oh, ow) = shape.out_size();
+        let x_laid = if in_blocked {
+            to_blocked(&x, images, ci, h * w)
+        } else {
+            x.clone()
+        };
+        let prior_laid = if out_blocked {
+            to_blocked(&prior, images, co, oh * ow)
+        } else {
+            prior.clone()
         };
         let (bx, bw, bb, bo) = (
-            ctx.storage_from("x", &x),
+            ctx.storage_from("x", &x_laid),
             ctx.storage_from("w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
             ctx.storage_from("b", &bias),
-            ctx.storage_from("o", &prior),
+            ctx.storage_from("o", &prior_laid),
         );
         let step = conv2d(ctx, "conv2d", shape, flags, &bx, &bw, &bb, &bo).unwrap();
         run_variant(ctx, step, "conv2d_subgroup", "conv2d");
-        let got = ctx.read_f32(&bo, shape.out_len()).unwrap();
+        let mut got = ctx.read_f32(&bo, shape.out_len()).unwrap();
+        if out_blocked {
+            got = from_blocked(&got, images, co, oh * ow);
+        }
         let want = conv2d_ref(&x, &torch_w, &bias, &prior, shape, flags);
-        assert_close(&format!("conv2d {shape:?} add={add}"), &got, &want, 1e-4);
+        assert_close(
+            &format!("conv2d {shape:?} add={add} blocked={in_blocked},{out_blocked}"),
+            &got,
+            &want,
+            1e-4,
+        );
     }
 }
 
-/// ResNet's 3x3/2 max-pool with padding 1 on odd and even sizes, and a 2x2/2 one.
+/// ResNet's 3x3/2 max-pool with padding 1 on odd and even sizes, and a 2x2/2 one; on planes,
+/// and on channel-blocked maps (four channels pooled together).
 pub fn max_pool_matches_reference_at_the_edges(ctx: &Ctx) {
-    use cobevmoe::ops::conv2d::{max_pool, max_pool_ref, pool_out_size};
+    use cobevmoe::ops::conv2d::{from_blocked, max_pool, max_pool_ref, pool_out_size, to_blocked};
     let mut r = rng(121);
-    for (planes, (h, w), (k, s, pad)) in [(3, (9, 12), (3, 2, 1)), (2, (8, 7), (2, 2, 0))] {
+    for (planes, (h, w), (k, s, pad), blocked) in [
+        (3, (9, 12), (3, 2, 1), false),
+        (2, (8, 7), (2, 2, 0), false),
+        (8, (9, 12), (3, 2, 1), true),
+    ] {
         let x = uniform(&mut r, planes * h * w, 2.0);
         let (oh, ow) = pool_out_size((h, w), k, s, pad);
+        let laid = if blocked {
+            to_blocked(&x, 1, planes, h * w)
+        } else {
+            x.clone()
+        };
         let (bx, bo) = (
-            ctx.storage_from("x", &x),
+            ctx.storage_from("x", &laid),
             ctx.storage("o", (planes * oh * ow * 4) as u64),
         );
-        run(
-            ctx,
-            max_pool(ctx, "pool", planes, (h, w), (k, s, pad), &bx, &bo).unwrap(),
-        );
-        let got = ctx.read_f32(&bo, planes * oh * ow).unwrap();
+        let groups = if blocked { planes / 4 } else { planes };
+        let step = max_pool(ctx, "pool", blocked, groups, (h, w), (k, s, pad), &bx, &bo).unwrap();
+        run(ctx, step);
+        let mut got = ctx.read_f32(&bo, planes * oh * ow).unwrap();
+        if blocked {
+            got = from_blocked(&got, 1, planes, oh * ow);
+        }
         assert_eq!(
             got,
             max_pool_ref(&x, planes, (h, w), (k, s, pad)),
-            "max-pool {k}/{s}"
+            "max-pool {k}/{s} blocked={blocked}"
         );
     }
 }
@@ -1271,13 +1309,15 @@ pub fn max_pool_matches_reference_at_the_edges(ctx: &Ctx) {
 /// Camera images to the encoder's input: at the model's size (the normalised bytes exactly,
 /// the fourth channel zero) and resized up and down (bilinear, half-pixel centres).
 pub fn image_prep_normalises_and_resizes_as_the_reference(ctx: &Ctx) {
+    use cobevmoe::ops::conv2d::from_blocked;
     use cobevmoe::ops::image::{image_prep, image_prep_ref, pack_bytes};
     use rand::Rng;
     let mut r = rng(122);
-    for (images, src, dst) in [
-        (2, (6, 10), (6, 10)),
-        (1, (7, 9), (12, 10)),
-        (3, (16, 16), (8, 6)),
+    for (images, src, dst, blocked) in [
+        (2, (6, 10), (6, 10), false),
+        (2, (6, 10), (6, 10), true),
+        (1, (7, 9), (12, 10), false),
+        (3, (16, 16), (8, 6), true),
     ] {
         let bytes: Vec<u8> = (0..images * src.0 * src.1 * 3)
             .map(|_| r.random())
@@ -1289,11 +1329,14 @@ pub fn image_prep_normalises_and_resizes_as_the_reference(ctx: &Ctx) {
         );
         run(
             ctx,
-            image_prep(ctx, "prep", images, src, dst, &bs, &bo).unwrap(),
+            image_prep(ctx, "prep", blocked, images, src, dst, &bs, &bo).unwrap(),
         );
-        let got = ctx.read_f32(&bo, n).unwrap();
+        let mut got = ctx.read_f32(&bo, n).unwrap();
+        if blocked {
+            got = from_blocked(&got, images, 4, dst.0 * dst.1);
+        }
         assert_close(
-            &format!("image prep {src:?} -> {dst:?}"),
+            &format!("image prep {src:?} -> {dst:?} blocked={blocked}"),
             &got,
             &image_prep_ref(&bytes, images, src, dst),
             2e-6,
@@ -1316,7 +1359,7 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
     );
     run(
         ctx,
-        bn_relu(ctx, "bn", (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
+        bn_relu(ctx, "bn", false, (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
     );
     let want = bn_relu_ref(&x, c, area, &scale, &shift);
     assert_close("bn_relu", &ctx.read_f32(&bo, x.len()).unwrap(), &want, 1e-6);
@@ -1324,6 +1367,30 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
         want.contains(&0.0) && want.iter().any(|&v| v > 0.5),
         "both sides of the ReLU"
     );
+    // Channel-blocked (8 channels: two groups of four), as FAX reads ResNet's features.
+    {
+        use cobevmoe::ops::conv2d::{from_blocked, to_blocked};
+        let c = 8;
+        let x = uniform(&mut r, batch * c * area, 2.0);
+        let (scale, shift) = (uniform(&mut r, c, 1.5), uniform(&mut r, c, 0.5));
+        let (bx, bs, bt, bo) = (
+            ctx.storage_from("x", &to_blocked(&x, batch, c, area)),
+            ctx.storage_from("s", &scale),
+            ctx.storage_from("t", &shift),
+            ctx.storage("o", (x.len() * 4) as u64),
+        );
+        run(
+            ctx,
+            bn_relu(ctx, "bn", true, (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
+        );
+        let got = from_blocked(&ctx.read_f32(&bo, x.len()).unwrap(), batch, c, area);
+        assert_close(
+            "bn_relu blocked",
+            &got,
+            &bn_relu_ref(&x, c, area, &scale, &shift),
+            1e-6,
+        );
+    }
     let dims = (2, 3, 6, 10);
     let x = uniform(&mut r, 2 * 3 * 6 * 10, 1.0);
     let (bx, bo) = (

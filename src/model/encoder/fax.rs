@@ -431,10 +431,11 @@ impl FaxGpu {
                         ctx,
                         &label,
                         shape,
+                        // ResNet's features are channel-blocked (as bn_relu leaves them).
                         Conv2dFlags {
-                            bias: false,
-                            relu: false,
                             add,
+                            in_blocked: true,
+                            ..Conv2dFlags::default()
                         },
                         x,
                         &up(
@@ -449,6 +450,7 @@ impl FaxGpu {
                 s.push(bn_relu(
                     ctx,
                     &format!("{l}.key_bn"),
+                    true,
                     (n, c_feat, fa),
                     feat,
                     &up("s", scale),
@@ -467,6 +469,7 @@ impl FaxGpu {
             s.push(bn_relu(
                 ctx,
                 &format!("{l}.value_bn"),
+                true,
                 (n, c_feat, fa),
                 feat,
                 &up("s", &lw.value.0 .0),
@@ -727,6 +730,7 @@ impl FaxGpu {
                 bias: true,
                 relu: true,
                 add: false,
+                ..Conv2dFlags::default()
             };
             let b1 = ctx.storage(&format!("{l}.b1"), f32s(d / 4 * cells));
             let b2 = ctx.storage(&format!("{l}.b2"), f32s(d / 4 * cells));
@@ -744,6 +748,7 @@ impl FaxGpu {
                         bias: true,
                         relu: true,
                         add: true,
+                        ..Conv2dFlags::default()
                     },
                 )?);
             }
@@ -780,6 +785,7 @@ impl FaxGpu {
                         bias: true,
                         relu: false,
                         add: false,
+                        ..Conv2dFlags::default()
                     },
                 )?);
                 x_cf = out;

@@ -95,6 +95,7 @@ impl EncoderGpu {
         schedule.push(image_prep(
             ctx,
             "encoder.image_prep",
+            true,
             cams,
             source,
             w.image,

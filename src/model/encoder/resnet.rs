@@ -230,6 +230,7 @@ impl ResnetWeights {
             bias: true,
             relu: true,
             add: false,
+            ..Conv2dFlags::default()
         };
         let stem = self.stem.reference(x, &[], images, hw, relu);
         let stem_hw = self.stem.shape(images, hw).out_size();
@@ -250,6 +251,7 @@ impl ResnetWeights {
                             bias: true,
                             relu: false,
                             add: false,
+                            ..Conv2dFlags::default()
                         },
                     ),
                     None => cur.clone(),
@@ -263,6 +265,7 @@ impl ResnetWeights {
                         bias: true,
                         relu: true,
                         add: true,
+                        ..Conv2dFlags::default()
                     },
                 );
                 size = out_hw;
@@ -274,12 +277,14 @@ impl ResnetWeights {
 }
 
 /// ResNet34 on the GPU for a fixed batch of images: the recorded steps and the buffers that
-/// hold the picked layers' outputs.
+/// hold the picked layers' outputs. Every map is channel-blocked (`ops::conv2d::to_blocked`):
+/// a load or store moves four channels.
 pub struct ResnetGpu {
     pub schedule: Schedule,
-    /// [images, 4, h, w], written by the image preparation before this runs.
+    /// [images, 1, h, w, 4] (channel-blocked), written by the image preparation before this runs.
     pub input: wgpu::Buffer,
-    /// The picked layers' outputs, each [images, C, h_l, w_l], with their sizes.
+    /// The picked layers' outputs, each channel-blocked [images, C/4, h_l, w_l, 4], with their
+    /// channels and sizes.
     pub features: Vec<(wgpu::Buffer, usize, (usize, usize))>,
 }
 
@@ -297,6 +302,8 @@ impl ResnetGpu {
             bias: true,
             relu: true,
             add: false,
+            in_blocked: true,
+            out_blocked: true,
         };
         // Every step holds its buffers through its bind group: nothing else is kept.
         let conv =
@@ -331,7 +338,8 @@ impl ResnetGpu {
         let pool = max_pool(
             ctx,
             "resnet.maxpool",
-            images * 64,
+            true,
+            images * 64 / 4,
             stem_hw,
             (3, 2, 1),
             &stem,
@@ -369,6 +377,8 @@ impl ResnetGpu {
                             bias: true,
                             relu: false,
                             add: false,
+                            in_blocked: true,
+                            out_blocked: true,
                         },
                     )?);
                 }
@@ -383,6 +393,8 @@ impl ResnetGpu {
                         bias: true,
                         relu: true,
                         add: true,
+                        in_blocked: true,
+                        out_blocked: true,
                     },
                 )?);
                 cur = main.clone();
