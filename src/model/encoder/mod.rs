@@ -77,7 +77,7 @@ impl EncoderGpu {
         let limit = ctx
             .limits
             .max_buffer_size
-            .min(ctx.limits.max_storage_buffer_binding_size as u64);
+            .min(ctx.limits.max_storage_buffer_binding_size);
         if slot_bytes * capacity as u64 > limit {
             return Err(Error::Scene(format!(
                 "{cams} camera images of {} x {} per agent need {} MiB for {capacity} agents; this adapter's buffers hold at most {} MiB",
