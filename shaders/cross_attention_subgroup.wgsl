@@ -15,30 +15,7 @@ const QC: u32 = {{QC}}u; // query cameras per cell
 const CPL: u32 = QPL / QC; // cells per lane
 const KR: u32 = 8u;
 
-struct Params {
-    agents: u32,
-    q_cams: u32,
-    k_cams: u32,
-    heads: u32,
-    bev_height: u32,
-    bev_width: u32,
-    q_win_h: u32,
-    q_win_w: u32,
-    feat_height: u32,
-    feat_width: u32,
-    k_win_h: u32,
-    k_win_w: u32,
-    grid: u32,
-    scale: f32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(1) var<storage, read> q: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> k: array<vec4<f32>>;
-@group(0) @binding(3) var<storage, read> v: array<vec4<f32>>;
-@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+//#include cross_attention_common
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {

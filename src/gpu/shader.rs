@@ -44,6 +44,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/conv3x3_common.wgsl"),
     ),
     (
+        "cross_attention_common",
+        include_str!("../../shaders/cross_attention_common.wgsl"),
+    ),
+    (
         "conv2d_common",
         include_str!("../../shaders/conv2d_common.wgsl"),
     ),

@@ -21,8 +21,6 @@ use crate::ops::comoe::{fusion_weights, gate, gated_sum, pool, slot_linear, spat
 use crate::ops::conv::{conv3x3, kernel_layout, ConvFlags, ConvShape};
 use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
 
-const BN_EPS: f64 = 1e-5;
-
 pub struct ComoeWeights {
     pub config: ComoeConfig,
     pub module: FusionModuleConfig,
@@ -140,23 +138,15 @@ impl ComoeWeights {
         let mut se3_bias = w.f32("fusion_module.se.3.bias", &[maps])?;
         se3_bias.resize(maps4, 0.0);
 
-        // conv then BatchNorm (eval): y = s (W x + b - mean) + beta, s = gamma / sqrt(var + eps).
+        // conv then BatchNorm (eval), folded: y = s (W x + b) + shift.
         let out = module.out_channels;
-        let conv = conv1x1("fusion_module.conv.weight", out, maps * c)?.to_f32();
-        let conv_b = w.f32("fusion_module.conv.bias", &[out])?;
-        let bn = |part: &str| w.f32(&format!("fusion_module.bn.{part}"), &[out]);
-        let (gamma, beta, mean) = (bn("weight")?, bn("bias")?, bn("running_mean")?);
-        let var = w.variances("fusion_module.bn.running_var", out)?;
-        let scale: Vec<f64> = (0..out)
-            .map(|o| gamma[o] as f64 / (var[o] as f64 + BN_EPS).sqrt())
-            .collect();
-        let row = maps * c;
-        let folded = (0..out * row)
-            .map(|i| (conv[i] as f64 * scale[i / row]) as f32)
-            .collect();
-        let conv_bias = (0..out)
-            .map(|o| ((conv_b[o] as f64 - mean[o] as f64) * scale[o] + beta[o] as f64) as f32)
-            .collect();
+        let mut folded = conv1x1("fusion_module.conv.weight", out, maps * c)?.to_f32();
+        let mut conv_bias = w.f32("fusion_module.conv.bias", &[out])?;
+        crate::ops::conv2d::fold_batch_norm(
+            &mut folded,
+            &mut conv_bias,
+            &w.batch_norm("fusion_module.bn", out)?,
+        );
 
         Ok(Some(ComoeWeights {
             config: config.clone(),

@@ -11,8 +11,6 @@ use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
 use crate::ops::conv2d::fold_batch_norm;
 use crate::ops::segmentation::segmentation;
 
-const BN_EPS: f64 = 1e-5;
-
 /// One 3x3 conv, BatchNorm folded in: weights in PyTorch's [out, in, 3, 3], bias `[out]`.
 pub struct Conv {
     pub in_channels: usize,
@@ -60,15 +58,7 @@ fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -
     let mut weight = w.f32(&format!("{conv}.weight"), &[cout, cin, 3, 3])?;
     let mut bias = w.f32(&format!("{conv}.bias"), &[cout])?;
     if let Some(bn) = bn {
-        fold_batch_norm(
-            &mut weight,
-            &mut bias,
-            &w.f32(&format!("{bn}.weight"), &[cout])?,
-            &w.f32(&format!("{bn}.bias"), &[cout])?,
-            &w.f32(&format!("{bn}.running_mean"), &[cout])?,
-            &w.variances(&format!("{bn}.running_var"), cout)?,
-            BN_EPS,
-        );
+        fold_batch_norm(&mut weight, &mut bias, &w.batch_norm(bn, cout)?);
     }
     Ok(Conv {
         in_channels: cin,

@@ -199,6 +199,17 @@ impl Weights {
         Ok(v)
     }
 
+    /// A BatchNorm's four tensors `{name}.weight`, `.bias`, `.running_mean`, `.running_var`
+    /// (checked like [`Weights::variances`]).
+    pub fn batch_norm(&self, name: &str, c: usize) -> Result<crate::ops::conv2d::BatchNorm> {
+        Ok(crate::ops::conv2d::BatchNorm {
+            gamma: self.f32(&format!("{name}.weight"), &[c])?,
+            beta: self.f32(&format!("{name}.bias"), &[c])?,
+            mean: self.f32(&format!("{name}.running_mean"), &[c])?,
+            var: self.variances(&format!("{name}.running_var"), c)?,
+        })
+    }
+
     /// A linear layer's (out, in) weight.
     pub fn matrix(&self, name: &str, out_dim: usize, in_dim: usize) -> Result<Matrix> {
         Ok(Matrix {

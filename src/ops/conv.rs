@@ -103,16 +103,35 @@ pub fn wgsl_u32_consts(text: &str) -> Vec<(String, u32)> {
         .collect()
 }
 
+/// A kernel family's Rust flag table against the `const` lines of its WGSL (the unit tests).
+#[cfg(test)]
+pub(crate) fn assert_flags_are_the_shaders(wgsl: &str, table: &[(&str, u32)]) {
+    let ours: Vec<(String, u32)> = table.iter().map(|(n, v)| (n.to_string(), *v)).collect();
+    assert_eq!(wgsl_u32_consts(wgsl), ours);
+}
+
+/// Output vec4 columns per lane and lanes per pixel tile of the implicit-GEMM convs
+/// (`conv3x3_subgroup`, `conv2d_subgroup`) for `c4` output vec4s on subgroups of `sg`: two
+/// columns, or one where the map has too few channels to fill them; fewer vec4 channels than
+/// lanes put lane groups on side-by-side pixel tiles.
+pub(crate) fn subgroup_columns(c4: usize, sg: usize) -> (usize, usize) {
+    let cols = if c4 >= 2 * sg { 2 } else { 1 };
+    let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
+        c4
+    } else {
+        sg
+    };
+    (cols, cg)
+}
+
 #[cfg(test)]
 mod tests {
     #[test]
     fn the_flag_table_is_the_shaders() {
-        let wgsl = super::wgsl_u32_consts(include_str!("../../shaders/conv3x3_common.wgsl"));
-        let ours: Vec<(String, u32)> = super::FLAGS
-            .iter()
-            .map(|(n, v)| (n.to_string(), *v))
-            .collect();
-        assert_eq!(wgsl, ours);
+        super::assert_flags_are_the_shaders(
+            include_str!("../../shaders/conv3x3_common.wgsl"),
+            &super::FLAGS,
+        );
     }
 }
 
@@ -239,12 +258,7 @@ pub fn conv3x3(
             // channels to fill them; narrow maps (fewer vec4 channels than lanes) put lane
             // groups on side-by-side pixel tiles.
             let c4 = shape.out_channels / 4;
-            let cols = if c4 >= 2 * sg { 2 } else { 1 };
-            let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
-                c4
-            } else {
-                sg
-            };
+            let (cols, cg) = subgroup_columns(c4, sg);
             // 32 output pixels per tile: 64 ran ~10 % faster on lavapipe, but its unrolled tile
             // (512 live floats a lane) took LLVM 21 s to compile against 5.4 s at 32 (0.6 s since
             // the epilogue is staged), and the cold first frame holds every compile.

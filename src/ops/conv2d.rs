@@ -154,12 +154,7 @@ pub fn conv2d(
         // Two vec4 columns per lane, or one where the map has too few channels to fill them;
         // fewer vec4 channels than lanes put lane groups on side-by-side pixel tiles. 32 pixels
         // a tile, as conv3x3_subgroup (the compile time of larger register tiles).
-        let cols = if c4 >= 2 * sg { 2 } else { 1 };
-        let cg = if cols == 1 && c4 < sg && sg.is_multiple_of(c4) {
-            c4
-        } else {
-            sg
-        };
+        let (cols, cg) = super::conv::subgroup_columns(c4, sg);
         const ROWS: usize = 32;
         return Step::build(
             ctx,
@@ -222,25 +217,40 @@ pub fn conv2d_weights(
     laid
 }
 
-/// BatchNorm (eval: running statistics) after a conv, folded into its weights [out, ...] and
-/// bias: w' = w g / sqrt(var + eps), b' = beta + (b - mean) g / sqrt(var + eps). In f64.
-pub fn fold_batch_norm(
-    w: &mut [f32],
-    bias: &mut [f32],
-    gamma: &[f32],
-    beta: &[f32],
-    mean: &[f32],
-    var: &[f32],
-    eps: f64,
-) {
-    let out = bias.len();
-    let per = w.len() / out;
-    for o in 0..out {
-        let s = gamma[o] as f64 / (var[o] as f64 + eps).sqrt();
+/// A BatchNorm's tensors (eval mode: its running statistics); `Weights::batch_norm` reads one.
+#[derive(Clone, Debug)]
+pub struct BatchNorm {
+    pub gamma: Vec<f32>,
+    pub beta: Vec<f32>,
+    pub mean: Vec<f32>,
+    pub var: Vec<f32>,
+}
+
+/// torch's BatchNorm2d epsilon, which every released model keeps.
+pub const BN_EPS: f64 = 1e-5;
+
+impl BatchNorm {
+    /// The per-channel scale s = g / sqrt(var + eps) and shift beta - mean s, in f64.
+    pub fn affine(&self) -> (Vec<f64>, Vec<f64>) {
+        (0..self.gamma.len())
+            .map(|c| {
+                let s = self.gamma[c] as f64 / (self.var[c] as f64 + BN_EPS).sqrt();
+                (s, self.beta[c] as f64 - self.mean[c] as f64 * s)
+            })
+            .unzip()
+    }
+}
+
+/// A BatchNorm after a conv, folded into its weights [out, ...] and bias: w' = w s,
+/// b' = b s + shift, in f64.
+pub fn fold_batch_norm(w: &mut [f32], bias: &mut [f32], bn: &BatchNorm) {
+    let (scale, shift) = bn.affine();
+    let per = w.len() / bias.len();
+    for (o, (s, t)) in scale.iter().zip(&shift).enumerate() {
         for v in &mut w[o * per..(o + 1) * per] {
             *v = (*v as f64 * s) as f32;
         }
-        bias[o] = (beta[o] as f64 + (bias[o] as f64 - mean[o] as f64) * s) as f32;
+        bias[o] = (bias[o] as f64 * s + t) as f32;
     }
 }
 
@@ -391,12 +401,9 @@ pub fn max_pool_ref(
 mod tests {
     #[test]
     fn the_flag_table_is_the_shaders() {
-        let wgsl =
-            super::super::conv::wgsl_u32_consts(include_str!("../../shaders/conv2d_common.wgsl"));
-        let ours: Vec<(String, u32)> = super::FLAGS
-            .iter()
-            .map(|(n, v)| (n.to_string(), *v))
-            .collect();
-        assert_eq!(wgsl, ours);
+        super::super::conv::assert_flags_are_the_shaders(
+            include_str!("../../shaders/conv2d_common.wgsl"),
+            &super::FLAGS,
+        );
     }
 }

@@ -45,21 +45,13 @@ pub fn bn_relu(
     )
 }
 
-/// A BatchNorm's eval-mode scale and shift per channel, in f64: y = x s + t with
-/// s = g / sqrt(var + eps), t = beta - mean s.
-pub fn batch_norm_affine(
-    gamma: &[f32],
-    beta: &[f32],
-    mean: &[f32],
-    var: &[f32],
-    eps: f64,
-) -> (Vec<f32>, Vec<f32>) {
-    (0..gamma.len())
-        .map(|c| {
-            let s = gamma[c] as f64 / (var[c] as f64 + eps).sqrt();
-            (s as f32, (beta[c] as f64 - mean[c] as f64 * s) as f32)
-        })
-        .unzip()
+/// A BatchNorm's eval-mode scale and shift per channel, as the kernel takes them.
+pub fn batch_norm_affine(bn: &super::conv2d::BatchNorm) -> (Vec<f32>, Vec<f32>) {
+    let (s, t) = bn.affine();
+    (
+        s.into_iter().map(|v| v as f32).collect(),
+        t.into_iter().map(|v| v as f32).collect(),
+    )
 }
 
 pub fn bn_relu_ref(
@@ -278,12 +270,9 @@ pub fn camera_embed_ref(
 mod tests {
     #[test]
     fn the_flag_table_is_the_shaders() {
-        let wgsl =
-            super::super::conv::wgsl_u32_consts(include_str!("../../shaders/camera_embed.wgsl"));
-        let ours: Vec<(String, u32)> = super::EMBED_FLAGS
-            .iter()
-            .map(|(n, v)| (n.to_string(), *v))
-            .collect();
-        assert_eq!(wgsl, ours);
+        super::super::conv::assert_flags_are_the_shaders(
+            include_str!("../../shaders/camera_embed.wgsl"),
+            &super::EMBED_FLAGS,
+        );
     }
 }

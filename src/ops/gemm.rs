@@ -407,12 +407,9 @@ pub fn gemm_ref(
 mod tests {
     #[test]
     fn the_flag_table_is_the_shaders() {
-        let text = include_str!("../../shaders/gemm_common.wgsl");
-        let wgsl = crate::ops::conv::wgsl_u32_consts(text);
-        let ours: Vec<(String, u32)> = super::FLAGS
-            .iter()
-            .map(|(n, v)| (n.to_string(), *v))
-            .collect();
-        assert_eq!(wgsl, ours);
+        crate::ops::conv::assert_flags_are_the_shaders(
+            include_str!("../../shaders/gemm_common.wgsl"),
+            &super::FLAGS,
+        );
     }
 }

@@ -24,7 +24,6 @@ use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
 use crate::ops::layer_norm::layer_norm;
 use crate::ops::transpose::transpose;
 
-const BN_EPS: f64 = 1e-5;
 const LN_EPS: f32 = 1e-5;
 
 /// A LayerNorm then a linear layer (`to_q`, `to_k`, `to_v`: `.0` and `.1`).
@@ -101,13 +100,7 @@ impl FaxWeights {
         let d = cfg.dim[0];
         let f = |name: &str, shape: &[usize]| w.f32(&format!("fax.{name}"), shape);
         let bn = |name: &str, c: usize| -> Result<(Vec<f32>, Vec<f32>)> {
-            Ok(batch_norm_affine(
-                &f(&format!("{name}.weight"), &[c])?,
-                &f(&format!("{name}.bias"), &[c])?,
-                &f(&format!("{name}.running_mean"), &[c])?,
-                &w.variances(&format!("fax.{name}.running_var"), c)?,
-                BN_EPS,
-            ))
+            Ok(batch_norm_affine(&w.batch_norm(&format!("fax.{name}"), c)?))
         };
         let ln = |name: &str| -> Result<(Vec<f32>, Vec<f32>)> {
             Ok((
@@ -139,11 +132,7 @@ impl FaxWeights {
                 fold_batch_norm(
                     &mut weights,
                     &mut bias,
-                    &f(&format!("{b}.weight"), &[cout])?,
-                    &f(&format!("{b}.bias"), &[cout])?,
-                    &f(&format!("{b}.running_mean"), &[cout])?,
-                    &w.variances(&format!("fax.{b}.running_var"), cout)?,
-                    BN_EPS,
+                    &w.batch_norm(&format!("fax.{b}"), cout)?,
                 );
             }
             Ok(Conv {
@@ -276,6 +265,15 @@ impl FaxWeights {
     }
 }
 
+/// Entry `i` of torch's `linspace(0, 1, n)`: both ends included (the official grids' convention).
+fn unit_linspace(i: usize, n: usize) -> f64 {
+    if n > 1 {
+        i as f64 / (n - 1) as f64
+    } else {
+        0.0
+    }
+}
+
 /// Each feature cell's ray, `E [K^-1 (u, v, 1), 1]`, [h*w, 4], for the pixel plane the official
 /// code builds: u = linspace(0, 1, w) x image width, v likewise (corners, not cell centres).
 pub fn image_rays(
@@ -284,17 +282,15 @@ pub fn image_rays(
     (h, w): (usize, usize),
     (ih, iw): (usize, usize),
 ) -> Vec<f32> {
-    let lin = |i: usize, n: usize| {
-        if n > 1 {
-            i as f64 / (n - 1) as f64
-        } else {
-            0.0
-        }
-    };
     let mut out = Vec::with_capacity(h * w * 4);
     for y in 0..h {
         for x in 0..w {
-            let c = k_inv * Vector3::new(lin(x, w) * iw as f64, lin(y, h) * ih as f64, 1.0);
+            let c = k_inv
+                * Vector3::new(
+                    unit_linspace(x, w) * iw as f64,
+                    unit_linspace(y, h) * ih as f64,
+                    1.0,
+                );
             let d = e * Vector4::new(c.x, c.y, c.z, 1.0);
             out.extend(d.iter().map(|&v| v as f32));
         }
@@ -321,17 +317,10 @@ pub fn bev_grid(cfg: &FaxConfig, scale: usize) -> Vec<f32> {
         1.0,
     );
     let v_inv = v.try_inverse().expect("the view matrix is invertible");
-    let lin = |i: usize, n: usize| {
-        if n > 1 {
-            i as f64 / (n - 1) as f64
-        } else {
-            0.0
-        }
-    };
     let mut out = Vec::with_capacity(h * w * 2);
     for y in 0..h {
         for x in 0..w {
-            let g = v_inv * Vector3::new(lin(x, w) * bw, lin(y, h) * bh, 1.0);
+            let g = v_inv * Vector3::new(unit_linspace(x, w) * bw, unit_linspace(y, h) * bh, 1.0);
             out.extend([g.x as f32, g.y as f32]);
         }
     }

@@ -11,7 +11,6 @@ use crate::ops::conv2d::{
     Conv2dFlags, Conv2dShape,
 };
 
-const BN_EPS: f64 = 1e-5;
 /// ResNet34: basic blocks per layer and the layers' channels.
 pub const BLOCKS: [usize; 4] = [3, 4, 6, 3];
 pub const CHANNELS: [usize; 4] = [64, 128, 256, 512];
@@ -48,15 +47,7 @@ impl ConvBn {
     ) -> Result<Self> {
         let mut weights = w.f32(&format!("{conv}.weight"), &[cout, cin, kernel, kernel])?;
         let mut bias = vec![0.0f32; cout];
-        fold_batch_norm(
-            &mut weights,
-            &mut bias,
-            &w.f32(&format!("{bn}.weight"), &[cout])?,
-            &w.f32(&format!("{bn}.bias"), &[cout])?,
-            &w.f32(&format!("{bn}.running_mean"), &[cout])?,
-            &w.variances(&format!("{bn}.running_var"), cout)?,
-            BN_EPS,
-        );
+        fold_batch_norm(&mut weights, &mut bias, &w.batch_norm(bn, cout)?);
         Ok(ConvBn {
             in_channels: cin,
             out_channels: cout,
