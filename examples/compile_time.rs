@@ -22,6 +22,13 @@ const SOURCES: &[S] = &[
     S::CONV3X3_ROWS,
     S::LAYER_NORM_SUBGROUP,
     S::GEMV_SUBGROUP,
+    S::CONV2D,
+    S::CONV2D_SUBGROUP,
+    S::CROSS_ATTENTION,
+    S::CROSS_ATTENTION_SUBGROUP,
+    S::CAMERA_EMBED,
+    S::MAX_POOL,
+    S::IMAGE_PREP,
 ];
 
 fn main() -> anyhow::Result<()> {
