@@ -196,6 +196,29 @@ fn main() {
     let three = with_agents(&base, 3);
     if args.iter().any(|a| a == "--encoder") {
         encoder_stages(&ctx, &weights, rounds);
+        // End to end: one agent of the sample camera scene through Engine::encode (one
+        // submission, inputs uploaded, the map read back), fastest of `rounds`.
+        let sample = Scene::open(repo("samples/three_cars_cameras.scene.bin")).unwrap();
+        let c = sample.cameras.as_ref().unwrap();
+        let [_, m, h, w] = c.shape;
+        let one = cobevmoe::scene::Cameras {
+            images: c.images[..m * h * w * 3].to_vec(),
+            shape: [1, m, h, w],
+            intrinsics: c.intrinsics[..m].to_vec(),
+            extrinsics: c.extrinsics[..m].to_vec(),
+        };
+        engine.encode(&one).unwrap();
+        let best = (0..rounds)
+            .map(|_| {
+                let t = Instant::now();
+                engine.encode(&one).unwrap();
+                t.elapsed().as_secs_f64()
+            })
+            .fold(f64::INFINITY, f64::min);
+        println!(
+            "end to end, Engine::encode of one agent: {:.1} ms (fastest of {rounds})",
+            best * 1e3
+        );
         return;
     }
     if args.iter().any(|a| a == "--cold") {

@@ -202,6 +202,18 @@ def encoder_stages(model, reps):
     for name, ms in times.items():
         print(f"{name:<32} {ms:>10.1f}")
     print(f"{'total':<32} {sum(times.values()):>10.1f}")
+    # End to end: one agent of the sample camera scene through encode_scene (u8 images in, the
+    # map out), fastest of `reps`.
+    from reference.encoder import encode_scene
+    t = load_file(os.path.join(ROOT, "samples", "three_cars_cameras.scene.bin"))
+    imgs, intr, extr = t["images"][:1], t["intrinsics"][:1].float(), t["extrinsics"][:1].float()
+    best = float("inf")
+    with torch.no_grad():
+        for _ in range(reps):
+            start = time.perf_counter()
+            encode_scene(enc, fax, imgs, intr, extr)
+            best = min(best, time.perf_counter() - start)
+    print(f"end to end, encode_scene of one agent: {best * 1e3:.1f} ms (fastest of {reps})")
 
 
 # "comoe" is CoMoE and FusionModule together (every expert of the L slots is computed, as the
