@@ -196,14 +196,6 @@ impl Engine {
             None => None,
         };
         let decoder_weights = &model.decoder;
-        if let Some(e) = &model.encoder {
-            if e.output_shape() != [c, h, w] {
-                return Err(Error::Config(format!(
-                    "the camera encoder gives {:?} maps, the fusion takes [{c}, {h}, {w}]",
-                    e.output_shape()
-                )));
-            }
-        }
         let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
         let timer = StageTimer::new(&ctx, 4);
@@ -235,7 +227,8 @@ impl Engine {
             diagnostics: true,
             probabilities: true,
         };
-        let bytes = engine.read_plan(everything).0.bytes();
+        let camera = engine.encoder_weights.is_some();
+        let bytes = engine.read_plan(everything, camera).0.bytes();
         engine.readback = engine.ctx.staging("frame.readback", bytes);
         Ok(engine)
     }
@@ -300,7 +293,7 @@ impl Engine {
             t.resolve(&mut encoder);
         }
         // Read back only what was asked for, in one copy list after the pass.
-        let (plan_out, reads) = self.read_plan(options);
+        let (plan_out, reads) = self.read_plan(options, camera_frame);
         let back = plan_out.submit(&self.ctx, "frame", encoder, &self.readback)?;
         let fused = back.f32(reads.fused);
         let f_c = reads.f_c.map(|h| back.f32(h));
@@ -371,7 +364,7 @@ impl Engine {
         }
         let iou = self.iou(scene, &segmentation);
         let bev = match reads.bev {
-            Some(h) if camera_frame => {
+            Some(h) => {
                 let mut maps = back.f32(h);
                 maps.truncate(used * c * self.config.height() * self.config.width());
                 Some(maps)
@@ -401,26 +394,21 @@ impl Engine {
     /// map; the ego fuses the maps it receives with its own through [`Engine::run`] on a
     /// features scene.
     pub fn encode(&mut self, cameras: &crate::scene::Cameras) -> Result<Vec<f32>> {
-        let weights = self.encoder_weights.as_ref().ok_or_else(|| {
-            Error::Scene("the model has no camera encoder (no encoder.* / fax.* tensors)".into())
-        })?;
+        if self.encoder_weights.is_none() {
+            return Err(Error::Scene(
+                "the model has no camera encoder (no encoder.* / fax.* tensors)".into(),
+            ));
+        }
         cameras.check()?;
-        let [n, m, h, w] = cameras.shape;
+        let n = cameras.shape[0];
         let slots = self.config.slots();
         if n == 0 || n > slots {
             return Err(Error::Scene(format!(
                 "{n} agents' cameras: one call encodes 1 to {slots} (the model's slots)"
             )));
         }
-        if self
-            .encoder
-            .as_ref()
-            .is_none_or(|e| e.cams != m || e.source != (h, w))
-        {
-            self.encoder = None;
-            self.encoder = Some(EncoderGpu::new(&self.ctx, weights, m, (h, w), slots)?);
-        }
-        let gpu = self.encoder.as_ref().expect("built above");
+        self.build_encoder(cameras)?;
+        let (weights, gpu) = self.encoder_parts();
         for agent in 0..n {
             gpu.write(&self.ctx, weights, cameras, agent, agent)?;
         }
@@ -520,7 +508,8 @@ struct FrameReads {
 impl Engine {
     /// What a frame with `options` reads back: one list, which also sizes the staging buffer
     /// (the plan of a frame that asks for everything).
-    fn read_plan(&self, options: RunOptions) -> (ReadPlan<'_>, FrameReads) {
+    /// `camera`: the frame encodes camera input (with dump, the encoder's maps come back too).
+    fn read_plan(&self, options: RunOptions, camera: bool) -> (ReadPlan<'_>, FrameReads) {
         let dump = options.dump;
         let mut plan = ReadPlan::new();
         let reads = FrameReads {
@@ -549,9 +538,34 @@ impl Engine {
                 .collect(),
             logits: plan.add_if(dump, &self.decoder.logits),
             timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
-            bev: plan.add_if(dump && self.encoder_weights.is_some(), &self.raw),
+            bev: plan.add_if(dump && camera, &self.raw),
         };
         (plan, reads)
+    }
+
+    /// The encoder's GPU side for `cameras`' layout: built at the first camera input, rebuilt
+    /// only when a later one has another camera count or image size. The model must have an
+    /// encoder (the callers check).
+    fn build_encoder(&mut self, cameras: &crate::scene::Cameras) -> Result<()> {
+        let [_, m, h, w] = cameras.shape;
+        if self
+            .encoder
+            .as_ref()
+            .is_none_or(|e| e.cams != m || e.source != (h, w))
+        {
+            let weights = self.encoder_weights.as_ref().expect("a camera model");
+            self.encoder = None; // its buffers go before the new ones are made
+            let gpu = EncoderGpu::new(&self.ctx, weights, m, (h, w), self.config.slots())?;
+            self.encoder = Some(gpu);
+        }
+        Ok(())
+    }
+
+    fn encoder_parts(&self) -> (&EncoderWeights, &EncoderGpu) {
+        (
+            self.encoder_weights.as_ref().expect("a camera model"),
+            self.encoder.as_ref().expect("built by build_encoder"),
+        )
     }
 
     /// Validate `scene`, plan its frame and write its inputs to the GPU.
@@ -561,26 +575,8 @@ impl Engine {
         match &scene.cameras {
             // The kept agents' cameras: the frame encodes them into `raw` (see `run`).
             Some(cameras) => {
-                let weights = self
-                    .encoder_weights
-                    .as_ref()
-                    .expect("checked by plan_frame");
-                let [_, m, h, w] = cameras.shape;
-                if self
-                    .encoder
-                    .as_ref()
-                    .is_none_or(|e| e.cams != m || e.source != (h, w))
-                {
-                    self.encoder = None; // its buffers go before the new ones are made
-                    self.encoder = Some(EncoderGpu::new(
-                        &self.ctx,
-                        weights,
-                        m,
-                        (h, w),
-                        self.config.slots(),
-                    )?);
-                }
-                let gpu = self.encoder.as_ref().expect("built above");
+                self.build_encoder(cameras)?;
+                let (weights, gpu) = self.encoder_parts();
                 for (slot, &i) in plan.selection.kept.iter().enumerate() {
                     gpu.write(&self.ctx, weights, cameras, i, slot)?;
                 }

@@ -534,7 +534,7 @@ fn cameras(
             .map(Matrix4::from_row_slice)
             .collect(),
     };
-    cameras.check()?;
+    // (checked by Scene::from_cameras)
     Ok(cameras)
 }
 
