@@ -6,6 +6,7 @@
 
 pub mod engine;
 pub mod error;
+pub mod eval;
 pub mod gpu;
 pub mod model;
 pub mod ops;

@@ -541,6 +541,9 @@ def main(argv=None):
     p.add_argument("--f16", action="store_true", help="store floats as f16 (default f32)")
     p.add_argument("--bev-only", action="store_true",
                    help="drop the camera encoder (encoder.*, fax.*): a model that runs from BEV features")
+    p.add_argument("--training", metavar="JSON",
+                   help="a JSON object saying what the weights were trained on and for how long, "
+                        "kept as the file's `training` metadata entry")
     a = p.parse_args(argv)
     fail = lambda why: (print(f"convert: refused, nothing written: {why}", file=sys.stderr), 2)[1]
     try:
@@ -554,6 +557,15 @@ def main(argv=None):
             hypes = load_hypes(f)
     except (OSError, yaml.YAMLError) as e:
         return fail(f"{a.config}: not a readable YAML config ({e})")
+    metadata = {}
+    if a.training is not None:
+        try:
+            training = json.loads(a.training)
+        except ValueError as e:
+            return fail(f"--training: not JSON ({e})")
+        if not isinstance(training, dict):
+            return fail("--training: give a JSON object")
+        metadata["training"] = json.dumps(training, sort_keys=True)
     out_dir = os.path.dirname(os.path.abspath(a.out))
     if os.path.isdir(a.out) or not os.path.isdir(out_dir):
         return fail(f"{a.out}: the output must be a file in an existing folder")
@@ -572,7 +584,8 @@ def main(argv=None):
     # Written beside the target and renamed: an interrupted run leaves no half file.
     partial = os.path.join(out_dir, f".convert-partial-{os.getpid()}")
     try:
-        write_safetensors(partial, tensors, {"config": json.dumps(cfg, sort_keys=True, allow_nan=False)})
+        metadata["config"] = json.dumps(cfg, sort_keys=True, allow_nan=False)
+        write_safetensors(partial, tensors, metadata)
         os.replace(partial, a.out)
     except OSError as e:
         if os.path.exists(partial):

@@ -65,6 +65,54 @@ struct Args {
     /// Fuse one frame of seeded random maps and compare it with the CPU reference, then exit.
     #[arg(long)]
     check: bool,
+    /// Evaluate every scene file (*.bin) of a folder against its ground truth: per-class IoU
+    /// per frame, then the mean over frames (OpenCOOD's camera evaluation); a table at the end.
+    /// A bad scene is reported and skipped. Writes no outputs (see --json).
+    #[arg(long, value_name = "DIR", conflicts_with_all = ["scenes", "info", "check"])]
+    eval: Option<PathBuf>,
+    /// Instead of fusing, encode each camera scene's agents and write the maps as a BEV-feature
+    /// scene, STEM.scene.bin in --out (same placement and ground truth): what each vehicle
+    /// would send; --eval then scores such a folder without encoding again.
+    #[arg(long, conflicts_with_all = ["png", "dump", "diagnostics"])]
+    encode: bool,
+    /// With --eval: keep only the first K agents of each scene (1: the ego alone).
+    #[arg(long, value_name = "K", requires = "eval", value_parser = parse_agents)]
+    agents: Option<usize>,
+    /// With --eval: Gaussian noise on every collaborator's x and y (SIGMA_M metres) and yaw
+    /// (SIGMA_DEG degrees), as OpenCOOD's localisation-noise setting; seeded by --seed and the
+    /// scene's file name.
+    #[arg(long, value_name = "SIGMA_M,SIGMA_DEG", requires = "eval", value_parser = parse_noise, allow_hyphen_values = true)]
+    pose_noise: Option<(f64, f64)>,
+    /// With --eval: the pose noise's seed.
+    #[arg(long, default_value_t = 0, requires = "eval")]
+    seed: u64,
+    /// With --eval: also write the figures as JSON (the same bytes on every run).
+    #[arg(long, value_name = "PATH", requires = "eval")]
+    json: Option<PathBuf>,
+}
+
+fn parse_agents(text: &str) -> Result<usize, String> {
+    match text.trim().parse::<usize>() {
+        Ok(k) if k >= 1 => Ok(k),
+        _ => Err(format!(
+            "'{text}': give a whole number of agents, at least 1 (the ego alone)"
+        )),
+    }
+}
+
+fn parse_noise(text: &str) -> Result<(f64, f64), String> {
+    let parts: Vec<&str> = text.split(',').collect();
+    let bad =
+        || format!("'{text}': give SIGMA_M,SIGMA_DEG, two finite numbers >= 0 (e.g. 0.2,0.2)");
+    if parts.len() != 2 {
+        return Err(bad());
+    }
+    let m: f64 = parts[0].trim().parse().map_err(|_| bad())?;
+    let d: f64 = parts[1].trim().parse().map_err(|_| bad())?;
+    if !(m.is_finite() && d.is_finite() && m >= 0.0 && d >= 0.0) {
+        return Err(bad());
+    }
+    Ok((m, d))
 }
 
 /// A failure and the exit status it earns.
@@ -128,6 +176,9 @@ fn about(path: &Path, message: &str) -> String {
 fn output_files(scene: &Path, args: &Args) -> Vec<String> {
     let name = output_name(scene);
     let stem = name.trim_end_matches(".out.safetensors").to_string();
+    if args.encode {
+        return vec![format!("{stem}.scene.bin")];
+    }
     let mut files = vec![name];
     if args.png {
         files.push(format!("{stem}.png"));
@@ -161,6 +212,12 @@ fn check_output_names(args: &Args, weights: &Path) -> Result<(), Failure> {
                     )
                 }));
             }
+            if same(&args.out.join(&name), p) {
+                return Err(refuse(format!(
+                    "{} would be replaced by its own encoded scene: give another --out",
+                    p.display()
+                )));
+            }
             if same(&args.out.join(&name), weights) {
                 return Err(refuse(format!(
                     "the output {name} of {} would replace the weights file {}",
@@ -190,6 +247,9 @@ fn prepare_out(out: &Path) -> Result<(), Failure> {
 }
 
 fn run(args: &Args) -> Result<u8, Failure> {
+    if let Some(dir) = &args.eval {
+        return evaluate(args, dir);
+    }
     if args.scenes.is_empty() && !args.info && !args.check {
         return Err(Failure {
             status: 2,
@@ -288,6 +348,159 @@ fn run(args: &Args) -> Result<u8, Failure> {
     Ok(summary(args.scenes.len(), &failed))
 }
 
+/// `--eval DIR`: every scene of the folder against its ground truth, a progress line per scene
+/// (one line overwritten on a terminal), the table of mean IoU at the end, `--json` if asked.
+/// A scene that cannot be read or run is reported and skipped; the exit status is the worst
+/// over the scenes, as for a plain run.
+fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
+    use cobevmoe::eval::{scene_files, EvalOptions, Evaluation, SceneScore, Skipped};
+    use std::io::{IsTerminal, Write};
+    let files = scene_files(dir).map_err(bad_input)?;
+    let path = weights_path(args);
+    if let Some(json) = &args.json {
+        if json.is_dir() {
+            return Err(Failure {
+                status: 2,
+                message: format!("--json {} is a folder, not a file", json.display()),
+            });
+        }
+    }
+    let weights = Weights::open(&path).map_err(bad_input)?;
+    let ctx =
+        Arc::new(GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?);
+    println!("adapter: {}", ctx.adapter_description());
+    let mut engine = Engine::new(ctx, &weights).map_err(bad_input)?;
+    let options = EvalOptions {
+        agents: args.agents,
+        pose_noise: args.pose_noise,
+        seed: args.seed,
+    };
+    println!(
+        "eval: {} scene files in {}, model {}; agents {}, pose noise {}",
+        files.len(),
+        dir.display(),
+        path.display(),
+        options
+            .agents
+            .map_or("all".to_string(), |k| format!("the first {k}")),
+        options
+            .pose_noise
+            .map_or("none".to_string(), |(m, d)| format!(
+                "{m} m, {d} degrees (seed {})",
+                options.seed
+            )),
+    );
+    let mut evaluation = Evaluation::new(options);
+    let mut status = 0u8;
+    let tty = std::io::stderr().is_terminal();
+    let t = Instant::now();
+    let run_options = RunOptions {
+        dump: false,
+        diagnostics: false,
+        probabilities: false,
+    };
+    for (i, file) in files.iter().enumerate() {
+        let name = file
+            .file_name()
+            .map(|n| n.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let scored = (|| -> Result<SceneScore, Failure> {
+            let scene = Scene::open(file).map_err(bad_input)?;
+            if scene.gt_dynamic.is_none() && scene.gt_static.is_none() {
+                return Err(Failure {
+                    status: 2,
+                    message: "no ground truth to score against (gt_dynamic, gt_static)".into(),
+                });
+            }
+            let (scene, noise) = options.apply(&scene, &name).map_err(bad_input)?;
+            check_scene(engine.config(), &scene).map_err(bad_input)?;
+            let frame = engine.run(&scene, run_options).map_err(engine_failure)?;
+            Ok(SceneScore {
+                name: name.clone(),
+                agents_used: frame.kept.len(),
+                iou: frame.iou.unwrap_or_default(),
+                noise: options.pose_noise.map(|_| noise),
+            })
+        })();
+        match scored {
+            Ok(s) => evaluation.scored.push(s),
+            Err(f) => {
+                if tty {
+                    eprintln!();
+                }
+                eprintln!("cobevmoe-infer: skipped {}", about(file, &f.message));
+                status = status.max(f.status);
+                evaluation.skipped.push(Skipped {
+                    name: name.clone(),
+                    reason: f.message,
+                });
+            }
+        }
+        let m = evaluation.mean();
+        let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+        let done = i + 1;
+        let width = 24;
+        let fill = width * done / files.len();
+        let line = format!(
+            "[{}{}] {done}/{} {:.1} s/scene, mean vehicle {} road {} lane {}",
+            "#".repeat(fill),
+            ".".repeat(width - fill),
+            files.len(),
+            t.elapsed().as_secs_f64() / done as f64,
+            f(m.vehicle),
+            f(m.road),
+            f(m.lane)
+        );
+        if tty {
+            eprint!("\r{line}");
+            let _ = std::io::stderr().flush();
+        } else {
+            eprintln!("{line}");
+        }
+    }
+    if tty {
+        eprintln!();
+    }
+    let m = evaluation.mean();
+    let f = |v: Option<f64>| v.map_or("     -".into(), |v| format!("{v:6.3}"));
+    println!("| scenes scored | vehicle | road   | lane   |");
+    println!("|---------------|---------|--------|--------|");
+    println!(
+        "| {:13} | {}  | {} | {} |",
+        evaluation.scored.len(),
+        f(m.vehicle),
+        f(m.road),
+        f(m.lane)
+    );
+    if !evaluation.skipped.is_empty() {
+        println!(
+            "skipped {} of {} scenes:",
+            evaluation.skipped.len(),
+            files.len()
+        );
+        for s in &evaluation.skipped {
+            println!("  {}: {}", s.name, s.reason);
+        }
+    }
+    println!(
+        "time: {:.1} s for {} scenes",
+        t.elapsed().as_secs_f64(),
+        files.len()
+    );
+    if let Some(json) = &args.json {
+        if let Some(parent) = json.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|e| Failure {
+                status: 1,
+                message: format!("--json {}: cannot make its folder: {e}", json.display()),
+            })?;
+        }
+        write_together(&[(json.clone(), evaluation.to_json().into_bytes())])
+            .map_err(engine_failure)?;
+        println!("wrote {}", json.display());
+    }
+    Ok(status)
+}
+
 /// The closing lines of a run over several scenes, and the exit status: the worst of them.
 fn summary(total: usize, failed: &[(PathBuf, Failure)]) -> u8 {
     if failed.is_empty() {
@@ -314,6 +527,9 @@ fn one_scene(
     path: &Path,
 ) -> Result<(), Failure> {
     let scene = Scene::open(path).map_err(bad_input)?;
+    if args.encode {
+        return encode_to_features(engine, args, path, &scene);
+    }
     let t = Instant::now();
     let frame = engine.run(&scene, options).map_err(engine_failure)?;
     let wall = ms(t);
@@ -358,6 +574,38 @@ fn one_scene(
     for (p, _) in &files {
         println!("  wrote {}", p.display());
     }
+    Ok(())
+}
+
+/// `--encode`: the scene's agents through the camera encoder, written as a BEV-feature scene.
+fn encode_to_features(
+    engine: &mut Engine,
+    args: &Args,
+    path: &Path,
+    scene: &Scene,
+) -> Result<(), Failure> {
+    let Some(cams) = scene.cameras.as_ref() else {
+        return Err(Failure {
+            status: 2,
+            message: "--encode takes camera scenes, and this one holds BEV features already".into(),
+        });
+    };
+    let t = Instant::now();
+    let maps = engine.encode(cams).map_err(engine_failure)?;
+    let c = engine.config();
+    let shape = [cams.shape[0], c.channels(), c.height(), c.width()];
+    let mut features = Scene::new(maps, shape, scene.placement.clone()).map_err(engine_failure)?;
+    features.gt_dynamic = scene.gt_dynamic.clone();
+    features.gt_static = scene.gt_static.clone();
+    let bytes = features.to_bytes().map_err(engine_failure)?;
+    let target = args.out.join(&output_files(path, args)[0]);
+    write_together(&[(target.clone(), bytes)]).map_err(engine_failure)?;
+    println!(
+        "  encoded {} agents in {:.0} ms; wrote {}",
+        shape[0],
+        ms(t),
+        target.display()
+    );
     Ok(())
 }
 

@@ -118,3 +118,14 @@ TINY_CAMERA = {
     "encoder": encoder(64, 64),
     "fax": fax(32, 2, 16, [[16, 16], [16, 16], [8, 8]], [[2, 2], [2, 2], [1, 1]], 64, 64, 128, 128, 16, 16),
 }
+
+# What tools/train.py trains on the synthetic world (tools/world): the shipped default model's
+# architecture, the published one with 128 x 128 images (ResNet34 levels 16, 8, 4; the same BEV
+# query windows against image windows of 2, 2 and 4, so that both give 8 x 8, 4 x 4 and 1 x 1
+# windows). TRAIN_CAMERA_COBEVT is its CoBEVT-only twin (no CoMoE, no FusionModule).
+TRAIN_CAMERA = {
+    **FULL,
+    "encoder": encoder(128, 128),
+    "fax": fax(128, 4, 32, [[16, 16], [16, 16], [32, 32]], [[2, 2], [2, 2], [4, 4]], 128, 128, 256, 256, 32, 32),
+}
+TRAIN_CAMERA_COBEVT = {k: v for k, v in TRAIN_CAMERA.items() if k not in ("comoe", "fusion_module")}
