@@ -1,0 +1,140 @@
+"""The training pipeline on a few fake scenes (one step per stage, about a minute on 2 cores), the
+loss against its formula, and the evaluation's noise generator against the engine's numbers.
+Run: tools/.venv/bin/python -m unittest discover -s tools -p "test_*.py"
+"""
+import contextlib
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+import unittest
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import evaluate  # noqa: E402
+import train  # noqa: E402
+from reference.config import TRAIN_CAMERA, TRAIN_CAMERA_COBEVT  # noqa: E402
+
+
+def rig():
+    k = np.array([[44.8, 0, 64], [0, 44.8, 64], [0, 0, 1.0]])
+    forward = np.array([[0, 0, 1.0], [-1, 0, 0], [0, -1, 0]])
+    e = np.zeros((4, 4, 4))
+    for c, yaw in enumerate((0, 90, -90, 180)):
+        a = math.radians(yaw)
+        rz = np.array([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]])
+        e[c, :3, :3] = rz @ forward
+        e[c, :3, 3] = (0, 0, 1.7)
+        e[c, 3, 3] = 1
+    return np.repeat(k[None], 4, 0), e
+
+
+def fake_world(folder, scenes, agents, seed):
+    os.makedirs(folder)
+    rng = np.random.default_rng(seed)
+    k, e = rig()
+    for i in range(scenes):
+        poses = np.array([[0, 0, 1.9, 0, 0, 0], [12, 3, 1.9, 0, 30, 0], [-20, 5, 1.9, 0, 90, 0]])[:agents]
+        np.savez_compressed(os.path.join(folder, f"s{i}.npz"),
+                            images=rng.integers(0, 255, (agents, 4, 128, 128, 3), dtype=np.uint8),
+                            intrinsics=np.repeat(k[None], agents, 0), extrinsics=np.repeat(e[None], agents, 0),
+                            poses=poses, gt_dynamic=rng.integers(0, 2, (agents, 256, 256), dtype=np.uint8),
+                            gt_static=rng.integers(0, 3, (agents, 256, 256), dtype=np.uint8))
+
+
+class TrainingPipeline(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.tmp = tempfile.TemporaryDirectory()
+        d = cls.tmp.name
+        cls.data, cls.val, cls.run_dir = os.path.join(d, "train"), os.path.join(d, "val"), os.path.join(d, "run")
+        fake_world(cls.data, 2, 2, 0)
+        fake_world(cls.val, 1, 3, 1)
+        common = ["--run", cls.run_dir, "--warmup", "1", "--val-every", "1"]
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+            train.main(["encoder", "--data", cls.data, "--val", cls.val, "--steps", "1"] + common)
+            # resumes at step 1 and goes on to 2
+            train.main(["encoder", "--data", cls.data, "--steps", "2"] + common)
+            train.main(["cache", "--data", cls.data, "--val", cls.val] + common)
+            train.main(["fusion", "--data", cls.data, "--val", cls.val, "--steps", "1"] + common)
+            cls.out = os.path.join(d, "model.safetensors")
+            train.main(["export", "--out", cls.out] + common)
+
+    @classmethod
+    def tearDownClass(cls):
+        cls.tmp.cleanup()
+
+    def test_stages_resume_and_log(self):
+        enc = torch.load(os.path.join(self.run_dir, "encoder", "encoder.pt"), weights_only=False)
+        self.assertEqual(enc["step"], 2)
+        with open(os.path.join(self.run_dir, "encoder", "encoder.log.jsonl")) as f:
+            val = [json.loads(line) for line in f if "val" in line]
+        self.assertEqual(len(val[0]["val"]), 3)  # vehicle, road, lane
+        fusion = torch.load(os.path.join(self.run_dir, "cobevmoe", "fusion.pt"), weights_only=False)
+        self.assertEqual(fusion["step"], 1)
+        # the fusion stage kept the frozen encoder's weights
+        for k, v in enc["model"].items():
+            if k.startswith(("encoder.", "fax.")):
+                self.assertTrue(torch.equal(v, fusion["model"][k]), k)
+
+    def test_cache_holds_every_agent(self):
+        maps = np.load(os.path.join(self.run_dir, "cache", "val", "s0.maps.npy"))
+        self.assertEqual(maps.shape, (3, 128, 32, 32))
+        self.assertEqual(maps.dtype, np.float16)
+
+    def test_export_goes_through_the_converter(self):
+        with open(self.out, "rb") as f:
+            header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+        meta = header["__metadata__"]
+        self.assertEqual(json.loads(meta["config"]), TRAIN_CAMERA)
+        training = json.loads(meta["training"])
+        self.assertEqual((training["encoder_steps"], training["fusion_steps"]), (2, 1))
+        self.assertEqual(header["encoder.encoder.conv1.weight"]["dtype"], "F16")
+        for f in ("net_epoch_bestval.pth", "config.yaml"):
+            self.assertTrue(os.path.exists(os.path.join(self.run_dir, "export-cobevmoe", f)))
+
+
+class LossAndConfig(unittest.TestCase):
+    def test_loss_is_the_released_formula(self):
+        args = train.main.__globals__["argparse"].Namespace(d_coe=2.0, s_coe=1.0, deml_coe=0.5, d_weight=8.0,
+                                                            road_weight=1.0, lane_weight=4.0)
+        loss = train.Loss(args)
+        g = torch.Generator().manual_seed(0)
+        logits = {"dynamic": torch.randn(2, 8, 8, generator=g), "static": torch.randn(3, 8, 8, generator=g)}
+        gd = torch.randint(0, 2, (8, 8), generator=g)
+        gs = torch.randint(0, 3, (8, 8), generator=g)
+        deml = torch.tensor(0.7)
+        total, _ = loss(logits, gd, gs, deml)
+        # class-weighted CE by hand: sum of w_y * -log p_y over cells / sum of w_y
+        def ce(lg, y, w):
+            logp = lg.log_softmax(0)
+            picked = logp.gather(0, y[None])[0]
+            wy = torch.tensor(w)[y]
+            return -(wy * picked).sum() / wy.sum()
+        want = 2.0 * ce(logits["dynamic"], gd, [1.0, 8.0]) + ce(logits["static"], gs, [1.0, 1.0, 4.0]) + 0.5 * 0.7
+        self.assertAlmostEqual(float(total), float(want), places=5)
+        self.assertAlmostEqual(float(F.cross_entropy(logits["dynamic"][None], gd[None])),
+                               float(ce(logits["dynamic"], gd, [1.0, 1.0])), places=5)
+
+    def test_training_configs(self):
+        self.assertEqual(TRAIN_CAMERA["encoder"]["image_height"], 128)
+        self.assertEqual(TRAIN_CAMERA["fax"]["cross_view_swap"]["feat_win_size"], [[2, 2], [2, 2], [4, 4]])
+        self.assertNotIn("comoe", TRAIN_CAMERA_COBEVT)
+        self.assertIn("comoe", TRAIN_CAMERA)
+        self.assertIsInstance(train.bf16_units(), bool)
+
+    def test_noise_generator_matches_the_engine(self):
+        # src/eval.rs tests the same numbers.
+        r = evaluate.NoiseRng.for_scene(3, "a.scene.bin")
+        want = [0.22888514311469707, -0.29646552437685253, 0.4740352040031889, -0.4560163215470704]
+        self.assertEqual([r.gaussian() for _ in range(4)], want)
+        self.assertEqual(evaluate.NoiseRng(0).next_u64(), 0xE220A8397B1DCDAF)
+
+
+if __name__ == "__main__":
+    unittest.main()
