@@ -13,6 +13,19 @@ pub enum Error {
     #[error("GPU error in {what}: {reason}")]
     Gpu { what: String, reason: String },
 
+    /// A submission ran past the context's wait limit: slow, not broken (its work finishes
+    /// on the GPU and the next submission runs behind it).
+    #[error(
+        "{what} did not finish within the wait limit of {limit_s} s (waited {waited_s:.3} s): \
+         the adapter is slow or loaded rather than broken; raise the limit with --wait-limit \
+         SECONDS or COBEVMOE_WAIT_LIMIT (0: no limit), or GpuContext::set_wait_limit"
+    )]
+    WaitLimit {
+        what: String,
+        limit_s: f64,
+        waited_s: f64,
+    },
+
     #[error("weights file: {0}")]
     WeightsFormat(String),
 

@@ -204,3 +204,45 @@ fn the_micro_model_runs_end_to_end() {
     assert_eq!(frame.kept, vec![0, 1]);
     assert_eq!(frame.dropped.len(), 1);
 }
+
+#[test]
+fn a_frame_past_the_wait_limit_is_slow_not_broken_and_the_engine_goes_on() {
+    // A context of its own: the limit is the context's.
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let weights = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
+    let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
+    let scene = Scene::open(repo("tests/golden/full_agents_3.scene.bin")).unwrap();
+    let clean = engine.run(&scene, RunOptions::default()).unwrap();
+    // A full-size frame takes far more than a millisecond on any adapter.
+    ctx.set_wait_limit(Some(std::time::Duration::from_millis(1)));
+    let err = engine
+        .run(&scene, RunOptions::default())
+        .unwrap_err()
+        .to_string();
+    for needle in [
+        "wait limit of 0.001 s",
+        "waited",
+        "--wait-limit",
+        "COBEVMOE_WAIT_LIMIT",
+    ] {
+        assert!(err.contains(needle), "'{needle}' missing from: {err}");
+    }
+    assert!(!err.starts_with("GPU error"), "{err}");
+    // The late frame still finishes on the GPU; the next one runs behind it, unharmed.
+    ctx.set_wait_limit(None);
+    let again = engine.run(&scene, RunOptions::default()).unwrap();
+    assert_eq!(again.fused, clean.fused);
+}
+
+#[test]
+fn the_wait_limit_reads_seconds_and_refuses_the_rest() {
+    use cobevmoe::gpu::parse_wait_limit;
+    assert_eq!(parse_wait_limit("0").unwrap(), None);
+    assert_eq!(
+        parse_wait_limit("2.5").unwrap(),
+        Some(std::time::Duration::from_millis(2500))
+    );
+    for bad in ["-1", "nan", "inf", "soon", ""] {
+        assert!(parse_wait_limit(bad).is_err(), "{bad}");
+    }
+}

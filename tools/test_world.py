@@ -138,6 +138,15 @@ class TestScene(unittest.TestCase):
                 self.assertAlmostEqual(e[a, c, 2, 3], 1.7, delta=0.05)
             np.testing.assert_allclose(e[a, 0, :3, :3], [[0, 0, 1], [-1, 0, 0], [0, -1, 0]], atol=0.02)
 
+    def test_crowded_seeds_still_give_their_agents(self):
+        """A town with no room for an ego (seed 209's first) or too few collaborators is
+        replaced by the seed's next variant: every seed gives the agents it draws or is asked."""
+        s = Scene(209)
+        self.assertGreater(s.town.variant, 0)
+        self.assertTrue(2 <= len(s.agents) <= 5)
+        for seed in (209, 1_000_000, 1_000_001):
+            self.assertEqual(len(Scene(seed, 16, 3).agents), 3)
+
     def test_negative_seed(self):
         s = Scene(-5)
         self.assertTrue(2 <= len(s.agents) <= 5)

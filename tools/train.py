@@ -71,12 +71,27 @@ class World:
     poses [N, 6], gt_dynamic and gt_static [N, 256, 256], every agent's own ground truth)."""
 
     def __init__(self, folder, limit=None):
-        self.files = sorted(glob.glob(os.path.join(folder, "*.npz")))
-        if limit:
-            self.files = self.files[:limit]
+        self.folder, self.limit = folder, limit
+        self.files = self._list()
         if not self.files:
             raise SystemExit(f"{folder}: no .npz scenes (make them with python -m tools.world --format npz)")
         self._agents = None
+
+    def _list(self):
+        files = sorted(glob.glob(os.path.join(self.folder, "*.npz")))
+        return files[:self.limit] if self.limit else files
+
+    def refresh(self):
+        """Take in scenes written since (training may start while the world is still being
+        rendered); scenes already listed keep their indices."""
+        new = [f for f in self._list() if f not in set(self.files)]
+        if new:
+            start = len(self.files)
+            self.files += new
+            if self._agents is not None:
+                for i, f in enumerate(new, start):
+                    with np.load(f) as z:
+                        self._agents += [(i, a) for a in range(z["poses"].shape[0])]
 
     def __len__(self):
         return len(self.files)
@@ -136,10 +151,10 @@ class Loss:
         d = F.cross_entropy(logits["dynamic"][None].float(), gt_dynamic[None].long(), weight=self.w_dynamic)
         s = F.cross_entropy(logits["static"][None].float(), gt_static[None].long(), weight=self.w_static)
         total = self.d_coe * d + self.s_coe * s
-        parts = {"dynamic": float(d), "static": float(s)}
+        parts = {"dynamic": float(d.detach()), "static": float(s.detach())}
         if deml is not None and self.deml_coe:
             total = total + self.deml_coe * deml.float()
-            parts["deml"] = float(deml)
+            parts["deml"] = float(deml.detach())
         return total, parts
 
 
@@ -321,10 +336,12 @@ def train_loop(args, stage, sample, forward, validate):
 
 def run_encoder(args):
     world = World(args.data)
-    pairs = world.agents()
     val = World(args.val, args.val_scenes) if args.val else None
 
     def sample(step):
+        if step % 200 == 0:
+            world.refresh()
+        pairs = world.agents()
         rng = np.random.default_rng([args.seed, step])
         i, a = pairs[rng.integers(len(pairs))]
         return world.scene(i), a

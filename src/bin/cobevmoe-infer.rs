@@ -59,6 +59,10 @@ struct Args {
     /// Adapter: auto, software, gpu, or part of an adapter's name (or set COBEVMOE_ADAPTER).
     #[arg(long, default_value = "auto")]
     adapter: String,
+    /// Seconds a frame may run on the GPU before it fails as too slow (default: no limit, or
+    /// COBEVMOE_WAIT_LIMIT; 0: no limit). A frame on a loaded software adapter can take minutes.
+    #[arg(long, value_name = "SECONDS", value_parser = parse_wait)]
+    wait_limit: Option<Option<std::time::Duration>>,
     /// Print the adapter, its features and limits, and the model config, then exit.
     #[arg(long)]
     info: bool,
@@ -89,6 +93,19 @@ struct Args {
     /// With --eval: also write the figures as JSON (the same bytes on every run).
     #[arg(long, value_name = "PATH", requires = "eval")]
     json: Option<PathBuf>,
+}
+
+fn parse_wait(text: &str) -> Result<Option<std::time::Duration>, String> {
+    cobevmoe::gpu::parse_wait_limit(text).map_err(|why| format!("'{text}': {why}"))
+}
+
+/// The context the flags ask for: the adapter, then the wait limit when --wait-limit is given.
+fn open_context(args: &Args) -> Result<Arc<GpuContext>, Failure> {
+    let ctx = GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?;
+    if let Some(limit) = args.wait_limit {
+        ctx.set_wait_limit(limit);
+    }
+    Ok(Arc::new(ctx))
 }
 
 fn parse_agents(text: &str) -> Result<usize, String> {
@@ -285,8 +302,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
     if !args.info && !args.check {
         prepare_out(&args.out)?;
     }
-    let ctx =
-        Arc::new(GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?);
+    let ctx = open_context(args)?;
     println!(
         "{}",
         if args.info {
@@ -366,8 +382,7 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
         }
     }
     let weights = Weights::open(&path).map_err(bad_input)?;
-    let ctx =
-        Arc::new(GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?);
+    let ctx = open_context(args)?;
     println!("adapter: {}", ctx.adapter_description());
     let mut engine = Engine::new(ctx, &weights).map_err(bad_input)?;
     let options = EvalOptions {

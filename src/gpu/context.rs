@@ -13,6 +13,29 @@ use crate::error::{Error, Result};
 
 /// Environment variable that forces an adapter: `software`, `gpu`, or part of an adapter's name.
 pub const ADAPTER_ENV: &str = "COBEVMOE_ADAPTER";
+/// Seconds a submission may run before the wait for it gives up (0 or unset: no limit).
+pub const WAIT_LIMIT_ENV: &str = "COBEVMOE_WAIT_LIMIT";
+
+/// `COBEVMOE_WAIT_LIMIT` as a limit: unset, empty or 0 for none, else positive seconds.
+pub fn wait_limit_from_env() -> Result<Option<std::time::Duration>> {
+    match std::env::var(WAIT_LIMIT_ENV) {
+        Err(_) => Ok(None),
+        Ok(v) if v.trim().is_empty() => Ok(None),
+        Ok(v) => parse_wait_limit(&v)
+            .map_err(|why| Error::Input(format!("{WAIT_LIMIT_ENV}={v:?}: {why}"))),
+    }
+}
+
+/// Seconds as a wait limit: 0 is none; negative, NaN or absurd values are refused.
+pub fn parse_wait_limit(text: &str) -> std::result::Result<Option<std::time::Duration>, String> {
+    match text.trim().parse::<f64>() {
+        Ok(s) if s == 0.0 => Ok(None),
+        Ok(s) if s.is_finite() && s > 0.0 && s <= 1e7 => {
+            Ok(Some(std::time::Duration::from_secs_f64(s)))
+        }
+        _ => Err("give the wait limit in seconds, a number > 0 (0: no limit)".into()),
+    }
+}
 
 /// Which adapter to open.
 #[derive(Clone, Debug, Default, PartialEq, Eq)]
@@ -49,6 +72,10 @@ pub struct ContextOptions {
     pub allow_f16: bool,
     /// Use subgroup operations when the adapter has them.
     pub allow_subgroups: bool,
+    /// How long a submission may run before the wait for it fails (None: as long as it
+    /// takes; a frame on a loaded software adapter can take minutes, which is not an error).
+    /// `GpuContext::set_wait_limit` changes it later.
+    pub wait_limit: Option<std::time::Duration>,
 }
 
 impl Default for ContextOptions {
@@ -57,6 +84,7 @@ impl Default for ContextOptions {
             adapter: AdapterChoice::Auto,
             allow_f16: true,
             allow_subgroups: true,
+            wait_limit: None,
         }
     }
 }
@@ -104,6 +132,7 @@ pub struct GpuContext {
     pipelines: Mutex<HashMap<String, CompiledShader>>,
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
+    wait_limit: Mutex<Option<std::time::Duration>>,
 }
 
 /// Mesa's Vulkan loader prints "error: XDG_RUNTIME_DIR is invalid or not set in the
@@ -162,6 +191,11 @@ impl GpuContext {
 
     pub fn with_options(options: ContextOptions) -> Result<Self> {
         ensure_runtime_dir();
+        // An explicit limit wins; else the environment's, else none.
+        let mut options = options;
+        if options.wait_limit.is_none() {
+            options.wait_limit = wait_limit_from_env()?;
+        }
         let mut choice = options.adapter.clone();
         if choice == AdapterChoice::Auto {
             if let Ok(value) = std::env::var(ADAPTER_ENV) {
@@ -281,6 +315,7 @@ impl GpuContext {
             profile,
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
+            wait_limit: Mutex::new(options.wait_limit),
         })
     }
 
@@ -454,6 +489,18 @@ impl GpuContext {
         })
     }
 
+    /// The longest a submission may run before its wait fails (None: no limit).
+    pub fn wait_limit(&self) -> Option<std::time::Duration> {
+        *self.wait_limit.lock().expect("wait limit")
+    }
+
+    /// Change the wait limit (None: wait as long as the work takes). A submission past the
+    /// limit fails with `Error::WaitLimit`; its work still finishes on the GPU, and the next
+    /// submission, queued behind it, runs as usual.
+    pub fn set_wait_limit(&self, limit: Option<std::time::Duration>) {
+        *self.wait_limit.lock().expect("wait limit") = limit;
+    }
+
     /// Submit `encoder` and wait for the GPU, turning any error wgpu raised into ours.
     pub fn submit_and_wait(&self, what: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
         // A scope of our own: a validation error here is this caller's, never another thread's.
@@ -465,15 +512,27 @@ impl GpuContext {
                 reason: e.to_string(),
             });
         }
-        self.device
-            .poll(wgpu::PollType::Wait {
-                submission_index: Some(index),
-                timeout: Some(std::time::Duration::from_secs(120)),
-            })
-            .map_err(|e| Error::Gpu {
-                what: what.to_string(),
-                reason: e.to_string(),
-            })?;
+        let limit = self.wait_limit();
+        let start = std::time::Instant::now();
+        match self.device.poll(wgpu::PollType::Wait {
+            submission_index: Some(index),
+            timeout: limit,
+        }) {
+            Ok(_) => {}
+            Err(wgpu::PollError::Timeout) => {
+                return Err(Error::WaitLimit {
+                    what: what.to_string(),
+                    limit_s: limit.map_or(0.0, |l| l.as_secs_f64()),
+                    waited_s: start.elapsed().as_secs_f64(),
+                })
+            }
+            Err(e) => {
+                return Err(Error::Gpu {
+                    what: what.to_string(),
+                    reason: e.to_string(),
+                })
+            }
+        }
         self.take_errors(what)
     }
 

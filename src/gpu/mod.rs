@@ -6,7 +6,10 @@ mod schedule;
 mod shader;
 mod timer;
 
-pub use context::{AdapterChoice, ContextOptions, GpuContext, Profile, ADAPTER_ENV};
+pub use context::{
+    parse_wait_limit, wait_limit_from_env, AdapterChoice, ContextOptions, GpuContext, Profile,
+    ADAPTER_ENV, WAIT_LIMIT_ENV,
+};
 pub use readback::{Handle, ReadPlan, Readback};
 pub use schedule::{KernelParams, Schedule, Step};
 pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};

@@ -27,7 +27,7 @@ import zipfile
 import numpy as np
 
 from .render import World, lighting
-from .town import CAR, ROAD, VAN, WHITE, YELLOW, Town, rng_for, wrap_angle
+from .town import CAR, ROAD, VAN, WHITE, YELLOW, NoRoom, Town, rng_for, wrap_angle
 
 GT_SIZE = 256
 GT_RES = 0.390625
@@ -169,10 +169,20 @@ class Scene:
     def __init__(self, seed, image_size=128, agents=None):
         self.seed = int(seed)
         self.size = int(image_size)
-        self.town = Town(seed)
         rng = rng_for(seed, 4)
         n = int(rng.integers(2, 6)) if agents is None else int(agents)
-        self.agents = pick_agents(self.town, n, rng)
+        # Every seed gives a valid scene: a town without room for an ego or for n agents is
+        # replaced by the seed's next variant (rare: about 1 seed in 200 for the ego).
+        for variant in range(100):
+            try:
+                self.town = Town(seed, variant)
+            except NoRoom:
+                continue
+            self.agents = pick_agents(self.town, n, rng if variant == 0 else rng_for(seed, 4 + 1000 * variant))
+            if len(self.agents) == n:
+                break
+        else:
+            raise NoRoom(f"seed {seed}: no town variant holds {n} agents")
         rig_rng = rng_for(seed, 5)
         self.vehicles = [self.town.vehicles[i] for i in self.agents]
         rigs = [camera_rig(v, rig_rng) for v in self.vehicles]

@@ -31,6 +31,10 @@ CAR, VAN, TRUCK, BUS = range(4)
 VEHICLE_TYPES = ("car", "van", "truck", "bus")
 
 
+class NoRoom(RuntimeError):
+    """A town without room for the scene's vehicles; the scene draws another variant."""
+
+
 def rng_for(seed, stream):
     """An independent generator per (seed, stream): changing one part of the world (say, the
     vehicles) does not shift the random numbers of another. Any integer seed is accepted."""
@@ -287,16 +291,20 @@ class Town:
     width, height, type, colour, driving, group), ego (index of the vehicle nearest the
     centre chosen as the ego), palette (ground colours)."""
 
-    def __init__(self, seed):
+    def __init__(self, seed, variant=0):
+        """`variant` > 0 draws another town for the same seed (Scene takes the next variant when
+        a town has no room for its agents, so that every seed gives a valid scene)."""
         self.seed = int(seed)
-        rng = rng_for(seed, 1)
+        self.variant = int(variant)
+        v = 1000 * self.variant
+        rng = rng_for(seed, 1 + v)
         self.rotation = float(rng.uniform(-math.pi, math.pi))
         self._rc, self._rs = math.cos(self.rotation), math.sin(self.rotation)
         self._make_roads(rng)
         self._make_ground(rng)
         self._material = None
-        self._make_static(rng_for(seed, 2))
-        self._make_vehicles(rng_for(seed, 3))
+        self._make_static(rng_for(seed, 2 + v))
+        self._make_vehicles(rng_for(seed, 3 + v))
 
     # ---- frames --------------------------------------------------------------------------
     def to_local(self, pts):
@@ -705,7 +713,7 @@ class Town:
         ego = pick_ego()
         while ego is None:
             if not add_driving_near(0.0, 0.0, 0.0, 15.0, 200):
-                raise RuntimeError(f"seed {self.seed}: no room for an ego vehicle")
+                raise NoRoom(f"seed {self.seed} (variant {self.variant}): no room for an ego vehicle")
             ego = pick_ego()
         for _ in range(8):
             if len(candidates(ego)) >= 4:
