@@ -2,14 +2,14 @@
 // weight sets in one dispatch:
 // out[k, o, p] = bias[o] + sum_{i, ky, kx} in[i, p + (ky-1, kx-1)] W_k[i, ky, kx, o]
 //                then ReLU when asked, then + in[o, p] when residual (F_res = F_c + conv).
-// Serves the DMoE experts (one weight set per expert, generated per frame) and the decoder and
+// Serves the CoMoE experts (one weight set per expert, generated per frame) and the decoder and
 // heads (one fixed set, BatchNorm folded in at load).
 // With UPSAMPLE the input is the half-size map and the conv is of its nearest x2 upsampling,
 // computed as the 2x2 conv of ops::conv::subpixel_layout that this output cell's parity selects
 // (4 taps instead of 9; the decoder never stores the upsampled map).
 // Weights are laid out [ky, kx, in, out] so one vec4 load gives four output channels; one
 // invocation per (4 output channels, output pixel, weight set). Sets whose enable flag is zero
-// write zeros (padded DMoE slots).
+// write zeros (padded CoMoE slots).
 
 //#include conv3x3_common
 @group(0) @binding(1) var<storage, read> x: array<f32>;         // [C_in, h, w]

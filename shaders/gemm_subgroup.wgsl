@@ -5,7 +5,7 @@
 // lane keeps ROWS rows x 8 columns in registers. Per four steps of K, a lane loads ROWS / SG
 // vec4s of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes
 // each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 32 and SG = 8,
-// 256 vec4 FMAs per 12 vec4s loaded; a product with few rows (the DMoE generator, a matrix-vector product)
+// 256 vec4 FMAs per 12 vec4s loaded; a product with few rows (the CoMoE kernel generator, a matrix-vector product)
 // takes ROWS = M rounded up to a power of two, so no lane multiplies rows that do not exist.
 // Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.
 // Same epilogue flags as gemm.wgsl. K and N are multiples of 4; M is arbitrary. Needs the

@@ -1,4 +1,4 @@
-// C[M, N] = A[M, K] B[K, N] + epilogue for products with few rows (M <= 8: the DMoE kernel
+// C[M, N] = A[M, K] B[K, N] + epilogue for products with few rows (M <= 8: the CoMoE kernel
 // generator, 1 x 128 x 147456) and f16 weights, on adapters where loads are expensive and
 // subgroup shuffles cheap (lavapipe). Such a product is bound by its weight loads: B is read
 // as packed pairs of halves, 8 columns per vec4<u32> load, twice what vec4<f16> gives, and

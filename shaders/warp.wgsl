@@ -2,7 +2,7 @@
 // align_corners semantics (pixel centres at integer coordinates) and zeros outside the map.
 // The host folds CoBEVT's transpose-and-flip into one map per slot: destination (row, col) ->
 // source (row, col), rows `a` and `b` of a 2x3 matrix. One invocation per (slot, pixel).
-// It writes the map twice: channel-first for the DMoE and the outputs, token-major for
+// It writes the map twice: channel-first for CoMoE and the outputs, token-major for
 // SwapFusion (so no transpose follows). Slots past `used[0]` hold no agent: zeros, no taps.
 
 struct Params {

@@ -157,7 +157,7 @@ impl Engine {
             c,
             h * w,
         )?);
-        // The warp writes the maps channel-first (`warped`, for the DMoE and the outputs) and
+        // The warp writes the maps channel-first (`warped`, for CoMoE and the outputs) and
         // token-major (SwapFusion's input).
         let mut align = Schedule::new();
         align.push(warp(

@@ -40,7 +40,7 @@ pub struct Cameras {
     pub shape: [usize; 4],
     /// Per camera (agent-major), in pixels, used as given.
     pub intrinsics: Vec<Matrix3<f64>>,
-    /// Per camera, camera to vehicle (REFERENCE section 7 says which vehicle).
+    /// Per camera, camera to vehicle (docs/numerics.md section 7 says which vehicle).
     pub extrinsics: Vec<Matrix4<f64>>,
 }
 

@@ -596,3 +596,73 @@ fn a_long_scene_name_writes_its_outputs() {
     assert_eq!(files_in(&out).len(), 2, "{:?}", files_in(&out));
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// The tiny camera model's file with its config edited (its tensors as they are: every case
+/// below is refused from the config, before any tensor is read).
+fn edited_camera_model(edit: impl FnOnce(&mut serde_json::Value)) -> String {
+    match Weights::from_bytes(&common::edited_golden(
+        "tiny_camera.safetensors",
+        |_| {},
+        edit,
+    )) {
+        Ok(_) => "accepted".into(),
+        Err(e) => e.to_string(),
+    }
+}
+
+// A weights file not made by tools/convert.py: every camera section is validated as the file
+// is read, so no per-level list, zero or size can reach an index, a division or a copy.
+#[test]
+fn camera_configs_that_cannot_run_are_refused_as_the_file_is_read() {
+    use serde_json::json;
+    let cases: Vec<(Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+        (
+            Box::new(|c| c["fax"]["cross_view"]["heads"] = json!([2, 2])),
+            "fax.cross_view.heads has 2 entries for 3 levels",
+        ),
+        (
+            Box::new(|c| c["fax"]["cross_view"]["dim_head"] = json!([0, 16, 16])),
+            "fax level 0: 2 heads of 0",
+        ),
+        (
+            Box::new(|c| c["fax"]["self_attn"]["dim_head"] = json!(0)),
+            "fax.self_attn",
+        ),
+        (
+            Box::new(|c| c["fax"]["bev_embedding"]["upsample_scales"] = json!([0, 4, 8])),
+            "0 is no scale",
+        ),
+        (
+            Box::new(|c| c["encoder"]["id_pick"] = json!([1, 2])),
+            "fax.middle has 3 levels, the encoder picks 2",
+        ),
+        (
+            Box::new(|c| {
+                c["fax"]["dim"] = json!([64, 64, 64]);
+            }),
+            "the camera encoder gives [64, 16, 16] maps",
+        ),
+        (
+            Box::new(|c| {
+                c["fax"]["bev_embedding"]["bev_height"] = json!(256);
+                c["fax"]["bev_embedding"]["bev_width"] = json!(256);
+            }),
+            "fax level 0",
+        ),
+        (
+            Box::new(|c| {
+                c.as_object_mut().unwrap().remove("fax");
+            }),
+            "an `encoder` section without `fax`",
+        ),
+        (
+            Box::new(|c| c["fax"]["middle"] = json!([2, 100000, 2])),
+            "at most 16",
+        ),
+    ];
+    for (i, (edit, needle)) in cases.into_iter().enumerate() {
+        let err = edited_camera_model(edit);
+        assert!(err.starts_with("model config:"), "case {i}: {err}");
+        assert!(err.contains(needle), "case {i}: '{needle}' not in: {err}");
+    }
+}

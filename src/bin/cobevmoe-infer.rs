@@ -23,9 +23,13 @@ const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
 #[command(
     version,
     about = "CoBEVMoE collaborative BEV segmentation on the GPU (wgpu)",
-    long_about = "Fuses the BEV feature maps of several agents (the scene file's `features`, placed by \
-                  `poses` or `transforms`) into the ego's frame with SwapFusion, CoMoE's dynamic experts and the FusionModule, decodes \
-                  vehicle, road and lane maps, and writes <scene>.out.safetensors per scene. \
+    long_about = "Fuses several agents' BEV maps into the ego's frame with SwapFusion, CoMoE's \
+                  dynamic experts and the FusionModule, decodes vehicle, road and lane maps, and \
+                  writes <scene>.out.safetensors per scene. A scene holds each agent's map \
+                  (`features`) or its camera images with their calibrations (`images`, \
+                  `intrinsics`, `extrinsics`: encoded on the GPU by ResNet34 and FAX first), \
+                  placed by `poses` or `transforms`. --encode writes camera scenes' maps as \
+                  feature scenes; --eval scores a folder of scenes against their ground truth. \
                   See docs/scene-format.md for the input format.",
     after_help = "Outputs: STEM.out.safetensors per scene in --out (STEM: the scene's file name \
                   without .scene.bin or .bin), with --png also STEM.png and STEM.experts.png. \

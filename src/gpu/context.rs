@@ -271,7 +271,7 @@ impl GpuContext {
             wanted |= wgpu::Features::SUBGROUP;
         }
         let features = adapter.features() & wanted;
-        // Ask for everything the adapter offers: the kernel generator of DMoE needs large
+        // Ask for everything the adapter offers: CoMoE's kernel generator needs large
         // storage bindings, and the adapter's own limits are always grantable.
         let limits = adapter.limits();
         let (device, queue) = pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {

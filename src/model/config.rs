@@ -175,6 +175,36 @@ impl FaxConfig {
         if let Some((name, len)) = per_level.iter().find(|(_, len)| *len < n) {
             return bad(format!("fax.{name} has {len} entries for {n} levels"));
         }
+        let be = &self.bev_embedding;
+        if let Some(s) = be.upsample_scales[..n].iter().find(|&&s| s == 0 || s > 64) {
+            return bad(format!(
+                "fax.bev_embedding.upsample_scales {:?}: {s} is no scale (1..=64)",
+                be.upsample_scales
+            ));
+        }
+        if be.bev_height == 0 || be.bev_width == 0 || be.bev_height > 4096 || be.bev_width > 4096 {
+            return bad(format!(
+                "fax.bev_embedding: a {} x {} BEV (1..=4096 a side)",
+                be.bev_height, be.bev_width
+            ));
+        }
+        if !(be.h_meters.is_finite()
+            && be.w_meters.is_finite()
+            && be.h_meters > 0.0
+            && be.w_meters > 0.0
+            && be.offset.is_finite())
+        {
+            return bad(format!(
+                "fax.bev_embedding: {} x {} metres, offset {} (positive, finite)",
+                be.h_meters, be.w_meters, be.offset
+            ));
+        }
+        if let Some(m) = self.middle.iter().find(|&&m| m > 16) {
+            return bad(format!(
+                "fax.middle {:?}: {m} Bottlenecks at a level, at most 16",
+                self.middle
+            ));
+        }
         if !self.cross_view.skip {
             return bad(
                 "fax.cross_view.skip false is not supported (the released models keep the skips)"
@@ -182,18 +212,18 @@ impl FaxConfig {
             );
         }
         let d = self.dim[0];
-        if d == 0 || !d.is_multiple_of(16) || self.dim.iter().any(|&x| x != d) {
+        if d == 0 || d > 2048 || !d.is_multiple_of(16) || self.dim.iter().any(|&x| x != d) {
             return bad(format!(
-                "fax.dim {:?}: one width, a multiple of 16, at every level",
+                "fax.dim {:?}: one width, a multiple of 16 up to 2048, at every level",
                 self.dim
             ));
         }
         for (i, &(_, feat)) in levels.iter().enumerate() {
             let (bh, bw) = self.bev_size(i);
             let (heads, dh) = (self.cross_view.heads[i], self.cross_view.dim_head[i]);
-            if heads * dh == 0 || !dh.is_multiple_of(4) || dh > 64 {
+            if heads == 0 || heads > 64 || dh == 0 || !dh.is_multiple_of(4) || dh > 64 {
                 return bad(format!(
-                    "fax level {i}: {heads} heads of {dh}: dim_head a multiple of 4, at most 64"
+                    "fax level {i}: {heads} heads of {dh}: 1..=64 heads, dim_head a multiple of 4, at most 64"
                 ));
             }
             let shape = crate::ops::cross_attention::CrossShape {
@@ -353,10 +383,10 @@ pub struct ModelConfig {
     /// The camera encoder's cross-view transformer (`fax`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fax: Option<FaxConfig>,
-    /// BEV grid of every agent's feature map, [H, W] (our key: the official code takes it from
-    /// the camera encoder, which this runtime does not run).
+    /// BEV grid of every agent's feature map, [H, W] (our key: the official code derives it
+    /// from the camera encoder's config, which a model that runs from BEV features lacks).
     pub bev_shape: [usize; 2],
-    /// Arguments of stages this runtime does not run (the camera encoder's, until it does),
+    /// Arguments of stages this runtime does not run (the official trainer's other keys),
     /// kept as the file has them and never read.
     #[serde(flatten)]
     pub other: serde_json::Map<String, serde_json::Value>,
@@ -509,12 +539,38 @@ impl ModelConfig {
         self.validate_comoe()
     }
 
-    /// The decoder and heads must fit the fused map and each other.
+    /// The camera encoder: both sections or neither, each valid, FAX against the ResNet levels
+    /// the encoder picks, and its maps of exactly the size the fusion takes.
     fn validate_encoder(&self) -> Result<()> {
-        self.encoder
-            .as_ref()
-            .map_or(Ok(()), EncoderConfig::validate)
+        let bad = |what: String| Err(Error::Config(what));
+        let (enc, fax) = match (&self.encoder, &self.fax) {
+            (None, None) => return Ok(()),
+            (Some(e), Some(f)) => (e, f),
+            (Some(_), None) => {
+                return bad(
+                    "an `encoder` section without `fax`: the camera encoder needs both".into(),
+                )
+            }
+            (None, Some(_)) => {
+                return bad(
+                    "a `fax` section without `encoder`: the camera encoder needs both".into(),
+                )
+            }
+        };
+        enc.validate()?;
+        fax.validate(&crate::model::encoder::resnet::picked_levels(enc))?;
+        let (h, w) = fax.bev_size(fax.levels() - 1);
+        let (c, fh, fw) = (self.channels(), self.height(), self.width());
+        if (fax.dim[0], h, w) != (c, fh, fw) {
+            return bad(format!(
+                "the camera encoder gives [{}, {h}, {w}] maps (fax.dim, fax.bev_embedding), the fusion takes [{c}, {fh}, {fw}]",
+                fax.dim[0]
+            ));
+        }
+        Ok(())
     }
+
+    /// The decoder and heads must fit the fused map and each other.
 
     fn validate_decoder(&self) -> Result<()> {
         let bad = |what: String| Err(Error::Config(what));

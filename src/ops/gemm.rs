@@ -299,7 +299,7 @@ pub fn gemm_to(
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
     let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
-    // A few rows against f16 weights (the DMoE generator): weight loads decide, 8 halves a load.
+    // A few rows against f16 weights (the CoMoE kernel generator): weight loads decide, 8 halves a load.
     if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| {
         w.f16
             && m <= 8

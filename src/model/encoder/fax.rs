@@ -1,5 +1,5 @@
 //! FAX, CoBEVT's cross-view transformer (`fax.*`), as the official `FAXModule` runs it
-//! (REFERENCE section 7): from a learned BEV prior, per level a CrossViewSwapAttention (window
+//! (docs/numerics.md section 7): from a learned BEV prior, per level a CrossViewSwapAttention (window
 //! cross-attention of BEV query windows against every camera's image windows, an MLP, the same
 //! against dilated image grids, an MLP, a post-LayerNorm), two Bottlenecks and a downsample;
 //! then self-attention over the last BEV map with a relative position bias.

@@ -1,4 +1,4 @@
-//! The camera encoder (REFERENCE section 7, CoBEVT's SinBEVT): each agent's camera images to its
+//! The camera encoder (docs/numerics.md section 7, CoBEVT's SinBEVT): each agent's camera images to its
 //! BEV map. `resnet` is the image backbone (ResNet34, `encoder.encoder.*`), `fax` the
 //! cross-view transformer (`fax.*`). [`EncoderGpu`] runs both for one agent at a time and
 //! records several agents into one submission: per agent, its inputs are copied from a slot of
