@@ -555,7 +555,11 @@ impl Engine {
         {
             let weights = self.encoder_weights.as_ref().expect("a camera model");
             self.encoder = None; // its buffers go before the new ones are made
-            let gpu = EncoderGpu::new(&self.ctx, weights, m, (h, w), self.config.slots())?;
+            let gpu = EncoderGpu::new(&self.ctx, weights, m, (h, w), self.config.slots());
+            // Buffers beyond the adapter's limits are the fault to name, whatever else failed.
+            self.ctx.take_capacity()?;
+            let gpu = gpu?;
+            self.ctx.take_errors("building the camera encoder")?;
             self.encoder = Some(gpu);
         }
         Ok(())

@@ -45,6 +45,10 @@ pub enum Error {
     #[error("weights file: tensor '{name}': {reason}")]
     TensorValue { name: String, reason: String },
 
+    /// The input needs more than the adapter's limits hold (a buffer beyond its largest).
+    #[error("adapter capacity: {0}")]
+    Capacity(String),
+
     #[error("model config: {0}")]
     Config(String),
 

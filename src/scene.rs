@@ -77,6 +77,14 @@ impl Cameras {
                     "intrinsics of agent {agent}, camera {camera} hold NaN or infinite values"
                 )));
             }
+            // A pinhole camera's focal lengths are positive: a negative one mirrors the image.
+            if !(i[(0, 0)] > 0.0 && i[(1, 1)] > 0.0) {
+                return Err(bad(format!(
+                    "intrinsics of agent {agent}, camera {camera} have focal lengths fx {} and fy {}: both must be positive (pixels)",
+                    i[(0, 0)],
+                    i[(1, 1)]
+                )));
+            }
             // Singular relative to the matrix's own scale (the encoder takes its inverse).
             let scale = i.abs().max().max(f64::MIN_POSITIVE);
             if i.determinant().abs() <= 1e-9 * scale.powi(3) {

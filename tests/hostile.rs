@@ -666,3 +666,59 @@ fn camera_configs_that_cannot_run_are_refused_as_the_file_is_read() {
         assert!(err.contains(needle), "case {i}: '{needle}' not in: {err}");
     }
 }
+
+/// One agent of `m` cameras of `side` x `side` pixels, plausible calibrations.
+fn camera_scene(m: usize, side: usize, focal: f64) -> Result<Scene, cobevmoe::Error> {
+    use nalgebra::{Matrix3, Matrix4};
+    let k = Matrix3::new(
+        focal,
+        0.0,
+        side as f64 / 2.0,
+        0.0,
+        focal,
+        side as f64 / 2.0,
+        0.0,
+        0.0,
+        1.0,
+    );
+    let cams = cobevmoe::scene::Cameras {
+        images: vec![128; m * side * side * 3],
+        shape: [1, m, side, side],
+        intrinsics: vec![k; m],
+        extrinsics: vec![Matrix4::identity(); m],
+    };
+    Scene::from_cameras(cams, cobevmoe::Placement::Poses(vec![[0.0; 6]]))
+}
+
+// A negative focal length is no camera.
+#[test]
+fn a_negative_focal_length_is_refused() {
+    let err = camera_scene(4, 8, -20.0).err().unwrap().to_string();
+    assert!(err.contains("focal lengths fx -20 and fy -20"), "{err}");
+    assert!(camera_scene(4, 8, 20.0).is_ok());
+}
+
+// More cameras than the adapter's buffers hold: refused by name before any GPU work runs, with
+// the limit, as the adapter's capacity (not a GPU error in some binding).
+#[test]
+fn cameras_beyond_the_adapters_buffers_are_refused_by_name() {
+    let ctx = ctx();
+    let mut engine = Engine::new(ctx.clone(), &common::tiny_camera_weights()).unwrap();
+    // Each 64 x 64 image takes 256 KiB in ResNet's first layer; enough of them pass any
+    // adapter's largest buffer.
+    let m = (ctx.max_buffer_bytes() / (64 * 32 * 32 * 4) + 2) as usize;
+    let scene = camera_scene(m, 1, 1.0).unwrap();
+    let err = engine
+        .run(&scene, RunOptions::default())
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.starts_with("adapter capacity:"), "{err}");
+    assert!(
+        err.contains("MiB in one buffer") && err.contains("resnet"),
+        "{err}"
+    );
+    // The engine is unharmed: a normal camera scene runs after it.
+    let ok = Scene::open(common::golden("tiny_camera_agents_1.scene.bin")).unwrap();
+    engine.run(&ok, RunOptions::default()).unwrap();
+}

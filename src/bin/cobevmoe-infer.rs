@@ -150,8 +150,9 @@ fn bad_input(e: Error) -> Failure {
 }
 
 fn engine_failure(e: Error) -> Failure {
+    // Bad input, or input this adapter cannot hold: the user changes the input or the adapter.
     let status = match e {
-        Error::Scene(_) | Error::Input(_) => 2,
+        Error::Scene(_) | Error::Input(_) | Error::Capacity(_) => 2,
         _ => 1,
     };
     Failure {

@@ -133,6 +133,9 @@ pub struct GpuContext {
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
     wait_limit: Mutex<Option<std::time::Duration>>,
+    /// Buffers asked for beyond the adapter's limits (label, bytes), made as placeholders and
+    /// reported by `take_errors` as `Error::Capacity` before wgpu ever sees them.
+    oversized: Mutex<Vec<(String, u64)>>,
 }
 
 /// Mesa's Vulkan loader prints "error: XDG_RUNTIME_DIR is invalid or not set in the
@@ -316,6 +319,7 @@ impl GpuContext {
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
+            oversized: Mutex::new(Vec::new()),
         })
     }
 
@@ -426,9 +430,58 @@ impl GpuContext {
         self.pipelines.lock().expect("pipeline cache").len()
     }
 
+    /// The largest buffer this adapter binds: the smaller of its buffer and storage-binding
+    /// limits.
+    pub fn max_buffer_bytes(&self) -> u64 {
+        self.limits
+            .max_buffer_size
+            .min(self.limits.max_storage_buffer_binding_size)
+    }
+
+    /// Whether a buffer of `bytes` fits the adapter; one that does not is recorded (reported by
+    /// `take_errors` as `Error::Capacity`, naming it) and made as a placeholder of one word, so
+    /// that no oversized request reaches wgpu.
+    fn fits(&self, label: &str, bytes: u64) -> bool {
+        if bytes <= self.max_buffer_bytes() {
+            return true;
+        }
+        self.oversized
+            .lock()
+            .expect("capacity list")
+            .push((label.to_string(), bytes));
+        false
+    }
+
+    /// `Error::Capacity` for the buffers asked for beyond the adapter's limits since the last
+    /// call, if any (the list is cleared).
+    pub fn take_capacity(&self) -> Result<()> {
+        let mut list = self.oversized.lock().expect("capacity list");
+        if list.is_empty() {
+            return Ok(());
+        }
+        let limit = self.max_buffer_bytes();
+        let mut names: Vec<String> = list
+            .iter()
+            .take(3)
+            .map(|(l, b)| format!("{l} ({} MiB)", b.div_ceil(1 << 20)))
+            .collect();
+        if list.len() > 3 {
+            names.push(format!("{} more", list.len() - 3));
+        }
+        list.clear();
+        Err(Error::Capacity(format!(
+            "this adapter holds at most {} MiB in one buffer; the input needs more for {}",
+            limit >> 20,
+            names.join(", ")
+        )))
+    }
+
     /// A storage buffer holding `data`.
     pub fn storage_from<T: bytemuck::Pod>(&self, label: &str, data: &[T]) -> wgpu::Buffer {
         let bytes: &[u8] = bytemuck::cast_slice(data);
+        if !self.fits(label, bytes.len() as u64) {
+            return self.storage(label, 4);
+        }
         // wgpu rejects zero-sized bindings; keep at least one word.
         let padded;
         let contents = if bytes.len() < 4 {
@@ -447,8 +500,10 @@ impl GpuContext {
             })
     }
 
-    /// A zeroed storage buffer of `bytes` bytes.
+    /// A zeroed storage buffer of `bytes` bytes (a placeholder, and a recorded capacity error,
+    /// when the adapter cannot hold that many).
     pub fn storage(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        let bytes = if self.fits(label, bytes) { bytes } else { 4 };
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: bytes.max(4).next_multiple_of(4),
@@ -481,6 +536,11 @@ impl GpuContext {
 
     /// A buffer the host can map for reading results back.
     pub fn staging(&self, label: &str, bytes: u64) -> wgpu::Buffer {
+        let bytes = if bytes <= self.limits.max_buffer_size || self.fits(label, bytes) {
+            bytes
+        } else {
+            4
+        };
         self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some(label),
             size: bytes.max(4).next_multiple_of(4),
@@ -536,8 +596,13 @@ impl GpuContext {
         self.take_errors(what)
     }
 
-    /// Report (and clear) errors wgpu raised outside any scope.
+    /// Report (and clear) errors wgpu raised outside any scope; buffers beyond the adapter's
+    /// limits first, as the cause of whatever wgpu said about their placeholders.
     pub fn take_errors(&self, what: &str) -> Result<()> {
+        if let Err(e) = self.take_capacity() {
+            self.uncaptured.lock().expect("error list").clear();
+            return Err(e);
+        }
         let mut list = self.uncaptured.lock().expect("error list");
         if list.is_empty() {
             return Ok(());

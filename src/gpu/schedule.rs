@@ -125,6 +125,8 @@ impl Step {
             entries: &entries,
         });
         if let Some(e) = pollster::block_on(scope.pop()) {
+            // A placeholder for a buffer the adapter cannot hold: that is the fault to name.
+            ctx.take_capacity()?;
             return Err(crate::Error::Gpu {
                 what: format!("binding {label}"),
                 reason: e.to_string(),

@@ -74,12 +74,9 @@ impl EncoderGpu {
     ) -> Result<Self> {
         let words = (cams * source.0 * source.1 * 3).div_ceil(4);
         let slot_bytes = (words * 4) as u64;
-        let limit = ctx
-            .limits
-            .max_buffer_size
-            .min(ctx.limits.max_storage_buffer_binding_size);
+        let limit = ctx.max_buffer_bytes();
         if slot_bytes * capacity as u64 > limit {
-            return Err(Error::Scene(format!(
+            return Err(Error::Capacity(format!(
                 "{cams} camera images of {} x {} per agent need {} MiB for {capacity} agents; this adapter's buffers hold at most {} MiB",
                 source.0,
                 source.1,
