@@ -6,16 +6,22 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Step};
+use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
+use crate::model::stage::{FrameSpec, Stage, Stamps};
+use crate::model::sttf::{SttfBuffers, SttfGpu};
 use crate::model::swap_fusion::SwapFusionGpu;
 use crate::model::{ModelConfig, ModelWeights, Weights};
 use crate::ops::transpose::transpose;
-use crate::ops::warp::{pack_maps, roi_mask, warp};
+use crate::ops::warp::pack_maps;
 use crate::scene::Scene;
+
+/// The most stages a frame runs: camera encoder, warp, SwapFusion, CoMoE + FusionModule,
+/// decoder and heads.
+const MAX_STAGES: usize = 5;
 
 /// What a frame should read back besides the fused map.
 #[derive(Clone, Copy, Debug, Default)]
@@ -103,7 +109,7 @@ pub struct Engine {
     f_c: wgpu::Buffer,
     readback: wgpu::Buffer,
     /// STTF warp and ROI mask.
-    align: Schedule,
+    align: SttfGpu,
     /// `fuse`'s alternative to the warp: the given maps to SwapFusion's token-major input.
     to_tokens: Schedule,
     fusion: SwapFusionGpu,
@@ -159,30 +165,20 @@ impl Engine {
         )?);
         // The warp writes the maps channel-first (`warped`, for CoMoE and the outputs) and
         // token-major (SwapFusion's input).
-        let mut align = Schedule::new();
-        align.push(warp(
+        let align = SttfGpu::new(
             &ctx,
-            "sttf.warp",
-            &raw,
-            &feature_maps,
-            &key_slots,
-            &warped,
-            fusion.tokens(),
-            l,
-            c,
-            h,
-            w,
-        )?);
-        align.push(roi_mask(
-            &ctx,
-            "sttf.roi_mask",
-            &roi_maps,
-            &cav,
-            &mask,
-            l,
-            h,
-            w,
-        )?);
+            &config,
+            SttfBuffers {
+                raw: &raw,
+                feature_maps: &feature_maps,
+                roi_maps: &roi_maps,
+                cav: &cav,
+                key_slots: &key_slots,
+                warped: &warped,
+                tokens: fusion.tokens(),
+                mask: &mask,
+            },
+        )?;
         let comoe = match &model.comoe {
             Some(w) => {
                 let input = ComoeInputs {
@@ -198,7 +194,8 @@ impl Engine {
         let decoder_weights = &model.decoder;
         let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
         let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
-        let timer = StageTimer::new(&ctx, 4);
+        // One pair of stamps per stage a frame can run (`stages`).
+        let timer = StageTimer::new(&ctx, MAX_STAGES);
         // Sized below, from the plan of a frame that asks for everything.
         let readback = ctx.staging("frame.readback", 4);
         ctx.take_errors("building the engine")?;
@@ -246,11 +243,39 @@ impl Engine {
         &self.ctx
     }
 
-    /// Dispatches in one frame of `run` (all recorded into a single submission).
+    /// The frame's stages in the order they run: the one list that recording, the dispatch
+    /// count, the GPU time per stage and the per-dispatch profile all read. A stage that a
+    /// frame does not need says so (`Stage::runs`).
+    fn stages(&self) -> Vec<&dyn Stage> {
+        let mut list: Vec<&dyn Stage> = Vec::with_capacity(MAX_STAGES);
+        if let Some(e) = &self.encoder {
+            list.push(e);
+        }
+        list.push(&self.align);
+        list.push(&self.fusion);
+        if let Some(c) = &self.comoe {
+            list.push(c);
+        }
+        list.push(&self.decoder);
+        list
+    }
+
+    /// Dispatches in one frame of `run` of a features scene with every slot used (all
+    /// recorded into a single submission); see [`Engine::dispatches`] for a given frame.
     pub fn dispatches_per_frame(&self) -> usize {
-        let l = self.config.slots();
-        let comoe = self.comoe.as_ref().map_or(0, |d| d.steps(l, false).count());
-        self.align.len() + self.fusion.schedule.len() + comoe + self.decoder.schedule.len()
+        self.dispatches(&FrameSpec {
+            used: self.config.slots(),
+            ..FrameSpec::default()
+        })
+    }
+
+    /// Dispatches of one frame: every stage that runs, each as many times as it runs.
+    pub fn dispatches(&self, frame: &FrameSpec) -> usize {
+        self.stages()
+            .iter()
+            .filter(|s| s.runs(frame))
+            .map(|s| s.steps(frame).len())
+            .sum()
     }
 
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
@@ -260,37 +285,30 @@ impl Engine {
         let c = self.config.channels();
         let used = selection.kept.len();
 
-        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         let camera_frame = scene.cameras.is_some();
-        if camera_frame {
-            // Camera input: each kept agent's map encoded into its slot of `raw` first.
-            if let Some(e) = &self.encoder {
-                e.record(&mut encoder, used, &self.raw, 0);
-            }
-        }
-        // The stages in order, each its own pass (timestamped where the adapter can).
-        fn steps(s: &Schedule) -> Vec<&Step> {
-            s.steps.iter().collect()
-        }
-        let mut stages: Vec<(&'static str, Vec<&Step>)> = vec![
-            ("warp", steps(&self.align)),
-            ("swap_fusion", steps(&self.fusion.schedule)),
-        ];
-        if let Some(d) = &self.comoe {
-            stages.push(("comoe", d.steps(used, options.diagnostics).collect()));
-        }
-        stages.push(("decoder", steps(&self.decoder.schedule)));
-        for (i, (name, steps)) in stages.iter().enumerate() {
-            let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(name),
-                timestamp_writes: self.timer.as_ref().map(|t| t.writes(i)),
+        let frame = FrameSpec {
+            used,
+            camera: camera_frame,
+            diagnostics: options.diagnostics,
+        };
+        // The stages in order, each its own passes (timestamped where the adapter can); camera
+        // input is encoded into the slots of `raw` first, in the same submission.
+        let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        let stages: Vec<&dyn Stage> = self
+            .stages()
+            .into_iter()
+            .filter(|s| s.runs(&frame))
+            .collect();
+        for (i, stage) in stages.iter().enumerate() {
+            let stamps = self.timer.as_ref().map(|t| Stamps {
+                set: &t.set,
+                begin: 2 * i as u32,
+                end: 2 * i as u32 + 1,
             });
-            for s in steps {
-                s.record(&mut pass);
-            }
+            stage.record(&mut encoder, &frame, stamps);
         }
         if let Some(t) = &self.timer {
-            t.resolve(&mut encoder);
+            t.resolve(&mut encoder, stages.len());
         }
         // Read back only what was asked for, in one copy list after the pass.
         let (plan_out, reads) = self.read_plan(options, camera_frame);
@@ -342,7 +360,7 @@ impl Engine {
         let stage_ms = match (&self.timer, reads.timer) {
             (Some(t), Some(h)) => {
                 let ms = t.millis(back.bytes(h));
-                stages.iter().map(|s| s.0).zip(ms).collect()
+                stages.iter().map(|s| s.name()).zip(ms).collect()
             }
             _ => Vec::new(),
         };
@@ -413,7 +431,12 @@ impl Engine {
             gpu.write(&self.ctx, weights, cameras, agent, agent)?;
         }
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
-        gpu.record(&mut encoder, n, &self.raw, 0);
+        let frame = FrameSpec {
+            used: n,
+            camera: true,
+            diagnostics: false,
+        };
+        gpu.record(&mut encoder, &frame, None);
         let mut plan = ReadPlan::new();
         let maps = plan.add(&self.raw);
         let mut out = plan
@@ -555,7 +578,14 @@ impl Engine {
         {
             let weights = self.encoder_weights.as_ref().expect("a camera model");
             self.encoder = None; // its buffers go before the new ones are made
-            let gpu = EncoderGpu::new(&self.ctx, weights, m, (h, w), self.config.slots());
+            let gpu = EncoderGpu::new(
+                &self.ctx,
+                weights,
+                m,
+                (h, w),
+                self.config.slots(),
+                &self.raw,
+            );
             // Buffers beyond the adapter's limits are the fault to name, whatever else failed.
             self.ctx.take_capacity()?;
             let gpu = gpu?;
@@ -631,14 +661,22 @@ impl Engine {
         } else {
             self.upload(scene)?.selection.kept.len()
         };
-        let mut steps: Vec<&crate::gpu::Step> = self.align.steps.iter().collect();
-        steps.extend(&self.fusion.schedule.steps);
-        if let Some(d) = &self.comoe {
-            steps.extend(d.steps(used, false));
-        }
-        steps.extend(&self.decoder.schedule.steps);
+        let frame = FrameSpec {
+            used,
+            camera: scene.cameras.is_some(),
+            diagnostics: false,
+        };
+        let stages: Vec<&dyn Stage> = self
+            .stages()
+            .into_iter()
+            .filter(|s| s.runs(&frame))
+            .collect();
+        let steps: Vec<&crate::gpu::Step> = stages.iter().flat_map(|s| s.steps(&frame)).collect();
         let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
+        for stage in &stages {
+            stage.record_inputs(&mut encoder, &frame);
+        }
         for (i, step) in steps.iter().enumerate() {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(&step.label),
@@ -646,7 +684,7 @@ impl Engine {
             });
             step.record(&mut pass);
         }
-        timer.resolve(&mut encoder);
+        timer.resolve(&mut encoder, steps.len());
         let staging = self.ctx.staging("profile", timer.resolved.size());
         encoder.copy_buffer_to_buffer(&timer.resolved, 0, &staging, 0, timer.resolved.size());
         self.ctx.submit_and_wait("profile", encoder)?;

@@ -132,3 +132,67 @@ fn full_size_camera_scenes_match_pytorch() {
         );
     }
 }
+
+/// The camera encoder is a stage like the others: a camera frame's GPU time, dispatch count
+/// and per-dispatch profile include it, once per kept agent; a features frame's do not.
+#[test]
+fn the_camera_encoder_is_timed_counted_and_profiled_as_a_stage() {
+    use cobevmoe::model::stage::FrameSpec;
+    let weights = common::tiny_camera_weights();
+    let mut engine = Engine::new(ctx(), &weights).unwrap();
+    let scene = Scene::open(golden("tiny_camera_agents_2.scene.bin")).unwrap();
+    let frame = engine.run(&scene, RunOptions::default()).unwrap();
+    let features_frame = FrameSpec {
+        used: 2,
+        ..FrameSpec::default()
+    };
+    let camera_frame = FrameSpec {
+        camera: true,
+        ..features_frame
+    };
+    let one_agent = FrameSpec {
+        used: 1,
+        ..camera_frame
+    };
+    let (plain, camera, single) = (
+        engine.dispatches(&features_frame),
+        engine.dispatches(&camera_frame),
+        engine.dispatches(&one_agent),
+    );
+    let per_agent = camera - plain;
+    assert!(per_agent > 0, "{camera} against {plain}");
+    // the fusion's dispatches do not depend on the agent count; the encoder's run per agent
+    let fusion_of_one = single - per_agent / 2;
+    assert_eq!(per_agent % 2, 0);
+    assert!(fusion_of_one > 0);
+    if engine.context().has_timestamps() {
+        let names: Vec<&str> = frame.stage_ms.iter().map(|s| s.0).collect();
+        assert_eq!(
+            names,
+            ["encoder", "warp", "swap_fusion", "comoe", "decoder"]
+        );
+        let profile = engine.profile_dispatches(&scene, true).unwrap().unwrap();
+        assert_eq!(profile.len(), camera);
+        assert!(
+            profile.iter().any(|(label, _)| label.starts_with("resnet")),
+            "{profile:?}"
+        );
+        let features = Scene::new(
+            frame
+                .bev
+                .clone()
+                .unwrap_or_else(|| vec![0.0; 2 * 32 * 16 * 16]),
+            [2, 32, 16, 16],
+            scene.placement.clone(),
+        )
+        .unwrap();
+        let names: Vec<&str> = engine
+            .run(&features, RunOptions::default())
+            .unwrap()
+            .stage_ms
+            .iter()
+            .map(|s| s.0)
+            .collect();
+        assert_eq!(names, ["warp", "swap_fusion", "comoe", "decoder"]);
+    }
+}

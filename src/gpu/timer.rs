@@ -8,6 +8,8 @@ pub struct StageTimer {
     /// Resolved stamps, copied out with the frame's other readbacks.
     pub resolved: wgpu::Buffer,
     stages: u32,
+    /// How many stages the last `resolve` covered.
+    resolved_stages: std::sync::atomic::AtomicU32,
     period_ns: f64,
 }
 
@@ -33,6 +35,7 @@ impl StageTimer {
             set,
             resolved,
             stages: stages as u32,
+            resolved_stages: std::sync::atomic::AtomicU32::new(0),
             period_ns: ctx.queue.get_timestamp_period() as f64,
         })
     }
@@ -45,14 +48,22 @@ impl StageTimer {
         }
     }
 
-    /// Record the resolve after the stages' passes.
-    pub fn resolve(&self, encoder: &mut wgpu::CommandEncoder) {
-        encoder.resolve_query_set(&self.set, 0..2 * self.stages, &self.resolved, 0);
+    /// Record the resolve of the first `stages` stages' stamps after their passes (a frame
+    /// may run fewer stages than the timer holds; only written stamps are resolved).
+    pub fn resolve(&self, encoder: &mut wgpu::CommandEncoder, stages: usize) {
+        let n = 2 * (stages as u32).min(self.stages);
+        encoder.resolve_query_set(&self.set, 0..n, &self.resolved, 0);
+        self.resolved_stages
+            .store(n / 2, std::sync::atomic::Ordering::Relaxed);
     }
 
-    /// Milliseconds per stage from the resolved bytes.
+    /// Milliseconds per stage resolved last, from the resolved bytes.
     pub fn millis(&self, bytes: &[u8]) -> Vec<f64> {
-        let ticks: Vec<u64> = bytemuck::pod_collect_to_vec(bytes);
+        let n = self
+            .resolved_stages
+            .load(std::sync::atomic::Ordering::Relaxed) as usize;
+        let mut ticks: Vec<u64> = bytemuck::pod_collect_to_vec(bytes);
+        ticks.truncate(2 * n);
         ticks
             .chunks(2)
             .map(|t| t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6)

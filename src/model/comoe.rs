@@ -643,3 +643,13 @@ pub fn diagnostics(experts: &[f32], f_c: &[f32], cav: &[f32], channels: usize) -
         deml_terms,
     }
 }
+
+impl crate::model::stage::Stage for ComoeGpu {
+    fn name(&self) -> &'static str {
+        "comoe"
+    }
+
+    fn steps(&self, frame: &crate::model::stage::FrameSpec) -> Vec<&Step> {
+        ComoeGpu::steps(self, frame.used, frame.diagnostics).collect()
+    }
+}

@@ -286,3 +286,13 @@ pub fn iou(pred: &[u8], truth: &[u8], class: u8) -> f64 {
     }
     inter as f64 / (p + t - inter) as f64
 }
+
+impl crate::model::stage::Stage for DecoderGpu {
+    fn name(&self) -> &'static str {
+        "decoder"
+    }
+
+    fn steps(&self, _frame: &crate::model::stage::FrameSpec) -> Vec<&crate::gpu::Step> {
+        self.schedule.steps.iter().collect()
+    }
+}

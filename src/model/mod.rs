@@ -5,6 +5,8 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod geometry;
+pub mod stage;
+pub mod sttf;
 pub mod swap_fusion;
 pub mod weights;
 

@@ -8,7 +8,8 @@ pub mod fax;
 pub mod resnet;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule};
+use crate::gpu::{GpuContext, Schedule, Step};
+use crate::model::stage::{pass_stamps, FrameSpec, Stage, Stamps};
 use crate::model::Weights;
 use crate::ops::image::{image_prep, pack_bytes};
 use crate::scene::Cameras;
@@ -62,6 +63,8 @@ pub struct EncoderGpu {
     schedule: Schedule,
     fax: FaxGpu,
     map_bytes: u64,
+    /// Where each agent's map goes: slot `i` at `i * map_bytes` (the fusion's slot maps).
+    out: wgpu::Buffer,
 }
 
 impl EncoderGpu {
@@ -71,6 +74,7 @@ impl EncoderGpu {
         cams: usize,
         source: (usize, usize),
         capacity: usize,
+        out: &wgpu::Buffer,
     ) -> Result<Self> {
         let words = (cams * source.0 * source.1 * 3).div_ceil(4);
         let slot_bytes = (words * 4) as u64;
@@ -129,6 +133,7 @@ impl EncoderGpu {
             schedule,
             fax,
             map_bytes: (c * h * wd * 4) as u64,
+            out: out.clone(),
         })
     }
 
@@ -176,48 +181,77 @@ impl EncoderGpu {
         Ok(())
     }
 
-    /// Record the encoding of upload slots `0..agents` into `encoder`, each map copied to
-    /// `out` at `out_offset + slot * map bytes`.
-    pub fn record(
+    /// Copy slot `slot`'s inputs from the upload buffers into the encoder's.
+    fn copy_in(&self, encoder: &mut wgpu::CommandEncoder, slot: u64) {
+        encoder.copy_buffer_to_buffer(
+            &self.uploads,
+            slot * self.slot_bytes,
+            &self.images,
+            0,
+            self.slot_bytes,
+        );
+        for (i, (all, n)) in self.rays.iter().enumerate() {
+            encoder.copy_buffer_to_buffer(all, slot * n, self.fax.rays(i), 0, *n);
+        }
+        for (i, (all, n)) in self.centres.iter().enumerate() {
+            encoder.copy_buffer_to_buffer(all, slot * n, self.fax.centres(i), 0, *n);
+        }
+    }
+
+    /// One agent's dispatches: image preparation, ResNet, FAX.
+    fn agent_steps(&self) -> impl Iterator<Item = &Step> {
+        self.schedule.steps.iter().chain(&self.fax.schedule.steps)
+    }
+
+    pub fn map_bytes(&self) -> u64 {
+        self.map_bytes
+    }
+}
+
+/// Per agent of the frame (upload slots `0..used`): its inputs copied in, one pass, its map
+/// copied to `out` at `slot * map bytes` (the fusion's slot maps).
+impl Stage for EncoderGpu {
+    fn name(&self) -> &'static str {
+        "encoder"
+    }
+
+    fn runs(&self, frame: &FrameSpec) -> bool {
+        frame.camera
+    }
+
+    fn steps(&self, frame: &FrameSpec) -> Vec<&Step> {
+        (0..frame.used).flat_map(|_| self.agent_steps()).collect()
+    }
+
+    fn record(
         &self,
         encoder: &mut wgpu::CommandEncoder,
-        agents: usize,
-        out: &wgpu::Buffer,
-        out_offset: u64,
+        frame: &FrameSpec,
+        stamps: Option<Stamps<'_>>,
     ) {
-        for slot in 0..agents as u64 {
-            encoder.copy_buffer_to_buffer(
-                &self.uploads,
-                slot * self.slot_bytes,
-                &self.images,
-                0,
-                self.slot_bytes,
-            );
-            for (i, (all, n)) in self.rays.iter().enumerate() {
-                encoder.copy_buffer_to_buffer(all, slot * n, self.fax.rays(i), 0, *n);
-            }
-            for (i, (all, n)) in self.centres.iter().enumerate() {
-                encoder.copy_buffer_to_buffer(all, slot * n, self.fax.centres(i), 0, *n);
-            }
+        for slot in 0..frame.used {
+            self.copy_in(encoder, slot as u64);
             {
                 let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                     label: Some("encoder"),
-                    timestamp_writes: None,
+                    timestamp_writes: pass_stamps(stamps, slot, frame.used),
                 });
-                self.schedule.record_into(&mut pass);
-                self.fax.schedule.record_into(&mut pass);
+                for step in self.agent_steps() {
+                    step.record(&mut pass);
+                }
             }
             encoder.copy_buffer_to_buffer(
                 &self.fax.output,
                 0,
-                out,
-                out_offset + slot * self.map_bytes,
+                &self.out,
+                slot as u64 * self.map_bytes,
                 self.map_bytes,
             );
         }
     }
 
-    pub fn map_bytes(&self) -> u64 {
-        self.map_bytes
+    fn record_inputs(&self, encoder: &mut wgpu::CommandEncoder, _frame: &FrameSpec) {
+        // The profile times one agent's dispatches on the first slot's inputs.
+        self.copy_in(encoder, 0);
     }
 }

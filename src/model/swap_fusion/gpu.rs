@@ -350,3 +350,13 @@ impl SwapFusionGpu {
             .write_buffer(&self.kv_grid, 0, bytemuck::cast_slice(&grid));
     }
 }
+
+impl crate::model::stage::Stage for SwapFusionGpu {
+    fn name(&self) -> &'static str {
+        "swap_fusion"
+    }
+
+    fn steps(&self, _frame: &crate::model::stage::FrameSpec) -> Vec<&Step> {
+        self.schedule.steps.iter().collect()
+    }
+}
