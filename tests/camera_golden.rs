@@ -5,80 +5,10 @@
 mod common;
 
 use cobevmoe::{Engine, RunOptions, Scene};
+use common::goldens::{
+    check_camera_case as check_case, check_camera_scene as check_scene, first_agents, relative,
+};
 use common::{ctx, expected, golden, tensor_f32};
-
-/// The largest |got - want| relative to the largest |want|.
-fn relative(got: &[f32], want: &[f32]) -> f64 {
-    assert_eq!(got.len(), want.len(), "lengths");
-    let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs() as f64));
-    let diff = got
-        .iter()
-        .zip(want)
-        .fold(0.0f64, |m, (g, w)| m.max((*g as f64 - *w as f64).abs()));
-    diff / scale.max(1e-30)
-}
-
-fn check_case(engine: &mut Engine, case: &str, tol: f64) {
-    let scene = Scene::open(golden(&format!("{case}.scene.bin"))).unwrap();
-    check_scene(engine, &scene, case, tol);
-}
-
-/// The first `n` agents of a camera scene.
-fn first_agents(scene: &Scene, n: usize) -> Scene {
-    use cobevmoe::scene::Cameras;
-    use cobevmoe::Placement;
-    let c = scene.cameras.as_ref().unwrap();
-    let [_, m, h, w] = c.shape;
-    let cameras = Cameras {
-        images: c.images[..n * m * h * w * 3].to_vec(),
-        shape: [n, m, h, w],
-        intrinsics: c.intrinsics[..n * m].to_vec(),
-        extrinsics: c.extrinsics[..n * m].to_vec(),
-    };
-    let placement = match &scene.placement {
-        Placement::Poses(p) => Placement::Poses(p[..n].to_vec()),
-        Placement::Transforms(t) => Placement::Transforms(t[..n].to_vec()),
-    };
-    Scene::from_cameras(cameras, placement).unwrap()
-}
-
-fn check_scene(engine: &mut Engine, scene: &Scene, case: &str, tol: f64) {
-    let options = RunOptions {
-        dump: true,
-        probabilities: true,
-        ..Default::default()
-    };
-    let frame = engine.run(scene, options).unwrap();
-    let e = expected(case);
-    let bev = relative(
-        frame.bev.as_ref().expect("a camera frame dumps its maps"),
-        &tensor_f32(&e, "bev"),
-    );
-    let fused = relative(&frame.fused, &tensor_f32(&e, "fused"));
-    eprintln!("{case}: bev relative {bev:.2e}, fused {fused:.2e}");
-    assert!(bev <= tol, "{case}: bev relative difference {bev:e}");
-    assert!(fused <= tol, "{case}: fused relative difference {fused:e}");
-    for seg in &frame.segmentation {
-        let want = tensor_f32(&e, &format!("{}_prob", seg.name));
-        let prob = relative(seg.prob.as_ref().unwrap(), &want);
-        assert!(prob <= tol, "{case}: {} probabilities {prob:e}", seg.name);
-        let st = safetensors::SafeTensors::deserialize(&e).unwrap();
-        let map = st.tensor(&format!("{}_map", seg.name)).unwrap();
-        let same = seg
-            .map
-            .iter()
-            .zip(map.data())
-            .filter(|(a, b)| a == b)
-            .count();
-        let share = same as f64 / seg.map.len() as f64;
-        assert!(
-            share >= 0.999,
-            "{case}: {} class maps {:.4} equal",
-            seg.name,
-            share
-        );
-    }
-}
 
 #[test]
 fn camera_scenes_of_one_to_three_agents_match_pytorch() {

@@ -4,6 +4,7 @@
 
 use std::sync::{Arc, OnceLock};
 
+pub mod goldens;
 pub mod kernel_cases;
 
 use cobevmoe::model::swap_fusion::tensor_specs;
