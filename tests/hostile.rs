@@ -722,3 +722,59 @@ fn cameras_beyond_the_adapters_buffers_are_refused_by_name() {
     let ok = Scene::open(common::golden("tiny_camera_agents_1.scene.bin")).unwrap();
     engine.run(&ok, RunOptions::default()).unwrap();
 }
+
+// A closed stdout (`cobevmoe-infer ... | head -1`) does not stop the work or lose outputs.
+#[test]
+fn a_closed_stdout_neither_stops_the_run_nor_loses_outputs() {
+    use std::process::{Command, Stdio};
+    let out = temp_dir("closed-stdout");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .args([
+            golden("tiny_rot30.scene.bin").to_str().unwrap(),
+            "--weights",
+            golden("tiny.safetensors").to_str().unwrap(),
+            "--out",
+            out.to_str().unwrap(),
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    drop(child.stdout.take()); // the reader goes away before the first line
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status:?}");
+    assert!(out.join("tiny_rot30.out.safetensors").exists());
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+// An output that would replace one of the input scenes is refused before any work.
+#[test]
+fn an_output_that_would_replace_an_input_is_refused() {
+    let dir = temp_dir("replace-input");
+    std::fs::create_dir_all(&dir).unwrap();
+    let q = dir.join("q.bin");
+    std::fs::copy(golden("tiny_rot30.scene.bin"), &q).unwrap();
+    let victim = dir.join("q.out.safetensors");
+    std::fs::copy(golden("tiny_rot30.scene.bin"), &victim).unwrap();
+    let before = std::fs::read(&victim).unwrap();
+    let o = infer(&[
+        q.to_str().unwrap(),
+        victim.to_str().unwrap(),
+        "--weights",
+        golden("tiny.safetensors").to_str().unwrap(),
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("would replace the input scene"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(
+        std::fs::read(&victim).unwrap(),
+        before,
+        "the input was touched"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -17,6 +17,27 @@ use cobevmoe::output::{output_bytes, output_name, write_together};
 use cobevmoe::picture::{diagnostics_png, segmentation_png};
 use cobevmoe::{check_scene, AdapterChoice, Engine, Error, Frame, GpuContext, RunOptions, Scene};
 
+// A closed pipe (`cobevmoe-infer ... | head -1`) must not stop the work or lose outputs:
+// the report is written with errors ignored, never with println!'s panic.
+macro_rules! out_line {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout(), $($t)*);
+    }};
+}
+macro_rules! err_line {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stderr(), $($t)*);
+    }};
+}
+macro_rules! err_text {
+    ($($t:tt)*) => {{
+        use std::io::Write as _;
+        let _ = write!(std::io::stderr(), $($t)*);
+    }};
+}
+
 const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
 
 #[derive(Parser)]
@@ -166,7 +187,7 @@ fn main() -> ExitCode {
     match run(&args) {
         Ok(status) => ExitCode::from(status),
         Err(f) => {
-            eprintln!("cobevmoe-infer: {}", f.message);
+            err_line!("cobevmoe-infer: {}", f.message);
             ExitCode::from(f.status)
         }
     }
@@ -234,10 +255,13 @@ fn check_output_names(args: &Args, weights: &Path) -> Result<(), Failure> {
                     )
                 }));
             }
-            if same(&args.out.join(&name), p) {
+            // No output may replace an input: `q.bin q.out.safetensors --out .` would.
+            let target = args.out.join(&name);
+            if let Some(input) = args.scenes.iter().find(|s| same(&target, s)) {
                 return Err(refuse(format!(
-                    "{} would be replaced by its own encoded scene: give another --out",
-                    p.display()
+                    "the output {name} of {} would replace the input scene {}: give another --out",
+                    p.display(),
+                    input.display()
                 )));
             }
             if same(&args.out.join(&name), weights) {
@@ -296,7 +320,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
             Ok(_) => ready.push(p.clone()),
             Err(e) => {
                 let f = bad_input(e);
-                eprintln!("cobevmoe-infer: {}", about(p, &f.message));
+                err_line!("cobevmoe-infer: {}", about(p, &f.message));
                 failed.push((p.clone(), f));
             }
         }
@@ -308,7 +332,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
         prepare_out(&args.out)?;
     }
     let ctx = open_context(args)?;
-    println!(
+    out_line!(
         "{}",
         if args.info {
             ctx.report()
@@ -316,7 +340,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
             format!("adapter: {}", ctx.adapter_description())
         }
     );
-    println!(
+    out_line!(
         "model: {} ({} slots, C={}, {}x{}, SwapFusion depth {}, window {}, {} heads)",
         path.display(),
         cfg.slots(),
@@ -329,15 +353,15 @@ fn run(args: &Args) -> Result<u8, Failure> {
     );
     if args.info {
         let text = serde_json::to_string_pretty(cfg).unwrap_or_else(|e| e.to_string());
-        println!("model config:\n{text}");
+        out_line!("model config:\n{text}");
         // Every tensor, as a run would check it: --info on a broken file says so.
         cobevmoe::model::ModelWeights::load(&weights).map_err(bad_input)?;
-        println!("weights: every tensor present, shaped as the config says, finite");
+        out_line!("weights: every tensor present, shaped as the config says, finite");
         return Ok(summary(args.scenes.len(), &failed));
     }
     let t = Instant::now();
     let mut engine = Engine::new(ctx.clone(), &weights).map_err(bad_input)?;
-    println!(
+    out_line!(
         "engine: built in {:.0} ms, {} dispatches per frame, CoMoE + FusionModule {}",
         ms(t),
         engine.dispatches_per_frame(),
@@ -351,7 +375,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
         return self_check(&mut engine, &weights);
     }
     if args.diagnostics && !engine.has_comoe() {
-        println!("note: --diagnostics asks for the experts, and this model has no CoMoE stage");
+        out_line!("note: --diagnostics asks for the experts, and this model has no CoMoE stage");
     }
     let options = RunOptions {
         dump: args.dump,
@@ -360,9 +384,9 @@ fn run(args: &Args) -> Result<u8, Failure> {
     };
     let total = ready.len();
     for (i, scene_path) in ready.iter().enumerate() {
-        println!("[{}/{total}] {}", i + 1, scene_path.display());
+        out_line!("[{}/{total}] {}", i + 1, scene_path.display());
         if let Err(f) = one_scene(&mut engine, args, options, scene_path) {
-            eprintln!("cobevmoe-infer: {}", about(scene_path, &f.message));
+            err_line!("cobevmoe-infer: {}", about(scene_path, &f.message));
             failed.push((scene_path.clone(), f));
         }
     }
@@ -388,14 +412,14 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
     }
     let weights = Weights::open(&path).map_err(bad_input)?;
     let ctx = open_context(args)?;
-    println!("adapter: {}", ctx.adapter_description());
+    out_line!("adapter: {}", ctx.adapter_description());
     let mut engine = Engine::new(ctx, &weights).map_err(bad_input)?;
     let options = EvalOptions {
         agents: args.agents,
         pose_noise: args.pose_noise,
         seed: args.seed,
     };
-    println!(
+    out_line!(
         "eval: {} scene files in {}, model {}; agents {}, pose noise {}",
         files.len(),
         dir.display(),
@@ -446,9 +470,9 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
             Ok(s) => evaluation.scored.push(s),
             Err(f) => {
                 if tty {
-                    eprintln!();
+                    err_line!();
                 }
-                eprintln!("cobevmoe-infer: skipped {}", about(file, &f.message));
+                err_line!("cobevmoe-infer: skipped {}", about(file, &f.message));
                 status = status.max(f.status);
                 evaluation.skipped.push(Skipped {
                     name: name.clone(),
@@ -472,20 +496,20 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
             f(m.lane)
         );
         if tty {
-            eprint!("\r{line}");
+            err_text!("\r{line}");
             let _ = std::io::stderr().flush();
         } else {
-            eprintln!("{line}");
+            err_line!("{line}");
         }
     }
     if tty {
-        eprintln!();
+        err_line!();
     }
     let m = evaluation.mean();
     let f = |v: Option<f64>| v.map_or("     -".into(), |v| format!("{v:6.3}"));
-    println!("| scenes scored | vehicle | road   | lane   |");
-    println!("|---------------|---------|--------|--------|");
-    println!(
+    out_line!("| scenes scored | vehicle | road   | lane   |");
+    out_line!("|---------------|---------|--------|--------|");
+    out_line!(
         "| {:13} | {}  | {} | {} |",
         evaluation.scored.len(),
         f(m.vehicle),
@@ -493,16 +517,16 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
         f(m.lane)
     );
     if !evaluation.skipped.is_empty() {
-        println!(
+        out_line!(
             "skipped {} of {} scenes:",
             evaluation.skipped.len(),
             files.len()
         );
         for s in &evaluation.skipped {
-            println!("  {}: {}", s.name, s.reason);
+            out_line!("  {}: {}", s.name, s.reason);
         }
     }
-    println!(
+    out_line!(
         "time: {:.1} s for {} scenes",
         t.elapsed().as_secs_f64(),
         files.len()
@@ -516,7 +540,7 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
         }
         write_together(&[(json.clone(), evaluation.to_json().into_bytes())])
             .map_err(engine_failure)?;
-        println!("wrote {}", json.display());
+        out_line!("wrote {}", json.display());
     }
     Ok(status)
 }
@@ -525,17 +549,17 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
 fn summary(total: usize, failed: &[(PathBuf, Failure)]) -> u8 {
     if failed.is_empty() {
         if total > 1 {
-            println!("done: all {total} scenes written");
+            out_line!("done: all {total} scenes written");
         }
         return 0;
     }
-    println!(
+    out_line!(
         "done: {} of {total} scenes written, {} failed:",
         total - failed.len(),
         failed.len()
     );
     for (p, f) in failed {
-        println!("  {}", about(p, &f.message));
+        out_line!("  {}", about(p, &f.message));
     }
     failed.iter().map(|(_, f)| f.status).max().unwrap_or(0)
 }
@@ -564,7 +588,7 @@ fn one_scene(
             .map(|e| (e.image_height, e.image_width)),
     );
     if first_frame() && wall > 2000.0 {
-        println!(
+        out_line!(
             "  (the first frame compiled the engine's kernels: the software adapter compiles each \
              on first use, {:.1} s here; Mesa keeps them in its shader cache for later runs)",
             wall / 1e3
@@ -592,7 +616,7 @@ fn one_scene(
     }
     write_together(&files).map_err(engine_failure)?;
     for (p, _) in &files {
-        println!("  wrote {}", p.display());
+        out_line!("  wrote {}", p.display());
     }
     Ok(())
 }
@@ -620,7 +644,7 @@ fn encode_to_features(
     let bytes = features.to_bytes().map_err(engine_failure)?;
     let target = args.out.join(&output_files(path, args)[0]);
     write_together(&[(target.clone(), bytes)]).map_err(engine_failure)?;
-    println!(
+    out_line!(
         "  encoded {} agents in {:.0} ms; wrote {}",
         shape[0],
         ms(t),
@@ -630,7 +654,7 @@ fn encode_to_features(
 }
 
 fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, usize)>) {
-    println!(
+    out_line!(
         "  agents: {} in the scene, slots hold {:?}",
         scene.agents(),
         frame.kept
@@ -644,35 +668,35 @@ fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, u
             ),
             _ => String::new(),
         };
-        println!(
+        out_line!(
             "  cameras: {m} images of {h} x {w} per agent, encoded for the {} kept{resized}",
             frame.kept.len()
         );
     }
     for (i, why) in &frame.dropped {
-        println!("  dropped agent {i}: {why}");
+        out_line!("  dropped agent {i}: {why}");
     }
     if let Some(g) = &frame.gate {
         let g: Vec<String> = g.iter().map(|a| format!("{a:.3}")).collect();
-        println!("  gate: [{}]", g.join(", "));
+        out_line!("  gate: [{}]", g.join(", "));
     }
     if let Some(v) = &frame.se_weights {
         let v: Vec<String> = v.iter().map(|a| format!("{a:.3}")).collect();
-        println!("  SE weights (slot maps, then F_res): [{}]", v.join(", "));
+        out_line!("  SE weights (slot maps, then F_res): [{}]", v.join(", "));
     }
     if frame.stage_ms.is_empty() {
-        println!("  time: {wall:.1} ms (the adapter has no GPU timestamps)");
+        out_line!("  time: {wall:.1} ms (the adapter has no GPU timestamps)");
     } else {
         let stages: Vec<String> = frame
             .stage_ms
             .iter()
             .map(|(s, t)| format!("{s} {t:.1} ms"))
             .collect();
-        println!("  time: {wall:.1} ms wall; GPU {}", stages.join(", "));
+        out_line!("  time: {wall:.1} ms wall; GPU {}", stages.join(", "));
     }
     if let Some(iou) = &frame.iou {
         let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
-        println!(
+        out_line!(
             "  IoU: vehicle {}, road {}, lane {}",
             f(iou.vehicle),
             f(iou.road),
@@ -680,7 +704,7 @@ fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, u
         );
     }
     if let Some(d) = &frame.diagnostics {
-        println!("  diagnostics: PCD {:.4}, DEML {:.4}", d.pcd, d.deml);
+        out_line!("  diagnostics: PCD {:.4}, DEML {:.4}", d.pcd, d.deml);
     }
 }
 
@@ -702,17 +726,17 @@ fn self_check(engine: &mut Engine, weights: &Weights) -> Result<u8, Failure> {
     mask[..real * hw].fill(1.0);
     let t = Instant::now();
     let fused = engine.fuse(&features, &mask).map_err(engine_failure)?;
-    println!("fusion frame: {:.1} ms", ms(t));
+    out_line!("fusion frame: {:.1} ms", ms(t));
     let t = Instant::now();
     let fusion = SwapFusionWeights::load(weights, "fusion_net.").map_err(bad_input)?;
     let want = swap_fusion_ref(&cfg, &fusion, &features, &mask);
-    println!("CPU reference: {:.1} ms", ms(t));
+    out_line!("CPU reference: {:.1} ms", ms(t));
     let worst = fused
         .iter()
         .zip(&want)
         .map(|(a, b)| (a - b).abs())
         .fold(0.0f32, f32::max);
-    println!("F_c max |GPU - CPU| = {worst:.2e}");
+    out_line!("F_c max |GPU - CPU| = {worst:.2e}");
     if worst > 1e-4 {
         return Err(Failure {
             status: 1,
@@ -721,7 +745,7 @@ fn self_check(engine: &mut Engine, weights: &Weights) -> Result<u8, Failure> {
             ),
         });
     }
-    println!("self-check passed");
+    out_line!("self-check passed");
     Ok(0)
 }
 
