@@ -702,7 +702,9 @@ fn a_negative_focal_length_is_refused() {
 // the limit, as the adapter's capacity (not a GPU error in some binding).
 #[test]
 fn cameras_beyond_the_adapters_buffers_are_refused_by_name() {
-    let ctx = ctx();
+    // A context of its own: what wgpu says of the placeholders stays out of the other tests'.
+    let ctx =
+        std::sync::Arc::new(cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Auto).unwrap());
     let mut engine = Engine::new(ctx.clone(), &common::tiny_camera_weights()).unwrap();
     // Each 64 x 64 image takes 256 KiB in ResNet's first layer; enough of them pass any
     // adapter's largest buffer.

@@ -133,9 +133,14 @@ pub struct GpuContext {
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
     wait_limit: Mutex<Option<std::time::Duration>>,
-    /// Buffers asked for beyond the adapter's limits (label, bytes), made as placeholders and
-    /// reported by `take_errors` as `Error::Capacity` before wgpu ever sees them.
-    oversized: Mutex<Vec<(String, u64)>>,
+}
+
+thread_local! {
+    /// Buffers this thread asked for beyond an adapter's limits (label, bytes), made as
+    /// placeholders and reported by `take_errors` as `Error::Capacity` before wgpu ever sees
+    /// them. Per thread: an engine is built on one thread, and engines built at once on other
+    /// threads (sharing the context) must not see each other's.
+    static OVERSIZED: std::cell::RefCell<Vec<(String, u64)>> = const { std::cell::RefCell::new(Vec::new()) };
 }
 
 /// Mesa's Vulkan loader prints "error: XDG_RUNTIME_DIR is invalid or not set in the
@@ -319,7 +324,6 @@ impl GpuContext {
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
-            oversized: Mutex::new(Vec::new()),
         })
     }
 
@@ -445,17 +449,14 @@ impl GpuContext {
         if bytes <= self.max_buffer_bytes() {
             return true;
         }
-        self.oversized
-            .lock()
-            .expect("capacity list")
-            .push((label.to_string(), bytes));
+        OVERSIZED.with(|l| l.borrow_mut().push((label.to_string(), bytes)));
         false
     }
 
-    /// `Error::Capacity` for the buffers asked for beyond the adapter's limits since the last
-    /// call, if any (the list is cleared).
+    /// `Error::Capacity` for the buffers this thread asked for beyond the adapter's limits
+    /// since the last call, if any (the list is cleared).
     pub fn take_capacity(&self) -> Result<()> {
-        let mut list = self.oversized.lock().expect("capacity list");
+        let list = OVERSIZED.with(|l| std::mem::take(&mut *l.borrow_mut()));
         if list.is_empty() {
             return Ok(());
         }
@@ -468,7 +469,6 @@ impl GpuContext {
         if list.len() > 3 {
             names.push(format!("{} more", list.len() - 3));
         }
-        list.clear();
         Err(Error::Capacity(format!(
             "this adapter holds at most {} MiB in one buffer; the input needs more for {}",
             limit >> 20,
