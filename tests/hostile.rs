@@ -615,7 +615,8 @@ fn edited_camera_model(edit: impl FnOnce(&mut serde_json::Value)) -> String {
 #[test]
 fn camera_configs_that_cannot_run_are_refused_as_the_file_is_read() {
     use serde_json::json;
-    let cases: Vec<(Box<dyn FnOnce(&mut serde_json::Value)>, &str)> = vec![
+    type Edit = Box<dyn FnOnce(&mut serde_json::Value)>;
+    let cases: Vec<(Edit, &str)> = vec![
         (
             Box::new(|c| c["fax"]["cross_view"]["heads"] = json!([2, 2])),
             "fax.cross_view.heads has 2 entries for 3 levels",

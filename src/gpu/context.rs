@@ -29,7 +29,7 @@ pub fn wait_limit_from_env() -> Result<Option<std::time::Duration>> {
 /// Seconds as a wait limit: 0 is none; negative, NaN or absurd values are refused.
 pub fn parse_wait_limit(text: &str) -> std::result::Result<Option<std::time::Duration>, String> {
     match text.trim().parse::<f64>() {
-        Ok(s) if s == 0.0 => Ok(None),
+        Ok(0.0) => Ok(None),
         Ok(s) if s.is_finite() && s > 0.0 && s <= 1e7 => {
             Ok(Some(std::time::Duration::from_secs_f64(s)))
         }
@@ -129,6 +129,7 @@ pub struct GpuContext {
     pub limits: wgpu::Limits,
     pub features: wgpu::Features,
     profile: Profile,
+    fixed_subgroup: Option<u32>,
     pipelines: Mutex<HashMap<String, CompiledShader>>,
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
@@ -303,16 +304,18 @@ impl GpuContext {
         }));
         let (lo, hi) = (info.subgroup_min_size, info.subgroup_max_size);
         let software = info.device_type == wgpu::DeviceType::Cpu;
-        let profile = if features.contains(wgpu::Features::SUBGROUP)
-            && software
+        // The subgroup kernels are compiled for one subgroup size: they can run where the
+        // adapter has a single fixed size they tile (4 to 32, dividing 32) and the workgroup
+        // memory their staged tiles need.
+        let fixed_subgroup = (features.contains(wgpu::Features::SUBGROUP)
             && lo == hi
             && lo >= 4
             && 32 % lo == 0
-            && limits.max_compute_workgroup_storage_size >= SUBGROUP_STAGING_BYTES_PER_LANE * lo
-        {
-            Profile::SoftwareSubgroup { size: lo }
-        } else {
-            Profile::Portable
+            && limits.max_compute_workgroup_storage_size >= SUBGROUP_STAGING_BYTES_PER_LANE * lo)
+            .then_some(lo);
+        let profile = match fixed_subgroup {
+            Some(size) if software => Profile::SoftwareSubgroup { size },
+            _ => Profile::Portable,
         };
         Ok(Self {
             device,
@@ -321,6 +324,7 @@ impl GpuContext {
             limits,
             features,
             profile,
+            fixed_subgroup,
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
@@ -376,12 +380,10 @@ impl GpuContext {
         self.profile
     }
 
-    /// The subgroup size of the software-subgroup profile, `None` on the portable one.
-    pub fn fast_subgroup_size(&self) -> Option<u32> {
-        match self.profile {
-            Profile::SoftwareSubgroup { size } => Some(size),
-            Profile::Portable => None,
-        }
+    /// The one subgroup size the subgroup kernels can be compiled for on this adapter (a
+    /// capability: whether they are chosen is `ops::kernels::choose`'s business).
+    pub fn fixed_subgroup_size(&self) -> Option<u32> {
+        self.fixed_subgroup
     }
 
     pub fn has_timestamps(&self) -> bool {

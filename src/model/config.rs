@@ -571,7 +571,6 @@ impl ModelConfig {
     }
 
     /// The decoder and heads must fit the fused map and each other.
-
     fn validate_decoder(&self) -> Result<()> {
         let bad = |what: String| Err(Error::Config(what));
         let d = &self.decoder;

@@ -1,7 +1,8 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
+use super::kernels::{choose, subgroup_size, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// How a group gathers its cells (docs/numerics.md section 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -81,6 +82,20 @@ crate::kernel_params! {
     }
 }
 
+/// The kernels that can run `shape`'s attention on `ctx`: a subgroup of queries sharing each
+/// key's loads (where a head's vec4s fit the lanes), and a query per invocation.
+pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx).filter(|&sg| shape.dim_head / 4 <= sg as usize) {
+        list.push(Candidate::subgroup(
+            ShaderSource::ATTENTION_SUBGROUP.name,
+            sg,
+        ));
+    }
+    list.push(Candidate::portable(ShaderSource::ATTENTION.name));
+    list
+}
+
 /// `out` [M, C] = attention over `qkv` [M, 3C] within each group; `mask` `[M]` is 0 for keys that
 /// must not be attended; `table` is the relative-position bias [(2L-1)(2ws-1)^2, heads].
 /// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
@@ -115,7 +130,7 @@ pub fn attention(
         ("key_slots", key_slots),
     ];
     let dh4 = shape.dim_head / 4;
-    if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| dh4 <= sg as usize) {
+    if let Some(sg) = choose(ctx, &candidates(ctx, shape)).subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
         return Step::build(
             ctx,

@@ -2,8 +2,9 @@
 //! sets in one dispatch, padded as the config says) and the decoder and heads (fixed weights,
 //! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
+use super::kernels::{choose, subgroup_size, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// How a convolution reads outside its input, as torch's `F.pad` names the modes (one cell on
 /// each side for a 3x3 kernel).
@@ -210,16 +211,10 @@ pub fn conv3x3(
     } else {
         (shape.height, shape.width, 1)
     };
-    if let Some(sg) = ctx.fast_subgroup_size() {
+    let kernel = choose(ctx, &candidates(ctx, &shape, flags));
+    if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
-        // Maps with few channels for their size (the decoder's last stages, the heads) and
-        // convs of upsampled maps: strips of a row, where each loaded input value serves every
-        // tap (measured on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128 channels
-        // upsampled, slower at 128 channels otherwise).
-        let strips = !flags.residual
-            && flags.padding == PaddingMode::Zeros
-            && grid_w.is_multiple_of(4)
-            && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
+        let strips = kernel.kernel == ShaderSource::CONV3X3_ROWS.name;
         if strips {
             // Eight output channels and two vec4s of the row per lane, for every map: one
             // pipeline with the heads' (the cold first frame compiles each pipeline, seconds on
@@ -253,7 +248,7 @@ pub fn conv3x3(
                 ],
             );
         }
-        if shape.in_channels.is_multiple_of(4) {
+        {
             // The implicit GEMM: two vec4 columns per lane, or one where the map has too few
             // channels to fill them; narrow maps (fewer vec4 channels than lanes) put lane
             // groups on side-by-side pixel tiles.
@@ -370,6 +365,35 @@ pub fn subpixel_layout(
         }
     }
     folded.into_iter().map(|v| v as f32).collect()
+}
+
+/// The kernels that can run a 3x3 conv of `shape` with `flags` on `ctx`, preferred first.
+/// Row strips where each loaded input value serves every tap: maps with few channels for their
+/// size (the decoder's last stages, the heads) and convs of upsampled maps, zero padding and
+/// no residual (measured on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128
+/// channels upsampled, slower at 128 channels otherwise); the implicit GEMM where C_in is a
+/// multiple of 4; the direct kernel.
+pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx) {
+        let grid_w = if flags.upsample {
+            shape.width / 2
+        } else {
+            shape.width
+        };
+        let strips = !flags.residual
+            && flags.padding == PaddingMode::Zeros
+            && grid_w.is_multiple_of(4)
+            && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
+        if strips {
+            list.push(Candidate::subgroup(ShaderSource::CONV3X3_ROWS.name, sg));
+        }
+        if shape.in_channels.is_multiple_of(4) {
+            list.push(Candidate::subgroup(ShaderSource::CONV3X3_SUBGROUP.name, sg));
+        }
+    }
+    list.push(Candidate::portable(ShaderSource::CONV3X3.name));
+    list
 }
 
 /// CPU reference: plain 3x3 convolution in PyTorch's layout, `w` [K, C_out, C_in, 3, 3],

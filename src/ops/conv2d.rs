@@ -2,8 +2,9 @@
 //! the camera encoder's ResNet and FAX convs, any square kernel, stride and zero padding, over a
 //! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
 
+use super::kernels::{choose, subgroup_size, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// A conv over a batch of images; channels multiples of 4 (pad with zero channels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -108,6 +109,17 @@ crate::kernel_params! {
     }
 }
 
+/// The kernels that can run a general conv on `ctx`: the implicit GEMM over subgroups, and the
+/// direct kernel (any shape the op accepts runs on both).
+pub fn candidates(ctx: &GpuContext) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx) {
+        list.push(Candidate::subgroup(ShaderSource::CONV2D_SUBGROUP.name, sg));
+    }
+    list.push(Candidate::portable(ShaderSource::CONV2D.name));
+    list
+}
+
 /// `out` [images, C_out, H_out, W_out] = conv of `x` [images, C_in, H, W] with `weights` in
 /// the layout of [`conv2d_weights`] and `bias` `[C_out]` (bound always, read with `flags.bias`).
 #[allow(clippy::too_many_arguments)]
@@ -149,7 +161,7 @@ pub fn conv2d(
     };
     let bindings = [("x", x), ("weights", weights), ("bias", bias), ("out", out)];
     let c4 = shape.out_channels / 4;
-    if let Some(sg) = ctx.fast_subgroup_size() {
+    if let Some(sg) = choose(ctx, &candidates(ctx)).subgroup {
         let sg = sg as usize;
         // Two vec4 columns per lane, or one where the map has too few channels to fill them;
         // fewer vec4 channels than lanes put lane groups on side-by-side pixel tiles. 32 pixels

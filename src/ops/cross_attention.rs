@@ -2,8 +2,9 @@
 //! keys of every camera in the paired image window or grid cell, averaged over the query's
 //! cameras, and its CPU reference.
 
+use super::kernels::{choose, subgroup_size, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// Sizes of one cross-attention; see the shader for the layouts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -92,6 +93,22 @@ crate::kernel_params! {
     }
 }
 
+/// The kernels that can run `s` on `ctx`: each key loaded once per subgroup (where a head's
+/// vec4s fit the lanes and a lane's 4 query rows hold whole cells), and the portable one.
+pub fn candidates(ctx: &GpuContext, s: CrossShape) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx)
+        .filter(|&sg| s.dim_head / 4 <= sg as usize && matches!(s.q_cams, 1 | 2 | 4))
+    {
+        list.push(Candidate::subgroup(
+            ShaderSource::CROSS_ATTENTION_SUBGROUP.name,
+            sg,
+        ));
+    }
+    list.push(Candidate::portable(ShaderSource::CROSS_ATTENTION.name));
+    list
+}
+
 pub fn cross_attention(
     ctx: &GpuContext,
     label: &str,
@@ -120,10 +137,7 @@ pub fn cross_attention(
         _pad1: 0,
     };
     let dh4 = s.dim_head / 4;
-    if let Some(sg) = ctx
-        .fast_subgroup_size()
-        .filter(|&sg| dh4 <= sg as usize && matches!(s.q_cams, 1 | 2 | 4))
-    {
+    if let Some(sg) = choose(ctx, &candidates(ctx, s)).subgroup {
         // QPL = 4 query rows a lane: 4 / q_cams cells with all their cameras.
         let cells_per_group = sg as usize * 4 / s.q_cams;
         let per_window = s.q_win.0 * s.q_win.1;

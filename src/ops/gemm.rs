@@ -1,7 +1,8 @@
 //! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
 
+use super::kernels::{choose, subgroup_size, Candidate, WeightStorage};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// The activation applied after the bias.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -105,13 +106,18 @@ impl GemmWeight {
         Self::f16_kn(ctx, label, &transpose_host(w, n, k), k, n)
     }
 
-    /// Upload a linear layer's (out, in) weight in its file dtype, except that f16 is widened
-    /// (exactly) to f32 on adapters where f32 weights multiply faster: on lavapipe the GEMMs are
-    /// bound by arithmetic, not by weight bytes, and the f16 conversion costs (measured: qkv
-    /// 5120 x 128 x 384 at 42 GFLOP/s with f32 weights, 39 with f16).
+    /// Upload a linear layer's (out, in) weight as the kernel chosen for its products reads
+    /// it fastest (`candidates`: f32 for the subgroup GEMM, else the file's dtype).
     pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::tensor::Matrix) -> Self {
-        match &m.data {
-            crate::tensor::TensorData::F16(bits) if ctx.fast_subgroup_size().is_none() => {
+        // A layer's products have many rows (the GEMV's few-row case takes [K, N] weights).
+        const MANY_ROWS: usize = 1 << 16;
+        let f16 = matches!(m.data, crate::tensor::TensorData::F16(_));
+        let kernel = choose(
+            ctx,
+            &candidates(ctx, MANY_ROWS, m.in_dim, m.out_dim, f16, false),
+        );
+        match (&m.data, kernel.weights) {
+            (crate::tensor::TensorData::F16(bits), WeightStorage::AsStored) => {
                 Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim)
             }
             _ => Self::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
@@ -202,24 +208,64 @@ pub struct GemmOutput<'a> {
     pub indirect: Option<&'a wgpu::Buffer>,
 }
 
-/// The workgroup grid that computes the first `m` rows of a product built for `built_m` rows
-/// and `n` columns on this adapter: what an indirect [`GemmOutput`] holds for a frame.
-pub fn gemm_grid(ctx: &GpuContext, built_m: usize, m: usize, n: usize) -> [u32; 3] {
-    if let Some(sg) = ctx.fast_subgroup_size() {
+/// The kernels that can compute an `m x k x n` product with weights stored f16 (`f16`) or
+/// f32, over all `m` rows or a per-frame number of them (`indirect`), preferred first: a GEMV
+/// for a few rows against f16 weights (the CoMoE kernel generator: bound by weight loads, 8
+/// halves a load), the register-tiled subgroup GEMM (its layers' weights widened to f32 at
+/// load: on lavapipe the GEMMs are bound by arithmetic, and the f16 conversion costs, measured
+/// qkv 5120 x 128 x 384 at 42 GFLOP/s with f32 weights, 39 with f16), the portable GEMM.
+pub fn candidates(
+    ctx: &GpuContext,
+    m: usize,
+    k: usize,
+    n: usize,
+    f16: bool,
+    indirect: bool,
+) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx) {
+        if f16 && m <= 8 && !indirect && n.is_multiple_of(8) && (k / 4).is_multiple_of(sg as usize)
+        {
+            list.push(
+                Candidate::subgroup(ShaderSource::GEMV_SUBGROUP.name, sg)
+                    .with_weights(WeightStorage::PackedF16),
+            );
+        }
+        list.push(
+            Candidate::subgroup(ShaderSource::GEMM_SUBGROUP.name, sg)
+                .with_weights(WeightStorage::F32),
+        );
+    }
+    list.push(Candidate::portable(ShaderSource::GEMM.name));
+    list
+}
+
+/// The kernel a product of `m` rows against `w` runs: what [`gemm_to`] builds, and what a
+/// per-frame grid ([`grid`]) must be computed for.
+pub fn kernel_for(ctx: &GpuContext, m: usize, w: &GemmWeight, output: &GemmOutput) -> Candidate {
+    choose(
+        ctx,
+        &candidates(ctx, m, w.k, w.n, w.f16, output.indirect.is_some()),
+    )
+}
+
+/// The workgroup grid of `kernel` that computes the first `m` rows of a product built for
+/// `built_m` rows and `n` columns: what an indirect [`GemmOutput`] holds for a frame.
+pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] {
+    match kernel.subgroup {
         // One subgroup per workgroup, 64 rows x 8 * SG columns each, or fewer rows for a
         // product with fewer than 64.
-        [
+        Some(sg) => [
             (n / 4).div_ceil(2 * sg as usize) as u32,
             m.div_ceil(subgroup_rows(built_m)) as u32,
             1,
-        ]
-    } else {
+        ],
         // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
-        [
+        None => [
             (n / 4).div_ceil(2).div_ceil(8) as u32,
             m.div_ceil(4).div_ceil(8) as u32,
             1,
-        ]
+        ],
     }
 }
 
@@ -299,39 +345,32 @@ pub fn gemm_to(
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
     let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
-    // A few rows against f16 weights (the CoMoE kernel generator): weight loads decide, 8 halves a load.
-    if let Some(sg) = ctx.fast_subgroup_size().filter(|&sg| {
-        w.f16
-            && m <= 8
-            && output.indirect.is_none()
-            && w.n.is_multiple_of(8)
-            && (w.k / 4).is_multiple_of(sg as usize)
-    }) {
-        // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
-        const COLS8: usize = 1;
-        let rows = m.next_power_of_two();
-        return Step::build(
-            ctx,
-            label,
-            &ShaderSource::GEMV_SUBGROUP,
-            &Defines::new()
-                .set("W", "u32")
-                .set("ENABLE_F16", "")
-                .set("SG", sg)
-                .set("ROWS", rows)
-                .set("COLS8", COLS8),
-            &params,
-            &bindings,
-            [
-                (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
-                m.div_ceil(rows) as u32,
-                1,
-            ],
-        );
-    }
-    let grid = gemm_grid(ctx, m, m, w.n);
-    let step = match ctx.fast_subgroup_size() {
-        Some(sg) => {
+    let kernel = kernel_for(ctx, m, w, &output);
+    let step = match (kernel.kernel, kernel.subgroup) {
+        (name, Some(sg)) if name == ShaderSource::GEMV_SUBGROUP.name => {
+            // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
+            const COLS8: usize = 1;
+            let rows = m.next_power_of_two();
+            Step::build(
+                ctx,
+                label,
+                &ShaderSource::GEMV_SUBGROUP,
+                &Defines::new()
+                    .set("W", "u32")
+                    .set("ENABLE_F16", "")
+                    .set("SG", sg)
+                    .set("ROWS", rows)
+                    .set("COLS8", COLS8),
+                &params,
+                &bindings,
+                [
+                    (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
+                    m.div_ceil(rows) as u32,
+                    1,
+                ],
+            )?
+        }
+        (_, Some(sg)) => {
             let rows = subgroup_rows(m);
             let defines = defines
                 .set("SG", sg)
@@ -344,17 +383,17 @@ pub fn gemm_to(
                 &defines,
                 &params,
                 &bindings,
-                grid,
+                grid(&kernel, m, m, w.n),
             )?
         }
-        None => Step::build(
+        (_, None) => Step::build(
             ctx,
             label,
             &ShaderSource::GEMM,
             &defines,
             &params,
             &bindings,
-            grid,
+            grid(&kernel, m, m, w.n),
         )?,
     };
     Ok(match output.indirect {

@@ -1,8 +1,9 @@
 //! LayerNorm over channels of a token-major map (`shaders/layer_norm.wgsl`, and
 //! `layer_norm_subgroup.wgsl` where subgroups are the fast path).
 
+use super::kernels::{choose, subgroup_size, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct Params {
@@ -11,6 +12,20 @@ crate::kernel_params! {
         eps: f32,
         _pad: u32,
     }
+}
+
+/// The kernels that can normalise rows of `cols` values on `ctx`: a row spread over a
+/// subgroup (where a row is a whole number of vec4s per lane), and a row per invocation.
+pub fn candidates(ctx: &GpuContext, cols: usize) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if let Some(sg) = subgroup_size(ctx).filter(|&sg| cols.is_multiple_of(4 * sg as usize)) {
+        list.push(Candidate::subgroup(
+            ShaderSource::LAYER_NORM_SUBGROUP.name,
+            sg,
+        ));
+    }
+    list.push(Candidate::portable(ShaderSource::LAYER_NORM.name));
+    list
 }
 
 /// `y = LayerNorm(x) * gamma + beta` row by row; `x`, `y` are [rows, cols], cols a multiple of 4.
@@ -34,10 +49,8 @@ pub fn layer_norm(
         _pad: 0,
     };
     let bindings = [("x", x), ("gamma", gamma), ("beta", beta), ("y", y)];
-    if let Some(sg) = ctx
-        .fast_subgroup_size()
-        .filter(|&sg| cols.is_multiple_of(4 * sg as usize))
-    {
+    let kernel = choose(ctx, &candidates(ctx, cols));
+    if let Some(sg) = kernel.subgroup {
         // One subgroup per workgroup, a row spread over its lanes, 32 rows per workgroup.
         const ROWS_PER_WORKGROUP: usize = 32;
         return Step::build(

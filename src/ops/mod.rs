@@ -10,6 +10,7 @@ pub mod cross_attention;
 pub mod fax;
 pub mod gemm;
 pub mod image;
+pub mod kernels;
 pub mod layer_norm;
 pub mod segmentation;
 pub mod transpose;

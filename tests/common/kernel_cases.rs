@@ -20,16 +20,36 @@ fn run(ctx: &Ctx, step: cobevmoe::gpu::Step) {
     s.run(ctx).unwrap();
 }
 
-/// Run `step` after checking that the context's profile chose the kernel the case is for:
-/// `software` on the software-subgroup profile, `portable` on the portable one.
-fn run_variant(ctx: &Ctx, step: cobevmoe::gpu::Step, software: &str, portable: &str) {
-    let want = match ctx.profile() {
-        cobevmoe::gpu::Profile::SoftwareSubgroup { .. } => software,
-        cobevmoe::gpu::Profile::Portable => portable,
-    };
+/// Run `step` after asking which kernels can compute the case on this context (`candidates`,
+/// the op's list): the portable kernel always, last; `software`, the subgroup kernel the case
+/// is shaped for (or the portable one, for a case no subgroup kernel takes), exactly where the
+/// adapter can run subgroup kernels; and the step runs the one `kernels::choose` picks.
+fn run_variant(
+    ctx: &Ctx,
+    step: cobevmoe::gpu::Step,
+    candidates: &[cobevmoe::ops::kernels::Candidate],
+    software: &str,
+    portable: &str,
+) {
+    use cobevmoe::ops::kernels::{choose, subgroup_size};
+    let names: Vec<&str> = candidates.iter().map(|c| c.kernel).collect();
+    assert_eq!(names.last(), Some(&portable), "{}: {names:?}", step.label);
+    // `software == portable`: a case shaped so that no subgroup kernel applies.
+    let expected = software != portable && subgroup_size(ctx).is_some();
     assert_eq!(
-        step.kernel, want,
-        "{}: the variant this case is for",
+        candidates.iter().any(|c| c.subgroup.is_some()),
+        expected,
+        "{}: {names:?} on an adapter with subgroup size {:?}",
+        step.label,
+        subgroup_size(ctx)
+    );
+    if expected {
+        assert!(names.contains(&software), "{}: {names:?}", step.label);
+    }
+    assert_eq!(
+        step.kernel,
+        choose(ctx, candidates).kernel,
+        "{}: the kernel chosen among {names:?}",
         step.label
     );
     let mut s = Schedule::new();
@@ -64,6 +84,7 @@ pub fn layer_norm_matches_reference(ctx: &Ctx) {
         run_variant(
             ctx,
             layer_norm(ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
+            &cobevmoe::ops::layer_norm::candidates(ctx, cols),
             software,
             "layer_norm",
         );
@@ -112,6 +133,7 @@ fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: 
     run_variant(
         ctx,
         gemm(ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
+        &cobevmoe::ops::gemm::candidates(ctx, m, k, n, weight.f16, false),
         software,
         "gemm",
     );
@@ -146,7 +168,7 @@ pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
 pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The k, v projection of SwapFusion: columns 8..24 of a 32-wide C, accumulate epilogue,
     // only the first `needed` of 80 rows (an indirect grid); everything else of C stays as it was.
-    use cobevmoe::ops::gemm::{gemm_grid, gemm_to, GemmOutput};
+    use cobevmoe::ops::gemm::{gemm_to, grid as gemm_grid, kernel_for, GemmOutput};
     let mut r = rng(9);
     let (m, k, n, stride, offset) = (80, 12, 16, 32, 8);
     let a = uniform(&mut r, m * k, 1.0);
@@ -169,16 +191,18 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
         columns: Some((stride, offset)),
         indirect: Some(&grid),
     };
+    // The grid is the kernel's that gemm_to builds: asked of the op, not recomputed.
+    let kernel = kernel_for(ctx, m, &weight, &output);
     let mut s = cobevmoe::gpu::Schedule::new();
-    s.push(
-        gemm_to(
-            ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output,
-        )
-        .unwrap(),
-    );
+    let step = gemm_to(
+        ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output,
+    )
+    .unwrap();
+    assert_eq!(step.kernel, kernel.kernel);
+    s.push(step);
     for needed in [m, 37, 32] {
         ctx.queue.write_buffer(&bc, 0, bytemuck::cast_slice(&c0));
-        let g = gemm_grid(ctx, m, needed, n);
+        let g = gemm_grid(&kernel, m, needed, n);
         ctx.queue.write_buffer(&grid, 0, bytemuck::cast_slice(&g));
         s.run(ctx).unwrap();
         let got = ctx.read_f32(&bc, m * stride).unwrap();
@@ -334,6 +358,7 @@ fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u6
     run_variant(
         ctx,
         attention(ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap(),
+        &cobevmoe::ops::attention::candidates(ctx, &shape),
         "attention_subgroup",
         "attention",
     );
@@ -705,6 +730,7 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         run_variant(
             ctx,
             conv3x3(ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap(),
+            &cobevmoe::ops::conv::candidates(ctx, &shape, flags),
             variant,
             DIRECT,
         );
@@ -1255,7 +1281,13 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             ctx.storage_from("o", &prior_laid),
         );
         let step = conv2d(ctx, "conv2d", shape, flags, &bx, &bw, &bb, &bo).unwrap();
-        run_variant(ctx, step, "conv2d_subgroup", "conv2d");
+        run_variant(
+            ctx,
+            step,
+            &cobevmoe::ops::conv2d::candidates(ctx),
+            "conv2d_subgroup",
+            "conv2d",
+        );
         let mut got = ctx.read_f32(&bo, shape.out_len()).unwrap();
         if out_blocked {
             got = from_blocked(&got, images, co, oh * ow);
@@ -1494,9 +1526,17 @@ pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
             ctx.storage_from("v", &v),
             ctx.storage("o", (n * 4) as u64),
         );
-        run(
+        run_variant(
             ctx,
             cross_attention(ctx, "cross", s, (&bq, &bk, &bv), &bo).unwrap(),
+            &cobevmoe::ops::cross_attention::candidates(ctx, s),
+            // a lane's four query rows hold whole cells: 1, 2 or 4 cameras, not 3
+            if q_cams == 3 {
+                "cross_attention"
+            } else {
+                "cross_attention_subgroup"
+            },
+            "cross_attention",
         );
         let want = cross_attention_ref(s, &q, &k, &v);
         assert_close(

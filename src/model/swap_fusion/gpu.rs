@@ -9,7 +9,8 @@ use crate::gpu::{GpuContext, Schedule, Step};
 use crate::model::{Matrix, ModelConfig};
 use crate::ops::agent_mean::agent_mean;
 use crate::ops::attention::{attention, Partition};
-use crate::ops::gemm::{gemm, gemm_grid, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
+use crate::ops::gemm::{self, gemm, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
+use crate::ops::kernels::Candidate;
 use crate::ops::layer_norm::layer_norm;
 use crate::ops::transpose::transpose;
 
@@ -27,6 +28,7 @@ pub struct SwapFusionGpu {
     rows: usize,
     hw: usize,
     channels: usize,
+    kv_kernel: Candidate,
     // Held so that the bindings stay valid for the engine's lifetime.
     _buffers: Vec<wgpu::Buffer>,
     _weights: Vec<GemmWeight>,
@@ -47,6 +49,9 @@ struct Builder<'a> {
     schedule: Schedule,
     buffers: Vec<wgpu::Buffer>,
     weights: Vec<GemmWeight>,
+    /// The kernel the k, v projections run (every block's alike): their per-frame grid is
+    /// that kernel's.
+    kv_kernel: Option<Candidate>,
 }
 
 const PLAIN: Epilogue = Epilogue::NONE;
@@ -145,20 +150,26 @@ impl Builder<'_> {
                     indirect: None,
                 },
             )?,
-            gemm_to(
-                ctx,
-                &format!("{name}.to_kv"),
-                &self.normed,
-                &self.weights[w_kv],
-                &self.no_bias,
-                &self.qkv,
-                rows,
-                PLAIN,
-                GemmOutput {
+            {
+                let output = GemmOutput {
                     columns: Some((3 * c, c)),
                     indirect: Some(&self.kv_grid),
-                },
-            )?,
+                };
+                let kernel = gemm::kernel_for(ctx, rows, &self.weights[w_kv], &output);
+                debug_assert!(self.kv_kernel.is_none_or(|k| k == kernel));
+                self.kv_kernel = Some(kernel);
+                gemm_to(
+                    ctx,
+                    &format!("{name}.to_kv"),
+                    &self.normed,
+                    &self.weights[w_kv],
+                    &self.no_bias,
+                    &self.qkv,
+                    rows,
+                    PLAIN,
+                    output,
+                )?
+            },
             attention(
                 ctx,
                 &format!("{name}.attend"),
@@ -251,6 +262,7 @@ impl SwapFusionGpu {
             schedule: Schedule::new(),
             buffers: Vec::new(),
             weights: Vec::new(),
+            kv_kernel: None,
         };
         let x = b.x.clone();
         for (j, block) in w.blocks.iter().enumerate() {
@@ -329,6 +341,7 @@ impl SwapFusionGpu {
             channels: c,
             _buffers: buffers,
             _weights: b.weights,
+            kv_kernel: b.kv_kernel.expect("every block projects k and v"),
         };
         fusion.set_key_slots(ctx, l);
         Ok(fusion)
@@ -345,7 +358,12 @@ impl SwapFusionGpu {
         let slots = slots.clamp(1, self.rows / self.hw);
         ctx.queue
             .write_buffer(&self.key_slots, 0, bytemuck::bytes_of(&(slots as u32)));
-        let grid = gemm_grid(ctx, self.rows, slots * self.hw, 2 * self.channels);
+        let grid = gemm::grid(
+            &self.kv_kernel,
+            self.rows,
+            slots * self.hw,
+            2 * self.channels,
+        );
         ctx.queue
             .write_buffer(&self.kv_grid, 0, bytemuck::cast_slice(&grid));
     }
