@@ -512,6 +512,60 @@ impl Engine {
     }
 }
 
+/// What [`Engine::self_check`] compared, and how closely.
+#[derive(Clone, Debug)]
+pub struct SelfCheck {
+    /// The stage held to the CPU reference.
+    pub checked: &'static str,
+    pub max_abs_diff: f32,
+    pub tolerance: f32,
+    pub gpu_ms: f64,
+    pub reference_ms: f64,
+}
+
+impl Engine {
+    /// SwapFusion on seeded random maps (the ego and up to two collaborators, the other slots
+    /// padded) on the GPU and in the plain Rust CPU reference: a check of this adapter that
+    /// needs no files but the weights. `weights` must be the file the engine was built from.
+    pub fn self_check(&mut self, weights: &Weights) -> Result<SelfCheck> {
+        use crate::model::swap_fusion::{swap_fusion_ref, SwapFusionWeights};
+        let cfg = self.config.clone();
+        let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());
+        let real = 3.min(l);
+        // xorshift64, uniform in [-1, 1): fixed values, so every run checks the same frame.
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
+        };
+        let mut features: Vec<f32> = (0..l * c * hw).map(|_| next()).collect();
+        features[real * c * hw..].fill(0.0);
+        let mut mask = vec![0.0f32; l * hw];
+        mask[..real * hw].fill(1.0);
+        let t = std::time::Instant::now();
+        let fused = self.fuse(&features, &mask)?;
+        let gpu_ms = t.elapsed().as_secs_f64() * 1e3;
+        let t = std::time::Instant::now();
+        let fusion = SwapFusionWeights::load(weights, "fusion_net.")?;
+        let want = swap_fusion_ref(&cfg, &fusion, &features, &mask);
+        let reference_ms = t.elapsed().as_secs_f64() * 1e3;
+        let max_abs_diff = fused
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        Ok(SelfCheck {
+            checked: "SwapFusion's F_c",
+            max_abs_diff,
+            tolerance: 1e-4,
+            gpu_ms,
+            reference_ms,
+        })
+    }
+}
+
 /// Where each part a frame asked for lies in its readback.
 struct FrameReads {
     fused: Handle,

@@ -49,6 +49,11 @@ pub enum Error {
     #[error("adapter capacity: {0}")]
     Capacity(String),
 
+    /// A kernel cannot be built for the shapes it was given (a model config that passed
+    /// validation but that an op cannot run).
+    #[error("kernel: {0}")]
+    Kernel(String),
+
     #[error("model config: {0}")]
     Config(String),
 

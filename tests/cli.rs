@@ -154,6 +154,10 @@ fn help_documents_every_option() {
         "--adapter",
         "--info",
         "--check",
+        "--eval",
+        "--encode",
+        "--wait-limit",
+        "--pose-noise",
         "Exit status",
     ] {
         assert!(help.contains(flag), "--help does not mention {flag}");
@@ -236,4 +240,19 @@ fn a_camera_scene_through_the_cli_with_its_maps_and_cameras() {
     let width = u32::from_be_bytes(png[16..20].try_into().unwrap());
     assert_eq!(width, 2 * 512 + 8, "camera panel beside the maps");
     let _ = std::fs::remove_file(&weights);
+}
+
+#[test]
+fn check_says_what_it_compared() {
+    let o = infer(&[
+        "--check",
+        "--weights",
+        repo("tests/golden/tiny.safetensors").to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert!(o.status.success(), "{t}");
+    assert!(
+        t.contains("self-check passed: SwapFusion's F_c within 1e-4 of the CPU reference"),
+        "{t}"
+    );
 }

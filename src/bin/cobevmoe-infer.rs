@@ -11,7 +11,6 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use clap::Parser;
-use cobevmoe::model::swap_fusion::{swap_fusion_ref, SwapFusionWeights};
 use cobevmoe::model::Weights;
 use cobevmoe::output::{output_bytes, output_name, write_together};
 use cobevmoe::picture::{diagnostics_png, segmentation_png};
@@ -708,44 +707,26 @@ fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, u
     }
 }
 
-/// Fuse seeded random maps (ego and two collaborators) and hold the GPU to the CPU reference.
+/// `--check`: the library's self-check (SwapFusion on seeded maps against the CPU reference).
 fn self_check(engine: &mut Engine, weights: &Weights) -> Result<u8, Failure> {
-    let cfg = engine.config().clone();
-    let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());
-    let real = 3.min(l);
-    let mut state = 0x2545_f491_4f6c_dd1du64;
-    let mut next = || {
-        state ^= state << 13;
-        state ^= state >> 7;
-        state ^= state << 17;
-        (state >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
-    let mut features: Vec<f32> = (0..l * c * hw).map(|_| next()).collect();
-    features[real * c * hw..].fill(0.0);
-    let mut mask = vec![0.0f32; l * hw];
-    mask[..real * hw].fill(1.0);
-    let t = Instant::now();
-    let fused = engine.fuse(&features, &mask).map_err(engine_failure)?;
-    out_line!("fusion frame: {:.1} ms", ms(t));
-    let t = Instant::now();
-    let fusion = SwapFusionWeights::load(weights, "fusion_net.").map_err(bad_input)?;
-    let want = swap_fusion_ref(&cfg, &fusion, &features, &mask);
-    out_line!("CPU reference: {:.1} ms", ms(t));
-    let worst = fused
-        .iter()
-        .zip(&want)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0f32, f32::max);
-    out_line!("F_c max |GPU - CPU| = {worst:.2e}");
-    if worst > 1e-4 {
+    let c = engine.self_check(weights).map_err(engine_failure)?;
+    out_line!("fusion frame: {:.1} ms", c.gpu_ms);
+    out_line!("CPU reference: {:.1} ms", c.reference_ms);
+    out_line!("{}: max |GPU - CPU| = {:.2e}", c.checked, c.max_abs_diff);
+    if c.max_abs_diff > c.tolerance {
         return Err(Failure {
             status: 1,
             message: format!(
-                "self-check failed: the GPU differs from the CPU reference by {worst}"
+                "self-check failed: {} differs from the CPU reference by {} (tolerance {})",
+                c.checked, c.max_abs_diff, c.tolerance
             ),
         });
     }
-    out_line!("self-check passed");
+    out_line!(
+        "self-check passed: {} within {:.0e} of the CPU reference (the other stages are held to the PyTorch goldens by cargo test)",
+        c.checked,
+        c.tolerance
+    );
     Ok(0)
 }
 

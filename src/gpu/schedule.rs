@@ -57,7 +57,7 @@ impl Step {
         workgroups: [u32; 3],
     ) -> Result<Step> {
         let label = label.into();
-        let wrong = |why: String| crate::Error::Gpu {
+        let wrong = |why: String| crate::error::Error::Gpu {
             what: format!("building {label} ({})", source.name),
             reason: why,
         };
@@ -127,14 +127,14 @@ impl Step {
         if let Some(e) = pollster::block_on(scope.pop()) {
             // A placeholder for a buffer the adapter cannot hold: that is the fault to name.
             ctx.take_capacity()?;
-            return Err(crate::Error::Gpu {
+            return Err(crate::error::Error::Gpu {
                 what: format!("binding {label}"),
                 reason: e.to_string(),
             });
         }
         let max = ctx.limits.max_compute_workgroups_per_dimension;
         if workgroups.iter().any(|&w| w > max) {
-            return Err(crate::Error::Gpu {
+            return Err(crate::error::Error::Gpu {
                 what: label,
                 reason: format!(
                     "grid {workgroups:?} exceeds the adapter's limit of {max} per dimension"

@@ -26,7 +26,7 @@ pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     if let Some(cameras) = &scene.cameras {
         if config.encoder.is_none() {
             let [_, m, ih, iw] = cameras.shape;
-            return Err(crate::Error::Scene(format!(
+            return Err(crate::error::Error::Scene(format!(
                 "the scene gives camera input ({m} images of {ih} x {iw} per agent) but the model has no camera encoder (no encoder.* / fax.* tensors): give it the agents' BEV maps as 'features', or use a model converted with its encoder"
             )));
         }
@@ -34,7 +34,7 @@ pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
         let [n, c, h, w] = scene.shape;
         let (mc, mh, mw) = (config.channels(), config.height(), config.width());
         if [c, h, w] != [mc, mh, mw] {
-            return Err(crate::Error::Scene(format!(
+            return Err(crate::error::Error::Scene(format!(
                 "features are [{n}, {c}, {h}, {w}], the model takes [N, {mc}, {mh}, {mw}]"
             )));
         }

@@ -1,7 +1,7 @@
 //! Mean over agent slots (`shaders/agent_mean.wgsl`), the first step of the SwapFusion head.
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct Params {

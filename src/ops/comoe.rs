@@ -4,8 +4,8 @@
 //! FusionModule's per-frame conv weights (`fusion_weights.wgsl`). The experts' batched dynamic
 //! convolution is `ops::conv`; the FusionModule's 1x1 conv and squeeze-excitation are `ops::gemm`.
 
+use crate::error::{Error, Result};
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::{Error, Result};
 
 crate::kernel_params! {
     struct MeanParams {
@@ -27,7 +27,7 @@ pub fn spatial_mean(
     offset: usize,
 ) -> Result<Step> {
     if !area.is_multiple_of(4) {
-        return Err(Error::Config(format!(
+        return Err(Error::Kernel(format!(
             "{label}: maps of {area} cells, the mean needs a multiple of 4"
         )));
     }
@@ -123,7 +123,7 @@ pub fn pool(
     [c, h, w]: [usize; 3],
 ) -> Result<Step> {
     let out = pooling.output(c, h, w).ok_or_else(|| {
-        Error::Config(format!(
+        Error::Kernel(format!(
             "{label}: {pooling:?} does not fit a [{c}, {h}, {w}] map"
         ))
     })?;
@@ -272,7 +272,7 @@ pub fn gate(
     fill: f32,
 ) -> Result<Step> {
     if !channels.is_multiple_of(4) {
-        return Err(Error::Config(format!(
+        return Err(Error::Kernel(format!(
             "{label}: {channels} channels, the gate needs a multiple of 4"
         )));
     }
@@ -345,7 +345,7 @@ pub fn gated_sum(
     scale: f32,
 ) -> Result<Step> {
     if !n.is_multiple_of(4) {
-        return Err(Error::Config(format!(
+        return Err(Error::Kernel(format!(
             "{label}: {n} values per expert, the sum needs a multiple of 4"
         )));
     }

@@ -184,7 +184,7 @@ pub fn conv3x3(
         // Reflecting one cell needs two (torch: padding < size).
         || (flags.padding == PaddingMode::Reflect && (shape.height < 2 || shape.width < 2))
     {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: unsupported convolution {shape:?} {flags:?}"
         )));
     }

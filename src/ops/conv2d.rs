@@ -140,7 +140,7 @@ pub fn conv2d(
         || shape.in_height + 2 * shape.padding < shape.kernel
         || shape.in_width + 2 * shape.padding < shape.kernel
     {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: conv {shape:?}: channels must be multiples of 4 and the kernel fit"
         )));
     }
@@ -345,7 +345,7 @@ pub fn max_pool(
     out: &wgpu::Buffer,
 ) -> Result<Step> {
     if kernel == 0 || stride == 0 || 2 * padding > kernel || height + 2 * padding < kernel {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: max-pool {kernel}/{stride} padding {padding} of {height}x{width}"
         )));
     }

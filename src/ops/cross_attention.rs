@@ -117,7 +117,7 @@ pub fn cross_attention(
     out: &wgpu::Buffer,
 ) -> Result<Step> {
     s.check()
-        .map_err(|why| crate::Error::Config(format!("{label}: {why}")))?;
+        .map_err(|why| crate::error::Error::Kernel(format!("{label}: {why}")))?;
     let params = Params {
         agents: s.agents as u32,
         q_cams: s.q_cams as u32,

@@ -2,8 +2,8 @@
 //! BatchNorm + ReLU (`shaders/bn_relu.wgsl`), PixelUnshuffle (`shaders/pixel_unshuffle.wgsl`)
 //! and the camera-relative embeddings (`shaders/camera_embed.wgsl`), each with its CPU reference.
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct BnParams {
@@ -88,7 +88,7 @@ pub fn pixel_unshuffle(
     out: &wgpu::Buffer,
 ) -> Result<Step> {
     if !height.is_multiple_of(2) || !width.is_multiple_of(2) {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: PixelUnshuffle(2) of a {height} x {width} map: the sides must be even"
         )));
     }
@@ -176,7 +176,7 @@ pub fn camera_embed(
     out: &wgpu::Buffer,
 ) -> Result<Step> {
     if !(1..=4).contains(&shape.inputs) {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: an embedding of {}-vectors (1 to 4)",
             shape.inputs
         )));

@@ -323,7 +323,7 @@ pub fn gemm_to(
         || !offset.is_multiple_of(4)
         || offset + w.n > stride
     {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: linear layer {}x{} into columns {offset}.. of {stride}: sizes must be multiples of 4 and fit",
             w.n, w.k
         )));

@@ -1,8 +1,8 @@
 //! Camera images to the encoder's input (`shaders/image_prep.wgsl`): u8 RGB to normalised f32
 //! planes, resized bilinearly when the image is not at the model's size.
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 /// ImageNet's per-channel mean and standard deviation, as the official loader normalises.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];

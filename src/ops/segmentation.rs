@@ -1,7 +1,7 @@
 //! Softmax and argmax of a segmentation head (`shaders/segmentation.wgsl`).
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct Params {
@@ -26,7 +26,7 @@ pub fn segmentation(
     area: usize,
 ) -> Result<Step> {
     if !area.is_multiple_of(4) || classes == 0 || classes > 255 {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: {classes} classes over {area} cells is not supported"
         )));
     }

@@ -1,7 +1,7 @@
 //! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`).
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct Params {

@@ -1,7 +1,7 @@
 //! The STTF feature warp (`shaders/warp.wgsl`) and the ROI mask (`shaders/roi_mask.wgsl`).
 
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
-use crate::Result;
 
 crate::kernel_params! {
     struct WarpParams {
@@ -53,7 +53,7 @@ pub fn warp(
     width: usize,
 ) -> Result<Step> {
     if !channels.is_multiple_of(4) {
-        return Err(crate::Error::Config(format!(
+        return Err(crate::error::Error::Kernel(format!(
             "{label}: {channels} channels, the warp needs a multiple of 4"
         )));
     }
