@@ -165,6 +165,15 @@ def ious(logits, gt_dynamic, gt_static):
     return iou_per_class(dyn, gt_dynamic, [1]) + iou_per_class(sta, gt_static, [1, 2])
 
 
+def mean_iou(model, scenes, frame):
+    """[vehicle, road, lane] IoU per frame, then the mean over the held-out scenes;
+    frame(model, i) -> (logits, gt_dynamic, gt_static) of scene i."""
+    model.eval()
+    with torch.no_grad():
+        scores = [ious(*frame(model, i)) for i in range(scenes)]
+    return [float(v) for v in np.mean(scores, axis=0)]
+
+
 # ---------------------------------------------------------------------------------------------
 # Checkpoints and progress
 
@@ -352,17 +361,14 @@ def run_encoder(args):
         logits = single_vehicle(model, images[0], k[0], e[0])
         return logits, None, torch.from_numpy(scene["gt_dynamic"][a]), torch.from_numpy(scene["gt_static"][a])
 
+    def frame(model, i):
+        scene = val.scene(i)
+        images, k, e = camera_input(scene, [0])
+        logits = single_vehicle(model, images[0], k[0], e[0])
+        return logits, torch.from_numpy(scene["gt_dynamic"][0]), torch.from_numpy(scene["gt_static"][0])
+
     def validate(model):
-        model.eval()
-        scores = []
-        with torch.no_grad():
-            for i in range(len(val)):
-                scene = val.scene(i)
-                images, k, e = camera_input(scene, [0])
-                logits = single_vehicle(model, images[0], k[0], e[0])
-                scores.append(ious(logits, torch.from_numpy(scene["gt_dynamic"][0]),
-                                   torch.from_numpy(scene["gt_static"][0])))
-        return [float(v) for v in np.mean(scores, axis=0)]
+        return mean_iou(model, len(val), frame)
 
     train_loop(args, "encoder", sample, forward, validate)
 
@@ -441,17 +447,14 @@ def run_fusion(args):
         logits, deml = fused_forward(model, maps, poses)
         return logits, deml, gd, gs
 
+    def frame(model, i):
+        scene = val.scene(i)
+        maps, poses, gd, gs = fusion_inputs(scene, maps_of(val_cache, val.files[i]), 0,
+                                            list(range(scene["poses"].shape[0])))
+        return fused_forward(model, maps, poses)[0], gd, gs
+
     def validate(model):
-        model.eval()
-        scores = []
-        with torch.no_grad():
-            for i in range(len(val)):
-                scene = val.scene(i)
-                maps, poses, gd, gs = fusion_inputs(scene, maps_of(val_cache, val.files[i]), 0,
-                                                    list(range(scene["poses"].shape[0])))
-                logits, _ = fused_forward(model, maps, poses)
-                scores.append(ious(logits, gd, gs))
-        return [float(v) for v in np.mean(scores, axis=0)]
+        return mean_iou(model, len(val), frame)
 
     train_loop(args, "fusion", sample, forward, validate)
 
