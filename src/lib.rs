@@ -4,6 +4,7 @@
 //! Every kernel is hand-written WGSL (`shaders/`) run through wgpu; each has a plain CPU
 //! reference in [`ops`] that the tests hold it to.
 
+pub mod camera;
 pub mod engine;
 pub mod error;
 pub mod eval;

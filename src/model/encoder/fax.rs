@@ -9,8 +9,9 @@
 //! camera centres' embedding) is computed on the host in f64 per frame: it depends only on the
 //! calibration and is small (4 values a cell).
 
-use nalgebra::{Matrix3, Matrix4, Vector3, Vector4};
+use nalgebra::{Matrix3, Matrix4};
 
+use crate::camera::{bev_grid, centre_embed, image_rays, BevPlane};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule};
 use crate::model::{FaxConfig, Weights};
@@ -265,77 +266,16 @@ impl FaxWeights {
     }
 }
 
-/// Entry `i` of torch's `linspace(0, 1, n)`: both ends included (the official grids' convention).
-fn unit_linspace(i: usize, n: usize) -> f64 {
-    if n > 1 {
-        i as f64 / (n - 1) as f64
-    } else {
-        0.0
-    }
-}
-
-/// Each feature cell's ray, `E [K^-1 (u, v, 1), 1]`, [h*w, 4], for the pixel plane the official
-/// code builds: u = linspace(0, 1, w) x image width, v likewise (corners, not cell centres).
-pub fn image_rays(
-    k_inv: &Matrix3<f64>,
-    e: &Matrix4<f64>,
-    (h, w): (usize, usize),
-    (ih, iw): (usize, usize),
-) -> Vec<f32> {
-    let mut out = Vec::with_capacity(h * w * 4);
-    for y in 0..h {
-        for x in 0..w {
-            let c = k_inv
-                * Vector3::new(
-                    unit_linspace(x, w) * iw as f64,
-                    unit_linspace(y, h) * ih as f64,
-                    1.0,
-                );
-            let d = e * Vector4::new(c.x, c.y, c.z, 1.0);
-            out.extend(d.iter().map(|&v| v as f32));
-        }
-    }
-    out
-}
-
-/// The vehicle-frame metres of each BEV cell at 1/`scale`, [H*W, 2]: the unit grid stretched
-/// to the full BEV's pixels, through the inverse of the official view matrix.
-pub fn bev_grid(cfg: &FaxConfig, scale: usize) -> Vec<f32> {
+/// The BEV plane FAX's config describes.
+fn bev_plane(cfg: &FaxConfig) -> BevPlane {
     let b = &cfg.bev_embedding;
-    let (h, w) = (b.bev_height / scale, b.bev_width / scale);
-    let (bh, bw) = (b.bev_height as f64, b.bev_width as f64);
-    let (sh, sw) = (bh / b.h_meters, bw / b.w_meters);
-    let v = Matrix3::new(
-        0.0,
-        -sw,
-        bw / 2.0,
-        -sh,
-        0.0,
-        bh * b.offset + bh / 2.0,
-        0.0,
-        0.0,
-        1.0,
-    );
-    let v_inv = v.try_inverse().expect("the view matrix is invertible");
-    let mut out = Vec::with_capacity(h * w * 2);
-    for y in 0..h {
-        for x in 0..w {
-            let g = v_inv * Vector3::new(unit_linspace(x, w) * bw, unit_linspace(y, h) * bh, 1.0);
-            out.extend([g.x as f32, g.y as f32]);
-        }
+    BevPlane {
+        height: b.bev_height,
+        width: b.bev_width,
+        h_meters: b.h_meters,
+        w_meters: b.w_meters,
+        offset: b.offset,
     }
-    out
-}
-
-/// `cam_embed` [d, 4] of a camera centre (the extrinsic's last column).
-fn centre_embed(cam_embed: &[f32], e: &Matrix4<f64>, d: usize) -> Vec<f32> {
-    (0..d)
-        .map(|c| {
-            (0..4)
-                .map(|j| cam_embed[c * 4 + j] as f64 * e[(j, 3)])
-                .sum::<f64>() as f32
-        })
-        .collect()
 }
 
 /// FAX on the GPU for one agent's `cams` cameras, reading the ResNet levels' buffers.
@@ -509,7 +449,7 @@ impl FaxGpu {
                     };
                     let grid = up(
                         &format!("{l}.bev_grid"),
-                        &bev_grid(cfg, cfg.bev_embedding.upsample_scales[i]),
+                        &bev_grid(&bev_plane(cfg), cfg.bev_embedding.upsample_scales[i]),
                     );
                     s.push(camera_embed(
                         ctx,
