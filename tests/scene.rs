@@ -567,7 +567,8 @@ fn every_camera_input_fault_has_its_own_message() {
         k[c * 9..c * 9 + 9].copy_from_slice(&[30.0, 0.0, 6.0, 0.0, 30.0, 4.0, 0.0, 0.0, 1.0]);
     }
     let mut singular = k.clone();
-    singular[5 * 9..5 * 9 + 9].copy_from_slice(&[30.0, 0.0, 6.0, 60.0, 0.0, 12.0, 0.0, 0.0, 0.0]);
+    // Singular with positive focal lengths (a non-positive one is refused first, by name).
+    singular[5 * 9..5 * 9 + 9].copy_from_slice(&[30.0, 0.0, 6.0, 0.0, 30.0, 12.0, 0.0, 0.0, 0.0]);
     let mut nan = k.clone();
     nan[9 + 4] = f64::NAN;
     let mut e = vec![0.0f64; 2 * 4 * 16];

@@ -203,7 +203,7 @@ pub struct GemmOutput<'a> {
     /// C's row length (a multiple of 4) and the product's first column in it (a multiple of 4);
     /// `None`: C is exactly [m, n].
     pub columns: Option<(usize, usize)>,
-    /// A grid written per frame (see [`gemm_grid`]), so that a frame computes only the first
+    /// A grid written per frame (see [`grid`]), so that a frame computes only the first
     /// rows it needs (the keys of the slots that hold agents); `None`: all `m` rows.
     pub indirect: Option<&'a wgpu::Buffer>,
 }
