@@ -269,11 +269,18 @@ impl Engine {
         })
     }
 
+    /// The stages `frame` runs, in order.
+    fn stages_for(&self, frame: &FrameSpec) -> Vec<&dyn Stage> {
+        self.stages()
+            .into_iter()
+            .filter(|s| s.runs(frame))
+            .collect()
+    }
+
     /// Dispatches of one frame: every stage that runs, each as many times as it runs.
     pub fn dispatches(&self, frame: &FrameSpec) -> usize {
-        self.stages()
+        self.stages_for(frame)
             .iter()
-            .filter(|s| s.runs(frame))
             .map(|s| s.steps(frame).len())
             .sum()
     }
@@ -359,7 +366,7 @@ impl Engine {
             .collect();
         let stage_ms = match (&self.timer, reads.timer) {
             (Some(t), Some(h)) => {
-                let ms = t.millis(back.bytes(h));
+                let ms = t.millis(back.bytes(h), stages.len());
                 stages.iter().map(|s| s.name()).zip(ms).collect()
             }
             _ => Vec::new(),
@@ -742,7 +749,10 @@ impl Engine {
         let staging = self.ctx.staging("profile", timer.resolved.size());
         encoder.copy_buffer_to_buffer(&timer.resolved, 0, &staging, 0, timer.resolved.size());
         self.ctx.submit_and_wait("profile", encoder)?;
-        let ms = timer.millis(&self.ctx.read_staging(&staging, timer.resolved.size())?);
+        let ms = timer.millis(
+            &self.ctx.read_staging(&staging, timer.resolved.size())?,
+            steps.len(),
+        );
         Ok(Some(
             steps.iter().map(|s| s.label.clone()).zip(ms).collect(),
         ))

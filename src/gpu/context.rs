@@ -538,9 +538,11 @@ impl GpuContext {
 
     /// A buffer the host can map for reading results back.
     pub fn staging(&self, label: &str, bytes: u64) -> wgpu::Buffer {
-        let bytes = if bytes <= self.limits.max_buffer_size || self.fits(label, bytes) {
+        // Never bound as storage: the buffer limit alone applies.
+        let bytes = if bytes <= self.limits.max_buffer_size {
             bytes
         } else {
+            OVERSIZED.with(|l| l.borrow_mut().push((label.to_string(), bytes)));
             4
         };
         self.device.create_buffer(&wgpu::BufferDescriptor {

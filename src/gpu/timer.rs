@@ -8,8 +8,6 @@ pub struct StageTimer {
     /// Resolved stamps, copied out with the frame's other readbacks.
     pub resolved: wgpu::Buffer,
     stages: u32,
-    /// How many stages the last `resolve` covered.
-    resolved_stages: std::sync::atomic::AtomicU32,
     period_ns: f64,
 }
 
@@ -35,7 +33,6 @@ impl StageTimer {
             set,
             resolved,
             stages: stages as u32,
-            resolved_stages: std::sync::atomic::AtomicU32::new(0),
             period_ns: ctx.queue.get_timestamp_period() as f64,
         })
     }
@@ -53,17 +50,12 @@ impl StageTimer {
     pub fn resolve(&self, encoder: &mut wgpu::CommandEncoder, stages: usize) {
         let n = 2 * (stages as u32).min(self.stages);
         encoder.resolve_query_set(&self.set, 0..n, &self.resolved, 0);
-        self.resolved_stages
-            .store(n / 2, std::sync::atomic::Ordering::Relaxed);
     }
 
-    /// Milliseconds per stage resolved last, from the resolved bytes.
-    pub fn millis(&self, bytes: &[u8]) -> Vec<f64> {
-        let n = self
-            .resolved_stages
-            .load(std::sync::atomic::Ordering::Relaxed) as usize;
+    /// Milliseconds of each of the first `stages` stages, from the resolved bytes.
+    pub fn millis(&self, bytes: &[u8], stages: usize) -> Vec<f64> {
         let mut ticks: Vec<u64> = bytemuck::pod_collect_to_vec(bytes);
-        ticks.truncate(2 * n);
+        ticks.truncate(2 * stages.min(self.stages as usize));
         ticks
             .chunks(2)
             .map(|t| t[1].saturating_sub(t[0]) as f64 * self.period_ns / 1e6)
