@@ -339,7 +339,7 @@ fn main() {
     let (l, c, hw) = (cfg.slots(), cfg.channels(), cfg.height() * cfg.width());
     let rows = l * hw;
     let mut table = Vec::new();
-    let zeros = |n: usize| ctx.storage("bench", (n * 4) as u64);
+    let zeros = |n: usize| ctx.tensor("bench", &[n]);
     let bias_gelu = Epilogue {
         bias: true,
         activation: cobevmoe::ops::gemm::Activation::Gelu,
@@ -420,7 +420,16 @@ fn main() {
             GemmWeight::from_torch_f32(&ctx, "w", &vec![0.0; n * k], n, k)
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            gemm(&ctx, "g", &a, &w, &bias, &out, m, epilogue).unwrap()
+            gemm(
+                &ctx,
+                "g",
+                &a,
+                &w,
+                epilogue.bias.then_some(&bias),
+                &out,
+                epilogue,
+            )
+            .unwrap()
         });
         let wbytes = if f16 { 2.0 } else { 4.0 };
         table.push(Row {
@@ -435,12 +444,12 @@ fn main() {
     for real in [1usize, 3, 5] {
         let mut mask = vec![0.0f32; rows];
         mask[..real * hw].fill(1.0);
-        let mask = ctx.storage_from("mask", &mask);
+        let mask = ctx.tensor_from("mask", &[rows], &mask);
         let shape = attention_shape(&cfg, Partition::Window);
-        let table_b = zeros(shape.table_rows() * shape.heads);
-        let slots = ctx.storage_from("key_slots", &[real as u32]);
+        let table_b = ctx.tensor("table", &[shape.table_rows(), shape.heads]);
+        let slots = ctx.tensor_from("key_slots", &[1], &[real as u32]);
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            attention(&ctx, "a", &shape, &qkv, &mask, &slots, &table_b, &att_out).unwrap()
+            attention(&ctx, "a", &shape, (&qkv, &mask, &slots), &table_b, &att_out).unwrap()
         });
         let keys = (real * shape.window * shape.window) as f64;
         let flops = (shape.heads * rows) as f64 * keys * shape.dim_head as f64 * 4.0;
@@ -494,7 +503,7 @@ fn main() {
             zeros(cout),
             zeros(cout * side * side),
         );
-        let one = ctx.storage_from("one", &[1.0f32]);
+        let one = ctx.tensor_from("one", &[1], &[1.0f32]);
         let shape = ConvShape {
             sets: 1,
             in_channels: cin,
@@ -514,7 +523,7 @@ fn main() {
             ..Default::default()
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            conv3x3(&ctx, "c", shape, flags, &x, &w, &one, &b, &out).unwrap()
+            conv3x3(&ctx, "c", shape, flags, &x, (&w, &one, Some(&b)), &out).unwrap()
         });
         table.push(Row {
             name: name.into(),
@@ -601,6 +610,11 @@ fn main() {
         );
         // ResNet's maps are channel-blocked; FAX's convs channel-first.
         let blocked = name.starts_with("resnet");
+        let (x, out) = if blocked {
+            (x.blocked(), out.blocked())
+        } else {
+            (x, out)
+        };
         let flags = Conv2dFlags {
             bias: true,
             relu: true,
@@ -609,7 +623,7 @@ fn main() {
             out_blocked: blocked,
         };
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            conv2d(&ctx, "c", shape, flags, &x, &w, &b, &out).unwrap()
+            conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap()
         });
         table.push(Row {
             name: name.into(),
@@ -619,10 +633,14 @@ fn main() {
         });
     }
     {
-        let (x, g, b, y) = (zeros(rows * c), zeros(c), zeros(c), zeros(rows * c));
+        let (x, g, b, y) = (
+            ctx.tensor("x", &[rows, c]),
+            zeros(c),
+            zeros(c),
+            zeros(rows * c),
+        );
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            cobevmoe::ops::layer_norm::layer_norm(&ctx, "ln", &x, &g, &b, &y, rows, c, 1e-5)
-                .unwrap()
+            cobevmoe::ops::layer_norm::layer_norm(&ctx, "ln", &x, (&g, &b), &y, 1e-5).unwrap()
         });
         table.push(Row {
             name: format!("layer_norm {rows}x{c}"),
@@ -639,9 +657,9 @@ fn main() {
             zeros(l * c * hw),
             zeros(l * c * hw),
         );
-        let all = ctx.storage_from("used", &[l as u32]);
+        let all = ctx.tensor_from("used", &[1], &[l as u32]);
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            warp(&ctx, "w", &src, &maps, &all, &dst, &tokens, l, c, h, h).unwrap()
+            warp(&ctx, "w", (l, c, h, h), (&src, &maps, &all), &dst, &tokens).unwrap()
         });
         table.push(Row {
             name: format!("warp {l}x{c}x{h}x{h}"),

@@ -20,11 +20,12 @@ struct Params {
 // The flag bits (ops::fax::EMBED_FLAGS must agree: a test reads these lines).
 const FLAG_SHARED_DIRS: u32 = 1u;
 const FLAG_TOKEN_MAJOR: u32 = 2u;
+const FLAG_BIAS: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> dirs: array<f32>;    // [g or 1, pixels, K]
 @group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [dim], K padded to 4 with zeros
-@group(0) @binding(3) var<storage, read> bias: array<f32>;    // [dim]
+@group(0) @binding(3) var<storage, read> bias: array<f32>;    // [dim] (FLAG_BIAS)
 @group(0) @binding(4) var<storage, read> cam: array<f32>;     // [g, dim]
 @group(0) @binding(5) var<storage, read> base: array<f32>;    // [g / base_div, pixels, dim] (TOKEN_MAJOR)
 @group(0) @binding(6) var<storage, read_write> out: array<f32>;
@@ -43,15 +44,16 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     for (var k = 0u; k < p.inputs; k++) {
         dir[k] = dirs[d0 + k];
     }
+    let has_bias = (p.flags & FLAG_BIAS) != 0u;
     var norm2 = 0.0;
     for (var c = 0u; c < p.dim; c++) {
-        let e = dot(weights[c], dir) + bias[c] - cam[g * p.dim + c];
+        let e = dot(weights[c], dir) + select(0.0, bias[c], has_bias) - cam[g * p.dim + c];
         norm2 += e * e;
     }
     let inv = 1.0 / (sqrt(norm2) + 1e-7);
     let token = (p.flags & FLAG_TOKEN_MAJOR) != 0u;
     for (var c = 0u; c < p.dim; c++) {
-        let e = (dot(weights[c], dir) + bias[c] - cam[g * p.dim + c]) * inv;
+        let e = (dot(weights[c], dir) + select(0.0, bias[c], has_bias) - cam[g * p.dim + c]) * inv;
         if (token) {
             out[(g * p.pixels + pix) * p.dim + c] = e + base[((g / p.base_div) * p.pixels + pix) * p.dim + c];
         } else {

@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer};
+use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Tensor};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
 use crate::model::decoder::{iou, DecoderGpu};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
@@ -98,15 +98,15 @@ pub struct Engine {
     ctx: Arc<GpuContext>,
     config: ModelConfig,
     /// Agent maps as received, [L, C, H, W], padded slots zero.
-    raw: wgpu::Buffer,
+    raw: Tensor,
     /// Per-slot sampling maps of the warp and of the ROI mask (two vec4 each).
-    feature_maps: wgpu::Buffer,
-    roi_maps: wgpu::Buffer,
-    cav: wgpu::Buffer,
+    feature_maps: Tensor,
+    roi_maps: Tensor,
+    cav: Tensor,
     /// SwapFusion's inputs: aligned maps [L, C, H, W] and mask [L, H, W].
-    warped: wgpu::Buffer,
-    mask: wgpu::Buffer,
-    f_c: wgpu::Buffer,
+    warped: Tensor,
+    mask: Tensor,
+    f_c: Tensor,
     readback: wgpu::Buffer,
     /// STTF warp and ROI mask.
     align: SttfGpu,
@@ -139,19 +139,16 @@ impl Engine {
             config.height(),
             config.width(),
         );
-        let map_bytes = (l * c * h * w * 4) as u64;
-        let mask_bytes = (l * h * w * 4) as u64;
-        let fused_bytes = (c * h * w * 4) as u64;
-        let raw = ctx.storage("frame.raw", map_bytes);
-        let feature_maps = ctx.storage("frame.feature_maps", (l * 32) as u64);
-        let roi_maps = ctx.storage("frame.roi_maps", (l * 32) as u64);
-        let cav = ctx.storage("frame.cav", (l * 4) as u64);
-        let warped = ctx.storage("frame.warped", map_bytes);
-        let mask = ctx.storage("frame.mask", mask_bytes);
+        let raw = ctx.tensor("frame.raw", &[l, c, h, w]);
+        let feature_maps = ctx.tensor("frame.feature_maps", &[l, 8]);
+        let roi_maps = ctx.tensor("frame.roi_maps", &[l, 8]);
+        let cav = ctx.tensor("frame.cav", &[l]);
+        let warped = ctx.tensor("frame.warped", &[l, c, h, w]);
+        let mask = ctx.tensor("frame.mask", &[l, h, w]);
         // How many leading slots hold agents (one u32, written per frame by
         // `SwapFusionGpu::set_key_slots`): the warp and the attention key loops stop there.
-        let key_slots = ctx.storage_from("frame.key_slots", &[l as u32]);
-        let f_c = ctx.storage("frame.f_c", fused_bytes);
+        let key_slots = ctx.tensor_from("frame.key_slots", &[1], &[l as u32]);
+        let f_c = ctx.tensor("frame.f_c", &[c, h, w]);
         let fusion = SwapFusionGpu::new(&ctx, &config, fusion_weights, &mask, &key_slots, &f_c)?;
         let mut to_tokens = Schedule::new();
         to_tokens.push(transpose(
@@ -159,9 +156,7 @@ impl Engine {
             "fuse.to_tokens",
             &warped,
             fusion.tokens(),
-            l,
-            c,
-            h * w,
+            (l, c, h * w),
         )?);
         // The warp writes the maps channel-first (`warped`, for CoMoE and the outputs) and
         // token-major (SwapFusion's input).
@@ -445,7 +440,7 @@ impl Engine {
         };
         gpu.record(&mut encoder, &frame, None);
         let mut plan = ReadPlan::new();
-        let maps = plan.add(&self.raw);
+        let maps = plan.add(self.raw.buffer());
         let mut out = plan
             .submit(&self.ctx, "encoding", encoder, &self.readback)?
             .f32(maps);
@@ -498,8 +493,8 @@ impl Engine {
             ));
         }
         let q = &self.ctx.queue;
-        q.write_buffer(&self.warped, 0, bytemuck::cast_slice(features));
-        q.write_buffer(&self.mask, 0, bytemuck::cast_slice(mask));
+        q.write_buffer(self.warped.buffer(), 0, bytemuck::cast_slice(features));
+        q.write_buffer(self.mask.buffer(), 0, bytemuck::cast_slice(mask));
         // Slots after the last one with any unmasked cell hold no key.
         let key_slots = (0..l)
             .rev()
@@ -512,7 +507,7 @@ impl Engine {
         self.fusion.schedule.record_into(&mut pass);
         drop(pass);
         let mut plan = ReadPlan::new();
-        let f_c = plan.add(&self.f_c);
+        let f_c = plan.add(self.f_c.buffer());
         Ok(plan
             .submit(&self.ctx, "fusion frame", encoder, &self.readback)?
             .f32(f_c))
@@ -597,10 +592,10 @@ impl Engine {
         let dump = options.dump;
         let mut plan = ReadPlan::new();
         let reads = FrameReads {
-            fused: plan.add(self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused)),
-            f_c: plan.add_if(dump || options.diagnostics, &self.f_c),
-            warped: plan.add_if(dump, &self.warped),
-            mask: plan.add_if(dump, &self.mask),
+            fused: plan.add(self.comoe.as_ref().map_or(&self.f_c, |d| &d.fused).buffer()),
+            f_c: plan.add_if(dump || options.diagnostics, self.f_c.buffer()),
+            warped: plan.add_if(dump, self.warped.buffer()),
+            mask: plan.add_if(dump, self.mask.buffer()),
             comoe: self.comoe.as_ref().map(|d| {
                 (
                     plan.add(&d.gate),
@@ -622,7 +617,7 @@ impl Engine {
                 .collect(),
             logits: plan.add_if(dump, &self.decoder.logits),
             timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
-            bev: plan.add_if(dump && camera, &self.raw),
+            bev: plan.add_if(dump && camera, self.raw.buffer()),
         };
         (plan, reads)
     }
@@ -645,7 +640,7 @@ impl Engine {
                 m,
                 (h, w),
                 self.config.slots(),
-                &self.raw,
+                self.raw.buffer(),
             );
             // Buffers beyond the adapter's limits are the fault to name, whatever else failed.
             self.ctx.take_capacity()?;
@@ -680,24 +675,26 @@ impl Engine {
                 for (slot, &i) in plan.selection.kept.iter().enumerate() {
                     let bytes =
                         bytemuck::cast_slice(&scene.features[i * per_map..(i + 1) * per_map]);
-                    self.ctx
-                        .queue
-                        .write_buffer(&self.raw, (slot * per_map * 4) as u64, bytes);
+                    self.ctx.queue.write_buffer(
+                        self.raw.buffer(),
+                        (slot * per_map * 4) as u64,
+                        bytes,
+                    );
                 }
             }
         }
         let q = &self.ctx.queue;
         q.write_buffer(
-            &self.feature_maps,
+            self.feature_maps.buffer(),
             0,
             bytemuck::cast_slice(&pack_maps(&plan.feature_maps)),
         );
         q.write_buffer(
-            &self.roi_maps,
+            self.roi_maps.buffer(),
             0,
             bytemuck::cast_slice(&pack_maps(&plan.roi_maps)),
         );
-        q.write_buffer(&self.cav, 0, bytemuck::cast_slice(&plan.cav));
+        q.write_buffer(self.cav.buffer(), 0, bytemuck::cast_slice(&plan.cav));
         // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
         self.fusion
             .set_key_slots(&self.ctx, plan.selection.kept.len());

@@ -35,15 +35,18 @@ fn resnet34_matches_its_cpu_reference_layer_by_layer() {
     // The GPU side takes and gives channel-blocked maps.
     let blocked = to_blocked(&x, images, 4, area);
     ctx.queue
-        .write_buffer(&gpu.input, 0, bytemuck::cast_slice(&blocked));
+        .write_buffer(gpu.input.buffer(), 0, bytemuck::cast_slice(&blocked));
     gpu.schedule.run(&ctx).unwrap();
     let want = resnet.reference(&x, images, hw);
     let sizes = ResnetWeights::layer_sizes(hw);
-    for (k, ((buf, c, size), want)) in gpu.features.iter().zip(&want).enumerate() {
-        assert_eq!(*size, sizes[resnet.id_pick[k]], "layer size");
-        let area = size.0 * size.1;
+    for (k, (t, want)) in gpu.features.iter().zip(&want).enumerate() {
+        let [_, c, h, w] = t.shape() else {
+            panic!("a map [images, C, h, w]")
+        };
+        assert_eq!((*h, *w), sizes[resnet.id_pick[k]], "layer size");
+        let area = h * w;
         let got = from_blocked(
-            &ctx.read_f32(buf, images * c * area).unwrap(),
+            &ctx.read_f32(t.buffer(), images * c * area).unwrap(),
             images,
             *c,
             area,
@@ -68,15 +71,16 @@ fn image_preparation_and_resnet_match_the_pytorch_trace() {
     let [_, m, h, w] = cams.shape;
     let resnet = tiny_camera();
     let gpu = ResnetGpu::new(&ctx, &resnet, m, (h, w)).unwrap();
-    let src = ctx.storage_from("images", &pack_bytes(&cams.images[..m * h * w * 3]));
+    let words = pack_bytes(&cams.images[..m * h * w * 3]);
+    let src = ctx.tensor_from("images", &[words.len()], &words);
     let mut s = Schedule::new();
-    s.push(image_prep(&ctx, "prep", true, m, (h, w), (h, w), &src, &gpu.input).unwrap());
+    s.push(image_prep(&ctx, "prep", (m, (h, w)), (h, w), &src, &gpu.input).unwrap());
     s.run(&ctx).unwrap();
     gpu.schedule.run(&ctx).unwrap();
     let e = expected(case);
     // The prepared input: the reference's three channels, the kernel's zero fourth.
     let input = from_blocked(
-        &ctx.read_f32(&gpu.input, m * 4 * h * w).unwrap(),
+        &ctx.read_f32(gpu.input.buffer(), m * 4 * h * w).unwrap(),
         m,
         4,
         h * w,
@@ -91,11 +95,12 @@ fn image_preparation_and_resnet_match_the_pytorch_trace() {
             2e-6,
         );
     }
-    for (k, (buf, c, size)) in gpu.features.iter().enumerate() {
+    for (k, t) in gpu.features.iter().enumerate() {
         let name = format!("trace.resnet.layer{}", resnet.id_pick[k] + 1);
         let want = tensor_f32(&e, &name);
-        let area = size.0 * size.1;
-        let got = from_blocked(&ctx.read_f32(buf, m * c * area).unwrap(), m, *c, area);
+        let c = t.shape()[1];
+        let area = t.shape()[2] * t.shape()[3];
+        let got = from_blocked(&ctx.read_f32(t.buffer(), m * c * area).unwrap(), m, c, area);
         assert_close(&name, &got, &want, 1e-5 * largest(&want));
     }
 }

@@ -104,7 +104,9 @@ fn the_camera_encoder_is_timed_counted_and_profiled_as_a_stage() {
         let profile = engine.profile_dispatches(&scene, true).unwrap().unwrap();
         assert_eq!(profile.len(), camera);
         assert!(
-            profile.iter().any(|(label, _)| label.starts_with("resnet")),
+            profile
+                .iter()
+                .any(|(label, _)| label.starts_with("encoder.encoder.layer")),
             "{profile:?}"
         );
         let features = Scene::new(

@@ -718,7 +718,7 @@ fn cameras_beyond_the_adapters_buffers_are_refused_by_name() {
         .to_string();
     assert!(err.starts_with("adapter capacity:"), "{err}");
     assert!(
-        err.contains("MiB in one buffer") && err.contains("resnet"),
+        err.contains("MiB in one buffer") && err.contains("encoder.encoder.conv1"),
         "{err}"
     );
     // The engine is unharmed: a normal camera scene runs after it.

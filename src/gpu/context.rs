@@ -134,6 +134,8 @@ pub struct GpuContext {
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
     wait_limit: Mutex<Option<std::time::Duration>>,
+    /// One word bound where a kernel's optional input is switched off (a bias not read).
+    unused: std::sync::OnceLock<wgpu::Buffer>,
 }
 
 thread_local! {
@@ -328,7 +330,14 @@ impl GpuContext {
             pipelines: Mutex::new(HashMap::new()),
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
+            unused: std::sync::OnceLock::new(),
         })
+    }
+
+    /// The buffer bound for an optional input a kernel is told not to read (a bias off): one
+    /// shared word, so that no op is handed an unrelated buffer as a stand-in.
+    pub fn unused(&self) -> &wgpu::Buffer {
+        self.unused.get_or_init(|| self.storage("unused", 16))
     }
 
     /// The adapter's name, backend and kind, for logs and the CLI.

@@ -4,6 +4,7 @@ mod context;
 mod readback;
 mod schedule;
 mod shader;
+mod tensor;
 mod timer;
 
 pub use context::{
@@ -13,4 +14,5 @@ pub use context::{
 pub use readback::{Handle, ReadPlan, Readback};
 pub use schedule::{KernelParams, Schedule, Step};
 pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};
+pub use tensor::{Layout, Tensor};
 pub use timer::StageTimer;

@@ -14,53 +14,41 @@
 //! the gated sum. Padded slots' maps are zero, so the FusionModule's conv skips their columns.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, Step};
+use crate::gpu::{GpuContext, Schedule, Step, Tensor};
 use crate::model::config::{ComoeConfig, FusionModuleConfig};
-use crate::model::{Matrix, ModelConfig, TensorData, Weights};
+use crate::model::layers::{BatchNorm, Linear};
+use crate::model::weights::Vb;
+use crate::model::{ModelConfig, TensorData, Weights};
 use crate::ops::comoe::{fusion_weights, gate, gated_sum, pool, slot_linear, spatial_mean};
 use crate::ops::conv::{conv3x3, kernel_layout, ConvFlags, ConvShape};
 use crate::ops::gemm::{gemm, Activation, Epilogue, GemmWeight};
 
+/// `mlplist.{k}`: `fc1` (ReLU) and `fc2`, one per slot.
+pub struct SlotMlp {
+    pub fc1: Linear,
+    pub fc2: Linear,
+}
+
 pub struct ComoeWeights {
     pub config: ComoeConfig,
     pub module: FusionModuleConfig,
-    /// `mlplist.{k}.fc1` of every slot, [L, hidden, P] and [L, hidden].
-    pub fc1: Vec<f32>,
-    pub fc1_bias: Vec<f32>,
-    /// `mlplist.{k}.fc2`, [L, latent, hidden] and [L, latent].
-    pub fc2: Vec<f32>,
-    pub fc2_bias: Vec<f32>,
-    /// The transposed-conv weight as a [latent, C*C*9] matrix, columns in the dynamic-conv
-    /// kernel's (tap, in, out) order (`ops::conv::kernel_layout`); still in its file dtype.
+    /// `comoe.mlplist`, one per slot.
+    pub mlplist: Vec<SlotMlp>,
+    /// `kernel_generator.deconv` (a ConvTranspose2d(latent, C*C, 3) of a 1x1 map is a
+    /// product): its weight as a [latent, C*C*9] matrix, columns in the dynamic-conv kernel's
+    /// (tap, in, out) order (`ops::conv::kernel_layout`), still in its file dtype.
     pub generator: TensorData,
     /// `[C*C*9]` in the same column order (each output channel's bias repeated over its taps).
     pub generator_bias: Vec<f32>,
-    /// `moe.gate`: [L, C] and `[L]`.
-    pub gate: Vec<f32>,
-    pub gate_bias: Vec<f32>,
-    /// `se.1`, padded to a multiple of 4 hidden units with zero rows (exact: ReLU(0) = 0).
-    pub se1: Matrix,
-    pub se1_bias: Vec<f32>,
-    /// `se.3`, [L+1 padded to 4, hidden padded to 4]: zero rows and columns.
-    pub se3: Matrix,
-    pub se3_bias: Vec<f32>,
-    /// The 1x1 conv with its BatchNorm folded in: [out, (L+1) C] and `[out]`.
-    pub conv: Vec<f32>,
-    pub conv_bias: Vec<f32>,
-}
-
-/// A matrix zero-padded to `rows` x `cols` (f32).
-fn padded(m: Matrix, rows: usize, cols: usize) -> Matrix {
-    let v = m.to_f32();
-    let mut out = vec![0.0; rows * cols];
-    for r in 0..m.out_dim {
-        out[r * cols..r * cols + m.in_dim].copy_from_slice(&v[r * m.in_dim..(r + 1) * m.in_dim]);
-    }
-    Matrix {
-        out_dim: rows,
-        in_dim: cols,
-        data: TensorData::F32(out),
-    }
+    /// `moe.gate`: [L, C].
+    pub gate: Linear,
+    /// `fusion_module.se.1` and `.3` (1x1 convs of the squeezed maps), zero-padded to
+    /// multiples of 4 (exact: ReLU(0) = 0, and padded weights are zero).
+    pub se1: Linear,
+    pub se3: Linear,
+    /// `fusion_module.conv` (1x1 over [X_0 .. X_{L-1}, F_res]) with `fusion_module.bn`
+    /// folded in: [out, (L+1) C].
+    pub conv: Linear,
 }
 
 fn permute<T: Copy>(data: &[T], rows: usize, index: &[usize]) -> Vec<T> {
@@ -99,80 +87,49 @@ impl ComoeWeights {
             config.mlp_hidden_dim,
             config.latent_dim,
         );
-        // Grown tensor by tensor: sizes come from the config, which is only trusted once the
-        // tensors' shapes agree with it.
-        let (mut fc1, mut fc1_bias, mut fc2, mut fc2_bias) = (vec![], vec![], vec![], vec![]);
-        for k in 0..l {
-            let name = |layer: &str, part: &str| format!("comoe.mlplist.{k}.{layer}.{part}");
-            fc1.extend(w.f32(&name("fc1", "weight"), &[hidden, p])?);
-            fc1_bias.extend(w.f32(&name("fc1", "bias"), &[hidden])?);
-            fc2.extend(w.f32(&name("fc2", "weight"), &[latent, hidden])?);
-            fc2_bias.extend(w.f32(&name("fc2", "bias"), &[latent])?);
-        }
+        let vb = w.vb().pp("comoe");
+        // Sizes come from the config, which is only trusted once the tensors' shapes agree.
+        let mlplist = (0..l)
+            .map(|k| {
+                let vb = vb.pp("mlplist").pp(k);
+                Ok(SlotMlp {
+                    fc1: Linear::load(&vb.pp("fc1"), hidden, p, true)?,
+                    fc2: Linear::load(&vb.pp("fc2"), latent, hidden, true)?,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
 
-        let g = "comoe.kernel_generator.deconv";
-        let deconv = w.float(&format!("{g}.weight"), &[latent, c * c, 3, 3])?;
+        let g = vb.pp("kernel_generator").pp("deconv");
+        let deconv = g.float("weight", &[latent, c * c, 3, 3])?;
         let index: Vec<usize> = kernel_layout(c, c, c)
             .into_iter()
             .map(|i| i.expect("square, unpadded"))
             .collect();
-        let generator = match &*deconv {
+        let generator = match &deconv {
             TensorData::F16(bits) => TensorData::F16(permute(bits, latent, &index)),
             other => TensorData::F32(permute(&other.to_f32(), latent, &index)),
         };
-        let bias = w.f32(&format!("{g}.bias"), &[c * c])?;
+        let bias = g.f32("bias", &[c * c])?;
         let generator_bias = index.iter().map(|&old| bias[old / 9]).collect();
 
+        let fm: Vb = w.vb().pp("fusion_module");
         let maps = l + 1;
         let att = module.attention_channels(l);
         let (att4, maps4) = (att.next_multiple_of(4), maps.next_multiple_of(4));
-        let conv1x1 = |name: &str, out: usize, inp: usize| -> Result<Matrix> {
-            Ok(Matrix {
-                out_dim: out,
-                in_dim: inp,
-                data: w.float(name, &[out, inp, 1, 1])?.into_owned(),
-            })
-        };
-        let mut se1_bias = w.f32("fusion_module.se.1.bias", &[att])?;
-        se1_bias.resize(att4, 0.0);
-        let mut se3_bias = w.f32("fusion_module.se.3.bias", &[maps])?;
-        se3_bias.resize(maps4, 0.0);
-
-        // conv then BatchNorm (eval), folded: y = s (W x + b) + shift.
         let out = module.out_channels;
-        let mut folded = conv1x1("fusion_module.conv.weight", out, maps * c)?.to_f32();
-        let mut conv_bias = w.f32("fusion_module.conv.bias", &[out])?;
-        crate::ops::conv2d::fold_batch_norm(
-            &mut folded,
-            &mut conv_bias,
-            &w.batch_norm("fusion_module.bn", out)?,
-        );
-
+        let se = fm.pp("se");
         Ok(Some(ComoeWeights {
             config: config.clone(),
             module: module.clone(),
-            fc1,
-            fc1_bias,
-            fc2,
-            fc2_bias,
+            mlplist,
             generator,
             generator_bias,
-            gate: w.f32("comoe.moe.gate.weight", &[l, c])?,
-            gate_bias: w.f32("comoe.moe.gate.bias", &[l])?,
-            se1: padded(
-                conv1x1("fusion_module.se.1.weight", att, maps * c)?,
-                att4,
-                maps * c,
-            ),
-            se1_bias,
-            se3: padded(
-                conv1x1("fusion_module.se.3.weight", maps, att)?,
-                maps4,
-                att4,
-            ),
-            se3_bias,
-            conv: folded,
-            conv_bias,
+            gate: Linear::load(&vb.pp("moe").pp("gate"), l, c, true)?,
+            se1: Linear::load_1x1(&se.pp(1), att, maps * c, true)?.padded(att4, maps * c),
+            se3: Linear::load_1x1(&se.pp(3), maps, att, true)?.padded(maps4, att4),
+            // conv then BatchNorm (eval), folded: y = s (W x + b) + shift.
+            conv: Linear::load_1x1(&fm.pp("conv"), out, maps * c, true)?
+                .folded(&BatchNorm::load(&fm.pp("bn"), out)?),
         }))
     }
 }
@@ -198,7 +155,7 @@ pub struct ComoeGpu {
     /// The SE weights v [L+1] (slots, then F_res), padded to a multiple of 4.
     pub se_weights: wgpu::Buffer,
     /// The stage's output [out_channels, H, W]: what the decoder reads.
-    pub fused: wgpu::Buffer,
+    pub fused: Tensor,
 }
 
 const BIAS: Epilogue = Epilogue {
@@ -216,13 +173,28 @@ const BIAS_SIGMOID: Epilogue = Epilogue {
     ..Epilogue::NONE
 };
 
-/// The GPU buffers a CoMoE stage reads: the frame's warped slot maps [L, C, H, W], cav mask
+/// The GPU tensors a CoMoE stage reads: the frame's warped slot maps [L, C, H, W], cav mask
 /// `[L]`, slots-with-agents count (one u32) and F_c [C, H, W].
 pub struct ComoeInputs<'a> {
-    pub warped: &'a wgpu::Buffer,
-    pub cav: &'a wgpu::Buffer,
-    pub used: &'a wgpu::Buffer,
-    pub f_c: &'a wgpu::Buffer,
+    pub warped: &'a Tensor,
+    pub cav: &'a Tensor,
+    pub used: &'a Tensor,
+    pub f_c: &'a Tensor,
+}
+
+/// Every slot's layer stacked: weights [L, out, in] and biases [L, out], as `slot_linear`
+/// takes them.
+fn stacked(ctx: &GpuContext, name: &str, layers: &[&Linear]) -> (Tensor, Tensor) {
+    let (out, inp) = (layers[0].out_dim(), layers[0].in_dim());
+    let w: Vec<f32> = layers.iter().flat_map(|l| l.weight.to_f32()).collect();
+    let b: Vec<f32> = layers
+        .iter()
+        .flat_map(|l| l.bias.clone().unwrap_or_default())
+        .collect();
+    (
+        ctx.tensor_from(&format!("{name}.weight"), &[layers.len(), out, inp], &w),
+        ctx.tensor_from(&format!("{name}.bias"), &[layers.len(), out], &b),
+    )
 }
 
 impl ComoeGpu {
@@ -241,8 +213,7 @@ impl ComoeGpu {
         let m = &w.config;
         let (area, latent, taps) = (h * wd, m.latent_dim, c * c * 9);
         let (hidden, out) = (m.mlp_hidden_dim, w.module.out_channels);
-        let f32s = |n: usize| (n * 4) as u64;
-        let vector = |label: &str, v: &[f32]| ctx.storage_from(label, v);
+        let vector = |label: &str, v: &[f32]| ctx.tensor_from(label, &[v.len()], v);
         let ComoeInputs {
             warped,
             cav,
@@ -250,19 +221,19 @@ impl ComoeGpu {
             f_c,
         } = input;
 
-        let z = ctx.storage("comoe.z", f32s(l * m.mlp_input_dim));
-        let pooled_fc = ctx.storage("comoe.pooled_f_c", f32s(c));
-        let hid = ctx.storage("comoe.mlp.hidden", f32s(l * hidden));
-        let latents = ctx.storage("comoe.h", f32s(l * latent));
-        let gate_out = ctx.storage("comoe.gate", f32s(l));
-        let mixed = ctx.storage("comoe.h_mix", f32s(latent));
-        let kernel_mix = ctx.storage("comoe.kernel_mix", f32s(taps));
-        let kernels_all = ctx.storage("comoe.kernels", f32s(l * taps));
-        let experts = ctx.storage("comoe.experts", f32s(l * c * area));
-        let f_res = ctx.storage("comoe.f_res", f32s(c * area));
-        let fused = ctx.storage("fusion_module.fused", f32s(out * area));
+        let z = ctx.tensor("comoe.z", &[l, m.mlp_input_dim]);
+        let pooled_fc = ctx.tensor("comoe.pooled_f_c", &[c]);
+        let hid = ctx.tensor("comoe.mlplist.hidden", &[l, hidden]);
+        let latents = ctx.tensor("comoe.h", &[l, latent]);
+        let gate_out = ctx.tensor("comoe.gate", &[l]);
+        let mixed = ctx.tensor("comoe.h_mix", &[1, latent]);
+        let kernel_mix = ctx.tensor("comoe.kernel_mix", &[1, taps]);
+        let kernels_all = ctx.tensor("comoe.kernels", &[l, taps]);
+        let experts = ctx.tensor("comoe.experts", &[l, c, h, wd]);
+        let f_res = ctx.tensor("comoe.f_res", &[c, h, wd]);
+        let fused = ctx.tensor("fusion_module.fused", &[out, h, wd]);
         let ones = vector("comoe.all_slots", &vec![1.0; l]);
-        let no_bias = ctx.storage("comoe.no_bias", f32s(c));
+        let one = vector("comoe.one_set", &[1.0]);
         let conv = |sets| ConvShape {
             sets,
             in_channels: c,
@@ -276,69 +247,74 @@ impl ComoeGpu {
         };
         let scale = m.moe_scale();
 
-        let generator = GemmWeight::from_kn(ctx, "comoe.deconv", &w.generator, latent, taps);
-        let gen_bias = vector("comoe.deconv.bias", &w.generator_bias);
+        let generator = GemmWeight::from_kn(
+            ctx,
+            "comoe.kernel_generator.deconv.weight",
+            &w.generator,
+            latent,
+            taps,
+        );
+        let gen_bias = vector("comoe.kernel_generator.deconv.bias", &w.generator_bias);
         // The linear path generates w_res * W_mix directly: its bias scales with it.
         let gen_bias_scaled = if scale == 1.0 {
             gen_bias.clone()
         } else {
             let scaled: Vec<f32> = w.generator_bias.iter().map(|b| b * scale).collect();
-            vector("comoe.deconv.bias_scaled", &scaled)
+            vector("comoe.kernel_generator.deconv.bias_scaled", &scaled)
         };
 
-        // z_k, h_k = mlplist[k](z_k), and the gate from mean_hw F_c.
+        // z_k = pool(X_k); h_k = mlplist[k](z_k); a = gate(mean_hw F_c)
         let mut prefix = Schedule::new();
         prefix.push(pool(
             ctx,
             "comoe.pool",
             m.pooling(),
-            warped,
+            (warped, [l, c, h, wd]),
             cav,
             &z,
-            l,
-            [c, h, wd],
         )?);
         prefix.push(spatial_mean(
             ctx,
             "comoe.pool_f_c",
-            f_c,
+            (f_c, area),
             &pooled_fc,
-            c,
-            area,
             0,
         )?);
+        let fc1: Vec<&Linear> = w.mlplist.iter().map(|m| &m.fc1).collect();
+        let fc2: Vec<&Linear> = w.mlplist.iter().map(|m| &m.fc2).collect();
+        let (fc1_w, fc1_b) = stacked(ctx, "comoe.mlplist.fc1", &fc1);
+        let (fc2_w, fc2_b) = stacked(ctx, "comoe.mlplist.fc2", &fc2);
         prefix.push(slot_linear(
             ctx,
             "comoe.mlplist.fc1",
             &z,
-            &vector("comoe.mlplist.fc1.weight", &w.fc1),
-            &vector("comoe.mlplist.fc1.bias", &w.fc1_bias),
+            (&fc1_w, &fc1_b),
             &hid,
-            l,
-            [hidden, m.mlp_input_dim],
+            [l, hidden, m.mlp_input_dim],
             true,
         )?);
         prefix.push(slot_linear(
             ctx,
             "comoe.mlplist.fc2",
             &hid,
-            &vector("comoe.mlplist.fc2.weight", &w.fc2),
-            &vector("comoe.mlplist.fc2.bias", &w.fc2_bias),
+            (&fc2_w, &fc2_b),
             &latents,
-            l,
-            [latent, hidden],
+            [l, latent, hidden],
             false,
         )?);
         prefix.push(gate(
             ctx,
             "comoe.moe.gate",
             &pooled_fc,
-            &vector("comoe.moe.gate.weight", &w.gate),
-            &vector("comoe.moe.gate.bias", &w.gate_bias),
+            (
+                &vector("comoe.moe.gate.weight", &w.gate.weight.to_f32()),
+                &vector(
+                    "comoe.moe.gate.bias",
+                    w.gate.bias.as_deref().unwrap_or_default(),
+                ),
+            ),
             cav,
             &gate_out,
-            l,
-            c,
             m.mask_fill_value as f32,
         )?);
 
@@ -347,13 +323,9 @@ impl ComoeGpu {
         linear.push(gated_sum(
             ctx,
             "comoe.mix_latent",
-            &gate_out,
-            &latents,
-            &latents,
+            (&gate_out, &latents),
+            None,
             &mixed,
-            l,
-            latent,
-            false,
             scale,
         )?);
         linear.push(gemm(
@@ -361,9 +333,8 @@ impl ComoeGpu {
             "comoe.generate_mixed",
             &mixed,
             &generator,
-            &gen_bias_scaled,
+            Some(&gen_bias_scaled),
             &kernel_mix,
-            1,
             BIAS,
         )?);
         linear.push(conv3x3(
@@ -375,9 +346,7 @@ impl ComoeGpu {
                 ..expert_conv
             },
             f_c,
-            &kernel_mix,
-            &ones,
-            &no_bias,
+            (&kernel_mix, &one, None),
             &f_res,
         )?);
 
@@ -388,9 +357,8 @@ impl ComoeGpu {
             "comoe.generate",
             &latents,
             &generator,
-            &gen_bias,
+            Some(&gen_bias),
             &kernels_all,
-            l,
             BIAS,
         )?);
         per_expert.push(conv3x3(
@@ -399,90 +367,56 @@ impl ComoeGpu {
             conv(l),
             expert_conv,
             f_c,
-            &kernels_all,
-            &ones,
-            &no_bias,
+            (&kernels_all, &ones, None),
             &experts,
         )?);
         per_expert.push(gated_sum(
             ctx,
             "comoe.gated_sum",
-            &gate_out,
-            &experts,
-            f_c,
+            (&gate_out, &experts),
+            m.use_residual.then_some(f_c),
             &f_res,
-            l,
-            c * area,
-            m.use_residual,
             scale,
         )?);
 
         // FusionModule: squeeze-excitation over [X_0 .. X_{L-1}, F_res], this frame's conv
         // weights (v folded in), then the conv as two products into `fused`.
         let maps = l + 1;
-        let squeezed = ctx.storage("fusion_module.squeeze", f32s(maps * c));
-        let se_hidden = ctx.storage("fusion_module.se.hidden", f32s(w.se1.out_dim));
-        let se_weights = ctx.storage("fusion_module.se.v", f32s(w.se3.out_dim));
-        let (se1, se3) = (
-            GemmWeight::from_matrix(ctx, "fusion_module.se.1", &w.se1),
-            GemmWeight::from_matrix(ctx, "fusion_module.se.3", &w.se3),
-        );
-        let a_slots = ctx.storage("fusion_module.conv.slots", f32s(out * l * c));
-        let a_res = ctx.storage("fusion_module.conv.f_res", f32s(out * c));
-        let conv_w = vector("fusion_module.conv.weight", &w.conv);
-        let mut row_bias = w.conv_bias.clone();
+        let squeezed = ctx.tensor("fusion_module.squeeze", &[1, maps * c]);
+        let se_hidden = ctx.tensor("fusion_module.se.1.out", &[1, w.se1.out_dim()]);
+        let se_weights = ctx.tensor("fusion_module.se.3.out", &[1, w.se3.out_dim()]);
+        let (se1, se3) = (w.se1.upload(ctx), w.se3.upload(ctx));
+        let a_slots = ctx.tensor("fusion_module.conv.slots", &[out, l * c]);
+        let a_res = ctx.tensor("fusion_module.conv.f_res", &[out, c]);
+        let conv_w = vector("fusion_module.conv.weight", &w.conv.weight.to_f32());
+        let mut row_bias = w.conv.bias.clone().unwrap_or_default();
         row_bias.resize(out.next_multiple_of(4), 0.0);
         let conv_b = vector("fusion_module.conv.bias", &row_bias);
         let mut module = Schedule::new();
         module.push(spatial_mean(
             ctx,
             "fusion_module.squeeze_slots",
-            warped,
+            (warped, area),
             &squeezed,
-            l * c,
-            area,
             0,
         )?);
         module.push(spatial_mean(
             ctx,
             "fusion_module.squeeze_f_res",
-            &f_res,
+            (&f_res, area),
             &squeezed,
-            c,
-            area,
             l * c,
         )?);
-        module.push(gemm(
-            ctx,
-            "fusion_module.se.1",
-            &squeezed,
-            &se1,
-            &vector("fusion_module.se.1.bias", &w.se1_bias),
-            &se_hidden,
-            1,
-            BIAS_RELU,
-        )?);
-        module.push(gemm(
-            ctx,
-            "fusion_module.se.3",
-            &se_hidden,
-            &se3,
-            &vector("fusion_module.se.3.bias", &w.se3_bias),
-            &se_weights,
-            1,
-            BIAS_SIGMOID,
-        )?);
+        // v = sigmoid(se.3(ReLU(se.1(squeezed))))
+        module.push(se1.forward(ctx, &squeezed, &se_hidden, BIAS_RELU)?);
+        module.push(se3.forward(ctx, &se_hidden, &se_weights, BIAS_SIGMOID)?);
         module.push(fusion_weights(
             ctx,
             "fusion_module.conv_weights",
-            &conv_w,
-            &se_weights,
-            used,
+            [out, l, c],
+            (&conv_w, &se_weights.view(&[maps])?, used),
             &a_slots,
             &a_res,
-            out,
-            l,
-            c,
         )?);
         // fused = A_slots X[..used]; then fused = ReLU(A_res F_res + b + fused).
         let slot_conv = (1..=l)
@@ -490,11 +424,10 @@ impl ComoeGpu {
                 gemm(
                     ctx,
                     &format!("fusion_module.conv_slots.{n}"),
-                    &a_slots,
-                    &GemmWeight::maps(warped, n * c, area),
-                    &conv_b,
+                    &a_slots.view(&[out, n * c])?,
+                    &GemmWeight::maps(warped.buffer(), n * c, area),
+                    None,
                     &fused,
-                    out,
                     Epilogue::NONE,
                 )
             })
@@ -503,10 +436,9 @@ impl ComoeGpu {
             ctx,
             "fusion_module.conv_f_res",
             &a_res,
-            &GemmWeight::maps(&f_res, c, area),
-            &conv_b,
+            &GemmWeight::maps(f_res.buffer(), c, area),
+            Some(&conv_b),
             &fused,
-            out,
             Epilogue {
                 bias: true,
                 activation: Activation::Relu,
@@ -522,10 +454,10 @@ impl ComoeGpu {
             module,
             slot_conv,
             finish,
-            gate: gate_out,
-            experts,
-            f_res,
-            se_weights,
+            gate: gate_out.buffer().clone(),
+            experts: experts.buffer().clone(),
+            f_res: f_res.buffer().clone(),
+            se_weights: se_weights.buffer().clone(),
             fused,
         })
     }

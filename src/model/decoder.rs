@@ -5,36 +5,11 @@
 //! upsampled map is never stored); both heads are one conv over their stacked output channels.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule};
-use crate::model::{ModelConfig, Weights};
-use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
-use crate::ops::conv2d::fold_batch_norm;
+use crate::gpu::{GpuContext, Schedule, Tensor};
+use crate::model::layers::{BatchNorm, Conv2d};
+use crate::model::weights::Vb;
+use crate::model::Weights;
 use crate::ops::segmentation::segmentation;
-
-/// One 3x3 conv, BatchNorm folded in: weights in PyTorch's [out, in, 3, 3], bias `[out]`.
-pub struct Conv {
-    pub in_channels: usize,
-    pub out_channels: usize,
-    pub weights: Vec<f32>,
-    pub bias: Vec<f32>,
-}
-
-impl Conv {
-    pub fn padded_out(&self) -> usize {
-        self.out_channels.next_multiple_of(4)
-    }
-
-    /// Weights and bias in the kernel's layout, which depends on whether the input is upsampled.
-    pub fn kernel_weights(&self, upsample: bool) -> (Vec<f32>, Vec<f32>) {
-        conv_weights_for_kernel(
-            &self.weights,
-            &self.bias,
-            self.in_channels,
-            self.out_channels,
-            upsample,
-        )
-    }
-}
 
 /// A segmentation head: its name in the outputs, class count and first channel in the stacked
 /// head logits.
@@ -46,63 +21,46 @@ pub struct Head {
 }
 
 pub struct DecoderWeights {
-    /// Two convs per stage, BatchNorm folded.
-    pub convs: Vec<Conv>,
+    /// Two 3x3 convs per stage, deepest first, BatchNorm folded.
+    pub convs: Vec<Conv2d>,
     pub heads: Vec<Head>,
-    /// Both heads stacked into one conv.
-    pub head_conv: Conv,
+    /// Both heads stacked into one 3x3 conv.
+    pub head_conv: Conv2d,
 }
 
-/// A conv (and optionally the BatchNorm after it) from the file, folded and laid out.
-fn conv_bn(w: &Weights, conv: &str, bn: Option<&str>, cin: usize, cout: usize) -> Result<Conv> {
-    let mut weight = w.f32(&format!("{conv}.weight"), &[cout, cin, 3, 3])?;
-    let mut bias = w.f32(&format!("{conv}.bias"), &[cout])?;
-    if let Some(bn) = bn {
-        fold_batch_norm(&mut weight, &mut bias, &w.batch_norm(bn, cout)?);
-    }
-    Ok(Conv {
-        in_channels: cin,
-        out_channels: cout,
-        weights: weight,
-        bias,
-    })
+/// `decoder.decoder.{k}` (Conv2d 3x3 with bias) and the BatchNorm `{k + 1}` after it, folded.
+fn conv_bn(vb: &Vb, k: usize, io: (usize, usize)) -> Result<Conv2d> {
+    let bn = BatchNorm::load(&vb.pp(k + 1), io.1)?;
+    Ok(Conv2d::load(&vb.pp(k), io, (3, 1, 1), true)?.folded(&bn))
 }
 
 impl DecoderWeights {
     /// The decoder's and heads' tensors; their sizes come from the config, checked there.
     pub fn load(w: &Weights) -> Result<Self> {
         let cfg = &w.config;
+        let vb = w.vb().pp("decoder").pp("decoder");
         let (input_dim, ch) = (cfg.decoder.input_dim, &cfg.decoder.num_ch_dec);
-        // Stages run from the deepest (num_ch_dec[L-1]) to the shallowest (num_ch_dec[0]).
+        // Stages run from the deepest (num_ch_dec[L-1]) to the shallowest (num_ch_dec[0]):
+        // Conv, BN, ReLU, Upsample, Conv, BN, ReLU (six modules a stage).
         let mut convs = Vec::new();
         let mut cin = input_dim;
         for (s, &cout) in ch.iter().rev().enumerate() {
-            let k = 6 * s;
-            convs.push(conv_bn(
-                w,
-                &format!("decoder.decoder.{k}"),
-                Some(&format!("decoder.decoder.{}", k + 1)),
-                cin,
-                cout,
-            )?);
-            convs.push(conv_bn(
-                w,
-                &format!("decoder.decoder.{}", k + 3),
-                Some(&format!("decoder.decoder.{}", k + 4)),
-                cout,
-                cout,
-            )?);
+            convs.push(conv_bn(&vb, 6 * s, (cin, cout))?);
+            convs.push(conv_bn(&vb, 6 * s + 3, (cout, cout))?);
             cin = cout;
         }
+        // Stack the live heads (`seg_head.{name}_head`, 3x3 with bias) into one conv.
         let seg_dim = cfg.seg_head_dim;
-        let names = cfg.heads_classes();
-        // Stack the live heads' weights into one conv (PyTorch layout, then the kernel's).
-        let total: usize = names.iter().map(|n| n.1).sum();
         let (mut weight, mut bias, mut heads) = (Vec::new(), Vec::new(), Vec::new());
-        for (name, n) in names {
-            let key = format!("seg_head.{name}_head");
-            weight.extend(w.f32(&format!("{key}.weight"), &[n, seg_dim, 3, 3])?);
-            bias.extend(w.f32(&format!("{key}.bias"), &[n])?);
+        for (name, n) in cfg.heads_classes() {
+            let head = Conv2d::load(
+                &w.vb().pp("seg_head").pp(format!("{name}_head")),
+                (seg_dim, n),
+                (3, 1, 1),
+                true,
+            )?;
+            weight.extend(head.weight);
+            bias.extend(head.bias.unwrap_or_default());
             heads.push(Head {
                 name,
                 classes: n,
@@ -111,13 +69,17 @@ impl DecoderWeights {
         }
         Ok(DecoderWeights {
             convs,
-            heads,
-            head_conv: Conv {
+            head_conv: Conv2d {
+                name: "seg_head".into(),
                 in_channels: seg_dim,
-                out_channels: total,
-                weights: weight,
-                bias,
+                out_channels: bias.len(),
+                kernel: 3,
+                stride: 1,
+                padding: 1,
+                weight,
+                bias: Some(bias),
             },
+            heads,
         })
     }
 }
@@ -144,9 +106,9 @@ impl DecoderGpu {
     /// The decoder reading `input` [C, H, W].
     pub fn new(
         ctx: &GpuContext,
-        config: &ModelConfig,
+        config: &crate::model::ModelConfig,
         w: &DecoderWeights,
-        input: &wgpu::Buffer,
+        input: &Tensor,
     ) -> Result<Self> {
         let (mut h, mut wd) = (config.height(), config.width());
         let stages = w.convs.len() / 2;
@@ -157,116 +119,60 @@ impl DecoderGpu {
             )));
         }
         // Ping-pong buffers big enough for every stage's output.
+        let padded = |c: &Conv2d| c.out_channels.next_multiple_of(4);
         let mut largest = 0;
         for (s, pair) in w.convs.chunks(2).enumerate() {
             let a = (h << s) * (wd << s);
             largest = largest
-                .max(pair[0].padded_out() * a)
-                .max(pair[1].padded_out() * a * 4);
+                .max(padded(&pair[0]) * a)
+                .max(padded(&pair[1]) * a * 4);
         }
-        let ping = ctx.storage("decoder.ping", (largest * 4) as u64);
-        let pong = ctx.storage("decoder.pong", (largest * 4) as u64);
-        let one = ctx.storage_from("decoder.one", &[1.0f32]);
+        let ping = ctx.tensor("decoder.ping", &[largest]);
+        let pong = ctx.tensor("decoder.pong", &[largest]);
         // Every buffer a step reads lives as long as its bind group: nothing else is kept.
         let mut schedule = Schedule::new();
         let mut src = input.clone();
-        let mut conv_step = |label: String,
-                             conv: &Conv,
-                             src: &wgpu::Buffer,
-                             dst: &wgpu::Buffer,
-                             height,
-                             width,
-                             upsample,
-                             relu|
-         -> Result<()> {
-            let (weights, bias) = conv.kernel_weights(upsample);
-            let weights = ctx.storage_from(&format!("{label}.weight"), &weights);
-            let bias = ctx.storage_from(&format!("{label}.bias"), &bias);
-            let shape = ConvShape {
-                sets: 1,
-                in_channels: conv.in_channels,
-                out_channels: conv.padded_out(),
-                height,
-                width,
-            };
-            let flags = ConvFlags {
-                bias: true,
-                relu,
-                upsample,
-                ..Default::default()
-            };
-            schedule.push(conv3x3(
-                ctx, &label, shape, flags, src, &weights, &one, &bias, dst,
-            )?);
-            Ok(())
-        };
-        for (s, pair) in w.convs.chunks(2).enumerate() {
-            // conv, BN, ReLU at the stage's input size, then the conv of its x2 upsampling (four
-            // sub-pixel 2x2 convs of the map), BN, ReLU at twice it.
-            conv_step(
-                format!("decoder.stage{s}.conv0"),
-                &pair[0],
-                &src,
-                &ping,
-                h,
-                wd,
-                false,
-                true,
-            )?;
+        for pair in w.convs.chunks(2) {
+            // conv, BN, ReLU at the stage's input size
+            let c0 = pair[0].upload_3x3(ctx, false)?;
+            let mid = ping.view(&[c0.out_channels, h, wd])?;
+            schedule.push(c0.forward(ctx, (h, wd), &src, &mid, true)?);
+            // nearest x2, conv, BN, ReLU: four sub-pixel 2x2 convs of the map
             h *= 2;
             wd *= 2;
-            conv_step(
-                format!("decoder.stage{s}.conv1"),
-                &pair[1],
-                &ping,
-                &pong,
-                h,
-                wd,
-                true,
-                true,
-            )?;
-            src = pong.clone();
+            let c1 = pair[1].upload_3x3(ctx, true)?;
+            let out = pong.view(&[c1.out_channels, h, wd])?;
+            schedule.push(c1.forward(ctx, (h, wd), &mid, &out, true)?);
+            src = out;
         }
         let area = h * wd;
-        let logits = ctx.storage("heads.logits", (w.head_conv.padded_out() * area * 4) as u64);
-        conv_step(
-            "heads.conv".into(),
-            &w.head_conv,
-            &src,
-            &logits,
-            h,
-            wd,
-            false,
-            false,
-        )?;
+        let head_conv = w.head_conv.upload_3x3(ctx, false)?;
+        let logits = ctx.tensor("seg_head.logits", &[head_conv.out_channels, h, wd]);
+        schedule.push(head_conv.forward(ctx, (h, wd), &src, &logits, false)?);
         let mut heads = Vec::new();
         for head in &w.heads {
-            let prob = ctx.storage(
-                &format!("{}.prob", head.name),
-                (head.classes * area * 4) as u64,
-            );
-            let map = ctx.storage(&format!("{}.map", head.name), (area * 4) as u64);
+            let prob = ctx.tensor(&format!("{}.prob", head.name), &[head.classes, h, wd]);
+            let map = ctx.tensor(&format!("{}.map", head.name), &[h, wd]);
             schedule.push(segmentation(
                 ctx,
                 &format!("{}.softmax_argmax", head.name),
                 &logits,
+                (head.start, head.classes),
                 &prob,
                 &map,
-                head.classes,
-                head.start,
-                area,
             )?);
             heads.push(HeadGpu {
                 head: head.clone(),
-                prob,
-                map,
+                prob: prob.buffer().clone(),
+                map: map.buffer().clone(),
             });
         }
+        debug_assert_eq!(area, h * wd);
         Ok(DecoderGpu {
             schedule,
             heads,
             size: h,
-            logits,
+            logits: logits.buffer().clone(),
         })
     }
 }

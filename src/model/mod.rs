@@ -5,6 +5,7 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod geometry;
+pub mod layers;
 pub mod stage;
 pub mod sttf;
 pub mod swap_fusion;

@@ -4,7 +4,7 @@
 //! and uploaded per frame.
 
 use crate::error::Result;
-use crate::gpu::{GpuContext, Schedule, Step};
+use crate::gpu::{GpuContext, Schedule, Step, Tensor};
 use crate::model::stage::{FrameSpec, Stage};
 use crate::model::ModelConfig;
 use crate::ops::warp::{roi_mask, warp};
@@ -12,17 +12,17 @@ use crate::ops::warp::{roi_mask, warp};
 /// The buffers the warp reads and writes.
 pub struct SttfBuffers<'a> {
     /// Agent maps as received, [L, C, H, W].
-    pub raw: &'a wgpu::Buffer,
+    pub raw: &'a Tensor,
     /// Per-slot sampling maps of the warp and of the ROI mask (two vec4 each).
-    pub feature_maps: &'a wgpu::Buffer,
-    pub roi_maps: &'a wgpu::Buffer,
-    pub cav: &'a wgpu::Buffer,
+    pub feature_maps: &'a Tensor,
+    pub roi_maps: &'a Tensor,
+    pub cav: &'a Tensor,
     /// How many leading slots hold agents (one u32, written per frame).
-    pub key_slots: &'a wgpu::Buffer,
+    pub key_slots: &'a Tensor,
     /// Outputs: channel-first [L, C, H, W], token-major [L*H*W, C], mask [L, H, W].
-    pub warped: &'a wgpu::Buffer,
-    pub tokens: &'a wgpu::Buffer,
-    pub mask: &'a wgpu::Buffer,
+    pub warped: &'a Tensor,
+    pub tokens: &'a Tensor,
+    pub mask: &'a Tensor,
 }
 
 pub struct SttfGpu {
@@ -41,25 +41,17 @@ impl SttfGpu {
         schedule.push(warp(
             ctx,
             "sttf.warp",
-            b.raw,
-            b.feature_maps,
-            b.key_slots,
+            (l, c, h, w),
+            (b.raw, b.feature_maps, b.key_slots),
             b.warped,
             b.tokens,
-            l,
-            c,
-            h,
-            w,
         )?);
         schedule.push(roi_mask(
             ctx,
             "sttf.roi_mask",
-            b.roi_maps,
-            b.cav,
+            (l, h, w),
+            (b.roi_maps, b.cav),
             b.mask,
-            l,
-            h,
-            w,
         )?);
         Ok(SttfGpu { schedule })
     }

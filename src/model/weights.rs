@@ -199,17 +199,6 @@ impl Weights {
         Ok(v)
     }
 
-    /// A BatchNorm's four tensors `{name}.weight`, `.bias`, `.running_mean`, `.running_var`
-    /// (checked like [`Weights::variances`]).
-    pub fn batch_norm(&self, name: &str, c: usize) -> Result<crate::ops::conv2d::BatchNorm> {
-        Ok(crate::ops::conv2d::BatchNorm {
-            gamma: self.f32(&format!("{name}.weight"), &[c])?,
-            beta: self.f32(&format!("{name}.bias"), &[c])?,
-            mean: self.f32(&format!("{name}.running_mean"), &[c])?,
-            var: self.variances(&format!("{name}.running_var"), c)?,
-        })
-    }
-
     /// A linear layer's (out, in) weight.
     pub fn matrix(&self, name: &str, out_dim: usize, in_dim: usize) -> Result<Matrix> {
         Ok(Matrix {
@@ -236,5 +225,81 @@ impl Weights {
                 dtype: "F16 (an index must be I64)".into(),
             }),
         }
+    }
+}
+
+/// A prefix-scoped view of the weights (as candle's `VarBuilder::pp`): a block's loader is
+/// handed the view of its own module and asks for its tensors by their local names, so that
+/// each name is spelled once, where the official module declares it.
+#[derive(Clone)]
+pub struct Vb<'a> {
+    weights: &'a Weights,
+    prefix: String,
+}
+
+impl Weights {
+    /// The view of the whole file (no prefix).
+    pub fn vb(&self) -> Vb<'_> {
+        Vb {
+            weights: self,
+            prefix: String::new(),
+        }
+    }
+}
+
+impl<'a> Vb<'a> {
+    /// The view of submodule `name` (`vb.pp("layers").pp(3)` reads `layers.3.*`).
+    pub fn pp(&self, name: impl std::fmt::Display) -> Vb<'a> {
+        Vb {
+            weights: self.weights,
+            prefix: self.name(&name.to_string()),
+        }
+    }
+
+    /// The full name of tensor `leaf` of this module.
+    pub fn name(&self, leaf: &str) -> String {
+        if self.prefix.is_empty() {
+            leaf.to_string()
+        } else {
+            format!("{}.{leaf}", self.prefix)
+        }
+    }
+
+    /// This module's own name (its prefix): a GPU buffer label.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    pub fn config(&self) -> &'a ModelConfig {
+        &self.weights.config
+    }
+
+    pub fn contains(&self, leaf: &str) -> bool {
+        self.weights.contains(&self.name(leaf))
+    }
+
+    /// [`Weights::float`] of `leaf`.
+    pub fn float(&self, leaf: &str, shape: &[usize]) -> Result<TensorData> {
+        Ok(self.weights.float(&self.name(leaf), shape)?.into_owned())
+    }
+
+    /// [`Weights::f32`] of `leaf`.
+    pub fn f32(&self, leaf: &str, shape: &[usize]) -> Result<Vec<f32>> {
+        self.weights.f32(&self.name(leaf), shape)
+    }
+
+    /// [`Weights::variances`] of `leaf`.
+    pub fn variances(&self, leaf: &str, n: usize) -> Result<Vec<f32>> {
+        self.weights.variances(&self.name(leaf), n)
+    }
+
+    /// [`Weights::matrix`] of `leaf`.
+    pub fn matrix(&self, leaf: &str, out_dim: usize, in_dim: usize) -> Result<Matrix> {
+        self.weights.matrix(&self.name(leaf), out_dim, in_dim)
+    }
+
+    /// [`Weights::optional_index`] of `leaf`.
+    pub fn optional_index(&self, leaf: &str, shape: &[usize]) -> Result<Option<Vec<i64>>> {
+        self.weights.optional_index(&self.name(leaf), shape)
     }
 }

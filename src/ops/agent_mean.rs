@@ -1,7 +1,7 @@
 //! Mean over agent slots (`shaders/agent_mean.wgsl`), the first step of the SwapFusion head.
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct Params {
@@ -15,12 +15,18 @@ crate::kernel_params! {
 pub fn agent_mean(
     ctx: &GpuContext,
     label: &str,
-    x: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    out: &Tensor,
     slots: usize,
-    per_slot: usize,
 ) -> Result<Step> {
-    debug_assert_eq!(per_slot % 4, 0);
+    let per_slot = out.len();
+    if !per_slot.is_multiple_of(4) {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: slots of {per_slot} values (a multiple of 4 is needed)"
+        )));
+    }
+    x.expect_len(label, "x", slots * per_slot)?;
+    let (x, out) = (x.buffer(), out.buffer());
     let params = Params {
         slots: slots as u32,
         per_slot: (per_slot / 4) as u32,

@@ -2,7 +2,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 /// How a group gathers its cells (docs/numerics.md section 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -101,17 +101,27 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
 /// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
 /// mask is zero beyond, as for padded slots), so the key loops stop there - exact, and on
 /// lavapipe a masked key costs nearly what a live one does.
-#[allow(clippy::too_many_arguments)]
 pub fn attention(
     ctx: &GpuContext,
     label: &str,
     shape: &AttentionShape,
-    qkv: &wgpu::Buffer,
-    mask: &wgpu::Buffer,
-    key_slots: &wgpu::Buffer,
-    table: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    (qkv, mask, key_slots): (&Tensor, &Tensor, &Tensor),
+    table: &Tensor,
+    out: &Tensor,
 ) -> Result<Step> {
+    let tokens = shape.agents * shape.height * shape.width;
+    qkv.expect_len(label, "qkv", tokens * 3 * shape.channels())?;
+    mask.expect_len(label, "mask", tokens)?;
+    key_slots.expect(label, "key_slots", &[1])?;
+    table.expect(label, "table", &[shape.table_rows(), shape.heads])?;
+    out.expect_len(label, "out", tokens * shape.channels())?;
+    let (qkv, mask, key_slots, table, out) = (
+        qkv.buffer(),
+        mask.buffer(),
+        key_slots.buffer(),
+        table.buffer(),
+        out.buffer(),
+    );
     let params = Params {
         agents: shape.agents as u32,
         height: shape.height as u32,

@@ -5,7 +5,7 @@
 //! convolution is `ops::conv`; the FusionModule's 1x1 conv and squeeze-excitation are `ops::gemm`.
 
 use crate::error::{Error, Result};
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct MeanParams {
@@ -16,21 +16,28 @@ crate::kernel_params! {
     }
 }
 
-/// `out[offset + r]` = mean over `area` cells of row r of `x` [rows, area] (area % 4 == 0).
+/// `out[offset + r]` = mean over the `area` cells of row r of `x` [rows, area] (area % 4 == 0).
 pub fn spatial_mean(
     ctx: &GpuContext,
     label: &str,
-    x: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    rows: usize,
-    area: usize,
+    (x, area): (&Tensor, usize),
+    out: &Tensor,
     offset: usize,
 ) -> Result<Step> {
-    if !area.is_multiple_of(4) {
+    if area == 0 || !area.is_multiple_of(4) || !x.len().is_multiple_of(area) {
         return Err(Error::Kernel(format!(
-            "{label}: maps of {area} cells, the mean needs a multiple of 4"
+            "{label}: maps of {area} cells, the mean needs a multiple of 4 dividing x"
         )));
     }
+    let rows = x.len() / area;
+    if out.len() < offset + rows {
+        return Err(Error::Kernel(format!(
+            "{label}: out `{}` {:?} has no room for {rows} means at {offset}",
+            out.name(),
+            out.shape()
+        )));
+    }
+    let (x, out) = (x.buffer(), out.buffer());
     let p = MeanParams {
         rows: rows as u32,
         area: area as u32,
@@ -111,22 +118,23 @@ crate::kernel_params! {
 
 /// `z` [L, P] = each slot's map of `x` [L, C, H, W] pooled and flattened (c, y, x); slots whose
 /// `cav` is 0 hold zero maps and get z = 0 without a read.
-#[allow(clippy::too_many_arguments)]
 pub fn pool(
     ctx: &GpuContext,
     label: &str,
     pooling: Pooling,
-    x: &wgpu::Buffer,
-    cav: &wgpu::Buffer,
-    z: &wgpu::Buffer,
-    slots: usize,
-    [c, h, w]: [usize; 3],
+    (x, [slots, c, h, w]): (&Tensor, [usize; 4]),
+    cav: &Tensor,
+    z: &Tensor,
 ) -> Result<Step> {
     let out = pooling.output(c, h, w).ok_or_else(|| {
         Error::Kernel(format!(
             "{label}: {pooling:?} does not fit a [{c}, {h}, {w}] map"
         ))
     })?;
+    x.expect_len(label, "x", slots * c * h * w)?;
+    cav.expect(label, "cav", &[slots])?;
+    z.expect_len(label, "z", slots * out.iter().product::<usize>())?;
+    let (x, cav, z) = (x.buffer(), cav.buffer(), z.buffer());
     let (kernel, stride, is_static) = match pooling {
         Pooling::Dynamic { kernel, stride } => (kernel, stride, false),
         Pooling::Static { .. } => (0, 0, true),
@@ -195,18 +203,20 @@ crate::kernel_params! {
 
 /// `out[k]` = (ReLU) `w[k] x[k] + bias[k]` for every slot k in one dispatch: `x` [L, in],
 /// `w` [L, out, in] (each slot's layer as PyTorch stores it), `bias` [L, out].
-#[allow(clippy::too_many_arguments)]
 pub fn slot_linear(
     ctx: &GpuContext,
     label: &str,
-    x: &wgpu::Buffer,
-    w: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    slots: usize,
-    [out_dim, in_dim]: [usize; 2],
+    x: &Tensor,
+    (w, bias): (&Tensor, &Tensor),
+    out: &Tensor,
+    [slots, out_dim, in_dim]: [usize; 3],
     relu: bool,
 ) -> Result<Step> {
+    x.expect_len(label, "x", slots * in_dim)?;
+    w.expect_len(label, "w", slots * out_dim * in_dim)?;
+    bias.expect_len(label, "bias", slots * out_dim)?;
+    out.expect_len(label, "out", slots * out_dim)?;
+    let (x, w, bias, out) = (x.buffer(), w.buffer(), bias.buffer(), out.buffer());
     let p = SlotLinearParams {
         slots: slots as u32,
         in_dim: in_dim as u32,
@@ -258,24 +268,31 @@ crate::kernel_params! {
 }
 
 /// `gate` `[L]` = softmax(g m + (1 - m) fill) with g = `weight` `pooled` + `bias` and m = `cav`.
-#[allow(clippy::too_many_arguments)]
 pub fn gate(
     ctx: &GpuContext,
     label: &str,
-    pooled: &wgpu::Buffer,
-    weight: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    cav: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    slots: usize,
-    channels: usize,
+    pooled: &Tensor,
+    (weight, bias): (&Tensor, &Tensor),
+    cav: &Tensor,
+    out: &Tensor,
     fill: f32,
 ) -> Result<Step> {
+    let (slots, channels) = (out.len(), pooled.len());
     if !channels.is_multiple_of(4) {
         return Err(Error::Kernel(format!(
             "{label}: {channels} channels, the gate needs a multiple of 4"
         )));
     }
+    weight.expect_len(label, "weight", slots * channels)?;
+    bias.expect(label, "bias", &[slots])?;
+    cav.expect(label, "cav", &[slots])?;
+    let (pooled, weight, bias, cav, out) = (
+        pooled.buffer(),
+        weight.buffer(),
+        bias.buffer(),
+        cav.buffer(),
+        out.buffer(),
+    );
     let p = GateParams {
         slots: slots as u32,
         channels: channels as u32,
@@ -331,19 +348,23 @@ crate::kernel_params! {
 
 /// `out` `[n]` = (`base` when `residual`) + `scale` sum_k `gate[k] x[k, :]`, `x` [experts, n],
 /// n % 4 == 0.
-#[allow(clippy::too_many_arguments)]
+/// `base` is given exactly for the residual form.
 pub fn gated_sum(
     ctx: &GpuContext,
     label: &str,
-    gate: &wgpu::Buffer,
-    x: &wgpu::Buffer,
-    base: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    experts: usize,
-    n: usize,
-    residual: bool,
+    (gate, x): (&Tensor, &Tensor),
+    base: Option<&Tensor>,
+    out: &Tensor,
     scale: f32,
 ) -> Result<Step> {
+    let (experts, n) = (gate.len(), out.len());
+    let residual = base.is_some();
+    x.expect_len(label, "x", experts * n)?;
+    if let Some(b) = base {
+        b.expect_len(label, "base", n)?;
+    }
+    let base = base.map_or(ctx.unused(), |b| b.buffer());
+    let (gate, x, out) = (gate.buffer(), x.buffer(), out.buffer());
     if !n.is_multiple_of(4) {
         return Err(Error::Kernel(format!(
             "{label}: {n} values per expert, the sum needs a multiple of 4"
@@ -392,19 +413,26 @@ crate::kernel_params! {
 /// This frame's FusionModule conv weights: `w` [out, (L+1) C] with input block j scaled by
 /// `v[j]`, split into `a_slots` [out, used C] (the `used[0]` leading slots, compact) and
 /// `a_res` [out, C] (the F_res block).
-#[allow(clippy::too_many_arguments)]
 pub fn fusion_weights(
     ctx: &GpuContext,
     label: &str,
-    w: &wgpu::Buffer,
-    v: &wgpu::Buffer,
-    used: &wgpu::Buffer,
-    a_slots: &wgpu::Buffer,
-    a_res: &wgpu::Buffer,
-    out_dim: usize,
-    slots: usize,
-    channels: usize,
+    [out_dim, slots, channels]: [usize; 3],
+    (w, v, used): (&Tensor, &Tensor, &Tensor),
+    a_slots: &Tensor,
+    a_res: &Tensor,
 ) -> Result<Step> {
+    w.expect_len(label, "w", out_dim * (slots + 1) * channels)?;
+    v.expect(label, "v", &[slots + 1])?;
+    used.expect(label, "used", &[1])?;
+    a_slots.expect_len(label, "a_slots", out_dim * slots * channels)?;
+    a_res.expect_len(label, "a_res", out_dim * channels)?;
+    let (w, v, used, a_slots, a_res) = (
+        w.buffer(),
+        v.buffer(),
+        used.buffer(),
+        a_slots.buffer(),
+        a_res.buffer(),
+    );
     let p = FusionWeightsParams {
         out_dim: out_dim as u32,
         slots: slots as u32,

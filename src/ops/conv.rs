@@ -4,7 +4,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 /// How a convolution reads outside its input, as torch's `F.pad` names the modes (one cell on
 /// each side for a 3x3 kernel).
@@ -166,18 +166,44 @@ crate::kernel_params! {
 /// Where subgroups are the fast path this is a row-strip stencil for maps of at most 64
 /// channels and for upsampled maps (`conv3x3_rows.wgsl`) or an implicit GEMM where C_in is a
 /// multiple of 4 (`conv3x3_subgroup.wgsl`), else the direct kernel (`conv3x3.wgsl`).
-#[allow(clippy::too_many_arguments)]
+/// `enabled` `[K]` is written per frame (a set that is off is skipped); the bias is read exactly
+/// when one is given.
 pub fn conv3x3(
     ctx: &GpuContext,
     label: &str,
     shape: ConvShape,
     flags: ConvFlags,
-    x: &wgpu::Buffer,
-    weights: &wgpu::Buffer,
-    enabled: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    (weights, enabled, bias): (&Tensor, &Tensor, Option<&Tensor>),
+    out: &Tensor,
 ) -> Result<Step> {
+    let flags = ConvFlags {
+        bias: bias.is_some(),
+        ..flags
+    };
+    let (in_h, in_w) = if flags.upsample {
+        (shape.height / 2, shape.width / 2)
+    } else {
+        (shape.height, shape.width)
+    };
+    let taps = if flags.upsample { 16 } else { 9 };
+    x.expect_len(label, "x", shape.in_channels * in_h * in_w)?;
+    weights.expect_len(
+        label,
+        "weights",
+        shape.sets * taps * shape.in_channels * shape.out_channels,
+    )?;
+    enabled.expect(label, "enabled", &[shape.sets])?;
+    if let Some(b) = bias {
+        b.expect(label, "bias", &[shape.out_channels])?;
+    }
+    out.expect_len(
+        label,
+        "out",
+        shape.sets * shape.out_channels * shape.height * shape.width,
+    )?;
+    let (x, weights, enabled, out) = (x.buffer(), weights.buffer(), enabled.buffer(), out.buffer());
+    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.out_channels.is_multiple_of(4)
         || (flags.upsample && (!shape.height.is_multiple_of(2) || !shape.width.is_multiple_of(2)))
         || (flags.upsample && flags.padding != PaddingMode::Zeros)

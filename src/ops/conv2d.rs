@@ -4,7 +4,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, Layout, ShaderSource, Step, Tensor};
 
 /// A conv over a batch of images; channels multiples of 4 (pad with zero channels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,6 +37,8 @@ impl Conv2dShape {
     }
 }
 
+/// What a conv does after the product (the bias is added when one is given; whether input and
+/// output are channel-blocked comes from their tensors' layouts).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
 pub struct Conv2dFlags {
     pub bias: bool,
@@ -44,9 +46,25 @@ pub struct Conv2dFlags {
     /// Add what the output buffer holds before the activation (a residual branch written
     /// there first).
     pub add: bool,
-    /// The input, or the output, is channel-blocked ([`to_blocked`]) rather than channel-first.
+    /// The input, or the output, is channel-blocked ([`to_blocked`]) rather than channel-first
+    /// (for the CPU reference; the GPU op reads it from the tensors).
     pub in_blocked: bool,
     pub out_blocked: bool,
+}
+
+impl Conv2dFlags {
+    pub const RELU: Conv2dFlags = Conv2dFlags {
+        bias: false,
+        relu: true,
+        add: false,
+        in_blocked: false,
+        out_blocked: false,
+    };
+    pub const ADD_RELU: Conv2dFlags = Conv2dFlags {
+        relu: true,
+        add: true,
+        ..Conv2dFlags::RELU
+    };
 }
 
 /// A channel-first map [n, c, area] as the kernels' channel-blocked layout [n, c/4, area, 4]
@@ -121,18 +139,40 @@ pub fn candidates(ctx: &GpuContext) -> Vec<Candidate> {
 }
 
 /// `out` [images, C_out, H_out, W_out] = conv of `x` [images, C_in, H, W] with `weights` in
-/// the layout of [`conv2d_weights`] and `bias` `[C_out]` (bound always, read with `flags.bias`).
-#[allow(clippy::too_many_arguments)]
+/// the layout of [`conv2d_weights`] and, when given, `bias` `[C_out]`; `flags.relu`, `flags.add`
+/// as [`Conv2dFlags`] says, and each map channel-blocked exactly when its tensor is.
 pub fn conv2d(
     ctx: &GpuContext,
     label: &str,
     shape: Conv2dShape,
     flags: Conv2dFlags,
-    x: &wgpu::Buffer,
-    weights: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    (weights, bias): (&Tensor, Option<&Tensor>),
+    out: &Tensor,
 ) -> Result<Step> {
+    let flags = Conv2dFlags {
+        bias: bias.is_some(),
+        in_blocked: x.layout() == Layout::ChannelBlocked,
+        out_blocked: out.layout() == Layout::ChannelBlocked,
+        ..flags
+    };
+    let k = shape.kernel;
+    x.expect_len(
+        label,
+        "x",
+        shape.images * shape.in_channels * shape.in_height * shape.in_width,
+    )?;
+    weights.expect_len(
+        label,
+        "weights",
+        k * k * shape.in_channels * shape.out_channels,
+    )?;
+    if let Some(b) = bias {
+        b.expect(label, "bias", &[shape.out_channels])?;
+    }
+    out.expect_len(label, "out", shape.out_len())?;
+    let (x, weights, out) = (x.buffer(), weights.buffer(), out.buffer());
+    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.in_channels.is_multiple_of(4)
         || !shape.out_channels.is_multiple_of(4)
         || shape.kernel == 0
@@ -229,43 +269,6 @@ pub fn conv2d_weights(
     laid
 }
 
-/// A BatchNorm's tensors (eval mode: its running statistics); `Weights::batch_norm` reads one.
-#[derive(Clone, Debug)]
-pub struct BatchNorm {
-    pub gamma: Vec<f32>,
-    pub beta: Vec<f32>,
-    pub mean: Vec<f32>,
-    pub var: Vec<f32>,
-}
-
-/// torch's BatchNorm2d epsilon, which every released model keeps.
-pub const BN_EPS: f64 = 1e-5;
-
-impl BatchNorm {
-    /// The per-channel scale s = g / sqrt(var + eps) and shift beta - mean s, in f64.
-    pub fn affine(&self) -> (Vec<f64>, Vec<f64>) {
-        (0..self.gamma.len())
-            .map(|c| {
-                let s = self.gamma[c] as f64 / (self.var[c] as f64 + BN_EPS).sqrt();
-                (s, self.beta[c] as f64 - self.mean[c] as f64 * s)
-            })
-            .unzip()
-    }
-}
-
-/// A BatchNorm after a conv, folded into its weights [out, ...] and bias: w' = w s,
-/// b' = b s + shift, in f64.
-pub fn fold_batch_norm(w: &mut [f32], bias: &mut [f32], bn: &BatchNorm) {
-    let (scale, shift) = bn.affine();
-    let per = w.len() / bias.len();
-    for (o, (s, t)) in scale.iter().zip(&shift).enumerate() {
-        for v in &mut w[o * per..(o + 1) * per] {
-            *v = (*v as f64 * s) as f32;
-        }
-        bias[o] = (bias[o] as f64 * s + t) as f32;
-    }
-}
-
 /// CPU reference in torch's layout: `x` [images, in, h, w], `w` [out, in, k, k]; `prior` is
 /// what the output buffer held (read with `flags.add`).
 pub fn conv2d_ref(
@@ -332,24 +335,27 @@ crate::kernel_params! {
 
 /// Max-pooling of `x` [planes, h, w] (planes = images x channels) into `out`, as torch's
 /// `max_pool2d(kernel, stride, padding)` (padded cells never win). With `blocked` the maps are
-/// channel-blocked and `planes` counts groups of four channels.
-#[allow(clippy::too_many_arguments)]
+/// channel-blocked (as `x`'s layout says; `out` is the same) and `planes` counts groups of four
+/// channels.
 pub fn max_pool(
     ctx: &GpuContext,
     label: &str,
-    blocked: bool,
-    planes: usize,
-    (height, width): (usize, usize),
+    (planes, (height, width)): (usize, (usize, usize)),
     (kernel, stride, padding): (usize, usize, usize),
-    x: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    out: &Tensor,
 ) -> Result<Step> {
+    let blocked = x.layout() == Layout::ChannelBlocked;
+    let lanes = if blocked { 4 } else { 1 };
     if kernel == 0 || stride == 0 || 2 * padding > kernel || height + 2 * padding < kernel {
         return Err(crate::error::Error::Kernel(format!(
             "{label}: max-pool {kernel}/{stride} padding {padding} of {height}x{width}"
         )));
     }
     let (oh, ow) = pool_out_size((height, width), kernel, stride, padding);
+    x.expect_len(label, "x", planes * lanes * height * width)?;
+    out.expect_len(label, "out", planes * lanes * oh * ow)?;
+    let (x, out) = (x.buffer(), out.buffer());
     let params = PoolParams {
         planes: planes as u32,
         in_height: height as u32,

@@ -4,7 +4,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 /// Sizes of one cross-attention; see the shader for the layouts.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -113,11 +113,18 @@ pub fn cross_attention(
     ctx: &GpuContext,
     label: &str,
     s: CrossShape,
-    (q, k, v): (&wgpu::Buffer, &wgpu::Buffer, &wgpu::Buffer),
-    out: &wgpu::Buffer,
+    (q, k, v): (&Tensor, &Tensor, &Tensor),
+    out: &Tensor,
 ) -> Result<Step> {
     s.check()
         .map_err(|why| crate::error::Error::Kernel(format!("{label}: {why}")))?;
+    let inner = s.heads * s.dim_head;
+    let (cells, keys) = (s.bev.0 * s.bev.1, s.feat.0 * s.feat.1);
+    q.expect_len(label, "q", s.agents * s.q_cams * cells * inner)?;
+    k.expect_len(label, "k", s.agents * s.k_cams * keys * inner)?;
+    v.expect_len(label, "v", s.agents * s.k_cams * keys * inner)?;
+    out.expect_len(label, "out", s.agents * cells * inner)?;
+    let (q, k, v, out) = (q.buffer(), k.buffer(), v.buffer(), out.buffer());
     let params = Params {
         agents: s.agents as u32,
         q_cams: s.q_cams as u32,

@@ -3,7 +3,7 @@
 //! and the camera-relative embeddings (`shaders/camera_embed.wgsl`), each with its CPU reference.
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, Layout, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct BnParams {
@@ -14,20 +14,23 @@ crate::kernel_params! {
     }
 }
 
-/// `out = ReLU(x * scale[c] + shift[c])` over channel-first maps [batch, C, area].
-/// With `blocked` the maps are channel-blocked ([`super::conv2d::to_blocked`]).
-#[allow(clippy::too_many_arguments)]
+/// `out = ReLU(x * scale[c] + shift[c])` over maps [batch, C, area], channel-first or
+/// channel-blocked ([`super::conv2d::to_blocked`]) as `x` is (`out` the same layout).
 pub fn bn_relu(
     ctx: &GpuContext,
     label: &str,
-    blocked: bool,
     (batch, channels, area): (usize, usize, usize),
-    x: &wgpu::Buffer,
-    scale: &wgpu::Buffer,
-    shift: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    (scale, shift): (&Tensor, &Tensor),
+    out: &Tensor,
 ) -> Result<Step> {
     let total = batch * channels * area;
+    let blocked = x.layout() == Layout::ChannelBlocked;
+    x.expect_len(label, "x", total)?;
+    out.expect_len(label, "out", total)?;
+    scale.expect(label, "scale", &[channels])?;
+    shift.expect(label, "shift", &[channels])?;
+    let (x, scale, shift, out) = (x.buffer(), scale.buffer(), shift.buffer(), out.buffer());
     let params = BnParams {
         total: total as u32,
         area: area as u32,
@@ -42,15 +45,6 @@ pub fn bn_relu(
         &params,
         &[("x", x), ("scale", scale), ("shift", shift), ("out", out)],
         super::grid_1d(total, 64),
-    )
-}
-
-/// A BatchNorm's eval-mode scale and shift per channel, as the kernel takes them.
-pub fn batch_norm_affine(bn: &super::conv2d::BatchNorm) -> (Vec<f32>, Vec<f32>) {
-    let (s, t) = bn.affine();
-    (
-        s.into_iter().map(|v| v as f32).collect(),
-        t.into_iter().map(|v| v as f32).collect(),
     )
 }
 
@@ -84,14 +78,17 @@ pub fn pixel_unshuffle(
     ctx: &GpuContext,
     label: &str,
     (batch, channels, height, width): (usize, usize, usize, usize),
-    x: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    x: &Tensor,
+    out: &Tensor,
 ) -> Result<Step> {
     if !height.is_multiple_of(2) || !width.is_multiple_of(2) {
         return Err(crate::error::Error::Kernel(format!(
             "{label}: PixelUnshuffle(2) of a {height} x {width} map: the sides must be even"
         )));
     }
+    x.expect_len(label, "x", batch * channels * height * width)?;
+    out.expect_len(label, "out", batch * channels * height * width)?;
+    let (x, out) = (x.buffer(), out.buffer());
     let params = UnshuffleParams {
         batch: batch as u32,
         channels: channels as u32,
@@ -130,7 +127,11 @@ pub fn pixel_unshuffle_ref(
 }
 
 /// The flag bits of `shaders/camera_embed.wgsl` (a unit test holds this table to its lines).
-pub const EMBED_FLAGS: [(&str, u32); 2] = [("FLAG_SHARED_DIRS", 1), ("FLAG_TOKEN_MAJOR", 2)];
+pub const EMBED_FLAGS: [(&str, u32); 3] = [
+    ("FLAG_SHARED_DIRS", 1),
+    ("FLAG_TOKEN_MAJOR", 2),
+    ("FLAG_BIAS", 4),
+];
 
 /// What a camera embedding computes and where it writes (see `shaders/camera_embed.wgsl`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -160,20 +161,29 @@ crate::kernel_params! {
     }
 }
 
+/// What a camera embedding reads, by name (see [`camera_embed`]).
+pub struct EmbedInputs<'a> {
+    /// Each cell's direction [groups or 1 (shared), pixels, inputs].
+    pub dirs: &'a Tensor,
+    /// [dim, 4] as [`embed_weights`] lays them out.
+    pub weights: &'a Tensor,
+    pub bias: Option<&'a Tensor>,
+    /// The camera centres' embedding [groups, dim].
+    pub cam: &'a Tensor,
+    /// What a token-major embedding is added onto, [groups / base_div, pixels, dim]: given
+    /// exactly when the shape is token-major.
+    pub base: Option<&'a Tensor>,
+}
+
 /// The normalised embedding `W dir + bias - cam[g]` of every (group, cell); see
-/// [`EmbedShape`]. `weights` as [`embed_weights`] lays them out; `base` is bound always, read
-/// only token-major.
-#[allow(clippy::too_many_arguments)]
+/// [`EmbedShape`], written to `out` ([groups, dim, pixels], or token-major [groups, pixels, dim]
+/// plus `base`).
 pub fn camera_embed(
     ctx: &GpuContext,
     label: &str,
     shape: EmbedShape,
-    dirs: &wgpu::Buffer,
-    weights: &wgpu::Buffer,
-    bias: &wgpu::Buffer,
-    cam: &wgpu::Buffer,
-    base: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    inputs: EmbedInputs<'_>,
+    out: &Tensor,
 ) -> Result<Step> {
     if !(1..=4).contains(&shape.inputs) {
         return Err(crate::error::Error::Kernel(format!(
@@ -181,25 +191,41 @@ pub fn camera_embed(
             shape.inputs
         )));
     }
+    let (g, px, d) = (shape.groups, shape.pixels, shape.dim);
+    let dir_groups = if shape.shared_dirs { 1 } else { g };
+    inputs
+        .dirs
+        .expect_len(label, "dirs", dir_groups * px * shape.inputs)?;
+    inputs.weights.expect_len(label, "weights", d * 4)?;
+    if let Some(b) = inputs.bias {
+        b.expect(label, "bias", &[d])?;
+    }
+    inputs.cam.expect_len(label, "cam", g * d)?;
+    match (shape.token_major, inputs.base) {
+        (Some(div), Some(base)) => base.expect_len(label, "base", g / div.max(1) * px * d)?,
+        (None, None) => {}
+        _ => {
+            return Err(crate::error::Error::Kernel(format!(
+                "{label}: a base map is given exactly for a token-major embedding"
+            )))
+        }
+    }
+    out.expect_len(label, "out", g * px * d)?;
     let flag = |n: &str| EMBED_FLAGS.iter().find(|f| f.0 == n).expect("a flag").1;
+    let on = |b: bool, n: &str| if b { flag(n) } else { 0 };
     let params = EmbedParams {
-        groups: shape.groups as u32,
-        pixels: shape.pixels as u32,
-        dim: shape.dim as u32,
+        groups: g as u32,
+        pixels: px as u32,
+        dim: d as u32,
         inputs: shape.inputs as u32,
         base_div: shape.token_major.unwrap_or(1).max(1) as u32,
-        flags: if shape.shared_dirs {
-            flag("FLAG_SHARED_DIRS")
-        } else {
-            0
-        } | if shape.token_major.is_some() {
-            flag("FLAG_TOKEN_MAJOR")
-        } else {
-            0
-        },
+        flags: on(shape.shared_dirs, "FLAG_SHARED_DIRS")
+            | on(shape.token_major.is_some(), "FLAG_TOKEN_MAJOR")
+            | on(inputs.bias.is_some(), "FLAG_BIAS"),
         _pad0: 0,
         _pad1: 0,
     };
+    let unused = ctx.unused();
     Step::build(
         ctx,
         label,
@@ -207,14 +233,14 @@ pub fn camera_embed(
         &Defines::new(),
         &params,
         &[
-            ("dirs", dirs),
-            ("weights", weights),
-            ("bias", bias),
-            ("cam", cam),
-            ("base", base),
-            ("out", out),
+            ("dirs", inputs.dirs.buffer()),
+            ("weights", inputs.weights.buffer()),
+            ("bias", inputs.bias.map_or(unused, |b| b.buffer())),
+            ("cam", inputs.cam.buffer()),
+            ("base", inputs.base.map_or(unused, |b| b.buffer())),
+            ("out", out.buffer()),
         ],
-        super::grid_1d(shape.groups * shape.pixels, 64),
+        super::grid_1d(g * px, 64),
     )
 }
 

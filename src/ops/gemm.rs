@@ -2,7 +2,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate, WeightStorage};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 /// The activation applied after the bias.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -277,30 +277,18 @@ fn subgroup_rows(m: usize) -> usize {
     m.clamp(1, 32).next_power_of_two()
 }
 
-/// `c = epilogue(a @ w)` for `a` [m, k] f32 and `c` [m, n]; `bias` `[n]` is bound always and read
-/// only when the epilogue asks for it.
-#[allow(clippy::too_many_arguments)]
+/// `c = epilogue(a @ w + bias)` for `a` [m, k] (m = its elements / k) and `c` [m, n]; `bias`
+/// `[n]` (or `[m]` with `row_bias`) is read exactly when the epilogue asks for it.
 pub fn gemm(
     ctx: &GpuContext,
     label: &str,
-    a: &wgpu::Buffer,
+    a: &Tensor,
     w: &GemmWeight,
-    bias: &wgpu::Buffer,
-    c: &wgpu::Buffer,
-    m: usize,
+    bias: Option<&Tensor>,
+    c: &Tensor,
     epilogue: Epilogue,
 ) -> Result<Step> {
-    gemm_to(
-        ctx,
-        label,
-        a,
-        w,
-        bias,
-        c,
-        m,
-        epilogue,
-        GemmOutput::default(),
-    )
+    gemm_to(ctx, label, a, w, bias, c, epilogue, GemmOutput::default())
 }
 
 /// [`gemm`] into a column range of a wider C, or over a per-frame number of rows.
@@ -308,15 +296,42 @@ pub fn gemm(
 pub fn gemm_to(
     ctx: &GpuContext,
     label: &str,
-    a: &wgpu::Buffer,
+    a: &Tensor,
     w: &GemmWeight,
-    bias: &wgpu::Buffer,
-    c: &wgpu::Buffer,
-    m: usize,
+    bias: Option<&Tensor>,
+    c: &Tensor,
     epilogue: Epilogue,
     output: GemmOutput,
 ) -> Result<Step> {
     let (stride, offset) = output.columns.unwrap_or((w.n, 0));
+    if w.k == 0 || !a.len().is_multiple_of(w.k) {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: A `{}` {:?} is not a whole number of rows of {}",
+            a.name(),
+            a.shape(),
+            w.k
+        )));
+    }
+    let m = a.len() / w.k;
+    c.expect_len(label, "C", m * stride)?;
+    if epilogue.bias != bias.is_some() {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: the epilogue's bias is {}, a bias tensor {}",
+            epilogue.bias,
+            if bias.is_some() { "given" } else { "not given" }
+        )));
+    }
+    if let Some(b) = bias {
+        // A row bias is read a vec4 at a time: padded to a multiple of 4.
+        let n = if epilogue.row_bias {
+            m.next_multiple_of(4)
+        } else {
+            w.n
+        };
+        b.expect_len(label, "bias", n)?;
+    }
+    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
+    let (a, c) = (a.buffer(), c.buffer());
     if !w.k.is_multiple_of(4)
         || !w.n.is_multiple_of(4)
         || !stride.is_multiple_of(4)

@@ -2,7 +2,7 @@
 //! planes, resized bilinearly when the image is not at the model's size.
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 /// ImageNet's per-channel mean and standard deviation, as the official loader normalises.
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -28,17 +28,19 @@ crate::kernel_params! {
 /// `out` [images, 4, height, width] from `src` [images, src_h, src_w, 3] u8 (packed into u32
 /// words, the byte count padded to a multiple of 4); with `blocked` channel-blocked
 /// [images, 1, height, width, 4] (`ops::conv2d::to_blocked`).
-#[allow(clippy::too_many_arguments)]
+/// Channel-blocked exactly when `out` is.
 pub fn image_prep(
     ctx: &GpuContext,
     label: &str,
-    blocked: bool,
-    images: usize,
-    (src_h, src_w): (usize, usize),
+    (images, (src_h, src_w)): (usize, (usize, usize)),
     (height, width): (usize, usize),
-    src: &wgpu::Buffer,
-    out: &wgpu::Buffer,
+    src: &Tensor,
+    out: &Tensor,
 ) -> Result<Step> {
+    let blocked = out.layout() == crate::gpu::Layout::ChannelBlocked;
+    src.expect_len(label, "src", (images * src_h * src_w * 3).div_ceil(4))?;
+    out.expect_len(label, "out", images * 4 * height * width)?;
+    let (src, out) = (src.buffer(), out.buffer());
     let params = Params {
         images: images as u32,
         src_height: src_h as u32,

@@ -3,7 +3,7 @@
 
 use super::kernels::{choose, subgroup_size, Candidate};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct Params {
@@ -28,20 +28,27 @@ pub fn candidates(ctx: &GpuContext, cols: usize) -> Vec<Candidate> {
     list
 }
 
-/// `y = LayerNorm(x) * gamma + beta` row by row; `x`, `y` are [rows, cols], cols a multiple of 4.
-#[allow(clippy::too_many_arguments)]
+/// `y = LayerNorm(x) * gamma + beta` row by row over the last axis of `x` [.., cols] (cols a
+/// multiple of 4); `y` as `x`, `gamma` and `beta` `[cols]`.
 pub fn layer_norm(
     ctx: &GpuContext,
     label: &str,
-    x: &wgpu::Buffer,
-    gamma: &wgpu::Buffer,
-    beta: &wgpu::Buffer,
-    y: &wgpu::Buffer,
-    rows: usize,
-    cols: usize,
+    x: &Tensor,
+    (gamma, beta): (&Tensor, &Tensor),
+    y: &Tensor,
     eps: f32,
 ) -> Result<Step> {
-    debug_assert_eq!(cols % 4, 0);
+    let cols = x.shape().last().copied().unwrap_or(0);
+    if cols == 0 || !cols.is_multiple_of(4) {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: rows of {cols} values (a multiple of 4 is needed)"
+        )));
+    }
+    let rows = x.len() / cols;
+    y.expect_len(label, "y", x.len())?;
+    gamma.expect(label, "gamma", &[cols])?;
+    beta.expect(label, "beta", &[cols])?;
+    let (x, gamma, beta, y) = (x.buffer(), gamma.buffer(), beta.buffer(), y.buffer());
     let params = Params {
         rows: rows as u32,
         cols: cols as u32,

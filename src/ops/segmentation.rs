@@ -1,7 +1,7 @@
 //! Softmax and argmax of a segmentation head (`shaders/segmentation.wgsl`).
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct Params {
@@ -14,22 +14,30 @@ crate::kernel_params! {
 
 /// `prob` [classes, area] and the class `map` `[area]` (u32 per cell) of the head whose logits are
 /// channels `start .. start + classes` of `logits` [_, area]; classes <= 255.
-#[allow(clippy::too_many_arguments)]
 pub fn segmentation(
     ctx: &GpuContext,
     label: &str,
-    logits: &wgpu::Buffer,
-    prob: &wgpu::Buffer,
-    map: &wgpu::Buffer,
-    classes: usize,
-    start: usize,
-    area: usize,
+    logits: &Tensor,
+    (start, classes): (usize, usize),
+    prob: &Tensor,
+    map: &Tensor,
 ) -> Result<Step> {
+    let area = map.len();
     if !area.is_multiple_of(4) || classes == 0 || classes > 255 {
         return Err(crate::error::Error::Kernel(format!(
             "{label}: {classes} classes over {area} cells is not supported"
         )));
     }
+    if logits.len() < (start + classes) * area || !logits.len().is_multiple_of(area) {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: logits `{}` {:?} hold no channels {start}..{} of {area} cells",
+            logits.name(),
+            logits.shape(),
+            start + classes
+        )));
+    }
+    prob.expect_len(label, "prob", classes * area)?;
+    let (logits, prob, map) = (logits.buffer(), prob.buffer(), map.buffer());
     let params = Params {
         classes: classes as u32,
         start: start as u32,

@@ -1,7 +1,7 @@
 //! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`).
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct Params {
@@ -12,16 +12,18 @@ crate::kernel_params! {
     }
 }
 
-/// `out` [batch, cols, rows] = transpose of each [rows, cols] matrix of `x`.
+/// `out` [batch, cols, rows] = transpose of each [rows, cols] matrix of `x` [batch, rows, cols]
+/// (channel-first maps to token-major and back); both hold exactly that many values.
 pub fn transpose(
     ctx: &GpuContext,
     label: &str,
-    x: &wgpu::Buffer,
-    out: &wgpu::Buffer,
-    batch: usize,
-    rows: usize,
-    cols: usize,
+    x: &Tensor,
+    out: &Tensor,
+    (batch, rows, cols): (usize, usize, usize),
 ) -> Result<Step> {
+    x.expect_len(label, "x", batch * rows * cols)?;
+    out.expect_len(label, "out", batch * rows * cols)?;
+    let (x, out) = (x.buffer(), out.buffer());
     let params = Params {
         batch: batch as u32,
         rows: rows as u32,

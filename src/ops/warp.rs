@@ -1,7 +1,7 @@
 //! The STTF feature warp (`shaders/warp.wgsl`) and the ROI mask (`shaders/roi_mask.wgsl`).
 
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
     struct WarpParams {
@@ -38,25 +38,32 @@ pub fn pack_maps(maps: &[SamplingMap]) -> Vec<[f32; 4]> {
 /// `dst` [L, C, H, W] = `src` resampled through each slot's map (bilinear, zeros outside), and
 /// the same values token-major in `tokens` [L, H, W, C]; slots from `used[0]` on (one u32,
 /// written per frame) are zero. `channels` is a multiple of 4.
-#[allow(clippy::too_many_arguments)]
 pub fn warp(
     ctx: &GpuContext,
     label: &str,
-    src: &wgpu::Buffer,
-    maps: &wgpu::Buffer,
-    used: &wgpu::Buffer,
-    dst: &wgpu::Buffer,
-    tokens: &wgpu::Buffer,
-    slots: usize,
-    channels: usize,
-    height: usize,
-    width: usize,
+    (slots, channels, height, width): (usize, usize, usize, usize),
+    (src, maps, used): (&Tensor, &Tensor, &Tensor),
+    dst: &Tensor,
+    tokens: &Tensor,
 ) -> Result<Step> {
     if !channels.is_multiple_of(4) {
         return Err(crate::error::Error::Kernel(format!(
             "{label}: {channels} channels, the warp needs a multiple of 4"
         )));
     }
+    let all = slots * channels * height * width;
+    src.expect_len(label, "src", all)?;
+    maps.expect_len(label, "maps", slots * 8)?;
+    used.expect(label, "used", &[1])?;
+    dst.expect_len(label, "dst", all)?;
+    tokens.expect_len(label, "tokens", all)?;
+    let (src, maps, used, dst, tokens) = (
+        src.buffer(),
+        maps.buffer(),
+        used.buffer(),
+        dst.buffer(),
+        tokens.buffer(),
+    );
     let params = WarpParams {
         slots: slots as u32,
         channels: channels as u32,
@@ -81,17 +88,17 @@ pub fn warp(
 }
 
 /// `mask` [L, H, W] = `cav[l]` where slot l's nearest-warped map of ones covers the cell.
-#[allow(clippy::too_many_arguments)]
 pub fn roi_mask(
     ctx: &GpuContext,
     label: &str,
-    maps: &wgpu::Buffer,
-    cav: &wgpu::Buffer,
-    mask: &wgpu::Buffer,
-    slots: usize,
-    height: usize,
-    width: usize,
+    (slots, height, width): (usize, usize, usize),
+    (maps, cav): (&Tensor, &Tensor),
+    mask: &Tensor,
 ) -> Result<Step> {
+    maps.expect_len(label, "maps", slots * 8)?;
+    cav.expect(label, "cav", &[slots])?;
+    mask.expect_len(label, "mask", slots * height * width)?;
+    let (maps, cav, mask) = (maps.buffer(), cav.buffer(), mask.buffer());
     let params = RoiParams {
         slots: slots as u32,
         height: height as u32,

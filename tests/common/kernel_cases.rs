@@ -3,7 +3,7 @@
 //! [`kernel_tests!`] makes one `#[test]` of each for a binary: `tests/kernels.rs` (the adapter's
 //! best features) and `tests/kernels_fallback.rs` (f16 and subgroups switched off).
 
-use super::{assert_close, rng, uniform};
+use super::{assert_close, rng, uniform, upload, zeros};
 use cobevmoe::gpu::Schedule;
 use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
 use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
@@ -69,11 +69,11 @@ pub fn layer_norm_matches_reference(ctx: &Ctx) {
         let gamma = uniform(&mut r, cols, 1.0);
         let beta = uniform(&mut r, cols, 1.0);
         let (bx, bg, bb) = (
-            ctx.storage_from("x", &x),
-            ctx.storage_from("g", &gamma),
-            ctx.storage_from("b", &beta),
+            upload(ctx, "x", &x),
+            upload(ctx, "g", &gamma),
+            upload(ctx, "b", &beta),
         );
-        let by = ctx.storage("y", (rows * cols * 4) as u64);
+        let by = zeros(ctx, "y", rows * cols);
         // Rows spread over a subgroup where a row is a whole number of vec4s per lane.
         let spread = cols.is_multiple_of(32);
         let software = if spread {
@@ -83,12 +83,20 @@ pub fn layer_norm_matches_reference(ctx: &Ctx) {
         };
         run_variant(
             ctx,
-            layer_norm(ctx, "ln", &bx, &bg, &bb, &by, rows, cols, 1e-5).unwrap(),
+            layer_norm(
+                ctx,
+                "ln",
+                &bx.view(&[rows, cols]).unwrap(),
+                (&bg, &bb),
+                &by,
+                1e-5,
+            )
+            .unwrap(),
             &cobevmoe::ops::layer_norm::candidates(ctx, cols),
             software,
             "layer_norm",
         );
-        let got = ctx.read_f32(&by, rows * cols).unwrap();
+        let got = ctx.read_f32(by.buffer(), rows * cols).unwrap();
         assert_close(
             &format!("layer_norm {rows}x{cols}"),
             &got,
@@ -119,9 +127,9 @@ fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: 
         GemmWeight::from_torch_f32(ctx, "w", &w_t, n, k)
     };
     let (ba, bbias, bc) = (
-        ctx.storage_from("a", &a),
-        ctx.storage_from("bias", &bias),
-        ctx.storage_from("c", &c0),
+        upload(ctx, "a", &a),
+        upload(ctx, "bias", &bias),
+        upload(ctx, "c", &c0),
     );
     // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path.
     let gemv = weight.f16 && m <= 8 && n.is_multiple_of(8) && (k / 4).is_multiple_of(8);
@@ -132,12 +140,21 @@ fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: 
     };
     run_variant(
         ctx,
-        gemm(ctx, "gemm", &ba, &weight, &bbias, &bc, m, epilogue).unwrap(),
+        gemm(
+            ctx,
+            "gemm",
+            &ba,
+            &weight,
+            epilogue.bias.then_some(&bbias),
+            &bc,
+            epilogue,
+        )
+        .unwrap(),
         &cobevmoe::ops::gemm::candidates(ctx, m, k, n, weight.f16, false),
         software,
         "gemm",
     );
-    let got = ctx.read_f32(&bc, m * n).unwrap();
+    let got = ctx.read_f32(bc.buffer(), m * n).unwrap();
     let want = gemm_ref(
         &a,
         &w_t,
@@ -175,11 +192,7 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     let w_t = uniform(&mut r, n * k, 1.0);
     let c0 = uniform(&mut r, m * stride, 1.0);
     let weight = GemmWeight::from_torch_f32(ctx, "w", &w_t, n, k);
-    let (ba, bc, no_bias) = (
-        ctx.storage_from("a", &a),
-        ctx.storage_from("c", &c0),
-        ctx.storage("bias", (n * 4) as u64),
-    );
+    let (ba, bc) = (upload(ctx, "a", &a), upload(ctx, "c", &c0));
     let grid = ctx.indirect_args("grid");
     let residual = Epilogue {
         accumulate: true,
@@ -194,18 +207,16 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The grid is the kernel's that gemm_to builds: asked of the op, not recomputed.
     let kernel = kernel_for(ctx, m, &weight, &output);
     let mut s = cobevmoe::gpu::Schedule::new();
-    let step = gemm_to(
-        ctx, "gemm", &ba, &weight, &no_bias, &bc, m, residual, output,
-    )
-    .unwrap();
+    let step = gemm_to(ctx, "gemm", &ba, &weight, None, &bc, residual, output).unwrap();
     assert_eq!(step.kernel, kernel.kernel);
     s.push(step);
     for needed in [m, 37, 32] {
-        ctx.queue.write_buffer(&bc, 0, bytemuck::cast_slice(&c0));
+        ctx.queue
+            .write_buffer(bc.buffer(), 0, bytemuck::cast_slice(&c0));
         let g = gemm_grid(&kernel, m, needed, n);
         ctx.queue.write_buffer(&grid, 0, bytemuck::cast_slice(&g));
         s.run(ctx).unwrap();
-        let got = ctx.read_f32(&bc, m * stride).unwrap();
+        let got = ctx.read_f32(bc.buffer(), m * stride).unwrap();
         let product = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
         // Rows past `needed` may be computed too (whole tiles of 32 rows), never columns of
         // another range.
@@ -349,30 +360,47 @@ fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u6
     let mask = super::agent_mask(&mut r, shape.agents, shape.height * shape.width, real);
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
     let (bq, bm, bt) = (
-        ctx.storage_from("qkv", &qkv),
-        ctx.storage_from("mask", &mask),
-        ctx.storage_from("table", &table),
+        upload(ctx, "qkv", &qkv),
+        upload(ctx, "mask", &mask),
+        upload(ctx, "table", &table),
     );
-    let bo = ctx.storage("out", (rows * c * 4) as u64);
-    let all_slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
+    let table_t = bt.view(&[shape.table_rows(), shape.heads]).unwrap();
+    let bo = zeros(ctx, "out", rows * c);
+    let all_slots = upload(ctx, "key_slots", &[shape.agents as u32]);
     run_variant(
         ctx,
-        attention(ctx, "attention", &shape, &bq, &bm, &all_slots, &bt, &bo).unwrap(),
+        attention(
+            ctx,
+            "attention",
+            &shape,
+            (&bq, &bm, &all_slots),
+            &table_t,
+            &bo,
+        )
+        .unwrap(),
         &cobevmoe::ops::attention::candidates(ctx, &shape),
         "attention_subgroup",
         "attention",
     );
-    let got = ctx.read_f32(&bo, rows * c).unwrap();
+    let got = ctx.read_f32(bo.buffer(), rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
     // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
-    let real_slots = ctx.storage_from("key_slots", &[real as u32]);
-    let bo2 = ctx.storage("out", (rows * c * 4) as u64);
+    let real_slots = upload(ctx, "key_slots", &[real as u32]);
+    let bo2 = zeros(ctx, "out", rows * c);
     run(
         ctx,
-        attention(ctx, "attention", &shape, &bq, &bm, &real_slots, &bt, &bo2).unwrap(),
+        attention(
+            ctx,
+            "attention",
+            &shape,
+            (&bq, &bm, &real_slots),
+            &table_t,
+            &bo2,
+        )
+        .unwrap(),
     );
     assert_eq!(
-        ctx.read_f32(&bo2, rows * c).unwrap(),
+        ctx.read_f32(bo2.buffer(), rows * c).unwrap(),
         got,
         "key_slots = {real}"
     );
@@ -431,17 +459,25 @@ pub fn masked_keys_change_nothing_when_their_values_change(ctx: &Ctx) {
     let table = uniform(&mut r, shape.table_rows() * shape.heads, 1.0);
     let out_of = |qkv: &[f32]| {
         let (bq, bm, bt) = (
-            ctx.storage_from("qkv", qkv),
-            ctx.storage_from("mask", &mask),
-            ctx.storage_from("table", &table),
+            upload(ctx, "qkv", qkv),
+            upload(ctx, "mask", &mask),
+            upload(ctx, "table", &table),
         );
-        let bo = ctx.storage("out", (rows * c * 4) as u64);
-        let slots = ctx.storage_from("key_slots", &[shape.agents as u32]);
+        let bo = zeros(ctx, "out", rows * c);
+        let slots = upload(ctx, "key_slots", &[shape.agents as u32]);
         run(
             ctx,
-            attention(ctx, "attention", &shape, &bq, &bm, &slots, &bt, &bo).unwrap(),
+            attention(
+                ctx,
+                "attention",
+                &shape,
+                (&bq, &bm, &slots),
+                &bt.view(&[shape.table_rows(), shape.heads]).unwrap(),
+                &bo,
+            )
+            .unwrap(),
         );
-        ctx.read_f32(&bo, rows * c).unwrap()
+        ctx.read_f32(bo.buffer(), rows * c).unwrap()
     };
     let before = out_of(&qkv);
     for row in 0..rows {
@@ -460,14 +496,11 @@ pub fn agent_mean_matches_reference(ctx: &Ctx) {
     let mut r = rng(40);
     let (slots, per) = (5, 36 * 8);
     let x = uniform(&mut r, slots * per, 2.0);
-    let (bx, bo) = (
-        ctx.storage_from("x", &x),
-        ctx.storage("o", (per * 4) as u64),
-    );
-    run(ctx, agent_mean(ctx, "mean", &bx, &bo, slots, per).unwrap());
+    let (bx, bo) = (upload(ctx, "x", &x), zeros(ctx, "o", per));
+    run(ctx, agent_mean(ctx, "mean", &bx, &bo, slots).unwrap());
     assert_close(
         "agent_mean",
-        &ctx.read_f32(&bo, per).unwrap(),
+        &ctx.read_f32(bo.buffer(), per).unwrap(),
         &agent_mean_ref(&x, slots),
         1e-5,
     );
@@ -477,13 +510,10 @@ pub fn transpose_matches_reference(ctx: &Ctx) {
     let mut r = rng(41);
     let (b, rows, cols) = (3, 12, 20);
     let x = uniform(&mut r, b * rows * cols, 2.0);
-    let (bx, bo) = (
-        ctx.storage_from("x", &x),
-        ctx.storage("o", (x.len() * 4) as u64),
-    );
-    run(ctx, transpose(ctx, "t", &bx, &bo, b, rows, cols).unwrap());
+    let (bx, bo) = (upload(ctx, "x", &x), zeros(ctx, "o", x.len()));
+    run(ctx, transpose(ctx, "t", &bx, &bo, (b, rows, cols)).unwrap());
     assert_eq!(
-        ctx.read_f32(&bo, x.len()).unwrap(),
+        ctx.read_f32(bo.buffer(), x.len()).unwrap(),
         transpose_ref(&x, b, rows, cols)
     );
 }
@@ -559,18 +589,14 @@ pub fn f16_weights_fall_back_to_f32_without_shader_f16(_ctx: &Ctx) {
         .collect();
     let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
     assert!(!weight.f16);
-    let (ba, bb, bc) = (
-        ctx.storage_from("a", &a),
-        ctx.storage("bias", (n * 4) as u64),
-        ctx.storage("c", (m * n * 4) as u64),
-    );
+    let (ba, bc) = (upload(&ctx, "a", &a), zeros(&ctx, "c", m * n));
     let mut s = Schedule::new();
-    s.push(gemm(&ctx, "gemm", &ba, &weight, &bb, &bc, m, Epilogue::NONE).unwrap());
+    s.push(gemm(&ctx, "gemm", &ba, &weight, None, &bc, Epilogue::NONE).unwrap());
     s.run(&ctx).unwrap();
     let want = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
     assert_close(
         "gemm, f16 widened",
-        &ctx.read_f32(&bc, m * n).unwrap(),
+        &ctx.read_f32(bc.buffer(), m * n).unwrap(),
         &want,
         1e-4,
     );
@@ -608,26 +634,26 @@ pub fn warp_and_roi_mask_match_reference_on_random_transforms(ctx: &Ctx) {
     let cav = vec![1.0, 1.0, 0.0, 1.0];
     let src = uniform(&mut r, l * c * h * w, 1.0);
     let (bs, bf, br, bc) = (
-        ctx.storage_from("src", &src),
-        ctx.storage_from("fmaps", &pack_maps(&fmaps)),
-        ctx.storage_from("rmaps", &pack_maps(&rmaps)),
-        ctx.storage_from("cav", &cav),
+        upload(ctx, "src", &src),
+        upload(ctx, "fmaps", &pack_maps(&fmaps)),
+        upload(ctx, "rmaps", &pack_maps(&rmaps)),
+        upload(ctx, "cav", &cav),
     );
     let (bd, bt, bm) = (
-        ctx.storage("dst", (src.len() * 4) as u64),
-        ctx.storage("tokens", (src.len() * 4) as u64),
-        ctx.storage("mask", (l * h * w * 4) as u64),
+        zeros(ctx, "dst", src.len()),
+        zeros(ctx, "tokens", src.len()),
+        zeros(ctx, "mask", l * h * w),
     );
-    let all = ctx.storage_from("used", &[l as u32]);
+    let all = upload(ctx, "used", &[l as u32]);
     let mut s = Schedule::new();
-    s.push(warp(ctx, "warp", &bs, &bf, &all, &bd, &bt, l, c, h, w).unwrap());
-    s.push(roi_mask(ctx, "roi", &br, &bc, &bm, l, h, w).unwrap());
+    s.push(warp(ctx, "warp", (l, c, h, w), (&bs, &bf, &all), &bd, &bt).unwrap());
+    s.push(roi_mask(ctx, "roi", (l, h, w), (&br, &bc), &bm).unwrap());
     s.run(ctx).unwrap();
     let want = warp_ref(&src, &fmaps, c, h, w);
-    let first = ctx.read_f32(&bd, src.len()).unwrap();
+    let first = ctx.read_f32(bd.buffer(), src.len()).unwrap();
     assert_close("warp", &first, &want, 1e-4);
     // The token-major copy holds the same values, [L, H, W, C].
-    let tokens = ctx.read_f32(&bt, src.len()).unwrap();
+    let tokens = ctx.read_f32(bt.buffer(), src.len()).unwrap();
     let (area, maps) = (h * w, l);
     let want_tokens: Vec<f32> = (0..maps * area * c)
         .map(|i| {
@@ -637,20 +663,20 @@ pub fn warp_and_roi_mask_match_reference_on_random_transforms(ctx: &Ctx) {
         .collect();
     assert_close("warp tokens", &tokens, &want_tokens, 1e-4);
     // Slots from `used` on are zero in both layouts, whatever their input.
-    let two = ctx.storage_from("used", &[2u32]);
+    let two = upload(ctx, "used", &[2u32]);
     let mut s = Schedule::new();
-    s.push(warp(ctx, "warp", &bs, &bf, &two, &bd, &bt, l, c, h, w).unwrap());
+    s.push(warp(ctx, "warp", (l, c, h, w), (&bs, &bf, &two), &bd, &bt).unwrap());
     s.run(ctx).unwrap();
     let (got, tokens) = (
-        ctx.read_f32(&bd, src.len()).unwrap(),
-        ctx.read_f32(&bt, src.len()).unwrap(),
+        ctx.read_f32(bd.buffer(), src.len()).unwrap(),
+        ctx.read_f32(bt.buffer(), src.len()).unwrap(),
     );
     assert_eq!(got[..2 * c * area], first[..2 * c * area]);
     assert!(got[2 * c * area..]
         .iter()
         .chain(&tokens[2 * c * area..])
         .all(|&v| v == 0.0));
-    let mask = ctx.read_f32(&bm, l * h * w).unwrap();
+    let mask = ctx.read_f32(bm.buffer(), l * h * w).unwrap();
     assert_eq!(mask, roi_mask_ref(&rmaps, &cav, h, w), "ROI mask");
     assert!(
         mask[..h * w].iter().all(|&m| m == 1.0),
@@ -721,20 +747,29 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
             width: w,
         };
         let (bx, bw, bb, one) = (
-            ctx.storage_from("x", &x),
-            ctx.storage_from("w", &kw),
-            ctx.storage_from("b", &kb),
-            ctx.storage_from("one", &[1.0f32]),
+            upload(ctx, "x", &x),
+            upload(ctx, "w", &kw),
+            upload(ctx, "b", &kb),
+            upload(ctx, "one", &[1.0f32]),
         );
-        let bo = ctx.storage("o", (padded * h * w * 4) as u64);
+        let bo = zeros(ctx, "o", padded * h * w);
         run_variant(
             ctx,
-            conv3x3(ctx, "conv", shape, flags, &bx, &bw, &one, &bb, &bo).unwrap(),
+            conv3x3(
+                ctx,
+                "conv",
+                shape,
+                flags,
+                &bx,
+                (&bw, &one, flags.bias.then_some(&bb)),
+                &bo,
+            )
+            .unwrap(),
             &cobevmoe::ops::conv::candidates(ctx, &shape, flags),
             variant,
             DIRECT,
         );
-        let got = ctx.read_f32(&bo, padded * h * w).unwrap();
+        let got = ctx.read_f32(bo.buffer(), padded * h * w).unwrap();
         let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
         assert_close(
             &format!("conv upsample={upsample}"),
@@ -762,14 +797,14 @@ pub mod comoe_kernels {
         let (rows, area, offset) = (70, 36, 5);
         let x = uniform(&mut r, rows * area, 2.0);
         let (bx, bo) = (
-            ctx.storage_from("x", &x),
-            ctx.storage_from("o", &vec![7.0f32; rows + offset]),
+            upload(ctx, "x", &x),
+            upload(ctx, "o", &vec![7.0f32; rows + offset]),
         );
         run(
             ctx,
-            spatial_mean(ctx, "mean", &bx, &bo, rows, area, offset).unwrap(),
+            spatial_mean(ctx, "mean", (&bx, area), &bo, offset).unwrap(),
         );
-        let got = ctx.read_f32(&bo, rows + offset).unwrap();
+        let got = ctx.read_f32(bo.buffer(), rows + offset).unwrap();
         assert!(
             got[..offset].iter().all(|&v| v == 7.0),
             "before the offset: untouched"
@@ -804,15 +839,15 @@ pub mod comoe_kernels {
         let mut x = uniform(&mut r, l * c * h * w, 1.5);
         x[2 * c * h * w..].iter_mut().for_each(|v| *v = 0.0); // slot 2 padded: a zero map
         let cav = [1.0f32, 1.0, 0.0];
-        let (bx, bc) = (ctx.storage_from("x", &x), ctx.storage_from("cav", &cav));
+        let (bx, bc) = (upload(ctx, "x", &x), upload(ctx, "cav", &cav));
         for pooling in cases {
             let out: usize = pooling.output(c, h, w).unwrap().iter().product();
-            let bz = ctx.storage_from("z", &vec![9.0f32; l * out]);
+            let bz = upload(ctx, "z", &vec![9.0f32; l * out]);
             run(
                 ctx,
-                pool(ctx, "pool", pooling, &bx, &bc, &bz, l, [c, h, w]).unwrap(),
+                pool(ctx, "pool", pooling, (&bx, [l, c, h, w]), &bc, &bz).unwrap(),
             );
-            let got = ctx.read_f32(&bz, l * out).unwrap();
+            let got = ctx.read_f32(bz.buffer(), l * out).unwrap();
             assert_close(
                 &format!("{pooling:?}"),
                 &got,
@@ -845,26 +880,24 @@ pub mod comoe_kernels {
             let x = uniform(&mut r, l * inp, 1.0);
             let w = uniform(&mut r, l * out * inp, 0.5);
             let b = uniform(&mut r, l * out, 0.5);
-            let bufs = [&x[..], &w, &b].map(|v| ctx.storage_from("in", v));
-            let bo = ctx.storage("o", (l * out * 4) as u64);
+            let bufs = [&x[..], &w, &b].map(|v| upload(ctx, "in", v));
+            let bo = zeros(ctx, "o", l * out);
             run(
                 ctx,
                 slot_linear(
                     ctx,
                     "fc",
                     &bufs[0],
-                    &bufs[1],
-                    &bufs[2],
+                    (&bufs[1], &bufs[2]),
                     &bo,
-                    l,
-                    [out, inp],
+                    [l, out, inp],
                     relu,
                 )
                 .unwrap(),
             );
             assert_close(
                 &format!("slot_linear {l}x{out}x{inp} relu={relu}"),
-                &ctx.read_f32(&bo, l * out).unwrap(),
+                &ctx.read_f32(bo.buffer(), l * out).unwrap(),
                 &slot_linear_ref(&x, &w, &b, [out, inp], relu),
                 1e-5,
             );
@@ -880,16 +913,22 @@ pub mod comoe_kernels {
                 let w = uniform(&mut r, l * c, 1.0);
                 let b = uniform(&mut r, l, 1.0);
                 let cav: Vec<f32> = (0..l).map(|k| (k < real) as u32 as f32).collect();
-                let bufs = [&pooled[..], &w, &b, &cav].map(|v| ctx.storage_from("in", v));
-                let out = ctx.storage("gate", (l * 4) as u64);
+                let bufs = [&pooled[..], &w, &b, &cav].map(|v| upload(ctx, "in", v));
+                let out = zeros(ctx, "gate", l);
                 run(
                     ctx,
                     gate(
-                        ctx, "gate", &bufs[0], &bufs[1], &bufs[2], &bufs[3], &out, l, c, fill,
+                        ctx,
+                        "gate",
+                        &bufs[0],
+                        (&bufs[1], &bufs[2]),
+                        &bufs[3],
+                        &out,
+                        fill,
                     )
                     .unwrap(),
                 );
-                let got = ctx.read_f32(&out, l).unwrap();
+                let got = ctx.read_f32(out.buffer(), l).unwrap();
                 assert_close(
                     &format!("gate, {real} real, fill {fill}"),
                     &got,
@@ -922,20 +961,20 @@ pub mod comoe_kernels {
         let x = uniform(&mut r, k * n, 1.0);
         let base = uniform(&mut r, n, 1.0);
         let (bg, bx, bb) = (
-            ctx.storage_from("g", &gate),
-            ctx.storage_from("x", &x),
-            ctx.storage_from("b", &base),
+            upload(ctx, "g", &gate),
+            upload(ctx, "x", &x),
+            upload(ctx, "b", &base),
         );
         for (residual, scale) in [(false, 1.0), (true, 1.0), (true, 0.75), (false, 0.5)] {
-            let bo = ctx.storage("o", (n * 4) as u64);
+            let bo = zeros(ctx, "o", n);
             run(
                 ctx,
-                gated_sum(ctx, "sum", &bg, &bx, &bb, &bo, k, n, residual, scale).unwrap(),
+                gated_sum(ctx, "sum", (&bg, &bx), residual.then_some(&bb), &bo, scale).unwrap(),
             );
             let want = gated_sum_ref(&gate, &x, residual.then_some(&base[..]), scale);
             assert_close(
                 &format!("gated_sum residual={residual} scale={scale}"),
-                &ctx.read_f32(&bo, n).unwrap(),
+                &ctx.read_f32(bo.buffer(), n).unwrap(),
                 &want,
                 1e-6,
             );
@@ -947,27 +986,24 @@ pub mod comoe_kernels {
         let (out, l, c) = (6, 4, 8);
         let w = uniform(&mut r, out * (l + 1) * c, 1.0);
         let v = uniform(&mut r, l + 1, 1.0);
-        let (bw, bv) = (ctx.storage_from("w", &w), ctx.storage_from("v", &v));
+        let (bw, bv) = (upload(ctx, "w", &w), upload(ctx, "v", &v));
         for used in 1..=l {
-            let bu = ctx.storage_from("used", &[used as u32]);
-            let (ba, bf) = (
-                ctx.storage("a", (out * l * c * 4) as u64),
-                ctx.storage("f", (out * c * 4) as u64),
-            );
+            let bu = upload(ctx, "used", &[used as u32]);
+            let (ba, bf) = (zeros(ctx, "a", out * l * c), zeros(ctx, "f", out * c));
             run(
                 ctx,
-                fusion_weights(ctx, "fw", &bw, &bv, &bu, &ba, &bf, out, l, c).unwrap(),
+                fusion_weights(ctx, "fw", [out, l, c], (&bw, &bv, &bu), &ba, &bf).unwrap(),
             );
             let (want_a, want_f) = fusion_weights_ref(&w, &v, used, l, c);
             assert_close(
                 &format!("slot weights, {used} used"),
-                &ctx.read_f32(&ba, out * used * c).unwrap(),
+                &ctx.read_f32(ba.buffer(), out * used * c).unwrap(),
                 &want_a,
                 0.0,
             );
             assert_close(
                 "F_res weights",
-                &ctx.read_f32(&bf, out * c).unwrap(),
+                &ctx.read_f32(bf.buffer(), out * c).unwrap(),
                 &want_f,
                 0.0,
             );
@@ -987,8 +1023,8 @@ pub mod comoe_kernels {
             uniform(&mut r, out * c, 0.5),
         );
         let b = uniform(&mut r, 12, 0.5);
-        let bufs = [&maps[..], &f, &ax, &af, &b].map(|v| ctx.storage_from("in", v));
-        let bo = ctx.storage("o", (out * area * 4) as u64);
+        let bufs = [&maps[..], &f, &ax, &af, &b].map(|v| upload(ctx, "in", v));
+        let bo = zeros(ctx, "o", out * area);
         let none = Epilogue::NONE;
         let finish = Epilogue {
             bias: true,
@@ -997,15 +1033,15 @@ pub mod comoe_kernels {
             row_bias: true,
             ..Epilogue::NONE
         };
-        let x_part = GemmWeight::maps(&bufs[0], 2 * c, area);
-        let f_part = GemmWeight::maps(&bufs[1], c, area);
+        let x_part = GemmWeight::maps(bufs[0].buffer(), 2 * c, area);
+        let f_part = GemmWeight::maps(bufs[1].buffer(), c, area);
         run(
             ctx,
-            gemm(ctx, "x", &bufs[2], &x_part, &bufs[4], &bo, out, none).unwrap(),
+            gemm(ctx, "x", &bufs[2], &x_part, None, &bo, none).unwrap(),
         );
         run(
             ctx,
-            gemm(ctx, "f", &bufs[3], &f_part, &bufs[4], &bo, out, finish).unwrap(),
+            gemm(ctx, "f", &bufs[3], &f_part, Some(&bufs[4]), &bo, finish).unwrap(),
         );
         // gemm_ref takes B in PyTorch's (n, k) layout: the maps transposed.
         let t = |m: &[f32], k: usize| cobevmoe::ops::gemm::transpose_host(m, k, area);
@@ -1025,7 +1061,7 @@ pub mod comoe_kernels {
             .collect();
         assert_close(
             "1x1 conv over two map buffers",
-            &ctx.read_f32(&bo, out * area).unwrap(),
+            &ctx.read_f32(bo.buffer(), out * area).unwrap(),
             &want,
             1e-4,
         );
@@ -1053,11 +1089,10 @@ pub mod comoe_kernels {
             let mut enabled = vec![1.0; k];
             enabled[1] = 0.0;
             let (bx, bw, be) = (
-                ctx.storage_from("x", &x),
-                ctx.storage_from("w", &permuted),
-                ctx.storage_from("e", &enabled),
+                upload(ctx, "x", &x),
+                upload(ctx, "w", &permuted),
+                upload(ctx, "e", &enabled),
             );
-            let no_bias = ctx.storage("b", (c * 4) as u64);
             let shape = ConvShape {
                 sets: k,
                 in_channels: c,
@@ -1077,12 +1112,12 @@ pub mod comoe_kernels {
                         padding,
                         ..Default::default()
                     };
-                    let bo = ctx.storage("o", (k * c * h * w * 4) as u64);
+                    let bo = zeros(ctx, "o", k * c * h * w);
                     run(
                         ctx,
-                        conv3x3(ctx, "conv", shape, flags, &bx, &bw, &be, &no_bias, &bo).unwrap(),
+                        conv3x3(ctx, "conv", shape, flags, &bx, (&bw, &be, None), &bo).unwrap(),
                     );
-                    let got = ctx.read_f32(&bo, k * c * h * w).unwrap();
+                    let got = ctx.read_f32(bo.buffer(), k * c * h * w).unwrap();
                     let want = conv3x3_ref(&x, &torch_w, None, &enabled, c, c, h, w, flags);
                     assert_close(
                         &format!("dynamic conv {c}ch {padding:?} residual={residual}"),
@@ -1121,24 +1156,21 @@ pub fn segmentation_softmax_and_argmax_match_reference(ctx: &Ctx) {
     let mut logits = uniform(&mut r, channels * area, 4.0);
     logits[2 * area + 5] = logits[3 * area + 5]; // a tie between classes 0 and 1 of the head at 2
     logits[4 * area + 5] = logits[3 * area + 5] - 1.0;
-    let bl = ctx.storage_from("logits", &logits);
+    let bl = upload(ctx, "logits", &logits);
     for (classes, start) in [(2, 0), (3, 2)] {
-        let (bp, bm) = (
-            ctx.storage("prob", (classes * area * 4) as u64),
-            ctx.storage("map", (area * 4) as u64),
-        );
+        let (bp, bm) = (zeros(ctx, "prob", classes * area), zeros(ctx, "map", area));
         run(
             ctx,
-            segmentation(ctx, "seg", &bl, &bp, &bm, classes, start, area).unwrap(),
+            segmentation(ctx, "seg", &bl, (start, classes), &bp, &bm).unwrap(),
         );
         let (want_p, want_m) = segmentation_ref(&logits, classes, start, area);
         assert_close(
             "softmax",
-            &ctx.read_f32(&bp, classes * area).unwrap(),
+            &ctx.read_f32(bp.buffer(), classes * area).unwrap(),
             &want_p,
             1e-6,
         );
-        let words = ctx.read_f32(&bm, area).unwrap();
+        let words = ctx.read_f32(bm.buffer(), area).unwrap();
         let map: Vec<u8> = words.iter().map(|w| w.to_bits() as u8).collect();
         assert_eq!(map, want_m, "argmax, classes {start}..{}", start + classes);
     }
@@ -1147,14 +1179,14 @@ pub fn segmentation_softmax_and_argmax_match_reference(ctx: &Ctx) {
 pub fn a_read_plan_returns_each_buffer_by_its_handle(ctx: &Ctx) {
     use cobevmoe::gpu::ReadPlan;
     let (a, b, c) = (
-        ctx.storage_from("a", &[1.0f32, 2.0]),
-        ctx.storage_from("b", &[3.0f32]),
-        ctx.storage_from("c", &[4.0f32, 5.0, 6.0]),
+        upload(ctx, "a", &[1.0f32, 2.0]),
+        upload(ctx, "b", &[3.0f32]),
+        upload(ctx, "c", &[4.0f32, 5.0, 6.0]),
     );
     let mut plan = ReadPlan::new();
-    let hc = plan.add(&c);
-    let skipped = plan.add_if(false, &b);
-    let ha = plan.add(&a);
+    let hc = plan.add(c.buffer());
+    let skipped = plan.add_if(false, b.buffer());
+    let ha = plan.add(a.buffer());
     assert!(skipped.is_none());
     let staging = ctx.staging("staging", plan.bytes());
     let encoder = ctx.device.create_command_encoder(&Default::default());
@@ -1275,12 +1307,15 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             prior.clone()
         };
         let (bx, bw, bb, bo) = (
-            ctx.storage_from("x", &x_laid),
-            ctx.storage_from("w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
-            ctx.storage_from("b", &bias),
-            ctx.storage_from("o", &prior_laid),
+            upload(ctx, "x", &x_laid),
+            upload(ctx, "w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
+            upload(ctx, "b", &bias),
+            upload(ctx, "o", &prior_laid),
         );
-        let step = conv2d(ctx, "conv2d", shape, flags, &bx, &bw, &bb, &bo).unwrap();
+        let lay = |t: cobevmoe::gpu::Tensor, blocked: bool| if blocked { t.blocked() } else { t };
+        let (bx, bo) = (lay(bx, in_blocked), lay(bo, out_blocked));
+        let bias_t = flags.bias.then_some(&bb);
+        let step = conv2d(ctx, "conv2d", shape, flags, &bx, (&bw, bias_t), &bo).unwrap();
         run_variant(
             ctx,
             step,
@@ -1288,7 +1323,7 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             "conv2d_subgroup",
             "conv2d",
         );
-        let mut got = ctx.read_f32(&bo, shape.out_len()).unwrap();
+        let mut got = ctx.read_f32(bo.buffer(), shape.out_len()).unwrap();
         if out_blocked {
             got = from_blocked(&got, images, co, oh * ow);
         }
@@ -1319,14 +1354,16 @@ pub fn max_pool_matches_reference_at_the_edges(ctx: &Ctx) {
         } else {
             x.clone()
         };
-        let (bx, bo) = (
-            ctx.storage_from("x", &laid),
-            ctx.storage("o", (planes * oh * ow * 4) as u64),
-        );
+        let (bx, bo) = (upload(ctx, "x", &laid), zeros(ctx, "o", planes * oh * ow));
         let groups = if blocked { planes / 4 } else { planes };
-        let step = max_pool(ctx, "pool", blocked, groups, (h, w), (k, s, pad), &bx, &bo).unwrap();
+        let (bx, bo) = if blocked {
+            (bx.blocked(), bo.blocked())
+        } else {
+            (bx, bo)
+        };
+        let step = max_pool(ctx, "pool", (groups, (h, w)), (k, s, pad), &bx, &bo).unwrap();
         run(ctx, step);
-        let mut got = ctx.read_f32(&bo, planes * oh * ow).unwrap();
+        let mut got = ctx.read_f32(bo.buffer(), planes * oh * ow).unwrap();
         if blocked {
             got = from_blocked(&got, 1, planes, oh * ow);
         }
@@ -1356,14 +1393,26 @@ pub fn image_prep_normalises_and_resizes_as_the_reference(ctx: &Ctx) {
             .collect();
         let n = images * 4 * dst.0 * dst.1;
         let (bs, bo) = (
-            ctx.storage_from("src", &pack_bytes(&bytes)),
-            ctx.storage_from("o", &vec![9.0f32; n]),
+            upload(ctx, "src", &pack_bytes(&bytes)),
+            upload(ctx, "o", &vec![9.0f32; n]),
         );
         run(
             ctx,
-            image_prep(ctx, "prep", blocked, images, src, dst, &bs, &bo).unwrap(),
+            image_prep(
+                ctx,
+                "prep",
+                (images, src),
+                dst,
+                &bs,
+                &if blocked {
+                    bo.clone().blocked()
+                } else {
+                    bo.clone()
+                },
+            )
+            .unwrap(),
         );
-        let mut got = ctx.read_f32(&bo, n).unwrap();
+        let mut got = ctx.read_f32(bo.buffer(), n).unwrap();
         if blocked {
             got = from_blocked(&got, images, 4, dst.0 * dst.1);
         }
@@ -1384,17 +1433,22 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
     let x = uniform(&mut r, batch * c * area, 2.0);
     let (scale, shift) = (uniform(&mut r, c, 1.5), uniform(&mut r, c, 0.5));
     let (bx, bs, bt, bo) = (
-        ctx.storage_from("x", &x),
-        ctx.storage_from("s", &scale),
-        ctx.storage_from("t", &shift),
-        ctx.storage("o", (x.len() * 4) as u64),
+        upload(ctx, "x", &x),
+        upload(ctx, "s", &scale),
+        upload(ctx, "t", &shift),
+        zeros(ctx, "o", x.len()),
     );
     run(
         ctx,
-        bn_relu(ctx, "bn", false, (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
+        bn_relu(ctx, "bn", (batch, c, area), &bx, (&bs, &bt), &bo).unwrap(),
     );
     let want = bn_relu_ref(&x, c, area, &scale, &shift);
-    assert_close("bn_relu", &ctx.read_f32(&bo, x.len()).unwrap(), &want, 1e-6);
+    assert_close(
+        "bn_relu",
+        &ctx.read_f32(bo.buffer(), x.len()).unwrap(),
+        &want,
+        1e-6,
+    );
     assert!(
         want.contains(&0.0) && want.iter().any(|&v| v > 0.5),
         "both sides of the ReLU"
@@ -1406,16 +1460,24 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
         let x = uniform(&mut r, batch * c * area, 2.0);
         let (scale, shift) = (uniform(&mut r, c, 1.5), uniform(&mut r, c, 0.5));
         let (bx, bs, bt, bo) = (
-            ctx.storage_from("x", &to_blocked(&x, batch, c, area)),
-            ctx.storage_from("s", &scale),
-            ctx.storage_from("t", &shift),
-            ctx.storage("o", (x.len() * 4) as u64),
+            upload(ctx, "x", &to_blocked(&x, batch, c, area)),
+            upload(ctx, "s", &scale),
+            upload(ctx, "t", &shift),
+            zeros(ctx, "o", x.len()),
         );
         run(
             ctx,
-            bn_relu(ctx, "bn", true, (batch, c, area), &bx, &bs, &bt, &bo).unwrap(),
+            bn_relu(
+                ctx,
+                "bn",
+                (batch, c, area),
+                &bx.blocked(),
+                (&bs, &bt),
+                &bo.clone().blocked(),
+            )
+            .unwrap(),
         );
-        let got = from_blocked(&ctx.read_f32(&bo, x.len()).unwrap(), batch, c, area);
+        let got = from_blocked(&ctx.read_f32(bo.buffer(), x.len()).unwrap(), batch, c, area);
         assert_close(
             "bn_relu blocked",
             &got,
@@ -1425,16 +1487,13 @@ pub fn bn_relu_and_pixel_unshuffle_match_reference(ctx: &Ctx) {
     }
     let dims = (2, 3, 6, 10);
     let x = uniform(&mut r, 2 * 3 * 6 * 10, 1.0);
-    let (bx, bo) = (
-        ctx.storage_from("x", &x),
-        ctx.storage("o", (x.len() * 4) as u64),
-    );
+    let (bx, bo) = (upload(ctx, "x", &x), zeros(ctx, "o", x.len()));
     run(
         ctx,
         pixel_unshuffle(ctx, "unshuffle", dims, &bx, &bo).unwrap(),
     );
     assert_eq!(
-        ctx.read_f32(&bo, x.len()).unwrap(),
+        ctx.read_f32(bo.buffer(), x.len()).unwrap(),
         pixel_unshuffle_ref(&x, dims)
     );
 }
@@ -1474,20 +1533,33 @@ pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
         );
         let n = shape.groups * shape.pixels * shape.dim;
         let laid = embed_weights(&w, shape.dim, shape.inputs);
-        let bufs = [&dirs, &laid, &b, &cam, &base].map(|v| ctx.storage_from("in", v));
-        let bo = ctx.storage("o", (n * 4) as u64);
-        let step = camera_embed(
-            ctx, "embed", shape, &bufs[0], &bufs[1], &bufs[2], &bufs[3], &bufs[4], &bo,
-        )
-        .unwrap();
-        run(ctx, step);
-        let want = camera_embed_ref(shape, &dirs, &w, &b, &cam, &base);
-        assert_close(
-            &format!("camera embed {shape:?}"),
-            &ctx.read_f32(&bo, n).unwrap(),
-            &want,
-            2e-6,
-        );
+        let bufs = [&dirs, &laid, &b, &cam, &base].map(|v| upload(ctx, "in", v));
+        // With its bias and without (the image embedding has none: the kernel must not read one).
+        for bias in [true, false] {
+            let bo = zeros(ctx, "o", n);
+            let base_len = shape
+                .token_major
+                .map(|div| shape.groups / div * shape.pixels * shape.dim);
+            let base_t = base_len.map(|n| bufs[4].view(&[n]).unwrap());
+            let weights_t = bufs[1].view(&[shape.dim, 4]).unwrap();
+            let inputs = cobevmoe::ops::fax::EmbedInputs {
+                dirs: &bufs[0],
+                weights: &weights_t,
+                bias: bias.then_some(&bufs[2]),
+                cam: &bufs[3],
+                base: base_t.as_ref(),
+            };
+            let step = camera_embed(ctx, "embed", shape, inputs, &bo).unwrap();
+            run(ctx, step);
+            let b = if bias { b.clone() } else { vec![0.0; b.len()] };
+            let want = camera_embed_ref(shape, &dirs, &w, &b, &cam, &base);
+            assert_close(
+                &format!("camera embed {shape:?} bias={bias}"),
+                &ctx.read_f32(bo.buffer(), n).unwrap(),
+                &want,
+                2e-6,
+            );
+        }
     }
 }
 
@@ -1521,10 +1593,10 @@ pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
         let v = uniform(&mut r, k.len(), 1.0);
         let n = s.agents * bev.0 * bev.1 * row;
         let (bq, bk, bv, bo) = (
-            ctx.storage_from("q", &q),
-            ctx.storage_from("k", &k),
-            ctx.storage_from("v", &v),
-            ctx.storage("o", (n * 4) as u64),
+            upload(ctx, "q", &q),
+            upload(ctx, "k", &k),
+            upload(ctx, "v", &v),
+            zeros(ctx, "o", n),
         );
         run_variant(
             ctx,
@@ -1541,7 +1613,7 @@ pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
         let want = cross_attention_ref(s, &q, &k, &v);
         assert_close(
             &format!("cross attention {s:?}"),
-            &ctx.read_f32(&bo, n).unwrap(),
+            &ctx.read_f32(bo.buffer(), n).unwrap(),
             &want,
             2e-6,
         );

@@ -375,3 +375,15 @@ pub fn tiny_camera_bytes() -> Vec<u8> {
     );
     write_tensors(tensors, &meta)
 }
+
+/// A 1-D GPU tensor holding `data` (a kernel case's input; `view` gives it a shape).
+#[allow(dead_code)]
+pub fn upload<T: bytemuck::Pod>(ctx: &GpuContext, name: &str, data: &[T]) -> cobevmoe::gpu::Tensor {
+    ctx.tensor_from(name, &[std::mem::size_of_val(data) / 4], data)
+}
+
+/// A zeroed 1-D GPU tensor of `n` values.
+#[allow(dead_code)]
+pub fn zeros(ctx: &GpuContext, name: &str, n: usize) -> cobevmoe::gpu::Tensor {
+    ctx.tensor(name, &[n])
+}

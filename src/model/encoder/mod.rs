@@ -8,7 +8,7 @@ pub mod fax;
 pub mod resnet;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, Step};
+use crate::gpu::{GpuContext, Schedule, Step, Tensor};
 use crate::model::stage::{pass_stamps, FrameSpec, Stage, Stamps};
 use crate::model::Weights;
 use crate::ops::image::{image_prep, pack_bytes};
@@ -54,7 +54,7 @@ pub struct EncoderGpu {
     pub capacity: usize,
     /// Every slot's packed image bytes, and the one agent's the preparation reads.
     uploads: wgpu::Buffer,
-    images: wgpu::Buffer,
+    images: Tensor,
     slot_bytes: u64,
     /// Per FAX level: every slot's rays and camera-centre embeddings.
     rays: Vec<(wgpu::Buffer, u64)>,
@@ -89,16 +89,14 @@ impl EncoderGpu {
             )));
         }
         let uploads = ctx.storage("encoder.uploads", slot_bytes * capacity as u64);
-        let images = ctx.storage("encoder.images", slot_bytes);
+        let images = ctx.tensor("encoder.images", &[words]);
         let resnet = ResnetGpu::new(ctx, &w.resnet, cams, w.image)?;
         let fax = FaxGpu::new(ctx, &w.fax, cams, &resnet.features)?;
         let mut schedule = Schedule::new();
         schedule.push(image_prep(
             ctx,
             "encoder.image_prep",
-            true,
-            cams,
-            source,
+            (cams, source),
             w.image,
             &images,
             &resnet.input,
@@ -186,7 +184,7 @@ impl EncoderGpu {
         encoder.copy_buffer_to_buffer(
             &self.uploads,
             slot * self.slot_bytes,
-            &self.images,
+            self.images.buffer(),
             0,
             self.slot_bytes,
         );

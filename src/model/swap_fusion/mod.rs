@@ -13,8 +13,6 @@ mod weights;
 pub use gpu::SwapFusionGpu;
 pub use reference::swap_fusion_ref;
 pub use weights::{
-    attention_shape, tensor_specs, AttentionWeights, BlockWeights, FeedForwardWeights, Norm,
+    attention_shape, tensor_specs, AttentionWeights, BlockWeights, FeedForwardWeights,
     SwapFusionWeights,
 };
-
-const LN_EPS: f32 = 1e-5;

@@ -1,7 +1,7 @@
 //! The CPU reference of the whole encoder, in f32 on the host, that the GPU stage is held to.
 
 use super::weights::{attention_shape, AttentionWeights, FeedForwardWeights, SwapFusionWeights};
-use super::LN_EPS;
+use crate::model::layers::NORM_EPS;
 use crate::model::ModelConfig;
 use crate::ops::agent_mean::agent_mean_ref;
 use crate::ops::attention::{attention_ref, Partition};
@@ -25,10 +25,10 @@ pub fn swap_fusion_ref(
     let hidden = config.fax_fusion.mlp_dim;
     let mut t = transpose_ref(x, l, c, hw);
     let attend = |t: &mut Vec<f32>, a: &AttentionWeights, partition| {
-        let y = layer_norm_ref(t, &a.norm.gamma, &a.norm.beta, c, LN_EPS);
+        let y = layer_norm_ref(t, &a.norm.gamma, &a.norm.beta, c, NORM_EPS);
         let qkv = gemm_ref(
             &y,
-            &a.to_qkv.to_f32(),
+            &a.to_qkv.weight.to_f32(),
             None,
             rows,
             c,
@@ -44,7 +44,7 @@ pub fn swap_fusion_ref(
         );
         *t = gemm_ref(
             &att,
-            &a.to_out.to_f32(),
+            &a.to_out.weight.to_f32(),
             None,
             rows,
             c,
@@ -54,11 +54,11 @@ pub fn swap_fusion_ref(
         );
     };
     let feed = |t: &mut Vec<f32>, f: &FeedForwardWeights| {
-        let y = layer_norm_ref(t, &f.norm.gamma, &f.norm.beta, c, LN_EPS);
+        let y = layer_norm_ref(t, &f.norm.gamma, &f.norm.beta, c, NORM_EPS);
         let h = gemm_ref(
             &y,
-            &f.fc1.to_f32(),
-            Some(&f.fc1_bias),
+            &f.fc1.weight.to_f32(),
+            f.fc1.bias.as_deref(),
             rows,
             c,
             hidden,
@@ -67,8 +67,8 @@ pub fn swap_fusion_ref(
         );
         *t = gemm_ref(
             &h,
-            &f.fc2.to_f32(),
-            Some(&f.fc2_bias),
+            &f.fc2.weight.to_f32(),
+            f.fc2.bias.as_deref(),
             rows,
             hidden,
             c,
@@ -83,11 +83,11 @@ pub fn swap_fusion_ref(
         feed(&mut t, &b.grid_ffd);
     }
     let mean = agent_mean_ref(&t, l);
-    let y = layer_norm_ref(&mean, &w.head_norm.gamma, &w.head_norm.beta, c, LN_EPS);
+    let y = layer_norm_ref(&mean, &w.head_norm.gamma, &w.head_norm.beta, c, NORM_EPS);
     let fc = gemm_ref(
         &y,
-        &w.head.to_f32(),
-        Some(&w.head_bias),
+        &w.head.weight.to_f32(),
+        w.head.bias.as_deref(),
         hw,
         c,
         c,

@@ -1,29 +1,26 @@
 //! The encoder's tensors, in the official names.
 
 use crate::error::{Error, Result};
-use crate::model::weights::TensorSpec;
-use crate::model::{Matrix, ModelConfig, Weights};
+use crate::model::layers::{LayerNorm, Linear};
+use crate::model::weights::{TensorSpec, Vb};
+use crate::model::{ModelConfig, Weights};
 use crate::ops::attention::{AttentionShape, Partition};
 
-pub struct Norm {
-    pub gamma: Vec<f32>,
-    pub beta: Vec<f32>,
-}
-
+/// `PreNormResidual(Attention)`: `norm`, then `fn.to_qkv` (no bias), the attention with its
+/// relative position bias, `fn.to_out.0` (no bias).
 pub struct AttentionWeights {
-    pub norm: Norm,
-    pub to_qkv: Matrix,
-    pub to_out: Matrix,
+    pub norm: LayerNorm,
+    pub to_qkv: Linear,
+    pub to_out: Linear,
     /// [(2L-1)(2ws-1)^2, heads]
     pub bias_table: Vec<f32>,
 }
 
+/// `PreNormResidual(FeedForward)`: `norm`, then `fn.net.0` (GELU) and `fn.net.3`.
 pub struct FeedForwardWeights {
-    pub norm: Norm,
-    pub fc1: Matrix,
-    pub fc1_bias: Vec<f32>,
-    pub fc2: Matrix,
-    pub fc2_bias: Vec<f32>,
+    pub norm: LayerNorm,
+    pub fc1: Linear,
+    pub fc2: Linear,
 }
 
 pub struct BlockWeights {
@@ -33,66 +30,59 @@ pub struct BlockWeights {
     pub grid_ffd: FeedForwardWeights,
 }
 
+/// The encoder: `layers.{j}` and the head `mlp_head.2` (LayerNorm), `mlp_head.3` (Linear).
 pub struct SwapFusionWeights {
     pub blocks: Vec<BlockWeights>,
-    pub head_norm: Norm,
-    pub head: Matrix,
-    pub head_bias: Vec<f32>,
+    pub head_norm: LayerNorm,
+    pub head: Linear,
 }
 
-fn norm(w: &Weights, prefix: &str, c: usize) -> Result<Norm> {
-    Ok(Norm {
-        gamma: w.f32(&format!("{prefix}.weight"), &[c])?,
-        beta: w.f32(&format!("{prefix}.bias"), &[c])?,
-    })
-}
-
-fn attention_weights(
-    w: &Weights,
-    prefix: &str,
-    config: &ModelConfig,
-    shape: &AttentionShape,
-) -> Result<AttentionWeights> {
-    let c = config.channels();
-    let table_name = format!("{prefix}.fn.relative_position_bias_table.weight");
-    let bias_table = w.f32(&table_name, &[shape.table_rows(), shape.heads])?;
-    // The checkpoint's index buffer must be the one we compute, or its table means something else.
-    let n = shape.tokens_per_group();
-    let index_name = format!("{prefix}.fn.relative_position_index");
-    if let Some(index) = w.optional_index(&index_name, &[n, n])? {
-        for i in 0..n {
-            for j in 0..n {
-                if index[i * n + j] != shape.relative_index(i, j) as i64 {
-                    return Err(Error::TensorValue {
-                        name: index_name,
-                        reason: format!(
-                            "entry ({i}, {j}) is {}, expected {}",
-                            index[i * n + j],
-                            shape.relative_index(i, j)
-                        ),
-                    });
+impl AttentionWeights {
+    fn load(vb: &Vb, config: &ModelConfig, shape: &AttentionShape) -> Result<Self> {
+        let c = config.channels();
+        let f = vb.pp("fn");
+        let bias_table = f
+            .pp("relative_position_bias_table")
+            .f32("weight", &[shape.table_rows(), shape.heads])?;
+        // The checkpoint's index buffer must be the one we compute, or its table means
+        // something else.
+        let n = shape.tokens_per_group();
+        if let Some(index) = f.optional_index("relative_position_index", &[n, n])? {
+            for i in 0..n {
+                for j in 0..n {
+                    if index[i * n + j] != shape.relative_index(i, j) as i64 {
+                        return Err(Error::TensorValue {
+                            name: f.name("relative_position_index"),
+                            reason: format!(
+                                "entry ({i}, {j}) is {}, expected {}",
+                                index[i * n + j],
+                                shape.relative_index(i, j)
+                            ),
+                        });
+                    }
                 }
             }
         }
+        Ok(AttentionWeights {
+            norm: LayerNorm::load(&vb.pp("norm"), c)?,
+            to_qkv: Linear::load(&f.pp("to_qkv"), 3 * c, c, false)?,
+            to_out: Linear::load(&f.pp("to_out").pp(0), c, c, false)?,
+            bias_table,
+        })
     }
-    Ok(AttentionWeights {
-        norm: norm(w, &format!("{prefix}.norm"), c)?,
-        to_qkv: w.matrix(&format!("{prefix}.fn.to_qkv.weight"), 3 * c, c)?,
-        to_out: w.matrix(&format!("{prefix}.fn.to_out.0.weight"), c, c)?,
-        bias_table,
-    })
 }
 
-fn ffd_weights(w: &Weights, prefix: &str, config: &ModelConfig) -> Result<FeedForwardWeights> {
-    let c = config.channels();
-    let hidden = config.fax_fusion.mlp_dim;
-    Ok(FeedForwardWeights {
-        norm: norm(w, &format!("{prefix}.norm"), c)?,
-        fc1: w.matrix(&format!("{prefix}.fn.net.0.weight"), hidden, c)?,
-        fc1_bias: w.f32(&format!("{prefix}.fn.net.0.bias"), &[hidden])?,
-        fc2: w.matrix(&format!("{prefix}.fn.net.3.weight"), c, hidden)?,
-        fc2_bias: w.f32(&format!("{prefix}.fn.net.3.bias"), &[c])?,
-    })
+impl FeedForwardWeights {
+    fn load(vb: &Vb, config: &ModelConfig) -> Result<Self> {
+        let c = config.channels();
+        let hidden = config.fax_fusion.mlp_dim;
+        let net = vb.pp("fn").pp("net");
+        Ok(FeedForwardWeights {
+            norm: LayerNorm::load(&vb.pp("norm"), c)?,
+            fc1: Linear::load(&net.pp(0), hidden, c, true)?,
+            fc2: Linear::load(&net.pp(3), c, hidden, true)?,
+        })
+    }
 }
 
 /// The attention geometry of one partition under `config`.
@@ -112,35 +102,37 @@ impl SwapFusionWeights {
     /// Read and check every tensor under `prefix` (`fusion_net.` in a full model).
     pub fn load(w: &Weights, prefix: &str) -> Result<Self> {
         let config = &w.config;
+        let vb = match prefix.trim_end_matches('.') {
+            "" => w.vb(),
+            p => w.vb().pp(p),
+        };
         let c = config.channels();
         let window = attention_shape(config, Partition::Window);
         let grid = attention_shape(config, Partition::Grid);
         let blocks = (0..config.fax_fusion.depth)
             .map(|j| {
-                let p = format!("{prefix}layers.{j}");
+                let vb = vb.pp("layers").pp(j);
                 Ok(BlockWeights {
-                    window_attention: attention_weights(
-                        w,
-                        &format!("{p}.window_attention"),
+                    window_attention: AttentionWeights::load(
+                        &vb.pp("window_attention"),
                         config,
                         &window,
                     )?,
-                    window_ffd: ffd_weights(w, &format!("{p}.window_ffd"), config)?,
-                    grid_attention: attention_weights(
-                        w,
-                        &format!("{p}.grid_attention"),
+                    window_ffd: FeedForwardWeights::load(&vb.pp("window_ffd"), config)?,
+                    grid_attention: AttentionWeights::load(
+                        &vb.pp("grid_attention"),
                         config,
                         &grid,
                     )?,
-                    grid_ffd: ffd_weights(w, &format!("{p}.grid_ffd"), config)?,
+                    grid_ffd: FeedForwardWeights::load(&vb.pp("grid_ffd"), config)?,
                 })
             })
             .collect::<Result<Vec<_>>>()?;
+        let head = vb.pp("mlp_head");
         Ok(SwapFusionWeights {
             blocks,
-            head_norm: norm(w, &format!("{prefix}mlp_head.2"), c)?,
-            head: w.matrix(&format!("{prefix}mlp_head.3.weight"), c, c)?,
-            head_bias: w.f32(&format!("{prefix}mlp_head.3.bias"), &[c])?,
+            head_norm: LayerNorm::load(&head.pp(2), c)?,
+            head: Linear::load(&head.pp(3), c, c, true)?,
         })
     }
 }

@@ -1,0 +1,145 @@
+//! Typed GPU tensors: a storage buffer with the shape and layout of what it holds, so that an op
+//! checks what it is handed when the schedule is built (a swapped or undersized binding is an
+//! error naming both, at load) instead of trusting positional buffers.
+
+use super::context::GpuContext;
+use crate::error::{Error, Result};
+
+/// How a map's values are ordered in memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    /// Row-major over `shape` (channel-first maps [n, c, h, w], token-major rows [rows, c]).
+    Dense,
+    /// A map [n, c, h, w] stored as [n, c/4, h, w, 4]: four channels of a cell side by side, one
+    /// vec4 per access (ResNet's maps; `ops::conv2d::to_blocked`).
+    ChannelBlocked,
+}
+
+/// A storage buffer of 4-byte elements (f32, or u32 for index and count buffers) viewed as
+/// `shape`. Cloning shares the buffer; [`Tensor::view`] reads a prefix of it as another shape.
+#[derive(Clone, Debug)]
+pub struct Tensor {
+    buffer: wgpu::Buffer,
+    shape: Vec<usize>,
+    layout: Layout,
+    /// Elements the buffer holds (at least the shape's).
+    capacity: usize,
+    /// The buffer's label: the tensor's name (wgpu's errors name it too).
+    name: std::sync::Arc<str>,
+}
+
+impl Tensor {
+    /// A tensor over an existing buffer of at least `shape`'s elements.
+    pub fn over(name: &str, buffer: wgpu::Buffer, shape: &[usize]) -> Self {
+        let capacity = (buffer.size() / 4) as usize;
+        Tensor {
+            buffer,
+            shape: shape.to_vec(),
+            layout: Layout::Dense,
+            capacity,
+            name: name.into(),
+        }
+    }
+
+    pub fn buffer(&self) -> &wgpu::Buffer {
+        &self.buffer
+    }
+
+    pub fn shape(&self) -> &[usize] {
+        &self.shape
+    }
+
+    pub fn layout(&self) -> Layout {
+        self.layout
+    }
+
+    /// The buffer's label: the tensor's name, as a wgpu error reports it.
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+
+    pub fn len(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The same buffer as `shape`, which may hold fewer elements than it (a scratch buffer
+    /// sized for the largest of several uses); an error when it would need more.
+    pub fn view(&self, shape: &[usize]) -> Result<Tensor> {
+        let len: usize = shape.iter().product();
+        // A buffer that could not be made (beyond the adapter's limits) is a one-word
+        // placeholder, already reported as a capacity error: let the view through.
+        if len > self.capacity && self.capacity > 1 {
+            return Err(Error::Kernel(format!(
+                "a view {shape:?} of {} {:?} needs {len} elements, the buffer holds {}",
+                self.name, self.shape, self.capacity
+            )));
+        }
+        Ok(Tensor {
+            buffer: self.buffer.clone(),
+            shape: shape.to_vec(),
+            layout: self.layout,
+            capacity: self.capacity,
+            name: self.name.clone(),
+        })
+    }
+
+    /// The same values marked channel-blocked (what a kernel writing that layout leaves).
+    pub fn blocked(mut self) -> Tensor {
+        self.layout = Layout::ChannelBlocked;
+        self
+    }
+
+    /// The same buffer, marked dense.
+    pub fn dense(mut self) -> Tensor {
+        self.layout = Layout::Dense;
+        self
+    }
+
+    /// An error unless this tensor has exactly `shape`: `op` and `role` name the binding.
+    pub fn expect(&self, op: &str, role: &str, shape: &[usize]) -> Result<()> {
+        if self.shape != shape {
+            return Err(Error::Kernel(format!(
+                "{op}: {role} `{}` is {:?}, the op needs {shape:?}",
+                self.name, self.shape
+            )));
+        }
+        Ok(())
+    }
+
+    /// An error unless this tensor holds exactly `len` elements (a map read as flat rows).
+    pub fn expect_len(&self, op: &str, role: &str, len: usize) -> Result<()> {
+        if self.len() != len {
+            return Err(Error::Kernel(format!(
+                "{op}: {role} `{}` is {:?} ({} elements), the op needs {len}",
+                self.name,
+                self.shape,
+                self.len()
+            )));
+        }
+        Ok(())
+    }
+}
+
+impl GpuContext {
+    /// A zeroed f32 tensor of `shape`, labelled `label` (the tensor's name in wgpu's errors).
+    pub fn tensor(&self, label: &str, shape: &[usize]) -> Tensor {
+        let n: usize = shape.iter().product();
+        Tensor::over(label, self.storage(label, 4 * n as u64), shape)
+    }
+
+    /// A tensor of `shape` holding `data` (f32 or u32 values, exactly `shape`'s count).
+    pub fn tensor_from<T: bytemuck::Pod>(
+        &self,
+        label: &str,
+        shape: &[usize],
+        data: &[T],
+    ) -> Tensor {
+        debug_assert_eq!(std::mem::size_of::<T>(), 4);
+        debug_assert_eq!(shape.iter().product::<usize>(), data.len());
+        Tensor::over(label, self.storage_from(label, data), shape)
+    }
+}

@@ -1,0 +1,534 @@
+//! One level's `CrossViewSwapAttention` (`fax.cross_views.{i}`): the BEV map attends to every
+//! camera's image features through window cross-attention (`cross_win_attend_1`) and then
+//! grid cross-attention over dilated image cells (`cross_win_attend_2`), each followed by a
+//! pre-norm MLP, then a post-LayerNorm.
+
+use crate::camera::{bev_grid, BevPlane};
+use crate::error::Result;
+use crate::gpu::{GpuContext, Layout, Schedule, Tensor};
+use crate::model::layers::{
+    BatchNorm, Conv2d, Conv2dGpu, LayerNorm, LayerNormGpu, Linear, LinearGpu,
+};
+use crate::model::weights::Vb;
+use crate::model::FaxConfig;
+use crate::ops::conv2d::Conv2dFlags;
+use crate::ops::cross_attention::{cross_attention, CrossShape};
+use crate::ops::fax::{bn_relu, camera_embed, embed_weights, EmbedInputs, EmbedShape};
+use crate::ops::gemm::{Activation, Epilogue};
+use crate::ops::transpose::transpose;
+
+/// `nn.Sequential(BatchNorm2d(C), ReLU, Conv2d(C, d, 1, bias=False))`: the image features'
+/// key (`feature_proj`) and value (`feature_linear`) projections.
+struct FeatureProjection {
+    bn: BatchNorm,
+    conv: Conv2d,
+}
+
+impl FeatureProjection {
+    fn load(vb: &Vb, c_feat: usize, d: usize) -> Result<Self> {
+        Ok(FeatureProjection {
+            bn: BatchNorm::load(&vb.pp(0), c_feat)?,
+            conv: Conv2d::load(&vb.pp(2), (c_feat, d), (1, 1, 0), false)?,
+        })
+    }
+}
+
+/// `CrossWinAttention`: `to_q`, `to_k`, `to_v` (each a LayerNorm then a linear layer) and
+/// `proj`.
+struct CrossWinAttention {
+    to_q: (LayerNorm, Linear),
+    to_k: (LayerNorm, Linear),
+    to_v: (LayerNorm, Linear),
+    proj: Linear,
+}
+
+impl CrossWinAttention {
+    fn load(vb: &Vb, d: usize, inner: usize, qkv_bias: bool) -> Result<Self> {
+        let norm_linear = |name: &str| -> Result<(LayerNorm, Linear)> {
+            let vb = vb.pp(name);
+            Ok((
+                LayerNorm::load(&vb.pp(0), d)?,
+                Linear::load(&vb.pp(1), inner, d, qkv_bias)?,
+            ))
+        };
+        Ok(CrossWinAttention {
+            to_q: norm_linear("to_q")?,
+            to_k: norm_linear("to_k")?,
+            to_v: norm_linear("to_v")?,
+            proj: Linear::load(&vb.pp("proj"), d, inner, true)?,
+        })
+    }
+}
+
+/// `nn.Sequential(Linear(d, 2d), GELU, Linear(2d, d))`.
+struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    fn load(vb: &Vb, d: usize) -> Result<Self> {
+        Ok(Mlp {
+            fc1: Linear::load(&vb.pp(0), 2 * d, d, true)?,
+            fc2: Linear::load(&vb.pp(2), d, 2 * d, true)?,
+        })
+    }
+}
+
+pub(super) struct CrossViewSwapAttention {
+    level: usize,
+    /// The image features' channels and size (ResNet's picked level).
+    c_feat: usize,
+    feat: (usize, usize),
+    /// `feature_proj`: absent with `no_image_features` (the keys are the embedding alone).
+    feature_proj: Option<FeatureProjection>,
+    feature_linear: FeatureProjection,
+    /// `bev_embed` (Conv2d(2, d, 1)) where the level's `bev_embedding_flag` is set.
+    bev_embed: Option<Conv2d>,
+    img_embed: Conv2d,
+    cam_embed: Conv2d,
+    cross_win_attend: [CrossWinAttention; 2],
+    prenorm: [LayerNorm; 2],
+    mlp: [Mlp; 2],
+    postnorm: LayerNorm,
+}
+
+impl CrossViewSwapAttention {
+    pub(super) fn load(
+        vb: &Vb,
+        cfg: &FaxConfig,
+        i: usize,
+        (c_feat, feat): (usize, (usize, usize)),
+    ) -> Result<Self> {
+        let d = cfg.dim[0];
+        let inner = cfg.cross_view.heads[i] * cfg.cross_view.dim_head[i];
+        let qkv_bias = cfg.cross_view.qkv_bias;
+        Ok(CrossViewSwapAttention {
+            level: i,
+            c_feat,
+            feat,
+            feature_proj: if cfg.cross_view.no_image_features {
+                None
+            } else {
+                Some(FeatureProjection::load(&vb.pp("feature_proj"), c_feat, d)?)
+            },
+            feature_linear: FeatureProjection::load(&vb.pp("feature_linear"), c_feat, d)?,
+            bev_embed: if cfg.cross_view_swap.bev_embedding_flag[i] {
+                Some(Conv2d::load(&vb.pp("bev_embed"), (2, d), (1, 1, 0), true)?)
+            } else {
+                None
+            },
+            img_embed: Conv2d::load(&vb.pp("img_embed"), (4, d), (1, 1, 0), false)?,
+            cam_embed: Conv2d::load(&vb.pp("cam_embed"), (4, d), (1, 1, 0), false)?,
+            cross_win_attend: [
+                CrossWinAttention::load(&vb.pp("cross_win_attend_1"), d, inner, qkv_bias)?,
+                CrossWinAttention::load(&vb.pp("cross_win_attend_2"), d, inner, qkv_bias)?,
+            ],
+            prenorm: [
+                LayerNorm::load(&vb.pp("prenorm_1"), d)?,
+                LayerNorm::load(&vb.pp("prenorm_2"), d)?,
+            ],
+            mlp: [
+                Mlp::load(&vb.pp("mlp_1"), d)?,
+                Mlp::load(&vb.pp("mlp_2"), d)?,
+            ],
+            postnorm: LayerNorm::load(&vb.pp("postnorm"), d)?,
+        })
+    }
+
+    /// `cam_embed`'s weight [d, 4]: the host embeds the camera centres with it.
+    pub(super) fn cam_embed(&self) -> &[f32] {
+        &self.cam_embed.weight
+    }
+}
+
+/// A [`FeatureProjection`] on the GPU: the BatchNorm as (scale, shift), the 1x1 conv.
+struct FeatureProjectionGpu {
+    /// The module's name (`feature_proj`, `feature_linear`).
+    name: String,
+    scale_shift: (Tensor, Tensor),
+    conv: Conv2dGpu,
+    /// The image features it projects: cameras and size.
+    maps: (usize, (usize, usize)),
+}
+
+impl FeatureProjectionGpu {
+    fn new(ctx: &GpuContext, p: &FeatureProjection, maps: (usize, (usize, usize))) -> Self {
+        let (s, t) = p.bn.affine_f32();
+        let name = p.conv.name.trim_end_matches(".2");
+        FeatureProjectionGpu {
+            name: name.to_string(),
+            scale_shift: (
+                ctx.tensor_from(&format!("{name}.0.scale"), &[s.len()], &s),
+                ctx.tensor_from(&format!("{name}.0.shift"), &[t.len()], &t),
+            ),
+            conv: p.conv.upload(ctx),
+            maps,
+        }
+    }
+
+    /// `out (+)= Conv1x1(ReLU(BN(x)))` for `x` ResNet's channel-blocked [cams, C, h*w];
+    /// `normed` holds the BatchNorm's output.
+    fn record(
+        &self,
+        ctx: &GpuContext,
+        s: &mut Schedule,
+        x: &Tensor,
+        normed: &Tensor,
+        out: &Tensor,
+        add: bool,
+    ) -> Result<()> {
+        let (cams, (fh, fw)) = self.maps;
+        let c = self.scale_shift.0.len();
+        let (scale, shift) = &self.scale_shift;
+        s.push(bn_relu(
+            ctx,
+            &format!("{}.0", self.name),
+            (cams, c, fh * fw),
+            x,
+            (scale, shift),
+            normed,
+        )?);
+        s.push(self.conv.forward(
+            ctx,
+            (cams, (fh, fw)),
+            normed,
+            out,
+            Conv2dFlags {
+                add,
+                ..Conv2dFlags::default()
+            },
+        )?);
+        Ok(())
+    }
+}
+
+struct CrossWinAttentionGpu {
+    name: String,
+    to_q: (LayerNormGpu, LinearGpu),
+    to_k: (LayerNormGpu, LinearGpu),
+    to_v: (LayerNormGpu, LinearGpu),
+    proj: LinearGpu,
+}
+
+/// A level's scratch maps, shared by both attention stages.
+struct Scratch {
+    /// LayerNorm outputs [rows, d], sized for the most rows normed at once.
+    normed: Tensor,
+    q: Tensor,
+    k: Tensor,
+    v: Tensor,
+    attended: Tensor,
+    hidden: Tensor,
+}
+
+impl CrossWinAttentionGpu {
+    fn new(ctx: &GpuContext, a: &CrossWinAttention, name: String) -> Self {
+        let pair = |(n, l): &(LayerNorm, Linear)| (n.upload(ctx), l.upload(ctx));
+        CrossWinAttentionGpu {
+            name,
+            to_q: pair(&a.to_q),
+            to_k: pair(&a.to_k),
+            to_v: pair(&a.to_v),
+            proj: a.proj.upload(ctx),
+        }
+    }
+
+    /// `skip += proj(mean over query cameras(attend(to_q(q), to_k(k), to_v(v))))`: the mean
+    /// is taken before the projection (it is affine, the same values), and the skip (the
+    /// BEV map, token-major) is the output, updated in place.
+    fn record(
+        &self,
+        ctx: &GpuContext,
+        s: &mut Schedule,
+        scratch: &Scratch,
+        (query, key, value): (&Tensor, &Tensor, &Tensor),
+        shape: CrossShape,
+        skip: &Tensor,
+    ) -> Result<()> {
+        let inner = shape.heads * shape.dim_head;
+        let d = skip.shape()[1];
+        let norm_linear =
+            |s: &mut Schedule, (n, l): &(LayerNormGpu, LinearGpu), x: &Tensor, out: &Tensor| {
+                let rows = x.len() / d;
+                let normed = scratch.normed.view(&[rows, d])?;
+                s.push(n.forward(ctx, x, &normed)?);
+                s.push(l.forward(ctx, &normed, &out.view(&[rows, inner])?, Epilogue::NONE)?);
+                Ok::<(), crate::error::Error>(())
+            };
+        // q = self.to_q(q); k = self.to_k(k); v = self.to_v(v)
+        norm_linear(s, &self.to_q, query, &scratch.q)?;
+        norm_linear(s, &self.to_k, key, &scratch.k)?;
+        norm_linear(s, &self.to_v, value, &scratch.v)?;
+        // a = softmax(q k^T * scale) v, averaged over the query cameras
+        let q_rows = shape.q_cams * shape.bev.0 * shape.bev.1;
+        s.push(cross_attention(
+            ctx,
+            &format!("{}.attend", self.name),
+            shape,
+            (&scratch.q.view(&[q_rows, inner])?, &scratch.k, &scratch.v),
+            &scratch.attended,
+        )?);
+        // z = self.proj(a); z = z + skip
+        s.push(self.proj.forward(
+            ctx,
+            &scratch.attended,
+            skip,
+            Epilogue {
+                accumulate: true,
+                ..Epilogue::NONE
+            },
+        )?);
+        Ok(())
+    }
+}
+
+/// A level's `CrossViewSwapAttention` on the GPU for `cams` cameras and a BEV map of `bev`.
+pub(super) struct CrossViewSwapAttentionGpu {
+    prefix: String,
+    cams: usize,
+    c_feat: usize,
+    bev: (usize, usize),
+    feat: (usize, usize),
+    feature_proj: Option<FeatureProjectionGpu>,
+    feature_linear: FeatureProjectionGpu,
+    /// `bev_embed`'s weight and bias with the BEV plane's grid, where the level has one.
+    bev_embed: Option<(Tensor, Tensor, Tensor)>,
+    img_embed: Tensor,
+    attend: [CrossWinAttentionGpu; 2],
+    prenorm: [LayerNormGpu; 2],
+    mlp: [(LinearGpu, LinearGpu); 2],
+    postnorm: LayerNormGpu,
+    heads: usize,
+    dim_head: usize,
+    q_win: (usize, usize),
+    k_win: (usize, usize),
+}
+
+impl CrossViewSwapAttentionGpu {
+    pub(super) fn new(
+        ctx: &GpuContext,
+        w: &CrossViewSwapAttention,
+        cfg: &FaxConfig,
+        cams: usize,
+        bev: (usize, usize),
+    ) -> Result<Self> {
+        let i = w.level;
+        let prefix = format!("fax.cross_views.{i}");
+        let d = cfg.dim[0];
+        let win = |v: &[[usize; 2]]| (v[i][0], v[i][1]);
+        let embed = |c: &Conv2d, inputs: usize| {
+            let laid = embed_weights(&c.weight, d, inputs);
+            ctx.tensor_from(&format!("{}.weight", c.name), &[d, 4], &laid)
+        };
+        let plane = &cfg.bev_embedding;
+        let plane = BevPlane {
+            height: plane.bev_height,
+            width: plane.bev_width,
+            h_meters: plane.h_meters,
+            w_meters: plane.w_meters,
+            offset: plane.offset,
+        };
+        let mlp = |m: &Mlp| (m.fc1.upload(ctx), m.fc2.upload(ctx));
+        Ok(CrossViewSwapAttentionGpu {
+            prefix: prefix.clone(),
+            cams,
+            c_feat: w.c_feat,
+            bev,
+            feat: w.feat,
+            feature_proj: w
+                .feature_proj
+                .as_ref()
+                .map(|p| FeatureProjectionGpu::new(ctx, p, (cams, w.feat))),
+            feature_linear: FeatureProjectionGpu::new(ctx, &w.feature_linear, (cams, w.feat)),
+            bev_embed: w.bev_embed.as_ref().map(|c| {
+                let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
+                (
+                    embed(c, 2),
+                    ctx.tensor_from(&format!("{}.bias", c.name), &[d], &c.bias_or_zeros()),
+                    ctx.tensor_from(&format!("{prefix}.bev_grid"), &[grid.len()], &grid),
+                )
+            }),
+            img_embed: embed(&w.img_embed, 4),
+            attend: [
+                CrossWinAttentionGpu::new(
+                    ctx,
+                    &w.cross_win_attend[0],
+                    format!("{prefix}.cross_win_attend_1"),
+                ),
+                CrossWinAttentionGpu::new(
+                    ctx,
+                    &w.cross_win_attend[1],
+                    format!("{prefix}.cross_win_attend_2"),
+                ),
+            ],
+            prenorm: [w.prenorm[0].upload(ctx), w.prenorm[1].upload(ctx)],
+            mlp: [mlp(&w.mlp[0]), mlp(&w.mlp[1])],
+            postnorm: w.postnorm.upload(ctx),
+            heads: cfg.cross_view.heads[i],
+            dim_head: cfg.cross_view.dim_head[i],
+            q_win: win(&cfg.cross_view_swap.q_win_size),
+            k_win: win(&cfg.cross_view_swap.feat_win_size),
+        })
+    }
+}
+
+impl CrossViewSwapAttentionGpu {
+    /// `CrossViewSwapAttention.forward` for the BEV map `x` [d, H, W], the image `feature`s
+    /// (ResNet's channel-blocked [cams, C, h, w]) and the cameras' geometry (each feature
+    /// cell's ray, the camera centres' embedding): the level's new BEV map [d, H, W].
+    pub(super) fn record(
+        &self,
+        ctx: &GpuContext,
+        s: &mut Schedule,
+        x: &Tensor,
+        feature: &Tensor,
+        (rays, centres): (&Tensor, &Tensor),
+    ) -> Result<Tensor> {
+        let p = &self.prefix;
+        let (n, d) = (self.cams, x.shape()[0]);
+        let (fh, fw) = self.feat;
+        let (fa, cells) = (fh * fw, self.bev.0 * self.bev.1);
+        // img_embed = normalise(img_embed(rays) - cam_embed(centres)): the keys' position part
+        let key = ctx.tensor(&format!("{p}.key"), &[n, d, fa]);
+        let image = EmbedShape {
+            groups: n,
+            pixels: fa,
+            dim: d,
+            inputs: 4,
+            shared_dirs: false,
+            token_major: None,
+        };
+        let embed = EmbedInputs {
+            dirs: rays,
+            weights: &self.img_embed,
+            bias: None,
+            cam: centres,
+            base: None,
+        };
+        s.push(camera_embed(
+            ctx,
+            &format!("{p}.img_embed"),
+            image,
+            embed,
+            &key,
+        )?);
+        // key = img_embed + feature_proj(feature); val = feature_linear(feature)
+        let normed = ctx
+            .tensor(&format!("{p}.feature_bn"), &[n, self.c_feat, fa])
+            .blocked();
+        debug_assert_eq!(feature.layout(), Layout::ChannelBlocked);
+        if let Some(proj) = &self.feature_proj {
+            proj.record(ctx, s, feature, &normed, &key, true)?;
+        }
+        let val = ctx.tensor(&format!("{p}.value"), &[n, d, fa]);
+        self.feature_linear
+            .record(ctx, s, feature, &normed, &val, false)?;
+        // Keys and values token-major, [cams * h * w, d].
+        let key_tok = ctx.tensor(&format!("{p}.key_tokens"), &[n * fa, d]);
+        let val_tok = ctx.tensor(&format!("{p}.value_tokens"), &[n * fa, d]);
+        s.push(transpose(
+            ctx,
+            &format!("{p}.key_t"),
+            &key,
+            &key_tok,
+            (n, d, fa),
+        )?);
+        s.push(transpose(
+            ctx,
+            &format!("{p}.value_t"),
+            &val,
+            &val_tok,
+            (n, d, fa),
+        )?);
+        // The BEV map token-major: the window stage's skip, then updated in place.
+        let z = ctx.tensor(&format!("{p}.x_tokens"), &[cells, d]);
+        s.push(transpose(ctx, &format!("{p}.x_t"), x, &z, (1, d, cells))?);
+        // query = normalise(bev_embed(grid) - cam_embed(centres)) + x, per camera; else x
+        let (query, q_cams) = match &self.bev_embed {
+            Some((weights, bias, grid)) => {
+                let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
+                let shape = EmbedShape {
+                    groups: n,
+                    pixels: cells,
+                    dim: d,
+                    inputs: 2,
+                    shared_dirs: true,
+                    token_major: Some(n),
+                };
+                let embed = EmbedInputs {
+                    dirs: grid,
+                    weights,
+                    bias: Some(bias),
+                    cam: centres,
+                    base: Some(&z),
+                };
+                s.push(camera_embed(
+                    ctx,
+                    &format!("{p}.bev_embed"),
+                    shape,
+                    embed,
+                    &query,
+                )?);
+                (query, n)
+            }
+            None => (z.clone(), 1),
+        };
+        let inner = self.heads * self.dim_head;
+        let scratch = Scratch {
+            normed: ctx.tensor(&format!("{p}.normed"), &[n * fa.max(cells), d]),
+            q: ctx.tensor(&format!("{p}.q"), &[q_cams * cells, inner]),
+            k: ctx.tensor(&format!("{p}.k"), &[n * fa, inner]),
+            v: ctx.tensor(&format!("{p}.v"), &[n * fa, inner]),
+            attended: ctx.tensor(&format!("{p}.attended"), &[cells, inner]),
+            hidden: ctx.tensor(&format!("{p}.hidden"), &[cells, 2 * d]),
+        };
+        let normed = scratch.normed.view(&[cells, d])?;
+        for stage in 0..2 {
+            // Window attention of the query windows first, then grid attention of z.
+            let (query, q_cams) = if stage == 0 {
+                (&query, q_cams)
+            } else {
+                (&z, 1)
+            };
+            let shape = CrossShape {
+                agents: 1,
+                q_cams,
+                k_cams: n,
+                heads: self.heads,
+                dim_head: self.dim_head,
+                bev: self.bev,
+                q_win: self.q_win,
+                feat: self.feat,
+                k_win: self.k_win,
+                grid: stage == 1,
+            };
+            // z = cross_win_attend(query, key, val, skip=z)
+            self.attend[stage].record(ctx, s, &scratch, (query, &key_tok, &val_tok), shape, &z)?;
+            // z = z + mlp(prenorm(z))
+            let (fc1, fc2) = &self.mlp[stage];
+            s.push(self.prenorm[stage].forward(ctx, &z, &normed)?);
+            let gelu = Epilogue {
+                activation: Activation::Gelu,
+                ..Epilogue::NONE
+            };
+            s.push(fc1.forward(ctx, &normed, &scratch.hidden, gelu)?);
+            let residual = Epilogue {
+                accumulate: true,
+                ..Epilogue::NONE
+            };
+            s.push(fc2.forward(ctx, &scratch.hidden, &z, residual)?);
+        }
+        // x = postnorm(z), channel-first again
+        s.push(self.postnorm.forward(ctx, &z, &normed)?);
+        let out = ctx.tensor(&format!("{p}.out"), &[d, self.bev.0, self.bev.1]);
+        s.push(transpose(
+            ctx,
+            &format!("{p}.out_t"),
+            &normed,
+            &out,
+            (1, cells, d),
+        )?);
+        Ok(out)
+    }
+}
