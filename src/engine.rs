@@ -8,7 +8,8 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Tensor};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
-use crate::model::decoder::{iou, DecoderGpu};
+pub use crate::model::decoder::Segmentation;
+use crate::model::decoder::{iou, DecoderGpu, HeadReads};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
 use crate::model::stage::{FrameSpec, Stage, Stamps};
@@ -42,22 +43,6 @@ pub struct Iou {
     pub lane: Option<f64>,
 }
 
-/// One segmentation head's result.
-#[derive(Clone, Debug)]
-pub struct Segmentation {
-    /// `dynamic` (0 background, 1 vehicle) or `static` (0 background, 1 road, 2 lane).
-    pub name: &'static str,
-    pub classes: usize,
-    /// Side of the square output map.
-    pub size: usize,
-    /// Argmax class per cell [S, S].
-    pub map: Vec<u8>,
-    /// Softmax probabilities [classes, S, S], with `RunOptions::probabilities`.
-    pub prob: Option<Vec<f32>>,
-    /// The head's logits [classes, S, S], with `RunOptions::dump`.
-    pub logits: Option<Vec<f32>>,
-}
-
 /// The result of one frame.
 #[derive(Clone, Debug)]
 pub struct Frame {
@@ -82,7 +67,8 @@ pub struct Frame {
     /// The camera encoder's map of each kept agent [kept, C, H, W] (slot order, before the
     /// warp), with `RunOptions::dump` on a camera scene.
     pub bev: Option<Vec<f32>>,
-    /// The heads' outputs, in the order of the model's heads.
+    /// The segmentation heads' outputs, in the order of the model's heads (none for a model
+    /// without a segmentation head).
     pub segmentation: Vec<Segmentation>,
     /// GPU time per stage in milliseconds, where the adapter has timestamps.
     pub stage_ms: Vec<(&'static str, f64)>,
@@ -114,7 +100,8 @@ pub struct Engine {
     to_tokens: Schedule,
     fusion: SwapFusionGpu,
     comoe: Option<ComoeGpu>,
-    decoder: DecoderGpu,
+    /// The segmentation head (decoder and heads), when the model has one.
+    decoder: Option<DecoderGpu>,
     timer: Option<StageTimer>,
     /// The camera encoder's weights, and its GPU side, built at the first camera frame for
     /// that frame's camera layout (rebuilt only if a later frame has another).
@@ -186,9 +173,11 @@ impl Engine {
             }
             None => None,
         };
-        let decoder_weights = &model.decoder;
-        let fused_buffer = comoe.as_ref().map_or(&f_c, |d| &d.fused);
-        let decoder = DecoderGpu::new(&ctx, &config, decoder_weights, fused_buffer)?;
+        let fused = comoe.as_ref().map_or(&f_c, |d| &d.fused);
+        let decoder = match &model.decoder {
+            Some(w) => Some(DecoderGpu::new(&ctx, &config, w, fused)?),
+            None => None,
+        };
         // One pair of stamps per stage a frame can run (`stages`).
         let timer = StageTimer::new(&ctx, MAX_STAGES);
         // Sized below, from the plan of a frame that asks for everything.
@@ -251,7 +240,9 @@ impl Engine {
         if let Some(c) = &self.comoe {
             list.push(c);
         }
-        list.push(&self.decoder);
+        if let Some(d) = &self.decoder {
+            list.push(d);
+        }
         list
     }
 
@@ -339,26 +330,10 @@ impl Engine {
             (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &cav, c)),
             _ => None,
         };
-        let size = self.decoder.size;
-        let area = size * size;
-        let logits = reads.logits.map(|h| back.f32(h));
-        let segmentation: Vec<Segmentation> = self
-            .decoder
-            .heads
-            .iter()
-            .zip(&reads.heads)
-            .map(|(h, &(map, prob))| Segmentation {
-                name: h.head.name,
-                classes: h.head.classes,
-                size,
-                map: back.bytes(map).chunks(4).map(|w| w[0]).collect(),
-                prob: prob.map(|p| back.f32(p)),
-                logits: logits.as_ref().map(|l| {
-                    let start = h.head.start * area;
-                    l[start..start + h.head.classes * area].to_vec()
-                }),
-            })
-            .collect();
+        let segmentation: Vec<Segmentation> = match (&self.decoder, &reads.segmentation) {
+            (Some(d), Some(r)) => d.read(&back, r),
+            _ => Vec::new(),
+        };
         let stage_ms = match (&self.timer, reads.timer) {
             (Some(t), Some(h)) => {
                 let ms = t.millis(back.bytes(h), stages.len());
@@ -576,9 +551,8 @@ struct FrameReads {
     mask: Option<Handle>,
     /// gate, SE weights, F_res (dump), experts (diagnostics)
     comoe: Option<(Handle, Handle, Option<Handle>, Option<Handle>)>,
-    /// class map, probabilities
-    heads: Vec<(Handle, Option<Handle>)>,
-    logits: Option<Handle>,
+    /// The segmentation head's outputs.
+    segmentation: Option<HeadReads>,
     timer: Option<Handle>,
     /// The encoder's maps of the kept agents (in `raw`), with dump on a camera model.
     bev: Option<Handle>,
@@ -604,18 +578,10 @@ impl Engine {
                     plan.add_if(options.diagnostics, &d.experts),
                 )
             }),
-            heads: self
+            segmentation: self
                 .decoder
-                .heads
-                .iter()
-                .map(|h| {
-                    (
-                        plan.add(&h.map),
-                        plan.add_if(options.probabilities, &h.prob),
-                    )
-                })
-                .collect(),
-            logits: plan.add_if(dump, &self.decoder.logits),
+                .as_ref()
+                .map(|d| d.plan(&mut plan, options.probabilities, dump)),
             timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
             bev: plan.add_if(dump && camera, self.raw.buffer()),
         };
@@ -784,13 +750,20 @@ pub fn check_scene(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     let plan = plan_frame(config, scene)?;
     let size = config.output_size();
     for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
-        if let Some(gt) = gt {
-            if gt.size != [size, size] {
+        let Some(gt) = gt else { continue };
+        match size {
+            None => {
+                return Err(Error::Scene(format!(
+                    "'gt_{name}' is given, but the model has no segmentation head"
+                )))
+            }
+            Some(size) if gt.size != [size, size] => {
                 return Err(Error::Scene(format!(
                     "'gt_{name}' is {}x{}, the model predicts {size}x{size}",
                     gt.size[0], gt.size[1]
                 )));
             }
+            Some(_) => {}
         }
     }
     Ok(plan)

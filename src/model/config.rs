@@ -353,6 +353,31 @@ pub enum Target {
     Both,
 }
 
+/// The segmentation head's part of the config: the decoder and the heads after it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SegmentationHead {
+    pub decoder: DecoderConfig,
+    pub seg_head_dim: usize,
+    pub target: Target,
+    pub output_class: usize,
+    pub output_class_static: Option<usize>,
+}
+
+impl SegmentationHead {
+    /// The live heads: name and classes, in the order of their stacked logits.
+    pub fn heads_classes(&self) -> Vec<(&'static str, usize)> {
+        let n = self.output_class;
+        match self.target {
+            Target::Dynamic => vec![("dynamic", n)],
+            Target::Static => vec![("static", n)],
+            Target::Both => vec![
+                ("dynamic", n),
+                ("static", self.output_class_static.unwrap_or(n)),
+            ],
+        }
+    }
+}
+
 /// The model's arguments, as the official `model.args` names them (plus `bev_shape`,
 /// `output_class_static` and `com_range`, which the official code takes from elsewhere), every
 /// one typed and validated once, in [`ModelConfig::from_json`].
@@ -361,11 +386,18 @@ pub struct ModelConfig {
     pub max_cav: usize,
     pub fax_fusion: FusionConfig,
     pub sttf: SttfConfig,
-    pub decoder: DecoderConfig,
-    pub seg_head_dim: usize,
-    pub target: Target,
+    /// The segmentation head: `decoder`, `seg_head_dim`, `target` and `output_class` (all or
+    /// none; read them through [`ModelConfig::segmentation`]). A model with another head (the
+    /// LiDAR track's detection head) need not have them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub decoder: Option<DecoderConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seg_head_dim: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub target: Option<Target>,
     /// Classes of the live head(s); with `target` both, the dynamic head's.
-    pub output_class: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub output_class: Option<usize>,
     /// The static head's classes with `target` both (default: `output_class`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub output_class_static: Option<usize>,
@@ -426,22 +458,30 @@ impl ModelConfig {
         self.sttf.use_roi_mask
     }
 
-    /// Side of the square maps the decoder predicts: the BEV grid upsampled `num_layer` times.
-    pub fn output_size(&self) -> usize {
-        self.height() << self.decoder.num_layer
+    /// The segmentation head's config, when the model has one (validated: all its fields or
+    /// none).
+    pub fn segmentation(&self) -> Option<SegmentationHead> {
+        Some(SegmentationHead {
+            decoder: self.decoder.clone()?,
+            seg_head_dim: self.seg_head_dim?,
+            target: self.target?,
+            output_class: self.output_class?,
+            output_class_static: self.output_class_static,
+        })
     }
 
-    /// The live heads: name and classes, in the order of their stacked logits.
+    /// Side of the square maps the segmentation head predicts (the BEV grid upsampled
+    /// `num_layer` times), when the model has one.
+    pub fn output_size(&self) -> Option<usize> {
+        self.segmentation()
+            .map(|s| self.height() << s.decoder.num_layer)
+    }
+
+    /// The live segmentation heads: name and classes, in the order of their stacked logits
+    /// (none for a model without a segmentation head).
     pub fn heads_classes(&self) -> Vec<(&'static str, usize)> {
-        let n = self.output_class;
-        match self.target {
-            Target::Dynamic => vec![("dynamic", n)],
-            Target::Static => vec![("static", n)],
-            Target::Both => vec![
-                ("dynamic", n),
-                ("static", self.output_class_static.unwrap_or(n)),
-            ],
-        }
+        self.segmentation()
+            .map_or_else(Vec::new, |s| s.heads_classes())
     }
 
     /// Communication range in metres (70 when the file does not say).
@@ -527,7 +567,7 @@ impl ModelConfig {
                 self.sttf.resolution, self.sttf.downsample_rate
             ));
         }
-        self.validate_decoder()?;
+        self.validate_heads()?;
         self.validate_encoder()?;
         if let Some(r) = self.com_range {
             if !(r.is_finite() && r > 0.0) {
@@ -570,10 +610,35 @@ impl ModelConfig {
         Ok(())
     }
 
+    /// The model has a head, and each head's fields are all there (the segmentation head is
+    /// the only one so far).
+    fn validate_heads(&self) -> Result<()> {
+        let fields = [
+            ("decoder", self.decoder.is_some()),
+            ("seg_head_dim", self.seg_head_dim.is_some()),
+            ("target", self.target.is_some()),
+            ("output_class", self.output_class.is_some()),
+        ];
+        let missing: Vec<&str> = fields.iter().filter(|f| !f.1).map(|f| f.0).collect();
+        match missing.len() {
+            0 => self.validate_decoder(),
+            4 => Err(Error::Config(
+                "the model has no head: a segmentation head needs decoder, seg_head_dim, target and output_class".into(),
+            )),
+            _ => Err(Error::Config(format!(
+                "the segmentation head lacks {} (it needs decoder, seg_head_dim, target and output_class)",
+                missing.join(", ")
+            ))),
+        }
+    }
+
     /// The decoder and heads must fit the fused map and each other.
     fn validate_decoder(&self) -> Result<()> {
         let bad = |what: String| Err(Error::Config(what));
-        let d = &self.decoder;
+        let head = self
+            .segmentation()
+            .expect("validate_heads checked the fields");
+        let d = &head.decoder;
         let (layers, ch) = (d.num_layer, &d.num_ch_dec);
         if layers == 0 || layers > 6 || (self.height().max(self.width()) << layers) > 2048 {
             return bad(format!(
@@ -601,10 +666,10 @@ impl ModelConfig {
                 d.input_dim
             ));
         }
-        if self.seg_head_dim != ch[0] {
+        if head.seg_head_dim != ch[0] {
             return bad(format!(
                 "seg_head_dim ({}) must equal the decoder's last channels ({})",
-                self.seg_head_dim, ch[0]
+                head.seg_head_dim, ch[0]
             ));
         }
         for (name, n) in self.heads_classes() {
@@ -718,11 +783,13 @@ impl ModelConfig {
                 f.out_channels
             ));
         }
-        if f.out_channels != self.decoder.input_dim {
-            return bad(format!(
-                "fusion_module.out_channels ({}) must equal decoder.input_dim ({}): the decoder reads the FusionModule's output",
-                f.out_channels, self.decoder.input_dim
-            ));
+        if let Some(d) = &self.decoder {
+            if f.out_channels != d.input_dim {
+                return bad(format!(
+                    "fusion_module.out_channels ({}) must equal decoder.input_dim ({}): the decoder reads the FusionModule's output",
+                    f.out_channels, d.input_dim
+                ));
+            }
         }
         Ok(())
     }
@@ -756,8 +823,27 @@ mod tests {
             (5, 128, 4, 32)
         );
         assert_eq!(c.com_range(), 70.0);
-        assert_eq!((c.metres_per_cell(), c.output_size()), (3.125, 256));
+        assert_eq!((c.metres_per_cell(), c.output_size()), (3.125, Some(256)));
         assert_eq!(c.heads_classes(), vec![("dynamic", 2), ("static", 3)]);
+    }
+
+    #[test]
+    fn the_segmentation_head_is_all_its_fields_or_none_and_a_model_needs_a_head() {
+        let edit = |drop: &[&str]| {
+            let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+            for k in drop {
+                v.as_object_mut().unwrap().remove(*k);
+            }
+            ModelConfig::from_json(&v.to_string())
+        };
+        let err = edit(&["seg_head_dim", "target"]).unwrap_err().to_string();
+        assert!(err.contains("lacks seg_head_dim, target"), "{err}");
+        let all = ["decoder", "seg_head_dim", "target", "output_class"];
+        let err = edit(&all).unwrap_err().to_string();
+        assert!(err.contains("the model has no head"), "{err}");
+        let c = edit(&[]).unwrap();
+        let head = c.segmentation().unwrap();
+        assert_eq!((head.seg_head_dim, head.decoder.num_layer), (32, 3));
     }
 
     fn with_comoe(edit: impl Fn(&mut serde_json::Value)) -> Result<ModelConfig> {

@@ -5,7 +5,7 @@
 //! upsampled map is never stored); both heads are one conv over their stacked output channels.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, Tensor};
+use crate::gpu::{GpuContext, Handle, ReadPlan, Readback, Schedule, Tensor};
 use crate::model::layers::{BatchNorm, Conv2d};
 use crate::model::weights::Vb;
 use crate::model::Weights;
@@ -35,11 +35,15 @@ fn conv_bn(vb: &Vb, k: usize, io: (usize, usize)) -> Result<Conv2d> {
 }
 
 impl DecoderWeights {
-    /// The decoder's and heads' tensors; their sizes come from the config, checked there.
-    pub fn load(w: &Weights) -> Result<Self> {
+    /// The decoder's and heads' tensors, or `None` for a model without a segmentation head;
+    /// their sizes come from the config, checked there.
+    pub fn load(w: &Weights) -> Result<Option<Self>> {
         let cfg = &w.config;
+        let Some(head) = cfg.segmentation() else {
+            return Ok(None);
+        };
         let vb = w.vb().pp("decoder").pp("decoder");
-        let (input_dim, ch) = (cfg.decoder.input_dim, &cfg.decoder.num_ch_dec);
+        let (input_dim, ch) = (head.decoder.input_dim, &head.decoder.num_ch_dec);
         // Stages run from the deepest (num_ch_dec[L-1]) to the shallowest (num_ch_dec[0]):
         // Conv, BN, ReLU, Upsample, Conv, BN, ReLU (six modules a stage).
         let mut convs = Vec::new();
@@ -50,9 +54,9 @@ impl DecoderWeights {
             cin = cout;
         }
         // Stack the live heads (`seg_head.{name}_head`, 3x3 with bias) into one conv.
-        let seg_dim = cfg.seg_head_dim;
+        let seg_dim = head.seg_head_dim;
         let (mut weight, mut bias, mut heads) = (Vec::new(), Vec::new(), Vec::new());
-        for (name, n) in cfg.heads_classes() {
+        for (name, n) in head.heads_classes() {
             let head = Conv2d::load(
                 &w.vb().pp("seg_head").pp(format!("{name}_head")),
                 (seg_dim, n),
@@ -67,7 +71,7 @@ impl DecoderWeights {
                 start: heads.iter().map(|h: &Head| h.classes).sum(),
             });
         }
-        Ok(DecoderWeights {
+        Ok(Some(DecoderWeights {
             convs,
             head_conv: Conv2d {
                 name: "seg_head".into(),
@@ -80,8 +84,31 @@ impl DecoderWeights {
                 bias: Some(bias),
             },
             heads,
-        })
+        }))
     }
+}
+
+/// One segmentation head's result.
+#[derive(Clone, Debug)]
+pub struct Segmentation {
+    /// `dynamic` (0 background, 1 vehicle) or `static` (0 background, 1 road, 2 lane).
+    pub name: &'static str,
+    pub classes: usize,
+    /// Side of the square output map.
+    pub size: usize,
+    /// Argmax class per cell [S, S].
+    pub map: Vec<u8>,
+    /// Softmax probabilities [classes, S, S], with `RunOptions::probabilities`.
+    pub prob: Option<Vec<f32>>,
+    /// The head's logits [classes, S, S], with `RunOptions::dump`.
+    pub logits: Option<Vec<f32>>,
+}
+
+/// Where the heads' outputs lie in a frame's readback: per head its class map and
+/// (optionally) probabilities, and the stacked logits.
+pub struct HeadReads {
+    heads: Vec<(Handle, Option<Handle>)>,
+    logits: Option<Handle>,
 }
 
 /// One head's outputs on the GPU.
@@ -174,6 +201,47 @@ impl DecoderGpu {
             size: h,
             logits: logits.buffer().clone(),
         })
+    }
+}
+
+impl DecoderGpu {
+    /// What this stage hands the frame's read plan: every head's class map, and its
+    /// probabilities and the logits when asked.
+    pub fn plan<'a>(
+        &'a self,
+        plan: &mut ReadPlan<'a>,
+        probabilities: bool,
+        logits: bool,
+    ) -> HeadReads {
+        HeadReads {
+            heads: self
+                .heads
+                .iter()
+                .map(|h| (plan.add(&h.map), plan.add_if(probabilities, &h.prob)))
+                .collect(),
+            logits: plan.add_if(logits, &self.logits),
+        }
+    }
+
+    /// The heads' results from a frame's readback.
+    pub fn read(&self, back: &Readback, reads: &HeadReads) -> Vec<Segmentation> {
+        let (size, area) = (self.size, self.size * self.size);
+        let logits = reads.logits.map(|h| back.f32(h));
+        self.heads
+            .iter()
+            .zip(&reads.heads)
+            .map(|(h, &(map, prob))| Segmentation {
+                name: h.head.name,
+                classes: h.head.classes,
+                size,
+                map: back.bytes(map).chunks(4).map(|w| w[0]).collect(),
+                prob: prob.map(|p| back.f32(p)),
+                logits: logits.as_ref().map(|l| {
+                    let start = h.head.start * area;
+                    l[start..start + h.head.classes * area].to_vec()
+                }),
+            })
+            .collect()
     }
 }
 

@@ -23,7 +23,8 @@ use crate::error::Result;
 pub struct ModelWeights {
     pub fusion: swap_fusion::SwapFusionWeights,
     pub comoe: Option<comoe::ComoeWeights>,
-    pub decoder: decoder::DecoderWeights,
+    /// The segmentation head (decoder and heads), when the model has one.
+    pub decoder: Option<decoder::DecoderWeights>,
     /// The camera encoder, when the model has one.
     pub encoder: Option<encoder::EncoderWeights>,
 }

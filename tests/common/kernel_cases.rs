@@ -1243,7 +1243,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1618,4 +1618,57 @@ pub fn cross_view_attention_matches_reference_for_windows_and_grids(ctx: &Ctx) {
             2e-6,
         );
     }
+}
+
+/// Ops take typed tensors and check them when the schedule is built: handed swapped or
+/// undersized tensors, they name the op, the binding and the tensor, before any GPU work.
+pub fn ops_refuse_tensors_of_the_wrong_size_by_name(ctx: &Ctx) {
+    use cobevmoe::ops::fax::{camera_embed, EmbedInputs, EmbedShape};
+    let shape = EmbedShape {
+        groups: 2,
+        pixels: 6,
+        dim: 8,
+        inputs: 4,
+        shared_dirs: false,
+        token_major: None,
+    };
+    let dirs = zeros(ctx, "rays", 2 * 6 * 4);
+    let weights = ctx.tensor("img_embed.weight", &[8, 4]);
+    let cam = zeros(ctx, "centres", 2 * 8);
+    let out = zeros(ctx, "key", 2 * 6 * 8);
+    let step = |dirs, cam| {
+        let inputs = EmbedInputs {
+            dirs,
+            weights: &weights,
+            bias: None,
+            cam,
+            base: None,
+        };
+        camera_embed(ctx, "img_embed", shape, inputs, &out)
+    };
+    assert!(step(&dirs, &cam).is_ok());
+    // The rays and the camera centres swapped: both are [2, ...] and nothing else would notice.
+    let err = step(&cam, &dirs).err().unwrap().to_string();
+    assert!(
+        err.contains("img_embed: dirs `centres`") && err.contains("needs 48"),
+        "{err}"
+    );
+    // A linear layer's input of the wrong width, and a LayerNorm's of the wrong rows.
+    let w = GemmWeight::from_torch_f32(ctx, "w", &[0.0; 8 * 12], 8, 12);
+    let (a, c) = (zeros(ctx, "x", 5 * 12), zeros(ctx, "y", 4 * 8));
+    let err = gemm(ctx, "fc", &a, &w, None, &c, Epilogue::NONE)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        err.contains("fc: C `y`") && err.contains("needs 40"),
+        "{err}"
+    );
+    let x = ctx.tensor("x", &[3, 8]);
+    let (g, b, y) = (zeros(ctx, "g", 8), zeros(ctx, "b", 4), zeros(ctx, "y", 24));
+    let err = layer_norm(ctx, "norm", &x, (&g, &b), &y, 1e-5)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("norm: beta `b` is [4]"), "{err}");
 }
