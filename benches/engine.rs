@@ -88,23 +88,22 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
     let cams = 4;
     let resnet = ResnetGpu::new(ctx, &w.resnet, cams, w.image).unwrap();
     let fax = FaxGpu::new(ctx, &w.fax, cams, &resnet.features).unwrap();
-    // Which stage a dispatch belongs to, by its label.
+    // Which stage a dispatch belongs to, by its label (the tensor names of the official
+    // modules: encoder.encoder.layer3.1.conv2, fax.cross_views.0.cross_win_attend_1.attend).
     let stage = |label: &str| -> String {
-        if let Some(rest) = label.strip_prefix("resnet.") {
+        if let Some(rest) = label.strip_prefix("encoder.encoder.") {
             return format!("resnet.{}", rest.split('.').next().unwrap_or(""));
         }
-        if label.starts_with("fax.self_attn") || label == "fax.bev_t" {
+        if label.starts_with("fax.self_attn") {
             return "fax.self_attn".into();
         }
-        let level = label.split('.').nth(1).unwrap_or("?");
-        let part = if label.contains(".layers.") {
-            "bottlenecks"
-        } else if label.contains(".downsample") {
-            "downsample"
-        } else if label.contains(".attend") && label.ends_with(".attend") {
-            "attention"
-        } else {
-            "cross_view (rest)"
+        let parts: Vec<&str> = label.split('.').collect();
+        let (module, level) = (parts.get(1).copied(), parts.get(2).copied().unwrap_or("?"));
+        let part = match module {
+            Some("layers") => "bottlenecks",
+            Some("downsample_layers") => "downsample",
+            _ if label.ends_with(".attend") => "attention",
+            _ => "cross_view (rest)",
         };
         format!("fax.{level}.{part}")
     };
@@ -146,7 +145,7 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
             Some(t) => t.1 += best,
             None => totals.push((name, best)),
         }
-        if s.label.starts_with("resnet.") && s.kernel.starts_with("conv2d") {
+        if s.label.starts_with("encoder.encoder.") && s.kernel.starts_with("conv2d") {
             conv_secs += best;
         }
     }
@@ -161,7 +160,11 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
     println!("{:<32} {:>10.1}", "total", sum * 1e3);
     each.sort_by(|a, b| b.1.total_cmp(&a.1));
     println!("the slowest dispatches outside ResNet:");
-    for (label, secs) in each.iter().filter(|e| !e.0.starts_with("resnet.")).take(12) {
+    for (label, secs) in each
+        .iter()
+        .filter(|e| !e.0.starts_with("encoder.encoder."))
+        .take(12)
+    {
         println!("  {label:<40} {:>8.1}", secs * 1e3);
     }
     let flops = 2.0 * w.resnet.conv_macs(cams, w.image) as f64;
