@@ -87,3 +87,21 @@ pub fn centre_embed(cam_embed: &[f32], e: &Matrix4<f64>, d: usize) -> Vec<f32> {
         })
         .collect()
 }
+
+/// One agent's cameras at one FAX level: every camera's feature-cell rays ([cams, h*w, 4], the
+/// intrinsics inverted here in f64) and its centre's embedding ([cams, d]); `None` for a
+/// singular intrinsic matrix.
+pub fn level_geometry(
+    intrinsics: &[Matrix3<f64>],
+    extrinsics: &[Matrix4<f64>],
+    (feat, image): ((usize, usize), (usize, usize)),
+    cam_embed: &[f32],
+    d: usize,
+) -> Option<(Vec<f32>, Vec<f32>)> {
+    let (mut rays, mut centres) = (Vec::new(), Vec::new());
+    for (k, e) in intrinsics.iter().zip(extrinsics) {
+        rays.extend(image_rays(&k.try_inverse()?, e, feat, image));
+        centres.extend(centre_embed(cam_embed, e, d));
+    }
+    Some((rays, centres))
+}

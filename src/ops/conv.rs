@@ -72,22 +72,14 @@ pub const FLAGS: [(&str, u32); 5] = [
     ("PADDING_SHIFT", 4),
 ];
 
-fn flag(name: &str) -> u32 {
-    FLAGS
-        .iter()
-        .find(|f| f.0 == name)
-        .expect("a flag of the table")
-        .1
-}
-
 impl ConvFlags {
     fn bits(self) -> u32 {
-        let on = |b: bool, name| if b { flag(name) } else { 0 };
-        on(self.residual, "FLAG_RESIDUAL")
-            | on(self.bias, "FLAG_BIAS")
-            | on(self.relu, "FLAG_RELU")
-            | on(self.upsample, "FLAG_UPSAMPLE")
-            | self.padding.code() << flag("PADDING_SHIFT")
+        let t = super::FlagTable(&FLAGS);
+        t.bit(self.residual, "FLAG_RESIDUAL")
+            | t.bit(self.bias, "FLAG_BIAS")
+            | t.bit(self.relu, "FLAG_RELU")
+            | t.bit(self.upsample, "FLAG_UPSAMPLE")
+            | self.padding.code() << t.get("PADDING_SHIFT")
     }
 }
 

@@ -99,14 +99,8 @@ pub const FLAGS: [(&str, u32); 3] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2), ("FLAG_
 
 impl Conv2dFlags {
     fn bits(self) -> u32 {
-        let on = |b: bool, name: &str| {
-            if b {
-                FLAGS.iter().find(|f| f.0 == name).expect("a flag").1
-            } else {
-                0
-            }
-        };
-        on(self.bias, "FLAG_BIAS") | on(self.relu, "FLAG_RELU") | on(self.add, "FLAG_ADD")
+        let t = super::FlagTable(&FLAGS);
+        t.bit(self.bias, "FLAG_BIAS") | t.bit(self.relu, "FLAG_RELU") | t.bit(self.add, "FLAG_ADD")
     }
 }
 

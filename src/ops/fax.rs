@@ -211,17 +211,16 @@ pub fn camera_embed(
         }
     }
     out.expect_len(label, "out", g * px * d)?;
-    let flag = |n: &str| EMBED_FLAGS.iter().find(|f| f.0 == n).expect("a flag").1;
-    let on = |b: bool, n: &str| if b { flag(n) } else { 0 };
+    let t = super::FlagTable(&EMBED_FLAGS);
     let params = EmbedParams {
         groups: g as u32,
         pixels: px as u32,
         dim: d as u32,
         inputs: shape.inputs as u32,
         base_div: shape.token_major.unwrap_or(1).max(1) as u32,
-        flags: on(shape.shared_dirs, "FLAG_SHARED_DIRS")
-            | on(shape.token_major.is_some(), "FLAG_TOKEN_MAJOR")
-            | on(inputs.bias.is_some(), "FLAG_BIAS"),
+        flags: t.bit(shape.shared_dirs, "FLAG_SHARED_DIRS")
+            | t.bit(shape.token_major.is_some(), "FLAG_TOKEN_MAJOR")
+            | t.bit(inputs.bias.is_some(), "FLAG_BIAS"),
         _pad0: 0,
         _pad1: 0,
     };

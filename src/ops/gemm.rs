@@ -63,24 +63,14 @@ impl Epilogue {
     };
 
     fn flags(self) -> u32 {
-        let on = |b: bool, name: &str| {
-            if b {
-                FLAGS
-                    .iter()
-                    .find(|f| f.0 == name)
-                    .expect("a flag of the table")
-                    .1
-            } else {
-                0
-            }
-        };
-        on(self.bias, "FLAG_BIAS")
-            | on(self.activation == Activation::Gelu, "FLAG_GELU")
-            | on(self.accumulate, "FLAG_ACCUMULATE")
-            | on(self.activation == Activation::Relu, "FLAG_RELU")
-            | on(self.activation == Activation::Sigmoid, "FLAG_SIGMOID")
-            | on(self.accumulate_first, "FLAG_ACCUMULATE_FIRST")
-            | on(self.row_bias, "FLAG_ROW_BIAS")
+        let t = super::FlagTable(&FLAGS);
+        t.bit(self.bias, "FLAG_BIAS")
+            | t.bit(self.activation == Activation::Gelu, "FLAG_GELU")
+            | t.bit(self.accumulate, "FLAG_ACCUMULATE")
+            | t.bit(self.activation == Activation::Relu, "FLAG_RELU")
+            | t.bit(self.activation == Activation::Sigmoid, "FLAG_SIGMOID")
+            | t.bit(self.accumulate_first, "FLAG_ACCUMULATE_FIRST")
+            | t.bit(self.row_bias, "FLAG_ROW_BIAS")
     }
 }
 

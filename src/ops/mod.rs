@@ -16,6 +16,30 @@ pub mod segmentation;
 pub mod transpose;
 pub mod warp;
 
+/// A kernel family's flag bits, by the names its shared WGSL file gives them (each family's
+/// table is held to those `const` lines by a unit test).
+pub(crate) struct FlagTable(pub &'static [(&'static str, u32)]);
+
+impl FlagTable {
+    /// The value of flag `name`.
+    pub(crate) fn get(&self, name: &str) -> u32 {
+        self.0
+            .iter()
+            .find(|f| f.0 == name)
+            .map(|f| f.1)
+            .unwrap_or_else(|| panic!("{name} is not in the flag table"))
+    }
+
+    /// Flag `name`'s bit where `on`, else 0.
+    pub(crate) fn bit(&self, on: bool, name: &str) -> u32 {
+        if on {
+            self.get(name)
+        } else {
+            0
+        }
+    }
+}
+
 /// A grid for `invocations` one-dimensional work items in workgroups of `size`, folded into a
 /// second dimension when it would pass the 65535-per-dimension limit. Kernels rebuild the index
 /// as `gid.x + gid.y * num_workgroups.x * size`.

@@ -15,7 +15,7 @@ mod self_attn;
 
 use nalgebra::{Matrix3, Matrix4};
 
-use crate::camera::{centre_embed, image_rays};
+use crate::camera::level_geometry;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Schedule, Tensor};
 use crate::model::{FaxConfig, Weights};
@@ -167,20 +167,15 @@ impl FaxGpu {
         let cfg = &w.config;
         let image = (cfg.cross_view.image_height, cfg.cross_view.image_width);
         let d = cfg.dim[0];
-        let mut out = Vec::new();
-        for (i, level) in w.levels.iter().enumerate() {
-            let (_, feat) = w.levels_in[i];
-            let (mut rays, mut centres) = (Vec::new(), Vec::new());
-            for (k, e) in intrinsics.iter().zip(extrinsics) {
-                let k_inv = k
-                    .try_inverse()
-                    .ok_or_else(|| Error::Scene("a singular intrinsic matrix".into()))?;
-                rays.extend(image_rays(&k_inv, e, feat, image));
-                centres.extend(centre_embed(level.cross_view.cam_embed(), e, d));
-            }
-            out.push((rays, centres));
-        }
-        Ok(out)
+        w.levels
+            .iter()
+            .zip(&w.levels_in)
+            .map(|(level, &(_, feat))| {
+                let cam_embed = level.cross_view.cam_embed();
+                level_geometry(intrinsics, extrinsics, (feat, image), cam_embed, d)
+                    .ok_or_else(|| Error::Scene("a singular intrinsic matrix".into()))
+            })
+            .collect()
     }
 
     /// Level `i`'s ray buffer, which the encoder fills per agent.
