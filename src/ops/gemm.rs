@@ -278,17 +278,15 @@ pub fn gemm(
     c: &Tensor,
     epilogue: Epilogue,
 ) -> Result<Step> {
-    gemm_to(ctx, label, a, w, bias, c, epilogue, GemmOutput::default())
+    gemm_to(ctx, label, a, (w, bias), c, epilogue, GemmOutput::default())
 }
 
 /// [`gemm`] into a column range of a wider C, or over a per-frame number of rows.
-#[allow(clippy::too_many_arguments)]
 pub fn gemm_to(
     ctx: &GpuContext,
     label: &str,
     a: &Tensor,
-    w: &GemmWeight,
-    bias: Option<&Tensor>,
+    (w, bias): (&GemmWeight, Option<&Tensor>),
     c: &Tensor,
     epilogue: Epilogue,
     output: GemmOutput,

@@ -207,7 +207,7 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The grid is the kernel's that gemm_to builds: asked of the op, not recomputed.
     let kernel = kernel_for(ctx, m, &weight, &output);
     let mut s = cobevmoe::gpu::Schedule::new();
-    let step = gemm_to(ctx, "gemm", &ba, &weight, None, &bc, residual, output).unwrap();
+    let step = gemm_to(ctx, "gemm", &ba, (&weight, None), &bc, residual, output).unwrap();
     assert_eq!(step.kernel, kernel.kernel);
     s.push(step);
     for needed in [m, 37, 32] {
