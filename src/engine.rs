@@ -7,7 +7,7 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Tensor};
-use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, Diagnostics};
+use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, ComoeReads, Diagnostics};
 pub use crate::model::decoder::Segmentation;
 use crate::model::decoder::{iou, DecoderGpu, HeadReads};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
@@ -312,19 +312,12 @@ impl Engine {
             reads.warped.map(|h| back.f32(h)),
             reads.mask.map(|h| back.f32(h)),
         );
-        let slots = self.config.slots();
-        let (gate, se_weights, f_res, experts) = match reads.comoe {
-            Some((g, se, f, e)) => {
-                let mut se = back.f32(se);
-                se.truncate(slots + 1);
-                (
-                    Some(back.f32(g)),
-                    Some(se),
-                    f.map(|h| back.f32(h)),
-                    e.map(|h| back.f32(h)),
-                )
+        let (gate, se_weights, f_res, experts) = match (&self.comoe, &reads.comoe) {
+            (Some(m), Some(r)) => {
+                let out = m.read(&back, r, self.config.slots());
+                (Some(out.gate), Some(out.se_weights), out.f_res, out.experts)
             }
-            None => (None, None, None, None),
+            _ => (None, None, None, None),
         };
         let diagnostics = match (experts, &f_c) {
             (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &cav, c)),
@@ -550,7 +543,7 @@ struct FrameReads {
     warped: Option<Handle>,
     mask: Option<Handle>,
     /// gate, SE weights, F_res (dump), experts (diagnostics)
-    comoe: Option<(Handle, Handle, Option<Handle>, Option<Handle>)>,
+    comoe: Option<ComoeReads>,
     /// The segmentation head's outputs.
     segmentation: Option<HeadReads>,
     timer: Option<Handle>,
@@ -570,14 +563,10 @@ impl Engine {
             f_c: plan.add_if(dump || options.diagnostics, self.f_c.buffer()),
             warped: plan.add_if(dump, self.warped.buffer()),
             mask: plan.add_if(dump, self.mask.buffer()),
-            comoe: self.comoe.as_ref().map(|d| {
-                (
-                    plan.add(&d.gate),
-                    plan.add(&d.se_weights),
-                    plan.add_if(dump, &d.f_res),
-                    plan.add_if(options.diagnostics, &d.experts),
-                )
-            }),
+            comoe: self
+                .comoe
+                .as_ref()
+                .map(|d| d.plan(&mut plan, dump, options.diagnostics)),
             segmentation: self
                 .decoder
                 .as_ref()

@@ -14,7 +14,7 @@
 //! the gated sum. Padded slots' maps are zero, so the FusionModule's conv skips their columns.
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Schedule, Step, Tensor};
+use crate::gpu::{GpuContext, Handle, ReadPlan, Readback, Schedule, Step, Tensor};
 use crate::model::config::{ComoeConfig, FusionModuleConfig};
 use crate::model::layers::{BatchNorm, Linear};
 use crate::model::weights::Vb;
@@ -172,6 +172,23 @@ const BIAS_SIGMOID: Epilogue = Epilogue {
     activation: Activation::Sigmoid,
     ..Epilogue::NONE
 };
+
+/// Where CoMoE's outputs lie in a frame's readback.
+pub struct ComoeReads {
+    gate: Handle,
+    se_weights: Handle,
+    f_res: Option<Handle>,
+    experts: Option<Handle>,
+}
+
+/// CoMoE's outputs of one frame: the gate `[L]`, the SE weights [L + 1], and when asked F_res
+/// [C, H, W] and every slot's expert [L, C, H, W].
+pub struct ComoeOutputs {
+    pub gate: Vec<f32>,
+    pub se_weights: Vec<f32>,
+    pub f_res: Option<Vec<f32>>,
+    pub experts: Option<Vec<f32>>,
+}
 
 /// The GPU tensors a CoMoE stage reads: the frame's warped slot maps [L, C, H, W], cav mask
 /// `[L]`, slots-with-agents count (one u32) and F_c [C, H, W].
@@ -460,6 +477,29 @@ impl ComoeGpu {
             se_weights: se_weights.buffer().clone(),
             fused,
         })
+    }
+
+    /// What this stage hands the frame's read plan: the gate and the SE weights always, F_res
+    /// when asked (`f_res`), the experts with the per-expert path (`experts`).
+    pub fn plan<'a>(&'a self, plan: &mut ReadPlan<'a>, f_res: bool, experts: bool) -> ComoeReads {
+        ComoeReads {
+            gate: plan.add(&self.gate),
+            se_weights: plan.add(&self.se_weights),
+            f_res: plan.add_if(f_res, &self.f_res),
+            experts: plan.add_if(experts, &self.experts),
+        }
+    }
+
+    /// The stage's results from a frame's readback, for a model of `slots` slots.
+    pub fn read(&self, back: &Readback, reads: &ComoeReads, slots: usize) -> ComoeOutputs {
+        let mut se_weights = back.f32(reads.se_weights);
+        se_weights.truncate(slots + 1);
+        ComoeOutputs {
+            gate: back.f32(reads.gate),
+            se_weights,
+            f_res: reads.f_res.map(|h| back.f32(h)),
+            experts: reads.experts.map(|h| back.f32(h)),
+        }
     }
 
     /// The stage's dispatches for a frame with `used` slots holding agents.
