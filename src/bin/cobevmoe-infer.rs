@@ -586,11 +586,14 @@ fn one_scene(
             .as_ref()
             .map(|e| (e.image_height, e.image_width)),
     );
-    if first_frame() && wall > 2000.0 {
+    // Measured, not guessed from a slow first frame: the time the context spent compiling.
+    let compiled = engine.context().compile_time().as_secs_f64();
+    if first_frame() && compiled > 2.0 {
         out_line!(
-            "  (the first frame compiled the engine's kernels: the software adapter compiles each \
-             on first use, {:.1} s here; Mesa keeps them in its shader cache for later runs)",
-            wall / 1e3
+            "  (compiling the engine's {} kernels took {compiled:.1} s of this run, loading \
+             included: the adapter compiles each on first use; Mesa keeps them in its shader \
+             cache for later runs)",
+            engine.context().pipeline_count()
         );
     }
     let cfg = engine.config();

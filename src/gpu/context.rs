@@ -136,6 +136,8 @@ pub struct GpuContext {
     wait_limit: Mutex<Option<std::time::Duration>>,
     /// One word bound where a kernel's optional input is switched off (a bias not read).
     unused: std::sync::OnceLock<wgpu::Buffer>,
+    /// Time spent creating pipelines (compiling shaders), in nanoseconds.
+    compile_nanos: std::sync::atomic::AtomicU64,
 }
 
 thread_local! {
@@ -331,6 +333,7 @@ impl GpuContext {
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
             unused: std::sync::OnceLock::new(),
+            compile_nanos: std::sync::atomic::AtomicU64::new(0),
         })
     }
 
@@ -409,6 +412,7 @@ impl GpuContext {
             what: key.clone(),
             reason,
         })?;
+        let started = std::time::Instant::now();
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let module = self
             .device
@@ -426,7 +430,12 @@ impl GpuContext {
                 compilation_options: Default::default(),
                 cache: None,
             });
-        if let Some(e) = pollster::block_on(scope.pop()) {
+        let error = pollster::block_on(scope.pop());
+        self.compile_nanos.fetch_add(
+            started.elapsed().as_nanos() as u64,
+            std::sync::atomic::Ordering::Relaxed,
+        );
+        if let Some(e) = error {
             return Err(Error::Gpu {
                 what: format!("compiling {key}"),
                 reason: e.to_string(),
@@ -438,6 +447,15 @@ impl GpuContext {
             .expect("pipeline cache")
             .insert(key, compiled.clone());
         Ok(compiled)
+    }
+
+    /// The time this context has spent creating pipelines (compiling their shaders; a warm
+    /// driver shader cache makes it small).
+    pub fn compile_time(&self) -> std::time::Duration {
+        std::time::Duration::from_nanos(
+            self.compile_nanos
+                .load(std::sync::atomic::Ordering::Relaxed),
+        )
     }
 
     /// How many distinct pipelines have been compiled (tests use it to show reuse).

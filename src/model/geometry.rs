@@ -76,13 +76,22 @@ pub enum DropReason {
     Tilted { degrees: f64 },
 }
 
+/// `value` with as many decimals (at least `min`, at most 9) as it takes to read as other than
+/// `limit`: 70.0000004 m beyond a range of 70 m must not print as "70.000".
+fn past(value: f64, limit: f64, min: usize) -> String {
+    (min..=9)
+        .map(|d| format!("{value:.d$}"))
+        .find(|t| t.parse::<f64>().is_ok_and(|v| v != limit))
+        .unwrap_or_else(|| format!("{value:e}"))
+}
+
 impl std::fmt::Display for DropReason {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        // Distances with millimetres: 70.001 m must not read as the range itself.
         match self {
             DropReason::OutOfRange { distance, range } => write!(
                 f,
-                "{distance:.3} m away, beyond the communication range of {range} m"
+                "{} m away, beyond the communication range of {range} m",
+                past(*distance, *range, 3)
             ),
             DropReason::TooManyAgents { distance } => {
                 write!(
@@ -92,7 +101,8 @@ impl std::fmt::Display for DropReason {
             }
             DropReason::Tilted { degrees } => write!(
                 f,
-                "tilted {degrees:.1} degrees against the ego's ground plane (at most {MAX_TILT_DEGREES} are warped in)"
+                "tilted {} degrees against the ego's ground plane (at most {MAX_TILT_DEGREES} are warped in)",
+                past(*degrees, MAX_TILT_DEGREES, 1)
             ),
         }
     }
@@ -209,4 +219,28 @@ pub fn roi_sampling(
 /// block need not be a rotation when roll or pitch are non-zero).
 fn affine_inverse(a: &Matrix3<f64>) -> Matrix3<f64> {
     a.try_inverse().unwrap_or_else(Matrix3::zeros)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn a_value_just_past_a_limit_prints_past_it() {
+        let r = super::DropReason::OutOfRange {
+            distance: 70.000_000_4,
+            range: 70.0,
+        };
+        assert_eq!(
+            r.to_string(),
+            "70.0000004 m away, beyond the communication range of 70 m"
+        );
+        let far = super::DropReason::OutOfRange {
+            distance: 95.25,
+            range: 70.0,
+        };
+        assert!(far.to_string().starts_with("95.250 m away"), "{far}");
+        let t = super::DropReason::Tilted {
+            degrees: super::MAX_TILT_DEGREES + 1e-4,
+        };
+        assert!(t.to_string().starts_with("tilted 30.0001 degrees"), "{t}");
+    }
 }
