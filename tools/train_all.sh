@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# The whole training recipe of tools/README.md ("Training"), every stage resumable: run it again
+# after an interruption and it goes on where it stopped (a finished stage returns at once; the
+# cache skips the maps it holds). Runs in the foreground; start it with nohup for a long run,
+# and stop it with SIGTERM (each stage checkpoints on it).
+#   tools/train_all.sh DATA VAL RUN [ENCODER_STEPS FUSION_STEPS]
+# DATA, VAL: world scenes in the training format (train and eval seeds); RUN: the run folder.
+# Writes RUN/export-cobevmoe/model.safetensors and RUN/export-cobevt/model.safetensors.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+data="$1" val="$2" run="$3"
+enc_steps="${4:-4000}" fusion_steps="${5:-3000}"
+py=tools/.venv/bin/python
+stop() { kill -TERM "$child" 2>/dev/null; wait "$child"; exit 143; }
+trap stop TERM INT
+step() { "$py" tools/train.py "$@" & child=$!; wait "$child"; }
+step encoder --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$enc_steps" \
+  --warmup 300 --lr 3e-4
+step cache --data "$data" --val "$val" --run "$run"
+step fusion --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$fusion_steps"
+step fusion --cobevt --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$fusion_steps"
+step export --run "$run" --out "$run/export-cobevmoe/model.safetensors"
+step export --cobevt --run "$run" --out "$run/export-cobevt/model.safetensors"
+echo "trained: $run/export-cobevmoe/model.safetensors, $run/export-cobevt/model.safetensors"
