@@ -9,7 +9,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 data="$1" val="$2" run="$3"
-enc_steps="${4:-4000}" fusion_steps="${5:-3000}"
+enc_steps="${4:-8000}" fusion_steps="${5:-3000}"
 py=tools/.venv/bin/python
 stop() { kill -TERM "$child" 2>/dev/null; wait "$child"; exit 143; }
 trap stop TERM INT
