@@ -82,6 +82,7 @@ pub struct Frame {
 
 pub struct Engine {
     ctx: Arc<GpuContext>,
+    identity: crate::model::weights::ModelIdentity,
     config: ModelConfig,
     /// Agent maps as received, [L, C, H, W], padded slots zero.
     raw: Tensor,
@@ -185,6 +186,7 @@ impl Engine {
         ctx.take_errors("building the engine")?;
         let mut engine = Engine {
             ctx,
+            identity: weights.identity.clone(),
             config,
             raw,
             feature_maps,
@@ -221,6 +223,11 @@ impl Engine {
 
     pub fn config(&self) -> &ModelConfig {
         &self.config
+    }
+
+    /// What the model is: its name, the fingerprint of its weights file, its training.
+    pub fn identity(&self) -> &crate::model::weights::ModelIdentity {
+        &self.identity
     }
 
     pub fn context(&self) -> &GpuContext {

@@ -159,11 +159,7 @@ impl NoiseRng {
     }
 }
 
-pub fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
-}
+pub use crate::tensor_file::fnv1a64;
 
 /// The scene files of a folder, sorted by name: `*.bin` (`x.scene.bin` as the tools write
 /// them), not descending into sub-folders. An empty result is an error naming the folder.

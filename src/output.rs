@@ -7,7 +7,12 @@ use safetensors::Dtype;
 
 use crate::engine::Frame;
 use crate::error::{Error, Result};
+use crate::model::weights::ModelIdentity;
 use crate::model::ModelConfig;
+
+/// The output file format's version, in every output's metadata (`format`): raised when a
+/// tensor's name, shape or meaning changes.
+pub const FORMAT_VERSION: &str = "cobevmoe-output 1";
 
 /// `<stem>.out.safetensors` for a scene path: `drive/three_cars.scene.bin` -> `three_cars`,
 /// `drive/.bin` -> `scene` (never a hidden name).
@@ -27,8 +32,10 @@ fn f32_bytes(v: &[f32]) -> Vec<u8> {
     bytemuck::cast_slice(v).to_vec()
 }
 
-/// The output file's bytes: what the frame carries, under the interface's names.
-pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
+/// The output file's bytes: what the frame carries, under the interface's names, and in its
+/// metadata the model that made it (name, fingerprint, training), the engine's version and the
+/// format's.
+pub fn output_bytes(frame: &Frame, config: &ModelConfig, model: &ModelIdentity) -> Result<Vec<u8>> {
     let (l, c, h, w) = (
         config.slots(),
         config.channels(),
@@ -105,10 +112,22 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig) -> Result<Vec<u8>> {
         .iter()
         .map(|(i, why)| format!("{i}: {why}"))
         .collect();
-    let meta = std::collections::BTreeMap::from([
+    let mut meta = std::collections::BTreeMap::from([
         ("kept".to_string(), format!("{:?}", frame.kept)),
         ("dropped".to_string(), format!("{dropped:?}")),
+        ("format".to_string(), FORMAT_VERSION.to_string()),
+        (
+            "engine".to_string(),
+            format!("cobevmoe {}", env!("CARGO_PKG_VERSION")),
+        ),
+        ("model_fingerprint".to_string(), model.fingerprint.clone()),
     ]);
+    if let Some(n) = &model.name {
+        meta.insert("model".into(), n.clone());
+    }
+    if let Some(t) = &model.training {
+        meta.insert("model_training".into(), t.clone());
+    }
     Ok(crate::tensor_file::write(t, &meta))
 }
 

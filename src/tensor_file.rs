@@ -217,3 +217,11 @@ pub fn write(mut tensors: Vec<Tensor>, metadata: &BTreeMap<String, String>) -> V
     }
     out
 }
+
+/// FNV-1a, 64 bits: a weights file's fingerprint, and the per-scene seed of `--pose-noise`
+/// (simple enough to write again in any language).
+pub fn fnv1a64(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325u64, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}

@@ -67,6 +67,21 @@ fn golden_scene_through_the_cli_gives_the_golden_maps() {
         let data = std::fs::read(out.join(png)).unwrap();
         assert_eq!(&data[1..4], b"PNG", "{png}");
     }
+    // The output says what made it: the model (its fingerprint as the report gives it), the
+    // engine's version and the format's.
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let meta = meta.metadata().clone().unwrap();
+    let weights = std::fs::read(repo("tests/golden/tiny.safetensors")).unwrap();
+    let fingerprint = format!("{:016x}", cobevmoe::eval::fnv1a64(&weights));
+    assert_eq!(meta["model_fingerprint"], fingerprint);
+    assert_eq!(meta["model"], "tiny.safetensors");
+    assert_eq!(meta["format"], cobevmoe::output::FORMAT_VERSION);
+    assert!(meta["engine"].starts_with("cobevmoe "), "{meta:?}");
+    assert!(
+        log.contains(&format!("fingerprint {fingerprint}"))
+            && log.contains("not known to be trained"),
+        "{log}"
+    );
     let _ = std::fs::remove_dir_all(&out);
 }
 

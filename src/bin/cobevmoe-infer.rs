@@ -350,6 +350,12 @@ fn run(args: &Args) -> Result<u8, Failure> {
         cfg.fax_fusion.window_size,
         cfg.heads()
     );
+    out_line!("model identity: {}", weights.identity);
+    out_line!(
+        "engine: cobevmoe {}, output format {}",
+        env!("CARGO_PKG_VERSION"),
+        cobevmoe::output::FORMAT_VERSION
+    );
     if args.info {
         let text = serde_json::to_string_pretty(cfg).unwrap_or_else(|e| e.to_string());
         out_line!("model config:\n{text}");
@@ -602,7 +608,7 @@ fn one_scene(
     // Everything is prepared in memory, then written as one: the whole set or nothing.
     let mut files = vec![(
         args.out.join(&names[0]),
-        output_bytes(&frame, cfg).map_err(engine_failure)?,
+        output_bytes(&frame, cfg, engine.identity()).map_err(engine_failure)?,
     )];
     if args.png {
         files.push((

@@ -22,8 +22,36 @@ pub struct TensorSpec {
     pub index: bool,
 }
 
+/// What a weights file says it is: shown by `--info`, in every report and in every output.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct ModelIdentity {
+    /// The file's `name` metadata, else its file name (`None` for bytes with neither).
+    pub name: Option<String>,
+    /// FNV-1a 64 of the whole file, in hex: the same bytes, the same fingerprint.
+    pub fingerprint: String,
+    /// The file's `training` metadata (what it was trained on, for how long), when it has one:
+    /// a file without it is not known to be trained.
+    pub training: Option<String>,
+}
+
+impl std::fmt::Display for ModelIdentity {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} (fingerprint {}; {})",
+            self.name.as_deref().unwrap_or("unnamed"),
+            self.fingerprint,
+            match &self.training {
+                Some(t) => format!("trained: {t}"),
+                None => "no training metadata: not known to be trained".into(),
+            }
+        )
+    }
+}
+
 pub struct Weights {
     pub config: ModelConfig,
+    pub identity: ModelIdentity,
     tensors: HashMap<String, HostTensor>,
     /// Tensors of a dtype the engine cannot use, by name: an error only when one is asked for.
     unusable: HashMap<String, String>,
@@ -36,7 +64,14 @@ impl Weights {
     pub fn open(path: impl AsRef<Path>) -> Result<Self> {
         let bytes =
             crate::tensor_file::read(path.as_ref(), MAX_WEIGHTS_BYTES, Error::WeightsFormat)?;
-        Self::from_bytes(&bytes)
+        let mut w = Self::from_bytes(&bytes)?;
+        if w.identity.name.is_none() {
+            w.identity.name = path
+                .as_ref()
+                .file_name()
+                .map(|n| n.to_string_lossy().into_owned());
+        }
+        Ok(w)
     }
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
@@ -51,6 +86,12 @@ impl Weights {
             .and_then(|m| m.get("config"))
             .ok_or_else(|| Error::WeightsFormat("metadata has no 'config' entry".into()))?;
         let config = ModelConfig::from_json(config_text)?;
+        let entry = |key: &str| meta.metadata().as_ref().and_then(|m| m.get(key)).cloned();
+        let identity = ModelIdentity {
+            name: entry("name"),
+            fingerprint: format!("{:016x}", crate::tensor_file::fnv1a64(bytes)),
+            training: entry("training"),
+        };
         let st = SafeTensors::deserialize(bytes).map_err(unreadable)?;
         let mut tensors = HashMap::new();
         let mut unusable = HashMap::new();
@@ -73,6 +114,7 @@ impl Weights {
         }
         Ok(Weights {
             config,
+            identity,
             tensors,
             unusable,
             recording: None,
@@ -85,6 +127,11 @@ impl Weights {
     pub fn recorder(config: ModelConfig) -> Self {
         Weights {
             config,
+            identity: ModelIdentity {
+                name: Some("recorder".into()),
+                fingerprint: String::new(),
+                training: None,
+            },
             tensors: HashMap::new(),
             unusable: HashMap::new(),
             recording: Some(std::cell::RefCell::new(Vec::new())),
