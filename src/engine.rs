@@ -348,13 +348,10 @@ impl Engine {
             .chain(probabilities.map(|p| ("the class probabilities", p)))
         {
             if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-                return Err(Error::Gpu {
-                    what: "the frame".into(),
-                    reason: format!(
-                        "{what} holds a non-finite value ({}) at index {i}: no result is returned",
-                        values[i]
-                    ),
-                });
+                return Err(Error::NonFinite(format!(
+                    "{what} holds a non-finite value ({}) at index {i}: the model overflows on this input; no result is returned",
+                    values[i]
+                )));
             }
         }
         let iou = self.iou(scene, &segmentation);
@@ -421,10 +418,9 @@ impl Engine {
             .f32(maps);
         out.truncate(n * (gpu.map_bytes() / 4) as usize);
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
-            return Err(Error::Gpu {
-                what: "encoding".into(),
-                reason: format!("the BEV maps hold a non-finite value at index {i}"),
-            });
+            return Err(Error::NonFinite(format!(
+                "the encoder's BEV maps hold a non-finite value at index {i}: the model overflows on these images"
+            )));
         }
         Ok(out)
     }

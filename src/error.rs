@@ -57,6 +57,11 @@ pub enum Error {
     #[error("model config: {0}")]
     Config(String),
 
+    /// A result that is not a number (the model's arithmetic overflowed on this input): the
+    /// GPU did what it was asked; nothing is returned.
+    #[error("non-finite result: {0}")]
+    NonFinite(String),
+
     #[error("scene: {0}")]
     Scene(String),
 

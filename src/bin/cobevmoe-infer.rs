@@ -291,6 +291,40 @@ fn prepare_out(out: &Path) -> Result<(), Failure> {
     Ok(())
 }
 
+/// `--info` and `--check` read and check the scenes they are given against the model, and run
+/// none of them: say so rather than pass over them in silence.
+fn skipped_note(flag: &str, checked: usize) {
+    if checked > 0 {
+        out_line!(
+            "note: {flag} checked {checked} scene{} against the model and runs none (run without {flag} to infer)",
+            if checked == 1 { "" } else { "s" }
+        );
+    }
+}
+
+/// Run `work` (one frame: one GPU submission, so nothing finer to report), printing a line to
+/// stderr every 10 s while it runs, so that a frame of minutes on a loaded software adapter
+/// does not look hung.
+fn with_progress<T>(work: impl FnOnce() -> T) -> T {
+    let (done, wait) = std::sync::mpsc::channel::<()>();
+    std::thread::scope(|s| {
+        s.spawn(move || {
+            let t = Instant::now();
+            while let Err(std::sync::mpsc::RecvTimeoutError::Timeout) =
+                wait.recv_timeout(std::time::Duration::from_secs(10))
+            {
+                err_line!(
+                    "  ... the frame is running: {:.0} s",
+                    t.elapsed().as_secs_f64()
+                );
+            }
+        });
+        let out = work();
+        let _ = done.send(());
+        out
+    })
+}
+
 fn run(args: &Args) -> Result<u8, Failure> {
     if let Some(dir) = &args.eval {
         return evaluate(args, dir);
@@ -362,6 +396,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
         // Every tensor, as a run would check it: --info on a broken file says so.
         cobevmoe::model::ModelWeights::load(&weights).map_err(bad_input)?;
         out_line!("weights: every tensor present, shaped as the config says, finite");
+        skipped_note("--info", ready.len());
         return Ok(summary(args.scenes.len(), &failed));
     }
     let t = Instant::now();
@@ -377,6 +412,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
         }
     );
     if args.check {
+        skipped_note("--check", ready.len());
         return self_check(&mut engine, &weights);
     }
     if args.diagnostics && !engine.has_comoe() {
@@ -580,7 +616,7 @@ fn one_scene(
         return encode_to_features(engine, args, path, &scene);
     }
     let t = Instant::now();
-    let frame = engine.run(&scene, options).map_err(engine_failure)?;
+    let frame = with_progress(|| engine.run(&scene, options)).map_err(engine_failure)?;
     let wall = ms(t);
     report(
         &frame,
