@@ -20,10 +20,9 @@ const MAX_HEADER: u64 = 64 << 20;
 /// and a file whose length disagrees with its header is refused before its data is read.
 /// `fault` turns a message into this kind of file's error.
 pub fn read(path: &Path, max_bytes: u64, fault: fn(String) -> Error) -> Result<Vec<u8>> {
-    let io = |source| Error::Io {
-        path: path.display().to_string(),
-        source,
-    };
+    // A file that cannot be read is a fault of the input it was to be (`scene:`, `weights
+    // file:`), under the same prefix as every other fault of it.
+    let io = |source: std::io::Error| fault(format!("{} cannot be read: {source}", path.display()));
     let meta = std::fs::metadata(path).map_err(io)?;
     if !meta.is_file() {
         let kind = if meta.is_dir() {

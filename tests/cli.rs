@@ -271,3 +271,30 @@ fn check_says_what_it_compared() {
         "{t}"
     );
 }
+
+// A file that cannot be read is reported under its kind's prefix, like every other fault of it
+// ("nope.bin: No such file" had no "scene:"), exit 2, nothing written.
+#[test]
+fn an_unreadable_scene_or_weights_file_is_named_under_its_kind() {
+    let out = temp_dir("unreadable");
+    let missing = out.join("nope.scene.bin");
+    let o = infer(&[missing.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    let line = format!("{}: scene: cannot be read:", missing.display());
+    assert!(t.contains(&line), "{t}");
+    let o = infer(&[
+        repo("samples/three_cars.scene.bin").to_str().unwrap(),
+        "--weights",
+        out.join("nope.safetensors").to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(2), "{t}");
+    assert!(
+        t.contains("weights file: ") && t.contains("cannot be read"),
+        "{t}"
+    );
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -207,6 +207,12 @@ fn weights_path(args: &Args) -> PathBuf {
 /// `message` for `path`, prefixed with the path unless it already names it.
 fn about(path: &Path, message: &str) -> String {
     let shown = path.display().to_string();
+    // "scene: x.bin cannot be read: ..." names the file after its kind: the path first, once.
+    if let Some((kind, rest)) = message.split_once(": ") {
+        if let Some(tail) = rest.strip_prefix(&shown) {
+            return format!("{shown}: {kind}:{tail}");
+        }
+    }
     if message.starts_with(&shown) {
         message.to_string()
     } else {
