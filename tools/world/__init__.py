@@ -9,6 +9,7 @@ them.
 
 Command line (from the repository root):
     tools/.venv/bin/python -m tools.world --kind train --first 0 --count 100 --out DIR
+    tools/.venv/bin/python -m tools.world opv2v OUT --seed 1000000   # OPV2V's folder layout
 """
 TRAIN_SEEDS = range(0, 1_000_000)
 EVAL_SEED_BASE = 1_000_000
@@ -32,8 +33,9 @@ def seed_for(kind, i):
     raise ValueError(f"kind is train or eval, not {kind!r}")
 
 
+from .opv2v import write_opv2v  # noqa: E402
 from .scenes import Scene, make_scene, write_npz, write_scene_file  # noqa: E402
 from .town import Town  # noqa: E402
 
 __all__ = ["TRAIN_SEEDS", "EVAL_SEED_BASE", "eval_seed", "seed_for", "Scene", "make_scene", "Town",
-           "write_npz", "write_scene_file"]
+           "write_npz", "write_scene_file", "write_opv2v"]

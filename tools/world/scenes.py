@@ -90,15 +90,17 @@ def scale_intrinsics(k_unit, size):
     return k
 
 
-def gt_cells():
-    """[256, 256, 2] (x_forward, y_left) of the ground-truth cells' centres."""
-    xf, yl = np.meshgrid((GT_ROW0 - np.arange(GT_SIZE)) * GT_RES, (GT_COL0 - np.arange(GT_SIZE)) * GT_RES,
+def gt_cells(row0=GT_ROW0, col0=GT_COL0):
+    """[256, 256, 2] (x_forward, y_left) of the ground-truth cells' centres; the vehicle at
+    (row0, col0) in cell units (default: the STTF pivot, see the module's docstring)."""
+    xf, yl = np.meshgrid((row0 - np.arange(GT_SIZE)) * GT_RES, (col0 - np.arange(GT_SIZE)) * GT_RES,
                          indexing="ij")
     return np.stack([xf, yl], axis=-1)
 
 
-def gt_dynamic(town, v):
-    """u8 [256, 256]: 1 where some vehicle's footprint covers the cell centre."""
+def gt_dynamic(town, v, row0=GT_ROW0, col0=GT_COL0):
+    """u8 [256, 256]: 1 where some vehicle's footprint covers the cell centre; the vehicle v at
+    (row0, col0) in cell units (default: the STTF pivot)."""
     out = np.zeros((GT_SIZE, GT_SIZE), dtype=np.uint8)
     cs, hs, ys = town.footprints()
     c, s = math.cos(v["yaw"]), math.sin(v["yaw"])
@@ -110,14 +112,14 @@ def gt_dynamic(town, v):
     half = GT_SIZE / 2 * GT_RES + 2 * GT_RES  # the map reaches at most 51.6 m from the vehicle
     for j in np.nonzero((np.abs(lx) < half + reach) & (np.abs(ly) < half + reach))[0]:
         # rows/cols the footprint may touch
-        r0 = int(np.clip(math.floor(GT_ROW0 - (lx[j] + reach[j]) / GT_RES), 0, GT_SIZE))
-        r1 = int(np.clip(math.ceil(GT_ROW0 - (lx[j] - reach[j]) / GT_RES) + 1, 0, GT_SIZE))
-        c0 = int(np.clip(math.floor(GT_COL0 - (ly[j] + reach[j]) / GT_RES), 0, GT_SIZE))
-        c1 = int(np.clip(math.ceil(GT_COL0 - (ly[j] - reach[j]) / GT_RES) + 1, 0, GT_SIZE))
+        r0 = int(np.clip(math.floor(row0 - (lx[j] + reach[j]) / GT_RES), 0, GT_SIZE))
+        r1 = int(np.clip(math.ceil(row0 - (lx[j] - reach[j]) / GT_RES) + 1, 0, GT_SIZE))
+        c0 = int(np.clip(math.floor(col0 - (ly[j] + reach[j]) / GT_RES), 0, GT_SIZE))
+        c1 = int(np.clip(math.ceil(col0 - (ly[j] - reach[j]) / GT_RES) + 1, 0, GT_SIZE))
         if r0 >= r1 or c0 >= c1:
             continue
-        xf = (GT_ROW0 - np.arange(r0, r1))[:, None] * GT_RES - lx[j]
-        yl = (GT_COL0 - np.arange(c0, c1))[None, :] * GT_RES - ly[j]
+        xf = (row0 - np.arange(r0, r1))[:, None] * GT_RES - lx[j]
+        yl = (col0 - np.arange(c0, c1))[None, :] * GT_RES - ly[j]
         cy, sy = math.cos(lyaw[j]), math.sin(lyaw[j])
         a = np.abs(cy * xf + sy * yl) <= hs[j, 0]
         b = np.abs(-sy * xf + cy * yl) <= hs[j, 1]
@@ -125,10 +127,10 @@ def gt_dynamic(town, v):
     return out
 
 
-def gt_static(town, v):
+def gt_static(town, v, row0=GT_ROW0, col0=GT_COL0):
     """u8 [256, 256]: 0 background, 1 road, 2 lane markings (a painted line within half a cell
-    plus half its width of the cell centre)."""
-    cells = gt_cells().reshape(-1, 2)
+    plus half its width of the cell centre); the vehicle v at (row0, col0) in cell units."""
+    cells = gt_cells(row0, col0).reshape(-1, 2)
     c, s = math.cos(v["yaw"]), math.sin(v["yaw"])
     world = np.stack([v["x"] + c * cells[:, 0] - s * cells[:, 1], v["y"] + s * cells[:, 0] + c * cells[:, 1]], 1)
     mat = town.surface(world, grow=GT_RES / 2)
@@ -251,7 +253,8 @@ def write_npz(path, scene):
 
 def write_scene_file(path, scene):
     """The project's scene format (tools/scene.py): camera inputs of every agent, the poses, and
-    the ego's ground truth (the format holds one agent's)."""
+    the ego's ground truth (the format holds one agent's; a scene without `gt_dynamic` and
+    `gt_static` is written without ground truth)."""
     import torch
     tools_dir = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     if tools_dir not in sys.path:
@@ -260,7 +263,8 @@ def write_scene_file(path, scene):
     tmp = f"{path}.tmp{os.getpid()}"
     save_scene(tmp, images=torch.from_numpy(scene["images"]), intrinsics=torch.from_numpy(scene["intrinsics"]),
                extrinsics=torch.from_numpy(scene["extrinsics"]), poses=torch.from_numpy(scene["poses"]),
-               gt_dynamic=torch.from_numpy(scene["gt_dynamic"][0]), gt_static=torch.from_numpy(scene["gt_static"][0]))
+               gt_dynamic=torch.from_numpy(scene["gt_dynamic"][0]) if "gt_dynamic" in scene else None,
+               gt_static=torch.from_numpy(scene["gt_static"][0]) if "gt_static" in scene else None)
     os.replace(tmp, path)
 
 
