@@ -4,12 +4,21 @@
 use crate::engine::{Frame, Segmentation};
 use crate::error::{Error, Result};
 use crate::scene::Scene;
+use font8x8::{UnicodeFonts, BASIC_FONTS};
 
 const BACKGROUND: [u8; 3] = [28, 30, 34];
 const ROAD: [u8; 3] = [92, 96, 104];
 const LANE: [u8; 3] = [236, 200, 64];
 const VEHICLE: [u8; 3] = [222, 56, 48];
 const GAP: [u8; 3] = [255, 255, 255];
+
+const INK: [u8; 3] = [24, 24, 28];
+const EGO: [u8; 3] = [255, 255, 255];
+const AGENT: [u8; 3] = [64, 200, 255];
+const DROPPED: [u8; 3] = [150, 150, 150];
+/// Text is 8 x 8 glyphs (font8x8) drawn at twice their size: 16 pixels a line.
+const TEXT_SCALE: usize = 2;
+const LINE: usize = 8 * TEXT_SCALE + 6;
 
 struct Image {
     width: usize,
@@ -30,6 +39,63 @@ impl Image {
             let i = 3 * (y * self.width + x);
             self.rgb[i..i + 3].copy_from_slice(&c);
         }
+    }
+    fn rect(&mut self, (x0, y0): (usize, usize), (w, h): (usize, usize), c: [u8; 3]) {
+        for y in y0..y0 + h {
+            for x in x0..x0 + w {
+                self.put(x, y, c);
+            }
+        }
+    }
+    /// A one-pixel outline of the square of half-side `half` around (cx, cy).
+    fn outline(&mut self, (cx, cy): (usize, usize), half: usize, c: [u8; 3]) {
+        let (left, top) = (cx.saturating_sub(half), cy.saturating_sub(half));
+        for d in 0..=2 * half {
+            for (x, y) in [
+                (left + d, top),
+                (left + d, cy + half),
+                (left, top + d),
+                (cx + half, top + d),
+            ] {
+                self.put(x, y, c);
+            }
+        }
+    }
+    /// A line from (x0, y0) of `len` pixels towards `(dx, dy)` (a unit vector), 3 pixels wide.
+    fn ray(&mut self, (x0, y0): (f64, f64), (dx, dy): (f64, f64), len: f64, c: [u8; 3]) {
+        for i in 0..=len as usize {
+            let (x, y) = (x0 + dx * i as f64, y0 + dy * i as f64);
+            for (ox, oy) in [(0.0, 0.0), (1.0, 0.0), (0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)] {
+                if x + ox >= 0.0 && y + oy >= 0.0 {
+                    self.put((x + ox) as usize, (y + oy) as usize, c);
+                }
+            }
+        }
+    }
+    /// `s` from (x, y), its top-left corner; returns the width drawn.
+    fn text(&mut self, (x, y): (usize, usize), s: &str, c: [u8; 3]) -> usize {
+        let k = TEXT_SCALE;
+        for (i, ch) in s.chars().enumerate() {
+            let glyph = BASIC_FONTS.get(ch).or_else(|| BASIC_FONTS.get('?'));
+            for (row, bits) in glyph.unwrap_or([0; 8]).iter().enumerate() {
+                for col in 0..8 {
+                    if bits & (1 << col) != 0 {
+                        self.rect((x + (i * 8 + col) * k, y + row * k), (k, k), c);
+                    }
+                }
+            }
+        }
+        s.chars().count() * 8 * k
+    }
+    /// `s` on a dark box, readable over any map.
+    fn label(&mut self, (x, y): (usize, usize), s: &str, c: [u8; 3]) {
+        let w = s.chars().count() * 8 * TEXT_SCALE;
+        self.rect(
+            (x.saturating_sub(2), y.saturating_sub(2)),
+            (w + 4, 8 * TEXT_SCALE + 4),
+            INK,
+        );
+        self.text((x, y), s, c);
     }
     fn png(&self) -> Result<Vec<u8>> {
         let mut out = Vec::new();
@@ -60,31 +126,89 @@ fn colours(size: usize, dynamic: Option<&[u8]>, statics: Option<&[u8]>) -> Vec<[
         .collect()
 }
 
-fn draw_panel(img: &mut Image, x0: usize, size: usize, scale: usize, cells: &[[u8; 3]]) {
-    for y in 0..size * scale {
-        for x in 0..size * scale {
-            img.put(x0 + x, y, cells[(y / scale) * size + x / scale]);
-        }
-    }
-    // The ego sits at the centre of its own BEV map: outline it.
-    let (c, r) = (x0 + size * scale / 2, size * scale / 2);
-    let half = 4 * scale;
-    let (left, top) = (c.saturating_sub(half), r.saturating_sub(half));
-    for d in 0..=2 * half {
-        for (x, y) in [
-            (left + d, top),
-            (left + d, r + half),
-            (left, top + d),
-            (c + half, top + d),
-        ] {
-            img.put(x, y, GAP);
-        }
+/// Where the agents are on a BEV panel: the ego at the centre heading up (row 0 is the front,
+/// column 0 the left), every other agent from its agent -> ego transform (x forward, y right).
+struct Agents {
+    list: Vec<Agent>,
+}
+
+/// One agent of the scene but the ego: its index, position (metres forward and right of the
+/// ego), heading (a unit vector, forward and right) and whether it got a slot.
+struct Agent {
+    index: usize,
+    at: (f64, f64),
+    heading: (f64, f64),
+    kept: bool,
+}
+
+impl Agents {
+    fn of(frame: &Frame, scene: &Scene) -> Self {
+        let list = scene
+            .transforms()
+            .iter()
+            .enumerate()
+            .skip(1)
+            .map(|(i, t)| {
+                let (f, r) = (t[(0, 0)], t[(1, 0)]);
+                let n = (f * f + r * r).sqrt().max(1e-12);
+                Agent {
+                    index: i,
+                    at: (t[(0, 3)], t[(1, 3)]),
+                    heading: (f / n, r / n),
+                    kept: frame.kept.contains(&i),
+                }
+            })
+            .collect();
+        Agents { list }
     }
 }
 
+fn draw_panel(
+    img: &mut Image,
+    (x0, y0): (usize, usize),
+    (size, scale): (usize, usize),
+    cells: &[[u8; 3]],
+    (agents, metres): (&Agents, f64),
+) {
+    for y in 0..size * scale {
+        for x in 0..size * scale {
+            img.put(x0 + x, y0 + y, cells[(y / scale) * size + x / scale]);
+        }
+    }
+    let side = size * scale;
+    let px_per_m = side as f64 / metres;
+    let (cx, cy) = ((x0 + side / 2) as f64, (y0 + side / 2) as f64);
+    // Other agents first, so the ego's mark stays on top; headings as rays of 4 m.
+    for a in &agents.list {
+        let (i, (fwd, right), (hf, hr), kept) = (a.index, a.at, a.heading, a.kept);
+        let (x, y) = (cx + right * px_per_m, cy - fwd * px_per_m);
+        let inside =
+            x >= x0 as f64 && x < (x0 + side) as f64 && y >= y0 as f64 && y < (y0 + side) as f64;
+        if !inside {
+            continue;
+        }
+        let c = if kept { AGENT } else { DROPPED };
+        img.outline((x as usize, y as usize), 2 * scale, c);
+        img.ray((x, y), (hr, -hf), 4.0 * px_per_m, c);
+        let tag = if kept {
+            format!("{i}")
+        } else {
+            format!("{i} dropped")
+        };
+        img.label((x as usize + 3 * scale, y as usize + 3 * scale), &tag, c);
+    }
+    img.outline((cx as usize, cy as usize), 4 * scale, EGO);
+    img.ray((cx, cy), (0.0, -1.0), 6.0 * px_per_m, EGO);
+    img.label(
+        (cx as usize + 5 * scale, cy as usize + 4 * scale),
+        "ego",
+        EGO,
+    );
+}
+
 /// The ego's camera images in a 2-column grid filling a `side` x `side` panel (nearest sampling,
-/// aspect kept), for camera scenes.
-fn draw_cameras(img: &mut Image, x0: usize, side: usize, scene: &Scene) {
+/// aspect kept), each named by its index in the scene, for camera scenes.
+fn draw_cameras(img: &mut Image, (x0, y0): (usize, usize), side: usize, scene: &Scene) {
     let Some(c) = &scene.cameras else { return };
     let [_, m, h, w] = c.shape;
     let cols = 2.min(m).max(1);
@@ -92,7 +216,7 @@ fn draw_cameras(img: &mut Image, x0: usize, side: usize, scene: &Scene) {
     let cell = (side / cols).min(side / rows);
     let scale = (h.max(w) as f64 / cell as f64).max(1e-9);
     for k in 0..m {
-        let (cx, cy) = (x0 + (k % cols) * cell, (k / cols) * cell);
+        let (cx, cy) = (x0 + (k % cols) * cell, y0 + (k / cols) * cell);
         let (th, tw) = ((h as f64 / scale) as usize, (w as f64 / scale) as usize);
         for y in 0..th.saturating_sub(2) {
             for x in 0..tw.saturating_sub(2) {
@@ -108,12 +232,15 @@ fn draw_cameras(img: &mut Image, x0: usize, side: usize, scene: &Scene) {
                 );
             }
         }
+        img.label((cx + 4, cy + 4), &format!("camera {k}"), EGO);
     }
 }
 
-/// The segmentation picture: the ego's camera images for a camera scene, the prediction, then
-/// the ground truth when the scene has it.
-pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
+/// The segmentation picture, each panel named above it: the ego's camera images for a camera
+/// scene, the prediction, then the ground truth when the scene has it; on the maps the ego (the
+/// centre, heading up), the other agents with their headings (dropped ones in grey); below, the
+/// legend, a scale bar, and why each dropped agent was dropped. `metres` is the maps' side.
+pub fn segmentation_png(frame: &Frame, scene: &Scene, metres: f64) -> Result<Vec<u8>> {
     let head = |name: &str| {
         frame
             .segmentation
@@ -126,7 +253,7 @@ pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
         return Err(Error::Input("the frame has no segmentation to draw".into()));
     }
     let scale = (512 / size).max(1);
-    let mut panels = vec![colours(size, head("dynamic"), head("static"))];
+    let mut panels = vec![("prediction", colours(size, head("dynamic"), head("static")))];
     let gt_d = scene
         .gt_dynamic
         .as_ref()
@@ -138,16 +265,93 @@ pub fn segmentation_png(frame: &Frame, scene: &Scene) -> Result<Vec<u8>> {
         .filter(|g| g.size == [size, size])
         .map(|g| &g.classes[..]);
     if gt_d.is_some() || gt_s.is_some() {
-        panels.push(colours(size, gt_d, gt_s));
+        panels.push(("ground truth", colours(size, gt_d, gt_s)));
     }
     let side = size * scale;
     let first = usize::from(scene.cameras.is_some());
-    let mut img = Image::new((first + panels.len()) * (side + 8) - 8, side, GAP);
-    draw_cameras(&mut img, 0, side, scene);
-    for (i, p) in panels.iter().enumerate() {
-        draw_panel(&mut img, (first + i) * (side + 8), size, scale, p);
+    let columns = first + panels.len();
+    let width = columns * (side + 8) - 8;
+    // The footer: the legend (wrapped to the picture's width), a scale bar of 20 m, and why
+    // each dropped agent was dropped (wrapped).
+    let legend = [
+        ("background", BACKGROUND),
+        ("road", ROAD),
+        ("lane", LANE),
+        ("vehicle", VEHICLE),
+        ("ego", EGO),
+        ("other agents", AGENT),
+        ("dropped", DROPPED),
+    ];
+    let glyph = 8 * TEXT_SCALE;
+    let mut placed = Vec::new();
+    let (mut x, mut row) = (0, 0);
+    for (name, c) in legend {
+        let w = 22 + name.len() * glyph + 24;
+        if x > 0 && x + w > width {
+            (x, row) = (0, row + 1);
+        }
+        placed.push((x, row, name, c));
+        x += w;
+    }
+    let notes: Vec<String> = [
+        "20 m".to_string(),
+        format!("each map {metres:.0} m a side, the ego at its centre heading up"),
+    ]
+    .into_iter()
+    .chain(
+        frame
+            .dropped
+            .iter()
+            .map(|(i, why)| format!("agent {i} dropped: {why}")),
+    )
+    .flat_map(|t| wrap(&t, width / glyph))
+    .collect();
+    let top = LINE;
+    let footer = (row + 1) * LINE + notes.len() * LINE + 10;
+    let mut img = Image::new(width, top + side + footer, GAP);
+    if first == 1 {
+        img.text((0, 3), "the ego's cameras", INK);
+        draw_cameras(&mut img, (0, top), side, scene);
+    }
+    let agents = Agents::of(frame, scene);
+    for (i, (name, cells)) in panels.iter().enumerate() {
+        let x0 = (first + i) * (side + 8);
+        img.text((x0, 3), name, INK);
+        draw_panel(&mut img, (x0, top), (size, scale), cells, (&agents, metres));
+    }
+    let y0 = top + side + 6;
+    for (x, r, name, c) in placed {
+        let y = y0 + r * LINE;
+        img.rect((x, y), (16, 16), c);
+        img.outline((x + 8, y + 8), 8, INK);
+        img.text((x + 22, y), name, INK);
+    }
+    let y = y0 + (row + 1) * LINE;
+    let bar = (20.0 * side as f64 / metres).round() as usize;
+    img.rect((0, y + 4), (bar, 8), INK);
+    for (k, line) in notes.iter().enumerate() {
+        // The first note sits beside the scale bar.
+        let x = if k == 0 { bar + 10 } else { 0 };
+        img.text((x, y + k * LINE), line, INK);
     }
     img.png()
+}
+/// `text` in lines of at most `chars` characters, broken at spaces where it can be.
+fn wrap(text: &str, chars: usize) -> Vec<String> {
+    let chars = chars.max(8);
+    let mut lines = vec![String::new()];
+    for word in text.split(' ') {
+        let line = lines.last_mut().expect("one line at least");
+        if !line.is_empty() && line.chars().count() + 1 + word.chars().count() > chars {
+            lines.push(String::new());
+        }
+        let line = lines.last_mut().expect("one line at least");
+        if !line.is_empty() {
+            line.push(' ');
+        }
+        line.push_str(word);
+    }
+    lines
 }
 
 /// Diverging blue-white-red for t in [-1, 1].
@@ -161,9 +365,10 @@ fn diverging(t: f32) -> [u8; 3] {
     }
 }
 
-/// The experts of the slots with agents: each one's activation map (mean over channels, one
-/// shared colour scale) over two bars, its gate weight (blue) and the FusionModule's SE weight
-/// of its slot's map (orange); a last column holds F_res's SE weight.
+/// The experts of the slots with agents, each column named by its slot: each one's activation
+/// map (mean over channels, one shared colour scale, drawn below with its range) over two
+/// labelled bars, its gate weight (blue) and the FusionModule's SE weight of its slot's map
+/// (orange); a last column holds F_res's SE weight.
 pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec<u8>> {
     let (Some(d), Some(gate), Some(se)) = (&frame.diagnostics, &frame.gate, &frame.se_weights)
     else {
@@ -173,10 +378,15 @@ pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec
     let scale = (256 / height.max(width)).max(1);
     let (pw, ph, bar) = (width * scale, height * scale, 16);
     let peak = d.activation.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
-    let mut img = Image::new((k + 1) * (pw + 8), ph + 2 * (bar + 8), GAP);
-    let bar_at = |img: &mut Image, x0: usize, y0: usize, value: f32, colour: [u8; 3]| {
+    let top = LINE;
+    // Below the maps: the colour scale, then per bar a label line and the bar.
+    let scale_y = top + ph + 6;
+    let bars_y = scale_y + 12 + LINE + 4;
+    let mut img = Image::new((k + 1) * (pw + 8), bars_y + 2 * (LINE + bar + 6), GAP);
+    let bar_at = |img: &mut Image, x0: usize, y0: usize, label: &str, value: f32, colour| {
+        img.text((x0, y0), label, INK);
         let len = (value.clamp(0.0, 1.0) * pw as f32).round() as usize;
-        for y in y0..y0 + bar {
+        for y in y0 + LINE..y0 + LINE + bar {
             for x in 0..pw {
                 img.put(x0 + x, y, if x < len { colour } else { [220, 220, 220] });
             }
@@ -185,25 +395,90 @@ pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec
     // The kept agents fill the first slots, so expert e is slot e's.
     for (e, map) in d.activation.chunks(height * width).enumerate() {
         let x0 = e * (pw + 8);
+        let who = if e == 0 {
+            "ego".to_string()
+        } else {
+            format!("agent {}", frame.kept.get(e).copied().unwrap_or(e))
+        };
+        img.text((x0, 3), &format!("slot {e}: {who}"), INK);
         for y in 0..ph {
             for x in 0..pw {
                 img.put(
                     x0 + x,
-                    y,
+                    top + y,
                     diverging(map[(y / scale) * width + x / scale] / peak),
                 );
             }
         }
-        bar_at(&mut img, x0, ph + 8, gate[e], [40, 120, 220]);
-        bar_at(&mut img, x0, ph + bar + 16, se[e], [230, 140, 30]);
+        bar_at(
+            &mut img,
+            x0,
+            bars_y,
+            &format!("gate {:.3}", gate[e]),
+            gate[e],
+            [40, 120, 220],
+        );
+        let y = bars_y + LINE + bar + 6;
+        bar_at(
+            &mut img,
+            x0,
+            y,
+            &format!("SE {:.3}", se[e]),
+            se[e],
+            [230, 140, 30],
+        );
     }
     let x0 = k * (pw + 8);
+    img.text((x0, 3), "F_res", INK);
+    let y = bars_y + LINE + bar + 6;
+    let last = se[se.len() - 1];
     bar_at(
         &mut img,
         x0,
-        ph + bar + 16,
-        se[se.len() - 1],
+        y,
+        &format!("SE {last:.3}"),
+        last,
         [230, 140, 30],
     );
+    // The colour scale of every map: -peak (blue) .. 0 (white) .. +peak (red).
+    for x in 0..pw {
+        let t = 2.0 * x as f32 / (pw - 1).max(1) as f32 - 1.0;
+        for y in scale_y..scale_y + 12 {
+            img.put(x, y, diverging(t));
+        }
+    }
+    img.text((0, scale_y + 14), &format!("-{peak:.3}"), INK);
+    let plus = format!("+{peak:.3}");
+    img.text((pw - plus.len() * 8 * TEXT_SCALE, scale_y + 14), &plus, INK);
+    img.text(
+        (pw + 12, scale_y + 2),
+        "mean over channels of each expert's map",
+        INK,
+    );
     img.png()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn text_wraps_at_spaces_within_the_width() {
+        let lines = super::wrap(
+            "agent 3 dropped: 95.000 m away, beyond the range of 70 m",
+            20,
+        );
+        assert!(lines.iter().all(|l| l.chars().count() <= 20), "{lines:?}");
+        assert_eq!(
+            lines.join(" "),
+            "agent 3 dropped: 95.000 m away, beyond the range of 70 m"
+        );
+        assert_eq!(super::wrap("short", 20), vec!["short"]);
+    }
+
+    #[test]
+    fn every_character_of_the_labels_has_a_glyph() {
+        use font8x8::UnicodeFonts;
+        for ch in "the ego's cameras prediction ground truth 0123456789.:;,-+_() m".chars() {
+            assert!(super::BASIC_FONTS.get(ch).is_some(), "{ch:?}");
+        }
+    }
 }

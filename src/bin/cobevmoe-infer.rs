@@ -655,7 +655,8 @@ fn one_scene(
     if args.png {
         files.push((
             args.out.join(&names[1]),
-            segmentation_png(&frame, &scene).map_err(engine_failure)?,
+            segmentation_png(&frame, &scene, cfg.metres_per_cell() * cfg.height() as f64)
+                .map_err(engine_failure)?,
         ));
         if frame.diagnostics.is_some() {
             files.push((
