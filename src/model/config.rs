@@ -426,8 +426,20 @@ pub struct ModelConfig {
 
 impl ModelConfig {
     pub fn from_json(text: &str) -> Result<Self> {
-        let config: ModelConfig = serde_json::from_str(text)
-            .map_err(|e| Error::Config(format!("cannot read the config metadata: {e}")))?;
+        // The key at fault by its path (`fax_fusion.input_dim: invalid type ...`), not a column.
+        let mut json = serde_json::Deserializer::from_str(text);
+        let config: ModelConfig = serde_path_to_error::deserialize(&mut json).map_err(|e| {
+            let at = e.path().to_string();
+            let what = e.into_inner();
+            // serde_json's own position means little in a one-line metadata entry.
+            let what = what.to_string();
+            let what = what.split(" at line ").next().unwrap_or(&what).to_string();
+            Error::Config(if at == "." {
+                format!("cannot read the config metadata: {what}")
+            } else {
+                format!("cannot read the config metadata: {at}: {what}")
+            })
+        })?;
         config.validate()?;
         Ok(config)
     }
@@ -825,6 +837,23 @@ mod tests {
         assert_eq!(c.com_range(), 70.0);
         assert_eq!((c.metres_per_cell(), c.output_size()), (3.125, Some(256)));
         assert_eq!(c.heads_classes(), vec![("dynamic", 2), ("static", 3)]);
+    }
+
+    #[test]
+    fn a_config_that_does_not_parse_names_the_key() {
+        let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+        v["fax_fusion"]["input_dim"] = serde_json::json!("x");
+        let err = ModelConfig::from_json(&v.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("fax_fusion.input_dim: invalid type"), "{err}");
+        assert!(!err.contains("column"), "{err}");
+        let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+        v.as_object_mut().unwrap().remove("max_cav");
+        let err = ModelConfig::from_json(&v.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("missing field `max_cav`"), "{err}");
     }
 
     #[test]
