@@ -72,3 +72,7 @@ pub fn rigidity_error(t: &Matrix4<f64>) -> Option<String> {
 
 /// Coordinates beyond this many metres are rejected as corrupt rather than dropped as far away.
 pub const MAX_METRES: f64 = 1.0e6;
+
+/// The largest pose angle read (degrees): any real angle, wound a few hundred turns at most,
+/// lies within it; beyond it sin and cos lose the precision a pose needs.
+pub const MAX_DEGREES: f64 = 1e5;

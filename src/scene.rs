@@ -8,7 +8,7 @@ use nalgebra::{Matrix3, Matrix4};
 use safetensors::{Dtype, SafeTensorError, SafeTensors};
 
 use crate::error::{Error, Result};
-use crate::pose::{agent_to_ego, rigidity_error, MAX_METRES};
+use crate::pose::{agent_to_ego, rigidity_error, MAX_DEGREES, MAX_METRES};
 
 pub const FORMAT_TAG: &str = "cobevmoe-scene";
 pub const FORMAT_VERSION: &str = "1";
@@ -439,10 +439,10 @@ impl Scene {
                         )));
                     }
                     if pose[..3].iter().any(|v| v.abs() > MAX_METRES)
-                        || pose[3..].iter().any(|v| v.abs() > 1e5)
+                        || pose[3..].iter().any(|v| v.abs() > MAX_DEGREES)
                     {
                         return Err(bad(format!(
-                            "pose of agent {i} is out of any plausible range: {pose:?}"
+                            "pose of agent {i} is out of any plausible range (positions within {MAX_METRES} m, angles within {MAX_DEGREES} degrees): {pose:?}"
                         )));
                     }
                 }

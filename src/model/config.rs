@@ -652,9 +652,13 @@ impl ModelConfig {
             .expect("validate_heads checked the fields");
         let d = &head.decoder;
         let (layers, ch) = (d.num_layer, &d.num_ch_dec);
-        if layers == 0 || layers > 6 || (self.height().max(self.width()) << layers) > 2048 {
+        if layers == 0 || layers > 6 {
+            return bad(format!("decoder.num_layer {layers} must be 1..=6"));
+        }
+        let side = self.height().max(self.width()) << layers;
+        if side > 2048 {
             return bad(format!(
-                "decoder.num_layer {layers} must be 1..=6 and keep the {}x{} grid within 2048 cells a side",
+                "the decoder's output would be {side} cells a side (bev_shape {}x{} upsampled {layers} times by decoder.num_layer), beyond 2048",
                 self.height(),
                 self.width()
             ));
@@ -837,6 +841,19 @@ mod tests {
         assert_eq!(c.com_range(), 70.0);
         assert_eq!((c.metres_per_cell(), c.output_size()), (3.125, Some(256)));
         assert_eq!(c.heads_classes(), vec![("dynamic", 2), ("static", 3)]);
+    }
+
+    #[test]
+    fn huge_maps_blame_the_grid_and_the_upsampling_together() {
+        let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+        v["bev_shape"] = serde_json::json!([512, 512]);
+        let err = ModelConfig::from_json(&v.to_string())
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("4096 cells a side (bev_shape 512x512 upsampled 3 times"),
+            "{err}"
+        );
     }
 
     #[test]
