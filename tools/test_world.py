@@ -36,6 +36,13 @@ def scene(seed, agents=None):
 
 
 @functools.lru_cache(maxsize=None)
+def gt_static_of(s):
+    """The ego's static ground truth of a Scene."""
+    from world.scenes import gt_static
+    return gt_static(s.town, s.vehicles[0])
+
+
+@functools.lru_cache(maxsize=None)
 def ego_views(seed):
     """The ego's four cameras at RENDER_SIZE with box ids and depths."""
     s = Scene(seed, RENDER_SIZE)
@@ -315,6 +322,33 @@ class TestCameras(unittest.TestCase):
                         misses.append((seed, j, c, u, vv, int(i)))
         self.assertGreater(hits, 20)
         self.assertLessEqual(wrong, max(1, hits // 50), misses)
+
+    def test_ground_truth_road_is_where_the_cameras_see_road(self):
+        """The ego's road cells, placed in its frame as the ground truth places them (the STTF
+        pivot), projected through each camera's extrinsics and intrinsics land on asphalt in
+        the rendered image (the path the camera encoder learns); mirrored across the heading
+        (the left-handed reading of the frame) they land on it clearly less often."""
+        rates = {False: [], True: []}
+        for seed in RENDER_SEEDS[:4]:
+            s, views = ego_views(seed)
+            road = gt_static_of(s) == 1
+            rows, cols = np.nonzero(road)
+            x, y = (GT_ROW0 - rows) * GT_RES, (GT_COL0 - cols) * GT_RES
+            for c in range(4):
+                img = views[c][0].astype(int)
+                for mirror in (False, True):
+                    p = np.stack([x, -y if mirror else y, np.zeros_like(x), np.ones_like(x)])
+                    q = np.linalg.inv(s.extrinsics[0, c]) @ p
+                    q = q[:, q[2] > 0.5]
+                    uv = (s.intrinsics[0, c] @ q[:3]) / q[2]
+                    u, v = uv[0].astype(int), uv[1].astype(int)
+                    keep = (u >= 0) & (u < RENDER_SIZE) & (v > RENDER_SIZE // 2 + 2) & (v < RENDER_SIZE)
+                    px = img[v[keep], u[keep]]
+                    asphalt = (np.abs(px[:, 0] - px[:, 2]) < 25) & (px[:, 0] < 120)
+                    if keep.sum() > 20:
+                        rates[mirror].append(asphalt.mean())
+        self.assertGreater(np.mean(rates[False]), 0.8, rates)
+        self.assertLess(np.mean(rates[True]), np.mean(rates[False]) - 0.1, rates)
 
     def test_occlusion(self):
         """In most scenes some vehicles within 50 m are hidden from every ego camera."""
