@@ -28,6 +28,7 @@ TOOLS = os.path.dirname(os.path.abspath(__file__))
 if TOOLS not in sys.path:
     sys.path.insert(0, TOOLS)
 
+from world.opv2v import carla_matrix  # noqa: E402
 from world.png import PngError, read_png  # noqa: E402
 
 CAMERAS = 4
@@ -132,15 +133,9 @@ def read_matrix(entry, key, n, path, where):
 # --- poses: opencood/utils/transformation_utils.py ---------------------------------------------
 
 def x_to_world(pose):
-    """4x4 of a CARLA pose [x, y, z, roll, yaw, pitch] (degrees): the frame -> CARLA's world."""
-    x, y, z, roll, yaw, pitch = (float(v) for v in pose)
-    cy, sy = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-    cr, sr = math.cos(math.radians(roll)), math.sin(math.radians(roll))
-    cp, sp = math.cos(math.radians(pitch)), math.sin(math.radians(pitch))
-    return np.array([[cp * cy, cy * sp * sr - sy * cr, -cy * sp * cr - sy * sr, x],
-                     [sy * cp, sy * sp * sr + cy * cr, -sy * sp * cr + cy * sr, y],
-                     [sp, -cp * sr, cp * cr, z],
-                     [0.0, 0.0, 0.0, 1.0]])
+    """4x4 of a CARLA pose [x, y, z, roll, yaw, pitch] (degrees): the frame -> CARLA's world
+    (`transformation_utils.x_to_world`, the formula of docs/numerics.md section 2)."""
+    return carla_matrix(pose)
 
 
 def x1_to_x2(a, b):

@@ -29,25 +29,26 @@ pub struct Linear {
 
 impl Linear {
     pub fn load(vb: &Vb, out_dim: usize, in_dim: usize, bias: bool) -> Result<Self> {
-        Ok(Linear {
-            name: vb.prefix().to_string(),
-            weight: vb.matrix("weight", out_dim, in_dim)?,
-            bias: if bias {
-                Some(vb.f32("bias", &[out_dim])?)
-            } else {
-                None
-            },
-        })
+        Self::load_shaped(vb, (out_dim, in_dim), &[out_dim, in_dim], bias)
     }
 
     /// A linear layer stored as a 1x1 conv's weight `{vb}.weight` (out, in, 1, 1).
     pub fn load_1x1(vb: &Vb, out_dim: usize, in_dim: usize, bias: bool) -> Result<Self> {
+        Self::load_shaped(vb, (out_dim, in_dim), &[out_dim, in_dim, 1, 1], bias)
+    }
+
+    fn load_shaped(
+        vb: &Vb,
+        (out_dim, in_dim): (usize, usize),
+        stored: &[usize],
+        bias: bool,
+    ) -> Result<Self> {
         Ok(Linear {
             name: vb.prefix().to_string(),
             weight: Matrix {
                 out_dim,
                 in_dim,
-                data: vb.float("weight", &[out_dim, in_dim, 1, 1])?,
+                data: vb.float("weight", stored)?,
             },
             bias: if bias {
                 Some(vb.f32("bias", &[out_dim])?)
@@ -408,7 +409,8 @@ impl Conv2d {
             self.out_channels,
         );
         Conv2dGpu {
-            conv: self.clone_geometry(),
+            name: self.name.clone(),
+            geometry: self.shape(0, (0, 0)),
             weight: ctx.tensor_from(&format!("{}.weight", self.name), &[laid.len()], &laid),
             bias: self
                 .bias
@@ -446,25 +448,13 @@ impl Conv2d {
             enabled: ctx.tensor_from(&format!("{}.enabled", self.name), &[1], &[1.0f32]),
         })
     }
-
-    fn clone_geometry(&self) -> Conv2d {
-        Conv2d {
-            name: self.name.clone(),
-            in_channels: self.in_channels,
-            out_channels: self.out_channels,
-            kernel: self.kernel,
-            stride: self.stride,
-            padding: self.padding,
-            weight: Vec::new(),
-            bias: None,
-        }
-    }
 }
 
-/// A conv on the GPU for the general kernels: its geometry (`conv`, without values) and its
-/// weights in the kernels' layout.
+/// A conv on the GPU for the general kernels: its geometry (channels, kernel, stride, padding;
+/// the batch and map size come with each call) and its weights in the kernels' layout.
 pub struct Conv2dGpu {
-    pub conv: Conv2d,
+    pub name: String,
+    geometry: Conv2dShape,
     pub weight: Tensor,
     pub bias: Option<Tensor>,
 }
@@ -482,8 +472,8 @@ impl Conv2dGpu {
     ) -> Result<Step> {
         conv2d(
             ctx,
-            &self.conv.name,
-            self.conv.shape(images, hw),
+            &self.name,
+            self.shape(images, hw),
             flags,
             x,
             (&self.weight, self.bias.as_ref()),
@@ -491,9 +481,19 @@ impl Conv2dGpu {
         )
     }
 
+    /// The conv over `images` maps of `(h, w)`.
+    pub fn shape(&self, images: usize, (h, w): (usize, usize)) -> Conv2dShape {
+        Conv2dShape {
+            images,
+            in_height: h,
+            in_width: w,
+            ..self.geometry
+        }
+    }
+
     /// The output size for inputs of `hw`.
     pub fn out_size(&self, hw: (usize, usize)) -> (usize, usize) {
-        self.conv.shape(1, hw).out_size()
+        self.shape(1, hw).out_size()
     }
 }
 

@@ -57,16 +57,13 @@ impl AttentionGpu {
     fn new(ctx: &GpuContext, a: &AttentionWeights, shape: AttentionShape) -> Self {
         let c = shape.channels();
         AttentionGpu {
-            name: a.norm.name.trim_end_matches(".norm").to_string(),
+            name: a.name.clone(),
             norm: a.norm.upload(ctx),
             to_q: a.to_qkv.rows(0..c).upload(ctx),
             to_kv: a.to_qkv.rows(c..3 * c).upload(ctx),
             to_out: a.to_out.upload(ctx),
             table: ctx.tensor_from(
-                &format!(
-                    "{}.fn.relative_position_bias_table.weight",
-                    a.norm.name.trim_end_matches(".norm")
-                ),
+                &format!("{}.fn.relative_position_bias_table.weight", a.name),
                 &[shape.table_rows(), shape.heads],
                 &a.bias_table,
             ),

@@ -9,6 +9,8 @@ use crate::ops::attention::{AttentionShape, Partition};
 /// `PreNormResidual(Attention)`: `norm`, then `fn.to_qkv` (no bias), the attention with its
 /// relative position bias, `fn.to_out.0` (no bias).
 pub struct AttentionWeights {
+    /// The module's name (`fusion_net.layers.0.window_attention`).
+    pub name: String,
     pub norm: LayerNorm,
     pub to_qkv: Linear,
     pub to_out: Linear,
@@ -64,6 +66,7 @@ impl AttentionWeights {
             }
         }
         Ok(AttentionWeights {
+            name: vb.prefix().to_string(),
             norm: LayerNorm::load(&vb.pp("norm"), c)?,
             to_qkv: Linear::load(&f.pp("to_qkv"), 3 * c, c, false)?,
             to_out: Linear::load(&f.pp("to_out").pp(0), c, c, false)?,

@@ -20,6 +20,8 @@ use crate::ops::transpose::transpose;
 /// `nn.Sequential(BatchNorm2d(C), ReLU, Conv2d(C, d, 1, bias=False))`: the image features'
 /// key (`feature_proj`) and value (`feature_linear`) projections.
 struct FeatureProjection {
+    /// The module's name (`...feature_proj`, `...feature_linear`).
+    name: String,
     bn: BatchNorm,
     conv: Conv2d,
 }
@@ -27,6 +29,7 @@ struct FeatureProjection {
 impl FeatureProjection {
     fn load(vb: &Vb, c_feat: usize, d: usize) -> Result<Self> {
         Ok(FeatureProjection {
+            name: vb.prefix().to_string(),
             bn: BatchNorm::load(&vb.pp(0), c_feat)?,
             conv: Conv2d::load(&vb.pp(2), (c_feat, d), (1, 1, 0), false)?,
         })
@@ -155,7 +158,7 @@ struct FeatureProjectionGpu {
 impl FeatureProjectionGpu {
     fn new(ctx: &GpuContext, p: &FeatureProjection, maps: (usize, (usize, usize))) -> Self {
         let (s, t) = p.bn.affine_f32();
-        let name = p.conv.name.trim_end_matches(".2");
+        let name = &p.name;
         FeatureProjectionGpu {
             name: name.to_string(),
             scale_shift: (
