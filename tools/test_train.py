@@ -34,13 +34,19 @@ def rig():
     return np.repeat(k[None], 4, 0), e
 
 
-def fake_world(folder, scenes, agents, seed):
+def fake_world(folder, scenes, agents, seed, labels=False):
     os.makedirs(folder)
     rng = np.random.default_rng(seed)
     k, e = rig()
     for i in range(scenes):
         poses = np.array([[0, 0, 1.9, 0, 0, 0], [12, 3, 1.9, 0, 30, 0], [-20, 5, 1.9, 0, 90, 0]])[:agents]
-        np.savez_compressed(os.path.join(folder, f"s{i}.npz"),
+        pixels = {}
+        if labels:
+            depth = rng.uniform(1, 80, (agents, 4, 128, 128)).astype(np.float16)
+            depth[:, :, :40] = np.inf  # sky
+            pixels = {"pixel_labels": rng.integers(0, 6, (agents, 4, 128, 128), dtype=np.uint8),
+                      "pixel_depth": depth}
+        np.savez_compressed(os.path.join(folder, f"s{i}.npz"), **pixels,
                             images=rng.integers(0, 255, (agents, 4, 128, 128, 3), dtype=np.uint8),
                             intrinsics=np.repeat(k[None], agents, 0), extrinsics=np.repeat(e[None], agents, 0),
                             poses=poses, gt_dynamic=rng.integers(0, 2, (agents, 256, 256), dtype=np.uint8),
@@ -53,10 +59,12 @@ class TrainingPipeline(unittest.TestCase):
         cls.tmp = tempfile.TemporaryDirectory()
         d = cls.tmp.name
         cls.data, cls.val, cls.run_dir = os.path.join(d, "train"), os.path.join(d, "val"), os.path.join(d, "run")
-        fake_world(cls.data, 2, 2, 0)
+        fake_world(cls.data, 2, 2, 0, labels=True)
         fake_world(cls.val, 1, 3, 1)
         common = ["--run", cls.run_dir, "--warmup", "1", "--val-every", "1"]
-        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+        cls.stdout = io.StringIO()
+        with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(cls.stdout):
+            train.main(["backbone", "--data", cls.data, "--steps", "1"] + common)
             train.main(["encoder", "--data", cls.data, "--val", cls.val, "--steps", "1"] + common)
             # resumes at step 1 and goes on to 2
             train.main(["encoder", "--data", cls.data, "--steps", "2"] + common)
@@ -82,6 +90,28 @@ class TrainingPipeline(unittest.TestCase):
             if k.startswith(("encoder.", "fax.")):
                 self.assertTrue(torch.equal(v, fusion["model"][k]), k)
 
+    def test_the_encoder_starts_from_the_backbone_stage(self):
+        backbone = torch.load(os.path.join(self.run_dir, "backbone", "backbone.pt"), weights_only=False)
+        self.assertEqual(backbone["step"], 1)
+        with open(os.path.join(self.run_dir, "backbone", "backbone.log.jsonl")) as f:
+            val = [json.loads(line) for line in f if "val" in line]
+        self.assertEqual(len(val[0]["val"]), 6)  # pixel IoU per class of the held-out scene
+        self.assertIn("encoder stage starts from the backbone stage at step 1", self.stdout.getvalue())
+        enc = torch.load(os.path.join(self.run_dir, "encoder", "encoder.pt"), weights_only=False)
+        self.assertEqual(enc["origin"], {"backbone_steps": 1})
+        # a fresh ResNet (the same seed) is not what the encoder stage started from
+        fresh = train.PixelNet(TRAIN_CAMERA).state_dict()["encoder.encoder.conv1.weight"]
+        self.assertFalse(torch.equal(fresh, backbone["model"]["encoder.encoder.conv1.weight"]))
+
+    def test_pixel_loss_ignores_sky_distance(self):
+        out = torch.zeros(1, 7, 2, 2)
+        labels = torch.zeros(1, 2, 2, dtype=torch.uint8)
+        depth = torch.tensor([[[math.inf, math.e], [math.e, math.e]]])
+        loss, parts = train.PixelLoss()(out, labels, depth)
+        self.assertAlmostEqual(parts["log_depth_l1"], 1.0, places=5)
+        self.assertAlmostEqual(parts["pixel_ce"], math.log(6), places=5)
+        self.assertAlmostEqual(float(loss), math.log(6) + 0.5, places=5)
+
     def test_cache_holds_every_agent(self):
         maps = np.load(os.path.join(self.run_dir, "cache", "val", "s0.maps.npy"))
         self.assertEqual(maps.shape, (3, 128, 32, 32))
@@ -93,7 +123,7 @@ class TrainingPipeline(unittest.TestCase):
         meta = header["__metadata__"]
         self.assertEqual(json.loads(meta["config"]), TRAIN_CAMERA)
         training = json.loads(meta["training"])
-        self.assertEqual((training["encoder_steps"], training["fusion_steps"]), (2, 1))
+        self.assertEqual((training["backbone_steps"], training["encoder_steps"], training["fusion_steps"]), (1, 2, 1))
         self.assertEqual(header["encoder.encoder.conv1.weight"]["dtype"], "F16")
         for f in ("net_epoch_bestval.pth", "config.yaml"):
             self.assertTrue(os.path.exists(os.path.join(self.run_dir, "export-cobevmoe", f)))

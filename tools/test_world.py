@@ -379,6 +379,38 @@ class TestCameras(unittest.TestCase):
 
 
 class TestWriters(unittest.TestCase):
+
+    def test_pixel_labels(self):
+        """The backbone pretraining's labels agree with what the ray hit: the same image, sky
+        where no ground or box was hit, vehicles on vehicle boxes, the ground's classes from the
+        town's materials under the pixel, and the ray's distance."""
+        from world.render import PX_GROUND, PX_MARKING, PX_ROAD, PX_SKY, PX_STATIC, PX_VEHICLE
+        from world.town import ROAD, VEHICLE_BODY, WHITE, YELLOW
+        s, views = ego_views(RENDER_SEEDS[1])
+        kind = s.world.boxes.kind
+        for c, (img, ids, dist) in enumerate(views):
+            img2, cls, depth = s.render(0, c, labels=True)
+            np.testing.assert_array_equal(img2, img)
+            np.testing.assert_array_equal(depth, dist)
+            self.assertTrue((cls[ids == -1] == PX_SKY).all())
+            box = ids >= 0
+            np.testing.assert_array_equal(cls[box] == PX_VEHICLE, kind[ids[box]] >= VEHICLE_BODY)
+            self.assertTrue(np.isin(cls[box], [PX_VEHICLE, PX_STATIC]).all())
+            # ground pixels: the material under the ray's hit
+            K = s.intrinsics[0, c]  # the scene is rendered at RENDER_SIZE
+            cam = s.camera_to_world(0, c)
+            vv, uu = np.nonzero(ids == -2)
+            rays = np.linalg.inv(K) @ np.stack([uu + 0.5, vv + 0.5, np.ones_like(uu)])
+            d = cam[:3, :3] @ rays
+            d /= np.linalg.norm(d, axis=0)
+            near = dist[vv, uu] < 15  # finer than the material map's cells: the exact surface
+            hit = cam[:2, 3, None] + dist[vv, uu] * d[:2]
+            mat = s.town.surface(hit.T[near])
+            want = np.where(mat == ROAD, PX_ROAD, np.where((mat == WHITE) | (mat == YELLOW), PX_MARKING, PX_GROUND))
+            agree = (cls[vv[near], uu[near]] == want).mean()
+            self.assertGreater(agree, 0.97, c)
+            self.assertTrue(np.isin(cls[ids == -2], [PX_ROAD, PX_MARKING, PX_GROUND]).all())
+        self.assertGreater((cls == PX_ROAD).mean(), 0.05)
     @unittest.skipIf(torch is None, "torch is not installed")
     def test_scene_file(self):
         from safetensors import safe_open

@@ -3,9 +3,14 @@
 Staged as the CoBEVT authors train it: the camera encoder on single vehicles first (ResNet34 +
 FAX + decoder + heads, each vehicle against its own ground truth), then the fusion on the frozen
 encoder's cached maps of every agent (SwapFusion + CoMoE + FusionModule + decoder + heads),
-optionally end to end after that. Every stage resumes from its checkpoint in the run folder
-(`--run`, git-ignored), saved every few minutes and on Ctrl-C / SIGTERM.
+optionally end to end after that. The official encoder starts from ImageNet weights, which
+cannot be had here; stage 0 stands in for them: the ResNet34 learns each pixel's class and
+distance from the world's rendered labels (`--labels` scenes). Without it the BEV attention
+and the backbone wait on each other: 3000 encoder steps from scratch stayed at the prior (road
+IoU 0.3, vehicle 0.1). Every stage resumes from its checkpoint in the run folder (`--run`,
+git-ignored), saved every few minutes and on Ctrl-C / SIGTERM.
 
+  python tools/train.py backbone --data P --run R [--steps N]    stage 0, per-pixel labels
   python tools/train.py encoder --data D --run R [--steps N]     stage 1, single vehicles
   python tools/train.py cache   --data D --run R                 the frozen encoder's maps
   python tools/train.py fusion  --data D --run R [--cobevt]      stage 2, on the cached maps
@@ -35,16 +40,18 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 import yaml
+from torch import nn
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import convert  # noqa: E402
 from reference import geometry  # noqa: E402
 from reference.comoe import comoe_fusion  # noqa: E402
 from reference.config import TRAIN_CAMERA, TRAIN_CAMERA_COBEVT  # noqa: E402
-from reference.encoder import encode_scene  # noqa: E402
+from reference.encoder import ResnetEncoder, encode_scene, prepare_images  # noqa: E402
 from reference.model import CoBEVMoE, iou_per_class  # noqa: E402
+from world.render import PIXEL_CLASSES  # noqa: E402
 
-STAGES = ("encoder", "fusion")
+STAGES = ("backbone", "encoder", "fusion")
 CHECKPOINT_SECONDS = 300
 
 
@@ -139,6 +146,37 @@ def fused_forward(model, maps, poses):
     (the reference forward, training mode)."""
     out = model(features=maps, poses=poses)
     return {"dynamic": out["dynamic_logits"], "static": out["static_logits"]}, out.get("deml")
+
+
+class PixelNet(nn.Module):
+    """Stage 0: the camera encoder's ResNet34 (`encoder.*`, the keys the encoder stage takes)
+    with a 1x1 convolution per picked level to the pixel classes and a log-distance, upsampled
+    to the image and summed."""
+
+    def __init__(self, cfg):
+        super().__init__()
+        self.encoder = ResnetEncoder(cfg["encoder"])
+        self.heads = nn.ModuleList(nn.Conv2d(c, len(PIXEL_CLASSES) + 1, 1) for c, _, _ in self.encoder.output_shapes)
+
+    def forward(self, x):
+        size = x.shape[-2:]
+        return sum(F.interpolate(h(f), size=size, mode="bilinear", align_corners=False)
+                   for h, f in zip(self.heads, self.encoder(x)))
+
+
+class PixelLoss:
+    """Class-weighted cross entropy over the pixel classes (rare markings and vehicles count
+    more) plus L1 on log-distance where a ray hits something."""
+    WEIGHTS = (1.0, 1.0, 4.0, 1.0, 4.0, 1.0)
+
+    def __init__(self):
+        self.weights = torch.tensor(self.WEIGHTS)
+
+    def __call__(self, out, labels, depth):
+        ce = F.cross_entropy(out[:, :-1], labels.long(), weight=self.weights)
+        hit = torch.isfinite(depth)
+        l1 = (out[:, -1][hit] - torch.log(depth[hit].clamp(min=0.5))).abs().mean()
+        return ce + 0.5 * l1, {"pixel_ce": float(ce.detach()), "log_depth_l1": float(l1.detach())}
 
 
 class Loss:
@@ -243,6 +281,8 @@ def schedule(step, total, warmup):
 
 
 def params_of(model, stage):
+    if stage == "backbone":
+        return list(model.parameters())
     if stage == "encoder":
         mods = [model.encoder, model.fax, model.decoder, model.seg_head]
     else:
@@ -261,9 +301,20 @@ def build_model(args, stage):
     one; else, for the fusion stage, the encoder stage's weights (encoder, FAX, decoder, heads)."""
     cfg = config_for(args.cobevt)
     torch.manual_seed(args.seed)
-    model = CoBEVMoE(cfg).float()
-    # one encoder stage serves both models; each model has its own fusion stage
-    ckpt = Checkpoint(args.run, "encoder" if stage == "encoder" else model_name(args.cobevt), stage)
+    model = PixelNet(TRAIN_CAMERA).float() if stage == "backbone" else CoBEVMoE(cfg).float()
+    # one backbone and one encoder stage serve both models; each model has its own fusion stage
+    ckpt = Checkpoint(args.run, stage if stage in ("backbone", "encoder") else model_name(args.cobevt), stage)
+    origin = {}  # what the stage started from, kept in its checkpoints
+    if stage == "encoder" and not ckpt.exists():
+        pre = Checkpoint(args.run, "backbone", "backbone")
+        if pre.exists():
+            state = pre.load()
+            keep = {k: v for k, v in state["model"].items() if k.startswith("encoder.")}
+            model.load_state_dict(keep, strict=False)
+            origin = {"backbone_steps": state["step"]}
+            print(f"encoder stage starts from the backbone stage at step {state['step']} ({len(keep)} tensors)")
+        else:
+            print(f"no {pre.path}: the ResNet34 starts from scratch")
     if stage == "fusion" and not ckpt.exists():
         enc = Checkpoint(args.run, "encoder", "encoder")
         if not enc.exists():
@@ -282,18 +333,19 @@ def build_model(args, stage):
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         step = state["step"]
+        origin = state.get("origin", {})
         print(f"resumed {ckpt.path} at step {step}")
-    return model, opt, step, ckpt
+    return model, opt, step, ckpt, origin
 
 
 def model_name(cobevt):
     return "cobevt" if cobevt else "cobevmoe"
 
 
-def train_loop(args, stage, sample, forward, validate):
-    """The shared loop: sample(step) -> inputs, forward(model, inputs) -> (logits, deml, gt)."""
-    model, opt, step, ckpt = build_model(args, stage)
-    loss_fn = Loss(args)
+def train_loop(args, stage, sample, loss_of, validate, val_names=("vehicle", "road", "lane")):
+    """The shared loop: sample(step) -> inputs, loss_of(model, inputs) -> (loss, parts);
+    validate(model) -> scores named val_names, every --val-every steps (None: never)."""
+    model, opt, step, ckpt, origin = build_model(args, stage)
     use_bf16 = bf16_units() and not args.no_bf16
     print(f"{stage} stage: {args.steps} steps, lr {args.lr}, bf16 autocast {'on' if use_bf16 else 'off'} "
           f"({'the CPU has bf16 units' if bf16_units() else 'no bf16 units on this CPU'}), "
@@ -309,7 +361,7 @@ def train_loop(args, stage, sample, forward, validate):
     def save():
         ckpt.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
                    "config": config_for(args.cobevt) if stage == "fusion" else TRAIN_CAMERA,
-                   "args": vars(args), "stage": stage})
+                   "args": vars(args), "stage": stage, "origin": origin})
 
     while step < args.steps and not stop.asked:
         for g in opt.param_groups:
@@ -317,8 +369,7 @@ def train_loop(args, stage, sample, forward, validate):
         inputs = sample(step)
         t0 = time.time()
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-            logits, deml, gt_dynamic, gt_static = forward(model, inputs)
-        loss, parts = loss_fn(logits, gt_dynamic, gt_static, deml)
+            loss, parts = loss_of(model, inputs)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
@@ -328,14 +379,15 @@ def train_loop(args, stage, sample, forward, validate):
         if step % 50 == 0:
             ckpt.append_log({"step": step, "loss": float(loss), **parts, "seconds": time.time() - t0,
                              "lr": opt.param_groups[0]["lr"]})
-        if args.val and step % args.val_every == 0:
+        if validate is not None and step % args.val_every == 0:
             scores = validate(model)
             model.train()
             if stage == "fusion":
                 model.encoder.eval()
                 model.fax.eval()
             ckpt.append_log({"step": step, "val": scores})
-            sys.stderr.write(f"\nval at {step}: vehicle {scores[0]:.3f} road {scores[1]:.3f} lane {scores[2]:.3f}\n")
+            named = ", ".join(f"{n} {v:.3f}" for n, v in zip(val_names, scores))
+            sys.stderr.write(f"\nval at {step}: {named}\n")
         if time.time() - last_save > CHECKPOINT_SECONDS:
             save()
             last_save = time.time()
@@ -355,11 +407,13 @@ def run_encoder(args):
         i, a = pairs[rng.integers(len(pairs))]
         return world.scene(i), a
 
-    def forward(model, inputs):
+    loss_fn = Loss(args)
+
+    def loss_of(model, inputs):
         scene, a = inputs
         images, k, e = camera_input(scene, [a])
         logits = single_vehicle(model, images[0], k[0], e[0])
-        return logits, None, torch.from_numpy(scene["gt_dynamic"][a]), torch.from_numpy(scene["gt_static"][a])
+        return loss_fn(logits, torch.from_numpy(scene["gt_dynamic"][a]), torch.from_numpy(scene["gt_static"][a]))
 
     def frame(model, i):
         scene = val.scene(i)
@@ -370,7 +424,56 @@ def run_encoder(args):
     def validate(model):
         return mean_iou(model, len(val), frame)
 
-    train_loop(args, "encoder", sample, forward, validate)
+    train_loop(args, "encoder", sample, loss_of, validate if val else None)
+
+
+def pixel_held_out(scenes):
+    """How many of the folder's last scenes are scored but never trained on."""
+    return max(1, min(8, scenes // 10))
+
+
+def run_backbone(args):
+    """Stage 0: two random agents' four cameras a step (8 images, for BatchNorm), against the
+    rendered per-pixel classes and distances; the held-out scenes' pixel IoU per class."""
+    world = World(args.data)
+    if len(world) < 2:
+        raise SystemExit(f"{args.data}: the backbone stage needs at least 2 scenes (one is held out)")
+    held_out = pixel_held_out(len(world))
+    with np.load(world.files[0]) as z:
+        if "pixel_labels" not in z.files:
+            raise SystemExit(f"{world.files[0]}: no pixel_labels (write the scenes with python -m tools.world --labels)")
+    train = [p for p in world.agents() if p[0] < len(world) - held_out]
+    size = (TRAIN_CAMERA["encoder"]["image_height"], TRAIN_CAMERA["encoder"]["image_width"])
+    loss_fn = PixelLoss()
+
+    def pixels(i, agents):
+        scene = world.scene(i)
+        x = prepare_images(torch.from_numpy(scene["images"][agents]), *size, torch.float32).flatten(0, 1)
+        return (x, torch.from_numpy(scene["pixel_labels"][agents]).flatten(0, 1),
+                torch.from_numpy(scene["pixel_depth"][agents].astype(np.float32)).flatten(0, 1))
+
+    def sample(step):
+        rng = np.random.default_rng([args.seed, step])
+        parts = [pixels(*(lambda p: (p[0], [p[1]]))(train[rng.integers(len(train))])) for _ in range(2)]
+        return [torch.cat(t) for t in zip(*parts)]
+
+    def loss_of(model, inputs):
+        x, labels, depth = inputs
+        return loss_fn(model(x), labels, depth)
+
+    def validate(model):
+        model.eval()
+        inter, union = np.zeros(len(PIXEL_CLASSES)), np.zeros(len(PIXEL_CLASSES))
+        with torch.no_grad():
+            for i in range(len(world) - held_out, len(world)):
+                x, labels, _ = pixels(i, slice(None))
+                pred = model(x)[:, :-1].argmax(1)
+                for c in range(len(PIXEL_CLASSES)):
+                    inter[c] += int(((pred == c) & (labels == c)).sum())
+                    union[c] += int(((pred == c) | (labels == c)).sum())
+        return [float(v) for v in inter / np.maximum(union, 1)]
+
+    train_loop(args, "backbone", sample, loss_of, validate, PIXEL_CLASSES)
 
 
 def cache_path(args, data):
@@ -442,10 +545,12 @@ def run_fusion(args):
         chosen = sorted(rng.choice(others, size=k, replace=False).tolist()) if k else []
         return fusion_inputs(scene, maps_of(cache, world.files[i]), ego, chosen)
 
-    def forward(model, inputs):
+    loss_fn = Loss(args)
+
+    def loss_of(model, inputs):
         maps, poses, gd, gs = inputs
         logits, deml = fused_forward(model, maps, poses)
-        return logits, deml, gd, gs
+        return loss_fn(logits, gd, gs, deml)
 
     def frame(model, i):
         scene = val.scene(i)
@@ -456,7 +561,7 @@ def run_fusion(args):
     def validate(model):
         return mean_iou(model, len(val), frame)
 
-    train_loop(args, "fusion", sample, forward, validate)
+    train_loop(args, "fusion", sample, loss_of, validate if val else None)
 
 
 def run_export(args):
@@ -476,6 +581,7 @@ def run_export(args):
     enc = Checkpoint(args.run, "encoder", "encoder").load()
     training = {"data": "the synthetic world of tools/world (training seeds), "
                         f"{cfg['encoder']['image_height']} x {cfg['encoder']['image_width']} images",
+                "backbone_steps": enc.get("origin", {}).get("backbone_steps", 0),
                 "encoder_steps": enc["step"], "fusion_steps": state["step"],
                 "recipe": "tools/README.md, Training", "model": name}
     extra = ["--training", json.dumps(training, sort_keys=True)]
@@ -486,7 +592,7 @@ def run_export(args):
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("stage", choices=("encoder", "cache", "fusion", "export"))
+    p.add_argument("stage", choices=("backbone", "encoder", "cache", "fusion", "export"))
     p.add_argument("--data", help="folder of training scenes (.npz)")
     p.add_argument("--val", help="folder of held-out scenes (.npz) for the IoU during training")
     p.add_argument("--val-scenes", type=int, default=16)
@@ -510,11 +616,11 @@ def main(argv=None):
     p.add_argument("--no-bf16", action="store_true", help="never autocast to bf16")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    if args.stage in ("encoder", "cache", "fusion") and not args.data:
+    if args.stage in ("backbone", "encoder", "cache", "fusion") and not args.data:
         p.error(f"{args.stage} needs --data")
     if args.stage == "export" and not args.out:
         p.error("export needs --out")
-    {"encoder": run_encoder, "cache": run_cache, "fusion": run_fusion, "export": run_export}[args.stage](args)
+    {"backbone": run_backbone, "encoder": run_encoder, "cache": run_cache, "fusion": run_fusion, "export": run_export}[args.stage](args)
 
 
 if __name__ == "__main__":

@@ -65,7 +65,11 @@ def main(argv=None):
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--agents", type=int, default=None, help="connected vehicles per scene (default: 2-5)")
     ap.add_argument("--skip-existing", action="store_true", help="keep files already written")
+    ap.add_argument("--labels", action="store_true", help="npz only: also each pixel's class and distance "
+                                                          "(pixel_labels, pixel_depth) for the backbone pretraining")
     args = ap.parse_args(argv)
+    if args.labels and args.format != "npz":
+        ap.error("--labels needs --format npz")
     if args.count < 0 or args.size < 8 or args.jobs < 1:
         ap.error("need --count >= 0, --size >= 8, --jobs >= 1")
     os.makedirs(args.out, exist_ok=True)
@@ -74,7 +78,7 @@ def main(argv=None):
     for i in range(args.first, args.first + args.count):
         seed = seed_for(args.kind, i)
         path = os.path.join(args.out, f"{args.kind}_{i:07d}{ext}")
-        tasks.append((seed, args.size, args.agents, args.format, path, args.skip_existing))
+        tasks.append((seed, args.size, args.agents, args.format, path, args.skip_existing, args.labels))
     print(f"{args.kind}: {len(tasks)} scenes, seeds {tasks[0][0] if tasks else '-'}..."
           f"{tasks[-1][0] if tasks else '-'} (eval seeds start at {EVAL_SEED_BASE}), {args.size}px, "
           f"{args.format} -> {args.out}", flush=True)

@@ -12,10 +12,15 @@ import math
 
 import numpy as np
 
-from .town import BUILDING, CANOPY, DIRT, GRASS, MAP_CELL, ROAD, SIDEWALK, WHITE, YELLOW
+from .town import BUILDING, CANOPY, DIRT, GRASS, MAP_CELL, ROAD, SIDEWALK, VEHICLE_BODY, WHITE, YELLOW
 
 NEAR = 0.05
 SKY, GROUND = -1, -2  # ids of pixels that hit no box
+
+# Per-pixel classes (render(..., labels=True)): what the backbone pretraining of tools/train.py
+# learns to see, our stand-in for the ImageNet weights the official encoder starts from.
+PIXEL_CLASSES = ("sky", "road", "marking", "other ground", "vehicle", "static object")
+PX_SKY, PX_ROAD, PX_MARKING, PX_GROUND, PX_VEHICLE, PX_STATIC = range(6)
 
 _EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0], [4, 5], [5, 6], [6, 7], [7, 4],
                    [0, 4], [1, 5], [2, 6], [3, 7]])
@@ -84,13 +89,20 @@ class World:
         self.radius = np.linalg.norm(b.half, axis=1)
         town.material_map()
 
-    def ground_colour(self, pts, exact=None):
-        """[n, 3] colours of ground points [n, 2] (before lighting): materials from the material
-        map, or, where `exact` (pixels finer than the map's cells), from the town's surface."""
-        seed = self.light["noise_seed"]
+    def ground_material(self, pts, exact=None):
+        """[n] materials of ground points [n, 2]: from the material map, or, where `exact`
+        (pixels finer than the map's cells), from the town's surface."""
         mat = self.town.material_at(pts)
         if exact is not None and exact.any():
             mat[exact] = self.town.surface(pts[exact])
+        return mat
+
+    def ground_colour(self, pts, exact=None, mat=None):
+        """[n, 3] colours of ground points [n, 2] (before lighting), of materials `mat` (else
+        ground_material's)."""
+        seed = self.light["noise_seed"]
+        if mat is None:
+            mat = self.ground_material(pts, exact)
         col = self.town.palette[mat].copy()
         n1 = value_noise(pts, 3.0, seed)
         n2 = value_noise(pts, 0.6, seed + 1)
@@ -105,12 +117,13 @@ class World:
         shade = np.where(mat == SIDEWALK, shade * (1 - 0.05 * (value_noise(pts, 1.5, seed + 3) > 0.6)), shade)
         return col * shade[:, None]
 
-    def render(self, K, cam_to_world, size, rng=None, exclude_owner=None, return_ids=False):
+    def render(self, K, cam_to_world, size, rng=None, exclude_owner=None, return_ids=False, labels=False):
         """A u8 RGB image [size, size, 3] of the camera with intrinsics K (pixels of `size`) and
         pose cam_to_world (4x4; camera axes x right, y down, z forward). Pixel (u, v) is the ray
         through its centre (u + 0.5, v + 0.5). exclude_owner: a vehicle index whose boxes are
         not drawn (the camera's own vehicle). return_ids: also the per-pixel box index (SKY,
-        GROUND for none) and the distance along the ray."""
+        GROUND for none) and the distance along the ray. labels: also the per-pixel class
+        [size, size] u8 (PIXEL_CLASSES) and the distance along the ray (inf for sky)."""
         S = int(size)
         light = self.light
         R = cam_to_world[:3, :3]
@@ -222,11 +235,16 @@ class World:
         col = np.zeros((npix, 3))
         sun = light["sun"]
         amb, strength = light["ambient"], light["sun_strength"]
+        cls = np.full(npix, PX_SKY, dtype=np.uint8)
         g = ids == GROUND
         if g.any():
             gp = C[:2] + tbuf[g, None] * dirs[g, :2]
             exact = tbuf[g] / K[0, 0] < 1.5 * MAP_CELL
-            col[g] = self.ground_colour(gp, exact) * (amb + strength * max(sun[2], 0.0) * 1.25)
+            mat = self.ground_material(gp, exact)
+            col[g] = self.ground_colour(gp, mat=mat) * (amb + strength * max(sun[2], 0.0) * 1.25)
+            cls[g] = np.where(mat == ROAD, PX_ROAD, np.where((mat == WHITE) | (mat == YELLOW), PX_MARKING, PX_GROUND))
+        hit_box = ids >= 0
+        cls[hit_box] = np.where(b.kind[ids[hit_box]] >= VEHICLE_BODY, PX_VEHICLE, PX_STATIC)
         bx = ids >= 0
         if hit_data is not None and bx.any():
             p, bi, axis, sign, local = hit_data
@@ -280,6 +298,9 @@ class World:
             col *= rng.uniform(0.95, 1.05)
             col += rng.normal(0.0, 0.012, col.shape)
         img = np.clip(np.round(col * 255.0), 0, 255).astype(np.uint8).reshape(S, S, 3)
+        out = (img,)
         if return_ids:
-            return img, ids.reshape(S, S), dist.reshape(S, S)
-        return img
+            out += (ids.reshape(S, S), dist.reshape(S, S))
+        if labels:
+            out += (cls.reshape(S, S), dist.reshape(S, S))
+        return out if len(out) > 1 else img

@@ -41,6 +41,7 @@ CAMERA_NAMES = ("front", "left", "right", "back")
 FOV = 110.0
 CAMERA_HEIGHT = 1.7
 KEYS = ("images", "intrinsics", "extrinsics", "poses", "gt_dynamic", "gt_static")
+PIXEL_KEYS = ("pixel_labels", "pixel_depth")  # written with --labels
 
 # camera axes (x right, y down, z forward) in the vehicle frame of a front camera, as columns
 _FRONT = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -203,26 +204,41 @@ class Scene:
     def camera_to_world(self, a, c):
         return vehicle_to_world(self.vehicles[a]) @ self.extrinsics[a, c]
 
-    def render(self, a, c, return_ids=False, size=None):
-        """Agent a's camera c (its own vehicle not drawn)."""
+    def render(self, a, c, return_ids=False, size=None, labels=False):
+        """Agent a's camera c (its own vehicle not drawn); see World.render for return_ids and
+        labels."""
         size = self.size if size is None else int(size)
         k = self.intrinsics[a, c] if size == self.size else scale_intrinsics(self.intrinsics[a, c] / np.array(
             [[self.size], [self.size], [1.0]]), size)
         rng = rng_for(self.seed, 100 + 4 * a + c)
         return self.world.render(k, self.camera_to_world(a, c), size, rng=rng, exclude_owner=self.agents[a],
-                                 return_ids=return_ids)
+                                 return_ids=return_ids, labels=labels)
 
     def images(self):
         return np.stack([np.stack([self.render(a, c) for c in range(4)]) for a in range(len(self.agents))])
+
+    def images_and_labels(self):
+        """images [N, 4, S, S, 3] u8, per-pixel classes [N, 4, S, S] u8 (render.PIXEL_CLASSES)
+        and distances along the rays [N, 4, S, S] f16 (inf for sky), from one render each."""
+        out = [[self.render(a, c, labels=True) for c in range(4)] for a in range(len(self.agents))]
+        return tuple(np.stack([np.stack([o[k] for o in row]) for row in out]) for k in range(3))
 
     def gt(self):
         dyn = np.stack([gt_dynamic(self.town, v) for v in self.vehicles])
         sta = np.stack([gt_static(self.town, v) for v in self.vehicles])
         return dyn, sta
 
-    def arrays(self):
+    def arrays(self, labels=False):
+        """The scene's arrays (make_scene); labels: also `pixel_labels` and `pixel_depth`
+        (images_and_labels), for the backbone pretraining."""
         dyn, sta = self.gt()
-        return {"images": self.images(), "intrinsics": self.intrinsics.copy(), "extrinsics": self.extrinsics.copy(),
+        extra = {}
+        if labels:
+            images, cls, depth = self.images_and_labels()
+            extra = {"pixel_labels": cls, "pixel_depth": depth.astype(np.float16)}
+        else:
+            images = self.images()
+        return {"images": images, **extra, "intrinsics": self.intrinsics.copy(), "extrinsics": self.extrinsics.copy(),
                 "poses": self.poses.copy(), "gt_dynamic": dyn, "gt_static": sta,
                 "seed": np.array(self.seed, dtype=np.int64)}
 
@@ -240,7 +256,7 @@ def write_npz(path, scene):
     (fixed zip timestamps, keys in a fixed order)."""
     tmp = f"{path}.tmp{os.getpid()}"
     with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=6) as zf:
-        for key in (*KEYS, "seed"):
+        for key in (*KEYS, *(k for k in PIXEL_KEYS if k in scene), "seed"):
             buf = io.BytesIO()
             arr = np.asarray(scene[key])
             np.lib.format.write_array(buf, arr if arr.flags.c_contiguous else arr.copy(), allow_pickle=False)
@@ -272,12 +288,12 @@ def write_scene_file(path, scene):
 
 def generate(task):
     """One scene to one file: task (seed, image_size, agents, format "npz" or "scene", path,
-    skip_existing). Returns a line for the progress log."""
-    seed, size, agents, fmt, path, skip = task
+    skip_existing, labels). Returns a line for the progress log."""
+    seed, size, agents, fmt, path, skip, labels = task
     if skip and os.path.exists(path):
         return f"seed {seed}: {path} exists, kept"
     scene = Scene(seed, size, agents)
-    arrays = scene.arrays()
+    arrays = scene.arrays(labels=labels)
     if fmt == "npz":
         write_npz(path, arrays)
     else:
