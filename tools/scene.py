@@ -33,16 +33,27 @@ def write_safetensors(path, tensors, metadata=None):
 
 
 def save_scene(path, features=None, poses=None, transforms=None, gt_dynamic=None, gt_static=None,
-               dtype=torch.float32, images=None, intrinsics=None, extrinsics=None):
+               dtype=torch.float32, images=None, intrinsics=None, extrinsics=None, points=None,
+               point_offsets=None, gt_boxes=None):
     """`dtype` is the features' storage type, f32 or f16 (docs/numerics.md section 9). Camera
     input instead of features: images [N, M, H, W, 3] u8 RGB, intrinsics [N, M, 3, 3] and
-    extrinsics [N, M, 4, 4] (camera to vehicle), both stored f64."""
+    extrinsics [N, M, 4, 4] (camera to vehicle), both stored f64. LiDAR input (section 10):
+    points [P, 4] f32 (x, y, z, intensity; each agent in its own lidar frame, agents one after
+    another), point_offsets [N + 1] i64, and optionally gt_boxes [K, 7] f32 (x, y, z, h, w, l,
+    yaw in the ego frame)."""
     if dtype not in (torch.float32, torch.float16):
         raise ValueError(f"scene features are f32 or f16, not {dtype}")
-    if (features is None) == (images is None):
-        raise ValueError("a scene holds features or camera images, one of them")
+    if sum(x is not None for x in (features, images, points)) != 1:
+        raise ValueError("a scene holds features, camera images or points, one of them")
+    if (points is None) != (point_offsets is None):
+        raise ValueError("points and point_offsets go together")
     if features is not None:
         tensors = {"features": features.to(dtype)}
+    elif points is not None:
+        tensors = {"points": torch.as_tensor(points).to(torch.float32),
+                   "point_offsets": torch.as_tensor(point_offsets).to(torch.int64)}
+        if gt_boxes is not None:
+            tensors["gt_boxes"] = torch.as_tensor(gt_boxes).to(torch.float32)
     else:
         tensors = {"images": images.to(torch.uint8), "intrinsics": intrinsics.to(torch.float64),
                    "extrinsics": extrinsics.to(torch.float64)}

@@ -129,3 +129,68 @@ TRAIN_CAMERA = {
     "fax": fax(128, 4, 32, [[16, 16], [16, 16], [32, 32]], [[2, 2], [2, 2], [4, 4]], 128, 128, 256, 256, 32, 32),
 }
 TRAIN_CAMERA_COBEVT = {k: v for k, v in TRAIN_CAMERA.items() if k not in ("comoe", "fusion_module")}
+
+
+# The LiDAR track (docs/numerics.md section 10): HEAL's CoBEVT LiDAR model for DAIR-V2X
+# (`lidar_cobevt.yaml`) with CoMoE and the FusionModule after the fusion. `lidar` holds HEAL's
+# preprocess and `m1` arguments (ego_points_box: the sensor's own vehicle, whose points HEAL's
+# loader removes for every agent); `fax_fusion` its `cobevt` arguments; `detection` its heads,
+# anchors, direction bins and post-processing.
+def lidar(lidar_range, voxel_size, max_points, max_voxel, pfn_filters, layer_nums, layer_strides, num_filters,
+          upsample_strides, num_upsample_filter, shrink_dim):
+    return {"lidar_range": [float(v) for v in lidar_range], "voxel_size": [float(v) for v in voxel_size],
+            "max_points_per_voxel": max_points, "max_voxel": max_voxel,
+            "ego_points_box": [-1.95, -1.1, 2.95, 1.1],
+            "pillar_vfe": {"use_norm": True, "with_distance": False, "use_absolute_xyz": True,
+                           "num_filters": [pfn_filters]},
+            "point_pillar_scatter": {"num_features": pfn_filters},
+            "backbone": {"layer_nums": list(layer_nums), "layer_strides": list(layer_strides),
+                         "num_filters": list(num_filters), "upsample_strides": list(upsample_strides),
+                         "num_upsample_filter": list(num_upsample_filter)},
+            "shrink_header": {"kernal_size": [3], "stride": [2], "padding": [1], "dim": [shrink_dim],
+                              "input_dim": sum(num_upsample_filter)}}
+
+
+def detection(in_head, lidar_range, anchor_number=2, score_threshold=0.2, nms_thresh=0.15):
+    return {"in_head": in_head, "anchor_number": anchor_number,
+            "anchor_args": {"l": 3.9, "w": 1.6, "h": 1.56, "r": [0, 90], "feature_stride": 4},
+            "dir_args": {"dir_offset": 0.7853, "num_bins": 2, "anchor_yaw": [0, 90]},
+            "score_threshold": score_threshold, "nms_thresh": nms_thresh, "order": "hwl",
+            "gt_range": [float(v) for v in lidar_range]}
+
+
+DAIR_RANGE = [-102.4, -51.2, -3.5, 102.4, 51.2, 1.5]
+
+# The published sizes (lidar_cobevt.yaml); the authors released no LiDAR CoMoE config: ours
+# pools [256, 64, 128] dynamically 8/8 to [32, 8, 16] = 4096 values per slot, and its latent of
+# 32 keeps the kernel generator (latent x C^2 x 9) the camera model's size.
+LIDAR_DAIR = {
+    "max_cav": 2,
+    "bev_shape": [64, 128],
+    "com_range": 100.0,
+    "lidar": lidar(DAIR_RANGE, [0.4, 0.4, 5], 32, 70000, 64, [3, 5, 8], [2, 2, 2], [64, 128, 256], [1, 2, 4],
+                   [128, 128, 128], 256),
+    "fax_fusion": {"input_dim": 256, "mlp_dim": 256, "agent_size": 2, "window_size": 4,
+                   "dim_head": 32, "depth": 3, "mask": True, "drop_out": 0.1},
+    "detection": detection(256, DAIR_RANGE),
+    "comoe": comoe(256, 4096, 256, 32, "dynamic", 8, 8, "reflect", True, 1.0),
+    "fusion_module": fusion_module(256, 256, 4),
+}
+LIDAR_DAIR_COBEVT = {k: v for k, v in LIDAR_DAIR.items() if k not in ("comoe", "fusion_module")}
+
+# A small LiDAR model for the tests: 25.6 x 12.8 m at 0.4 m (64 x 32 pillars, at most 8 points
+# and 300 pillars so that both caps bite), one conv a level, [16, 8, 16] maps; dynamic pool
+# 4/4 -> [4, 2, 4] = 32 values per slot.
+TINY_RANGE = [-12.8, -6.4, -3.5, 12.8, 6.4, 1.5]
+TINY_LIDAR = {
+    "max_cav": 2,
+    "bev_shape": [8, 16],
+    "com_range": 100.0,
+    "lidar": lidar(TINY_RANGE, [0.4, 0.4, 5], 8, 300, 16, [1, 1, 1], [2, 2, 2], [8, 16, 32], [1, 2, 4],
+                   [8, 8, 8], 16),
+    "fax_fusion": {"input_dim": 16, "mlp_dim": 32, "agent_size": 2, "window_size": 4,
+                   "dim_head": 8, "depth": 1, "mask": True, "drop_out": 0.0},
+    "detection": detection(16, TINY_RANGE),
+    "comoe": comoe(16, 32, 32, 8, "dynamic", 4, 4, "reflect", True, 0.75),
+    "fusion_module": fusion_module(16, 16, 4),
+}

@@ -4,23 +4,30 @@ import json
 import torch
 from scene import write_safetensors
 
+from .lidar import LidarCoBEVMoE
 from .model import CoBEVMoE
 
 
+def model_for(cfg):
+    """The LiDAR model for a config with a `lidar` section, else the camera / BEV one."""
+    return (LidarCoBEVMoE if "lidar" in cfg else CoBEVMoE)(cfg)
+
+
 def seeded_model(cfg, seed):
-    """A CoBEVMoE with seeded weights where nothing is an identity by accident: biases, norm
-    affines and BatchNorm statistics (the decoder's and FusionModule's) all non-trivial; convs
-    (FusionModule's 1x1 convs included) He-uniform, so the input reaches the logits."""
+    """A model with seeded weights where nothing is an identity by accident: biases, norm
+    affines and BatchNorm statistics (the decoder's, FusionModule's, the LiDAR encoder's and
+    backbone's) all non-trivial; convs (FusionModule's 1x1 convs included) He-uniform, so the
+    input reaches the logits."""
     torch.manual_seed(seed)
-    model = CoBEVMoE(cfg)
+    model = model_for(cfg)
     g = torch.Generator().manual_seed(seed + 1)
     u = lambda t, lo, hi: t.copy_(torch.rand(t.shape, generator=g, dtype=t.dtype) * (hi - lo) + lo)
     with torch.no_grad():
         for name, mod in model.named_modules():
-            if isinstance(mod, (torch.nn.LayerNorm, torch.nn.BatchNorm2d)):
+            if isinstance(mod, (torch.nn.LayerNorm, torch.nn.BatchNorm2d, torch.nn.BatchNorm1d)):
                 u(mod.weight, 0.7, 1.3)
                 u(mod.bias, -0.2, 0.2)
-            if isinstance(mod, torch.nn.BatchNorm2d):
+            if isinstance(mod, (torch.nn.BatchNorm2d, torch.nn.BatchNorm1d)):
                 u(mod.running_mean, -0.2, 0.2)
                 u(mod.running_var, 0.6, 1.4)
             if isinstance(mod, (torch.nn.Linear, torch.nn.Conv2d, torch.nn.ConvTranspose2d)) and mod.bias is not None:

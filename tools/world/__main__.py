@@ -7,7 +7,9 @@
 
 Training scene i uses seed TRAIN_SEEDS[i] (= i), evaluation scene i seed EVAL_SEED_BASE + i.
 Files: DIR/<kind>_<i:07d>.npz (every agent's arrays and ground truth, for the training cache) or
-DIR/<kind>_<i:07d>.scene.bin (the project's scene format: the ego's ground truth only). The
+DIR/<kind>_<i:07d>.scene.bin (the project's scene format: the ego's ground truth only), or
+DIR/<kind>_<i:07d>.lidar.scene.bin (--format lidar: a vehicle and a roadside unit, points and
+truth boxes, world/lidar.py). The
 same seed gives the same bytes, whatever --jobs. `opv2v` writes one seed's scene as an OPV2V
 scenario folder instead (world/opv2v.py), the input of tools/opv2v_to_scene.py.
 """
@@ -61,7 +63,9 @@ def main(argv=None):
     ap.add_argument("--count", type=int, default=1)
     ap.add_argument("--size", type=int, default=128, help="image side in pixels")
     ap.add_argument("--out", required=True, help="output directory")
-    ap.add_argument("--format", choices=("npz", "scene"), default="npz")
+    ap.add_argument("--format", choices=("npz", "scene", "lidar"), default="npz",
+                    help="npz (training), scene (camera scene.bin) or lidar (a vehicle and a roadside unit's "
+                         "points with truth boxes, world/lidar.py)")
     ap.add_argument("--jobs", type=int, default=1, help="worker processes")
     ap.add_argument("--agents", type=int, default=None, help="connected vehicles per scene (default: 2-5)")
     ap.add_argument("--skip-existing", action="store_true", help="keep files already written")
@@ -73,7 +77,7 @@ def main(argv=None):
     if args.count < 0 or args.size < 8 or args.jobs < 1:
         ap.error("need --count >= 0, --size >= 8, --jobs >= 1")
     os.makedirs(args.out, exist_ok=True)
-    ext = ".npz" if args.format == "npz" else ".scene.bin"
+    ext = {"npz": ".npz", "scene": ".scene.bin", "lidar": ".lidar.scene.bin"}[args.format]
     tasks = []
     for i in range(args.first, args.first + args.count):
         seed = seed_for(args.kind, i)

@@ -286,12 +286,33 @@ def write_scene_file(path, scene):
 
 
 
+def write_lidar_scene_file(path, arrays):
+    """A LiDAR scene (world/lidar.py) in the project's scene format: points, point_offsets,
+    poses and the truth boxes."""
+    import torch
+    tools_dir = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    if tools_dir not in sys.path:
+        sys.path.insert(0, tools_dir)
+    from scene import save_scene
+    tmp = f"{path}.tmp{os.getpid()}"
+    save_scene(tmp, points=torch.from_numpy(arrays["points"]), point_offsets=torch.from_numpy(arrays["point_offsets"]),
+               poses=torch.from_numpy(arrays["poses"]), gt_boxes=torch.from_numpy(arrays["gt_boxes"]))
+    os.replace(tmp, path)
+
+
 def generate(task):
     """One scene to one file: task (seed, image_size, agents, format "npz" or "scene", path,
     skip_existing, labels). Returns a line for the progress log."""
     seed, size, agents, fmt, path, skip, labels = task
     if skip and os.path.exists(path):
         return f"seed {seed}: {path} exists, kept"
+    if fmt == "lidar":
+        from .lidar import lidar_scene
+        arrays = lidar_scene(seed)
+        write_lidar_scene_file(path, arrays)
+        n = arrays["point_offsets"]
+        return (f"seed {seed}: {arrays['layout']}, vehicle {n[1]} and roadside unit {n[2] - n[1]} points, "
+                f"{len(arrays['gt_boxes'])} truth boxes -> {path}")
     scene = Scene(seed, size, agents)
     arrays = scene.arrays(labels=labels)
     if fmt == "npz":
