@@ -72,6 +72,10 @@ pub fn first_agents(scene: &Scene, k: usize) -> Result<Scene> {
         c.extrinsics.truncate(k * m);
         c.shape[0] = k;
     }
+    if let Some(p) = s.points.as_mut() {
+        p.offsets.truncate(k + 1);
+        p.points.truncate(p.offsets[k] * 4);
+    }
     s.placement = match &s.placement {
         Placement::Poses(p) => Placement::Poses(p[..k].to_vec()),
         Placement::Transforms(t) => Placement::Transforms(t[..k].to_vec()),

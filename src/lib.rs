@@ -13,6 +13,7 @@ pub mod model;
 pub mod ops;
 pub mod output;
 pub mod picture;
+pub mod points;
 pub mod pose;
 pub mod scene;
 pub mod tensor;

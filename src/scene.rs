@@ -104,6 +104,108 @@ impl Cameras {
     }
 }
 
+/// The most points one agent may give: DAIR-V2X scans hold about 10^5; 40 times that keeps
+/// a frame's host memory bounded (64 MB of points an agent).
+pub const MAX_AGENT_POINTS: usize = 4_000_000;
+/// The largest point coordinate, metres: a LiDAR sees a few hundred metres at most.
+pub const MAX_POINT_METRES: f32 = 1.0e4;
+
+/// LiDAR input for every agent (docs/numerics.md section 10).
+#[derive(Clone, Debug, PartialEq)]
+pub struct PointClouds {
+    /// [P, 4] f32 row-major: x, y, z, intensity; each agent's points in its own lidar frame,
+    /// the agents one after another.
+    pub points: Vec<f32>,
+    /// [N + 1]: agent i owns rows offsets[i]..offsets[i + 1].
+    pub offsets: Vec<usize>,
+}
+
+impl PointClouds {
+    pub fn agents(&self) -> usize {
+        self.offsets.len().saturating_sub(1)
+    }
+
+    /// Agent i's points, [P_i, 4] row-major.
+    pub fn agent(&self, i: usize) -> &[f32] {
+        &self.points[self.offsets[i] * 4..self.offsets[i + 1] * 4]
+    }
+
+    /// Offsets from 0 to P without going back, each agent within [`MAX_AGENT_POINTS`], every
+    /// coordinate finite and within [`MAX_POINT_METRES`], intensities finite and within
+    /// [`MAX_FEATURE`]. An agent may give no points (an empty map).
+    pub fn check(&self) -> Result<()> {
+        if self.points.len() % 4 != 0 {
+            return Err(bad(format!(
+                "'points' hold {} values, not a whole number of [x, y, z, intensity] rows",
+                self.points.len()
+            )));
+        }
+        let p = self.points.len() / 4;
+        if self.offsets.len() < 2 {
+            return Err(bad(format!(
+                "'point_offsets' has {} entries: it needs N + 1 (at least 2: the ego's points start at 0 and end at its count)",
+                self.offsets.len()
+            )));
+        }
+        if self.offsets[0] != 0 {
+            return Err(bad(format!(
+                "'point_offsets' starts at {}: agent 0's points start at row 0",
+                self.offsets[0]
+            )));
+        }
+        for (i, w) in self.offsets.windows(2).enumerate() {
+            if w[1] < w[0] {
+                return Err(bad(format!(
+                    "'point_offsets' goes back at agent {i}: {} then {} (offsets never decrease)",
+                    w[0], w[1]
+                )));
+            }
+            if w[1] - w[0] > MAX_AGENT_POINTS {
+                return Err(bad(format!(
+                    "agent {i} gives {} points, beyond the {MAX_AGENT_POINTS} an agent may give",
+                    w[1] - w[0]
+                )));
+            }
+        }
+        let last = *self.offsets.last().unwrap();
+        if last != p {
+            return Err(bad(format!(
+                "'point_offsets' ends at {last}, but 'points' holds {p} rows: the last offset is the number of points"
+            )));
+        }
+        let agent_of = |row: usize| self.offsets.partition_point(|&o| o <= row) - 1;
+        for (row, pt) in self.points.chunks_exact(4).enumerate() {
+            if let Some(k) = pt.iter().position(|v| !v.is_finite()) {
+                return Err(bad(format!(
+                    "point {row} (agent {}) holds a non-finite {}",
+                    agent_of(row),
+                    ["x", "y", "z", "intensity"][k]
+                )));
+            }
+            if let Some(k) = pt[..3].iter().position(|v| v.abs() > MAX_POINT_METRES) {
+                return Err(bad(format!(
+                    "point {row} (agent {}) has {} = {:e} m, beyond the {MAX_POINT_METRES:e} m a point may lie from its sensor",
+                    agent_of(row),
+                    ["x", "y", "z"][k],
+                    pt[k]
+                )));
+            }
+            if pt[3].abs() > MAX_FEATURE {
+                return Err(bad(format!(
+                    "point {row} (agent {}) has intensity {:e}, beyond the supported magnitude {MAX_FEATURE:e}",
+                    agent_of(row),
+                    pt[3]
+                )));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// A truth box of the LiDAR track: [x, y, z, h, w, l, yaw], the ego's lidar frame, metres and
+/// radians, z the box's centre (HEAL's `hwl` order).
+pub type TruthBox = [f32; 7];
+
 #[derive(Clone, Debug)]
 pub struct Scene {
     /// [N, C, H, W], agent 0 the ego; empty when the scene gives camera input instead.
@@ -112,6 +214,10 @@ pub struct Scene {
     pub shape: [usize; 4],
     /// The agents' cameras, when the scene gives images instead of BEV maps.
     pub cameras: Option<Cameras>,
+    /// The agents' LiDAR points, when the scene gives those instead.
+    pub points: Option<PointClouds>,
+    /// Truth boxes of a LiDAR scene, when it has them.
+    pub gt_boxes: Option<Vec<TruthBox>>,
     pub placement: Placement,
     /// Ground-truth class maps [S, S], when the scene has them.
     pub gt_dynamic: Option<GroundTruth>,
@@ -142,6 +248,8 @@ impl Scene {
             features,
             shape,
             cameras: None,
+            points: None,
+            gt_boxes: None,
             placement,
             gt_dynamic: None,
             gt_static: None,
@@ -156,6 +264,23 @@ impl Scene {
             features: Vec::new(),
             shape: [n, 0, 0, 0],
             cameras: Some(cameras),
+            points: None,
+            gt_boxes: None,
+            placement,
+            gt_dynamic: None,
+            gt_static: None,
+        })
+    }
+
+    /// A scene of LiDAR input: each agent's points in its own lidar frame.
+    pub fn from_points(points: PointClouds, placement: Placement) -> Result<Self> {
+        points.check()?;
+        Ok(Scene {
+            features: Vec::new(),
+            shape: [points.agents(), 0, 0, 0],
+            cameras: None,
+            points: Some(points),
+            gt_boxes: None,
             placement,
             gt_dynamic: None,
             gt_static: None,
@@ -180,6 +305,34 @@ impl Scene {
         let f32_bytes = |v: &[f32]| bytemuck::cast_slice::<f32, u8>(v).to_vec();
         let f64_bytes = |v: &[f64]| bytemuck::cast_slice::<f64, u8>(v).to_vec();
         let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = match &self.cameras {
+            None if self.points.is_some() => {
+                let p = self.points.as_ref().unwrap();
+                let offsets: Vec<i64> = p.offsets.iter().map(|&o| o as i64).collect();
+                let mut t = vec![
+                    (
+                        "points".into(),
+                        Dtype::F32,
+                        vec![p.points.len() / 4, 4],
+                        f32_bytes(&p.points),
+                    ),
+                    (
+                        "point_offsets".into(),
+                        Dtype::I64,
+                        vec![offsets.len()],
+                        bytemuck::cast_slice::<i64, u8>(&offsets).to_vec(),
+                    ),
+                ];
+                if let Some(b) = &self.gt_boxes {
+                    let flat: Vec<f32> = b.iter().flatten().copied().collect();
+                    t.push((
+                        "gt_boxes".into(),
+                        Dtype::F32,
+                        vec![b.len(), 7],
+                        f32_bytes(&flat),
+                    ));
+                }
+                t
+            }
             None => vec![(
                 "features".into(),
                 Dtype::F32,
@@ -300,15 +453,35 @@ impl Scene {
         let names = st.names();
         let get = |name: &str| st.tensor(name).ok();
 
-        let (feature_values, fshape, cameras) = match (get("features"), get("images")) {
-            (Some(_), Some(_)) => {
-                return Err(bad(
-                    "both 'features' and 'images' given: a scene holds BEV maps or camera input, not both",
-                ))
+        let inputs = [
+            ("features", get("features").is_some()),
+            ("images", get("images").is_some()),
+            ("points", get("points").is_some()),
+        ];
+        let given: Vec<&str> = inputs.iter().filter(|(_, g)| *g).map(|(n, _)| *n).collect();
+        if given.len() > 1 {
+            return Err(bad(format!(
+                "{} given: a scene holds BEV maps ('features'), camera input ('images') or LiDAR points ('points'), one of them",
+                given.iter().map(|n| format!("'{n}'")).collect::<Vec<_>>().join(" and ")
+            )));
+        }
+        let lidar = match get("points") {
+            Some(p) => {
+                let clouds = point_clouds(&p, get("point_offsets"))?;
+                clouds.check()?;
+                Some(clouds)
             }
+            None if get("point_offsets").is_some() => {
+                return Err(bad("'point_offsets' given without 'points'"))
+            }
+            None => None,
+        };
+        let (feature_values, fshape, cameras) = match (get("features"), get("images")) {
+            _ if lidar.is_some() => (Vec::new(), [lidar.as_ref().unwrap().agents(), 0, 0, 0], None),
+            (Some(_), Some(_)) => unreachable!("refused above"),
             (None, None) => {
                 return Err(bad(
-                    "neither 'features' nor camera input ('images', 'intrinsics', 'extrinsics') given",
+                    "no input given: a scene needs 'features' (BEV maps), camera input ('images', 'intrinsics', 'extrinsics') or LiDAR input ('points', 'point_offsets')",
                 ))
             }
             (Some(features), None) => {
@@ -351,10 +524,31 @@ impl Scene {
                 Placement::Transforms(v.chunks(16).map(Matrix4::from_row_slice).collect())
             }
         };
-        let mut scene = match cameras {
-            None => Scene::new(feature_values, fshape, placement)?,
-            Some(c) => Scene::from_cameras(c, placement)?,
+        let mut scene = match (cameras, lidar) {
+            (_, Some(p)) => Scene::from_points(p, placement)?,
+            (None, None) => Scene::new(feature_values, fshape, placement)?,
+            (Some(c), None) => Scene::from_cameras(c, placement)?,
         };
+        if let Some(b) = get("gt_boxes") {
+            if scene.points.is_none() {
+                return Err(bad(
+                    "'gt_boxes' belong to a LiDAR scene (with 'points'); a segmentation scene's truth is 'gt_dynamic' and 'gt_static'",
+                ));
+            }
+            let boxes = truth_boxes(&b)?;
+            check_truth_boxes(&boxes)?;
+            scene.gt_boxes = Some(boxes);
+        }
+        if scene.points.is_some() {
+            if let Some(name) = ["gt_dynamic", "gt_static"]
+                .into_iter()
+                .find(|n| get(n).is_some())
+            {
+                return Err(bad(format!(
+                    "'{name}' belongs to a segmentation scene; a LiDAR scene's truth is 'gt_boxes' [K, 7]"
+                )));
+            }
+        }
         scene.gt_dynamic = get("gt_dynamic")
             .map(|t| class_map("gt_dynamic", &t))
             .transpose()?;
@@ -371,6 +565,9 @@ impl Scene {
                 "transforms",
                 "gt_dynamic",
                 "gt_static",
+                "points",
+                "point_offsets",
+                "gt_boxes",
             ]
             .contains(n)
         }) {
@@ -390,6 +587,12 @@ impl Scene {
         if let Some(cameras) = &self.cameras {
             cameras.check()?;
         }
+        if let Some(points) = &self.points {
+            points.check()?;
+        }
+        if let Some(boxes) = &self.gt_boxes {
+            check_truth_boxes(boxes)?;
+        }
         if let Some(i) = self.features.iter().position(|v| !v.is_finite()) {
             return Err(bad(format!(
                 "features of agent {} hold a non-finite value (channel {}, cell {})",
@@ -407,6 +610,7 @@ impl Scene {
                 i % (h * w)
             )));
         }
+
         for (name, gt, classes) in [
             ("gt_dynamic", &self.gt_dynamic, &DYNAMIC_CLASSES[..]),
             ("gt_static", &self.gt_static, &STATIC_CLASSES[..]),
@@ -563,4 +767,97 @@ fn class_map(name: &str, t: &safetensors::tensor::TensorView) -> Result<GroundTr
         size,
         classes: t.data().to_vec(),
     })
+}
+
+/// `points` [P, 4] f32 with `point_offsets` [N + 1] (u32, i32 or i64).
+fn point_clouds(
+    points: &safetensors::tensor::TensorView,
+    offsets: Option<safetensors::tensor::TensorView>,
+) -> Result<PointClouds> {
+    if points.dtype() != Dtype::F32 {
+        return Err(bad(format!(
+            "'points' has dtype {:?}, expected F32",
+            points.dtype()
+        )));
+    }
+    if points.shape().len() != 2 || points.shape()[1] != 4 {
+        return Err(bad(format!(
+            "'points' has shape {:?}, expected [P, 4] (x, y, z, intensity)",
+            points.shape()
+        )));
+    }
+    let Some(o) = offsets else {
+        return Err(bad(
+            "'points' needs 'point_offsets' [N + 1]: where each agent's points start",
+        ));
+    };
+    if o.shape().len() != 1 {
+        return Err(bad(format!(
+            "'point_offsets' has shape {:?}, expected [N + 1]",
+            o.shape()
+        )));
+    }
+    let offsets: Vec<i64> = match o.dtype() {
+        Dtype::I64 => bytemuck::pod_collect_to_vec(o.data()),
+        Dtype::I32 => bytemuck::pod_collect_to_vec::<u8, i32>(o.data())
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        Dtype::U32 => bytemuck::pod_collect_to_vec::<u8, u32>(o.data())
+            .into_iter()
+            .map(i64::from)
+            .collect(),
+        d => {
+            return Err(bad(format!(
+                "'point_offsets' has dtype {d:?}, expected I64, I32 or U32"
+            )))
+        }
+    };
+    if let Some((i, v)) = offsets.iter().enumerate().find(|(_, &v)| v < 0) {
+        return Err(bad(format!(
+            "'point_offsets' entry {i} is {v}: offsets are row numbers, never negative"
+        )));
+    }
+    Ok(PointClouds {
+        points: bytemuck::pod_collect_to_vec(points.data()),
+        offsets: offsets.into_iter().map(|v| v as usize).collect(),
+    })
+}
+
+/// `gt_boxes` [K, 7] f32 or f64.
+fn truth_boxes(t: &safetensors::tensor::TensorView) -> Result<Vec<TruthBox>> {
+    if t.shape().len() != 2 || t.shape()[1] != 7 {
+        return Err(bad(format!(
+            "'gt_boxes' has shape {:?}, expected [K, 7] (x, y, z, h, w, l, yaw)",
+            t.shape()
+        )));
+    }
+    Ok(doubles("gt_boxes", t)?
+        .chunks(7)
+        .map(|c| std::array::from_fn(|k| c[k] as f32))
+        .collect())
+}
+
+/// Truth boxes finite, within [`MAX_POINT_METRES`], of positive size at most 100 m.
+fn check_truth_boxes(boxes: &[TruthBox]) -> Result<()> {
+    for (k, b) in boxes.iter().enumerate() {
+        if b.iter().any(|v| !v.is_finite()) {
+            return Err(bad(format!(
+                "truth box {k} holds NaN or infinite values: {b:?}"
+            )));
+        }
+        if b[..3].iter().any(|v| v.abs() > MAX_POINT_METRES) {
+            return Err(bad(format!(
+                "truth box {k} lies {:e} m away, beyond the {MAX_POINT_METRES:e} m a box may: {b:?}",
+                b[..3].iter().fold(0f32, |m, v| m.max(v.abs()))
+            )));
+        }
+        if !(b[3] > 0.0 && b[4] > 0.0 && b[5] > 0.0) || b[3..6].iter().any(|&v| v > 100.0) {
+            return Err(bad(format!(
+                "truth box {k} has size h {} w {} l {}: each must be positive and at most 100 m",
+                b[3], b[4], b[5]
+            )));
+        }
+    }
+    Ok(())
 }

@@ -585,11 +585,11 @@ fn every_camera_input_fault_has_its_own_message() {
                 "features",
                 Some(("features".into(), Dtype::F32, vec![2, 1, 1, 1], vec![0; 8])),
             ),
-            "both 'features' and 'images'",
+            "'features' and 'images' given",
         ),
         (
             camera_file_with("images", None),
-            "neither 'features' nor camera input",
+            "no input given: a scene needs 'features'",
         ),
         (
             camera_file_with(

@@ -272,6 +272,21 @@ class WholeModel(unittest.TestCase):
         self.assertEqual(outs[0]["kept"], [0, 1])
 
 
+class Selection(unittest.TestCase):
+    def test_communication_range_is_the_world_distance_of_the_poses(self):
+        """HEAL drops an agent by the x-y distance of the two poses in the world; with a tilted
+        ego that differs from the distance in the ego's frame (here 100.1 m against 99.9 m)."""
+        from reference import geometry
+        poses = torch.tensor([[0, 0, 1.9, 0, 0, -2.0], [100.1, 0, 7.9, 0, 0, 0]], dtype=torch.float64)
+        t = geometry.agent_transforms(poses)
+        self.assertLess(math.hypot(float(t[1, 0, 3]), float(t[1, 1, 3])), 100.0)
+        rng = np.random.default_rng(1)
+        pts = rng.uniform([-13, -7, -3, 0], [13, 7, 1, 1], (400, 4)).astype(np.float32)
+        with torch.no_grad():
+            out = seeded_model(TINY_LIDAR, 5)(pts, [0, 200, 400], poses=poses)
+        self.assertEqual((out["kept"], [i for i, _ in out["dropped"]]), ([0], [1]))
+
+
 class World(unittest.TestCase):
     @classmethod
     def setUpClass(cls):

@@ -23,6 +23,13 @@ pub struct FramePlan {
 
 pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     scene.check()?;
+    if let Some(points) = &scene.points {
+        return Err(crate::error::Error::Scene(format!(
+            "the scene gives LiDAR points ({} agents, {} points) but the model is a segmentation model without a LiDAR encoder (no encoder_m1.* tensors): give it a LiDAR model",
+            points.agents(),
+            points.points.len() / 4
+        )));
+    }
     if let Some(cameras) = &scene.cameras {
         if config.encoder.is_none() {
             let [_, m, ih, iw] = cameras.shape;

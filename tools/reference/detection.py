@@ -89,7 +89,8 @@ def nms(corner, scores, threshold):
     while order:
         i = order.pop(0)
         pick.append(i)
-        order = [j for j in order if not np.float32(iou(polys[i], polys[j])) > threshold]
+        # HEAL compares f32 IoUs with the threshold as an f32 array would
+        order = [j for j in order if not np.float32(iou(polys[i], polys[j])) > np.float32(threshold)]
     return pick
 
 
@@ -123,9 +124,11 @@ def postprocess(cfg, out):
         return empty
     pick = nms(c, scores, det["nms_thresh"])
     boxes, scores, c = boxes[pick], scores[pick], c[pick]
+    # HEAL compares the f32 corners with the range as f64 (numpy promotes its list)
     g = det["gt_range"]
-    lo, hi = torch.tensor(g[:3], dtype=c.dtype), torch.tensor(g[3:], dtype=c.dtype)
-    inside = ((c >= lo) & (c <= hi)).all(dim=2).all(dim=1)
+    cd = c.double()
+    lo, hi = torch.tensor(g[:3], dtype=torch.float64), torch.tensor(g[3:], dtype=torch.float64)
+    inside = ((cd >= lo) & (cd <= hi)).all(dim=2).all(dim=1)
     return boxes[inside], scores[inside]
 
 

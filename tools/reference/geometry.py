@@ -5,6 +5,13 @@ import torch
 import torch.nn.functional as F
 
 
+def pose_distances(poses):
+    """Each agent's x-y distance to the ego in the world, between the poses' positions (HEAL's
+    communication range test; the ego frame's x-y distance differs when the ego is tilted)."""
+    x0, y0 = float(poses[0][0]), float(poses[0][1])
+    return [math.hypot(float(p[0]) - x0, float(p[1]) - y0) for p in poses]
+
+
 def pose_to_matrix(pose):
     """[x, y, z, roll, yaw, pitch] (metres, degrees, CARLA world) -> 4x4 agent-to-world, float64."""
     x, y, z, roll, yaw, pitch = [float(v) for v in pose]
@@ -24,11 +31,11 @@ def agent_transforms(poses):
     return torch.stack([ego_inv @ pose_to_matrix(p) for p in poses])
 
 
-def select_agents(transforms, com_range, slots):
-    """Keep the ego and the agents within com_range (x-y distance); when more remain than
-    `slots`, the nearest. Slots keep the scene's order. Returns (kept indices in slot order,
-    dropped [(index, reason)])."""
-    dist = [math.hypot(float(t[0, 3]), float(t[1, 3])) for t in transforms]
+def select_agents(transforms, com_range, slots, distances=None):
+    """Keep the ego and the agents within com_range (x-y distance: in the ego's frame, or the
+    given `distances`); when more remain than `slots`, the nearest. Slots keep the scene's
+    order. Returns (kept indices in slot order, dropped [(index, reason)])."""
+    dist = distances if distances is not None else [math.hypot(float(t[0, 3]), float(t[1, 3])) for t in transforms]
     kept, dropped = [0], []
     for i in sorted(range(1, len(transforms)), key=lambda i: (dist[i], i)):
         if dist[i] > com_range:

@@ -55,8 +55,10 @@ def voxelize(points, cfg):
     v = np.asarray(cfg["voxel_size"], dtype=np.float32)
     nx, ny = grid_size(cfg)
     t_max, m_max = cfg["max_points_per_voxel"], cfg["max_voxel"]
-    cell = np.floor((pts[:, :3] - r[None, :3]) / v[None, :]).astype(np.int64)
-    ok = ((cell >= 0) & (cell < np.array([nx, ny, 1]))).all(axis=1)
+    with np.errstate(invalid="ignore"):
+        cell = np.floor((pts[:, :3] - r[None, :3]) / v[None, :])
+    cell = np.where(np.isfinite(cell), cell, -1).astype(np.int64)
+    ok = ((cell >= 0) & (cell < np.array([nx, ny, 1]))).all(axis=1) & np.isfinite(pts[:, :3]).all(axis=1)
     idx = np.nonzero(ok)[0]
     if len(idx) == 0:
         return np.zeros((0, t_max, 4), np.float32), np.zeros((0, 2), np.int64), np.zeros(0, np.int64)
@@ -113,7 +115,7 @@ class PillarVFE(nn.Module):
         mean = xyz.sum(dim=1, keepdim=True) / counts.to(dtype)[:, None, None]
         cx = coords[:, 1].to(dtype)[:, None] * v[0] + (v[0] / 2 + r[0])
         cy = coords[:, 0].to(dtype)[:, None] * v[1] + (v[1] / 2 + r[1])
-        cz = torch.zeros_like(cx) * v[2] + (v[2] / 2 + r[2])
+        cz = torch.full_like(cx, v[2] / 2 + r[2])  # one voxel in z: cell 0
         centre = torch.stack([features[..., 0] - cx, features[..., 1] - cy, features[..., 2] - cz], dim=-1)
         x = torch.cat([features, xyz - mean, centre], dim=-1)
         slots = torch.arange(features.shape[1])[None, :]
@@ -267,10 +269,12 @@ class LidarCoBEVMoE(nn.Module):
         cfg = self.cfg
         offsets = [int(o) for o in point_offsets]
         n = len(offsets) - 1
+        distances = None
         if transforms is None:
             transforms = geometry.agent_transforms(poses)
+            distances = geometry.pose_distances(poses)
         transforms = transforms.to(torch.float64)
-        kept, dropped = geometry.select_agents(transforms, cfg["com_range"], cfg["max_cav"])
+        kept, dropped = geometry.select_agents(transforms, cfg["com_range"], cfg["max_cav"], distances)
         pts = np.asarray(points, np.float32)
         maps = {i: self.agent_map(pts[offsets[i]:offsets[i + 1]], trace) for i in range(n)}
         bev = torch.stack([maps[i] for i in range(n)])
