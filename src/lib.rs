@@ -5,6 +5,7 @@
 //! reference in [`ops`] that the tests hold it to.
 
 pub mod camera;
+pub mod detection;
 pub mod engine;
 pub mod error;
 pub mod eval;
