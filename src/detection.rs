@@ -235,7 +235,7 @@ pub fn postprocess(p: &DetectionParams, anchors: &[Box7], maps: &HeadMaps) -> De
     for cell in 0..cells {
         for k in 0..a {
             let score = sigmoid(maps.cls[k * cells + cell]);
-            if !(score > threshold) {
+            if score.partial_cmp(&threshold) != Some(std::cmp::Ordering::Greater) {
                 continue;
             }
             let an = &anchors[cell * a + k];

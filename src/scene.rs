@@ -134,7 +134,7 @@ impl PointClouds {
     /// coordinate finite and within [`MAX_POINT_METRES`], intensities finite and within
     /// [`MAX_FEATURE`]. An agent may give no points (an empty map).
     pub fn check(&self) -> Result<()> {
-        if self.points.len() % 4 != 0 {
+        if !self.points.len().is_multiple_of(4) {
             return Err(bad(format!(
                 "'points' hold {} values, not a whole number of [x, y, z, intensity] rows",
                 self.points.len()
