@@ -26,41 +26,72 @@ pub struct PillarGrid {
     pub ego_box: [f32; 4],
 }
 
-/// One agent's pillars: `features` [M, max_points, 4] (x, y, z, intensity; zeros past each
-/// pillar's count), `coords` (row = y cell, column = x cell), `counts`.
+/// One agent's pillars, compact: `points` [K, 4] (x, y, z, intensity) grouped by pillar, in
+/// arrival order within each; pillar m holds rows `starts[m]..starts[m + 1]`; `coords` (row =
+/// y cell, column = x cell) and `cells` (row * nx + column -> pillar, [`EMPTY`] where none).
 #[derive(Clone, Debug, Default, PartialEq)]
 pub struct Pillars {
-    pub features: Vec<f32>,
+    pub points: Vec<f32>,
+    pub starts: Vec<u32>,
     pub coords: Vec<[u32; 2]>,
-    pub counts: Vec<u32>,
+    pub cells: Vec<u32>,
 }
 
 impl Pillars {
     pub fn len(&self) -> usize {
-        self.counts.len()
+        self.coords.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.counts.is_empty()
+        self.coords.is_empty()
+    }
+
+    pub fn count(&self, m: usize) -> usize {
+        (self.starts[m + 1] - self.starts[m]) as usize
+    }
+
+    /// Pillar m's points, [n, 4] row-major.
+    pub fn pillar(&self, m: usize) -> &[f32] {
+        &self.points[self.starts[m] as usize * 4..self.starts[m + 1] as usize * 4]
+    }
+
+    /// HEAL's dense form: [M, T, 4] with zeros past each pillar's count.
+    pub fn dense(&self, t: usize) -> Vec<f32> {
+        let mut out = vec![0.0; self.len() * t * 4];
+        for m in 0..self.len() {
+            let p = self.pillar(m);
+            out[m * t * 4..m * t * 4 + p.len()].copy_from_slice(p);
+        }
+        out
     }
 }
 
-const EMPTY: u32 = u32::MAX;
+/// No pillar at this cell.
+pub const EMPTY: u32 = u32::MAX;
 
-/// The voxeliser with its buffers (a cell -> pillar table of the grid's size, reset cell by
-/// cell after each agent).
+/// The voxeliser with its buffers (the cell -> pillar table of the grid's size is reset cell
+/// by cell after each agent).
 pub struct Voxelizer {
     grid: PillarGrid,
-    table: Vec<u32>,
     pillars: Pillars,
+    /// Per in-range point kept: (pillar, slot), in file order; per pillar its count.
+    kept: Vec<(u32, u32)>,
+    kept_rows: Vec<u32>,
+    counts: Vec<u32>,
 }
 
 impl Voxelizer {
     pub fn new(grid: PillarGrid) -> Self {
         let cells = grid.nx * grid.ny;
         Voxelizer {
-            table: vec![EMPTY; cells],
-            pillars: Pillars::default(),
+            pillars: Pillars {
+                cells: vec![EMPTY; cells],
+                starts: vec![0],
+                ..Pillars::default()
+            },
+            kept: Vec::new(),
+            kept_rows: Vec::new(),
+            counts: Vec::new(),
             grid,
         }
     }
@@ -71,16 +102,16 @@ impl Voxelizer {
 
     /// One agent's points `[P, 4]` (row-major) to its pillars, borrowed until the next call.
     pub fn voxelize(&mut self, points: &[f32]) -> &Pillars {
-        for c in &self.pillars.coords {
-            self.table[c[0] as usize * self.grid.nx + c[1] as usize] = EMPTY;
-        }
         let g = &self.grid;
-        let t = g.max_points;
         let p = &mut self.pillars;
+        for c in &p.coords {
+            p.cells[c[0] as usize * g.nx + c[1] as usize] = EMPTY;
+        }
         p.coords.clear();
-        p.counts.clear();
-        p.features.clear();
-        for pt in points.chunks_exact(4) {
+        self.kept.clear();
+        self.kept_rows.clear();
+        self.counts.clear();
+        for (row, pt) in points.chunks_exact(4).enumerate() {
             let (x, y) = (pt[0], pt[1]);
             if x >= g.ego_box[0] && x <= g.ego_box[2] && y >= g.ego_box[1] && y <= g.ego_box[3] {
                 continue;
@@ -94,22 +125,35 @@ impl Voxelizer {
             if cell(pt[2], g.range[2], g.voxel[2], 1).is_none() {
                 continue;
             }
-            let slot = &mut self.table[cy * g.nx + cx];
+            let slot = &mut p.cells[cy * g.nx + cx];
             if *slot == EMPTY {
-                if p.counts.len() >= g.max_pillars {
+                if p.coords.len() >= g.max_pillars {
                     continue;
                 }
-                *slot = p.counts.len() as u32;
+                *slot = p.coords.len() as u32;
                 p.coords.push([cy as u32, cx as u32]);
-                p.counts.push(0);
-                p.features.resize(p.features.len() + t * 4, 0.0);
+                self.counts.push(0);
             }
             let m = *slot as usize;
-            let k = p.counts[m] as usize;
-            if k < t {
-                p.features[(m * t + k) * 4..(m * t + k + 1) * 4].copy_from_slice(pt);
-                p.counts[m] += 1;
+            if (self.counts[m] as usize) < g.max_points {
+                self.kept.push((m as u32, self.counts[m]));
+                self.kept_rows.push(row as u32);
+                self.counts[m] += 1;
             }
+        }
+        // group the kept points by pillar, arrival order within each
+        p.starts.clear();
+        p.starts.push(0);
+        for &n in &self.counts {
+            let last = *p.starts.last().unwrap();
+            p.starts.push(last + n);
+        }
+        p.points.clear();
+        p.points.resize(self.kept.len() * 4, 0.0);
+        for (&(m, k), &row) in self.kept.iter().zip(&self.kept_rows) {
+            let at = (p.starts[m as usize] + k) as usize * 4;
+            let src = row as usize * 4;
+            p.points[at..at + 4].copy_from_slice(&points[src..src + 4]);
         }
         &self.pillars
     }
@@ -159,24 +203,23 @@ mod tests {
         ];
         let p = v.voxelize(&pts);
         assert_eq!(p.coords, vec![[23, 44], [8, 19]]);
-        assert_eq!(p.counts, vec![3, 1]);
-        assert_eq!(
-            &p.features[..12],
-            &pts[..4]
-                .iter()
-                .chain(&pts[4..8])
-                .chain(&pts[16..20])
-                .copied()
-                .collect::<Vec<_>>()[..]
-        );
-        assert_eq!(&p.features[12..16], &pts[8..12]);
-        assert!(p.features[16..].iter().all(|&x| x == 0.0));
+        assert_eq!(p.starts, vec![0, 3, 4]);
+        let want: Vec<f32> = [&pts[..4], &pts[4..8], &pts[16..20], &pts[8..12]].concat();
+        assert_eq!(p.points, want);
+        assert_eq!(p.cells[23 * 64 + 44], 0);
+        assert_eq!(p.cells[8 * 64 + 19], 1);
+        assert_eq!(p.cells.iter().filter(|&&c| c != EMPTY).count(), 2);
+        let dense = p.dense(3);
+        assert_eq!(&dense[..12], &want[..12]);
+        assert_eq!(&dense[12..16], &want[12..16]);
+        assert!(dense[16..].iter().all(|&x| x == 0.0));
         // the table is reset between agents
         let p = v.voxelize(&pts[12..16]);
         assert_eq!(
-            (p.coords.clone(), p.counts.clone()),
-            (vec![[16, 54]], vec![1])
+            (p.coords.clone(), p.starts.clone()),
+            (vec![[16, 54]], vec![0, 1])
         );
+        assert_eq!(p.cells.iter().filter(|&&c| c != EMPTY).count(), 1);
         assert!(v.voxelize(&[]).is_empty());
     }
 

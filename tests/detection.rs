@@ -37,25 +37,51 @@ fn boxes_scores_and_ap_match_the_reference() {
     for f in 0..frames {
         let get = |n: &str| floats(&st, &format!("frame{f}.{n}"));
         let (cls, reg, dir) = (get("cls"), get("reg"), get("dir"));
-        let det = postprocess(&params, &anchors, &HeadMaps { cls: &cls, reg: &reg, dir: &dir });
+        let det = postprocess(
+            &params,
+            &anchors,
+            &HeadMaps {
+                cls: &cls,
+                reg: &reg,
+                dir: &dir,
+            },
+        );
         let want = boxes(&get("boxes"));
         let want_scores = get("scores");
-        assert_eq!(det.boxes.len(), want.len(), "frame {f}: number of detections");
+        assert_eq!(
+            det.boxes.len(),
+            want.len(),
+            "frame {f}: number of detections"
+        );
         for (i, (b, w)) in det.boxes.iter().zip(&want).enumerate() {
             for k in 0..7 {
-                assert!((b[k] - w[k]).abs() <= 1e-4, "frame {f} box {i} [{k}]: {b:?} against {w:?}");
+                assert!(
+                    (b[k] - w[k]).abs() <= 1e-4,
+                    "frame {f} box {i} [{k}]: {b:?} against {w:?}"
+                );
             }
-            assert!((det.scores[i] - want_scores[i]).abs() <= 1e-6, "frame {f} score {i}");
+            assert!(
+                (det.scores[i] - want_scores[i]).abs() <= 1e-6,
+                "frame {f} score {i}"
+            );
         }
         compared += want.len();
         let truth = cobevmoe::detection::countable_truth(&params, &boxes(&get("truth")));
-        assert_eq!(truth, boxes(&get("counted_truth")), "frame {f}: counted truth");
+        assert_eq!(
+            truth,
+            boxes(&get("counted_truth")),
+            "frame {f}: counted truth"
+        );
         acc.add(&det, &truth);
     }
     assert!(compared > 1000, "{compared} boxes compared");
     let want_ap: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("ap").unwrap().data());
     for (t, w) in want_ap.iter().enumerate() {
         let got = acc.ap(t).unwrap();
-        assert!((got - w).abs() < 1e-9, "AP@{}: {got} against {w}", acc.thresholds()[t]);
+        assert!(
+            (got - w).abs() < 1e-9,
+            "AP@{}: {got} against {w}",
+            acc.thresholds()[t]
+        );
     }
 }

@@ -114,6 +114,8 @@ impl ShaderSource {
     pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
     pub const CROSS_ATTENTION: ShaderSource = shader!("cross_attention");
     pub const CROSS_ATTENTION_SUBGROUP: ShaderSource = shader!("cross_attention_subgroup");
+    pub const PILLAR_FEATURES: ShaderSource = shader!("pillar_features");
+    pub const PILLAR_SCATTER: ShaderSource = shader!("pillar_scatter");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

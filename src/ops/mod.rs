@@ -12,6 +12,7 @@ pub mod gemm;
 pub mod image;
 pub mod kernels;
 pub mod layer_norm;
+pub mod pillars;
 pub mod segmentation;
 pub mod transpose;
 pub mod warp;

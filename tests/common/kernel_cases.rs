@@ -1243,7 +1243,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1671,4 +1671,87 @@ pub fn ops_refuse_tensors_of_the_wrong_size_by_name(ctx: &Ctx) {
         .unwrap()
         .to_string();
     assert!(err.contains("norm: beta `b` is [4]"), "{err}");
+}
+
+/// PillarVFE and the scatter (the LiDAR encoder's first steps) on pillars of 1 to T points
+/// (full ones take no ReLU(bias) floor), fewer pillars this frame than the buffers hold (the
+/// rows past them untouched), negative and positive biases; the scatter over a table with
+/// empty cells.
+pub fn pillar_features_and_scatter_match_reference(ctx: &Ctx) {
+    use cobevmoe::ops::pillars::{
+        pillar_features, pillar_features_ref, pillar_scatter, pillar_scatter_ref, PillarShape,
+        AUGMENTED,
+    };
+    let mut r = rng(150);
+    let (capacity, slots, channels, pillars) = (37, 5, 24, 29);
+    let (nx, ny) = (16, 11);
+    let shape = PillarShape {
+        capacity,
+        slots,
+        channels,
+        voxel: [0.4, 0.4, 5.0],
+        centre0: [-3.0, -2.0, -1.0],
+    };
+    let mut starts = vec![0u32];
+    let mut coords = vec![0u32; 2 * capacity];
+    let mut table = vec![u32::MAX; nx * ny];
+    let mut points = Vec::new();
+    for m in 0..pillars {
+        let n = 1 + (m * 7) % slots;
+        let cell = (m * 37) % (nx * ny);
+        table[cell] = m as u32;
+        coords[2 * m] = (cell / nx) as u32;
+        coords[2 * m + 1] = (cell % nx) as u32;
+        for _ in 0..n {
+            let cx = (cell % nx) as f32 * 0.4 - 3.0;
+            let cy = (cell / nx) as f32 * 0.4 - 2.0;
+            let u = uniform(&mut r, 4, 1.0);
+            points.extend([
+                cx + 0.2 * u[0],
+                cy + 0.2 * u[1],
+                -1.0 + 2.0 * u[2],
+                0.5 + 0.5 * u[3],
+            ]);
+        }
+        starts.push(starts[m] + n as u32);
+    }
+    starts.resize(capacity + 1, *starts.last().unwrap());
+    let weight = uniform(&mut r, channels * AUGMENTED, 0.8);
+    let bias = uniform(&mut r, channels, 0.5);
+    let t = |name: &str, d: &[u32]| upload(ctx, name, d);
+    let (bp, bs, bc, bf) = (
+        upload(ctx, "points", &points),
+        t("starts", &starts),
+        t("coords", &coords),
+        t("frame", &[pillars as u32, 0, 0, 0]),
+    );
+    let (bw, bb) = (upload(ctx, "w", &weight), upload(ctx, "b", &bias));
+    let out = upload(ctx, "out", &vec![-7.0f32; capacity * channels]);
+    run(
+        ctx,
+        pillar_features(ctx, "pfn", shape, (&bp, &bs, &bc, &bf), (&bw, &bb), &out).unwrap(),
+    );
+    let got = ctx.read_f32(out.buffer(), capacity * channels).unwrap();
+    let want = pillar_features_ref(
+        shape,
+        (&points, &starts, &coords),
+        pillars,
+        (&weight, &bias),
+    );
+    assert_close("pillar_features", &got[..pillars * channels], &want, 1e-5);
+    assert!(
+        got[pillars * channels..].iter().all(|&v| v == -7.0),
+        "rows past the frame's pillars"
+    );
+    // a full pillar (n = T) takes no floor: some of its channels are 0 where the bias is > 0
+    assert!((0..pillars).any(|m| 1 + (m * 7) % slots == slots));
+    let canvas = zeros(ctx, "canvas", channels * nx * ny);
+    run(
+        ctx,
+        pillar_scatter(ctx, "scatter", channels, &t("table", &table), &out, &canvas).unwrap(),
+    );
+    assert_eq!(
+        ctx.read_f32(canvas.buffer(), channels * nx * ny).unwrap(),
+        pillar_scatter_ref(channels, &table, &got)
+    );
 }
