@@ -3,15 +3,15 @@
 
 struct Params {
     channels: u32,
-    cells: u32, // ny * nx
+    cells: u32,  // ny * nx
+    offset: u32, // where this canvas starts in `canvas` (a slot of a batch of canvases)
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> table: array<u32>;      // [cells]: pillar or 0xffffffff
 @group(0) @binding(2) var<storage, read> features: array<f32>;   // [pillars, channels]
-@group(0) @binding(3) var<storage, read_write> canvas: array<f32>; // [channels, cells]
+@group(0) @binding(3) var<storage, read_write> canvas: array<f32>; // [.., channels, cells]
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
@@ -25,5 +25,5 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (m != 0xffffffffu) {
         v = features[m * p.channels + c];
     }
-    canvas[i] = v;
+    canvas[p.offset + i] = v;
 }

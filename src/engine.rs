@@ -12,6 +12,7 @@ pub use crate::model::decoder::Segmentation;
 use crate::model::decoder::{iou, DecoderGpu, HeadReads};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
 use crate::model::geometry::{plan_frame, DropReason, FramePlan};
+use crate::model::lidar::{DetectionHeadGpu, LidarGpu};
 use crate::model::stage::{FrameSpec, Stage, Stamps};
 use crate::model::sttf::{SttfBuffers, SttfGpu};
 use crate::model::swap_fusion::SwapFusionGpu;
@@ -20,8 +21,8 @@ use crate::ops::transpose::transpose;
 use crate::ops::warp::pack_maps;
 use crate::scene::Scene;
 
-/// The most stages a frame runs: camera encoder, warp, SwapFusion, CoMoE + FusionModule,
-/// decoder and heads.
+/// The most stages a frame runs: an encoder (camera or LiDAR), warp, SwapFusion, CoMoE +
+/// FusionModule, a head (decoder and heads, or the detection head).
 const MAX_STAGES: usize = 5;
 
 /// What a frame should read back besides the fused map.
@@ -70,6 +71,17 @@ pub struct Frame {
     /// The segmentation heads' outputs, in the order of the model's heads (none for a model
     /// without a segmentation head).
     pub segmentation: Vec<Segmentation>,
+    /// A LiDAR model's detections, by descending score (HEAL's post-processing).
+    pub detections: Option<crate::detection::Detections>,
+    /// The detection head's raw maps cls [A, H, W], reg [7A, H, W], dir [bins A, H, W], with
+    /// `RunOptions::dump` on a LiDAR model.
+    pub head_maps: Option<[Vec<f32>; 3]>,
+    /// The pillars' canvas of each kept agent [kept, C, ny, nx] (slot order), with
+    /// `RunOptions::dump` on a LiDAR scene.
+    pub pillars: Option<Vec<f32>>,
+    /// AP at 0.3, 0.5 and 0.7 of this frame's detections against its truth boxes, when the
+    /// scene has some (None at a threshold when no truth box counts).
+    pub ap: Option<Vec<Option<f64>>>,
     /// GPU time per stage in milliseconds, where the adapter has timestamps.
     pub stage_ms: Vec<(&'static str, f64)>,
     /// IoU against the scene's ground truth, when it has some.
@@ -108,6 +120,11 @@ pub struct Engine {
     /// that frame's camera layout (rebuilt only if a later frame has another).
     encoder_weights: Option<EncoderWeights>,
     encoder: Option<EncoderGpu>,
+    /// The LiDAR encoder (its voxeliser on the host) and the detection head, on a LiDAR model.
+    lidar: Option<LidarGpu>,
+    voxelizer: Option<crate::points::Voxelizer>,
+    detection: Option<DetectionHeadGpu>,
+    anchors: Vec<crate::detection::Box7>,
 }
 
 impl Engine {
@@ -121,12 +138,13 @@ impl Engine {
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;
         let fusion_weights = &model.fusion;
-        let (l, c, h, w) = (
+        let (l, c, h, w_) = (
             config.slots(),
             config.channels(),
             config.height(),
             config.width(),
         );
+        let w = w_;
         let raw = ctx.tensor("frame.raw", &[l, c, h, w]);
         let feature_maps = ctx.tensor("frame.feature_maps", &[l, 8]);
         let roi_maps = ctx.tensor("frame.roi_maps", &[l, 8]);
@@ -179,6 +197,22 @@ impl Engine {
             Some(w) => Some(DecoderGpu::new(&ctx, &config, w, fused)?),
             None => None,
         };
+        let lidar = match &model.lidar {
+            Some(w) => Some(LidarGpu::new(&ctx, w, l, &raw)?),
+            None => None,
+        };
+        let voxelizer = config
+            .lidar
+            .as_ref()
+            .map(|c| crate::points::Voxelizer::new(c.pillar_grid()));
+        let detection = match &model.detection {
+            Some(w) => Some(DetectionHeadGpu::new(&ctx, w, fused, (h, w_))?),
+            None => None,
+        };
+        let anchors = match (&config.detection, &config.lidar) {
+            (Some(d), Some(l)) => d.params(l).anchors(),
+            _ => Vec::new(),
+        };
         // One pair of stamps per stage a frame can run (`stages`).
         let timer = StageTimer::new(&ctx, MAX_STAGES);
         // Sized below, from the plan of a frame that asks for everything.
@@ -204,13 +238,17 @@ impl Engine {
             timer,
             encoder_weights: model.encoder,
             encoder: None,
+            lidar,
+            voxelizer,
+            detection,
+            anchors,
         };
         let everything = RunOptions {
             dump: true,
             diagnostics: true,
             probabilities: true,
         };
-        let camera = engine.encoder_weights.is_some();
+        let camera = engine.encoder_weights.is_some() || engine.lidar.is_some();
         let bytes = engine.read_plan(everything, camera).0.bytes();
         engine.readback = engine.ctx.staging("frame.readback", bytes);
         Ok(engine)
@@ -242,12 +280,18 @@ impl Engine {
         if let Some(e) = &self.encoder {
             list.push(e);
         }
+        if let Some(e) = &self.lidar {
+            list.push(e);
+        }
         list.push(&self.align);
         list.push(&self.fusion);
         if let Some(c) = &self.comoe {
             list.push(c);
         }
         if let Some(d) = &self.decoder {
+            list.push(d);
+        }
+        if let Some(d) = &self.detection {
             list.push(d);
         }
         list
@@ -286,9 +330,11 @@ impl Engine {
         let used = selection.kept.len();
 
         let camera_frame = scene.cameras.is_some();
+        let lidar_frame = scene.points.is_some();
         let frame = FrameSpec {
             used,
             camera: camera_frame,
+            lidar: lidar_frame,
             diagnostics: options.diagnostics,
         };
         // The stages in order, each its own passes (timestamped where the adapter can); camera
@@ -311,7 +357,7 @@ impl Engine {
             t.resolve(&mut encoder, stages.len());
         }
         // Read back only what was asked for, in one copy list after the pass.
-        let (plan_out, reads) = self.read_plan(options, camera_frame);
+        let (plan_out, reads) = self.read_plan(options, camera_frame || lidar_frame);
         let back = plan_out.submit(&self.ctx, "frame", encoder, &self.readback)?;
         let fused = back.f32(reads.fused);
         let f_c = reads.f_c.map(|h| back.f32(h));
@@ -355,6 +401,52 @@ impl Engine {
             }
         }
         let iou = self.iou(scene, &segmentation);
+        let (detections, head_maps, ap) = match (&self.detection, reads.heads) {
+            (Some(d), Some(h)) => {
+                let all = back.f32(h);
+                let [a, r, b] = d.channels;
+                let area = self.config.height() * self.config.width();
+                let (cls, rest) = all.split_at(a * area);
+                let (reg, rest) = rest.split_at(r * area);
+                let dir = &rest[..b * area];
+                if let Some(i) = all[..(a + r + b) * area]
+                    .iter()
+                    .position(|v| !v.is_finite())
+                {
+                    return Err(Error::NonFinite(format!(
+                        "the detection head's maps hold a non-finite value at index {i}: the model overflows on this input; no result is returned"
+                    )));
+                }
+                let (lidar, det) = (
+                    self.config.lidar.as_ref().expect("a LiDAR model"),
+                    self.config.detection.as_ref().expect("a LiDAR model"),
+                );
+                let params = det.params(lidar);
+                let found = crate::detection::postprocess(
+                    &params,
+                    &self.anchors,
+                    &crate::detection::HeadMaps { cls, reg, dir },
+                );
+                let ap = scene.gt_boxes.as_ref().map(|truth| {
+                    let mut acc = crate::detection::ApAccumulator::default();
+                    acc.add(&found, &crate::detection::countable_truth(&params, truth));
+                    (0..acc.thresholds().len()).map(|t| acc.ap(t)).collect()
+                });
+                let maps = options
+                    .dump
+                    .then(|| [cls.to_vec(), reg.to_vec(), dir.to_vec()]);
+                (Some(found), maps, ap)
+            }
+            _ => (None, None, None),
+        };
+        let pillars = match (&self.lidar, reads.pillars) {
+            (Some(l), Some(h)) => {
+                let mut v = back.f32(h);
+                v.truncate(used * l.canvas_len());
+                Some(v)
+            }
+            _ => None,
+        };
         let bev = match reads.bev {
             Some(h) => {
                 let mut maps = back.f32(h);
@@ -365,6 +457,10 @@ impl Engine {
         };
         Ok(Frame {
             bev,
+            detections,
+            head_maps,
+            pillars,
+            ap,
             stage_ms,
             iou,
             fused,
@@ -408,6 +504,7 @@ impl Engine {
         let frame = FrameSpec {
             used: n,
             camera: true,
+            lidar: false,
             diagnostics: false,
         };
         gpu.record(&mut encoder, &frame, None);
@@ -552,6 +649,10 @@ struct FrameReads {
     timer: Option<Handle>,
     /// The encoder's maps of the kept agents (in `raw`), with dump on a camera model.
     bev: Option<Handle>,
+    /// The detection head's stacked maps (always, on a LiDAR model: post-processing reads
+    /// them), and the pillars' canvas with dump.
+    heads: Option<Handle>,
+    pillars: Option<Handle>,
 }
 
 impl Engine {
@@ -576,6 +677,11 @@ impl Engine {
                 .map(|d| d.plan(&mut plan, options.probabilities, dump)),
             timer: self.timer.as_ref().map(|t| plan.add(&t.resolved)),
             bev: plan.add_if(dump && camera, self.raw.buffer()),
+            heads: self.detection.as_ref().map(|d| plan.add(d.maps.buffer())),
+            pillars: self
+                .lidar
+                .as_ref()
+                .and_then(|l| plan.add_if(dump && camera, l.canvas().buffer())),
         };
         (plan, reads)
     }
@@ -619,6 +725,28 @@ impl Engine {
     /// Validate `scene`, plan its frame and write its inputs to the GPU.
     fn upload(&mut self, scene: &Scene) -> Result<FramePlan> {
         let plan = check_scene(&self.config, scene)?;
+        if let (Some(points), Some(gpu), Some(vox)) =
+            (&scene.points, &self.lidar, self.voxelizer.as_mut())
+        {
+            // Each slot's pillars (an empty grid for padded ones): the frame encodes them
+            // into `raw` (see `run`).
+            for slot in 0..self.config.slots() {
+                let pts = plan
+                    .selection
+                    .kept
+                    .get(slot)
+                    .map_or(&[][..], |&i| points.agent(i));
+                gpu.write(&self.ctx, slot, vox.voxelize(pts));
+            }
+        } else {
+            self.upload_maps(scene, &plan)?;
+        }
+        self.upload_plan(&plan);
+        Ok(plan)
+    }
+
+    /// A camera or BEV scene's inputs: the kept agents' cameras, or their maps into `raw`.
+    fn upload_maps(&mut self, scene: &Scene, plan: &FramePlan) -> Result<()> {
         let per_map = self.config.channels() * self.config.height() * self.config.width();
         match &scene.cameras {
             // The kept agents' cameras: the frame encodes them into `raw` (see `run`).
@@ -641,6 +769,11 @@ impl Engine {
                 }
             }
         }
+        Ok(())
+    }
+
+    /// The frame plan's sampling maps, cav flags and key slots.
+    fn upload_plan(&self, plan: &FramePlan) {
         let q = &self.ctx.queue;
         q.write_buffer(
             self.feature_maps.buffer(),
@@ -656,7 +789,6 @@ impl Engine {
         // Slots past the kept agents keep last frame's raw maps: the warp reads none of them.
         self.fusion
             .set_key_slots(&self.ctx, plan.selection.kept.len());
-        Ok(plan)
     }
 
     /// GPU milliseconds of every dispatch of a frame of `scene` (linear CoMoE path), each
@@ -680,6 +812,7 @@ impl Engine {
         let frame = FrameSpec {
             used,
             camera: scene.cameras.is_some(),
+            lidar: scene.points.is_some(),
             diagnostics: false,
         };
         let stages: Vec<&dyn Stage> = self

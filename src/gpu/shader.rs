@@ -116,6 +116,7 @@ impl ShaderSource {
     pub const CROSS_ATTENTION_SUBGROUP: ShaderSource = shader!("cross_attention_subgroup");
     pub const PILLAR_FEATURES: ShaderSource = shader!("pillar_features");
     pub const PILLAR_SCATTER: ShaderSource = shader!("pillar_scatter");
+    pub const PIXEL_SHUFFLE: ShaderSource = shader!("pixel_shuffle");
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

@@ -7,6 +7,8 @@ use crate::error::{Error, Result};
 use crate::ops::comoe::Pooling;
 use crate::ops::conv::PaddingMode;
 
+pub use super::lidar_config::{DetectionConfig, LidarConfig};
+
 /// SwapFusion arguments (`fax_fusion` in the official yaml).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FusionConfig {
@@ -385,7 +387,14 @@ impl SegmentationHead {
 pub struct ModelConfig {
     pub max_cav: usize,
     pub fax_fusion: FusionConfig,
-    pub sttf: SttfConfig,
+    /// The camera and BEV track's warp (absent from a LiDAR model, which warps as HEAL does).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub sttf: Option<SttfConfig>,
+    /// The LiDAR encoder (docs/numerics.md section 10), with the detection head its model has.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lidar: Option<LidarConfig>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detection: Option<DetectionConfig>,
     /// The segmentation head: `decoder`, `seg_head_dim`, `target` and `output_class` (all or
     /// none; read them through [`ModelConfig::segmentation`]). A model with another head (the
     /// LiDAR track's detection head) need not have them.
@@ -460,14 +469,20 @@ impl ModelConfig {
         self.fax_fusion.input_dim / self.fax_fusion.dim_head
     }
 
-    /// Metres per BEV cell: `sttf.resolution * sttf.downsample_rate` (0.390625 * 8 for OPV2V).
+    /// Metres per BEV cell: `sttf.resolution * sttf.downsample_rate` (0.390625 * 8 for OPV2V);
+    /// for a LiDAR model the range's x extent over the map's width.
     pub fn metres_per_cell(&self) -> f64 {
-        self.sttf.resolution * self.sttf.downsample_rate
+        match (&self.sttf, &self.lidar) {
+            (Some(s), _) => s.resolution * s.downsample_rate,
+            (None, Some(l)) => (l.lidar_range[3] - l.lidar_range[0]) / self.width() as f64,
+            (None, None) => f64::NAN,
+        }
     }
 
-    /// Whether the ROI mask is used (else every cell of a real slot counts).
+    /// Whether the ROI mask is used (else every cell of a real slot counts; a LiDAR model,
+    /// as HEAL's CoBEVT, masks by the cav flags alone).
     pub fn use_roi_mask(&self) -> bool {
-        self.sttf.use_roi_mask
+        self.sttf.as_ref().is_some_and(|s| s.use_roi_mask)
     }
 
     /// The segmentation head's config, when the model has one (validated: all its fields or
@@ -572,13 +587,28 @@ impl ModelConfig {
                 map_bytes >> 20
             ));
         }
-        let cell = self.metres_per_cell();
-        if !(cell.is_finite() && cell > 0.0) {
-            return bad(format!(
-                "sttf gives {cell} metres per cell (resolution {} x downsample_rate {})",
-                self.sttf.resolution, self.sttf.downsample_rate
-            ));
+        match (&self.sttf, &self.lidar) {
+            (Some(s), None) => {
+                let cell = self.metres_per_cell();
+                if !(cell.is_finite() && cell > 0.0) {
+                    return bad(format!(
+                        "sttf gives {cell} metres per cell (resolution {} x downsample_rate {})",
+                        s.resolution, s.downsample_rate
+                    ));
+                }
+            }
+            (None, None) => {
+                return bad(
+                    "no `sttf` section: a camera or BEV model warps its agents' maps by it".into(),
+                )
+            }
+            (Some(_), Some(_)) => return bad(
+                "both `sttf` and `lidar`: a LiDAR model warps its maps as HEAL does, without sttf"
+                    .into(),
+            ),
+            (None, Some(_)) => {}
         }
+        self.validate_lidar()?;
         self.validate_heads()?;
         self.validate_encoder()?;
         if let Some(r) = self.com_range {
@@ -622,9 +652,63 @@ impl ModelConfig {
         Ok(())
     }
 
-    /// The model has a head, and each head's fields are all there (the segmentation head is
-    /// the only one so far).
+    /// The LiDAR encoder and its detection head come together, without the camera encoder,
+    /// and give the maps the fusion takes.
+    fn validate_lidar(&self) -> Result<()> {
+        let bad = |what: String| Err(Error::Config(what));
+        let (lidar, det) = match (&self.lidar, &self.detection) {
+            (None, None) => return Ok(()),
+            (Some(l), Some(d)) => (l, d),
+            (Some(_), None) => {
+                return bad("a `lidar` section without `detection`: the LiDAR model's head".into())
+            }
+            (None, Some(_)) => {
+                return bad(
+                    "a `detection` section without `lidar`: its anchors come from the pillar grid"
+                        .into(),
+                )
+            }
+        };
+        if self.encoder.is_some() || self.fax.is_some() {
+            return bad(
+                "both a camera encoder (`encoder`, `fax`) and `lidar`: a model has one encoder"
+                    .into(),
+            );
+        }
+        lidar.validate()?;
+        let (c, h, w) = lidar.map_shape();
+        let (mc, mh, mw) = (self.channels(), self.height(), self.width());
+        if (c, h, w) != (mc, mh, mw) {
+            return bad(format!(
+                "the LiDAR encoder gives [{c}, {h}, {w}] maps (the pillar grid through the backbone and shrink_header), the fusion takes [{mc}, {mh}, {mw}] (fax_fusion.input_dim, bev_shape)"
+            ));
+        }
+        let fused = self.fusion_module.as_ref().map_or(mc, |f| f.out_channels);
+        det.validate(lidar, fused, (mh, mw))
+    }
+
+    /// The model has one head, and each head's fields are all there: the segmentation head,
+    /// or a LiDAR model's detection head.
     fn validate_heads(&self) -> Result<()> {
+        if self.detection.is_some() {
+            let seg: Vec<&str> = [
+                ("decoder", self.decoder.is_some()),
+                ("seg_head_dim", self.seg_head_dim.is_some()),
+                ("target", self.target.is_some()),
+                ("output_class", self.output_class.is_some()),
+            ]
+            .iter()
+            .filter(|f| f.1)
+            .map(|f| f.0)
+            .collect();
+            if !seg.is_empty() {
+                return Err(Error::Config(format!(
+                    "a detection model with segmentation fields ({}): a model has one head",
+                    seg.join(", ")
+                )));
+            }
+            return Ok(());
+        }
         let fields = [
             ("decoder", self.decoder.is_some()),
             ("seg_head_dim", self.seg_head_dim.is_some()),

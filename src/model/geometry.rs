@@ -23,6 +23,9 @@ pub struct FramePlan {
 
 pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     scene.check()?;
+    if let Some(lidar) = &config.lidar {
+        return plan_lidar_frame(config, lidar, scene);
+    }
     if let Some(points) = &scene.points {
         return Err(crate::error::Error::Scene(format!(
             "the scene gives LiDAR points ({} agents, {} points) but the model is a segmentation model without a LiDAR encoder (no encoder_m1.* tensors): give it a LiDAR model",
@@ -69,6 +72,83 @@ pub fn plan_frame(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
         plan.cav[slot] = kept.is_some() as u8 as f32;
     }
     Ok(plan)
+}
+
+/// A LiDAR model's frame (HEAL's CoBEVT): agents within the communication range by the x-y
+/// distance of their poses in the world (of the transforms when the scene gives those), no
+/// tilt test, HEAL's pairwise warp, the cav flags as the mask.
+fn plan_lidar_frame(
+    config: &ModelConfig,
+    lidar: &crate::model::lidar_config::LidarConfig,
+    scene: &Scene,
+) -> Result<FramePlan> {
+    if scene.points.is_none() {
+        return Err(crate::error::Error::Scene(
+            "the model is a LiDAR model (encoder_m1.*): give it a scene of 'points' and 'point_offsets'".into(),
+        ));
+    }
+    let (l, h, w) = (config.slots(), config.height(), config.width());
+    let transforms = scene.transforms();
+    let distances: Vec<f64> = match &scene.placement {
+        crate::scene::Placement::Poses(p) if !p.is_empty() => p
+            .iter()
+            .map(|q| (q[0] - p[0][0]).hypot(q[1] - p[0][1]))
+            .collect(),
+        _ => transforms
+            .iter()
+            .map(|t| t[(0, 3)].hypot(t[(1, 3)]))
+            .collect(),
+    };
+    let selection = select_by(&distances, None, config.com_range(), l);
+    let r = &lidar.lidar_range;
+    let (height_m, width_m) = (r[4] - r[1], r[3] - r[0]);
+    let mut plan = FramePlan {
+        feature_maps: Vec::with_capacity(l),
+        roi_maps: vec![[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]; l],
+        cav: vec![0.0; l],
+        selection,
+    };
+    for slot in 0..l {
+        let kept = plan.selection.kept.get(slot);
+        let t = kept.map_or(Matrix4::identity(), |&i| transforms[i]);
+        plan.feature_maps
+            .push(pairwise_sampling(&t, (h, w), (height_m, width_m)));
+        plan.cav[slot] = kept.is_some() as u8 as f32;
+    }
+    Ok(plan)
+}
+
+/// HEAL's warp of one agent's map into the ego's (normalize_pairwise_tfm of T_{agent <- ego},
+/// then affine_grid and grid_sample with align_corners=False) as a sampling map in pixel
+/// units: destination (row, col) -> source (row, col), pixel centres at integers. `t` maps the
+/// agent's frame to the ego's; the range is `metres` (height, width) over `cells`.
+pub fn pairwise_sampling(
+    t: &Matrix4<f64>,
+    (h, w): (usize, usize),
+    (height_m, width_m): (f64, f64),
+) -> SamplingMap {
+    let inv = t.try_inverse().unwrap_or_else(Matrix4::identity);
+    // theta of normalize_pairwise_tfm (normalised coordinates)
+    let t00 = inv[(0, 0)];
+    let t01 = inv[(0, 1)] * height_m / width_m;
+    let t02 = inv[(0, 3)] / (width_m / 2.0);
+    let t10 = inv[(1, 0)] * width_m / height_m;
+    let t11 = inv[(1, 1)];
+    let t12 = inv[(1, 3)] / (height_m / 2.0);
+    let (hf, wf) = (h as f64, w as f64);
+    // x_n = (2 c + 1) / W - 1, source column ((x_s + 1) W - 1) / 2; rows likewise
+    let (x0, y0) = (0.5 - wf / 2.0, 0.5 - hf / 2.0);
+    let col = [
+        t01 * wf / hf,
+        t00,
+        t00 * x0 + t01 * (wf / hf) * y0 + t02 * wf / 2.0 + (wf - 1.0) / 2.0,
+    ];
+    let row = [
+        t11,
+        t10 * hf / wf,
+        t10 * (hf / wf) * x0 + t11 * y0 + t12 * hf / 2.0 + (hf - 1.0) / 2.0,
+    ];
+    [row, col]
 }
 
 /// Why an agent of the scene got no slot.
@@ -124,19 +204,24 @@ pub struct Selection {
 }
 
 pub fn select_agents(transforms: &[Matrix4<f64>], com_range: f64, slots: usize) -> Selection {
-    let distance = |t: &Matrix4<f64>| t[(0, 3)].hypot(t[(1, 3)]);
-    let mut order: Vec<usize> = (1..transforms.len()).collect();
+    let distances: Vec<f64> = transforms
+        .iter()
+        .map(|t| t[(0, 3)].hypot(t[(1, 3)]))
+        .collect();
+    let tilts: Vec<f64> = transforms.iter().map(tilt_degrees).collect();
+    select_by(&distances, Some(&tilts), com_range, slots)
+}
+
+/// The selection from each agent's distance to the ego and, when given, its tilt.
+fn select_by(distances: &[f64], tilts: Option<&[f64]>, com_range: f64, slots: usize) -> Selection {
+    let mut order: Vec<usize> = (1..distances.len()).collect();
     // Nearest first; ties by scene order, so the choice never depends on sort stability.
-    order.sort_by(|&a, &b| {
-        distance(&transforms[a])
-            .total_cmp(&distance(&transforms[b]))
-            .then(a.cmp(&b))
-    });
+    order.sort_by(|&a, &b| distances[a].total_cmp(&distances[b]).then(a.cmp(&b)));
     let mut kept = vec![0];
     let mut dropped = Vec::new();
     for i in order {
-        let d = distance(&transforms[i]);
-        let tilt = tilt_degrees(&transforms[i]);
+        let d = distances[i];
+        let tilt = tilts.map_or(0.0, |t| t[i]);
         if tilt > MAX_TILT_DEGREES {
             dropped.push((i, DropReason::Tilted { degrees: tilt }));
         } else if d > com_range {

@@ -236,23 +236,43 @@ pub struct BatchNorm {
     pub beta: Vec<f32>,
     pub mean: Vec<f32>,
     pub var: Vec<f32>,
+    /// torch's default 1e-5 ([`NORM_EPS`]); HEAL's LiDAR encoder and backbone use 1e-3.
+    pub eps: f32,
 }
 
 impl BatchNorm {
     pub fn load(vb: &Vb, c: usize) -> Result<Self> {
+        Self::load_eps(vb, c, NORM_EPS)
+    }
+
+    pub fn load_eps(vb: &Vb, c: usize, eps: f32) -> Result<Self> {
         Ok(BatchNorm {
             gamma: vb.f32("weight", &[c])?,
             beta: vb.f32("bias", &[c])?,
             mean: vb.f32("running_mean", &[c])?,
             var: vb.variances("running_var", c)?,
+            eps,
         })
+    }
+
+    /// Each channel repeated `k` times in a row (a BatchNorm after a transposed conv, folded
+    /// into the 1x1 conv that computes its k = stride^2 sub-pixel outputs per channel).
+    pub fn repeated(&self, k: usize) -> BatchNorm {
+        let rep = |v: &[f32]| v.iter().flat_map(|&x| std::iter::repeat_n(x, k)).collect();
+        BatchNorm {
+            gamma: rep(&self.gamma),
+            beta: rep(&self.beta),
+            mean: rep(&self.mean),
+            var: rep(&self.var),
+            eps: self.eps,
+        }
     }
 
     /// The per-channel scale s = g / sqrt(var + eps) and shift beta - mean s, in f64.
     pub fn affine(&self) -> (Vec<f64>, Vec<f64>) {
         (0..self.gamma.len())
             .map(|c| {
-                let s = self.gamma[c] as f64 / (self.var[c] as f64 + NORM_EPS as f64).sqrt();
+                let s = self.gamma[c] as f64 / (self.var[c] as f64 + self.eps as f64).sqrt();
                 (s, self.beta[c] as f64 - self.mean[c] as f64 * s)
             })
             .unzip()

@@ -6,6 +6,8 @@ pub mod decoder;
 pub mod encoder;
 pub mod geometry;
 pub mod layers;
+pub mod lidar;
+pub mod lidar_config;
 pub mod stage;
 pub mod sttf;
 pub mod swap_fusion;
@@ -27,6 +29,9 @@ pub struct ModelWeights {
     pub decoder: Option<decoder::DecoderWeights>,
     /// The camera encoder, when the model has one.
     pub encoder: Option<encoder::EncoderWeights>,
+    /// The LiDAR encoder and the detection head, when the model has them.
+    pub lidar: Option<lidar::LidarWeights>,
+    pub detection: Option<lidar::DetectionWeights>,
 }
 
 impl ModelWeights {
@@ -43,6 +48,8 @@ impl ModelWeights {
             comoe: comoe::ComoeWeights::load(w)?,
             decoder: decoder::DecoderWeights::load(w)?,
             encoder: encoder::EncoderWeights::load(w)?,
+            lidar: lidar::LidarWeights::load(w)?,
+            detection: lidar::DetectionWeights::load(w)?,
         })
     }
 }

@@ -13,6 +13,8 @@ pub struct FrameSpec {
     pub used: usize,
     /// The frame encodes camera input into the slots first.
     pub camera: bool,
+    /// The frame encodes LiDAR points into the slots first.
+    pub lidar: bool,
     /// CoMoE runs its per-expert path (the experts come back) instead of the linear one.
     pub diagnostics: bool,
 }

@@ -126,6 +126,92 @@ pub fn pixel_unshuffle_ref(
     out
 }
 
+crate::kernel_params! {
+    struct ShuffleParams {
+        batch: u32,
+        channels: u32,
+        scale: u32,
+        height: u32,
+        width: u32,
+        total: u32,
+        offset: u32,
+        _pad0: u32,
+    }
+}
+
+/// Where [`pixel_shuffle`] writes: output channels `offset..offset + C` of a map of `total`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ChannelRange {
+    pub total: usize,
+    pub offset: usize,
+}
+
+/// torch's PixelShuffle(`scale`) of `x` [batch, C scale^2, H, W] into channels
+/// `range.offset..+C` of `out` [batch, range.total, scale H, scale W] (the LiDAR backbone's
+/// transposed convs of kernel = stride, after their 1x1 conv).
+pub fn pixel_shuffle(
+    ctx: &GpuContext,
+    label: &str,
+    (batch, channels, height, width): (usize, usize, usize, usize),
+    scale: usize,
+    range: ChannelRange,
+    x: &Tensor,
+    out: &Tensor,
+) -> Result<Step> {
+    if range.offset + channels > range.total || scale == 0 {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: channels {}..{} of a {}-channel map, scale {scale}",
+            range.offset,
+            range.offset + channels,
+            range.total
+        )));
+    }
+    let area = height * width * scale * scale;
+    x.expect_len(label, "x", batch * channels * area)?;
+    out.expect_len(label, "out", batch * range.total * area)?;
+    let params = ShuffleParams {
+        batch: batch as u32,
+        channels: channels as u32,
+        scale: scale as u32,
+        height: height as u32,
+        width: width as u32,
+        total: range.total as u32,
+        offset: range.offset as u32,
+        _pad0: 0,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::PIXEL_SHUFFLE,
+        &Defines::new(),
+        &params,
+        &[("x", x.buffer()), ("out", out.buffer())],
+        super::grid_1d(batch * channels * area, 64),
+    )
+}
+
+/// The CPU reference of [`pixel_shuffle`]: the output range's values, [batch, C, sH, sW].
+pub fn pixel_shuffle_ref(
+    x: &[f32],
+    (batch, channels, height, width): (usize, usize, usize, usize),
+    s: usize,
+) -> Vec<f32> {
+    let (ho, wo) = (height * s, width * s);
+    let mut out = vec![0.0; x.len()];
+    for b in 0..batch {
+        for c in 0..channels {
+            for y in 0..ho {
+                for xx in 0..wo {
+                    let ci = (c * s + y % s) * s + xx % s;
+                    out[((b * channels + c) * ho + y) * wo + xx] =
+                        x[((b * channels * s * s + ci) * height + y / s) * width + xx / s];
+                }
+            }
+        }
+    }
+    out
+}
+
 /// The flag bits of `shaders/camera_embed.wgsl` (a unit test holds this table to its lines).
 pub const EMBED_FLAGS: [(&str, u32); 3] = [
     ("FLAG_SHARED_DIRS", 1),

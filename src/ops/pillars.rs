@@ -27,8 +27,8 @@ crate::kernel_params! {
     struct ScatterParams {
         channels: u32,
         cells: u32,
+        offset: u32,
         _pad0: u32,
-        _pad1: u32,
     }
 }
 
@@ -101,23 +101,30 @@ pub fn pillar_features(
     )
 }
 
-/// `canvas` [C, cells] from `table` [cells] (a pillar index, or `u32::MAX` for none) and the
-/// pillars' `features` [pillars, C].
+/// Canvas `slot` [C, cells] of `canvas` [slots, C, cells] from `table` [cells] (a pillar
+/// index, or `u32::MAX` for none) and the pillars' `features` [pillars, C].
 pub fn pillar_scatter(
     ctx: &GpuContext,
     label: &str,
-    channels: usize,
+    (channels, slot): (usize, usize),
     table: &Tensor,
     features: &Tensor,
     canvas: &Tensor,
 ) -> Result<Step> {
     let cells = table.len();
-    canvas.expect_len(label, "canvas", channels * cells)?;
+    let offset = slot * channels * cells;
+    if canvas.len() < offset + channels * cells {
+        return Err(Error::Kernel(format!(
+            "{label}: canvas {slot} of {channels} x {cells} past the {} values of '{}'",
+            canvas.len(),
+            canvas.name()
+        )));
+    }
     let params = ScatterParams {
         channels: channels as u32,
         cells: cells as u32,
+        offset: offset as u32,
         _pad0: 0,
-        _pad1: 0,
     };
     Step::build(
         ctx,

@@ -1243,7 +1243,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1745,13 +1745,75 @@ pub fn pillar_features_and_scatter_match_reference(ctx: &Ctx) {
     );
     // a full pillar (n = T) takes no floor: some of its channels are 0 where the bias is > 0
     assert!((0..pillars).any(|m| 1 + (m * 7) % slots == slots));
-    let canvas = zeros(ctx, "canvas", channels * nx * ny);
+    // into the second canvas of two: the first untouched
+    let canvas = upload(ctx, "canvas", &vec![5.0f32; 2 * channels * nx * ny]);
     run(
         ctx,
-        pillar_scatter(ctx, "scatter", channels, &t("table", &table), &out, &canvas).unwrap(),
+        pillar_scatter(
+            ctx,
+            "scatter",
+            (channels, 1),
+            &t("table", &table),
+            &out,
+            &canvas,
+        )
+        .unwrap(),
     );
+    let got_canvas = ctx
+        .read_f32(canvas.buffer(), 2 * channels * nx * ny)
+        .unwrap();
+    assert!(got_canvas[..channels * nx * ny].iter().all(|&v| v == 5.0));
     assert_eq!(
-        ctx.read_f32(canvas.buffer(), channels * nx * ny).unwrap(),
-        pillar_scatter_ref(channels, &table, &got)
+        &got_canvas[channels * nx * ny..],
+        &pillar_scatter_ref(channels, &table, &got)[..]
     );
+}
+
+/// PixelShuffle into a channel range of a wider map (the LiDAR deblocks' concat), the other
+/// channels untouched; scales 1, 2 and 4.
+pub fn pixel_shuffle_into_a_channel_range_matches_reference(ctx: &Ctx) {
+    use cobevmoe::ops::fax::{pixel_shuffle, pixel_shuffle_ref, ChannelRange};
+    let mut r = rng(151);
+    for (batch, c, (h, w), s, total, offset) in [
+        (2, 3, (5, 7), 2, 8, 4),
+        (1, 4, (3, 2), 4, 12, 0),
+        (2, 5, (4, 3), 1, 5, 0),
+    ] {
+        let x = uniform(&mut r, batch * c * s * s * h * w, 1.0);
+        let area = h * s * w * s;
+        let out = upload(ctx, "out", &vec![9.0f32; batch * total * area]);
+        run(
+            ctx,
+            pixel_shuffle(
+                ctx,
+                "shuffle",
+                (batch, c, h, w),
+                s,
+                ChannelRange { total, offset },
+                &upload(ctx, "x", &x),
+                &out,
+            )
+            .unwrap(),
+        );
+        let got = ctx.read_f32(out.buffer(), batch * total * area).unwrap();
+        let want = pixel_shuffle_ref(&x, (batch, c, h, w), s);
+        for b in 0..batch {
+            for ch in 0..total {
+                let plane = &got[(b * total + ch) * area..(b * total + ch + 1) * area];
+                if (offset..offset + c).contains(&ch) {
+                    let k = b * c + ch - offset;
+                    assert_eq!(
+                        plane,
+                        &want[k * area..(k + 1) * area],
+                        "batch {b} channel {ch}"
+                    );
+                } else {
+                    assert!(
+                        plane.iter().all(|&v| v == 9.0),
+                        "channel {ch} outside the range"
+                    );
+                }
+            }
+        }
+    }
 }

@@ -1,0 +1,109 @@
+//! The LiDAR track against the PyTorch reference (tools/lidar_goldens.py: tools/reference/
+//! lidar.py, itself checked stage by stage against HEAL): the tiny seeded model on scenes of
+//! two agents, the ego alone, and an agent out of range beside one without points. Pillars'
+//! canvas, each agent's map, the warped slots, F_c, the fused map and the heads' maps to 1e-4
+//! of their scale; the same boxes after NMS (centres within 1 cm, yaw 1e-3, scores 1e-4).
+
+mod common;
+
+use cobevmoe::model::Weights;
+use cobevmoe::{Engine, RunOptions, Scene};
+use common::{ctx, golden, tensor_f32};
+use safetensors::SafeTensors;
+
+const CASES: [&str; 3] = [
+    "tiny_lidar_two_agents",
+    "tiny_lidar_ego_only",
+    "tiny_lidar_far_and_empty",
+];
+
+fn relative(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_eq!(got.len(), want.len(), "{what}: length");
+    let scale = want.iter().fold(0.0f32, |m, v| m.max(v.abs())).max(1e-6);
+    let worst = got
+        .iter()
+        .zip(want)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    assert!(
+        worst <= tol * scale,
+        "{what}: max |diff| {worst} against scale {scale}"
+    );
+}
+
+/// Rows `kept` of a [N, per] tensor, in that order.
+fn rows(v: &[f32], n: usize, kept: &[usize]) -> Vec<f32> {
+    let per = v.len() / n;
+    kept.iter()
+        .flat_map(|&i| v[i * per..(i + 1) * per].to_vec())
+        .collect()
+}
+
+#[test]
+fn tiny_lidar_cases_match_pytorch() {
+    let mut engine = Engine::new(
+        ctx(),
+        &Weights::open(golden("lidar/tiny_lidar.safetensors")).unwrap(),
+    )
+    .unwrap();
+    for case in CASES {
+        let scene = Scene::open(golden(&format!("lidar/{case}.scene.bin"))).unwrap();
+        let opts = RunOptions {
+            dump: true,
+            ..RunOptions::default()
+        };
+        let f = engine.run(&scene, opts).unwrap();
+        let bytes = std::fs::read(golden(&format!("lidar/{case}.expected.safetensors"))).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let kept: Vec<i64> = bytemuck::pod_collect_to_vec(st.tensor("kept").unwrap().data());
+        let kept: Vec<usize> = kept.iter().map(|&k| k as usize).collect();
+        assert_eq!(f.kept, kept, "{case}: kept agents");
+        let n = scene.agents();
+        let t = |name: &str| tensor_f32(&bytes, name);
+        relative(
+            &format!("{case}: pillars"),
+            f.pillars.as_ref().unwrap(),
+            &rows(&t("pillars"), n, &kept),
+            1e-5,
+        );
+        relative(
+            &format!("{case}: bev"),
+            f.bev.as_ref().unwrap(),
+            &rows(&t("bev"), n, &kept),
+            1e-4,
+        );
+        relative(
+            &format!("{case}: warped"),
+            f.warped.as_ref().unwrap(),
+            &t("warped"),
+            1e-4,
+        );
+        relative(
+            &format!("{case}: F_c"),
+            f.f_c.as_ref().unwrap(),
+            &t("f_c"),
+            1e-4,
+        );
+        relative(&format!("{case}: fused"), &f.fused, &t("fused"), 1e-4);
+        let [cls, reg, dir] = f.head_maps.as_ref().unwrap();
+        relative(&format!("{case}: cls"), cls, &t("cls"), 1e-4);
+        relative(&format!("{case}: reg"), reg, &t("reg"), 1e-4);
+        relative(&format!("{case}: dir"), dir, &t("dir"), 1e-4);
+        let det = f.detections.as_ref().unwrap();
+        let want = t("boxes");
+        let scores = t("scores");
+        assert_eq!(det.boxes.len(), scores.len(), "{case}: number of boxes");
+        for (i, b) in det.boxes.iter().enumerate() {
+            let w = &want[i * 7..(i + 1) * 7];
+            assert!(
+                (b[0] - w[0]).abs() < 0.01 && (b[1] - w[1]).abs() < 0.01,
+                "{case} box {i}: {b:?} against {w:?}"
+            );
+            assert!(
+                (b[6] - w[6]).abs() < 1e-3,
+                "{case} box {i} yaw: {b:?} against {w:?}"
+            );
+            assert!((det.scores[i] - scores[i]).abs() < 1e-4, "{case} score {i}");
+        }
+    }
+}
