@@ -35,6 +35,20 @@ pub const DEFAULT_MODEL: &str = concat!(
 /// The sample scene of the README, by absolute path (as [`DEFAULT_MODEL`]).
 pub const SAMPLE_SCENE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/samples/three_cars.scene.bin");
 
+/// The LiDAR model `cobevmoe-infer` takes for a LiDAR scene when none is named (the published
+/// DAIR-V2X sizes, seeded: no trained LiDAR checkpoint can be had here).
+pub const DEFAULT_LIDAR_MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/weights/cobevmoe-dair-lidar.safetensors"
+);
+
+/// The LiDAR sample scene: a vehicle and a roadside unit at a junction of the synthetic world,
+/// with truth boxes.
+pub const SAMPLE_LIDAR_SCENE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/samples/junction_lidar.scene.bin"
+);
+
 /// The sample camera scene of the README (three cars, four 512 x 512 cameras each).
 pub const SAMPLE_CAMERA_SCENE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),

@@ -107,3 +107,75 @@ fn tiny_lidar_cases_match_pytorch() {
         }
     }
 }
+
+/// The shipped LiDAR model (the published DAIR-V2X sizes, seeded) on the LiDAR sample: a
+/// vehicle and a roadside unit of about 10^5 points each. Every 61st value of the large
+/// tensors (the golden keeps those), the heads' maps whole, the boxes.
+#[test]
+fn full_lidar_sample_matches_pytorch() {
+    let mut engine = Engine::load(ctx(), cobevmoe::DEFAULT_LIDAR_MODEL).unwrap();
+    let scene = Scene::open(cobevmoe::SAMPLE_LIDAR_SCENE).unwrap();
+    let opts = RunOptions {
+        dump: true,
+        ..RunOptions::default()
+    };
+    let f = engine.run(&scene, opts).unwrap();
+    let bytes = std::fs::read(golden("lidar/full_lidar.expected.safetensors")).unwrap();
+    let st = SafeTensors::deserialize(&bytes).unwrap();
+    let (_, meta) = SafeTensors::read_metadata(&bytes).unwrap();
+    let stride: usize = meta.metadata().as_ref().unwrap()["stride"].parse().unwrap();
+    let kept: Vec<i64> = bytemuck::pod_collect_to_vec(st.tensor("kept").unwrap().data());
+    assert_eq!(f.kept, kept.iter().map(|&k| k as usize).collect::<Vec<_>>());
+    let t = |name: &str| tensor_f32(&bytes, name);
+    let strided = |v: &[f32]| v.iter().step_by(stride).copied().collect::<Vec<f32>>();
+    // every agent is kept in this scene: slot order is scene order
+    relative(
+        "full: pillars",
+        &strided(f.pillars.as_ref().unwrap()),
+        &t("pillars_strided"),
+        1e-5,
+    );
+    relative(
+        "full: bev",
+        &strided(f.bev.as_ref().unwrap()),
+        &t("bev_strided"),
+        1e-4,
+    );
+    relative(
+        "full: warped",
+        &strided(f.warped.as_ref().unwrap()),
+        &t("warped_strided"),
+        1e-4,
+    );
+    relative(
+        "full: F_c",
+        &strided(f.f_c.as_ref().unwrap()),
+        &t("f_c_strided"),
+        1e-4,
+    );
+    relative("full: fused", &strided(&f.fused), &t("fused_strided"), 1e-4);
+    let [cls, reg, dir] = f.head_maps.as_ref().unwrap();
+    relative("full: cls", cls, &t("cls"), 1e-4);
+    relative("full: reg", reg, &t("reg"), 1e-4);
+    relative("full: dir", dir, &t("dir"), 1e-4);
+    let det = f.detections.as_ref().unwrap();
+    let (want, scores) = (t("boxes"), t("scores"));
+    assert_eq!(det.boxes.len(), scores.len(), "full: number of boxes");
+    for (i, b) in det.boxes.iter().enumerate() {
+        let w = &want[i * 7..(i + 1) * 7];
+        assert!(
+            (b[0] - w[0]).abs() < 0.01 && (b[1] - w[1]).abs() < 0.01,
+            "box {i}: {b:?} against {w:?}"
+        );
+        assert!(
+            (b[6] - w[6]).abs() < 1e-3,
+            "box {i} yaw: {b:?} against {w:?}"
+        );
+        assert!((det.scores[i] - scores[i]).abs() < 1e-4, "score {i}");
+    }
+    let ap: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("ap").unwrap().data());
+    let got = f.ap.as_ref().expect("the sample has truth boxes");
+    for (g, w) in got.iter().zip(&ap) {
+        assert!((g.unwrap_or(-1.0) - w).abs() < 1e-9, "AP {g:?} against {w}");
+    }
+}

@@ -11,6 +11,16 @@ A checkpoint with the camera encoder's tensors (`encoder.*`, `fax.*`) keeps them
 `encoder` and `fax` sections of model.args in the written config (docs/numerics.md section 7);
 `--bev-only` drops them instead (a model that runs from BEV features only).
 
+A HEAL LiDAR checkpoint (model `heter_model_baseline` with an `m1` point_pillar encoder and
+`fusion_method: cobevt`, as HEAL's dairv2x LiDAROnly/lidar_cobevt.yaml builds it; with
+model.args.comoe and fusion_module and their tensors for CoBEVMoE) is converted to the LiDAR
+track's config (docs/numerics.md section 10): `lidar` from m1's encoder, backbone and shrink
+arguments and the m1 preprocess (max_voxel_test), `detection` from in_head, anchor_number,
+dir_args and the postprocess section; its tensors keep HEAL's names (encoder_m1.*,
+backbone_m1.*, shrinker_m1.*, fusion_net.*, cls_head.*, reg_head.*, dir_head.*). HEAL removes
+the points on each sensor's own vehicle with a box its loader hard-codes; the config carries it
+as `lidar.ego_points_box`.
+
 Key checking is strict where the official loader is not: every tensor of the stages kept
 (fusion_net, comoe, fusion_module, decoder, seg_head, and encoder, fax) must be present with its
 exact shape, and no unknown tensor may appear under those prefixes; every problem is named, exit
@@ -31,12 +41,17 @@ import yaml
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference.comoe import PADDING_MODES, flattened_pool_size, pooled_shape  # noqa: E402
 from reference.encoder import resnet_level_shapes  # noqa: E402
+from reference.config import detection as detection_section  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
+from reference.weights import model_for  # noqa: E402
 from reference.swap_fusion import relative_position_index  # noqa: E402
 from reference.weights import state_for_export  # noqa: E402
 from scene import write_safetensors  # noqa: E402
 
 RUN_PREFIXES = ("fusion_net.", "comoe.", "fusion_module.", "decoder.", "seg_head.")
+LIDAR_PREFIXES = ("encoder_m1.", "backbone_m1.", "shrinker_m1.", "fusion_net.", "cls_head.", "reg_head.", "dir_head.",
+                  "comoe.", "fusion_module.")
+HEAL_EGO_BOX = [-1.95, -1.1, 2.95, 1.1]  # HEAL's mask_ego_points (pcd_utils), for every agent
 CAMERA_PREFIXES = ("encoder.", "fax.")
 UNUSED_CLASSIFIER = "encoder.encoder.fc."  # torchvision's fc: the official encoder never runs it
 
@@ -320,9 +335,11 @@ def check_comoe(cfg, problems):
     if fm["in_channels"] != c:
         problems.append(f"model.args.fusion_module.in_channels {fm['in_channels']} differs from the slot "
                         f"maps' channels {c}")
-    if fm["out_channels"] != cfg["decoder"]["input_dim"]:
+    head, head_dim = (("decoder.input_dim", cfg["decoder"]["input_dim"]) if "decoder" in cfg
+                      else ("in_head", cfg["detection"]["in_head"]))
+    if fm["out_channels"] != head_dim:
         problems.append(f"model.args.fusion_module.out_channels {fm['out_channels']} differs from "
-                        f"decoder.input_dim {cfg['decoder']['input_dim']}")
+                        f"{head} {head_dim}")
     r = fm["attention_reduction"]
     if r < 1 or (slots + 1) * fm["in_channels"] // r < 1:
         problems.append(f"model.args.fusion_module.attention_reduction {r} leaves no squeeze-excitation channel")
@@ -388,6 +405,98 @@ def config_from_yaml(hypes, with_comoe, notes=None, with_camera=False):
     return cfg
 
 
+def is_lidar(hypes):
+    args = hypes.get("model", {}).get("args", {}) if isinstance(hypes.get("model"), dict) else {}
+    return isinstance(args, dict) and "m1" in args
+
+
+def lidar_map_shape(lid):
+    """(channels, rows, columns) of the shrinker's output for a `lidar` section."""
+    r, v = lid["lidar_range"], lid["voxel_size"]
+    h, w = round((r[4] - r[1]) / v[1]), round((r[3] - r[0]) / v[0])
+    b = lid["backbone"]
+    for s in b["layer_strides"][:1]:
+        h, w = (h - 1) // s + 1, (w - 1) // s + 1
+    h, w = h * b["upsample_strides"][0], w * b["upsample_strides"][0]
+    sh = lid["shrink_header"]
+    for k, s, p in zip(sh["kernal_size"], sh["stride"], sh["padding"]):
+        h, w = (h + 2 * p - k) // s + 1, (w + 2 * p - k) // s + 1
+    return sh["dim"][-1], h, w
+
+
+def lidar_config_from_yaml(hypes, with_comoe, notes):
+    """Our LiDAR config from HEAL's config.yaml; raises ConversionError."""
+    args = hypes["model"]["args"]
+    problems = []
+    m1 = args.get("m1") or {}
+    if m1.get("core_method", "point_pillar").replace("_", "").lower() != "pointpillar":
+        problems.append(f"model.args.m1.core_method {m1.get('core_method')!r}: only HEAL's point_pillar encoder runs here")
+    if args.get("fusion_method") != "cobevt":
+        problems.append(f"model.args.fusion_method {args.get('fusion_method')!r}: only HEAL's cobevt fusion runs here")
+    for key in ("encoder_args", "backbone_args", "shrink_header"):
+        if key not in m1:
+            problems.append(f"the config has no model.args.m1.{key}")
+    for key in ("cobevt", "in_head", "anchor_number", "dir_args"):
+        if key not in args:
+            problems.append(f"the config has no model.args.{key}")
+    if args.get("shrink_header"):
+        problems.append("model.args.shrink_header (a model-level shrinker after the fusion) is not run here")
+    post = hypes.get("postprocess") or {}
+    for key in ("anchor_args", "target_args", "nms_thresh", "order", "gt_range"):
+        if key not in post:
+            problems.append(f"the config has no postprocess.{key}")
+    pre = (((hypes.get("heter") or {}).get("modality_setting") or {}).get("m1") or {}).get("preprocess") or {}
+    pre_args = pre.get("args") or {}
+    for key in ("max_points_per_voxel", "max_voxel_test"):
+        if key not in pre_args:
+            problems.append(f"the config has no heter.modality_setting.m1.preprocess.args.{key}")
+    if problems:
+        raise ConversionError(problems)
+    enc = m1["encoder_args"]
+    lid = {"lidar_range": [float(x) for x in enc["lidar_range"]], "voxel_size": [float(x) for x in enc["voxel_size"]],
+           "max_points_per_voxel": _int("preprocess", "max_points_per_voxel", pre_args["max_points_per_voxel"], problems),
+           "max_voxel": _int("preprocess", "max_voxel_test", pre_args["max_voxel_test"], problems),
+           "ego_points_box": list(HEAL_EGO_BOX),
+           "pillar_vfe": dict(enc["pillar_vfe"]), "point_pillar_scatter": dict(enc["point_pillar_scatter"]),
+           "backbone": {k: list(m1["backbone_args"][k]) for k in ("layer_nums", "layer_strides", "num_filters",
+                                                                   "upsample_strides", "num_upsample_filter")},
+           "shrink_header": {k: (list(v) if isinstance(v, (list, tuple)) else v)
+                             for k, v in m1["shrink_header"].items()
+                             if k in ("kernal_size", "stride", "padding", "dim", "input_dim")}}
+    notes.append(f"lidar.ego_points_box {HEAL_EGO_BOX}: HEAL's loader removes the points in that box "
+                 "(its own vehicle) for every agent")
+    fusion = {k: args["cobevt"][k] for k in ("input_dim", "mlp_dim", "agent_size", "window_size", "dim_head", "depth")
+              if k in args["cobevt"]}
+    fusion.update({"mask": True, "drop_out": float(args["cobevt"].get("drop_out", 0.0))})
+    aa = post["anchor_args"]
+    det = detection_section(_int("", "in_head", args["in_head"], problems), list(post["gt_range"]),
+                            _int("", "anchor_number", args["anchor_number"], problems),
+                            float(post["target_args"]["score_threshold"]), float(post["nms_thresh"]))
+    det["anchor_args"] = {"l": float(aa["l"]), "w": float(aa["w"]), "h": float(aa["h"]),
+                          "r": [float(x) for x in aa["r"]], "feature_stride": _int("anchor_args", "feature_stride",
+                                                                                   aa.get("feature_stride", 2), problems)}
+    d = args["dir_args"]
+    det["dir_args"] = {"dir_offset": float(d["dir_offset"]), "num_bins": _int("dir_args", "num_bins", d["num_bins"], problems),
+                       "anchor_yaw": [float(x) for x in d.get("anchor_yaw", aa["r"])]}
+    det["order"] = post["order"]
+    det["gt_range"] = [float(x) for x in post["gt_range"]]
+    max_cav = (hypes.get("train_params") or {}).get("max_cav", fusion.get("agent_size"))
+    cfg = {"max_cav": _int("", "max_cav", max_cav, problems), "com_range": float(hypes.get("comm_range", 100.0)),
+           "lidar": lid, "fax_fusion": fusion, "detection": det}
+    if problems:
+        raise ConversionError(problems)
+    c, h, w = lidar_map_shape(lid)
+    cfg["bev_shape"] = [h, w]
+    if with_comoe:
+        cfg["comoe"] = comoe_section(args["comoe"], problems, notes)
+        cfg["fusion_module"] = fusion_module_section(args["fusion_module"], problems, notes)
+        if not problems:
+            check_comoe(cfg, problems)
+    if problems:
+        raise ConversionError(problems)
+    return cfg
+
+
 def convert(state, hypes, dtype=torch.float32, notes=None, bev_only=False):
     """Returns (tensors to write, config, dropped key names). Raises ConversionError. The camera
     encoder's tensors are kept when the checkpoint has them, unless bev_only."""
@@ -427,10 +536,17 @@ def convert(state, hypes, dtype=torch.float32, notes=None, bev_only=False):
                         "needs both (--bev-only drops them)")
     if problems:
         raise ConversionError(problems)
-    cfg = config_from_yaml(hypes, bool(args.get("comoe")), notes, with_camera)
-    run_prefixes = RUN_PREFIXES + (CAMERA_PREFIXES if with_camera else ())
+    if is_lidar(hypes):
+        cfg = lidar_config_from_yaml(hypes, bool(args.get("comoe")), notes)
+        run_prefixes = LIDAR_PREFIXES
+    else:
+        cfg = config_from_yaml(hypes, bool(args.get("comoe")), notes, with_camera)
+        run_prefixes = RUN_PREFIXES + (CAMERA_PREFIXES if with_camera else ())
     kept = lambda k: k.startswith(run_prefixes) and not k.startswith(UNUSED_CLASSIFIER)
-    expected = state_for_export(CoBEVMoE(cfg), torch.float32)
+    try:
+        expected = state_for_export(model_for(cfg), torch.float32)
+    except (ValueError, KeyError, TypeError) as e:
+        raise ConversionError(f"the config builds no model: {e}")
     bn_counters = {k[:-len("running_mean")] + "num_batches_tracked" for k in expected if k.endswith(".running_mean")}
     index_keys = {k for k in expected if k.endswith(".relative_position_index")}
     missing = sorted(k for k in expected if k not in state and k not in index_keys)
@@ -485,9 +601,49 @@ def by_prefix(keys):
     return sorted(Counter(k.split(".", 1)[0] + "." for k in keys).items())
 
 
+def heal_hypes(cfg):
+    """HEAL's config.yaml layout (lidar_cobevt.yaml) for one of our LiDAR configs: the inverse
+    of lidar_config_from_yaml, for the shipped LiDAR model and the tests."""
+    lid, det = cfg["lidar"], cfg["detection"]
+    j = lambda v: json.loads(json.dumps(v))
+    args = {"lidar_range": lid["lidar_range"],
+            "m1": {"core_method": "point_pillar", "sensor_type": "lidar",
+                   "encoder_args": {"voxel_size": lid["voxel_size"], "lidar_range": lid["lidar_range"],
+                                    "pillar_vfe": j(lid["pillar_vfe"]),
+                                    "point_pillar_scatter": j(lid["point_pillar_scatter"])},
+                   "backbone_args": j(lid["backbone"]), "shrink_header": j(lid["shrink_header"])},
+            "fusion_method": "cobevt",
+            "cobevt": {k: cfg["fax_fusion"][k] for k in ("input_dim", "mlp_dim", "agent_size", "window_size",
+                                                          "dim_head", "depth")},
+            "in_head": det["in_head"], "anchor_number": det["anchor_number"], "dir_args": j(det["dir_args"])}
+    args["cobevt"]["drop_out"] = cfg["fax_fusion"].get("drop_out", 0.1)
+    for section in ("comoe", "fusion_module"):
+        if cfg.get(section):
+            args[section] = dict(cfg[section])
+    return {"name": "HeterBaseline_DAIR_lidar_cobevt", "comm_range": cfg["com_range"],
+            "train_params": {"max_cav": cfg["max_cav"]},
+            "heter": {"modality_setting": {"m1": {"sensor_type": "lidar", "core_method": "point_pillar",
+                                                  "preprocess": {"core_method": "SpVoxelPreprocessor",
+                                                                 "args": {"voxel_size": lid["voxel_size"],
+                                                                          "max_points_per_voxel": lid["max_points_per_voxel"],
+                                                                          "max_voxel_train": 32000,
+                                                                          "max_voxel_test": lid["max_voxel"]},
+                                                                 "cav_lidar_range": lid["lidar_range"]}}}},
+            "postprocess": {"core_method": "VoxelPostprocessor", "gt_range": det["gt_range"],
+                            "anchor_args": dict(j(det["anchor_args"]), cav_lidar_range=lid["lidar_range"],
+                                                num=det["anchor_number"]),
+                            "target_args": {"pos_threshold": 0.6, "neg_threshold": 0.45,
+                                            "score_threshold": det["score_threshold"]},
+                            "order": det["order"], "max_num": 150, "nms_thresh": det["nms_thresh"],
+                            "dir_args": j(det["dir_args"])},
+            "model": {"core_method": "heter_model_baseline", "args": args}}
+
+
 def official_hypes(cfg):
     """The config.yaml layout of the official trainer (model.args.*) for one of our configs: the
     inverse of config_from_yaml, for the shipped model and the tests."""
+    if cfg.get("lidar"):
+        return heal_hypes(cfg)
     args = {k: json.loads(json.dumps(cfg[k])) for k in ("max_cav", "fax_fusion", "sttf", "decoder",
                                                          "seg_head_dim", "target", "output_class")}
     if "output_class_static" in cfg:
@@ -592,7 +748,8 @@ def main(argv=None):
             os.remove(partial)
         return fail(f"{a.out}: {e}")
     kind = "CoBEVMoE (CoMoE + FusionModule)" if cfg.get("comoe") else "CoBEVT"
-    kind += ", from images (camera encoder)" if cfg.get("encoder") else ", from BEV features"
+    kind += (", from LiDAR points (PointPillars), 3-D boxes" if cfg.get("lidar") else
+             ", from images (camera encoder)" if cfg.get("encoder") else ", from BEV features")
     stages = ", ".join(f"{p} ({n})" for p, n in by_prefix(tensors))
     print(f"wrote {len(tensors)} tensors, {kind}, {'f16' if a.f16 else 'f32'}, to {a.out}: {stages}")
     if dropped:

@@ -8,27 +8,47 @@ tiny_lidar.safetensors: the tiny LiDAR model (reference.config.TINY_LIDAR), seed
 pillars' canvas, each agent's map, the warped slots, F_c, CoMoE and FusionModule, the heads'
 maps and the boxes after post-processing.
 
+full_lidar.expected.safetensors: the shipped LiDAR model (weights/cobevmoe-dair-lidar.safetensors:
+the published DAIR-V2X sizes with our CoMoE, seeded, made through tools/convert.py from a
+checkpoint and config.yaml in HEAL's layout, f16) on the LiDAR sample (samples/
+junction_lidar.scene.bin, a vehicle and a roadside unit of a held-out world seed): every 61st
+value of the pillars' canvas, the maps, the warped slots, F_c and the fused map, the heads'
+maps whole, and the boxes.
+
+  tools/.venv/bin/python tools/lidar_goldens.py --full   (also rewrites the model and the sample)
+
 postprocess.safetensors: seeded head maps (f16 values) of a 32 x 64 anchor grid (102.4 x 51.2 m at 0.4 m,
 stride 4) and the boxes and scores the reference's post-processing gives them, frame by frame
 (one with nothing above the threshold, one with more than NMS_TOP boxes into NMS), with truth
 boxes near and far from them and the AP over the frames. The metadata carries the detection
 parameters the engine reads from a model config.
 """
+import argparse
 import copy
 import json
 import os
 import sys
+import tempfile
 
 import numpy as np
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference import detection  # noqa: E402
-from reference.config import TINY_LIDAR  # noqa: E402
-from reference.weights import save_model, seeded_model  # noqa: E402
+import convert  # noqa: E402
+import yaml  # noqa: E402
+from reference.config import LIDAR_DAIR, TINY_LIDAR  # noqa: E402
+from reference.weights import load_rounded, save_model, seeded_model  # noqa: E402
+from world import EVAL_SEED_BASE  # noqa: E402
+from world.lidar import lidar_scene  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
-GOLDEN = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "tests", "golden", "lidar")
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+GOLDEN = os.path.join(ROOT, "tests", "golden", "lidar")
+LIDAR_MODEL = os.path.join(ROOT, "weights", "cobevmoe-dair-lidar.safetensors")
+LIDAR_SAMPLE = os.path.join(ROOT, "samples", "junction_lidar.scene.bin")
+SAMPLE_SEED = EVAL_SEED_BASE + 7
+STRIDE = 61  # the full case keeps every 61st value of its large tensors
 MID_RANGE = [-51.2, -25.6, -3.5, 51.2, 25.6, 1.5]
 
 
@@ -140,7 +160,60 @@ def lidar_cases():
     lidar_case(model, "tiny_lidar_far_and_empty", torch.cat([ego, other, empty]), [0, 3000, 5000, 5000], far)
 
 
+def full_model(path):
+    """The shipped LiDAR model as a user makes theirs: a state_dict as HEAL saves it and its
+    config.yaml, through tools/convert.py --f16. Returns the reference with exactly the file's
+    weights, in f64."""
+    model = seeded_model(LIDAR_DAIR, 41)
+    with tempfile.TemporaryDirectory() as d:
+        ckpt, hyp = os.path.join(d, "net_epoch_bestval.pth"), os.path.join(d, "config.yaml")
+        torch.save(model.state_dict(), ckpt)
+        with open(hyp, "w") as f:
+            yaml.safe_dump(convert.official_hypes(LIDAR_DAIR), f, sort_keys=False)
+        training = {"trained": False, "weights": "seeded (tools/lidar_goldens.py, seed 41): no trained LiDAR "
+                    "checkpoint can be had here; the engine matches the reference on it"}
+        if convert.main([ckpt, hyp, path, "--f16", "--training", json.dumps(training)]) != 0:
+            raise SystemExit("convert refused the LiDAR model")
+    return load_rounded(model, torch.float16).double().eval()
+
+
+def full_case():
+    model = full_model(LIDAR_MODEL)
+    arrays = lidar_scene(SAMPLE_SEED)
+    points, offsets = torch.from_numpy(arrays["points"]), [int(o) for o in arrays["point_offsets"]]
+    poses = torch.from_numpy(arrays["poses"])
+    save_scene(LIDAR_SAMPLE, points=points, point_offsets=torch.tensor(offsets), poses=poses.float(),
+               gt_boxes=torch.from_numpy(arrays["gt_boxes"]))
+    # the reference reads the poses as the file holds them (f32)
+    poses = poses.float().double()
+    with torch.no_grad():
+        trace = {}
+        out = model(points.numpy(), offsets, poses=poses, trace=trace)
+    t = {f"{k}_strided": out[k].float().flatten()[::STRIDE].contiguous()
+         for k in ("pillars", "bev", "warped", "f_c", "fused")}
+    for k in ("cls", "reg", "dir", "gate", "se_weights"):
+        t[k] = out[k].float().contiguous()
+    boxes, scores = detection.postprocess(model.cfg, {k: out[k].float() for k in ("cls", "reg", "dir")})
+    t["boxes"], t["scores"] = boxes.contiguous(), scores.contiguous()
+    t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
+    t["pillar_counts"] = torch.tensor([len(v[2]) for v in trace["voxels"]], dtype=torch.int64)
+    acc = detection.APAccumulator()
+    acc.add(boxes, scores, detection.ground_truth(model.cfg, torch.from_numpy(arrays["gt_boxes"])))
+    t["ap"] = torch.tensor([acc.ap(x) if acc.ap(x) is not None else -1.0 for x in detection.AP_THRESHOLDS],
+                           dtype=torch.float64)
+    write_safetensors(os.path.join(GOLDEN, "full_lidar.expected.safetensors"), t,
+                      {"dropped": json.dumps(out["dropped"]), "stride": str(STRIDE)})
+    print(f"full_lidar: {offsets[1]} + {offsets[2] - offsets[1]} points, pillars {t['pillar_counts'].tolist()}, "
+          f"kept {out['kept']}, {len(boxes)} boxes (scores {scores[:3].tolist()}), gate {out['gate'].tolist()}, "
+          f"AP {t['ap'].tolist()}")
+
+
 def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--full", action="store_true", help="also the shipped LiDAR model, the sample and the full case")
+    a = ap.parse_args()
+    if a.full:
+        full_case()
     lidar_cases()
     frames = postprocess_golden()
     if not any(f["above_threshold"] > detection.NMS_TOP for f in frames):

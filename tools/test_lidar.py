@@ -136,7 +136,7 @@ class Encoder(unittest.TestCase):
                 "fusion_net.layers.0.grid_attention.fn.relative_position_index": (32, 32),
                 "fusion_net.mlp_head.3.weight": (256, 256),
                 "cls_head.weight": (2, 256, 1, 1), "reg_head.weight": (14, 256, 1, 1), "dir_head.weight": (4, 256, 1, 1),
-                "comoe.mlplist.1.fc1.weight": (256, 4096), "comoe.kernel_generator.deconv.weight": (32, 65536, 3, 3),
+                "comoe.mlplist.1.fc1.weight": (256, 4096), "comoe.kernel_generator.deconv.weight": (16, 65536, 3, 3),
                 "fusion_module.conv.weight": (256, 768, 1, 1)}
         for k, s in want.items():
             self.assertEqual(shapes.get(k), s, k)
@@ -285,6 +285,52 @@ class Selection(unittest.TestCase):
         with torch.no_grad():
             out = seeded_model(TINY_LIDAR, 5)(pts, [0, 200, 400], poses=poses)
         self.assertEqual((out["kept"], [i for i, _ in out["dropped"]]), ([0], [1]))
+
+
+class Conversion(unittest.TestCase):
+    """tools/convert.py on HEAL checkpoints of the LiDAR model: its config.yaml layout in, our
+    config out (the inverse of heal_hypes), every tensor checked by name and shape."""
+
+    def convert(self, cfg, edit=None):
+        import contextlib
+        import io
+        import yaml
+        import convert
+        state = seeded_model(cfg, 3).state_dict()
+        if edit:
+            edit(state)
+        with tempfile.TemporaryDirectory() as d:
+            ck, hp, out = (os.path.join(d, n) for n in ("c.pth", "c.yaml", "o.safetensors"))
+            torch.save(state, ck)
+            with open(hp, "w") as f:
+                yaml.safe_dump(convert.official_hypes(cfg), f, sort_keys=False)
+            err = io.StringIO()
+            with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+                code = convert.main([ck, hp, out])
+            meta = None
+            if code == 0:
+                from safetensors import safe_open
+                with safe_open(out, "pt") as f:
+                    meta = f.metadata()
+            return code, meta, err.getvalue()
+
+    def test_round_trip(self):
+        import json
+        for cfg in (TINY_LIDAR, {k: v for k, v in TINY_LIDAR.items() if k not in ("comoe", "fusion_module")}):
+            code, meta, _ = self.convert(cfg)
+            self.assertEqual(code, 0)
+            self.assertEqual(json.loads(meta["config"]), cfg)
+
+    def test_strict(self):
+        code, _, err = self.convert(TINY_LIDAR, lambda s: s.pop("backbone_m1.blocks.1.4.weight"))
+        self.assertEqual(code, 2)
+        self.assertIn("missing tensor: backbone_m1.blocks.1.4.weight", err)
+        code, _, err = self.convert(TINY_LIDAR, lambda s: s.update({"shrinker_m1.layers.1.double_conv.0.weight": torch.zeros(1)}))
+        self.assertEqual(code, 2)
+        self.assertIn("unexpected tensor: shrinker_m1.layers.1.double_conv.0.weight", err)
+        code, _, err = self.convert(TINY_LIDAR, lambda s: s.update({"cls_head.weight": torch.zeros(3, 16, 1, 1)}))
+        self.assertEqual(code, 2)
+        self.assertIn("tensor cls_head.weight has shape (3, 16, 1, 1), expected (2, 16, 1, 1)", err)
 
 
 class World(unittest.TestCase):

@@ -163,7 +163,7 @@ DAIR_RANGE = [-102.4, -51.2, -3.5, 102.4, 51.2, 1.5]
 
 # The published sizes (lidar_cobevt.yaml); the authors released no LiDAR CoMoE config: ours
 # pools [256, 64, 128] dynamically 8/8 to [32, 8, 16] = 4096 values per slot, and its latent of
-# 32 keeps the kernel generator (latent x C^2 x 9) the camera model's size.
+# 16 keeps the kernel generator (latent x C^2 x 9 = 9.4M weights) half the camera model's.
 LIDAR_DAIR = {
     "max_cav": 2,
     "bev_shape": [64, 128],
@@ -173,7 +173,7 @@ LIDAR_DAIR = {
     "fax_fusion": {"input_dim": 256, "mlp_dim": 256, "agent_size": 2, "window_size": 4,
                    "dim_head": 32, "depth": 3, "mask": True, "drop_out": 0.1},
     "detection": detection(256, DAIR_RANGE),
-    "comoe": comoe(256, 4096, 256, 32, "dynamic", 8, 8, "reflect", True, 1.0),
+    "comoe": comoe(256, 4096, 256, 16, "dynamic", 8, 8, "reflect", True, 1.0),
     "fusion_module": fusion_module(256, 256, 4),
 }
 LIDAR_DAIR_COBEVT = {k: v for k, v in LIDAR_DAIR.items() if k not in ("comoe", "fusion_module")}
