@@ -107,6 +107,38 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig, model: &ModelIdentity) 
             f32_bytes(&[d.deml as f32]),
         ));
     }
+    if let Some(d) = &frame.detections {
+        let boxes: Vec<f32> = d.boxes.iter().flatten().copied().collect();
+        t.push((
+            "boxes".into(),
+            Dtype::F32,
+            vec![d.boxes.len(), 7],
+            f32_bytes(&boxes),
+        ));
+        t.push((
+            "scores".into(),
+            Dtype::F32,
+            vec![d.scores.len()],
+            f32_bytes(&d.scores),
+        ));
+    }
+    if let (Some([cls, reg, dir]), Some(det)) = (&frame.head_maps, &config.detection) {
+        let [a, r, b] = det.head_channels();
+        t.push(("cls".into(), Dtype::F32, vec![a, h, w], f32_bytes(cls)));
+        t.push(("reg".into(), Dtype::F32, vec![r, h, w], f32_bytes(reg)));
+        t.push(("dir".into(), Dtype::F32, vec![b, h, w], f32_bytes(dir)));
+    }
+    if let (Some(v), Some(lidar)) = (&frame.pillars, &config.lidar) {
+        let (nx, ny) = lidar.grid_size();
+        let pc = lidar.pillar_channels();
+        let n = v.len() / (pc * nx * ny);
+        t.push((
+            "pillars".into(),
+            Dtype::F32,
+            vec![n, pc, ny, nx],
+            f32_bytes(v),
+        ));
+    }
     let dropped: Vec<String> = frame
         .dropped
         .iter()
@@ -127,6 +159,18 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig, model: &ModelIdentity) 
     }
     if let Some(t) = &model.training {
         meta.insert("model_training".into(), t.clone());
+    }
+    if let Some(ap) = &frame.ap {
+        let f = |v: &Option<f64>| v.map_or("null".into(), |v| format!("{v}"));
+        meta.insert(
+            "ap".into(),
+            format!(
+                "{{\"0.3\": {}, \"0.5\": {}, \"0.7\": {}}}",
+                f(&ap[0]),
+                f(&ap[1]),
+                f(&ap[2])
+            ),
+        );
     }
     Ok(crate::tensor_file::write(t, &meta))
 }

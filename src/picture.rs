@@ -482,3 +482,119 @@ mod tests {
         }
     }
 }
+
+const POINT_EGO: [u8; 3] = [120, 190, 255];
+const POINT_OTHER: [u8; 3] = [255, 170, 80];
+const PREDICTED: [u8; 3] = [80, 230, 120];
+const TRUTH: [u8; 3] = [235, 70, 70];
+
+impl Image {
+    /// A one-pixel line between two points (clipped to the picture).
+    fn line(&mut self, (x0, y0): (f64, f64), (x1, y1): (f64, f64), c: [u8; 3]) {
+        let n = (x1 - x0).abs().max((y1 - y0).abs()).ceil().max(1.0) as usize;
+        for i in 0..=n {
+            let t = i as f64 / n as f64;
+            let (x, y) = (x0 + (x1 - x0) * t, y0 + (y1 - y0) * t);
+            if x >= 0.0 && y >= 0.0 {
+                self.put(x as usize, y as usize, c);
+            }
+        }
+    }
+}
+
+/// A LiDAR frame from above: every kept agent's points in the ego's frame (the ego's blue, the
+/// others' orange), the predicted boxes (green, a tick at the front) and the truth boxes (red),
+/// over the model's range, x (forward) to the right, y (left) up; a legend and a scale bar.
+pub fn detection_png(frame: &Frame, scene: &Scene, range: [f64; 6]) -> Result<Vec<u8>> {
+    let (Some(det), Some(points)) = (&frame.detections, &scene.points) else {
+        return Err(Error::Input("the frame has no detections to draw".into()));
+    };
+    let (xw, yw) = (range[3] - range[0], range[4] - range[1]);
+    let scale = (1200.0 / xw).min(800.0 / yw).max(1.0); // pixels per metre
+    let (pw, ph) = ((xw * scale).round() as usize, (yw * scale).round() as usize);
+    let to_px = |x: f64, y: f64| ((x - range[0]) * scale, (range[4] - y) * scale);
+    let legend = [
+        ("ego's points", POINT_EGO),
+        ("collaborators' points", POINT_OTHER),
+        ("predicted boxes", PREDICTED),
+        ("truth boxes", TRUTH),
+    ];
+    let glyph = 8 * TEXT_SCALE;
+    let notes: Vec<String> = [
+        "20 m".to_string(),
+        format!(
+            "{} detections; the ego at the centre heading right; {:.0} x {:.0} m",
+            det.boxes.len(),
+            xw,
+            yw
+        ),
+    ]
+    .into_iter()
+    .chain(
+        frame
+            .dropped
+            .iter()
+            .map(|(i, why)| format!("agent {i} dropped: {why}")),
+    )
+    .flat_map(|t| wrap(&t, pw / glyph))
+    .collect();
+    let top = LINE;
+    let footer = 2 * LINE + notes.len() * LINE + 10;
+    let mut img = Image::new(pw, top + ph + footer, GAP);
+    img.text((0, 3), "prediction and truth, from above", INK);
+    img.rect((0, top), (pw, ph), BACKGROUND);
+    let transforms = scene.transforms();
+    for (slot, &i) in frame.kept.iter().enumerate() {
+        let t = &transforms[i];
+        let c = if slot == 0 { POINT_EGO } else { POINT_OTHER };
+        for p in points.agent(i).chunks_exact(4) {
+            let (x, y) = (p[0] as f64, p[1] as f64);
+            let (ex, ey) = (
+                t[(0, 0)] * x + t[(0, 1)] * y + t[(0, 3)],
+                t[(1, 0)] * x + t[(1, 1)] * y + t[(1, 3)],
+            );
+            let (px, py) = to_px(ex, ey);
+            if px >= 0.0 && py >= 0.0 && (px as usize) < pw && (py as usize) < ph {
+                img.put(px as usize, top + py as usize, c);
+            }
+        }
+    }
+    let draw = |img: &mut Image, b: &crate::detection::Box7, c: [u8; 3], tick: bool| {
+        let f = crate::detection::footprint(b);
+        for k in 0..4 {
+            let (a, z) = (f[k], f[(k + 1) % 4]);
+            let (ax, ay) = to_px(a[0], a[1]);
+            let (zx, zy) = to_px(z[0], z[1]);
+            img.line((ax, top as f64 + ay), (zx, top as f64 + zy), c);
+        }
+        if tick {
+            // corners 0 and 1 are the front
+            let (cx, cy) = to_px(b[0] as f64, b[1] as f64);
+            let (fx, fy) = to_px((f[0][0] + f[1][0]) / 2.0, (f[0][1] + f[1][1]) / 2.0);
+            img.line((cx, top as f64 + cy), (fx, top as f64 + fy), c);
+        }
+    };
+    for b in scene.gt_boxes.iter().flatten() {
+        draw(&mut img, b, TRUTH, false);
+    }
+    for b in &det.boxes {
+        draw(&mut img, b, PREDICTED, true);
+    }
+    let (ex, ey) = to_px(0.0, 0.0);
+    img.outline((ex as usize, top + ey as usize), 3, EGO);
+    let y0 = top + ph + 6;
+    let mut x = 0;
+    for (name, c) in legend {
+        img.rect((x, y0), (16, 16), c);
+        img.text((x + 22, y0), name, INK);
+        x += 22 + name.len() * glyph + 24;
+    }
+    let y = y0 + LINE + 4;
+    let bar = (20.0 * scale).round() as usize;
+    img.rect((0, y + 4), (bar, 8), INK);
+    for (k, line) in notes.iter().enumerate() {
+        let x = if k == 0 { bar + 10 } else { 0 };
+        img.text((x, y + k * LINE), line, INK);
+    }
+    img.png()
+}

@@ -13,7 +13,7 @@ use std::time::Instant;
 use clap::Parser;
 use cobevmoe::model::Weights;
 use cobevmoe::output::{output_bytes, output_name, write_together};
-use cobevmoe::picture::{diagnostics_png, segmentation_png};
+use cobevmoe::picture::{detection_png, diagnostics_png, segmentation_png};
 use cobevmoe::{check_scene, AdapterChoice, Engine, Error, Frame, GpuContext, RunOptions, Scene};
 
 // A closed pipe (`cobevmoe-infer ... | head -1`) must not stop the work or lose outputs:
@@ -38,6 +38,7 @@ macro_rules! err_text {
 }
 
 const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
+const DEFAULT_LIDAR_WEIGHTS: &str = "weights/cobevmoe-dair-lidar.safetensors";
 
 #[derive(Parser)]
 #[command(
@@ -193,15 +194,55 @@ fn main() -> ExitCode {
 }
 
 fn weights_path(args: &Args) -> PathBuf {
+    weights_for(args, false)
+}
+
+/// The model to run: --weights, else the shipped camera model, or the shipped LiDAR model
+/// when every scene given holds LiDAR points.
+fn weights_for(args: &Args, lidar: bool) -> PathBuf {
     if let Some(p) = &args.weights {
         return p.clone();
     }
-    let here = PathBuf::from(DEFAULT_WEIGHTS);
+    let (here, shipped) = if lidar {
+        (DEFAULT_LIDAR_WEIGHTS, cobevmoe::DEFAULT_LIDAR_MODEL)
+    } else {
+        (DEFAULT_WEIGHTS, cobevmoe::DEFAULT_MODEL)
+    };
+    let here = PathBuf::from(here);
     if here.exists() {
         return here;
     }
     // Run from elsewhere: the model shipped beside the sources this binary was built from.
-    PathBuf::from(cobevmoe::DEFAULT_MODEL)
+    PathBuf::from(shipped)
+}
+
+/// Whether the scenes to run are LiDAR scenes (all of them; a mix without --weights is
+/// refused, since no one shipped model takes both).
+fn lidar_scenes(args: &Args) -> Result<bool, Failure> {
+    if args.weights.is_some() || args.scenes.is_empty() {
+        return Ok(false);
+    }
+    let kinds: Vec<(PathBuf, bool)> = args
+        .scenes
+        .iter()
+        .filter_map(|p| Scene::open(p).ok().map(|s| (p.clone(), s.points.is_some())))
+        .collect();
+    let lidar = kinds.iter().filter(|k| k.1).count();
+    if lidar > 0 && lidar < kinds.len() {
+        let (l, c) = (
+            kinds.iter().find(|k| k.1).unwrap(),
+            kinds.iter().find(|k| !k.1).unwrap(),
+        );
+        return Err(Failure {
+            status: 2,
+            message: format!(
+                "{} holds LiDAR points and {} does not: the shipped LiDAR and camera models are separate files; run them apart or name one with --weights",
+                l.0.display(),
+                c.0.display()
+            ),
+        });
+    }
+    Ok(lidar > 0)
 }
 
 /// `message` for `path`, prefixed with the path unless it already names it.
@@ -347,7 +388,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
             message: format!("--out {} is a file, not a folder", args.out.display()),
         });
     }
-    let path = weights_path(args);
+    let path = weights_for(args, lidar_scenes(args)?);
     check_output_names(args, &path)?;
     let weights = Weights::open(&path).map_err(bad_input)?;
     let cfg = &weights.config;
@@ -653,11 +694,11 @@ fn one_scene(
         output_bytes(&frame, cfg, engine.identity()).map_err(engine_failure)?,
     )];
     if args.png {
-        files.push((
-            args.out.join(&names[1]),
-            segmentation_png(&frame, &scene, cfg.metres_per_cell() * cfg.height() as f64)
-                .map_err(engine_failure)?,
-        ));
+        let picture = match &cfg.lidar {
+            Some(l) => detection_png(&frame, &scene, l.lidar_range),
+            None => segmentation_png(&frame, &scene, cfg.metres_per_cell() * cfg.height() as f64),
+        };
+        files.push((args.out.join(&names[1]), picture.map_err(engine_failure)?));
         if frame.diagnostics.is_some() {
             files.push((
                 args.out.join(&names[2]),
@@ -744,6 +785,29 @@ fn report(frame: &Frame, scene: &Scene, wall: f64, model_image: Option<(usize, u
             .map(|(s, t)| format!("{s} {t:.1} ms"))
             .collect();
         out_line!("  time: {wall:.1} ms wall; GPU {}", stages.join(", "));
+    }
+    if let Some(d) = &frame.detections {
+        let best = d
+            .scores
+            .first()
+            .map_or(String::new(), |s| format!(", best score {s:.3}"));
+        out_line!("  detections: {} boxes{best}", d.boxes.len());
+    }
+    if let (Some(ap), Some(truth)) = (&frame.ap, &scene.gt_boxes) {
+        let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
+        out_line!(
+            "  AP against {} truth boxes: @0.3 {}, @0.5 {}, @0.7 {}",
+            truth.len(),
+            f(ap[0]),
+            f(ap[1]),
+            f(ap[2])
+        );
+    }
+    if let Some(p) = &scene.points {
+        let counts: Vec<String> = (0..p.agents())
+            .map(|i| (p.offsets[i + 1] - p.offsets[i]).to_string())
+            .collect();
+        out_line!("  points: [{}] per agent", counts.join(", "));
     }
     if let Some(iou) = &frame.iou {
         let f = |v: Option<f64>| v.map_or("-".into(), |v| format!("{v:.3}"));
