@@ -3,6 +3,10 @@
 //! frames. Also the two ablations of the paper's tables: keeping only the first K agents, and
 //! Gaussian noise on the collaborators' localisation (x, y in metres, yaw in degrees), seeded.
 //!
+//! A LiDAR model's folder is scored as OpenCOOD's detection evaluation does: each frame's
+//! detections matched to its truth boxes (BEV IoU, greedy by score), then AP at 0.3, 0.5 and
+//! 0.7 over all frames together (`crate::detection::ApAccumulator`).
+//!
 //! The noise is drawn per scene from a generator seeded by the run's seed and the scene's file
 //! name, so a scene gets the same noise whatever else is in the folder; `tools/evaluate.py`
 //! draws the same numbers (the generator is specified in [`NoiseRng`]).
@@ -201,6 +205,8 @@ pub struct SceneScore {
     pub name: String,
     pub agents_used: usize,
     pub iou: Iou,
+    /// A LiDAR frame's detections and the truth boxes it counts.
+    pub boxes: Option<(crate::detection::Detections, Vec<crate::detection::Box7>)>,
     /// `(dx, dy, dyaw)` per scene agent, when pose noise was asked for.
     pub noise: Option<Vec<[f64; 3]>>,
 }
@@ -241,6 +247,20 @@ impl Evaluation {
         }
     }
 
+    /// AP at [`crate::detection::AP_THRESHOLDS`] over the scored LiDAR frames (None at a
+    /// threshold without truth; all None when no frame has boxes).
+    pub fn ap(&self) -> Option<Vec<Option<f64>>> {
+        let mut acc = crate::detection::ApAccumulator::default();
+        let mut any = false;
+        for s in &self.scored {
+            if let Some((det, truth)) = &s.boxes {
+                acc.add(det, truth);
+                any = true;
+            }
+        }
+        any.then(|| (0..acc.thresholds().len()).map(|t| acc.ap(t)).collect())
+    }
+
     /// The evaluation as JSON: options, means, every scene's IoU and noise, the skipped scenes
     /// with their reasons. No timings and a fixed key order, so two runs give the same bytes.
     pub fn to_json(&self) -> String {
@@ -263,6 +283,10 @@ impl Evaluation {
                 if let Some(n) = &s.noise {
                     m.insert("pose_noise".into(), json!(n));
                 }
+                if let Some((det, truth)) = &s.boxes {
+                    m.insert("detections".into(), json!(det.boxes.len()));
+                    m.insert("truth_boxes".into(), json!(truth.len()));
+                }
                 Value::Object(m)
             })
             .collect();
@@ -274,6 +298,13 @@ impl Evaluation {
         let o = &self.options;
         let mut root = Map::new();
         root.insert("agents".into(), o.agents.map_or(Value::Null, |k| json!(k)));
+        if let Some(ap) = self.ap() {
+            let mut m = Map::new();
+            for (t, v) in crate::detection::AP_THRESHOLDS.iter().zip(ap) {
+                m.insert(format!("{t}"), v.map_or(Value::Null, |x| json!(x)));
+            }
+            root.insert("ap".into(), Value::Object(m));
+        }
         root.insert("iou".into(), iou(&self.mean()));
         root.insert(
             "pose_noise".into(),

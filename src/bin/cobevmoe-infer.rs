@@ -193,10 +193,6 @@ fn main() -> ExitCode {
     }
 }
 
-fn weights_path(args: &Args) -> PathBuf {
-    weights_for(args, false)
-}
-
 /// The model to run: --weights, else the shipped camera model, or the shipped LiDAR model
 /// when every scene given holds LiDAR points.
 fn weights_for(args: &Args, lidar: bool) -> PathBuf {
@@ -489,7 +485,13 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
     use cobevmoe::eval::{scene_files, EvalOptions, Evaluation, SceneScore, Skipped};
     use std::io::{IsTerminal, Write};
     let files = scene_files(dir).map_err(bad_input)?;
-    let path = weights_path(args);
+    // A folder of LiDAR scenes takes the LiDAR model (by its first readable scene).
+    let lidar = args.weights.is_none()
+        && files
+            .iter()
+            .find_map(|f| Scene::open(f).ok())
+            .is_some_and(|s| s.points.is_some());
+    let path = weights_for(args, lidar);
     if let Some(json) = &args.json {
         if json.is_dir() {
             return Err(Failure {
@@ -538,19 +540,32 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
             .unwrap_or_default();
         let scored = (|| -> Result<SceneScore, Failure> {
             let scene = Scene::open(file).map_err(bad_input)?;
-            if scene.gt_dynamic.is_none() && scene.gt_static.is_none() {
+            if scene.gt_dynamic.is_none() && scene.gt_static.is_none() && scene.gt_boxes.is_none() {
                 return Err(Failure {
                     status: 2,
-                    message: "no ground truth to score against (gt_dynamic, gt_static)".into(),
+                    message:
+                        "no ground truth to score against (gt_dynamic, gt_static, or gt_boxes)"
+                            .into(),
                 });
             }
             let (scene, noise) = options.apply(&scene, &name).map_err(bad_input)?;
             check_scene(engine.config(), &scene).map_err(bad_input)?;
             let frame = engine.run(&scene, run_options).map_err(engine_failure)?;
+            let boxes = match (
+                frame.detections,
+                &scene.gt_boxes,
+                engine.config().detection_params(),
+            ) {
+                (Some(d), Some(t), Some(p)) => {
+                    Some((d, cobevmoe::detection::countable_truth(&p, t)))
+                }
+                _ => None,
+            };
             Ok(SceneScore {
                 name: name.clone(),
                 agents_used: frame.kept.len(),
                 iou: frame.iou.unwrap_or_default(),
+                boxes,
                 noise: options.pose_noise.map(|_| noise),
             })
         })();
@@ -573,15 +588,22 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
         let done = i + 1;
         let width = 24;
         let fill = width * done / files.len();
+        let figures = match (lidar, evaluation.ap()) {
+            (true, Some(ap)) => format!("AP@0.3 {} @0.5 {} @0.7 {}", f(ap[0]), f(ap[1]), f(ap[2])),
+            (true, None) => "AP -".to_string(),
+            _ => format!(
+                "mean vehicle {} road {} lane {}",
+                f(m.vehicle),
+                f(m.road),
+                f(m.lane)
+            ),
+        };
         let line = format!(
-            "[{}{}] {done}/{} {:.1} s/scene, mean vehicle {} road {} lane {}",
+            "[{}{}] {done}/{} {:.1} s/scene, {figures}",
             "#".repeat(fill),
             ".".repeat(width - fill),
             files.len(),
             t.elapsed().as_secs_f64() / done as f64,
-            f(m.vehicle),
-            f(m.road),
-            f(m.lane)
         );
         if tty {
             err_text!("\r{line}");
@@ -595,15 +617,27 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
     }
     let m = evaluation.mean();
     let f = |v: Option<f64>| v.map_or("     -".into(), |v| format!("{v:6.3}"));
-    out_line!("| scenes scored | vehicle | road   | lane   |");
-    out_line!("|---------------|---------|--------|--------|");
-    out_line!(
-        "| {:13} | {}  | {} | {} |",
-        evaluation.scored.len(),
-        f(m.vehicle),
-        f(m.road),
-        f(m.lane)
-    );
+    if let Some(ap) = evaluation.ap() {
+        out_line!("| scenes scored | AP@0.3 | AP@0.5 | AP@0.7 |");
+        out_line!("|---------------|--------|--------|--------|");
+        out_line!(
+            "| {:13} | {} | {} | {} |",
+            evaluation.scored.len(),
+            f(ap[0]),
+            f(ap[1]),
+            f(ap[2])
+        );
+    } else {
+        out_line!("| scenes scored | vehicle | road   | lane   |");
+        out_line!("|---------------|---------|--------|--------|");
+        out_line!(
+            "| {:13} | {}  | {} | {} |",
+            evaluation.scored.len(),
+            f(m.vehicle),
+            f(m.road),
+            f(m.lane)
+        );
+    }
     if !evaluation.skipped.is_empty() {
         out_line!(
             "skipped {} of {} scenes:",

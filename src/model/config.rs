@@ -511,6 +511,11 @@ impl ModelConfig {
             .map_or_else(Vec::new, |s| s.heads_classes())
     }
 
+    /// A LiDAR model's post-processing parameters.
+    pub fn detection_params(&self) -> Option<crate::detection::DetectionParams> {
+        Some(self.detection.as_ref()?.params(self.lidar.as_ref()?))
+    }
+
     /// Communication range in metres (70 when the file does not say).
     pub fn com_range(&self) -> f64 {
         self.com_range.unwrap_or(70.0)
