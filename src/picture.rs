@@ -458,31 +458,6 @@ pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec
     img.png()
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn text_wraps_at_spaces_within_the_width() {
-        let lines = super::wrap(
-            "agent 3 dropped: 95.000 m away, beyond the range of 70 m",
-            20,
-        );
-        assert!(lines.iter().all(|l| l.chars().count() <= 20), "{lines:?}");
-        assert_eq!(
-            lines.join(" "),
-            "agent 3 dropped: 95.000 m away, beyond the range of 70 m"
-        );
-        assert_eq!(super::wrap("short", 20), vec!["short"]);
-    }
-
-    #[test]
-    fn every_character_of_the_labels_has_a_glyph() {
-        use font8x8::UnicodeFonts;
-        for ch in "the ego's cameras prediction ground truth 0123456789.:;,-+_() m".chars() {
-            assert!(super::BASIC_FONTS.get(ch).is_some(), "{ch:?}");
-        }
-    }
-}
-
 const POINT_EGO: [u8; 3] = [120, 190, 255];
 const POINT_OTHER: [u8; 3] = [255, 170, 80];
 const PREDICTED: [u8; 3] = [80, 230, 120];
@@ -597,4 +572,29 @@ pub fn detection_png(frame: &Frame, scene: &Scene, range: [f64; 6]) -> Result<Ve
         img.text((x, y + k * LINE), line, INK);
     }
     img.png()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn text_wraps_at_spaces_within_the_width() {
+        let lines = super::wrap(
+            "agent 3 dropped: 95.000 m away, beyond the range of 70 m",
+            20,
+        );
+        assert!(lines.iter().all(|l| l.chars().count() <= 20), "{lines:?}");
+        assert_eq!(
+            lines.join(" "),
+            "agent 3 dropped: 95.000 m away, beyond the range of 70 m"
+        );
+        assert_eq!(super::wrap("short", 20), vec!["short"]);
+    }
+
+    #[test]
+    fn every_character_of_the_labels_has_a_glyph() {
+        use font8x8::UnicodeFonts;
+        for ch in "the ego's cameras prediction ground truth 0123456789.:;,-+_() m".chars() {
+            assert!(super::BASIC_FONTS.get(ch).is_some(), "{ch:?}");
+        }
+    }
 }

@@ -88,6 +88,9 @@ pub struct DetectionConfig {
     pub gt_range: [f64; 6],
 }
 
+/// (channels, rows, columns) of a map.
+pub type MapShape = (usize, usize, usize);
+
 fn bad<T>(what: String) -> Result<T> {
     Err(Error::Config(what))
 }
@@ -119,7 +122,7 @@ impl LidarConfig {
     }
 
     /// Each backbone level's (channels, rows, columns), and the concat's.
-    pub fn backbone_levels(&self) -> (Vec<(usize, usize, usize)>, (usize, usize, usize)) {
+    pub fn backbone_levels(&self) -> (Vec<MapShape>, MapShape) {
         let (nx, ny) = self.grid_size();
         let b = &self.backbone;
         let (mut h, mut w) = (ny, nx);
@@ -153,7 +156,7 @@ impl LidarConfig {
         let r = &self.lidar_range;
         let v = &self.voxel_size;
         if r.iter().chain(v).any(|x| !x.is_finite())
-            || (0..3).any(|k| !(r[k + 3] > r[k]) || !(v[k] > 0.0))
+            || (0..3).any(|k| r[k + 3] <= r[k] || v[k] <= 0.0)
         {
             return bad(format!(
                 "lidar.lidar_range {r:?} and voxel_size {v:?}: each maximum above its minimum, voxels positive"
