@@ -17,10 +17,26 @@ fn micro() -> Weights {
     Weights::open(repo("fuzz/micro.safetensors")).unwrap()
 }
 
+fn tiny_lidar() -> Weights {
+    Weights::open(repo("tests/golden/lidar/tiny_lidar.safetensors")).unwrap()
+}
+
 /// What the fuzz targets run, for the replay and mutation tests below.
 fn scene_path(bytes: &[u8], weights: &Weights) {
     if let Ok(scene) = Scene::from_bytes(bytes) {
         let _ = plan_frame(&weights.config, &scene);
+        if let Some(points) = &scene.points {
+            let lidar = tiny_lidar().config;
+            if let Ok(plan) = plan_frame(&lidar, &scene) {
+                let grid = lidar.lidar.as_ref().unwrap().pillar_grid();
+                let mut vox = cobevmoe::points::Voxelizer::new(grid.clone());
+                for &i in &plan.selection.kept {
+                    let p = vox.voxelize(points.agent(i));
+                    assert!(p.len() <= grid.max_pillars);
+                    assert!(p.points.len() / 4 <= grid.max_pillars * grid.max_points);
+                }
+            }
+        }
         let _ = scene.to_bytes();
     }
 }
@@ -104,6 +120,77 @@ fn mutated_scenes_and_weights_never_panic() {
             weights_path(&b);
         }
     }
+}
+
+/// Point clouds a sensor or an attacker might send: far, exactly on cell and range edges, all
+/// outside, one agent empty, every point in one pillar, as many as an agent may give. Each is
+/// a clear error at reading or a frame that runs (an empty grid is a correct empty map).
+#[test]
+fn hostile_point_clouds_are_refused_or_run() {
+    use cobevmoe::scene::{PointClouds, MAX_AGENT_POINTS};
+    use cobevmoe::Placement;
+    let mut engine = Engine::new(common::ctx(), &tiny_lidar()).unwrap();
+    let poses = Placement::Poses(vec![
+        [0.0, 0.0, 1.9, 0.0, 0.0, 0.0],
+        [6.0, 2.0, 1.9, 0.0, 30.0, 0.0],
+    ]);
+    let mut r = rng(1001);
+    let mut cases: Vec<(&str, Vec<f32>, usize)> = Vec::new();
+    let far: Vec<f32> = (0..400)
+        .flat_map(|i| [9e3 * if i % 2 == 0 { 1.0 } else { -1.0 }, 5e3, -9e3, 1.0])
+        .collect();
+    cases.push(("all far outside the range", far, 200));
+    let edges: Vec<f32> = (0..64)
+        .flat_map(|i| {
+            [
+                -12.8 + 0.4 * i as f32,
+                6.4 - 0.2 * (i % 3) as f32,
+                if i % 2 == 0 { 1.5 } else { -3.5 },
+                0.5,
+            ]
+        })
+        .collect();
+    cases.push(("on the cells' and the range's edges", edges, 32));
+    let one: Vec<f32> = (0..5000).flat_map(|_| [3.01, 1.01, 0.0, 0.2]).collect();
+    cases.push(("five thousand points in one pillar", one, 5000));
+    let random: Vec<f32> = (0..6000)
+        .flat_map(|_| {
+            [
+                r.random_range(-20.0..20.0),
+                r.random_range(-10.0..10.0),
+                r.random_range(-5.0..3.0),
+                r.random_range(0.0..1.0),
+            ]
+        })
+        .collect();
+    cases.push(("the second agent without points", random, 6000));
+    for (what, points, first) in cases {
+        let n = points.len() / 4;
+        let clouds = PointClouds {
+            points,
+            offsets: vec![0, first, n],
+        };
+        let scene = Scene::from_points(clouds, poses.clone()).unwrap();
+        let f = engine
+            .run(&scene, RunOptions::default())
+            .unwrap_or_else(|e| panic!("{what}: {e}"));
+        assert!(f.detections.is_some(), "{what}");
+    }
+    let nan = PointClouds {
+        points: vec![0.0, f32::NAN, 0.0, 0.0],
+        offsets: vec![0, 1],
+    };
+    assert!(Scene::from_points(nan, Placement::Poses(vec![[0.0; 6]])).is_err());
+    let too_many = PointClouds {
+        points: vec![0.0; (MAX_AGENT_POINTS + 1) * 4],
+        offsets: vec![0, MAX_AGENT_POINTS + 1],
+    };
+    let e = Scene::from_points(too_many, Placement::Poses(vec![[0.0; 6]])).unwrap_err();
+    assert!(
+        e.to_string()
+            .contains("beyond the 4000000 an agent may give"),
+        "{e}"
+    );
 }
 
 #[test]
