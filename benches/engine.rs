@@ -1,5 +1,6 @@
 //! `cargo bench --bench engine [-- --json PATH] [--quick] [--frames] [--profile] [--only WORD]`: per-kernel GFLOP/s and GB/s, per-stage
 //! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
+//! `-- --lidar`: a LiDAR frame of the shipped LiDAR model, per stage, with its GFLOP.
 //! `-- --cold`: the first frame's dispatches one by one, compilation included (run it with an
 //! empty `MESA_SHADER_CACHE_DIR`), then exit.
 //! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
@@ -176,6 +177,86 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
     );
 }
 
+/// `--lidar`: the shipped LiDAR model on the LiDAR sample (a vehicle and a roadside unit,
+/// about 10^5 points each), per stage (GPU timestamps) and end to end (wall: voxelising,
+/// uploads, the submission, readback and the host's post-processing), median of `rounds` after
+/// one warm-up frame; with the stages' GFLOP. `tools/bench_torch.py --lidar --engine JSON`
+/// times the reference on the same model and scene and prints the ratios.
+fn lidar_frames(ctx: &Arc<GpuContext>, rounds: usize, json: Option<String>) {
+    let weights = Weights::open(repo("weights/cobevmoe-dair-lidar.safetensors")).unwrap();
+    let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
+    let scene = Scene::open(repo("samples/junction_lidar.scene.bin")).unwrap();
+    engine.run(&scene, RunOptions::default()).unwrap();
+    let mut walls = Vec::new();
+    let mut stages: std::collections::BTreeMap<&'static str, Vec<f64>> = Default::default();
+    let mut pillars = Vec::new();
+    for _ in 0..rounds {
+        let t = Instant::now();
+        let f = engine.run(&scene, RunOptions::default()).unwrap();
+        walls.push(t.elapsed().as_secs_f64() * 1e3);
+        for (name, ms) in f.stage_ms {
+            stages.entry(name).or_default().push(ms);
+        }
+        pillars = f.kept.clone();
+    }
+    let median = |v: &mut Vec<f64>| {
+        v.sort_by(f64::total_cmp);
+        v[v.len() / 2]
+    };
+    let cfg = engine.config().clone();
+    let lidar = cfg.lidar.as_ref().unwrap();
+    // Multiply-adds x 2 of the stages that do the arithmetic (per frame, every kept agent).
+    let (levels, (cc, ch, cw)) = lidar.backbone_levels();
+    let (nx, ny) = lidar.grid_size();
+    let b = &lidar.backbone;
+    let mut backbone = 0usize;
+    let mut cin = lidar.pillar_channels();
+    for (i, &(c, h, w)) in levels.iter().enumerate() {
+        backbone += h * w * 9 * c * (cin + b.layer_nums[i] * c);
+        let s = b.upsample_strides[i];
+        backbone += h * w * c * b.num_upsample_filter[i] * s * s;
+        cin = c;
+    }
+    let (sc, sh, sw) = lidar.map_shape();
+    let shrink = sh * sw * 9 * sc * (lidar.shrink_header.input_dim + sc);
+    let agents = pillars.len();
+    let encoder_gflop = 2.0 * agents as f64 * (backbone + shrink) as f64 / 1e9;
+    let _ = (cc, ch, cw, nx, ny);
+    let mut wall = walls.clone();
+    println!(
+        "LiDAR frame ({} agents, points {:?}), median of {rounds} after a warm-up, on {}:",
+        agents,
+        scene.points.as_ref().unwrap().offsets,
+        ctx.adapter_description()
+    );
+    let mut out = serde_json::Map::new();
+    for (name, v) in stages.iter_mut() {
+        let m = median(v);
+        println!("  {name:<16} {m:>10.1} ms");
+        out.insert(name.to_string(), serde_json::json!(m));
+    }
+    let w = median(&mut wall);
+    println!(
+        "  {:<16} {w:>10.1} ms wall (voxels, uploads, GPU, readback, NMS)",
+        "frame"
+    );
+    println!(
+        "  lidar_encoder convs: {encoder_gflop:.1} GFLOP ({:.1} GFLOP/s)",
+        encoder_gflop
+            / (out
+                .get("lidar_encoder")
+                .and_then(|v| v.as_f64())
+                .unwrap_or(f64::NAN)
+                / 1e3)
+    );
+    out.insert("frame".into(), serde_json::json!(w));
+    if let Some(path) = json {
+        let doc = serde_json::json!({"adapter": ctx.adapter_description(), "lidar": out,
+                                     "encoder_gflop": encoder_gflop});
+        std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().collect();
     let json = args
@@ -193,6 +274,10 @@ fn main() {
     // Cold start: a fresh context (no pipeline in our cache; Mesa's disk cache may be warm).
     let t = Instant::now();
     let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    if args.iter().any(|a| a == "--lidar") {
+        lidar_frames(&ctx, rounds, json);
+        return;
+    }
     let weights = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();

@@ -179,3 +179,37 @@ fn full_lidar_sample_matches_pytorch() {
         assert!((g.unwrap_or(-1.0) - w).abs() < 1e-9, "AP {g:?} against {w}");
     }
 }
+
+/// The host voxeliser against the reference's, exactly: per agent every pillar's cell in order
+/// of first appearance, its count, and its points as kept (every `stride`-th row of them).
+fn check_pillars(case: &str, engine: &Engine, scene: &Scene, bytes: &[u8], stride: usize) {
+    let st = SafeTensors::deserialize(bytes).unwrap();
+    let ints = |name: &str| -> Vec<i64> { bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data()) };
+    let lidar = engine.config().lidar.as_ref().unwrap();
+    let mut vox = cobevmoe::points::Voxelizer::new(lidar.pillar_grid());
+    let points = scene.points.as_ref().unwrap();
+    for i in 0..points.agents() {
+        let p = vox.voxelize(points.agent(i));
+        let coords: Vec<i64> = p.coords.iter().flat_map(|c| [c[0] as i64, c[1] as i64]).collect();
+        assert_eq!(coords, ints(&format!("agent{i}.pillar_coords")), "{case} agent {i}: pillar cells");
+        let counts: Vec<i64> = (0..p.len()).map(|m| p.count(m) as i64).collect();
+        assert_eq!(counts, ints(&format!("agent{i}.pillar_counts")), "{case} agent {i}: pillar counts");
+        let rows: Vec<f32> = p.points.chunks(4).step_by(stride).flatten().copied().collect();
+        assert_eq!(rows, tensor_f32(bytes, &format!("agent{i}.pillar_points")), "{case} agent {i}: points");
+    }
+}
+
+#[test]
+fn the_voxeliser_is_the_reference_s_exactly() {
+    let weights = Weights::open(golden("lidar/tiny_lidar.safetensors")).unwrap();
+    let engine = Engine::new(ctx(), &weights).unwrap();
+    for case in CASES {
+        let scene = Scene::open(golden(&format!("lidar/{case}.scene.bin"))).unwrap();
+        let bytes = std::fs::read(golden(&format!("lidar/{case}.expected.safetensors"))).unwrap();
+        check_pillars(case, &engine, &scene, &bytes, 1);
+    }
+    let engine = Engine::load(ctx(), cobevmoe::DEFAULT_LIDAR_MODEL).unwrap();
+    let scene = Scene::open(cobevmoe::SAMPLE_LIDAR_SCENE).unwrap();
+    let bytes = std::fs::read(golden("lidar/full_lidar.expected.safetensors")).unwrap();
+    check_pillars("full", &engine, &scene, &bytes, 61);
+}

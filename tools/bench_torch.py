@@ -5,7 +5,10 @@ prints engine/PyTorch ratios from the engine bench's output.
   cargo bench --bench engine -- --json target/bench-engine.json
   tools/.venv/bin/python tools/bench_torch.py --engine target/bench-engine.json
 
-(`tools/bench.sh` runs both.)
+(`tools/bench.sh` runs both.) The LiDAR track:
+
+  cargo bench --bench engine -- --lidar --json target/bench-lidar.json
+  tools/.venv/bin/python tools/bench_torch.py --lidar --engine target/bench-lidar.json
 """
 import argparse
 import json
@@ -107,6 +110,102 @@ def scene_with_agents(path, agents):
     return f, p, None if p is not None else transforms[idx]
 
 
+LIDAR_KEYS = ["voxels", "pillars", "backbone", "shrinker", "warp", "swap_fusion", "comoe", "heads", "postprocess"]
+
+
+def lidar_frame(model, points, offsets, poses):
+    """One LiDAR frame through the reference, stage by stage (float32 eager): host voxels, the
+    PFN and scatter, backbone, shrinker (every agent), the warp, SwapFusion, CoMoE with the
+    FusionModule, the heads, the post-processing."""
+    import numpy as np
+    from reference import detection
+    from reference import lidar as ld
+    cfg = model.cfg
+    lid = cfg["lidar"]
+    t = {k: 0.0 for k in LIDAR_KEYS}
+
+    def tick(key, start):
+        t[key] += time.perf_counter() - start
+        return time.perf_counter()
+
+    tr = geometry.agent_transforms(poses)
+    kept, _ = geometry.select_agents(tr, cfg["com_range"], cfg["max_cav"], geometry.pose_distances(poses))
+    maps = []
+    for i in kept:
+        s = time.perf_counter()
+        pts = ld.remove_ego_points(points[offsets[i]:offsets[i + 1]], lid["ego_points_box"])
+        f, c, n = ld.voxelize(pts, lid)
+        s = tick("voxels", s)
+        pf = model.encoder_m1.pillar_vfe(torch.from_numpy(f), torch.from_numpy(c), torch.from_numpy(n))
+        canvas = ld.scatter(pf, torch.from_numpy(c), model.nx, model.ny)
+        s = tick("pillars", s)
+        up = model.backbone_m1(canvas[None])
+        s = tick("backbone", s)
+        maps.append(model.shrinker_m1(up)[0])
+        tick("shrinker", s)
+    s = time.perf_counter()
+    slots = cfg["max_cav"]
+    c, h, w = maps[0].shape
+    x = torch.zeros(slots, c, h, w)
+    x[:len(kept)] = torch.stack(maps)
+    cav = torch.zeros(slots)
+    cav[:len(kept)] = 1
+    r = lid["lidar_range"]
+    thetas = torch.zeros(slots, 2, 3, dtype=torch.float64)
+    thetas[:, 0, 0] = thetas[:, 1, 1] = 1.0
+    for k, i in enumerate(kept):
+        thetas[k] = ld.pairwise_affine(torch.linalg.inv(tr[i]), r[4] - r[1], r[3] - r[0])
+    warped = ld.warp(x, thetas)
+    s = tick("warp", s)
+    f_c = model.fusion_net(warped, cav[:, None, None].expand(slots, h, w).clone())
+    s = tick("swap_fusion", s)
+    fused = f_c
+    if model.comoe is not None:
+        fused = comoe_fusion(model.comoe, model.fusion_module, warped, cav, f_c, diagnostics=False)["fused"]
+    s = tick("comoe", s)
+    out = {"cls": model.cls_head(fused[None])[0], "reg": model.reg_head(fused[None])[0],
+           "dir": model.dir_head(fused[None])[0]}
+    s = tick("heads", s)
+    detection.postprocess(cfg, out)
+    tick("postprocess", s)
+    t["total"] = sum(t.values())
+    return t
+
+
+def lidar_bench(reps, engine_json):
+    from reference.lidar import LidarCoBEVMoE
+    path = os.path.join(ROOT, "weights", "cobevmoe-dair-lidar.safetensors")
+    with open(path, "rb") as f:
+        cfg = json.loads(json.loads(f.read(int.from_bytes(f.read(8), "little")))["__metadata__"]["config"])
+    model = LidarCoBEVMoE(cfg)
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v for k, v in load_file(path).items()},
+                          strict=False)
+    model.eval()
+    t = load_file(os.path.join(ROOT, "samples", "junction_lidar.scene.bin"))
+    points, offsets, poses = t["points"].numpy(), [int(o) for o in t["point_offsets"]], t["poses"].double()
+    with torch.no_grad():
+        lidar_frame(model, points, offsets, poses)  # warm-up
+        runs = [lidar_frame(model, points, offsets, poses) for _ in range(reps)]
+    med = {k: statistics.median(r[k] for r in runs) * 1e3 for k in runs[0]}
+    print(f"PyTorch {torch.__version__} eager, float32, {torch.get_num_threads()} threads; the LiDAR sample, "
+          f"median of {reps} after a warm-up (ms):")
+    for k, v in med.items():
+        print(f"  {k:<12} {v:>10.1f}")
+    if engine_json:
+        e = json.load(open(engine_json))
+        el = e["lidar"]
+        torch_encoder = med["pillars"] + med["backbone"] + med["shrinker"]
+        pairs = [("encoder (pillars, backbone, shrinker)", el.get("lidar_encoder"), torch_encoder),
+                 ("warp", el.get("warp"), med["warp"]), ("swap_fusion", el.get("swap_fusion"), med["swap_fusion"]),
+                 ("comoe", el.get("comoe"), med["comoe"]), ("heads", el.get("detection_head"), med["heads"]),
+                 ("frame (wall)", el.get("frame"), med["total"])]
+        print(f"\nengine ({e['adapter']}) against PyTorch, ms and ratio (below 1: the engine is faster):")
+        for name, a, b in pairs:
+            print(f"  {name:<40} {a:>10.1f} {b:>10.1f} {a / b:>8.2f}")
+        print(f"  the encoder's convs: {e['encoder_gflop']:.1f} GFLOP: engine {e['encoder_gflop'] / el['lidar_encoder'] * 1e3:.1f} "
+              f"GFLOP/s, PyTorch {e['encoder_gflop'] / torch_encoder * 1e3:.1f} GFLOP/s")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--weights", default=os.path.join(ROOT, "weights", "cobevmoe-opv2v.safetensors"))
@@ -121,7 +220,14 @@ def main():
                          "(beside `cargo bench --bench engine -- --encoder`)")
     ap.add_argument("--compare", nargs=2, metavar=("ENGINE_GLOB", "TORCH_GLOB"),
                     help="no run: the table of interleaved rounds already written (see tools/bench.sh)")
+    ap.add_argument("--lidar", action="store_true",
+                    help="the LiDAR model on the LiDAR sample, per stage (beside `cargo bench --bench engine -- "
+                         "--lidar --json J`; with --engine J the ratios)")
     a = ap.parse_args()
+    if a.lidar:
+        torch.set_num_threads(a.threads)
+        lidar_bench(a.reps, a.engine)
+        return
     if a.compare:
         compare(*a.compare)
         return

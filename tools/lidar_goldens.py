@@ -126,6 +126,20 @@ LIDAR_KEEP = ["pillars", "bev", "warped", "f_c", "latents", "gate", "experts", "
               "cls", "reg", "dir"]
 
 
+def pillar_layout(trace, stride=1):
+    """Per agent, the voxeliser's exact result: each pillar's (row, column) in order of first
+    appearance, its point count, and its points in the order kept, grouped by pillar (every
+    `stride`-th row of them; the engine's must equal them)."""
+    out = {}
+    for i, (features, coords, counts) in enumerate(trace["voxels"]):
+        out[f"agent{i}.pillar_coords"] = torch.from_numpy(coords.astype(np.int64))
+        out[f"agent{i}.pillar_counts"] = torch.from_numpy(counts.astype(np.int64))
+        kept = np.concatenate([features[m, :n] for m, n in enumerate(counts)]) if len(counts) else \
+            np.zeros((0, 4), np.float32)
+        out[f"agent{i}.pillar_points"] = torch.from_numpy(np.ascontiguousarray(kept[::stride], dtype=np.float32))
+    return out
+
+
 def lidar_case(model, name, points, offsets, poses):
     with torch.no_grad():
         trace = {}
@@ -135,6 +149,7 @@ def lidar_case(model, name, points, offsets, poses):
     t["boxes"], t["scores"] = boxes.contiguous(), scores.contiguous()
     t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
     t["pillar_counts"] = torch.tensor([len(v[2]) for v in trace["voxels"]], dtype=torch.int64)
+    t.update(pillar_layout(trace))
     meta = {"dropped": json.dumps(out["dropped"])}
     save_scene(os.path.join(GOLDEN, f"{name}.scene.bin"), points=points, point_offsets=torch.tensor(offsets),
                poses=poses.float())
@@ -197,6 +212,7 @@ def full_case():
     t["boxes"], t["scores"] = boxes.contiguous(), scores.contiguous()
     t["kept"] = torch.tensor(out["kept"], dtype=torch.int64)
     t["pillar_counts"] = torch.tensor([len(v[2]) for v in trace["voxels"]], dtype=torch.int64)
+    t.update(pillar_layout(trace, STRIDE))
     acc = detection.APAccumulator()
     acc.add(boxes, scores, detection.ground_truth(model.cfg, torch.from_numpy(arrays["gt_boxes"])))
     t["ap"] = torch.tensor([acc.ap(x) if acc.ap(x) is not None else -1.0 for x in detection.AP_THRESHOLDS],
