@@ -253,10 +253,9 @@ impl LidarGpu {
             let (ga, gb) = (a.upload(ctx), b.upload(ctx));
             let shape = a.shape(slots, (h, wd));
             let (oh, ow) = shape.out_size();
-            let mid = ctx.tensor(
-                &format!("lidar.shrink{i}.a"),
-                &[slots, a.out_channels, oh, ow],
-            );
+            let mid = ctx
+                .tensor(&format!("lidar.shrink{i}.a"), &[slots, a.out_channels, oh, ow])
+                .blocked();
             steps.push(ga.forward(ctx, (slots, (h, wd)), &x, &mid, Conv2dFlags::RELU)?);
             let y = if i + 1 == n {
                 out.clone()
