@@ -293,19 +293,11 @@ pub fn segmentation_png(frame: &Frame, scene: &Scene, metres: f64) -> Result<Vec
         placed.push((x, row, name, c));
         x += w;
     }
-    let notes: Vec<String> = [
-        "20 m".to_string(),
+    let notes = footer_notes(
+        frame,
         format!("each map {metres:.0} m a side, the ego at its centre heading up"),
-    ]
-    .into_iter()
-    .chain(
-        frame
-            .dropped
-            .iter()
-            .map(|(i, why)| format!("agent {i} dropped: {why}")),
-    )
-    .flat_map(|t| wrap(&t, width / glyph))
-    .collect();
+        width / glyph,
+    );
     let top = LINE;
     let footer = (row + 1) * LINE + notes.len() * LINE + 10;
     let mut img = Image::new(width, top + side + footer, GAP);
@@ -336,6 +328,21 @@ pub fn segmentation_png(frame: &Frame, scene: &Scene, metres: f64) -> Result<Vec
     }
     img.png()
 }
+/// A picture's notes under its legend: the scale bar's "20 m", what the picture shows, and why
+/// each dropped agent was dropped, wrapped to `chars` characters.
+fn footer_notes(frame: &Frame, what: String, chars: usize) -> Vec<String> {
+    ["20 m".to_string(), what]
+        .into_iter()
+        .chain(
+            frame
+                .dropped
+                .iter()
+                .map(|(i, why)| format!("agent {i} dropped: {why}")),
+        )
+        .flat_map(|t| wrap(&t, chars))
+        .collect()
+}
+
 /// `text` in lines of at most `chars` characters, broken at spaces where it can be.
 fn wrap(text: &str, chars: usize) -> Vec<String> {
     let chars = chars.max(8);
@@ -495,24 +502,16 @@ pub fn detection_png(frame: &Frame, scene: &Scene, range: [f64; 6]) -> Result<Ve
         ("truth boxes", TRUTH),
     ];
     let glyph = 8 * TEXT_SCALE;
-    let notes: Vec<String> = [
-        "20 m".to_string(),
+    let notes = footer_notes(
+        frame,
         format!(
             "{} detections; the ego at the centre heading right; {:.0} x {:.0} m",
             det.boxes.len(),
             xw,
             yw
         ),
-    ]
-    .into_iter()
-    .chain(
-        frame
-            .dropped
-            .iter()
-            .map(|(i, why)| format!("agent {i} dropped: {why}")),
-    )
-    .flat_map(|t| wrap(&t, pw / glyph))
-    .collect();
+        pw / glyph,
+    );
     let top = LINE;
     let footer = 2 * LINE + notes.len() * LINE + 10;
     let mut img = Image::new(pw, top + ph + footer, GAP);

@@ -31,6 +31,21 @@ fn relative(what: &str, got: &[f32], want: &[f32], tol: f32) {
     );
 }
 
+/// The same boxes after NMS, in order: centres within 1 cm, yaw within 1e-3 rad, scores 1e-4.
+fn check_boxes(case: &str, det: &cobevmoe::detection::Detections, want: &[f32], scores: &[f32]) {
+    assert_eq!(det.boxes.len(), scores.len(), "{case}: number of boxes");
+    for (i, b) in det.boxes.iter().enumerate() {
+        let w = &want[i * 7..(i + 1) * 7];
+        let centre = (b[0] - w[0]).abs() < 0.01 && (b[1] - w[1]).abs() < 0.01;
+        assert!(centre, "{case} box {i}: {b:?} against {w:?}");
+        assert!(
+            (b[6] - w[6]).abs() < 1e-3,
+            "{case} box {i} yaw: {b:?} against {w:?}"
+        );
+        assert!((det.scores[i] - scores[i]).abs() < 1e-4, "{case} score {i}");
+    }
+}
+
 /// Rows `kept` of a [N, per] tensor, in that order.
 fn rows(v: &[f32], n: usize, kept: &[usize]) -> Vec<f32> {
     let per = v.len() / n;
@@ -89,22 +104,12 @@ fn tiny_lidar_cases_match_pytorch() {
         relative(&format!("{case}: cls"), cls, &t("cls"), 1e-4);
         relative(&format!("{case}: reg"), reg, &t("reg"), 1e-4);
         relative(&format!("{case}: dir"), dir, &t("dir"), 1e-4);
-        let det = f.detections.as_ref().unwrap();
-        let want = t("boxes");
-        let scores = t("scores");
-        assert_eq!(det.boxes.len(), scores.len(), "{case}: number of boxes");
-        for (i, b) in det.boxes.iter().enumerate() {
-            let w = &want[i * 7..(i + 1) * 7];
-            assert!(
-                (b[0] - w[0]).abs() < 0.01 && (b[1] - w[1]).abs() < 0.01,
-                "{case} box {i}: {b:?} against {w:?}"
-            );
-            assert!(
-                (b[6] - w[6]).abs() < 1e-3,
-                "{case} box {i} yaw: {b:?} against {w:?}"
-            );
-            assert!((det.scores[i] - scores[i]).abs() < 1e-4, "{case} score {i}");
-        }
+        check_boxes(
+            case,
+            f.detections.as_ref().unwrap(),
+            &t("boxes"),
+            &t("scores"),
+        );
     }
 }
 
@@ -158,21 +163,12 @@ fn full_lidar_sample_matches_pytorch() {
     relative("full: cls", cls, &t("cls"), 1e-4);
     relative("full: reg", reg, &t("reg"), 1e-4);
     relative("full: dir", dir, &t("dir"), 1e-4);
-    let det = f.detections.as_ref().unwrap();
-    let (want, scores) = (t("boxes"), t("scores"));
-    assert_eq!(det.boxes.len(), scores.len(), "full: number of boxes");
-    for (i, b) in det.boxes.iter().enumerate() {
-        let w = &want[i * 7..(i + 1) * 7];
-        assert!(
-            (b[0] - w[0]).abs() < 0.01 && (b[1] - w[1]).abs() < 0.01,
-            "box {i}: {b:?} against {w:?}"
-        );
-        assert!(
-            (b[6] - w[6]).abs() < 1e-3,
-            "box {i} yaw: {b:?} against {w:?}"
-        );
-        assert!((det.scores[i] - scores[i]).abs() < 1e-4, "score {i}");
-    }
+    check_boxes(
+        "full",
+        f.detections.as_ref().unwrap(),
+        &t("boxes"),
+        &t("scores"),
+    );
     let ap: Vec<f64> = bytemuck::pod_collect_to_vec(st.tensor("ap").unwrap().data());
     let got = f.ap.as_ref().expect("the sample has truth boxes");
     for (g, w) in got.iter().zip(&ap) {
@@ -184,18 +180,41 @@ fn full_lidar_sample_matches_pytorch() {
 /// of first appearance, its count, and its points as kept (every `stride`-th row of them).
 fn check_pillars(case: &str, engine: &Engine, scene: &Scene, bytes: &[u8], stride: usize) {
     let st = SafeTensors::deserialize(bytes).unwrap();
-    let ints = |name: &str| -> Vec<i64> { bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data()) };
+    let ints =
+        |name: &str| -> Vec<i64> { bytemuck::pod_collect_to_vec(st.tensor(name).unwrap().data()) };
     let lidar = engine.config().lidar.as_ref().unwrap();
     let mut vox = cobevmoe::points::Voxelizer::new(lidar.pillar_grid());
     let points = scene.points.as_ref().unwrap();
     for i in 0..points.agents() {
         let p = vox.voxelize(points.agent(i));
-        let coords: Vec<i64> = p.coords.iter().flat_map(|c| [c[0] as i64, c[1] as i64]).collect();
-        assert_eq!(coords, ints(&format!("agent{i}.pillar_coords")), "{case} agent {i}: pillar cells");
+        let coords: Vec<i64> = p
+            .coords
+            .iter()
+            .flat_map(|c| [c[0] as i64, c[1] as i64])
+            .collect();
+        assert_eq!(
+            coords,
+            ints(&format!("agent{i}.pillar_coords")),
+            "{case} agent {i}: pillar cells"
+        );
         let counts: Vec<i64> = (0..p.len()).map(|m| p.count(m) as i64).collect();
-        assert_eq!(counts, ints(&format!("agent{i}.pillar_counts")), "{case} agent {i}: pillar counts");
-        let rows: Vec<f32> = p.points.chunks(4).step_by(stride).flatten().copied().collect();
-        assert_eq!(rows, tensor_f32(bytes, &format!("agent{i}.pillar_points")), "{case} agent {i}: points");
+        assert_eq!(
+            counts,
+            ints(&format!("agent{i}.pillar_counts")),
+            "{case} agent {i}: pillar counts"
+        );
+        let rows: Vec<f32> = p
+            .points
+            .chunks(4)
+            .step_by(stride)
+            .flatten()
+            .copied()
+            .collect();
+        assert_eq!(
+            rows,
+            tensor_f32(bytes, &format!("agent{i}.pillar_points")),
+            "{case} agent {i}: points"
+        );
     }
 }
 

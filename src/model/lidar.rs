@@ -254,7 +254,10 @@ impl LidarGpu {
             let shape = a.shape(slots, (h, wd));
             let (oh, ow) = shape.out_size();
             let mid = ctx
-                .tensor(&format!("lidar.shrink{i}.a"), &[slots, a.out_channels, oh, ow])
+                .tensor(
+                    &format!("lidar.shrink{i}.a"),
+                    &[slots, a.out_channels, oh, ow],
+                )
                 .blocked();
             steps.push(ga.forward(ctx, (slots, (h, wd)), &x, &mid, Conv2dFlags::RELU)?);
             let y = if i + 1 == n {
