@@ -189,7 +189,7 @@ fn lidar_frames(ctx: &Arc<GpuContext>, rounds: usize, json: Option<String>) {
     engine.run(&scene, RunOptions::default()).unwrap();
     let mut walls = Vec::new();
     let mut stages: std::collections::BTreeMap<&'static str, Vec<f64>> = Default::default();
-    let mut pillars = Vec::new();
+    let mut kept = Vec::new();
     for _ in 0..rounds {
         let t = Instant::now();
         let f = engine.run(&scene, RunOptions::default()).unwrap();
@@ -197,7 +197,7 @@ fn lidar_frames(ctx: &Arc<GpuContext>, rounds: usize, json: Option<String>) {
         for (name, ms) in f.stage_ms {
             stages.entry(name).or_default().push(ms);
         }
-        pillars = f.kept.clone();
+        kept = f.kept.clone();
     }
     let median = |v: &mut Vec<f64>| {
         v.sort_by(f64::total_cmp);
@@ -206,8 +206,7 @@ fn lidar_frames(ctx: &Arc<GpuContext>, rounds: usize, json: Option<String>) {
     let cfg = engine.config().clone();
     let lidar = cfg.lidar.as_ref().unwrap();
     // Multiply-adds x 2 of the stages that do the arithmetic (per frame, every kept agent).
-    let (levels, (cc, ch, cw)) = lidar.backbone_levels();
-    let (nx, ny) = lidar.grid_size();
+    let (levels, _) = lidar.backbone_levels();
     let b = &lidar.backbone;
     let mut backbone = 0usize;
     let mut cin = lidar.pillar_channels();
@@ -219,9 +218,8 @@ fn lidar_frames(ctx: &Arc<GpuContext>, rounds: usize, json: Option<String>) {
     }
     let (sc, sh, sw) = lidar.map_shape();
     let shrink = sh * sw * 9 * sc * (lidar.shrink_header.input_dim + sc);
-    let agents = pillars.len();
+    let agents = kept.len();
     let encoder_gflop = 2.0 * agents as f64 * (backbone + shrink) as f64 / 1e9;
-    let _ = (cc, ch, cw, nx, ny);
     let mut wall = walls.clone();
     println!(
         "LiDAR frame ({} agents, points {:?}), median of {rounds} after a warm-up, on {}:",
