@@ -116,7 +116,7 @@ pub struct PointClouds {
     /// [P, 4] f32 row-major: x, y, z, intensity; each agent's points in its own lidar frame,
     /// the agents one after another.
     pub points: Vec<f32>,
-    /// [N + 1]: agent i owns rows offsets[i]..offsets[i + 1].
+    /// [N + 1]: agent i owns rows `offsets[i]..offsets[i + 1]`.
     pub offsets: Vec<usize>,
 }
 

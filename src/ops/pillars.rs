@@ -48,7 +48,7 @@ pub struct PillarShape {
 
 /// `out` [capacity, C] (the first `frame[0]` rows written) = PillarVFE of the pillars given
 /// as `points` (grouped by pillar, vec4 x, y, z, intensity), `starts` [capacity + 1] and
-/// `coords` [capacity, 2] (row, column); `weight` [C, 10] and `bias` [C] with BatchNorm folded.
+/// `coords` [capacity, 2] (row, column); `weight` [C, 10] and `bias` `[C]` with BatchNorm folded.
 #[allow(clippy::too_many_arguments)]
 pub fn pillar_features(
     ctx: &GpuContext,
@@ -101,7 +101,7 @@ pub fn pillar_features(
     )
 }
 
-/// Canvas `slot` [C, cells] of `canvas` [slots, C, cells] from `table` [cells] (a pillar
+/// Canvas `slot` [C, cells] of `canvas` [slots, C, cells] from `table` `[cells]` (a pillar
 /// index, or `u32::MAX` for none) and the pillars' `features` [pillars, C].
 pub fn pillar_scatter(
     ctx: &GpuContext,
