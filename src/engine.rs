@@ -124,6 +124,7 @@ pub struct Engine {
     lidar: Option<LidarGpu>,
     voxelizer: Option<crate::points::Voxelizer>,
     detection: Option<DetectionHeadGpu>,
+    detection_params: Option<crate::detection::DetectionParams>,
     anchors: Vec<crate::detection::Box7>,
 }
 
@@ -209,10 +210,11 @@ impl Engine {
             Some(w) => Some(DetectionHeadGpu::new(&ctx, w, fused, (h, w_))?),
             None => None,
         };
-        let anchors = match (&config.detection, &config.lidar) {
-            (Some(d), Some(l)) => d.params(l).anchors(),
-            _ => Vec::new(),
-        };
+        // Post-processing's parameters and anchors, once: a frame only reads them.
+        let detection_params = config.detection_params();
+        let anchors = detection_params
+            .as_ref()
+            .map_or_else(Vec::new, |p| p.anchors());
         // One pair of stamps per stage a frame can run (`stages`).
         let timer = StageTimer::new(&ctx, MAX_STAGES);
         // Sized below, from the plan of a frame that asks for everything.
@@ -241,6 +243,7 @@ impl Engine {
             lidar,
             voxelizer,
             detection,
+            detection_params,
             anchors,
         };
         let everything = RunOptions {
@@ -417,19 +420,15 @@ impl Engine {
                         "the detection head's maps hold a non-finite value at index {i}: the model overflows on this input; no result is returned"
                     )));
                 }
-                let (lidar, det) = (
-                    self.config.lidar.as_ref().expect("a LiDAR model"),
-                    self.config.detection.as_ref().expect("a LiDAR model"),
-                );
-                let params = det.params(lidar);
+                let params = self.detection_params.as_ref().expect("a LiDAR model");
                 let found = crate::detection::postprocess(
-                    &params,
+                    params,
                     &self.anchors,
                     &crate::detection::HeadMaps { cls, reg, dir },
                 );
                 let ap = scene.gt_boxes.as_ref().map(|truth| {
                     let mut acc = crate::detection::ApAccumulator::default();
-                    acc.add(&found, &crate::detection::countable_truth(&params, truth));
+                    acc.add(&found, &crate::detection::countable_truth(params, truth));
                     (0..acc.thresholds().len()).map(|t| acc.ap(t)).collect()
                 });
                 let maps = options

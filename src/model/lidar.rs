@@ -312,8 +312,7 @@ impl LidarGpu {
             bytemuck::cast_slice(&p.starts[..m + 1]),
         );
         if m > 0 {
-            let flat: Vec<u32> = p.coords[..m].iter().flatten().copied().collect();
-            q.write_buffer(i.coords.buffer(), 0, bytemuck::cast_slice(&flat));
+            q.write_buffer(i.coords.buffer(), 0, bytemuck::cast_slice(&p.coords[..m]));
         }
         q.write_buffer(
             i.frame.buffer(),
