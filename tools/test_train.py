@@ -129,6 +129,56 @@ class TrainingPipeline(unittest.TestCase):
             self.assertTrue(os.path.exists(os.path.join(self.run_dir, "export-cobevmoe", f)))
 
 
+class EncoderStart(unittest.TestCase):
+    def test_geometric_init_aligns_rays_with_cells(self):
+        """After geometric_init, level 0's key embedding of a pixel's ray and its query
+        embedding of a ground cell agree most for the cell the ray points at."""
+        from reference.encoder import unit_channels
+        from reference.model import CoBEVMoE
+        torch.manual_seed(0)
+        model = CoBEVMoE(TRAIN_CAMERA).float()
+        before = {k: v.shape for k, v in model.state_dict().items()}
+        train.geometric_init(model.fax)
+        self.assertEqual({k: v.shape for k, v in model.state_dict().items()}, before)
+        cv = model.fax.cross_views[0]
+        k, e = (torch.from_numpy(a).float() for a in rig())
+        cam = e[0, :, 3]  # the front camera's centre (homogeneous)
+        # rays to ground points straight ahead, 45 degrees left and 45 right, at 10 m
+        targets = torch.tensor([[10.0, 0.0], [7.07, 7.07], [7.07, -7.07]])
+        rays = torch.cat([targets - cam[:2], -cam[2:3].expand(3, 1)], 1)  # to the ground, z = 0
+        points = torch.cat([cam[:3] + rays / rays.norm(dim=1, keepdim=True), torch.ones(3, 1)], 1)
+        with torch.no_grad():
+            c = cv.cam_embed(cam.reshape(1, 4, 1, 1))
+            key = unit_channels(cv.img_embed(points.reshape(3, 4, 1, 1)) - c)[:, :, 0, 0]
+            query = unit_channels(cv.bev_embed(targets.reshape(3, 2, 1, 1)) - c)[:, :, 0, 0]
+        sim = key @ query.T
+        for i in range(3):
+            self.assertEqual(int(sim[i].argmax()), i, sim)
+        # and it starts the closing self-attention local (a Gaussian in its position bias)
+        bias = model.fax.self_attn.rel_pos_bias.weight
+        ws = int(round(math.sqrt(model.fax.self_attn.rel_pos_indices.shape[0])))
+        centre = (ws - 1) * (2 * ws - 1) + (ws - 1)
+        self.assertTrue(torch.all(bias[centre] == 0))
+        self.assertTrue(torch.all(bias.max(0).values <= 0))
+
+    def test_freeze_backbone_keeps_the_resnet(self):
+        with tempfile.TemporaryDirectory() as d:
+            data, run = os.path.join(d, "train"), os.path.join(d, "run")
+            fake_world(data, 1, 1, 2)
+            with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
+                train.main(["encoder", "--data", data, "--run", run, "--steps", "1", "--warmup", "1",
+                            "--freeze-backbone", "--geometric-init"])
+            state = torch.load(os.path.join(run, "encoder", "encoder.pt"), weights_only=False)
+        torch.manual_seed(0)
+        from reference.model import CoBEVMoE
+        fresh = CoBEVMoE(TRAIN_CAMERA).float().state_dict()
+        for k, v in state["model"].items():
+            if k.startswith("encoder."):  # weights and BatchNorm statistics untouched
+                self.assertTrue(torch.equal(v, fresh[k]), k)
+        self.assertFalse(torch.equal(state["model"]["fax.self_attn.to_qkv.weight"], fresh["fax.self_attn.to_qkv.weight"]))
+        self.assertEqual(state["origin"], {"geometric_init": True})
+
+
 class LossAndConfig(unittest.TestCase):
     def test_loss_is_the_released_formula(self):
         args = train.main.__globals__["argparse"].Namespace(d_coe=2.0, s_coe=1.0, deml_coe=0.5, d_weight=8.0,

@@ -148,6 +148,49 @@ def fused_forward(model, maps, poses):
     return {"dynamic": out["dynamic_logits"], "static": out["static_logits"]}, out.get("deml")
 
 
+def geometric_init(fax, gain=2.0, sigma=0.1, key_features=0.3, seed=0):
+    """A starting point for FAX from which its cross-attention sees geometry at step 0 (the
+    architecture and every shape stay the released ones; only the initial values change).
+    Per level, the camera-centre, ray and BEV-cell embeddings share one random map W of 3-D
+    offsets, so that after their unit normalisation a BEV cell's query and a pixel's key hold
+    W (cell - camera) and W (ray): random projections whose dot product is about the cosine
+    between the cell's and the ray's directions. The query and key projections start equal
+    (times `gain`), so that the logits start with that cosine; the learned BEV prior starts at
+    `sigma` instead of 1 and the key's image-feature term at `key_features` of its default, so
+    that neither drowns the geometry. From the official initialisation the attention starts
+    uniform, and 1000 steps here learned nothing from the images (tools/README.md)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        fax.bev_embedding.learned_features.mul_(sigma)
+        for cv in fax.cross_views:
+            d = cv.img_embed.weight.shape[0]
+            w = torch.randn(d, 4, generator=g, dtype=cv.img_embed.weight.dtype)
+            cv.img_embed.weight.copy_(w[:, :, None, None])
+            cv.cam_embed.weight.copy_(w[:, :, None, None])
+            if cv.bev_embed_flag:
+                # W (x, y, 0) + w_3, minus the camera's W c + w_3: the offset to the ground cell
+                cv.bev_embed.weight.copy_(w[:, :2, None, None])
+                cv.bev_embed.bias.copy_(w[:, 3])
+            if cv.feature_proj is not None:
+                cv.feature_proj[-1].weight.mul_(key_features)
+            for att in (cv.cross_win_attend_1, cv.cross_win_attend_2):
+                q, k = att.to_q[1], att.to_k[1]
+                q.weight.mul_(gain)
+                k.weight.copy_(q.weight)
+                if q.bias is not None:
+                    k.bias.copy_(q.bias)
+        # The closing self-attention has no residual: from uniform attention its output is the
+        # mean over the map, the same in every cell. Start it local instead, head h looking
+        # about 2^(h-1) cells around (a Gaussian in the relative position bias).
+        sa = fax.self_attn
+        ws = int(round(math.sqrt(sa.rel_pos_indices.shape[0])))
+        dy, dx = torch.meshgrid(torch.arange(2 * ws - 1) - (ws - 1), torch.arange(2 * ws - 1) - (ws - 1),
+                                indexing="ij")
+        r2 = (dy ** 2 + dx ** 2).flatten().to(sa.rel_pos_bias.weight.dtype)
+        widths = 2.0 ** (torch.arange(sa.heads, dtype=r2.dtype) - 1)
+        sa.rel_pos_bias.weight.copy_(-r2[:, None] / (2 * widths[None] ** 2))
+
+
 class PixelNet(nn.Module):
     """Stage 0: the camera encoder's ResNet34 (`encoder.*`, the keys the encoder stage takes)
     with a 1x1 convolution per picked level to the pixel classes and a log-distance, upsampled
@@ -280,11 +323,13 @@ def schedule(step, total, warmup):
     return 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
 
 
-def params_of(model, stage):
+def params_of(model, stage, frozen_backbone=False):
     if stage == "backbone":
         return list(model.parameters())
     if stage == "encoder":
-        mods = [model.encoder, model.fax, model.decoder, model.seg_head]
+        mods = [model.fax, model.decoder, model.seg_head]
+        if not frozen_backbone:
+            mods.append(model.encoder)
     else:
         mods = [model.fusion_net, model.decoder, model.seg_head]
         if model.comoe is not None:
@@ -315,6 +360,10 @@ def build_model(args, stage):
             print(f"encoder stage starts from the backbone stage at step {state['step']} ({len(keep)} tensors)")
         else:
             print(f"no {pre.path}: the ResNet34 starts from scratch")
+        if getattr(args, "geometric_init", False):
+            geometric_init(model.fax, seed=args.seed)
+            origin["geometric_init"] = True
+            print("FAX starts from the geometric initialisation")
     if stage == "fusion" and not ckpt.exists():
         enc = Checkpoint(args.run, "encoder", "encoder")
         if not enc.exists():
@@ -325,7 +374,7 @@ def build_model(args, stage):
         missing = model.load_state_dict(keep, strict=False)
         print(f"fusion stage starts from the encoder stage at step {enc.load()['step']} "
               f"({len(keep)} tensors; {len(missing.missing_keys)} fusion tensors fresh)")
-    params = params_of(model, stage)
+    params = params_of(model, stage, getattr(args, "freeze_backbone", False))
     opt = torch.optim.AdamW(params, lr=args.lr, weight_decay=args.weight_decay)
     step = 0
     if ckpt.exists():
@@ -342,6 +391,25 @@ def model_name(cobevt):
     return "cobevt" if cobevt else "cobevmoe"
 
 
+def frozen_parts(args, stage, model):
+    """The modules a stage does not train, kept in eval mode (BatchNorm's running statistics
+    stay those they were trained with): the encoder and FAX in the fusion stage; the ResNet34 in
+    the encoder stage with --freeze-backbone (stage 0 trained it)."""
+    if stage == "fusion":
+        return [model.encoder, model.fax]
+    if stage == "encoder" and getattr(args, "freeze_backbone", False):
+        return [model.encoder]
+    return []
+
+
+def train_mode(model, frozen):
+    model.train()
+    for m in frozen:
+        m.eval()
+        for p in m.parameters():
+            p.requires_grad_(False)
+
+
 def train_loop(args, stage, sample, loss_of, validate, val_names=("vehicle", "road", "lane")):
     """The shared loop: sample(step) -> inputs, loss_of(model, inputs) -> (loss, parts);
     validate(model) -> scores named val_names, every --val-every steps (None: never)."""
@@ -353,10 +421,8 @@ def train_loop(args, stage, sample, loss_of, validate, val_names=("vehicle", "ro
     stop = Stop()
     progress = Progress(args.steps, step)
     last_save = time.time()
-    model.train()
-    if stage == "fusion":
-        model.encoder.eval()
-        model.fax.eval()
+    frozen = frozen_parts(args, stage, model)
+    train_mode(model, frozen)
 
     def save():
         ckpt.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "step": step,
@@ -375,16 +441,13 @@ def train_loop(args, stage, sample, loss_of, validate, val_names=("vehicle", "ro
         torch.nn.utils.clip_grad_norm_(model.parameters(), args.clip)
         opt.step()
         step += 1
-        progress.update(step, float(loss))
+        progress.update(step, float(loss.detach()))
         if step % 50 == 0:
             ckpt.append_log({"step": step, "loss": float(loss), **parts, "seconds": time.time() - t0,
                              "lr": opt.param_groups[0]["lr"]})
         if validate is not None and step % args.val_every == 0:
             scores = validate(model)
-            model.train()
-            if stage == "fusion":
-                model.encoder.eval()
-                model.fax.eval()
+            train_mode(model, frozen)
             ckpt.append_log({"step": step, "val": scores})
             named = ", ".join(f"{n} {v:.3f}" for n, v in zip(val_names, scores))
             sys.stderr.write(f"\nval at {step}: {named}\n")
@@ -611,6 +674,10 @@ def main(argv=None):
     p.add_argument("--d-weight", type=float, default=8.0, help="vehicle class weight")
     p.add_argument("--road-weight", type=float, default=1.0)
     p.add_argument("--lane-weight", type=float, default=4.0)
+    p.add_argument("--freeze-backbone", action="store_true",
+                   help="encoder stage: keep the ResNet34 of stage 0 fixed (no backward through it)")
+    p.add_argument("--geometric-init", action="store_true",
+                   help="encoder stage: start FAX's attention aligned with the cameras' geometry")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-bf16", action="store_true", help="never autocast to bf16")
