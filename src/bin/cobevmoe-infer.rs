@@ -408,6 +408,9 @@ fn run(args: &Args) -> Result<u8, Failure> {
         prepare_out(&args.out)?;
     }
     let ctx = open_context(args)?;
+    if let Some(w) = ctx.tuner().take_warning() {
+        err_line!("warning: {w}");
+    }
     out_line!(
         "{}",
         if args.info {
@@ -434,6 +437,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
         cobevmoe::output::FORMAT_VERSION
     );
     if args.info {
+        out_line!("{}", ctx.tuner().report());
         let text = serde_json::to_string_pretty(cfg).unwrap_or_else(|e| e.to_string());
         out_line!("model config:\n{text}");
         // Every tensor, as a run would check it: --info on a broken file says so.
@@ -454,6 +458,9 @@ fn run(args: &Args) -> Result<u8, Failure> {
             "off (plain CoBEVT)"
         }
     );
+    if let Some(w) = ctx.tuner().take_warning() {
+        err_line!("warning: {w}");
+    }
     if args.check {
         skipped_note("--check", ready.len());
         return self_check(&mut engine, &weights);

@@ -9,6 +9,7 @@ use std::sync::{Arc, Mutex};
 use wgpu::util::DeviceExt;
 
 use super::shader::{Defines, ShaderInterface, ShaderSource};
+use super::tuning::{Tuner, TuningOptions};
 use crate::error::{Error, Result};
 
 /// Environment variable that forces an adapter: `software`, `gpu`, or part of an adapter's name.
@@ -76,6 +77,9 @@ pub struct ContextOptions {
     /// takes; a frame on a loaded software adapter can take minutes, which is not an error).
     /// `GpuContext::set_wait_limit` changes it later.
     pub wait_limit: Option<std::time::Duration>,
+    /// How kernels are chosen among candidates (`None`: from the environment, see
+    /// [`TuningOptions::from_env`]: measured, cached under the user's cache folder).
+    pub tuning: Option<TuningOptions>,
 }
 
 impl Default for ContextOptions {
@@ -85,6 +89,7 @@ impl Default for ContextOptions {
             allow_f16: true,
             allow_subgroups: true,
             wait_limit: None,
+            tuning: None,
         }
     }
 }
@@ -138,6 +143,8 @@ pub struct GpuContext {
     unused: std::sync::OnceLock<wgpu::Buffer>,
     /// Time spent creating pipelines (compiling shaders), in nanoseconds.
     compile_nanos: std::sync::atomic::AtomicU64,
+    /// Kernel choices among candidates: measured once per shape, remembered on disk.
+    tuner: Tuner,
 }
 
 thread_local! {
@@ -208,6 +215,9 @@ impl GpuContext {
         let mut options = options;
         if options.wait_limit.is_none() {
             options.wait_limit = wait_limit_from_env()?;
+        }
+        if options.tuning.is_none() {
+            options.tuning = Some(TuningOptions::from_env().map_err(Error::Input)?);
         }
         let mut choice = options.adapter.clone();
         if choice == AdapterChoice::Auto {
@@ -321,7 +331,23 @@ impl GpuContext {
             Some(size) if software => Profile::SoftwareSubgroup { size },
             _ => Profile::Portable,
         };
+        let tuning = options.tuning.clone().unwrap_or_else(TuningOptions::rule);
+        // Choices hold for this adapter, driver, feature set and engine version only.
+        let identity = format!(
+            "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {}",
+            info.name,
+            info.backend,
+            info.driver,
+            info.driver_info,
+            info.vendor,
+            info.device,
+            features,
+            fixed_subgroup,
+            env!("CARGO_PKG_VERSION")
+        );
+        let tuner = Tuner::new(tuning, identity);
         Ok(Self {
+            tuner,
             device,
             queue,
             info,
@@ -335,6 +361,11 @@ impl GpuContext {
             unused: std::sync::OnceLock::new(),
             compile_nanos: std::sync::atomic::AtomicU64::new(0),
         })
+    }
+
+    /// How kernels are chosen among candidates on this context, and the choices made.
+    pub fn tuner(&self) -> &Tuner {
+        &self.tuner
     }
 
     /// The buffer bound for an optional input a kernel is told not to read (a bias off): one

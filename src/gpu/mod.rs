@@ -6,6 +6,7 @@ mod schedule;
 mod shader;
 mod tensor;
 mod timer;
+pub mod tuning;
 
 pub use context::{
     parse_wait_limit, wait_limit_from_env, AdapterChoice, ContextOptions, GpuContext, Profile,
@@ -16,3 +17,4 @@ pub use schedule::{KernelParams, Schedule, Step};
 pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};
 pub use tensor::{Layout, Tensor};
 pub use timer::StageTimer;
+pub use tuning::{TuneMode, Tuner, TuningOptions};

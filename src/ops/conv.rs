@@ -2,7 +2,7 @@
 //! sets in one dispatch, padded as the config says) and the decoder and heads (fixed weights,
 //! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
-use super::kernels::{choose, subgroup_size, Candidate};
+use super::kernels::{choose_measured, subgroup_size, Candidate};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
@@ -215,13 +215,43 @@ pub fn conv3x3(
         flags: flags.bits(),
         _pad: [0; 2],
     };
-    let bindings = [
-        ("x", x),
-        ("weights", weights),
-        ("enabled", enabled),
-        ("bias", bias),
-        ("out", out),
-    ];
+    // Timed with every weight set on (the frame's `enabled` is written per frame, zero at load).
+    let trial_enabled = std::cell::OnceCell::new();
+    choose_measured(
+        ctx,
+        "conv3x3",
+        &format!("{shape:?} {flags:?}"),
+        &candidates(ctx, &shape, flags),
+        |kernel, trial| {
+            let enabled = if trial {
+                trial_enabled.get_or_init(|| {
+                    ctx.storage_from("conv3x3: every set on", &vec![1.0f32; shape.sets])
+                })
+            } else {
+                enabled
+            };
+            let bindings = [
+                ("x", x),
+                ("weights", weights),
+                ("enabled", enabled),
+                ("bias", bias),
+                ("out", out),
+            ];
+            conv3x3_step(ctx, label, kernel, shape, flags, &params, &bindings)
+        },
+    )
+}
+
+/// The step of one conv3x3 kernel (a candidate of [`candidates`]).
+fn conv3x3_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    shape: ConvShape,
+    flags: ConvFlags,
+    params: &Params,
+    bindings: &[(&str, &wgpu::Buffer)],
+) -> Result<Step> {
     // The cells a kernel walks: the output map, or with an upsampled input the input-sized grid
     // of each output parity (four of them).
     let (grid_h, grid_w, parities) = if flags.upsample {
@@ -229,7 +259,6 @@ pub fn conv3x3(
     } else {
         (shape.height, shape.width, 1)
     };
-    let kernel = choose(ctx, &candidates(ctx, &shape, flags));
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
         let strips = kernel.kernel == ShaderSource::CONV3X3_ROWS.name;
@@ -257,8 +286,8 @@ pub fn conv3x3(
                     .set("WPL", weights_per_channel.div_ceil(sg))
                     .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
                     .set("PARITIES", if flags.upsample { 4 } else { 1 }),
-                &params,
-                &bindings,
+                params,
+                bindings,
                 [
                     (grid_h * grid_w / (4 * strips_per_lane)).div_ceil(sg) as u32,
                     shape.out_channels.div_ceil(ocb) as u32,
@@ -286,8 +315,8 @@ pub fn conv3x3(
                     .set("ROWS", ROWS)
                     .set("PER_LANE", ROWS / cg)
                     .set("COLS", cols),
-                &params,
-                &bindings,
+                params,
+                bindings,
                 [
                     c4.div_ceil(cols * cg) as u32,
                     (grid_h * grid_w).div_ceil(ROWS * (sg / cg)) as u32,
@@ -301,8 +330,8 @@ pub fn conv3x3(
         label,
         &ShaderSource::CONV3X3,
         &Defines::new(),
-        &params,
-        &bindings,
+        params,
+        bindings,
         [
             (shape.height * shape.width).div_ceil(64) as u32,
             (shape.out_channels / 4) as u32,

@@ -7,7 +7,9 @@
 //! portable one. A measured choice (the kernel-selection issue) replaces this function's
 //! rule; no op decides for itself, and weights are stored as the chosen kernel reads them.
 
-use crate::gpu::{GpuContext, Profile};
+use crate::error::{Error, Result};
+use crate::gpu::tuning::{Choice, Origin, KERNEL_ENV};
+use crate::gpu::{GpuContext, Profile, Step, TuneMode};
 
 /// How a kernel reads the op's weights.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -69,4 +71,94 @@ pub fn choose(ctx: &GpuContext, candidates: &[Candidate]) -> Candidate {
         .or_else(|| candidates.iter().find(|c| c.subgroup.is_none()))
         .copied()
         .expect("every op lists a portable kernel")
+}
+
+/// The step an op runs for the problem `key` (the op's name and its shape), built by
+/// `build(candidate, trial)` for the kernel chosen among `candidates`:
+/// * a kernel forced for `op` (`COBEVMOE_KERNEL`), which must be one of the candidates;
+/// * with the context measuring, the remembered choice for `key`, or else every candidate
+///   built with `trial` true (bindings whose per-frame contents make the kernel do its full
+///   work: enabled sets, live keys) and timed at this shape, the fastest kept and remembered;
+/// * otherwise [`choose`]'s rule.
+///
+/// Only the final step is built with `trial` false (the op's real bindings). Measuring never
+/// changes what a kernel computes: every candidate is held to the same CPU reference.
+pub fn choose_measured(
+    ctx: &GpuContext,
+    op: &str,
+    key: &str,
+    candidates: &[Candidate],
+    mut build: impl FnMut(Candidate, bool) -> Result<Step>,
+) -> Result<Step> {
+    let tuner = ctx.tuner();
+    let key = format!("{op} {key}");
+    if let Some(kernel) = tuner.forced(op) {
+        let Some(c) = candidates.iter().find(|c| c.kernel == kernel) else {
+            let names: Vec<&str> = candidates.iter().map(|c| c.kernel).collect();
+            return Err(Error::Input(format!(
+                "{KERNEL_ENV} forces {op}={kernel}, but {key} can run only {}",
+                names.join(", ")
+            )));
+        };
+        tuner.note(&key, c.kernel, Origin::Forced);
+        return build(*c, false);
+    }
+    if tuner.mode() == TuneMode::Rule || candidates.len() < 2 {
+        let c = choose(ctx, candidates);
+        tuner.note(&key, c.kernel, Origin::Rule);
+        return build(c, false);
+    }
+    if let Some(choice) = tuner.cached(&key) {
+        if let Some(c) = candidates.iter().find(|c| c.kernel == choice.kernel) {
+            tuner.note(&key, c.kernel, Origin::Cached);
+            return build(*c, false);
+        }
+    }
+    let mut micros = std::collections::BTreeMap::new();
+    let mut best: Option<(f64, Candidate)> = None;
+    for c in candidates {
+        let step = build(*c, true)?;
+        let t = time_dispatch(ctx, &step, best.map(|b| b.0))?;
+        micros.insert(c.kernel.to_string(), (t * 10.0).round() / 10.0);
+        if best.is_none_or(|(b, _)| t < b) {
+            best = Some((t, *c));
+        }
+    }
+    let (_, winner) = best.expect("candidates are not empty");
+    tuner.record(
+        &key,
+        Choice {
+            kernel: winner.kernel.to_string(),
+            micros,
+        },
+    );
+    tuner.note(&key, winner.kernel, Origin::Measured);
+    build(winner, false)
+}
+
+/// Microseconds one dispatch of `step` takes: a first run (it compiles the pipeline where the
+/// adapter compiles on first use), then the fastest of a few timed runs, each a submission of
+/// a few dispatches (fewer where one is long). A candidate whose single timed run is already
+/// twice the fastest so far (`best`) is not timed further: it cannot win.
+fn time_dispatch(ctx: &GpuContext, step: &Step, best: Option<f64>) -> Result<f64> {
+    let run = |n: usize| -> Result<f64> {
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        {
+            let mut pass = encoder.begin_compute_pass(&Default::default());
+            for _ in 0..n {
+                step.record(&mut pass);
+            }
+        }
+        let t = std::time::Instant::now();
+        ctx.submit_and_wait("measuring kernel candidates", encoder)?;
+        Ok(t.elapsed().as_secs_f64() * 1e6 / n as f64)
+    };
+    run(1)?;
+    let once = run(1)?;
+    if best.is_some_and(|b| once > 2.0 * b) {
+        return Ok(once);
+    }
+    // About 20 ms of work a timed submission, 1 to 8 dispatches, twice.
+    let n = ((20_000.0 / once.max(1.0)) as usize).clamp(1, 8);
+    (0..2).try_fold(once, |b, _| run(n).map(|t| b.min(t)))
 }

@@ -23,6 +23,7 @@ pub fn repo(p: &str) -> std::path::PathBuf {
 pub fn infer(args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
         .args(args)
+        .env("COBEVMOE_TUNE", "rule")
         .output()
         .expect("the binary runs")
 }
@@ -86,8 +87,14 @@ pub fn run_dumped(engine: &mut cobevmoe::Engine, scene: &cobevmoe::Scene) -> cob
 pub fn ctx() -> Arc<GpuContext> {
     static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
     CTX.get_or_init(|| {
-        let ctx = GpuContext::new(AdapterChoice::Auto)
-            .expect("a GPU adapter (install mesa-vulkan-drivers)");
+        // The profile's fixed choices: the suite's timings and compiles stay what they were;
+        // tests/tuning.rs exercises the measured choice on contexts of its own.
+        let ctx = GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+            adapter: AdapterChoice::Auto,
+            tuning: Some(cobevmoe::gpu::TuningOptions::rule()),
+            ..Default::default()
+        })
+        .expect("a GPU adapter (install mesa-vulkan-drivers)");
         eprintln!("adapter: {}", ctx.adapter_description());
         Arc::new(ctx)
     })
@@ -101,6 +108,7 @@ pub fn fallback_ctx() -> Arc<GpuContext> {
         let ctx = GpuContext::with_options(cobevmoe::gpu::ContextOptions {
             allow_f16: false,
             allow_subgroups: false,
+            tuning: Some(cobevmoe::gpu::TuningOptions::rule()),
             ..Default::default()
         })
         .expect("a GPU adapter (install mesa-vulkan-drivers)");

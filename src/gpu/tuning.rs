@@ -1,0 +1,451 @@
+//! Kernel choices by measurement, remembered on disk per adapter and driver.
+//!
+//! An op with several candidate kernels (`ops::kernels`) asks the context's [`Tuner`] which one
+//! runs a given problem (the op's name and its shape, flags included, as one key). In
+//! [`TuneMode::Measure`] an unknown key is answered by timing every candidate at that shape,
+//! once; the winner is kept in memory and written to a JSON file named after the adapter's
+//! identity (its name, backend, driver and driver version, vendor and device ids, the features
+//! the context runs with and the engine's version), so that the next start measures nothing.
+//! A file that cannot be read, does not parse, or belongs to another identity is ignored with
+//! one warning (`Tuner::warning`) and rewritten. [`TuneMode::Rule`] keeps the profile's fixed
+//! preference and touches no file. A forced kernel (`COBEVMOE_KERNEL=op=kernel`) wins over
+//! both, for tests and benchmarks.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+
+/// `measure` (the default) or `rule`.
+pub const TUNE_ENV: &str = "COBEVMOE_TUNE";
+/// The folder of the choice files, or `none` to keep choices in memory only.
+pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
+/// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
+pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
+
+const FORMAT: u32 = 1;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TuneMode {
+    /// Time the candidates of a shape the first time it is seen; keep and remember the fastest.
+    Measure,
+    /// The profile's order of preference (`ops::kernels::choose`), nothing measured.
+    Rule,
+}
+
+/// How a context picks among candidate kernels.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct TuningOptions {
+    pub mode: TuneMode,
+    /// The folder of the choice files; `None`: in memory only.
+    pub cache_dir: Option<PathBuf>,
+    /// (op, kernel) pairs that override every other rule.
+    pub force: Vec<(String, String)>,
+}
+
+impl TuningOptions {
+    /// The fixed preference, no file, nothing forced: what the test suite runs.
+    pub fn rule() -> Self {
+        TuningOptions {
+            mode: TuneMode::Rule,
+            cache_dir: None,
+            force: Vec::new(),
+        }
+    }
+
+    /// Measured choices cached in `dir` (`None`: in memory only).
+    pub fn measure(dir: Option<PathBuf>) -> Self {
+        TuningOptions {
+            mode: TuneMode::Measure,
+            cache_dir: dir,
+            force: Vec::new(),
+        }
+    }
+
+    /// From the environment: `COBEVMOE_TUNE` (default `measure`), `COBEVMOE_TUNE_CACHE`
+    /// (default `$XDG_CACHE_HOME/cobevmoe`, else `$HOME/.cache/cobevmoe`), `COBEVMOE_KERNEL`.
+    pub fn from_env() -> Result<Self, String> {
+        let mode = match std::env::var(TUNE_ENV).ok().as_deref().map(str::trim) {
+            None | Some("") | Some("measure") => TuneMode::Measure,
+            Some("rule") => TuneMode::Rule,
+            Some(other) => {
+                return Err(format!(
+                    "{TUNE_ENV}='{other}': expected 'measure' or 'rule'"
+                ))
+            }
+        };
+        let cache_dir = match std::env::var_os(TUNE_CACHE_ENV) {
+            Some(v) if v == "none" => None,
+            Some(v) if !v.is_empty() => Some(PathBuf::from(v)),
+            _ => default_cache_dir(),
+        };
+        let force = match std::env::var(KERNEL_ENV) {
+            Ok(text) => parse_force(&text)?,
+            Err(_) => Vec::new(),
+        };
+        Ok(TuningOptions {
+            mode,
+            cache_dir,
+            force,
+        })
+    }
+}
+
+/// `op=kernel[,op=kernel...]`.
+pub fn parse_force(text: &str) -> Result<Vec<(String, String)>, String> {
+    text.split(',')
+        .map(str::trim)
+        .filter(|s| !s.is_empty())
+        .map(|pair| {
+            let (op, kernel) = pair.split_once('=').ok_or_else(|| {
+                format!("{KERNEL_ENV}: '{pair}' is not op=kernel (e.g. conv3x3=conv3x3_rows)")
+            })?;
+            Ok((op.trim().to_string(), kernel.trim().to_string()))
+        })
+        .collect()
+}
+
+fn default_cache_dir() -> Option<PathBuf> {
+    let base = std::env::var_os("XDG_CACHE_HOME")
+        .filter(|v| !v.is_empty())
+        .map(PathBuf::from)
+        .or_else(|| {
+            std::env::var_os("HOME")
+                .filter(|v| !v.is_empty())
+                .map(|h| PathBuf::from(h).join(".cache"))
+        })?;
+    Some(base.join("cobevmoe"))
+}
+
+/// One measured choice: the kernel kept and every candidate's time (microseconds a dispatch).
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Choice {
+    pub kernel: String,
+    pub micros: BTreeMap<String, f64>,
+}
+
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ChoiceFile {
+    format: u32,
+    identity: String,
+    choices: BTreeMap<String, Choice>,
+}
+
+/// Where a choice of this run came from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Origin {
+    Measured,
+    Cached,
+    Forced,
+    Rule,
+}
+
+impl std::fmt::Display for Origin {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Origin::Measured => "measured",
+            Origin::Cached => "from the cache",
+            Origin::Forced => "forced",
+            Origin::Rule => "by rule",
+        })
+    }
+}
+
+#[derive(Default)]
+struct State {
+    choices: BTreeMap<String, Choice>,
+    /// This run's answers, in the order asked: (key, kernel, origin).
+    used: Vec<(String, String, Origin)>,
+    dirty: bool,
+    warning: Option<String>,
+}
+
+pub struct Tuner {
+    options: TuningOptions,
+    identity: String,
+    path: Option<PathBuf>,
+    state: Mutex<State>,
+}
+
+impl Tuner {
+    /// A tuner for the adapter named by `identity`; reads its choice file when it measures.
+    pub fn new(options: TuningOptions, identity: String) -> Self {
+        let path = options
+            .cache_dir
+            .as_ref()
+            .filter(|_| options.mode == TuneMode::Measure)
+            .map(|d| d.join(format!("kernels-{:016x}.json", fnv1a(identity.as_bytes()))));
+        let mut state = State::default();
+        if let Some(p) = &path {
+            match read_choices(p, &identity) {
+                Ok(choices) => state.choices = choices,
+                Err(Some(why)) => {
+                    state.warning = Some(format!(
+                        "ignored the kernel choices in {}: {why}; they are measured again and \
+                         the file rewritten",
+                        p.display()
+                    ));
+                    state.dirty = true;
+                }
+                Err(None) => {} // no file yet
+            }
+        }
+        Tuner {
+            options,
+            identity,
+            path,
+            state: Mutex::new(state),
+        }
+    }
+
+    pub fn mode(&self) -> TuneMode {
+        self.options.mode
+    }
+
+    pub fn identity(&self) -> &str {
+        &self.identity
+    }
+
+    /// The choice file (measured choices only).
+    pub fn path(&self) -> Option<&Path> {
+        self.path.as_deref()
+    }
+
+    /// The kernel forced for `op`, if any.
+    pub fn forced(&self, op: &str) -> Option<&str> {
+        self.options
+            .force
+            .iter()
+            .find(|(o, _)| o == op)
+            .map(|(_, k)| k.as_str())
+    }
+
+    /// The remembered choice for `key`.
+    pub fn cached(&self, key: &str) -> Option<Choice> {
+        self.lock().choices.get(key).cloned()
+    }
+
+    /// Keep a new measurement (written by [`Tuner::save`]).
+    pub fn record(&self, key: &str, choice: Choice) {
+        let mut s = self.lock();
+        s.choices.insert(key.to_string(), choice);
+        s.dirty = true;
+    }
+
+    /// Note which kernel answered `key` this run, and how it was chosen.
+    pub fn note(&self, key: &str, kernel: &str, origin: Origin) {
+        self.lock()
+            .used
+            .push((key.to_string(), kernel.to_string(), origin));
+    }
+
+    /// This run's choices: (key, kernel, origin), in the order they were made.
+    pub fn used(&self) -> Vec<(String, String, Origin)> {
+        self.lock().used.clone()
+    }
+
+    /// How many choices this run measured.
+    pub fn measured(&self) -> usize {
+        self.lock()
+            .used
+            .iter()
+            .filter(|u| u.2 == Origin::Measured)
+            .count()
+    }
+
+    /// The warning about a choice file that was ignored, once (taken).
+    pub fn take_warning(&self) -> Option<String> {
+        self.lock().warning.take()
+    }
+
+    /// Write the choices when new ones were measured (atomically: a temporary file renamed).
+    /// A folder that cannot be written leaves the choices in memory; the error says why.
+    pub fn save(&self) -> Result<(), String> {
+        let Some(path) = &self.path else {
+            return Ok(());
+        };
+        let mut s = self.lock();
+        if !s.dirty {
+            return Ok(());
+        }
+        let file = ChoiceFile {
+            format: FORMAT,
+            identity: self.identity.clone(),
+            choices: s.choices.clone(),
+        };
+        let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+        let tmp = path.with_extension(format!("json.{}.tmp", std::process::id()));
+        std::fs::write(&tmp, text).map_err(|e| format!("{}: {e}", tmp.display()))?;
+        std::fs::rename(&tmp, path).map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            format!("{}: {e}", path.display())
+        })?;
+        s.dirty = false;
+        Ok(())
+    }
+
+    /// [`Tuner::save`], a failure kept as the warning (the choices still hold for this run).
+    pub fn save_or_warn(&self) {
+        if let Err(why) = self.save() {
+            self.lock().warning = Some(format!(
+                "could not write the kernel choices ({why}): they hold for this run only"
+            ));
+        }
+    }
+
+    /// Every remembered choice (from the file and this run), by key.
+    pub fn remembered(&self) -> Vec<(String, Choice)> {
+        self.lock()
+            .choices
+            .iter()
+            .map(|(k, c)| (k.clone(), c.clone()))
+            .collect()
+    }
+
+    /// One paragraph for `--info`: how kernels are chosen here, and the remembered choices.
+    pub fn report(&self) -> String {
+        let mut out = match (self.options.mode, &self.path) {
+            (TuneMode::Rule, _) => format!(
+                "kernel choice: by rule (the profile's order; {TUNE_ENV}=rule), nothing measured"
+            ),
+            (TuneMode::Measure, Some(p)) => format!(
+                "kernel choice: measured at first use of each shape, remembered in {}",
+                p.display()
+            ),
+            (TuneMode::Measure, None) => {
+                "kernel choice: measured at first use of each shape, remembered for this run only                  (no cache folder)"
+                    .to_string()
+            }
+        };
+        for (op, kernel) in &self.options.force {
+            out += &format!("\n  forced ({KERNEL_ENV}): {op} = {kernel}");
+        }
+        let remembered = self.remembered();
+        if self.options.mode == TuneMode::Measure {
+            out += &format!("\n  {} remembered choices", remembered.len());
+        }
+        for (key, c) in remembered {
+            let times: Vec<String> = c
+                .micros
+                .iter()
+                .map(|(k, us)| format!("{k} {us:.0} us"))
+                .collect();
+            out += &format!("\n  {key}: {} ({})", c.kernel, times.join(", "));
+        }
+        out
+    }
+
+    fn lock(&self) -> std::sync::MutexGuard<'_, State> {
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// The file's choices; `Err(None)` when there is no file, `Err(Some(why))` when it is unusable.
+fn read_choices(path: &Path, identity: &str) -> Result<BTreeMap<String, Choice>, Option<String>> {
+    let text = match std::fs::read(path) {
+        Ok(bytes) => bytes,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(None),
+        Err(e) => return Err(Some(e.to_string())),
+    };
+    // Bounded: a choice file holds a few hundred entries.
+    if text.len() > 16 << 20 {
+        return Err(Some(format!("{} bytes, too large", text.len())));
+    }
+    let file: ChoiceFile = serde_json::from_slice(&text).map_err(|e| Some(format!("{e}")))?;
+    if file.format != FORMAT {
+        return Err(Some(format!(
+            "format {}, this engine writes {FORMAT}",
+            file.format
+        )));
+    }
+    if file.identity != identity {
+        return Err(Some(format!(
+            "made for '{}', not this adapter ('{identity}')",
+            file.identity
+        )));
+    }
+    Ok(file.choices)
+}
+
+/// FNV-1a, 64 bits: a stable file name for an identity (not a security measure).
+fn fnv1a(bytes: &[u8]) -> u64 {
+    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
+        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("cobevmoe-tuner-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    fn choice(k: &str) -> Choice {
+        Choice {
+            kernel: k.into(),
+            micros: [(k.to_string(), 1.5), ("other".to_string(), 3.0)].into(),
+        }
+    }
+
+    #[test]
+    fn choices_round_trip_through_the_file() {
+        let d = dir("round");
+        let t = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        assert!(t.take_warning().is_none());
+        t.record("conv3x3 a", choice("conv3x3_rows"));
+        t.save().unwrap();
+        let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        assert_eq!(again.cached("conv3x3 a"), Some(choice("conv3x3_rows")));
+        // another adapter's identity: another file, nothing cached
+        let other = Tuner::new(TuningOptions::measure(Some(d.clone())), "gpu".into());
+        assert_eq!(other.cached("conv3x3 a"), None);
+        assert_ne!(other.path(), again.path());
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_corrupt_or_foreign_file_is_ignored_once_and_rewritten() {
+        let d = dir("corrupt");
+        let t = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp".into());
+        let path = t.path().unwrap().to_path_buf();
+        std::fs::create_dir_all(&d).unwrap();
+        for bad in [
+            "{not json".to_string(),
+            serde_json::json!({"format": 1, "identity": "someone else", "choices": {}}).to_string(),
+            serde_json::json!({"format": 99, "identity": "lvp", "choices": {}}).to_string(),
+        ] {
+            std::fs::write(&path, &bad).unwrap();
+            let t = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp".into());
+            let w = t.take_warning().expect("a warning");
+            assert!(w.contains("ignored the kernel choices"), "{w}");
+            assert!(t.take_warning().is_none(), "one warning");
+            t.record("k", choice("x"));
+            t.save().unwrap();
+            let fresh = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp".into());
+            assert!(fresh.take_warning().is_none());
+            assert_eq!(fresh.cached("k"), Some(choice("x")));
+        }
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn the_rule_touches_no_file_and_force_parses() {
+        let t = Tuner::new(TuningOptions::rule(), "lvp".into());
+        assert!(t.path().is_none());
+        t.record("k", choice("x"));
+        t.save().unwrap();
+        assert_eq!(
+            parse_force(" conv3x3=conv3x3_rows, attention=attention ").unwrap(),
+            vec![
+                ("conv3x3".to_string(), "conv3x3_rows".to_string()),
+                ("attention".to_string(), "attention".to_string())
+            ]
+        );
+        assert!(parse_force("conv3x3").unwrap_err().contains("op=kernel"));
+    }
+}

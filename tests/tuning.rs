@@ -1,0 +1,172 @@
+//! Kernels chosen by measurement (`gpu::tuning`, `ops::kernels::choose_measured`): a measured
+//! choice is remembered on disk and read back by the next context (which measures nothing), a
+//! corrupt file is ignored with one warning and rewritten, a forced kernel runs, a forced kernel
+//! the problem cannot run is refused by name; every choice computes what the CPU reference does.
+
+mod common;
+
+use cobevmoe::gpu::tuning::Origin;
+use cobevmoe::gpu::{ContextOptions, Step, TuningOptions};
+use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape};
+use cobevmoe::GpuContext;
+use common::{assert_close, rng, uniform, upload, zeros};
+
+fn context(tuning: TuningOptions) -> GpuContext {
+    GpuContext::with_options(ContextOptions {
+        tuning: Some(tuning),
+        ..Default::default()
+    })
+    .expect("a GPU adapter (install mesa-vulkan-drivers)")
+}
+
+/// A 3x3 conv (bias, ReLU) on `ctx`, checked against the CPU reference; the kernel it ran.
+fn conv_on(ctx: &GpuContext) -> cobevmoe::Result<&'static str> {
+    let (shape, flags) = shape();
+    let (ci, co, h, w) = (
+        shape.in_channels,
+        shape.out_channels,
+        shape.height,
+        shape.width,
+    );
+    let mut r = rng(7);
+    let x = uniform(&mut r, ci * h * w, 1.0);
+    let torch_w = uniform(&mut r, co * ci * 9, 0.4);
+    let bias = uniform(&mut r, co, 0.5);
+    let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co, false);
+    let (bx, bw, bb) = (
+        upload(ctx, "x", &x),
+        upload(ctx, "w", &kw),
+        upload(ctx, "b", &kb),
+    );
+    // Off at load, as a frame's per-set flags are: the measurement must not rely on them.
+    let enabled = upload(ctx, "enabled", &[0.0f32]);
+    let out = zeros(ctx, "out", co * h * w);
+    let step: Step = conv3x3(
+        ctx,
+        "conv",
+        shape,
+        flags,
+        &bx,
+        (&bw, &enabled, Some(&bb)),
+        &out,
+    )?;
+    ctx.queue
+        .write_buffer(enabled.buffer(), 0, bytemuck::cast_slice(&[1.0f32]));
+    let mut s = cobevmoe::gpu::Schedule::new();
+    let kernel = step.kernel;
+    s.push(step);
+    s.run(ctx)?;
+    let got = ctx.read_f32(out.buffer(), co * h * w)?;
+    let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
+    assert_close(&format!("conv by {kernel}"), &got, &want, 1e-4);
+    Ok(kernel)
+}
+
+fn shape() -> (ConvShape, ConvFlags) {
+    (
+        ConvShape {
+            sets: 1,
+            in_channels: 8,
+            out_channels: 8,
+            height: 8,
+            width: 16,
+        },
+        ConvFlags {
+            bias: true,
+            relu: true,
+            ..Default::default()
+        },
+    )
+}
+
+fn candidates(ctx: &GpuContext) -> Vec<&'static str> {
+    let (s, f) = shape();
+    cobevmoe::ops::conv::candidates(ctx, &s, f)
+        .iter()
+        .map(|c| c.kernel)
+        .collect()
+}
+
+fn temp(name: &str) -> std::path::PathBuf {
+    common::temp_dir(&format!("tuning-{name}"))
+}
+
+#[test]
+fn a_measured_choice_is_remembered_and_the_next_start_measures_nothing() {
+    let dir = temp("remember");
+    let first = context(TuningOptions::measure(Some(dir.clone())));
+    let kernel = conv_on(&first).unwrap();
+    let used = first.tuner().used();
+    assert_eq!(used.len(), 1, "{used:?}");
+    assert_eq!(used[0].1, kernel);
+    if candidates(&first).len() < 2 {
+        // One candidate (no subgroup kernels on this adapter): nothing to measure.
+        assert_eq!(used[0].2, Origin::Rule, "{used:?}");
+        return;
+    }
+    assert_eq!(used[0].2, Origin::Measured, "{used:?}");
+    let remembered = first.tuner().remembered();
+    assert_eq!(remembered[0].1.micros.len(), candidates(&first).len());
+    first.tuner().save().unwrap();
+    let path = first.tuner().path().unwrap().to_path_buf();
+    assert!(
+        path.starts_with(&dir) && path.exists(),
+        "{}",
+        path.display()
+    );
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("conv3x3 ConvShape"), "{text}");
+    drop(first);
+
+    let second = context(TuningOptions::measure(Some(dir.clone())));
+    assert!(second.tuner().take_warning().is_none());
+    assert_eq!(conv_on(&second).unwrap(), kernel);
+    assert_eq!(second.tuner().measured(), 0);
+    assert_eq!(second.tuner().used()[0].2, Origin::Cached);
+    assert!(second.tuner().report().contains(kernel));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_corrupt_choice_file_is_ignored_once_and_rewritten() {
+    let dir = temp("corrupt");
+    let probe = context(TuningOptions::measure(Some(dir.clone())));
+    let path = probe.tuner().path().unwrap().to_path_buf();
+    drop(probe);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(&path, b"\x00\x01 not a choice file").unwrap();
+    let ctx = context(TuningOptions::measure(Some(dir.clone())));
+    let warning = ctx.tuner().take_warning().expect("one warning");
+    assert!(warning.contains(&path.display().to_string()), "{warning}");
+    assert!(ctx.tuner().take_warning().is_none());
+    conv_on(&ctx).unwrap();
+    ctx.tuner().save().unwrap();
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(text.contains("\"format\": 1"), "{text}");
+    let again = context(TuningOptions::measure(Some(dir.clone())));
+    assert!(again.tuner().take_warning().is_none());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_forced_kernel_runs_and_one_the_problem_cannot_run_is_refused() {
+    for kernel in ["conv3x3", "conv3x3_rows", "conv3x3_subgroup", "gemm"] {
+        let ctx = context(TuningOptions {
+            force: vec![("conv3x3".into(), kernel.into())],
+            ..TuningOptions::measure(None)
+        });
+        let runnable = candidates(&ctx).contains(&kernel);
+        match conv_on(&ctx) {
+            Ok(ran) => {
+                assert!(runnable);
+                assert_eq!(ran, kernel);
+                assert_eq!(ctx.tuner().used()[0].2, Origin::Forced);
+            }
+            Err(e) => {
+                assert!(!runnable, "{e}");
+                let m = e.to_string();
+                assert!(m.contains("COBEVMOE_KERNEL") && m.contains(kernel), "{m}");
+            }
+        }
+    }
+}
