@@ -1,6 +1,6 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
-use super::kernels::{choose, subgroup_size, Candidate};
+use super::kernels::{choose_measured, subgroup_size, Candidate};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
@@ -132,15 +132,48 @@ pub fn attention(
         grid_mode: (shape.partition == Partition::Grid) as u32,
         scale: (shape.dim_head as f32).powf(-0.5),
     };
-    let bindings = [
-        ("qkv", qkv),
-        ("mask", mask),
-        ("table", table),
-        ("out", out),
-        ("key_slots", key_slots),
-    ];
+    // Timed with every key live (the frame writes the mask and the key slots; zero at load).
+    let trial = std::cell::OnceCell::new();
+    choose_measured(
+        ctx,
+        "attention",
+        &format!("{shape:?}"),
+        &candidates(ctx, shape),
+        |kernel, timing| {
+            let (mask, key_slots) = if timing {
+                let (m, k) = trial.get_or_init(|| {
+                    (
+                        ctx.storage_from("attention: every key live", &vec![1.0f32; tokens]),
+                        ctx.storage_from("attention: every slot", &[shape.agents as u32]),
+                    )
+                });
+                (m, k)
+            } else {
+                (mask, key_slots)
+            };
+            let bindings = [
+                ("qkv", qkv),
+                ("mask", mask),
+                ("table", table),
+                ("out", out),
+                ("key_slots", key_slots),
+            ];
+            attention_step(ctx, label, kernel, shape, &params, &bindings)
+        },
+    )
+}
+
+/// The step of one attention kernel (a candidate of [`candidates`]).
+fn attention_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    shape: &AttentionShape,
+    params: &Params,
+    bindings: &[(&str, &wgpu::Buffer)],
+) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
-    if let Some(sg) = choose(ctx, &candidates(ctx, shape)).subgroup {
+    if let Some(sg) = kernel.subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
         return Step::build(
             ctx,
@@ -158,8 +191,8 @@ pub fn attention(
                             .tokens_per_group()
                             .is_multiple_of(QUERIES_PER_LANE * sg as usize),
                 ),
-            &params,
-            &bindings,
+            params,
+            bindings,
             [
                 shape
                     .tokens_per_group()
@@ -174,8 +207,8 @@ pub fn attention(
         label,
         &ShaderSource::ATTENTION,
         &Defines::new().set("DH4", dh4),
-        &params,
-        &bindings,
+        params,
+        bindings,
         [
             shape.tokens_per_group().div_ceil(64) as u32,
             shape.heads as u32,

@@ -2,7 +2,7 @@
 //! the camera encoder's ResNet and FAX convs, any square kernel, stride and zero padding, over a
 //! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
 
-use super::kernels::{choose, subgroup_size, Candidate};
+use super::kernels::{choose_measured, subgroup_size, Candidate};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, Layout, ShaderSource, Step, Tensor};
 
@@ -194,8 +194,28 @@ pub fn conv2d(
         _pad: 0,
     };
     let bindings = [("x", x), ("weights", weights), ("bias", bias), ("out", out)];
+    choose_measured(
+        ctx,
+        "conv2d",
+        &format!("{shape:?} {flags:?}"),
+        &candidates(ctx),
+        |kernel, _trial| conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings),
+    )
+}
+
+/// The step of one conv2d kernel (a candidate of [`candidates`]).
+fn conv2d_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    shape: Conv2dShape,
+    flags: Conv2dFlags,
+    params: &Params,
+    bindings: &[(&str, &wgpu::Buffer)],
+) -> Result<Step> {
     let c4 = shape.out_channels / 4;
-    if let Some(sg) = choose(ctx, &candidates(ctx)).subgroup {
+    let (oh, ow) = shape.out_size();
+    if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
         // Two vec4 columns per lane, or one where the map has too few channels to fill them;
         // fewer vec4 channels than lanes put lane groups on side-by-side pixel tiles. 32 pixels
@@ -214,8 +234,8 @@ pub fn conv2d(
                 .set("COLS", cols)
                 .set("IN_BLOCKED", flags.in_blocked)
                 .set("OUT_BLOCKED", flags.out_blocked),
-            &params,
-            &bindings,
+            params,
+            bindings,
             [
                 c4.div_ceil(cols * cg) as u32,
                 (oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
@@ -230,8 +250,8 @@ pub fn conv2d(
         &Defines::new()
             .set("IN_BLOCKED", flags.in_blocked)
             .set("OUT_BLOCKED", flags.out_blocked),
-        &params,
-        &bindings,
+        params,
+        bindings,
         [
             (oh * ow).div_ceil(64) as u32,
             c4 as u32,
