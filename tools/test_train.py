@@ -82,7 +82,7 @@ class TrainingPipeline(unittest.TestCase):
         self.assertEqual(enc["step"], 2)
         with open(os.path.join(self.run_dir, "encoder", "encoder.log.jsonl")) as f:
             val = [json.loads(line) for line in f if "val" in line]
-        self.assertEqual(len(val[0]["val"]), 3)  # vehicle, road, lane
+        self.assertEqual(len(val[0]["val"]), 5)  # vehicle, road, lane IoU; road, vehicle correlation
         fusion = torch.load(os.path.join(self.run_dir, "cobevmoe", "fusion.pt"), weights_only=False)
         self.assertEqual(fusion["step"], 1)
         # the fusion stage kept the frozen encoder's weights
@@ -177,6 +177,16 @@ class EncoderStart(unittest.TestCase):
                 self.assertTrue(torch.equal(v, fresh[k]), k)
         self.assertFalse(torch.equal(state["model"]["fax.self_attn.to_qkv.weight"], fresh["fax.self_attn.to_qkv.weight"]))
         self.assertEqual(state["origin"], {"geometric_init": True})
+
+
+class SceneCorrelation(unittest.TestCase):
+    def test_prior_scores_zero_and_the_truth_one(self):
+        rng = np.random.default_rng(3)
+        truths = [rng.integers(0, 2, (8, 8)) for _ in range(5)]
+        prior = [np.full((8, 8), 0.3) + np.arange(64).reshape(8, 8) for _ in range(5)]
+        self.assertEqual(train.scene_correlation(prior, truths), 0.0)
+        self.assertAlmostEqual(train.scene_correlation([2.0 * t - 1 for t in truths], truths), 1.0)
+        self.assertLess(train.scene_correlation([-t for t in truths], truths), -0.99)
 
 
 class LossAndConfig(unittest.TestCase):

@@ -246,13 +246,36 @@ def ious(logits, gt_dynamic, gt_static):
     return iou_per_class(dyn, gt_dynamic, [1]) + iou_per_class(sta, gt_static, [1, 2])
 
 
+def scene_correlation(scores, truths):
+    """How much of what a model predicts differently from scene to scene is what differs in the
+    truth: the correlation over scenes and cells of (score - its mean over the scenes) with
+    (truth - its mean). 0 for a model that draws its prior whatever the cameras see; it rises
+    long before the IoU does (run3: 0.11 after 500 steps while the IoU sat at the prior)."""
+    s, t = np.stack(scores), np.stack(truths).astype(np.float64)
+    s, t = s - s.mean(0), t - t.mean(0)
+    den = math.sqrt(float((s * s).sum()) * float((t * t).sum()))
+    return float((s * t).sum() / den) if den > 0 else 0.0
+
+
+VAL_NAMES = ("vehicle", "road", "lane", "road corr", "vehicle corr")
+
+
 def mean_iou(model, scenes, frame):
-    """[vehicle, road, lane] IoU per frame, then the mean over the held-out scenes;
+    """[vehicle, road, lane] IoU per frame, then the mean over the held-out scenes, and the
+    scene correlations of the road and vehicle log-probabilities (`scene_correlation`);
     frame(model, i) -> (logits, gt_dynamic, gt_static) of scene i."""
     model.eval()
+    scores, road, road_gt, veh, veh_gt = [], [], [], [], []
     with torch.no_grad():
-        scores = [ious(*frame(model, i)) for i in range(scenes)]
-    return [float(v) for v in np.mean(scores, axis=0)]
+        for i in range(scenes):
+            logits, gd, gs = frame(model, i)
+            scores.append(ious(logits, gd, gs))
+            road.append(logits["static"].float().log_softmax(0)[1].numpy())
+            road_gt.append((gs == 1).numpy())
+            veh.append(logits["dynamic"].float().log_softmax(0)[1].numpy())
+            veh_gt.append((gd == 1).numpy())
+    return [float(v) for v in np.mean(scores, axis=0)] + [scene_correlation(road, road_gt),
+                                                          scene_correlation(veh, veh_gt)]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -410,7 +433,7 @@ def train_mode(model, frozen):
             p.requires_grad_(False)
 
 
-def train_loop(args, stage, sample, loss_of, validate, val_names=("vehicle", "road", "lane")):
+def train_loop(args, stage, sample, loss_of, validate, val_names=VAL_NAMES):
     """The shared loop: sample(step) -> inputs, loss_of(model, inputs) -> (loss, parts);
     validate(model) -> scores named val_names, every --val-every steps (None: never)."""
     model, opt, step, ckpt, origin = build_model(args, stage)
