@@ -254,7 +254,7 @@ impl Engine {
         let camera = engine.encoder_weights.is_some() || engine.lidar.is_some();
         let bytes = engine.read_plan(everything, camera).0.bytes();
         engine.readback = engine.ctx.staging("frame.readback", bytes);
-        engine.ctx.tuner().save_or_warn();
+        engine.ctx.save_caches();
         Ok(engine)
     }
 
@@ -710,7 +710,7 @@ impl Engine {
             self.ctx.take_capacity()?;
             let gpu = gpu?;
             self.ctx.take_errors("building the camera encoder")?;
-            self.ctx.tuner().save_or_warn();
+            self.ctx.save_caches();
             self.encoder = Some(gpu);
         }
         Ok(())

@@ -170,3 +170,32 @@ fn a_forced_kernel_runs_and_one_the_problem_cannot_run_is_refused() {
         }
     }
 }
+
+#[test]
+fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
+    let dir = temp("pipelines");
+    let ctx = context(TuningOptions::measure(Some(dir.clone())));
+    conv_on(&ctx).unwrap();
+    ctx.save_caches();
+    assert!(ctx.tuner().take_warning().is_none());
+    let Some(path) = ctx.pipeline_cache_file().map(|p| p.to_path_buf()) else {
+        assert!(!ctx.features.contains(wgpu::Features::PIPELINE_CACHE));
+        return;
+    };
+    assert!(
+        path.starts_with(&dir) && path.exists(),
+        "{}",
+        path.display()
+    );
+    drop(ctx);
+    // Read back by the next start (and a damaged file is no error: the driver starts empty).
+    let again = context(TuningOptions::measure(Some(dir.clone())));
+    conv_on(&again).unwrap();
+    drop(again);
+    std::fs::write(&path, b"garbage").unwrap();
+    let damaged = context(TuningOptions::measure(Some(dir.clone())));
+    conv_on(&damaged).unwrap();
+    damaged.save_caches();
+    assert_ne!(std::fs::read(&path).unwrap(), b"garbage", "rewritten");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -481,6 +481,11 @@ fn run(args: &Args) -> Result<u8, Failure> {
             failed.push((scene_path.clone(), f));
         }
     }
+    // The driver compiled at the first frames: keep its pipeline cache for the next start.
+    ctx.save_caches();
+    if let Some(w) = ctx.tuner().take_warning() {
+        err_line!("warning: {w}");
+    }
     Ok(summary(args.scenes.len(), &failed))
 }
 

@@ -145,6 +145,9 @@ pub struct GpuContext {
     compile_nanos: std::sync::atomic::AtomicU64,
     /// Kernel choices among candidates: measured once per shape, remembered on disk.
     tuner: Tuner,
+    /// The driver's pipeline cache and its file, where the adapter has one and a cache folder
+    /// is set: a second start compiles nothing the first compiled.
+    pipeline_cache: Option<(wgpu::PipelineCache, std::path::PathBuf)>,
 }
 
 thread_local! {
@@ -293,6 +296,16 @@ impl GpuContext {
         if options.allow_subgroups {
             wanted |= wgpu::Features::SUBGROUP;
         }
+        let tuning = options.tuning.clone().unwrap_or_else(TuningOptions::rule);
+        // The driver's pipeline cache on disk, beside the kernel choices (Vulkan only).
+        let pipeline_cache_file = tuning
+            .cache_dir
+            .as_ref()
+            .zip(wgpu::util::pipeline_cache_key(&info))
+            .map(|(dir, key)| dir.join(format!("{key}.bin")));
+        if pipeline_cache_file.is_some() {
+            wanted |= wgpu::Features::PIPELINE_CACHE;
+        }
         let features = adapter.features() & wanted;
         // Ask for everything the adapter offers: CoMoE's kernel generator needs large
         // storage bindings, and the adapter's own limits are always grantable.
@@ -331,7 +344,6 @@ impl GpuContext {
             Some(size) if software => Profile::SoftwareSubgroup { size },
             _ => Profile::Portable,
         };
-        let tuning = options.tuning.clone().unwrap_or_else(TuningOptions::rule);
         // Choices hold for this adapter, driver, feature set and engine version only.
         let identity = format!(
             "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {}",
@@ -346,7 +358,30 @@ impl GpuContext {
             env!("CARGO_PKG_VERSION")
         );
         let tuner = Tuner::new(tuning, identity);
+        let pipeline_cache = pipeline_cache_file
+            .filter(|_| features.contains(wgpu::Features::PIPELINE_CACHE))
+            .map(|path| {
+                // A file we wrote from `get_data` for this adapter's key; wgpu checks its
+                // header (version, backend, adapter) and falls back to an empty cache on any
+                // mismatch, and so does the driver. Bounded: caches are a few MiB.
+                let data = std::fs::metadata(&path)
+                    .ok()
+                    .filter(|m| m.is_file() && m.len() <= 256 << 20)
+                    .and_then(|_| std::fs::read(&path).ok());
+                // SAFETY: `data` is what `PipelineCache::get_data` returned on a device with
+                // this `pipeline_cache_key` (the file is named after it), and `fallback` lets
+                // wgpu ignore data it cannot use.
+                let cache = unsafe {
+                    device.create_pipeline_cache(&wgpu::PipelineCacheDescriptor {
+                        label: Some("cobevmoe"),
+                        data: data.as_deref(),
+                        fallback: true,
+                    })
+                };
+                (cache, path)
+            });
         Ok(Self {
+            pipeline_cache,
             tuner,
             device,
             queue,
@@ -366,6 +401,41 @@ impl GpuContext {
     /// How kernels are chosen among candidates on this context, and the choices made.
     pub fn tuner(&self) -> &Tuner {
         &self.tuner
+    }
+
+    /// The pipeline cache's file, where this context keeps one.
+    pub fn pipeline_cache_file(&self) -> Option<&std::path::Path> {
+        self.pipeline_cache.as_ref().map(|(_, p)| p.as_path())
+    }
+
+    /// Write what this run learned to disk: new kernel choices and the driver's pipeline cache
+    /// (atomically; a folder that cannot be written leaves a warning in the tuner). Called
+    /// when an engine is built and by the command line at its end (drivers that compile at
+    /// first dispatch fill their cache only then).
+    pub fn save_caches(&self) {
+        self.tuner.save_or_warn();
+        let Some((cache, path)) = &self.pipeline_cache else {
+            return;
+        };
+        let Some(data) = cache.get_data() else {
+            return;
+        };
+        if std::fs::read(path).is_ok_and(|old| old == data) {
+            return;
+        }
+        let tmp = path.with_extension(format!("bin.{}.tmp", std::process::id()));
+        let written = path
+            .parent()
+            .map_or(Ok(()), std::fs::create_dir_all)
+            .and_then(|_| std::fs::write(&tmp, &data))
+            .and_then(|_| std::fs::rename(&tmp, path));
+        if let Err(e) = written {
+            let _ = std::fs::remove_file(&tmp);
+            self.tuner.warn(format!(
+                "could not write the pipeline cache {}: {e}",
+                path.display()
+            ));
+        }
     }
 
     /// The buffer bound for an optional input a kernel is told not to read (a bias off): one
@@ -459,7 +529,7 @@ impl GpuContext {
                 module: &module,
                 entry_point: Some("main"),
                 compilation_options: Default::default(),
-                cache: None,
+                cache: self.pipeline_cache.as_ref().map(|(c, _)| c),
             });
         let error = pollster::block_on(scope.pop());
         self.compile_nanos.fetch_add(

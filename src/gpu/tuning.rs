@@ -294,6 +294,11 @@ impl Tuner {
         }
     }
 
+    /// Keep a warning for the caller to print (the last one wins).
+    pub fn warn(&self, text: String) {
+        self.lock().warning = Some(text);
+    }
+
     /// Every remembered choice (from the file and this run), by key.
     pub fn remembered(&self) -> Vec<(String, Choice)> {
         self.lock()
