@@ -2,7 +2,7 @@
 //! keys of every camera in the paired image window or grid cell, averaged over the query's
 //! cameras, and its CPU reference.
 
-use super::kernels::{choose, subgroup_size, Candidate};
+use super::kernels::{choose_measured, subgroup_size, Candidate};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
@@ -144,41 +144,49 @@ pub fn cross_attention(
         _pad1: 0,
     };
     let dh4 = s.dim_head / 4;
-    if let Some(sg) = choose(ctx, &candidates(ctx, s)).subgroup {
-        // QPL = 4 query rows a lane: 4 / q_cams cells with all their cameras.
-        let cells_per_group = sg as usize * 4 / s.q_cams;
-        let per_window = s.q_win.0 * s.q_win.1;
-        let windows = (s.bev.0 / s.q_win.0) * (s.bev.1 / s.q_win.1);
-        return Step::build(
-            ctx,
-            label,
-            &ShaderSource::CROSS_ATTENTION_SUBGROUP,
-            &Defines::new()
-                .set("SG", sg)
-                .set("DH4", dh4)
-                .set("QC", s.q_cams)
-                .set("CPL", 4 / s.q_cams),
-            &params,
-            &[("q", q), ("k", k), ("v", v), ("out", out)],
-            [
-                per_window.div_ceil(cells_per_group) as u32,
-                s.heads as u32,
-                (s.agents * windows) as u32,
-            ],
-        );
-    }
-    Step::build(
+    choose_measured(
         ctx,
-        label,
-        &ShaderSource::CROSS_ATTENTION,
-        &Defines::new().set("DH4", s.dim_head / 4),
-        &params,
-        &[("q", q), ("k", k), ("v", v), ("out", out)],
-        [
-            (s.bev.0 * s.bev.1).div_ceil(64) as u32,
-            s.heads as u32,
-            s.agents as u32,
-        ],
+        "cross_attention",
+        &format!("{s:?}"),
+        &candidates(ctx, s),
+        |kernel, _trial| {
+            if let Some(sg) = kernel.subgroup {
+                // QPL = 4 query rows a lane: 4 / q_cams cells with all their cameras.
+                let cells_per_group = sg as usize * 4 / s.q_cams;
+                let per_window = s.q_win.0 * s.q_win.1;
+                let windows = (s.bev.0 / s.q_win.0) * (s.bev.1 / s.q_win.1);
+                return Step::build(
+                    ctx,
+                    label,
+                    &ShaderSource::CROSS_ATTENTION_SUBGROUP,
+                    &Defines::new()
+                        .set("SG", sg)
+                        .set("DH4", dh4)
+                        .set("QC", s.q_cams)
+                        .set("CPL", 4 / s.q_cams),
+                    &params,
+                    &[("q", q), ("k", k), ("v", v), ("out", out)],
+                    [
+                        per_window.div_ceil(cells_per_group) as u32,
+                        s.heads as u32,
+                        (s.agents * windows) as u32,
+                    ],
+                );
+            }
+            Step::build(
+                ctx,
+                label,
+                &ShaderSource::CROSS_ATTENTION,
+                &Defines::new().set("DH4", s.dim_head / 4),
+                &params,
+                &[("q", q), ("k", k), ("v", v), ("out", out)],
+                [
+                    (s.bev.0 * s.bev.1).div_ceil(64) as u32,
+                    s.heads as u32,
+                    s.agents as u32,
+                ],
+            )
+        },
     )
 }
 

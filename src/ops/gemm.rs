@@ -1,6 +1,6 @@
 //! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
 
-use super::kernels::{choose, subgroup_size, Candidate, WeightStorage};
+use super::kernels::{choose, choose_measured, subgroup_size, Candidate, WeightStorage};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
@@ -347,8 +347,51 @@ pub fn gemm_to(
     } else {
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
-    let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
-    let kernel = kernel_for(ctx, m, w, &output);
+    let rule = kernel_for(ctx, m, w, &output);
+    // Trials write a scratch C: an accumulating epilogue reads C, and C may be another step's.
+    let trial_c = std::cell::OnceCell::new();
+    let build = |kernel: Candidate, trial: bool| -> Result<Step> {
+        let c = if trial {
+            trial_c.get_or_init(|| ctx.storage("gemm: trial C", (m * stride * 4) as u64))
+        } else {
+            c
+        };
+        let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
+        gemm_step(ctx, label, kernel, m, w, &params, &defines, &bindings)
+    };
+    // A per-frame grid is computed for the rule's kernel (`kernel_for`), and the GEMV reads
+    // weights packed for it alone: those keep the rule.
+    let step = if output.indirect.is_some() || rule.kernel == ShaderSource::GEMV_SUBGROUP.name {
+        build(rule, false)?
+    } else {
+        let readable: Vec<Candidate> = candidates(ctx, m, w.k, w.n, w.f16, false)
+            .into_iter()
+            .filter(|c| c.kernel != ShaderSource::GEMV_SUBGROUP.name)
+            .collect();
+        let key = format!(
+            "m {m} k {} n {} f16 {} stride {stride} {epilogue:?}",
+            w.k, w.n, w.f16
+        );
+        choose_measured(ctx, "gemm", &key, &readable, build)?
+    };
+    Ok(match output.indirect {
+        Some(args) => step.indirect(args),
+        None => step,
+    })
+}
+
+/// The step of one GEMM kernel (a candidate of [`candidates`]).
+#[allow(clippy::too_many_arguments)]
+fn gemm_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    m: usize,
+    w: &GemmWeight,
+    params: &Params,
+    defines: &Defines,
+    bindings: &[(&str, &wgpu::Buffer)],
+) -> Result<Step> {
     let step = match (kernel.kernel, kernel.subgroup) {
         (name, Some(sg)) if name == ShaderSource::GEMV_SUBGROUP.name => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
@@ -364,8 +407,8 @@ pub fn gemm_to(
                     .set("SG", sg)
                     .set("ROWS", rows)
                     .set("COLS8", COLS8),
-                &params,
-                &bindings,
+                params,
+                bindings,
                 [
                     (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
                     m.div_ceil(rows) as u32,
@@ -376,6 +419,7 @@ pub fn gemm_to(
         (_, Some(sg)) => {
             let rows = subgroup_rows(m);
             let defines = defines
+                .clone()
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
@@ -384,8 +428,8 @@ pub fn gemm_to(
                 label,
                 &ShaderSource::GEMM_SUBGROUP,
                 &defines,
-                &params,
-                &bindings,
+                params,
+                bindings,
                 grid(&kernel, m, m, w.n),
             )?
         }
@@ -393,16 +437,13 @@ pub fn gemm_to(
             ctx,
             label,
             &ShaderSource::GEMM,
-            &defines,
-            &params,
-            &bindings,
+            defines,
+            params,
+            bindings,
             grid(&kernel, m, m, w.n),
         )?,
     };
-    Ok(match output.indirect {
-        Some(args) => step.indirect(args),
-        None => step,
-    })
+    Ok(step)
 }
 
 /// Exact GELU, `x * Phi(x)` with the error function, as torch.nn.GELU().

@@ -1,7 +1,7 @@
 //! LayerNorm over channels of a token-major map (`shaders/layer_norm.wgsl`, and
 //! `layer_norm_subgroup.wgsl` where subgroups are the fast path).
 
-use super::kernels::{choose, subgroup_size, Candidate};
+use super::kernels::{choose_measured, subgroup_size, Candidate};
 use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
@@ -56,31 +56,38 @@ pub fn layer_norm(
         _pad: 0,
     };
     let bindings = [("x", x), ("gamma", gamma), ("beta", beta), ("y", y)];
-    let kernel = choose(ctx, &candidates(ctx, cols));
-    if let Some(sg) = kernel.subgroup {
-        // One subgroup per workgroup, a row spread over its lanes, 32 rows per workgroup.
-        const ROWS_PER_WORKGROUP: usize = 32;
-        return Step::build(
-            ctx,
-            label,
-            &ShaderSource::LAYER_NORM_SUBGROUP,
-            &Defines::new()
-                .set("SG", sg)
-                .set("CPL", cols / (4 * sg as usize))
-                .set("RPW", ROWS_PER_WORKGROUP),
-            &params,
-            &bindings,
-            [rows.div_ceil(ROWS_PER_WORKGROUP) as u32, 1, 1],
-        );
-    }
-    Step::build(
+    choose_measured(
         ctx,
-        label,
-        &ShaderSource::LAYER_NORM,
-        &Defines::new(),
-        &params,
-        &bindings,
-        super::grid_1d(rows, 64),
+        "layer_norm",
+        &format!("rows {rows} cols {cols}"),
+        &candidates(ctx, cols),
+        |kernel, _trial| {
+            if let Some(sg) = kernel.subgroup {
+                // One subgroup per workgroup, a row spread over its lanes, 32 rows per workgroup.
+                const ROWS_PER_WORKGROUP: usize = 32;
+                return Step::build(
+                    ctx,
+                    label,
+                    &ShaderSource::LAYER_NORM_SUBGROUP,
+                    &Defines::new()
+                        .set("SG", sg)
+                        .set("CPL", cols / (4 * sg as usize))
+                        .set("RPW", ROWS_PER_WORKGROUP),
+                    &params,
+                    &bindings,
+                    [rows.div_ceil(ROWS_PER_WORKGROUP) as u32, 1, 1],
+                );
+            }
+            Step::build(
+                ctx,
+                label,
+                &ShaderSource::LAYER_NORM,
+                &Defines::new(),
+                &params,
+                &bindings,
+                super::grid_1d(rows, 64),
+            )
+        },
     )
 }
 
