@@ -2,10 +2,11 @@
 //!
 //! Every op lists the kernels that can compute a given problem on a context (its
 //! `candidates` function: which shader, compiled for which subgroup size, and how the op's
-//! weights are stored for it), portable one last; [`choose`] picks among them. Today's rule is
-//! the context's profile: on `software-subgroup` the first subgroup kernel, elsewhere the
-//! portable one. A measured choice (the kernel-selection issue) replaces this function's
-//! rule; no op decides for itself, and weights are stored as the chosen kernel reads them.
+//! weights are stored for it), portable one last. [`choose_measured`] picks the step an op
+//! runs: forced, remembered, or measured at the op's shape (`gpu::tuning`), with [`choose`]'s
+//! rule (the context's profile: on `software-subgroup` the first subgroup kernel, elsewhere
+//! the portable one) where nothing is measured. No op decides for itself, and weights are
+//! stored as the rule's kernel reads them (a measured GEMM chooses among those that can).
 
 use crate::error::{Error, Result};
 use crate::gpu::tuning::{Choice, Origin, KERNEL_ENV};
