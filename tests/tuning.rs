@@ -99,14 +99,22 @@ fn a_measured_choice_is_remembered_and_the_next_start_measures_nothing() {
     let used = first.tuner().used();
     assert_eq!(used.len(), 1, "{used:?}");
     assert_eq!(used[0].1, kernel);
-    if candidates(&first).len() < 2 {
-        // One candidate (no subgroup kernels on this adapter): nothing to measure.
+    // Measured among the rule's family (subgroup kernels where the rule picks one).
+    let (s, f) = shape();
+    let all = cobevmoe::ops::conv::candidates(&first, &s, f);
+    let rule = cobevmoe::ops::kernels::choose(&first, &all);
+    let family = all
+        .iter()
+        .filter(|c| c.subgroup.is_some() == rule.subgroup.is_some())
+        .count();
+    if family < 2 {
+        // One candidate of its family on this adapter: nothing to measure.
         assert_eq!(used[0].2, Origin::Rule, "{used:?}");
         return;
     }
     assert_eq!(used[0].2, Origin::Measured, "{used:?}");
     let remembered = first.tuner().remembered();
-    assert_eq!(remembered[0].1.micros.len(), candidates(&first).len());
+    assert_eq!(remembered[0].1.micros.len(), family);
     first.tuner().save().unwrap();
     let path = first.tuner().path().unwrap().to_path_buf();
     assert!(

@@ -104,11 +104,21 @@ pub fn choose_measured(
         tuner.note(&key, c.kernel, Origin::Forced);
         return build(*c, false);
     }
-    if tuner.mode() == TuneMode::Rule || candidates.len() < 2 {
-        let c = choose(ctx, candidates);
-        tuner.note(&key, c.kernel, Origin::Rule);
-        return build(c, false);
+    // Measured among the profile's family: on lavapipe the portable kernels are 4-10x slower
+    // than the subgroup ones at every shape the kernel tests and benches ran, and timing one
+    // at the camera encoder's shapes costs seconds a run (the first camera start took 278 s
+    // with them, most of it in the portable convs).
+    let rule = choose(ctx, candidates);
+    let family: Vec<Candidate> = candidates
+        .iter()
+        .filter(|c| c.subgroup.is_some() == rule.subgroup.is_some())
+        .copied()
+        .collect();
+    if tuner.mode() == TuneMode::Rule || family.len() < 2 {
+        tuner.note(&key, rule.kernel, Origin::Rule);
+        return build(rule, false);
     }
+    let candidates = &family;
     if let Some(choice) = tuner.cached(&key) {
         if let Some(c) = candidates.iter().find(|c| c.kernel == choice.kernel) {
             tuner.note(&key, c.kernel, Origin::Cached);
@@ -117,12 +127,14 @@ pub fn choose_measured(
     }
     let mut micros = std::collections::BTreeMap::new();
     let mut best: Option<(f64, Candidate)> = None;
-    for c in candidates {
-        let step = build(*c, true)?;
+    // The rule's kernel first: the fastest so far bounds how long a loser is timed.
+    let order = std::iter::once(rule).chain(candidates.iter().copied().filter(|c| *c != rule));
+    for c in order {
+        let step = build(c, true)?;
         let t = time_dispatch(ctx, &step, best.map(|b| b.0))?;
         micros.insert(c.kernel.to_string(), (t * 10.0).round() / 10.0);
         if best.is_none_or(|(b, _)| t < b) {
-            best = Some((t, *c));
+            best = Some((t, c));
         }
     }
     let (_, winner) = best.expect("candidates are not empty");
@@ -140,7 +152,8 @@ pub fn choose_measured(
 /// Microseconds one dispatch of `step` takes: a first run (it compiles the pipeline where the
 /// adapter compiles on first use), then the fastest of a few timed runs, each a submission of
 /// a few dispatches (fewer where one is long). A candidate whose single timed run is already
-/// twice the fastest so far (`best`) is not timed further: it cannot win.
+/// twice the fastest so far (`best`) is not timed further: it cannot win. (Its first run is
+/// not compared: it holds the compilation, paid once.)
 fn time_dispatch(ctx: &GpuContext, step: &Step, best: Option<f64>) -> Result<f64> {
     let run = |n: usize| -> Result<f64> {
         let mut encoder = ctx.device.create_command_encoder(&Default::default());
