@@ -19,8 +19,10 @@ step() { run tools/train.py "$@"; }
 run -m tools.world --kind train --first 0 --count 600 --size 128 --labels --out "$run/pixels" --jobs 2 \
   --skip-existing
 step backbone --data "$run/pixels" --run "$run" --steps "$backbone_steps" --warmup 100 --lr 1e-3 --val-every 250
-step encoder --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$enc_steps" \
-  --warmup 300 --lr 3e-4
+# The ResNet34 stays as stage 0 left it, FAX starts aligned with the cameras' geometry
+# (tools/README.md, Training: both runs before this stayed at the prior).
+step encoder --data "$data" --val "$val" --val-every 250 --run "$run" --steps "$enc_steps" \
+  --warmup 300 --lr 3e-4 --freeze-backbone --geometric-init
 step cache --data "$data" --val "$val" --run "$run"
 step fusion --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$fusion_steps"
 step fusion --cobevt --data "$data" --val "$val" --val-every 500 --run "$run" --steps "$fusion_steps"
