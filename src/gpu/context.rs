@@ -146,7 +146,7 @@ pub struct GpuContext {
     /// Kernel choices among candidates: measured once per shape, remembered on disk.
     tuner: Tuner,
     /// The driver's pipeline cache and its file, where the adapter has one and a cache folder
-    /// is set: a second start compiles nothing the first compiled.
+    /// is set (what it holds is the driver's business: lavapipe keeps nothing in it).
     pipeline_cache: Option<(wgpu::PipelineCache, std::path::PathBuf)>,
 }
 
