@@ -124,6 +124,9 @@ impl std::fmt::Display for Profile {
 /// more in any of them.
 const SUBGROUP_STAGING_BYTES_PER_LANE: u32 = 2 * 32 * 16;
 
+/// The largest pipeline-cache file read back (drivers write a few MiB).
+const PIPELINE_CACHE_MAX: u64 = 256 << 20;
+
 /// A compiled pipeline and the interface its source declares.
 type CompiledShader = (Arc<wgpu::ComputePipeline>, Arc<ShaderInterface>);
 
@@ -363,11 +366,10 @@ impl GpuContext {
             .map(|path| {
                 // A file we wrote from `get_data` for this adapter's key; wgpu checks its
                 // header (version, backend, adapter) and falls back to an empty cache on any
-                // mismatch, and so does the driver. Bounded: caches are a few MiB.
-                let data = std::fs::metadata(&path)
+                // mismatch, and so does the driver.
+                let data = super::tuning::read_cache_file(&path, PIPELINE_CACHE_MAX)
                     .ok()
-                    .filter(|m| m.is_file() && m.len() <= 256 << 20)
-                    .and_then(|_| std::fs::read(&path).ok());
+                    .flatten();
                 // SAFETY: `data` is what `PipelineCache::get_data` returned on a device with
                 // this `pipeline_cache_key` (the file is named after it), and `fallback` lets
                 // wgpu ignore data it cannot use.
@@ -420,19 +422,14 @@ impl GpuContext {
         let Some(data) = cache.get_data() else {
             return;
         };
-        if std::fs::read(path).is_ok_and(|old| old == data) {
+        if super::tuning::read_cache_file(path, PIPELINE_CACHE_MAX)
+            .is_ok_and(|old| old.as_deref() == Some(&data[..]))
+        {
             return;
         }
-        let tmp = path.with_extension(format!("bin.{}.tmp", std::process::id()));
-        let written = path
-            .parent()
-            .map_or(Ok(()), std::fs::create_dir_all)
-            .and_then(|_| std::fs::write(&tmp, &data))
-            .and_then(|_| std::fs::rename(&tmp, path));
-        if let Err(e) = written {
-            let _ = std::fs::remove_file(&tmp);
+        if let Err(why) = super::tuning::write_atomically(path, &data) {
             self.tuner.warn(format!(
-                "could not write the pipeline cache {}: {e}",
+                "could not write the pipeline cache {}: {why}",
                 path.display()
             ));
         }

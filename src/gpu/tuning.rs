@@ -173,7 +173,12 @@ impl Tuner {
             .cache_dir
             .as_ref()
             .filter(|_| options.mode == TuneMode::Measure)
-            .map(|d| d.join(format!("kernels-{:016x}.json", fnv1a(identity.as_bytes()))));
+            .map(|d| {
+                d.join(format!(
+                    "kernels-{:016x}.json",
+                    crate::tensor_file::fnv1a64(identity.as_bytes())
+                ))
+            });
         let mut state = State::default();
         if let Some(p) = &path {
             match read_choices(p, &identity) {
@@ -199,10 +204,6 @@ impl Tuner {
 
     pub fn mode(&self) -> TuneMode {
         self.options.mode
-    }
-
-    pub fn identity(&self) -> &str {
-        &self.identity
     }
 
     /// The choice file (measured choices only).
@@ -273,14 +274,7 @@ impl Tuner {
             choices: s.choices.clone(),
         };
         let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
-        let dir = path.parent().unwrap_or(Path::new("."));
-        std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
-        let tmp = path.with_extension(format!("json.{}.tmp", std::process::id()));
-        std::fs::write(&tmp, text).map_err(|e| format!("{}: {e}", tmp.display()))?;
-        std::fs::rename(&tmp, path).map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            format!("{}: {e}", path.display())
-        })?;
+        write_atomically(path, text.as_bytes())?;
         s.dirty = false;
         Ok(())
     }
@@ -348,15 +342,8 @@ impl Tuner {
 
 /// The file's choices; `Err(None)` when there is no file, `Err(Some(why))` when it is unusable.
 fn read_choices(path: &Path, identity: &str) -> Result<BTreeMap<String, Choice>, Option<String>> {
-    let text = match std::fs::read(path) {
-        Ok(bytes) => bytes,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Err(None),
-        Err(e) => return Err(Some(e.to_string())),
-    };
     // Bounded: a choice file holds a few hundred entries.
-    if text.len() > 16 << 20 {
-        return Err(Some(format!("{} bytes, too large", text.len())));
-    }
+    let text = read_cache_file(path, 16 << 20)?.ok_or(None)?;
     let file: ChoiceFile = serde_json::from_slice(&text).map_err(|e| Some(format!("{e}")))?;
     if file.format != FORMAT {
         return Err(Some(format!(
@@ -373,11 +360,40 @@ fn read_choices(path: &Path, identity: &str) -> Result<BTreeMap<String, Choice>,
     Ok(file.choices)
 }
 
-/// FNV-1a, 64 bits: a stable file name for an identity (not a security measure).
-fn fnv1a(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| {
-        (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3)
-    })
+/// The bytes of a cache file: `Ok(None)` when there is none; `Err` (why) for anything else that
+/// is not a regular file of at most `max_bytes` (a folder, a FIFO, a huge file), unread.
+pub(crate) fn read_cache_file(path: &Path, max_bytes: u64) -> Result<Option<Vec<u8>>, String> {
+    let meta = match std::fs::metadata(path) {
+        Ok(m) => m,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e.to_string()),
+    };
+    if !meta.is_file() {
+        return Err("not a regular file".into());
+    }
+    if meta.len() > max_bytes {
+        return Err(format!(
+            "{} bytes, beyond the {max_bytes} accepted",
+            meta.len()
+        ));
+    }
+    std::fs::read(path).map(Some).map_err(|e| e.to_string())
+}
+
+/// Write `bytes` to `path` whole or not at all: a temporary file in the same folder (made if
+/// missing), renamed over it.
+pub(crate) fn write_atomically(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| format!("{}: {e}", dir.display()))?;
+    let mut name = path.file_name().unwrap_or_default().to_os_string();
+    name.push(format!(".{}.tmp", std::process::id()));
+    let tmp = dir.join(name);
+    std::fs::write(&tmp, bytes)
+        .and_then(|_| std::fs::rename(&tmp, path))
+        .map_err(|e| {
+            let _ = std::fs::remove_file(&tmp);
+            format!("{}: {e}", path.display())
+        })
 }
 
 #[cfg(test)]
