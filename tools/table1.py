@@ -3,13 +3,20 @@ CoBEVMoE and its CoBEVT-only twin on held-out scenes, for 1, 2 and 3 agents and 
 0, 0.2, 0.4 and 0.6 (metres and degrees, on the collaborators), with a plot.
 
   python tools/table1.py --cobevmoe M1.safetensors --cobevt M2.safetensors --scenes EVAL --work W
-                         [--out-md table.md] [--out-png table.png] [--binary target/release/cobevmoe-infer]
+                         [--encoder engine|torch] [--check] [--out-md table.md] [--out-png table.png]
+                         [--binary target/release/cobevmoe-infer]
 
 EVAL is a folder of held-out camera scenes (`python -m tools.world --kind eval --agents 3
 --format scene`). The two models share their camera encoder (tools/train.py trains it once), so
 the scenes are encoded once (`cobevmoe-infer --encode`, into W/features) after checking that the
-two files' encoder tensors are the same bytes; every row is then one `cobevmoe-infer --eval` run
+two files' encoder tensors are the same bytes (or that the CoBEVT file has none: `train.py
+export --cobevt --features-only`, a model that takes BEV maps); every row is then one `cobevmoe-infer --eval` run
 over those maps (W/<model>-<setting>.json). Runs already written are kept (delete W to redo).
+`--encoder torch` encodes with the PyTorch reference from the same weights file instead
+(tools/encode.py: minutes where the engine's encoder on lavapipe takes hours; the rows are still
+the engine's fusion and decoder). `--check` scores every row with the PyTorch reference too
+(tools/evaluate.py, W/<model>-<setting>.reference.json) and reports the largest difference of
+any mean IoU, which must stay within 1e-3.
 """
 import argparse
 import json
@@ -24,6 +31,7 @@ SETTINGS = [("agents1", ["--agents", "1"]), ("agents2", ["--agents", "2"]), ("ag
             ("noise0.4", ["--agents", "3", "--pose-noise", "0.4,0.4"]),
             ("noise0.6", ["--agents", "3", "--pose-noise", "0.6,0.6"])]
 CLASSES = ("vehicle", "road", "lane")
+HERE = os.path.dirname(os.path.abspath(__file__))
 
 
 def encoder_bytes(path):
@@ -45,18 +53,25 @@ def main(argv=None):
     p.add_argument("--scenes", required=True)
     p.add_argument("--work", required=True)
     p.add_argument("--binary", default=os.path.join("target", "release", "cobevmoe-infer"))
+    p.add_argument("--encoder", choices=("engine", "torch"), default="engine")
+    p.add_argument("--check", action="store_true")
     p.add_argument("--out-md")
     p.add_argument("--out-png")
     args = p.parse_args(argv)
     models = {"CoBEVMoE": args.cobevmoe, "CoBEVT": args.cobevt}
-    if encoder_bytes(args.cobevmoe) != encoder_bytes(args.cobevt):
+    twin = encoder_bytes(args.cobevt)
+    if not twin:
+        print(f"{args.cobevt} holds no camera encoder: it runs on the maps of {args.cobevmoe}'s")
+    elif encoder_bytes(args.cobevmoe) != twin:
         raise SystemExit("the two models' camera encoders differ: encode each model's scenes on their own")
     features = os.path.join(args.work, "features")
     scenes = sorted(f for f in os.listdir(args.scenes) if f.endswith(".bin"))
     todo = [os.path.join(args.scenes, f) for f in scenes if not os.path.exists(os.path.join(features, f))]
-    if todo:
+    if todo and args.encoder == "engine":
         run([args.binary, "--weights", args.cobevmoe, "--encode", "--out", features] + todo)
-    rows = {}
+    elif todo:
+        run([sys.executable, os.path.join(HERE, "encode.py"), args.cobevmoe, features] + todo)
+    rows, worst = {}, 0.0
     for name, path in models.items():
         for setting, flags in SETTINGS:
             out = os.path.join(args.work, f"{name.lower()}-{setting}.json")
@@ -64,6 +79,17 @@ def main(argv=None):
                 run([args.binary, "--weights", path, "--eval", features, "--json", out] + flags)
             with open(out) as f:
                 rows[(name, setting)] = json.load(f)
+            if args.check:
+                ref = out.replace(".json", ".reference.json")
+                if not os.path.exists(ref):
+                    run([sys.executable, os.path.join(HERE, "evaluate.py"), path, features, "--json", ref] + flags)
+                with open(ref) as f:
+                    r = json.load(f)
+                if r["scored"] != rows[(name, setting)]["scored"]:
+                    raise SystemExit(f"{name} {setting}: the engine scored {rows[(name, setting)]['scored']} "
+                                     f"scenes, the reference {r['scored']}")
+                for c in CLASSES:
+                    worst = max(worst, abs(r["iou"][c] - rows[(name, setting)]["iou"][c]))
     n = rows[("CoBEVMoE", "agents3")]["scored"]
     lines = [f"| model | agents | pose noise (m, deg) | vehicle | road | lane |", "|---|---|---|---|---|---|"]
     for name in models:
@@ -74,6 +100,8 @@ def main(argv=None):
             iou = r["iou"]
             lines.append(f"| {name} | {agents} | {noise} | " + " | ".join(f"{iou[c]:.3f}" for c in CLASSES) + " |")
     table = "\n".join(lines) + f"\n\n{n} held-out scenes, IoU per frame then the mean over frames.\n"
+    if args.check:
+        table += f"Largest difference from the PyTorch reference over every mean: {worst:.2e}.\n"
     print(table)
     if args.out_md:
         with open(args.out_md, "w") as f:

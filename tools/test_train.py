@@ -16,9 +16,13 @@ import torch
 import torch.nn.functional as F
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import encode  # noqa: E402
 import evaluate  # noqa: E402
 import train  # noqa: E402
-from reference.config import TRAIN_CAMERA, TRAIN_CAMERA_COBEVT  # noqa: E402
+from reference.config import TINY_CAMERA, TRAIN_CAMERA, TRAIN_CAMERA_COBEVT  # noqa: E402
+from reference.encoder import encode_scene  # noqa: E402
+from reference.weights import save_model, seeded_model  # noqa: E402
+from scene import save_scene  # noqa: E402
 
 
 def rig():
@@ -72,6 +76,10 @@ class TrainingPipeline(unittest.TestCase):
             train.main(["fusion", "--data", cls.data, "--val", cls.val, "--steps", "1"] + common)
             cls.out = os.path.join(d, "model.safetensors")
             train.main(["export", "--out", cls.out] + common)
+            # the CoBEVT twin on the first training scene only, exported without its encoder
+            train.main(["fusion", "--cobevt", "--data", cls.data, "--scenes", "1", "--steps", "1"] + common)
+            cls.twin = os.path.join(d, "twin.safetensors")
+            train.main(["export", "--cobevt", "--features-only", "--out", cls.twin] + common)
 
     @classmethod
     def tearDownClass(cls):
@@ -127,6 +135,16 @@ class TrainingPipeline(unittest.TestCase):
         self.assertEqual(header["encoder.encoder.conv1.weight"]["dtype"], "F16")
         for f in ("net_epoch_bestval.pth", "config.yaml"):
             self.assertTrue(os.path.exists(os.path.join(self.run_dir, "export-cobevmoe", f)))
+
+    def test_a_features_only_export_has_no_camera_encoder(self):
+        with open(self.twin, "rb") as f:
+            header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+        cfg = json.loads(header["__metadata__"]["config"])
+        self.assertNotIn("encoder", cfg)
+        self.assertNotIn("comoe", cfg)
+        self.assertFalse([k for k in header if k.startswith(("encoder.", "fax."))])
+        self.assertIn("fusion_net.mlp_head.3.weight", header)
+        self.assertIn("(BEV maps in)", json.loads(header["__metadata__"]["training"])["model"])
 
 
 class EncoderStart(unittest.TestCase):
@@ -224,6 +242,36 @@ class LossAndConfig(unittest.TestCase):
         want = [0.22888514311469707, -0.29646552437685253, 0.4740352040031889, -0.4560163215470704]
         self.assertEqual([r.gaussian() for _ in range(4)], want)
         self.assertEqual(evaluate.NoiseRng(0).next_u64(), 0xE220A8397B1DCDAF)
+
+
+class Encode(unittest.TestCase):
+    def test_a_camera_scene_becomes_the_reference_maps_with_its_placement_and_truth(self):
+        """tools/encode.py (table1.py --encoder torch): the maps of the weights file's own
+        encoder, the poses and the ground truth carried over, a features scene file."""
+        torch.manual_seed(0)
+        with tempfile.TemporaryDirectory() as d:
+            weights = os.path.join(d, "m.safetensors")
+            save_model(seeded_model(TINY_CAMERA, 3), TINY_CAMERA, weights, torch.float16)
+            h, w = TINY_CAMERA["encoder"]["image_height"], TINY_CAMERA["encoder"]["image_width"]
+            k, e = (torch.from_numpy(a) for a in rig())
+            images = torch.randint(0, 256, (2, 4, h, w, 3), dtype=torch.uint8)
+            poses = torch.tensor([[0, 0, 0, 0, 0, 0], [5, 1, 0, 0, 20, 0]], dtype=torch.float64)
+            gd = torch.randint(0, 2, (64, 64), dtype=torch.uint8)  # carried, not checked
+            src = os.path.join(d, "s.scene.bin")
+            save_scene(src, images=images, intrinsics=k[None].repeat(2, 1, 1, 1),
+                       extrinsics=e[None].repeat(2, 1, 1, 1), poses=poses, gt_dynamic=gd)
+            with contextlib.redirect_stderr(io.StringIO()):
+                self.assertEqual(encode.main([weights, os.path.join(d, "out"), src]), 0)
+            got = evaluate.read_scene(os.path.join(d, "out", "s.scene.bin"))
+            self.assertEqual(set(got), {"features", "poses", "gt_dynamic"})
+            model, _ = evaluate.load_model(weights)
+            with torch.no_grad():
+                want = encode_scene(model.encoder, model.fax, images, k[None].repeat(2, 1, 1, 1),
+                                    e[None].repeat(2, 1, 1, 1))
+            self.assertEqual(got["features"].dtype, torch.float32)
+            self.assertTrue(torch.equal(got["features"], want.float()))
+            self.assertTrue(torch.equal(got["gt_dynamic"], gd))
+            self.assertTrue(torch.equal(got["poses"], poses.float()))
 
 
 if __name__ == "__main__":

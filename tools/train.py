@@ -575,8 +575,8 @@ def run_cache(args):
     model = CoBEVMoE(TRAIN_CAMERA).float()
     model.load_state_dict(state["model"])
     model.eval()
-    for data in [args.data] + ([args.val] if args.val else []):
-        world = World(data)
+    for data, limit in [(args.data, args.scenes)] + ([(args.val, args.val_scenes)] if args.val else []):
+        world = World(data, limit)
         out = cache_path(args, data)
         os.makedirs(out, exist_ok=True)
         marker = os.path.join(out, "encoder_step")
@@ -607,7 +607,7 @@ def fusion_inputs(scene, maps, ego, agents):
 
 
 def run_fusion(args):
-    world = World(args.data)
+    world = World(args.data, args.scenes)
     cache = cache_path(args, args.data)
     val = World(args.val, args.val_scenes) if args.val else None
     val_cache = cache_path(args, args.val) if args.val else None
@@ -661,7 +661,12 @@ def run_export(args):
     folder = os.path.join(args.run, f"export-{name}")
     os.makedirs(folder, exist_ok=True)
     pth, hyp = os.path.join(folder, "net_epoch_bestval.pth"), os.path.join(folder, "config.yaml")
-    torch.save(state["model"], pth)
+    weights = state["model"]
+    if args.features_only:
+        # BEV maps in, no camera encoder: the fusion stage never changes the encoder, so the
+        # CoBEVT twin runs on the maps of the CoBEVMoE file's encoder (tools/table1.py)
+        weights = {k: v for k, v in weights.items() if not k.startswith(convert.CAMERA_PREFIXES)}
+    torch.save(weights, pth)
     with open(hyp, "w") as f:
         yaml.safe_dump(convert.official_hypes(cfg), f, sort_keys=False)
     enc = Checkpoint(args.run, "encoder", "encoder").load()
@@ -669,7 +674,7 @@ def run_export(args):
                         f"{cfg['encoder']['image_height']} x {cfg['encoder']['image_width']} images",
                 "backbone_steps": enc.get("origin", {}).get("backbone_steps", 0),
                 "encoder_steps": enc["step"], "fusion_steps": state["step"],
-                "recipe": "tools/README.md, Training", "model": name}
+                "recipe": "tools/README.md, Training", "model": name + (" (BEV maps in)" if args.features_only else "")}
     extra = ["--training", json.dumps(training, sort_keys=True)]
     code = convert.main([pth, hyp, args.out, "--f16"] + extra)
     if code:
@@ -682,10 +687,13 @@ def main(argv=None):
     p.add_argument("--data", help="folder of training scenes (.npz)")
     p.add_argument("--val", help="folder of held-out scenes (.npz) for the IoU during training")
     p.add_argument("--val-scenes", type=int, default=16)
+    p.add_argument("--scenes", type=int, help="cache and fusion: only the first N training scenes (all by default)")
     p.add_argument("--val-every", type=int, default=500)
     p.add_argument("--run", required=True, help="run folder (checkpoints, logs, caches)")
     p.add_argument("--out", help="export: the safetensors file to write")
     p.add_argument("--cobevt", action="store_true", help="the CoBEVT-only model (no CoMoE, no FusionModule)")
+    p.add_argument("--features-only", action="store_true",
+                   help="export: leave the camera encoder out (a model that takes BEV-feature scenes)")
     p.add_argument("--steps", type=int, default=20000)
     p.add_argument("--warmup", type=int, default=200)
     p.add_argument("--lr", type=float, default=2e-4)
