@@ -1,7 +1,7 @@
 """The camera goldens (docs/numerics.md section 7), written into tests/golden/:
 
   tiny_camera.safetensors                 the tiny model with a camera encoder (f32), less its
-                                          ResNet34: that is the shipped default model's (ResNet's
+                                          ResNet34: that is the seeded OPV2V-size model's (ResNet's
                                           weights do not depend on the image size, and 87 MB of
                                           f32 would not be a small golden); the tests take it
                                           from weights/cobevmoe-opv2v.safetensors
@@ -9,13 +9,16 @@
   tiny_camera_agents_<n>.expected.safetensors   the reference's BEV maps, every stage of the
                                           encoder for the first agent, and the frame's outputs
   tiny_camera_resized.scene.bin / .expected      images not at the model's size
-  full_camera_agents_<n>.expected.safetensors    the default model at its full configuration
+  full_camera_agents_<n>.expected.safetensors    the seeded model at its full configuration
                                           (four 512 x 512 images per agent) on the first n
                                           agents (1 to 3) of the sample camera scene
-  samples/three_cars_cameras.scene.bin    the sample camera scene of the README, also the
-                                          full-size goldens' input (one 9 MB file, not three)
+  samples/three_cars_cameras.scene.bin    the full-size goldens' input (one 9 MB file, not three)
+  world_camera.expected.safetensors       the trained default model (weights/cobevmoe-world)
+                                          on the README's camera sample (samples/
+                                          world_cameras.scene.bin, a held-out town of tools/world)
 
-Run from the repository root:  tools/.venv/bin/python tools/camera_goldens.py
+Run from the repository root:  tools/.venv/bin/python tools/camera_goldens.py [--trained]
+(`--trained`: only world_camera, after a new default model is shipped)
 (tools/regenerate.py runs it too.)
 """
 import json
@@ -29,12 +32,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, TINY_CAMERA  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
 from reference.weights import save_model, seeded_model  # noqa: E402
+from safetensors import safe_open  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 GOLDEN = os.path.join(ROOT, "tests", "golden")
-DEFAULT_MODEL = os.path.join(ROOT, "weights", "cobevmoe-opv2v.safetensors")
+SEEDED_MODEL = os.path.join(ROOT, "weights", "cobevmoe-opv2v.safetensors")  # seeded, full size
+WORLD_MODEL = os.path.join(ROOT, "weights", "cobevmoe-world.safetensors")  # trained, the default
+WORLD_SAMPLE = os.path.join(ROOT, "samples", "world_cameras.scene.bin")
 RESNET = "encoder.encoder."
 
 
@@ -136,35 +142,53 @@ def sharpen(model):
     return model
 
 
-def default_model():
-    """The reference model holding exactly the default model file's weights, in f64."""
+def seeded_full_model():
+    """The reference model holding exactly the seeded model file's weights, in f64."""
     cfg = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
-    with open(DEFAULT_MODEL, "rb") as f:
+    with open(SEEDED_MODEL, "rb") as f:
         header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
     if json.loads(header["__metadata__"]["config"]) != cfg:
-        raise SystemExit("the default model's config is not the full camera configuration")
+        raise SystemExit("the seeded model's config is not the full camera configuration")
     model = CoBEVMoE(cfg).double().eval()
-    state = {k: v.to(torch.float64) for k, v in load_file(DEFAULT_MODEL).items()}
+    state = {k: v.to(torch.float64) for k, v in load_file(SEEDED_MODEL).items()}
     missing, unexpected = model.load_state_dict(state, strict=False)
     if unexpected or any(not k.endswith("num_batches_tracked") for k in missing):
-        raise SystemExit(f"the default model's tensors do not fit: missing {missing}, unexpected {unexpected}")
+        raise SystemExit(f"the seeded model's tensors do not fit: missing {missing}, unexpected {unexpected}")
     return model
+
+
+def trained_case():
+    """The trained default model, in f64, on the README's camera sample: the reference's BEV
+    maps and outputs for the engine to match (tests/camera_golden.rs)."""
+    with open(WORLD_MODEL, "rb") as f:
+        header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+    cfg = json.loads(header["__metadata__"]["config"])
+    model = CoBEVMoE(cfg).double().eval()
+    state = {k: v.to(torch.float64) for k, v in load_file(WORLD_MODEL).items()}
+    missing, unexpected = model.load_state_dict(state, strict=False)
+    if unexpected or any(not k.endswith("num_batches_tracked") for k in missing):
+        raise SystemExit(f"{WORLD_MODEL}: tensors do not fit: missing {missing}, unexpected {unexpected}")
+    with safe_open(WORLD_SAMPLE, "pt") as f:
+        s = {k: f.get_tensor(k) for k in f.keys()}
+    n = s["images"].shape[0]
+    inputs = (s["images"], s["intrinsics"], s["extrinsics"], s["poses"])
+    write_case(model, "world_camera", n, None, None, stages=False, inputs=inputs)
 
 
 def main():
     torch.set_num_threads(1)  # one reduction order, so two runs give identical bytes
     os.makedirs(GOLDEN, exist_ok=True)
     model = sharpen(seeded_model(TINY_CAMERA, 31))
-    # The default model's ResNet34, as its file holds it (f16 values).
-    resnet = {k: v.to(torch.float32) for k, v in load_file(DEFAULT_MODEL).items() if k.startswith(RESNET)}
+    # The seeded model's ResNet34, as its file holds it (f16 values).
+    resnet = {k: v.to(torch.float32) for k, v in load_file(SEEDED_MODEL).items() if k.startswith(RESNET)}
     state = model.state_dict()
     if set(resnet) != {k for k in state if k.startswith(RESNET) and not k.endswith("num_batches_tracked")}:
-        raise SystemExit("the default model's ResNet tensors differ from the tiny camera model's")
+        raise SystemExit("the seeded model's ResNet tensors differ from the tiny camera model's")
     state.update(resnet)
     model.load_state_dict(state)
     path = os.path.join(GOLDEN, "tiny_camera.safetensors")
     save_model(model, TINY_CAMERA, path, torch.float32)
-    # Written without the borrowed ResNet (the tests put the default model's back).
+    # Written without the borrowed ResNet (the tests put the seeded model's back).
     kept = {k: v for k, v in load_file(path).items() if not k.startswith(RESNET)}
     with open(path, "rb") as f:
         header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
@@ -175,7 +199,7 @@ def main():
     for n in (1, 2, 3):
         write_case(model, f"tiny_camera_agents_{n}", n, size, gen, stages=(n == 1))
     write_case(model, "tiny_camera_resized", 2, (48, 80), gen, stages=False)
-    full = default_model()
+    full = seeded_full_model()
     size = (ENCODER_OPV2V["image_height"], ENCODER_OPV2V["image_width"])
     gen = torch.Generator().manual_seed(33)
     inputs = (images(3, 4, *size, gen), *cameras(3, 4, *size, gen), poses(3))
@@ -184,7 +208,12 @@ def main():
                intrinsics=inputs[1], extrinsics=inputs[2], poses=inputs[3])
     for n in (1, 2, 3):
         write_case(full, f"full_camera_agents_{n}", n, size, gen, stages=False, inputs=inputs)
+    trained_case()
 
 
 if __name__ == "__main__":
-    main()
+    if sys.argv[1:] == ["--trained"]:  # only the trained model's case (after shipping a model)
+        torch.set_num_threads(1)
+        trained_case()
+    else:
+        main()

@@ -1,12 +1,13 @@
 """Regenerate every generated artefact in one go, deterministically:
 
-  weights/cobevmoe-opv2v.safetensors   the default model (full OPV2V config, f16), made through
-                                       tools/convert.py from a checkpoint and config.yaml
+  weights/cobevmoe-opv2v.safetensors   the seeded model at the full OPV2V config (f16), made
+                                       through tools/convert.py from a checkpoint and config.yaml
+                                       (the trained default, cobevmoe-world, comes from train.py)
   tests/golden/tiny.safetensors        the tiny test model (f32)
   tests/golden/tiny_static.safetensors the tiny model's static-pool variant (f32)
   tests/golden/<case>.scene.bin        golden scenes
   tests/golden/<case>.expected.safetensors   the reference's tensors at every stage
-  samples/three_cars.scene.bin         the sample scene of the README's first command
+  samples/three_cars.scene.bin         the seeded model's features sample
   fuzz/micro.safetensors, fuzz/corpus/*  the fuzz targets' model and seed inputs
 
 Run from the repository root:  tools/.venv/bin/python tools/regenerate.py
@@ -180,7 +181,7 @@ FULL_CAMERA = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
 
 
 def full_model(path):
-    """The shipped default model, made the way a user makes theirs: a checkpoint as the official
+    """The seeded OPV2V-size model, made the way a user makes theirs: a checkpoint as the official
     trainer saves it and its config.yaml, through tools/convert.py with --f16. The fusion path
     is seeded as it always was (the full goldens' weights); the camera encoder has its own seed.
     Returns the reference model with exactly the file's (f16) weights, in f64."""
@@ -244,7 +245,7 @@ def main():
     tiny_cases()
     tiny_static_cases()
     out_size = full_cases()
-    camera_goldens.main()  # after full_cases: it borrows the default model's ResNet
+    camera_goldens.main()  # after full_cases: it borrows the seeded model's ResNet
 
     # The sample: three cars at a crossroads, one more beyond range (it is dropped and reported).
     c, (h, w) = FULL["fax_fusion"]["input_dim"], FULL["bev_shape"]

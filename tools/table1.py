@@ -3,7 +3,7 @@ CoBEVMoE and its CoBEVT-only twin on held-out scenes, for 1, 2 and 3 agents and 
 0, 0.2, 0.4 and 0.6 (metres and degrees, on the collaborators), with a plot.
 
   python tools/table1.py --cobevmoe M1.safetensors --cobevt M2.safetensors --scenes EVAL --work W
-                         [--encoder engine|torch] [--check] [--out-md table.md] [--out-png table.png]
+                         [--encoder engine|torch] [--check [CoBEVMoE|CoBEVT]] [--out-md table.md] [--out-png table.png]
                          [--binary target/release/cobevmoe-infer]
 
 EVAL is a folder of held-out camera scenes (`python -m tools.world --kind eval --agents 3
@@ -15,8 +15,8 @@ over those maps (W/<model>-<setting>.json). Runs already written are kept (delet
 `--encoder torch` encodes with the PyTorch reference from the same weights file instead
 (tools/encode.py: minutes where the engine's encoder on lavapipe takes hours; the rows are still
 the engine's fusion and decoder). `--check` scores every row with the PyTorch reference too
-(tools/evaluate.py, W/<model>-<setting>.reference.json) and reports the largest difference of
-any mean IoU, which must stay within 1e-3.
+(tools/evaluate.py, W/<model>-<setting>.reference.json; `--check CoBEVMoE` only that model's
+rows) and reports the largest difference of any mean IoU, which must stay within 1e-3.
 """
 import argparse
 import json
@@ -54,7 +54,9 @@ def main(argv=None):
     p.add_argument("--work", required=True)
     p.add_argument("--binary", default=os.path.join("target", "release", "cobevmoe-infer"))
     p.add_argument("--encoder", choices=("engine", "torch"), default="engine")
-    p.add_argument("--check", action="store_true")
+    p.add_argument("--check", nargs="?", const="all", choices=("all", "CoBEVMoE", "CoBEVT"),
+                   help="score the rows with the reference too: every row, or one model's")
+    p.add_argument("--check-settings", help="with --check: only these settings (comma-separated, e.g. agents1,agents3)")
     p.add_argument("--out-md")
     p.add_argument("--out-png")
     args = p.parse_args(argv)
@@ -79,7 +81,7 @@ def main(argv=None):
                 run([args.binary, "--weights", path, "--eval", features, "--json", out] + flags)
             with open(out) as f:
                 rows[(name, setting)] = json.load(f)
-            if args.check:
+            if args.check in ("all", name) and (not args.check_settings or setting in args.check_settings.split(",")):
                 ref = out.replace(".json", ".reference.json")
                 if not os.path.exists(ref):
                     run([sys.executable, os.path.join(HERE, "evaluate.py"), path, features, "--json", ref] + flags)
@@ -101,13 +103,19 @@ def main(argv=None):
             lines.append(f"| {name} | {agents} | {noise} | " + " | ".join(f"{iou[c]:.3f}" for c in CLASSES) + " |")
     table = "\n".join(lines) + f"\n\n{n} held-out scenes, IoU per frame then the mean over frames.\n"
     if args.check:
-        table += f"Largest difference from the PyTorch reference over every mean: {worst:.2e}.\n"
+        which = "every row" if args.check == "all" else f"the {args.check} rows"
+        if args.check_settings:
+            which += f" ({args.check_settings})"
+        table += f"Largest difference from the PyTorch reference over the means of {which}: {worst:.2e}.\n"
     print(table)
     if args.out_md:
         with open(args.out_md, "w") as f:
             f.write(table)
     if args.out_png:
         plot(rows, models, args.out_png)
+    if worst > 1e-3:
+        print(f"the engine's IoU differs from the reference's by {worst:.2e}, more than 1e-3")
+        return 1
     return 0
 
 
