@@ -26,14 +26,24 @@ pub use gpu::{AdapterChoice, GpuContext};
 pub use scene::{Placement, Scene};
 
 /// The shipped default model, by absolute path: found from any working directory, and from a
-/// crate that depends on this one by path or git (the file lives beside these sources).
+/// crate that depends on this one by path or git (the file lives beside these sources). CoBEVMoE
+/// trained on the synthetic world of `tools/world` (128 x 128 cameras; `weights/README.md`).
 pub const DEFAULT_MODEL: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/weights/cobevmoe-world.safetensors"
+);
+
+/// The released CoBEVMoE at its full OPV2V configuration (four 512 x 512 cameras) with seeded
+/// weights: what the full-size goldens and benchmarks run, not a trained model.
+pub const SEEDED_OPV2V_MODEL: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
     "/weights/cobevmoe-opv2v.safetensors"
 );
 
-/// The sample scene of the README, by absolute path (as [`DEFAULT_MODEL`]).
-pub const SAMPLE_SCENE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/samples/three_cars.scene.bin");
+/// The sample scene of the README, by absolute path (as [`DEFAULT_MODEL`]): three cars of a
+/// held-out town of the synthetic world, as BEV maps from the default model's camera encoder,
+/// with the ego's ground truth.
+pub const SAMPLE_SCENE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/samples/world.scene.bin");
 
 /// The LiDAR model `cobevmoe-infer` takes for a LiDAR scene when none is named (the published
 /// DAIR-V2X sizes, seeded: no trained LiDAR checkpoint can be had here).
@@ -49,8 +59,9 @@ pub const SAMPLE_LIDAR_SCENE: &str = concat!(
     "/samples/junction_lidar.scene.bin"
 );
 
-/// The sample camera scene of the README (three cars, four 512 x 512 cameras each).
+/// The sample camera scene of the README: the same three cars as [`SAMPLE_SCENE`], four
+/// 128 x 128 cameras each, with the ego's ground truth.
 pub const SAMPLE_CAMERA_SCENE: &str = concat!(
     env!("CARGO_MANIFEST_DIR"),
-    "/samples/three_cars_cameras.scene.bin"
+    "/samples/world_cameras.scene.bin"
 );

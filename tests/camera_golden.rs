@@ -51,7 +51,7 @@ fn encode_gives_each_agent_its_map_as_the_reference() {
 /// software adapter.
 #[test]
 fn full_size_camera_scenes_match_pytorch() {
-    let mut engine = Engine::load(ctx(), cobevmoe::DEFAULT_MODEL).unwrap();
+    let mut engine = Engine::load(ctx(), cobevmoe::SEEDED_OPV2V_MODEL).unwrap();
     let sample = Scene::open(common::repo("samples/three_cars_cameras.scene.bin")).unwrap();
     for n in 1..=3 {
         check_scene(
@@ -61,6 +61,16 @@ fn full_size_camera_scenes_match_pytorch() {
             1e-4,
         );
     }
+}
+
+/// The shipped, trained default model on the README's camera sample (three cars of a held-out
+/// town, four 128 x 128 cameras each): maps, fused map and probabilities against the PyTorch
+/// reference holding the same file's weights (tools/camera_goldens.py --trained).
+#[test]
+fn the_trained_default_model_matches_pytorch_on_the_camera_sample() {
+    let mut engine = Engine::load(ctx(), cobevmoe::DEFAULT_MODEL).unwrap();
+    let sample = Scene::open(cobevmoe::SAMPLE_CAMERA_SCENE).unwrap();
+    check_scene(&mut engine, &sample, "world_camera", 1e-4);
 }
 
 /// The camera encoder is a stage like the others: a camera frame's GPU time, dispatch count

@@ -37,7 +37,7 @@ macro_rules! err_text {
     }};
 }
 
-const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-opv2v.safetensors";
+const DEFAULT_WEIGHTS: &str = "weights/cobevmoe-world.safetensors";
 const DEFAULT_LIDAR_WEIGHTS: &str = "weights/cobevmoe-dair-lidar.safetensors";
 
 #[derive(Parser)]

@@ -375,7 +375,7 @@ pub fn tiny_camera_weights() -> cobevmoe::model::Weights {
 pub fn tiny_camera_bytes() -> Vec<u8> {
     let (mut tensors, meta) =
         read_tensors(&std::fs::read(golden("tiny_camera.safetensors")).unwrap());
-    let (default, _) = read_tensors(&std::fs::read(repo(cobevmoe::DEFAULT_MODEL)).unwrap());
+    let (default, _) = read_tensors(&std::fs::read(repo(cobevmoe::SEEDED_OPV2V_MODEL)).unwrap());
     tensors.extend(
         default
             .into_iter()
