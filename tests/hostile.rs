@@ -781,3 +781,28 @@ fn an_output_that_would_replace_an_input_is_refused() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+// The same clash with an input that does not exist, in the current folder: the output of q.bin
+// must not be written over the name given as another input (it was, and the missing input was
+// then reported as unreadable).
+#[test]
+fn an_output_named_as_a_missing_input_is_refused_too() {
+    let dir = temp_dir("replace-missing-input");
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(golden("tiny_rot30.scene.bin"), dir.join("q.bin")).unwrap();
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_cobevmoe-infer"))
+        .current_dir(&dir)
+        .args(["q.bin", "q.out.safetensors", "--out", ".", "--weights"])
+        .arg(golden("tiny.safetensors"))
+        .env("COBEVMOE_TUNE", "rule")
+        .output()
+        .unwrap();
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(
+        text(&o).contains("would replace the input scene q.out.safetensors"),
+        "{}",
+        text(&o)
+    );
+    assert_eq!(files_in(&dir), ["q.bin"], "something was written");
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -274,15 +274,29 @@ fn output_files(scene: &Path, args: &Args) -> Vec<String> {
     files
 }
 
+/// Where a path leads: the file itself, or, for one that does not exist (yet), its folder's
+/// real path and its name, so that `./q.out.safetensors` and `q.out.safetensors` are one file
+/// whether or not it is there.
+fn resolved(p: &Path) -> PathBuf {
+    if let Ok(real) = p.canonicalize() {
+        return real;
+    }
+    let folder = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    match (folder.canonicalize(), p.file_name()) {
+        (Ok(d), Some(name)) => d.join(name),
+        _ => p.to_path_buf(),
+    }
+}
+
 /// Refuse, before any work, a list in which a scene is given twice, or two scenes would write
 /// a file of the same name (`x` and `x.experts` both write `x.experts.png` with --png
 /// --diagnostics), or an output would replace the weights file.
 fn check_output_names(args: &Args, weights: &Path) -> Result<(), Failure> {
     let refuse = |message: String| Failure { status: 2, message };
-    let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => a == b,
-    };
+    let same = |a: &Path, b: &Path| resolved(a) == resolved(b);
     let mut seen: std::collections::HashMap<String, &PathBuf> = Default::default();
     for p in &args.scenes {
         for name in output_files(p, args) {
