@@ -437,6 +437,9 @@ pub fn diagnostics_png(frame: &Frame, height: usize, width: usize) -> Result<Vec
     }
     let x0 = k * (pw + 8);
     img.text((x0, 3), "F_res", INK);
+    // F_res is no expert's map (the fused map plus the weighted experts): say so, not a blank.
+    img.text((x0, top + ph / 2 - LINE), "not an expert:", INK);
+    img.text((x0, top + ph / 2), "F_c + w F_moe", INK);
     let y = bars_y + LINE + bar + 6;
     let last = se[se.len() - 1];
     bar_at(
