@@ -1,6 +1,8 @@
 //! `cargo bench --bench engine [-- --json PATH] [--quick] [--frames] [--profile] [--only WORD]`: per-kernel GFLOP/s and GB/s, per-stage
 //! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
 //! `-- --lidar`: a LiDAR frame of the shipped LiDAR model, per stage, with its GFLOP.
+//! `-- --conv-candidates`: every conv2d candidate forced in turn at the camera encoder's 3x3
+//! stride-1 shapes (the implicit GEMM against Winograd's F(2x2, 3x3)), interleaved rounds, then exit.
 //! `-- --cold`: the first frame's dispatches one by one, compilation included (run it with an
 //! empty `MESA_SHADER_CACHE_DIR`), then exit.
 //! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
@@ -272,6 +274,10 @@ fn main() {
     // Cold start: a fresh context (no pipeline in our cache; Mesa's disk cache may be warm).
     let t = Instant::now();
     let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    if args.iter().any(|a| a == "--conv-candidates") {
+        conv_candidates(rounds);
+        return;
+    }
     if args.iter().any(|a| a == "--lidar") {
         lidar_frames(&ctx, rounds, json);
         return;
@@ -789,5 +795,134 @@ fn main() {
         });
         std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
         println!("wrote {path}");
+    }
+}
+
+/// `--conv-candidates`: the conv2d candidates of a 3x3 stride-1 conv, each forced on its own
+/// context, at ResNet34's and FAX's shapes for the shipped model's 128 x 128 cameras and the
+/// published 512 x 512 ones; rounds interleaved (one round of every candidate, then the next),
+/// each figure the median of its rounds. GFLOP/s count the direct conv's multiply-adds for
+/// every candidate (Winograd does fewer), so they compare time.
+fn conv_candidates(rounds: usize) {
+    use cobevmoe::gpu::{ContextOptions, TuningOptions};
+    use cobevmoe::ops::conv2d::{candidates, conv2d, Conv2dFlags, Conv2dShape};
+    let probe = GpuContext::new(AdapterChoice::Auto).unwrap();
+    println!("adapter: {}", probe.adapter_description());
+    // (name, images, channels, side, channel-blocked)
+    let cases = [
+        ("128px resnet layer1 64 at 32", 4, 64, 32, true),
+        ("128px resnet layer2 128 at 16", 4, 128, 16, true),
+        ("128px resnet layer3 256 at 8", 4, 256, 8, true),
+        ("128px fax bottleneck 32 at 32", 1, 32, 32, false),
+        ("512px resnet layer1 64 at 128", 4, 64, 128, true),
+        ("512px resnet layer2 128 at 64", 4, 128, 64, true),
+        ("512px resnet layer3 256 at 32", 4, 256, 32, true),
+        ("512px fax bottleneck 32 at 128", 1, 32, 128, false),
+    ];
+    let shape_of = |&(_, images, c, side, _): &(&str, usize, usize, usize, bool)| Conv2dShape {
+        images,
+        in_channels: c,
+        out_channels: c,
+        in_height: side,
+        in_width: side,
+        kernel: 3,
+        stride: 1,
+        padding: 1,
+    };
+    let blocked = Conv2dFlags {
+        in_blocked: true,
+        out_blocked: true,
+        ..Default::default()
+    };
+    let names: Vec<&str> = candidates(&probe, &shape_of(&cases[0]), &blocked)
+        .iter()
+        .filter(|c| c.subgroup.is_some())
+        .map(|c| c.kernel)
+        .collect();
+    drop(probe);
+    // One context per candidate, every case's schedule built on it (compile timed).
+    let mut runs = Vec::new();
+    for name in &names {
+        let ctx = GpuContext::with_options(ContextOptions {
+            tuning: Some(TuningOptions {
+                force: vec![("conv2d".into(), name.to_string())],
+                ..TuningOptions::rule()
+            }),
+            ..Default::default()
+        })
+        .unwrap();
+        let mut scheds = Vec::new();
+        for case in &cases {
+            let shape = shape_of(case);
+            let blocked = case.4;
+            let t = |n: usize| ctx.tensor("bench", &[n]);
+            let (x, w, b, out) = (
+                t(shape.images * shape.in_channels * case.3 * case.3),
+                t(9 * shape.in_channels * shape.out_channels),
+                t(shape.out_channels),
+                t(shape.out_len()),
+            );
+            let (x, out) = if blocked {
+                (x.blocked(), out.blocked())
+            } else {
+                (x, out)
+            };
+            let flags = Conv2dFlags {
+                bias: true,
+                relu: true,
+                add: false,
+                in_blocked: blocked,
+                out_blocked: blocked,
+            };
+            let mut s = Schedule::new();
+            if !candidates(&ctx, &shape, &flags)
+                .iter()
+                .any(|c| c.kernel == *name)
+            {
+                scheds.push((s, 0.0, vec![]));
+                continue;
+            }
+            s.push(conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap());
+            let start = Instant::now();
+            s.run(&ctx).unwrap();
+            let first = start.elapsed().as_secs_f64();
+            scheds.push((s, first, vec![]));
+        }
+        runs.push((name, ctx, scheds));
+    }
+    for _ in 0..rounds.max(3) {
+        for (_, ctx, scheds) in runs.iter_mut() {
+            for (s, first, times) in scheds.iter_mut() {
+                if *first == 0.0 {
+                    continue; // not a candidate of this case
+                }
+                let t = Instant::now();
+                s.run(ctx).unwrap();
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+    }
+    println!(
+        "{:<34} {:<18} {:>9} {:>9} {:>10}",
+        "3x3 conv, stride 1", "kernel", "ms", "GFLOP/s", "first (s)"
+    );
+    for (i, case) in cases.iter().enumerate() {
+        let macs = shape_of(case).macs() as f64;
+        for (name, _, scheds) in runs.iter_mut() {
+            let (_, first, times) = &mut scheds[i];
+            if *first == 0.0 {
+                continue;
+            }
+            times.sort_by(f64::total_cmp);
+            let median = times[times.len() / 2];
+            println!(
+                "{:<34} {:<18} {:>9.2} {:>9.1} {:>10.2}",
+                case.0,
+                name,
+                median * 1e3,
+                2.0 * macs / median / 1e9,
+                first
+            );
+        }
     }
 }

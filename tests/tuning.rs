@@ -207,3 +207,102 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
     assert_ne!(std::fs::read(&path).unwrap(), b"garbage", "rewritten");
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Winograd's F(2x2, 3x3) (`conv2d_winograd`, a conv2d candidate only measurement picks) forced
+/// on 3x3 stride-1 convs of channel-blocked maps: ragged tiles at odd sizes, lane groups sharing
+/// tiles where the map has few channels, idle lanes past the last channel, bias, residual and
+/// ReLU; held to the CPU reference. Channel-first maps and stride 2 do not list it, and forcing
+/// it there is refused by name.
+#[test]
+fn the_winograd_conv_matches_the_reference_where_it_applies() {
+    use cobevmoe::ops::conv2d::{
+        candidates, conv2d, conv2d_ref, conv2d_weights, from_blocked, to_blocked, Conv2dFlags,
+        Conv2dShape,
+    };
+    let ctx = context(TuningOptions {
+        force: vec![("conv2d".into(), "conv2d_winograd".into())],
+        ..TuningOptions::measure(None)
+    });
+    let mut r = rng(130);
+    for (images, ci, co, (h, w), (stride, add), (in_blocked, out_blocked)) in [
+        (1, 8, 36, (11, 9), (1, true), (true, true)),
+        (2, 4, 8, (7, 6), (1, false), (true, true)),
+        (2, 12, 20, (5, 13), (1, true), (true, true)),
+        (1, 64, 64, (16, 16), (1, false), (true, true)),
+        // Not candidates: channel-first maps, stride 2.
+        (1, 8, 36, (11, 9), (1, true), (false, false)),
+        (1, 8, 8, (9, 9), (2, false), (true, true)),
+    ] {
+        let shape = Conv2dShape {
+            images,
+            in_channels: ci,
+            out_channels: co,
+            in_height: h,
+            in_width: w,
+            kernel: 3,
+            stride,
+            padding: 1,
+        };
+        let flags = Conv2dFlags {
+            bias: true,
+            relu: true,
+            add,
+            in_blocked,
+            out_blocked,
+        };
+        let listed = candidates(&ctx, &shape, &flags)
+            .iter()
+            .any(|c| c.kernel == "conv2d_winograd");
+        let applies = stride == 1 && in_blocked && out_blocked;
+        let (oh, ow) = shape.out_size();
+        let x = uniform(&mut r, images * ci * h * w, 1.0);
+        let torch_w = uniform(&mut r, co * ci * 9, 0.3);
+        let bias = uniform(&mut r, co, 0.5);
+        let prior = uniform(&mut r, shape.out_len(), 1.0);
+        let lay = |v: &[f32], c: usize, area: usize, blocked: bool| {
+            if blocked {
+                to_blocked(v, images, c, area)
+            } else {
+                v.to_vec()
+            }
+        };
+        let bx = upload(&ctx, "x", &lay(&x, ci, h * w, in_blocked));
+        let bo = upload(&ctx, "o", &lay(&prior, co, oh * ow, out_blocked));
+        let (bx, bo) = (
+            if in_blocked { bx.blocked() } else { bx },
+            if out_blocked { bo.blocked() } else { bo },
+        );
+        let bw = upload(&ctx, "w", &conv2d_weights(&torch_w, co, ci, 3, ci, co));
+        let bb = upload(&ctx, "b", &bias);
+        let step = conv2d(&ctx, "conv2d", shape, flags, &bx, (&bw, Some(&bb)), &bo);
+        if !applies {
+            assert!(!listed, "Winograd listed for {shape:?} {flags:?}");
+            let m = step
+                .err()
+                .expect("a forced kernel the shape cannot run")
+                .to_string();
+            assert!(m.contains("conv2d_winograd"), "{m}");
+            continue;
+        }
+        assert!(listed || cobevmoe::ops::kernels::subgroup_size(&ctx).is_none());
+        let Ok(step) = step else {
+            // No subgroups on this adapter: the kernel is not a candidate, and forcing it says so.
+            continue;
+        };
+        assert_eq!(step.kernel, "conv2d_winograd");
+        let mut s = cobevmoe::gpu::Schedule::new();
+        s.push(step);
+        s.run(&ctx).unwrap();
+        let mut got = ctx.read_f32(bo.buffer(), shape.out_len()).unwrap();
+        if out_blocked {
+            got = from_blocked(&got, images, co, oh * ow);
+        }
+        let want = conv2d_ref(&x, &torch_w, &bias, &prior, shape, flags);
+        assert_close(
+            &format!("winograd {shape:?} add={add} blocked={in_blocked},{out_blocked}"),
+            &got,
+            &want,
+            1e-4,
+        );
+    }
+}

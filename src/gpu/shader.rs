@@ -107,6 +107,7 @@ impl ShaderSource {
     pub const FUSION_WEIGHTS: ShaderSource = shader!("fusion_weights");
     pub const CONV2D: ShaderSource = shader!("conv2d");
     pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
+    pub const CONV2D_WINOGRAD: ShaderSource = shader!("conv2d_winograd");
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
     pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
     pub const BN_RELU: ShaderSource = shader!("bn_relu");

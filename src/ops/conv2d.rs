@@ -121,15 +121,38 @@ crate::kernel_params! {
     }
 }
 
-/// The kernels that can run a general conv on `ctx`: the implicit GEMM over subgroups, and the
-/// direct kernel (any shape the op accepts runs on both).
-pub fn candidates(ctx: &GpuContext) -> Vec<Candidate> {
+/// The kernels that can run `shape` on `ctx` (maps laid out as `flags` says): the implicit GEMM
+/// over subgroups; Winograd's F(2x2, 3x3) over subgroups for ResNet's convs (3x3, stride 1,
+/// padding 1, channel-blocked maps), which only measurement picks (the rule keeps the implicit
+/// GEMM); and the direct kernel (any shape the op accepts).
+pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx) {
         list.push(Candidate::subgroup(ShaderSource::CONV2D_SUBGROUP.name, sg));
+        if winograd_applies(shape, flags) {
+            list.push(Candidate::subgroup(ShaderSource::CONV2D_WINOGRAD.name, sg));
+        }
     }
     list.push(Candidate::portable(ShaderSource::CONV2D.name));
     list
+}
+
+/// Whether `conv2d_winograd.wgsl` is a candidate for `shape`: 3x3, stride 1, one cell of zero
+/// padding, both maps channel-blocked. (It computes channel-first maps too, but FAX's convs,
+/// the only channel-first 3x3 ones, ran no faster with it on lavapipe, and each layout is one
+/// more pipeline of about 40 s to compile there: BENCHMARKS.md.)
+pub fn winograd_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
+    (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
+        && flags.in_blocked
+        && flags.out_blocked
+}
+
+/// Output tiles (2x2 pixels each) per lane group of the Winograd kernel on subgroups of `sg`:
+/// sixteen (on lavapipe eight ran 1.2-1.6x slower: the weights' transform is shared by fewer
+/// tiles), fewer where the staged outputs (4 x tiles x sg vec4s) would pass WebGPU's default
+/// 16 KiB of workgroup memory.
+fn winograd_tiles(sg: usize) -> usize {
+    (256 / sg).clamp(1, 16)
 }
 
 /// `out` [images, C_out, H_out, W_out] = conv of `x` [images, C_in, H, W] with `weights` in
@@ -198,7 +221,7 @@ pub fn conv2d(
         ctx,
         "conv2d",
         &format!("{shape:?} {flags:?}"),
-        &candidates(ctx),
+        &candidates(ctx, &shape, &flags),
         |kernel, _trial| conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings),
     )
 }
@@ -215,6 +238,35 @@ fn conv2d_step(
 ) -> Result<Step> {
     let c4 = shape.out_channels / 4;
     let (oh, ow) = shape.out_size();
+    if let (Some(sg), true) = (
+        kernel.subgroup,
+        kernel.kernel == ShaderSource::CONV2D_WINOGRAD.name,
+    ) {
+        let sg = sg as usize;
+        // One vec4 column per lane (each holds 16 products per tile); lane groups as below.
+        let (_, cg) = super::conv::subgroup_columns(c4, sg);
+        let tiles = winograd_tiles(sg);
+        let n_tiles = oh.div_ceil(2) * ow.div_ceil(2);
+        return Step::build(
+            ctx,
+            label,
+            &ShaderSource::CONV2D_WINOGRAD,
+            &Defines::new()
+                .set("SG", sg)
+                .set("CG", cg)
+                .set("TILES", tiles)
+                .set("PER_LANE", tiles.div_ceil(cg))
+                .set("IN_BLOCKED", flags.in_blocked)
+                .set("OUT_BLOCKED", flags.out_blocked),
+            params,
+            bindings,
+            [
+                c4.div_ceil(cg) as u32,
+                n_tiles.div_ceil(tiles * (sg / cg)) as u32,
+                shape.images as u32,
+            ],
+        );
+    }
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
         // Two vec4 columns per lane, or one where the map has too few channels to fill them;

@@ -1319,7 +1319,7 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
         run_variant(
             ctx,
             step,
-            &cobevmoe::ops::conv2d::candidates(ctx),
+            &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
             "conv2d_subgroup",
             "conv2d",
         );

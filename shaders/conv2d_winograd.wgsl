@@ -1,0 +1,153 @@
+// 3x3 convolution, stride 1, zero padding 1, by Winograd's F(2x2, 3x3): each 2x2 output tile
+// is A^T [ (G g G^T) . (B^T d B) ] A over the tile's 4x4 input patch d, so that a tile costs 16
+// products per input channel where the direct sum costs 36. Same contract as conv2d.wgsl for
+// that shape (bias, residual in `out`, ReLU; either layout).
+//
+// The structure of conv2d_subgroup.wgsl: a workgroup is one subgroup of SG lanes and owns TILES
+// output tiles x 4 * CG output channels of one image (SG / CG lane groups on side-by-side
+// tiles where the map has fewer vec4 channels than lanes). Per step of four input channels each
+// lane transforms the input patches of its share of the tiles (B^T d B, adds only) and the 3x3
+// weights of its four output channels (G g G^T); the other lanes take the patches by
+// subgroupShuffle, a register move on lavapipe, where every storage load is a per-lane loop:
+// loads, not multiplies, decide there, and a patch is 16 loads for 4 pixels where the direct
+// kernel reads 9 per pixel. The finished tiles leave through workgroup memory to an epilogue
+// compiled once.
+
+const SG: u32 = {{SG}}u;
+const TILES: u32 = {{TILES}}u; // tiles per lane group
+const CG: u32 = {{CG}}u; // lanes that share one set of tiles
+const GROUPS: u32 = SG / CG;
+const PER_LANE: u32 = {{PER_LANE}}u; // ceil(TILES / CG): patches each lane transforms
+
+//#include conv2d_common
+
+var<workgroup> staged: array<vec4<f32>, 4u * TILES * SG>;
+
+// Four input channels at (r, c) of the image at x0, zero outside the map.
+fn pixel(x0: u32, r: i32, c: i32, i: u32, in_area: u32) -> vec4<f32> {
+    if (r < 0 || c < 0 || r >= i32(p.in_height) || c >= i32(p.in_width)) {
+        return vec4<f32>(0.0);
+    }
+    let s = x0 + u32(r) * p.in_width + u32(c);
+//#if {{IN_BLOCKED}}
+    return x[s + (i / 4u) * in_area];
+//#else
+    let t = s + i * in_area;
+    return vec4<f32>(x[t], x[t + in_area], x[t + 2u * in_area], x[t + 3u * in_area]);
+//#endif
+}
+
+@compute @workgroup_size(SG)
+fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
+    let area = p.out_height * p.out_width;
+    let in_area = p.in_height * p.in_width;
+    let c4 = p.out_channels / 4u;
+    let tiles_w = (p.out_width + 1u) / 2u;
+    let n_tiles = tiles_w * ((p.out_height + 1u) / 2u);
+    let image = wg.z;
+    let group = lane / CG;
+    let lane_in = lane % CG;
+    let tile0 = (wg.y * GROUPS + group) * TILES;
+    let col = wg.x * CG + lane_in;
+    let cl = min(col, c4 - 1u);
+    let x0 = image * select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
+
+    // The top-left input cell of the patches this lane transforms (tiles clamped into the
+    // map: the copies past its end are computed and never stored).
+    var top: array<i32, PER_LANE>;
+    var left: array<i32, PER_LANE>;
+    //#unroll J {{PER_LANE}}
+    {
+        let t = min(tile0 + min(lane_in + $Ju * CG, TILES - 1u), n_tiles - 1u);
+        top[$J] = i32((t / tiles_w) * 2u) - 1;
+        left[$J] = i32((t % tiles_w) * 2u) - 1;
+    }
+    //#end
+
+    var acc: array<array<vec4<f32>, TILES>, 16>;
+    for (var i = 0u; i < p.in_channels; i += 4u) {
+        // B^T d B of this lane's patches: v[a * 4 + b], four input channels in each vec4.
+        var mine: array<array<vec4<f32>, 16>, PER_LANE>;
+        //#unroll J {{PER_LANE}}
+        {
+            var d: array<vec4<f32>, 16>;
+            //#unroll A 4
+            //#unroll B 4
+            d[$A * 4 + $B] = pixel(x0, top[$J] + $A, left[$J] + $B, i, in_area);
+            //#end
+            //#end
+            var t: array<vec4<f32>, 16>;
+            //#unroll B 4
+            t[$B] = d[$B] - d[8 + $B];
+            t[4 + $B] = d[4 + $B] + d[8 + $B];
+            t[8 + $B] = d[8 + $B] - d[4 + $B];
+            t[12 + $B] = d[4 + $B] - d[12 + $B];
+            //#end
+            //#unroll A 4
+            mine[$J][$A * 4] = t[$A * 4] - t[$A * 4 + 2];
+            mine[$J][$A * 4 + 1] = t[$A * 4 + 1] + t[$A * 4 + 2];
+            mine[$J][$A * 4 + 2] = t[$A * 4 + 2] - t[$A * 4 + 1];
+            mine[$J][$A * 4 + 3] = t[$A * 4 + 1] - t[$A * 4 + 3];
+            //#end
+        }
+        //#end
+        // G g G^T of this lane's four output channels, for each of the four input channels.
+        var u: array<array<vec4<f32>, 16>, 4>;
+        //#unroll C 4
+        {
+            let kr = (i + $Cu) * c4 + cl;
+            let kstep = p.in_channels * c4; // from one tap to the next
+            var g: array<vec4<f32>, 9>;
+            //#unroll T 9
+            g[$T] = weights[kr + $Tu * kstep];
+            //#end
+            var s: array<vec4<f32>, 12>;
+            //#unroll B 3
+            s[$B] = g[$B];
+            s[3 + $B] = 0.5 * (g[$B] + g[3 + $B] + g[6 + $B]);
+            s[6 + $B] = 0.5 * (g[$B] - g[3 + $B] + g[6 + $B]);
+            s[9 + $B] = g[6 + $B];
+            //#end
+            //#unroll A 4
+            u[$C][$A * 4] = s[$A * 3];
+            u[$C][$A * 4 + 1] = 0.5 * (s[$A * 3] + s[$A * 3 + 1] + s[$A * 3 + 2]);
+            u[$C][$A * 4 + 2] = 0.5 * (s[$A * 3] - s[$A * 3 + 1] + s[$A * 3 + 2]);
+            u[$C][$A * 4 + 3] = s[$A * 3 + 2];
+            //#end
+        }
+        //#end
+        //#unroll R {{TILES}}
+        //#unroll E 16
+        {
+            let v = subgroupShuffle(mine[$Ru / CG][$E], group * CG + $Ru % CG);
+            acc[$E][$R] += v.x * u[0][$E] + v.y * u[1][$E] + v.z * u[2][$E] + v.w * u[3][$E];
+        }
+        //#end
+        //#end
+    }
+    // A^T m A: the tile's four outputs, rows then columns.
+    //#unroll R {{TILES}}
+    {
+        var q: array<vec4<f32>, 8>;
+        //#unroll B 4
+        q[$B] = acc[$B][$R] + acc[4 + $B][$R] + acc[8 + $B][$R];
+        q[4 + $B] = acc[4 + $B][$R] - acc[8 + $B][$R] - acc[12 + $B][$R];
+        //#end
+        //#unroll A 2
+        staged[(4u * $Ru + 2u * $Au) * SG + lane] = q[$A * 4] + q[$A * 4 + 1] + q[$A * 4 + 2];
+        staged[(4u * $Ru + 2u * $Au + 1u) * SG + lane] = q[$A * 4 + 1] - q[$A * 4 + 2] - q[$A * 4 + 3];
+        //#end
+    }
+    //#end
+    if (col >= c4) {
+        return;
+    }
+    for (var k = 0u; k < 4u * TILES; k++) {
+        let t = tile0 + k / 4u;
+        let r = (t / tiles_w) * 2u + (k / 2u) % 2u;
+        let c = (t % tiles_w) * 2u + k % 2u;
+        if (t < n_tiles && r < p.out_height && c < p.out_width) {
+            finish(staged[k * SG + lane], col, r * p.out_width + c, image);
+        }
+    }
+}
