@@ -298,3 +298,31 @@ fn an_unreadable_scene_or_weights_file_is_named_under_its_kind() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+// --wait-limit as the command line takes it (the field once panicked in clap on any use): a
+// frame past the limit fails as slow, naming the limit and the knobs, and writes nothing; a
+// value that is not seconds is refused with exit 2.
+#[test]
+fn the_wait_limit_flag_is_read_and_a_late_frame_names_it() {
+    let out = temp_dir("wait-limit");
+    let o = infer(&[
+        repo("samples/three_cars.scene.bin").to_str().unwrap(),
+        "--weights",
+        repo("weights/cobevmoe-opv2v.safetensors").to_str().unwrap(),
+        "--wait-limit",
+        "0.001",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let t = text(&o);
+    assert_eq!(o.status.code(), Some(1), "{t}");
+    assert!(
+        t.contains("wait limit of 0.001 s") && t.contains("--wait-limit"),
+        "{t}"
+    );
+    assert!(!out.join("three_cars.out.safetensors").exists(), "{t}");
+    let o = infer(&["--wait-limit", "soon", "--info"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("'soon'"), "{}", text(&o));
+    let _ = std::fs::remove_dir_all(&out);
+}

@@ -87,7 +87,7 @@ struct Args {
     /// Seconds a frame may run on the GPU before it fails as too slow (default: no limit, or
     /// COBEVMOE_WAIT_LIMIT; 0: no limit). A frame on a loaded software adapter can take minutes.
     #[arg(long, value_name = "SECONDS", value_parser = parse_wait)]
-    wait_limit: Option<Option<std::time::Duration>>,
+    wait_limit: Option<WaitLimit>,
     /// Print the adapter, its features and limits, and the model config, then exit.
     #[arg(long)]
     info: bool,
@@ -120,14 +120,21 @@ struct Args {
     json: Option<PathBuf>,
 }
 
-fn parse_wait(text: &str) -> Result<Option<std::time::Duration>, String> {
-    cobevmoe::gpu::parse_wait_limit(text).map_err(|why| format!("'{text}': {why}"))
+/// A --wait-limit value: seconds, or none for 0. Its own type, since clap reads a field of
+/// `Option<Option<T>>` as a flag whose value may be left out (that field panicked on use).
+#[derive(Clone, Copy, Debug)]
+struct WaitLimit(Option<std::time::Duration>);
+
+fn parse_wait(text: &str) -> Result<WaitLimit, String> {
+    cobevmoe::gpu::parse_wait_limit(text)
+        .map(WaitLimit)
+        .map_err(|why| format!("'{text}': {why}"))
 }
 
 /// The context the flags ask for: the adapter, then the wait limit when --wait-limit is given.
 fn open_context(args: &Args) -> Result<Arc<GpuContext>, Failure> {
     let ctx = GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?;
-    if let Some(limit) = args.wait_limit {
+    if let Some(WaitLimit(limit)) = args.wait_limit {
         ctx.set_wait_limit(limit);
     }
     Ok(Arc::new(ctx))
