@@ -215,10 +215,8 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
 /// it there is refused by name.
 #[test]
 fn the_winograd_conv_matches_the_reference_where_it_applies() {
-    use cobevmoe::ops::conv2d::{
-        candidates, conv2d, conv2d_ref, conv2d_weights, from_blocked, to_blocked, Conv2dFlags,
-        Conv2dShape,
-    };
+    use cobevmoe::ops::conv2d::{candidates, Conv2dFlags, Conv2dShape};
+    use common::kernel_cases::Conv2dCase;
     let ctx = context(TuningOptions {
         force: vec![("conv2d".into(), "conv2d_winograd".into())],
         ..TuningOptions::measure(None)
@@ -253,29 +251,9 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
         let listed = candidates(&ctx, &shape, &flags)
             .iter()
             .any(|c| c.kernel == "conv2d_winograd");
-        let applies = stride == 1 && in_blocked && out_blocked;
-        let (oh, ow) = shape.out_size();
-        let x = uniform(&mut r, images * ci * h * w, 1.0);
-        let torch_w = uniform(&mut r, co * ci * 9, 0.3);
-        let bias = uniform(&mut r, co, 0.5);
-        let prior = uniform(&mut r, shape.out_len(), 1.0);
-        let lay = |v: &[f32], c: usize, area: usize, blocked: bool| {
-            if blocked {
-                to_blocked(v, images, c, area)
-            } else {
-                v.to_vec()
-            }
-        };
-        let bx = upload(&ctx, "x", &lay(&x, ci, h * w, in_blocked));
-        let bo = upload(&ctx, "o", &lay(&prior, co, oh * ow, out_blocked));
-        let (bx, bo) = (
-            if in_blocked { bx.blocked() } else { bx },
-            if out_blocked { bo.blocked() } else { bo },
-        );
-        let bw = upload(&ctx, "w", &conv2d_weights(&torch_w, co, ci, 3, ci, co));
-        let bb = upload(&ctx, "b", &bias);
-        let step = conv2d(&ctx, "conv2d", shape, flags, &bx, (&bw, Some(&bb)), &bo);
-        if !applies {
+        let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+        let step = case.step(&ctx);
+        if !(stride == 1 && in_blocked && out_blocked) {
             assert!(!listed, "Winograd listed for {shape:?} {flags:?}");
             let m = step
                 .err()
@@ -293,16 +271,6 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
         let mut s = cobevmoe::gpu::Schedule::new();
         s.push(step);
         s.run(&ctx).unwrap();
-        let mut got = ctx.read_f32(bo.buffer(), shape.out_len()).unwrap();
-        if out_blocked {
-            got = from_blocked(&got, images, co, oh * ow);
-        }
-        let want = conv2d_ref(&x, &torch_w, &bias, &prior, shape, flags);
-        assert_close(
-            &format!("winograd {shape:?} add={add} blocked={in_blocked},{out_blocked}"),
-            &got,
-            &want,
-            1e-4,
-        );
+        case.check(&ctx, "winograd");
     }
 }

@@ -1259,10 +1259,102 @@ macro_rules! kernel_tests {
 /// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
 /// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane); maps
 /// channel-first or channel-blocked on either side.
+/// A conv2d problem on random data (the input, the weights, a bias and what the output buffer
+/// held before, for `add`), uploaded in the layouts `flags` names: the step `conv2d` builds for
+/// it on a context, and that step's output against the CPU reference once it has run.
+pub struct Conv2dCase {
+    pub shape: cobevmoe::ops::conv2d::Conv2dShape,
+    pub flags: cobevmoe::ops::conv2d::Conv2dFlags,
+    x: Vec<f32>,
+    torch_w: Vec<f32>,
+    bias: Vec<f32>,
+    prior: Vec<f32>,
+    tensors: [cobevmoe::gpu::Tensor; 4], // x, weights, bias, out
+}
+
+impl Conv2dCase {
+    pub fn new(
+        ctx: &cobevmoe::GpuContext,
+        r: &mut rand::rngs::SmallRng,
+        shape: cobevmoe::ops::conv2d::Conv2dShape,
+        flags: cobevmoe::ops::conv2d::Conv2dFlags,
+    ) -> Self {
+        use cobevmoe::ops::conv2d::{conv2d_weights, to_blocked};
+        let (images, ci, co, k) = (
+            shape.images,
+            shape.in_channels,
+            shape.out_channels,
+            shape.kernel,
+        );
+        let (oh, ow) = shape.out_size();
+        let x = uniform(r, images * ci * shape.in_height * shape.in_width, 1.0);
+        let torch_w = uniform(r, co * ci * k * k, 0.3);
+        let bias = uniform(r, co, 0.5);
+        let prior = uniform(r, shape.out_len(), 1.0);
+        let laid = |v: &[f32], c: usize, area: usize, blocked: bool| {
+            if blocked {
+                to_blocked(v, images, c, area)
+            } else {
+                v.to_vec()
+            }
+        };
+        let lay = |t: cobevmoe::gpu::Tensor, blocked: bool| if blocked { t.blocked() } else { t };
+        let tensors = [
+            lay(
+                upload(
+                    ctx,
+                    "x",
+                    &laid(&x, ci, shape.in_height * shape.in_width, flags.in_blocked),
+                ),
+                flags.in_blocked,
+            ),
+            upload(ctx, "w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
+            upload(ctx, "b", &bias),
+            lay(
+                upload(ctx, "o", &laid(&prior, co, oh * ow, flags.out_blocked)),
+                flags.out_blocked,
+            ),
+        ];
+        Conv2dCase {
+            shape,
+            flags,
+            x,
+            torch_w,
+            bias,
+            prior,
+            tensors,
+        }
+    }
+
+    /// The step of `conv2d` for this case on `ctx` (the bias given when `flags.bias`).
+    pub fn step(&self, ctx: &cobevmoe::GpuContext) -> cobevmoe::Result<cobevmoe::gpu::Step> {
+        let [x, w, b, out] = &self.tensors;
+        let bias = self.flags.bias.then_some(b);
+        cobevmoe::ops::conv2d::conv2d(ctx, "conv2d", self.shape, self.flags, x, (w, bias), out)
+    }
+
+    /// What the step wrote, after it ran, against the CPU reference.
+    pub fn check(&self, ctx: &cobevmoe::GpuContext, what: &str) {
+        use cobevmoe::ops::conv2d::{conv2d_ref, from_blocked};
+        let (s, f) = (self.shape, self.flags);
+        let (oh, ow) = s.out_size();
+        let mut got = ctx.read_f32(self.tensors[3].buffer(), s.out_len()).unwrap();
+        if f.out_blocked {
+            got = from_blocked(&got, s.images, s.out_channels, oh * ow);
+        }
+        let want = conv2d_ref(&self.x, &self.torch_w, &self.bias, &self.prior, s, f);
+        let layout = (f.in_blocked, f.out_blocked);
+        assert_close(
+            &format!("{what} {s:?} add={} blocked={layout:?}", f.add),
+            &got,
+            &want,
+            1e-4,
+        );
+    }
+}
+
 pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
-    use cobevmoe::ops::conv2d::{
-        conv2d, conv2d_ref, conv2d_weights, from_blocked, to_blocked, Conv2dFlags, Conv2dShape,
-    };
+    use cobevmoe::ops::conv2d::{Conv2dFlags, Conv2dShape};
     let mut r = rng(120);
     for (images, ci, co, (h, w), (k, s, pad), add, (in_blocked, out_blocked)) in [
         (2, 4, 8, (19, 23), (7, 2, 3), false, (false, false)),
@@ -1284,10 +1376,6 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             stride: s,
             padding: pad,
         };
-        let x = uniform(&mut r, images * ci * h * w, 1.0);
-        let torch_w = uniform(&mut r, co * ci * k * k, 0.3);
-        let bias = uniform(&mut r, co, 0.5);
-        let prior = uniform(&mut r, shape.out_len(), 1.0);
         let flags = Conv2dFlags {
             bias: true,
             relu: true,
@@ -1295,45 +1383,15 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             in_blocked,
             out_blocked,
         };
-        let (oh, ow) = shape.out_size();
-        let x_laid = if in_blocked {
-            to_blocked(&x, images, ci, h * w)
-        } else {
-            x.clone()
-        };
-        let prior_laid = if out_blocked {
-            to_blocked(&prior, images, co, oh * ow)
-        } else {
-            prior.clone()
-        };
-        let (bx, bw, bb, bo) = (
-            upload(ctx, "x", &x_laid),
-            upload(ctx, "w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
-            upload(ctx, "b", &bias),
-            upload(ctx, "o", &prior_laid),
-        );
-        let lay = |t: cobevmoe::gpu::Tensor, blocked: bool| if blocked { t.blocked() } else { t };
-        let (bx, bo) = (lay(bx, in_blocked), lay(bo, out_blocked));
-        let bias_t = flags.bias.then_some(&bb);
-        let step = conv2d(ctx, "conv2d", shape, flags, &bx, (&bw, bias_t), &bo).unwrap();
+        let case = Conv2dCase::new(ctx, &mut r, shape, flags);
         run_variant(
             ctx,
-            step,
+            case.step(ctx).unwrap(),
             &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
             "conv2d_subgroup",
             "conv2d",
         );
-        let mut got = ctx.read_f32(bo.buffer(), shape.out_len()).unwrap();
-        if out_blocked {
-            got = from_blocked(&got, images, co, oh * ow);
-        }
-        let want = conv2d_ref(&x, &torch_w, &bias, &prior, shape, flags);
-        assert_close(
-            &format!("conv2d {shape:?} add={add} blocked={in_blocked},{out_blocked}"),
-            &got,
-            &want,
-            1e-4,
-        );
+        case.check(ctx, "conv2d");
     }
 }
 
