@@ -6,7 +6,8 @@
 
 Each OUT/<name>.bin holds every agent's map (f32), the scene's poses or transforms and its ground
 truth; a file already in OUT is kept (delete it to redo). tools/table1.py uses this for its 200
-held-out scenes, where the engine's encoder on lavapipe would take hours; the engine's own
+held-out scenes (about 2 s a scene of 3 cars on 2 EPYC cores, where the engine's encoder on
+lavapipe takes about 7); the engine's own
 `--encode` is checked against the reference on the same weights by the camera goldens.
 """
 import argparse

@@ -140,7 +140,7 @@ pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) ->
 /// Whether `conv2d_winograd.wgsl` is a candidate for `shape`: 3x3, stride 1, one cell of zero
 /// padding, both maps channel-blocked. (It computes channel-first maps too, but FAX's convs,
 /// the only channel-first 3x3 ones, ran no faster with it on lavapipe, and each layout is one
-/// more pipeline of about 40 s to compile there: BENCHMARKS.md.)
+/// more pipeline of 40-50 s to compile there: BENCHMARKS.md.)
 pub fn winograd_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
     (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
         && flags.in_blocked
@@ -148,8 +148,8 @@ pub fn winograd_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
 }
 
 /// Output tiles (2x2 pixels each) per lane group of the Winograd kernel on subgroups of `sg`:
-/// sixteen (on lavapipe eight ran 1.2-1.6x slower: the weights' transform is shared by fewer
-/// tiles), fewer where the staged outputs (4 x tiles x sg vec4s) would pass WebGPU's default
+/// sixteen (on lavapipe eight ran 1.1x slower at ResNet's layer 1 and 2.3x at layer 3: the
+/// weights' transform, once per step, is shared by fewer tiles), fewer where the staged outputs (4 x tiles x sg vec4s) would pass WebGPU's default
 /// 16 KiB of workgroup memory.
 fn winograd_tiles(sg: usize) -> usize {
     (256 / sg).clamp(1, 16)
