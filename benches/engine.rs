@@ -682,7 +682,7 @@ fn main() {
         ("fax bottleneck 1x1 128->32 at 128", 128, 32, 128, (1, 1, 0)),
         ("fax bottleneck 3x3 32->32 at 128", 32, 32, 128, (3, 1, 1)),
     ] {
-        use cobevmoe::ops::conv2d::{conv2d, Conv2dFlags, Conv2dShape};
+        use cobevmoe::ops::conv2d::{conv2d, Conv2dShape};
         let images = if name.contains("4 images") { 4 } else { 1 };
         let shape = Conv2dShape {
             images,
@@ -694,26 +694,8 @@ fn main() {
             stride: st,
             padding: pad,
         };
-        let (x, w, b, out) = (
-            zeros(images * cin * side * side),
-            zeros(k * k * cin * cout),
-            zeros(cout),
-            zeros(shape.out_len()),
-        );
         // ResNet's maps are channel-blocked; FAX's convs channel-first.
-        let blocked = name.starts_with("resnet");
-        let (x, out) = if blocked {
-            (x.blocked(), out.blocked())
-        } else {
-            (x, out)
-        };
-        let flags = Conv2dFlags {
-            bias: true,
-            relu: true,
-            add: false,
-            in_blocked: blocked,
-            out_blocked: blocked,
-        };
+        let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, name.starts_with("resnet"));
         let s = time_kernel(&ctx, reps, rounds, &|| {
             conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap()
         });
@@ -851,51 +833,30 @@ fn conv_candidates(rounds: usize) {
             ..Default::default()
         })
         .unwrap();
+        // Per case: the schedule, its first run (compilation included) and its timed rounds,
+        // or None where the case does not list this candidate.
         let mut scheds = Vec::new();
         for case in &cases {
             let shape = shape_of(case);
-            let blocked = case.4;
-            let t = |n: usize| ctx.tensor("bench", &[n]);
-            let (x, w, b, out) = (
-                t(shape.images * shape.in_channels * case.3 * case.3),
-                t(9 * shape.in_channels * shape.out_channels),
-                t(shape.out_channels),
-                t(shape.out_len()),
-            );
-            let (x, out) = if blocked {
-                (x.blocked(), out.blocked())
-            } else {
-                (x, out)
-            };
-            let flags = Conv2dFlags {
-                bias: true,
-                relu: true,
-                add: false,
-                in_blocked: blocked,
-                out_blocked: blocked,
-            };
-            let mut s = Schedule::new();
+            let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, case.4);
             if !candidates(&ctx, &shape, &flags)
                 .iter()
                 .any(|c| c.kernel == *name)
             {
-                scheds.push((s, 0.0, vec![]));
+                scheds.push(None);
                 continue;
             }
+            let mut s = Schedule::new();
             s.push(conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap());
             let start = Instant::now();
             s.run(&ctx).unwrap();
-            let first = start.elapsed().as_secs_f64();
-            scheds.push((s, first, vec![]));
+            scheds.push(Some((s, start.elapsed().as_secs_f64(), Vec::new())));
         }
         runs.push((name, ctx, scheds));
     }
     for _ in 0..rounds.max(3) {
         for (_, ctx, scheds) in runs.iter_mut() {
-            for (s, first, times) in scheds.iter_mut() {
-                if *first == 0.0 {
-                    continue; // not a candidate of this case
-                }
+            for (s, _, times) in scheds.iter_mut().flatten() {
                 let t = Instant::now();
                 s.run(ctx).unwrap();
                 times.push(t.elapsed().as_secs_f64());
@@ -909,10 +870,9 @@ fn conv_candidates(rounds: usize) {
     for (i, case) in cases.iter().enumerate() {
         let macs = shape_of(case).macs() as f64;
         for (name, _, scheds) in runs.iter_mut() {
-            let (_, first, times) = &mut scheds[i];
-            if *first == 0.0 {
+            let Some((_, first, times)) = &mut scheds[i] else {
                 continue;
-            }
+            };
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
             println!(
@@ -925,4 +885,33 @@ fn conv_candidates(rounds: usize) {
             );
         }
     }
+}
+
+/// Zeroed operands of a conv2d bench on `ctx` (input, weights, bias, output; the maps
+/// channel-blocked where `blocked`) and the benches' flags: bias and ReLU, no residual.
+fn conv2d_operands(
+    ctx: &GpuContext,
+    shape: cobevmoe::ops::conv2d::Conv2dShape,
+    blocked: bool,
+) -> (
+    [cobevmoe::gpu::Tensor; 4],
+    cobevmoe::ops::conv2d::Conv2dFlags,
+) {
+    let t = |n: usize| ctx.tensor("bench", &[n]);
+    let map = |n: usize| if blocked { t(n).blocked() } else { t(n) };
+    let k = shape.kernel;
+    let operands = [
+        map(shape.images * shape.in_channels * shape.in_height * shape.in_width),
+        t(k * k * shape.in_channels * shape.out_channels),
+        t(shape.out_channels),
+        map(shape.out_len()),
+    ];
+    let flags = cobevmoe::ops::conv2d::Conv2dFlags {
+        bias: true,
+        relu: true,
+        add: false,
+        in_blocked: blocked,
+        out_blocked: blocked,
+    };
+    (operands, flags)
 }

@@ -238,34 +238,8 @@ fn conv2d_step(
 ) -> Result<Step> {
     let c4 = shape.out_channels / 4;
     let (oh, ow) = shape.out_size();
-    if let (Some(sg), true) = (
-        kernel.subgroup,
-        kernel.kernel == ShaderSource::CONV2D_WINOGRAD.name,
-    ) {
-        let sg = sg as usize;
-        // One vec4 column per lane (each holds 16 products per tile); lane groups as below.
-        let (_, cg) = super::conv::subgroup_columns(c4, sg);
-        let tiles = winograd_tiles(sg);
-        let n_tiles = oh.div_ceil(2) * ow.div_ceil(2);
-        return Step::build(
-            ctx,
-            label,
-            &ShaderSource::CONV2D_WINOGRAD,
-            &Defines::new()
-                .set("SG", sg)
-                .set("CG", cg)
-                .set("TILES", tiles)
-                .set("PER_LANE", tiles.div_ceil(cg))
-                .set("IN_BLOCKED", flags.in_blocked)
-                .set("OUT_BLOCKED", flags.out_blocked),
-            params,
-            bindings,
-            [
-                c4.div_ceil(cg) as u32,
-                n_tiles.div_ceil(tiles * (sg / cg)) as u32,
-                shape.images as u32,
-            ],
-        );
+    if kernel.kernel == ShaderSource::CONV2D_WINOGRAD.name {
+        return winograd_step(ctx, label, kernel, shape, flags, params, bindings);
     }
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
@@ -307,6 +281,47 @@ fn conv2d_step(
         [
             (oh * ow).div_ceil(64) as u32,
             c4 as u32,
+            shape.images as u32,
+        ],
+    )
+}
+
+/// The step of `conv2d_winograd.wgsl` (listed only with a subgroup size).
+fn winograd_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    shape: Conv2dShape,
+    flags: Conv2dFlags,
+    params: &Params,
+    bindings: &[(&str, &wgpu::Buffer)],
+) -> Result<Step> {
+    let sg = kernel
+        .subgroup
+        .expect("the Winograd kernel is a subgroup candidate") as usize;
+    let c4 = shape.out_channels / 4;
+    let (oh, ow) = shape.out_size();
+    // One vec4 column per lane (each holds 16 products per tile); lane groups as the implicit
+    // GEMM forms them.
+    let (_, cg) = super::conv::subgroup_columns(c4, sg);
+    let tiles = winograd_tiles(sg);
+    let n_tiles = oh.div_ceil(2) * ow.div_ceil(2);
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::CONV2D_WINOGRAD,
+        &Defines::new()
+            .set("SG", sg)
+            .set("CG", cg)
+            .set("TILES", tiles)
+            .set("PER_LANE", tiles.div_ceil(cg))
+            .set("IN_BLOCKED", flags.in_blocked)
+            .set("OUT_BLOCKED", flags.out_blocked),
+        params,
+        bindings,
+        [
+            c4.div_ceil(cg) as u32,
+            n_tiles.div_ceil(tiles * (sg / cg)) as u32,
             shape.images as u32,
         ],
     )
