@@ -287,7 +287,12 @@ fn main() {
     let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();
     let three = with_agents(&base, 3);
     if args.iter().any(|a| a == "--encoder") {
-        encoder_stages(&ctx, &weights, rounds);
+        // `--weights PATH`: another model's encoder (the trained 128 x 128 one).
+        let other = args
+            .iter()
+            .position(|a| a == "--weights")
+            .map(|i| Weights::open(&args[i + 1]).unwrap());
+        encoder_stages(&ctx, other.as_ref().unwrap_or(&weights), rounds);
         // End to end: one agent of the sample camera scene through Engine::encode (one
         // submission, inputs uploaded, the map read back), fastest of `rounds`.
         let sample = Scene::open(repo("samples/three_cars_cameras.scene.bin")).unwrap();
@@ -591,7 +596,7 @@ fn main() {
         let taps = if up { 4 } else { 9 };
         let (x, w, b, out) = (
             zeros(cin * in_side * in_side),
-            zeros(cin * 16 * cout),
+            zeros(cin * if up { 16 } else { 9 } * cout),
             zeros(cout),
             zeros(cout * side * side),
         );
