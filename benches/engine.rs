@@ -278,6 +278,10 @@ fn main() {
         conv_candidates(rounds);
         return;
     }
+    if args.iter().any(|a| a == "--gemm-candidates") {
+        gemm_candidates(rounds);
+        return;
+    }
     if args.iter().any(|a| a == "--lidar") {
         lidar_frames(&ctx, rounds, json);
         return;
@@ -887,6 +891,78 @@ fn conv_candidates(rounds: usize) {
                 median * 1e3,
                 2.0 * macs / median / 1e9,
                 first
+            );
+        }
+    }
+}
+
+/// `--gemm-candidates`: each subgroup GEMM candidate forced on a context of its own, at
+/// SwapFusion's shapes (3 agents' 5 slots of 32 x 32 tokens, C = 128), weights as each
+/// candidate stores them (the packed kernel f16 pairs, the other f32), rounds interleaved.
+fn gemm_candidates(rounds: usize) {
+    use cobevmoe::gpu::{ContextOptions, TuningOptions};
+    use cobevmoe::ops::gemm::{gemm, GemmWeight};
+    let probe = GpuContext::new(AdapterChoice::Auto).unwrap();
+    println!("adapter: {}", probe.adapter_description());
+    drop(probe);
+    let (rows, c) = (5 * 32 * 32, 128);
+    // (name, m, k, n)
+    let cases = [
+        ("q 5120x128x128", rows, c, c),
+        ("kv 3072x128x256", 3 * 1024, c, 2 * c),
+        ("qkv 5120x128x384", rows, c, 3 * c),
+        ("fc1 5120x128x256", rows, c, 2 * c),
+        ("fc2 5120x256x128", rows, 2 * c, c),
+    ];
+    let names = ["gemm_subgroup", "gemm_subgroup_packed"];
+    let mut runs = Vec::new();
+    for name in names {
+        let ctx = GpuContext::with_options(ContextOptions {
+            tuning: Some(TuningOptions {
+                force: vec![("gemm".into(), name.to_string())],
+                ..TuningOptions::rule()
+            }),
+            ..Default::default()
+        })
+        .unwrap();
+        let mut scheds = Vec::new();
+        for &(_, m, k, n) in &cases {
+            let (a, out) = (ctx.tensor("a", &[m * k]), ctx.tensor("c", &[m * n]));
+            let w = if name == "gemm_subgroup" {
+                GemmWeight::from_torch_f32(&ctx, "w", &vec![0.0; n * k], n, k)
+            } else {
+                GemmWeight::from_torch_f16(&ctx, "w", &vec![0u16; n * k], n, k)
+            };
+            let mut s = Schedule::new();
+            s.push(gemm(&ctx, "g", &a, &w, None, &out, Epilogue::NONE).unwrap());
+            s.run(&ctx).unwrap();
+            scheds.push((s, Vec::new()));
+        }
+        runs.push((name, ctx, scheds));
+    }
+    for _ in 0..rounds.max(3) {
+        for (_, ctx, scheds) in runs.iter_mut() {
+            for (s, times) in scheds.iter_mut() {
+                let t = Instant::now();
+                s.run(ctx).unwrap();
+                times.push(t.elapsed().as_secs_f64());
+            }
+        }
+    }
+    println!(
+        "{:<20} {:<22} {:>9} {:>9}",
+        "gemm", "kernel", "ms", "GFLOP/s"
+    );
+    for (i, &(label, m, k, n)) in cases.iter().enumerate() {
+        for (name, _, scheds) in runs.iter_mut() {
+            let times = &mut scheds[i].1;
+            times.sort_by(f64::total_cmp);
+            let median = times[times.len() / 2];
+            let flops = 2.0 * (m * k * n) as f64;
+            println!(
+                "{label:<20} {name:<22} {:>9.2} {:>9.1}",
+                median * 1e3,
+                flops / median / 1e9
             );
         }
     }

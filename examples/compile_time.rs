@@ -15,6 +15,7 @@ const SOURCES: &[S] = &[
     S::LAYER_NORM,
     S::GEMM,
     S::GEMM_SUBGROUP,
+    S::GEMM_SUBGROUP_PACKED,
     S::ATTENTION,
     S::ATTENTION_SUBGROUP,
     S::CONV3X3,

@@ -8,6 +8,8 @@
 // 256 vec4 FMAs per 12 vec4s loaded; a product with few rows (the CoMoE kernel generator, a matrix-vector product)
 // takes ROWS = M rounded up to a power of two, so no lane multiplies rows that do not exist.
 // Loops over registers are unrolled (see gpu/shader.rs) so that every index is a constant.
+// PACKED (the kernel `gemm_subgroup_packed`): B holds f16 pairs in u32 words, [K, N / 8] vec4s,
+// so a lane's 8 columns are 4 loads per four steps of K instead of 8 (N a multiple of 8).
 // Same epilogue flags as gemm.wgsl. K and N are multiples of 4; M is arbitrary. Needs the
 // SUBGROUP feature (naga takes the subgroup builtins without an enable directive).
 {{ENABLE_F16}}
@@ -30,6 +32,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     // Lanes past the edge clamp their loads and skip their stores, but keep shuffling.
     let cl0 = min(col0, n4 - 1u);
     let cl1 = min(col0 + 1u, n4 - 1u);
+    // PACKED: B is [K, N / 8] vec4<u32> (N a multiple of 8).
+    let n8 = p.n / 8u;
+    let c8 = min(wg.x * SG + lane, max(n8, 1u) - 1u);
     var my_rows: array<u32, PER_LANE>;
     //#unroll J {{PER_LANE}}
     my_rows[$J] = min(row0 + lane + $Ju * SG, p.m - 1u) * k4;
@@ -40,6 +45,23 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         //#unroll J {{PER_LANE}}
         mine[$J] = a[my_rows[$J] + kk];
         //#end
+//#if {{PACKED}}
+        // The lane's 8 columns of a row of K are one vec4<u32> of f16 pairs: 4 loads where
+        // two vec4s of f32 or f16 take 8 (a load is a per-lane loop on lavapipe).
+        let k0 = kk * 4u * n8;
+        let u0 = b[k0 + c8];
+        let u1 = b[k0 + n8 + c8];
+        let u2 = b[k0 + 2u * n8 + c8];
+        let u3 = b[k0 + 3u * n8 + c8];
+        let b00 = vec4<f32>(unpack2x16float(u0.x), unpack2x16float(u0.y));
+        let b10 = vec4<f32>(unpack2x16float(u0.z), unpack2x16float(u0.w));
+        let b01 = vec4<f32>(unpack2x16float(u1.x), unpack2x16float(u1.y));
+        let b11 = vec4<f32>(unpack2x16float(u1.z), unpack2x16float(u1.w));
+        let b02 = vec4<f32>(unpack2x16float(u2.x), unpack2x16float(u2.y));
+        let b12 = vec4<f32>(unpack2x16float(u2.z), unpack2x16float(u2.w));
+        let b03 = vec4<f32>(unpack2x16float(u3.x), unpack2x16float(u3.y));
+        let b13 = vec4<f32>(unpack2x16float(u3.z), unpack2x16float(u3.w));
+//#else
         let k0 = kk * 4u * n4;
         let b00 = vec4<f32>(b[k0 + cl0]);
         let b01 = vec4<f32>(b[k0 + n4 + cl0]);
@@ -49,6 +71,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let b11 = vec4<f32>(b[k0 + n4 + cl1]);
         let b12 = vec4<f32>(b[k0 + 2u * n4 + cl1]);
         let b13 = vec4<f32>(b[k0 + 3u * n4 + cl1]);
+//#endif
         //#unroll R {{ROWS}}
         {
             let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);

@@ -274,3 +274,26 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
         case.check(&ctx, "winograd");
     }
 }
+
+/// Each GEMM candidate that reads f16 weights, forced in turn (the tuner may keep either):
+/// the subgroup GEMM reading them as vec4<f16> and the one reading them as packed pairs, at
+/// ragged shapes, held to the CPU reference; the step says which kernel ran.
+#[test]
+fn each_f16_gemm_candidate_matches_the_reference() {
+    use cobevmoe::ops::gemm::Epilogue;
+    use common::kernel_cases::{gemm_case, F16_GEMM_SHAPES};
+    for kernel in ["gemm_subgroup", "gemm_subgroup_packed"] {
+        let ctx = context(TuningOptions {
+            force: vec![("gemm".into(), kernel.into())],
+            ..TuningOptions::measure(None)
+        });
+        if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || !ctx.has_f16() {
+            eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
+            continue;
+        }
+        for (m, k, n, seed) in F16_GEMM_SHAPES {
+            let ran = gemm_case(&ctx, m, k, n, Epilogue::NONE, true, seed, false);
+            assert_eq!(ran, kernel, "{m}x{k}x{n}");
+        }
+    }
+}

@@ -87,6 +87,12 @@ impl ShaderSource {
     pub const LAYER_NORM: ShaderSource = shader!("layer_norm");
     pub const GEMM: ShaderSource = shader!("gemm");
     pub const GEMM_SUBGROUP: ShaderSource = shader!("gemm_subgroup");
+    /// The same file with `PACKED = true`: B read as f16 pairs in u32 words. A name of its own,
+    /// since a kernel's name is what the tuner measures, remembers and forces.
+    pub const GEMM_SUBGROUP_PACKED: ShaderSource = ShaderSource {
+        name: "gemm_subgroup_packed",
+        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
+    };
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");

@@ -97,7 +97,8 @@ impl GemmWeight {
     }
 
     /// Upload a linear layer's (out, in) weight as the kernel chosen for its products reads
-    /// it fastest (`candidates`: f32 for the subgroup GEMM, else the file's dtype).
+    /// it fastest (`candidates`: f16 kept for the packed subgroup GEMM, f32 for the other
+    /// subgroup GEMM, else the file's dtype).
     pub fn from_matrix(ctx: &GpuContext, label: &str, m: &crate::tensor::Matrix) -> Self {
         // A layer's products have many rows (the GEMV's few-row case takes [K, N] weights).
         const MANY_ROWS: usize = 1 << 16;
@@ -107,9 +108,10 @@ impl GemmWeight {
             &candidates(ctx, MANY_ROWS, m.in_dim, m.out_dim, f16, false),
         );
         match (&m.data, kernel.weights) {
-            (crate::tensor::TensorData::F16(bits), WeightStorage::AsStored) => {
-                Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim)
-            }
+            (
+                crate::tensor::TensorData::F16(bits),
+                WeightStorage::AsStored | WeightStorage::PackedF16,
+            ) => Self::from_torch_f16(ctx, label, bits, m.out_dim, m.in_dim),
             _ => Self::from_torch_f32(ctx, label, &m.to_f32(), m.out_dim, m.in_dim),
         }
     }
@@ -201,9 +203,11 @@ pub struct GemmOutput<'a> {
 /// The kernels that can compute an `m x k x n` product with weights stored f16 (`f16`) or
 /// f32, over all `m` rows or a per-frame number of them (`indirect`), preferred first: a GEMV
 /// for a few rows against f16 weights (the CoMoE kernel generator: bound by weight loads, 8
-/// halves a load), the register-tiled subgroup GEMM (its layers' weights widened to f32 at
-/// load: on lavapipe the GEMMs are bound by arithmetic, and the f16 conversion costs, measured
-/// qkv 5120 x 128 x 384 at 42 GFLOP/s with f32 weights, 39 with f16), the portable GEMM.
+/// halves a load), the register-tiled subgroup GEMM reading f16 weights as packed pairs (N a
+/// multiple of 8: half the weight loads; on lavapipe over AVX2 every storage load is a
+/// per-lane branch, measured 1.2-1.5x faster than f32 weights at SwapFusion's shapes, `cargo
+/// bench --bench engine -- --gemm-candidates`), the same GEMM with f32 weights (widened at load;
+/// vec4<f16> loads were no faster), the portable GEMM.
 pub fn candidates(
     ctx: &GpuContext,
     m: usize,
@@ -218,6 +222,12 @@ pub fn candidates(
         {
             list.push(
                 Candidate::subgroup(ShaderSource::GEMV_SUBGROUP.name, sg)
+                    .with_weights(WeightStorage::PackedF16),
+            );
+        }
+        if f16 && n.is_multiple_of(8) {
+            list.push(
+                Candidate::subgroup(ShaderSource::GEMM_SUBGROUP_PACKED.name, sg)
                     .with_weights(WeightStorage::PackedF16),
             );
         }
@@ -416,17 +426,24 @@ fn gemm_step(
                 ],
             )?
         }
-        (_, Some(sg)) => {
+        (name, Some(sg)) => {
             let rows = subgroup_rows(m);
+            let packed = name == ShaderSource::GEMM_SUBGROUP_PACKED.name;
+            let (source, defines) = if packed {
+                let d = defines.clone().set("W", "u32").set("ENABLE_F16", "");
+                (&ShaderSource::GEMM_SUBGROUP_PACKED, d)
+            } else {
+                (&ShaderSource::GEMM_SUBGROUP, defines.clone())
+            };
             let defines = defines
-                .clone()
+                .set("PACKED", packed)
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
             Step::build(
                 ctx,
                 label,
-                &ShaderSource::GEMM_SUBGROUP,
+                source,
                 &defines,
                 params,
                 bindings,

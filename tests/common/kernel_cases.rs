@@ -25,7 +25,7 @@ fn run(ctx: &Ctx, step: cobevmoe::gpu::Step) {
 /// is shaped for (or the portable one, for a case no subgroup kernel takes), exactly where the
 /// adapter can run subgroup kernels; and the step runs the one `kernels::choose` picks.
 fn run_variant(
-    ctx: &Ctx,
+    ctx: &cobevmoe::GpuContext,
     step: cobevmoe::gpu::Step,
     candidates: &[cobevmoe::ops::kernels::Candidate],
     software: &str,
@@ -107,6 +107,28 @@ pub fn layer_norm_matches_reference(ctx: &Ctx) {
 }
 
 fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: bool, seed: u64) {
+    gemm_case(ctx, m, k, n, epilogue, f16, seed, true);
+}
+
+/// Products against f16 weights with ragged edges for the packed GEMM (N a multiple of 8, not
+/// of a workgroup's 8 x SG columns; M not a multiple of its 32 rows; K of 4 but not of 8).
+pub const F16_GEMM_SHAPES: [(usize, usize, usize, u64); 3] =
+    [(37, 20, 40, 15), (70, 64, 136, 16), (33, 128, 8, 17)];
+
+/// One GEMM on random inputs against the CPU reference; `rule`: the step must run the kernel
+/// the profile's rule picks (`run_variant`), else whatever the context builds (a forced
+/// candidate). Returns the kernel that ran.
+#[allow(clippy::too_many_arguments)]
+pub fn gemm_case(
+    ctx: &cobevmoe::GpuContext,
+    m: usize,
+    k: usize,
+    n: usize,
+    epilogue: Epilogue,
+    f16: bool,
+    seed: u64,
+    rule: bool,
+) -> &'static str {
     let mut r = rng(seed);
     let a = uniform(&mut r, m * k, 1.0);
     let mut w_t = uniform(&mut r, n * k, 1.0); // PyTorch layout (out = n, in = k)
@@ -131,29 +153,33 @@ fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: 
         upload(ctx, "bias", &bias),
         upload(ctx, "c", &c0),
     );
-    // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path.
-    let gemv = weight.f16 && m <= 8 && n.is_multiple_of(8) && (k / 4).is_multiple_of(8);
-    let software = if gemv {
-        "gemv_subgroup"
-    } else {
-        "gemm_subgroup"
+    // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path;
+    // more rows against f16 weights, N a multiple of 8: the GEMM reading them packed.
+    let packed = weight.f16 && n.is_multiple_of(8);
+    let software = match (packed, m <= 8 && (k / 4).is_multiple_of(8)) {
+        (true, true) => "gemv_subgroup",
+        (true, false) => "gemm_subgroup_packed",
+        _ => "gemm_subgroup",
     };
-    run_variant(
+    let step = gemm(
         ctx,
-        gemm(
-            ctx,
-            "gemm",
-            &ba,
-            &weight,
-            epilogue.bias.then_some(&bbias),
-            &bc,
-            epilogue,
-        )
-        .unwrap(),
-        &cobevmoe::ops::gemm::candidates(ctx, m, k, n, weight.f16, false),
-        software,
         "gemm",
-    );
+        &ba,
+        &weight,
+        epilogue.bias.then_some(&bbias),
+        &bc,
+        epilogue,
+    )
+    .unwrap();
+    let kernel = step.kernel;
+    if rule {
+        let candidates = cobevmoe::ops::gemm::candidates(ctx, m, k, n, weight.f16, false);
+        run_variant(ctx, step, &candidates, software, "gemm");
+    } else {
+        let mut s = Schedule::new();
+        s.push(step);
+        s.run(ctx).unwrap();
+    }
     let got = ctx.read_f32(bc.buffer(), m * n).unwrap();
     let want = gemm_ref(
         &a,
@@ -166,11 +192,12 @@ fn check_gemm(ctx: &Ctx, m: usize, k: usize, n: usize, epilogue: Epilogue, f16: 
         epilogue.accumulate.then_some(&c0[..]),
     );
     assert_close(
-        &format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16}"),
+        &format!("gemm {m}x{k}x{n} {epilogue:?} f16={f16} ({kernel})"),
         &got,
         &want,
         1e-4,
     );
+    kernel
 }
 
 pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
@@ -297,6 +324,9 @@ pub fn gemm_relu_and_sigmoid_epilogues_with_single_rows(ctx: &Ctx) {
 pub fn gemm_with_f16_weights(ctx: &Ctx) {
     // Widened to f32 on adapters without SHADER_F16: the same test covers both paths.
     eprintln!("SHADER_F16: {}", ctx.has_f16());
+    for (m, k, n, seed) in F16_GEMM_SHAPES {
+        check_gemm(ctx, m, k, n, Epilogue::NONE, true, seed);
+    }
     check_gemm(
         ctx,
         37,
