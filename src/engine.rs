@@ -8,6 +8,7 @@ use std::sync::Arc;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Tensor};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, ComoeReads, Diagnostics};
+use crate::model::compressor::CompressorGpu;
 pub use crate::model::decoder::Segmentation;
 use crate::model::decoder::{iou, DecoderGpu, HeadReads};
 use crate::model::encoder::{EncoderGpu, EncoderWeights};
@@ -21,9 +22,9 @@ use crate::ops::transpose::transpose;
 use crate::ops::warp::pack_maps;
 use crate::scene::Scene;
 
-/// The most stages a frame runs: an encoder (camera or LiDAR), warp, SwapFusion, CoMoE +
-/// FusionModule, a head (decoder and heads, or the detection head).
-const MAX_STAGES: usize = 5;
+/// The most stages a frame runs: an encoder (camera or LiDAR), the NaiveCompressor, warp,
+/// SwapFusion, CoMoE + FusionModule, a head (decoder and heads, or the detection head).
+const MAX_STAGES: usize = 6;
 
 /// What a frame should read back besides the fused map.
 #[derive(Clone, Copy, Debug, Default)]
@@ -65,6 +66,11 @@ pub struct Frame {
     pub warped: Option<Vec<f32>>,
     /// [L, H, W] with `RunOptions::dump`.
     pub roi_mask: Option<Vec<f32>>,
+    /// On a model with the NaiveCompressor, with `RunOptions::dump`: each kept agent's
+    /// compressed map [kept, C / ratio, H, W] (what a vehicle would send) and its restored map
+    /// [kept, C, H, W] (the warp's input), in slot order.
+    pub compressed: Option<Vec<f32>>,
+    pub restored: Option<Vec<f32>>,
     /// The camera encoder's map of each kept agent [kept, C, H, W] (slot order, before the
     /// warp), with `RunOptions::dump` on a camera scene.
     pub bev: Option<Vec<f32>>,
@@ -107,6 +113,9 @@ pub struct Engine {
     mask: Tensor,
     f_c: Tensor,
     readback: wgpu::Buffer,
+    /// The NaiveCompressor over the slots' maps (`raw` to its restored maps, which the warp
+    /// then reads), when the model has one.
+    compressor: Option<CompressorGpu>,
     /// STTF warp and ROI mask.
     align: SttfGpu,
     /// `fuse`'s alternative to the warp: the given maps to SwapFusion's token-major input.
@@ -165,13 +174,19 @@ impl Engine {
             fusion.tokens(),
             (l, c, h * w),
         )?);
+        // The compressor, where the model has one, sits between the agents' maps and the warp
+        // (the official forward compresses each agent's map before it regroups and warps).
+        let compressor = match &model.compressor {
+            Some(w) => Some(CompressorGpu::new(&ctx, &config, w, &raw)?),
+            None => None,
+        };
         // The warp writes the maps channel-first (`warped`, for CoMoE and the outputs) and
         // token-major (SwapFusion's input).
         let align = SttfGpu::new(
             &ctx,
             &config,
             SttfBuffers {
-                raw: &raw,
+                raw: compressor.as_ref().map_or(&raw, |k| k.restored()),
                 feature_maps: &feature_maps,
                 roi_maps: &roi_maps,
                 cav: &cav,
@@ -232,6 +247,7 @@ impl Engine {
             mask,
             f_c,
             readback,
+            compressor,
             align,
             to_tokens,
             fusion,
@@ -286,6 +302,9 @@ impl Engine {
         }
         if let Some(e) = &self.lidar {
             list.push(e);
+        }
+        if let Some(k) = &self.compressor {
+            list.push(k);
         }
         list.push(&self.align);
         list.push(&self.fusion);
@@ -447,6 +466,15 @@ impl Engine {
             }
             _ => None,
         };
+        let area = self.config.height() * self.config.width();
+        let (compressed, restored) = match (&self.compressor, reads.compressed) {
+            (Some(k), Some((a, b))) => {
+                let mut restored = back.f32(b);
+                restored.truncate(used * c * area);
+                (Some(k.unpad(&back.f32(a), used, area)), Some(restored))
+            }
+            _ => (None, None),
+        };
         let bev = match reads.bev {
             Some(h) => {
                 let mut maps = back.f32(h);
@@ -472,6 +500,8 @@ impl Engine {
             segmentation,
             warped,
             roi_mask,
+            compressed,
+            restored,
             kept: selection.kept,
             dropped: selection.dropped,
         })
@@ -642,6 +672,8 @@ struct FrameReads {
     f_c: Option<Handle>,
     warped: Option<Handle>,
     mask: Option<Handle>,
+    /// The compressor's compressed and restored maps, with dump.
+    compressed: Option<(Handle, Handle)>,
     /// gate, SE weights, F_res (dump), experts (diagnostics)
     comoe: Option<ComoeReads>,
     /// The segmentation head's outputs.
@@ -667,6 +699,12 @@ impl Engine {
             f_c: plan.add_if(dump || options.diagnostics, self.f_c.buffer()),
             warped: plan.add_if(dump, self.warped.buffer()),
             mask: plan.add_if(dump, self.mask.buffer()),
+            compressed: self.compressor.as_ref().filter(|_| dump).map(|k| {
+                (
+                    plan.add(k.compressed().buffer()),
+                    plan.add(k.restored().buffer()),
+                )
+            }),
             comoe: self
                 .comoe
                 .as_ref()

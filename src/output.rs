@@ -83,6 +83,22 @@ pub fn output_bytes(frame: &Frame, config: &ModelConfig, model: &ModelIdentity) 
         let n = v.len() / (c * h * w);
         t.push(("bev".into(), Dtype::F32, vec![n, c, h, w], f32_bytes(v)));
     }
+    if let (Some(code), Some(restored)) = (&frame.compressed, &frame.restored) {
+        let n = restored.len() / (c * h * w);
+        let small = code.len() / (n.max(1) * h * w);
+        t.push((
+            "compressed".into(),
+            Dtype::F32,
+            vec![n, small, h, w],
+            f32_bytes(code),
+        ));
+        t.push((
+            "restored".into(),
+            Dtype::F32,
+            vec![n, c, h, w],
+            f32_bytes(restored),
+        ));
+    }
     if let (Some(v), true) = (&frame.f_c, frame.warped.is_some()) {
         t.push(("f_c".into(), Dtype::F32, vec![c, h, w], f32_bytes(v)));
     }

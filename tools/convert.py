@@ -48,7 +48,7 @@ from reference.swap_fusion import relative_position_index  # noqa: E402
 from reference.weights import state_for_export  # noqa: E402
 from scene import write_safetensors  # noqa: E402
 
-RUN_PREFIXES = ("fusion_net.", "comoe.", "fusion_module.", "decoder.", "seg_head.")
+RUN_PREFIXES = ("naive_compressor.", "fusion_net.", "comoe.", "fusion_module.", "decoder.", "seg_head.")
 LIDAR_PREFIXES = ("encoder_m1.", "backbone_m1.", "shrinker_m1.", "fusion_net.", "cls_head.", "reg_head.", "dir_head.",
                   "comoe.", "fusion_module.")
 HEAL_EGO_BOX = [-1.95, -1.1, 2.95, 1.1]  # HEAL's mask_ego_points (pcd_utils), for every agent
@@ -382,6 +382,9 @@ def config_from_yaml(hypes, with_comoe, notes=None, with_camera=False):
             cfg["decoder"][key] = _int("decoder", key, cfg["decoder"][key], problems)
     if cfg["target"] not in ("dynamic", "static", "both"):
         problems.append(f"model.args.target {cfg['target']!r} is not dynamic, static or both")
+    ratio = compression_ratio(args, cfg["fax_fusion"].get("input_dim"), problems, notes)
+    if ratio:
+        cfg["compression"] = ratio
     if with_comoe:
         cfg["comoe"] = comoe_section(args["comoe"], problems, notes)
         cfg["fusion_module"] = fusion_module_section(args["fusion_module"], problems, notes)
@@ -403,6 +406,25 @@ def config_from_yaml(hypes, with_comoe, notes=None, with_camera=False):
     if problems:
         raise ConversionError(problems)
     return cfg
+
+
+def compression_ratio(args, channels, problems, notes):
+    """The NaiveCompressor's ratio from model.args.compression (the official models build it when
+    the value is > 0): an integer that divides the map's channels, else a problem; 0 when off."""
+    raw = args.get("compression")
+    if raw is None or raw == 0:
+        return 0
+    ratio = _int("", "compression", raw, problems)
+    if not isinstance(ratio, int) or isinstance(raw, bool):
+        return 0
+    if ratio < 0:
+        notes.append(f"model.args.compression is {ratio}: not above 0, so no compressor (as the official code)")
+        return 0
+    if isinstance(channels, int) and (ratio > channels or channels % ratio):
+        problems.append(f"model.args.compression ({ratio}) must divide the map's channels "
+                        f"(fax_fusion.input_dim {channels}): the NaiveCompressor sends channels / ratio")
+        return 0
+    return ratio
 
 
 def is_lidar(hypes):
@@ -515,11 +537,11 @@ def convert(state, hypes, dtype=torch.float32, notes=None, bev_only=False):
             "that variant (our earlier reading of the paper) was replaced by the released CoMoE and "
             "FusionModule (comoe.*, fusion_module.*), and no released checkpoint holds it")
     compression = args.get("compression") or 0
-    if compression > 0:
+    if is_lidar(hypes) and not isinstance(compression, bool) and isinstance(compression, (int, float)) \
+            and compression > 0:
         raise ConversionError(
-            f"model.args.compression is {compression}: the model compresses each agent's map with its "
-            "NaiveCompressor (naive_compressor.*) before the fusion; this runtime does not run it, and "
-            "dropping it would change the outputs")
+            f"model.args.compression is {compression} on a LiDAR model: this runtime runs the "
+            "NaiveCompressor on the camera track only, and dropping it would change the outputs")
     problems = []
     for section in ("comoe", "fusion_module"):
         has_tensors = any(k.startswith(section + ".") for k in state)
@@ -648,7 +670,7 @@ def official_hypes(cfg):
                                                          "seg_head_dim", "target", "output_class")}
     if "output_class_static" in cfg:
         args["output_class_static"] = cfg["output_class_static"]
-    args["compression"] = 0
+    args["compression"] = cfg.get("compression", 0)
     if cfg.get("encoder"):
         args["encoder"] = dict(cfg["encoder"], pretrained=False)
         args["fax"] = json.loads(json.dumps(cfg["fax"]))

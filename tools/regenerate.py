@@ -5,6 +5,8 @@
                                        (the trained default, cobevmoe-world, comes from train.py)
   tests/golden/tiny.safetensors        the tiny test model (f32)
   tests/golden/tiny_static.safetensors the tiny model's static-pool variant (f32)
+  tests/golden/tiny_compress.safetensors the tiny model with the NaiveCompressor (f32), made
+                                       through tools/convert.py from a checkpoint and config.yaml
   tests/golden/<case>.scene.bin        golden scenes
   tests/golden/<case>.expected.safetensors   the reference's tensors at every stage
   samples/three_cars.scene.bin         the seeded model's features sample
@@ -27,7 +29,7 @@ from safetensors.torch import load_file
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import camera_goldens  # noqa: E402
 import convert  # noqa: E402
-from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, MICRO, TINY, TINY_STATIC  # noqa: E402
+from reference.config import ENCODER_OPV2V, FAX_OPV2V, FULL, MICRO, TINY, TINY_COMPRESS, TINY_STATIC  # noqa: E402
 from reference.weights import load_rounded, save_model, seeded_model, state_for_export  # noqa: E402
 from scene import save_scene, write_safetensors  # noqa: E402
 
@@ -176,6 +178,47 @@ def tiny_static_cases():
         poses=around(ego, [(80.0, 0.0, 0.0), (20.0, 3.0, 30.0), (6.25, -3.125, 90.0), (-30.0, 10.0, 135.0)])))
 
 
+# What the compression goldens keep: the common stages, the compressor's two maps, and the
+# class probabilities (not the logits: the files stay under 1 MB).
+COMPRESS_KEEP = ["compressed", "restored", "warped", "roi_mask", "f_c", "gate", "experts", "f_res",
+                 "se_weights", "fused", "transforms", "dynamic_prob", "static_prob"]
+
+
+def converted(model, cfg, path):
+    """`model` saved as the official trainer saves a checkpoint, with its config.yaml, and made
+    into `path` by tools/convert.py (f32): the converter's own path to the file."""
+    with tempfile.TemporaryDirectory() as d:
+        ckpt, hyp = os.path.join(d, "net_epoch_bestval.pth"), os.path.join(d, "config.yaml")
+        torch.save(model.state_dict(), ckpt)
+        with open(hyp, "w") as f:
+            yaml.safe_dump(convert.official_hypes(cfg), f, sort_keys=False)
+        if convert.main([ckpt, hyp, path]) != 0:
+            raise SystemExit(f"convert refused {os.path.basename(path)}")
+    with open(path, "rb") as f:
+        header = json.loads(f.read(int.from_bytes(f.read(8), "little")))
+    if json.loads(header["__metadata__"]["config"]) != cfg:
+        raise SystemExit(f"the converted config of {os.path.basename(path)} differs from the model's")
+
+
+def compression_cases():
+    """The tiny model with the NaiveCompressor (ratio 4), converted from a checkpoint: a padded
+    slot (two agents in three) and five agents for three slots (one beyond range)."""
+    model = seeded_model(TINY_COMPRESS, 21)
+    converted(model, TINY_COMPRESS, os.path.join(GOLDEN, "tiny_compress.safetensors"))
+    model = model.double()
+    c, (h, w) = TINY_COMPRESS["fax_fusion"]["input_dim"], TINY_COMPRESS["bev_shape"]
+    out_size = h * 2 ** TINY_COMPRESS["decoder"]["num_layer"]
+    gen = torch.Generator().manual_seed(22)
+    ego = [120.0, -40.0, 1.7, 0.0, 20.0, 0.0]
+    write_case(model, "tiny_compress_rot30", dict(
+        features=features(gen, 2, c, h, w), poses=around(ego, [(10.0, -6.0, 30.0)]),
+        gt_dynamic=ground_truth(gen, out_size, 2), gt_static=ground_truth(gen, out_size, 3)), COMPRESS_KEEP)
+    write_case(model, "tiny_compress_five_agents", dict(
+        features=features(gen, 5, c, h, w),
+        poses=around(ego, [(80.0, 0.0, 0.0), (20.0, 3.0, 30.0), (6.25, -3.125, 90.0), (-30.0, 10.0, 135.0)])),
+        COMPRESS_KEEP)
+
+
 # The shipped model: the full OPV2V fusion path and the published camera encoder.
 FULL_CAMERA = {**FULL, "encoder": ENCODER_OPV2V, "fax": FAX_OPV2V}
 
@@ -244,6 +287,7 @@ def main():
     fuzz_seeds()
     tiny_cases()
     tiny_static_cases()
+    compression_cases()
     out_size = full_cases()
     camera_goldens.main()  # after full_cases: it borrows the seeded model's ResNet
 

@@ -20,7 +20,7 @@ from safetensors.torch import load_file
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import convert  # noqa: E402
 from reference import comoe, geometry  # noqa: E402
-from reference.config import FULL, TINY, TINY_STATIC  # noqa: E402
+from reference.config import FULL, TINY, TINY_COMPRESS, TINY_STATIC  # noqa: E402
 from reference.model import CoBEVMoE  # noqa: E402
 from reference.weights import load_rounded, seeded_model, state_for_export  # noqa: E402
 
@@ -74,6 +74,13 @@ def official_keys(cfg):
                      "fusion_module.conv.weight": (out, wide, 1, 1), "fusion_module.conv.bias": (out,)})
         for p in ("weight", "bias", "running_mean", "running_var"):
             keys[f"fusion_module.bn.{p}"] = (out,)
+    if cfg.get("compression"):
+        small = c // cfg["compression"]
+        for part, k, cin, cout in (("encoder", 0, c, small), ("decoder", 0, small, c), ("decoder", 3, c, c)):
+            name = f"naive_compressor.{part}"
+            keys.update({f"{name}.{k}.weight": (cout, cin, 3, 3), f"{name}.{k}.bias": (cout,)})
+            for p in ("weight", "bias", "running_mean", "running_var"):
+                keys[f"{name}.{k + 1}.{p}"] = (cout,)
     return keys
 
 
@@ -81,7 +88,7 @@ def official_yaml(cfg):
     """model.args as the official trainer's config.yaml lays it out (without the loss and the
     data sections, which the converter does not read)."""
     args = {k: copy.deepcopy(cfg[k]) for k in ("max_cav", "fax_fusion", "sttf", "decoder", "seg_head_dim", "target", "output_class")}
-    args["compression"] = 0
+    args["compression"] = cfg.get("compression", 0)
     args["encoder"] = {"num_layers": 34, "pretrained": True, "image_width": 512, "image_height": 512, "id_pick": [1, 2, 3]}
     args["fax"] = {"bev_embedding": {"bev_height": cfg["bev_shape"][0] * 8, "bev_width": cfg["bev_shape"][1] * 8}}
     core = "corpbevt"
@@ -203,13 +210,12 @@ class Convert(unittest.TestCase):
     def test_a_complete_checkpoint_converts_and_lists_what_it_drops(self):
         self.state["encoder.resnet.conv1.weight"] = torch.zeros(64, 3, 7, 7)
         self.state["fax.bev_embedding.learned_features"] = torch.zeros(128, 32, 32)
-        self.state["naive_compressor.x"] = torch.zeros(1)
         tensors, cfg, dropped = convert.convert(self.state, self.hypes, bev_only=True)
         self.assertEqual(set(tensors), set(official_keys(COBEVT)))
         self.assertEqual(cfg["bev_shape"], [32, 32])
         self.assertNotIn("comoe", cfg)
         self.assertNotIn("encoder", cfg)
-        self.assertEqual(dropped, ["encoder.resnet.conv1.weight", "fax.bev_embedding.learned_features", "naive_compressor.x"])
+        self.assertEqual(dropped, ["encoder.resnet.conv1.weight", "fax.bev_embedding.learned_features"])
         # without --bev-only the camera tensors are kept, and need the full encoder and fax config
         with self.assertRaisesRegex(convert.ConversionError, "model.args.fax lacks dim, middle, cross_view"):
             convert.convert(self.state, self.hypes)
@@ -388,11 +394,6 @@ class ConvertCoBEVMoE(unittest.TestCase):
             self.assertIn("no released checkpoint holds it", stderr)
             self.assertFalse(os.path.exists(os.path.join(d, "m.safetensors")))
 
-    def test_compression_is_refused(self):
-        self.hypes["model"]["args"]["compression"] = 32
-        with self.assertRaisesRegex(convert.ConversionError, "compression is 32.*NaiveCompressor"):
-            convert.convert(self.state, self.hypes)
-
     def test_a_comoe_config_needs_comoe_tensors(self):
         state = {k: v for k, v in self.state.items() if not k.startswith("comoe.")}
         with self.assertRaisesRegex(convert.ConversionError, "holds no comoe.\\* tensors"):
@@ -440,6 +441,98 @@ class ConvertCoBEVMoE(unittest.TestCase):
         for cfg in (TINY, TINY_STATIC, FULL):
             hypes = yaml.safe_load(yaml.safe_dump(convert.official_hypes(cfg)))
             self.assertEqual(convert.config_from_yaml(hypes, True), cfg)
+
+
+class ConvertCompression(unittest.TestCase):
+    """A checkpoint with the NaiveCompressor (model.args.compression > 0, naive_compressor.*)."""
+
+    def setUp(self):
+        self.model = seeded_model(TINY_COMPRESS, 21)
+        self.state = {k: v.clone() for k, v in self.model.state_dict().items()}
+        self.hypes = official_yaml(TINY_COMPRESS)
+
+    def test_keys_and_shapes_are_the_documented_list(self):
+        got = {k: tuple(v.shape) for k, v in state_for_export(self.model, torch.float32).items()}
+        self.assertEqual(got, official_keys(TINY_COMPRESS))
+
+    def test_a_compression_checkpoint_converts_and_gives_the_reference_identical_outputs(self):
+        with tempfile.TemporaryDirectory() as d:
+            ckpt, hyp = write_checkpoint(d, self.state, self.hypes)
+            out = os.path.join(d, "model.safetensors")
+            rc, stdout, _ = run_main([ckpt, hyp, out])
+            self.assertEqual(rc, 0)
+            self.assertIn("naive_compressor. (18)", stdout)
+            cfg = read_config(out)
+            self.assertEqual(cfg, TINY_COMPRESS)
+            loaded = CoBEVMoE(cfg)
+            missing, unexpected = loaded.load_state_dict(load_file(out), strict=False)
+            self.assertEqual(unexpected, [])
+            self.assertTrue(all(k.endswith("num_batches_tracked") for k in missing))
+        feats, poses = tiny_scene(TINY_COMPRESS, 2, 3)
+        with torch.no_grad():
+            want, got = self.model(feats.float(), poses=poses), loaded.eval()(feats.float(), poses=poses)
+        for k in ("compressed", "restored", "warped", "f_c", "fused", "dynamic_logits", "static_logits"):
+            self.assertTrue(torch.equal(want[k], got[k]), k)
+        self.assertEqual(tuple(want["compressed"].shape), (2, 8, 16, 16))
+
+    def test_a_ratio_that_does_not_divide_the_channels_or_is_no_integer_is_refused(self):
+        for ratio, message in ((3, r"compression \(3\) must divide the map's channels \(fax_fusion.input_dim 32\)"),
+                               (64, r"compression \(64\) must divide"),
+                               ("4", "model.args.compression must be an integer, got '4'"),
+                               (2.5, "model.args.compression must be an integer, got 2.5"),
+                               (True, "model.args.compression must be an integer, got True")):
+            self.hypes["model"]["args"]["compression"] = ratio
+            with self.assertRaisesRegex(convert.ConversionError, message):
+                convert.convert(self.state, self.hypes)
+
+    def test_compressor_tensors_and_the_ratio_come_together(self):
+        self.hypes["model"]["args"]["compression"] = 0
+        with self.assertRaisesRegex(convert.ConversionError, "unexpected tensor: naive_compressor.encoder.0.weight"):
+            convert.convert(self.state, self.hypes)
+        self.hypes["model"]["args"]["compression"] = 4
+        state = {k: v for k, v in self.state.items() if not k.startswith("naive_compressor.decoder.3.")}
+        with self.assertRaisesRegex(convert.ConversionError, "missing tensor: naive_compressor.decoder.3.weight"):
+            convert.convert(state, self.hypes)
+        state = dict(self.state, **{"naive_compressor.encoder.0.weight": torch.zeros(16, 32, 3, 3)})
+        with self.assertRaisesRegex(convert.ConversionError, r"naive_compressor.encoder.0.weight has shape \(16, 32, 3, 3\), expected \(8, 32, 3, 3\)"):
+            convert.convert(state, self.hypes)
+
+    def test_a_ratio_not_above_zero_builds_no_compressor_as_the_official_code(self):
+        plain = {k: v for k, v in self.state.items() if not k.startswith("naive_compressor.")}
+        self.hypes["model"]["args"]["compression"] = -1
+        notes = []
+        _, cfg, _ = convert.convert(plain, self.hypes, notes=notes)
+        self.assertNotIn("compression", cfg)
+        self.assertTrue(any("not above 0" in n for n in notes), notes)
+
+    def test_the_compressor_by_hand_before_the_warp(self):
+        """Conv, BN with eps 1e-3, ReLU; conv, BN, ReLU, conv, BN, ReLU; on each kept agent's map
+        before it is padded into its slot and warped."""
+        m = self.model.double()
+        feats, poses = tiny_scene(TINY_COMPRESS, 2, 4)
+        with torch.no_grad():
+            out = m(feats, poses=poses)
+            k = m.naive_compressor
+
+            def cbr(x, conv, bn):
+                y = F.conv2d(x, conv.weight, conv.bias, padding=1)
+                y = (y - bn.running_mean[:, None, None]) / torch.sqrt(bn.running_var[:, None, None] + 1e-3)
+                return torch.relu(y * bn.weight[:, None, None] + bn.bias[:, None, None])
+
+            code = cbr(feats, k.encoder[0], k.encoder[1])
+            restored = cbr(cbr(code, k.decoder[0], k.decoder[1]), k.decoder[3], k.decoder[4])
+            slots = torch.zeros(3, *restored.shape[1:], dtype=restored.dtype)
+            slots[:2] = restored
+            t = out["transforms"]  # the slots' agent-to-ego matrices, identity when padded
+            h, w = TINY_COMPRESS["bev_shape"]
+            aff = torch.stack([geometry.sttf_affine(t[i], w, h, 3.125) for i in range(3)])
+            warped = geometry.sttf_warp(slots, aff)
+        self.assertEqual(out["kept"], [0, 1])
+        torch.testing.assert_close(out["compressed"], code, rtol=0, atol=1e-12)
+        torch.testing.assert_close(out["restored"], restored, rtol=0, atol=1e-12)
+        torch.testing.assert_close(out["warped"], warped, rtol=0, atol=1e-12)
+        self.assertEqual(float(out["warped"][2].abs().max()), 0.0, "the padded slot stays zero")
+        self.assertEqual([b.eps for b in (k.encoder[1], k.decoder[1], k.decoder[4])], [1e-3] * 3)
 
 
 def hand_pad(x, p, mode):

@@ -424,6 +424,11 @@ pub struct ModelConfig {
     /// The camera encoder's cross-view transformer (`fax`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub fax: Option<FaxConfig>,
+    /// The NaiveCompressor's ratio (`model.args.compression`): each agent's map goes C ->
+    /// C / ratio -> C (`naive_compressor.*`) before the warp; absent or 0, no compressor. A
+    /// ratio must divide the channels.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub compression: Option<usize>,
     /// BEV grid of every agent's feature map, [H, W] (our key: the official code derives it
     /// from the camera encoder's config, which a model that runs from BEV features lacks).
     pub bev_shape: [usize; 2],
@@ -514,6 +519,12 @@ impl ModelConfig {
     /// A LiDAR model's post-processing parameters.
     pub fn detection_params(&self) -> Option<crate::detection::DetectionParams> {
         Some(self.detection.as_ref()?.params(self.lidar.as_ref()?))
+    }
+
+    /// The NaiveCompressor's ratio, when the model compresses its agents' maps (the official
+    /// code's `compression > 0`).
+    pub fn compression_ratio(&self) -> Option<usize> {
+        self.compression.filter(|&r| r > 0)
     }
 
     /// Communication range in metres (70 when the file does not say).
@@ -623,7 +634,28 @@ impl ModelConfig {
                 ));
             }
         }
+        self.validate_compression()?;
         self.validate_comoe()
+    }
+
+    /// The NaiveCompressor's ratio divides the channels (its encoder's C / ratio outputs), on
+    /// the camera and BEV track (the LiDAR track's HEAL model has no such module here).
+    fn validate_compression(&self) -> Result<()> {
+        let Some(r) = self.compression_ratio() else {
+            return Ok(());
+        };
+        let c = self.channels();
+        if self.lidar.is_some() {
+            return Err(Error::Config(format!(
+                "compression is {r} on a LiDAR model: the NaiveCompressor runs on the camera and BEV track only"
+            )));
+        }
+        if r > c || !c.is_multiple_of(r) {
+            return Err(Error::Config(format!(
+                "compression ({r}) must divide the map's channels (fax_fusion.input_dim {c}): the NaiveCompressor sends C / ratio channels"
+            )));
+        }
+        Ok(())
     }
 
     /// The camera encoder: both sections or neither, each valid, FAX against the ResNet levels
@@ -1065,6 +1097,42 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("'dmoe' variant"), "{err}");
+    }
+
+    #[test]
+    fn a_compression_ratio_divides_the_channels_or_is_refused_and_0_means_none() {
+        let with = |ratio: serde_json::Value| {
+            let mut v: serde_json::Value = serde_json::from_str(&json(8, 5)).unwrap();
+            v["compression"] = ratio;
+            ModelConfig::from_json(&v.to_string())
+        };
+        assert_eq!(
+            with(serde_json::json!(4)).unwrap().compression_ratio(),
+            Some(4)
+        );
+        assert_eq!(
+            with(serde_json::json!(128)).unwrap().compression_ratio(),
+            Some(128)
+        );
+        assert_eq!(
+            with(serde_json::json!(0)).unwrap().compression_ratio(),
+            None
+        );
+        let plain = ModelConfig::from_json(&json(8, 5)).unwrap();
+        assert_eq!(plain.compression_ratio(), None);
+        for bad in [3, 256] {
+            let err = with(serde_json::json!(bad)).unwrap_err().to_string();
+            assert!(
+                err.contains(&format!(
+                    "compression ({bad}) must divide the map's channels"
+                )),
+                "{err}"
+            );
+        }
+        let err = with(serde_json::json!(-2)).unwrap_err().to_string();
+        assert!(err.contains("compression: invalid value"), "{err}");
+        let err = with(serde_json::json!("4")).unwrap_err().to_string();
+        assert!(err.contains("compression: invalid type"), "{err}");
     }
 
     #[test]

@@ -1,6 +1,7 @@
 //! The model: its config and weights, then one module per stage of the paper's pipeline.
 
 pub mod comoe;
+pub mod compressor;
 pub mod config;
 pub mod decoder;
 pub mod encoder;
@@ -24,6 +25,8 @@ use crate::error::Result;
 /// uploads, and what the weights fuzz target exercises.
 pub struct ModelWeights {
     pub fusion: swap_fusion::SwapFusionWeights,
+    /// The NaiveCompressor, when the config has a compression ratio.
+    pub compressor: Option<compressor::CompressorWeights>,
     pub comoe: Option<comoe::ComoeWeights>,
     /// The segmentation head (decoder and heads), when the model has one.
     pub decoder: Option<decoder::DecoderWeights>,
@@ -45,6 +48,7 @@ impl ModelWeights {
     pub fn load(w: &Weights) -> Result<Self> {
         Ok(ModelWeights {
             fusion: swap_fusion::SwapFusionWeights::load(w, "fusion_net.")?,
+            compressor: compressor::CompressorWeights::load(w)?,
             comoe: comoe::ComoeWeights::load(w)?,
             decoder: decoder::DecoderWeights::load(w)?,
             encoder: encoder::EncoderWeights::load(w)?,

@@ -45,6 +45,14 @@ TINY_STATIC = {
     "fusion_module": fusion_module(32, 32, 3),
 }
 
+# The tiny model with the NaiveCompressor (`compression`, docs/numerics.md section 11) at ratio
+# 4 (32 -> 8 channels sent), and a narrow CoMoE latent (8) so that its golden files stay small.
+TINY_COMPRESS = {
+    **TINY,
+    "compression": 4,
+    "comoe": comoe(32, 16, 64, 8, "dynamic", 8, 8, "reflect", True, 0.75),
+}
+
 # The published values (cobevmoe.yaml of the released code).
 FULL = {
     "max_cav": 5,

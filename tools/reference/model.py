@@ -4,6 +4,7 @@ from torch import nn
 
 from . import geometry
 from .comoe import CoMoE, FusionModule, comoe_fusion
+from .compressor import NaiveCompressor
 from .decoder import BevSegHead, NaiveDecoder
 from .encoder import FAXModule, ResnetEncoder, encode_scene
 from .swap_fusion import SwapFusionEncoder
@@ -24,6 +25,10 @@ class CoBEVMoE(nn.Module):
             self.encoder = None
             self.fax = None
         fusion = cfg["fax_fusion"]
+        # The NaiveCompressor when the config has compression > 0 (the official `compression`
+        # argument): every agent's map, before the warp.
+        ratio = cfg.get("compression") or 0
+        self.naive_compressor = NaiveCompressor(fusion["input_dim"], ratio) if ratio > 0 else None
         self.fusion_net = SwapFusionEncoder(fusion)
         # CoBEVMoE when the config has `comoe` (it then needs `fusion_module` too, as the released
         # model builds both); without it, plain CoBEVT: the decoder reads F_c.
@@ -65,6 +70,12 @@ class CoBEVMoE(nn.Module):
         kept, dropped = geometry.select_agents(transforms, cfg["com_range"], slots)
         x = torch.zeros(slots, c, h, w, dtype=dtype)
         x[:len(kept)] = features[kept]
+        compressed = None
+        if self.naive_compressor is not None:
+            # As the official forward: each agent's map is compressed and restored before the
+            # agents are padded into slots (padded slots stay zero) and warped.
+            compressed, restored = self.naive_compressor(features[kept])
+            x[:len(kept)] = restored
         t = torch.eye(4, dtype=torch.float64).repeat(slots, 1, 1)
         t[:len(kept)] = transforms[kept]
         cav_mask = torch.zeros(slots, dtype=dtype)
@@ -85,6 +96,8 @@ class CoBEVMoE(nn.Module):
                "cav_mask": cav_mask, "warped": warped, "roi_mask": mask, "f_c": f_c}
         if bev is not None:
             out["bev"] = bev
+        if compressed is not None:
+            out["compressed"], out["restored"] = compressed, x[:len(kept)].clone()
         fused = f_c
         if self.comoe is not None:
             moe = comoe_fusion(self.comoe, self.fusion_module, warped, cav_mask, f_c)
