@@ -104,6 +104,12 @@ fn compression_model_matches_pytorch_at_the_compressor_and_every_later_stage() {
             &e.f32("f_c"),
             1e-4,
         );
+        // The output file carries both maps under their names, at their shapes.
+        let bytes = cobevmoe::output::output_bytes(&f, engine.config(), engine.identity()).unwrap();
+        let st = SafeTensors::deserialize(&bytes).unwrap();
+        let n = f.kept.len();
+        assert_eq!(st.tensor("compressed").unwrap().shape(), [n, 8, 16, 16]);
+        assert_eq!(st.tensor("restored").unwrap().shape(), [n, 32, 16, 16]);
         let stages: Vec<&str> = f.stage_ms.iter().map(|s| s.0).collect();
         if !stages.is_empty() {
             assert_eq!(stages[..2], ["compress", "warp"], "{case}: stage order");
