@@ -1,5 +1,8 @@
 //! `cargo bench --bench engine [-- --json PATH] [--quick] [--frames] [--profile] [--only WORD]`: per-kernel GFLOP/s and GB/s, per-stage
 //! GPU times, end-to-end frames for 1, 3 and 5 agents, cold start, and memory.
+//! `-- --camera-profile`: the README's main job (trained model, 3 cars' cameras) per stage, with
+//! GFLOP/s against the adapter's peak (`--profile` prints the same for a 3-agent features frame).
+//! `-- --gemm-candidates` / `-- --conv-candidates`: each kernel candidate forced, interleaved.
 //! `-- --lidar`: a LiDAR frame of the shipped LiDAR model, per stage, with its GFLOP.
 //! `-- --conv-candidates`: every conv2d candidate forced in turn at the camera encoder's 3x3
 //! stride-1 shapes (the implicit GEMM against Winograd's F(2x2, 3x3)), interleaved rounds, then exit.
@@ -286,6 +289,25 @@ fn main() {
         lidar_frames(&ctx, rounds, json);
         return;
     }
+    if args.iter().any(|a| a == "--camera-profile") {
+        // The README's main job, per stage: the trained model on the 3-car camera sample.
+        let weights = Weights::open(repo("weights/cobevmoe-world.safetensors")).unwrap();
+        let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
+        let scene = Scene::open(repo("samples/world_cameras.scene.bin")).unwrap();
+        let runs: Vec<_> = (0..rounds.min(3))
+            .map_while(|_| engine.profile_dispatches(&scene, true).unwrap())
+            .collect();
+        if runs.is_empty() {
+            println!("the adapter has no timestamps");
+        } else {
+            println!(
+                "3 agents, 128 x 128 cameras, median of {} profiles",
+                runs.len()
+            );
+            stage_rates(&runs, &ctx.adapter_description());
+        }
+        return;
+    }
     let weights = Weights::open(repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     let base = Scene::open(repo("samples/three_cars.scene.bin")).unwrap();
@@ -334,11 +356,11 @@ fn main() {
             built * 1e3,
             t.elapsed().as_secs_f64() * 1e3
         );
-        let total: f64 = p.iter().map(|d| d.1).sum();
-        p.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let total: f64 = p.iter().map(|d| d.ms).sum();
+        p.sort_by(|a, b| b.ms.total_cmp(&a.ms));
         println!("GPU time of the first dispatches, {total:.0} ms in all; the slowest:");
-        for (label, ms) in p.iter().take(25) {
-            println!("{label:<48} {ms:>10.1} ms");
+        for d in p.iter().take(25) {
+            println!("{:<48} {:>10.1} ms  {}", d.label, d.ms, d.kernel);
         }
         return;
     }
@@ -385,7 +407,7 @@ fn main() {
     if args.iter().any(|a| a == "--profile") {
         // Every dispatch of a 3-agent frame, in a pass of its own; summed by label over the
         // SwapFusion blocks (median of `rounds` profiles).
-        let mut runs: Vec<Vec<(String, f64)>> = Vec::new();
+        let mut runs: Vec<Vec<cobevmoe::DispatchTime>> = Vec::new();
         for _ in 0..rounds {
             match engine.profile_dispatches(&three, true).unwrap() {
                 Some(p) => runs.push(p),
@@ -393,9 +415,11 @@ fn main() {
             }
         }
         if let Some(first) = runs.first() {
+            stage_rates(&runs, &ctx.adapter_description());
             let mut groups: Vec<(String, f64, usize)> = Vec::new();
-            for (i, (label, _)) in first.iter().enumerate() {
-                let mut t: Vec<f64> = runs.iter().map(|r| r[i].1).collect();
+            for (i, d) in first.iter().enumerate() {
+                let label = &d.label;
+                let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
                 t.sort_by(f64::total_cmp);
                 // "fusion.layers.2.grid_ffd.net.0" -> "fusion.layers.*.grid_ffd.net.0"
                 let parts: Vec<&str> = label.split('.').collect();
@@ -893,6 +917,94 @@ fn conv_candidates(rounds: usize) {
                 first
             );
         }
+    }
+}
+
+/// The software adapter's arithmetic peak, GFLOP/s, where it can be stated: lavapipe runs on
+/// the host's cores with vectors of the width its name gives ("256 bits"), and the x86 cores
+/// here issue two vector FMA per cycle (Zen 3, and Intel's with two FMA units): cores x clock x
+/// 2 x 2 x lanes. `None` for other adapters (a GPU's peak is its datasheet's).
+fn software_peak_gflops(adapter: &str) -> Option<(f64, String)> {
+    let bits: f64 = adapter
+        .split(" bits")
+        .next()?
+        .rsplit(' ')
+        .next()?
+        .parse()
+        .ok()?;
+    let cpuinfo = std::fs::read_to_string("/proc/cpuinfo").ok()?;
+    let mhz: f64 = cpuinfo
+        .lines()
+        .find(|l| l.starts_with("cpu MHz"))?
+        .split(':')
+        .nth(1)?
+        .trim()
+        .parse()
+        .ok()?;
+    let cores = std::thread::available_parallelism().ok()?.get() as f64;
+    let peak = cores * mhz / 1e3 * 2.0 * 2.0 * bits / 32.0;
+    Some((
+        peak,
+        format!(
+            "{cores} cores x {mhz:.0} MHz x 2 FMA x 2 x {} lanes",
+            bits / 32.0
+        ),
+    ))
+}
+
+/// Per stage of a profiled frame: GPU time (the sum of its dispatches, median over runs),
+/// counted GFLOP, GFLOP/s, the share of the adapter's peak, and the kernels that ran with
+/// their share of the stage's time.
+fn stage_rates(runs: &[Vec<cobevmoe::DispatchTime>], adapter: &str) {
+    let first = &runs[0];
+    let median = |i: usize| {
+        let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
+        t.sort_by(f64::total_cmp);
+        t[t.len() / 2]
+    };
+    let peak = software_peak_gflops(adapter);
+    match &peak {
+        Some((p, how)) => println!("\npeak: {p:.0} GFLOP/s ({how})"),
+        None => println!("\npeak: not known for this adapter"),
+    }
+    println!(
+        "{:<14} {:>9} {:>8} {:>8} {:>7}  kernels (share of the stage's time)",
+        "stage", "ms", "GFLOP", "GFLOP/s", "% peak"
+    );
+    let mut stages: Vec<&str> = Vec::new();
+    for d in first {
+        if !stages.contains(&d.stage) {
+            stages.push(d.stage);
+        }
+    }
+    for stage in stages {
+        let idx: Vec<usize> = (0..first.len())
+            .filter(|&i| first[i].stage == stage)
+            .collect();
+        let ms: f64 = idx.iter().map(|&i| median(i)).sum();
+        let flops: f64 = idx.iter().map(|&i| first[i].flops as f64).sum();
+        let mut kernels: Vec<(&str, f64)> = Vec::new();
+        for &i in &idx {
+            match kernels.iter_mut().find(|k| k.0 == first[i].kernel) {
+                Some(k) => k.1 += median(i),
+                None => kernels.push((first[i].kernel, median(i))),
+            }
+        }
+        kernels.sort_by(|a, b| b.1.total_cmp(&a.1));
+        let rate = flops / (ms / 1e3) / 1e9;
+        let share = peak.as_ref().map_or(String::from("-"), |(p, _)| {
+            format!("{:.1}", 100.0 * rate / p)
+        });
+        let names: Vec<String> = kernels
+            .iter()
+            .take(4)
+            .map(|(k, t)| format!("{k} {:.0}%", 100.0 * t / ms))
+            .collect();
+        println!(
+            "{stage:<14} {ms:>9.1} {:>8.2} {rate:>8.1} {share:>7}  {}",
+            flops / 1e9,
+            names.join(", ")
+        );
     }
 }
 

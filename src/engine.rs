@@ -612,6 +612,18 @@ impl Engine {
     }
 }
 
+/// One dispatch of [`Engine::profile_dispatches`]: its stage, label (the layer's tensor
+/// name), the kernel that ran, its GPU milliseconds and its floating-point operations
+/// (`Step::flops`: 0 for kernels that count none).
+#[derive(Clone, Debug)]
+pub struct DispatchTime {
+    pub stage: &'static str,
+    pub label: String,
+    pub kernel: &'static str,
+    pub ms: f64,
+    pub flops: u64,
+}
+
 /// What [`Engine::self_check`] compared, and how closely.
 #[derive(Clone, Debug)]
 pub struct SelfCheck {
@@ -839,7 +851,7 @@ impl Engine {
         &mut self,
         scene: &Scene,
         warm_up: bool,
-    ) -> Result<Option<Vec<(String, f64)>>> {
+    ) -> Result<Option<Vec<DispatchTime>>> {
         if !self.ctx.has_timestamps() {
             return Ok(None);
         }
@@ -859,13 +871,16 @@ impl Engine {
             .into_iter()
             .filter(|s| s.runs(&frame))
             .collect();
-        let steps: Vec<&crate::gpu::Step> = stages.iter().flat_map(|s| s.steps(&frame)).collect();
+        let steps: Vec<(&'static str, &crate::gpu::Step)> = stages
+            .iter()
+            .flat_map(|s| s.steps(&frame).into_iter().map(|step| (s.name(), step)))
+            .collect();
         let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
         for stage in &stages {
             stage.record_inputs(&mut encoder, &frame);
         }
-        for (i, step) in steps.iter().enumerate() {
+        for (i, (_, step)) in steps.iter().enumerate() {
             let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some(&step.label),
                 timestamp_writes: Some(timer.writes(i)),
@@ -881,7 +896,17 @@ impl Engine {
             steps.len(),
         );
         Ok(Some(
-            steps.iter().map(|s| s.label.clone()).zip(ms).collect(),
+            steps
+                .iter()
+                .zip(ms)
+                .map(|((stage, step), ms)| DispatchTime {
+                    stage,
+                    label: step.label.clone(),
+                    kernel: step.kernel,
+                    ms,
+                    flops: step.flops,
+                })
+                .collect(),
         ))
     }
 

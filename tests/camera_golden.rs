@@ -116,7 +116,7 @@ fn the_camera_encoder_is_timed_counted_and_profiled_as_a_stage() {
         assert!(
             profile
                 .iter()
-                .any(|(label, _)| label.starts_with("encoder.encoder.layer")),
+                .any(|d| d.label.starts_with("encoder.encoder.layer") && d.flops > 0),
             "{profile:?}"
         );
         let features = Scene::new(

@@ -16,6 +16,10 @@ pub struct Step {
     workgroups: [u32; 3],
     /// A grid written per frame instead of `workgroups` (three u32s, INDIRECT usage).
     indirect: Option<wgpu::Buffer>,
+    /// Floating-point operations of one dispatch (a multiply-add counts two) where the op
+    /// wrapper counts them: the arithmetic ops (GEMMs, convs, attention); 0 for data movement
+    /// and small elementwise kernels. For benchmarks' GFLOP/s, never for results.
+    pub flops: u64,
 }
 
 /// A kernel's parameter block (binding 0, `p`): a `#[repr(C)]` struct of 4-byte scalars whose
@@ -148,7 +152,14 @@ impl Step {
             bind_group,
             workgroups,
             indirect: None,
+            flops: 0,
         })
+    }
+
+    /// Record the dispatch's arithmetic (see [`Step::flops`]).
+    pub fn with_flops(mut self, flops: u64) -> Step {
+        self.flops = flops;
+        self
     }
 
     /// Take the grid from `args` at each frame (written there by the frame's uploads, never

@@ -161,6 +161,8 @@ pub fn attention(
             attention_step(ctx, label, kernel, shape, &params, &bindings)
         },
     )
+    // Scores and weighted values, every query against its group's keys (all slots live).
+    .map(|s| s.with_flops((4 * tokens * shape.tokens_per_group() * shape.channels()) as u64))
 }
 
 /// The step of one attention kernel (a candidate of [`candidates`]).

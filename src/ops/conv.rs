@@ -240,6 +240,12 @@ pub fn conv3x3(
             conv3x3_step(ctx, label, kernel, shape, flags, &params, &bindings)
         },
     )
+    // Every set on; an upsampled input's output cell takes 4 taps (the sub-pixel form).
+    .map(|s| {
+        let taps = if flags.upsample { 4 } else { 9 };
+        let macs = shape.sets * shape.in_channels * shape.out_channels * taps;
+        s.with_flops(2 * (macs * shape.height * shape.width) as u64)
+    })
 }
 
 /// The step of one conv3x3 kernel (a candidate of [`candidates`]).

@@ -224,6 +224,7 @@ pub fn conv2d(
         &candidates(ctx, &shape, &flags),
         |kernel, _trial| conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings),
     )
+    .map(|s| s.with_flops(2 * shape.macs() as u64))
 }
 
 /// The step of one conv2d kernel (a candidate of [`candidates`]).

@@ -188,6 +188,12 @@ pub fn cross_attention(
             )
         },
     )
+    // Every query copy against its window's keys of every camera, scores and values.
+    .map(|step| {
+        let queries = s.agents * s.q_cams * cells;
+        let keys = s.k_cams * s.k_win.0 * s.k_win.1;
+        step.with_flops((4 * queries * keys * inner) as u64)
+    })
 }
 
 /// CPU reference, in f64, with the softmax written out.

@@ -384,6 +384,8 @@ pub fn gemm_to(
         );
         choose_measured(ctx, "gemm", &key, &readable, build)?
     };
+    // Counted at the built rows: a per-frame grid may compute fewer.
+    let step = step.with_flops(2 * (m * w.k * w.n) as u64);
     Ok(match output.indirect {
         Some(args) => step.indirect(args),
         None => step,
