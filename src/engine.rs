@@ -894,3 +894,237 @@ pub fn check_scene(config: &ModelConfig, scene: &Scene) -> Result<FramePlan> {
     }
     Ok(plan)
 }
+
+/// The ego's side of a frame from messages: who it is, where, when, and its own map (or its
+/// cameras, encoded first).
+#[derive(Clone, Copy, Debug)]
+pub struct Ego<'a> {
+    pub agent_id: u32,
+    /// The scene format's pose `[x, y, z, roll, yaw, pitch]` (metres, degrees, world frame).
+    pub pose: [f64; 6],
+    /// The frame's time on the clock the vehicles share, microseconds.
+    pub time_us: i64,
+    pub input: EgoInput<'a>,
+}
+
+#[derive(Clone, Copy, Debug)]
+pub enum EgoInput<'a> {
+    /// The ego's BEV map [C, H, W], as `Engine::encode` made it.
+    Map(&'a [f32]),
+    /// The ego's cameras (one agent): encoded in a submission of their own before the frame.
+    Cameras(&'a crate::scene::Cameras),
+}
+
+/// How a frame from messages runs.
+#[derive(Clone, Copy, Debug)]
+pub struct MessageOptions {
+    /// Messages older than this against the ego's frame time (or as far ahead of it) are
+    /// dropped; default [`crate::message::DEFAULT_MAX_AGE_US`] (100 ms).
+    pub max_age_us: i64,
+    pub run: RunOptions,
+}
+
+impl Default for MessageOptions {
+    fn default() -> Self {
+        MessageOptions {
+            max_age_us: crate::message::DEFAULT_MAX_AGE_US,
+            run: RunOptions::default(),
+        }
+    }
+}
+
+/// What became of one received message.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Receipt {
+    /// The sender, when the message could be read that far.
+    pub agent_id: Option<u32>,
+    pub outcome: Outcome,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Outcome {
+    /// Accepted into the frame's scene as agent `index` (`Engine::receive`; a run turns it
+    /// into `Fused` or `Dropped`).
+    Accepted { index: usize },
+    /// Fused in this slot of the frame.
+    Fused { slot: usize },
+    /// Refused on receipt: malformed, another model, another shape, stale, a duplicate id.
+    Refused(crate::message::Refusal),
+    /// Valid, but the frame's selection dropped it (far, tilted, slots taken by nearer ones).
+    Dropped(DropReason),
+}
+
+impl std::fmt::Display for Outcome {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Outcome::Accepted { index } => write!(f, "accepted as agent {index} of the scene"),
+            Outcome::Fused { slot } => write!(f, "fused in slot {slot}"),
+            Outcome::Refused(r) => write!(f, "refused: {r}"),
+            Outcome::Dropped(d) => write!(f, "dropped: {d}"),
+        }
+    }
+}
+
+impl Engine {
+    /// The fingerprint of the weights file this engine runs, as messages carry it.
+    pub fn fingerprint(&self) -> u64 {
+        // `Weights` writes it as 16 hex digits of FNV-1a 64; a recorder's empty one reads 0.
+        u64::from_str_radix(&self.identity.fingerprint, 16).unwrap_or(0)
+    }
+
+    /// The map [C, H, W] this model takes and messages must carry.
+    pub fn map_shape(&self) -> [usize; 3] {
+        [
+            self.config.channels(),
+            self.config.height(),
+            self.config.width(),
+        ]
+    }
+
+    /// One vehicle's message of its map [C, H, W] (as `encode` made it), with this model's
+    /// fingerprint.
+    pub fn message(
+        &self,
+        agent_id: u32,
+        pose: [f64; 6],
+        timestamp_us: i64,
+        map: &[f32],
+        encoding: crate::message::Encoding,
+    ) -> Result<crate::message::Message> {
+        Ok(crate::message::Message::encode(
+            agent_id,
+            timestamp_us,
+            pose,
+            self.fingerprint(),
+            self.map_shape(),
+            map,
+            encoding,
+        )?)
+    }
+
+    /// Each agent of `cameras` encoded (one submission) into its message: agent k gets
+    /// `agent_ids[k]` and `poses[k]`, all the same timestamp.
+    pub fn encode_messages(
+        &mut self,
+        cameras: &crate::scene::Cameras,
+        agent_ids: &[u32],
+        poses: &[[f64; 6]],
+        timestamp_us: i64,
+        encoding: crate::message::Encoding,
+    ) -> Result<Vec<crate::message::Message>> {
+        let n = cameras.shape[0];
+        if agent_ids.len() != n || poses.len() != n {
+            return Err(Error::Input(format!(
+                "{n} agents' cameras, {} agent ids and {} poses: one of each an agent",
+                agent_ids.len(),
+                poses.len()
+            )));
+        }
+        let maps = self.encode(cameras)?;
+        let per_map: usize = self.map_shape().iter().product();
+        maps.chunks_exact(per_map)
+            .zip(agent_ids.iter().zip(poses))
+            .map(|(map, (&id, &pose))| self.message(id, pose, timestamp_us, map, encoding))
+            .collect()
+    }
+
+    /// The frame's scene from the ego's input and the messages received (host checks only,
+    /// `crate::message::receive`): the ego is agent 0, each accepted message the next agent in
+    /// the order received. Errors only for the ego's own input; each message's fault is its
+    /// receipt, and a refused message leaves the scene as if it had never come.
+    pub fn receive(
+        &mut self,
+        ego: &Ego,
+        messages: &[&[u8]],
+        max_age_us: i64,
+    ) -> Result<(Scene, Vec<Receipt>)> {
+        if max_age_us < 0 {
+            return Err(Error::Input(format!(
+                "the age limit is {max_age_us} us: it must be at least 0"
+            )));
+        }
+        let shape = self.map_shape();
+        let per_map: usize = shape.iter().product();
+        let own = match ego.input {
+            EgoInput::Map(m) => m.to_vec(),
+            EgoInput::Cameras(c) => {
+                if c.shape[0] != 1 {
+                    return Err(Error::Input(format!(
+                        "the ego's cameras hold {} agents: give the ego's own (one agent)",
+                        c.shape[0]
+                    )));
+                }
+                self.encode(c)?
+            }
+        };
+        if own.len() != per_map {
+            return Err(Error::Input(format!(
+                "the ego's map holds {} values, the model takes {shape:?} = {per_map}",
+                own.len()
+            )));
+        }
+        let expect = crate::message::Expect {
+            fingerprint: self.fingerprint(),
+            shape,
+            ego_id: ego.agent_id,
+            ego_time_us: ego.time_us,
+            max_age_us,
+        };
+        let mut features = own;
+        let mut poses = vec![ego.pose];
+        let mut receipts = Vec::with_capacity(messages.len());
+        for got in crate::message::receive(messages, &expect) {
+            let outcome = match got.result {
+                Ok(m) => {
+                    features.extend_from_slice(&m.map_f32());
+                    poses.push(m.pose);
+                    Outcome::Accepted {
+                        index: poses.len() - 1,
+                    }
+                }
+                Err(r) => Outcome::Refused(r),
+            };
+            receipts.push(Receipt {
+                agent_id: got.agent_id,
+                outcome,
+            });
+        }
+        let n = poses.len();
+        let scene = Scene::new(
+            features,
+            [n, shape[0], shape[1], shape[2]],
+            crate::scene::Placement::Poses(poses),
+        )?;
+        // The ego's map and pose are checked here: a fault of theirs fails the frame.
+        scene.check()?;
+        Ok((scene, receipts))
+    }
+
+    /// One frame from the ego's input and the messages it received: each message checked
+    /// (`receive`), the accepted ones fused as a scene's agents are (selected by range, tilt and
+    /// slots). Returns the frame and, per message in the order given, what became of it.
+    pub fn run_with_messages(
+        &mut self,
+        ego: &Ego,
+        messages: &[&[u8]],
+        options: MessageOptions,
+    ) -> Result<(Frame, Vec<Receipt>)> {
+        let (scene, mut receipts) = self.receive(ego, messages, options.max_age_us)?;
+        let frame = self.run(&scene, options.run)?;
+        settle(&mut receipts, &frame);
+        Ok((frame, receipts))
+    }
+}
+
+/// Accepted messages become fused (their slot) or dropped (the selection's reason).
+pub fn settle(receipts: &mut [Receipt], frame: &Frame) {
+    for r in receipts {
+        if let Outcome::Accepted { index } = r.outcome {
+            if let Some(slot) = frame.kept.iter().position(|&k| k == index) {
+                r.outcome = Outcome::Fused { slot };
+            } else if let Some((_, why)) = frame.dropped.iter().find(|(k, _)| *k == index) {
+                r.outcome = Outcome::Dropped(*why);
+            }
+        }
+    }
+}

@@ -68,6 +68,10 @@ pub enum Error {
     #[error("input: {0}")]
     Input(String),
 
+    /// A vehicle's message that cannot be sent or read (docs/message-format.md).
+    #[error("message: {0}")]
+    Message(#[from] crate::message::MessageError),
+
     /// An output could not be made (a picture that does not encode).
     #[error("output: {0}")]
     Output(String),

@@ -10,6 +10,7 @@ pub mod engine;
 pub mod error;
 pub mod eval;
 pub mod gpu;
+pub mod message;
 pub mod model;
 pub mod ops;
 pub mod output;
@@ -20,9 +21,13 @@ pub mod scene;
 pub mod tensor;
 pub mod tensor_file;
 
-pub use engine::{check_scene, Engine, Frame, Iou, RunOptions, Segmentation, SelfCheck};
+pub use engine::{
+    check_scene, Ego, EgoInput, Engine, Frame, Iou, MessageOptions, Outcome, Receipt, RunOptions,
+    Segmentation, SelfCheck,
+};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
+pub use message::{Encoding, Message};
 pub use scene::{Placement, Scene};
 
 /// The shipped default model, by absolute path: found from any working directory, and from a

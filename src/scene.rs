@@ -12,10 +12,7 @@ use crate::pose::{agent_to_ego, rigidity_error, MAX_DEGREES, MAX_METRES};
 
 pub const FORMAT_TAG: &str = "cobevmoe-scene";
 pub const FORMAT_VERSION: &str = "1";
-/// The largest feature magnitude a scene may hold. Real BEV features are O(1-100); this bound
-/// keeps every sum of squares and product in a frame far inside f32 (3e38 would overflow the
-/// LayerNorm's variance and turn the fused map into NaN).
-pub const MAX_FEATURE: f32 = 1.0e6;
+pub use crate::tensor::MAX_FEATURE;
 /// The classes of the ground-truth maps, as CoBEVT scores them.
 pub const DYNAMIC_CLASSES: [&str; 2] = ["background", "vehicle"];
 pub const STATIC_CLASSES: [&str; 3] = ["background", "road", "lane"];

@@ -1,6 +1,11 @@
 //! Host tensors: values as a file stores them (f32, f16 bits, i64) and linear-layer matrices.
 //! A leaf module: the kernels' wrappers (`ops`) and the model's loaders (`model`) both use it.
 
+/// The largest feature magnitude a scene or a message may hold. Real BEV features are O(1-100);
+/// this bound keeps every sum of squares and product in a frame far inside f32 (3e38 would
+/// overflow the LayerNorm's variance and turn the fused map into NaN).
+pub const MAX_FEATURE: f32 = 1.0e6;
+
 #[derive(Clone, Debug)]
 pub enum TensorData {
     F32(Vec<f32>),
