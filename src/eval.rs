@@ -28,6 +28,8 @@ pub struct EvalOptions {
     pub pose_noise: Option<(f64, f64)>,
     /// The noise's seed.
     pub seed: u64,
+    /// Send the collaborators' maps through messages of this encoding (`through_messages`).
+    pub message_encoding: Option<crate::message::Encoding>,
 }
 
 impl EvalOptions {
@@ -119,6 +121,63 @@ fn perturb(placement: &mut Placement, noise: &[[f64; 3]]) {
             }
         }
     }
+}
+
+/// The scene as the ego would fuse it from messages: each collaborator's map (a camera scene's
+/// encoded first) sent as a message in `encoding` with this engine's fingerprint, its bytes
+/// received (`Engine::receive`) beside the ego's own map; the ground truth stays. What
+/// `--eval --message-encoding` measures. A message refused on its way is an error: the figures
+/// would not be the encoding's.
+pub fn through_messages(
+    engine: &mut crate::engine::Engine,
+    scene: &Scene,
+    encoding: crate::message::Encoding,
+) -> Result<Scene> {
+    let Placement::Poses(poses) = &scene.placement else {
+        return Err(Error::Input(
+            "messages carry poses, and this scene places its agents by transforms".into(),
+        ));
+    };
+    let maps = match &scene.cameras {
+        Some(c) => engine.encode(c)?,
+        None if scene.points.is_some() => {
+            return Err(Error::Input(
+                "messages carry BEV maps of camera models; this scene gives LiDAR points".into(),
+            ))
+        }
+        None => scene.features.clone(),
+    };
+    let per_map: usize = engine.map_shape().iter().product();
+    let mut sent = Vec::new();
+    for (i, (map, pose)) in maps.chunks_exact(per_map).zip(poses).enumerate().skip(1) {
+        sent.push(
+            engine
+                .message(i as u32, *pose, 0, map, encoding)?
+                .to_bytes()?,
+        );
+    }
+    let views: Vec<&[u8]> = sent.iter().map(|b| &b[..]).collect();
+    let ego = crate::engine::Ego {
+        agent_id: 0,
+        pose: poses[0],
+        time_us: 0,
+        input: crate::engine::EgoInput::Map(&maps[..per_map]),
+    };
+    let (mut out, receipts) = engine.receive(&ego, &views, crate::message::DEFAULT_MAX_AGE_US)?;
+    if let Some((i, r)) = receipts
+        .iter()
+        .enumerate()
+        .find(|(_, r)| !matches!(r.outcome, crate::engine::Outcome::Accepted { .. }))
+    {
+        return Err(Error::Input(format!(
+            "agent {}'s message was {}",
+            i + 1,
+            r.outcome
+        )));
+    }
+    out.gt_dynamic = scene.gt_dynamic.clone();
+    out.gt_static = scene.gt_static.clone();
+    Ok(out)
 }
 
 /// The pose-noise generator, simple enough to write again in any language: splitmix64 seeded
@@ -306,6 +365,10 @@ impl Evaluation {
             root.insert("ap".into(), Value::Object(m));
         }
         root.insert("iou".into(), iou(&self.mean()));
+        // Only when asked for: the figures of a plain run keep their bytes.
+        if let Some(e) = o.message_encoding {
+            root.insert("message_encoding".into(), json!(e.name()));
+        }
         root.insert(
             "pose_noise".into(),
             o.pose_noise

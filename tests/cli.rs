@@ -173,6 +173,7 @@ fn help_documents_every_option() {
         "--encode",
         "--wait-limit",
         "--pose-noise",
+        "--message-encoding",
         "Exit status",
     ] {
         assert!(help.contains(flag), "--help does not mention {flag}");

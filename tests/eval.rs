@@ -177,3 +177,52 @@ fn eval_ablations_and_the_same_bytes_every_run() {
         assert!(text(&o).contains(needle), "{flag} {value}: {}", text(&o));
     }
 }
+
+#[test]
+fn eval_through_messages_f32_scores_as_the_plain_run_and_names_its_encoding() {
+    let d = folder(
+        "eval-messages",
+        &[
+            ("tiny_rot30.scene.bin", "a.scene.bin"),
+            ("tiny_rot30.scene.bin", "b.scene.bin"),
+        ],
+    );
+    let (o, plain) = eval(&d, &[]);
+    assert!(o.status.success(), "{}", text(&o));
+    let plain = plain.unwrap();
+    assert!(
+        plain.get("message_encoding").is_none(),
+        "a plain run's JSON is unchanged"
+    );
+    // f32 messages carry the maps' bits and the poses in f64: the very same figures.
+    let (o, f32) = eval(&d, &["--message-encoding", "f32"]);
+    assert!(o.status.success(), "{}", text(&o));
+    let f32 = f32.unwrap();
+    assert_eq!(f32["iou"], plain["iou"]);
+    assert_eq!(f32["scenes"], plain["scenes"]);
+    assert_eq!(f32["message_encoding"], "f32");
+    for e in ["f16", "int8"] {
+        let (o, v) = eval(&d, &["--message-encoding", e]);
+        assert!(o.status.success(), "{e}: {}", text(&o));
+        assert!(
+            text(&o).contains(&format!("through {e} messages")),
+            "{}",
+            text(&o)
+        );
+        let v = v.unwrap();
+        assert_eq!(v["message_encoding"], e);
+        assert_eq!(v["scored"], 2);
+    }
+    let (o, _) = eval(&d, &["--message-encoding", "f8"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(text(&o).contains("f32, f16 and int8"), "{}", text(&o));
+    // Messages carry poses: a scene placed by transforms is skipped, saying why.
+    let t = folder(
+        "eval-messages-transforms",
+        &[("tiny_transforms_padded.scene.bin", "t.scene.bin")],
+    );
+    let (o, v) = eval(&t, &["--message-encoding", "f16"]);
+    assert_eq!(o.status.code(), Some(2), "{}", text(&o));
+    assert!(text(&o).contains("transforms"), "{}", text(&o));
+    assert_eq!(v.unwrap()["skipped"][0]["name"], "t.scene.bin");
+}

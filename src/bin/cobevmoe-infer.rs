@@ -115,6 +115,11 @@ struct Args {
     /// With --eval: the pose noise's seed.
     #[arg(long, default_value_t = 0, requires = "eval")]
     seed: u64,
+    /// With --eval: send every collaborator's map to the ego as a message of this encoding
+    /// (f32, f16 or int8; docs/message-format.md) and fuse what the ego decodes from the
+    /// bytes, so that the encoding's cost in IoU is measured.
+    #[arg(long, value_name = "ENCODING", requires = "eval")]
+    message_encoding: Option<cobevmoe::Encoding>,
     /// With --eval: also write the figures as JSON (the same bytes on every run).
     #[arg(long, value_name = "PATH", requires = "eval")]
     json: Option<PathBuf>,
@@ -180,7 +185,7 @@ fn bad_input(e: Error) -> Failure {
 fn engine_failure(e: Error) -> Failure {
     // Bad input, or input this adapter cannot hold: the user changes the input or the adapter.
     let status = match e {
-        Error::Scene(_) | Error::Input(_) | Error::Capacity(_) => 2,
+        Error::Scene(_) | Error::Input(_) | Error::Message(_) | Error::Capacity(_) => 2,
         _ => 1,
     };
     Failure {
@@ -541,9 +546,10 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
         agents: args.agents,
         pose_noise: args.pose_noise,
         seed: args.seed,
+        message_encoding: args.message_encoding,
     };
     out_line!(
-        "eval: {} scene files in {}, model {}; agents {}, pose noise {}",
+        "eval: {} scene files in {}, model {}; agents {}, pose noise {}{}",
         files.len(),
         dir.display(),
         path.display(),
@@ -556,6 +562,9 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
                 "{m} m, {d} degrees (seed {})",
                 options.seed
             )),
+        options.message_encoding.map_or(String::new(), |e| format!(
+            "; collaborators' maps through {e} messages"
+        )),
     );
     let mut evaluation = Evaluation::new(options);
     let mut status = 0u8;
@@ -582,6 +591,11 @@ fn evaluate(args: &Args, dir: &Path) -> Result<u8, Failure> {
                 });
             }
             let (scene, noise) = options.apply(&scene, &name).map_err(bad_input)?;
+            let scene = match options.message_encoding {
+                Some(e) => cobevmoe::eval::through_messages(&mut engine, &scene, e)
+                    .map_err(engine_failure)?,
+                None => scene,
+            };
             check_scene(engine.config(), &scene).map_err(bad_input)?;
             let frame = engine.run(&scene, run_options).map_err(engine_failure)?;
             let boxes = match (
