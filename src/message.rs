@@ -14,7 +14,7 @@ pub const FORMAT_VERSION: u16 = 1;
 pub const HEADER_BYTES: usize = 96;
 /// The CRC-32 after the map.
 pub const TRAILER_BYTES: usize = 4;
-/// The largest message read or written (a full-size OPV2V map in f32 is 1.4 MB).
+/// The largest message read or written (an OPV2V-size map, [128, 32, 32], is 0.5 MB in f32).
 pub const MAX_MESSAGE_BYTES: usize = 256 << 20;
 /// How old a message may be against the ego's frame time, by default: 100 ms.
 pub const DEFAULT_MAX_AGE_US: i64 = 100_000;
@@ -493,7 +493,8 @@ impl Message {
                     let far = dequantise(-128, s, z)
                         .abs()
                         .max(dequantise(127, s, z).abs());
-                    if !(far <= MAX_FEATURE) {
+                    // s is finite and positive here, so `far` is a number (infinite at worst).
+                    if far > MAX_FEATURE {
                         return Err(MessageError::ScaleRange {
                             channel,
                             value: far,

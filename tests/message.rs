@@ -598,8 +598,10 @@ fn a_far_message_is_dropped_by_the_selection_and_a_bad_ego_fails_the_frame() {
         .run_with_messages(&bad, &[&far[..]], MessageOptions::default())
         .unwrap_err();
     assert!(err.to_string().contains("the ego's map holds"), "{err}");
-    let mut opts = MessageOptions::default();
-    opts.max_age_us = -1;
+    let opts = MessageOptions {
+        max_age_us: -1,
+        ..Default::default()
+    };
     assert!(engine.run_with_messages(&e, &[], opts).is_err());
 }
 
