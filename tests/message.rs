@@ -693,4 +693,31 @@ fn encode_messages_carry_what_the_encoder_makes() {
     assert!(engine
         .encode_messages(cams, &ids[..1], &p, T, Encoding::F32)
         .is_err());
+    // The ego from its own cameras is the ego from its own encoded map, bit for bit.
+    let others: Vec<Vec<u8>> = msgs[1..].iter().map(|m| m.to_bytes().unwrap()).collect();
+    let own = cobevmoe::eval::first_agents(&cameras, 1).unwrap();
+    let from = |input| Ego {
+        agent_id: 100,
+        pose: p[0],
+        time_us: T,
+        input,
+    };
+    let opts = MessageOptions::default();
+    let own_cams = own.cameras.as_ref().unwrap();
+    let (a, ra) = engine
+        .run_with_messages(&from(EgoInput::Cameras(own_cams)), &views(&others), opts)
+        .unwrap();
+    let own_map = msgs[0].map_f32();
+    let (b, _) = engine
+        .run_with_messages(&from(EgoInput::Map(&own_map)), &views(&others), opts)
+        .unwrap();
+    assert_eq!(bits(&a.fused), bits(&b.fused));
+    assert_eq!(a.kept, [0, 1, 2]);
+    assert!(ra
+        .iter()
+        .all(|r| matches!(r.outcome, Outcome::Fused { .. })));
+    // Another agent's cameras are not the ego's own.
+    assert!(engine
+        .run_with_messages(&from(EgoInput::Cameras(cams)), &[], opts)
+        .is_err());
 }
