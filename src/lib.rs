@@ -22,8 +22,8 @@ pub mod tensor;
 pub mod tensor_file;
 
 pub use engine::{
-    check_scene, Ego, EgoInput, Engine, Frame, Iou, MessageOptions, Outcome, Receipt, RunOptions,
-    Segmentation, SelfCheck,
+    check_scene, DispatchTime, Ego, EgoInput, Engine, Frame, Iou, MessageOptions, Outcome, Receipt,
+    RunOptions, Segmentation, SelfCheck,
 };
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
