@@ -318,6 +318,13 @@ fn check_room(
     Ok(needed)
 }
 
+/// A path that cannot be opened is CBM_ERR_IO (what else is wrong with it, the reader says).
+fn readable(path: &str, what: &str) -> Result<(), Fault> {
+    std::fs::metadata(path)
+        .map(drop)
+        .map_err(|e| fault(CBM_ERR_IO, format!("{what} {path} cannot be read: {e}")))
+}
+
 fn encoding(code: u32) -> Result<Encoding, Fault> {
     u8::try_from(code)
         .ok()
@@ -406,7 +413,9 @@ pub unsafe extern "C" fn cbm_engine_create(
         } else {
             AdapterChoice::parse(text(adapter, "the adapter")?)
         };
-        // The file first: a wrong path fails before a device is opened.
+        // The file first: a wrong path fails before a device is opened, as CBM_ERR_IO (the
+        // library words it as a weights-file fault).
+        readable(path, "the weights file")?;
         let weights = Weights::open(path)?;
         let ctx = Arc::new(GpuContext::new(choice)?);
         let engine = Engine::new(ctx, &weights)?;
@@ -692,7 +701,9 @@ pub unsafe extern "C" fn cbm_scene_open(
     guard(|| {
         let out = out_ptr(out, "out (the scene's handle)")?;
         *out = std::ptr::null_mut();
-        let scene = Scene::open(text(path, "the scene path")?)?;
+        let path = text(path, "the scene path")?;
+        readable(path, "the scene file")?;
+        let scene = Scene::open(path)?;
         *out = Box::into_raw(Box::new(cbm_scene { scene }));
         Ok(())
     })
