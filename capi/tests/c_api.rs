@@ -102,11 +102,12 @@ fn rust_class_maps(messages: &[Vec<u8>]) -> Vec<u8> {
         .collect()
 }
 
-/// Where cargo put the libraries it built for this test: the test runs from
-/// `target/<profile>/deps`, the libraries are uplifted one folder up.
+/// Where cargo put the libraries it built for this test: beside the test binary, in
+/// `target/<profile>/deps` (`cargo test` does not copy them up to `target/<profile>`, where
+/// `cargo build` leaves them: those could be an older build's).
 fn library_dir() -> PathBuf {
     let exe = std::env::current_exe().unwrap();
-    let dir = exe.parent().and_then(Path::parent).unwrap().to_path_buf();
+    let dir = exe.parent().unwrap().to_path_buf();
     for lib in ["libcobevmoe_c.a", "libcobevmoe_c.so"] {
         assert!(
             dir.join(lib).is_file(),
@@ -231,12 +232,18 @@ fn the_c_and_cpp_examples_compute_the_rust_apis_class_maps() {
     let c = run_example(&c_exe, &dir.join("c.bin"));
     assert!(
         c == expected,
-        "the C example's class maps differ from the Rust API's"
+        "the C example's class maps differ from the Rust API's ({} bytes, {} expected; first difference at {:?})",
+        c.len(),
+        expected.len(),
+        c.iter().zip(&expected).position(|(a, b)| a != b)
     );
     let cpp = run_example(&cpp_exe, &dir.join("cpp.bin"));
     assert!(
         cpp == expected,
-        "the C++ example's class maps differ from the Rust API's"
+        "the C++ example's class maps differ from the Rust API's ({} bytes, {} expected; first difference at {:?})",
+        cpp.len(),
+        expected.len(),
+        cpp.iter().zip(&expected).position(|(a, b)| a != b)
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
