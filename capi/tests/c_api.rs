@@ -252,7 +252,7 @@ fn the_c_and_cpp_examples_compute_the_rust_apis_class_maps() {
 fn null_pointers_are_refused_with_their_names() {
     setup();
     unsafe {
-        let mut e = 1 as *mut cbm_engine;
+        let mut e = std::ptr::dangling_mut::<cbm_engine>();
         assert_eq!(cbm_engine_create(null(), null(), &mut e), CBM_ERR_INPUT);
         assert!(e.is_null(), "the handle is NULL after a failure");
         assert!(
@@ -334,7 +334,7 @@ fn null_pointers_are_refused_with_their_names() {
                 1,
                 null(),
                 0,
-                CBM_ENCODING_F32 as u32,
+                CBM_ENCODING_F32,
                 buf.as_mut_ptr(),
                 buf.len(),
                 &mut len
@@ -384,7 +384,7 @@ fn small_buffers_are_refused_untouched_with_the_size_needed() {
     let pose = poses(&s)[1];
     unsafe {
         let mut needed = 0;
-        let code = CBM_ENCODING_F16 as u32;
+        let code = CBM_ENCODING_F16;
         let map = s.features[per..].as_ptr();
         let st = cbm_message_from_map(
             engine,
@@ -483,7 +483,7 @@ fn small_buffers_are_refused_untouched_with_the_size_needed() {
             1,
             pose.as_ptr(),
             T,
-            CBM_ENCODING_INT8 as u32,
+            CBM_ENCODING_INT8,
             null_mut(),
             0,
             &mut len,
@@ -496,7 +496,7 @@ fn small_buffers_are_refused_untouched_with_the_size_needed() {
             1,
             pose.as_ptr(),
             T,
-            CBM_ENCODING_INT8 as u32,
+            CBM_ENCODING_INT8,
             buf.as_mut_ptr(),
             100,
             &mut len,
@@ -636,7 +636,7 @@ fn cameras_become_the_rust_apis_message() {
             11,
             pose.as_ptr(),
             T,
-            CBM_ENCODING_F16 as u32,
+            CBM_ENCODING_F16,
             buf.as_mut_ptr(),
             buf.len(),
             &mut len,
