@@ -601,7 +601,7 @@ fn malformed_messages_are_refused_and_the_frame_is_the_others() {
 }
 
 #[test]
-fn cameras_become_the_rust_apis_message() {
+fn cameras_become_the_rust_apis_message_and_frame() {
     setup();
     let cams = Scene::open(cobevmoe::SAMPLE_CAMERA_SCENE).unwrap();
     let all = cams.cameras.as_ref().expect("a camera scene");
@@ -686,5 +686,77 @@ fn cameras_become_the_rust_apis_message() {
         buf,
         want[0].to_bytes().unwrap(),
         "the C API's message of the cameras"
+    );
+
+    // The ego by its cameras (agent 0's), fusing that message: the Rust API's frame.
+    let own = cobevmoe::scene::Cameras {
+        images: all.images[..per_agent].to_vec(),
+        shape: [1, m, h, w],
+        intrinsics: all.intrinsics[..m].to_vec(),
+        extrinsics: all.extrinsics[..m].to_vec(),
+    };
+    let ego = Ego {
+        agent_id: EGO_ID,
+        pose: poses(&cams)[0],
+        time_us: T,
+        input: EgoInput::Cameras(&own),
+    };
+    let (frame, _) = rust
+        .run_with_messages(&ego, &[&buf[..]], MessageOptions::default())
+        .unwrap();
+    drop(rust);
+    let expected: Vec<u8> = frame
+        .segmentation
+        .iter()
+        .flat_map(|s| s.map.clone())
+        .collect();
+    let k0: Vec<f64> = all.intrinsics[..m]
+        .iter()
+        .flat_map(|k| k.transpose().as_slice().to_vec())
+        .collect();
+    let e0: Vec<f64> = all.extrinsics[..m]
+        .iter()
+        .flat_map(|e| e.transpose().as_slice().to_vec())
+        .collect();
+    let c0 = cbm_cameras {
+        images: own.images.as_ptr(),
+        intrinsics: k0.as_ptr(),
+        extrinsics: e0.as_ptr(),
+        ..c
+    };
+    let mut ego = unsafe { std::mem::zeroed::<cbm_ego>() };
+    ego.agent_id = EGO_ID;
+    ego.pose = poses(&cams)[0];
+    ego.time_us = T;
+    ego.cameras = &c0;
+    let msg = [cbm_message {
+        data: buf.as_ptr(),
+        len: buf.len(),
+    }];
+    let guard = c_engine().lock().unwrap_or_else(|p| p.into_inner());
+    let mut frame = null_mut();
+    let mut maps = Vec::new();
+    unsafe {
+        let st = cbm_run_frame(guard.0, &ego, msg.as_ptr(), 1, 0, &mut frame);
+        assert_eq!(st, CBM_OK, "{}", last_error());
+        let mut r = std::mem::zeroed::<cbm_receipt>();
+        assert_eq!(cbm_frame_receipt(frame, 0, &mut r), CBM_OK);
+        assert_eq!((r.outcome, r.slot, r.agent_id), (CBM_FUSED, 1, 11));
+        for head in 0..2 {
+            let mut len = 0;
+            assert_eq!(
+                cbm_frame_class_map(frame, head, null_mut(), 0, &mut len),
+                CBM_OK
+            );
+            let mut map = vec![0u8; len];
+            let st = cbm_frame_class_map(frame, head, map.as_mut_ptr(), len, &mut len);
+            assert_eq!(st, CBM_OK);
+            maps.extend(map);
+        }
+        cbm_frame_destroy(frame);
+    }
+    assert!(
+        maps == expected,
+        "the frame from the ego's cameras differs from the Rust API's"
     );
 }
