@@ -2,7 +2,8 @@
  *
  * Link libcobevmoe_c.so (-lcobevmoe_c) or libcobevmoe_c.a (with -lm -lpthread -ldl), both
  * built by `cargo build --release -p cobevmoe-capi`. Hand-written; capi/tests/header.rs holds
- * every function and constant here to the Rust side (capi/src/lib.rs), both ways.
+ * every function and constant here to the Rust side (capi/src/lib.rs), both ways, and
+ * capi/tests/c_api.rs every struct's size and field offsets.
  *
  * Conventions, every call:
  *  - returns a cbm_status (CBM_OK is 0), except the destroy calls, cbm_abi_version and

@@ -760,3 +760,68 @@ fn cameras_become_the_rust_apis_message_and_frame() {
         "the frame from the ego's cameras differs from the Rust API's"
     );
 }
+
+/// `(struct, size, [(field, offset)])` of each struct the header shares with Rust.
+macro_rules! layouts {
+    ($($t:ident { $($f:ident),* })*) => {
+        vec![$((
+            stringify!($t),
+            std::mem::size_of::<$t>(),
+            vec![$((stringify!($f), std::mem::offset_of!($t, $f))),*],
+        )),*]
+    };
+}
+
+#[test]
+fn the_header_structs_have_the_rust_layouts() {
+    setup();
+    let layouts = layouts! {
+        cbm_model_info { slots, channels, height, width, heads, class_map_size, fingerprint }
+        cbm_head_info { name, classes, size }
+        cbm_cameras { images, cameras, height, width, intrinsics, extrinsics }
+        cbm_ego { agent_id, pose, time_us, map, map_len, cameras }
+        cbm_message { data, len }
+        cbm_receipt { outcome, slot, has_agent_id, agent_id, text }
+        cbm_frame_summary { heads, receipts, slots_used }
+        cbm_agent { map, map_len, pose }
+    };
+    // A C program printing the same numbers as the system compiler lays the header out.
+    let mut src = String::from(
+        "#include <stddef.h>\n#include <stdio.h>\n#include \"cobevmoe.h\"\nint main(void) {\n",
+    );
+    let mut want = String::new();
+    for (t, size, fields) in &layouts {
+        src += &format!("  printf(\"{t} %zu\\n\", sizeof({t}));\n");
+        want += &format!("{t} {size}\n");
+        for (f, off) in fields {
+            src += &format!("  printf(\"{t}.{f} %zu\\n\", offsetof({t}, {f}));\n");
+            want += &format!("{t}.{f} {off}\n");
+        }
+    }
+    src += "  return 0;\n}\n";
+    let dir = std::env::temp_dir().join(format!("cobevmoe-capi-layout-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (c, exe) = (dir.join("layout.c"), dir.join("layout"));
+    std::fs::write(&c, src).unwrap();
+    let include = format!("-I{}/../include", env!("CARGO_MANIFEST_DIR"));
+    compile(
+        "CC",
+        "cc",
+        &[
+            "-std=c99",
+            "-Wall",
+            "-Werror",
+            &include,
+            c.to_str().unwrap(),
+            "-o",
+            exe.to_str().unwrap(),
+        ],
+    );
+    let out = Command::new(&exe).output().unwrap();
+    let got = String::from_utf8(out.stdout).unwrap();
+    let _ = std::fs::remove_dir_all(&dir);
+    assert_eq!(
+        got, want,
+        "the C compiler's layout (left) against Rust's (right)"
+    );
+}
