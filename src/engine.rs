@@ -6,7 +6,9 @@ use std::path::Path;
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
-use crate::gpu::{GpuContext, Handle, ReadPlan, Schedule, StageTimer, Tensor};
+use crate::gpu::{
+    GpuContext, Handle, PendingRead, ReadPlan, Readback, Schedule, StageTimer, Tensor,
+};
 use crate::model::comoe::{diagnostics, ComoeGpu, ComoeInputs, ComoeReads, Diagnostics};
 use crate::model::compressor::CompressorGpu;
 pub use crate::model::decoder::Segmentation;
@@ -25,6 +27,103 @@ use crate::scene::Scene;
 /// The most stages a frame runs: an encoder (camera or LiDAR), the NaiveCompressor, warp,
 /// SwapFusion, CoMoE + FusionModule, a head (decoder and heads, or the detection head).
 const MAX_STAGES: usize = 6;
+
+/// Frames in flight at once unless [`Engine::set_stream_depth`] says otherwise: frame t+1
+/// submitted while frame t is read back.
+pub const STREAM_DEPTH: usize = 2;
+/// The most frames [`Engine::set_stream_depth`] allows in flight (a readback buffer each).
+pub const MAX_STREAM_DEPTH: usize = 8;
+
+static NEXT_ENGINE_ID: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// A frame submitted by [`Engine::submit`], received by [`Engine::receive`]: its engine and
+/// its place in submission order (`seq`, from 0).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Ticket {
+    engine: u64,
+    seq: u64,
+}
+
+impl Ticket {
+    /// The frame's place in its engine's submission order.
+    pub fn seq(&self) -> u64 {
+        self.seq
+    }
+}
+
+/// A submitted frame: what `receive` needs, kept with the frame since the engine's own state
+/// belongs to the next frame by then.
+struct InFlight {
+    seq: u64,
+    slot: usize,
+    index: wgpu::SubmissionIndex,
+    pending: PendingRead,
+    reads: FrameReads,
+    options: RunOptions,
+    used: usize,
+    cav: Vec<f32>,
+    selection: crate::model::geometry::Selection,
+    stage_names: Vec<&'static str>,
+    truth: Truth,
+}
+
+/// A scene's ground truth, copied at submission (the scene may be gone by `receive`).
+struct Truth {
+    dynamic: Option<crate::scene::GroundTruth>,
+    statics: Option<crate::scene::GroundTruth>,
+    boxes: Option<Vec<crate::scene::TruthBox>>,
+}
+
+/// Frames as a stream ([`Engine::stream`]): each [`Stream::push`] submits a frame and, once
+/// `stream_depth` frames are pending, returns the oldest (with depth 2, frame t-1 as frame t
+/// is submitted), so that frame t's readback and host work overlap frame t+1's uploads and
+/// GPU work. Results come strictly in push order, one per push; a frame that fails (a scene
+/// `run` refuses, a non-finite result, the wait limit) is its own `Err` in its place and the
+/// stream goes on. [`Stream::finish`] returns the rest. Dropping a stream drops its frames
+/// in flight without waiting for them ([`Engine::drop_in_flight`]).
+pub struct Stream<'e> {
+    engine: &'e mut Engine,
+    /// Pushed frames not yet returned, oldest first: a ticket, or the error of a frame that
+    /// was refused at submission (it holds its place in the order, not a readback slot).
+    pending: std::collections::VecDeque<Result<Ticket>>,
+}
+
+impl Stream<'_> {
+    /// Submit `scene`; return the oldest pending frame's result once `stream_depth` are
+    /// pending, else `None` (the first `stream_depth - 1` pushes).
+    pub fn push(&mut self, scene: &Scene, options: RunOptions) -> Option<Result<Frame>> {
+        let submitted = self.engine.submit(scene, options);
+        self.pending.push_back(submitted);
+        if self.pending.len() >= self.engine.stream_depth() {
+            self.next()
+        } else {
+            None
+        }
+    }
+
+    /// Frames pushed and not yet returned.
+    pub fn pending(&self) -> usize {
+        self.pending.len()
+    }
+
+    /// The results of the frames still pending, in push order.
+    pub fn finish(mut self) -> Vec<Result<Frame>> {
+        std::iter::from_fn(|| self.next()).collect()
+    }
+
+    fn next(&mut self) -> Option<Result<Frame>> {
+        Some(match self.pending.pop_front()? {
+            Ok(ticket) => self.engine.receive(ticket),
+            Err(e) => Err(e),
+        })
+    }
+}
+
+impl Drop for Stream<'_> {
+    fn drop(&mut self) {
+        self.engine.drop_in_flight();
+    }
+}
 
 /// What a frame should read back besides the fused map.
 #[derive(Clone, Copy, Debug, Default)]
@@ -112,7 +211,14 @@ pub struct Engine {
     warped: Tensor,
     mask: Tensor,
     f_c: Tensor,
-    readback: wgpu::Buffer,
+    /// The readback ring: one staging buffer per frame in flight (`stream_depth`), each sized
+    /// for a frame that asks for everything; whole-frame calls use the first.
+    readbacks: Vec<wgpu::Buffer>,
+    /// Frames submitted and not yet received, oldest first (consecutive `seq`s).
+    in_flight: std::collections::VecDeque<InFlight>,
+    next_seq: u64,
+    /// Tells this engine's tickets from another's.
+    id: u64,
     /// The NaiveCompressor over the slots' maps (`raw` to its restored maps, which the warp
     /// then reads), when the model has one.
     compressor: Option<CompressorGpu>,
@@ -232,8 +338,6 @@ impl Engine {
             .map_or_else(Vec::new, |p| p.anchors());
         // One pair of stamps per stage a frame can run (`stages`).
         let timer = StageTimer::new(&ctx, MAX_STAGES);
-        // Sized below, from the plan of a frame that asks for everything.
-        let readback = ctx.staging("frame.readback", 4);
         ctx.take_errors("building the engine")?;
         let mut engine = Engine {
             ctx,
@@ -246,7 +350,10 @@ impl Engine {
             warped,
             mask,
             f_c,
-            readback,
+            readbacks: Vec::new(),
+            in_flight: std::collections::VecDeque::new(),
+            next_seq: 0,
+            id: NEXT_ENGINE_ID.fetch_add(1, std::sync::atomic::Ordering::Relaxed),
             compressor,
             align,
             to_tokens,
@@ -269,7 +376,10 @@ impl Engine {
         };
         let camera = engine.encoder_weights.is_some() || engine.lidar.is_some();
         let bytes = engine.read_plan(everything, camera).0.bytes();
-        engine.readback = engine.ctx.staging("frame.readback", bytes);
+        engine.readbacks = (0..STREAM_DEPTH)
+            .map(|_| engine.ctx.staging("frame.readback", bytes))
+            .collect();
+        engine.ctx.take_errors("making the readback buffers")?;
         engine.ctx.save_caches();
         Ok(engine)
     }
@@ -347,9 +457,41 @@ impl Engine {
 
     /// One frame from a scene: select and pad the agents, warp them into the ego frame, fuse.
     /// Takes `&mut self`: a frame owns the engine's buffers until its results are read back.
+    /// It is [`Engine::submit`] then [`Engine::receive`], and refused while streamed frames
+    /// are in flight (receive them first).
     pub fn run(&mut self, scene: &Scene, options: RunOptions) -> Result<Frame> {
+        self.idle("Engine::run")?;
+        let ticket = self.submit(scene, options)?;
+        self.receive(ticket)
+    }
+
+    /// Validate, upload, record and submit one frame without waiting for it: its results
+    /// come back from [`Engine::receive`], frames strictly in submission order. At most
+    /// [`Engine::stream_depth`] frames are in flight; one more is refused (`Error::Stream`)
+    /// until the oldest is received. A scene `run` refuses is refused here, with nothing put
+    /// in flight.
+    ///
+    /// Why nothing but the readback is double-buffered: every per-frame input (agent maps or
+    /// cameras or pillars, sampling maps, cav flags, key slots and their grids) is written with
+    /// `Queue::write_buffer`, which runs on the queue's timeline at the start of the next
+    /// submission, after every submission before it has finished with the buffer; the GPU runs
+    /// one queue's frames one after another, so frame t+1's uploads, intermediates and
+    /// timestamps never meet frame t's commands. What the host reads is the other way round:
+    /// frame t's staging buffer must keep its bytes until `receive` maps it, while frame t+1's
+    /// copy lands, so each frame in flight has its own readback slot (a ring of
+    /// `stream_depth` buffers made when the engine is built), and everything `receive` needs
+    /// of the host's side (the kept agents, cav flags, stage names, the scene's truth, where
+    /// each result lies) is kept with the frame, not read from the engine.
+    pub fn submit(&mut self, scene: &Scene, options: RunOptions) -> Result<Ticket> {
+        let depth = self.readbacks.len();
+        if self.in_flight.len() >= depth {
+            return Err(Error::Stream(format!(
+                "{} frames are in flight, the stream's depth: receive frame {} before submitting another",
+                self.in_flight.len(),
+                self.in_flight.front().map_or(0, |f| f.seq)
+            )));
+        }
         let FramePlan { selection, cav, .. } = self.upload(scene)?;
-        let c = self.config.channels();
         let used = selection.kept.len();
 
         let camera_frame = scene.cameras.is_some();
@@ -379,9 +521,160 @@ impl Engine {
         if let Some(t) = &self.timer {
             t.resolve(&mut encoder, stages.len());
         }
-        // Read back only what was asked for, in one copy list after the pass.
-        let (plan_out, reads) = self.read_plan(options, camera_frame || lidar_frame);
-        let back = plan_out.submit(&self.ctx, "frame", encoder, &self.readback)?;
+        let stage_names: Vec<&'static str> = stages.iter().map(|s| s.name()).collect();
+        // Read back only what was asked for, in one copy list after the passes, into this
+        // frame's own slot: the frames in flight are consecutive, at most `depth` of them.
+        let seq = self.next_seq;
+        let slot = (seq % depth as u64) as usize;
+        let (plan, reads) = self.read_plan(options, camera_frame || lidar_frame);
+        let pending = plan.record(&mut encoder, &self.readbacks[slot]);
+        let index = self.ctx.submit("frame", encoder)?;
+        self.next_seq += 1;
+        self.in_flight.push_back(InFlight {
+            seq,
+            slot,
+            index,
+            pending,
+            reads,
+            options,
+            used,
+            cav,
+            selection,
+            stage_names,
+            truth: Truth {
+                dynamic: scene.gt_dynamic.clone(),
+                statics: scene.gt_static.clone(),
+                boxes: scene.gt_boxes.clone(),
+            },
+        });
+        Ok(Ticket {
+            engine: self.id,
+            seq,
+        })
+    }
+
+    /// Wait for the oldest frame in flight (`ticket` must be it: frames come back in
+    /// submission order) and build its results, while the frames submitted after it keep
+    /// running on the GPU. A frame that failed (the wait limit, counted from this call; a
+    /// non-finite result) returns its error here and leaves the others in flight as they
+    /// were. A ticket out of turn is refused and changes nothing.
+    pub fn receive(&mut self, ticket: Ticket) -> Result<Frame> {
+        if ticket.engine != self.id {
+            return Err(Error::Stream(format!(
+                "ticket of frame {} belongs to another engine",
+                ticket.seq
+            )));
+        }
+        match self.in_flight.front().map(|f| f.seq) {
+            Some(oldest) if ticket.seq == oldest => {}
+            Some(oldest) if ticket.seq > oldest => {
+                return Err(Error::Stream(format!(
+                    "frames come back in submission order: receive frame {oldest} before frame {}",
+                    ticket.seq
+                )))
+            }
+            _ => {
+                return Err(Error::Stream(format!(
+                    "frame {} was already received (or dropped with its stream)",
+                    ticket.seq
+                )))
+            }
+        }
+        let f = self.in_flight.pop_front().expect("checked above");
+        self.ctx.wait("frame", &f.index)?;
+        let back = f
+            .pending
+            .read(&self.ctx, &self.readbacks[f.slot], &f.index)?;
+        self.frame_results(
+            back,
+            f.reads,
+            f.options,
+            f.used,
+            &f.cav,
+            &f.stage_names,
+            &f.truth,
+        )
+        .map(|mut frame| {
+            frame.kept = f.selection.kept;
+            frame.dropped = f.selection.dropped;
+            frame
+        })
+    }
+
+    /// Frames submitted and not yet received.
+    pub fn in_flight(&self) -> usize {
+        self.in_flight.len()
+    }
+
+    /// How many frames may be in flight at once (2 unless [`Engine::set_stream_depth`]).
+    pub fn stream_depth(&self) -> usize {
+        self.readbacks.len()
+    }
+
+    /// Set how many frames may be in flight at once (1 to [`MAX_STREAM_DEPTH`]): one
+    /// readback buffer each, made here, never per frame. Refused while frames are in flight.
+    pub fn set_stream_depth(&mut self, depth: usize) -> Result<()> {
+        self.idle("Engine::set_stream_depth")?;
+        if !(1..=MAX_STREAM_DEPTH).contains(&depth) {
+            return Err(Error::Stream(format!(
+                "a stream depth of {depth}: it is 1 to {MAX_STREAM_DEPTH} frames"
+            )));
+        }
+        let bytes = self.readbacks[0].size();
+        self.readbacks.truncate(depth);
+        while self.readbacks.len() < depth {
+            self.readbacks
+                .push(self.ctx.staging("frame.readback", bytes));
+        }
+        self.ctx.take_errors("making the readback buffers")
+    }
+
+    /// Forget the frames in flight without waiting for them (what dropping a [`Stream`]
+    /// does): their results are never read; their work finishes on the GPU behind nothing
+    /// the host waits for, and the next frame's copy into their readback slots is queued
+    /// after it. Returns how many were dropped.
+    pub fn drop_in_flight(&mut self) -> usize {
+        let n = self.in_flight.len();
+        self.in_flight.clear();
+        n
+    }
+
+    /// A stream of frames on this engine: [`Stream::push`] submits a frame and returns the
+    /// one `stream_depth - 1` pushes before it. Refused while frames are in flight.
+    pub fn stream(&mut self) -> Result<Stream<'_>> {
+        self.idle("Engine::stream")?;
+        Ok(Stream {
+            engine: self,
+            pending: std::collections::VecDeque::new(),
+        })
+    }
+
+    /// Whole-frame calls (`run`, `encode`, `fuse`, ...) use the first readback slot and wait
+    /// for the queue: not while streamed frames are in flight.
+    fn idle(&self, what: &str) -> Result<()> {
+        match self.in_flight.front() {
+            None => Ok(()),
+            Some(f) => Err(Error::Stream(format!(
+                "{what} while {} streamed frames are in flight: receive them first (frame {} is next)",
+                self.in_flight.len(),
+                f.seq
+            ))),
+        }
+    }
+
+    /// A frame's results from its readback: what `run` did after the wait, on the host.
+    #[allow(clippy::too_many_arguments)]
+    fn frame_results(
+        &self,
+        back: Readback,
+        reads: FrameReads,
+        options: RunOptions,
+        used: usize,
+        cav: &[f32],
+        stage_names: &[&'static str],
+        truth: &Truth,
+    ) -> Result<Frame> {
+        let c = self.config.channels();
         let fused = back.f32(reads.fused);
         let f_c = reads.f_c.map(|h| back.f32(h));
         let (warped, roi_mask) = (
@@ -396,7 +689,7 @@ impl Engine {
             _ => (None, None, None, None),
         };
         let diagnostics = match (experts, &f_c) {
-            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, &cav, c)),
+            (Some(experts), Some(f_c)) => Some(diagnostics(&experts, f_c, cav, c)),
             _ => None,
         };
         let segmentation: Vec<Segmentation> = match (&self.decoder, &reads.segmentation) {
@@ -405,8 +698,8 @@ impl Engine {
         };
         let stage_ms = match (&self.timer, reads.timer) {
             (Some(t), Some(h)) => {
-                let ms = t.millis(back.bytes(h), stages.len());
-                stages.iter().map(|s| s.name()).zip(ms).collect()
+                let ms = t.millis(back.bytes(h), stage_names.len());
+                stage_names.iter().copied().zip(ms).collect()
             }
             _ => Vec::new(),
         };
@@ -423,7 +716,7 @@ impl Engine {
                 )));
             }
         }
-        let iou = self.iou(scene, &segmentation);
+        let iou = iou_of(truth, &segmentation);
         let (detections, head_maps, ap) = match (&self.detection, reads.heads) {
             (Some(d), Some(h)) => {
                 let all = back.f32(h);
@@ -446,7 +739,7 @@ impl Engine {
                     &self.anchors,
                     &crate::detection::HeadMaps { cls, reg, dir },
                 );
-                let ap = scene.gt_boxes.as_ref().map(|truth| {
+                let ap = truth.boxes.as_ref().map(|truth| {
                     let mut acc = crate::detection::ApAccumulator::default();
                     acc.add(&found, &crate::detection::countable_truth(params, truth));
                     (0..acc.thresholds().len()).map(|t| acc.ap(t)).collect()
@@ -502,8 +795,9 @@ impl Engine {
             roi_mask,
             compressed,
             restored,
-            kept: selection.kept,
-            dropped: selection.dropped,
+            // Set by `receive`, which owns the selection.
+            kept: Vec::new(),
+            dropped: Vec::new(),
         })
     }
 
@@ -512,6 +806,7 @@ impl Engine {
     /// map; the ego fuses the maps it receives with its own through [`Engine::run`] on a
     /// features scene.
     pub fn encode(&mut self, cameras: &crate::scene::Cameras) -> Result<Vec<f32>> {
+        self.idle("Engine::encode")?;
         if self.encoder_weights.is_none() {
             return Err(Error::Scene(
                 "the model has no camera encoder (no encoder.* / fax.* tensors)".into(),
@@ -541,7 +836,7 @@ impl Engine {
         let mut plan = ReadPlan::new();
         let maps = plan.add(self.raw.buffer());
         let mut out = plan
-            .submit(&self.ctx, "encoding", encoder, &self.readback)?
+            .submit(&self.ctx, "encoding", encoder, &self.readbacks[0])?
             .f32(maps);
         out.truncate(n * (gpu.map_bytes() / 4) as usize);
         if let Some(i) = out.iter().position(|v| !v.is_finite()) {
@@ -555,6 +850,7 @@ impl Engine {
     /// SwapFusion on already-aligned maps: `features` [L, C, H, W] (padded slots zero) and
     /// `mask` [L, H, W] (1 where a slot's cell is real). Returns F_c [C, H, W].
     pub fn fuse(&mut self, features: &[f32], mask: &[f32]) -> Result<Vec<f32>> {
+        self.idle("Engine::fuse")?;
         let (l, c, h, w) = (
             self.config.slots(),
             self.config.channels(),
@@ -607,7 +903,7 @@ impl Engine {
         let mut plan = ReadPlan::new();
         let f_c = plan.add(self.f_c.buffer());
         Ok(plan
-            .submit(&self.ctx, "fusion frame", encoder, &self.readback)?
+            .submit(&self.ctx, "fusion frame", encoder, &self.readbacks[0])?
             .f32(f_c))
     }
 }
@@ -840,6 +1136,7 @@ impl Engine {
         scene: &Scene,
         warm_up: bool,
     ) -> Result<Option<Vec<(String, f64)>>> {
+        self.idle("Engine::profile_dispatches")?;
         if !self.ctx.has_timestamps() {
             return Ok(None);
         }
@@ -884,27 +1181,27 @@ impl Engine {
             steps.iter().map(|s| s.label.clone()).zip(ms).collect(),
         ))
     }
+}
 
-    /// IoU of the predicted maps against the scene's ground truth (vehicle from the dynamic
-    /// head, road and lane from the static one).
-    fn iou(&self, scene: &Scene, segmentation: &[Segmentation]) -> Option<Iou> {
-        let mut out = Iou::default();
-        let mut any = false;
-        for (name, gt) in [("dynamic", &scene.gt_dynamic), ("static", &scene.gt_static)] {
-            let Some(gt) = gt else { continue };
-            let Some(pred) = segmentation.iter().find(|s| s.name == name) else {
-                continue;
-            };
-            any = true;
-            if name == "dynamic" {
-                out.vehicle = Some(iou(&pred.map, &gt.classes, 1));
-            } else {
-                out.road = Some(iou(&pred.map, &gt.classes, 1));
-                out.lane = Some(iou(&pred.map, &gt.classes, 2));
-            }
+/// IoU of the predicted maps against a frame's ground truth (vehicle from the dynamic head,
+/// road and lane from the static one).
+fn iou_of(truth: &Truth, segmentation: &[Segmentation]) -> Option<Iou> {
+    let mut out = Iou::default();
+    let mut any = false;
+    for (name, gt) in [("dynamic", &truth.dynamic), ("static", &truth.statics)] {
+        let Some(gt) = gt else { continue };
+        let Some(pred) = segmentation.iter().find(|s| s.name == name) else {
+            continue;
+        };
+        any = true;
+        if name == "dynamic" {
+            out.vehicle = Some(iou(&pred.map, &gt.classes, 1));
+        } else {
+            out.road = Some(iou(&pred.map, &gt.classes, 1));
+            out.lane = Some(iou(&pred.map, &gt.classes, 2));
         }
-        any.then_some(out)
     }
+    any.then_some(out)
 }
 
 /// Everything about `scene` that can be checked against the model without a GPU: its own

@@ -68,6 +68,12 @@ pub enum Error {
     #[error("input: {0}")]
     Input(String),
 
+    /// A streamed frame's API used out of turn: a ticket received out of order or twice, more
+    /// frames submitted than the stream's depth, or a whole-frame call while frames are in
+    /// flight.
+    #[error("stream: {0}")]
+    Stream(String),
+
     /// An output could not be made (a picture that does not encode).
     #[error("output: {0}")]
     Output(String),

@@ -20,7 +20,10 @@ pub mod scene;
 pub mod tensor;
 pub mod tensor_file;
 
-pub use engine::{check_scene, Engine, Frame, Iou, RunOptions, Segmentation, SelfCheck};
+pub use engine::{
+    check_scene, Engine, Frame, Iou, RunOptions, Segmentation, SelfCheck, Stream, Ticket,
+    MAX_STREAM_DEPTH, STREAM_DEPTH,
+};
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};
 pub use scene::{Placement, Scene};

@@ -692,6 +692,17 @@ impl GpuContext {
 
     /// Submit `encoder` and wait for the GPU, turning any error wgpu raised into ours.
     pub fn submit_and_wait(&self, what: &str, encoder: wgpu::CommandEncoder) -> Result<()> {
+        let index = self.submit(what, encoder)?;
+        self.wait(what, &index)
+    }
+
+    /// Submit `encoder` without waiting (a validation error of the submission is returned
+    /// here); [`GpuContext::wait`] waits for it.
+    pub fn submit(
+        &self,
+        what: &str,
+        encoder: wgpu::CommandEncoder,
+    ) -> Result<wgpu::SubmissionIndex> {
         // A scope of our own: a validation error here is this caller's, never another thread's.
         let scope = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
         let index = self.queue.submit([encoder.finish()]);
@@ -701,10 +712,16 @@ impl GpuContext {
                 reason: e.to_string(),
             });
         }
+        Ok(index)
+    }
+
+    /// Wait for submission `index` alone (later submissions may still run), at most the wait
+    /// limit from now, turning any error wgpu raised into ours.
+    pub fn wait(&self, what: &str, index: &wgpu::SubmissionIndex) -> Result<()> {
         let limit = self.wait_limit();
         let start = std::time::Instant::now();
         match self.device.poll(wgpu::PollType::Wait {
-            submission_index: Some(index),
+            submission_index: Some(index.clone()),
             timeout: limit,
         }) {
             Ok(_) => {}
@@ -755,6 +772,26 @@ impl GpuContext {
         staging: &wgpu::Buffer,
         sizes: &[u64],
     ) -> Result<Vec<Vec<u8>>> {
+        self.map_parts(staging, sizes, None)
+    }
+
+    /// [`GpuContext::read_staging_parts`] for a staging buffer that submission `index` (already
+    /// waited for) filled: it waits for nothing later, so frames behind it keep running.
+    pub fn read_submitted_parts(
+        &self,
+        staging: &wgpu::Buffer,
+        sizes: &[u64],
+        index: &wgpu::SubmissionIndex,
+    ) -> Result<Vec<Vec<u8>>> {
+        self.map_parts(staging, sizes, Some(index))
+    }
+
+    fn map_parts(
+        &self,
+        staging: &wgpu::Buffer,
+        sizes: &[u64],
+        after: Option<&wgpu::SubmissionIndex>,
+    ) -> Result<Vec<Vec<u8>>> {
         let failed = |e: &dyn std::fmt::Display| Error::Gpu {
             what: "reading back a frame".into(),
             reason: e.to_string(),
@@ -764,10 +801,28 @@ impl GpuContext {
         staging.map_async(wgpu::MapMode::Read, ..total, move |r| {
             let _ = tx.send(r);
         });
-        self.device
-            .poll(wgpu::PollType::wait_indefinitely())
-            .map_err(|e| failed(&e))?;
-        rx.recv().map_err(|e| failed(&e))?.map_err(|e| failed(&e))?;
+        // The poll runs the map's callback once the buffer's last submission is done.
+        let poll = match after {
+            Some(index) => wgpu::PollType::Wait {
+                submission_index: Some(index.clone()),
+                timeout: None,
+            },
+            None => wgpu::PollType::wait_indefinitely(),
+        };
+        self.device.poll(poll).map_err(|e| failed(&e))?;
+        let mapped = match rx.try_recv() {
+            Ok(r) => r,
+            // Only a later submission still using the buffer leaves the map pending after its
+            // own submission is done: a readback slot shared by two frames in flight.
+            Err(std::sync::mpsc::TryRecvError::Empty) => {
+                staging.unmap(); // cancels the pending map, so the buffer stays usable
+                return Err(failed(
+                    &"the readback buffer is still in use by a later submission",
+                ));
+            }
+            Err(e) => return Err(failed(&e)),
+        };
+        mapped.map_err(|e| failed(&e))?;
         let parts = {
             let view = staging.get_mapped_range(..total).map_err(|e| failed(&e))?;
             let mut start = 0usize;

@@ -12,7 +12,7 @@ pub use context::{
     parse_wait_limit, wait_limit_from_env, AdapterChoice, ContextOptions, GpuContext, Profile,
     ADAPTER_ENV, WAIT_LIMIT_ENV,
 };
-pub use readback::{Handle, ReadPlan, Readback};
+pub use readback::{Handle, PendingRead, ReadPlan, Readback};
 pub use schedule::{KernelParams, Schedule, Step};
 pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};
 pub use tensor::{Layout, Tensor};

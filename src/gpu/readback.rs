@@ -43,6 +43,19 @@ impl<'a> ReadPlan<'a> {
         mut encoder: wgpu::CommandEncoder,
         staging: &wgpu::Buffer,
     ) -> Result<Readback> {
+        let pending = self.record(&mut encoder, staging);
+        let index = ctx.submit(what, encoder)?;
+        ctx.wait(what, &index)?;
+        pending.read(ctx, staging, &index)
+    }
+
+    /// Record the copies into `staging` at the end of `encoder`: what to read back once the
+    /// submission has run ([`PendingRead::read`]). The plan's buffers may be dropped after.
+    pub fn record(
+        &self,
+        encoder: &mut wgpu::CommandEncoder,
+        staging: &wgpu::Buffer,
+    ) -> PendingRead {
         assert!(
             self.bytes() <= staging.size(),
             "staging sized for every plan"
@@ -52,10 +65,29 @@ impl<'a> ReadPlan<'a> {
             encoder.copy_buffer_to_buffer(b, 0, staging, offset, b.size());
             offset += b.size();
         }
-        ctx.submit_and_wait(what, encoder)?;
-        let sizes: Vec<u64> = self.parts.iter().map(|b| b.size()).collect();
+        PendingRead {
+            sizes: self.parts.iter().map(|b| b.size()).collect(),
+        }
+    }
+}
+
+/// The layout of a recorded [`ReadPlan`]'s copies in its staging buffer, until they are read.
+#[derive(Debug)]
+pub struct PendingRead {
+    sizes: Vec<u64>,
+}
+
+impl PendingRead {
+    /// Map `staging` (the buffer given to [`ReadPlan::record`]) once submission `index`,
+    /// already waited for, is done.
+    pub fn read(
+        self,
+        ctx: &GpuContext,
+        staging: &wgpu::Buffer,
+        index: &wgpu::SubmissionIndex,
+    ) -> Result<Readback> {
         Ok(Readback {
-            parts: ctx.read_staging_parts(staging, &sizes)?,
+            parts: ctx.read_submitted_parts(staging, &self.sizes, index)?,
         })
     }
 }
