@@ -1,7 +1,8 @@
 //! The soak test: many frames on one engine with agent counts varying frame to frame. GPU
 //! buffers and host memory must stay flat and a repeated frame must stay bit-identical. Its own
 //! test binary, so that no other test's allocations show in this process's memory.
-//! CI runs the short version; `cargo test --release --test soak -- --ignored` the long one.
+//! The same through the stream (`Engine::stream`, frames in flight two at a time).
+//! CI runs the short versions; `cargo test --release --test soak -- --ignored` the long ones.
 
 mod common;
 
@@ -44,7 +45,11 @@ fn rss_kib() -> Option<u64> {
     Some(pages * 4)
 }
 
+/// The soaks one at a time: host memory is the process's, and each must see only its own.
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn soak(frames: usize) {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     // A context of its own, so that other tests' buffers do not show in its counters.
     let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
     let mut engine = Engine::new(
@@ -78,10 +83,21 @@ fn soak(frames: usize) {
             assert_eq!(again.segmentation[0].map, first.segmentation[0].map);
         }
     }
+    assert_flat("soak", frames, &ctx, (buffers0, bytes0), rss0);
+}
+
+/// GPU buffers exactly as they were, host memory within 16 MiB of where it was.
+fn assert_flat(
+    what: &str,
+    frames: usize,
+    ctx: &GpuContext,
+    (buffers0, bytes0): (isize, isize),
+    rss0: Option<u64>,
+) {
     let (buffers1, bytes1) = ctx.buffer_usage();
     let rss1 = rss_kib();
     eprintln!(
-        "soak: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0:?} -> {rss1:?} KiB"
+        "{what}: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0:?} -> {rss1:?} KiB"
     );
     assert_eq!((buffers0, bytes0), (buffers1, bytes1), "GPU buffers grew");
     match (rss0, rss1) {
@@ -89,8 +105,86 @@ fn soak(frames: usize) {
         _ if cfg!(target_os = "linux") => {
             panic!("no /proc/self/statm: the memory check cannot run")
         }
-        _ => eprintln!("soak: host memory not checked (no /proc on this system)"),
+        _ => eprintln!("{what}: host memory not checked (no /proc on this system)"),
     }
+}
+
+/// [`soak`] through the stream: every result in push order, the repeated frame bit-identical
+/// to the sequential engine's, a scene the engine refuses now and then in its place.
+fn stream_soak(frames: usize) {
+    let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let mut engine = Engine::new(
+        ctx.clone(),
+        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
+    )
+    .unwrap();
+    let mut r = rng(2100);
+    let reference_scene = tiny_scene(&mut r, 3);
+    let first = engine.run(&reference_scene, RunOptions::default()).unwrap();
+    let mut bad = tiny_scene(&mut r, 2);
+    bad.features[7] = f32::NAN;
+    // Warm up allocator pools before the baseline (the stream's queue included).
+    {
+        let mut stream = engine.stream().unwrap();
+        for agents in 1..=5 {
+            stream.push(&tiny_scene(&mut r, agents), RunOptions::default());
+        }
+        stream.finish();
+    }
+    let baseline = ctx.buffer_usage();
+    let rss0 = rss_kib();
+    // What each pushed frame should be: its agent count, the reference, or refused.
+    enum Want {
+        Agents(usize),
+        Reference,
+        Refused,
+    }
+    let mut wanted = std::collections::VecDeque::new();
+    let check = |i: usize, got: cobevmoe::Result<cobevmoe::Frame>, want: Want| match want {
+        Want::Agents(n) => {
+            let f = got.unwrap_or_else(|e| panic!("frame {i}: {e}"));
+            assert_eq!(f.kept.len() + f.dropped.len(), n, "frame {i}");
+        }
+        Want::Reference => {
+            let f = got.unwrap_or_else(|e| panic!("frame {i}: {e}"));
+            assert_eq!(
+                f.fused, first.fused,
+                "frame {i}: the repeated frame changed"
+            );
+            assert_eq!(f.segmentation[0].map, first.segmentation[0].map);
+        }
+        Want::Refused => assert!(
+            matches!(got, Err(cobevmoe::Error::Scene(_))),
+            "frame {i}: the bad scene was not refused"
+        ),
+    };
+    let mut stream = engine.stream().unwrap();
+    let mut returned = 0;
+    for i in 0..frames {
+        let out = if i % 50 == 0 {
+            wanted.push_back(Want::Reference);
+            stream.push(&reference_scene, RunOptions::default())
+        } else if i % 97 == 0 {
+            wanted.push_back(Want::Refused);
+            stream.push(&bad, RunOptions::default())
+        } else {
+            let agents = 1 + r.random_range(0..5usize);
+            wanted.push_back(Want::Agents(agents));
+            stream.push(&tiny_scene(&mut r, agents), RunOptions::default())
+        };
+        if let Some(got) = out {
+            check(returned, got, wanted.pop_front().unwrap());
+            returned += 1;
+        }
+    }
+    for got in stream.finish() {
+        check(returned, got, wanted.pop_front().unwrap());
+        returned += 1;
+    }
+    assert_eq!(returned, frames, "one result per frame");
+    assert_eq!(engine.in_flight(), 0);
+    assert_flat("stream soak", frames, &ctx, baseline, rss0);
 }
 
 #[test]
@@ -102,4 +196,15 @@ fn soak_short() {
 #[ignore = "long: cargo test --release --test soak -- --ignored"]
 fn soak_long() {
     soak(5000);
+}
+
+#[test]
+fn stream_soak_short() {
+    stream_soak(200);
+}
+
+#[test]
+#[ignore = "long: cargo test --release --test soak -- --ignored"]
+fn stream_soak_long() {
+    stream_soak(10_000);
 }
