@@ -207,7 +207,7 @@ pub struct GemmOutput<'a> {
 /// multiple of 8: half the weight loads; on lavapipe over AVX2 every storage load is a
 /// per-lane branch, measured 1.2-1.5x faster than f32 weights at SwapFusion's shapes, `cargo
 /// bench --bench engine -- --gemm-candidates`), the same GEMM with f32 weights (widened at load;
-/// vec4<f16> loads were no faster), the portable GEMM.
+/// `vec4<f16>` loads were no faster), the portable GEMM.
 pub fn candidates(
     ctx: &GpuContext,
     m: usize,
