@@ -3,6 +3,9 @@
 //! `-- --lidar`: a LiDAR frame of the shipped LiDAR model, per stage, with its GFLOP.
 //! `-- --conv-candidates`: every conv2d candidate forced in turn at the camera encoder's 3x3
 //! stride-1 shapes (the implicit GEMM against Winograd's F(2x2, 3x3)), interleaved rounds, then exit.
+//! `-- --stream [--stream-frames N] [--rounds R]`: N frames (100) at 1 and 3 agents through the
+//! sequential `Engine::run` loop and through `Engine::stream`, R (2) alternating rounds:
+//! sustained frames per second and latency per frame (submit to result), then exit.
 //! `-- --cold`: the first frame's dispatches one by one, compilation included (run it with an
 //! empty `MESA_SHADER_CACHE_DIR`), then exit.
 //! `tools/bench_torch.py --engine PATH` puts the PyTorch numbers beside these.
@@ -78,6 +81,86 @@ fn with_agents(base: &Scene, agents: usize) -> Scene {
     }
     let [_, c, h, w] = base.shape;
     Scene::new(f, [agents, c, h, w], Placement::Poses(p)).unwrap()
+}
+
+/// Median and 90th percentile of `v` (sorted here).
+fn median_p90(v: &mut [f64]) -> (f64, f64) {
+    v.sort_by(f64::total_cmp);
+    let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+    (at(0.5), at(0.9))
+}
+
+/// `--stream`: `frames` frames of the sample at 1 and 3 agents, one at a time (`run`) and as
+/// a stream (frame t+1 submitted before frame t is read back), in `rounds` rounds that
+/// alternate which goes first, so that both meet the same noise. Latency is submit to
+/// result: for the stream, from the push of a frame to the push (or `finish`) that returns it.
+fn stream_frames(engine: &mut Engine, base: &Scene, frames: usize, rounds: usize) {
+    println!(
+        "\nstream: {frames} frames a run, {rounds} rounds, depth {}",
+        engine.stream_depth()
+    );
+    println!("agents  mode        frames/s   latency median   p90 (ms)");
+    for agents in [1, 3] {
+        let scene = with_agents(base, agents);
+        engine.run(&scene, RunOptions::default()).unwrap(); // warm
+                                                            // [sequential, stream]: sustained rate of each round, latencies of every frame.
+        let mut rates = [Vec::new(), Vec::new()];
+        let mut latency = [Vec::new(), Vec::new()];
+        // The sequential frames' GPU time (stage timestamps) and the rest of their wall time:
+        // what the stream can hide is the host's part.
+        let (mut gpu, mut host) = (Vec::new(), Vec::new());
+        for round in 0..rounds {
+            for k in 0..2 {
+                let mode = (k + round) % 2;
+                let start = Instant::now();
+                if mode == 0 {
+                    for _ in 0..frames {
+                        let t = Instant::now();
+                        let f = engine.run(&scene, RunOptions::default()).unwrap();
+                        let wall = t.elapsed().as_secs_f64() * 1e3;
+                        latency[0].push(wall);
+                        gpu.push(f.stage_ms.iter().map(|s| s.1).sum::<f64>());
+                        host.push(wall - gpu.last().unwrap());
+                    }
+                } else {
+                    let mut pushed = std::collections::VecDeque::new();
+                    let mut stream = engine.stream().unwrap();
+                    for _ in 0..frames {
+                        pushed.push_back(Instant::now());
+                        if let Some(f) = stream.push(&scene, RunOptions::default()) {
+                            f.unwrap();
+                            let t: Instant = pushed.pop_front().unwrap();
+                            latency[1].push(t.elapsed().as_secs_f64() * 1e3);
+                        }
+                    }
+                    for f in stream.finish() {
+                        f.unwrap();
+                        let t = pushed.pop_front().unwrap();
+                        latency[1].push(t.elapsed().as_secs_f64() * 1e3);
+                    }
+                }
+                rates[mode].push(frames as f64 / start.elapsed().as_secs_f64());
+            }
+        }
+        for (mode, name) in ["sequential", "stream"].iter().enumerate() {
+            let (med, p90) = median_p90(&mut latency[mode]);
+            let r: Vec<String> = rates[mode].iter().map(|r| format!("{r:.3}")).collect();
+            println!(
+                "{agents:>6}  {name:<10} {:>9.3}   {med:>14.1} {p90:>6.1}   (rounds: {})",
+                rates[mode].iter().sum::<f64>() / rates[mode].len() as f64,
+                r.join(", ")
+            );
+        }
+        let ratio: Vec<String> = rates[1]
+            .iter()
+            .zip(&rates[0])
+            .map(|(s, q)| format!("{:.3}", s / q))
+            .collect();
+        println!(
+            "{agents:>6}  stream / sequential per round: {}",
+            ratio.join(", ")
+        );
+    }
 }
 
 /// `--encoder`: the camera encoder of the default model for one agent (4 cameras, 512 x 512),
@@ -319,6 +402,21 @@ fn main() {
         println!(
             "end to end, Engine::encode of one agent: {:.1} ms (fastest of {rounds})",
             best * 1e3
+        );
+        return;
+    }
+    if args.iter().any(|a| a == "--stream") {
+        let number = |flag: &str, default: usize| {
+            args.iter()
+                .position(|a| a == flag)
+                .map_or(default, |i| args[i + 1].parse().expect("a number"))
+        };
+        println!("adapter: {}", ctx.adapter_description());
+        stream_frames(
+            &mut engine,
+            &base,
+            number("--stream-frames", 100),
+            number("--rounds", 2),
         );
         return;
     }

@@ -95,7 +95,7 @@ impl Stream<'_> {
         let submitted = self.engine.submit(scene, options);
         self.pending.push_back(submitted);
         if self.pending.len() >= self.engine.stream_depth() {
-            self.next()
+            self.pop_oldest()
         } else {
             None
         }
@@ -108,10 +108,10 @@ impl Stream<'_> {
 
     /// The results of the frames still pending, in push order.
     pub fn finish(mut self) -> Vec<Result<Frame>> {
-        std::iter::from_fn(|| self.next()).collect()
+        std::iter::from_fn(|| self.pop_oldest()).collect()
     }
 
-    fn next(&mut self) -> Option<Result<Frame>> {
+    fn pop_oldest(&mut self) -> Option<Result<Frame>> {
         Some(match self.pending.pop_front()? {
             Ok(ticket) => self.engine.receive(ticket),
             Err(e) => Err(e),

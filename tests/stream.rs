@@ -70,7 +70,7 @@ fn options(i: usize) -> RunOptions {
     RunOptions {
         dump: i % 3 == 1,
         diagnostics: i % 4 == 2,
-        probabilities: i % 2 == 0,
+        probabilities: i.is_multiple_of(2),
     }
 }
 
