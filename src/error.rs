@@ -72,6 +72,12 @@ pub enum Error {
     #[error("message: {0}")]
     Message(#[from] crate::message::MessageError),
 
+    /// A streamed frame's API used out of turn: a ticket received out of order or twice, more
+    /// frames submitted than the stream's depth, or a whole-frame call while frames are in
+    /// flight.
+    #[error("stream: {0}")]
+    Stream(String),
+
     /// An output could not be made (a picture that does not encode).
     #[error("output: {0}")]
     Output(String),

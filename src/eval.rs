@@ -125,7 +125,7 @@ fn perturb(placement: &mut Placement, noise: &[[f64; 3]]) {
 
 /// The scene as the ego would fuse it from messages: each collaborator's map (a camera scene's
 /// encoded first) sent as a message in `encoding` with this engine's fingerprint, its bytes
-/// received (`Engine::receive`) beside the ego's own map; the ground truth stays. What
+/// received (`Engine::receive_messages`) beside the ego's own map; the ground truth stays. What
 /// `--eval --message-encoding` measures. A message refused on its way is an error: the figures
 /// would not be the encoding's.
 pub fn through_messages(
@@ -163,7 +163,8 @@ pub fn through_messages(
         time_us: 0,
         input: crate::engine::EgoInput::Map(&maps[..per_map]),
     };
-    let (mut out, receipts) = engine.receive(&ego, &views, crate::message::DEFAULT_MAX_AGE_US)?;
+    let (mut out, receipts) =
+        engine.receive_messages(&ego, &views, crate::message::DEFAULT_MAX_AGE_US)?;
     if let Some((i, r)) = receipts
         .iter()
         .enumerate()

@@ -23,7 +23,7 @@ pub mod tensor_file;
 
 pub use engine::{
     check_scene, DispatchTime, Ego, EgoInput, Engine, Frame, Iou, MessageOptions, Outcome, Receipt,
-    RunOptions, Segmentation, SelfCheck,
+    RunOptions, Segmentation, SelfCheck, Stream, Ticket, MAX_STREAM_DEPTH, STREAM_DEPTH,
 };
 pub use error::{Error, Result};
 pub use gpu::{AdapterChoice, GpuContext};

@@ -615,7 +615,7 @@ fn f16_messages_fuse_within_1e3_of_f32_and_int8_is_reported() {
         let msgs = collaborators(&engine, &scene, enc);
         let e = ego(&engine, &scene);
         let (mut received, receipts) = engine
-            .receive(&e, &views(&msgs), cobevmoe::message::DEFAULT_MAX_AGE_US)
+            .receive_messages(&e, &views(&msgs), cobevmoe::message::DEFAULT_MAX_AGE_US)
             .unwrap();
         assert!(receipts
             .iter()

@@ -183,7 +183,11 @@ impl From<Error> for Fault {
             | Error::Config(_) => CBM_ERR_MODEL,
             Error::NonFinite(_) => CBM_ERR_NON_FINITE,
             Error::Io { .. } | Error::Output(_) => CBM_ERR_IO,
-            Error::Scene(_) | Error::Input(_) | Error::Message(_) => CBM_ERR_INPUT,
+            // Stream: a whole-frame call while streamed frames are in flight (the C API runs
+            // whole frames only, so only a misuse of the Rust side could reach it).
+            Error::Scene(_) | Error::Input(_) | Error::Message(_) | Error::Stream(_) => {
+                CBM_ERR_INPUT
+            }
         };
         fault(status, e.to_string())
     }
