@@ -812,13 +812,18 @@ impl GpuContext {
         self.device.poll(poll).map_err(|e| failed(&e))?;
         let mapped = match rx.try_recv() {
             Ok(r) => r,
-            // Only a later submission still using the buffer leaves the map pending after its
-            // own submission is done: a readback slot shared by two frames in flight.
+            // Still pending after its own submission is done: another thread sharing the
+            // context was polling the device at that moment (its poll then fires this map's
+            // callback), or a later submission uses the buffer too. Wait for the whole queue,
+            // then for the callback: never an error for the first, which is legitimate (the
+            // tests share one context across threads); the second is a readback slot shared by
+            // two frames in flight, which the stream's ring rules out and its tests would see as
+            // another frame's outputs.
             Err(std::sync::mpsc::TryRecvError::Empty) => {
-                staging.unmap(); // cancels the pending map, so the buffer stays usable
-                return Err(failed(
-                    &"the readback buffer is still in use by a later submission",
-                ));
+                self.device
+                    .poll(wgpu::PollType::wait_indefinitely())
+                    .map_err(|e| failed(&e))?;
+                rx.recv().map_err(|e| failed(&e))?
             }
             Err(e) => return Err(failed(&e)),
         };
