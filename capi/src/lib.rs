@@ -431,12 +431,17 @@ pub unsafe extern "C" fn cbm_engine_create(
     })
 }
 
+/// Drop a handle made by `Box::into_raw` (the destroy calls); NULL is a no-op.
+unsafe fn free<T>(handle: *mut T) {
+    if !handle.is_null() {
+        drop(Box::from_raw(handle));
+    }
+}
+
 #[no_mangle]
 pub unsafe extern "C" fn cbm_engine_destroy(engine: *mut cbm_engine) {
     guard(|| {
-        if !engine.is_null() {
-            drop(Box::from_raw(engine));
-        }
+        free(engine);
         Ok(())
     });
 }
@@ -631,9 +636,7 @@ pub unsafe extern "C" fn cbm_run_frame(
 #[no_mangle]
 pub unsafe extern "C" fn cbm_frame_destroy(frame: *mut cbm_frame) {
     guard(|| {
-        if !frame.is_null() {
-            drop(Box::from_raw(frame));
-        }
+        free(frame);
         Ok(())
     });
 }
@@ -716,9 +719,7 @@ pub unsafe extern "C" fn cbm_scene_open(
 #[no_mangle]
 pub unsafe extern "C" fn cbm_scene_destroy(scene: *mut cbm_scene) {
     guard(|| {
-        if !scene.is_null() {
-            drop(Box::from_raw(scene));
-        }
+        free(scene);
         Ok(())
     });
 }
