@@ -11,31 +11,9 @@ use common::repo;
 use std::sync::Arc;
 
 use cobevmoe::model::Weights;
-use cobevmoe::{AdapterChoice, Engine, GpuContext, Placement, RunOptions, Scene};
-use common::{rng, uniform};
+use cobevmoe::{AdapterChoice, Engine, GpuContext, RunOptions};
+use common::{rng, tiny_scene};
 use rand::Rng;
-
-fn tiny_scene(r: &mut rand::rngs::SmallRng, agents: usize) -> Scene {
-    let poses = (0..agents)
-        .map(|i| {
-            let far = if i == 4 { 120.0 } else { 0.0 }; // a fifth agent lies beyond range
-            [
-                r.random_range(-30.0..30.0) + far,
-                r.random_range(-30.0..30.0),
-                0.0,
-                0.0,
-                r.random_range(-180.0..180.0),
-                0.0,
-            ]
-        })
-        .collect();
-    Scene::new(
-        uniform(r, agents * 32 * 16 * 16, 1.0),
-        [agents, 32, 16, 16],
-        Placement::Poses(poses),
-    )
-    .unwrap()
-}
 
 /// This process's resident memory in KiB, from /proc (Linux). Where /proc is missing the
 /// memory check cannot be made: that is said, never passed silently.
@@ -48,15 +26,18 @@ fn rss_kib() -> Option<u64> {
 /// The soaks one at a time: host memory is the process's, and each must see only its own.
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
+/// The tiny model's engine on a context of its own, so that other tests' buffers do not show
+/// in its counters.
+fn tiny_engine() -> (Arc<GpuContext>, Engine) {
+    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
+    let weights = Weights::open(repo("tests/golden/tiny.safetensors")).unwrap();
+    let engine = Engine::new(ctx.clone(), &weights).unwrap();
+    (ctx, engine)
+}
+
 fn soak(frames: usize) {
     let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    // A context of its own, so that other tests' buffers do not show in its counters.
-    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
-    let mut engine = Engine::new(
-        ctx.clone(),
-        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
-    )
-    .unwrap();
+    let (ctx, mut engine) = tiny_engine();
     let mut r = rng(2000);
     let reference_scene = tiny_scene(&mut r, 3);
     let first = engine.run(&reference_scene, RunOptions::default()).unwrap();
@@ -113,12 +94,7 @@ fn assert_flat(
 /// to the sequential engine's, a scene the engine refuses now and then in its place.
 fn stream_soak(frames: usize) {
     let _alone = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
-    let ctx = Arc::new(GpuContext::new(AdapterChoice::Auto).unwrap());
-    let mut engine = Engine::new(
-        ctx.clone(),
-        &Weights::open(repo("tests/golden/tiny.safetensors")).unwrap(),
-    )
-    .unwrap();
+    let (ctx, mut engine) = tiny_engine();
     let mut r = rng(2100);
     let reference_scene = tiny_scene(&mut r, 3);
     let first = engine.run(&reference_scene, RunOptions::default()).unwrap();

@@ -10,7 +10,7 @@ use std::time::Duration;
 use cobevmoe::model::Weights;
 use cobevmoe::scene::GroundTruth;
 use cobevmoe::{Engine, Error, Frame, GpuContext, Placement, RunOptions, Scene};
-use common::{repo, rng, uniform};
+use common::{repo, rng};
 use rand::Rng;
 
 fn engine(model: &str) -> Engine {
@@ -28,25 +28,7 @@ fn engine_on(ctx: Arc<GpuContext>, model: &str) -> Engine {
 /// A scene of the tiny model (32 channels, 16 x 16), `agents` in range but for a fifth one
 /// far away (dropped), with random ground truth of `truth` cells when given.
 fn scene(r: &mut rand::rngs::SmallRng, agents: usize, truth: Option<usize>) -> Scene {
-    let poses = (0..agents)
-        .map(|i| {
-            let far = if i == 4 { 120.0 } else { 0.0 };
-            [
-                r.random_range(-30.0..30.0) + far,
-                r.random_range(-30.0..30.0),
-                0.0,
-                0.0,
-                r.random_range(-180.0..180.0),
-                0.0,
-            ]
-        })
-        .collect();
-    let mut s = Scene::new(
-        uniform(r, agents * 32 * 16 * 16, 1.0),
-        [agents, 32, 16, 16],
-        Placement::Poses(poses),
-    )
-    .unwrap();
+    let mut s = common::tiny_scene(r, agents);
     if let Some(size) = truth {
         let classes = |r: &mut rand::rngs::SmallRng, k: u8| GroundTruth {
             size: [size, size],

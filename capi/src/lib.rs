@@ -497,6 +497,23 @@ pub unsafe extern "C" fn cbm_engine_head(
     })
 }
 
+/// The encoding a message call asks for, once its output buffer has room for the model's
+/// message (`out_len` set either way); `None` for a size query (`out` NULL).
+fn message_room(
+    engine: &Engine,
+    encoding_code: u32,
+    out: *mut u8,
+    capacity: usize,
+    out_len: *mut usize,
+) -> Result<Option<Encoding>, Fault> {
+    let enc = encoding(encoding_code)?;
+    let needed = enc
+        .message_bytes(engine.map_shape())
+        .ok_or_else(|| input("the model's map cannot be sent in one message"))?;
+    check_room(needed, out, capacity, out_len, "the message")?;
+    Ok((!out.is_null()).then_some(enc))
+}
+
 #[no_mangle]
 pub unsafe extern "C" fn cbm_encode_message(
     engine: *mut cbm_engine,
@@ -511,15 +528,10 @@ pub unsafe extern "C" fn cbm_encode_message(
 ) -> cbm_status {
     guard(|| {
         let h = engine_mut(engine)?;
-        let enc = encoding(encoding_code)?;
-        let needed = enc
-            .message_bytes(h.engine.map_shape())
-            .ok_or_else(|| input("the model's map cannot be sent in one message"))?;
         // The size is known before any GPU work: a size query or a small buffer costs none.
-        check_room(needed, out, capacity, out_len, "the message")?;
-        if out.is_null() {
+        let Some(enc) = message_room(&h.engine, encoding_code, out, capacity, out_len)? else {
             return Ok(());
-        }
+        };
         let cams = cameras(cams.as_ref().ok_or_else(|| input("the cameras are NULL"))?)?;
         let pose: [f64; 6] = slice(pose, 6, "the pose")?.try_into().unwrap();
         let bytes = on_engine(h, |e| {
@@ -545,14 +557,9 @@ pub unsafe extern "C" fn cbm_message_from_map(
 ) -> cbm_status {
     guard(|| {
         let h = engine.as_ref().ok_or_else(|| input("the engine is NULL"))?;
-        let enc = encoding(encoding_code)?;
-        let needed = enc
-            .message_bytes(h.engine.map_shape())
-            .ok_or_else(|| input("the model's map cannot be sent in one message"))?;
-        check_room(needed, out, capacity, out_len, "the message")?;
-        if out.is_null() {
+        let Some(enc) = message_room(&h.engine, encoding_code, out, capacity, out_len)? else {
             return Ok(());
-        }
+        };
         let map = slice(map, map_len, "the map")?;
         let pose: [f64; 6] = slice(pose, 6, "the pose")?.try_into().unwrap();
         let msg = h.engine.message(agent_id, pose, timestamp_us, map, enc)?;

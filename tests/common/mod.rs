@@ -126,6 +126,30 @@ pub fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-scale..scale)).collect()
 }
 
+/// A features scene of the tiny model (`tests/golden/tiny.safetensors`: 32 channels, 16 x 16)
+/// with `agents` at random poses in range, but for a fifth one far away (dropped).
+pub fn tiny_scene(r: &mut SmallRng, agents: usize) -> cobevmoe::Scene {
+    let poses = (0..agents)
+        .map(|i| {
+            let far = if i == 4 { 120.0 } else { 0.0 };
+            [
+                r.random_range(-30.0..30.0) + far,
+                r.random_range(-30.0..30.0),
+                0.0,
+                0.0,
+                r.random_range(-180.0..180.0),
+                0.0,
+            ]
+        })
+        .collect();
+    cobevmoe::Scene::new(
+        uniform(r, agents * 32 * 16 * 16, 1.0),
+        [agents, 32, 16, 16],
+        cobevmoe::Placement::Poses(poses),
+    )
+    .unwrap()
+}
+
 /// Largest absolute difference; panics with the first offending index when above `tol`.
 pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
     assert_eq!(got.len(), want.len(), "{what}: length");
