@@ -33,11 +33,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         for (var i = 0u; i < p.in_channels; i += 4u) {
             let xv = x[src + (i / 4u) * in_area];
             let w0 = (t * p.in_channels + i) * c4 + o4;
-            acc += xv.x * weights[w0] + xv.y * weights[w0 + c4] + xv.z * weights[w0 + 2u * c4] + xv.w * weights[w0 + 3u * c4];
+            acc += xv.x * weight4(w0) + xv.y * weight4(w0 + c4) + xv.z * weight4(w0 + 2u * c4) + xv.w * weight4(w0 + 3u * c4);
         }
 //#else
         for (var i = 0u; i < p.in_channels; i++) {
-            acc += x[src + i * in_area] * weights[(t * p.in_channels + i) * c4 + o4];
+            acc += x[src + i * in_area] * weight4((t * p.in_channels + i) * c4 + o4);
         }
 //#endif
     }

@@ -29,6 +29,9 @@ const FLAG_RELU: u32 = 2u;
 // out = act(conv + bias + out): the residual already sits in the output buffer (a ResNet
 // block's identity or downsample branch), added before the activation
 const FLAG_ADD: u32 = 4u;
+// acc * scale before the bias: the BatchNorm's scale, for weights kept as the file's f16
+// values (PACKED) instead of folded; `bias` holds C_out / 4 scale vec4s after the bias
+const FLAG_SCALE: u32 = 8u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 //#if {{IN_BLOCKED}}
@@ -36,7 +39,11 @@ const FLAG_ADD: u32 = 4u;
 //#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;             // [images, C_in, H_in, W_in]
 //#endif
+//#if {{PACKED}}
+@group(0) @binding(2) var<storage, read> weights: array<vec2<u32>>; // [k, k, C_in, C_out / 4], four f16s
+//#else
 @group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [k, k, C_in, C_out / 4]
+//#endif
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;    // [C_out / 4]
 //#if {{OUT_BLOCKED}}
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>; // [images, C_out/4, H_out, W_out, 4]
@@ -44,9 +51,23 @@ const FLAG_ADD: u32 = 4u;
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;     // [images, C_out, H_out, W_out]
 //#endif
 
-// Bias, the residual in `out`, ReLU, for output channels o4 * 4 .. + 3 of one pixel, stored.
+// Output channels 4 i .. 4 i + 3 of one weight row. PACKED: two words of f16 pairs, half the
+// components of a vec4<f32> (a storage load costs per component and lane on lavapipe).
+fn weight4(i: u32) -> vec4<f32> {
+//#if {{PACKED}}
+    let w = weights[i];
+    return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y));
+//#else
+    return weights[i];
+//#endif
+}
+
+// The BatchNorm scale, the bias, the residual in `out`, ReLU, for output channels o4 * 4 .. + 3 of one pixel, stored.
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, image: u32) {
     var v = acc;
+    if ((p.flags & FLAG_SCALE) != 0u) {
+        v *= bias[p.out_channels / 4u + o4];
+    }
     if ((p.flags & FLAG_BIAS) != 0u) {
         v += bias[o4];
     }

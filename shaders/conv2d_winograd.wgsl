@@ -99,7 +99,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             let kstep = p.in_channels * c4; // from one tap to the next
             var g: array<vec4<f32>, 9>;
             //#unroll T 9
-            g[$T] = weights[kr + $Tu * kstep];
+            g[$T] = weight4(kr + $Tu * kstep);
             //#end
             var s: array<vec4<f32>, 12>;
             //#unroll B 3

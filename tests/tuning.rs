@@ -211,7 +211,8 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
 /// Winograd's F(2x2, 3x3) (`conv2d_winograd`, a conv2d candidate only measurement picks) forced
 /// on 3x3 stride-1 convs of channel-blocked maps: ragged tiles at odd sizes, lane groups sharing
 /// tiles where the map has few channels, idle lanes past the last channel, bias, residual and
-/// ReLU; held to the CPU reference. Channel-first maps and stride 2 do not list it, and forcing
+/// ReLU; f32 weights, and f16 ones packed with a scale; held to the CPU reference.
+/// Channel-first maps and stride 2 do not list it, and forcing
 /// it there is refused by name.
 #[test]
 fn the_winograd_conv_matches_the_reference_where_it_applies() {
@@ -241,37 +242,42 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
             stride,
             padding: 1,
         };
-        let flags = Conv2dFlags {
-            bias: true,
-            relu: true,
-            add,
-            in_blocked,
-            out_blocked,
-        };
-        let listed = candidates(&ctx, &shape, &flags)
-            .iter()
-            .any(|c| c.kernel == "conv2d_winograd");
-        let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
-        let step = case.step(&ctx);
-        if !(stride == 1 && in_blocked && out_blocked) {
-            assert!(!listed, "Winograd listed for {shape:?} {flags:?}");
-            let m = step
-                .err()
-                .expect("a forced kernel the shape cannot run")
-                .to_string();
-            assert!(m.contains("conv2d_winograd"), "{m}");
-            continue;
+        // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
+        for packed in [false, true] {
+            let flags = Conv2dFlags {
+                bias: true,
+                relu: true,
+                add,
+                in_blocked,
+                out_blocked,
+                packed,
+                scale: packed,
+            };
+            let listed = candidates(&ctx, &shape, &flags)
+                .iter()
+                .any(|c| c.kernel == "conv2d_winograd");
+            let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+            let step = case.step(&ctx);
+            if !(stride == 1 && in_blocked && out_blocked) {
+                assert!(!listed, "Winograd listed for {shape:?} {flags:?}");
+                let m = step
+                    .err()
+                    .expect("a forced kernel the shape cannot run")
+                    .to_string();
+                assert!(m.contains("conv2d_winograd"), "{m}");
+                continue;
+            }
+            assert!(listed || cobevmoe::ops::kernels::subgroup_size(&ctx).is_none());
+            let Ok(step) = step else {
+                // No subgroups on this adapter: the kernel is not a candidate, and forcing it says so.
+                continue;
+            };
+            assert_eq!(step.kernel, "conv2d_winograd");
+            let mut s = cobevmoe::gpu::Schedule::new();
+            s.push(step);
+            s.run(&ctx).unwrap();
+            case.check(&ctx, "winograd");
         }
-        assert!(listed || cobevmoe::ops::kernels::subgroup_size(&ctx).is_none());
-        let Ok(step) = step else {
-            // No subgroups on this adapter: the kernel is not a candidate, and forcing it says so.
-            continue;
-        };
-        assert_eq!(step.kernel, "conv2d_winograd");
-        let mut s = cobevmoe::gpu::Schedule::new();
-        s.push(step);
-        s.run(&ctx).unwrap();
-        case.check(&ctx, "winograd");
     }
 }
 

@@ -86,7 +86,7 @@ impl CompressorWeights {
 /// a zero weight row and bias give ReLU(0) = 0, which the next conv reads with zero weights.
 fn padded_out(conv: &Conv2d) -> Conv2d {
     let out = conv.out_channels.next_multiple_of(4);
-    let mut weight = conv.weight.clone();
+    let mut weight = conv.folded_weight().into_owned();
     weight.resize(out * conv.in_channels * conv.kernel * conv.kernel, 0.0);
     let mut bias = conv.bias_or_zeros();
     bias.resize(out, 0.0);
@@ -94,6 +94,7 @@ fn padded_out(conv: &Conv2d) -> Conv2d {
         out_channels: out,
         weight,
         bias: Some(bias),
+        scale: None,
         ..conv.clone()
     }
 }

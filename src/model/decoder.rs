@@ -82,6 +82,7 @@ impl DecoderWeights {
                 padding: 1,
                 weight,
                 bias: Some(bias),
+                scale: None,
             },
             heads,
         }))

@@ -12,7 +12,9 @@ use super::weights::Vb;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step, Tensor};
 use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
-use crate::ops::conv2d::{conv2d, conv2d_ref, conv2d_weights, Conv2dFlags, Conv2dShape};
+use crate::ops::conv2d::{
+    conv2d, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags, Conv2dShape,
+};
 use crate::ops::gemm::{gemm_to, Epilogue, GemmOutput, GemmWeight};
 use crate::tensor::{Matrix, TensorData};
 
@@ -314,6 +316,10 @@ pub struct Conv2d {
     /// [out, in, k, k], f32.
     pub weight: Vec<f32>,
     pub bias: Option<Vec<f32>>,
+    /// A BatchNorm's per-channel scale kept out of `weight` ([`Conv2d::with_batch_norm`]) and
+    /// applied to the product, so that the weights stay the file's f16 values; `None`: folded
+    /// in, or no BatchNorm.
+    pub scale: Option<Vec<f32>>,
 }
 
 impl Conv2d {
@@ -343,11 +349,54 @@ impl Conv2d {
             } else {
                 None
             },
+            scale: None,
         })
+    }
+
+    /// This conv with `bn` after it, as [`Conv2d::folded`] makes it, except that weights that
+    /// are f16 values exactly (from an f16 file) stay as they are and the BatchNorm's scale is
+    /// kept beside them: the kernels then read the weights as packed halves and multiply the
+    /// product by the scale before the bias (f16 weights folded in f32 are no longer f16).
+    pub fn with_batch_norm(mut self, bn: &BatchNorm) -> Conv2d {
+        if self.scale.is_some() || !crate::ops::conv2d::exact_in_f16(&self.weight) {
+            return self.folded(bn);
+        }
+        let (scale, shift) = bn.affine();
+        let mut bias = self
+            .bias
+            .take()
+            .unwrap_or_else(|| vec![0.0; self.out_channels]);
+        for (o, b) in bias.iter_mut().enumerate() {
+            *b = (*b as f64 * scale[o] + shift[o]) as f32;
+        }
+        self.bias = Some(bias);
+        self.scale = Some(scale.iter().map(|&s| s as f32).collect());
+        self
+    }
+
+    /// The weights with the kept scale applied, [out, in, k, k]: what the layer multiplies by.
+    pub fn folded_weight(&self) -> std::borrow::Cow<'_, [f32]> {
+        match &self.scale {
+            None => std::borrow::Cow::Borrowed(&self.weight),
+            Some(scale) => {
+                let per = self.weight.len() / self.out_channels;
+                std::borrow::Cow::Owned(
+                    self.weight
+                        .iter()
+                        .enumerate()
+                        .map(|(i, &w)| (w as f64 * scale[i / per] as f64) as f32)
+                        .collect(),
+                )
+            }
+        }
     }
 
     /// This conv with `bn` (applied after it) folded in; the result always has a bias.
     pub fn folded(mut self, bn: &BatchNorm) -> Conv2d {
+        if self.scale.is_some() {
+            self.weight = self.folded_weight().into_owned();
+            self.scale = None;
+        }
         let mut bias = self
             .bias
             .take()
@@ -396,12 +445,13 @@ impl Conv2d {
         flags: Conv2dFlags,
     ) -> Vec<f32> {
         let taps = self.kernel * self.kernel;
+        let weight = self.folded_weight();
         let mut w = vec![0.0f32; self.out_channels * self.padded_in() * taps];
         for o in 0..self.out_channels {
             for i in 0..self.in_channels {
                 let from = (o * self.in_channels + i) * taps;
                 let to = (o * self.padded_in() + i) * taps;
-                w[to..to + taps].copy_from_slice(&self.weight[from..from + taps]);
+                w[to..to + taps].copy_from_slice(&weight[from..from + taps]);
             }
         }
         let flags = Conv2dFlags {
@@ -418,24 +468,46 @@ impl Conv2d {
         )
     }
 
-    /// Upload for the general conv kernels (`ops::conv2d`).
+    /// Upload for the general conv kernels (`ops::conv2d`): f16-exact weights as packed
+    /// halves (with the kept BatchNorm scale after the bias, `Conv2dFlags::scale`), any other
+    /// as f32 with the scale folded in.
     pub fn upload(&self, ctx: &GpuContext) -> Conv2dGpu {
+        let packed = exact_in_f16(&self.weight);
+        // f16-exact weights were not folded (`with_batch_norm`), or had no BatchNorm.
+        let weight = if packed {
+            std::borrow::Cow::Borrowed(&self.weight[..])
+        } else {
+            self.folded_weight()
+        };
         let laid = conv2d_weights(
-            &self.weight,
+            &weight,
             self.out_channels,
             self.in_channels,
             self.kernel,
             self.padded_in(),
             self.out_channels,
         );
+        let label = format!("{}.weight", self.name);
+        let weight = if packed {
+            let words = pack_f16_weights(&laid);
+            ctx.tensor_from(&label, &[words.len()], &words)
+        } else {
+            ctx.tensor_from(&label, &[laid.len()], &laid)
+        };
+        let scale = self.scale.as_ref().filter(|_| packed);
+        let bias = match (&self.bias, scale) {
+            (Some(b), Some(s)) => Some([&b[..], &s[..]].concat()),
+            (Some(b), None) => Some(b.clone()),
+            (None, Some(s)) => Some([vec![0.0; s.len()], s.clone()].concat()),
+            (None, None) => None,
+        };
         Conv2dGpu {
             name: self.name.clone(),
             geometry: self.shape(0, (0, 0)),
-            weight: ctx.tensor_from(&format!("{}.weight", self.name), &[laid.len()], &laid),
-            bias: self
-                .bias
-                .as_ref()
-                .map(|b| ctx.tensor_from(&format!("{}.bias", self.name), &[b.len()], b)),
+            weight,
+            bias: bias.map(|b| ctx.tensor_from(&format!("{}.bias", self.name), &[b.len()], &b)),
+            packed,
+            scale: scale.is_some(),
         }
     }
 
@@ -449,7 +521,7 @@ impl Conv2d {
             )));
         }
         let (weights, bias) = conv_weights_for_kernel(
-            &self.weight,
+            &self.folded_weight(),
             &self.bias_or_zeros(),
             self.in_channels,
             self.out_channels,
@@ -476,7 +548,12 @@ pub struct Conv2dGpu {
     pub name: String,
     geometry: Conv2dShape,
     pub weight: Tensor,
+    /// The bias, and the scale after it where `scale`.
     pub bias: Option<Tensor>,
+    /// The weights are packed f16 pairs (`Conv2dFlags::packed`).
+    pub packed: bool,
+    /// The bias tensor holds the kept BatchNorm scale too (`Conv2dFlags::scale`).
+    pub scale: bool,
 }
 
 impl Conv2dGpu {
@@ -490,6 +567,11 @@ impl Conv2dGpu {
         out: &Tensor,
         flags: Conv2dFlags,
     ) -> Result<Step> {
+        let flags = Conv2dFlags {
+            packed: self.packed,
+            scale: self.scale,
+            ..flags
+        };
         conv2d(
             ctx,
             &self.name,

@@ -88,6 +88,7 @@ impl LidarWeights {
                 padding: 0,
                 weight,
                 bias: None,
+                scale: None,
             }
             .folded(&bn.repeated(us * us));
             levels.push(Level {
@@ -374,6 +375,7 @@ impl DetectionWeights {
                 padding: 0,
                 weight,
                 bias: Some(bias),
+                scale: None,
             },
             channels,
         }))

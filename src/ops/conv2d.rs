@@ -50,6 +50,12 @@ pub struct Conv2dFlags {
     /// (for the CPU reference; the GPU op reads it from the tensors).
     pub in_blocked: bool,
     pub out_blocked: bool,
+    /// The weights are f16 pairs in u32 words ([`pack_f16_weights`]), half the components of
+    /// f32 vec4s per load.
+    pub packed: bool,
+    /// Multiply by a per-channel scale before the bias (a BatchNorm kept out of f16 weights):
+    /// the bias tensor holds `[2, C_out]`, the bias then the scale.
+    pub scale: bool,
 }
 
 impl Conv2dFlags {
@@ -59,6 +65,8 @@ impl Conv2dFlags {
         add: false,
         in_blocked: false,
         out_blocked: false,
+        packed: false,
+        scale: false,
     };
     pub const ADD_RELU: Conv2dFlags = Conv2dFlags {
         relu: true,
@@ -95,12 +103,20 @@ pub fn from_blocked(x: &[f32], n: usize, c: usize, area: usize) -> Vec<f32> {
 }
 
 /// The flag bits of `shaders/conv2d_common.wgsl` (a unit test holds this table to its lines).
-pub const FLAGS: [(&str, u32); 3] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2), ("FLAG_ADD", 4)];
+pub const FLAGS: [(&str, u32); 4] = [
+    ("FLAG_BIAS", 1),
+    ("FLAG_RELU", 2),
+    ("FLAG_ADD", 4),
+    ("FLAG_SCALE", 8),
+];
 
 impl Conv2dFlags {
     fn bits(self) -> u32 {
         let t = super::FlagTable(&FLAGS);
-        t.bit(self.bias, "FLAG_BIAS") | t.bit(self.relu, "FLAG_RELU") | t.bit(self.add, "FLAG_ADD")
+        t.bit(self.bias, "FLAG_BIAS")
+            | t.bit(self.relu, "FLAG_RELU")
+            | t.bit(self.add, "FLAG_ADD")
+            | t.bit(self.scale, "FLAG_SCALE")
     }
 }
 
@@ -179,13 +195,21 @@ pub fn conv2d(
         "x",
         shape.images * shape.in_channels * shape.in_height * shape.in_width,
     )?;
+    // Packed: two f16s a word.
+    let per_word = if flags.packed { 2 } else { 1 };
     weights.expect_len(
         label,
         "weights",
-        k * k * shape.in_channels * shape.out_channels,
+        k * k * shape.in_channels * shape.out_channels / per_word,
     )?;
+    if flags.scale && bias.is_none() {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: a scale is read from the bias tensor, and none is given"
+        )));
+    }
     if let Some(b) = bias {
-        b.expect(label, "bias", &[shape.out_channels])?;
+        let rows = if flags.scale { 2 } else { 1 };
+        b.expect_len(label, "bias (and scale)", rows * shape.out_channels)?;
     }
     out.expect_len(label, "out", shape.out_len())?;
     let (x, weights, out) = (x.buffer(), weights.buffer(), out.buffer());
@@ -260,7 +284,8 @@ fn conv2d_step(
                 .set("PER_LANE", ROWS / cg)
                 .set("COLS", cols)
                 .set("IN_BLOCKED", flags.in_blocked)
-                .set("OUT_BLOCKED", flags.out_blocked),
+                .set("OUT_BLOCKED", flags.out_blocked)
+                .set("PACKED", flags.packed),
             params,
             bindings,
             [
@@ -276,7 +301,8 @@ fn conv2d_step(
         &ShaderSource::CONV2D,
         &Defines::new()
             .set("IN_BLOCKED", flags.in_blocked)
-            .set("OUT_BLOCKED", flags.out_blocked),
+            .set("OUT_BLOCKED", flags.out_blocked)
+            .set("PACKED", flags.packed),
         params,
         bindings,
         [
@@ -317,7 +343,8 @@ fn winograd_step(
             .set("TILES", tiles)
             .set("PER_LANE", tiles.div_ceil(cg))
             .set("IN_BLOCKED", flags.in_blocked)
-            .set("OUT_BLOCKED", flags.out_blocked),
+            .set("OUT_BLOCKED", flags.out_blocked)
+            .set("PACKED", flags.packed),
         params,
         bindings,
         [
@@ -351,8 +378,30 @@ pub fn conv2d_weights(
     laid
 }
 
+/// Weights laid out by [`conv2d_weights`] as the packed kernels read them: each value rounded
+/// to f16 (exact for weights that came from an f16 file), two to a little-endian u32 word, the
+/// lower channel in the low half. `laid.len()` is even (output channels come in fours).
+pub fn pack_f16_weights(laid: &[f32]) -> Vec<u32> {
+    laid.chunks_exact(2)
+        .map(|p| {
+            let lo = half::f16::from_f32(p[0]).to_bits() as u32;
+            let hi = half::f16::from_f32(p[1]).to_bits() as u32;
+            lo | (hi << 16)
+        })
+        .collect()
+}
+
+/// Whether every value is an f16 exactly (weights that came from an f16 file): such weights
+/// can be packed ([`pack_f16_weights`]) without changing them.
+pub fn exact_in_f16(values: &[f32]) -> bool {
+    values
+        .iter()
+        .all(|&v| half::f16::from_f32(v).to_f32().to_bits() == v.to_bits())
+}
+
 /// CPU reference in torch's layout: `x` [images, in, h, w], `w` [out, in, k, k]; `prior` is
-/// what the output buffer held (read with `flags.add`).
+/// what the output buffer held (read with `flags.add`); with `flags.scale`, `bias` is
+/// `[2, out]`, the bias then the scale the product is multiplied by first.
 pub fn conv2d_ref(
     x: &[f32],
     w: &[f32],
@@ -369,7 +418,7 @@ pub fn conv2d_ref(
         for o in 0..co {
             for y in 0..oh {
                 for xx in 0..ow {
-                    let mut v = if flags.bias { bias[o] as f64 } else { 0.0 };
+                    let mut v = 0.0f64;
                     for i in 0..ci {
                         for ky in 0..k {
                             let r = (y * s.stride + ky) as isize - s.padding as isize;
@@ -388,6 +437,12 @@ pub fn conv2d_ref(
                         }
                     }
                     let at = ((n * co + o) * oh + y) * ow + xx;
+                    if flags.scale {
+                        v *= bias[co + o] as f64;
+                    }
+                    if flags.bias {
+                        v += bias[o] as f64;
+                    }
                     if flags.add {
                         v += prior[at] as f64;
                     }

@@ -1309,7 +1309,7 @@ impl Conv2dCase {
         shape: cobevmoe::ops::conv2d::Conv2dShape,
         flags: cobevmoe::ops::conv2d::Conv2dFlags,
     ) -> Self {
-        use cobevmoe::ops::conv2d::{conv2d_weights, to_blocked};
+        use cobevmoe::ops::conv2d::{conv2d_weights, pack_f16_weights, to_blocked};
         let (images, ci, co, k) = (
             shape.images,
             shape.in_channels,
@@ -1318,8 +1318,25 @@ impl Conv2dCase {
         );
         let (oh, ow) = shape.out_size();
         let x = uniform(r, images * ci * shape.in_height * shape.in_width, 1.0);
-        let torch_w = uniform(r, co * ci * k * k, 0.3);
-        let bias = uniform(r, co, 0.5);
+        let mut torch_w = uniform(r, co * ci * k * k, 0.3);
+        let mut bias = uniform(r, co, 0.5);
+        if flags.packed {
+            // Weights an f16 file holds, read as packed halves.
+            for w in &mut torch_w {
+                *w = half::f16::from_f32(*w).to_f32();
+            }
+        }
+        if flags.scale {
+            // A BatchNorm's scale after the product, either sign: [bias, scale].
+            bias.extend(uniform(r, co, 1.5));
+        }
+        let laid_w = conv2d_weights(&torch_w, co, ci, k, ci, co);
+        let w_tensor = if flags.packed {
+            let words = pack_f16_weights(&laid_w);
+            ctx.tensor_from("w", &[words.len()], &words)
+        } else {
+            upload(ctx, "w", &laid_w)
+        };
         let prior = uniform(r, shape.out_len(), 1.0);
         let laid = |v: &[f32], c: usize, area: usize, blocked: bool| {
             if blocked {
@@ -1338,7 +1355,7 @@ impl Conv2dCase {
                 ),
                 flags.in_blocked,
             ),
-            upload(ctx, "w", &conv2d_weights(&torch_w, co, ci, k, ci, co)),
+            w_tensor,
             upload(ctx, "b", &bias),
             lay(
                 upload(ctx, "o", &laid(&prior, co, oh * ow, flags.out_blocked)),
@@ -1375,7 +1392,10 @@ impl Conv2dCase {
         let want = conv2d_ref(&self.x, &self.torch_w, &self.bias, &self.prior, s, f);
         let layout = (f.in_blocked, f.out_blocked);
         assert_close(
-            &format!("{what} {s:?} add={} blocked={layout:?}", f.add),
+            &format!(
+                "{what} {s:?} add={} blocked={layout:?} packed={} scale={}",
+                f.add, f.packed, f.scale
+            ),
             &got,
             &want,
             1e-4,
@@ -1406,22 +1426,27 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
             stride: s,
             padding: pad,
         };
-        let flags = Conv2dFlags {
-            bias: true,
-            relu: true,
-            add,
-            in_blocked,
-            out_blocked,
-        };
-        let case = Conv2dCase::new(ctx, &mut r, shape, flags);
-        run_variant(
-            ctx,
-            case.step(ctx).unwrap(),
-            &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
-            "conv2d_subgroup",
-            "conv2d",
-        );
-        case.check(ctx, "conv2d");
+        // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
+        for packed in [false, true] {
+            let flags = Conv2dFlags {
+                bias: true,
+                relu: true,
+                add,
+                in_blocked,
+                out_blocked,
+                packed,
+                scale: packed,
+            };
+            let case = Conv2dCase::new(ctx, &mut r, shape, flags);
+            run_variant(
+                ctx,
+                case.step(ctx).unwrap(),
+                &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
+                "conv2d_subgroup",
+                "conv2d",
+            );
+            case.check(ctx, "conv2d");
+        }
     }
 }
 

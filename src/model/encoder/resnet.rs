@@ -1,7 +1,7 @@
 //! ResNet34 as the official `ResnetEncoder` runs it (torchvision's layout under
 //! `encoder.encoder.`): conv1 7x7/2 -> BN -> ReLU -> max-pool 3x3/2 -> layer1..4 of basic blocks
 //! (3x3 conv, BN, ReLU, 3x3 conv, BN, + the identity or a 1x1/2 conv + BN, ReLU). BatchNorms are
-//! folded into their convs at load. The outputs of the layers `id_pick` names are kept for FAX.
+//! applied with their convs (`Conv2d::with_batch_norm`: f16 weights kept, the scale after the product). The outputs of the layers `id_pick` names are kept for FAX.
 
 use crate::error::{Error, Result};
 use crate::gpu::Tensor;
@@ -23,7 +23,7 @@ pub fn picked_levels(cfg: &crate::model::EncoderConfig) -> Vec<(usize, (usize, u
         .collect()
 }
 
-/// torchvision's conv (no bias) `{conv}` and the BatchNorm `{bn}` after it, folded.
+/// torchvision's conv (no bias) `{conv}` and the BatchNorm `{bn}` after it.
 fn conv_bn(
     vb: &Vb,
     (conv, bn): (&str, &str),
@@ -31,7 +31,7 @@ fn conv_bn(
     geometry: (usize, usize, usize),
 ) -> Result<Conv2d> {
     let bn = BatchNorm::load(&vb.pp(bn), io.1)?;
-    Ok(Conv2d::load(&vb.pp(conv), io, geometry, false)?.folded(&bn))
+    Ok(Conv2d::load(&vb.pp(conv), io, geometry, false)?.with_batch_norm(&bn))
 }
 
 /// A basic block: out = ReLU(conv2(ReLU(conv1(x))) + shortcut(x)).

@@ -1,6 +1,6 @@
 //! The BEV map's convolutional blocks between FAX levels: `layers.{i}.{j}` (Bottlenecks:
 //! 1x1 -> 3x3 -> 1x1 + the identity, ReLU) and `downsample_layers.{i}.0` (3x3 to d/4,
-//! PixelUnshuffle(2), 3x3, ReLU, 1x1). Every BatchNorm is folded into its conv at load.
+//! PixelUnshuffle(2), 3x3, ReLU, 1x1). Every BatchNorm goes with its conv (`Conv2d::with_batch_norm`).
 
 use crate::error::Result;
 use crate::gpu::{GpuContext, Schedule, Tensor};
@@ -9,10 +9,10 @@ use crate::model::weights::Vb;
 use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::fax::pixel_unshuffle;
 
-/// A conv without bias and the BatchNorm after it, folded.
+/// A conv without bias and the BatchNorm after it.
 fn conv_bn(vb: &Vb, conv: &str, bn: &str, io: (usize, usize), k: usize) -> Result<Conv2d> {
     let bn = BatchNorm::load(&vb.pp(bn), io.1)?;
-    Ok(Conv2d::load(&vb.pp(conv), io, (k, 1, k / 2), false)?.folded(&bn))
+    Ok(Conv2d::load(&vb.pp(conv), io, (k, 1, k / 2), false)?.with_batch_norm(&bn))
 }
 
 pub(super) struct Bottleneck {

@@ -321,7 +321,7 @@ impl CrossViewSwapAttentionGpu {
         let d = cfg.dim[0];
         let win = |v: &[[usize; 2]]| (v[i][0], v[i][1]);
         let embed = |c: &Conv2d, inputs: usize| {
-            let laid = embed_weights(&c.weight, d, inputs);
+            let laid = embed_weights(&c.folded_weight(), d, inputs);
             ctx.tensor_from(&format!("{}.weight", c.name), &[d, 4], &laid)
         };
         let plane = &cfg.bev_embedding;
