@@ -826,7 +826,7 @@ fn main() {
             padding: pad,
         };
         // ResNet's maps are channel-blocked; FAX's convs channel-first.
-        let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, name.starts_with("resnet"));
+        let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, name.starts_with("resnet"), true);
         let s = time_kernel(&ctx, reps, rounds, &|| {
             conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap()
         });
@@ -953,9 +953,14 @@ fn conv_candidates(rounds: usize) {
         .map(|c| c.kernel)
         .collect();
     drop(probe);
-    // One context per candidate, every case's schedule built on it (compile timed).
+    // One context per candidate and weight storage (f32; f16 pairs with the BatchNorm scale
+    // after the product, as the engine keeps f16 files' convs), every case's schedule built
+    // on it (compile timed).
     let mut runs = Vec::new();
-    for name in &names {
+    for (name, packed) in names
+        .iter()
+        .flat_map(|n| [(n, false), (n, true)])
+    {
         let ctx = GpuContext::with_options(ContextOptions {
             tuning: Some(TuningOptions {
                 force: vec![("conv2d".into(), name.to_string())],
@@ -969,7 +974,7 @@ fn conv_candidates(rounds: usize) {
         let mut scheds = Vec::new();
         for case in &cases {
             let shape = shape_of(case);
-            let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, case.4);
+            let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, case.4, packed);
             if !candidates(&ctx, &shape, &flags)
                 .iter()
                 .any(|c| c.kernel == *name)
@@ -983,7 +988,8 @@ fn conv_candidates(rounds: usize) {
             s.run(&ctx).unwrap();
             scheds.push(Some((s, start.elapsed().as_secs_f64(), Vec::new())));
         }
-        runs.push((name, ctx, scheds));
+        let storage = if packed { "f16" } else { "f32" };
+        runs.push((format!("{name} {storage}"), ctx, scheds));
     }
     for _ in 0..rounds.max(3) {
         for (_, ctx, scheds) in runs.iter_mut() {
@@ -995,7 +1001,7 @@ fn conv_candidates(rounds: usize) {
         }
     }
     println!(
-        "{:<34} {:<18} {:>9} {:>9} {:>10}",
+        "{:<34} {:<22} {:>9} {:>9} {:>10}",
         "3x3 conv, stride 1", "kernel", "ms", "GFLOP/s", "first (s)"
     );
     for (i, case) in cases.iter().enumerate() {
@@ -1007,7 +1013,7 @@ fn conv_candidates(rounds: usize) {
             times.sort_by(f64::total_cmp);
             let median = times[times.len() / 2];
             println!(
-                "{:<34} {:<18} {:>9.2} {:>9.1} {:>10.2}",
+                "{:<34} {:<22} {:>9.2} {:>9.1} {:>10.2}",
                 case.0,
                 name,
                 median * 1e3,
@@ -1184,6 +1190,7 @@ fn conv2d_operands(
     ctx: &GpuContext,
     shape: cobevmoe::ops::conv2d::Conv2dShape,
     blocked: bool,
+    packed: bool,
 ) -> (
     [cobevmoe::gpu::Tensor; 4],
     cobevmoe::ops::conv2d::Conv2dFlags,
@@ -1193,8 +1200,9 @@ fn conv2d_operands(
     let k = shape.kernel;
     let operands = [
         map(shape.images * shape.in_channels * shape.in_height * shape.in_width),
-        t(k * k * shape.in_channels * shape.out_channels),
-        t(shape.out_channels),
+        // Packed: f16 pairs, and the scale after the bias (a kept BatchNorm).
+        t(k * k * shape.in_channels * shape.out_channels / if packed { 2 } else { 1 }),
+        t(shape.out_channels * if packed { 2 } else { 1 }),
         map(shape.out_len()),
     ];
     let flags = cobevmoe::ops::conv2d::Conv2dFlags {
@@ -1203,6 +1211,8 @@ fn conv2d_operands(
         add: false,
         in_blocked: blocked,
         out_blocked: blocked,
+        packed,
+        scale: packed,
     };
     (operands, flags)
 }
