@@ -1,5 +1,9 @@
 // Batched transpose: out[b, s, r] = x[b, r, s]. Moves maps between the channel-first layout of
 // the interface ([L, C, H*W]) and the token-major layout the kernels work in ([L, H*W, C]).
+//
+// The grid is 3-D (x: r in 64s, y: s, z: b), so no invocation divides: on lavapipe an integer
+// division by a runtime value is a scalar `div` per lane, and the 1-D form's four of them per
+// element cost about as much as its two memory accesses.
 
 struct Params {
     batch: u32,
@@ -14,15 +18,12 @@ struct Params {
 
 @compute @workgroup_size(64)
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) groups: vec3<u32>) {
-    let i = gid.x + gid.y * groups.x * 64u;
     let per = p.rows * p.cols;
-    if (i >= p.batch * per) {
-        return;
+    // Each dimension covers at most 65535 workgroups (the dispatch limit); larger maps stride
+    // over it. Consecutive invocations write consecutive words.
+    for (var r = gid.x; r < p.rows; r += groups.x * 64u) {
+        for (var s = gid.y; s < p.cols; s += groups.y) {
+            out[gid.z * per + s * p.rows + r] = x[gid.z * per + r * p.cols + s];
+        }
     }
-    // i indexes the output [b, s, r], so consecutive invocations write consecutive words.
-    let b = i / per;
-    let rem = i % per;
-    let s = rem / p.rows;
-    let r = rem % p.rows;
-    out[i] = x[b * per + r * p.cols + s];
 }

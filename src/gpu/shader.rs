@@ -119,6 +119,7 @@ impl ShaderSource {
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
     pub const PIXEL_UNSHUFFLE: ShaderSource = shader!("pixel_unshuffle");
     pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
+    pub const BEV_QUERY: ShaderSource = shader!("bev_query");
     pub const CROSS_ATTENTION: ShaderSource = shader!("cross_attention");
     pub const CROSS_ATTENTION_SUBGROUP: ShaderSource = shader!("cross_attention_subgroup");
     pub const PILLAR_FEATURES: ShaderSource = shader!("pillar_features");

@@ -329,6 +329,96 @@ pub fn camera_embed(
     )
 }
 
+crate::kernel_params! {
+    struct BevQueryParams {
+        groups: u32,
+        pixels: u32,
+        dim4: u32,
+        base_div: u32,
+    }
+}
+
+/// The BEV queries `normalise(table[pix] - cam[g]) + base[g / base_div, pix]`, token-major
+/// `out` [groups, pixels, dim]: what [`camera_embed`] makes from the BEV grid (shared, with a
+/// bias, token-major), with the grid's embedding `table` [pixels, dim] ([`bev_embed_table`])
+/// computed once at load. `dim` a multiple of 4.
+pub fn bev_query(
+    ctx: &GpuContext,
+    label: &str,
+    (groups, pixels, dim, base_div): (usize, usize, usize, usize),
+    (table, cam, base): (&Tensor, &Tensor, &Tensor),
+    out: &Tensor,
+) -> Result<Step> {
+    if dim % 4 != 0 || base_div == 0 || groups % base_div != 0 {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: BEV queries of width {dim} (a multiple of 4) for {groups} cameras in groups of {base_div}"
+        )));
+    }
+    table.expect_len(label, "table", pixels * dim)?;
+    cam.expect_len(label, "cam", groups * dim)?;
+    base.expect_len(label, "base", groups / base_div * pixels * dim)?;
+    out.expect_len(label, "out", groups * pixels * dim)?;
+    let params = BevQueryParams {
+        groups: groups as u32,
+        pixels: pixels as u32,
+        dim4: (dim / 4) as u32,
+        base_div: base_div as u32,
+    };
+    Step::build(
+        ctx,
+        label,
+        &ShaderSource::BEV_QUERY,
+        &Defines::new(),
+        &params,
+        &[
+            ("table", table.buffer()),
+            ("cam", cam.buffer()),
+            ("base", base.buffer()),
+            ("out", out.buffer()),
+        ],
+        super::grid_1d(groups * pixels, 64),
+    )
+}
+
+/// `bev_embed(grid)`, [pixels, dim]: the 1x1 conv `weights` [dim, K] and `bias` [dim] over
+/// each cell's K-vector `grid` [pixels, K], in f64 rounded once (for [`bev_query`]).
+pub fn bev_embed_table(weights: &[f32], bias: &[f32], grid: &[f32], dim: usize) -> Vec<f32> {
+    let k = weights.len() / dim.max(1);
+    grid.chunks_exact(k.max(1))
+        .flat_map(|cell| {
+            (0..dim).map(move |c| {
+                let dot: f64 = (0..k)
+                    .map(|j| weights[c * k + j] as f64 * cell[j] as f64)
+                    .sum();
+                (dot + bias[c] as f64) as f32
+            })
+        })
+        .collect()
+}
+
+/// CPU reference of [`bev_query`], in f64.
+pub fn bev_query_ref(
+    (groups, pixels, dim, base_div): (usize, usize, usize, usize),
+    table: &[f32],
+    cam: &[f32],
+    base: &[f32],
+) -> Vec<f32> {
+    let mut out = vec![0.0f32; groups * pixels * dim];
+    for g in 0..groups {
+        for p in 0..pixels {
+            let e: Vec<f64> = (0..dim)
+                .map(|c| table[p * dim + c] as f64 - cam[g * dim + c] as f64)
+                .collect();
+            let inv = 1.0 / (e.iter().map(|v| v * v).sum::<f64>().sqrt() + 1e-7);
+            for c in 0..dim {
+                let b = base[((g / base_div) * pixels + p) * dim + c] as f64;
+                out[(g * pixels + p) * dim + c] = (e[c] * inv + b) as f32;
+            }
+        }
+    }
+    out
+}
+
 /// A 1x1 conv's weight [dim, K] as the kernel reads it: one vec4 per channel, K padded to 4.
 pub fn embed_weights(w: &[f32], dim: usize, inputs: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; dim * 4];

@@ -37,7 +37,12 @@ pub fn transpose(
         &Defines::new(),
         &params,
         &[("x", x), ("out", out)],
-        super::grid_1d(batch * rows * cols, 64),
+        // x: rows in 64s, y: columns, z: the batch (see the shader)
+        [
+            rows.div_ceil(64).clamp(1, 65535) as u32,
+            cols.clamp(1, 65535) as u32,
+            batch.max(1) as u32,
+        ],
     )
 }
 

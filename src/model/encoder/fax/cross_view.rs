@@ -13,7 +13,9 @@ use crate::model::weights::Vb;
 use crate::model::FaxConfig;
 use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::cross_attention::{cross_attention, CrossShape};
-use crate::ops::fax::{bn_relu, camera_embed, embed_weights, EmbedInputs, EmbedShape};
+use crate::ops::fax::{
+    bev_embed_table, bev_query, bn_relu, camera_embed, embed_weights, EmbedInputs, EmbedShape,
+};
 use crate::ops::gemm::{Activation, Epilogue};
 use crate::ops::transpose::transpose;
 
@@ -287,6 +289,13 @@ impl CrossWinAttentionGpu {
 }
 
 /// A level's `CrossViewSwapAttention` on the GPU for `cams` cameras and a BEV map of `bev`.
+/// `bev_embed(grid)` as the GPU takes it: computed at load ([`bev_embed_table`], [cells, d]),
+/// or, for a width not a multiple of 4, its weight, bias and the grid for `camera_embed`.
+enum BevEmbed {
+    Table(Tensor),
+    Grid(Tensor, Tensor, Tensor),
+}
+
 pub(super) struct CrossViewSwapAttentionGpu {
     prefix: String,
     cams: usize,
@@ -295,8 +304,8 @@ pub(super) struct CrossViewSwapAttentionGpu {
     feat: (usize, usize),
     feature_proj: Option<FeatureProjectionGpu>,
     feature_linear: FeatureProjectionGpu,
-    /// `bev_embed`'s weight and bias with the BEV plane's grid, where the level has one.
-    bev_embed: Option<(Tensor, Tensor, Tensor)>,
+    /// `bev_embed` over the BEV plane's grid, where the level has one.
+    bev_embed: Option<BevEmbed>,
     img_embed: Tensor,
     attend: [CrossWinAttentionGpu; 2],
     prenorm: [LayerNormGpu; 2],
@@ -346,11 +355,22 @@ impl CrossViewSwapAttentionGpu {
             feature_linear: FeatureProjectionGpu::new(ctx, &w.feature_linear, (cams, w.feat)),
             bev_embed: w.bev_embed.as_ref().map(|c| {
                 let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
-                (
-                    embed(c, 2),
-                    ctx.tensor_from(&format!("{}.bias", c.name), &[d], &c.bias_or_zeros()),
-                    ctx.tensor_from(&format!("{prefix}.bev_grid"), &[grid.len()], &grid),
-                )
+                if d % 4 == 0 {
+                    // w_embed = self.bev_embed(world): the weights' alone, so once, here.
+                    let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
+                    let cells = table.len() / d;
+                    BevEmbed::Table(ctx.tensor_from(
+                        &format!("{prefix}.w_embed"),
+                        &[cells, d],
+                        &table,
+                    ))
+                } else {
+                    BevEmbed::Grid(
+                        embed(c, 2),
+                        ctx.tensor_from(&format!("{}.bias", c.name), &[d], &c.bias_or_zeros()),
+                        ctx.tensor_from(&format!("{prefix}.bev_grid"), &[grid.len()], &grid),
+                    )
+                }
             }),
             img_embed: embed(&w.img_embed, 4),
             attend: [
@@ -449,7 +469,18 @@ impl CrossViewSwapAttentionGpu {
         s.push(transpose(ctx, &format!("{p}.x_t"), x, &z, (1, d, cells))?);
         // query = normalise(bev_embed(grid) - cam_embed(centres)) + x, per camera; else x
         let (query, q_cams) = match &self.bev_embed {
-            Some((weights, bias, grid)) => {
+            Some(BevEmbed::Table(table)) => {
+                let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
+                s.push(bev_query(
+                    ctx,
+                    &format!("{p}.bev_embed"),
+                    (n, cells, d, n),
+                    (table, centres, &z),
+                    &query,
+                )?);
+                (query, n)
+            }
+            Some(BevEmbed::Grid(weights, bias, grid)) => {
                 let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
                 let shape = EmbedShape {
                     groups: n,
