@@ -228,7 +228,7 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
             ctx.submit_and_wait("step", enc).unwrap();
             best = best.min(t.elapsed().as_secs_f64());
         }
-        each.push((s.label.clone(), best));
+        each.push((format!("{} ({})", s.label, s.kernel), best));
         let name = stage(&s.label);
         match totals.iter_mut().find(|t| t.0 == name) {
             Some(t) => t.1 += best,
@@ -252,9 +252,9 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
     for (label, secs) in each
         .iter()
         .filter(|e| !e.0.starts_with("encoder.encoder."))
-        .take(12)
+        .take(30)
     {
-        println!("  {label:<40} {:>8.1}", secs * 1e3);
+        println!("  {label:<64} {:>8.1}", secs * 1e3);
     }
     let flops = 2.0 * w.resnet.conv_macs(cams, w.image) as f64;
     println!(
@@ -826,7 +826,8 @@ fn main() {
             padding: pad,
         };
         // ResNet's maps are channel-blocked; FAX's convs channel-first.
-        let ([x, w, b, out], flags) = conv2d_operands(&ctx, shape, name.starts_with("resnet"), true);
+        let ([x, w, b, out], flags) =
+            conv2d_operands(&ctx, shape, name.starts_with("resnet"), true);
         let s = time_kernel(&ctx, reps, rounds, &|| {
             conv2d(&ctx, "c", shape, flags, &x, (&w, Some(&b)), &out).unwrap()
         });
@@ -957,10 +958,7 @@ fn conv_candidates(rounds: usize) {
     // after the product, as the engine keeps f16 files' convs), every case's schedule built
     // on it (compile timed).
     let mut runs = Vec::new();
-    for (name, packed) in names
-        .iter()
-        .flat_map(|n| [(n, false), (n, true)])
-    {
+    for (name, packed) in names.iter().flat_map(|n| [(n, false), (n, true)]) {
         let ctx = GpuContext::with_options(ContextOptions {
             tuning: Some(TuningOptions {
                 force: vec![("conv2d".into(), name.to_string())],

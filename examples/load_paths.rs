@@ -26,7 +26,9 @@ fn main() -> anyhow::Result<()> {
     };
     let ctx = GpuContext::new(AdapterChoice::Auto)?;
     println!("{}", ctx.report());
-    let sg = 8u32;
+    // The adapter's subgroup size (8 on lavapipe over AVX2, 32 or 64 on GPUs).
+    let sg = cobevmoe::ops::kernels::subgroup_size(&ctx)
+        .ok_or_else(|| anyhow::anyhow!("the packed GEMM needs subgroups; this adapter has none"))?;
     let rows: usize = std::env::var("ROWS").map_or(Ok(32), |r| r.parse())?;
     // Each row's four multiply-adds per vec4 as nested fma() calls.
     let fused_text: &'static str = Box::leak(
@@ -73,9 +75,14 @@ fn main() -> anyhow::Result<()> {
         storage_decl,
         "@group(0) @binding(2) var b_tex: texture_2d<u32>;",
     );
-    for (j, from) in ["k0 + c8", "k0 + n8 + c8", "k0 + 2u * n8 + c8", "k0 + 3u * n8 + c8"]
-        .iter()
-        .enumerate()
+    for (j, from) in [
+        "k0 + c8",
+        "k0 + n8 + c8",
+        "k0 + 2u * n8 + c8",
+        "k0 + 3u * n8 + c8",
+    ]
+    .iter()
+    .enumerate()
     {
         texture = texture.replace(
             &format!("b[{from}]"),
@@ -141,7 +148,11 @@ fn main() -> anyhow::Result<()> {
     let bias = ctx.storage("bias", (n * 4) as u64);
     let params: [u32; 8] = [m as u32, n as u32, k as u32, 0, (n / 4) as u32, 0, 0, 0];
     let p_buf = ctx.uniform("params", &params);
-    let grid = [(n / 4).div_ceil(2 * sg as usize) as u32, m.div_ceil(rows) as u32, 1];
+    let grid = [
+        (n / 4).div_ceil(2 * sg as usize) as u32,
+        m.div_ceil(rows) as u32,
+        1,
+    ];
 
     // A's loads replaced by the index as a value (A still bound: one read in the epilogue).
     let no_a = |t: &str| {
@@ -217,7 +228,12 @@ fn main() -> anyhow::Result<()> {
         built.push((name, pipeline, group, c_buf));
     }
     // `times` dispatches in one submission, ms each.
-    let run = |(name, pipeline, group, _): &(&str, wgpu::ComputePipeline, wgpu::BindGroup, wgpu::Buffer),
+    let run = |(name, pipeline, group, _): &(
+        &str,
+        wgpu::ComputePipeline,
+        wgpu::BindGroup,
+        wgpu::Buffer,
+    ),
                times: u32|
      -> anyhow::Result<f64> {
         let t = Instant::now();
