@@ -209,13 +209,46 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
 }
 
 /// Winograd's F(2x2, 3x3) (`conv2d_winograd`, a conv2d candidate only measurement picks) forced
-/// on 3x3 stride-1 convs of channel-blocked maps: ragged tiles at odd sizes, lane groups sharing
+/// on 3x3 stride-1 convs of channel-blocked maps (f32 weights, and f16 ones packed with a
+/// scale) and of channel-first ones (packed): ragged tiles at odd sizes, lane groups sharing
 /// tiles where the map has few channels, idle lanes past the last channel, bias, residual and
-/// ReLU; f32 weights, and f16 ones packed with a scale; held to the CPU reference.
-/// Channel-first maps and stride 2 do not list it, and forcing
-/// it there is refused by name.
+/// ReLU; held to the CPU reference. Mixed layouts, channel-first maps with f32 weights and
+/// stride 2 do not list it, and forcing it there is refused by name.
+/// (Two tests, so that the test threads compile the two layouts' pipelines side by side: each
+/// is minutes when Mesa's shader cache is cold.)
 #[test]
-fn the_winograd_conv_matches_the_reference_where_it_applies() {
+fn the_winograd_conv_matches_the_reference_on_channel_blocked_maps() {
+    winograd_cases(&[
+        (1, 8, 36, (11, 9), (1, true), (true, true)),
+        (2, 4, 8, (7, 6), (1, false), (true, true)),
+        (2, 12, 20, (5, 13), (1, true), (true, true)),
+        (1, 64, 64, (16, 16), (1, false), (true, true)),
+        // Not candidates: mixed layouts, stride 2.
+        (1, 8, 36, (11, 9), (1, true), (true, false)),
+        (1, 8, 8, (9, 9), (2, false), (true, true)),
+    ]);
+}
+
+#[test]
+fn the_winograd_conv_matches_the_reference_on_channel_first_maps() {
+    // FAX's BEV maps: a candidate with packed weights only.
+    winograd_cases(&[
+        (1, 8, 36, (11, 9), (1, true), (false, false)),
+        (1, 32, 8, (10, 7), (1, false), (false, false)),
+    ]);
+}
+
+/// Images, channels in and out, size, (stride, residual), (input, output channel-blocked).
+type WinogradCase = (
+    usize,
+    usize,
+    usize,
+    (usize, usize),
+    (usize, bool),
+    (bool, bool),
+);
+
+fn winograd_cases(cases: &[WinogradCase]) {
     use cobevmoe::ops::conv2d::{candidates, Conv2dFlags, Conv2dShape};
     use common::kernel_cases::Conv2dCase;
     let ctx = context(TuningOptions {
@@ -223,15 +256,7 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
         ..TuningOptions::measure(None)
     });
     let mut r = rng(130);
-    for (images, ci, co, (h, w), (stride, add), (in_blocked, out_blocked)) in [
-        (1, 8, 36, (11, 9), (1, true), (true, true)),
-        (2, 4, 8, (7, 6), (1, false), (true, true)),
-        (2, 12, 20, (5, 13), (1, true), (true, true)),
-        (1, 64, 64, (16, 16), (1, false), (true, true)),
-        // Not candidates: channel-first maps, stride 2.
-        (1, 8, 36, (11, 9), (1, true), (false, false)),
-        (1, 8, 8, (9, 9), (2, false), (true, true)),
-    ] {
+    for &(images, ci, co, (h, w), (stride, add), (in_blocked, out_blocked)) in cases {
         let shape = Conv2dShape {
             images,
             in_channels: ci,
@@ -258,7 +283,9 @@ fn the_winograd_conv_matches_the_reference_where_it_applies() {
                 .any(|c| c.kernel == "conv2d_winograd");
             let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
             let step = case.step(&ctx);
-            if !(stride == 1 && in_blocked && out_blocked) {
+            let applies = stride == 1
+                && ((in_blocked && out_blocked) || (!in_blocked && !out_blocked && packed));
+            if !applies {
                 assert!(!listed, "Winograd listed for {shape:?} {flags:?}");
                 let m = step
                     .err()

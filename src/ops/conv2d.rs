@@ -154,13 +154,13 @@ pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) ->
 }
 
 /// Whether `conv2d_winograd.wgsl` is a candidate for `shape`: 3x3, stride 1, one cell of zero
-/// padding, both maps channel-blocked. (It computes channel-first maps too, but FAX's convs,
-/// the only channel-first 3x3 ones, ran no faster with it on lavapipe, and each layout is one
-/// more pipeline of 40-50 s to compile there: BENCHMARKS.md.)
+/// padding, both maps channel-blocked (ResNet's) or, with packed f16 weights, both
+/// channel-first (FAX's BEV maps: 1.3-3.1x faster than the implicit GEMM there; with f32
+/// weights no faster, and each layout and storage is one more long compile: BENCHMARKS.md).
 pub fn winograd_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
     (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
-        && flags.in_blocked
-        && flags.out_blocked
+        && ((flags.in_blocked && flags.out_blocked)
+            || (!flags.in_blocked && !flags.out_blocked && flags.packed))
 }
 
 /// Output tiles (2x2 pixels each) per lane group of the Winograd kernel on subgroups of `sg`:
