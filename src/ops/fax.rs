@@ -339,8 +339,8 @@ crate::kernel_params! {
 }
 
 /// The BEV queries `normalise(table[pix] - cam[g]) + base[g / base_div, pix]`, token-major
-/// `out` [groups, pixels, dim]: what [`camera_embed`] makes from the BEV grid (shared, with a
-/// bias, token-major), with the grid's embedding `table` [pixels, dim] ([`bev_embed_table`])
+/// `out` `[groups, pixels, dim]`: what [`camera_embed`] makes from the BEV grid (shared, with a
+/// bias, token-major), with the grid's embedding `table` `[pixels, dim]` ([`bev_embed_table`])
 /// computed once at load. `dim` a multiple of 4.
 pub fn bev_query(
     ctx: &GpuContext,
@@ -380,8 +380,8 @@ pub fn bev_query(
     )
 }
 
-/// `bev_embed(grid)`, [pixels, dim]: the 1x1 conv `weights` [dim, K] and `bias` [dim] over
-/// each cell's K-vector `grid` [pixels, K], in f64 rounded once (for [`bev_query`]).
+/// `bev_embed(grid)`, `[pixels, dim]`: the 1x1 conv `weights` `[dim, K]` and `bias` `[dim]`
+/// over each cell's K-vector `grid` `[pixels, K]`, in f64 rounded once (for [`bev_query`]).
 pub fn bev_embed_table(weights: &[f32], bias: &[f32], grid: &[f32], dim: usize) -> Vec<f32> {
     let k = weights.len() / dim.max(1);
     grid.chunks_exact(k.max(1))

@@ -355,7 +355,7 @@ impl CrossViewSwapAttentionGpu {
             feature_linear: FeatureProjectionGpu::new(ctx, &w.feature_linear, (cams, w.feat)),
             bev_embed: w.bev_embed.as_ref().map(|c| {
                 let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
-                if d % 4 == 0 {
+                if d.is_multiple_of(4) {
                     // w_embed = self.bev_embed(world): the weights' alone, so once, here.
                     let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
                     let cells = table.len() / d;
