@@ -249,8 +249,8 @@ type WinogradCase = (
 );
 
 fn winograd_cases(cases: &[WinogradCase]) {
-    use cobevmoe::ops::conv2d::{candidates, Conv2dFlags, Conv2dShape};
-    use common::kernel_cases::Conv2dCase;
+    use cobevmoe::ops::conv2d::{candidates, Conv2dShape};
+    use common::kernel_cases::{conv_case_flags, Conv2dCase};
     let ctx = context(TuningOptions {
         force: vec![("conv2d".into(), "conv2d_winograd".into())],
         ..TuningOptions::measure(None)
@@ -269,15 +269,7 @@ fn winograd_cases(cases: &[WinogradCase]) {
         };
         // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
         for packed in [false, true] {
-            let flags = Conv2dFlags {
-                bias: true,
-                relu: true,
-                add,
-                in_blocked,
-                out_blocked,
-                packed,
-                scale: packed,
-            };
+            let flags = conv_case_flags(add, (in_blocked, out_blocked), packed);
             let listed = candidates(&ctx, &shape, &flags)
                 .iter()
                 .any(|c| c.kernel == "conv2d_winograd");

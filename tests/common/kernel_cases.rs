@@ -1294,10 +1294,24 @@ macro_rules! kernel_tests {
     };
 }
 
-/// The camera encoder's convs: every kernel size, stride and padding ResNet34 and FAX use, with
-/// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
-/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane); maps
-/// channel-first or channel-blocked on either side.
+/// A conv case's flags: bias and ReLU always, the residual, the maps' layouts (in, out), and
+/// f32 weights or f16 ones packed with a kept BatchNorm scale.
+pub fn conv_case_flags(
+    add: bool,
+    (in_blocked, out_blocked): (bool, bool),
+    packed: bool,
+) -> cobevmoe::ops::conv2d::Conv2dFlags {
+    cobevmoe::ops::conv2d::Conv2dFlags {
+        bias: true,
+        relu: true,
+        add,
+        in_blocked,
+        out_blocked,
+        packed,
+        scale: packed,
+    }
+}
+
 /// A conv2d problem on random data (the input, the weights, a bias and what the output buffer
 /// held before, for `add`), uploaded in the layouts `flags` names: the step `conv2d` builds for
 /// it on a context, and that step's output against the CPU reference once it has run.
@@ -1412,8 +1426,13 @@ impl Conv2dCase {
     }
 }
 
+/// The camera encoder's convs: every kernel size, stride and padding ResNet34 and FAX use, with
+/// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
+/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane); maps
+/// channel-first or channel-blocked on either side; f32 weights and packed f16 ones with a
+/// BatchNorm scale.
 pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
-    use cobevmoe::ops::conv2d::{Conv2dFlags, Conv2dShape};
+    use cobevmoe::ops::conv2d::Conv2dShape;
     let mut r = rng(120);
     for (images, ci, co, (h, w), (k, s, pad), add, (in_blocked, out_blocked)) in [
         (2, 4, 8, (19, 23), (7, 2, 3), false, (false, false)),
@@ -1437,15 +1456,7 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
         };
         // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
         for packed in [false, true] {
-            let flags = Conv2dFlags {
-                bias: true,
-                relu: true,
-                add,
-                in_blocked,
-                out_blocked,
-                packed,
-                scale: packed,
-            };
+            let flags = conv_case_flags(add, (in_blocked, out_blocked), packed);
             let case = Conv2dCase::new(ctx, &mut r, shape, flags);
             run_variant(
                 ctx,
