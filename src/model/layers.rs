@@ -358,7 +358,7 @@ impl Conv2d {
     /// kept beside them: the kernels then read the weights as packed halves and multiply the
     /// product by the scale before the bias (f16 weights folded in f32 are no longer f16).
     pub fn with_batch_norm(mut self, bn: &BatchNorm) -> Conv2d {
-        if self.scale.is_some() || !crate::ops::conv2d::exact_in_f16(&self.weight) {
+        if self.scale.is_some() || !exact_in_f16(&self.weight) {
             return self.folded(bn);
         }
         let (scale, shift) = bn.affine();
@@ -495,11 +495,9 @@ impl Conv2d {
             ctx.tensor_from(&label, &[laid.len()], &laid)
         };
         let scale = self.scale.as_ref().filter(|_| packed);
-        let bias = match (&self.bias, scale) {
-            (Some(b), Some(s)) => Some([&b[..], &s[..]].concat()),
-            (Some(b), None) => Some(b.clone()),
-            (None, Some(s)) => Some([vec![0.0; s.len()], s.clone()].concat()),
-            (None, None) => None,
+        let bias = match scale {
+            Some(s) => Some([self.bias_or_zeros(), s.clone()].concat()),
+            None => self.bias.clone(),
         };
         Conv2dGpu {
             name: self.name.clone(),

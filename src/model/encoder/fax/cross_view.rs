@@ -289,13 +289,6 @@ impl CrossWinAttentionGpu {
 }
 
 /// A level's `CrossViewSwapAttention` on the GPU for `cams` cameras and a BEV map of `bev`.
-/// `bev_embed(grid)` as the GPU takes it: computed at load ([`bev_embed_table`], [cells, d]),
-/// or, for a width not a multiple of 4, its weight, bias and the grid for `camera_embed`.
-enum BevEmbed {
-    Table(Tensor),
-    Grid(Tensor, Tensor, Tensor),
-}
-
 pub(super) struct CrossViewSwapAttentionGpu {
     prefix: String,
     cams: usize,
@@ -304,8 +297,9 @@ pub(super) struct CrossViewSwapAttentionGpu {
     feat: (usize, usize),
     feature_proj: Option<FeatureProjectionGpu>,
     feature_linear: FeatureProjectionGpu,
-    /// `bev_embed` over the BEV plane's grid, where the level has one.
-    bev_embed: Option<BevEmbed>,
+    /// `bev_embed(grid)` [cells, d], computed at load ([`bev_embed_table`]), where the level
+    /// has one.
+    w_embed: Option<Tensor>,
     img_embed: Tensor,
     attend: [CrossWinAttentionGpu; 2],
     prenorm: [LayerNormGpu; 2],
@@ -353,24 +347,12 @@ impl CrossViewSwapAttentionGpu {
                 .as_ref()
                 .map(|p| FeatureProjectionGpu::new(ctx, p, (cams, w.feat))),
             feature_linear: FeatureProjectionGpu::new(ctx, &w.feature_linear, (cams, w.feat)),
-            bev_embed: w.bev_embed.as_ref().map(|c| {
+            // w_embed = self.bev_embed(world): the weights' alone, so once, here (fax.dim is a
+            // multiple of 16, as bev_query needs).
+            w_embed: w.bev_embed.as_ref().map(|c| {
                 let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
-                if d.is_multiple_of(4) {
-                    // w_embed = self.bev_embed(world): the weights' alone, so once, here.
-                    let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
-                    let cells = table.len() / d;
-                    BevEmbed::Table(ctx.tensor_from(
-                        &format!("{prefix}.w_embed"),
-                        &[cells, d],
-                        &table,
-                    ))
-                } else {
-                    BevEmbed::Grid(
-                        embed(c, 2),
-                        ctx.tensor_from(&format!("{}.bias", c.name), &[d], &c.bias_or_zeros()),
-                        ctx.tensor_from(&format!("{prefix}.bev_grid"), &[grid.len()], &grid),
-                    )
-                }
+                let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
+                ctx.tensor_from(&format!("{prefix}.w_embed"), &[table.len() / d, d], &table)
             }),
             img_embed: embed(&w.img_embed, 4),
             attend: [
@@ -468,40 +450,14 @@ impl CrossViewSwapAttentionGpu {
         let z = ctx.tensor(&format!("{p}.x_tokens"), &[cells, d]);
         s.push(transpose(ctx, &format!("{p}.x_t"), x, &z, (1, d, cells))?);
         // query = normalise(bev_embed(grid) - cam_embed(centres)) + x, per camera; else x
-        let (query, q_cams) = match &self.bev_embed {
-            Some(BevEmbed::Table(table)) => {
+        let (query, q_cams) = match &self.w_embed {
+            Some(table) => {
                 let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
                 s.push(bev_query(
                     ctx,
                     &format!("{p}.bev_embed"),
                     (n, cells, d, n),
                     (table, centres, &z),
-                    &query,
-                )?);
-                (query, n)
-            }
-            Some(BevEmbed::Grid(weights, bias, grid)) => {
-                let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
-                let shape = EmbedShape {
-                    groups: n,
-                    pixels: cells,
-                    dim: d,
-                    inputs: 2,
-                    shared_dirs: true,
-                    token_major: Some(n),
-                };
-                let embed = EmbedInputs {
-                    dirs: grid,
-                    weights,
-                    bias: Some(bias),
-                    cam: centres,
-                    base: Some(&z),
-                };
-                s.push(camera_embed(
-                    ctx,
-                    &format!("{p}.bev_embed"),
-                    shape,
-                    embed,
                     &query,
                 )?);
                 (query, n)
