@@ -6,6 +6,13 @@
 //! `MESA_SHADER_CACHE_DISABLE=true cargo run --release --example compile_time -- g.wgsl`
 //! times pipeline creation and two dispatches of one workgroup (every binding a zeroed buffer,
 //! the params' first fields small, so loops run a few steps: the compile does not depend on data).
+//! `CHECKS=none|nodiv|noloop|nobounds` turns naga's run-time checks off (all or one), `ZERO_INIT=0`
+//! the zeroing of workgroup memory, for seeing what they cost.
+//!
+//! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--rounds 15]`
+//! times two variants of one kernel (same bindings) dispatched alternately in one process, every
+//! storage buffer 32 MiB of 1.0f32 and the params as given (`fX` an f32): on a shared, noisy host
+//! only an interleaved run tells a 10 % change. Prints each one's minimum and median in ms.
 
 use std::time::Instant;
 
@@ -50,40 +57,66 @@ fn main() -> anyhow::Result<()> {
             print!("{}", defines.apply(source).map_err(anyhow::Error::msg)?);
             Ok(())
         }
+        Some("ab") if args.len() >= 3 => ab(&args[1..]),
         Some(path) => time(path),
-        None => anyhow::bail!("usage: compile_time FILE.wgsl | emit NAME [NAME=VALUE ...]"),
+        None => anyhow::bail!(
+            "usage: compile_time FILE.wgsl | emit NAME [NAME=VALUE ...] | ab A.wgsl B.wgsl --params LIST --grid X,Y,Z [--rounds N]"
+        ),
     }
 }
 
-fn time(path: &str) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(path)?;
-    let ctx = GpuContext::new(AdapterChoice::Auto)?;
-    let device = &ctx.device;
-    let t = Instant::now();
-    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+/// One kernel's pipeline, with naga's checks and workgroup zeroing as the environment asks.
+fn pipeline(ctx: &GpuContext, text: &str) -> wgpu::ComputePipeline {
+    let mut checks = wgpu::ShaderRuntimeChecks::checked();
+    match std::env::var("CHECKS").as_deref() {
+        Ok("none") => checks = wgpu::ShaderRuntimeChecks::unchecked(),
+        Ok("nodiv") => checks.int_div_checks = false,
+        Ok("noloop") => checks.force_loop_bounding = false,
+        Ok("nobounds") => checks.bounds_checks = false,
+        _ => {}
+    }
+    let zero_init = std::env::var("ZERO_INIT").as_deref() != Ok("0");
+    let desc = wgpu::ShaderModuleDescriptor {
         label: None,
-        source: wgpu::ShaderSource::Wgsl(text.as_str().into()),
-    });
-    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-        label: None,
-        layout: None,
-        module: &module,
-        entry_point: Some("main"),
-        compilation_options: Default::default(),
-        cache: None,
-    });
-    let created = t.elapsed();
-    let buffers: Vec<(u32, wgpu::Buffer)> = shader_bindings(&text)
+        source: wgpu::ShaderSource::Wgsl(text.into()),
+    };
+    // SAFETY: a measurement tool, run on the engine's own kernels.
+    let module = unsafe { ctx.device.create_shader_module_trusted(desc, checks) };
+    ctx.device
+        .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+            label: None,
+            layout: None,
+            module: &module,
+            entry_point: Some("main"),
+            compilation_options: wgpu::PipelineCompilationOptions {
+                zero_initialize_workgroup_memory: zero_init,
+                ..Default::default()
+            },
+            cache: None,
+        })
+}
+
+/// A bind group of `text`'s bindings: the uniform holds `params`, every storage buffer
+/// `storage_bytes` filled with `fill`.
+fn bind(
+    ctx: &GpuContext,
+    text: &str,
+    pipeline: &wgpu::ComputePipeline,
+    params: &[u32; 64],
+    storage_bytes: u64,
+    fill: f32,
+) -> wgpu::BindGroup {
+    let buffers: Vec<(u32, wgpu::Buffer)> = shader_bindings(text)
         .into_iter()
         .map(|(binding, _)| {
             let uniform = text.contains(&format!("@binding({binding}) var<uniform>"));
             let buffer = if uniform {
-                // sizes 8 and 2 in the first fields, zero flags after them
-                let mut params = [0u32; 64];
-                params[..6].copy_from_slice(&[8, 8, 8, 2, 2, 2]);
-                ctx.uniform("params", &params)
+                ctx.uniform("params", params)
             } else {
-                ctx.storage("data", 1 << 22)
+                let b = ctx.storage("data", storage_bytes);
+                let words = vec![fill; (storage_bytes / 4) as usize];
+                ctx.queue.write_buffer(&b, 0, bytemuck::cast_slice(&words));
+                b
             };
             (binding, buffer)
         })
@@ -95,24 +128,104 @@ fn time(path: &str) -> anyhow::Result<()> {
             resource: b.as_entire_binding(),
         })
         .collect();
-    let group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+    ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
         label: None,
         layout: &pipeline.get_bind_group_layout(0),
         entries: &entries,
-    });
+    })
+}
+
+/// Wall time of one dispatch of `grid` workgroups, waited for.
+fn dispatch(
+    ctx: &GpuContext,
+    pipeline: &wgpu::ComputePipeline,
+    group: &wgpu::BindGroup,
+    grid: [u32; 3],
+) -> anyhow::Result<std::time::Duration> {
+    let t = Instant::now();
+    let mut encoder = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        pass.set_pipeline(pipeline);
+        pass.set_bind_group(0, group, &[]);
+        pass.dispatch_workgroups(grid[0], grid[1], grid[2]);
+    }
+    ctx.submit_and_wait("dispatch", encoder)?;
+    Ok(t.elapsed())
+}
+
+fn time(path: &str) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path)?;
+    let ctx = GpuContext::new(AdapterChoice::Auto)?;
+    let t = Instant::now();
+    let pipeline = pipeline(&ctx, &text);
+    let created = t.elapsed();
+    // sizes 8 and 2 in the first fields, zero flags after them
+    let mut params = [0u32; 64];
+    params[..6].copy_from_slice(&[8, 8, 8, 2, 2, 2]);
+    let group = bind(&ctx, &text, &pipeline, &params, 1 << 22, 0.0);
     for round in 0..2 {
-        let t = Instant::now();
-        let mut encoder = device.create_command_encoder(&Default::default());
-        {
-            let mut pass = encoder.begin_compute_pass(&Default::default());
-            pass.set_pipeline(&pipeline);
-            pass.set_bind_group(0, &group, &[]);
-            pass.dispatch_workgroups(1, 1, 1);
-        }
-        ctx.submit_and_wait("dispatch", encoder)?;
+        let took = dispatch(&ctx, &pipeline, &group, [1, 1, 1])?;
         println!(
-            "{path}: created in {created:.2?}, dispatch {round} (compile included on the first) {:.2?}",
-            t.elapsed()
+            "{path}: created in {created:.2?}, dispatch {round} (compile included on the first) {took:.2?}"
+        );
+    }
+    Ok(())
+}
+
+fn ab(args: &[String]) -> anyhow::Result<()> {
+    let value = |flag: &str| -> anyhow::Result<Option<&str>> {
+        match args.iter().position(|a| a == flag) {
+            Some(i) => Ok(Some(
+                args.get(i + 1)
+                    .ok_or_else(|| anyhow::anyhow!("{flag} needs a value"))?
+                    .as_str(),
+            )),
+            None => Ok(None),
+        }
+    };
+    let mut params = [0u32; 64];
+    for (i, v) in value("--params")?
+        .unwrap_or("")
+        .split(',')
+        .filter(|v| !v.is_empty())
+        .enumerate()
+    {
+        params[i] = match v.strip_prefix('f') {
+            Some(f) => f.parse::<f32>()?.to_bits(),
+            None => v.parse()?,
+        };
+    }
+    let grid: Vec<u32> = value("--grid")?
+        .ok_or_else(|| anyhow::anyhow!("--grid X,Y,Z is needed"))?
+        .split(',')
+        .map(str::parse)
+        .collect::<Result<_, _>>()?;
+    anyhow::ensure!(grid.len() == 3, "--grid takes X,Y,Z");
+    let rounds: usize = value("--rounds")?.map_or(Ok(15), str::parse)?;
+    let ctx = GpuContext::new(AdapterChoice::Auto)?;
+    let kernels: Vec<_> = args[..2]
+        .iter()
+        .map(|path| -> anyhow::Result<_> {
+            let text = std::fs::read_to_string(path)?;
+            let p = pipeline(&ctx, &text);
+            let g = bind(&ctx, &text, &p, &params, 32 << 20, 1.0);
+            dispatch(&ctx, &p, &g, [grid[0], grid[1], grid[2]])?; // compile
+            Ok((path, p, g, Vec::new()))
+        })
+        .collect::<Result<_, _>>()?;
+    let mut kernels = kernels;
+    for _ in 0..rounds {
+        for (_, p, g, times) in &mut kernels {
+            times.push(dispatch(&ctx, p, g, [grid[0], grid[1], grid[2]])?.as_secs_f64() * 1e3);
+        }
+    }
+    for (path, _, _, times) in &mut kernels {
+        times.sort_by(f64::total_cmp);
+        println!(
+            "{path}: min {:.3} ms, median {:.3} ms ({rounds} rounds, interleaved)",
+            times[0],
+            times[times.len() / 2]
         );
     }
     Ok(())

@@ -10,6 +10,11 @@ struct Params {
     channels: u32,
     grid_mode: u32,
     scale: f32,
+    // attention_subgroup's QPL, as a run-time trip count (NIR unrolls constant ones)
+    queries_per_lane: u32,
+    _pad0: u32,
+    _pad1: u32,
+    _pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

@@ -46,12 +46,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let tq = min(tq_raw[$J], tokens - 1u);
         row_q[$J] = token_row(group, tq);
         rel_q[$J] = (i32(tq / area) + il - 1) * span * span + (i32((tq % area) / ws) + iws - 1) * span + i32(tq % ws) + iws - 1;
-        let qbase = row_q[$J] * stride + head * DH4;
-        //#unroll D {{DH4}}
-        q[$J][$D] = qkv[qbase + $Du] * p.scale;
-        //#end
     }
     //#end
+    // The queries' loads and the outputs' stores in rolled loops (run-time trip counts: NIR
+    // unrolls constant ones). On lavapipe (Mesa 24.1 on) every storage access of a lane-varying
+    // address becomes a branch per lane and component, and LLVM's time grows faster than the
+    // branches: unrolled, these 2 * QPL * DH4 accesses took most of this kernel's 10 s compile.
+    let dh4 = p.channels / (4u * p.heads);
+    for (var j = 0u; j < p.queries_per_lane; j++) {
+        let qbase = row_q[j] * stride + head * DH4;
+        for (var d = 0u; d < dh4; d++) {
+            q[j][d] = qkv[qbase + d] * p.scale;
+        }
+    }
 
     var run_max: array<f32, QPL>;
     var run_sum: array<f32, QPL>;
@@ -171,12 +178,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
         }
     }
-    //#unroll J {{QPL}}
-    if (tq_raw[$J] < tokens) {
-        let inv = select(0.0, 1.0 / run_sum[$J], run_sum[$J] > 0.0);
-        //#unroll D {{DH4}}
-        out[row_q[$J] * c4 + head * DH4 + $Du] = acc[$J][$D] * inv;
-        //#end
+    for (var j = 0u; j < p.queries_per_lane; j++) {
+        if (tq_raw[j] < tokens) {
+            let inv = select(0.0, 1.0 / run_sum[j], run_sum[j] > 0.0);
+            for (var d = 0u; d < dh4; d++) {
+                out[row_q[j] * c4 + head * DH4 + d] = acc[j][d] * inv;
+            }
+        }
     }
-    //#end
 }

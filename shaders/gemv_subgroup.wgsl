@@ -40,9 +40,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         //#unroll R {{ROWS}}
         mine[$R] = a[my_row[$R] + kb + lane];
         //#end
-        //#unroll L {{SG}}
-        {
-            let k0 = (kb + $Lu) * 4u;
+        // A rolled loop over the lanes' A values (its trip count is SG, as K / 4 is a multiple
+        // of SG, but not a constant: NIR would unroll it): unrolled, its 4 * COLS8 * SG weight
+        // loads took LLVM seconds to compile on lavapipe (Mesa 24.1 on: each lane-varying
+        // storage access is a branch per lane and component), for no gain in speed.
+        let lanes_here = min(SG, k4 - kb);
+        for (var l = 0u; l < lanes_here; l++) {
+            let k0 = (kb + l) * 4u;
             //#unroll C {{COLS8}}
             {
                 let u0 = b[k0 * n8 + cl[$C]];
@@ -59,7 +63,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let hi3 = vec4<f32>(widen(u3.z), widen(u3.w));
                 //#unroll R {{ROWS}}
                 {
-                    let av = subgroupShuffle(mine[$R], $Lu);
+                    let av = subgroupShuffle(mine[$R], l);
                     acc[$R][2 * $C] += av.x * lo0 + av.y * lo1 + av.z * lo2 + av.w * lo3;
                     acc[$R][2 * $C + 1] += av.x * hi0 + av.y * hi1 + av.z * hi2 + av.w * hi3;
                 }
@@ -67,7 +71,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             }
             //#end
         }
-        //#end
     }
     // Out through workgroup memory (each lane its own slots) to an epilogue compiled once (see
     // gemm_subgroup.wgsl).

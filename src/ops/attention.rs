@@ -79,6 +79,9 @@ crate::kernel_params! {
         channels: u32,
         grid_mode: u32,
         scale: f32,
+        // The subgroup kernel's QPL again, as a run-time trip count (keeps loops rolled).
+        queries_per_lane: u32,
+        _pad: [u32; 3],
     }
 }
 
@@ -131,6 +134,8 @@ pub fn attention(
         channels: shape.channels() as u32,
         grid_mode: (shape.partition == Partition::Grid) as u32,
         scale: (shape.dim_head as f32).powf(-0.5),
+        queries_per_lane: QUERIES_PER_LANE as u32,
+        _pad: [0; 3],
     };
     // Timed with every key live (the frame writes the mask and the key slots; zero at load).
     let trial = std::cell::OnceCell::new();
