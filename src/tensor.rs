@@ -33,10 +33,15 @@ impl TensorData {
     pub fn to_f32(&self) -> Vec<f32> {
         match self {
             TensorData::F32(v) => v.clone(),
-            TensorData::F16(v) => v
-                .iter()
-                .map(|&b| half::f16::from_bits(b).to_f32())
-                .collect(),
+            TensorData::F16(v) => {
+                // The slice conversion (F16C, 8 at a time): per value, loading the default
+                // model's camera encoder took a quarter of a second more.
+                use half::slice::{HalfBitsSliceExt, HalfFloatSliceExt};
+                let mut out = vec![0.0; v.len()];
+                v.reinterpret_cast::<half::f16>()
+                    .convert_to_f32_slice(&mut out);
+                out
+            }
             TensorData::I64(v) => v.iter().map(|&x| x as f32).collect(),
         }
     }

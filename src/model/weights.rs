@@ -87,10 +87,31 @@ impl Weights {
             .ok_or_else(|| Error::WeightsFormat("metadata has no 'config' entry".into()))?;
         let config = ModelConfig::from_json(config_text)?;
         let entry = |key: &str| meta.metadata().as_ref().and_then(|m| m.get(key)).cloned();
-        let identity = ModelIdentity {
-            name: entry("name"),
-            fingerprint: format!("{:016x}", crate::tensor_file::fnv1a64(bytes)),
-            training: entry("training"),
+        // The fingerprint (a serial hash of ~100 MB, 0.1-0.2 s) beside the tensors' copies.
+        std::thread::scope(|scope| {
+            let fingerprint = scope.spawn(|| crate::tensor_file::fnv1a64(bytes));
+            let tensors = Self::tensors(bytes);
+            let fingerprint = fingerprint.join().expect("the fingerprint thread");
+            let (tensors, unusable) = tensors?;
+            Ok(Weights {
+                config,
+                identity: ModelIdentity {
+                    name: entry("name"),
+                    fingerprint: format!("{fingerprint:016x}"),
+                    training: entry("training"),
+                },
+                tensors,
+                unusable,
+                recording: None,
+            })
+        })
+    }
+
+    /// Every tensor of a safetensors file, and those of a type no layer reads (with why).
+    #[allow(clippy::type_complexity)]
+    fn tensors(bytes: &[u8]) -> Result<(HashMap<String, HostTensor>, HashMap<String, String>)> {
+        let unreadable = |e: safetensors::SafeTensorError| {
+            Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
         };
         let st = SafeTensors::deserialize(bytes).map_err(unreadable)?;
         let mut tensors = HashMap::new();
@@ -112,13 +133,7 @@ impl Weights {
             let shape = view.shape().to_vec();
             tensors.insert(name, HostTensor { shape, data });
         }
-        Ok(Weights {
-            config,
-            identity,
-            tensors,
-            unusable,
-            recording: None,
-        })
+        Ok((tensors, unusable))
     }
 
     /// A source that holds no tensor and answers every lookup with zeros of the asked shape,

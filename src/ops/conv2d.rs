@@ -394,9 +394,20 @@ pub fn pack_f16_weights(laid: &[f32]) -> Vec<u32> {
 /// Whether every value is an f16 exactly (weights that came from an f16 file): such weights
 /// can be packed ([`pack_f16_weights`]) without changing them.
 pub fn exact_in_f16(values: &[f32]) -> bool {
-    values
-        .iter()
-        .all(|&v| half::f16::from_f32(v).to_f32().to_bits() == v.to_bits())
+    use half::slice::HalfFloatSliceExt;
+    // Round trips a block at a time (the slice conversions are vectorised): the camera
+    // encoder's weights are checked at every load.
+    let mut halves = [half::f16::ZERO; 1024];
+    let mut back = [0.0f32; 1024];
+    values.chunks(1024).all(|chunk| {
+        let n = chunk.len();
+        halves[..n].convert_from_f32_slice(chunk);
+        halves[..n].convert_to_f32_slice(&mut back[..n]);
+        chunk
+            .iter()
+            .zip(&back[..n])
+            .all(|(a, b)| a.to_bits() == b.to_bits())
+    })
 }
 
 /// CPU reference in torch's layout: `x` [images, in, h, w], `w` [out, in, k, k]; `prior` is
