@@ -572,4 +572,26 @@ mod tests {
             &super::FLAGS,
         );
     }
+
+    #[test]
+    fn f16_exactness_is_decided_per_value_across_blocks() {
+        use super::exact_in_f16;
+        // Every finite f16 (subnormals, -0, the largest) widened: exact, over several blocks.
+        let halves: Vec<f32> = (0..=u16::MAX)
+            .map(half::f16::from_bits)
+            .filter(|h| h.is_finite())
+            .map(half::f16::to_f32)
+            .collect();
+        assert!(exact_in_f16(&halves));
+        assert!(exact_in_f16(&[]));
+        // One value that is not an f16, anywhere (a block's last, the ragged tail): not exact.
+        for at in [0, 1023, 1024, 3000, halves.len() - 1] {
+            let mut v = halves.clone();
+            v[at] = f32::from_bits(v[at].to_bits() ^ 1);
+            assert!(!exact_in_f16(&v), "a changed value at {at}");
+        }
+        assert!(!exact_in_f16(&[0.1]));
+        assert!(!exact_in_f16(&[65520.0])); // rounds to infinity in f16
+        assert!(!exact_in_f16(&[1e-8])); // below the smallest subnormal
+    }
 }
