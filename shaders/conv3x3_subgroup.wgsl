@@ -135,16 +135,15 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
     //#end
     let rows_here = select(0u, min(ROWS, grid_area - pix0), pix0 < grid_area);
-    for (var r = 0u; r < rows_here; r++) {
-        var pixel = pix0 + r;
+    // Rows and the lane's columns in one loop: the epilogue once in the code.
+    for (var i = 0u; i < 2u * rows_here; i++) {
+        let j = i % 2u;
+        var pixel = pix0 + i / 2u;
         if (up) {
             pixel = ((pixel / grid_w) * 2u + py) * p.width + (pixel % grid_w) * 2u + px;
         }
-        if (col0 < c4) {
-            finish(staged[2u * r * SG + lane], col0, pixel, area, k, on);
-        }
-        if (COLS == 2u && col0 + 1u < c4) {
-            finish(staged[(2u * r + 1u) * SG + lane], col0 + 1u, pixel, area, k, on);
+        if (j < COLS && col0 + j < c4) {
+            finish(staged[i * SG + lane], col0 + j, pixel, area, k, on);
         }
     }
 }

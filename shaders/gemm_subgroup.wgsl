@@ -91,13 +91,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let bias0 = bias_of(cl0);
     let bias1 = bias_of(cl1);
     let rows_here = select(0u, min(ROWS, p.m - row0), row0 < p.m);
-    for (var r = 0u; r < rows_here; r++) {
-        let base = (row0 + r) * p.c_stride4 + p.c_offset4;
-        if (col0 < n4) {
-            c[base + col0] = epilogue(staged[2u * r * SG + lane], bias0, base + col0);
-        }
-        if (col0 + 1u < n4) {
-            c[base + col0 + 1u] = epilogue(staged[(2u * r + 1u) * SG + lane], bias1, base + col0 + 1u);
+    // Rows and the lane's two columns in one loop, so that the epilogue is in the code once
+    // (a fifth less to compile on lavapipe, the same speed).
+    for (var i = 0u; i < 2u * rows_here; i++) {
+        let col = col0 + i % 2u;
+        let base = (row0 + i / 2u) * p.c_stride4 + p.c_offset4;
+        if (col < n4) {
+            c[base + col] = epilogue(staged[i * SG + lane], select(bias0, bias1, i % 2u == 1u), base + col);
         }
     }
 }
