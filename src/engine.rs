@@ -250,6 +250,9 @@ impl Engine {
     }
 
     pub fn new(ctx: Arc<GpuContext>, weights: &Weights) -> Result<Self> {
+        // The pipelines the last run asked for, made beside the weight checks (detached: the
+        // build waits only for those it reaches before they are done).
+        drop(ctx.create_remembered_pipelines());
         let config = weights.config.clone();
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;

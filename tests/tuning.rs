@@ -1,7 +1,8 @@
 //! Kernels chosen by measurement (`gpu::tuning`, `ops::kernels::choose_measured`): a measured
 //! choice is remembered on disk and read back by the next context (which measures nothing), a
 //! corrupt file is ignored with one warning and rewritten, a forced kernel runs, a forced kernel
-//! the problem cannot run is refused by name; every choice computes what the CPU reference does.
+//! the problem cannot run is refused by name; the pipelines a run asked for are made by the next
+//! start on a thread of its own; every choice computes what the CPU reference does.
 
 mod common;
 
@@ -153,6 +154,53 @@ fn a_corrupt_choice_file_is_ignored_once_and_rewritten() {
     assert!(text.contains("\"format\": 1"), "{text}");
     let again = context(TuningOptions::measure(Some(dir.clone())));
     assert!(again.tuner().take_warning().is_none());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn the_pipelines_a_run_asked_for_are_made_by_the_next_start_before_it_asks() {
+    let dir = temp("prepared");
+    let first = context(TuningOptions::measure(Some(dir.clone())));
+    conv_on(&first).unwrap();
+    first.save_caches();
+    let path = first.tuner().path().unwrap().to_path_buf();
+    drop(first);
+    let text = std::fs::read_to_string(&path).unwrap();
+    assert!(
+        text.contains("\"pipelines\"") && text.contains("\"shader\""),
+        "{text}"
+    );
+
+    // The next start makes them on a thread of its own; its build then finds them made.
+    let second = std::sync::Arc::new(context(TuningOptions::measure(Some(dir.clone()))));
+    assert_eq!(second.pipeline_count(), 0);
+    second
+        .create_remembered_pipelines()
+        .expect("a remembered list")
+        .join()
+        .unwrap();
+    let made = second.pipeline_count();
+    assert!(made >= 1);
+    conv_on(&second).unwrap();
+    assert_eq!(second.pipeline_count(), made, "nothing made twice");
+    drop(second);
+
+    // A kernel this engine does not know, or defines its source cannot take, is skipped.
+    let mut file: serde_json::Value = serde_json::from_str(&text).unwrap();
+    file["pipelines"].as_array_mut().unwrap().insert(
+        0,
+        serde_json::json!({"shader": "no_such_kernel", "defines": {}}),
+    );
+    file["pipelines"]
+        .as_array_mut()
+        .unwrap()
+        .insert(1, serde_json::json!({"shader": "gemm", "defines": {}}));
+    std::fs::write(&path, file.to_string()).unwrap();
+    let third = std::sync::Arc::new(context(TuningOptions::measure(Some(dir.clone()))));
+    assert!(third.tuner().take_warning().is_none());
+    third.create_remembered_pipelines().unwrap().join().unwrap();
+    assert_eq!(third.pipeline_count(), made);
+    conv_on(&third).unwrap();
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -130,6 +130,15 @@ const PIPELINE_CACHE_MAX: u64 = 256 << 20;
 /// A compiled pipeline and the interface its source declares.
 type CompiledShader = (Arc<wgpu::ComputePipeline>, Arc<ShaderInterface>);
 
+/// The pipelines made, those a thread is making (the others wait for it rather than make it
+/// twice), and what this run's callers asked for, in order (remembered for the next start).
+#[derive(Default)]
+struct PipelineTable {
+    done: HashMap<String, CompiledShader>,
+    in_flight: std::collections::HashSet<String>,
+    asked: Vec<(String, super::tuning::PipelineRecord)>,
+}
+
 pub struct GpuContext {
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
@@ -138,7 +147,9 @@ pub struct GpuContext {
     pub features: wgpu::Features,
     profile: Profile,
     fixed_subgroup: Option<u32>,
-    pipelines: Mutex<HashMap<String, CompiledShader>>,
+    pipelines: Mutex<PipelineTable>,
+    /// Signalled when a pipeline another thread was creating is done.
+    pipeline_done: std::sync::Condvar,
     /// Errors wgpu reports outside an error scope (validation of a submit, a lost device).
     uncaptured: Arc<Mutex<Vec<String>>>,
     wait_limit: Mutex<Option<std::time::Duration>>,
@@ -392,7 +403,8 @@ impl GpuContext {
             features,
             profile,
             fixed_subgroup,
-            pipelines: Mutex::new(HashMap::new()),
+            pipelines: Mutex::new(PipelineTable::default()),
+            pipeline_done: std::sync::Condvar::new(),
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
             unused: std::sync::OnceLock::new(),
@@ -415,6 +427,8 @@ impl GpuContext {
     /// when an engine is built and by the command line at its end (drivers that compile at
     /// first dispatch fill their cache only then).
     pub fn save_caches(&self) {
+        let asked = self.table().asked.iter().map(|(_, r)| r.clone()).collect();
+        self.tuner.record_pipelines(asked);
         self.tuner.save_or_warn();
         let Some((cache, path)) = &self.pipeline_cache else {
             return;
@@ -503,9 +517,106 @@ impl GpuContext {
     /// A compiled pipeline for `source` with `defines`, from the cache when it was built before.
     pub fn pipeline(&self, source: &ShaderSource, defines: &Defines) -> Result<CompiledShader> {
         let key = defines.key(source);
-        if let Some(p) = self.pipelines.lock().expect("pipeline cache").get(&key) {
-            return Ok(p.clone());
+        {
+            let mut t = self.table();
+            if !t.asked.iter().any(|(k, _)| *k == key) {
+                let record = super::tuning::PipelineRecord {
+                    shader: source.name.to_string(),
+                    defines: defines.values().clone(),
+                };
+                t.asked.push((key.clone(), record));
+            }
         }
+        self.get_or_create(source, defines, key)
+    }
+
+    /// Create, on a thread of their own, the pipelines the last run on this adapter asked for
+    /// (remembered in the kernel-choice file), so that an engine being built finds them made:
+    /// creating them is a good part of a warm start on lavapipe, and the build meanwhile reads
+    /// the weights. Names or defines this engine does not know are skipped.
+    pub fn create_remembered_pipelines(self: &Arc<Self>) -> Option<std::thread::JoinHandle<()>> {
+        let list = self.tuner.remembered_pipelines();
+        if list.is_empty() {
+            return None;
+        }
+        let ctx = Arc::clone(self);
+        std::thread::Builder::new()
+            .name("cobevmoe-pipelines".into())
+            .spawn(move || {
+                for record in list {
+                    if let Some(source) = ShaderSource::by_name(&record.shader) {
+                        let defines = Defines::from_values(record.defines);
+                        let key = defines.key(source);
+                        let _ = ctx.get_or_create(source, &defines, key);
+                    }
+                }
+            })
+            .ok()
+    }
+
+    fn table(&self) -> std::sync::MutexGuard<'_, PipelineTable> {
+        self.pipelines.lock().unwrap_or_else(|e| e.into_inner())
+    }
+
+    /// The pipeline of `key`: made, being made by another thread (waited for), or made here.
+    fn get_or_create(
+        &self,
+        source: &ShaderSource,
+        defines: &Defines,
+        key: String,
+    ) -> Result<CompiledShader> {
+        {
+            let mut t = self.table();
+            loop {
+                if let Some(p) = t.done.get(&key) {
+                    return Ok(p.clone());
+                }
+                if !t.in_flight.contains(&key) {
+                    break;
+                }
+                t = self
+                    .pipeline_done
+                    .wait(t)
+                    .unwrap_or_else(|e| e.into_inner());
+            }
+            t.in_flight.insert(key.clone());
+        }
+        // Whatever happens while it is made (a panic included), the key leaves the in-flight
+        // set and the waiters wake: none waits for ever.
+        struct Landing<'a> {
+            ctx: &'a GpuContext,
+            key: String,
+            made: Option<CompiledShader>,
+        }
+        impl Drop for Landing<'_> {
+            fn drop(&mut self) {
+                let mut t = self.ctx.table();
+                t.in_flight.remove(&self.key);
+                if let Some(p) = self.made.take() {
+                    t.done.insert(std::mem::take(&mut self.key), p);
+                }
+                self.ctx.pipeline_done.notify_all();
+            }
+        }
+        let mut landing = Landing {
+            ctx: self,
+            key,
+            made: None,
+        };
+        let made = self.create(source, defines, &landing.key);
+        if let Ok(p) = &made {
+            landing.made = Some(p.clone());
+        }
+        made
+    }
+
+    fn create(
+        &self,
+        source: &ShaderSource,
+        defines: &Defines,
+        key: &str,
+    ) -> Result<CompiledShader> {
+        let key = key.to_string();
         let text = defines.apply(source).map_err(|reason| Error::Gpu {
             what: key.clone(),
             reason,
@@ -539,12 +650,7 @@ impl GpuContext {
                 reason: e.to_string(),
             });
         }
-        let compiled = (Arc::new(pipeline), Arc::new(ShaderInterface::parse(&text)));
-        self.pipelines
-            .lock()
-            .expect("pipeline cache")
-            .insert(key, compiled.clone());
-        Ok(compiled)
+        Ok((Arc::new(pipeline), Arc::new(ShaderInterface::parse(&text))))
     }
 
     /// The time this context has spent creating pipelines (compiling their shaders; a warm
@@ -558,7 +664,7 @@ impl GpuContext {
 
     /// How many distinct pipelines have been compiled (tests use it to show reuse).
     pub fn pipeline_count(&self) -> usize {
-        self.pipelines.lock().expect("pipeline cache").len()
+        self.table().done.len()
     }
 
     /// The largest buffer this adapter binds: the smaller of its buffer and storage-binding

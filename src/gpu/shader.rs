@@ -125,6 +125,52 @@ impl ShaderSource {
     pub const PILLAR_FEATURES: ShaderSource = shader!("pillar_features");
     pub const PILLAR_SCATTER: ShaderSource = shader!("pillar_scatter");
     pub const PIXEL_SHUFFLE: ShaderSource = shader!("pixel_shuffle");
+
+    /// Every kernel, for finding one by the name a cache file remembers (a unit test holds it
+    /// to the files in `shaders/`).
+    pub const ALL: &'static [ShaderSource] = &[
+        Self::LAYER_NORM,
+        Self::GEMM,
+        Self::GEMM_SUBGROUP,
+        Self::GEMM_SUBGROUP_PACKED,
+        Self::ATTENTION,
+        Self::ATTENTION_SUBGROUP,
+        Self::AGENT_MEAN,
+        Self::TRANSPOSE,
+        Self::WARP,
+        Self::ROI_MASK,
+        Self::SPATIAL_MEAN,
+        Self::GATE,
+        Self::GATED_SUM,
+        Self::CONV3X3,
+        Self::CONV3X3_SUBGROUP,
+        Self::CONV3X3_ROWS,
+        Self::LAYER_NORM_SUBGROUP,
+        Self::GEMV_SUBGROUP,
+        Self::SEGMENTATION,
+        Self::COMOE_POOL,
+        Self::SLOT_LINEAR,
+        Self::FUSION_WEIGHTS,
+        Self::CONV2D,
+        Self::CONV2D_SUBGROUP,
+        Self::CONV2D_WINOGRAD,
+        Self::MAX_POOL,
+        Self::IMAGE_PREP,
+        Self::BN_RELU,
+        Self::PIXEL_UNSHUFFLE,
+        Self::CAMERA_EMBED,
+        Self::BEV_QUERY,
+        Self::CROSS_ATTENTION,
+        Self::CROSS_ATTENTION_SUBGROUP,
+        Self::PILLAR_FEATURES,
+        Self::PILLAR_SCATTER,
+        Self::PIXEL_SHUFFLE,
+    ];
+
+    /// The kernel of this name, if there is one.
+    pub fn by_name(name: &str) -> Option<&'static ShaderSource> {
+        Self::ALL.iter().find(|s| s.name == name)
+    }
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`
@@ -196,6 +242,15 @@ pub struct Defines(BTreeMap<String, String>);
 impl Defines {
     pub fn new() -> Self {
         Self::default()
+    }
+
+    /// The values by name (what a pipeline list on disk keeps).
+    pub fn values(&self) -> &BTreeMap<String, String> {
+        &self.0
+    }
+
+    pub fn from_values(values: BTreeMap<String, String>) -> Self {
+        Self(values)
     }
 
     pub fn set(mut self, name: &str, value: impl ToString) -> Self {
@@ -323,6 +378,27 @@ fn unroll(text: &str) -> Result<String, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn every_kernel_file_is_listed_once_by_its_name() {
+        let mut files: Vec<String> =
+            std::fs::read_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/shaders"))
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .filter_map(|n| n.strip_suffix(".wgsl").map(str::to_string))
+                .filter(|n| !n.ends_with("_common"))
+                .collect();
+        files.push(ShaderSource::GEMM_SUBGROUP_PACKED.name.to_string());
+        files.sort();
+        let mut listed: Vec<String> = ShaderSource::ALL
+            .iter()
+            .map(|s| s.name.to_string())
+            .collect();
+        listed.sort();
+        assert_eq!(listed, files);
+        assert_eq!(ShaderSource::by_name("warp").unwrap().name, "warp");
+        assert!(ShaderSource::by_name("no_such_kernel").is_none());
+    }
 
     const SRC: ShaderSource = ShaderSource {
         name: "probe",

@@ -123,11 +123,22 @@ pub struct Choice {
     pub micros: BTreeMap<String, f64>,
 }
 
+/// A pipeline a run asked for: its kernel and defines (the text is always this engine's own).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct PipelineRecord {
+    pub shader: String,
+    pub defines: BTreeMap<String, String>,
+}
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ChoiceFile {
     format: u32,
     identity: String,
     choices: BTreeMap<String, Choice>,
+    /// The pipelines the last run asked for, in order: the next start creates them on a
+    /// thread of their own while it reads the weights (absent in older files).
+    #[serde(default)]
+    pipelines: Vec<PipelineRecord>,
 }
 
 /// Where a choice of this run came from.
@@ -153,6 +164,7 @@ impl std::fmt::Display for Origin {
 #[derive(Default)]
 struct State {
     choices: BTreeMap<String, Choice>,
+    pipelines: Vec<PipelineRecord>,
     /// This run's answers, in the order asked: (key, kernel, origin).
     used: Vec<(String, String, Origin)>,
     dirty: bool,
@@ -182,7 +194,10 @@ impl Tuner {
         let mut state = State::default();
         if let Some(p) = &path {
             match read_choices(p, &identity) {
-                Ok(choices) => state.choices = choices,
+                Ok((choices, pipelines)) => {
+                    state.choices = choices;
+                    state.pipelines = pipelines;
+                }
                 Err(Some(why)) => {
                     state.warning = Some(format!(
                         "ignored the kernel choices in {}: {why}; they are measured again and \
@@ -223,6 +238,20 @@ impl Tuner {
     /// The remembered choice for `key`.
     pub fn cached(&self, key: &str) -> Option<Choice> {
         self.lock().choices.get(key).cloned()
+    }
+
+    /// The pipelines the last run asked for (empty without a file).
+    pub fn remembered_pipelines(&self) -> Vec<PipelineRecord> {
+        self.lock().pipelines.clone()
+    }
+
+    /// This run's pipelines, written by [`Tuner::save`] when they differ from the file's.
+    pub fn record_pipelines(&self, list: Vec<PipelineRecord>) {
+        let mut s = self.lock();
+        if !list.is_empty() && list != s.pipelines {
+            s.pipelines = list;
+            s.dirty = true;
+        }
     }
 
     /// Keep a new measurement (written by [`Tuner::save`]).
@@ -272,6 +301,7 @@ impl Tuner {
             format: FORMAT,
             identity: self.identity.clone(),
             choices: s.choices.clone(),
+            pipelines: s.pipelines.clone(),
         };
         let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
         write_atomically(path, text.as_bytes())?;
@@ -340,8 +370,13 @@ impl Tuner {
     }
 }
 
-/// The file's choices; `Err(None)` when there is no file, `Err(Some(why))` when it is unusable.
-fn read_choices(path: &Path, identity: &str) -> Result<BTreeMap<String, Choice>, Option<String>> {
+/// The file's choices and pipelines; `Err(None)` when there is no file, `Err(Some(why))` when it
+/// is unusable.
+#[allow(clippy::type_complexity)]
+fn read_choices(
+    path: &Path,
+    identity: &str,
+) -> Result<(BTreeMap<String, Choice>, Vec<PipelineRecord>), Option<String>> {
     // Bounded: a choice file holds a few hundred entries.
     let text = read_cache_file(path, 16 << 20)?.ok_or(None)?;
     let file: ChoiceFile = serde_json::from_slice(&text).map_err(|e| Some(format!("{e}")))?;
@@ -357,7 +392,7 @@ fn read_choices(path: &Path, identity: &str) -> Result<BTreeMap<String, Choice>,
             file.identity
         )));
     }
-    Ok(file.choices)
+    Ok((file.choices, file.pipelines))
 }
 
 /// The bytes of a cache file: `Ok(None)` when there is none; `Err` (why) for anything else that
