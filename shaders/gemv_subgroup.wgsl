@@ -43,7 +43,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         // A rolled loop over the lanes' A values (its trip count is SG, as K / 4 is a multiple
         // of SG, but not a constant: NIR would unroll it): unrolled, its 4 * COLS8 * SG weight
         // loads took LLVM seconds to compile on lavapipe (Mesa 24.1 on: each lane-varying
-        // storage access is a branch per lane and component), for no gain in speed.
+        // storage access is a branch per lane and component); rolled it also runs faster
+        // (8.4 against 10.1 ms at 1 x 128 x 65536, interleaved).
         let lanes_here = min(SG, k4 - kb);
         for (var l = 0u; l < lanes_here; l++) {
             let k0 = (kb + l) * 4u;
