@@ -616,9 +616,8 @@ impl GpuContext {
         defines: &Defines,
         key: &str,
     ) -> Result<CompiledShader> {
-        let key = key.to_string();
         let text = defines.apply(source).map_err(|reason| Error::Gpu {
-            what: key.clone(),
+            what: key.to_string(),
             reason,
         })?;
         let started = std::time::Instant::now();
@@ -632,7 +631,7 @@ impl GpuContext {
         let pipeline = self
             .device
             .create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some(&key),
+                label: Some(key),
                 layout: None,
                 module: &module,
                 entry_point: Some("main"),

@@ -54,9 +54,16 @@ pub struct Weights {
     pub identity: ModelIdentity,
     tensors: HashMap<String, HostTensor>,
     /// Tensors of a dtype the engine cannot use, by name: an error only when one is asked for.
-    unusable: HashMap<String, String>,
+    unusable: Unusable,
     /// Set for a [`Weights::recorder`]: the lookups made.
     recording: Option<std::cell::RefCell<Vec<TensorSpec>>>,
+}
+
+/// Tensors of a type no layer reads, each with why.
+type Unusable = HashMap<String, String>;
+
+fn unreadable(e: safetensors::SafeTensorError) -> Error {
+    Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
 }
 
 impl Weights {
@@ -76,9 +83,6 @@ impl Weights {
 
     pub fn from_bytes(bytes: &[u8]) -> Result<Self> {
         crate::tensor_file::check_layout(bytes).map_err(Error::WeightsFormat)?;
-        let unreadable = |e: safetensors::SafeTensorError| {
-            Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
-        };
         let (_, meta) = SafeTensors::read_metadata(bytes).map_err(unreadable)?;
         let config_text = meta
             .metadata()
@@ -108,11 +112,7 @@ impl Weights {
     }
 
     /// Every tensor of a safetensors file, and those of a type no layer reads (with why).
-    #[allow(clippy::type_complexity)]
-    fn tensors(bytes: &[u8]) -> Result<(HashMap<String, HostTensor>, HashMap<String, String>)> {
-        let unreadable = |e: safetensors::SafeTensorError| {
-            Error::WeightsFormat(format!("not a readable safetensors file ({e})"))
-        };
+    fn tensors(bytes: &[u8]) -> Result<(HashMap<String, HostTensor>, Unusable)> {
         let st = SafeTensors::deserialize(bytes).map_err(unreadable)?;
         let mut tensors = HashMap::new();
         let mut unusable = HashMap::new();
