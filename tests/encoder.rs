@@ -69,7 +69,9 @@ fn a_frame_is_one_schedule_reused() {
     let ctx =
         std::sync::Arc::new(cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Auto).unwrap());
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
-    let pipelines = ctx.pipeline_count();
+    // Counted by what the engine asks for: the thread making the last run's remembered
+    // pipelines (another test's, maybe) may still be adding to what is made.
+    let pipelines = ctx.pipelines_asked();
     let mut r = rng(401);
     let x = uniform(&mut r, 3 * 32 * 256, 1.0);
     let mask = common::agent_mask(&mut r, 3, 256, 3);
@@ -80,9 +82,9 @@ fn a_frame_is_one_schedule_reused() {
         "the same frame twice must give the same bits"
     );
     assert_eq!(
-        ctx.pipeline_count(),
+        ctx.pipelines_asked(),
         pipelines,
-        "running frames compiled pipelines"
+        "running frames asked for new pipelines"
     );
     // Warp (it writes SwapFusion's token-major input too) and ROI mask; per block 2 x (norm, q,
     // kv, attention, out) + 2 x (norm, fc1, fc2); head: 4; decoder: 2 convs per stage (1 stage),

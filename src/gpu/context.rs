@@ -666,6 +666,13 @@ impl GpuContext {
         self.table().done.len()
     }
 
+    /// How many distinct pipelines this context's users have asked for. Unlike
+    /// [`GpuContext::pipeline_count`] it leaves out what the remembered-pipeline thread makes
+    /// on its own, so it shows whether running frames asks for anything new.
+    pub fn pipelines_asked(&self) -> usize {
+        self.table().asked.len()
+    }
+
     /// The largest buffer this adapter binds: the smaller of its buffer and storage-binding
     /// limits.
     pub fn max_buffer_bytes(&self) -> u64 {
