@@ -383,6 +383,9 @@ impl Engine {
             .map(|_| engine.ctx.staging("frame.readback", bytes))
             .collect();
         engine.ctx.take_errors("making the readback buffers")?;
+        // Every pipeline of the frame is made: helpers compile them where the adapter would
+        // only at the first frame's dispatches (lavapipe).
+        engine.ctx.compile_ahead();
         engine.ctx.save_caches();
         Ok(engine)
     }

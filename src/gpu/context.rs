@@ -80,6 +80,10 @@ pub struct ContextOptions {
     /// How kernels are chosen among candidates (`None`: from the environment, see
     /// [`TuningOptions::from_env`]: measured, cached under the user's cache folder).
     pub tuning: Option<TuningOptions>,
+    /// Helper devices that compile an engine's pipelines ahead of its first frame, on
+    /// adapters that compile at first dispatch (lavapipe); `None`: from `COBEVMOE_COMPILE_AHEAD`,
+    /// else one per core but one (at most 3). See [`GpuContext::compile_ahead`].
+    pub compile_helpers: Option<usize>,
 }
 
 impl Default for ContextOptions {
@@ -90,6 +94,7 @@ impl Default for ContextOptions {
             allow_subgroups: true,
             wait_limit: None,
             tuning: None,
+            compile_helpers: None,
         }
     }
 }
@@ -127,8 +132,13 @@ const SUBGROUP_STAGING_BYTES_PER_LANE: u32 = 2 * 32 * 16;
 /// The largest pipeline-cache file read back (drivers write a few MiB).
 const PIPELINE_CACHE_MAX: u64 = 256 << 20;
 
-/// A compiled pipeline and the interface its source declares.
-type CompiledShader = (Arc<wgpu::ComputePipeline>, Arc<ShaderInterface>);
+/// A compiled pipeline, the interface its source declares, and whether a pass has recorded
+/// it yet (set by `Step::record`; what the compile-ahead helpers skip).
+type CompiledShader = (
+    Arc<wgpu::ComputePipeline>,
+    Arc<ShaderInterface>,
+    Arc<std::sync::atomic::AtomicBool>,
+);
 
 /// The pipelines made, those a thread is making (the others wait for it rather than make it
 /// twice), and what this run's callers asked for, in order (remembered for the next start).
@@ -140,6 +150,10 @@ struct PipelineTable {
 }
 
 pub struct GpuContext {
+    /// Kept for the compile-ahead helpers' devices.
+    adapter: wgpu::Adapter,
+    compile_helpers: usize,
+    compiled_ahead: Arc<super::compile_ahead::Progress>,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
@@ -393,7 +407,11 @@ impl GpuContext {
                 };
                 (cache, path)
             });
+        let compile_helpers = super::compile_ahead::helpers(software, options.compile_helpers);
         Ok(Self {
+            adapter,
+            compile_helpers,
+            compiled_ahead: Default::default(),
             pipeline_cache,
             tuner,
             device,
@@ -649,7 +667,11 @@ impl GpuContext {
                 reason: e.to_string(),
             });
         }
-        Ok((Arc::new(pipeline), Arc::new(ShaderInterface::parse(&text))))
+        Ok((
+            Arc::new(pipeline),
+            Arc::new(ShaderInterface::parse(&text)),
+            Default::default(),
+        ))
     }
 
     /// The time this context has spent creating pipelines (compiling their shaders; a warm
@@ -664,6 +686,42 @@ impl GpuContext {
     /// How many distinct pipelines have been compiled (tests use it to show reuse).
     pub fn pipeline_count(&self) -> usize {
         self.table().done.len()
+    }
+
+    /// Compile, on helper devices of this adapter, the pipelines asked for that no pass has
+    /// recorded yet (an engine's, once it is built), from the last one back, while the first
+    /// frame compiles them from the first on: lavapipe compiles a pipeline at its first
+    /// dispatch, on its one queue thread, and the helpers' compiles reach the frame through
+    /// Mesa's shader cache (a helper stops at the first pipeline the cache already holds: the
+    /// frame has got there, or the cache was warm). Detached; a no-op where there are no helpers.
+    pub fn compile_ahead(&self) {
+        if self.compile_helpers == 0 {
+            return;
+        }
+        let list: Vec<super::tuning::PipelineRecord> = {
+            let t = self.table();
+            t.asked
+                .iter()
+                .filter(|(key, _)| {
+                    t.done
+                        .get(key)
+                        .is_some_and(|p| !p.2.load(std::sync::atomic::Ordering::Relaxed))
+                })
+                .map(|(_, r)| r.clone())
+                .collect()
+        };
+        super::compile_ahead::start(
+            &self.adapter,
+            (self.features, &self.limits),
+            list,
+            self.compile_helpers,
+            &self.compiled_ahead,
+        );
+    }
+
+    /// What the compile-ahead helpers have done so far (see [`GpuContext::compile_ahead`]).
+    pub fn compiled_ahead(&self) -> super::compile_ahead::Report {
+        self.compiled_ahead.report()
     }
 
     /// How many distinct pipelines this context's users have asked for. Unlike

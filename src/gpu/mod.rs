@@ -1,5 +1,6 @@
 //! Everything that talks to wgpu: adapter choice, the pipeline cache, buffers and the frame schedule.
 
+pub mod compile_ahead;
 mod context;
 mod readback;
 mod schedule;

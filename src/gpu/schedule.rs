@@ -12,6 +12,8 @@ pub struct Step {
     /// The shader it runs (`ShaderSource::name`): which kernel variant a profile chose.
     pub kernel: &'static str,
     pipeline: Arc<wgpu::ComputePipeline>,
+    /// The pipeline's "recorded into a pass" mark, shared with the context's table.
+    recorded: Arc<std::sync::atomic::AtomicBool>,
     bind_group: wgpu::BindGroup,
     workgroups: [u32; 3],
     /// A grid written per frame instead of `workgroups` (three u32s, INDIRECT usage).
@@ -66,7 +68,7 @@ impl Step {
             reason: why,
         };
         // The shader's interface was read once, when its pipeline was compiled.
-        let (pipeline, shader) = ctx.pipeline(source, defines)?;
+        let (pipeline, shader, recorded) = ctx.pipeline(source, defines)?;
         let (fields, all) = shader
             .params
             .clone()
@@ -100,7 +102,14 @@ impl Step {
         let buffers: Vec<&wgpu::Buffer> = std::iter::once(&uniform)
             .chain(bindings.iter().map(|(_, b)| *b))
             .collect();
-        Self::new(ctx, label, source.name, pipeline, &buffers, workgroups)
+        Self::new(
+            ctx,
+            label,
+            source.name,
+            (pipeline, recorded),
+            &buffers,
+            workgroups,
+        )
     }
 
     /// A step from positional buffers, bound at group 0 in binding order 0, 1, 2, ... (what
@@ -109,7 +118,10 @@ impl Step {
         ctx: &GpuContext,
         label: String,
         kernel: &'static str,
-        pipeline: Arc<wgpu::ComputePipeline>,
+        (pipeline, recorded): (
+            Arc<wgpu::ComputePipeline>,
+            Arc<std::sync::atomic::AtomicBool>,
+        ),
         buffers: &[&wgpu::Buffer],
         workgroups: [u32; 3],
     ) -> Result<Step> {
@@ -149,6 +161,7 @@ impl Step {
             label,
             kernel,
             pipeline,
+            recorded,
             bind_group,
             workgroups,
             indirect: None,
@@ -170,6 +183,8 @@ impl Step {
     }
 
     pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        self.recorded
+            .store(true, std::sync::atomic::Ordering::Relaxed);
         if let Some(args) = &self.indirect {
             pass.set_pipeline(&self.pipeline);
             pass.set_bind_group(0, &self.bind_group, &[]);

@@ -92,6 +92,8 @@ pub fn ctx() -> Arc<GpuContext> {
         let ctx = GpuContext::with_options(cobevmoe::gpu::ContextOptions {
             adapter: AdapterChoice::Auto,
             tuning: Some(cobevmoe::gpu::TuningOptions::rule()),
+            // No compile-ahead helpers: tests run side by side on the suite's cores already.
+            compile_helpers: Some(0),
             ..Default::default()
         })
         .expect("a GPU adapter (install mesa-vulkan-drivers)");

@@ -1,0 +1,236 @@
+//! Compiling an engine's pipelines ahead of its first frame, on helper devices.
+//!
+//! lavapipe compiles a pipeline's machine code at its first dispatch, on the device's one
+//! queue thread: a cold first frame compiles every kernel one after the other on one core
+//! (Mesa 25 on the 2-core EPYC: 30-40 s for the features sample). Another device of the same
+//! adapter has a queue thread of its own, and what it compiles lands in Mesa's shader cache,
+//! where the frame's device finds it. So helpers take the frame's pipelines from the last one
+//! back, each on its own device, dispatching one workgroup of zeros (the kernels' loops run
+//! no steps on zeroed parameters); the frame compiles from the first on; where they meet, the
+//! helper's dispatch finds the cache filled and it stops. A helper also stops at once where the
+//! cache was warm. Without Mesa's cache (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share
+//! and no helper starts.
+
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use super::shader::{Defines, ShaderSource};
+use super::tuning::PipelineRecord;
+
+/// The environment variable that sets the number of helpers (0: none).
+pub const COMPILE_AHEAD_ENV: &str = "COBEVMOE_COMPILE_AHEAD";
+
+/// A first dispatch faster than this found its pipeline in the shader cache (a hit takes 2-8
+/// ms on lavapipe; compiling even a one-load kernel 60 ms or more).
+const CACHE_HIT: Duration = Duration::from_millis(30);
+
+/// More bindings than any kernel declares.
+const MAX_BINDINGS: usize = 16;
+
+/// How many helpers a context gets: none on adapters that compile when a pipeline is made (a
+/// GPU's driver does), none without Mesa's shader cache; else `asked`, the environment's
+/// number, or one per core but one, at most 3.
+pub fn helpers(software: bool, asked: Option<usize>) -> usize {
+    let cache_off = std::env::var("MESA_SHADER_CACHE_DISABLE").is_ok_and(|v| {
+        matches!(
+            v.trim().to_ascii_lowercase().as_str(),
+            "1" | "true" | "yes" | "y"
+        )
+    });
+    if !software || cache_off {
+        return 0;
+    }
+    let from_env = std::env::var(COMPILE_AHEAD_ENV)
+        .ok()
+        .and_then(|v| v.trim().parse::<usize>().ok());
+    asked.or(from_env).unwrap_or_else(|| {
+        std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .saturating_sub(1)
+            .min(3)
+    })
+}
+
+/// What the helpers did: pipelines compiled, the time they spent on them, and whether every
+/// helper has stopped.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Report {
+    pub compiled: usize,
+    pub seconds: f64,
+    pub running: usize,
+}
+
+/// The helpers' shared counters.
+#[derive(Default)]
+pub struct Progress {
+    compiled: AtomicUsize,
+    nanos: AtomicU64,
+    running: AtomicUsize,
+}
+
+impl Progress {
+    pub fn report(&self) -> Report {
+        Report {
+            compiled: self.compiled.load(Ordering::Relaxed),
+            seconds: self.nanos.load(Ordering::Relaxed) as f64 * 1e-9,
+            running: self.running.load(Ordering::Relaxed),
+        }
+    }
+}
+
+/// Start `helpers` threads on `list` (in the frame's order; they take it from the back).
+pub fn start(
+    adapter: &wgpu::Adapter,
+    (features, limits): (wgpu::Features, &wgpu::Limits),
+    list: Vec<PipelineRecord>,
+    helpers: usize,
+    progress: &Arc<Progress>,
+) {
+    if list.is_empty() {
+        return;
+    }
+    let queue = Arc::new(Mutex::new(list));
+    for i in 0..helpers {
+        let (adapter, limits, queue, mine) = (
+            adapter.clone(),
+            limits.clone(),
+            queue.clone(),
+            progress.clone(),
+        );
+        progress.running.fetch_add(1, Ordering::Relaxed);
+        let spawned = std::thread::Builder::new()
+            .name(format!("cobevmoe-compile-{i}"))
+            .spawn(move || {
+                helper(&adapter, features, limits, &queue, &mine);
+                mine.running.fetch_sub(1, Ordering::Relaxed);
+            });
+        if spawned.is_err() {
+            progress.running.fetch_sub(1, Ordering::Relaxed);
+        }
+    }
+}
+
+/// One helper: its own device (the context's features, so that the shaders' code and hence
+/// the cache's keys are the frame's), then pipelines from the back of `queue` until one is
+/// found in the cache or none is left. Any failure ends the helper quietly: the frame compiles
+/// whatever it did not.
+fn helper(
+    adapter: &wgpu::Adapter,
+    features: wgpu::Features,
+    limits: wgpu::Limits,
+    queue: &Mutex<Vec<PipelineRecord>>,
+    progress: &Progress,
+) {
+    let Ok((device, dqueue)) =
+        pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
+            label: Some("cobevmoe compile-ahead"),
+            required_features: features,
+            required_limits: limits,
+            experimental_features: wgpu::ExperimentalFeatures::disabled(),
+            memory_hints: wgpu::MemoryHints::MemoryUsage,
+            trace: wgpu::Trace::Off,
+        }))
+    else {
+        return;
+    };
+    // Errors are caught by scopes; nothing uncaptured may panic on this thread.
+    device.on_uncaptured_error(Arc::new(|_| {}));
+    // Zeros for every binding: parameters (loop bounds) and data alike; a buffer per binding,
+    // since one written and read in the same dispatch is refused.
+    let uniform = zeros(&device, wgpu::BufferUsages::UNIFORM, 1 << 12);
+    let storage: Vec<wgpu::Buffer> = (0..MAX_BINDINGS)
+        .map(|_| zeros(&device, wgpu::BufferUsages::STORAGE, 1 << 16))
+        .collect();
+    loop {
+        let Some(record) = queue.lock().ok().and_then(|mut q| q.pop()) else {
+            return;
+        };
+        let Some(source) = ShaderSource::by_name(&record.shader) else {
+            continue;
+        };
+        let Ok(text) = Defines::from_values(record.defines).apply(source) else {
+            continue;
+        };
+        let started = Instant::now();
+        let Some(first_dispatch) = compile(&device, &dqueue, &text, (&uniform, &storage)) else {
+            return;
+        };
+        if first_dispatch < CACHE_HIT {
+            return;
+        }
+        progress.compiled.fetch_add(1, Ordering::Relaxed);
+        progress
+            .nanos
+            .fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+    }
+}
+
+fn zeros(device: &wgpu::Device, usage: wgpu::BufferUsages, bytes: u64) -> wgpu::Buffer {
+    // Buffers start zeroed (wgpu clears them before first use).
+    device.create_buffer(&wgpu::BufferDescriptor {
+        label: Some("compile-ahead zeros"),
+        size: bytes,
+        usage,
+        mapped_at_creation: false,
+    })
+}
+
+/// Make `text`'s pipeline and dispatch one workgroup of it on zeros, waited for; how long the
+/// dispatch took (the compile, on lavapipe), or None where anything failed.
+fn compile(
+    device: &wgpu::Device,
+    queue: &wgpu::Queue,
+    text: &str,
+    (uniform, storage): (&wgpu::Buffer, &[wgpu::Buffer]),
+) -> Option<Duration> {
+    let bindings = super::shader::shader_bindings(text);
+    if bindings.len() > storage.len() {
+        return None;
+    }
+    let scope = device.push_error_scope(wgpu::ErrorFilter::Validation);
+    let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
+        label: None,
+        source: wgpu::ShaderSource::Wgsl(text.into()),
+    });
+    let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
+        label: None,
+        layout: None,
+        module: &module,
+        entry_point: Some("main"),
+        compilation_options: Default::default(),
+        cache: None,
+    });
+    let entries: Vec<wgpu::BindGroupEntry> = bindings
+        .into_iter()
+        .zip(storage)
+        .map(|((binding, _), buffer)| {
+            let is_uniform = text.contains(&format!("@binding({binding}) var<uniform>"));
+            wgpu::BindGroupEntry {
+                binding,
+                resource: if is_uniform { uniform } else { buffer }.as_entire_binding(),
+            }
+        })
+        .collect();
+    let group = device.create_bind_group(&wgpu::BindGroupDescriptor {
+        label: None,
+        layout: &pipeline.get_bind_group_layout(0),
+        entries: &entries,
+    });
+    if pollster::block_on(scope.pop()).is_some() {
+        return None;
+    }
+    let mut encoder = device.create_command_encoder(&Default::default());
+    {
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        pass.set_pipeline(&pipeline);
+        pass.set_bind_group(0, &group, &[]);
+        pass.dispatch_workgroups(1, 1, 1);
+    }
+    let started = Instant::now();
+    queue.submit([encoder.finish()]);
+    device
+        .poll(wgpu::PollType::wait_indefinitely())
+        .ok()
+        .map(|_| started.elapsed())
+}

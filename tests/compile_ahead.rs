@@ -1,0 +1,111 @@
+//! Compiling an engine's pipelines ahead on helper devices (`gpu::compile_ahead`): the helper
+//! compiles every pipeline of the frame into Mesa's shader cache, and another device's helper
+//! finds them there and stops at once. One test in its own process: it points Mesa at an empty
+//! cache folder before any device opens.
+
+mod common;
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use cobevmoe::gpu::{ContextOptions, TuningOptions};
+use cobevmoe::model::Weights;
+use cobevmoe::{Engine, GpuContext};
+use common::{config, random_model, rng, uniform, Storage};
+
+fn context(helpers: usize) -> Arc<GpuContext> {
+    Arc::new(
+        GpuContext::with_options(ContextOptions {
+            tuning: Some(TuningOptions::rule()),
+            compile_helpers: Some(helpers),
+            ..Default::default()
+        })
+        .expect("a GPU adapter (install mesa-vulkan-drivers)"),
+    )
+}
+
+/// The helpers' report once every helper has stopped.
+fn finished(ctx: &GpuContext) -> cobevmoe::gpu::compile_ahead::Report {
+    let started = Instant::now();
+    loop {
+        let r = ctx.compiled_ahead();
+        if r.running == 0 {
+            return r;
+        }
+        assert!(
+            started.elapsed() < Duration::from_secs(600),
+            "helpers still running: {r:?}"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+}
+
+/// The bytes of the files under `dir` (Mesa's cache grows by what is compiled into it).
+fn bytes_under(dir: &std::path::Path) -> u64 {
+    std::fs::read_dir(dir).map_or(0, |entries| {
+        entries
+            .flatten()
+            .map(|e| match e.file_type() {
+                Ok(t) if t.is_dir() => bytes_under(&e.path()),
+                _ => e.metadata().map_or(0, |m| m.len()),
+            })
+            .sum()
+    })
+}
+
+#[test]
+fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
+    let dir = std::env::temp_dir().join(format!("cobevmoe-test-mesa-cache-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    // SAFETY: the only test of this binary, before any device (or other thread) exists.
+    unsafe {
+        std::env::set_var("MESA_SHADER_CACHE_DIR", &dir);
+        std::env::remove_var("MESA_SHADER_CACHE_DISABLE");
+    }
+    let first = context(1);
+    if !first.adapter_description().contains("llvmpipe") {
+        eprintln!("not lavapipe: a GPU's driver compiles when a pipeline is made; nothing to do");
+        return;
+    }
+    let cfg = config(32, 16, 3, 1, 4, 32, 64);
+    let weights = Weights::from_bytes(&random_model(&cfg, 900, Storage::F32)).unwrap();
+    let mut engine = Engine::new(first.clone(), &weights).unwrap();
+    // No frame has run: the helper compiles every pipeline the engine made.
+    let report = finished(&first);
+    assert_eq!(
+        report.compiled,
+        first.pipelines_asked(),
+        "the helper compiled {report:?} of {} pipelines",
+        first.pipelines_asked()
+    );
+    // A second device: its helper's first pipeline is in the cache, so it stops there.
+    let second = context(1);
+    let mut again = Engine::new(second.clone(), &weights).unwrap();
+    assert_eq!(
+        finished(&second).compiled,
+        0,
+        "the cache the first helper filled was not found"
+    );
+    // The frames are what they are without helpers.
+    let plain = context(0);
+    let mut without = Engine::new(plain.clone(), &weights).unwrap();
+    assert_eq!(plain.compiled_ahead().compiled, 0);
+    let mut r = rng(901);
+    let x = uniform(&mut r, 3 * 32 * 256, 1.0);
+    let mask = common::agent_mask(&mut r, 3, 256, 3);
+    // The frame's device finds what the helper compiled. Where their cache keys differ, the
+    // frame compiles and stores its own: measured, 1.9 KB added (the driver's bookkeeping)
+    // with every key the same, 31 KB where the helper compiled the kernels with workgroup
+    // memory without its zeroing; the helper's eleven are 1.5 MB.
+    let filled = bytes_under(&dir);
+    let got = engine.fuse(&x, &mask).unwrap();
+    let added = bytes_under(&dir) - filled;
+    assert!(
+        added < 8 << 10,
+        "the frame compiled its own: the cache grew by {added} bytes past the helper's {filled}"
+    );
+    let want = without.fuse(&x, &mask).unwrap();
+    assert_eq!(got, want);
+    assert_eq!(again.fuse(&x, &mask).unwrap(), want);
+    let _ = std::fs::remove_dir_all(&dir);
+}
