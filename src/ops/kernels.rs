@@ -125,19 +125,60 @@ pub fn choose_measured(
             return build(*c, false);
         }
     }
-    let mut micros = std::collections::BTreeMap::new();
-    let mut best: Option<(f64, Candidate)> = None;
-    // The rule's kernel first: the fastest so far bounds how long a loser is timed.
+    // Every candidate built (compiling it: lavapipe does at the first dispatch) and timed in
+    // turns, round by round, the fastest of its rounds kept: on a shared host a slow spell
+    // then falls on all of them, not on whichever ran during it.
+    let mut trials = Vec::new();
+    // The rule's kernel first (ties go to it).
     let order = std::iter::once(rule).chain(candidates.iter().copied().filter(|c| *c != rule));
     for c in order {
+        let made = ctx.pipeline_count();
         let step = build(c, true)?;
-        let t = time_dispatch(ctx, &step, best.map(|b| b.0))?;
-        micros.insert(c.kernel.to_string(), (t * 10.0).round() / 10.0);
-        if best.is_none_or(|(b, _)| t < b) {
-            best = Some((t, c));
+        let existed = ctx.pipeline_count() == made;
+        warm_up(ctx, &step)?;
+        trials.push(Trial {
+            candidate: c,
+            step,
+            existed,
+            micros: f64::INFINITY,
+            dispatches: 0,
+        });
+    }
+    for round in 0..ROUNDS {
+        let best = trials
+            .iter()
+            .map(|t| t.micros)
+            .fold(f64::INFINITY, f64::min);
+        for t in trials.iter_mut() {
+            // A candidate twice the fastest after the first round cannot win.
+            if round > 0 && t.micros > 2.0 * best {
+                continue;
+            }
+            if round == 0 {
+                // One dispatch sizes the later rounds' submissions: about 20 ms of work each,
+                // 1 to 8 dispatches.
+                t.micros = time_dispatches(ctx, &t.step, 1)?;
+                t.dispatches = ((20_000.0 / t.micros.max(1.0)) as usize).clamp(1, 8);
+            } else {
+                t.micros = t.micros.min(time_dispatches(ctx, &t.step, t.dispatches)?);
+            }
         }
     }
-    let (_, winner) = best.expect("candidates are not empty");
+    let micros = trials
+        .iter()
+        .map(|t| {
+            (
+                t.candidate.kernel.to_string(),
+                (t.micros * 10.0).round() / 10.0,
+            )
+        })
+        .collect();
+    let timed: Vec<(Candidate, f64, bool)> = trials
+        .iter()
+        .map(|t| (t.candidate, t.micros, t.existed))
+        .collect();
+    drop(trials);
+    let winner = pick(&timed, REUSE_WITHIN);
     tuner.record(
         &key,
         Choice {
@@ -149,30 +190,88 @@ pub fn choose_measured(
     build(winner, false)
 }
 
-/// Microseconds one dispatch of `step` takes: a first run (it compiles the pipeline where the
-/// adapter compiles on first use), then the fastest of a few timed runs, each a submission of
-/// a few dispatches (fewer where one is long). A candidate whose single timed run is already
-/// twice the fastest so far (`best`) is not timed further: it cannot win. (Its first run is
-/// not compared: it holds the compilation, paid once.)
-fn time_dispatch(ctx: &GpuContext, step: &Step, best: Option<f64>) -> Result<f64> {
-    let run = |n: usize| -> Result<f64> {
-        let mut encoder = ctx.device.create_command_encoder(&Default::default());
-        {
-            let mut pass = encoder.begin_compute_pass(&Default::default());
-            for _ in 0..n {
-                step.record(&mut pass);
-            }
-        }
-        let t = std::time::Instant::now();
-        ctx.submit_and_wait("measuring kernel candidates", encoder)?;
-        Ok(t.elapsed().as_secs_f64() * 1e6 / n as f64)
+/// Rounds of timing each candidate gets, the first of one dispatch (its fastest kept).
+const ROUNDS: usize = 3;
+
+/// A candidate within this fraction of the fastest whose pipeline the context had already
+/// made wins over a faster one it has not: every distinct pipeline is seconds of a cold first
+/// frame on lavapipe, and a few percent is within the host's noise.
+pub const REUSE_WITHIN: f64 = 0.05;
+
+/// One candidate being measured.
+struct Trial {
+    candidate: Candidate,
+    step: Step,
+    /// Its pipeline was made before this measurement (by another op).
+    existed: bool,
+    micros: f64,
+    /// Dispatches per timed submission.
+    dispatches: usize,
+}
+
+/// The winner among timed candidates `(candidate, microseconds, pipeline made before)`, in
+/// the order they were timed: the fastest, unless one whose pipeline already existed is
+/// within `within` of it (then the fastest of those). Ties go to the earlier.
+pub fn pick(timed: &[(Candidate, f64, bool)], within: f64) -> Candidate {
+    // The first of the smallest time among `timed[i]` for which `keep` holds.
+    let fastest = |keep: fn(&(Candidate, f64, bool)) -> bool| {
+        timed
+            .iter()
+            .filter(|t| keep(t))
+            .fold(None, |b: Option<&(Candidate, f64, bool)>, t| match b {
+                Some(b) if b.1 <= t.1 => Some(b),
+                _ => Some(t),
+            })
     };
-    run(1)?;
-    let once = run(1)?;
-    if best.is_some_and(|b| once > 2.0 * b) {
-        return Ok(once);
+    let best = fastest(|_| true).expect("candidates are not empty");
+    match fastest(|t| t.2) {
+        Some(reused) if !best.2 && reused.1 <= best.1 * (1.0 + within) => reused.0,
+        _ => best.0,
     }
-    // About 20 ms of work a timed submission, 1 to 8 dispatches, twice.
-    let n = ((20_000.0 / once.max(1.0)) as usize).clamp(1, 8);
-    (0..2).try_fold(once, |b, _| run(n).map(|t| b.min(t)))
+}
+
+/// The first dispatch of a step, waited for: it compiles the pipeline where the adapter
+/// compiles on first use (paid once, never compared).
+fn warm_up(ctx: &GpuContext, step: &Step) -> Result<()> {
+    time_dispatches(ctx, step, 1).map(|_| ())
+}
+
+/// Microseconds per dispatch of one submission of `n` dispatches of `step`, waited for.
+fn time_dispatches(ctx: &GpuContext, step: &Step, n: usize) -> Result<f64> {
+    let mut encoder = ctx.device.create_command_encoder(&Default::default());
+    {
+        let mut pass = encoder.begin_compute_pass(&Default::default());
+        for _ in 0..n {
+            step.record(&mut pass);
+        }
+    }
+    let t = std::time::Instant::now();
+    ctx.submit_and_wait("measuring kernel candidates", encoder)?;
+    Ok(t.elapsed().as_secs_f64() * 1e6 / n as f64)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{pick, Candidate};
+
+    const A: Candidate = Candidate::subgroup("a", 8);
+    const B: Candidate = Candidate::subgroup("b", 8);
+    const C: Candidate = Candidate::subgroup("c", 8);
+
+    #[test]
+    fn the_fastest_wins_unless_a_kernel_already_made_is_within_reach() {
+        // Nothing made before: the fastest, ties to the first timed.
+        assert_eq!(pick(&[(A, 10.0, false), (B, 9.0, false)], 0.05), B);
+        assert_eq!(pick(&[(A, 9.0, false), (B, 9.0, false)], 0.05), A);
+        // A made one within 5 % beats a faster new one; beyond 5 % it does not.
+        assert_eq!(pick(&[(A, 10.4, true), (B, 10.0, false)], 0.05), A);
+        assert_eq!(pick(&[(A, 10.6, true), (B, 10.0, false)], 0.05), B);
+        // The fastest already made is the one taken among several.
+        assert_eq!(
+            pick(&[(A, 10.3, true), (B, 10.0, false), (C, 10.1, true)], 0.05),
+            C
+        );
+        // A made one that is fastest anyway.
+        assert_eq!(pick(&[(A, 11.0, false), (B, 10.0, true)], 0.05), B);
+    }
 }
