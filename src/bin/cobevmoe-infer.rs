@@ -758,7 +758,18 @@ fn one_scene(
     );
     // Measured, not guessed from a slow first frame: the time the context spent compiling.
     let compiled = engine.context().compile_time().as_secs_f64();
-    if first_frame() && compiled > 2.0 {
+    let ahead = engine.context().compiled_ahead();
+    let first = first_frame();
+    if first && ahead.compiled > 0 {
+        out_line!(
+            "  (this frame held the first compile of the engine's {} kernels: the adapter \
+             compiles each at its first dispatch; {} of them were compiled ahead on helper \
+             devices, {:.1} s of their time; Mesa keeps them in its shader cache for later runs)",
+            engine.context().pipeline_count(),
+            ahead.compiled,
+            ahead.seconds
+        );
+    } else if first && compiled > 2.0 {
         out_line!(
             "  (compiling the engine's {} kernels took {compiled:.1} s of this run, loading \
              included: the adapter compiles each on first use; Mesa keeps them in its shader \

@@ -374,7 +374,7 @@ impl GpuContext {
         };
         // Choices hold for this adapter, driver, feature set and engine version only.
         let identity = format!(
-            "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {}",
+            "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {} | tuner {}",
             info.name,
             info.backend,
             info.driver,
@@ -383,7 +383,8 @@ impl GpuContext {
             info.device,
             features,
             fixed_subgroup,
-            env!("CARGO_PKG_VERSION")
+            env!("CARGO_PKG_VERSION"),
+            super::tuning::TUNER_REVISION
         );
         let tuner = Tuner::new(tuning, identity);
         let pipeline_cache = pipeline_cache_file
@@ -485,7 +486,8 @@ impl GpuContext {
         let yes = |b: bool| if b { "yes" } else { "no" };
         format!(
             "adapter: {}\nkernel profile: {}\ndriver: {} {}\nfeatures: shader-f16 {}, subgroups {} (size {}..{}), timestamps {}\n\
-             limits: storage binding {} MiB, buffer {} MiB, {} storage buffers per stage, {} invocations per workgroup",
+             limits: storage binding {} MiB, buffer {} MiB, {} storage buffers per stage, {} invocations per workgroup\n\
+             compile-ahead helpers: {}",
             self.adapter_description(),
             self.profile,
             self.info.driver,
@@ -499,6 +501,18 @@ impl GpuContext {
             l.max_buffer_size >> 20,
             l.max_storage_buffers_per_shader_stage,
             l.max_compute_invocations_per_workgroup,
+            match self.compile_helpers {
+                0 => format!(
+                    "none (the driver compiles when a pipeline is made, Mesa's shader cache is \
+                     off, or {} is 0)",
+                    super::compile_ahead::COMPILE_AHEAD_ENV
+                ),
+                n => format!(
+                    "{n} (devices that compile an engine's kernels into Mesa's shader cache \
+                     before its first frame dispatches them; {} sets how many)",
+                    super::compile_ahead::COMPILE_AHEAD_ENV
+                ),
+            }
         )
     }
 

@@ -19,6 +19,11 @@ use std::sync::Mutex;
 pub const TUNE_ENV: &str = "COBEVMOE_TUNE";
 /// The folder of the choice files, or `none` to keep choices in memory only.
 pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
+
+/// How `ops::kernels::choose_measured` measures, part of a choice file's identity: choices an
+/// earlier way made are measured again (2: candidates timed in turns, made pipelines reused
+/// within 5 %).
+pub const TUNER_REVISION: u32 = 2;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 
