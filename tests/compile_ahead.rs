@@ -1,6 +1,7 @@
 //! Compiling an engine's pipelines ahead on helper devices (`gpu::compile_ahead`): the helper
 //! compiles every pipeline of the frame into Mesa's shader cache, and another device's helper
-//! finds them there and stops at once. One test in its own process: it points Mesa at an empty
+//! finds them there and stops at once; a measuring context's helper compiles the candidates
+//! the tuner times. One test in its own process: it points Mesa at an empty
 //! cache folder before any device opens.
 
 mod common;
@@ -11,12 +12,16 @@ use std::time::{Duration, Instant};
 use cobevmoe::gpu::{ContextOptions, TuningOptions};
 use cobevmoe::model::Weights;
 use cobevmoe::{Engine, GpuContext};
-use common::{config, random_model, rng, uniform, Storage};
+use common::{assert_close, config, random_model, rng, uniform, Storage};
 
 fn context(helpers: usize) -> Arc<GpuContext> {
+    context_tuned(helpers, TuningOptions::rule())
+}
+
+fn context_tuned(helpers: usize, tuning: TuningOptions) -> Arc<GpuContext> {
     Arc::new(
         GpuContext::with_options(ContextOptions {
-            tuning: Some(TuningOptions::rule()),
+            tuning: Some(tuning),
             compile_helpers: Some(helpers),
             ..Default::default()
         })
@@ -107,5 +112,18 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
     let want = without.fuse(&x, &mask).unwrap();
     assert_eq!(got, want);
     assert_eq!(again.fuse(&x, &mask).unwrap(), want);
+    // Measuring: the candidates past each op's first, which the rule's engines never ran,
+    // compile on the helper while the first compiles here.
+    let tuned = context_tuned(1, TuningOptions::measure(None));
+    let mut measured = Engine::new(tuned.clone(), &weights).unwrap();
+    assert!(tuned.tuner().measured() > 0, "nothing was measured");
+    let helped = tuned.compiled_ahead().compiled;
+    assert!(helped > 0, "the helper compiled no candidate");
+    assert_close(
+        "measured engine",
+        &measured.fuse(&x, &mask).unwrap(),
+        &want,
+        1e-4,
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -79,17 +79,20 @@ impl Progress {
     }
 }
 
-/// Start `helpers` threads on `list` (in the frame's order; they take it from the back).
+/// Start `helpers` threads on `list` (in the frame's order; they take it from the back),
+/// each stopping at its first cache hit where `until_hit`; their handles.
 pub fn start(
     adapter: &wgpu::Adapter,
     (features, limits): (wgpu::Features, &wgpu::Limits),
     list: Vec<PipelineRecord>,
-    helpers: usize,
+    (helpers, until_hit): (usize, bool),
     progress: &Arc<Progress>,
-) {
+) -> Vec<std::thread::JoinHandle<()>> {
+    let mut handles = Vec::new();
     if list.is_empty() {
-        return;
+        return handles;
     }
+    let helpers = helpers.min(list.len());
     let queue = Arc::new(Mutex::new(list));
     for i in 0..helpers {
         let (adapter, limits, queue, mine) = (
@@ -102,24 +105,28 @@ pub fn start(
         let spawned = std::thread::Builder::new()
             .name(format!("cobevmoe-compile-{i}"))
             .spawn(move || {
-                helper(&adapter, features, limits, &queue, &mine);
+                helper(&adapter, (features, limits), &queue, until_hit, &mine);
                 mine.running.fetch_sub(1, Ordering::Relaxed);
             });
-        if spawned.is_err() {
-            progress.running.fetch_sub(1, Ordering::Relaxed);
+        match spawned {
+            Ok(h) => handles.push(h),
+            Err(_) => {
+                progress.running.fetch_sub(1, Ordering::Relaxed);
+            }
         }
     }
+    handles
 }
 
 /// One helper: its own device (the context's features, so that the shaders' code and hence
-/// the cache's keys are the frame's), then pipelines from the back of `queue` until one is
-/// found in the cache or none is left. Any failure ends the helper quietly: the frame compiles
-/// whatever it did not.
+/// the cache's keys are the frame's), then pipelines from the back of `queue` until none is
+/// left or (`until_hit`) one is found in the cache. Any failure ends the helper quietly: the
+/// frame compiles whatever it did not.
 fn helper(
     adapter: &wgpu::Adapter,
-    features: wgpu::Features,
-    limits: wgpu::Limits,
+    (features, limits): (wgpu::Features, wgpu::Limits),
     queue: &Mutex<Vec<PipelineRecord>>,
+    until_hit: bool,
     progress: &Progress,
 ) {
     let Ok((device, dqueue)) =
@@ -157,7 +164,10 @@ fn helper(
             return;
         };
         if first_dispatch < CACHE_HIT {
-            return;
+            if until_hit {
+                return;
+            }
+            continue;
         }
         progress.compiled.fetch_add(1, Ordering::Relaxed);
         progress

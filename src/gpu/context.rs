@@ -724,13 +724,39 @@ impl GpuContext {
                 .map(|(_, r)| r.clone())
                 .collect()
         };
-        super::compile_ahead::start(
+        // Detached: the helpers end by themselves.
+        drop(super::compile_ahead::start(
             &self.adapter,
             (self.features, &self.limits),
             list,
-            self.compile_helpers,
+            (self.compile_helpers, true),
+            &self.compiled_ahead,
+        ));
+    }
+
+    /// Compile the pipelines asked for since the `from`-th (see [`GpuContext::pipelines_asked`])
+    /// on helper devices, as [`GpuContext::compile_ahead`] does, and wait for them: the tuner's
+    /// candidates, so that the second compiles while this thread's dispatch compiles the first.
+    /// Where there are no helpers, returns at once.
+    pub fn compile_asked_since(&self, from: usize) -> impl FnOnce() + use<> {
+        let list: Vec<super::tuning::PipelineRecord> = if self.compile_helpers == 0 {
+            Vec::new()
+        } else {
+            let t = self.table();
+            t.asked.iter().skip(from).map(|(_, r)| r.clone()).collect()
+        };
+        let handles = super::compile_ahead::start(
+            &self.adapter,
+            (self.features, &self.limits),
+            list,
+            (self.compile_helpers, false),
             &self.compiled_ahead,
         );
+        move || {
+            for h in handles {
+                let _ = h.join();
+            }
+        }
     }
 
     /// What the compile-ahead helpers have done so far (see [`GpuContext::compile_ahead`]).

@@ -131,11 +131,12 @@ pub fn choose_measured(
     let mut trials = Vec::new();
     // The rule's kernel first (ties go to it).
     let order = std::iter::once(rule).chain(candidates.iter().copied().filter(|c| *c != rule));
+    let mut first_made = None;
     for c in order {
         let made = ctx.pipeline_count();
         let step = build(c, true)?;
         let existed = ctx.pipeline_count() == made;
-        warm_up(ctx, &step)?;
+        first_made.get_or_insert(ctx.pipelines_asked());
         trials.push(Trial {
             candidate: c,
             step,
@@ -143,6 +144,16 @@ pub fn choose_measured(
             micros: f64::INFINITY,
             dispatches: 0,
         });
+    }
+    // The first candidate compiles at its first dispatch here while helper devices (where
+    // the context has them) compile the others into the driver's shader cache.
+    let others = ctx.compile_asked_since(first_made.unwrap_or(0));
+    if let Some(t) = trials.first() {
+        warm_up(ctx, &t.step)?;
+    }
+    others();
+    for t in trials.iter().skip(1) {
+        warm_up(ctx, &t.step)?;
     }
     for round in 0..ROUNDS {
         let best = trials
