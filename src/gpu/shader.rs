@@ -97,6 +97,7 @@ impl ShaderSource {
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
+    pub const TRANSPOSE_TILES: ShaderSource = shader!("transpose_tiles");
     pub const WARP: ShaderSource = shader!("warp");
     pub const ROI_MASK: ShaderSource = shader!("roi_mask");
     pub const SPATIAL_MEAN: ShaderSource = shader!("spatial_mean");
@@ -137,6 +138,7 @@ impl ShaderSource {
         Self::ATTENTION_SUBGROUP,
         Self::AGENT_MEAN,
         Self::TRANSPOSE,
+        Self::TRANSPOSE_TILES,
         Self::WARP,
         Self::ROI_MASK,
         Self::SPATIAL_MEAN,

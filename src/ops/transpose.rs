@@ -1,6 +1,8 @@
-//! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`).
+//! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`,
+//! `shaders/transpose_tiles.wgsl`).
 
 use crate::error::Result;
+use super::kernels::{choose_measured, Candidate};
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {
@@ -30,20 +32,44 @@ pub fn transpose(
         cols: cols as u32,
         _pad: 0,
     };
-    Step::build(
+    choose_measured(
         ctx,
-        label,
-        &ShaderSource::TRANSPOSE,
-        &Defines::new(),
-        &params,
-        &[("x", x), ("out", out)],
-        // x: rows in 64s, y: columns, z: the batch (see the shader)
-        [
-            rows.div_ceil(64).clamp(1, 65535) as u32,
-            cols.clamp(1, 65535) as u32,
-            batch.max(1) as u32,
-        ],
+        "transpose",
+        &format!("{batch} x {rows} x {cols}"),
+        &candidates(rows, cols),
+        |kernel, _| {
+            // Tiles of 4 x 4 per invocation, or one value (x: rows, y: columns, z: the batch).
+            let (source, per) = if kernel.kernel == ShaderSource::TRANSPOSE_TILES.name {
+                (&ShaderSource::TRANSPOSE_TILES, 4)
+            } else {
+                (&ShaderSource::TRANSPOSE, 1)
+            };
+            Step::build(
+                ctx,
+                label,
+                source,
+                &Defines::new(),
+                &params,
+                &[("x", x), ("out", out)],
+                [
+                    (rows / per).div_ceil(64).clamp(1, 65535) as u32,
+                    (cols / per).clamp(1, 65535) as u32,
+                    batch.max(1) as u32,
+                ],
+            )
+        },
     )
+}
+
+/// The kernels that can transpose `rows` x `cols` matrices: in 4 x 4 tiles where both are
+/// multiples of 4 (vec4 accesses), and one value per invocation.
+pub fn candidates(rows: usize, cols: usize) -> Vec<Candidate> {
+    let mut list = Vec::new();
+    if rows.is_multiple_of(4) && cols.is_multiple_of(4) {
+        list.push(Candidate::portable(ShaderSource::TRANSPOSE_TILES.name));
+    }
+    list.push(Candidate::portable(ShaderSource::TRANSPOSE.name));
+    list
 }
 
 pub fn transpose_ref(x: &[f32], batch: usize, rows: usize, cols: usize) -> Vec<f32> {

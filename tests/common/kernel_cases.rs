@@ -540,15 +540,25 @@ pub fn transpose_matches_reference(ctx: &Ctx) {
     let mut r = rng(41);
     // Small; rows past one workgroup and ragged; columns and rows past the 65535 workgroups
     // of one grid dimension (the kernel strides over both).
+    // Multiples of 4 go by 4 x 4 tiles (columns past the grid limit in tiles too).
     for (b, rows, cols) in [
         (3, 12, 20),
+        (2, 128, 36),
+        (1, 8, 4 * 65_600),
         (2, 150, 7),
         (1, 3, 70_000),
         (1, 64 * 65535 + 70, 1),
     ] {
         let x = uniform(&mut r, b * rows * cols, 2.0);
         let (bx, bo) = (upload(ctx, "x", &x), zeros(ctx, "o", x.len()));
-        run(ctx, transpose(ctx, "t", &bx, &bo, (b, rows, cols)).unwrap());
+        let step = transpose(ctx, "t", &bx, &bo, (b, rows, cols)).unwrap();
+        let tiles = rows % 4 == 0 && cols % 4 == 0;
+        assert_eq!(
+            step.kernel,
+            if tiles { "transpose_tiles" } else { "transpose" },
+            "{rows} x {cols}"
+        );
+        run(ctx, step);
         assert_eq!(
             ctx.read_f32(bo.buffer(), x.len()).unwrap(),
             transpose_ref(&x, b, rows, cols),
