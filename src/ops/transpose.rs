@@ -1,8 +1,8 @@
 //! Batched transpose between channel-first and token-major maps (`shaders/transpose.wgsl`,
 //! `shaders/transpose_tiles.wgsl`).
 
-use crate::error::Result;
 use super::kernels::{choose_measured, Candidate};
+use crate::error::Result;
 use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
 
 crate::kernel_params! {

@@ -555,7 +555,11 @@ pub fn transpose_matches_reference(ctx: &Ctx) {
         let tiles = rows % 4 == 0 && cols % 4 == 0;
         assert_eq!(
             step.kernel,
-            if tiles { "transpose_tiles" } else { "transpose" },
+            if tiles {
+                "transpose_tiles"
+            } else {
+                "transpose"
+            },
             "{rows} x {cols}"
         );
         run(ctx, step);

@@ -4,7 +4,7 @@
 
 use crate::error::Result;
 use crate::gpu::{GpuContext, Schedule, Tensor};
-use crate::model::layers::{BatchNorm, Conv2d, Conv2dGpu};
+use crate::model::layers::{BatchNorm, Conv1x1Gpu, Conv2d, Conv2dGpu};
 use crate::model::weights::Vb;
 use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::fax::pixel_unshuffle;
@@ -32,7 +32,10 @@ impl Bottleneck {
 }
 
 pub(super) struct BottleneckGpu {
-    convs: [Conv2dGpu; 3],
+    /// conv1 and conv3 (1x1) as GEMMs over the map, conv2 (3x3) by the conv kernels.
+    reduce: Conv1x1Gpu,
+    conv2: Conv2dGpu,
+    expand: Conv1x1Gpu,
     bev: (usize, usize),
     mid: [Tensor; 2],
 }
@@ -44,27 +47,34 @@ impl BottleneckGpu {
         i: usize,
         j: usize,
         bev: (usize, usize),
-    ) -> Self {
+    ) -> Result<Self> {
         let c = b.conv1.out_channels;
         let mid = |k: usize| ctx.tensor(&format!("fax.layers.{i}.{j}.out{k}"), &[c, bev.0, bev.1]);
-        BottleneckGpu {
-            convs: [
-                b.conv1.upload(ctx),
-                b.conv2.upload(ctx),
-                b.conv3.upload(ctx),
-            ],
+        Ok(BottleneckGpu {
+            reduce: b.conv1.upload_1x1(ctx)?,
+            conv2: b.conv2.upload(ctx),
+            expand: b.conv3.upload_1x1(ctx)?,
             bev,
             mid: [mid(1), mid(2)],
-        }
+        })
     }
 
     /// `x = ReLU(bn3(conv3(ReLU(bn2(conv2(ReLU(bn1(conv1(x)))))))) + x)`, in place.
     pub(super) fn record(&self, ctx: &GpuContext, s: &mut Schedule, x: &Tensor) -> Result<()> {
-        let [c1, c2, c3] = &self.convs;
         let one = (1, self.bev);
-        s.push(c1.forward(ctx, one, x, &self.mid[0], Conv2dFlags::RELU)?);
-        s.push(c2.forward(ctx, one, &self.mid[0], &self.mid[1], Conv2dFlags::RELU)?);
-        s.push(c3.forward(ctx, one, &self.mid[1], x, Conv2dFlags::ADD_RELU)?);
+        let area = self.bev.0 * self.bev.1;
+        s.push(
+            self.reduce
+                .forward(ctx, area, (x, &self.mid[0]), (true, false))?,
+        );
+        s.push(
+            self.conv2
+                .forward(ctx, one, &self.mid[0], &self.mid[1], Conv2dFlags::RELU)?,
+        );
+        s.push(
+            self.expand
+                .forward(ctx, area, (&self.mid[1], x), (true, true))?,
+        );
         Ok(())
     }
 }

@@ -126,7 +126,7 @@ impl FaxGpu {
             x = cross_view.record(ctx, &mut s, &x, &features[i], (&ray, &centre))?;
             // x = layer(x)
             for (j, b) in level.layers.iter().enumerate() {
-                BottleneckGpu::new(ctx, b, i, j, bev).record(ctx, &mut s, &x)?;
+                BottleneckGpu::new(ctx, b, i, j, bev)?.record(ctx, &mut s, &x)?;
             }
             // x = downsample_layer(x)
             if let Some(down) = &level.downsample {
