@@ -5,14 +5,7 @@
 // division by a runtime value is a scalar `div` per lane, and the 1-D form's four of them per
 // element cost about as much as its two memory accesses.
 
-struct Params {
-    batch: u32,
-    rows: u32,
-    cols: u32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+//#include transpose_common
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> out: array<f32>;
 

@@ -3,14 +3,7 @@
 // rows of a tile) and writes four (its columns): on lavapipe every buffer access is a loop over
 // the lanes, so a quarter of the accesses of one element per invocation.
 
-struct Params {
-    batch: u32,
-    rows: u32,
-    cols: u32,
-    _pad: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
+//#include transpose_common
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read_write> out: array<vec4<f32>>;
 

@@ -56,6 +56,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/layer_norm_common.wgsl"),
     ),
     (
+        "transpose_common",
+        include_str!("../../shaders/transpose_common.wgsl"),
+    ),
+    (
         "sttf_common",
         include_str!("../../shaders/sttf_common.wgsl"),
     ),
