@@ -763,8 +763,9 @@ fn one_scene(
     if first && ahead.compiled > 0 {
         out_line!(
             "  (this frame held the first compile of the engine's {} kernels: the adapter \
-             compiles each at its first dispatch; {} of them were compiled ahead on helper \
-             devices, {:.1} s of their time; Mesa keeps them in its shader cache for later runs)",
+             compiles each at its first dispatch; helper devices compiled {} kernels beside \
+             it and the engine's build, {:.1} s of their time; Mesa keeps them in its shader \
+             cache for later runs)",
             engine.context().pipeline_count(),
             ahead.compiled,
             ahead.seconds
