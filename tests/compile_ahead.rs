@@ -75,20 +75,23 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let weights = Weights::from_bytes(&random_model(&cfg, 900, Storage::F32)).unwrap();
     let mut engine = Engine::new(first.clone(), &weights).unwrap();
-    // No frame has run: the helper compiles every pipeline the engine made.
+    // No frame has run: the helper takes every pipeline the engine made (and compiles them:
+    // the frame below finds them all).
     let report = finished(&first);
     assert_eq!(
-        report.compiled,
+        report.dispatched,
         first.pipelines_asked(),
-        "the helper compiled {report:?} of {} pipelines",
+        "the helper took {report:?} of {} pipelines",
         first.pipelines_asked()
     );
-    // A second device: its helper's first pipeline is in the cache, so it stops there.
+    assert!(report.compiled > 0, "{report:?}");
+    // A second device: its helper's first two pipelines are in the cache, so it stops there.
     let second = context(1);
     let mut again = Engine::new(second.clone(), &weights).unwrap();
+    let warm = finished(&second);
     assert_eq!(
-        finished(&second).compiled,
-        0,
+        (warm.compiled, warm.dispatched),
+        (0, 2),
         "the cache the first helper filled was not found"
     );
     // The frames are what they are without helpers.

@@ -7,8 +7,8 @@
 //! where the frame's device finds it. So helpers take the frame's pipelines from the last one
 //! back, each on its own device, dispatching one workgroup of zeros (the kernels' loops run
 //! no steps on zeroed parameters); the frame compiles from the first on; where they meet, the
-//! helper's dispatch finds the cache filled and it stops. A helper also stops at once where the
-//! cache was warm. Without Mesa's cache (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share
+//! helper's dispatches find the cache filled (two in a row) and it stops. A helper also stops
+//! at once where the cache was warm. Without Mesa's cache (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share
 //! and no helper starts.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -22,8 +22,12 @@ use super::tuning::PipelineRecord;
 pub const COMPILE_AHEAD_ENV: &str = "COBEVMOE_COMPILE_AHEAD";
 
 /// A first dispatch faster than this found its pipeline in the shader cache (a hit takes 2-8
-/// ms on lavapipe; compiling even a one-load kernel 60 ms or more).
-const CACHE_HIT: Duration = Duration::from_millis(30);
+/// ms on lavapipe; compiling even a one-load kernel 60 ms or more on the 2-core EPYC).
+const CACHE_HIT: Duration = Duration::from_millis(20);
+
+/// Hits in a row that stop a helper: one small kernel compiling fast on a fast machine is not
+/// taken for the frame's arrival.
+const HITS_TO_STOP: usize = 2;
 
 /// More bindings than any kernel declares.
 const MAX_BINDINGS: usize = 16;
@@ -52,10 +56,11 @@ pub fn helpers(software: bool, asked: Option<usize>) -> usize {
     })
 }
 
-/// What the helpers did: pipelines compiled, the time they spent on them, and whether every
-/// helper has stopped.
+/// What the helpers did: pipelines dispatched, those of them compiled (not found in the
+/// cache), the time they spent on those, and how many helpers are still at work.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Report {
+    pub dispatched: usize,
     pub compiled: usize,
     pub seconds: f64,
     pub running: usize,
@@ -64,6 +69,7 @@ pub struct Report {
 /// The helpers' shared counters.
 #[derive(Default)]
 pub struct Progress {
+    dispatched: AtomicUsize,
     compiled: AtomicUsize,
     nanos: AtomicU64,
     running: AtomicUsize,
@@ -72,6 +78,7 @@ pub struct Progress {
 impl Progress {
     pub fn report(&self) -> Report {
         Report {
+            dispatched: self.dispatched.load(Ordering::Relaxed),
             compiled: self.compiled.load(Ordering::Relaxed),
             seconds: self.nanos.load(Ordering::Relaxed) as f64 * 1e-9,
             running: self.running.load(Ordering::Relaxed),
@@ -80,7 +87,7 @@ impl Progress {
 }
 
 /// Start `helpers` threads on `list` (in the frame's order; they take it from the back),
-/// each stopping at its first cache hit where `until_hit`; their handles.
+/// each stopping at two cache hits in a row where `until_hit`; their handles.
 pub fn start(
     adapter: &wgpu::Adapter,
     (features, limits): (wgpu::Features, &wgpu::Limits),
@@ -149,6 +156,7 @@ fn helper(
     let storage: Vec<wgpu::Buffer> = (0..MAX_BINDINGS)
         .map(|_| zeros(&device, wgpu::BufferUsages::STORAGE, 1 << 16))
         .collect();
+    let mut hits = 0;
     loop {
         let Some(record) = queue.lock().ok().and_then(|mut q| q.pop()) else {
             return;
@@ -163,12 +171,15 @@ fn helper(
         let Some(first_dispatch) = compile(&device, &dqueue, &text, (&uniform, &storage)) else {
             return;
         };
+        progress.dispatched.fetch_add(1, Ordering::Relaxed);
         if first_dispatch < CACHE_HIT {
-            if until_hit {
+            hits += 1;
+            if until_hit && hits >= HITS_TO_STOP {
                 return;
             }
             continue;
         }
+        hits = 0;
         progress.compiled.fetch_add(1, Ordering::Relaxed);
         progress
             .nanos

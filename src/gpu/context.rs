@@ -706,7 +706,7 @@ impl GpuContext {
     /// recorded yet (an engine's, once it is built), from the last one back, while the first
     /// frame compiles them from the first on: lavapipe compiles a pipeline at its first
     /// dispatch, on its one queue thread, and the helpers' compiles reach the frame through
-    /// Mesa's shader cache (a helper stops at the first pipeline the cache already holds: the
+    /// Mesa's shader cache (a helper stops at two pipelines in a row the cache already holds: the
     /// frame has got there, or the cache was warm). Detached; a no-op where there are no helpers.
     pub fn compile_ahead(&self) {
         if self.compile_helpers == 0 {
