@@ -518,21 +518,19 @@ impl Conv2d {
                 self.name, self.kernel, self.kernel, self.stride, self.padding
             )));
         }
-        let rows = self.out_channels.next_multiple_of(4);
-        let mut weight = self.folded_weight().into_owned();
-        weight.resize(rows * self.in_channels, 0.0);
+        // The GEMM takes any number of rows; a per-row bias is read in fours.
         let mut bias = self.bias_or_zeros();
-        bias.resize(rows, 0.0);
+        bias.resize(self.out_channels.next_multiple_of(4), 0.0);
         Ok(Conv1x1Gpu {
             name: self.name.clone(),
             in_channels: self.in_channels,
             out_channels: self.out_channels,
             weight: ctx.tensor_from(
                 &format!("{}.weight", self.name),
-                &[rows, self.in_channels],
-                &weight,
+                &[self.out_channels, self.in_channels],
+                &self.folded_weight(),
             ),
-            bias: ctx.tensor_from(&format!("{}.bias", self.name), &[rows], &bias),
+            bias: ctx.tensor_from(&format!("{}.bias", self.name), &[bias.len()], &bias),
         })
     }
 
@@ -631,8 +629,9 @@ pub struct Conv1x1Gpu {
     pub name: String,
     pub in_channels: usize,
     pub out_channels: usize,
-    /// [out rounded up to 4, in], f32, the BatchNorm folded in.
+    /// [out, in], f32, the BatchNorm folded in.
     pub weight: Tensor,
+    /// [out rounded up to 4].
     pub bias: Tensor,
 }
 
@@ -656,16 +655,10 @@ impl Conv1x1Gpu {
         }
         x.expect_len(&self.name, "x", self.in_channels * area)?;
         out.expect_len(&self.name, "out", self.out_channels * area)?;
-        let rows = self.weight.shape()[0];
-        let weight = if rows == self.out_channels {
-            self.weight.clone()
-        } else {
-            self.weight.view(&[self.out_channels, self.in_channels])?
-        };
         gemm(
             ctx,
             &self.name,
-            &weight,
+            &self.weight,
             &GemmWeight::maps(x.buffer(), self.in_channels, area),
             Some(&self.bias),
             out,

@@ -188,7 +188,6 @@ pub fn choose_measured(
         .iter()
         .map(|t| (t.candidate, t.micros, t.existed))
         .collect();
-    drop(trials);
     let winner = pick(&timed, REUSE_WITHIN);
     tuner.record(
         &key,
