@@ -9,7 +9,7 @@
 //! `CHECKS=none|nodiv|noloop|nobounds` turns naga's run-time checks off (all or one), `ZERO_INIT=0`
 //! the zeroing of workgroup memory, for seeing what they cost.
 //!
-//! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--rounds 15]`
+//! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--grid-b X,Y,Z] [--rounds 15]`
 //! times two variants of one kernel (same bindings) dispatched alternately in one process, every
 //! storage buffer 32 MiB of 1.0f32 and the params as given (`fX` an f32): on a shared, noisy host
 //! only an interleaved run tells a 10 % change. Prints each one's minimum and median in ms.
@@ -196,31 +196,41 @@ fn ab(args: &[String]) -> anyhow::Result<()> {
             None => v.parse()?,
         };
     }
-    let grid: Vec<u32> = value("--grid")?
-        .ok_or_else(|| anyhow::anyhow!("--grid X,Y,Z is needed"))?
-        .split(',')
-        .map(str::parse)
-        .collect::<Result<_, _>>()?;
-    anyhow::ensure!(grid.len() == 3, "--grid takes X,Y,Z");
+    let parse_grid = |flag: &str, text: Option<&str>| -> anyhow::Result<[u32; 3]> {
+        let grid: Vec<u32> = text
+            .ok_or_else(|| anyhow::anyhow!("{flag} X,Y,Z is needed"))?
+            .split(',')
+            .map(str::parse)
+            .collect::<Result<_, _>>()?;
+        anyhow::ensure!(grid.len() == 3, "{flag} takes X,Y,Z");
+        Ok([grid[0], grid[1], grid[2]])
+    };
+    let grid_a = parse_grid("--grid", value("--grid")?)?;
+    // `--grid-b`: B's own grid, for variants that tile the same work differently.
+    let grid_b = match value("--grid-b")? {
+        Some(text) => parse_grid("--grid-b", Some(text))?,
+        None => grid_a,
+    };
     let rounds: usize = value("--rounds")?.map_or(Ok(15), str::parse)?;
     let ctx = GpuContext::new(AdapterChoice::Auto)?;
     let kernels: Vec<_> = args[..2]
         .iter()
-        .map(|path| -> anyhow::Result<_> {
+        .zip([grid_a, grid_b])
+        .map(|(path, grid)| -> anyhow::Result<_> {
             let text = std::fs::read_to_string(path)?;
             let p = pipeline(&ctx, &text);
             let g = bind(&ctx, &text, &p, &params, 32 << 20, 1.0);
-            dispatch(&ctx, &p, &g, [grid[0], grid[1], grid[2]])?; // compile
-            Ok((path, p, g, Vec::new()))
+            dispatch(&ctx, &p, &g, grid)?; // compile
+            Ok((path, p, g, grid, Vec::new()))
         })
         .collect::<Result<_, _>>()?;
     let mut kernels = kernels;
     for _ in 0..rounds {
-        for (_, p, g, times) in &mut kernels {
-            times.push(dispatch(&ctx, p, g, [grid[0], grid[1], grid[2]])?.as_secs_f64() * 1e3);
+        for (_, p, g, grid, times) in &mut kernels {
+            times.push(dispatch(&ctx, p, g, *grid)?.as_secs_f64() * 1e3);
         }
     }
-    for (path, _, _, times) in &mut kernels {
+    for (path, _, _, _, times) in &mut kernels {
         times.sort_by(f64::total_cmp);
         println!(
             "{path}: min {:.3} ms, median {:.3} ms ({rounds} rounds, interleaved)",

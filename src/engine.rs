@@ -251,8 +251,10 @@ impl Engine {
 
     pub fn new(ctx: Arc<GpuContext>, weights: &Weights) -> Result<Self> {
         // The pipelines the last run asked for, made beside the weight checks (detached: the
-        // build waits only for those it reaches before they are done).
+        // build waits only for those it reaches before they are done), and compiled on helper
+        // devices where the adapter compiles at first dispatch (waited for at the end).
         drop(ctx.create_remembered_pipelines());
+        ctx.compile_remembered_ahead();
         let config = weights.config.clone();
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;
@@ -383,8 +385,8 @@ impl Engine {
             .map(|_| engine.ctx.staging("frame.readback", bytes))
             .collect();
         engine.ctx.take_errors("making the readback buffers")?;
-        // Every pipeline of the frame is made: helpers compile them where the adapter would
-        // only at the first frame's dispatches (lavapipe).
+        // Every pipeline of the frame is made: helpers compile them, waited for, where the
+        // adapter would only at the first frame's dispatches (lavapipe).
         engine.ctx.compile_ahead();
         engine.ctx.save_caches();
         Ok(engine)
@@ -1062,6 +1064,8 @@ impl Engine {
             self.ctx.take_capacity()?;
             let gpu = gpu?;
             self.ctx.take_errors("building the camera encoder")?;
+            // Its pipelines compiled on helper devices, as the engine's own were at the build.
+            self.ctx.compile_ahead();
             self.ctx.save_caches();
             self.encoder = Some(gpu);
         }

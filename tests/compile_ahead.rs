@@ -75,9 +75,10 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let weights = Weights::from_bytes(&random_model(&cfg, 900, Storage::F32)).unwrap();
     let mut engine = Engine::new(first.clone(), &weights).unwrap();
-    // No frame has run: the helper takes every pipeline the engine made (and compiles them:
-    // the frame below finds them all).
-    let report = finished(&first);
+    // No frame has run: the build has waited for the helper, which took every pipeline the
+    // engine made (and compiled them: the frame below finds them all).
+    let report = first.compiled_ahead();
+    assert_eq!(report.running, 0, "the build did not wait for its helper");
     assert_eq!(
         report.dispatched,
         first.pipelines_asked(),
@@ -85,6 +86,10 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
         first.pipelines_asked()
     );
     assert!(report.compiled > 0, "{report:?}");
+    // Their compile times are kept for the next cold start's order.
+    let costs = first.tuner().compile_costs();
+    assert_eq!(costs.len(), report.compiled, "{costs:?}");
+    assert!(costs.values().all(|&ms| ms >= 20.0), "{costs:?}");
     // A second device: its helper's first two pipelines are in the cache, so it stops there.
     let second = context(1);
     let mut again = Engine::new(second.clone(), &weights).unwrap();

@@ -161,15 +161,21 @@ fn a_corrupt_choice_file_is_ignored_once_and_rewritten() {
 fn the_pipelines_a_run_asked_for_are_made_by_the_next_start_before_it_asks() {
     let dir = temp("prepared");
     let first = context(TuningOptions::measure(Some(dir.clone())));
-    conv_on(&first).unwrap();
+    let ran = conv_on(&first).unwrap();
     first.save_caches();
     let path = first.tuner().path().unwrap().to_path_buf();
     drop(first);
     let text = std::fs::read_to_string(&path).unwrap();
-    assert!(
-        text.contains("\"pipelines\"") && text.contains("\"shader\""),
-        "{text}"
-    );
+    // Only the kernel that runs: the candidates that lost were measured, never run.
+    let file: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let remembered: Vec<&str> = file["pipelines"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| p["shader"].as_str().unwrap())
+        .collect();
+    assert!(candidates(&context(TuningOptions::rule())).len() >= 2);
+    assert_eq!(remembered, [ran], "{text}");
 
     // The next start makes them on a thread of its own; its build then finds them made.
     let second = std::sync::Arc::new(context(TuningOptions::measure(Some(dir.clone()))));

@@ -762,12 +762,11 @@ fn one_scene(
     let first = first_frame();
     if first && ahead.compiled > 0 {
         out_line!(
-            "  (this frame held the first compile of the engine's {} kernels: the adapter \
-             compiles each at its first dispatch; helper devices compiled {} kernels beside \
-             it and the engine's build, {:.1} s of their time; Mesa keeps them in its shader \
-             cache for later runs)",
-            engine.context().pipeline_count(),
+            "  (the engine's build compiled {} of its {} kernels on helper devices before this \
+             frame, {:.1} s of their time: the adapter compiles each at its first use; Mesa \
+             keeps them in its shader cache for later runs)",
             ahead.compiled,
+            engine.context().pipeline_count(),
             ahead.seconds
         );
     } else if first && compiled > 2.0 {

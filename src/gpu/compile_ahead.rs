@@ -4,12 +4,14 @@
 //! queue thread: a cold first frame compiles every kernel one after the other on one core
 //! (Mesa 25 on the 2-core EPYC: 30-40 s for the features sample). Another device of the same
 //! adapter has a queue thread of its own, and what it compiles lands in Mesa's shader cache,
-//! where the frame's device finds it. So helpers take the frame's pipelines from the last one
-//! back, each on its own device, dispatching one workgroup of zeros (the kernels' loops run
-//! no steps on zeroed parameters); the frame compiles from the first on; where they meet, the
-//! helper's dispatches find the cache filled (two in a row) and it stops. A helper also stops
-//! at once where the cache was warm. Without Mesa's cache (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share
-//! and no helper starts.
+//! where the frame's device finds it. So before the first frame, helpers (one per core) take
+//! the engine's pipelines from a shared queue, each on its own device, dispatching one
+//! workgroup of zeros (the kernels' loops run no steps on zeroed parameters), the longest
+//! compiles first (as the last cold start measured them): the frame then compiles nothing.
+//! Racing the frame instead (helpers from the back, the frame from the front) wasted a
+//! kernel's compile where they met, both compiling it. A helper stops at two pipelines in a
+//! row that the cache already holds (it was warm). Without Mesa's cache
+//! (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share and no helper starts.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
@@ -34,7 +36,7 @@ const MAX_BINDINGS: usize = 16;
 
 /// How many helpers a context gets: none on adapters that compile when a pipeline is made (a
 /// GPU's driver does), none without Mesa's shader cache; else `asked`, the environment's
-/// number, or one per core but one, at most 3.
+/// number, or one per core (the caller waits for them), at most 4.
 pub fn helpers(software: bool, asked: Option<usize>) -> usize {
     let cache_off = std::env::var("MESA_SHADER_CACHE_DISABLE").is_ok_and(|v| {
         matches!(
@@ -51,8 +53,7 @@ pub fn helpers(software: bool, asked: Option<usize>) -> usize {
     asked.or(from_env).unwrap_or_else(|| {
         std::thread::available_parallelism()
             .map_or(1, |n| n.get())
-            .saturating_sub(1)
-            .min(3)
+            .min(4)
     })
 }
 
@@ -73,6 +74,8 @@ pub struct Progress {
     compiled: AtomicUsize,
     nanos: AtomicU64,
     running: AtomicUsize,
+    /// Each compiled pipeline's time (by [`PipelineRecord::key`]), in ms, until taken.
+    costs: Mutex<Vec<(String, f64)>>,
 }
 
 impl Progress {
@@ -84,10 +87,15 @@ impl Progress {
             running: self.running.load(Ordering::Relaxed),
         }
     }
+
+    /// The compile times measured since the last call (see [`Progress::costs`]).
+    pub fn take_costs(&self) -> Vec<(String, f64)> {
+        std::mem::take(&mut *self.costs.lock().unwrap_or_else(|e| e.into_inner()))
+    }
 }
 
-/// Start `helpers` threads on `list` (in the frame's order; they take it from the back),
-/// each stopping at two cache hits in a row where `until_hit`; their handles.
+/// Start `helpers` threads on `list` (taken from the front), each stopping at two cache hits
+/// in a row where `until_hit`; their handles.
 pub fn start(
     adapter: &wgpu::Adapter,
     (features, limits): (wgpu::Features, &wgpu::Limits),
@@ -100,7 +108,7 @@ pub fn start(
         return handles;
     }
     let helpers = helpers.min(list.len());
-    let queue = Arc::new(Mutex::new(list));
+    let queue = Arc::new(Mutex::new(std::collections::VecDeque::from(list)));
     for i in 0..helpers {
         let (adapter, limits, queue, mine) = (
             adapter.clone(),
@@ -126,13 +134,13 @@ pub fn start(
 }
 
 /// One helper: its own device (the context's features, so that the shaders' code and hence
-/// the cache's keys are the frame's), then pipelines from the back of `queue` until none is
-/// left or (`until_hit`) one is found in the cache. Any failure ends the helper quietly: the
-/// frame compiles whatever it did not.
+/// the cache's keys are the frame's), then pipelines from the front of `queue` until none is
+/// left or (`until_hit`) two in a row are found in the cache. Any failure ends the helper
+/// quietly: the frame compiles whatever it did not.
 fn helper(
     adapter: &wgpu::Adapter,
     (features, limits): (wgpu::Features, wgpu::Limits),
-    queue: &Mutex<Vec<PipelineRecord>>,
+    queue: &Mutex<std::collections::VecDeque<PipelineRecord>>,
     until_hit: bool,
     progress: &Progress,
 ) {
@@ -158,12 +166,13 @@ fn helper(
         .collect();
     let mut hits = 0;
     loop {
-        let Some(record) = queue.lock().ok().and_then(|mut q| q.pop()) else {
+        let Some(record) = queue.lock().ok().and_then(|mut q| q.pop_front()) else {
             return;
         };
         let Some(source) = ShaderSource::by_name(&record.shader) else {
             continue;
         };
+        let key = record.key();
         let Ok(text) = Defines::from_values(record.defines).apply(source) else {
             continue;
         };
@@ -184,7 +193,18 @@ fn helper(
         progress
             .nanos
             .fetch_add(started.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        if let Ok(mut costs) = progress.costs.lock() {
+            costs.push((key, first_dispatch.as_secs_f64() * 1e3));
+        }
     }
+}
+
+/// Order `list` for the helpers: the longest compiles of `costs` (ms by
+/// [`PipelineRecord::key`]) first, those never timed before all of them (they may be long);
+/// equal ones keep their order (the frame's).
+pub fn longest_first(list: &mut [PipelineRecord], costs: &std::collections::BTreeMap<String, f64>) {
+    let cost = |r: &PipelineRecord| costs.get(&r.key()).copied().unwrap_or(f64::INFINITY);
+    list.sort_by(|a, b| cost(b).total_cmp(&cost(a)));
 }
 
 fn zeros(device: &wgpu::Device, usage: wgpu::BufferUsages, bytes: u64) -> wgpu::Buffer {
@@ -254,4 +274,31 @@ fn compile(
         .poll(wgpu::PollType::wait_indefinitely())
         .ok()
         .map(|_| started.elapsed())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{longest_first, PipelineRecord};
+
+    fn record(shader: &str, rows: &str) -> PipelineRecord {
+        PipelineRecord {
+            shader: shader.into(),
+            defines: [("ROWS".to_string(), rows.to_string())].into(),
+        }
+    }
+
+    #[test]
+    fn the_longest_compiles_go_first_and_untimed_ones_before_them() {
+        let (a, b, c, d) = (
+            record("gemm", "32"),
+            record("gemm", "1"),
+            record("attention", "8"),
+            record("layer_norm", "4"),
+        );
+        assert_eq!(a.key(), "gemm ROWS=32");
+        let costs = [(a.key(), 900.0), (b.key(), 200.0), (d.key(), 1200.0)].into();
+        let mut list = vec![a.clone(), b.clone(), c.clone(), d.clone()];
+        longest_first(&mut list, &costs);
+        assert_eq!(list, [c, d, a, b]);
+    }
 }

@@ -82,7 +82,7 @@ pub struct ContextOptions {
     pub tuning: Option<TuningOptions>,
     /// Helper devices that compile an engine's pipelines ahead of its first frame, on
     /// adapters that compile at first dispatch (lavapipe); `None`: from `COBEVMOE_COMPILE_AHEAD`,
-    /// else one per core but one (at most 3). See [`GpuContext::compile_ahead`].
+    /// else one per core (at most 4). See [`GpuContext::compile_ahead`].
     pub compile_helpers: Option<usize>,
 }
 
@@ -140,6 +140,11 @@ type CompiledShader = (
     Arc<std::sync::atomic::AtomicBool>,
 );
 
+type EarlyHelpers = (
+    Vec<std::thread::JoinHandle<()>>,
+    std::collections::HashSet<String>,
+);
+
 /// The pipelines made, those a thread is making (the others wait for it rather than make it
 /// twice), and what this run's callers asked for, in order (remembered for the next start).
 #[derive(Default)]
@@ -147,6 +152,8 @@ struct PipelineTable {
     done: HashMap<String, CompiledShader>,
     in_flight: std::collections::HashSet<String>,
     asked: Vec<(String, super::tuning::PipelineRecord)>,
+    /// Those of `asked` only the tuner's trials asked for: measured, not run by a frame.
+    trial_only: std::collections::HashSet<String>,
 }
 
 pub struct GpuContext {
@@ -154,6 +161,9 @@ pub struct GpuContext {
     adapter: wgpu::Adapter,
     compile_helpers: usize,
     compiled_ahead: Arc<super::compile_ahead::Progress>,
+    /// Helpers started on the last run's pipelines (see
+    /// [`GpuContext::compile_remembered_ahead`]) and the pipelines given to them.
+    early_helpers: Mutex<Option<EarlyHelpers>>,
     pub device: wgpu::Device,
     pub queue: wgpu::Queue,
     pub info: wgpu::AdapterInfo,
@@ -184,6 +194,8 @@ thread_local! {
     /// them. Per thread: an engine is built on one thread, and engines built at once on other
     /// threads (sharing the context) must not see each other's.
     static OVERSIZED: std::cell::RefCell<Vec<(String, u64)>> = const { std::cell::RefCell::new(Vec::new()) };
+    /// Whether this thread is building a tuner's trial step (see [`GpuContext::as_trial`]).
+    static IN_TRIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
 }
 
 /// Mesa's Vulkan loader prints "error: XDG_RUNTIME_DIR is invalid or not set in the
@@ -413,6 +425,7 @@ impl GpuContext {
             adapter,
             compile_helpers,
             compiled_ahead: Default::default(),
+            early_helpers: Mutex::new(None),
             pipeline_cache,
             tuner,
             device,
@@ -446,7 +459,14 @@ impl GpuContext {
     /// when an engine is built and by the command line at its end (drivers that compile at
     /// first dispatch fill their cache only then).
     pub fn save_caches(&self) {
-        let asked = self.table().asked.iter().map(|(_, r)| r.clone()).collect();
+        let asked = {
+            let t = self.table();
+            t.asked
+                .iter()
+                .filter(|(key, _)| !t.trial_only.contains(key))
+                .map(|(_, r)| r.clone())
+                .collect()
+        };
         self.tuner.record_pipelines(asked);
         self.tuner.save_or_warn();
         let Some((cache, path)) = &self.pipeline_cache else {
@@ -551,7 +571,14 @@ impl GpuContext {
         let key = defines.key(source);
         {
             let mut t = self.table();
+            let trial = IN_TRIAL.with(|c| c.get());
+            if !trial {
+                t.trial_only.remove(&key);
+            }
             if !t.asked.iter().any(|(k, _)| *k == key) {
+                if trial {
+                    t.trial_only.insert(key.clone());
+                }
                 let record = super::tuning::PipelineRecord {
                     shader: source.name.to_string(),
                     defines: defines.values().clone(),
@@ -703,35 +730,77 @@ impl GpuContext {
     }
 
     /// Compile, on helper devices of this adapter, the pipelines asked for that no pass has
-    /// recorded yet (an engine's, once it is built), from the last one back, while the first
-    /// frame compiles them from the first on: lavapipe compiles a pipeline at its first
-    /// dispatch, on its one queue thread, and the helpers' compiles reach the frame through
-    /// Mesa's shader cache (a helper stops at two pipelines in a row the cache already holds: the
-    /// frame has got there, or the cache was warm). Detached; a no-op where there are no helpers.
+    /// recorded yet (an engine's, once it is built), and wait for them: lavapipe compiles a
+    /// pipeline at its first dispatch, on its one queue thread, and the helpers' compiles reach
+    /// the frame through Mesa's shader cache, so the first frame compiles nothing. The longest
+    /// compiles (as remembered) go first, those never timed before them, so that no helper is
+    /// left alone with a long one at the end; a helper stops at two pipelines in a row the
+    /// cache already holds (it was warm). A no-op where there are no helpers.
+    /// Those the helpers of [`GpuContext::compile_remembered_ahead`] took are waited for, not
+    /// given out again.
     pub fn compile_ahead(&self) {
         if self.compile_helpers == 0 {
             return;
         }
-        let list: Vec<super::tuning::PipelineRecord> = {
+        let early = self
+            .early_helpers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take();
+        let given = early.map_or_else(Default::default, |(handles, given)| {
+            for h in handles {
+                let _ = h.join();
+            }
+            given
+        });
+        let mut list: Vec<super::tuning::PipelineRecord> = {
             let t = self.table();
             t.asked
                 .iter()
-                .filter(|(key, _)| {
-                    t.done
-                        .get(key)
-                        .is_some_and(|p| !p.2.load(std::sync::atomic::Ordering::Relaxed))
+                .filter(|(key, r)| {
+                    !given.contains(&r.key())
+                        && !t.trial_only.contains(key)
+                        && t.done
+                            .get(key)
+                            .is_some_and(|p| !p.2.load(std::sync::atomic::Ordering::Relaxed))
                 })
                 .map(|(_, r)| r.clone())
                 .collect()
         };
-        // Detached: the helpers end by themselves.
-        drop(super::compile_ahead::start(
+        super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
+        for h in super::compile_ahead::start(
             &self.adapter,
             (self.features, &self.limits),
             list,
             (self.compile_helpers, true),
             &self.compiled_ahead,
-        ));
+        ) {
+            let _ = h.join();
+        }
+        self.tuner
+            .record_compile_costs(&self.compiled_ahead.take_costs());
+    }
+
+    /// Start compiling, on helper devices, the pipelines the last run on this adapter asked
+    /// for (remembered in the kernel-choice file), longest first, while an engine reads its
+    /// weights and builds; [`GpuContext::compile_ahead`] waits for them. One set at a time; a
+    /// no-op without helpers or a remembered list.
+    pub fn compile_remembered_ahead(&self) {
+        let mut early = self.early_helpers.lock().unwrap_or_else(|e| e.into_inner());
+        if self.compile_helpers == 0 || early.is_some() {
+            return;
+        }
+        let mut list = self.tuner.remembered_pipelines();
+        super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
+        let given = list.iter().map(|r| r.key()).collect();
+        let handles = super::compile_ahead::start(
+            &self.adapter,
+            (self.features, &self.limits),
+            list,
+            (self.compile_helpers, true),
+            &self.compiled_ahead,
+        );
+        *early = Some((handles, given));
     }
 
     /// Compile the pipelines asked for since the `from`-th (see [`GpuContext::pipelines_asked`])
@@ -757,6 +826,26 @@ impl GpuContext {
                 let _ = h.join();
             }
         }
+    }
+
+    /// Whether `step`'s pipeline is one that something other than a tuner's trial asked for
+    /// (an op's chosen kernel): one a frame runs.
+    pub fn runs_in_frames(&self, step: &super::schedule::Step) -> bool {
+        let t = self.table();
+        t.done
+            .iter()
+            .find(|(_, p)| Arc::ptr_eq(&p.0, step.pipeline()))
+            .is_some_and(|(key, _)| !t.trial_only.contains(key))
+    }
+
+    /// Run `build` as a tuner's trial: the pipelines it asks for that nothing else asks for are
+    /// measured, not run by frames, so they are neither remembered for the next start nor
+    /// compiled ahead.
+    pub fn as_trial<T>(&self, build: impl FnOnce() -> T) -> T {
+        let before = IN_TRIAL.with(|c| c.replace(true));
+        let out = build();
+        IN_TRIAL.with(|c| c.set(before));
+        out
     }
 
     /// What the compile-ahead helpers have done so far (see [`GpuContext::compile_ahead`]).

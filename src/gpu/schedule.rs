@@ -49,6 +49,11 @@ macro_rules! kernel_params {
 }
 
 impl Step {
+    /// The pipeline it dispatches (for the context to tell which of its pipelines it is).
+    pub(crate) fn pipeline(&self) -> &Arc<wgpu::ComputePipeline> {
+        &self.pipeline
+    }
+
     /// Build a step from its parameter block and its named bindings: `params` is uploaded and
     /// bound at 0 (`p`), `bindings` at 1, 2, ... Both are checked against the shader: the
     /// parameter fields by name and order, every binding by name, so a misordered or

@@ -22,8 +22,8 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 
 /// How `ops::kernels::choose_measured` measures, part of a choice file's identity: choices an
 /// earlier way made are measured again (2: candidates timed in turns, made pipelines reused
-/// within 5 %).
-pub const TUNER_REVISION: u32 = 2;
+/// within 5 %; 3: else the rule's kernel within 5 %, close calls timed over more rounds).
+pub const TUNER_REVISION: u32 = 3;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 
@@ -135,6 +135,18 @@ pub struct PipelineRecord {
     pub defines: BTreeMap<String, String>,
 }
 
+impl PipelineRecord {
+    /// One string naming the kernel and its defines (the choice file's key for its compile
+    /// time).
+    pub fn key(&self) -> String {
+        let mut key = self.shader.clone();
+        for (k, v) in &self.defines {
+            key += &format!(" {k}={v}");
+        }
+        key
+    }
+}
+
 #[derive(serde::Serialize, serde::Deserialize)]
 struct ChoiceFile {
     format: u32,
@@ -144,6 +156,11 @@ struct ChoiceFile {
     /// thread of their own while it reads the weights (absent in older files).
     #[serde(default)]
     pipelines: Vec<PipelineRecord>,
+    /// Milliseconds a compile-ahead helper took to compile each pipeline (by
+    /// [`PipelineRecord::key`]), for giving the longest compiles out first where the driver's
+    /// cache is cold again (absent in older files).
+    #[serde(default)]
+    compile_ms: BTreeMap<String, f64>,
 }
 
 /// Where a choice of this run came from.
@@ -170,6 +187,7 @@ impl std::fmt::Display for Origin {
 struct State {
     choices: BTreeMap<String, Choice>,
     pipelines: Vec<PipelineRecord>,
+    compile_ms: BTreeMap<String, f64>,
     /// This run's answers, in the order asked: (key, kernel, origin).
     used: Vec<(String, String, Origin)>,
     dirty: bool,
@@ -199,9 +217,10 @@ impl Tuner {
         let mut state = State::default();
         if let Some(p) = &path {
             match read_choices(p, &identity) {
-                Ok((choices, pipelines)) => {
-                    state.choices = choices;
-                    state.pipelines = pipelines;
+                Ok(file) => {
+                    state.choices = file.choices;
+                    state.pipelines = file.pipelines;
+                    state.compile_ms = file.compile_ms;
                 }
                 Err(Some(why)) => {
                     state.warning = Some(format!(
@@ -259,6 +278,24 @@ impl Tuner {
         }
     }
 
+    /// The compile times remembered for pipelines (see [`PipelineRecord::key`]), in ms.
+    pub fn compile_costs(&self) -> BTreeMap<String, f64> {
+        self.lock().compile_ms.clone()
+    }
+
+    /// Keep compile times measured this run (written by [`Tuner::save`]); a change within
+    /// 20 % of the remembered time is not worth rewriting the file for.
+    pub fn record_compile_costs(&self, measured: &[(String, f64)]) {
+        let mut s = self.lock();
+        for (key, ms) in measured {
+            let old = s.compile_ms.get(key).copied();
+            if old.is_none_or(|old| (ms - old).abs() > 0.2 * old) {
+                s.compile_ms.insert(key.clone(), (ms * 10.0).round() / 10.0);
+                s.dirty = true;
+            }
+        }
+    }
+
     /// Keep a new measurement (written by [`Tuner::save`]).
     pub fn record(&self, key: &str, choice: Choice) {
         let mut s = self.lock();
@@ -307,6 +344,7 @@ impl Tuner {
             identity: self.identity.clone(),
             choices: s.choices.clone(),
             pipelines: s.pipelines.clone(),
+            compile_ms: s.compile_ms.clone(),
         };
         let text = serde_json::to_string_pretty(&file).map_err(|e| e.to_string())?;
         write_atomically(path, text.as_bytes())?;
@@ -378,10 +416,7 @@ impl Tuner {
 /// The file's choices and pipelines; `Err(None)` when there is no file, `Err(Some(why))` when it
 /// is unusable.
 #[allow(clippy::type_complexity)]
-fn read_choices(
-    path: &Path,
-    identity: &str,
-) -> Result<(BTreeMap<String, Choice>, Vec<PipelineRecord>), Option<String>> {
+fn read_choices(path: &Path, identity: &str) -> Result<ChoiceFile, Option<String>> {
     // Bounded: a choice file holds a few hundred entries.
     let text = read_cache_file(path, 16 << 20)?.ok_or(None)?;
     let file: ChoiceFile = serde_json::from_slice(&text).map_err(|e| Some(format!("{e}")))?;
@@ -397,7 +432,7 @@ fn read_choices(
             file.identity
         )));
     }
-    Ok((file.choices, file.pipelines))
+    Ok(file)
 }
 
 /// The bytes of a cache file: `Ok(None)` when there is none; `Err` (why) for anything else that

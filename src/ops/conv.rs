@@ -269,14 +269,20 @@ fn conv3x3_step(
         let sg = sg as usize;
         let strips = kernel.kernel == ShaderSource::CONV3X3_ROWS.name;
         if strips {
-            // Eight output channels and two vec4s of the row per lane, for every map: one
-            // pipeline with the heads' (the cold first frame compiles each pipeline, seconds on
+            // Eight output channels and two vec4s of the row per lane (one when upsampling),
+            // for every map: few pipelines (the cold start compiles each, seconds on
             // lavapipe). Measured there: 16 channels ran the upsampled layers ~15 % faster but
             // took LLVM 3.4 s to compile against 0.9 (4 parities x 16 channels x 2 vec4s is 512
             // live floats a lane); 32 channels and one vec4 ran 64->32 at 128x128 in 15 ms
-            // against 21 and is one more pipeline (0.6 s).
+            // against 21 and is one more pipeline (0.6 s). Upsampling, two vec4s ran 1-9 %
+            // faster than one on the decoder's maps (Mesa 25, the Zen 5 EPYC) but took LLVM
+            // 1.8 s to compile against 0.7.
             let ocb = shape.out_channels.min(8);
-            let strips_per_lane = if grid_w.is_multiple_of(8) { 2 } else { 1 };
+            let strips_per_lane = if grid_w.is_multiple_of(8) && !flags.upsample {
+                2
+            } else {
+                1
+            };
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
             return Step::build(
                 ctx,

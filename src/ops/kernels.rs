@@ -133,9 +133,9 @@ pub fn choose_measured(
     let order = std::iter::once(rule).chain(candidates.iter().copied().filter(|c| *c != rule));
     let mut first_made = None;
     for c in order {
-        let made = ctx.pipeline_count();
-        let step = build(c, true)?;
-        let existed = ctx.pipeline_count() == made;
+        let step = ctx.as_trial(|| build(c, true))?;
+        // Made for a kernel another op runs (not only measured there).
+        let existed = ctx.runs_in_frames(&step);
         first_made.get_or_insert(ctx.pipelines_asked());
         trials.push(Trial {
             candidate: c,
@@ -155,7 +155,9 @@ pub fn choose_measured(
     for t in trials.iter().skip(1) {
         warm_up(ctx, &t.step)?;
     }
-    for round in 0..ROUNDS {
+    let mut rounds = ROUNDS;
+    let mut round = 0;
+    while round < rounds {
         let best = trials
             .iter()
             .map(|t| t.micros)
@@ -173,6 +175,13 @@ pub fn choose_measured(
             } else {
                 t.micros = t.micros.min(time_dispatches(ctx, &t.step, t.dispatches)?);
             }
+        }
+        round += 1;
+        // A close call gets more rounds: one slow spell of the host in three short rounds
+        // moved single kernels by 20-30 % on the 2-core EPYC, enough to flip a choice (and
+        // with it which pipelines a cold start compiles).
+        if round == ROUNDS && close_call(&trials) {
+            rounds += CLOSE_ROUNDS;
         }
     }
     let micros = trials
@@ -203,6 +212,17 @@ pub fn choose_measured(
 /// Rounds of timing each candidate gets, the first of one dispatch (its fastest kept).
 const ROUNDS: usize = 3;
 
+/// More rounds where the two fastest are within [`CLOSE`] of each other after [`ROUNDS`].
+const CLOSE_ROUNDS: usize = 6;
+const CLOSE: f64 = 0.25;
+
+/// Whether the two fastest of `trials` are within [`CLOSE`] of each other.
+fn close_call(trials: &[Trial]) -> bool {
+    let mut times: Vec<f64> = trials.iter().map(|t| t.micros).collect();
+    times.sort_by(f64::total_cmp);
+    times.len() >= 2 && times[1] <= times[0] * (1.0 + CLOSE)
+}
+
 /// A candidate within this fraction of the fastest whose pipeline the context had already
 /// made wins over a faster one it has not: every distinct pipeline is seconds of a cold first
 /// frame on lavapipe, and a few percent is within the host's noise.
@@ -212,7 +232,7 @@ pub const REUSE_WITHIN: f64 = 0.05;
 struct Trial {
     candidate: Candidate,
     step: Step,
-    /// Its pipeline was made before this measurement (by another op).
+    /// Its pipeline runs in frames already (another op's chosen kernel).
     existed: bool,
     micros: f64,
     /// Dispatches per timed submission.
@@ -220,8 +240,11 @@ struct Trial {
 }
 
 /// The winner among timed candidates `(candidate, microseconds, pipeline made before)`, in
-/// the order they were timed: the fastest, unless one whose pipeline already existed is
-/// within `within` of it (then the fastest of those). Ties go to the earlier.
+/// the order they were timed (the rule's kernel first): the fastest, unless one whose
+/// pipeline already existed is within `within` of it (then the fastest of those), or else the
+/// first timed is (the rule's kernel: what the op's other shapes tend to run, so that they
+/// share one pipeline where a few percent of noise would have split them). Ties go to the
+/// earlier.
 pub fn pick(timed: &[(Candidate, f64, bool)], within: f64) -> Candidate {
     // The first of the smallest time among `timed[i]` for which `keep` holds.
     let fastest = |keep: fn(&(Candidate, f64, bool)) -> bool| {
@@ -234,8 +257,11 @@ pub fn pick(timed: &[(Candidate, f64, bool)], within: f64) -> Candidate {
             })
     };
     let best = fastest(|_| true).expect("candidates are not empty");
-    match fastest(|t| t.2) {
-        Some(reused) if !best.2 && reused.1 <= best.1 * (1.0 + within) => reused.0,
+    let near = |t: &(Candidate, f64, bool)| t.1 <= best.1 * (1.0 + within);
+    match (fastest(|t| t.2), &timed[0]) {
+        _ if best.2 => best.0,
+        (Some(reused), _) if near(reused) => reused.0,
+        (_, first) if near(first) => first.0,
         _ => best.0,
     }
 }
@@ -283,5 +309,13 @@ mod tests {
         );
         // A made one that is fastest anyway.
         assert_eq!(pick(&[(A, 11.0, false), (B, 10.0, true)], 0.05), B);
+        // Nothing made: the first timed (the rule's) within 5 % beats a faster one.
+        assert_eq!(pick(&[(A, 10.4, false), (B, 10.0, false)], 0.05), A);
+        assert_eq!(pick(&[(A, 10.6, false), (B, 10.0, false)], 0.05), B);
+        // A made one within reach still comes before the rule's.
+        assert_eq!(
+            pick(&[(A, 10.2, false), (B, 10.0, false), (C, 10.4, true)], 0.05),
+            C
+        );
     }
 }

@@ -775,7 +775,7 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         (8, 36, false, 6, 20, ROWS),
         (4, 8, true, 8, 8, ROWS),
         (8, 40, true, 10, 24, ROWS),
-        // Grids 8k wide: two vec4s of a row per lane (upsampled, or at most 8 channels).
+        // Grids 8k wide: two vec4s of a row per lane where not upsampled (one where it is).
         (8, 20, true, 6, 32, ROWS),
         (12, 8, false, 5, 16, ROWS),
         (6, 5, false, 7, 24, ROWS),
