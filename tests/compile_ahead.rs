@@ -133,5 +133,27 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
         &want,
         1e-4,
     );
+    // A start that remembers the last run's pipelines gives them to its helpers while it
+    // reads the weights, and gives none out twice: a measuring context with a choice folder
+    // writes the list, the next start (a cold cache again) compiles it.
+    let choices = dir.join("choices");
+    let writer = context_tuned(1, TuningOptions::measure(Some(choices.clone())));
+    drop(Engine::new(writer.clone(), &weights).unwrap());
+    let cold = dir.join("second-cache");
+    // SAFETY: no other thread reads the environment now (every helper above was waited for).
+    unsafe { std::env::set_var("MESA_SHADER_CACHE_DIR", &cold) };
+    let next = context_tuned(1, TuningOptions::measure(Some(choices)));
+    drop(Engine::new(next.clone(), &weights).unwrap());
+    let r = next.compiled_ahead();
+    assert_eq!(next.tuner().measured(), 0);
+    assert_eq!(
+        (r.remembered, r.dispatched, r.compiled),
+        (
+            next.pipelines_asked(),
+            next.pipelines_asked(),
+            next.pipelines_asked()
+        ),
+        "{r:?}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }

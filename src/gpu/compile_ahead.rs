@@ -58,13 +58,15 @@ pub fn helpers(software: bool, asked: Option<usize>) -> usize {
 }
 
 /// What the helpers did: pipelines dispatched, those of them compiled (not found in the
-/// cache), the time they spent on those, and how many helpers are still at work.
+/// cache), the time they spent on those, how many helpers are still at work, and how many
+/// pipelines were given to helpers from the last run's list before an engine asked for them.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct Report {
     pub dispatched: usize,
     pub compiled: usize,
     pub seconds: f64,
     pub running: usize,
+    pub remembered: usize,
 }
 
 /// The helpers' shared counters.
@@ -74,6 +76,7 @@ pub struct Progress {
     compiled: AtomicUsize,
     nanos: AtomicU64,
     running: AtomicUsize,
+    remembered: AtomicUsize,
     /// Each compiled pipeline's time (by [`PipelineRecord::key`]), in ms, until taken.
     costs: Mutex<Vec<(String, f64)>>,
 }
@@ -85,7 +88,13 @@ impl Progress {
             compiled: self.compiled.load(Ordering::Relaxed),
             seconds: self.nanos.load(Ordering::Relaxed) as f64 * 1e-9,
             running: self.running.load(Ordering::Relaxed),
+            remembered: self.remembered.load(Ordering::Relaxed),
         }
+    }
+
+    /// Count `n` pipelines given out from the last run's list.
+    pub fn given_remembered(&self, n: usize) {
+        self.remembered.fetch_add(n, Ordering::Relaxed);
     }
 
     /// The compile times measured since the last call (see [`Progress::costs`]).

@@ -793,6 +793,7 @@ impl GpuContext {
         let mut list = self.tuner.remembered_pipelines();
         super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
         let given = list.iter().map(|r| r.key()).collect();
+        self.compiled_ahead.given_remembered(list.len());
         let handles = super::compile_ahead::start(
             &self.adapter,
             (self.features, &self.limits),
