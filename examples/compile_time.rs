@@ -9,7 +9,7 @@
 //! `CHECKS=none|nodiv|noloop|nobounds` turns naga's run-time checks off (all or one), `ZERO_INIT=0`
 //! the zeroing of workgroup memory, for seeing what they cost.
 //!
-//! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--grid-b X,Y,Z] [--rounds 15]`
+//! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--grid-b X,Y,Z] [--params-b LIST] [--rounds 15]`
 //! times two variants of one kernel (same bindings) dispatched alternately in one process, every
 //! storage buffer 32 MiB of 1.0f32 and the params as given (`fX` an f32): on a shared, noisy host
 //! only an interleaved run tells a 10 % change. Prints each one's minimum and median in ms.
@@ -184,18 +184,27 @@ fn ab(args: &[String]) -> anyhow::Result<()> {
             None => Ok(None),
         }
     };
-    let mut params = [0u32; 64];
-    for (i, v) in value("--params")?
-        .unwrap_or("")
-        .split(',')
-        .filter(|v| !v.is_empty())
-        .enumerate()
-    {
-        params[i] = match v.strip_prefix('f') {
-            Some(f) => f.parse::<f32>()?.to_bits(),
-            None => v.parse()?,
-        };
-    }
+    let parse_params = |text: Option<&str>| -> anyhow::Result<[u32; 64]> {
+        let mut params = [0u32; 64];
+        for (i, v) in text
+            .unwrap_or("")
+            .split(',')
+            .filter(|v| !v.is_empty())
+            .enumerate()
+        {
+            params[i] = match v.strip_prefix('f') {
+                Some(f) => f.parse::<f32>()?.to_bits(),
+                None => v.parse()?,
+            };
+        }
+        Ok(params)
+    };
+    let params_a = parse_params(value("--params")?)?;
+    // `--params-b`: B's own parameters (the same kernel with another flag, say).
+    let params_b = match value("--params-b")? {
+        Some(text) => parse_params(Some(text))?,
+        None => params_a,
+    };
     let parse_grid = |flag: &str, text: Option<&str>| -> anyhow::Result<[u32; 3]> {
         let grid: Vec<u32> = text
             .ok_or_else(|| anyhow::anyhow!("{flag} X,Y,Z is needed"))?
@@ -215,8 +224,8 @@ fn ab(args: &[String]) -> anyhow::Result<()> {
     let ctx = GpuContext::new(AdapterChoice::Auto)?;
     let kernels: Vec<_> = args[..2]
         .iter()
-        .zip([grid_a, grid_b])
-        .map(|(path, grid)| -> anyhow::Result<_> {
+        .zip([(grid_a, params_a), (grid_b, params_b)])
+        .map(|(path, (grid, params))| -> anyhow::Result<_> {
             let text = std::fs::read_to_string(path)?;
             let p = pipeline(&ctx, &text);
             let g = bind(&ctx, &text, &p, &params, 32 << 20, 1.0);
