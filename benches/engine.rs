@@ -403,7 +403,12 @@ fn main() {
             .map(|i| Weights::open(&args[i + 1]).unwrap());
         encoder_stages(&ctx, other.as_ref().unwrap_or(&weights), rounds);
         // End to end: one agent of the sample camera scene through Engine::encode (one
-        // submission, inputs uploaded, the map read back), fastest of `rounds`.
+        // submission, inputs uploaded, the images resized to the model's, the map read back),
+        // fastest of `rounds`, on the same model as the stages (tools/bench_torch.py's
+        // encode_scene takes the same images to the same model).
+        if let Some(w) = &other {
+            engine = Engine::new(ctx.clone(), w).unwrap();
+        }
         let sample = Scene::open(repo("samples/three_cars_cameras.scene.bin")).unwrap();
         let c = sample.cameras.as_ref().unwrap();
         let [_, m, h, w] = c.shape;
