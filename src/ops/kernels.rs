@@ -223,10 +223,12 @@ fn close_call(trials: &[Trial]) -> bool {
     times.len() >= 2 && times[1] <= times[0] * (1.0 + CLOSE)
 }
 
-/// A candidate within this fraction of the fastest whose pipeline the context had already
-/// made wins over a faster one it has not: every distinct pipeline is seconds of a cold first
-/// frame on lavapipe, and a few percent is within the host's noise.
-pub const REUSE_WITHIN: f64 = 0.05;
+/// A candidate within this fraction of the fastest whose pipeline a frame already runs wins
+/// over a faster one it does not (and else the rule's kernel): every distinct pipeline is a
+/// second or more of a cold start on lavapipe, and on a 2-core Zen 5 EPYC margins under 10 % went
+/// either way between first starts (SwapFusion's 5120 x 128 x 128 product: 5251 against 5724 us
+/// in one, 4762 against 5723 the other way in another).
+pub const REUSE_WITHIN: f64 = 0.10;
 
 /// One candidate being measured.
 struct Trial {
