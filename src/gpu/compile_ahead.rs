@@ -97,7 +97,8 @@ impl Progress {
         self.remembered.fetch_add(n, Ordering::Relaxed);
     }
 
-    /// The compile times measured since the last call (see [`Progress::costs`]).
+    /// The compile times measured since the last call: (pipeline key, ms) of each pipeline a
+    /// helper compiled.
     pub fn take_costs(&self) -> Vec<(String, f64)> {
         std::mem::take(&mut *self.costs.lock().unwrap_or_else(|e| e.into_inner()))
     }
