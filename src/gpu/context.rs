@@ -735,9 +735,9 @@ impl GpuContext {
     /// the frame through Mesa's shader cache, so the first frame compiles nothing. The longest
     /// compiles (as remembered) go first, those never timed before them, so that no helper is
     /// left alone with a long one at the end; a helper stops at two pipelines in a row the
-    /// cache already holds (it was warm). A no-op where there are no helpers.
-    /// Those the helpers of [`GpuContext::compile_remembered_ahead`] took are waited for, not
-    /// given out again.
+    /// cache already holds (it was warm). Those given to the helpers of
+    /// [`GpuContext::compile_remembered_ahead`] are waited for, not given out again (where those
+    /// stopped at cache hits, the cache was warm). A no-op where there are no helpers.
     pub fn compile_ahead(&self) {
         if self.compile_helpers == 0 {
             return;
@@ -843,10 +843,15 @@ impl GpuContext {
     /// measured, not run by frames, so they are neither remembered for the next start nor
     /// compiled ahead.
     pub fn as_trial<T>(&self, build: impl FnOnce() -> T) -> T {
-        let before = IN_TRIAL.with(|c| c.replace(true));
-        let out = build();
-        IN_TRIAL.with(|c| c.set(before));
-        out
+        // Restored however `build` ends (a panic included).
+        struct Restore(bool);
+        impl Drop for Restore {
+            fn drop(&mut self) {
+                IN_TRIAL.with(|c| c.set(self.0));
+            }
+        }
+        let _restore = Restore(IN_TRIAL.with(|c| c.replace(true)));
+        build()
     }
 
     /// What the compile-ahead helpers have done so far (see [`GpuContext::compile_ahead`]).

@@ -178,7 +178,7 @@ pub fn choose_measured(
         }
         round += 1;
         // A close call gets more rounds: one slow spell of the host in three short rounds
-        // moved single kernels by 20-30 % on the 2-core EPYC, enough to flip a choice (and
+        // moved single kernels by 20-30 % on a 2-core Zen 5 EPYC, enough to flip a choice (and
         // with it which pipelines a cold start compiles).
         if round == ROUNDS && close_call(&trials) {
             rounds += CLOSE_ROUNDS;
