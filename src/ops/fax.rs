@@ -419,6 +419,166 @@ pub fn bev_query_ref(
     out
 }
 
+crate::kernel_params! {
+    struct BevQueryProjParams {
+        groups: u32,
+        pixels: u32,
+        dim4: u32,
+        inner4: u32,
+        base_div: u32,
+        eps: f32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+/// `to_q` (a LayerNorm then a linear layer) of the BEV queries of [`bev_query`], `out`
+/// `[groups, pixels, inner]`, without making the queries: from the table and the cameras as
+/// [`bev_query`] takes them, their projections by `W gamma` (`ptable` [pixels, inner] made at
+/// load by [`bev_query_proj_tables`], `pcam` [groups, inner] per frame by [`project_rows`]),
+/// `pbase` = `base W gamma^T` [groups / base_div, pixels, inner] (one product over the cells,
+/// where the queries' would be over cells x cameras), and `affine` [2, inner] (`W gamma 1`,
+/// then `W beta + b`). `dim` and `inner` multiples of 4; `eps` the LayerNorm's.
+#[allow(clippy::too_many_arguments)]
+pub fn bev_query_proj(
+    ctx: &GpuContext,
+    label: &str,
+    (groups, pixels, dim, base_div): (usize, usize, usize, usize),
+    (inner, eps): (usize, f32),
+    (table, cam, base): (&Tensor, &Tensor, &Tensor),
+    (ptable, pcam, pbase, affine): (&Tensor, &Tensor, &Tensor, &Tensor),
+    out: &Tensor,
+) -> Result<Step> {
+    if dim % 4 != 0 || inner % 4 != 0 || base_div == 0 || groups % base_div != 0 {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: projected BEV queries of width {dim} to {inner} (multiples of 4) for {groups} cameras in groups of {base_div}"
+        )));
+    }
+    let bases = groups / base_div;
+    table.expect_len(label, "table", pixels * dim)?;
+    cam.expect_len(label, "cam", groups * dim)?;
+    base.expect_len(label, "base", bases * pixels * dim)?;
+    ptable.expect_len(label, "ptable", pixels * inner)?;
+    pcam.expect_len(label, "pcam", groups * inner)?;
+    pbase.expect_len(label, "pbase", bases * pixels * inner)?;
+    affine.expect_len(label, "affine", 2 * inner)?;
+    out.expect_len(label, "out", groups * pixels * inner)?;
+    let params = BevQueryProjParams {
+        groups: groups as u32,
+        pixels: pixels as u32,
+        dim4: (dim / 4) as u32,
+        inner4: (inner / 4) as u32,
+        base_div: base_div as u32,
+        eps,
+        _pad0: 0,
+        _pad1: 0,
+    };
+    let step = Step::build(
+        ctx,
+        label,
+        &ShaderSource::BEV_QUERY_PROJ,
+        &Defines::new(),
+        &params,
+        &[
+            ("table", table.buffer()),
+            ("cam", cam.buffer()),
+            ("base", base.buffer()),
+            ("ptable", ptable.buffer()),
+            ("pcam", pcam.buffer()),
+            ("pbase", pbase.buffer()),
+            ("affine", affine.buffer()),
+            ("out", out.buffer()),
+        ],
+        super::grid_1d(groups * pixels, 64),
+    )?;
+    // The sums over the width and the output's affine combination.
+    Ok(step.with_flops((groups * pixels * (10 * dim + 6 * inner)) as u64))
+}
+
+/// `rows` [n, dim] times `(W gamma)^T` for `w` [inner, dim]: [n, inner], in f64 rounded once
+/// (what [`bev_query_proj`] takes as `ptable`, and `pcam` per frame).
+pub fn project_rows(rows: &[f32], w: &[f32], gamma: &[f32], dim: usize) -> Vec<f32> {
+    let inner = w.len() / dim.max(1);
+    let wg: Vec<f64> = w
+        .iter()
+        .enumerate()
+        .map(|(i, &v)| v as f64 * gamma[i % dim] as f64)
+        .collect();
+    rows.chunks_exact(dim.max(1))
+        .flat_map(|row| {
+            let wg = &wg;
+            (0..inner).map(move |j| {
+                let dot: f64 = wg[j * dim..(j + 1) * dim]
+                    .iter()
+                    .zip(row)
+                    .map(|(a, &b)| a * b as f64)
+                    .sum();
+                dot as f32
+            })
+        })
+        .collect()
+}
+
+/// What [`bev_query_proj`] takes from the weights: `ptable` (the table's rows by `W gamma`,
+/// [`project_rows`]) and `affine` (`W gamma 1`, then `W beta + b`), for `w` [inner, dim].
+pub fn bev_query_proj_tables(
+    table: &[f32],
+    w: &[f32],
+    (gamma, beta): (&[f32], &[f32]),
+    bias: Option<&[f32]>,
+    dim: usize,
+) -> (Vec<f32>, Vec<f32>) {
+    let inner = w.len() / dim.max(1);
+    let ptable = project_rows(table, w, gamma, dim);
+    let mut affine = vec![0.0f32; 2 * inner];
+    for j in 0..inner {
+        let row = &w[j * dim..(j + 1) * dim];
+        let g: f64 = row
+            .iter()
+            .zip(gamma)
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum();
+        let c: f64 = row
+            .iter()
+            .zip(beta)
+            .map(|(&a, &b)| a as f64 * b as f64)
+            .sum::<f64>()
+            + bias.map_or(0.0, |b| b[j] as f64);
+        affine[j] = g as f32;
+        affine[inner + j] = c as f32;
+    }
+    (ptable, affine)
+}
+
+/// CPU reference of [`bev_query_proj`] the way the official module computes it: the queries
+/// ([`bev_query_ref`]), LayerNorm, the linear layer (`w` [inner, dim], `bias`), in f64.
+#[allow(clippy::too_many_arguments)]
+pub fn bev_query_proj_ref(
+    shape: (usize, usize, usize, usize),
+    (table, cam, base): (&[f32], &[f32], &[f32]),
+    (gamma, beta, eps): (&[f32], &[f32], f32),
+    w: &[f32],
+    bias: Option<&[f32]>,
+) -> Vec<f32> {
+    let dim = shape.2;
+    let inner = w.len() / dim;
+    let q = bev_query_ref(shape, table, cam, base);
+    let normed = super::layer_norm::layer_norm_ref(&q, gamma, beta, dim, eps);
+    normed
+        .chunks_exact(dim)
+        .flat_map(|row| {
+            (0..inner).map(move |j| {
+                let dot: f64 = w[j * dim..(j + 1) * dim]
+                    .iter()
+                    .zip(row)
+                    .map(|(&a, &b)| a as f64 * b as f64)
+                    .sum();
+                (dot + bias.map_or(0.0, |b| b[j] as f64)) as f32
+            })
+        })
+        .collect()
+}
+
 /// A 1x1 conv's weight [dim, K] as the kernel reads it: one vec4 per channel, K padded to 4.
 pub fn embed_weights(w: &[f32], dim: usize, inputs: usize) -> Vec<f32> {
     let mut out = vec![0.0f32; dim * 4];
