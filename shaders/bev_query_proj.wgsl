@@ -16,8 +16,8 @@ struct Params {
     inner4: u32, // the projection's width / 4
     base_div: u32,
     eps: f32,
+    pcam_at: u32, // where pcam starts in its buffer, in vec4s (it may follow the cameras)
     _pad0: u32,
-    _pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
@@ -25,7 +25,7 @@ struct Params {
 @group(0) @binding(2) var<storage, read> cam: array<vec4<f32>>;    // [groups, dim4]
 @group(0) @binding(3) var<storage, read> base: array<vec4<f32>>;   // [groups / base_div, pixels, dim4]
 @group(0) @binding(4) var<storage, read> ptable: array<vec4<f32>>; // [pixels, inner4]
-@group(0) @binding(5) var<storage, read> pcam: array<vec4<f32>>;   // [groups, inner4]
+@group(0) @binding(5) var<storage, read> pcam: array<vec4<f32>>;   // [pcam_at + groups * inner4]
 @group(0) @binding(6) var<storage, read> pbase: array<vec4<f32>>;  // [groups / base_div, pixels, inner4]
 // Wg 1 in the first inner4 vec4s, W beta + b in the next.
 @group(0) @binding(7) var<storage, read> affine: array<vec4<f32>>; // [2, inner4]
@@ -66,7 +66,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let mean = shifted + k;
     let rstd = inverseSqrt(max(square - shifted * shifted, 0.0) + p.eps);
     let pt0 = pix * p.inner4;
-    let pc0 = g * p.inner4;
+    let pc0 = p.pcam_at + g * p.inner4;
     let pb0 = ((g / p.base_div) * p.pixels + pix) * p.inner4;
     for (var j = 0u; j < p.inner4; j++) {
         let wq = (ptable[pt0 + j] - pcam[pc0 + j]) * inv + pbase[pb0 + j];

@@ -427,15 +427,16 @@ crate::kernel_params! {
         inner4: u32,
         base_div: u32,
         eps: f32,
+        pcam_at: u32,
         _pad0: u32,
-        _pad1: u32,
     }
 }
 
 /// `to_q` (a LayerNorm then a linear layer) of the BEV queries of [`bev_query`], `out`
 /// `[groups, pixels, inner]`, without making the queries: from the table and the cameras as
 /// [`bev_query`] takes them, their projections by `W gamma` (`ptable` [pixels, inner] made at
-/// load by [`bev_query_proj_tables`], `pcam` [groups, inner] per frame by [`project_rows`]),
+/// load by [`bev_query_proj_tables`], `pcam` [groups, inner] per frame by [`project_rows`],
+/// from element `pcam.1` of its buffer on: it may follow the cameras in theirs),
 /// `pbase` = `base W gamma^T` [groups / base_div, pixels, inner] (one product over the cells,
 /// where the queries' would be over cells x cameras), and `affine` [2, inner] (`W gamma 1`,
 /// then `W beta + b`). `dim` and `inner` multiples of 4; `eps` the LayerNorm's.
@@ -446,10 +447,12 @@ pub fn bev_query_proj(
     (groups, pixels, dim, base_div): (usize, usize, usize, usize),
     (inner, eps): (usize, f32),
     (table, cam, base): (&Tensor, &Tensor, &Tensor),
-    (ptable, pcam, pbase, affine): (&Tensor, &Tensor, &Tensor, &Tensor),
+    (ptable, pcam, pbase, affine): (&Tensor, (&Tensor, usize), &Tensor, &Tensor),
     out: &Tensor,
 ) -> Result<Step> {
-    if dim % 4 != 0 || inner % 4 != 0 || base_div == 0 || groups % base_div != 0 {
+    let (pcam, pcam_at) = pcam;
+    if dim % 4 != 0 || inner % 4 != 0 || pcam_at % 4 != 0 || base_div == 0 || groups % base_div != 0
+    {
         return Err(crate::error::Error::Kernel(format!(
             "{label}: projected BEV queries of width {dim} to {inner} (multiples of 4) for {groups} cameras in groups of {base_div}"
         )));
@@ -459,7 +462,7 @@ pub fn bev_query_proj(
     cam.expect_len(label, "cam", groups * dim)?;
     base.expect_len(label, "base", bases * pixels * dim)?;
     ptable.expect_len(label, "ptable", pixels * inner)?;
-    pcam.expect_len(label, "pcam", groups * inner)?;
+    pcam.expect_len(label, "pcam", pcam_at + groups * inner)?;
     pbase.expect_len(label, "pbase", bases * pixels * inner)?;
     affine.expect_len(label, "affine", 2 * inner)?;
     out.expect_len(label, "out", groups * pixels * inner)?;
@@ -470,8 +473,8 @@ pub fn bev_query_proj(
         inner4: (inner / 4) as u32,
         base_div: base_div as u32,
         eps,
+        pcam_at: (pcam_at / 4) as u32,
         _pad0: 0,
-        _pad1: 0,
     };
     let step = Step::build(
         ctx,

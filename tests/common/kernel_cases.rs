@@ -1736,10 +1736,12 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
         let w = uniform(&mut r, inner * dim, 0.4);
         let bias = uniform(&mut r, inner, 0.2);
         let (ptable, affine) = bev_query_proj_tables(&table, &w, (&gamma, &beta), Some(&bias), dim);
-        let pcam = project_rows(&cam, &w, &gamma, dim);
+        // The cameras' projections after the cameras in one buffer, as the encoder keeps them.
+        let cam_then_pcam = [cam.clone(), project_rows(&cam, &w, &gamma, dim)].concat();
         let pbase = project_rows(&base, &w, &gamma, dim);
         let bufs =
-            [&table, &cam, &base, &ptable, &pcam, &pbase, &affine].map(|v| upload(ctx, "in", v));
+            [&table, &cam_then_pcam, &base, &ptable, &pbase, &affine].map(|v| upload(ctx, "in", v));
+        let cams = bufs[1].view(&[groups, dim]).unwrap();
         let out = zeros(ctx, "o", groups * pixels * inner);
         let shape = (groups, pixels, dim, base_div);
         run(
@@ -1749,8 +1751,8 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
                 "q",
                 shape,
                 (inner, 1e-5),
-                (&bufs[0], &bufs[1], &bufs[2]),
-                (&bufs[3], &bufs[4], &bufs[5], &bufs[6]),
+                (&bufs[0], &cams, &bufs[2]),
+                (&bufs[3], (&bufs[1], groups * dim), &bufs[4], &bufs[5]),
                 &out,
             )
             .unwrap(),
@@ -1778,7 +1780,7 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
         (1, 2, 4, 1),
         (6, 1e-5),
         (&t, &t, &t),
-        (&t, &t, &t, &t),
+        (&t, (&t, 0), &t, &t),
         &t,
     ) {
         Err(e) => assert!(e.to_string().contains("multiples of 4"), "{e}"),

@@ -104,11 +104,10 @@ impl EncoderGpu {
         for s in resnet.schedule.steps {
             schedule.push(s);
         }
-        let d = w.fax.config.dim[0];
         let (mut rays, mut centres) = (Vec::new(), Vec::new());
         for (i, &(_, (h, wd))) in w.fax.levels_in.iter().enumerate() {
             let r = (cams * h * wd * 4 * 4) as u64;
-            let c = (cams * d * 4) as u64;
+            let c = (cams * w.fax.centre_width(i) * 4) as u64;
             rays.push((
                 ctx.storage(&format!("encoder.rays{i}"), r * capacity as u64),
                 r,

@@ -14,7 +14,8 @@ use crate::model::FaxConfig;
 use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::cross_attention::{cross_attention, CrossShape};
 use crate::ops::fax::{
-    bev_embed_table, bev_query, bn_relu, camera_embed, embed_weights, EmbedInputs, EmbedShape,
+    bev_embed_table, bev_query_proj, bev_query_proj_tables, bn_relu, camera_embed, embed_weights,
+    EmbedInputs, EmbedShape,
 };
 use crate::ops::gemm::{Activation, Epilogue};
 use crate::ops::transpose::transpose;
@@ -141,9 +142,26 @@ impl CrossViewSwapAttention {
         })
     }
 
+    /// Whether the first attention's `to_q` runs as `ops::fax::bev_query_proj` (see
+    /// [`CrossViewSwapAttention::query_projection`]).
+    pub(super) fn projects_queries(&self) -> bool {
+        self.bev_embed.is_some()
+    }
+
     /// `cam_embed`'s weight [d, 4]: the host embeds the camera centres with it.
     pub(super) fn cam_embed(&self) -> &[f32] {
         &self.cam_embed.weight
+    }
+
+    /// Where the level has BEV queries per camera (`bev_embed`), its first attention's `to_q`
+    /// runs as `ops::fax::bev_query_proj`, which takes the cameras' embeddings projected by
+    /// `W gamma` (`to_q`'s linear weight [inner, d] and LayerNorm scale): those two.
+    pub(super) fn query_projection(&self) -> Option<(Vec<f32>, &[f32])> {
+        if !self.projects_queries() {
+            return None;
+        }
+        let (norm, linear) = &self.cross_win_attend[0].to_q;
+        Some((linear.weight.to_f32(), &norm.gamma))
     }
 }
 
@@ -241,13 +259,14 @@ impl CrossWinAttentionGpu {
 
     /// `skip += proj(mean over query cameras(attend(to_q(q), to_k(k), to_v(v))))`: the mean
     /// is taken before the projection (it is affine, the same values), and the skip (the
-    /// BEV map, token-major) is the output, updated in place.
+    /// BEV map, token-major) is the output, updated in place. A `query` of `None`: `to_q(q)`
+    /// is in `scratch.q` already (`bev_query_proj`).
     fn record(
         &self,
         ctx: &GpuContext,
         s: &mut Schedule,
         scratch: &Scratch,
-        (query, key, value): (&Tensor, &Tensor, &Tensor),
+        (query, key, value): (Option<&Tensor>, &Tensor, &Tensor),
         shape: CrossShape,
         skip: &Tensor,
     ) -> Result<()> {
@@ -262,7 +281,9 @@ impl CrossWinAttentionGpu {
                 Ok::<(), crate::error::Error>(())
             };
         // q = self.to_q(q); k = self.to_k(k); v = self.to_v(v)
-        norm_linear(s, &self.to_q, query, &scratch.q)?;
+        if let Some(query) = query {
+            norm_linear(s, &self.to_q, query, &scratch.q)?;
+        }
         norm_linear(s, &self.to_k, key, &scratch.k)?;
         norm_linear(s, &self.to_v, value, &scratch.v)?;
         // a = softmax(q k^T * scale) v, averaged over the query cameras
@@ -288,6 +309,59 @@ impl CrossWinAttentionGpu {
     }
 }
 
+/// `to_q` of the per-camera BEV queries as `bev_query_proj` takes it: `W gamma` (a linear
+/// layer over the BEV map's cells), the table's projection and `[W gamma 1, W beta + b]`.
+struct QueryProjectionGpu {
+    w_gamma: LinearGpu,
+    ptable: Tensor,
+    affine: Tensor,
+    eps: f32,
+}
+
+impl QueryProjectionGpu {
+    fn new(
+        ctx: &GpuContext,
+        (norm, linear): &(LayerNorm, Linear),
+        table: &[f32],
+        name: &str,
+    ) -> Self {
+        let d = norm.gamma.len();
+        let w = linear.weight.to_f32();
+        let (ptable, affine) = bev_query_proj_tables(
+            table,
+            &w,
+            (&norm.gamma, &norm.beta),
+            linear.bias.as_deref(),
+            d,
+        );
+        let inner = affine.len() / 2;
+        let w_gamma: Vec<f32> = w
+            .iter()
+            .enumerate()
+            .map(|(i, &v)| (v as f64 * norm.gamma[i % d] as f64) as f32)
+            .collect();
+        let w_gamma = Linear {
+            name: format!("{name}.w_gamma"),
+            weight: crate::tensor::Matrix {
+                out_dim: inner,
+                in_dim: d,
+                data: crate::tensor::TensorData::F32(w_gamma),
+            },
+            bias: None,
+        };
+        QueryProjectionGpu {
+            w_gamma: w_gamma.upload(ctx),
+            ptable: ctx.tensor_from(
+                &format!("{name}.ptable"),
+                &[table.len() / d, inner],
+                &ptable,
+            ),
+            affine: ctx.tensor_from(&format!("{name}.affine"), &[2, inner], &affine),
+            eps: norm.eps,
+        }
+    }
+}
+
 /// A level's `CrossViewSwapAttention` on the GPU for `cams` cameras and a BEV map of `bev`.
 pub(super) struct CrossViewSwapAttentionGpu {
     prefix: String,
@@ -297,9 +371,9 @@ pub(super) struct CrossViewSwapAttentionGpu {
     feat: (usize, usize),
     feature_proj: Option<FeatureProjectionGpu>,
     feature_linear: FeatureProjectionGpu,
-    /// `bev_embed(grid)` [cells, d], computed at load ([`bev_embed_table`]), where the level
-    /// has one.
-    w_embed: Option<Tensor>,
+    /// `bev_embed(grid)` [cells, d], computed at load ([`bev_embed_table`]), and the first
+    /// attention's `to_q` of the per-camera queries made from it, where the level has one.
+    w_embed: Option<(Tensor, QueryProjectionGpu)>,
     img_embed: Tensor,
     attend: [CrossWinAttentionGpu; 2],
     prenorm: [LayerNormGpu; 2],
@@ -352,7 +426,15 @@ impl CrossViewSwapAttentionGpu {
             w_embed: w.bev_embed.as_ref().map(|c| {
                 let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
                 let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
-                ctx.tensor_from(&format!("{prefix}.w_embed"), &[table.len() / d, d], &table)
+                let q = QueryProjectionGpu::new(
+                    ctx,
+                    &w.cross_win_attend[0].to_q,
+                    &table,
+                    &format!("{prefix}.cross_win_attend_1.to_q"),
+                );
+                let table =
+                    ctx.tensor_from(&format!("{prefix}.w_embed"), &[table.len() / d, d], &table);
+                (table, q)
             }),
             img_embed: embed(&w.img_embed, 4),
             attend: [
@@ -394,6 +476,10 @@ impl CrossViewSwapAttentionGpu {
         let (n, d) = (self.cams, x.shape()[0]);
         let (fh, fw) = self.feat;
         let (fa, cells) = (fh * fw, self.bev.0 * self.bev.1);
+        // The centres' embedding [n, d], where the level projects its queries followed by their
+        // projection (`FaxWeights::centre_width`).
+        let all_centres = centres;
+        let centres = &all_centres.view(&[n, d])?;
         // img_embed = normalise(img_embed(rays) - cam_embed(centres)): the keys' position part
         let key = ctx.tensor(&format!("{p}.key"), &[n, d, fa]);
         let image = EmbedShape {
@@ -449,37 +535,39 @@ impl CrossViewSwapAttentionGpu {
         // The BEV map token-major: the window stage's skip, then updated in place.
         let z = ctx.tensor(&format!("{p}.x_tokens"), &[cells, d]);
         s.push(transpose(ctx, &format!("{p}.x_t"), x, &z, (1, d, cells))?);
-        // query = normalise(bev_embed(grid) - cam_embed(centres)) + x, per camera; else x
-        let (query, q_cams) = match &self.w_embed {
-            Some(table) => {
-                let query = ctx.tensor(&format!("{p}.query"), &[n * cells, d]);
-                s.push(bev_query(
-                    ctx,
-                    &format!("{p}.bev_embed"),
-                    (n, cells, d, n),
-                    (table, centres, &z),
-                    &query,
-                )?);
-                (query, n)
-            }
-            None => (z.clone(), 1),
-        };
+        let q_cams = if self.w_embed.is_some() { n } else { 1 };
         let inner = self.heads * self.dim_head;
         let scratch = Scratch {
-            normed: ctx.tensor(&format!("{p}.normed"), &[n * fa.max(cells), d]),
+            normed: ctx.tensor(&format!("{p}.normed"), &[(n * fa).max(cells), d]),
             q: ctx.tensor(&format!("{p}.q"), &[q_cams * cells, inner]),
             k: ctx.tensor(&format!("{p}.k"), &[n * fa, inner]),
             v: ctx.tensor(&format!("{p}.v"), &[n * fa, inner]),
             attended: ctx.tensor(&format!("{p}.attended"), &[cells, inner]),
             hidden: ctx.tensor(&format!("{p}.hidden"), &[cells, 2 * d]),
         };
+        // The window stage's to_q(query) for query = normalise(bev_embed(grid) -
+        // cam_embed(centres)) + x, per camera: made from projections of its parts, never
+        // making the per-camera queries (`bev_query_proj`); without bev_embed, query = x.
+        if let Some((table, proj)) = &self.w_embed {
+            let base = ctx.tensor(&format!("{p}.x_tokens_w_gamma"), &[cells, inner]);
+            s.push(proj.w_gamma.forward(ctx, &z, &base, Epilogue::NONE)?);
+            s.push(bev_query_proj(
+                ctx,
+                &format!("{p}.cross_win_attend_1.to_q"),
+                (n, cells, d, n),
+                (inner, proj.eps),
+                (table, centres, &z),
+                (&proj.ptable, (all_centres, n * d), &base, &proj.affine),
+                &scratch.q,
+            )?);
+        }
         let normed = scratch.normed.view(&[cells, d])?;
         for stage in 0..2 {
             // Window attention of the query windows first, then grid attention of z.
             let (query, q_cams) = if stage == 0 {
-                (&query, q_cams)
+                (self.w_embed.is_none().then_some(&z), q_cams)
             } else {
-                (&z, 1)
+                (Some(&z), 1)
             };
             let shape = CrossShape {
                 agents: 1,

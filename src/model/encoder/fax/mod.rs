@@ -43,6 +43,18 @@ pub struct FaxWeights {
 }
 
 impl FaxWeights {
+    /// The floats per camera of level `i`'s centres buffer: the centre's embedding (d), and
+    /// its projection by the first attention's `to_q` where the level projects its queries.
+    pub fn centre_width(&self, i: usize) -> usize {
+        let d = self.config.dim[0];
+        let cv = &self.config.cross_view;
+        if self.levels[i].cross_view.projects_queries() {
+            d + cv.heads[i] * cv.dim_head[i]
+        } else {
+            d
+        }
+    }
+
     pub fn load(w: &Weights) -> Result<Self> {
         let (Some(enc), Some(cfg)) = (&w.config.encoder, &w.config.fax) else {
             return Err(Error::Config(
@@ -119,7 +131,12 @@ impl FaxGpu {
         for (i, level) in w.levels.iter().enumerate() {
             let (_, (fh, fw)) = w.levels_in[i];
             let ray = ctx.tensor(&format!("fax.cross_views.{i}.rays"), &[cams, fh * fw, 4]);
-            let centre = ctx.tensor(&format!("fax.cross_views.{i}.centres"), &[cams, d]);
+            // The centres' embedding [cams, d], then (where the level projects its queries) its
+            // projection [cams, inner].
+            let centre = ctx.tensor(
+                &format!("fax.cross_views.{i}.centres"),
+                &[cams * w.centre_width(i)],
+            );
             // x = cross_view(i, x, self.bev_embedding, feature, I_inv, E_inv)
             let cross_view =
                 CrossViewSwapAttentionGpu::new(ctx, &level.cross_view, cfg, cams, bev)?;
@@ -172,8 +189,14 @@ impl FaxGpu {
             .zip(&w.levels_in)
             .map(|(level, &(_, feat))| {
                 let cam_embed = level.cross_view.cam_embed();
-                level_geometry(intrinsics, extrinsics, (feat, image), cam_embed, d)
-                    .ok_or_else(|| Error::Scene("a singular intrinsic matrix".into()))
+                let (rays, mut centres) =
+                    level_geometry(intrinsics, extrinsics, (feat, image), cam_embed, d)
+                        .ok_or_else(|| Error::Scene("a singular intrinsic matrix".into()))?;
+                if let Some((w, gamma)) = level.cross_view.query_projection() {
+                    let projected = crate::ops::fax::project_rows(&centres, &w, gamma, d);
+                    centres.extend(projected);
+                }
+                Ok((rays, centres))
             })
             .collect()
     }
