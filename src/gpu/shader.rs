@@ -124,7 +124,6 @@ impl ShaderSource {
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
     pub const PIXEL_UNSHUFFLE: ShaderSource = shader!("pixel_unshuffle");
     pub const CAMERA_EMBED: ShaderSource = shader!("camera_embed");
-    pub const BEV_QUERY: ShaderSource = shader!("bev_query");
     pub const BEV_QUERY_PROJ: ShaderSource = shader!("bev_query_proj");
     pub const CROSS_ATTENTION: ShaderSource = shader!("cross_attention");
     pub const CROSS_ATTENTION_SUBGROUP: ShaderSource = shader!("cross_attention_subgroup");
@@ -166,7 +165,6 @@ impl ShaderSource {
         Self::BN_RELU,
         Self::PIXEL_UNSHUFFLE,
         Self::CAMERA_EMBED,
-        Self::BEV_QUERY,
         Self::BEV_QUERY_PROJ,
         Self::CROSS_ATTENTION,
         Self::CROSS_ATTENTION_SUBGROUP,

@@ -329,59 +329,8 @@ pub fn camera_embed(
     )
 }
 
-crate::kernel_params! {
-    struct BevQueryParams {
-        groups: u32,
-        pixels: u32,
-        dim4: u32,
-        base_div: u32,
-    }
-}
-
-/// The BEV queries `normalise(table[pix] - cam[g]) + base[g / base_div, pix]`, token-major
-/// `out` `[groups, pixels, dim]`: what [`camera_embed`] makes from the BEV grid (shared, with a
-/// bias, token-major), with the grid's embedding `table` `[pixels, dim]` ([`bev_embed_table`])
-/// computed once at load. `dim` a multiple of 4.
-pub fn bev_query(
-    ctx: &GpuContext,
-    label: &str,
-    (groups, pixels, dim, base_div): (usize, usize, usize, usize),
-    (table, cam, base): (&Tensor, &Tensor, &Tensor),
-    out: &Tensor,
-) -> Result<Step> {
-    if dim % 4 != 0 || base_div == 0 || groups % base_div != 0 {
-        return Err(crate::error::Error::Kernel(format!(
-            "{label}: BEV queries of width {dim} (a multiple of 4) for {groups} cameras in groups of {base_div}"
-        )));
-    }
-    table.expect_len(label, "table", pixels * dim)?;
-    cam.expect_len(label, "cam", groups * dim)?;
-    base.expect_len(label, "base", groups / base_div * pixels * dim)?;
-    out.expect_len(label, "out", groups * pixels * dim)?;
-    let params = BevQueryParams {
-        groups: groups as u32,
-        pixels: pixels as u32,
-        dim4: (dim / 4) as u32,
-        base_div: base_div as u32,
-    };
-    Step::build(
-        ctx,
-        label,
-        &ShaderSource::BEV_QUERY,
-        &Defines::new(),
-        &params,
-        &[
-            ("table", table.buffer()),
-            ("cam", cam.buffer()),
-            ("base", base.buffer()),
-            ("out", out.buffer()),
-        ],
-        super::grid_1d(groups * pixels, 64),
-    )
-}
-
 /// `bev_embed(grid)`, `[pixels, dim]`: the 1x1 conv `weights` `[dim, K]` and `bias` `[dim]`
-/// over each cell's K-vector `grid` `[pixels, K]`, in f64 rounded once (for [`bev_query`]).
+/// over each cell's K-vector `grid` `[pixels, K]`, in f64 rounded once (for [`bev_query_proj`]).
 pub fn bev_embed_table(weights: &[f32], bias: &[f32], grid: &[f32], dim: usize) -> Vec<f32> {
     let k = weights.len() / dim.max(1);
     grid.chunks_exact(k.max(1))
@@ -396,7 +345,10 @@ pub fn bev_embed_table(weights: &[f32], bias: &[f32], grid: &[f32], dim: usize) 
         .collect()
 }
 
-/// CPU reference of [`bev_query`], in f64.
+/// FAX's BEV queries `normalise(table[pix] - cam[g]) + base[g / base_div, pix]`, token-major
+/// `[groups, pixels, dim]`, in f64: what [`camera_embed`] makes from the BEV grid (shared, with
+/// a bias, token-major) with the grid's embedding `table` `[pixels, dim]` ([`bev_embed_table`]);
+/// the engine never makes them, [`bev_query_proj`] projects them from their parts.
 pub fn bev_query_ref(
     (groups, pixels, dim, base_div): (usize, usize, usize, usize),
     table: &[f32],
@@ -432,9 +384,9 @@ crate::kernel_params! {
     }
 }
 
-/// `to_q` (a LayerNorm then a linear layer) of the BEV queries of [`bev_query`], `out`
-/// `[groups, pixels, inner]`, without making the queries: from the table and the cameras as
-/// [`bev_query`] takes them, their projections by `W gamma` (`ptable` [pixels, inner] made at
+/// `to_q` (a LayerNorm then a linear layer) of the BEV queries of [`bev_query_ref`], `out`
+/// `[groups, pixels, inner]`, without making the queries: from the table, the cameras and the
+/// base as it takes them, their projections by `W gamma` (`ptable` [pixels, inner] made at
 /// load by [`bev_query_proj_tables`], `pcam` [groups, inner] per frame by [`project_rows`],
 /// from element `pcam.1` of its buffer on: it may follow the cameras in theirs),
 /// `pbase` = `base W gamma^T` [groups / base_div, pixels, inner] (one product over the cells,

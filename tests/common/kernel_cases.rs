@@ -1296,7 +1296,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_queries_from_a_table_match_the_grids_embedding, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(
@@ -1714,7 +1714,8 @@ pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
 /// embedding of the grid itself (its CPU reference, from the grid), for 1 and 2 agents.
 pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
     use cobevmoe::ops::fax::{
-        bev_query_proj, bev_query_proj_ref, bev_query_proj_tables, project_rows,
+        bev_embed_table, bev_query_proj, bev_query_proj_ref, bev_query_proj_tables, bev_query_ref,
+        camera_embed_ref, project_rows, EmbedShape,
     };
     let mut r = rng(127);
     // 37 cells: a ragged last workgroup; bases offset from zero (the kernel's variance comes
@@ -1725,7 +1726,10 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
         (6, 3, 70, 8, 16, 2.0),
         (2, 1, 9, 32, 32, 0.5),
     ] {
-        let table = uniform(&mut r, pixels * dim, 3.0);
+        // The table as the encoder makes it at load: bev_embed of a BEV grid.
+        let grid = uniform(&mut r, pixels * 2, 20.0);
+        let (wg, bg) = (uniform(&mut r, dim * 2, 0.5), uniform(&mut r, dim, 0.5));
+        let table = bev_embed_table(&wg, &bg, &grid, dim);
         let cam = uniform(&mut r, groups * dim, 1.0);
         let base: Vec<f32> = uniform(&mut r, groups / base_div * pixels * dim, 1.0)
             .iter()
@@ -1758,6 +1762,21 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
             .unwrap(),
         );
         let got = ctx.read_f32(out.buffer(), groups * pixels * inner).unwrap();
+        // The reference's queries are those camera_embed makes from the grid itself.
+        let embed = EmbedShape {
+            groups,
+            pixels,
+            dim,
+            inputs: 2,
+            shared_dirs: true,
+            token_major: Some(base_div),
+        };
+        assert_close(
+            "BEV queries from the table against the grid's",
+            &bev_query_ref(shape, &table, &cam, &base),
+            &camera_embed_ref(embed, &grid, &wg, &bg, &cam, &base),
+            2e-6,
+        );
         let want = bev_query_proj_ref(
             shape,
             (&table, &cam, &base),
@@ -1785,57 +1804,6 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
     ) {
         Err(e) => assert!(e.to_string().contains("multiples of 4"), "{e}"),
         Ok(_) => panic!("a width of 6 was taken"),
-    }
-}
-
-pub fn bev_queries_from_a_table_match_the_grids_embedding(ctx: &Ctx) {
-    use cobevmoe::ops::fax::{
-        bev_embed_table, bev_query, bev_query_ref, camera_embed_ref, EmbedShape,
-    };
-    let mut r = rng(126);
-    for (groups, base_div, pixels, dim) in [(4, 4, 35, 12), (6, 3, 70, 8)] {
-        let grid = uniform(&mut r, pixels * 2, 20.0);
-        let w = uniform(&mut r, dim * 2, 0.5);
-        let b = uniform(&mut r, dim, 0.5);
-        let cam = uniform(&mut r, groups * dim, 1.0);
-        let base = uniform(&mut r, groups / base_div * pixels * dim, 1.0);
-        let table = bev_embed_table(&w, &b, &grid, dim);
-        let bufs = [&table, &cam, &base].map(|v| upload(ctx, "in", v));
-        let out = zeros(ctx, "o", groups * pixels * dim);
-        let shape = (groups, pixels, dim, base_div);
-        run(
-            ctx,
-            bev_query(ctx, "q", shape, (&bufs[0], &bufs[1], &bufs[2]), &out).unwrap(),
-        );
-        let got = ctx.read_f32(out.buffer(), groups * pixels * dim).unwrap();
-        let what = format!("bev queries {shape:?}");
-        assert_close(
-            &what,
-            &got,
-            &bev_query_ref(shape, &table, &cam, &base),
-            2e-6,
-        );
-        let embed = EmbedShape {
-            groups,
-            pixels,
-            dim,
-            inputs: 2,
-            shared_dirs: true,
-            token_major: Some(base_div),
-        };
-        let from_grid = camera_embed_ref(embed, &grid, &w, &b, &cam, &base);
-        assert_close(
-            &format!("{what} against the grid's"),
-            &got,
-            &from_grid,
-            2e-6,
-        );
-    }
-    // A width that is no multiple of 4 is refused by name.
-    let t = zeros(ctx, "t", 6);
-    match bev_query(ctx, "q", (1, 2, 3, 1), (&t, &t, &t), &t) {
-        Err(e) => assert!(e.to_string().contains("width 3"), "{e}"),
-        Ok(_) => panic!("a BEV query of width 3 was built"),
     }
 }
 

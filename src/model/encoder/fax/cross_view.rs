@@ -421,8 +421,9 @@ impl CrossViewSwapAttentionGpu {
                 .as_ref()
                 .map(|p| FeatureProjectionGpu::new(ctx, p, (cams, w.feat))),
             feature_linear: FeatureProjectionGpu::new(ctx, &w.feature_linear, (cams, w.feat)),
-            // w_embed = self.bev_embed(world): the weights' alone, so once, here (fax.dim is a
-            // multiple of 16, as bev_query needs).
+            // w_embed = self.bev_embed(world): the weights' alone, so once, here, with its
+            // projection by to_q (fax.dim and heads x dim_head multiples of 4, as
+            // bev_query_proj needs).
             w_embed: w.bev_embed.as_ref().map(|c| {
                 let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
                 let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
