@@ -451,27 +451,51 @@ pub fn bev_query_proj(
 }
 
 /// `rows` [n, dim] times `(W gamma)^T` for `w` [inner, dim]: [n, inner], in f64 rounded once
-/// (what [`bev_query_proj`] takes as `ptable`, and `pcam` per frame).
+/// (what [`bev_query_proj`] takes as `ptable`, and `pcam` per frame). Split over the cores:
+/// the table's projection at load is 16384 x 128 x 128 multiply-adds (0.1 s on one core).
 pub fn project_rows(rows: &[f32], w: &[f32], gamma: &[f32], dim: usize) -> Vec<f32> {
-    let inner = w.len() / dim.max(1);
+    let dim = dim.max(1);
+    let inner = w.len() / dim;
     let wg: Vec<f64> = w
         .iter()
         .enumerate()
         .map(|(i, &v)| v as f64 * gamma[i % dim] as f64)
         .collect();
-    rows.chunks_exact(dim.max(1))
-        .flat_map(|row| {
-            let wg = &wg;
-            (0..inner).map(move |j| {
+    let project = |rows: &[f32], out: &mut [f32]| {
+        for (row, o) in rows
+            .chunks_exact(dim)
+            .zip(out.chunks_exact_mut(inner.max(1)))
+        {
+            for (j, o) in o.iter_mut().enumerate() {
                 let dot: f64 = wg[j * dim..(j + 1) * dim]
                     .iter()
                     .zip(row)
                     .map(|(a, &b)| a * b as f64)
                     .sum();
-                dot as f32
-            })
-        })
-        .collect()
+                *o = dot as f32;
+            }
+        }
+    };
+    let n = rows.len() / dim;
+    let mut out = vec![0.0f32; n * inner];
+    let parts = std::thread::available_parallelism()
+        .map_or(1, |p| p.get())
+        .min(n.div_ceil(1024).max(1));
+    if parts == 1 {
+        // The cameras' few rows, per frame: no thread.
+        project(rows, &mut out);
+        return out;
+    }
+    let per = n.div_ceil(parts).max(1);
+    std::thread::scope(|scope| {
+        for (rows, out) in rows
+            .chunks(per * dim)
+            .zip(out.chunks_mut(per * inner.max(1)))
+        {
+            scope.spawn(|| project(rows, out));
+        }
+    });
+    out
 }
 
 /// What [`bev_query_proj`] takes from the weights: `ptable` (the table's rows by `W gamma`,
