@@ -22,7 +22,7 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 
 /// How `ops::kernels::choose_measured` measures, part of a choice file's identity: choices an
 /// earlier way made are measured again (2: candidates timed in turns, made pipelines reused
-/// within 5 %; 3: within 10 %, else the rule's kernel within 10 %, close calls timed over more
+/// within 5 %; 3: within 15 %, else the rule's kernel within 15 %, close calls timed over more
 /// rounds, only pipelines frames run counted as made).
 pub const TUNER_REVISION: u32 = 3;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).

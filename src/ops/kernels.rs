@@ -225,10 +225,12 @@ fn close_call(trials: &[Trial]) -> bool {
 
 /// A candidate within this fraction of the fastest whose pipeline a frame already runs wins
 /// over a faster one it does not (and else the rule's kernel): every distinct pipeline is a
-/// second or more of a cold start on lavapipe, and on a 2-core Zen 5 EPYC margins under 10 % went
-/// either way between first starts (SwapFusion's 5120 x 128 x 128 product: 5251 against 5724 us
-/// in one, 4762 against 5723 the other way in another).
-pub const REUSE_WITHIN: f64 = 0.10;
+/// second or more of a cold start on lavapipe, and on a 2-core Zen 5 EPYC single GEMM shapes
+/// measured the unpacked kernel 9-18 % ahead in some first starts and the packed one as far
+/// ahead in others (SwapFusion's 5120 x 128 x 128 product: 5251 against 5724 us, 3777 against
+/// 4448, then 6801 against 4985), where timed side by side in one process the packed one was
+/// never slower (`examples/compile_time ab`).
+pub const REUSE_WITHIN: f64 = 0.15;
 
 /// One candidate being measured.
 struct Trial {
