@@ -31,6 +31,26 @@ const CACHE_HIT: Duration = Duration::from_millis(20);
 /// taken for the frame's arrival.
 const HITS_TO_STOP: usize = 2;
 
+/// How long a build waits for its helpers at most: past it (a driver that never returns
+/// from a dispatch), it goes on and the frame compiles what they did not; the camera model's
+/// cold compile took its two helpers 28-31 s on the Zen 5 EPYC.
+pub const WAIT_LIMIT: Duration = Duration::from_secs(300);
+
+/// Wait for `handles` until `until`; those still running then are left to end by themselves.
+pub fn wait(handles: Vec<std::thread::JoinHandle<()>>, until: Instant) {
+    let mut left = handles;
+    while !left.is_empty() && Instant::now() < until {
+        let (done, running): (Vec<_>, Vec<_>) = left.into_iter().partition(|h| h.is_finished());
+        for h in done {
+            let _ = h.join();
+        }
+        left = running;
+        if !left.is_empty() {
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
 /// More bindings than any kernel declares.
 const MAX_BINDINGS: usize = 16;
 
@@ -288,7 +308,28 @@ fn compile(
 
 #[cfg(test)]
 mod tests {
-    use super::{longest_first, PipelineRecord};
+    use super::{longest_first, wait, PipelineRecord};
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn a_build_waits_for_its_helpers_but_not_past_the_limit() {
+        let sleeper =
+            |ms| std::thread::spawn(move || std::thread::sleep(Duration::from_millis(ms)));
+        let t = Instant::now();
+        wait(vec![sleeper(60), sleeper(10)], t + Duration::from_secs(60));
+        assert!(
+            t.elapsed() >= Duration::from_millis(60),
+            "{:?}",
+            t.elapsed()
+        );
+        let t = Instant::now();
+        wait(vec![sleeper(2000)], t + Duration::from_millis(30));
+        let waited = t.elapsed();
+        assert!(
+            waited < Duration::from_millis(1000),
+            "waited {waited:?} past the limit"
+        );
+    }
 
     fn record(shader: &str, rows: &str) -> PipelineRecord {
         PipelineRecord {

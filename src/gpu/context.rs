@@ -742,15 +742,14 @@ impl GpuContext {
         if self.compile_helpers == 0 {
             return;
         }
+        let until = std::time::Instant::now() + super::compile_ahead::WAIT_LIMIT;
         let early = self
             .early_helpers
             .lock()
             .unwrap_or_else(|e| e.into_inner())
             .take();
         let given = early.map_or_else(Default::default, |(handles, given)| {
-            for h in handles {
-                let _ = h.join();
-            }
+            super::compile_ahead::wait(handles, until);
             given
         });
         let mut list: Vec<super::tuning::PipelineRecord> = {
@@ -768,15 +767,14 @@ impl GpuContext {
                 .collect()
         };
         super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
-        for h in super::compile_ahead::start(
+        let handles = super::compile_ahead::start(
             &self.adapter,
             (self.features, &self.limits),
             list,
             (self.compile_helpers, true),
             &self.compiled_ahead,
-        ) {
-            let _ = h.join();
-        }
+        );
+        super::compile_ahead::wait(handles, until);
         self.tuner
             .record_compile_costs(&self.compiled_ahead.take_costs());
     }
