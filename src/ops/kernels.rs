@@ -162,7 +162,13 @@ pub fn choose_measured(
             .iter()
             .map(|t| t.micros)
             .fold(f64::INFINITY, f64::min);
-        for t in trials.iter_mut() {
+        // Every other round in the opposite order: what one candidate's dispatch leaves (in
+        // the caches, the lavapipe threads' state) the next meets, so neither always goes first.
+        let mut turn: Vec<&mut Trial> = trials.iter_mut().collect();
+        if round % 2 == 1 {
+            turn.reverse();
+        }
+        for t in turn {
             // A candidate twice the fastest after the first round cannot win.
             if round > 0 && t.micros > 2.0 * best {
                 continue;
