@@ -346,7 +346,7 @@ mod tests {
             record("attention", "8"),
             record("layer_norm", "4"),
         );
-        assert_eq!(a.key(), "gemm ROWS=32");
+        assert_eq!(a.key(), "gemm;ROWS=32");
         let costs = [(a.key(), 900.0), (b.key(), 200.0), (d.key(), 1200.0)].into();
         let mut list = vec![a.clone(), b.clone(), c.clone(), d.clone()];
         longest_first(&mut list, &costs);

@@ -756,8 +756,8 @@ impl GpuContext {
             let t = self.table();
             t.asked
                 .iter()
-                .filter(|(key, r)| {
-                    !given.contains(&r.key())
+                .filter(|(key, _)| {
+                    !given.contains(key)
                         && !t.trial_only.contains(key)
                         && t.done
                             .get(key)
@@ -767,13 +767,7 @@ impl GpuContext {
                 .collect()
         };
         super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
-        let handles = super::compile_ahead::start(
-            &self.adapter,
-            (self.features, &self.limits),
-            list,
-            (self.compile_helpers, true),
-            &self.compiled_ahead,
-        );
+        let handles = self.start_helpers(list, true);
         super::compile_ahead::wait(handles, until);
         self.tuner
             .record_compile_costs(&self.compiled_ahead.take_costs());
@@ -792,14 +786,23 @@ impl GpuContext {
         super::compile_ahead::longest_first(&mut list, &self.tuner.compile_costs());
         let given = list.iter().map(|r| r.key()).collect();
         self.compiled_ahead.given_remembered(list.len());
-        let handles = super::compile_ahead::start(
+        *early = Some((self.start_helpers(list, true), given));
+    }
+
+    /// The context's helpers on `list`, in its order, each stopping at two cache hits in a row
+    /// where `until_hit`.
+    fn start_helpers(
+        &self,
+        list: Vec<super::tuning::PipelineRecord>,
+        until_hit: bool,
+    ) -> Vec<std::thread::JoinHandle<()>> {
+        super::compile_ahead::start(
             &self.adapter,
             (self.features, &self.limits),
             list,
-            (self.compile_helpers, true),
+            (self.compile_helpers, until_hit),
             &self.compiled_ahead,
-        );
-        *early = Some((handles, given));
+        )
     }
 
     /// Compile the pipelines asked for since the `from`-th (see [`GpuContext::pipelines_asked`])
@@ -813,13 +816,7 @@ impl GpuContext {
             let t = self.table();
             t.asked.iter().skip(from).map(|(_, r)| r.clone()).collect()
         };
-        let handles = super::compile_ahead::start(
-            &self.adapter,
-            (self.features, &self.limits),
-            list,
-            (self.compile_helpers, false),
-            &self.compiled_ahead,
-        );
+        let handles = self.start_helpers(list, false);
         move || {
             for h in handles {
                 let _ = h.join();

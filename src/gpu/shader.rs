@@ -266,8 +266,14 @@ impl Defines {
 
     /// The cache key for `source` specialised with these defines.
     pub fn key(&self, source: &ShaderSource) -> String {
-        let mut key = source.name.to_string();
-        for (k, v) in &self.0 {
+        Self::key_of(source.name, &self.0)
+    }
+
+    /// The cache key for the shader named `name` with `values` (what [`Defines::key`] makes,
+    /// and a remembered pipeline's key).
+    pub fn key_of(name: &str, values: &BTreeMap<String, String>) -> String {
+        let mut key = name.to_string();
+        for (k, v) in values {
             key.push_str(&format!(";{k}={v}"));
         }
         key

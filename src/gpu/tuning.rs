@@ -137,14 +137,10 @@ pub struct PipelineRecord {
 }
 
 impl PipelineRecord {
-    /// One string naming the kernel and its defines (the choice file's key for its compile
-    /// time).
+    /// The pipeline's cache key, as the context's table has it (`Defines::key`): the choice
+    /// file's key for its compile time.
     pub fn key(&self) -> String {
-        let mut key = self.shader.clone();
-        for (k, v) in &self.defines {
-            key += &format!(" {k}={v}");
-        }
-        key
+        super::shader::Defines::key_of(&self.shader, &self.defines)
     }
 }
 

@@ -450,17 +450,23 @@ pub fn bev_query_proj(
     Ok(step.with_flops((groups * pixels * (10 * dim + 6 * inner)) as u64))
 }
 
-/// `rows` [n, dim] times `(W gamma)^T` for `w` [inner, dim]: [n, inner], in f64 rounded once
-/// (what [`bev_query_proj`] takes as `ptable`, and `pcam` per frame). Split over the cores:
-/// the table's projection at load is 16384 x 128 x 128 multiply-adds (0.1 s on one core).
-pub fn project_rows(rows: &[f32], w: &[f32], gamma: &[f32], dim: usize) -> Vec<f32> {
-    let dim = dim.max(1);
-    let inner = w.len() / dim;
-    let wg: Vec<f64> = w
-        .iter()
+/// `W gamma` for `w` `[inner, dim]` and the LayerNorm's `gamma` `[dim]` (each input column scaled),
+/// rounded once to f32: the one product every part of [`bev_query_proj`]'s inputs is made by
+/// (the table's and the cameras' projections here, the BEV map's by the GPU's GEMM).
+pub fn w_gamma(w: &[f32], gamma: &[f32]) -> Vec<f32> {
+    let dim = gamma.len().max(1);
+    w.iter()
         .enumerate()
-        .map(|(i, &v)| v as f64 * gamma[i % dim] as f64)
-        .collect();
+        .map(|(i, &v)| (v as f64 * gamma[i % dim] as f64) as f32)
+        .collect()
+}
+
+/// `rows` [n, dim] times `wg^T` for `wg` = [`w_gamma`] [inner, dim]: [n, inner], in f64
+/// rounded once (what [`bev_query_proj`] takes as `ptable`, and `pcam` per frame). Split over
+/// the cores: the table's projection at load is 16384 x 128 x 128 multiply-adds (0.1 s on one).
+pub fn project_rows(rows: &[f32], wg: &[f32], dim: usize) -> Vec<f32> {
+    let dim = dim.max(1);
+    let inner = wg.len() / dim;
     let project = |rows: &[f32], out: &mut [f32]| {
         for (row, o) in rows
             .chunks_exact(dim)
@@ -470,7 +476,7 @@ pub fn project_rows(rows: &[f32], w: &[f32], gamma: &[f32], dim: usize) -> Vec<f
                 let dot: f64 = wg[j * dim..(j + 1) * dim]
                     .iter()
                     .zip(row)
-                    .map(|(a, &b)| a * b as f64)
+                    .map(|(&a, &b)| a as f64 * b as f64)
                     .sum();
                 *o = dot as f32;
             }
@@ -498,26 +504,22 @@ pub fn project_rows(rows: &[f32], w: &[f32], gamma: &[f32], dim: usize) -> Vec<f
     out
 }
 
-/// What [`bev_query_proj`] takes from the weights: `ptable` (the table's rows by `W gamma`,
-/// [`project_rows`]) and `affine` (`W gamma 1`, then `W beta + b`), for `w` [inner, dim].
+/// What [`bev_query_proj`] takes from the weights: `ptable` (the table's rows by `wg` =
+/// [`w_gamma`], [`project_rows`]) and `affine` (`wg 1`, then `W beta + b`), for `w` [inner, dim].
 pub fn bev_query_proj_tables(
     table: &[f32],
-    w: &[f32],
-    (gamma, beta): (&[f32], &[f32]),
+    (w, wg): (&[f32], &[f32]),
+    beta: &[f32],
     bias: Option<&[f32]>,
-    dim: usize,
 ) -> (Vec<f32>, Vec<f32>) {
-    let inner = w.len() / dim.max(1);
-    let ptable = project_rows(table, w, gamma, dim);
+    let dim = beta.len().max(1);
+    let inner = w.len() / dim;
+    let ptable = project_rows(table, wg, dim);
     let mut affine = vec![0.0f32; 2 * inner];
     for j in 0..inner {
-        let row = &w[j * dim..(j + 1) * dim];
-        let g: f64 = row
-            .iter()
-            .zip(gamma)
-            .map(|(&a, &b)| a as f64 * b as f64)
-            .sum();
-        let c: f64 = row
+        let row = j * dim..(j + 1) * dim;
+        let g: f64 = wg[row.clone()].iter().map(|&a| a as f64).sum();
+        let c: f64 = w[row]
             .iter()
             .zip(beta)
             .map(|(&a, &b)| a as f64 * b as f64)

@@ -1715,7 +1715,7 @@ pub fn camera_embeddings_match_reference_in_both_layouts(ctx: &Ctx) {
 pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
     use cobevmoe::ops::fax::{
         bev_embed_table, bev_query_proj, bev_query_proj_ref, bev_query_proj_tables, bev_query_ref,
-        camera_embed_ref, project_rows, EmbedShape,
+        camera_embed_ref, project_rows, w_gamma, EmbedShape,
     };
     let mut r = rng(127);
     // 37 cells: a ragged last workgroup; bases offset from zero (the kernel's variance comes
@@ -1739,10 +1739,11 @@ pub fn bev_query_projections_match_layer_norm_then_linear(ctx: &Ctx) {
         let beta = uniform(&mut r, dim, 0.3);
         let w = uniform(&mut r, inner * dim, 0.4);
         let bias = uniform(&mut r, inner, 0.2);
-        let (ptable, affine) = bev_query_proj_tables(&table, &w, (&gamma, &beta), Some(&bias), dim);
+        let proj = w_gamma(&w, &gamma);
+        let (ptable, affine) = bev_query_proj_tables(&table, (&w, &proj), &beta, Some(&bias));
         // The cameras' projections after the cameras in one buffer, as the encoder keeps them.
-        let cam_then_pcam = [cam.clone(), project_rows(&cam, &w, &gamma, dim)].concat();
-        let pbase = project_rows(&base, &w, &gamma, dim);
+        let cam_then_pcam = [cam.clone(), project_rows(&cam, &proj, dim)].concat();
+        let pbase = project_rows(&base, &proj, dim);
         let bufs =
             [&table, &cam_then_pcam, &base, &ptable, &pbase, &affine].map(|v| upload(ctx, "in", v));
         let cams = bufs[1].view(&[groups, dim]).unwrap();

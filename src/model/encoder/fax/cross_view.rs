@@ -15,7 +15,7 @@ use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::cross_attention::{cross_attention, CrossShape};
 use crate::ops::fax::{
     bev_embed_table, bev_query_proj, bev_query_proj_tables, bn_relu, camera_embed, embed_weights,
-    EmbedInputs, EmbedShape,
+    w_gamma, EmbedInputs, EmbedShape,
 };
 use crate::ops::gemm::{Activation, Epilogue};
 use crate::ops::transpose::transpose;
@@ -94,6 +94,9 @@ pub(super) struct CrossViewSwapAttention {
     img_embed: Conv2d,
     cam_embed: Conv2d,
     cross_win_attend: [CrossWinAttention; 2],
+    /// `W gamma` of the first attention's `to_q` where the level has `bev_embed`: its to_q
+    /// runs as `ops::fax::bev_query_proj`, whose inputs are all projected by it.
+    w_gamma: Option<Vec<f32>>,
     prenorm: [LayerNorm; 2],
     mlp: [Mlp; 2],
     postnorm: LayerNorm,
@@ -109,6 +112,19 @@ impl CrossViewSwapAttention {
         let d = cfg.dim[0];
         let inner = cfg.cross_view.heads[i] * cfg.cross_view.dim_head[i];
         let qkv_bias = cfg.cross_view.qkv_bias;
+        let cross_win_attend = [
+            CrossWinAttention::load(&vb.pp("cross_win_attend_1"), d, inner, qkv_bias)?,
+            CrossWinAttention::load(&vb.pp("cross_win_attend_2"), d, inner, qkv_bias)?,
+        ];
+        let bev_embed = if cfg.cross_view_swap.bev_embedding_flag[i] {
+            Some(Conv2d::load(&vb.pp("bev_embed"), (2, d), (1, 1, 0), true)?)
+        } else {
+            None
+        };
+        let w_gamma = bev_embed.as_ref().map(|_| {
+            let (norm, linear) = &cross_win_attend[0].to_q;
+            w_gamma(&linear.weight.to_f32(), &norm.gamma)
+        });
         Ok(CrossViewSwapAttention {
             level: i,
             c_feat,
@@ -119,17 +135,11 @@ impl CrossViewSwapAttention {
                 Some(FeatureProjection::load(&vb.pp("feature_proj"), c_feat, d)?)
             },
             feature_linear: FeatureProjection::load(&vb.pp("feature_linear"), c_feat, d)?,
-            bev_embed: if cfg.cross_view_swap.bev_embedding_flag[i] {
-                Some(Conv2d::load(&vb.pp("bev_embed"), (2, d), (1, 1, 0), true)?)
-            } else {
-                None
-            },
+            bev_embed,
             img_embed: Conv2d::load(&vb.pp("img_embed"), (4, d), (1, 1, 0), false)?,
             cam_embed: Conv2d::load(&vb.pp("cam_embed"), (4, d), (1, 1, 0), false)?,
-            cross_win_attend: [
-                CrossWinAttention::load(&vb.pp("cross_win_attend_1"), d, inner, qkv_bias)?,
-                CrossWinAttention::load(&vb.pp("cross_win_attend_2"), d, inner, qkv_bias)?,
-            ],
+            cross_win_attend,
+            w_gamma,
             prenorm: [
                 LayerNorm::load(&vb.pp("prenorm_1"), d)?,
                 LayerNorm::load(&vb.pp("prenorm_2"), d)?,
@@ -145,7 +155,7 @@ impl CrossViewSwapAttention {
     /// Whether the first attention's `to_q` runs as `ops::fax::bev_query_proj` (see
     /// [`CrossViewSwapAttention::query_projection`]).
     pub(super) fn projects_queries(&self) -> bool {
-        self.bev_embed.is_some()
+        self.w_gamma.is_some()
     }
 
     /// `cam_embed`'s weight [d, 4]: the host embeds the camera centres with it.
@@ -155,13 +165,10 @@ impl CrossViewSwapAttention {
 
     /// Where the level has BEV queries per camera (`bev_embed`), its first attention's `to_q`
     /// runs as `ops::fax::bev_query_proj`, which takes the cameras' embeddings projected by
-    /// `W gamma` (`to_q`'s linear weight [inner, d] and LayerNorm scale): those two.
-    pub(super) fn query_projection(&self) -> Option<(Vec<f32>, &[f32])> {
-        if !self.projects_queries() {
-            return None;
-        }
-        let (norm, linear) = &self.cross_win_attend[0].to_q;
-        Some((linear.weight.to_f32(), &norm.gamma))
+    /// `W gamma` [inner, d] (`to_q`'s linear weight, each input scaled by its LayerNorm's):
+    /// that product, made at load.
+    pub(super) fn query_projection(&self) -> Option<&[f32]> {
+        self.w_gamma.as_deref()
     }
 }
 
@@ -322,30 +329,23 @@ impl QueryProjectionGpu {
     fn new(
         ctx: &GpuContext,
         (norm, linear): &(LayerNorm, Linear),
-        table: &[f32],
+        (table, wg): (&[f32], &[f32]),
         name: &str,
     ) -> Self {
         let d = norm.gamma.len();
-        let w = linear.weight.to_f32();
         let (ptable, affine) = bev_query_proj_tables(
             table,
-            &w,
-            (&norm.gamma, &norm.beta),
+            (&linear.weight.to_f32(), wg),
+            &norm.beta,
             linear.bias.as_deref(),
-            d,
         );
         let inner = affine.len() / 2;
-        let w_gamma: Vec<f32> = w
-            .iter()
-            .enumerate()
-            .map(|(i, &v)| (v as f64 * norm.gamma[i % d] as f64) as f32)
-            .collect();
         let w_gamma = Linear {
             name: format!("{name}.w_gamma"),
             weight: crate::tensor::Matrix {
                 out_dim: inner,
                 in_dim: d,
-                data: crate::tensor::TensorData::F32(w_gamma),
+                data: crate::tensor::TensorData::F32(wg.to_vec()),
             },
             bias: None,
         };
@@ -424,19 +424,26 @@ impl CrossViewSwapAttentionGpu {
             // w_embed = self.bev_embed(world): the weights' alone, so once, here, with its
             // projection by to_q (fax.dim and heads x dim_head multiples of 4, as
             // bev_query_proj needs).
-            w_embed: w.bev_embed.as_ref().map(|c| {
-                let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
-                let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
-                let q = QueryProjectionGpu::new(
-                    ctx,
-                    &w.cross_win_attend[0].to_q,
-                    &table,
-                    &format!("{prefix}.cross_win_attend_1.to_q"),
-                );
-                let table =
-                    ctx.tensor_from(&format!("{prefix}.w_embed"), &[table.len() / d, d], &table);
-                (table, q)
-            }),
+            w_embed: w
+                .bev_embed
+                .as_ref()
+                .zip(w.query_projection())
+                .map(|(c, wg)| {
+                    let grid = bev_grid(&plane, cfg.bev_embedding.upsample_scales[i]);
+                    let table = bev_embed_table(&c.folded_weight(), &c.bias_or_zeros(), &grid, d);
+                    let q = QueryProjectionGpu::new(
+                        ctx,
+                        &w.cross_win_attend[0].to_q,
+                        (&table, wg),
+                        &format!("{prefix}.cross_win_attend_1.to_q"),
+                    );
+                    let table = ctx.tensor_from(
+                        &format!("{prefix}.w_embed"),
+                        &[table.len() / d, d],
+                        &table,
+                    );
+                    (table, q)
+                }),
             img_embed: embed(&w.img_embed, 4),
             attend: [
                 CrossWinAttentionGpu::new(

@@ -192,8 +192,8 @@ impl FaxGpu {
                 let (rays, mut centres) =
                     level_geometry(intrinsics, extrinsics, (feat, image), cam_embed, d)
                         .ok_or_else(|| Error::Scene("a singular intrinsic matrix".into()))?;
-                if let Some((w, gamma)) = level.cross_view.query_projection() {
-                    let projected = crate::ops::fax::project_rows(&centres, &w, gamma, d);
+                if let Some(wg) = level.cross_view.query_projection() {
+                    let projected = crate::ops::fax::project_rows(&centres, wg, d);
                     centres.extend(projected);
                 }
                 Ok((rays, centres))
