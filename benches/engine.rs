@@ -1132,6 +1132,8 @@ fn gemm_candidates(rounds: usize) {
         ("qkv 5120x128x384", rows, c, 3 * c),
         ("fc1 5120x128x256", rows, c, 2 * c),
         ("fc2 5120x256x128", rows, 2 * c, c),
+        ("long K 5120x1024x128", rows, 8 * c, c),
+        ("long K 4096x2304x256", 4096, 18 * c, 2 * c),
     ];
     let names = ["gemm_subgroup", "gemm_subgroup_packed"];
     let mut runs = Vec::new();

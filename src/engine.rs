@@ -255,9 +255,33 @@ impl Engine {
         // devices where the adapter compiles at first dispatch (waited for at the end).
         drop(ctx.create_remembered_pipelines());
         ctx.compile_remembered_ahead();
-        let config = weights.config.clone();
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;
+        let (asked, notes) = (ctx.pipelines_asked(), ctx.tuner().used().len());
+        let mut engine = Self::assemble(ctx.clone(), weights, &model)?;
+        // Choices this build measured, moved onto fewer pipelines where that costs little, are
+        // built again: this run then runs what the next start will, and the remembered list
+        // (what the next cold start compiles) holds no pipeline only the first build ran.
+        if ctx.tuner().settle(notes, crate::ops::kernels::REUSE_WITHIN) {
+            drop(engine);
+            ctx.retract_asked_since(asked);
+            let settled = ctx.tuner().used().len();
+            engine = Self::assemble(ctx.clone(), weights, &model)?;
+            ctx.tuner().forget_notes_since(settled); // the same choices, noted once
+        }
+        engine.encoder_weights = model.encoder;
+        // Every pipeline of the frame is made: helpers compile them, waited for, where the
+        // adapter would only at the first frame's dispatches (lavapipe).
+        engine.ctx.compile_ahead();
+        engine.ctx.save_caches();
+        Ok(engine)
+    }
+
+    /// The engine's GPU side for `model`, every buffer, pipeline and bind group of a frame
+    /// made (the camera encoder's at its first camera input; its weights are the caller's to
+    /// add).
+    fn assemble(ctx: Arc<GpuContext>, weights: &Weights, model: &ModelWeights) -> Result<Self> {
+        let config = weights.config.clone();
         let fusion_weights = &model.fusion;
         let (l, c, h, w_) = (
             config.slots(),
@@ -366,7 +390,7 @@ impl Engine {
             comoe,
             decoder,
             timer,
-            encoder_weights: model.encoder,
+            encoder_weights: None,
             encoder: None,
             lidar,
             voxelizer,
@@ -379,16 +403,12 @@ impl Engine {
             diagnostics: true,
             probabilities: true,
         };
-        let camera = engine.encoder_weights.is_some() || engine.lidar.is_some();
+        let camera = model.encoder.is_some() || engine.lidar.is_some();
         let bytes = engine.read_plan(everything, camera).0.bytes();
         engine.readbacks = (0..STREAM_DEPTH)
             .map(|_| engine.ctx.staging("frame.readback", bytes))
             .collect();
         engine.ctx.take_errors("making the readback buffers")?;
-        // Every pipeline of the frame is made: helpers compile them, waited for, where the
-        // adapter would only at the first frame's dispatches (lavapipe).
-        engine.ctx.compile_ahead();
-        engine.ctx.save_caches();
         Ok(engine)
     }
 
@@ -1052,18 +1072,33 @@ impl Engine {
         {
             let weights = self.encoder_weights.as_ref().expect("a camera model");
             self.encoder = None; // its buffers go before the new ones are made
-            let gpu = EncoderGpu::new(
-                &self.ctx,
-                weights,
-                m,
-                (h, w),
-                self.config.slots(),
-                self.raw.buffer(),
-            );
-            // Buffers beyond the adapter's limits are the fault to name, whatever else failed.
-            self.ctx.take_capacity()?;
-            let gpu = gpu?;
-            self.ctx.take_errors("building the camera encoder")?;
+            let ctx = &self.ctx;
+            let build = || {
+                let gpu = EncoderGpu::new(
+                    ctx,
+                    weights,
+                    m,
+                    (h, w),
+                    self.config.slots(),
+                    self.raw.buffer(),
+                );
+                // Buffers beyond the adapter's limits are the fault to name, whatever else
+                // failed.
+                ctx.take_capacity()?;
+                let gpu = gpu?;
+                ctx.take_errors("building the camera encoder")?;
+                Ok::<_, Error>(gpu)
+            };
+            let (asked, notes) = (ctx.pipelines_asked(), ctx.tuner().used().len());
+            let mut gpu = build()?;
+            // Settled choices built again, as `Engine::new` does.
+            if ctx.tuner().settle(notes, crate::ops::kernels::REUSE_WITHIN) {
+                drop(gpu);
+                ctx.retract_asked_since(asked);
+                let settled = ctx.tuner().used().len();
+                gpu = build()?;
+                ctx.tuner().forget_notes_since(settled);
+            }
             // Its pipelines compiled on helper devices, as the engine's own were at the build.
             self.ctx.compile_ahead();
             self.ctx.save_caches();

@@ -152,7 +152,8 @@ struct PipelineTable {
     done: HashMap<String, CompiledShader>,
     in_flight: std::collections::HashSet<String>,
     asked: Vec<(String, super::tuning::PipelineRecord)>,
-    /// Those of `asked` only the tuner's trials asked for: measured, not run by a frame.
+    /// Those of `asked` only the tuner's trials asked for (or a build since made again, see
+    /// `retract_asked_since`): measured, not run by a frame.
     trial_only: std::collections::HashSet<String>,
 }
 
@@ -832,6 +833,25 @@ impl GpuContext {
             .iter()
             .find(|(_, p)| Arc::ptr_eq(&p.0, step.pipeline()))
             .is_some_and(|(key, _)| !t.trial_only.contains(key))
+    }
+
+    /// The cache key of `step`'s pipeline ([`super::tuning::PipelineRecord::key`]).
+    pub fn pipeline_key(&self, step: &super::schedule::Step) -> Option<String> {
+        self.table()
+            .done
+            .iter()
+            .find(|(_, p)| Arc::ptr_eq(&p.0, step.pipeline()))
+            .map(|(key, _)| key.clone())
+    }
+
+    /// Count the pipelines asked for since the `from`-th ([`GpuContext::pipelines_asked`]) as
+    /// a trial's until something asks for them again: a build made again on settled choices
+    /// ([`super::tuning::Tuner::settle`]) leaves those it no longer runs neither remembered
+    /// for the next start nor compiled ahead.
+    pub fn retract_asked_since(&self, from: usize) {
+        let mut t = self.table();
+        let keys: Vec<String> = t.asked.iter().skip(from).map(|(k, _)| k.clone()).collect();
+        t.trial_only.extend(keys);
     }
 
     /// Run `build` as a tuner's trial: the pipelines it asks for that nothing else asks for are

@@ -127,6 +127,107 @@ fn default_cache_dir() -> Option<PathBuf> {
 pub struct Choice {
     pub kernel: String,
     pub micros: BTreeMap<String, f64>,
+    /// Each candidate's pipeline at this shape (kernel -> [`PipelineRecord::key`]), for
+    /// [`fewer_pipelines`] (absent in older files).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub pipelines: BTreeMap<String, String>,
+}
+
+impl Choice {
+    /// The pipeline the kept kernel runs at this shape, where it was noted.
+    fn pipeline(&self) -> Option<&str> {
+        self.pipelines.get(&self.kernel).map(String::as_str)
+    }
+}
+
+/// One choice of a build, for [`fewer_pipelines`]: its key (the op's name, a space, its
+/// shape), the choice, and whether it may move (measured by the build; a remembered one stays).
+pub struct Settling {
+    pub key: String,
+    pub choice: Choice,
+    pub movable: bool,
+}
+
+/// Moves measured choices of one op onto fewer pipelines where that costs little: while a
+/// pipeline's shapes can all run, at most `within` of the op's measured time slower in all
+/// (summed over its shapes, added up over the moves), on pipelines the op keeps anyway, they
+/// move there, the cheapest move first. A pipeline is a second or more of a cold start on
+/// lavapipe, where a shape's candidates are often within the host's noise of each other: one
+/// GEMM shape of five measured 15 % ahead on the unpacked kernel (its others 15-19 % behind)
+/// cost every later cold start the unpacked kernel's compile. Returns the indices moved.
+pub fn fewer_pipelines(entries: &mut [Settling], within: f64) -> Vec<usize> {
+    let op = |e: &Settling| e.key.split(' ').next().unwrap_or("").to_string();
+    let ops: std::collections::BTreeSet<String> = entries.iter().map(op).collect();
+    let mut moved = Vec::new();
+    for name in ops {
+        let members: Vec<usize> = (0..entries.len())
+            .filter(|&i| op(&entries[i]) == name)
+            .collect();
+        let time = |e: &Settling| e.choice.micros.get(&e.choice.kernel).copied();
+        let Some(base) = members
+            .iter()
+            .map(|&i| time(&entries[i]))
+            .sum::<Option<f64>>()
+        else {
+            continue;
+        };
+        let mut spent = 0.0;
+        loop {
+            let kept: std::collections::BTreeSet<String> = members
+                .iter()
+                .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
+                .collect();
+            // The cheapest pipeline to empty: (added time, its shapes' new kernels).
+            let mut best: Option<(f64, Vec<(usize, String)>)> = None;
+            for p in &kept {
+                let users: Vec<usize> = members
+                    .iter()
+                    .copied()
+                    .filter(|&i| entries[i].choice.pipeline() == Some(p.as_str()))
+                    .collect();
+                if users.iter().any(|&i| !entries[i].movable) {
+                    continue;
+                }
+                let mut moves = Vec::new();
+                let mut added = 0.0;
+                for &i in &users {
+                    let c = &entries[i].choice;
+                    let now = c.micros[&c.kernel];
+                    let alternative = c
+                        .micros
+                        .iter()
+                        .filter(|(k, _)| {
+                            c.pipelines
+                                .get(*k)
+                                .is_some_and(|q| q != p && kept.contains(q))
+                        })
+                        .min_by(|a, b| a.1.total_cmp(b.1));
+                    let Some((k, us)) = alternative else {
+                        moves.clear();
+                        break;
+                    };
+                    added += us - now;
+                    moves.push((i, k.clone()));
+                }
+                if !moves.is_empty() && best.as_ref().is_none_or(|b| added < b.0) {
+                    best = Some((added, moves));
+                }
+            }
+            match best {
+                Some((added, moves)) if spent + added <= within * base => {
+                    spent += added;
+                    for (i, kernel) in moves {
+                        entries[i].choice.kernel = kernel;
+                        moved.push(i);
+                    }
+                }
+                _ => break,
+            }
+        }
+    }
+    moved.sort_unstable();
+    moved.dedup();
+    moved
 }
 
 /// A pipeline a run asked for: its kernel and defines (the text is always this engine's own).
@@ -307,6 +408,45 @@ impl Tuner {
             .push((key.to_string(), kernel.to_string(), origin));
     }
 
+    /// Moves the choices made since the `since`-th ([`Tuner::used`]'s length then) onto fewer
+    /// pipelines where that costs at most `within` of each op's measured time
+    /// ([`fewer_pipelines`]: only those measured since then move), in the file and in this
+    /// run's notes. Returns whether any moved: the caller builds again with them.
+    pub fn settle(&self, since: usize, within: f64) -> bool {
+        let mut s = self.lock();
+        let mut seen = std::collections::BTreeSet::new();
+        let mut entries: Vec<Settling> = s.used[since.min(s.used.len())..]
+            .iter()
+            .filter(|(key, ..)| seen.insert(key.clone()))
+            .filter_map(|(key, _, origin)| {
+                let choice = s.choices.get(key)?.clone();
+                let movable = *origin == Origin::Measured;
+                Some(Settling {
+                    key: key.clone(),
+                    choice,
+                    movable,
+                })
+            })
+            .collect();
+        let moved = fewer_pipelines(&mut entries, within);
+        for &i in &moved {
+            let e = &entries[i];
+            s.choices.insert(e.key.clone(), e.choice.clone());
+            for note in s.used.iter_mut().filter(|n| n.0 == e.key) {
+                note.1 = e.choice.kernel.clone();
+            }
+        }
+        if !moved.is_empty() {
+            s.dirty = true;
+        }
+        !moved.is_empty()
+    }
+
+    /// Forget the notes from the `n`-th on (a build made again notes its choices again).
+    pub fn forget_notes_since(&self, n: usize) {
+        self.lock().used.truncate(n);
+    }
+
     /// This run's choices: (key, kernel, origin), in the order they were made.
     pub fn used(&self) -> Vec<(String, String, Origin)> {
         self.lock().used.clone()
@@ -480,6 +620,7 @@ mod tests {
 
     fn choice(k: &str) -> Choice {
         Choice {
+            pipelines: BTreeMap::new(),
             kernel: k.into(),
             micros: [(k.to_string(), 1.5), ("other".to_string(), 3.0)].into(),
         }
@@ -540,5 +681,142 @@ mod tests {
             ]
         );
         assert!(parse_force("conv3x3").unwrap_err().contains("op=kernel"));
+    }
+
+    /// A choice between kernels `p` and `u` with these times, each kernel on the pipeline of
+    /// its own name (the GEMMs: one pipeline a kernel whatever the shape).
+    fn timed(kernel: &str, p_us: f64, u_us: f64) -> Choice {
+        Choice {
+            kernel: kernel.into(),
+            micros: [("p".to_string(), p_us), ("u".to_string(), u_us)].into(),
+            pipelines: [("p".into(), "P".into()), ("u".into(), "U".into())].into(),
+        }
+    }
+
+    fn settling(key: &str, choice: Choice, movable: bool) -> Settling {
+        Settling {
+            key: key.into(),
+            choice,
+            movable,
+        }
+    }
+
+    #[test]
+    fn a_pipeline_that_saves_little_is_left_for_those_kept() {
+        // SwapFusion's five GEMM shapes as one first start measured them: one on the unpacked
+        // kernel by 15 %, the others 15-19 % faster packed. All packed: 3 % slower in all.
+        let shapes = [
+            timed("p", 681.9, 784.0),
+            timed("p", 3418.0, 3968.0),
+            timed("u", 5153.0, 4478.8),
+            timed("p", 6925.7, 8002.3),
+            timed("p", 5984.7, 7095.5),
+        ];
+        let mut e: Vec<Settling> = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, c)| settling(&format!("gemm {i}"), c.clone(), true))
+            .collect();
+        assert_eq!(fewer_pipelines(&mut e, 0.15), vec![2]);
+        assert!(e.iter().all(|s| s.choice.kernel == "p"));
+        // Within 2 % of the op's time it stays split (the move costs 3 %).
+        let mut e: Vec<Settling> = shapes
+            .iter()
+            .enumerate()
+            .map(|(i, c)| settling(&format!("gemm {i}"), c.clone(), true))
+            .collect();
+        assert!(fewer_pipelines(&mut e, 0.02).is_empty());
+        assert_eq!(e[2].choice.kernel, "u");
+        // A remembered choice keeps its pipeline; the measured one may still move onto it.
+        let mut e = vec![
+            settling("gemm a", timed("u", 110.0, 100.0), false),
+            settling("gemm b", timed("p", 100.0, 105.0), true),
+        ];
+        assert_eq!(fewer_pipelines(&mut e, 0.15), vec![1]);
+        assert_eq!(e[1].choice.kernel, "u");
+        // Other ops are others' business: a transpose's pipeline does not count for a GEMM.
+        let mut e = vec![
+            settling("transpose a", timed("u", 200.0, 100.0), true),
+            settling("gemm b", timed("p", 100.0, 105.0), true),
+        ];
+        assert!(fewer_pipelines(&mut e, 0.15).is_empty());
+    }
+
+    #[test]
+    fn moves_add_up_against_the_ops_time_and_need_a_pipeline_kept() {
+        // Three pipelines A, B, C at three shapes; emptying C costs 10 of 300 (the third shape
+        // onto B), then B 35 more (the second and third onto A): at 5 % only C goes, at 20 %
+        // both.
+        let c = |kernel: &str, a: f64, b: f64, cc: f64| Choice {
+            kernel: kernel.into(),
+            micros: [("a".into(), a), ("b".into(), b), ("c".into(), cc)].into(),
+            pipelines: [
+                ("a".into(), "A".into()),
+                ("b".into(), "B".into()),
+                ("c".into(), "C".into()),
+            ]
+            .into(),
+        };
+        let shapes = [
+            c("a", 100.0, 200.0, 300.0),
+            c("b", 130.0, 100.0, 300.0),
+            c("c", 115.0, 110.0, 100.0),
+        ];
+        let run = |within: f64| {
+            let mut e: Vec<Settling> = shapes
+                .iter()
+                .enumerate()
+                .map(|(i, c)| settling(&format!("conv3x3 {i}"), c.clone(), true))
+                .collect();
+            let moved = fewer_pipelines(&mut e, within);
+            (
+                moved,
+                e.iter()
+                    .map(|s| s.choice.kernel.clone())
+                    .collect::<Vec<_>>(),
+            )
+        };
+        assert_eq!(
+            run(0.05),
+            (vec![2], vec!["a".into(), "b".into(), "b".into()])
+        );
+        assert_eq!(
+            run(0.15),
+            (vec![1, 2], vec!["a".into(), "a".into(), "a".into()])
+        );
+        // Shapes whose candidates share no pipeline (the convs' defines follow the shape) stay.
+        let own = |kernel: &str, i: usize| Choice {
+            kernel: kernel.into(),
+            micros: [("a".into(), 100.0), ("b".into(), 101.0)].into(),
+            pipelines: [("a".into(), format!("A{i}")), ("b".into(), format!("B{i}"))].into(),
+        };
+        let mut e = vec![
+            settling("conv3x3 0", own("a", 0), true),
+            settling("conv3x3 1", own("b", 1), true),
+        ];
+        assert!(fewer_pipelines(&mut e, 0.15).is_empty());
+    }
+
+    #[test]
+    fn settling_moves_this_builds_choices_in_the_file_and_the_notes() {
+        let d = dir("settle");
+        let t = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        t.record("gemm old", timed("u", 50.0, 40.0));
+        t.note("gemm old", "u", Origin::Cached);
+        let since = t.used().len();
+        t.record("gemm a", timed("p", 100.0, 120.0));
+        t.note("gemm a", "p", Origin::Measured);
+        t.record("gemm b", timed("u", 106.0, 100.0));
+        t.note("gemm b", "u", Origin::Measured);
+        // Only this build's: the remembered "old" (before `since`) neither moves nor keeps U.
+        assert!(t.settle(since, 0.15));
+        assert_eq!(t.cached("gemm b").unwrap().kernel, "p");
+        assert_eq!(t.cached("gemm old").unwrap().kernel, "u");
+        assert_eq!(t.used()[2], ("gemm b".into(), "p".into(), Origin::Measured));
+        assert!(!t.settle(since, 0.15), "settled once");
+        t.save().unwrap();
+        let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        assert_eq!(again.cached("gemm b"), t.cached("gemm b"));
+        let _ = std::fs::remove_dir_all(&d);
     }
 }

@@ -199,6 +199,11 @@ pub fn choose_measured(
             )
         })
         .collect();
+    // Each candidate's pipeline, for moving choices onto fewer of them (`Tuner::settle`).
+    let pipelines = trials
+        .iter()
+        .filter_map(|t| Some((t.candidate.kernel.to_string(), ctx.pipeline_key(&t.step)?)))
+        .collect();
     let timed: Vec<(Candidate, f64, bool)> = trials
         .iter()
         .map(|t| (t.candidate, t.micros, t.existed))
@@ -209,6 +214,7 @@ pub fn choose_measured(
         Choice {
             kernel: winner.kernel.to_string(),
             micros,
+            pipelines,
         },
     );
     tuner.note(&key, winner.kernel, Origin::Measured);
