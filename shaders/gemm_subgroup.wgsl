@@ -72,11 +72,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let b12 = vec4<f32>(b[k0 + 2u * n4 + cl1]);
         let b13 = vec4<f32>(b[k0 + 3u * n4 + cl1]);
 //#endif
+        // Each register row's products behind its own test of the row against M (uniform: the
+        // workgroup's rows): rows past the end skip them, and LLVM then schedules the rows
+        // one by one. On lavapipe that ran the packed kernel 12-13 % faster at SwapFusion's
+        // fc1 shape (5120 x 128 x 256, interleaved in one process, Zen 5 EPYC, Mesa 25) and the
+        // f32 one ~4 %, for ~8 % more compile time; the same in the convs ran them slower.
         //#unroll R {{ROWS}}
         {
             let av = subgroupShuffle(mine[$Ru / SG], $Ru % SG);
-            acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
-            acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+            if (row0 + $Ru < p.m) {
+                acc[$R][0] += av.x * b00 + av.y * b01 + av.z * b02 + av.w * b03;
+                acc[$R][1] += av.x * b10 + av.y * b11 + av.z * b12 + av.w * b13;
+            }
         }
         //#end
     }

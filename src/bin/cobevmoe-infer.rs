@@ -138,8 +138,12 @@ fn parse_wait(text: &str) -> Result<WaitLimit, String> {
 
 /// The context the flags ask for: the adapter, then the wait limit when --wait-limit is given.
 fn open_context(args: &Args) -> Result<Arc<GpuContext>, Failure> {
-    let ctx = GpuContext::new(AdapterChoice::parse(&args.adapter)).map_err(engine_failure)?;
-    if let Some(WaitLimit(limit)) = args.wait_limit {
+    open_context_for(&args.adapter, args.wait_limit)
+}
+
+fn open_context_for(adapter: &str, wait: Option<WaitLimit>) -> Result<Arc<GpuContext>, Failure> {
+    let ctx = GpuContext::new(AdapterChoice::parse(adapter)).map_err(engine_failure)?;
+    if let Some(WaitLimit(limit)) = wait {
         ctx.set_wait_limit(limit);
     }
     Ok(Arc::new(ctx))
@@ -410,6 +414,17 @@ fn run(args: &Args) -> Result<u8, Failure> {
             message: format!("--out {} is a file, not a folder", args.out.display()),
         });
     }
+    // A run opens the adapter while it reads the weights and scenes, and where the adapter
+    // compiles at first use its helpers start on the pipelines the last run asked for (about
+    // 0.2 s earlier than the engine's build would start them; a cold start is compile-bound).
+    let opening = (!args.info && !args.check).then(|| {
+        let (adapter, wait) = (args.adapter.clone(), args.wait_limit);
+        std::thread::spawn(move || {
+            let ctx = open_context_for(&adapter, wait)?;
+            ctx.compile_remembered_ahead();
+            Ok::<_, Failure>(ctx)
+        })
+    });
     let path = weights_for(args, lidar_scenes(args)?);
     check_output_names(args, &path)?;
     let weights = Weights::open(&path).map_err(bad_input)?;
@@ -433,7 +448,13 @@ fn run(args: &Args) -> Result<u8, Failure> {
     if !args.info && !args.check {
         prepare_out(&args.out)?;
     }
-    let ctx = open_context(args)?;
+    let ctx = match opening {
+        Some(thread) => thread.join().map_err(|_| Failure {
+            status: 1,
+            message: "opening the adapter failed".into(),
+        })??,
+        None => open_context(args)?,
+    };
     if let Some(w) = ctx.tuner().take_warning() {
         err_line!("warning: {w}");
     }
