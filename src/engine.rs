@@ -257,12 +257,20 @@ impl Engine {
         ctx.compile_remembered_ahead();
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;
-        let (asked, notes) = (ctx.pipelines_asked(), ctx.tuner().used().len());
+        let (asked, notes, uses) = (
+            ctx.pipelines_asked(),
+            ctx.tuner().used().len(),
+            ctx.pipeline_uses(),
+        );
         let mut engine = Self::assemble(ctx.clone(), weights, &model)?;
         // Choices this build measured, moved onto fewer pipelines where that costs little, are
         // built again: this run then runs what the next start will, and the remembered list
         // (what the next cold start compiles) holds no pipeline only the first build ran.
-        if ctx.tuner().settle(notes, crate::ops::kernels::REUSE_WITHIN) {
+        let built = uses_since(&ctx, &uses);
+        if ctx
+            .tuner()
+            .settle(notes, &built, crate::ops::kernels::REUSE_WITHIN)
+        {
             drop(engine);
             ctx.retract_asked_since(asked);
             let settled = ctx.tuner().used().len();
@@ -1089,10 +1097,18 @@ impl Engine {
                 ctx.take_errors("building the camera encoder")?;
                 Ok::<_, Error>(gpu)
             };
-            let (asked, notes) = (ctx.pipelines_asked(), ctx.tuner().used().len());
+            let (asked, notes, uses) = (
+                ctx.pipelines_asked(),
+                ctx.tuner().used().len(),
+                ctx.pipeline_uses(),
+            );
             let mut gpu = build()?;
             // Settled choices built again, as `Engine::new` does.
-            if ctx.tuner().settle(notes, crate::ops::kernels::REUSE_WITHIN) {
+            let built = uses_since(ctx, &uses);
+            if ctx
+                .tuner()
+                .settle(notes, &built, crate::ops::kernels::REUSE_WITHIN)
+            {
                 drop(gpu);
                 ctx.retract_asked_since(asked);
                 let settled = ctx.tuner().used().len();
@@ -1532,4 +1548,19 @@ pub fn settle(receipts: &mut [Receipt], frame: &Frame) {
             }
         }
     }
+}
+
+/// The steps made on each pipeline since `before` ([`GpuContext::pipeline_uses`] then).
+fn uses_since(
+    ctx: &GpuContext,
+    before: &std::collections::HashMap<String, usize>,
+) -> std::collections::HashMap<String, usize> {
+    ctx.pipeline_uses()
+        .into_iter()
+        .map(|(key, n)| {
+            let was = before.get(&key).copied().unwrap_or(0);
+            (key, n - was)
+        })
+        .filter(|(_, n)| *n > 0)
+        .collect()
 }

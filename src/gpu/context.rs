@@ -155,6 +155,8 @@ struct PipelineTable {
     /// Those of `asked` only the tuner's trials asked for (or a build since made again, see
     /// `retract_asked_since`): measured, not run by a frame.
     trial_only: std::collections::HashSet<String>,
+    /// How many times callers other than trials asked for each pipeline (steps built on it).
+    uses: HashMap<String, usize>,
 }
 
 pub struct GpuContext {
@@ -575,6 +577,7 @@ impl GpuContext {
             let trial = IN_TRIAL.with(|c| c.get());
             if !trial {
                 t.trial_only.remove(&key);
+                *t.uses.entry(key.clone()).or_default() += 1;
             }
             if !t.asked.iter().any(|(k, _)| *k == key) {
                 if trial {
@@ -842,6 +845,12 @@ impl GpuContext {
             .iter()
             .find(|(_, p)| Arc::ptr_eq(&p.0, step.pipeline()))
             .map(|(key, _)| key.clone())
+    }
+
+    /// How many steps (trials left out) each pipeline has been asked for so far, by key: the
+    /// difference over a build is what the build runs on each.
+    pub fn pipeline_uses(&self) -> HashMap<String, usize> {
+        self.table().uses.clone()
     }
 
     /// Count the pipelines asked for since the `from`-th ([`GpuContext::pipelines_asked`]) as

@@ -155,7 +155,14 @@ pub struct Settling {
 /// lavapipe, where a shape's candidates are often within the host's noise of each other: one
 /// GEMM shape of five measured 15 % ahead on the unpacked kernel (its others 15-19 % behind)
 /// cost every later cold start the unpacked kernel's compile. Returns the indices moved.
-pub fn fewer_pipelines(entries: &mut [Settling], within: f64) -> Vec<usize> {
+///
+/// `pinned` are pipelines something else of the build runs as well (an op the rule or a
+/// remembered choice put there): never emptied, but shapes may move onto them.
+pub fn fewer_pipelines(
+    entries: &mut [Settling],
+    pinned: &std::collections::BTreeSet<String>,
+    within: f64,
+) -> Vec<usize> {
     let op = |e: &Settling| e.key.split(' ').next().unwrap_or("").to_string();
     let ops: std::collections::BTreeSet<String> = entries.iter().map(op).collect();
     let mut moved = Vec::new();
@@ -173,13 +180,14 @@ pub fn fewer_pipelines(entries: &mut [Settling], within: f64) -> Vec<usize> {
         };
         let mut spent = 0.0;
         loop {
-            let kept: std::collections::BTreeSet<String> = members
+            let mine: std::collections::BTreeSet<String> = members
                 .iter()
                 .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
                 .collect();
+            let kept: std::collections::BTreeSet<String> = mine.union(pinned).cloned().collect();
             // The cheapest pipeline to empty: (added time, its shapes' new kernels).
             let mut best: Option<(f64, Vec<(usize, String)>)> = None;
-            for p in &kept {
+            for p in mine.difference(pinned) {
                 let users: Vec<usize> = members
                     .iter()
                     .copied()
@@ -412,7 +420,15 @@ impl Tuner {
     /// pipelines where that costs at most `within` of each op's measured time
     /// ([`fewer_pipelines`]: only those measured since then move), in the file and in this
     /// run's notes. Returns whether any moved: the caller builds again with them.
-    pub fn settle(&self, since: usize, within: f64) -> bool {
+    ///
+    /// `uses` are the steps the build made on each pipeline (by key): one that more steps run
+    /// than this build's measured choices put there runs something else too, and stays.
+    pub fn settle(
+        &self,
+        since: usize,
+        uses: &std::collections::HashMap<String, usize>,
+        within: f64,
+    ) -> bool {
         let mut s = self.lock();
         let mut seen = std::collections::BTreeSet::new();
         let mut entries: Vec<Settling> = s.used[since.min(s.used.len())..]
@@ -428,7 +444,19 @@ impl Tuner {
                 })
             })
             .collect();
-        let moved = fewer_pipelines(&mut entries, within);
+        let mut chosen: BTreeMap<&str, usize> = BTreeMap::new();
+        for e in entries.iter().filter(|e| e.movable) {
+            if let Some(p) = e.choice.pipeline() {
+                *chosen.entry(p).or_default() += 1;
+            }
+        }
+        let pinned = uses
+            .iter()
+            .filter(|(key, n)| **n > chosen.get(key.as_str()).copied().unwrap_or(0))
+            .map(|(key, _)| key.clone())
+            .collect();
+        drop(chosen);
+        let moved = fewer_pipelines(&mut entries, &pinned, within);
         for &i in &moved {
             let e = &entries[i];
             s.choices.insert(e.key.clone(), e.choice.clone());
@@ -703,6 +731,7 @@ mod tests {
 
     #[test]
     fn a_pipeline_that_saves_little_is_left_for_those_kept() {
+        let none = std::collections::BTreeSet::new();
         // SwapFusion's five GEMM shapes as one first start measured them: one on the unpacked
         // kernel by 15 %, the others 15-19 % faster packed. All packed: 3 % slower in all.
         let shapes = [
@@ -717,7 +746,7 @@ mod tests {
             .enumerate()
             .map(|(i, c)| settling(&format!("gemm {i}"), c.clone(), true))
             .collect();
-        assert_eq!(fewer_pipelines(&mut e, 0.15), vec![2]);
+        assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![2]);
         assert!(e.iter().all(|s| s.choice.kernel == "p"));
         // Within 2 % of the op's time it stays split (the move costs 3 %).
         let mut e: Vec<Settling> = shapes
@@ -725,25 +754,26 @@ mod tests {
             .enumerate()
             .map(|(i, c)| settling(&format!("gemm {i}"), c.clone(), true))
             .collect();
-        assert!(fewer_pipelines(&mut e, 0.02).is_empty());
+        assert!(fewer_pipelines(&mut e, &none, 0.02).is_empty());
         assert_eq!(e[2].choice.kernel, "u");
         // A remembered choice keeps its pipeline; the measured one may still move onto it.
         let mut e = vec![
             settling("gemm a", timed("u", 110.0, 100.0), false),
             settling("gemm b", timed("p", 100.0, 105.0), true),
         ];
-        assert_eq!(fewer_pipelines(&mut e, 0.15), vec![1]);
+        assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![1]);
         assert_eq!(e[1].choice.kernel, "u");
         // Other ops are others' business: a transpose's pipeline does not count for a GEMM.
         let mut e = vec![
             settling("transpose a", timed("u", 200.0, 100.0), true),
             settling("gemm b", timed("p", 100.0, 105.0), true),
         ];
-        assert!(fewer_pipelines(&mut e, 0.15).is_empty());
+        assert!(fewer_pipelines(&mut e, &none, 0.15).is_empty());
     }
 
     #[test]
     fn moves_add_up_against_the_ops_time_and_need_a_pipeline_kept() {
+        let none = std::collections::BTreeSet::new();
         // Three pipelines A, B, C at three shapes; emptying C costs 10 of 300 (the third shape
         // onto B), then B 35 more (the second and third onto A): at 5 % only C goes, at 20 %
         // both.
@@ -768,7 +798,7 @@ mod tests {
                 .enumerate()
                 .map(|(i, c)| settling(&format!("conv3x3 {i}"), c.clone(), true))
                 .collect();
-            let moved = fewer_pipelines(&mut e, within);
+            let moved = fewer_pipelines(&mut e, &none, within);
             (
                 moved,
                 e.iter()
@@ -794,7 +824,22 @@ mod tests {
             settling("conv3x3 0", own("a", 0), true),
             settling("conv3x3 1", own("b", 1), true),
         ];
-        assert!(fewer_pipelines(&mut e, 0.15).is_empty());
+        assert!(fewer_pipelines(&mut e, &none, 0.15).is_empty());
+        // A pipeline another op runs too is never emptied (its shapes stay), and others may
+        // move onto it: ResNet's layer4 convs had left the implicit GEMM that its stride-2
+        // conv (no other candidate) runs anyway.
+        let mut e: Vec<Settling> = [
+            timed("u", 165.0, 143.0),
+            timed("u", 165.0, 143.0),
+            timed("p", 50.0, 120.0),
+        ]
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| settling(&format!("conv2d {i}"), c, true))
+        .collect();
+        let pinned = ["U".to_string()].into();
+        assert!(fewer_pipelines(&mut e, &pinned, 0.15).is_empty());
+        assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![0, 1]);
     }
 
     #[test]
@@ -809,11 +854,24 @@ mod tests {
         t.record("gemm b", timed("u", 106.0, 100.0));
         t.note("gemm b", "u", Origin::Measured);
         // Only this build's: the remembered "old" (before `since`) neither moves nor keeps U.
-        assert!(t.settle(since, 0.15));
+        let uses = [("P".to_string(), 1), ("U".to_string(), 1)].into();
+        assert!(t.settle(since, &uses, 0.15));
         assert_eq!(t.cached("gemm b").unwrap().kernel, "p");
         assert_eq!(t.cached("gemm old").unwrap().kernel, "u");
         assert_eq!(t.used()[2], ("gemm b".into(), "p".into(), Origin::Measured));
-        assert!(!t.settle(since, 0.15), "settled once");
+        let after = [("P".to_string(), 2)].into();
+        assert!(!t.settle(since, &after, 0.15), "settled once");
+        // Where another step of the build runs U too (a rule's op), U stays, and "a" moves
+        // onto it (20 of the op's 200 us).
+        t.record("gemm a", timed("p", 100.0, 120.0));
+        t.record("gemm b", timed("u", 106.0, 100.0));
+        t.forget_notes_since(since);
+        t.note("gemm a", "p", Origin::Measured);
+        t.note("gemm b", "u", Origin::Measured);
+        let uses = [("P".to_string(), 1), ("U".to_string(), 2)].into();
+        assert!(t.settle(since, &uses, 0.15));
+        assert_eq!(t.cached("gemm a").unwrap().kernel, "u");
+        assert_eq!(t.cached("gemm b").unwrap().kernel, "u");
         t.save().unwrap();
         let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
         assert_eq!(again.cached("gemm b"), t.cached("gemm b"));
