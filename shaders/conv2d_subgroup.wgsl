@@ -4,11 +4,13 @@
 // the weights in [ky, kx, in, out] order. Same contract as conv2d.wgsl.
 //
 // The structure of conv3x3_subgroup.wgsl: a workgroup is one subgroup of SG lanes and owns
-// ROWS output pixels x 4 * COLS * CG output channels of one image; each lane keeps ROWS pixels
+// ROWS output pixels x 4 * COLS * CG output channels; each lane keeps ROWS pixels
 // x 4 * COLS channels in registers, loads four input channels of its share of the pixels per
 // step, and takes the other pixels' values by subgroupShuffle. Maps with fewer vec4 output
-// channels than lanes put SG / CG lane groups on side-by-side pixel tiles. The finished tile
-// leaves through workgroup memory to an epilogue compiled once (see gemm_subgroup.wgsl).
+// channels than lanes put SG / CG lane groups on side-by-side pixel tiles. The pixels are the
+// images' maps one after another, so that a tile may span two images: a small map (ResNet's
+// layer4, 4 x 4) fills the tile's rows instead of half of them. The finished tile leaves
+// through workgroup memory to an epilogue compiled once (see gemm_subgroup.wgsl).
 
 const SG: u32 = {{SG}}u;
 const ROWS: u32 = {{ROWS}}u;
@@ -26,23 +28,25 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let area = p.out_height * p.out_width;
     let in_area = p.in_height * p.in_width;
     let c4 = p.out_channels / 4u;
-    let image = wg.z;
+    let pixels = p.images * area; // every image's output map, one after another
     let group = lane / CG;
     let lane_in = lane % CG;
     let pix0 = (wg.y * GROUPS + group) * ROWS;
     let col0 = (wg.x * CG + lane_in) * COLS;
     let cl0 = min(col0, c4 - 1u);
     let cl1 = min(col0 + COLS - 1u, c4 - 1u);
-    // (in units of x's elements: floats, or vec4s of four channels)
-    let x0 = image * select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
-
-    // Where tap (0, 0) of this lane's share of the tile's pixels reads (pixels clamped into
-    // the map: the copies past its end are computed and never stored).
+    // Where tap (0, 0) of this lane's share of the tile's pixels reads: its image's first input
+    // element (floats, or vec4s of four channels) and the tap's row and column (pixels clamped
+    // into the last map: the copies past its end are computed and never stored).
+    let per_image = select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
+    var x0: array<u32, PER_LANE>;
     var top: array<i32, PER_LANE>;
     var left: array<i32, PER_LANE>;
     //#unroll J {{PER_LANE}}
     {
-        let q = min(pix0 + lane_in + $Ju * CG, area - 1u);
+        let f = min(pix0 + lane_in + $Ju * CG, pixels - 1u);
+        let q = f % area;
+        x0[$J] = (f / area) * per_image;
         top[$J] = i32((q / p.out_width) * p.stride) - i32(p.padding);
         left[$J] = i32((q % p.out_width) * p.stride) - i32(p.padding);
     }
@@ -60,7 +64,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             let r = top[$J] + dy;
             let c = left[$J] + dx;
             inside[$J] = r >= 0 && c >= 0 && r < i32(p.in_height) && c < i32(p.in_width);
-            src[$J] = x0 + u32(max(r, 0)) * p.in_width + u32(max(c, 0));
+            src[$J] = x0[$J] + u32(max(r, 0)) * p.in_width + u32(max(c, 0));
         }
         //#end
         for (var i = 0u; i < p.in_channels; i += 4u) {
@@ -99,13 +103,15 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     staged[2u * $Ru * SG + lane] = acc[$R][0];
     staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
     //#end
-    let rows_here = select(0u, min(ROWS, area - pix0), pix0 < area);
+    let rows_here = select(0u, min(ROWS, pixels - pix0), pix0 < pixels);
     for (var r = 0u; r < rows_here; r++) {
+        let image = (pix0 + r) / area;
+        let pixel = (pix0 + r) % area;
         if (col0 < c4) {
-            finish(staged[2u * r * SG + lane], col0, pix0 + r, image);
+            finish(staged[2u * r * SG + lane], col0, pixel, image);
         }
         if (COLS == 2u && col0 + 1u < c4) {
-            finish(staged[(2u * r + 1u) * SG + lane], col0 + 1u, pix0 + r, image);
+            finish(staged[(2u * r + 1u) * SG + lane], col0 + 1u, pixel, image);
         }
     }
 }

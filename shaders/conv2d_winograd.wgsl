@@ -4,10 +4,12 @@
 // that shape (bias, residual in `out`, ReLU; either layout).
 //
 // The structure of conv2d_subgroup.wgsl: a workgroup is one subgroup of SG lanes and owns TILES
-// output tiles x 4 * CG output channels of one image (SG / CG lane groups on side-by-side
-// tiles where the map has fewer vec4 channels than lanes). Per step of four input channels each
-// lane transforms the input patches of its share of the tiles (B^T d B, adds only) and the 3x3
-// weights of its four output channels (G g G^T); the other lanes take the patches by
+// output tiles x 4 * CG output channels (SG / CG lane groups on side-by-side tiles where the
+// map has fewer vec4 channels than lanes); the images' tiles are one run, so that a workgroup
+// may span images: a map of a few tiles (ResNet's layer4, 4 x 4: four) fills its TILES.
+// Per step of four input channels each lane transforms the input patches of its share of the
+// tiles (B^T d B, adds only) and the 3x3 weights of its four output channels (G g G^T); the
+// other lanes take the patches by
 // subgroupShuffle, a register move on lavapipe, where every storage load is a per-lane loop:
 // loads, not multiplies, decide there, and a patch is 16 loads for 4 pixels where the direct
 // kernel reads 9 per pixel. The finished tiles leave through workgroup memory to an epilogue
@@ -43,22 +45,25 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let in_area = p.in_height * p.in_width;
     let c4 = p.out_channels / 4u;
     let tiles_w = (p.out_width + 1u) / 2u;
-    let n_tiles = tiles_w * ((p.out_height + 1u) / 2u);
-    let image = wg.z;
+    let n_tiles = tiles_w * ((p.out_height + 1u) / 2u); // an image's
+    let all_tiles = p.images * n_tiles;
     let group = lane / CG;
     let lane_in = lane % CG;
     let tile0 = (wg.y * GROUPS + group) * TILES;
     let col = wg.x * CG + lane_in;
     let cl = min(col, c4 - 1u);
-    let x0 = image * select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
+    let per_image = select(p.in_channels, p.in_channels / 4u, IN_BLOCKED) * in_area;
 
-    // The top-left input cell of the patches this lane transforms (tiles clamped into the
-    // map: the copies past its end are computed and never stored).
+    // The image and top-left input cell of the patches this lane transforms (tiles clamped into
+    // the last map: the copies past its end are computed and never stored).
+    var x0: array<u32, PER_LANE>;
     var top: array<i32, PER_LANE>;
     var left: array<i32, PER_LANE>;
     //#unroll J {{PER_LANE}}
     {
-        let t = min(tile0 + min(lane_in + $Ju * CG, TILES - 1u), n_tiles - 1u);
+        let f = min(tile0 + min(lane_in + $Ju * CG, TILES - 1u), all_tiles - 1u);
+        let t = f % n_tiles;
+        x0[$J] = (f / n_tiles) * per_image;
         top[$J] = i32((t / tiles_w) * 2u) - 1;
         left[$J] = i32((t % tiles_w) * 2u) - 1;
     }
@@ -73,7 +78,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var d: array<vec4<f32>, 16>;
             //#unroll A 4
             //#unroll B 4
-            d[$A * 4 + $B] = pixel(x0, top[$J] + $A, left[$J] + $B, i, in_area);
+            d[$A * 4 + $B] = pixel(x0[$J], top[$J] + $A, left[$J] + $B, i, in_area);
             //#end
             //#end
             var t: array<vec4<f32>, 16>;
@@ -143,11 +148,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         return;
     }
     for (var k = 0u; k < 4u * TILES; k++) {
-        let t = tile0 + k / 4u;
+        let f = tile0 + k / 4u;
+        let t = f % n_tiles;
         let r = (t / tiles_w) * 2u + (k / 2u) % 2u;
         let c = (t % tiles_w) * 2u + k % 2u;
-        if (t < n_tiles && r < p.out_height && c < p.out_width) {
-            finish(staged[k * SG + lane], col, r * p.out_width + c, image);
+        if (f < all_tiles && r < p.out_height && c < p.out_width) {
+            finish(staged[k * SG + lane], col, r * p.out_width + c, f / n_tiles);
         }
     }
 }

@@ -264,7 +264,8 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
 
 /// Winograd's F(2x2, 3x3) (`conv2d_winograd`, a conv2d candidate only measurement picks) forced
 /// on 3x3 stride-1 convs of channel-blocked maps (f32 weights, and f16 ones packed with a
-/// scale) and of channel-first ones (packed): ragged tiles at odd sizes, lane groups sharing
+/// scale) and of channel-first ones (packed): ragged tiles at odd sizes, maps of fewer tiles
+/// than a workgroup holds (its tiles span images), lane groups sharing
 /// tiles where the map has few channels, idle lanes past the last channel, bias, residual and
 /// ReLU; held to the CPU reference. Mixed layouts, channel-first maps with f32 weights and
 /// stride 2 do not list it, and forcing it there is refused by name.
@@ -277,6 +278,9 @@ fn the_winograd_conv_matches_the_reference_on_channel_blocked_maps() {
         (2, 4, 8, (7, 6), (1, false), (true, true)),
         (2, 12, 20, (5, 13), (1, true), (true, true)),
         (1, 64, 64, (16, 16), (1, false), (true, true)),
+        // Maps of a few tiles (ResNet's layer4): a workgroup's tiles span the images.
+        (3, 8, 12, (4, 4), (1, true), (true, true)),
+        (4, 16, 8, (3, 5), (1, false), (true, true)),
         // Not candidates: mixed layouts, stride 2.
         (1, 8, 36, (11, 9), (1, true), (true, false)),
         (1, 8, 8, (9, 9), (2, false), (true, true)),

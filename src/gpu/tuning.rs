@@ -23,8 +23,10 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// How `ops::kernels::choose_measured` measures, part of a choice file's identity: choices an
 /// earlier way made are measured again (2: candidates timed in turns, made pipelines reused
 /// within 5 %; 3: within 15 %, else the rule's kernel within 15 %, close calls timed over more
-/// rounds, only pipelines frames run counted as made).
-pub const TUNER_REVISION: u32 = 3;
+/// rounds, only pipelines frames run counted as made; 4: choices settled onto fewer pipelines,
+/// and the implicit-GEMM and Winograd convs' tiles spanning images, which changes their
+/// times at small maps).
+pub const TUNER_REVISION: u32 = 4;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 

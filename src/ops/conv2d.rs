@@ -288,10 +288,11 @@ fn conv2d_step(
                 .set("PACKED", flags.packed),
             params,
             bindings,
+            // The images' maps are one run of pixels (a tile may span two).
             [
                 c4.div_ceil(cols * cg) as u32,
-                (oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
-                shape.images as u32,
+                (shape.images * oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
+                1,
             ],
         );
     }
@@ -347,10 +348,11 @@ fn winograd_step(
             .set("PACKED", flags.packed),
         params,
         bindings,
+        // The images' tiles are one run (a workgroup may span two).
         [
             c4.div_ceil(cg) as u32,
-            n_tiles.div_ceil(tiles * (sg / cg)) as u32,
-            shape.images as u32,
+            (shape.images * n_tiles).div_ceil(tiles * (sg / cg)) as u32,
+            1,
         ],
     )
 }

@@ -1442,7 +1442,8 @@ impl Conv2dCase {
 
 /// The camera encoder's convs: every kernel size, stride and padding ResNet34 and FAX use, with
 /// bias, ReLU and a residual already in the output; odd sizes for ragged pixel tiles; output
-/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane); maps
+/// channels from 4 (lane groups on side-by-side tiles) to 72 (two vec4 columns per lane), maps
+/// smaller than a tile (a tile spans images); maps
 /// channel-first or channel-blocked on either side; f32 weights and packed f16 ones with a
 /// BatchNorm scale.
 pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
@@ -1457,6 +1458,9 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
         (2, 12, 72, (9, 14), (1, 1, 0), true, (false, true)),
         (2, 8, 4, (15, 8), (1, 2, 0), false, (true, true)),
         (1, 16, 20, (6, 7), (3, 2, 1), true, (false, false)),
+        // Maps smaller than a tile (ResNet's layer4): one tile holds all three images.
+        (3, 8, 12, (5, 5), (3, 2, 1), true, (true, true)),
+        (3, 8, 40, (4, 4), (3, 1, 1), false, (false, false)),
     ] {
         let shape = Conv2dShape {
             images,
