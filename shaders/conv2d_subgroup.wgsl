@@ -8,7 +8,7 @@
 // x 4 * COLS channels in registers, loads four input channels of its share of the pixels per
 // step, and takes the other pixels' values by subgroupShuffle. Maps with fewer vec4 output
 // channels than lanes put SG / CG lane groups on side-by-side pixel tiles. The pixels are the
-// images' maps one after another, so that a tile may span two images: a small map (ResNet's
+// images' maps one after another, so that a tile may span images: a small map (ResNet's
 // layer4, 4 x 4) fills the tile's rows instead of half of them. The finished tile leaves
 // through workgroup memory to an epilogue compiled once (see gemm_subgroup.wgsl).
 

@@ -257,26 +257,7 @@ impl Engine {
         ctx.compile_remembered_ahead();
         // Every tensor is read and checked on the host before anything reaches the GPU.
         let model = ModelWeights::load(weights)?;
-        let (asked, notes, uses) = (
-            ctx.pipelines_asked(),
-            ctx.tuner().used().len(),
-            ctx.pipeline_uses(),
-        );
-        let mut engine = Self::assemble(ctx.clone(), weights, &model)?;
-        // Choices this build measured, moved onto fewer pipelines where that costs little, are
-        // built again: this run then runs what the next start will, and the remembered list
-        // (what the next cold start compiles) holds no pipeline only the first build ran.
-        let built = uses_since(&ctx, &uses);
-        if ctx
-            .tuner()
-            .settle(notes, &built, crate::ops::kernels::REUSE_WITHIN)
-        {
-            drop(engine);
-            ctx.retract_asked_since(asked);
-            let settled = ctx.tuner().used().len();
-            engine = Self::assemble(ctx.clone(), weights, &model)?;
-            ctx.tuner().forget_notes_since(settled); // the same choices, noted once
-        }
+        let mut engine = build_settled(&ctx, || Self::assemble(ctx.clone(), weights, &model))?;
         engine.encoder_weights = model.encoder;
         // Every pipeline of the frame is made: helpers compile them, waited for, where the
         // adapter would only at the first frame's dispatches (lavapipe).
@@ -1097,24 +1078,7 @@ impl Engine {
                 ctx.take_errors("building the camera encoder")?;
                 Ok::<_, Error>(gpu)
             };
-            let (asked, notes, uses) = (
-                ctx.pipelines_asked(),
-                ctx.tuner().used().len(),
-                ctx.pipeline_uses(),
-            );
-            let mut gpu = build()?;
-            // Settled choices built again, as `Engine::new` does.
-            let built = uses_since(ctx, &uses);
-            if ctx
-                .tuner()
-                .settle(notes, &built, crate::ops::kernels::REUSE_WITHIN)
-            {
-                drop(gpu);
-                ctx.retract_asked_since(asked);
-                let settled = ctx.tuner().used().len();
-                gpu = build()?;
-                ctx.tuner().forget_notes_since(settled);
-            }
+            let gpu = build_settled(ctx, build)?;
             // Its pipelines compiled on helper devices, as the engine's own were at the build.
             self.ctx.compile_ahead();
             self.ctx.save_caches();
@@ -1550,17 +1514,37 @@ pub fn settle(receipts: &mut [Receipt], frame: &Frame) {
     }
 }
 
-/// The steps made on each pipeline since `before` ([`GpuContext::pipeline_uses`] then).
-fn uses_since(
-    ctx: &GpuContext,
-    before: &std::collections::HashMap<String, usize>,
-) -> std::collections::HashMap<String, usize> {
-    ctx.pipeline_uses()
+/// `build()`, and where the tuner measured choices in it that it then moves onto fewer
+/// pipelines (`Tuner::settle`), `build()` again on those (the first dropped before): the run
+/// then runs what the next start will, and the remembered list (what the next cold start
+/// compiles) holds no pipeline only the first build ran.
+fn build_settled<T>(ctx: &GpuContext, mut build: impl FnMut() -> Result<T>) -> Result<T> {
+    let (asked, notes, before) = (
+        ctx.pipelines_asked(),
+        ctx.tuner().used().len(),
+        ctx.pipeline_uses(),
+    );
+    let first = build()?;
+    // The steps this build made on each pipeline.
+    let uses = ctx
+        .pipeline_uses()
         .into_iter()
         .map(|(key, n)| {
             let was = before.get(&key).copied().unwrap_or(0);
             (key, n - was)
         })
         .filter(|(_, n)| *n > 0)
-        .collect()
+        .collect();
+    if !ctx
+        .tuner()
+        .settle(notes, &uses, crate::ops::kernels::REUSE_WITHIN)
+    {
+        return Ok(first);
+    }
+    drop(first);
+    ctx.retract_asked_since(asked);
+    let settled = ctx.tuner().used().len();
+    let again = build()?;
+    ctx.tuner().forget_notes_since(settled); // the same choices, noted once
+    Ok(again)
 }

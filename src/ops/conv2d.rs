@@ -288,7 +288,7 @@ fn conv2d_step(
                 .set("PACKED", flags.packed),
             params,
             bindings,
-            // The images' maps are one run of pixels (a tile may span two).
+            // The images' maps are one run of pixels (a tile may span several).
             [
                 c4.div_ceil(cols * cg) as u32,
                 (shape.images * oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
@@ -348,7 +348,7 @@ fn winograd_step(
             .set("PACKED", flags.packed),
         params,
         bindings,
-        // The images' tiles are one run (a workgroup may span two).
+        // The images' tiles are one run (a workgroup may span several).
         [
             c4.div_ceil(cg) as u32,
             (shape.images * n_tiles).div_ceil(tiles * (sg / cg)) as u32,
