@@ -269,12 +269,20 @@ pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] 
     }
 }
 
-/// Rows of C per subgroup workgroup: 32, or M rounded up to a power of two for a product with
-/// fewer. 64 measured ~10 % faster on lavapipe, but its unrolled tile (512 live floats a lane)
-/// took LLVM 14 s to compile against 4.6 s at 32 (0.5 s since the epilogue leaves the unrolled
-/// code: gemm_subgroup.wgsl), and the cold first frame holds every compile (BENCHMARKS.md).
+/// Rows of C per subgroup workgroup: 32; 16 for a product of at most 128 rows; M rounded up to
+/// a power of two for one of at most 16. 64 measured ~10 % faster on lavapipe, but its unrolled
+/// tile (512 live floats a lane) took LLVM 14 s to compile against 4.6 s at 32 (0.5 s since the
+/// epilogue leaves the unrolled code: gemm_subgroup.wgsl), and the cold first frame holds every
+/// compile (BENCHMARKS.md). With few rows (the FusionModule's 128, FAX's 1x1 convs' 32 and 128,
+/// a map as B) 16 ran as fast or faster (interleaved, Zen 5 EPYC, Mesa 25: 128 x 384 x 1024
+/// 3.88 against 3.87 ms, 128 x 32 x 16384 6.5 against 10.1) and compiles in half the time
+/// (0.78 against 1.60 s, the f32 kernel).
 fn subgroup_rows(m: usize) -> usize {
-    m.clamp(1, 32).next_power_of_two()
+    match m {
+        0..=16 => m.max(1).next_power_of_two(),
+        17..=128 => 16,
+        _ => 32,
+    }
 }
 
 /// `c = epilogue(a @ w + bias)` for `a` [m, k] (m = its elements / k) and `c` [m, n]; `bias`

@@ -201,6 +201,8 @@ pub fn gemm_case(
 }
 
 pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
+    // Tiles of 32 rows (ragged at 150), of 16 for products of at most 128 rows (ragged at 37).
+    check_gemm(ctx, 150, 20, 24, Epilogue::NONE, false, 11);
     check_gemm(ctx, 37, 20, 24, Epilogue::NONE, false, 2);
     check_gemm(ctx, 64, 128, 384, Epilogue::NONE, false, 3);
     check_gemm(ctx, 5, 8, 12, Epilogue::NONE, false, 4);
