@@ -313,10 +313,14 @@ fn conv3x3_step(
             // groups on side-by-side pixel tiles.
             let c4 = shape.out_channels / 4;
             let (cols, cg) = subgroup_columns(c4, sg);
-            // 32 output pixels per tile: 64 ran ~10 % faster on lavapipe, but its unrolled tile
-            // (512 live floats a lane) took LLVM 21 s to compile against 5.4 s at 32 (0.6 s since
-            // the epilogue is staged), and the cold first frame holds every compile.
-            const ROWS: usize = 32;
+            // 32 vec4 accumulators a lane: 16 output pixels x 2 columns, or 32 x 1. 64 pixels
+            // ran ~10 % faster on lavapipe, but its unrolled tile (512 live floats a lane) took
+            // LLVM 21 s to compile against 5.4 s at 32 (0.6 s since the epilogue is staged), and
+            // the cold first frame holds every compile. Two columns at 16 pixels against 32
+            // (interleaved, Zen 5 EPYC, Mesa 25): the decoder's and CoMoE's convs within -11 to
+            // +3 % (75.7 against 76.6 ms summed), the compile 0.78 against 1.60 s; one column at
+            // 16 ran 10 % slower, so it keeps 32.
+            let rows = if cols == 2 { 16 } else { 32 };
             return Step::build(
                 ctx,
                 label,
@@ -324,14 +328,14 @@ fn conv3x3_step(
                 &Defines::new()
                     .set("SG", sg)
                     .set("CG", cg)
-                    .set("ROWS", ROWS)
-                    .set("PER_LANE", ROWS / cg)
+                    .set("ROWS", rows)
+                    .set("PER_LANE", rows / cg)
                     .set("COLS", cols),
                 params,
                 bindings,
                 [
                     c4.div_ceil(cols * cg) as u32,
-                    (grid_h * grid_w).div_ceil(ROWS * (sg / cg)) as u32,
+                    (grid_h * grid_w).div_ceil(rows * (sg / cg)) as u32,
                     (shape.sets * parities) as u32,
                 ],
             );
