@@ -1535,10 +1535,8 @@ fn build_settled<T>(ctx: &GpuContext, mut build: impl FnMut() -> Result<T>) -> R
         })
         .filter(|(_, n)| *n > 0)
         .collect();
-    if !ctx
-        .tuner()
-        .settle(notes, &uses, crate::ops::kernels::REUSE_WITHIN)
-    {
+    let within = crate::ops::kernels::reuse_margin(ctx);
+    if !ctx.tuner().settle(notes, &uses, within) {
         return Ok(first);
     }
     drop(first);

@@ -38,6 +38,18 @@ pub enum TuneMode {
     Measure,
     /// The profile's order of preference (`ops::kernels::choose`), nothing measured.
     Rule,
+    /// Measured as `Measure` is, the fastest kept at every shape: no margin for a pipeline
+    /// frames already run, no choices moved onto fewer pipelines. For a long-running process,
+    /// where a cold start is rare and every frame counts (`COBEVMOE_TUNE=fastest`; its own
+    /// choice file).
+    Fastest,
+}
+
+impl TuneMode {
+    /// Whether kernels are timed at first use of a shape.
+    pub fn measures(self) -> bool {
+        self != TuneMode::Rule
+    }
 }
 
 /// How a context picks among candidate kernels.
@@ -74,10 +86,11 @@ impl TuningOptions {
     pub fn from_env() -> Result<Self, String> {
         let mode = match std::env::var(TUNE_ENV).ok().as_deref().map(str::trim) {
             None | Some("") | Some("measure") => TuneMode::Measure,
+            Some("fastest") => TuneMode::Fastest,
             Some("rule") => TuneMode::Rule,
             Some(other) => {
                 return Err(format!(
-                    "{TUNE_ENV}='{other}': expected 'measure' or 'rule'"
+                    "{TUNE_ENV}='{other}': expected 'measure', 'fastest' or 'rule'"
                 ))
             }
         };
@@ -310,12 +323,17 @@ pub struct Tuner {
 }
 
 impl Tuner {
-    /// A tuner for the adapter named by `identity`; reads its choice file when it measures.
+    /// A tuner for the adapter named by `identity`; reads its choice file when it measures
+    /// (`Fastest` keeps a file of its own).
     pub fn new(options: TuningOptions, identity: String) -> Self {
+        let identity = match options.mode {
+            TuneMode::Fastest => format!("{identity} | fastest"),
+            _ => identity,
+        };
         let path = options
             .cache_dir
             .as_ref()
-            .filter(|_| options.mode == TuneMode::Measure)
+            .filter(|_| options.mode.measures())
             .map(|d| {
                 d.join(format!(
                     "kernels-{:016x}.json",
@@ -548,20 +566,32 @@ impl Tuner {
             (TuneMode::Rule, _) => format!(
                 "kernel choice: by rule (the profile's order; {TUNE_ENV}=rule), nothing measured"
             ),
-            (TuneMode::Measure, Some(p)) => format!(
-                "kernel choice: measured at first use of each shape, remembered in {}",
-                p.display()
-            ),
-            (TuneMode::Measure, None) => {
-                "kernel choice: measured at first use of each shape, remembered for this run only                  (no cache folder)"
-                    .to_string()
+            (mode, path) => {
+                let how = match mode {
+                    TuneMode::Fastest => format!(
+                        "the fastest at every shape ({TUNE_ENV}=fastest: no margin for fewer \
+                         pipelines)"
+                    ),
+                    _ => "within 15 % of the fastest on as few pipelines as that allows".into(),
+                };
+                match path {
+                    Some(p) => format!(
+                        "kernel choice: measured at first use of each shape, {how}, remembered \
+                         in {}",
+                        p.display()
+                    ),
+                    None => format!(
+                        "kernel choice: measured at first use of each shape, {how}, remembered \
+                         for this run only (no cache folder)"
+                    ),
+                }
             }
         };
         for (op, kernel) in &self.options.force {
             out += &format!("\n  forced ({KERNEL_ENV}): {op} = {kernel}");
         }
         let remembered = self.remembered();
-        if self.options.mode == TuneMode::Measure {
+        if self.options.mode.measures() {
             out += &format!("\n  {} remembered choices", remembered.len());
         }
         for (key, c) in remembered {
@@ -877,6 +907,35 @@ mod tests {
         t.save().unwrap();
         let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
         assert_eq!(again.cached("gemm b"), t.cached("gemm b"));
+        let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn the_fastest_mode_measures_into_a_file_of_its_own() {
+        let d = dir("fastest");
+        let measure = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        let fastest = Tuner::new(
+            TuningOptions {
+                mode: TuneMode::Fastest,
+                ..TuningOptions::measure(Some(d.clone()))
+            },
+            "lvp 25".into(),
+        );
+        assert!(TuneMode::Fastest.measures() && !TuneMode::Rule.measures());
+        let (a, b) = (measure.path().unwrap(), fastest.path().unwrap());
+        assert_ne!(
+            a, b,
+            "choices made with a margin are not the fastest mode's"
+        );
+        fastest.record("gemm a", timed("u", 106.0, 100.0));
+        fastest.save().unwrap();
+        let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
+        assert_eq!(again.cached("gemm a"), None);
+        assert!(
+            fastest.report().contains("fastest at every shape"),
+            "{}",
+            fastest.report()
+        );
         let _ = std::fs::remove_dir_all(&d);
     }
 }

@@ -208,7 +208,7 @@ pub fn choose_measured(
         .iter()
         .map(|t| (t.candidate, t.micros, t.existed))
         .collect();
-    let winner = pick(&timed, REUSE_WITHIN);
+    let winner = pick(&timed, reuse_margin(ctx));
     tuner.record(
         &key,
         Choice {
@@ -243,6 +243,15 @@ fn close_call(trials: &[Trial]) -> bool {
 /// 4448, then 6801 against 4985), where timed side by side in one process the packed one was
 /// never slower (`examples/compile_time ab`).
 pub const REUSE_WITHIN: f64 = 0.15;
+
+/// How far behind the fastest a kernel may be and still be kept for fewer pipelines on `ctx`:
+/// [`REUSE_WITHIN`], or none where the context measures for the fastest (`TuneMode::Fastest`).
+pub fn reuse_margin(ctx: &GpuContext) -> f64 {
+    match ctx.tuner().mode() {
+        TuneMode::Fastest => 0.0,
+        _ => REUSE_WITHIN,
+    }
+}
 
 /// One candidate being measured.
 struct Trial {
@@ -328,6 +337,9 @@ mod tests {
         // Nothing made: the first timed (the rule's) within 5 % beats a faster one.
         assert_eq!(pick(&[(A, 10.4, false), (B, 10.0, false)], 0.05), A);
         assert_eq!(pick(&[(A, 10.6, false), (B, 10.0, false)], 0.05), B);
+        // No margin (the fastest mode): the fastest, whatever was made before.
+        assert_eq!(pick(&[(A, 10.4, true), (B, 10.0, false)], 0.0), B);
+        assert_eq!(pick(&[(A, 10.0, true), (B, 10.0, false)], 0.0), A);
         // A made one within reach still comes before the rule's.
         assert_eq!(
             pick(&[(A, 10.2, false), (B, 10.0, false), (C, 10.4, true)], 0.05),
