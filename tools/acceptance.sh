@@ -10,11 +10,7 @@
 # first: lavapipe slows 10-20x beside a busy process.
 set -u
 cd "$(dirname "$0")/.."
-export COBEVMOE_ADAPTER="${COBEVMOE_ADAPTER:-software}"
-if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
-  export XDG_RUNTIME_DIR="$(mktemp -d)"
-  chmod 700 "$XDG_RUNTIME_DIR"
-fi
+. tools/software_env.sh
 T=${1:-run}
 D=target/acceptance/$T
 rm -rf "$D"

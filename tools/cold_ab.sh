@@ -4,11 +4,7 @@
 # (copy each build's target/release/cobevmoe-infer aside first). Output in target/cold_ab/TAG.
 set -u
 cd "$(dirname "$0")/.."
-export COBEVMOE_ADAPTER="${COBEVMOE_ADAPTER:-software}"
-if [ -z "${XDG_RUNTIME_DIR:-}" ]; then
-  export XDG_RUNTIME_DIR="$(mktemp -d)"
-  chmod 700 "$XDG_RUNTIME_DIR"
-fi
+. tools/software_env.sh
 T=$1
 D=target/cold_ab/$T
 rm -rf "$D"
