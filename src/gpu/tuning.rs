@@ -464,9 +464,12 @@ impl Tuner {
                 })
             })
             .collect();
+        // The steps this build's movable choices put on each pipeline: one a note (a shape
+        // that several steps run, as SwapFusion's three layers do, is noted for each).
         let mut chosen: BTreeMap<&str, usize> = BTreeMap::new();
-        for e in entries.iter().filter(|e| e.movable) {
-            if let Some(p) = e.choice.pipeline() {
+        for (key, ..) in &s.used[since.min(s.used.len())..] {
+            let movable = entries.iter().find(|e| &e.key == key && e.movable);
+            if let Some(p) = movable.and_then(|e| e.choice.pipeline()) {
                 *chosen.entry(p).or_default() += 1;
             }
         }
@@ -908,6 +911,34 @@ mod tests {
         let again = Tuner::new(TuningOptions::measure(Some(d.clone())), "lvp 25".into());
         assert_eq!(again.cached("gemm b"), t.cached("gemm b"));
         let _ = std::fs::remove_dir_all(&d);
+    }
+
+    #[test]
+    fn a_shape_several_steps_run_still_moves() {
+        // SwapFusion's three layers: each shape measured once, noted for each of its steps.
+        let t = Tuner::new(TuningOptions::measure(None), "lvp 25".into());
+        t.record("gemm a", timed("p", 100.0, 120.0));
+        t.record("gemm b", timed("u", 106.0, 100.0));
+        for (key, kernel) in [("gemm a", "p"), ("gemm b", "u")] {
+            t.note(key, kernel, Origin::Measured);
+            t.note(key, kernel, Origin::Cached);
+            t.note(key, kernel, Origin::Cached);
+        }
+        let uses = [("P".to_string(), 3), ("U".to_string(), 3)].into();
+        assert!(t.settle(0, &uses, 0.15));
+        assert_eq!(t.cached("gemm b").unwrap().kernel, "p");
+        // A fourth step on U that no measured choice put there pins it.
+        t.record("gemm b", timed("u", 106.0, 100.0));
+        let uses = [("P".to_string(), 3), ("U".to_string(), 4)].into();
+        t.forget_notes_since(0);
+        for (key, kernel) in [("gemm a", "p"), ("gemm b", "u")] {
+            t.note(key, kernel, Origin::Measured);
+            t.note(key, kernel, Origin::Cached);
+            t.note(key, kernel, Origin::Cached);
+        }
+        assert!(t.settle(0, &uses, 0.15));
+        assert_eq!(t.cached("gemm b").unwrap().kernel, "u");
+        assert_eq!(t.cached("gemm a").unwrap().kernel, "u");
     }
 
     #[test]
