@@ -1519,14 +1519,10 @@ pub fn settle(receipts: &mut [Receipt], frame: &Frame) {
 /// then runs what the next start will, and the remembered list (what the next cold start
 /// compiles) holds no pipeline only the first build ran.
 fn build_settled<T>(ctx: &GpuContext, mut build: impl FnMut() -> Result<T>) -> Result<T> {
-    let (asked, notes, before) = (
-        ctx.pipelines_asked(),
-        ctx.tuner().used().len(),
-        ctx.pipeline_uses(),
-    );
+    let (notes, before) = (ctx.tuner().used().len(), ctx.pipeline_uses());
     let first = build()?;
     // The steps this build made on each pipeline.
-    let uses = ctx
+    let uses: std::collections::HashMap<String, usize> = ctx
         .pipeline_uses()
         .into_iter()
         .map(|(key, n)| {
@@ -1540,7 +1536,7 @@ fn build_settled<T>(ctx: &GpuContext, mut build: impl FnMut() -> Result<T>) -> R
         return Ok(first);
     }
     drop(first);
-    ctx.retract_asked_since(asked);
+    ctx.retract_uses(&uses);
     let settled = ctx.tuner().used().len();
     let again = build()?;
     ctx.tuner().forget_notes_since(settled); // the same choices, noted once

@@ -152,11 +152,16 @@ struct PipelineTable {
     done: HashMap<String, CompiledShader>,
     in_flight: std::collections::HashSet<String>,
     asked: Vec<(String, super::tuning::PipelineRecord)>,
-    /// Those of `asked` only the tuner's trials asked for (or a build since made again, see
-    /// `retract_asked_since`): measured, not run by a frame.
-    trial_only: std::collections::HashSet<String>,
-    /// How many times callers other than trials asked for each pipeline (steps built on it).
+    /// Steps built on each pipeline, the tuner's trials left out (less those of a build made
+    /// again, see `retract_uses`): one without any is measured only, not run by a frame.
     uses: HashMap<String, usize>,
+}
+
+impl PipelineTable {
+    /// Whether a step other than a tuner's trial runs pipeline `key`.
+    fn runs(&self, key: &str) -> bool {
+        self.uses.get(key).is_some_and(|&n| n > 0)
+    }
 }
 
 pub struct GpuContext {
@@ -466,7 +471,7 @@ impl GpuContext {
             let t = self.table();
             t.asked
                 .iter()
-                .filter(|(key, _)| !t.trial_only.contains(key))
+                .filter(|(key, _)| t.runs(key))
                 .map(|(_, r)| r.clone())
                 .collect()
         };
@@ -574,15 +579,10 @@ impl GpuContext {
         let key = defines.key(source);
         {
             let mut t = self.table();
-            let trial = IN_TRIAL.with(|c| c.get());
-            if !trial {
-                t.trial_only.remove(&key);
+            if !IN_TRIAL.with(|c| c.get()) {
                 *t.uses.entry(key.clone()).or_default() += 1;
             }
             if !t.asked.iter().any(|(k, _)| *k == key) {
-                if trial {
-                    t.trial_only.insert(key.clone());
-                }
                 let record = super::tuning::PipelineRecord {
                     shader: source.name.to_string(),
                     defines: defines.values().clone(),
@@ -762,7 +762,7 @@ impl GpuContext {
                 .iter()
                 .filter(|(key, _)| {
                     !given.contains(key)
-                        && !t.trial_only.contains(key)
+                        && t.runs(key)
                         && t.done
                             .get(key)
                             .is_some_and(|p| !p.2.load(std::sync::atomic::Ordering::Relaxed))
@@ -828,14 +828,10 @@ impl GpuContext {
         }
     }
 
-    /// Whether `step`'s pipeline is one that something other than a tuner's trial asked for
-    /// (an op's chosen kernel): one a frame runs.
-    pub fn runs_in_frames(&self, step: &super::schedule::Step) -> bool {
-        let t = self.table();
-        t.done
-            .iter()
-            .find(|(_, p)| Arc::ptr_eq(&p.0, step.pipeline()))
-            .is_some_and(|(key, _)| !t.trial_only.contains(key))
+    /// Whether pipeline `key` is one that something other than a tuner's trial asked for (an
+    /// op's chosen kernel): one a frame runs.
+    pub fn runs_pipeline(&self, key: &str) -> bool {
+        self.table().runs(key)
     }
 
     /// The cache key of `step`'s pipeline ([`super::tuning::PipelineRecord::key`]).
@@ -853,14 +849,16 @@ impl GpuContext {
         self.table().uses.clone()
     }
 
-    /// Count the pipelines asked for since the `from`-th ([`GpuContext::pipelines_asked`]) as
-    /// a trial's until something asks for them again: a build made again on settled choices
-    /// ([`super::tuning::Tuner::settle`]) leaves those it no longer runs neither remembered
-    /// for the next start nor compiled ahead.
-    pub fn retract_asked_since(&self, from: usize) {
+    /// Take back `uses` steps (by pipeline key) of a build that is made again on settled
+    /// choices ([`super::tuning::Tuner::settle`]): a pipeline only it ran is then neither
+    /// remembered for the next start nor compiled ahead, unless the new build asks for it.
+    pub fn retract_uses(&self, uses: &HashMap<String, usize>) {
         let mut t = self.table();
-        let keys: Vec<String> = t.asked.iter().skip(from).map(|(k, _)| k.clone()).collect();
-        t.trial_only.extend(keys);
+        for (key, n) in uses {
+            if let Some(u) = t.uses.get_mut(key) {
+                *u = u.saturating_sub(*n);
+            }
+        }
     }
 
     /// Run `build` as a tuner's trial: the pipelines it asks for that nothing else asks for are

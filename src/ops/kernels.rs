@@ -134,12 +134,14 @@ pub fn choose_measured(
     let mut first_made = None;
     for c in order {
         let step = ctx.as_trial(|| build(c, true))?;
+        let pipeline = ctx.pipeline_key(&step);
         // Made for a kernel another op runs (not only measured there).
-        let existed = ctx.runs_in_frames(&step);
+        let existed = pipeline.as_deref().is_some_and(|k| ctx.runs_pipeline(k));
         first_made.get_or_insert(ctx.pipelines_asked());
         trials.push(Trial {
             candidate: c,
             step,
+            pipeline,
             existed,
             micros: f64::INFINITY,
             dispatches: 0,
@@ -202,7 +204,7 @@ pub fn choose_measured(
     // Each candidate's pipeline, for moving choices onto fewer of them (`Tuner::settle`).
     let pipelines = trials
         .iter()
-        .filter_map(|t| Some((t.candidate.kernel.to_string(), ctx.pipeline_key(&t.step)?)))
+        .filter_map(|t| Some((t.candidate.kernel.to_string(), t.pipeline.clone()?)))
         .collect();
     let timed: Vec<(Candidate, f64, bool)> = trials
         .iter()
@@ -257,6 +259,8 @@ pub fn reuse_margin(ctx: &GpuContext) -> f64 {
 struct Trial {
     candidate: Candidate,
     step: Step,
+    /// Its pipeline's key ([`GpuContext::pipeline_key`]).
+    pipeline: Option<String>,
     /// Its pipeline runs in frames already (another op's chosen kernel).
     existed: bool,
     micros: f64,
