@@ -9,6 +9,8 @@
 //! `CHECKS=none|nodiv|noloop|nobounds` turns naga's run-time checks off (all or one), `ZERO_INIT=0`
 //! the zeroing of workgroup memory, for seeing what they cost.
 //!
+//! Texel-copy bindings (`texture_2d`, `texture_storage_2d`) get a 4096 x 256 texture each.
+//!
 //! `compile_time ab A.wgsl B.wgsl --params 5,32,32,8,4,128,0,f0.17677,4 --grid 16,4,16 [--grid-b X,Y,Z] [--params-b LIST] [--rounds 15]`
 //! times two variants of one kernel (same bindings) dispatched alternately in one process, every
 //! storage buffer 32 MiB of 1.0f32 and the params as given (`fX` an f32): on a shared, noisy host
@@ -16,7 +18,10 @@
 
 use std::time::Instant;
 
-use cobevmoe::gpu::{shader_bindings, AdapterChoice, Defines, GpuContext, ShaderSource as S};
+use cobevmoe::gpu::{
+    shader_binding_kinds, shader_bindings, AdapterChoice, BindingKind, Defines, GpuContext,
+    ShaderSource as S,
+};
 
 const SOURCES: &[S] = &[
     S::LAYER_NORM,
@@ -106,8 +111,59 @@ fn bind(
     storage_bytes: u64,
     fill: f32,
 ) -> wgpu::BindGroup {
+    // Texel copies: a 4096 x 256 texture each, every texel `fill` (f32) or two f16 ones (u32).
+    let views: Vec<(u32, wgpu::TextureView)> = shader_binding_kinds(text)
+        .into_iter()
+        .filter_map(|(binding, _, kind)| {
+            let (format, usage) = match kind {
+                BindingKind::Texels { uint: false } => (
+                    wgpu::TextureFormat::Rgba32Float,
+                    wgpu::TextureUsages::TEXTURE_BINDING,
+                ),
+                BindingKind::Texels { uint: true } => (
+                    wgpu::TextureFormat::Rgba32Uint,
+                    wgpu::TextureUsages::TEXTURE_BINDING,
+                ),
+                BindingKind::StorageTexels(f) => (f, wgpu::TextureUsages::STORAGE_BINDING),
+                _ => return None,
+            };
+            let size = wgpu::Extent3d {
+                width: 4096,
+                height: 256,
+                depth_or_array_layers: 1,
+            };
+            let t = ctx.device.create_texture(&wgpu::TextureDescriptor {
+                label: None,
+                size,
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage: usage | wgpu::TextureUsages::COPY_DST,
+                view_formats: &[],
+            });
+            let per = format.block_copy_size(None).unwrap_or(16) / 4;
+            let word = match format {
+                wgpu::TextureFormat::Rgba32Uint => 0x3c00_3c00u32,
+                _ => fill.to_bits(),
+            };
+            let words = vec![word; 4096 * 256 * per as usize];
+            ctx.queue.write_texture(
+                t.as_image_copy(),
+                bytemuck::cast_slice(&words),
+                wgpu::TexelCopyBufferLayout {
+                    offset: 0,
+                    bytes_per_row: Some(4096 * 4 * per),
+                    rows_per_image: Some(256),
+                },
+                size,
+            );
+            Some((binding, t.create_view(&Default::default())))
+        })
+        .collect();
     let buffers: Vec<(u32, wgpu::Buffer)> = shader_bindings(text)
         .into_iter()
+        .filter(|(binding, _)| views.iter().all(|(v, _)| v != binding))
         .map(|(binding, _)| {
             let uniform = text.contains(&format!("@binding({binding}) var<uniform>"));
             let buffer = if uniform {
@@ -121,13 +177,17 @@ fn bind(
             (binding, buffer)
         })
         .collect();
-    let entries: Vec<_> = buffers
+    let mut entries: Vec<_> = buffers
         .iter()
         .map(|(binding, b)| wgpu::BindGroupEntry {
             binding: *binding,
             resource: b.as_entire_binding(),
         })
         .collect();
+    entries.extend(views.iter().map(|(binding, v)| wgpu::BindGroupEntry {
+        binding: *binding,
+        resource: wgpu::BindingResource::TextureView(v),
+    }));
     ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
         label: None,
         layout: &pipeline.get_bind_group_layout(0),

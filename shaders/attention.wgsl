@@ -28,7 +28,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
 
     var q: array<vec4<f32>, DH4>;
     for (var d = 0u; d < DH4; d++) {
-        q[d] = qkv[row_q * stride + head * DH4 + d] * p.scale;
+        q[d] = ld_qkv(row_q * stride + head * DH4 + d) * p.scale;
     }
     let lq = i32(tq / area);
     let w1q = i32((tq % area) / ws);
@@ -55,22 +55,22 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             let rel_lw1 = rel_l + (w1q - i32(w1k) + iws - 1) * span + w2q + iws - 1;
             for (var w2k = 0u; w2k < ws; w2k++) {
                 let row_k = row_base + w2k * dc;
-                if (mask[row_k] == 0.0) {
+                if (ld_mask(row_k) == 0.0) {
                     continue;
                 }
                 let kbase = row_k * stride + c4 + head * DH4;
                 var s = 0.0;
                 for (var d = 0u; d < DH4; d++) {
-                    s += dot(q[d], qkv[kbase + d]);
+                    s += dot(q[d], ld_qkv(kbase + d));
                 }
-                s += table[u32(rel_lw1 - i32(w2k)) * p.heads + head];
+                s += ld_table(u32(rel_lw1 - i32(w2k)) * p.heads + head);
                 let new_max = max(run_max, s);
                 let correction = exp(run_max - new_max);
                 let weight = exp(s - new_max);
                 run_sum = run_sum * correction + weight;
                 let vbase = kbase + c4;
                 for (var d = 0u; d < DH4; d++) {
-                    acc[d] = acc[d] * correction + weight * qkv[vbase + d];
+                    acc[d] = acc[d] * correction + weight * ld_qkv(vbase + d);
                 }
                 run_max = new_max;
             }

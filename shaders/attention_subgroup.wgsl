@@ -56,7 +56,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     for (var j = 0u; j < p.queries_per_lane; j++) {
         let qbase = row_q[j] * stride + head * DH4;
         for (var d = 0u; d < dh4; d++) {
-            q[j][d] = qkv[qbase + d] * p.scale;
+            q[j][d] = ld_qkv(qbase + d) * p.scale;
         }
     }
 
@@ -72,7 +72,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let dr = walk.dr;
     let c0 = walk.c0;
     let dc = walk.dc;
-    let top = i32(arrayLength(&table) / p.heads) - 1;
+    let top = i32(p.table_rows) - 1;
     let key_agents = min(p.agents, key_slots[0]);
     for (var lk = 0u; lk < key_agents; lk++) {
         let slot_base = lk * p.height * p.width;
@@ -83,8 +83,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var hi: array<f32, QPL>;
             if (BIAS_SHUFFLE) {
                 //#unroll J {{QPL}}
-                lo[$J] = table[u32(clamp(rel_q[$J] - rel_k1 - iws + 1, 0, top)) * p.heads + head];
-                hi[$J] = table[u32(clamp(rel_q[$J] - rel_k1 + 1, 0, top)) * p.heads + head];
+                lo[$J] = ld_table(u32(clamp(rel_q[$J] - rel_k1 - iws + 1, 0, top)) * p.heads + head);
+                hi[$J] = ld_table(u32(clamp(rel_q[$J] - rel_k1 + 1, 0, top)) * p.heads + head);
                 //#end
             }
 
@@ -95,10 +95,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#unroll K {{WS}}
             {
                 let row_k = row_base + $Ku * dc;
-                live[$K] = mask[row_k] != 0.0;
+                live[$K] = ld_mask(row_k) != 0.0;
                 if (live[$K]) {
                     any_live = true;
-                    let kpiece = qkv[row_k * stride + c4 + head * DH4 + piece];
+                    let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
                     var kd: array<vec4<f32>, DH4>;
                     //#unroll D {{DH4}}
                     kd[$D] = subgroupShuffle(kpiece, $Du);
@@ -112,7 +112,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                             let from_hi = subgroupShuffle(hi[$J], u32(clamp(off - 1, 0, iws - 1)));
                             e = select(from_hi, from_lo, off <= 0);
                         } else {
-                            e = table[u32(rel_q[$J] - rel_k1 - $K) * p.heads + head];
+                            e = ld_table(u32(rel_q[$J] - rel_k1 - $K) * p.heads + head);
                         }
                         //#unroll D {{DH4}}
                         e += dot(q[$J][$D], kd[$D]);
@@ -156,7 +156,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var vp: array<vec4<f32>, WS>;
             //#unroll K {{WS}}
             if (live[$K]) {
-                vp[$K] = qkv[(row_base + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece];
+                vp[$K] = ld_qkv((row_base + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece);
             }
             //#end
             //#unroll D {{DH4}}

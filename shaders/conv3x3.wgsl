@@ -52,7 +52,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             }
             let src = u32(r) * in_w + u32(c);
             for (var i = 0u; i < p.in_channels; i++) {
-                acc += x[i * in_area + src] * weights[wbase + (t * p.in_channels + i) * c4 + o4];
+                acc += x[i * in_area + src] * ld_w(wbase + (t * p.in_channels + i) * c4 + o4);
             }
         }
     }

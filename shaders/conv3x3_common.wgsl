@@ -23,7 +23,17 @@ const FLAG_UPSAMPLE: u32 = 8u;
 const PADDING_SHIFT: u32 = 4u;
 
 @group(0) @binding(0) var<uniform> p: Params;
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [K, 3, 3, C_in, C_out/4], upsampling [K, 4, 2, 2, C_in, C_out/4]
+// weights: [K, 3, 3, C_in, C_out/4], upsampling [K, 4, 2, 2, C_in, C_out/4]; W_TEXELS: from their
+// texel copy (gpu/texels.rs), one texture fetch a load where lavapipe compiles a storage load
+// into a branch per lane and component.
+//#if {{W_TEXELS}}
+//#include texels_common
+@group(0) @binding(2) var weights: texture_2d<f32>;
+fn ld_w(i: u32) -> vec4<f32> { return textureLoad(weights, texel_at(i), 0); }
+//#else
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>;
+fn ld_w(i: u32) -> vec4<f32> { return weights[i]; }
+//#endif
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
 @group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
 

@@ -104,7 +104,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             {
                 let n = min($Ju * SG + lane, NW - 1u);
                 // (clamped: the last block of channels may be partly past the end)
-                wl[$J] = weights[((k * taps + n / OC4) * p.in_channels + i) * c4 + min(o0 / 4u + n % OC4, c4 - 1u)];
+                wl[$J] = ld_w(((k * taps + n / OC4) * p.in_channels + i) * c4 + min(o0 / 4u + n % OC4, c4 - 1u));
             }
             //#end
             if (UP) {

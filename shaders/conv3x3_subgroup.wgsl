@@ -108,14 +108,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 }
                 //#end
                 let kr = wbase + (t * p.in_channels + i) * c4;
-                let b00 = weights[kr + cl0];
-                let b01 = weights[kr + c4 + cl0];
-                let b02 = weights[kr + 2u * c4 + cl0];
-                let b03 = weights[kr + 3u * c4 + cl0];
-                let b10 = weights[kr + cl1];
-                let b11 = weights[kr + c4 + cl1];
-                let b12 = weights[kr + 2u * c4 + cl1];
-                let b13 = weights[kr + 3u * c4 + cl1];
+                let b00 = ld_w(kr + cl0);
+                let b01 = ld_w(kr + c4 + cl0);
+                let b02 = ld_w(kr + 2u * c4 + cl0);
+                let b03 = ld_w(kr + 3u * c4 + cl0);
+                let b10 = ld_w(kr + cl1);
+                let b11 = ld_w(kr + c4 + cl1);
+                let b12 = ld_w(kr + 2u * c4 + cl1);
+                let b13 = ld_w(kr + 3u * c4 + cl1);
                 //#unroll R {{ROWS}}
                 {
                     let av = subgroupShuffle(mine[$Ru / CG], group * CG + $Ru % CG);

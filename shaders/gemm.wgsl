@@ -35,8 +35,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
         }
         for (var j = 0u; j < 4u; j++) {
             let krow = (kk * 4u + j) * n4;
-            let b0 = vec4<f32>(b[krow + col0]);
-            let b1 = vec4<f32>(b[krow + col1]);
+            let b0 = vec4<f32>(ld_b(krow + col0));
+            let b1 = vec4<f32>(ld_b(krow + col1));
             for (var i = 0u; i < ROWS; i++) {
                 acc[i][0] += av[i][j] * b0;
                 acc[i][1] += av[i][j] * b1;

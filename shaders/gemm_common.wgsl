@@ -29,7 +29,16 @@ const FLAG_ROW_BIAS: u32 = 64u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
+// B_TEXELS: B (a weight matrix, static) from its texel copy (gpu/texels.rs), read with one
+// texture fetch where lavapipe compiles a storage load into a branch per lane and component.
+//#if {{B_TEXELS}}
+//#include texels_common
+@group(0) @binding(2) var b: texture_2d<{{W}}>;
+fn ld_b(i: u32) -> vec4<{{W}}> { return textureLoad(b, texel_at(i), 0); }
+//#else
 @group(0) @binding(2) var<storage, read> b: array<vec4<{{W}}>>;
+fn ld_b(i: u32) -> vec4<{{W}}> { return b[i]; }
+//#endif
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
 

@@ -49,10 +49,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         // The lane's 8 columns of a row of K are one vec4<u32> of f16 pairs: 4 loads where
         // two vec4s of f32 or f16 take 8 (a load is a per-lane loop on lavapipe).
         let k0 = kk * 4u * n8;
-        let u0 = b[k0 + c8];
-        let u1 = b[k0 + n8 + c8];
-        let u2 = b[k0 + 2u * n8 + c8];
-        let u3 = b[k0 + 3u * n8 + c8];
+        let u0 = ld_b(k0 + c8);
+        let u1 = ld_b(k0 + n8 + c8);
+        let u2 = ld_b(k0 + 2u * n8 + c8);
+        let u3 = ld_b(k0 + 3u * n8 + c8);
         let b00 = vec4<f32>(unpack2x16float(u0.x), unpack2x16float(u0.y));
         let b10 = vec4<f32>(unpack2x16float(u0.z), unpack2x16float(u0.w));
         let b01 = vec4<f32>(unpack2x16float(u1.x), unpack2x16float(u1.y));
@@ -63,14 +63,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let b13 = vec4<f32>(unpack2x16float(u3.z), unpack2x16float(u3.w));
 //#else
         let k0 = kk * 4u * n4;
-        let b00 = vec4<f32>(b[k0 + cl0]);
-        let b01 = vec4<f32>(b[k0 + n4 + cl0]);
-        let b02 = vec4<f32>(b[k0 + 2u * n4 + cl0]);
-        let b03 = vec4<f32>(b[k0 + 3u * n4 + cl0]);
-        let b10 = vec4<f32>(b[k0 + cl1]);
-        let b11 = vec4<f32>(b[k0 + n4 + cl1]);
-        let b12 = vec4<f32>(b[k0 + 2u * n4 + cl1]);
-        let b13 = vec4<f32>(b[k0 + 3u * n4 + cl1]);
+        let b00 = vec4<f32>(ld_b(k0 + cl0));
+        let b01 = vec4<f32>(ld_b(k0 + n4 + cl0));
+        let b02 = vec4<f32>(ld_b(k0 + 2u * n4 + cl0));
+        let b03 = vec4<f32>(ld_b(k0 + 3u * n4 + cl0));
+        let b10 = vec4<f32>(ld_b(k0 + cl1));
+        let b11 = vec4<f32>(ld_b(k0 + n4 + cl1));
+        let b12 = vec4<f32>(ld_b(k0 + 2u * n4 + cl1));
+        let b13 = vec4<f32>(ld_b(k0 + 3u * n4 + cl1));
 //#endif
         // Each register row's products behind its own test of the row against M (uniform: the
         // workgroup's rows): rows past the end skip them, and LLVM then schedules the rows

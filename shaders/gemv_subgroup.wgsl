@@ -50,10 +50,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             let k0 = (kb + l) * 4u;
             //#unroll C {{COLS8}}
             {
-                let u0 = b[k0 * n8 + cl[$C]];
-                let u1 = b[(k0 + 1u) * n8 + cl[$C]];
-                let u2 = b[(k0 + 2u) * n8 + cl[$C]];
-                let u3 = b[(k0 + 3u) * n8 + cl[$C]];
+                let u0 = ld_b(k0 * n8 + cl[$C]);
+                let u1 = ld_b((k0 + 1u) * n8 + cl[$C]);
+                let u2 = ld_b((k0 + 2u) * n8 + cl[$C]);
+                let u3 = ld_b((k0 + 3u) * n8 + cl[$C]);
                 let lo0 = vec4<f32>(widen(u0.x), widen(u0.y));
                 let hi0 = vec4<f32>(widen(u0.z), widen(u0.w));
                 let lo1 = vec4<f32>(widen(u1.x), widen(u1.y));

@@ -468,7 +468,12 @@ impl Engine {
     pub fn dispatches(&self, frame: &FrameSpec) -> usize {
         self.stages_for(frame)
             .iter()
-            .map(|s| s.steps(frame).len())
+            .map(|s| {
+                s.steps(frame)
+                    .iter()
+                    .map(|st| st.dispatches())
+                    .sum::<usize>()
+            })
             .sum()
     }
 
@@ -1195,7 +1200,12 @@ impl Engine {
             .collect();
         let steps: Vec<(&'static str, &crate::gpu::Step)> = stages
             .iter()
-            .flat_map(|s| s.steps(&frame).into_iter().map(|step| (s.name(), step)))
+            .flat_map(|s| {
+                s.steps(&frame)
+                    .into_iter()
+                    .flat_map(|step| step.parts())
+                    .map(|step| (s.name(), step))
+            })
             .collect();
         let timer = StageTimer::new(&self.ctx, steps.len()).expect("timestamps checked");
         let mut encoder = self.ctx.device.create_command_encoder(&Default::default());
@@ -1207,7 +1217,7 @@ impl Engine {
                 label: Some(&step.label),
                 timestamp_writes: Some(timer.writes(i)),
             });
-            step.record(&mut pass);
+            step.record_alone(&mut pass);
         }
         timer.resolve(&mut encoder, steps.len());
         let staging = self.ctx.staging("profile", timer.resolved.size());

@@ -76,13 +76,15 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
     let weights = Weights::from_bytes(&random_model(&cfg, 900, Storage::F32)).unwrap();
     let mut engine = Engine::new(first.clone(), &weights).unwrap();
     // No frame has run: the build has waited for the helper, which took every pipeline the
-    // engine made (and compiled them: the frame below finds them all).
+    // engine made but those the build dispatched itself (the copies of static weights into
+    // their texel copies) and compiled them: the frame below finds them all.
     let report = first.compiled_ahead();
     assert_eq!(report.running, 0, "the build did not wait for its helper");
+    let at_build = first.pipelines_recorded();
     assert_eq!(
         report.dispatched,
-        first.pipelines_asked(),
-        "the helper took {report:?} of {} pipelines",
+        first.pipelines_asked() - at_build,
+        "the helper took {report:?} of {} pipelines ({at_build} dispatched by the build)",
         first.pipelines_asked()
     );
     assert!(report.compiled > 0, "{report:?}");
@@ -147,13 +149,16 @@ fn helpers_fill_the_shader_cache_and_stop_where_it_is_warm() {
     let r = next.compiled_ahead();
     assert_eq!(next.tuner().measured(), 0);
     assert_eq!(
-        (r.remembered, r.dispatched, r.compiled),
-        (
-            next.pipelines_asked(),
-            next.pipelines_asked(),
-            next.pipelines_asked()
-        ),
+        (r.remembered, r.dispatched),
+        (next.pipelines_asked(), next.pipelines_asked()),
         "{r:?}"
+    );
+    // Every one compiled by a helper, but where the build's own copies of static weights (the
+    // pipelines it dispatched) compiled first and the helper found them in the cache.
+    let at_build = next.pipelines_recorded();
+    assert!(
+        r.compiled + at_build >= r.dispatched && r.compiled <= r.dispatched,
+        "{r:?}, {at_build} dispatched by the build"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -166,7 +166,8 @@ fn the_pipelines_a_run_asked_for_are_made_by_the_next_start_before_it_asks() {
     let path = first.tuner().path().unwrap().to_path_buf();
     drop(first);
     let text = std::fs::read_to_string(&path).unwrap();
-    // Only the kernel that runs: the candidates that lost were measured, never run.
+    // Only the kernel that runs (and the copy that writes its weights' texel copy at build):
+    // the candidates that lost were measured, never run.
     let file: serde_json::Value = serde_json::from_str(&text).unwrap();
     let remembered: Vec<&str> = file["pipelines"]
         .as_array()
@@ -175,7 +176,12 @@ fn the_pipelines_a_run_asked_for_are_made_by_the_next_start_before_it_asks() {
         .map(|p| p["shader"].as_str().unwrap())
         .collect();
     assert!(candidates(&context(TuningOptions::rule())).len() >= 2);
-    assert_eq!(remembered, [ran], "{text}");
+    let expected: &[&str] = if ran.ends_with("_texels") {
+        &["to_texels", ran]
+    } else {
+        &[ran]
+    };
+    assert_eq!(remembered, expected, "{text}");
 
     // The next start makes them on a thread of its own; its build then finds them made.
     let second = std::sync::Arc::new(context(TuningOptions::measure(Some(dir.clone()))));
@@ -212,7 +218,14 @@ fn the_pipelines_a_run_asked_for_are_made_by_the_next_start_before_it_asks() {
 
 #[test]
 fn a_forced_kernel_runs_and_one_the_problem_cannot_run_is_refused() {
-    for kernel in ["conv3x3", "conv3x3_rows", "conv3x3_subgroup", "gemm"] {
+    for kernel in [
+        "conv3x3",
+        "conv3x3_rows",
+        "conv3x3_subgroup",
+        "conv3x3_rows_texels",
+        "conv3x3_subgroup_texels",
+        "gemm",
+    ] {
         let ctx = context(TuningOptions {
             force: vec![("conv3x3".into(), kernel.into())],
             ..TuningOptions::measure(None)
@@ -359,13 +372,18 @@ fn winograd_cases(cases: &[WinogradCase]) {
 }
 
 /// Each GEMM candidate that reads f16 weights, forced in turn (the tuner may keep either):
-/// the subgroup GEMM reading them as vec4<f16> and the one reading them as packed pairs, at
-/// ragged shapes, held to the CPU reference; the step says which kernel ran.
+/// the subgroup GEMM reading them as vec4<f16>, the one reading them as packed pairs from the
+/// buffer and from its texel copy, at ragged shapes, held to the CPU reference; the step says
+/// which kernel ran. (The texel kernels are the rule's and run in `tests/kernels.rs`.)
 #[test]
 fn each_f16_gemm_candidate_matches_the_reference() {
     use cobevmoe::ops::gemm::Epilogue;
     use common::kernel_cases::{gemm_case, F16_GEMM_SHAPES};
-    for kernel in ["gemm_subgroup", "gemm_subgroup_packed"] {
+    for kernel in [
+        "gemm_subgroup",
+        "gemm_subgroup_packed",
+        "gemm_subgroup_packed_texels",
+    ] {
         let ctx = context(TuningOptions {
             force: vec![("gemm".into(), kernel.into())],
             ..TuningOptions::measure(None)
@@ -378,5 +396,68 @@ fn each_f16_gemm_candidate_matches_the_reference() {
             let ran = gemm_case(&ctx, m, k, n, Epilogue::NONE, true, seed, false);
             assert_eq!(ran, kernel, "{m}x{k}x{n}");
         }
+    }
+}
+
+/// Each subgroup attention candidate forced in turn (the tuner may keep either): reading qkv,
+/// the mask and the bias table from texel copies or from the buffers, for windows and grids,
+/// masked keys, windows as wide as a subgroup (the shuffled bias); the step says which ran.
+#[test]
+fn each_subgroup_attention_candidate_matches_the_reference() {
+    use cobevmoe::ops::attention::{AttentionShape, Partition};
+    use common::kernel_cases::attention_case;
+    for kernel in ["attention_subgroup_texels", "attention_subgroup"] {
+        let ctx = context(TuningOptions {
+            force: vec![("attention".into(), kernel.into())],
+            ..TuningOptions::measure(None)
+        });
+        if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
+            eprintln!("no subgroups here: {kernel} is not a candidate");
+            continue;
+        }
+        for (partition, (agents, side, window, dim_head), real, seed) in [
+            (Partition::Window, (5, 8, 4, 8), 3, 70),
+            (Partition::Grid, (5, 8, 4, 8), 5, 71),
+            (Partition::Window, (3, 16, 8, 16), 2, 72),
+            (Partition::Grid, (3, 16, 8, 16), 1, 73),
+        ] {
+            let shape = AttentionShape {
+                agents,
+                height: side,
+                width: side,
+                window,
+                heads: 2,
+                dim_head,
+                partition,
+            };
+            let ran = attention_case(&ctx, shape, real, seed, false);
+            assert_eq!(ran, kernel, "{shape:?}");
+        }
+    }
+}
+
+/// The subgroup GEMMs over f32 weights and the GEMV over f16 ones, each reading B from the
+/// buffer and from its texel copy, forced in turn, against the CPU reference.
+#[test]
+fn each_gemm_reads_b_from_the_buffer_or_its_texel_copy() {
+    use cobevmoe::ops::gemm::Epilogue;
+    use common::kernel_cases::gemm_case;
+    let cases: [(&str, bool, (usize, usize, usize)); 4] = [
+        ("gemm_subgroup", false, (150, 20, 24)),
+        ("gemm_subgroup_texels", false, (37, 64, 136)),
+        ("gemv_subgroup", true, (3, 64, 136)),
+        ("gemv_subgroup_texels", true, (5, 32, 8)),
+    ];
+    for (kernel, f16, (m, k, n)) in cases {
+        let ctx = context(TuningOptions {
+            force: vec![("gemm".into(), kernel.into())],
+            ..TuningOptions::measure(None)
+        });
+        if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || (f16 && !ctx.has_f16()) {
+            eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
+            continue;
+        }
+        let ran = gemm_case(&ctx, m, k, n, Epilogue::NONE, f16, 90, false);
+        assert_eq!(ran, kernel, "{m}x{k}x{n}");
     }
 }

@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use super::shader::{Defines, ShaderSource};
+use super::shader::{BindingKind, Defines, ShaderSource};
 use super::tuning::PipelineRecord;
 
 /// The environment variable that sets the number of helpers (0: none).
@@ -255,7 +255,7 @@ fn compile(
     text: &str,
     (uniform, storage): (&wgpu::Buffer, &[wgpu::Buffer]),
 ) -> Option<Duration> {
-    let bindings = super::shader::shader_bindings(text);
+    let bindings = super::shader::shader_binding_kinds(text);
     if bindings.len() > storage.len() {
         return None;
     }
@@ -272,16 +272,54 @@ fn compile(
         compilation_options: Default::default(),
         cache: None,
     });
-    let entries: Vec<wgpu::BindGroupEntry> = bindings
-        .into_iter()
-        .zip(storage)
-        .map(|((binding, _), buffer)| {
-            let is_uniform = text.contains(&format!("@binding({binding}) var<uniform>"));
-            wgpu::BindGroupEntry {
-                binding,
-                resource: if is_uniform { uniform } else { buffer }.as_entire_binding(),
-            }
+    // A texel copy's place: a one-texel texture of its format (the kernel's code does not
+    // depend on it: lavapipe fetches through functions made per format).
+    let views: Vec<Option<wgpu::TextureView>> = bindings
+        .iter()
+        .map(|(_, _, kind)| {
+            let (format, usage) = match kind {
+                BindingKind::Texels { uint: false } => (
+                    wgpu::TextureFormat::Rgba32Float,
+                    wgpu::TextureUsages::TEXTURE_BINDING,
+                ),
+                BindingKind::Texels { uint: true } => (
+                    wgpu::TextureFormat::Rgba32Uint,
+                    wgpu::TextureUsages::TEXTURE_BINDING,
+                ),
+                BindingKind::StorageTexels(f) => (*f, wgpu::TextureUsages::STORAGE_BINDING),
+                _ => return None,
+            };
+            let texture = device.create_texture(&wgpu::TextureDescriptor {
+                label: Some("compile-ahead texels"),
+                size: wgpu::Extent3d {
+                    width: 1,
+                    height: 1,
+                    depth_or_array_layers: 1,
+                },
+                mip_level_count: 1,
+                sample_count: 1,
+                dimension: wgpu::TextureDimension::D2,
+                format,
+                usage,
+                view_formats: &[],
+            });
+            Some(texture.create_view(&Default::default()))
         })
+        .collect();
+    let entries: Vec<wgpu::BindGroupEntry> = bindings
+        .iter()
+        .zip(storage)
+        .zip(&views)
+        .map(
+            |(((binding, _, kind), buffer), view)| wgpu::BindGroupEntry {
+                binding: *binding,
+                resource: match (kind, view) {
+                    (_, Some(v)) => wgpu::BindingResource::TextureView(v),
+                    (BindingKind::Uniform, _) => uniform.as_entire_binding(),
+                    _ => buffer.as_entire_binding(),
+                },
+            },
+        )
         .collect();
     let group = device.create_bind_group(&wgpu::BindGroupDescriptor {
         label: None,

@@ -728,6 +728,16 @@ impl GpuContext {
         )
     }
 
+    /// How many of the pipelines made have been recorded into a pass (dispatched, or about to
+    /// be: a static operand's texel copy runs at build), which helpers are then not given.
+    pub fn pipelines_recorded(&self) -> usize {
+        self.table()
+            .done
+            .values()
+            .filter(|p| p.2.load(std::sync::atomic::Ordering::Relaxed))
+            .count()
+    }
+
     /// How many distinct pipelines have been compiled (tests use it to show reuse).
     pub fn pipeline_count(&self) -> usize {
         self.table().done.len()

@@ -6,6 +6,7 @@ mod readback;
 mod schedule;
 mod shader;
 mod tensor;
+mod texels;
 mod timer;
 pub mod tuning;
 
@@ -14,8 +15,12 @@ pub use context::{
     ADAPTER_ENV, WAIT_LIMIT_ENV,
 };
 pub use readback::{Handle, PendingRead, ReadPlan, Readback};
-pub use schedule::{KernelParams, Schedule, Step};
-pub use shader::{shader_bindings, shader_params, Defines, ShaderInterface, ShaderSource};
+pub use schedule::{Binding, KernelParams, Schedule, Step};
+pub use shader::{
+    shader_binding_kinds, shader_bindings, shader_params, BindingKind, Defines, ShaderInterface,
+    ShaderSource,
+};
 pub use tensor::{Layout, Tensor};
+pub use texels::{TexelFormat, Texels, TEXEL_ROW, TEXEL_ROW_SHIFT};
 pub use timer::StageTimer;
 pub use tuning::{TuneMode, Tuner, TuningOptions};

@@ -18,6 +18,9 @@ pub struct Step {
     workgroups: [u32; 3],
     /// A grid written per frame instead of `workgroups` (three u32s, INDIRECT usage).
     indirect: Option<wgpu::Buffer>,
+    /// Dispatches recorded just before this one, as part of it: the copies of its operands
+    /// into texel copies (`gpu/texels.rs`), so that a tuner's trial times them with it.
+    prelude: Vec<Step>,
     /// Floating-point operations of one dispatch (a multiply-add counts two) where the op
     /// wrapper counts them: the arithmetic ops (GEMMs, convs, attention); 0 for data movement
     /// and small elementwise kernels. For benchmarks' GFLOP/s, never for results.
@@ -48,6 +51,35 @@ macro_rules! kernel_params {
     };
 }
 
+/// What a step binds at one of its bindings: a buffer, or a texel copy (bound as a sampled
+/// texture where the shader reads it, as a storage texture where it writes it).
+#[derive(Clone, Copy, Debug)]
+pub enum Binding<'a> {
+    Buffer(&'a wgpu::Buffer),
+    Texels(&'a super::texels::Texels),
+}
+
+impl<'a> From<&'a wgpu::Buffer> for Binding<'a> {
+    fn from(b: &'a wgpu::Buffer) -> Self {
+        Binding::Buffer(b)
+    }
+}
+
+impl<'a> From<&'a super::texels::Texels> for Binding<'a> {
+    fn from(t: &'a super::texels::Texels) -> Self {
+        Binding::Texels(t)
+    }
+}
+
+impl Binding<'_> {
+    fn resource(&self) -> wgpu::BindingResource<'_> {
+        match self {
+            Binding::Buffer(b) => b.as_entire_binding(),
+            Binding::Texels(t) => wgpu::BindingResource::TextureView(t.view()),
+        }
+    }
+}
+
 impl Step {
     /// The pipeline it dispatches (for the context to tell which of its pipelines it is).
     pub(crate) fn pipeline(&self) -> &Arc<wgpu::ComputePipeline> {
@@ -65,6 +97,20 @@ impl Step {
         defines: &Defines,
         params: &P,
         bindings: &[(&str, &wgpu::Buffer)],
+        workgroups: [u32; 3],
+    ) -> Result<Step> {
+        let bound: Vec<(&str, Binding)> = bindings.iter().map(|(n, b)| (*n, (*b).into())).collect();
+        Self::build_bound(ctx, label, source, defines, params, &bound, workgroups)
+    }
+
+    /// [`Step::build`] with bindings that may be texel copies.
+    pub fn build_bound<P: KernelParams>(
+        ctx: &GpuContext,
+        label: impl Into<String>,
+        source: &ShaderSource,
+        defines: &Defines,
+        params: &P,
+        bindings: &[(&str, Binding)],
         workgroups: [u32; 3],
     ) -> Result<Step> {
         let label = label.into();
@@ -104,7 +150,7 @@ impl Step {
             )));
         }
         let uniform = ctx.uniform(&label, params);
-        let buffers: Vec<&wgpu::Buffer> = std::iter::once(&uniform)
+        let buffers: Vec<Binding> = std::iter::once(Binding::Buffer(&uniform))
             .chain(bindings.iter().map(|(_, b)| *b))
             .collect();
         Self::new(
@@ -127,7 +173,7 @@ impl Step {
             Arc<wgpu::ComputePipeline>,
             Arc<std::sync::atomic::AtomicBool>,
         ),
-        buffers: &[&wgpu::Buffer],
+        buffers: &[Binding],
         workgroups: [u32; 3],
     ) -> Result<Step> {
         let layout = pipeline.get_bind_group_layout(0);
@@ -136,7 +182,7 @@ impl Step {
             .enumerate()
             .map(|(i, b)| wgpu::BindGroupEntry {
                 binding: i as u32,
-                resource: b.as_entire_binding(),
+                resource: b.resource(),
             })
             .collect();
         let scope = ctx.device.push_error_scope(wgpu::ErrorFilter::Validation);
@@ -170,6 +216,7 @@ impl Step {
             bind_group,
             workgroups,
             indirect: None,
+            prelude: Vec::new(),
             flops: 0,
         })
     }
@@ -180,6 +227,22 @@ impl Step {
         self
     }
 
+    /// Record `steps` just before this one, as part of it (see [`Step::prelude`]).
+    pub fn after(mut self, steps: Vec<Step>) -> Step {
+        self.prelude.extend(steps);
+        self
+    }
+
+    /// The dispatches it records: itself and its prelude.
+    pub fn dispatches(&self) -> usize {
+        1 + self.prelude.iter().map(Step::dispatches).sum::<usize>()
+    }
+
+    /// The steps of its prelude (whose pipelines it runs too).
+    pub fn prelude(&self) -> &[Step] {
+        &self.prelude
+    }
+
     /// Take the grid from `args` at each frame (written there by the frame's uploads, never
     /// larger than the grid this step was built with, so the kernel's bounds still hold).
     pub fn indirect(mut self, args: &wgpu::Buffer) -> Step {
@@ -187,7 +250,23 @@ impl Step {
         self
     }
 
+    /// This step's dispatches as steps, in the order they record: its prelude's, then itself.
+    pub fn parts(&self) -> Vec<&Step> {
+        let mut parts: Vec<&Step> = self.prelude.iter().flat_map(Step::parts).collect();
+        parts.push(self);
+        parts
+    }
+
+    /// Record the prelude, then this dispatch.
     pub fn record(&self, pass: &mut wgpu::ComputePass<'_>) {
+        for step in &self.prelude {
+            step.record(pass);
+        }
+        self.record_alone(pass);
+    }
+
+    /// Record this dispatch only (a profile times each of [`Step::parts`] in a pass of its own).
+    pub fn record_alone(&self, pass: &mut wgpu::ComputePass<'_>) {
         self.recorded
             .store(true, std::sync::atomic::Ordering::Relaxed);
         if let Some(args) = &self.indirect {

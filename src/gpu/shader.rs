@@ -63,9 +63,14 @@ const INCLUDES: &[(&str, &str)] = &[
         "sttf_common",
         include_str!("../../shaders/sttf_common.wgsl"),
     ),
+    (
+        "texels_common",
+        include_str!("../../shaders/texels_common.wgsl"),
+    ),
 ];
 
-/// Replace `//#include NAME` lines with the named file (one level, no nesting).
+/// Replace `//#include NAME` lines with the named file, whose own includes are replaced in
+/// turn (no file includes itself, directly or through another).
 fn include(text: &str) -> Result<String, String> {
     if !text.contains("//#include") {
         return Ok(text.to_string());
@@ -78,7 +83,7 @@ fn include(text: &str) -> Result<String, String> {
                     .iter()
                     .find(|(n, _)| *n == name.trim())
                     .ok_or_else(|| format!("no shader to include named '{}'", name.trim()))?;
-                out.push_str(body.1);
+                out.push_str(&include(body.1)?);
             }
             None => out.push_str(line),
         }
@@ -97,8 +102,29 @@ impl ShaderSource {
         name: "gemm_subgroup_packed",
         text: include_str!("../../shaders/gemm_subgroup.wgsl"),
     };
+    /// The subgroup GEMMs and the GEMV with `B_TEXELS = true`: B (a weight matrix) read from its
+    /// texel copy (`gpu/texels.rs`).
+    pub const GEMM_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
+        name: "gemm_subgroup_texels",
+        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
+    };
+    pub const GEMM_SUBGROUP_PACKED_TEXELS: ShaderSource = ShaderSource {
+        name: "gemm_subgroup_packed_texels",
+        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
+    };
+    pub const GEMV_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
+        name: "gemv_subgroup_texels",
+        text: include_str!("../../shaders/gemv_subgroup.wgsl"),
+    };
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
+    /// The same file with `TEXELS = true`: qkv, the mask and the bias table read from texel
+    /// copies (`gpu/texels.rs`).
+    pub const ATTENTION_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
+        name: "attention_subgroup_texels",
+        text: include_str!("../../shaders/attention_subgroup.wgsl"),
+    };
+    pub const TO_TEXELS: ShaderSource = shader!("to_texels");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
     pub const TRANSPOSE_TILES: ShaderSource = shader!("transpose_tiles");
@@ -110,6 +136,15 @@ impl ShaderSource {
     pub const CONV3X3: ShaderSource = shader!("conv3x3");
     pub const CONV3X3_SUBGROUP: ShaderSource = shader!("conv3x3_subgroup");
     pub const CONV3X3_ROWS: ShaderSource = shader!("conv3x3_rows");
+    /// The subgroup convs with `W_TEXELS = true`: the weights read from their texel copy.
+    pub const CONV3X3_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
+        name: "conv3x3_subgroup_texels",
+        text: include_str!("../../shaders/conv3x3_subgroup.wgsl"),
+    };
+    pub const CONV3X3_ROWS_TEXELS: ShaderSource = ShaderSource {
+        name: "conv3x3_rows_texels",
+        text: include_str!("../../shaders/conv3x3_rows.wgsl"),
+    };
     pub const LAYER_NORM_SUBGROUP: ShaderSource = shader!("layer_norm_subgroup");
     pub const GEMV_SUBGROUP: ShaderSource = shader!("gemv_subgroup");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
@@ -138,8 +173,13 @@ impl ShaderSource {
         Self::GEMM,
         Self::GEMM_SUBGROUP,
         Self::GEMM_SUBGROUP_PACKED,
+        Self::GEMM_SUBGROUP_TEXELS,
+        Self::GEMM_SUBGROUP_PACKED_TEXELS,
+        Self::GEMV_SUBGROUP_TEXELS,
         Self::ATTENTION,
         Self::ATTENTION_SUBGROUP,
+        Self::ATTENTION_SUBGROUP_TEXELS,
+        Self::TO_TEXELS,
         Self::AGENT_MEAN,
         Self::TRANSPOSE,
         Self::TRANSPOSE_TILES,
@@ -151,6 +191,8 @@ impl ShaderSource {
         Self::CONV3X3,
         Self::CONV3X3_SUBGROUP,
         Self::CONV3X3_ROWS,
+        Self::CONV3X3_SUBGROUP_TEXELS,
+        Self::CONV3X3_ROWS_TEXELS,
         Self::LAYER_NORM_SUBGROUP,
         Self::GEMV_SUBGROUP,
         Self::SEGMENTATION,
@@ -197,8 +239,31 @@ impl ShaderInterface {
     }
 }
 
-/// The `@binding(N) var<...> NAME` declarations of a WGSL source, in binding order.
+/// What a binding declares: the resource a bind group must give it.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BindingKind {
+    Uniform,
+    Storage,
+    /// A sampled 2-D texture read with `textureLoad` (`texture_2d<f32>`, or `texture_2d<u32>`
+    /// where `uint`): a texel copy.
+    Texels {
+        uint: bool,
+    },
+    /// A write-only storage texture of this format (`texture_storage_2d<F, write>`).
+    StorageTexels(wgpu::TextureFormat),
+}
+
+/// The `@binding(N) var<...> NAME` (or `var NAME: texture_...`) declarations of a WGSL source,
+/// in binding order.
 pub fn shader_bindings(text: &str) -> Vec<(u32, String)> {
+    shader_binding_kinds(text)
+        .into_iter()
+        .map(|(n, name, _)| (n, name))
+        .collect()
+}
+
+/// [`shader_bindings`] with what each declares.
+pub fn shader_binding_kinds(text: &str) -> Vec<(u32, String, BindingKind)> {
     let mut out = Vec::new();
     for line in text.lines() {
         let Some(rest) = line.trim().strip_prefix("@group(0) @binding(") else {
@@ -207,18 +272,43 @@ pub fn shader_bindings(text: &str) -> Vec<(u32, String)> {
         let Some((n, decl)) = rest.split_once(')') else {
             continue;
         };
-        let name = decl
-            .split_once('>')
-            .map_or("", |(_, r)| r)
+        let decl = decl.trim();
+        // `var<uniform> p: T` / `var<storage, ...> x: T`, or `var x: texture_...`.
+        let (kind, named) = if let Some(r) = decl.strip_prefix("var<uniform>") {
+            (Some(BindingKind::Uniform), r)
+        } else if let Some(r) = decl.strip_prefix("var<storage") {
+            (
+                Some(BindingKind::Storage),
+                r.split_once('>').map_or("", |(_, r)| r),
+            )
+        } else {
+            let r = decl.strip_prefix("var").unwrap_or("");
+            let ty = r.split_once(':').map_or("", |(_, t)| t.trim());
+            let kind = if ty.starts_with("texture_2d<f32>") {
+                Some(BindingKind::Texels { uint: false })
+            } else if ty.starts_with("texture_2d<u32>") {
+                Some(BindingKind::Texels { uint: true })
+            } else if ty.starts_with("texture_storage_2d<rgba32float") {
+                Some(BindingKind::StorageTexels(wgpu::TextureFormat::Rgba32Float))
+            } else if ty.starts_with("texture_storage_2d<r32float") {
+                Some(BindingKind::StorageTexels(wgpu::TextureFormat::R32Float))
+            } else if ty.starts_with("texture_storage_2d<rgba32uint") {
+                Some(BindingKind::StorageTexels(wgpu::TextureFormat::Rgba32Uint))
+            } else {
+                None
+            };
+            (kind, r)
+        };
+        let name = named
             .trim()
             .split(|c: char| c == ':' || c.is_whitespace())
             .next()
             .unwrap_or("");
-        if let Ok(n) = n.parse() {
-            out.push((n, name.to_string()));
+        if let (Ok(n), Some(kind)) = (n.parse(), kind) {
+            out.push((n, name.to_string(), kind));
         }
     }
-    out.sort();
+    out.sort_by_key(|b| b.0);
     out
 }
 
@@ -400,7 +490,18 @@ mod tests {
                 .filter_map(|n| n.strip_suffix(".wgsl").map(str::to_string))
                 .filter(|n| !n.ends_with("_common"))
                 .collect();
-        files.push(ShaderSource::GEMM_SUBGROUP_PACKED.name.to_string());
+        // Variants of a file under names of their own (a define switched).
+        for twin in [
+            ShaderSource::GEMM_SUBGROUP_PACKED,
+            ShaderSource::GEMM_SUBGROUP_TEXELS,
+            ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS,
+            ShaderSource::GEMV_SUBGROUP_TEXELS,
+            ShaderSource::ATTENTION_SUBGROUP_TEXELS,
+            ShaderSource::CONV3X3_SUBGROUP_TEXELS,
+            ShaderSource::CONV3X3_ROWS_TEXELS,
+        ] {
+            files.push(twin.name.to_string());
+        }
         files.sort();
         let mut listed: Vec<String> = ShaderSource::ALL
             .iter()

@@ -258,8 +258,10 @@ impl ComoeGpu {
             height: h,
             width: wd,
         };
+        // The experts' kernels are generated each frame.
         let expert_conv = ConvFlags {
             padding: m.padding_mode,
+            per_frame_weights: true,
             ..Default::default()
         };
         let scale = m.moe_scale();

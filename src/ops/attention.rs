@@ -1,8 +1,9 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
 use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::texels::texels_of;
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
+use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
 /// How a group gathers its cells (docs/numerics.md section 4).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -81,15 +82,29 @@ crate::kernel_params! {
         scale: f32,
         // The subgroup kernel's QPL again, as a run-time trip count (keeps loops rolled).
         queries_per_lane: u32,
-        _pad: [u32; 3],
+        table_rows: u32,
+        _pad: [u32; 2],
     }
 }
 
 /// The kernels that can run `shape`'s attention on `ctx`: a subgroup of queries sharing each
-/// key's loads (where a head's vec4s fit the lanes), and a query per invocation.
+/// key's loads (where a head's vec4s fit the lanes), first reading qkv, the mask and the bias
+/// table from texel copies made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
+/// the kernel compiled in 0.81-0.84 s against 1.82-1.84 s and ran a 5-agent window layer in
+/// 27.1 against 30.1 ms, `examples/compile_time`), then from the buffers; and a query per
+/// invocation.
 pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx).filter(|&sg| shape.dim_head / 4 <= sg as usize) {
+        let tokens = shape.agents * shape.height * shape.width;
+        if ctx.texels_fit(tokens * 3 * shape.channels() / 4)
+            && ctx.texels_fit(shape.table_rows() * shape.heads)
+        {
+            list.push(Candidate::subgroup(
+                ShaderSource::ATTENTION_SUBGROUP_TEXELS.name,
+                sg,
+            ));
+        }
         list.push(Candidate::subgroup(
             ShaderSource::ATTENTION_SUBGROUP.name,
             sg,
@@ -118,13 +133,6 @@ pub fn attention(
     key_slots.expect(label, "key_slots", &[1])?;
     table.expect(label, "table", &[shape.table_rows(), shape.heads])?;
     out.expect_len(label, "out", tokens * shape.channels())?;
-    let (qkv, mask, key_slots, table, out) = (
-        qkv.buffer(),
-        mask.buffer(),
-        key_slots.buffer(),
-        table.buffer(),
-        out.buffer(),
-    );
     let params = Params {
         agents: shape.agents as u32,
         height: shape.height as u32,
@@ -135,7 +143,8 @@ pub fn attention(
         grid_mode: (shape.partition == Partition::Grid) as u32,
         scale: (shape.dim_head as f32).powf(-0.5),
         queries_per_lane: QUERIES_PER_LANE as u32,
-        _pad: [0; 3],
+        table_rows: shape.table_rows() as u32,
+        _pad: [0; 2],
     };
     // Timed with every key live (the frame writes the mask and the key slots; zero at load).
     let trial = std::cell::OnceCell::new();
@@ -148,22 +157,27 @@ pub fn attention(
             let (mask, key_slots) = if timing {
                 let (m, k) = trial.get_or_init(|| {
                     (
-                        ctx.storage_from("attention: every key live", &vec![1.0f32; tokens]),
-                        ctx.storage_from("attention: every slot", &[shape.agents as u32]),
+                        ctx.tensor_from(
+                            "attention: every key live",
+                            &[tokens],
+                            &vec![1.0f32; tokens],
+                        ),
+                        ctx.tensor_from("attention: every slot", &[1], &[shape.agents as u32]),
                     )
                 });
                 (m, k)
             } else {
                 (mask, key_slots)
             };
-            let bindings = [
-                ("qkv", qkv),
-                ("mask", mask),
-                ("table", table),
-                ("out", out),
-                ("key_slots", key_slots),
-            ];
-            attention_step(ctx, label, kernel, shape, &params, &bindings)
+            attention_step(
+                ctx,
+                label,
+                kernel,
+                shape,
+                &params,
+                (qkv, mask, table),
+                (out, key_slots),
+            )
         },
     )
     // Scores and weighted values, every query against its group's keys (all slots live).
@@ -177,16 +191,50 @@ fn attention_step(
     kernel: Candidate,
     shape: &AttentionShape,
     params: &Params,
-    bindings: &[(&str, &wgpu::Buffer)],
+    (qkv, mask, table): (&Tensor, &Tensor, &Tensor),
+    (out, key_slots): (&Tensor, &Tensor),
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
+    let texels = kernel.kernel == ShaderSource::ATTENTION_SUBGROUP_TEXELS.name;
+    // The texel copies, refreshed by the step's prelude each frame (qkv and the mask are the
+    // frame's; the table is small).
+    let copies = if texels {
+        Some((
+            texels_of(ctx, label, qkv, TexelFormat::Vec4)?,
+            texels_of(ctx, label, mask, TexelFormat::Scalar)?,
+            texels_of(ctx, label, table, TexelFormat::Scalar)?,
+        ))
+    } else {
+        None
+    };
+    let read: [Binding; 3] = match &copies {
+        Some(((q, _), (m, _), (t, _))) => [q.into(), m.into(), t.into()],
+        None => [
+            qkv.buffer().into(),
+            mask.buffer().into(),
+            table.buffer().into(),
+        ],
+    };
+    let bindings = [
+        ("qkv", read[0]),
+        ("mask", read[1]),
+        ("table", read[2]),
+        ("out", out.buffer().into()),
+        ("key_slots", key_slots.buffer().into()),
+    ];
     if let Some(sg) = kernel.subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
-        return Step::build(
+        let source = if texels {
+            ShaderSource::ATTENTION_SUBGROUP_TEXELS
+        } else {
+            ShaderSource::ATTENTION_SUBGROUP
+        };
+        let step = Step::build_bound(
             ctx,
             label,
-            &ShaderSource::ATTENTION_SUBGROUP,
+            &source,
             &Defines::new()
+                .set("TEXELS", texels)
                 .set("DH4", dh4)
                 .set("SG", sg)
                 .set("QPL", QUERIES_PER_LANE)
@@ -199,7 +247,7 @@ fn attention_step(
                             .is_multiple_of(QUERIES_PER_LANE * sg as usize),
                 ),
             params,
-            bindings,
+            &bindings,
             [
                 shape
                     .tokens_per_group()
@@ -207,15 +255,19 @@ fn attention_step(
                 shape.heads as u32,
                 shape.groups() as u32,
             ],
-        );
+        )?;
+        return Ok(match copies {
+            Some(((_, q), (_, m), (_, t))) => step.after(vec![q, m, t]),
+            None => step,
+        });
     }
-    Step::build(
+    Step::build_bound(
         ctx,
         label,
         &ShaderSource::ATTENTION,
-        &Defines::new().set("DH4", dh4),
+        &Defines::new().set("TEXELS", false).set("DH4", dh4),
         params,
-        bindings,
+        &bindings,
         [
             shape.tokens_per_group().div_ceil(64) as u32,
             shape.heads as u32,

@@ -3,8 +3,9 @@
 //! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
 use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::texels::{static_texels, texels_of};
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
+use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
 /// How a convolution reads outside its input, as torch's `F.pad` names the modes (one cell on
 /// each side for a 3x3 kernel).
@@ -60,6 +61,9 @@ pub struct ConvFlags {
     pub upsample: bool,
     /// What lies outside the input (zeros only with `upsample`).
     pub padding: PaddingMode,
+    /// The weights are written per frame (CoMoE's generated kernels): a kernel reading them
+    /// from a texel copy refreshes it in its prelude; else it is written once, at build.
+    pub per_frame_weights: bool,
 }
 
 /// The flag bits of `shaders/conv3x3_common.wgsl`, under its names (the unit test below holds
@@ -194,7 +198,7 @@ pub fn conv3x3(
         "out",
         shape.sets * shape.out_channels * shape.height * shape.width,
     )?;
-    let (x, weights, enabled, out) = (x.buffer(), weights.buffer(), enabled.buffer(), out.buffer());
+    let (x, enabled, out) = (x.buffer(), enabled.buffer(), out.buffer());
     let bias = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.out_channels.is_multiple_of(4)
         || (flags.upsample && (!shape.height.is_multiple_of(2) || !shape.width.is_multiple_of(2)))
@@ -230,14 +234,33 @@ pub fn conv3x3(
             } else {
                 enabled
             };
+            // The texel kernels' copy of the weights: written now, or by the step's prelude
+            // each frame where a frame writes the weights.
+            let texels = kernel.kernel.ends_with("_texels");
+            let copy = if !texels {
+                None
+            } else if flags.per_frame_weights {
+                let (t, step) = texels_of(ctx, label, weights, TexelFormat::Vec4)?;
+                Some((t, Some(step)))
+            } else {
+                Some((static_texels(ctx, label, weights, TexelFormat::Vec4)?, None))
+            };
+            let w: Binding = match &copy {
+                Some((t, _)) => t.into(),
+                None => weights.buffer().into(),
+            };
             let bindings = [
-                ("x", x),
-                ("weights", weights),
-                ("enabled", enabled),
-                ("bias", bias),
-                ("out", out),
+                ("x", x.into()),
+                ("weights", w),
+                ("enabled", enabled.into()),
+                ("bias", bias.into()),
+                ("out", out.into()),
             ];
-            conv3x3_step(ctx, label, kernel, shape, flags, &params, &bindings)
+            let step = conv3x3_step(ctx, label, kernel, shape, flags, &params, &bindings)?;
+            Ok(match copy {
+                Some((_, Some(refresh))) => step.after(vec![refresh]),
+                _ => step,
+            })
         },
     )
     // Every set on; an upsampled input's output cell takes 4 taps (the sub-pixel form).
@@ -256,8 +279,9 @@ fn conv3x3_step(
     shape: ConvShape,
     flags: ConvFlags,
     params: &Params,
-    bindings: &[(&str, &wgpu::Buffer)],
+    bindings: &[(&str, Binding)],
 ) -> Result<Step> {
+    let texels = kernel.kernel.ends_with("_texels");
     // The cells a kernel walks: the output map, or with an upsampled input the input-sized grid
     // of each output parity (four of them).
     let (grid_h, grid_w, parities) = if flags.upsample {
@@ -267,7 +291,7 @@ fn conv3x3_step(
     };
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
-        let strips = kernel.kernel == ShaderSource::CONV3X3_ROWS.name;
+        let strips = kernel.kernel.starts_with(ShaderSource::CONV3X3_ROWS.name);
         if strips {
             // Eight output channels and two vec4s of the row per lane (one when upsampling),
             // for every map: few pipelines (the cold start compiles each, seconds on
@@ -284,11 +308,16 @@ fn conv3x3_step(
                 1
             };
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
-            return Step::build(
+            return Step::build_bound(
                 ctx,
                 label,
-                &ShaderSource::CONV3X3_ROWS,
+                if texels {
+                    &ShaderSource::CONV3X3_ROWS_TEXELS
+                } else {
+                    &ShaderSource::CONV3X3_ROWS
+                },
                 &Defines::new()
+                    .set("W_TEXELS", texels)
                     .set("SG", sg)
                     .set("OCB", ocb)
                     .set("OC4", ocb / 4)
@@ -321,11 +350,16 @@ fn conv3x3_step(
             // +3 % (75.7 against 76.6 ms summed), the compile 0.78 against 1.60 s; one column at
             // 16 ran 10 % slower, so it keeps 32.
             let rows = if cols == 2 { 16 } else { 32 };
-            return Step::build(
+            return Step::build_bound(
                 ctx,
                 label,
-                &ShaderSource::CONV3X3_SUBGROUP,
+                if texels {
+                    &ShaderSource::CONV3X3_SUBGROUP_TEXELS
+                } else {
+                    &ShaderSource::CONV3X3_SUBGROUP
+                },
                 &Defines::new()
+                    .set("W_TEXELS", texels)
                     .set("SG", sg)
                     .set("CG", cg)
                     .set("ROWS", rows)
@@ -341,11 +375,11 @@ fn conv3x3_step(
             );
         }
     }
-    Step::build(
+    Step::build_bound(
         ctx,
         label,
         &ShaderSource::CONV3X3,
-        &Defines::new(),
+        &Defines::new().set("W_TEXELS", false),
         params,
         bindings,
         [
@@ -448,11 +482,29 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
             && flags.padding == PaddingMode::Zeros
             && grid_w.is_multiple_of(4)
             && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
+        // Each first with the weights from their texel copy where it fits: on lavapipe the
+        // implicit GEMM then ran the decoder's 128 -> 128 at 32 x 32 in 10.3 against 15.0 ms and
+        // 128 -> 64 at 64 x 64 in 21.5 against 29.0 (`examples/compile_time ab`, Zen 5 EPYC,
+        // Mesa 25) and compiled in three quarters of the time.
+        let taps = if flags.upsample { 16 } else { 9 };
+        let fits = ctx.texels_fit(shape.sets * taps * shape.in_channels * shape.out_channels / 4);
+        let mut push = |twin: &'static str, kernel: &'static str| {
+            if fits {
+                list.push(Candidate::subgroup(twin, sg));
+            }
+            list.push(Candidate::subgroup(kernel, sg));
+        };
         if strips {
-            list.push(Candidate::subgroup(ShaderSource::CONV3X3_ROWS.name, sg));
+            push(
+                ShaderSource::CONV3X3_ROWS_TEXELS.name,
+                ShaderSource::CONV3X3_ROWS.name,
+            );
         }
         if shape.in_channels.is_multiple_of(4) {
-            list.push(Candidate::subgroup(ShaderSource::CONV3X3_SUBGROUP.name, sg));
+            push(
+                ShaderSource::CONV3X3_SUBGROUP_TEXELS.name,
+                ShaderSource::CONV3X3_SUBGROUP.name,
+            );
         }
     }
     list.push(Candidate::portable(ShaderSource::CONV3X3.name));

@@ -1,8 +1,9 @@
 //! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
 
 use super::kernels::{choose, choose_measured, subgroup_size, Candidate, WeightStorage};
+use super::texels::static_texels;
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
+use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat, Texels};
 
 /// The activation applied after the bias.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -82,6 +83,9 @@ pub struct GemmWeight {
     pub k: usize,
     pub n: usize,
     pub f16: bool,
+    /// The texel copy the `_texels` kernels read B from, made at their first build; `None`
+    /// where B is not static (maps a frame writes: [`GemmWeight::maps`]).
+    texels: Option<std::sync::OnceLock<Texels>>,
 }
 
 impl GemmWeight {
@@ -105,7 +109,7 @@ impl GemmWeight {
         let f16 = matches!(m.data, crate::tensor::TensorData::F16(_));
         let kernel = choose(
             ctx,
-            &candidates(ctx, MANY_ROWS, m.in_dim, m.out_dim, f16, false),
+            &candidates(ctx, (MANY_ROWS, m.in_dim, m.out_dim), (f16, true), false),
         );
         match (&m.data, kernel.weights) {
             (
@@ -140,6 +144,7 @@ impl GemmWeight {
             k,
             n,
             f16: false,
+            texels: None,
         }
     }
 
@@ -149,6 +154,7 @@ impl GemmWeight {
             k,
             n,
             f16: false,
+            texels: Some(Default::default()),
         }
     }
 
@@ -162,7 +168,34 @@ impl GemmWeight {
             k,
             n,
             f16: true,
+            texels: Some(Default::default()),
         }
+    }
+}
+
+impl GemmWeight {
+    /// Whether B is static, so that the `_texels` kernels can read it from a copy.
+    pub fn static_b(&self) -> bool {
+        self.texels.is_some()
+    }
+
+    /// B's texel copy (f16 pairs as u32 texels, f32 as vec4 ones), made and written at the
+    /// first call; `None` where B is not static.
+    fn texels(&self, ctx: &GpuContext, label: &str) -> Result<Option<&Texels>> {
+        let Some(cell) = &self.texels else {
+            return Ok(None);
+        };
+        if cell.get().is_none() {
+            let words = (self.buffer.size() / 4) as usize;
+            let format = if self.f16 {
+                TexelFormat::Vec4U32
+            } else {
+                TexelFormat::Vec4
+            };
+            let b = Tensor::over(label, self.buffer.clone(), &[words]);
+            let _ = cell.set(static_texels(ctx, label, &b, format)?);
+        }
+        Ok(cell.get())
     }
 }
 
@@ -210,31 +243,42 @@ pub struct GemmOutput<'a> {
 /// `vec4<f16>` loads were no faster), the portable GEMM.
 pub fn candidates(
     ctx: &GpuContext,
-    m: usize,
-    k: usize,
-    n: usize,
-    f16: bool,
+    (m, k, n): (usize, usize, usize),
+    (f16, static_b): (bool, bool),
     indirect: bool,
 ) -> Vec<Candidate> {
     let mut list = Vec::new();
+    // Each subgroup kernel first with B from its texel copy, where B is static and the copy
+    // fits: on lavapipe the B loads then compile into one call each (the packed kernel 13 %
+    // faster to compile) and ran 15-22 % faster (`examples/compile_time ab`, Zen 5 EPYC, Mesa
+    // 25: 4096 x 2304 x 256 51.3 against 65.8 ms, 5120 x 256 x 128 4.4 against 5.5).
+    let texels = |kernel: &'static str, sg: u32, weights: WeightStorage| {
+        let words = if f16 { k * n / 2 } else { k * n };
+        let twin = match kernel {
+            "gemv_subgroup" => ShaderSource::GEMV_SUBGROUP_TEXELS.name,
+            "gemm_subgroup_packed" => ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS.name,
+            _ => ShaderSource::GEMM_SUBGROUP_TEXELS.name,
+        };
+        // No f16 texels (W = f16 reads vec4<f16>); only the f32 and the packed kernels.
+        let readable = static_b && ctx.texels_fit(words / 4) && (kernel != "gemm_subgroup" || !f16);
+        readable.then(|| Candidate::subgroup(twin, sg).with_weights(weights))
+    };
     if let Some(sg) = subgroup_size(ctx) {
+        let mut push = |kernel: &'static str, weights: WeightStorage| {
+            list.extend(texels(kernel, sg, weights));
+            list.push(Candidate::subgroup(kernel, sg).with_weights(weights));
+        };
         if f16 && m <= 8 && !indirect && n.is_multiple_of(8) && (k / 4).is_multiple_of(sg as usize)
         {
-            list.push(
-                Candidate::subgroup(ShaderSource::GEMV_SUBGROUP.name, sg)
-                    .with_weights(WeightStorage::PackedF16),
-            );
+            push(ShaderSource::GEMV_SUBGROUP.name, WeightStorage::PackedF16);
         }
         if f16 && n.is_multiple_of(8) {
-            list.push(
-                Candidate::subgroup(ShaderSource::GEMM_SUBGROUP_PACKED.name, sg)
-                    .with_weights(WeightStorage::PackedF16),
+            push(
+                ShaderSource::GEMM_SUBGROUP_PACKED.name,
+                WeightStorage::PackedF16,
             );
         }
-        list.push(
-            Candidate::subgroup(ShaderSource::GEMM_SUBGROUP.name, sg)
-                .with_weights(WeightStorage::F32),
-        );
+        push(ShaderSource::GEMM_SUBGROUP.name, WeightStorage::F32);
     }
     list.push(Candidate::portable(ShaderSource::GEMM.name));
     list
@@ -245,7 +289,12 @@ pub fn candidates(
 pub fn kernel_for(ctx: &GpuContext, m: usize, w: &GemmWeight, output: &GemmOutput) -> Candidate {
     choose(
         ctx,
-        &candidates(ctx, m, w.k, w.n, w.f16, output.indirect.is_some()),
+        &candidates(
+            ctx,
+            (m, w.k, w.n),
+            (w.f16, w.static_b()),
+            output.indirect.is_some(),
+        ),
     )
 }
 
@@ -374,17 +423,45 @@ pub fn gemm_to(
         } else {
             c
         };
-        let bindings = [("a", a), ("b", &w.buffer), ("bias", bias), ("c", c)];
+        let b: Binding = if kernel.kernel.ends_with("_texels") {
+            match w.texels(ctx, label)? {
+                Some(t) => t.into(),
+                None => {
+                    return Err(crate::error::Error::Kernel(format!(
+                        "{label}: {} reads a static B, and B is a map",
+                        kernel.kernel
+                    )))
+                }
+            }
+        } else {
+            (&w.buffer).into()
+        };
+        let bindings = [
+            ("a", a.into()),
+            ("b", b),
+            ("bias", bias.into()),
+            ("c", c.into()),
+        ];
         gemm_step(ctx, label, kernel, m, w, &params, &defines, &bindings)
     };
     // A per-frame grid is computed for the rule's kernel (`kernel_for`), and the GEMV reads
     // weights packed for it alone: those keep the rule.
-    let step = if output.indirect.is_some() || rule.kernel == ShaderSource::GEMV_SUBGROUP.name {
-        build(rule, false)?
+    let gemv = |c: &Candidate| {
+        c.kernel == ShaderSource::GEMV_SUBGROUP.name
+            || c.kernel == ShaderSource::GEMV_SUBGROUP_TEXELS.name
+    };
+    let step = if output.indirect.is_some() || gemv(&rule) {
+        // A forced GEMV twin (tests of both) where the rule is a GEMV.
+        let forced = ctx.tuner().forced("gemm").and_then(|k| {
+            candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), false)
+                .into_iter()
+                .find(|c| c.kernel == k && gemv(c) && gemv(&rule))
+        });
+        build(forced.unwrap_or(rule), false)?
     } else {
-        let readable: Vec<Candidate> = candidates(ctx, m, w.k, w.n, w.f16, false)
+        let readable: Vec<Candidate> = candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), false)
             .into_iter()
-            .filter(|c| c.kernel != ShaderSource::GEMV_SUBGROUP.name)
+            .filter(|c| !gemv(c))
             .collect();
         let key = format!(
             "m {m} k {} n {} f16 {} stride {stride} {epilogue:?}",
@@ -410,18 +487,26 @@ fn gemm_step(
     w: &GemmWeight,
     params: &Params,
     defines: &Defines,
-    bindings: &[(&str, &wgpu::Buffer)],
+    bindings: &[(&str, Binding)],
 ) -> Result<Step> {
+    let texels = kernel.kernel.ends_with("_texels");
+    let defines = &defines.clone().set("B_TEXELS", texels);
     let step = match (kernel.kernel, kernel.subgroup) {
-        (name, Some(sg)) if name == ShaderSource::GEMV_SUBGROUP.name => {
+        (name, Some(sg)) if name.starts_with(ShaderSource::GEMV_SUBGROUP.name) => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
             const COLS8: usize = 1;
             let rows = m.next_power_of_two();
-            Step::build(
+            let source = if texels {
+                &ShaderSource::GEMV_SUBGROUP_TEXELS
+            } else {
+                &ShaderSource::GEMV_SUBGROUP
+            };
+            Step::build_bound(
                 ctx,
                 label,
-                &ShaderSource::GEMV_SUBGROUP,
+                source,
                 &Defines::new()
+                    .set("B_TEXELS", texels)
                     .set("W", "u32")
                     .set("ENABLE_F16", "")
                     .set("SG", sg)
@@ -438,19 +523,24 @@ fn gemm_step(
         }
         (name, Some(sg)) => {
             let rows = subgroup_rows(m);
-            let packed = name == ShaderSource::GEMM_SUBGROUP_PACKED.name;
-            let (source, defines) = if packed {
-                let d = defines.clone().set("W", "u32").set("ENABLE_F16", "");
-                (&ShaderSource::GEMM_SUBGROUP_PACKED, d)
+            let packed = name.starts_with(ShaderSource::GEMM_SUBGROUP_PACKED.name);
+            let source = match (packed, texels) {
+                (true, true) => &ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS,
+                (true, false) => &ShaderSource::GEMM_SUBGROUP_PACKED,
+                (false, true) => &ShaderSource::GEMM_SUBGROUP_TEXELS,
+                (false, false) => &ShaderSource::GEMM_SUBGROUP,
+            };
+            let defines = if packed {
+                defines.clone().set("W", "u32").set("ENABLE_F16", "")
             } else {
-                (&ShaderSource::GEMM_SUBGROUP, defines.clone())
+                defines.clone()
             };
             let defines = defines
                 .set("PACKED", packed)
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
-            Step::build(
+            Step::build_bound(
                 ctx,
                 label,
                 source,
@@ -460,7 +550,7 @@ fn gemm_step(
                 grid(&kernel, m, m, w.n),
             )?
         }
-        (_, None) => Step::build(
+        (_, None) => Step::build_bound(
             ctx,
             label,
             &ShaderSource::GEMM,

@@ -14,6 +14,7 @@ pub mod kernels;
 pub mod layer_norm;
 pub mod pillars;
 pub mod segmentation;
+pub mod texels;
 pub mod transpose;
 pub mod warp;
 

@@ -14,7 +14,7 @@ use cobevmoe::ops::transpose::{transpose, transpose_ref};
 /// The context a case runs on: the binary's (`kernel_tests!` passes it).
 pub type Ctx = std::sync::Arc<cobevmoe::GpuContext>;
 
-fn run(ctx: &Ctx, step: cobevmoe::gpu::Step) {
+fn run(ctx: &cobevmoe::GpuContext, step: cobevmoe::gpu::Step) {
     let mut s = Schedule::new();
     s.push(step);
     s.run(ctx).unwrap();
@@ -156,10 +156,11 @@ pub fn gemm_case(
     // Few rows against f16 weights: the packed-half GEMV where subgroups are the fast path;
     // more rows against f16 weights, N a multiple of 8: the GEMM reading them packed.
     let packed = weight.f16 && n.is_multiple_of(8);
+    // Each first with B from its texel copy (a weight is static).
     let software = match (packed, m <= 8 && (k / 4).is_multiple_of(8)) {
-        (true, true) => "gemv_subgroup",
-        (true, false) => "gemm_subgroup_packed",
-        _ => "gemm_subgroup",
+        (true, true) => "gemv_subgroup_texels",
+        (true, false) => "gemm_subgroup_packed_texels",
+        _ => "gemm_subgroup_texels",
     };
     let step = gemm(
         ctx,
@@ -173,7 +174,7 @@ pub fn gemm_case(
     .unwrap();
     let kernel = step.kernel;
     if rule {
-        let candidates = cobevmoe::ops::gemm::candidates(ctx, m, k, n, weight.f16, false);
+        let candidates = cobevmoe::ops::gemm::candidates(ctx, (m, k, n), (weight.f16, true), false);
         run_variant(ctx, step, &candidates, software, "gemm");
     } else {
         let mut s = Schedule::new();
@@ -384,6 +385,18 @@ fn check_attention(ctx: &Ctx, partition: Partition, real: usize, seed: u64) {
 }
 
 fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u64) {
+    attention_case(ctx, shape, real, seed, true);
+}
+
+/// One attention case held to the CPU reference; the kernel that ran. `rule`: the step must
+/// run the kernel the profile's rule picks (a context with a forced kernel runs that one).
+pub fn attention_case(
+    ctx: &cobevmoe::GpuContext,
+    shape: AttentionShape,
+    real: usize,
+    seed: u64,
+    rule: bool,
+) -> &'static str {
     let mut r = rng(seed);
     let partition = shape.partition;
     let rows = shape.agents * shape.height * shape.width;
@@ -399,21 +412,29 @@ fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u6
     let table_t = bt.view(&[shape.table_rows(), shape.heads]).unwrap();
     let bo = zeros(ctx, "out", rows * c);
     let all_slots = upload(ctx, "key_slots", &[shape.agents as u32]);
-    run_variant(
+    let step = attention(
         ctx,
-        attention(
-            ctx,
-            "attention",
-            &shape,
-            (&bq, &bm, &all_slots),
-            &table_t,
-            &bo,
-        )
-        .unwrap(),
-        &cobevmoe::ops::attention::candidates(ctx, &shape),
-        "attention_subgroup",
         "attention",
-    );
+        &shape,
+        (&bq, &bm, &all_slots),
+        &table_t,
+        &bo,
+    )
+    .unwrap();
+    let ran = step.kernel;
+    if rule {
+        run_variant(
+            ctx,
+            step,
+            &cobevmoe::ops::attention::candidates(ctx, &shape),
+            "attention_subgroup_texels",
+            "attention",
+        );
+    } else {
+        let mut s = Schedule::new();
+        s.push(step);
+        s.run(ctx).unwrap();
+    }
     let got = ctx.read_f32(bo.buffer(), rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
     // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
@@ -437,11 +458,12 @@ fn check_attention_shape(ctx: &Ctx, shape: AttentionShape, real: usize, seed: u6
         "key_slots = {real}"
     );
     assert_close(
-        &format!("attention {partition:?}, {real} real agents"),
+        &format!("attention {partition:?}, {real} real agents ({ran})"),
         &got,
         &want,
         1e-4,
     );
+    ran
 }
 
 pub fn attention_with_windows_as_wide_as_a_subgroup(ctx: &Ctx) {
@@ -524,6 +546,38 @@ pub fn masked_keys_change_nothing_when_their_values_change(ctx: &Ctx) {
     assert_eq!(before, after);
 }
 
+pub fn texel_copies_hold_every_element_in_every_format(ctx: &Ctx) {
+    use cobevmoe::gpu::TexelFormat;
+    use cobevmoe::ops::texels::{texel_ref, texels_of};
+    let mut r = rng(41);
+    // More than one row of 4096 texels, and a ragged last row; a one-texel copy.
+    for (len, format) in [
+        (4 * 5000, TexelFormat::Vec4),
+        (9000, TexelFormat::Scalar),
+        (4, TexelFormat::Vec4),
+        (1, TexelFormat::Scalar),
+        // f16 pairs as u32 words (here random f32 bits, copied bit for bit).
+        (4 * 4099, TexelFormat::Vec4U32),
+    ] {
+        let x = uniform(&mut r, len, 2.0);
+        let t = upload(ctx, "x", &x);
+        let (texels, step) = texels_of(ctx, "copy", &t, format).unwrap();
+        run(ctx, step);
+        let got = ctx.read_texels(&texels).unwrap();
+        let want: Vec<f32> = (0..texels.len())
+            .flat_map(|i| texel_ref(&x, format, i))
+            .collect();
+        assert_eq!(got, want, "{len} elements, {format:?}");
+    }
+    // A tensor that does not fill the copy is refused by name.
+    let t = upload(ctx, "odd", &[1.0, 2.0, 3.0]);
+    let texels = ctx.texels("odd", 1, TexelFormat::Vec4).unwrap();
+    let Err(e) = cobevmoe::ops::texels::copy_to_texels(ctx, "copy", &t, &texels) else {
+        panic!("three values made a texel copy of one vec4");
+    };
+    assert!(e.to_string().contains("`odd`"), "{e}");
+}
+
 pub fn agent_mean_matches_reference(ctx: &Ctx) {
     let mut r = rng(40);
     let (slots, per) = (5, 36 * 8);
@@ -574,7 +628,9 @@ pub fn transpose_matches_reference(ctx: &Ctx) {
 }
 
 pub fn pipelines_are_cached(ctx: &Ctx) {
-    let defines = cobevmoe::gpu::Defines::new().set("DH4", 2);
+    let defines = cobevmoe::gpu::Defines::new()
+        .set("DH4", 2)
+        .set("TEXELS", false);
     let first = ctx
         .pipeline(&cobevmoe::gpu::ShaderSource::ATTENTION, &defines)
         .unwrap()
@@ -590,7 +646,9 @@ pub fn pipelines_are_cached(ctx: &Ctx) {
     let other = ctx
         .pipeline(
             &cobevmoe::gpu::ShaderSource::ATTENTION,
-            &cobevmoe::gpu::Defines::new().set("DH4", 4),
+            &cobevmoe::gpu::Defines::new()
+                .set("DH4", 4)
+                .set("TEXELS", false),
         )
         .unwrap()
         .0;
@@ -759,8 +817,9 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
     // The last column: the kernel the case is for where subgroups are the fast path (the
     // portable profile runs conv3x3 for every case).
     const DIRECT: &str = "conv3x3";
-    const GEMM: &str = "conv3x3_subgroup";
-    const ROWS: &str = "conv3x3_rows";
+    // (each reading its weights from a texel copy: `tests/tuning.rs` forces the buffer twins)
+    const GEMM: &str = "conv3x3_subgroup_texels";
+    const ROWS: &str = "conv3x3_rows_texels";
     for (ci, co, upsample, h, w, variant) in [
         (6, 5, false, 10, 12, ROWS),
         (6, 5, true, 10, 12, DIRECT),
@@ -1162,9 +1221,11 @@ pub mod comoe_kernels {
                 PaddingMode::Circular,
             ] {
                 for residual in [false, true] {
+                    // Weights a frame writes, as CoMoE's generated kernels are.
                     let flags = ConvFlags {
                         residual,
                         padding,
+                        per_frame_weights: true,
                         ..Default::default()
                     };
                     let bo = zeros(ctx, "o", k * c * h * w);
@@ -1298,7 +1359,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, texel_copies_hold_every_element_in_every_format, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(

@@ -1,0 +1,79 @@
+//! Texel copies of flat arrays (`shaders/to_texels.wgsl`, `gpu/texels.rs`): what kernels that
+//! fetch an operand through a texture read, written from the operand's buffer.
+
+use crate::error::{Error, Result};
+use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat, Texels};
+
+crate::kernel_params! {
+    struct Params {
+        len: u32,
+        _pad: [u32; 3],
+    }
+}
+
+/// A step writing `src` (all of it, [`TexelFormat::words`] 4-byte words a texel) into `dst`,
+/// which holds exactly that many texels.
+pub fn copy_to_texels(ctx: &GpuContext, label: &str, src: &Tensor, dst: &Texels) -> Result<Step> {
+    let words = dst.format().words();
+    let len = src.len() / words;
+    if !src.len().is_multiple_of(words) || len != dst.len() {
+        return Err(Error::Kernel(format!(
+            "{label}: `{}` {:?} does not fill a {:?} texel copy of {} texels",
+            src.name(),
+            src.shape(),
+            dst.format(),
+            dst.len()
+        )));
+    }
+    let params = Params {
+        len: len as u32,
+        _pad: [0; 3],
+    };
+    Step::build_bound(
+        ctx,
+        format!("{label}: texel copy"),
+        &ShaderSource::TO_TEXELS,
+        &Defines::new()
+            .set("VEC4", words == 4)
+            .set("UINT", dst.format() == TexelFormat::Vec4U32),
+        &params,
+        &[("src", Binding::Buffer(src.buffer())), ("dst", dst.into())],
+        super::grid_1d(len, 64),
+    )
+}
+
+/// A texel copy of `src` made at build and the step that refreshes it each frame.
+pub fn texels_of(
+    ctx: &GpuContext,
+    label: &str,
+    src: &Tensor,
+    format: TexelFormat,
+) -> Result<(Texels, Step)> {
+    let len = src.len() / format.words();
+    let texels = ctx.texels(&format!("{label}: {}", src.name()), len, format)?;
+    let step = copy_to_texels(ctx, label, src, &texels)?;
+    Ok((texels, step))
+}
+
+/// A texel copy of `src` for a static operand (a weight matrix), its copy submitted now (once,
+/// at build; not waited for: later submissions, the frames', run after it).
+pub fn static_texels(
+    ctx: &GpuContext,
+    label: &str,
+    src: &Tensor,
+    format: TexelFormat,
+) -> Result<Texels> {
+    let (texels, step) = texels_of(ctx, label, src, format)?;
+    let mut s = crate::gpu::Schedule::new();
+    s.push(step);
+    let mut encoder = ctx.device.create_command_encoder(&Default::default());
+    s.record(&mut encoder);
+    ctx.submit(label, encoder)?;
+    Ok(texels)
+}
+
+/// CPU reference: texel `i` of the copy of `x`, its words.
+pub fn texel_ref(x: &[f32], format: TexelFormat, i: usize) -> Vec<f32> {
+    let w = format.words();
+    x[w * i..w * (i + 1)].to_vec()
+}
