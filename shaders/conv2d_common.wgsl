@@ -39,10 +39,26 @@ const FLAG_SCALE: u32 = 8u;
 //#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;             // [images, C_in, H_in, W_in]
 //#endif
+// weights: [k, k, C_in, C_out / 4], PACKED four f16s in a vec2<u32>. W_TEXELS: from their texel
+// copy (gpu/texels.rs), one texture fetch a load where lavapipe compiles a storage load into a
+// branch per lane and component.
+//#if {{W_TEXELS}}
+//#include texels_common
 //#if {{PACKED}}
-@group(0) @binding(2) var<storage, read> weights: array<vec2<u32>>; // [k, k, C_in, C_out / 4], four f16s
+@group(0) @binding(2) var weights: texture_2d<u32>;
+fn weight_bits(i: u32) -> vec2<u32> { return textureLoad(weights, texel_at(i), 0).xy; }
 //#else
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>; // [k, k, C_in, C_out / 4]
+@group(0) @binding(2) var weights: texture_2d<f32>;
+fn weight_f32(i: u32) -> vec4<f32> { return textureLoad(weights, texel_at(i), 0); }
+//#endif
+//#else
+//#if {{PACKED}}
+@group(0) @binding(2) var<storage, read> weights: array<vec2<u32>>;
+fn weight_bits(i: u32) -> vec2<u32> { return weights[i]; }
+//#else
+@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>;
+fn weight_f32(i: u32) -> vec4<f32> { return weights[i]; }
+//#endif
 //#endif
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;    // [C_out / 4]
 //#if {{OUT_BLOCKED}}
@@ -55,10 +71,10 @@ const FLAG_SCALE: u32 = 8u;
 // components of a vec4<f32> (a storage load costs per component and lane on lavapipe).
 fn weight4(i: u32) -> vec4<f32> {
 //#if {{PACKED}}
-    let w = weights[i];
+    let w = weight_bits(i);
     return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y));
 //#else
-    return weights[i];
+    return weight_f32(i);
 //#endif
 }
 

@@ -1,8 +1,8 @@
 // The texel copy of a flat array (gpu/texels.rs): element i of `src` to texel texel_at(i) of
-// `dst`: vec4s into an rgba32float texture (VEC4), scalars into an r32float one, or u32 vec4s
-// (f16 pairs) into an rgba32uint one (UINT). A kernel that
-// reads its operand from the copy does so through a texture fetch, which lavapipe compiles as
-// one call where a storage load at a lane-varying address is a branch per lane and component.
+// `dst`. A kernel that reads its operand from the copy does so through a texture fetch, which
+// lavapipe compiles as one call where a storage load at a lane-varying address is a branch per
+// lane and component. ELEMENT is the array's element type, FORMAT the texture's, TEXEL the
+// element `v` widened to the vec4 textureStore takes (TexelFormat::wgsl in ops/texels.rs).
 
 struct Params {
     // elements of src
@@ -13,18 +13,8 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-//#if {{UINT}}
-@group(0) @binding(1) var<storage, read> src: array<vec4<u32>>;
-@group(0) @binding(2) var dst: texture_storage_2d<rgba32uint, write>;
-//#else
-//#if {{VEC4}}
-@group(0) @binding(1) var<storage, read> src: array<vec4<f32>>;
-@group(0) @binding(2) var dst: texture_storage_2d<rgba32float, write>;
-//#else
-@group(0) @binding(1) var<storage, read> src: array<f32>;
-@group(0) @binding(2) var dst: texture_storage_2d<r32float, write>;
-//#endif
-//#endif
+@group(0) @binding(1) var<storage, read> src: array<{{ELEMENT}}>;
+@group(0) @binding(2) var dst: texture_storage_2d<{{FORMAT}}, write>;
 
 //#include texels_common
 
@@ -34,13 +24,6 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     if (i >= p.len) {
         return;
     }
-//#if {{UINT}}
-    textureStore(dst, texel_at(i), src[i]);
-//#else
-//#if {{VEC4}}
-    textureStore(dst, texel_at(i), src[i]);
-//#else
-    textureStore(dst, texel_at(i), vec4<f32>(src[i], 0.0, 0.0, 0.0));
-//#endif
-//#endif
+    let v = src[i];
+    textureStore(dst, texel_at(i), {{TEXEL}});
 }

@@ -95,7 +95,10 @@ fn a_frame_is_one_schedule_reused() {
     } else {
         0
     };
-    assert_eq!(engine.dispatches_per_frame(), 2 + 16 + copies + 4 + 2 + 1 + 1);
+    assert_eq!(
+        engine.dispatches_per_frame(),
+        2 + 16 + copies + 4 + 2 + 1 + 1
+    );
 }
 
 #[test]

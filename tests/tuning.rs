@@ -286,27 +286,33 @@ fn the_pipeline_cache_is_written_and_read_back_where_the_adapter_has_one() {
 /// is minutes when Mesa's shader cache is cold.)
 #[test]
 fn the_winograd_conv_matches_the_reference_on_channel_blocked_maps() {
-    winograd_cases(&[
-        (1, 8, 36, (11, 9), (1, true), (true, true)),
-        (2, 4, 8, (7, 6), (1, false), (true, true)),
-        (2, 12, 20, (5, 13), (1, true), (true, true)),
-        (1, 64, 64, (16, 16), (1, false), (true, true)),
-        // Maps of a few tiles (ResNet's layer4): a workgroup's tiles span the images.
-        (3, 8, 12, (4, 4), (1, true), (true, true)),
-        (4, 16, 8, (3, 5), (1, false), (true, true)),
-        // Not candidates: mixed layouts, stride 2.
-        (1, 8, 36, (11, 9), (1, true), (true, false)),
-        (1, 8, 8, (9, 9), (2, false), (true, true)),
-    ]);
+    winograd_cases(
+        WINOGRAD,
+        &[
+            (1, 8, 36, (11, 9), (1, true), (true, true)),
+            (2, 4, 8, (7, 6), (1, false), (true, true)),
+            (2, 12, 20, (5, 13), (1, true), (true, true)),
+            (1, 64, 64, (16, 16), (1, false), (true, true)),
+            // Maps of a few tiles (ResNet's layer4): a workgroup's tiles span the images.
+            (3, 8, 12, (4, 4), (1, true), (true, true)),
+            (4, 16, 8, (3, 5), (1, false), (true, true)),
+            // Not candidates: mixed layouts, stride 2.
+            (1, 8, 36, (11, 9), (1, true), (true, false)),
+            (1, 8, 8, (9, 9), (2, false), (true, true)),
+        ],
+    );
 }
 
 #[test]
 fn the_winograd_conv_matches_the_reference_on_channel_first_maps() {
     // FAX's BEV maps: a candidate with packed weights only.
-    winograd_cases(&[
-        (1, 8, 36, (11, 9), (1, true), (false, false)),
-        (1, 32, 8, (10, 7), (1, false), (false, false)),
-    ]);
+    winograd_cases(
+        WINOGRAD,
+        &[
+            (1, 8, 36, (11, 9), (1, true), (false, false)),
+            (1, 32, 8, (10, 7), (1, false), (false, false)),
+        ],
+    );
 }
 
 /// Images, channels in and out, size, (stride, residual), (input, output channel-blocked).
@@ -319,11 +325,21 @@ type WinogradCase = (
     (bool, bool),
 );
 
-fn winograd_cases(cases: &[WinogradCase]) {
+/// The Winograd kernel reading its weights from the buffer and from their texel copy.
+const WINOGRAD: [&str; 2] = ["conv2d_winograd", "conv2d_winograd_texels"];
+
+/// Every case on the buffer kernel; the first two on the texel twin (the same code but the
+/// weights' fetch: each layout and storage is minutes of compile where Mesa's cache is cold).
+fn winograd_cases(kernels: [&str; 2], cases: &[WinogradCase]) {
+    winograd_cases_of(kernels[0], cases);
+    winograd_cases_of(kernels[1], &cases[..2.min(cases.len())]);
+}
+
+fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
     use cobevmoe::ops::conv2d::{candidates, Conv2dShape};
     use common::kernel_cases::{conv_case_flags, Conv2dCase};
     let ctx = context(TuningOptions {
-        force: vec![("conv2d".into(), "conv2d_winograd".into())],
+        force: vec![("conv2d".into(), kernel.into())],
         ..TuningOptions::measure(None)
     });
     let mut r = rng(130);
@@ -343,7 +359,7 @@ fn winograd_cases(cases: &[WinogradCase]) {
             let flags = conv_case_flags(add, (in_blocked, out_blocked), packed);
             let listed = candidates(&ctx, &shape, &flags)
                 .iter()
-                .any(|c| c.kernel == "conv2d_winograd");
+                .any(|c| c.kernel == kernel);
             let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
             let step = case.step(&ctx);
             let applies = stride == 1
@@ -354,7 +370,7 @@ fn winograd_cases(cases: &[WinogradCase]) {
                     .err()
                     .expect("a forced kernel the shape cannot run")
                     .to_string();
-                assert!(m.contains("conv2d_winograd"), "{m}");
+                assert!(m.contains(kernel), "{m}");
                 continue;
             }
             assert!(listed || cobevmoe::ops::kernels::subgroup_size(&ctx).is_none());
@@ -362,7 +378,7 @@ fn winograd_cases(cases: &[WinogradCase]) {
                 // No subgroups on this adapter: the kernel is not a candidate, and forcing it says so.
                 continue;
             };
-            assert_eq!(step.kernel, "conv2d_winograd");
+            assert_eq!(step.kernel, kernel);
             let mut s = cobevmoe::gpu::Schedule::new();
             s.push(step);
             s.run(&ctx).unwrap();
@@ -459,5 +475,50 @@ fn each_gemm_reads_b_from_the_buffer_or_its_texel_copy() {
         }
         let ran = gemm_case(&ctx, m, k, n, Epilogue::NONE, f16, 90, false);
         assert_eq!(ran, kernel, "{m}x{k}x{n}");
+    }
+}
+
+/// The implicit-GEMM conv2d reading its weights from the buffer (the texel twin is the rule's
+/// and runs in `tests/kernels.rs`), forced: 1x1, 3x3 and 7x7 kernels, strides 1 and 2, both
+/// layouts, f32 and packed f16 weights, against the CPU reference.
+#[test]
+fn the_implicit_gemm_conv_reads_its_weights_from_the_buffer_too() {
+    use cobevmoe::ops::conv2d::Conv2dShape;
+    use common::kernel_cases::{conv_case_flags, Conv2dCase};
+    let ctx = context(TuningOptions {
+        force: vec![("conv2d".into(), "conv2d_subgroup".into())],
+        ..TuningOptions::measure(None)
+    });
+    if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
+        eprintln!("no subgroups here: conv2d_subgroup is not a candidate");
+        return;
+    }
+    let mut r = rng(131);
+    for (images, ci, co, (h, w), (k, stride, padding), add, blocked) in [
+        (1, 8, 12, (9, 11), (3, 1, 1), true, (true, true)),
+        (2, 4, 8, (12, 10), (7, 2, 3), false, (false, true)),
+        (3, 8, 12, (5, 5), (1, 2, 0), false, (true, true)),
+        (1, 12, 40, (6, 7), (3, 1, 1), true, (false, false)),
+    ] {
+        let shape = Conv2dShape {
+            images,
+            in_channels: ci,
+            out_channels: co,
+            in_height: h,
+            in_width: w,
+            kernel: k,
+            stride,
+            padding,
+        };
+        for packed in [false, true] {
+            let flags = conv_case_flags(add, blocked, packed);
+            let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+            let step = case.step(&ctx).unwrap();
+            assert_eq!(step.kernel, "conv2d_subgroup");
+            let mut s = cobevmoe::gpu::Schedule::new();
+            s.push(step);
+            s.run(&ctx).unwrap();
+            case.check(&ctx, "conv2d_subgroup");
+        }
     }
 }

@@ -154,6 +154,16 @@ impl ShaderSource {
     pub const CONV2D: ShaderSource = shader!("conv2d");
     pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
     pub const CONV2D_WINOGRAD: ShaderSource = shader!("conv2d_winograd");
+    /// The subgroup conv2d kernels with `W_TEXELS = true`: the weights read from their texel
+    /// copy.
+    pub const CONV2D_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
+        name: "conv2d_subgroup_texels",
+        text: include_str!("../../shaders/conv2d_subgroup.wgsl"),
+    };
+    pub const CONV2D_WINOGRAD_TEXELS: ShaderSource = ShaderSource {
+        name: "conv2d_winograd_texels",
+        text: include_str!("../../shaders/conv2d_winograd.wgsl"),
+    };
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
     pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
@@ -202,6 +212,8 @@ impl ShaderSource {
         Self::CONV2D,
         Self::CONV2D_SUBGROUP,
         Self::CONV2D_WINOGRAD,
+        Self::CONV2D_SUBGROUP_TEXELS,
+        Self::CONV2D_WINOGRAD_TEXELS,
         Self::MAX_POOL,
         Self::IMAGE_PREP,
         Self::BN_RELU,
@@ -294,6 +306,8 @@ pub fn shader_binding_kinds(text: &str) -> Vec<(u32, String, BindingKind)> {
                 Some(BindingKind::StorageTexels(wgpu::TextureFormat::R32Float))
             } else if ty.starts_with("texture_storage_2d<rgba32uint") {
                 Some(BindingKind::StorageTexels(wgpu::TextureFormat::Rgba32Uint))
+            } else if ty.starts_with("texture_storage_2d<rg32uint") {
+                Some(BindingKind::StorageTexels(wgpu::TextureFormat::Rg32Uint))
             } else {
                 None
             };
@@ -499,6 +513,8 @@ mod tests {
             ShaderSource::ATTENTION_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_ROWS_TEXELS,
+            ShaderSource::CONV2D_SUBGROUP_TEXELS,
+            ShaderSource::CONV2D_WINOGRAD_TEXELS,
         ] {
             files.push(twin.name.to_string());
         }

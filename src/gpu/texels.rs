@@ -26,6 +26,8 @@ pub enum TexelFormat {
     Scalar,
     /// Four u32s (`rgba32uint`): a vec4<u32> array's element (f16 pairs).
     Vec4U32,
+    /// Two u32s (`rg32uint`): a vec2<u32> array's element (four f16s), read as the fetch's `.xy`.
+    Vec2U32,
 }
 
 impl TexelFormat {
@@ -34,6 +36,7 @@ impl TexelFormat {
             TexelFormat::Vec4 => wgpu::TextureFormat::Rgba32Float,
             TexelFormat::Scalar => wgpu::TextureFormat::R32Float,
             TexelFormat::Vec4U32 => wgpu::TextureFormat::Rgba32Uint,
+            TexelFormat::Vec2U32 => wgpu::TextureFormat::Rg32Uint,
         }
     }
 
@@ -41,7 +44,19 @@ impl TexelFormat {
     pub fn words(self) -> usize {
         match self {
             TexelFormat::Scalar => 1,
+            TexelFormat::Vec2U32 => 2,
             TexelFormat::Vec4 | TexelFormat::Vec4U32 => 4,
+        }
+    }
+
+    /// The copy kernel's defines: the array's element type, the storage texture's format, and
+    /// the element `v` as the vec4 `textureStore` takes.
+    pub fn wgsl(self) -> (&'static str, &'static str, &'static str) {
+        match self {
+            TexelFormat::Vec4 => ("vec4<f32>", "rgba32float", "v"),
+            TexelFormat::Scalar => ("f32", "r32float", "vec4<f32>(v, 0.0, 0.0, 0.0)"),
+            TexelFormat::Vec4U32 => ("vec4<u32>", "rgba32uint", "v"),
+            TexelFormat::Vec2U32 => ("vec2<u32>", "rg32uint", "vec4<u32>(v, 0u, 0u)"),
         }
     }
 }

@@ -3,8 +3,9 @@
 //! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
 
 use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::texels::static_texels;
 use crate::error::Result;
-use crate::gpu::{Defines, GpuContext, Layout, ShaderSource, Step, Tensor};
+use crate::gpu::{Binding, Defines, GpuContext, Layout, ShaderSource, Step, Tensor, TexelFormat};
 
 /// A conv over a batch of images; channels multiples of 4 (pad with zero channels).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -144,9 +145,26 @@ crate::kernel_params! {
 pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx) {
-        list.push(Candidate::subgroup(ShaderSource::CONV2D_SUBGROUP.name, sg));
+        // Each first with the weights from their texel copy where it fits (one texture fetch a
+        // load on lavapipe where a storage load is a branch per lane and component).
+        let words = shape.kernel * shape.kernel * shape.in_channels * shape.out_channels
+            / if flags.packed { 2 } else { 1 };
+        let fits = ctx.texels_fit(words / if flags.packed { 2 } else { 4 });
+        let mut push = |twin: &'static str, kernel: &'static str| {
+            if fits {
+                list.push(Candidate::subgroup(twin, sg));
+            }
+            list.push(Candidate::subgroup(kernel, sg));
+        };
+        push(
+            ShaderSource::CONV2D_SUBGROUP_TEXELS.name,
+            ShaderSource::CONV2D_SUBGROUP.name,
+        );
         if winograd_applies(shape, flags) {
-            list.push(Candidate::subgroup(ShaderSource::CONV2D_WINOGRAD.name, sg));
+            push(
+                ShaderSource::CONV2D_WINOGRAD_TEXELS.name,
+                ShaderSource::CONV2D_WINOGRAD.name,
+            );
         }
     }
     list.push(Candidate::portable(ShaderSource::CONV2D.name));
@@ -212,6 +230,7 @@ pub fn conv2d(
         b.expect_len(label, "bias (and scale)", rows * shape.out_channels)?;
     }
     out.expect_len(label, "out", shape.out_len())?;
+    let weights_tensor = weights;
     let (x, weights, out) = (x.buffer(), weights.buffer(), out.buffer());
     let bias = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.in_channels.is_multiple_of(4)
@@ -240,13 +259,35 @@ pub fn conv2d(
         flags: flags.bits(),
         _pad: 0,
     };
-    let bindings = [("x", x), ("weights", weights), ("bias", bias), ("out", out)];
+    // The texel kernels' copy of the weights, made (and written) at the first that is built.
+    let copy = std::cell::OnceCell::new();
     choose_measured(
         ctx,
         "conv2d",
         &format!("{shape:?} {flags:?}"),
         &candidates(ctx, &shape, &flags),
-        |kernel, _trial| conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings),
+        |kernel, _trial| {
+            let w: Binding = if kernel.kernel.ends_with("_texels") {
+                if copy.get().is_none() {
+                    let format = if flags.packed {
+                        TexelFormat::Vec2U32
+                    } else {
+                        TexelFormat::Vec4
+                    };
+                    let _ = copy.set(static_texels(ctx, label, weights_tensor, format)?);
+                }
+                copy.get().expect("made above").into()
+            } else {
+                weights.into()
+            };
+            let bindings = [
+                ("x", x.into()),
+                ("weights", w),
+                ("bias", bias.into()),
+                ("out", out.into()),
+            ];
+            conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings)
+        },
     )
     .map(|s| s.with_flops(2 * shape.macs() as u64))
 }
@@ -259,11 +300,15 @@ fn conv2d_step(
     shape: Conv2dShape,
     flags: Conv2dFlags,
     params: &Params,
-    bindings: &[(&str, &wgpu::Buffer)],
+    bindings: &[(&str, Binding)],
 ) -> Result<Step> {
     let c4 = shape.out_channels / 4;
     let (oh, ow) = shape.out_size();
-    if kernel.kernel == ShaderSource::CONV2D_WINOGRAD.name {
+    let texels = kernel.kernel.ends_with("_texels");
+    if kernel
+        .kernel
+        .starts_with(ShaderSource::CONV2D_WINOGRAD.name)
+    {
         return winograd_step(ctx, label, kernel, shape, flags, params, bindings);
     }
     if let Some(sg) = kernel.subgroup {
@@ -273,11 +318,16 @@ fn conv2d_step(
         // a tile, as conv3x3_subgroup (the compile time of larger register tiles).
         let (cols, cg) = super::conv::subgroup_columns(c4, sg);
         const ROWS: usize = 32;
-        return Step::build(
+        return Step::build_bound(
             ctx,
             label,
-            &ShaderSource::CONV2D_SUBGROUP,
+            if texels {
+                &ShaderSource::CONV2D_SUBGROUP_TEXELS
+            } else {
+                &ShaderSource::CONV2D_SUBGROUP
+            },
             &Defines::new()
+                .set("W_TEXELS", texels)
                 .set("SG", sg)
                 .set("CG", cg)
                 .set("ROWS", ROWS)
@@ -296,11 +346,12 @@ fn conv2d_step(
             ],
         );
     }
-    Step::build(
+    Step::build_bound(
         ctx,
         label,
         &ShaderSource::CONV2D,
         &Defines::new()
+            .set("W_TEXELS", false)
             .set("IN_BLOCKED", flags.in_blocked)
             .set("OUT_BLOCKED", flags.out_blocked)
             .set("PACKED", flags.packed),
@@ -322,8 +373,9 @@ fn winograd_step(
     shape: Conv2dShape,
     flags: Conv2dFlags,
     params: &Params,
-    bindings: &[(&str, &wgpu::Buffer)],
+    bindings: &[(&str, Binding)],
 ) -> Result<Step> {
+    let texels = kernel.kernel.ends_with("_texels");
     let sg = kernel
         .subgroup
         .expect("the Winograd kernel is a subgroup candidate") as usize;
@@ -334,11 +386,16 @@ fn winograd_step(
     let (_, cg) = super::conv::subgroup_columns(c4, sg);
     let tiles = winograd_tiles(sg);
     let n_tiles = oh.div_ceil(2) * ow.div_ceil(2);
-    Step::build(
+    Step::build_bound(
         ctx,
         label,
-        &ShaderSource::CONV2D_WINOGRAD,
+        if texels {
+            &ShaderSource::CONV2D_WINOGRAD_TEXELS
+        } else {
+            &ShaderSource::CONV2D_WINOGRAD
+        },
         &Defines::new()
+            .set("W_TEXELS", texels)
             .set("SG", sg)
             .set("CG", cg)
             .set("TILES", tiles)

@@ -33,9 +33,13 @@ pub fn copy_to_texels(ctx: &GpuContext, label: &str, src: &Tensor, dst: &Texels)
         ctx,
         format!("{label}: texel copy"),
         &ShaderSource::TO_TEXELS,
-        &Defines::new()
-            .set("VEC4", words == 4)
-            .set("UINT", dst.format() == TexelFormat::Vec4U32),
+        &{
+            let (element, format, texel) = dst.format().wgsl();
+            Defines::new()
+                .set("ELEMENT", element)
+                .set("FORMAT", format)
+                .set("TEXEL", texel)
+        },
         &params,
         &[("src", Binding::Buffer(src.buffer())), ("dst", dst.into())],
         super::grid_1d(len, 64),

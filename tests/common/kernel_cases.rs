@@ -558,6 +558,7 @@ pub fn texel_copies_hold_every_element_in_every_format(ctx: &Ctx) {
         (1, TexelFormat::Scalar),
         // f16 pairs as u32 words (here random f32 bits, copied bit for bit).
         (4 * 4099, TexelFormat::Vec4U32),
+        (2 * 5001, TexelFormat::Vec2U32),
     ] {
         let x = uniform(&mut r, len, 2.0);
         let t = upload(ctx, "x", &x);
@@ -1543,7 +1544,7 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
                 ctx,
                 case.step(ctx).unwrap(),
                 &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
-                "conv2d_subgroup",
+                "conv2d_subgroup_texels",
                 "conv2d",
             );
             case.check(ctx, "conv2d");
