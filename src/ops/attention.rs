@@ -1,7 +1,7 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
 use super::kernels::{choose_measured, subgroup_size, Candidate};
-use super::texels::texels_of;
+use super::texels::{static_texels, texels_of};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
@@ -196,19 +196,19 @@ fn attention_step(
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
     let texels = kernel.kernel == ShaderSource::ATTENTION_SUBGROUP_TEXELS.name;
-    // The texel copies, refreshed by the step's prelude each frame (qkv and the mask are the
-    // frame's; the table is small).
+    // The texel copies: qkv's and the mask's refreshed by the step's prelude each frame (the
+    // frame writes them), the bias table's (a weight) written once, now.
     let copies = if texels {
         Some((
             texels_of(ctx, label, qkv, TexelFormat::Vec4)?,
             texels_of(ctx, label, mask, TexelFormat::Scalar)?,
-            texels_of(ctx, label, table, TexelFormat::Scalar)?,
+            static_texels(ctx, label, table, TexelFormat::Scalar)?,
         ))
     } else {
         None
     };
     let read: [Binding; 3] = match &copies {
-        Some(((q, _), (m, _), (t, _))) => [q.into(), m.into(), t.into()],
+        Some(((q, _), (m, _), t)) => [q.into(), m.into(), t.into()],
         None => [
             qkv.buffer().into(),
             mask.buffer().into(),
@@ -257,7 +257,7 @@ fn attention_step(
             ],
         )?;
         return Ok(match copies {
-            Some(((_, q), (_, m), (_, t))) => step.after(vec![q, m, t]),
+            Some(((_, q), (_, m), _)) => step.after(vec![q, m]),
             None => step,
         });
     }
