@@ -19,8 +19,7 @@
 use std::time::Instant;
 
 use cobevmoe::gpu::{
-    shader_binding_kinds, shader_bindings, AdapterChoice, BindingKind, Defines, GpuContext,
-    ShaderSource as S,
+    shader_binding_kinds, shader_bindings, AdapterChoice, Defines, GpuContext, ShaderSource as S,
 };
 
 const SOURCES: &[S] = &[
@@ -115,33 +114,9 @@ fn bind(
     let views: Vec<(u32, wgpu::TextureView)> = shader_binding_kinds(text)
         .into_iter()
         .filter_map(|(binding, _, kind)| {
-            let (format, usage) = match kind {
-                BindingKind::Texels { uint: false } => (
-                    wgpu::TextureFormat::Rgba32Float,
-                    wgpu::TextureUsages::TEXTURE_BINDING,
-                ),
-                BindingKind::Texels { uint: true } => (
-                    wgpu::TextureFormat::Rgba32Uint,
-                    wgpu::TextureUsages::TEXTURE_BINDING,
-                ),
-                BindingKind::StorageTexels(f) => (f, wgpu::TextureUsages::STORAGE_BINDING),
-                _ => return None,
-            };
-            let size = wgpu::Extent3d {
-                width: 4096,
-                height: 256,
-                depth_or_array_layers: 1,
-            };
-            let t = ctx.device.create_texture(&wgpu::TextureDescriptor {
-                label: None,
-                size,
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format,
-                usage: usage | wgpu::TextureUsages::COPY_DST,
-                view_formats: &[],
-            });
+            let t =
+                kind.placeholder_texture(&ctx.device, (4096, 256), wgpu::TextureUsages::COPY_DST)?;
+            let format = t.format();
             let per = format.block_copy_size(None).unwrap_or(16) / 4;
             let word = match format {
                 wgpu::TextureFormat::Rgba32Uint => 0x3c00_3c00u32,
@@ -156,7 +131,7 @@ fn bind(
                     bytes_per_row: Some(4096 * 4 * per),
                     rows_per_image: Some(256),
                 },
-                size,
+                t.size(),
             );
             Some((binding, t.create_view(&Default::default())))
         })

@@ -277,33 +277,8 @@ fn compile(
     let views: Vec<Option<wgpu::TextureView>> = bindings
         .iter()
         .map(|(_, _, kind)| {
-            let (format, usage) = match kind {
-                BindingKind::Texels { uint: false } => (
-                    wgpu::TextureFormat::Rgba32Float,
-                    wgpu::TextureUsages::TEXTURE_BINDING,
-                ),
-                BindingKind::Texels { uint: true } => (
-                    wgpu::TextureFormat::Rgba32Uint,
-                    wgpu::TextureUsages::TEXTURE_BINDING,
-                ),
-                BindingKind::StorageTexels(f) => (*f, wgpu::TextureUsages::STORAGE_BINDING),
-                _ => return None,
-            };
-            let texture = device.create_texture(&wgpu::TextureDescriptor {
-                label: Some("compile-ahead texels"),
-                size: wgpu::Extent3d {
-                    width: 1,
-                    height: 1,
-                    depth_or_array_layers: 1,
-                },
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format,
-                usage,
-                view_formats: &[],
-            });
-            Some(texture.create_view(&Default::default()))
+            kind.placeholder_texture(device, (1, 1), wgpu::TextureUsages::empty())
+                .map(|t| t.create_view(&Default::default()))
         })
         .collect();
     let entries: Vec<wgpu::BindGroupEntry> = bindings

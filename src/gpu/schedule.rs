@@ -18,8 +18,7 @@ pub struct Step {
     workgroups: [u32; 3],
     /// A grid written per frame instead of `workgroups` (three u32s, INDIRECT usage).
     indirect: Option<wgpu::Buffer>,
-    /// Dispatches recorded just before this one, as part of it: the copies of its operands
-    /// into texel copies (`gpu/texels.rs`), so that a tuner's trial times them with it.
+    /// Dispatches recorded just before this one, as part of it ([`Step::after`]).
     prelude: Vec<Step>,
     /// Floating-point operations of one dispatch (a multiply-add counts two) where the op
     /// wrapper counts them: the arithmetic ops (GEMMs, convs, attention); 0 for data movement
@@ -227,20 +226,16 @@ impl Step {
         self
     }
 
-    /// Record `steps` just before this one, as part of it (see [`Step::prelude`]).
+    /// Record `steps` just before this one, as part of it: the copies of its operands into
+    /// their texel copies, which a tuner's trial then times with it.
     pub fn after(mut self, steps: Vec<Step>) -> Step {
         self.prelude.extend(steps);
         self
     }
 
-    /// The dispatches it records: itself and its prelude.
+    /// The dispatches it records: itself and its prelude's.
     pub fn dispatches(&self) -> usize {
-        1 + self.prelude.iter().map(Step::dispatches).sum::<usize>()
-    }
-
-    /// The steps of its prelude (whose pipelines it runs too).
-    pub fn prelude(&self) -> &[Step] {
-        &self.prelude
+        self.parts().len()
     }
 
     /// Take the grid from `args` at each frame (written there by the frame's uploads, never

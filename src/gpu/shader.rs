@@ -27,6 +27,14 @@ macro_rules! shader {
             text: include_str!(concat!("../../shaders/", $name, ".wgsl")),
         }
     };
+    // A variant of a file under a name of its own (a define switched): a kernel's name is what
+    // the tuner measures, remembers and forces.
+    ($name:literal, $file:literal) => {
+        ShaderSource {
+            name: $name,
+            text: include_str!(concat!("../../shaders/", $file, ".wgsl")),
+        }
+    };
 }
 
 /// Files other shaders include with `//#include NAME`.
@@ -96,34 +104,20 @@ impl ShaderSource {
     pub const LAYER_NORM: ShaderSource = shader!("layer_norm");
     pub const GEMM: ShaderSource = shader!("gemm");
     pub const GEMM_SUBGROUP: ShaderSource = shader!("gemm_subgroup");
-    /// The same file with `PACKED = true`: B read as f16 pairs in u32 words. A name of its own,
-    /// since a kernel's name is what the tuner measures, remembers and forces.
-    pub const GEMM_SUBGROUP_PACKED: ShaderSource = ShaderSource {
-        name: "gemm_subgroup_packed",
-        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
-    };
+    /// The same file with `PACKED = true`: B read as f16 pairs in u32 words.
+    pub const GEMM_SUBGROUP_PACKED: ShaderSource = shader!("gemm_subgroup_packed", "gemm_subgroup");
     /// The subgroup GEMMs and the GEMV with `B_TEXELS = true`: B (a weight matrix) read from its
     /// texel copy (`gpu/texels.rs`).
-    pub const GEMM_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
-        name: "gemm_subgroup_texels",
-        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
-    };
-    pub const GEMM_SUBGROUP_PACKED_TEXELS: ShaderSource = ShaderSource {
-        name: "gemm_subgroup_packed_texels",
-        text: include_str!("../../shaders/gemm_subgroup.wgsl"),
-    };
-    pub const GEMV_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
-        name: "gemv_subgroup_texels",
-        text: include_str!("../../shaders/gemv_subgroup.wgsl"),
-    };
+    pub const GEMM_SUBGROUP_TEXELS: ShaderSource = shader!("gemm_subgroup_texels", "gemm_subgroup");
+    pub const GEMM_SUBGROUP_PACKED_TEXELS: ShaderSource =
+        shader!("gemm_subgroup_packed_texels", "gemm_subgroup");
+    pub const GEMV_SUBGROUP_TEXELS: ShaderSource = shader!("gemv_subgroup_texels", "gemv_subgroup");
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
     /// The same file with `TEXELS = true`: qkv, the mask and the bias table read from texel
     /// copies (`gpu/texels.rs`).
-    pub const ATTENTION_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
-        name: "attention_subgroup_texels",
-        text: include_str!("../../shaders/attention_subgroup.wgsl"),
-    };
+    pub const ATTENTION_SUBGROUP_TEXELS: ShaderSource =
+        shader!("attention_subgroup_texels", "attention_subgroup");
     pub const TO_TEXELS: ShaderSource = shader!("to_texels");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
@@ -137,14 +131,9 @@ impl ShaderSource {
     pub const CONV3X3_SUBGROUP: ShaderSource = shader!("conv3x3_subgroup");
     pub const CONV3X3_ROWS: ShaderSource = shader!("conv3x3_rows");
     /// The subgroup convs with `W_TEXELS = true`: the weights read from their texel copy.
-    pub const CONV3X3_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
-        name: "conv3x3_subgroup_texels",
-        text: include_str!("../../shaders/conv3x3_subgroup.wgsl"),
-    };
-    pub const CONV3X3_ROWS_TEXELS: ShaderSource = ShaderSource {
-        name: "conv3x3_rows_texels",
-        text: include_str!("../../shaders/conv3x3_rows.wgsl"),
-    };
+    pub const CONV3X3_SUBGROUP_TEXELS: ShaderSource =
+        shader!("conv3x3_subgroup_texels", "conv3x3_subgroup");
+    pub const CONV3X3_ROWS_TEXELS: ShaderSource = shader!("conv3x3_rows_texels", "conv3x3_rows");
     pub const LAYER_NORM_SUBGROUP: ShaderSource = shader!("layer_norm_subgroup");
     pub const GEMV_SUBGROUP: ShaderSource = shader!("gemv_subgroup");
     pub const SEGMENTATION: ShaderSource = shader!("segmentation");
@@ -156,14 +145,10 @@ impl ShaderSource {
     pub const CONV2D_WINOGRAD: ShaderSource = shader!("conv2d_winograd");
     /// The subgroup conv2d kernels with `W_TEXELS = true`: the weights read from their texel
     /// copy.
-    pub const CONV2D_SUBGROUP_TEXELS: ShaderSource = ShaderSource {
-        name: "conv2d_subgroup_texels",
-        text: include_str!("../../shaders/conv2d_subgroup.wgsl"),
-    };
-    pub const CONV2D_WINOGRAD_TEXELS: ShaderSource = ShaderSource {
-        name: "conv2d_winograd_texels",
-        text: include_str!("../../shaders/conv2d_winograd.wgsl"),
-    };
+    pub const CONV2D_SUBGROUP_TEXELS: ShaderSource =
+        shader!("conv2d_subgroup_texels", "conv2d_subgroup");
+    pub const CONV2D_WINOGRAD_TEXELS: ShaderSource =
+        shader!("conv2d_winograd_texels", "conv2d_winograd");
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
     pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
@@ -263,6 +248,45 @@ pub enum BindingKind {
     },
     /// A write-only storage texture of this format (`texture_storage_2d<F, write>`).
     StorageTexels(wgpu::TextureFormat),
+}
+
+impl BindingKind {
+    /// A texture of `width` x `height` texels that a binding of this kind takes (with `usage`
+    /// besides the binding's own), for tools and compile-ahead helpers that bind a kernel to
+    /// placeholders; `None` for a buffer binding.
+    pub fn placeholder_texture(
+        self,
+        device: &wgpu::Device,
+        (width, height): (u32, u32),
+        usage: wgpu::TextureUsages,
+    ) -> Option<wgpu::Texture> {
+        let (format, own) = match self {
+            BindingKind::Texels { uint: false } => (
+                wgpu::TextureFormat::Rgba32Float,
+                wgpu::TextureUsages::TEXTURE_BINDING,
+            ),
+            BindingKind::Texels { uint: true } => (
+                wgpu::TextureFormat::Rgba32Uint,
+                wgpu::TextureUsages::TEXTURE_BINDING,
+            ),
+            BindingKind::StorageTexels(f) => (f, wgpu::TextureUsages::STORAGE_BINDING),
+            BindingKind::Uniform | BindingKind::Storage => return None,
+        };
+        Some(device.create_texture(&wgpu::TextureDescriptor {
+            label: Some("placeholder texels"),
+            size: wgpu::Extent3d {
+                width,
+                height,
+                depth_or_array_layers: 1,
+            },
+            mip_level_count: 1,
+            sample_count: 1,
+            dimension: wgpu::TextureDimension::D2,
+            format,
+            usage: own | usage,
+            view_formats: &[],
+        }))
+    }
 }
 
 /// The `@binding(N) var<...> NAME` (or `var NAME: texture_...`) declarations of a WGSL source,

@@ -24,9 +24,9 @@ pub enum TexelFormat {
     Vec4,
     /// One f32 (`r32float`), read as the fetch's `.x`.
     Scalar,
-    /// Four u32s (`rgba32uint`): a vec4<u32> array's element (f16 pairs).
+    /// Four u32s (`rgba32uint`): a `vec4<u32>` array's element (f16 pairs).
     Vec4U32,
-    /// Two u32s (`rg32uint`): a vec2<u32> array's element (four f16s), read as the fetch's `.xy`.
+    /// Two u32s (`rg32uint`): a `vec2<u32>` array's element (four f16s), read as the fetch's `.xy`.
     Vec2U32,
 }
 

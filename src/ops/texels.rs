@@ -81,3 +81,16 @@ pub fn texel_ref(x: &[f32], format: TexelFormat, i: usize) -> Vec<f32> {
     let w = format.words();
     x[w * i..w * (i + 1)].to_vec()
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_texel_row_is_the_shaders() {
+        let consts =
+            crate::ops::conv::wgsl_u32_consts(include_str!("../../shaders/texels_common.wgsl"));
+        assert_eq!(
+            consts,
+            [("TEXEL_ROW_SHIFT".to_string(), crate::gpu::TEXEL_ROW_SHIFT)]
+        );
+    }
+}
