@@ -22,34 +22,11 @@ use cobevmoe::gpu::{
     shader_binding_kinds, shader_bindings, AdapterChoice, Defines, GpuContext, ShaderSource as S,
 };
 
-const SOURCES: &[S] = &[
-    S::LAYER_NORM,
-    S::GEMM,
-    S::GEMM_SUBGROUP,
-    S::GEMM_SUBGROUP_PACKED,
-    S::ATTENTION,
-    S::ATTENTION_SUBGROUP,
-    S::CONV3X3,
-    S::CONV3X3_SUBGROUP,
-    S::CONV3X3_ROWS,
-    S::LAYER_NORM_SUBGROUP,
-    S::GEMV_SUBGROUP,
-    S::CONV2D,
-    S::CONV2D_SUBGROUP,
-    S::CROSS_ATTENTION,
-    S::CROSS_ATTENTION_SUBGROUP,
-    S::CAMERA_EMBED,
-    S::MAX_POOL,
-    S::IMAGE_PREP,
-];
-
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().skip(1).collect();
     match args.first().map(String::as_str) {
         Some("emit") if args.len() >= 2 => {
-            let source = SOURCES
-                .iter()
-                .find(|s| s.name == args[1])
+            let source = S::by_name(&args[1])
                 .ok_or_else(|| anyhow::anyhow!("no shader named {}", args[1]))?;
             let mut defines = Defines::new();
             for kv in &args[2..] {

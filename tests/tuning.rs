@@ -452,6 +452,27 @@ fn each_subgroup_attention_candidate_matches_the_reference() {
     }
 }
 
+/// The packed texel GEMM on 16-row tiles (a candidate for products of more than 128 rows),
+/// forced: ragged last tiles of rows and columns, a per-frame number of rows.
+#[test]
+fn the_16_row_packed_gemm_matches_the_reference() {
+    use cobevmoe::ops::gemm::Epilogue;
+    use common::kernel_cases::gemm_case;
+    let kernel = "gemm_subgroup_packed_texels_r16";
+    let ctx = context(TuningOptions {
+        force: vec![("gemm".into(), kernel.into())],
+        ..TuningOptions::measure(None)
+    });
+    if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || !ctx.has_f16() {
+        eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
+        return;
+    }
+    for (m, k, n, seed) in [(150, 64, 136, 91), (333, 32, 8, 92), (129, 128, 72, 93)] {
+        let ran = gemm_case(&ctx, m, k, n, Epilogue::NONE, true, seed, false);
+        assert_eq!(ran, kernel, "{m}x{k}x{n}");
+    }
+}
+
 /// The subgroup GEMMs over f32 weights and the GEMV over f16 ones, each reading B from the
 /// buffer and from its texel copy, forced in turn, against the CPU reference.
 #[test]

@@ -112,6 +112,10 @@ impl ShaderSource {
     pub const GEMM_SUBGROUP_PACKED_TEXELS: ShaderSource =
         shader!("gemm_subgroup_packed_texels", "gemm_subgroup");
     pub const GEMV_SUBGROUP_TEXELS: ShaderSource = shader!("gemv_subgroup_texels", "gemv_subgroup");
+    /// The packed texel GEMM on 16-row tiles for products of many rows (a candidate of its own:
+    /// half the compile of the 32-row tile).
+    pub const GEMM_SUBGROUP_PACKED_TEXELS_R16: ShaderSource =
+        shader!("gemm_subgroup_packed_texels_r16", "gemm_subgroup");
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
     /// The same file with `TEXELS = true`: qkv, the mask and the bias table read from texel
@@ -171,6 +175,7 @@ impl ShaderSource {
         Self::GEMM_SUBGROUP_TEXELS,
         Self::GEMM_SUBGROUP_PACKED_TEXELS,
         Self::GEMV_SUBGROUP_TEXELS,
+        Self::GEMM_SUBGROUP_PACKED_TEXELS_R16,
         Self::ATTENTION,
         Self::ATTENTION_SUBGROUP,
         Self::ATTENTION_SUBGROUP_TEXELS,
@@ -534,6 +539,7 @@ mod tests {
             ShaderSource::GEMM_SUBGROUP_TEXELS,
             ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS,
             ShaderSource::GEMV_SUBGROUP_TEXELS,
+            ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16,
             ShaderSource::ATTENTION_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_ROWS_TEXELS,

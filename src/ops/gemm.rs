@@ -265,7 +265,22 @@ pub fn candidates(
     };
     if let Some(sg) = subgroup_size(ctx) {
         let mut push = |kernel: &'static str, weights: WeightStorage| {
-            list.extend(texels(kernel, sg, weights));
+            let twin = texels(kernel, sg, weights);
+            // Products of many rows first on 16-row tiles of the packed texel kernel: half the
+            // register tile compiles in half the time (0.59-0.61 s against 1.25-1.46 alone on
+            // lavapipe, Zen 5 EPYC, Mesa 25) and ran 8-10 % slower (SwapFusion's fc1 6.89
+            // against 6.40 ms, its qkv 10.34 against 9.44, `compile_time ab`): within the
+            // tuner's 15 % it is kept, and a cold start compiles the smaller one;
+            // `COBEVMOE_TUNE=fastest` takes the 32-row tiles.
+            if m > 128
+                && twin.is_some_and(|t| t.kernel == ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS.name)
+            {
+                list.push(
+                    Candidate::subgroup(ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16.name, sg)
+                        .with_weights(weights),
+                );
+            }
+            list.extend(twin);
             list.push(Candidate::subgroup(kernel, sg).with_weights(weights));
         };
         if f16 && m <= 8 && !indirect && n.is_multiple_of(8) && (k / 4).is_multiple_of(sg as usize)
@@ -306,7 +321,7 @@ pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] 
         // product with fewer than 64.
         Some(sg) => [
             (n / 4).div_ceil(2 * sg as usize) as u32,
-            m.div_ceil(subgroup_rows(built_m)) as u32,
+            m.div_ceil(rows_of(kernel, built_m)) as u32,
             1,
         ],
         // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
@@ -331,6 +346,16 @@ fn subgroup_rows(m: usize) -> usize {
         0..=16 => m.max(1).next_power_of_two(),
         17..=128 => 16,
         _ => 32,
+    }
+}
+
+/// Rows of C per workgroup of subgroup kernel `kernel` for a product of `m` rows: 16 for the
+/// 16-row candidate, else [`subgroup_rows`].
+fn rows_of(kernel: &Candidate, m: usize) -> usize {
+    if kernel.kernel == ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16.name {
+        16
+    } else {
+        subgroup_rows(m)
     }
 }
 
@@ -423,7 +448,7 @@ pub fn gemm_to(
         } else {
             c
         };
-        let b: Binding = if kernel.kernel.ends_with("_texels") {
+        let b: Binding = if kernel.kernel.contains("_texels") {
             match w.texels(ctx, label)? {
                 Some(t) => t.into(),
                 None => {
@@ -489,7 +514,7 @@ fn gemm_step(
     defines: &Defines,
     bindings: &[(&str, Binding)],
 ) -> Result<Step> {
-    let texels = kernel.kernel.ends_with("_texels");
+    let texels = kernel.kernel.contains("_texels");
     let defines = &defines.clone().set("B_TEXELS", texels);
     let step = match (kernel.kernel, kernel.subgroup) {
         (name, Some(sg)) if name.starts_with(ShaderSource::GEMV_SUBGROUP.name) => {
@@ -522,9 +547,12 @@ fn gemm_step(
             )?
         }
         (name, Some(sg)) => {
-            let rows = subgroup_rows(m);
+            let rows = rows_of(&kernel, m);
             let packed = name.starts_with(ShaderSource::GEMM_SUBGROUP_PACKED.name);
             let source = match (packed, texels) {
+                _ if name == ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16.name => {
+                    &ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16
+                }
                 (true, true) => &ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS,
                 (true, false) => &ShaderSource::GEMM_SUBGROUP_PACKED,
                 (false, true) => &ShaderSource::GEMM_SUBGROUP_TEXELS,
