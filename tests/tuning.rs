@@ -20,6 +20,14 @@ fn context(tuning: TuningOptions) -> GpuContext {
     .expect("a GPU adapter (install mesa-vulkan-drivers)")
 }
 
+/// A measuring context (no choice file) that runs `kernel` for `op`.
+fn forced(op: &str, kernel: &str) -> GpuContext {
+    context(TuningOptions {
+        force: vec![(op.into(), kernel.into())],
+        ..TuningOptions::measure(None)
+    })
+}
+
 /// A 3x3 conv (bias, ReLU) on `ctx`, checked against the CPU reference; the kernel it ran.
 fn conv_on(ctx: &GpuContext) -> cobevmoe::Result<&'static str> {
     let (shape, flags) = shape();
@@ -226,10 +234,7 @@ fn a_forced_kernel_runs_and_one_the_problem_cannot_run_is_refused() {
         "conv3x3_subgroup_texels",
         "gemm",
     ] {
-        let ctx = context(TuningOptions {
-            force: vec![("conv3x3".into(), kernel.into())],
-            ..TuningOptions::measure(None)
-        });
+        let ctx = forced("conv3x3", kernel);
         let runnable = candidates(&ctx).contains(&kernel);
         match conv_on(&ctx) {
             Ok(ran) => {
@@ -338,10 +343,7 @@ fn winograd_cases(kernels: [&str; 2], cases: &[WinogradCase]) {
 fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
     use cobevmoe::ops::conv2d::{candidates, Conv2dShape};
     use common::kernel_cases::{conv_case_flags, Conv2dCase};
-    let ctx = context(TuningOptions {
-        force: vec![("conv2d".into(), kernel.into())],
-        ..TuningOptions::measure(None)
-    });
+    let ctx = forced("conv2d", kernel);
     let mut r = rng(130);
     for &(images, ci, co, (h, w), (stride, add), (in_blocked, out_blocked)) in cases {
         let shape = Conv2dShape {
@@ -400,10 +402,7 @@ fn each_f16_gemm_candidate_matches_the_reference() {
         "gemm_subgroup_packed",
         "gemm_subgroup_packed_texels",
     ] {
-        let ctx = context(TuningOptions {
-            force: vec![("gemm".into(), kernel.into())],
-            ..TuningOptions::measure(None)
-        });
+        let ctx = forced("gemm", kernel);
         if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || !ctx.has_f16() {
             eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
             continue;
@@ -423,10 +422,7 @@ fn each_subgroup_attention_candidate_matches_the_reference() {
     use cobevmoe::ops::attention::{AttentionShape, Partition};
     use common::kernel_cases::attention_case;
     for kernel in ["attention_subgroup_texels", "attention_subgroup"] {
-        let ctx = context(TuningOptions {
-            force: vec![("attention".into(), kernel.into())],
-            ..TuningOptions::measure(None)
-        });
+        let ctx = forced("attention", kernel);
         if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
             eprintln!("no subgroups here: {kernel} is not a candidate");
             continue;
@@ -459,10 +455,7 @@ fn the_16_row_packed_gemm_matches_the_reference() {
     use cobevmoe::ops::gemm::Epilogue;
     use common::kernel_cases::gemm_case;
     let kernel = "gemm_subgroup_packed_texels_r16";
-    let ctx = context(TuningOptions {
-        force: vec![("gemm".into(), kernel.into())],
-        ..TuningOptions::measure(None)
-    });
+    let ctx = forced("gemm", kernel);
     if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || !ctx.has_f16() {
         eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
         return;
@@ -486,10 +479,7 @@ fn each_gemm_reads_b_from_the_buffer_or_its_texel_copy() {
         ("gemv_subgroup_texels", true, (5, 32, 8)),
     ];
     for (kernel, f16, (m, k, n)) in cases {
-        let ctx = context(TuningOptions {
-            force: vec![("gemm".into(), kernel.into())],
-            ..TuningOptions::measure(None)
-        });
+        let ctx = forced("gemm", kernel);
         if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || (f16 && !ctx.has_f16()) {
             eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
             continue;
@@ -506,10 +496,7 @@ fn each_gemm_reads_b_from_the_buffer_or_its_texel_copy() {
 fn the_implicit_gemm_conv_reads_its_weights_from_the_buffer_too() {
     use cobevmoe::ops::conv2d::Conv2dShape;
     use common::kernel_cases::{conv_case_flags, Conv2dCase};
-    let ctx = context(TuningOptions {
-        force: vec![("conv2d".into(), "conv2d_subgroup".into())],
-        ..TuningOptions::measure(None)
-    });
+    let ctx = forced("conv2d", "conv2d_subgroup");
     if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
         eprintln!("no subgroups here: conv2d_subgroup is not a candidate");
         return;
