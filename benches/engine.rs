@@ -507,6 +507,7 @@ fn main() {
         );
     }
     let (buffers, gpu_bytes) = ctx.buffer_usage();
+    let (textures, texel_bytes) = ctx.texture_usage();
     if args.iter().any(|a| a == "--profile") {
         // Every dispatch of a 3-agent frame, in a pass of its own; summed by label over the
         // SwapFusion blocks (median of `rounds` profiles).
@@ -899,9 +900,10 @@ fn main() {
         kernels.push(serde_json::json!({"name": r.name, "ms": r.seconds * 1e3, "gflops": r.flops / r.seconds / 1e9, "gbps": r.bytes / r.seconds / 1e9}));
     }
     println!(
-        "\nmemory: peak host RSS {:.0} MiB; GPU {buffers} buffers, {:.1} MiB",
+        "\nmemory: peak host RSS {:.0} MiB; GPU {buffers} buffers, {:.1} MiB; {textures} texel copies, {:.1} MiB",
         peak_rss_mib(),
-        gpu_bytes as f64 / (1 << 20) as f64
+        gpu_bytes as f64 / (1 << 20) as f64,
+        texel_bytes as f64 / (1 << 20) as f64
     );
     if let Some(path) = json {
         let doc = serde_json::json!({
@@ -911,6 +913,7 @@ fn main() {
             "kernels": kernels,
             "peak_rss_mib": peak_rss_mib(),
             "gpu_buffer_mib": gpu_bytes as f64 / (1 << 20) as f64,
+            "gpu_texture_mib": texel_bytes as f64 / (1 << 20) as f64,
         });
         std::fs::write(&path, serde_json::to_string_pretty(&doc).unwrap()).unwrap();
         println!("wrote {path}");

@@ -47,7 +47,7 @@ fn soak(frames: usize) {
             .run(&tiny_scene(&mut r, agents), RunOptions::default())
             .unwrap();
     }
-    let (buffers0, bytes0) = ctx.buffer_usage();
+    let (buffers0, bytes0) = gpu_usage(&ctx);
     let rss0 = rss_kib();
     for i in 0..frames {
         let agents = 1 + r.random_range(0..5usize);
@@ -67,7 +67,14 @@ fn soak(frames: usize) {
     assert_flat("soak", frames, &ctx, (buffers0, bytes0), rss0);
 }
 
-/// GPU buffers exactly as they were, host memory within 16 MiB of where it was.
+/// Live GPU buffers and textures (texel copies), and their bytes.
+fn gpu_usage(ctx: &GpuContext) -> (isize, isize) {
+    let ((buffers, buffer_bytes), (textures, texture_bytes)) =
+        (ctx.buffer_usage(), ctx.texture_usage());
+    (buffers + textures, buffer_bytes + texture_bytes)
+}
+
+/// GPU buffers and textures exactly as they were, host memory within 16 MiB of where it was.
 fn assert_flat(
     what: &str,
     frames: usize,
@@ -75,12 +82,16 @@ fn assert_flat(
     (buffers0, bytes0): (isize, isize),
     rss0: Option<u64>,
 ) {
-    let (buffers1, bytes1) = ctx.buffer_usage();
+    let (buffers1, bytes1) = gpu_usage(ctx);
     let rss1 = rss_kib();
     eprintln!(
         "{what}: {frames} frames; GPU buffers {buffers0} -> {buffers1}, {bytes0} -> {bytes1} bytes; host RSS {rss0:?} -> {rss1:?} KiB"
     );
-    assert_eq!((buffers0, bytes0), (buffers1, bytes1), "GPU buffers grew");
+    assert_eq!(
+        (buffers0, bytes0),
+        (buffers1, bytes1),
+        "GPU buffers or texel copies grew"
+    );
     match (rss0, rss1) {
         (Some(a), Some(b)) => assert!(b <= a + 16 * 1024, "host memory grew from {a} to {b} KiB"),
         _ if cfg!(target_os = "linux") => {
@@ -108,7 +119,7 @@ fn stream_soak(frames: usize) {
         }
         stream.finish();
     }
-    let baseline = ctx.buffer_usage();
+    let baseline = gpu_usage(&ctx);
     let rss0 = rss_kib();
     // What each pushed frame should be: its agent count, the reference, or refused.
     enum Want {

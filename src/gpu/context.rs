@@ -551,6 +551,12 @@ impl GpuContext {
         (c.hal.buffers.read(), c.hal.buffer_memory.read())
     }
 
+    /// Live textures (the texel copies) and their bytes, as wgpu's counters see them.
+    pub fn texture_usage(&self) -> (isize, isize) {
+        let c = self.device.get_internal_counters();
+        (c.hal.textures.read(), c.hal.texture_memory.read())
+    }
+
     pub fn has_f16(&self) -> bool {
         self.features.contains(wgpu::Features::SHADER_F16)
     }
