@@ -70,6 +70,12 @@ impl<'a> From<&'a super::texels::Texels> for Binding<'a> {
     }
 }
 
+impl<'a> From<&'a Arc<super::texels::Texels>> for Binding<'a> {
+    fn from(t: &'a Arc<super::texels::Texels>) -> Self {
+        Binding::Texels(t)
+    }
+}
+
 impl Binding<'_> {
     fn resource(&self) -> wgpu::BindingResource<'_> {
         match self {

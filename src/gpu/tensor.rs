@@ -26,7 +26,21 @@ pub struct Tensor {
     capacity: usize,
     /// The buffer's label: the tensor's name (wgpu's errors name it too).
     name: std::sync::Arc<str>,
+    /// Texel copies of the buffer made so far (by format and length), shared by every step that
+    /// reads the buffer through one (`ops::texels`) and by every clone and view of it.
+    texels: TexelCopies,
 }
+
+/// A buffer's texel copies: (format, texels, the copy).
+pub(crate) type TexelCopies = std::sync::Arc<
+    std::sync::Mutex<
+        Vec<(
+            super::texels::TexelFormat,
+            usize,
+            std::sync::Arc<super::texels::Texels>,
+        )>,
+    >,
+>;
 
 impl Tensor {
     /// A tensor over an existing buffer of at least `shape`'s elements.
@@ -38,6 +52,7 @@ impl Tensor {
             layout: Layout::Dense,
             capacity,
             name: name.into(),
+            texels: Default::default(),
         }
     }
 
@@ -84,7 +99,25 @@ impl Tensor {
             layout: self.layout,
             capacity: self.capacity,
             name: self.name.clone(),
+            texels: self.texels.clone(),
         })
+    }
+
+    /// This buffer's texel copy of `len` texels of `format`, made by `make` the first time any
+    /// clone or view of it asks; whether it was made now.
+    pub fn texel_copy(
+        &self,
+        format: super::texels::TexelFormat,
+        len: usize,
+        make: impl FnOnce() -> Result<super::texels::Texels>,
+    ) -> Result<(std::sync::Arc<super::texels::Texels>, bool)> {
+        let mut copies = self.texels.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((_, _, t)) = copies.iter().find(|(f, n, _)| *f == format && *n == len) {
+            return Ok((t.clone(), false));
+        }
+        let t = std::sync::Arc::new(make()?);
+        copies.push((format, len, t.clone()));
+        Ok((t, true))
     }
 
     /// The same values marked channel-blocked (what a kernel writing that layout leaves).

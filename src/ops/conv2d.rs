@@ -259,26 +259,26 @@ pub fn conv2d(
         flags: flags.bits(),
         _pad: 0,
     };
-    // The texel kernels' copy of the weights, made (and written) at the first that is built.
-    let copy = std::cell::OnceCell::new();
     choose_measured(
         ctx,
         "conv2d",
         &format!("{shape:?} {flags:?}"),
         &candidates(ctx, &shape, &flags),
         |kernel, _trial| {
-            let w: Binding = if kernel.kernel.ends_with("_texels") {
-                if copy.get().is_none() {
-                    let format = if flags.packed {
-                        TexelFormat::Vec2U32
-                    } else {
-                        TexelFormat::Vec4
-                    };
-                    let _ = copy.set(static_texels(ctx, label, weights_tensor, format)?);
-                }
-                copy.get().expect("made above").into()
+            // The texel kernels read the weights' copy, made (and written) at the first built.
+            let format = if flags.packed {
+                TexelFormat::Vec2U32
             } else {
-                weights.into()
+                TexelFormat::Vec4
+            };
+            let copy = if kernel.kernel.ends_with("_texels") {
+                Some(static_texels(ctx, label, weights_tensor, format)?)
+            } else {
+                None
+            };
+            let w: Binding = match &copy {
+                Some(t) => t.into(),
+                None => weights.into(),
             };
             let bindings = [
                 ("x", x.into()),

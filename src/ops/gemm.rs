@@ -85,7 +85,7 @@ pub struct GemmWeight {
     pub f16: bool,
     /// The texel copy the `_texels` kernels read B from, made at their first build; `None`
     /// where B is not static (maps a frame writes: [`GemmWeight::maps`]).
-    texels: Option<std::sync::OnceLock<Texels>>,
+    texels: Option<std::sync::OnceLock<std::sync::Arc<Texels>>>,
 }
 
 impl GemmWeight {
@@ -181,7 +181,7 @@ impl GemmWeight {
 
     /// B's texel copy (f16 pairs as u32 texels, f32 as vec4 ones), made and written at the
     /// first call; `None` where B is not static.
-    fn texels(&self, ctx: &GpuContext, label: &str) -> Result<Option<&Texels>> {
+    fn texels(&self, ctx: &GpuContext, label: &str) -> Result<Option<&std::sync::Arc<Texels>>> {
         let Some(cell) = &self.texels else {
             return Ok(None);
         };

@@ -1,6 +1,8 @@
 //! Texel copies of flat arrays (`shaders/to_texels.wgsl`, `gpu/texels.rs`): what kernels that
 //! fetch an operand through a texture read, written from the operand's buffer.
 
+use std::sync::Arc;
+
 use crate::error::{Error, Result};
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat, Texels};
 
@@ -46,33 +48,45 @@ pub fn copy_to_texels(ctx: &GpuContext, label: &str, src: &Tensor, dst: &Texels)
     )
 }
 
-/// A texel copy of `src` made at build and the step that refreshes it each frame.
+/// `src`'s texel copy (made at build, one per buffer, format and length: every step that
+/// reads the buffer so shares it) and a step that refreshes it, for the prelude of a step that
+/// reads what the frame wrote there.
 pub fn texels_of(
     ctx: &GpuContext,
     label: &str,
     src: &Tensor,
     format: TexelFormat,
-) -> Result<(Texels, Step)> {
+) -> Result<(Arc<Texels>, Step)> {
     let len = src.len() / format.words();
-    let texels = ctx.texels(&format!("{label}: {}", src.name()), len, format)?;
+    let (texels, _) = src.texel_copy(format, len, || {
+        ctx.texels(&format!("texels of {}", src.name()), len, format)
+    })?;
     let step = copy_to_texels(ctx, label, src, &texels)?;
     Ok((texels, step))
 }
 
-/// A texel copy of `src` for a static operand (a weight matrix), its copy submitted now (once,
-/// at build; not waited for: later submissions, the frames', run after it).
+/// `src`'s texel copy for a static operand (a weight matrix), written once when it is made (the
+/// copy submitted then, not waited for: later submissions, the frames', run after it).
 pub fn static_texels(
     ctx: &GpuContext,
     label: &str,
     src: &Tensor,
     format: TexelFormat,
-) -> Result<Texels> {
-    let (texels, step) = texels_of(ctx, label, src, format)?;
-    let mut s = crate::gpu::Schedule::new();
-    s.push(step);
-    let mut encoder = ctx.device.create_command_encoder(&Default::default());
-    s.record(&mut encoder);
-    ctx.submit(label, encoder)?;
+) -> Result<Arc<Texels>> {
+    let len = src.len() / format.words();
+    let (texels, made) = src.texel_copy(format, len, || {
+        ctx.texels(&format!("texels of {}", src.name()), len, format)
+    })?;
+    // Built either way: a later start's build makes (and runs) the copy where this one found it
+    // made by a tuner's trial, so the copy's pipeline counts among those a build runs.
+    let copy = copy_to_texels(ctx, label, src, &texels)?;
+    if made {
+        let mut s = crate::gpu::Schedule::new();
+        s.push(copy);
+        let mut encoder = ctx.device.create_command_encoder(&Default::default());
+        s.record(&mut encoder);
+        ctx.submit(label, encoder)?;
+    }
     Ok(texels)
 }
 
