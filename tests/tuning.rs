@@ -341,21 +341,12 @@ fn winograd_cases(kernels: [&str; 2], cases: &[WinogradCase]) {
 }
 
 fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
-    use cobevmoe::ops::conv2d::{candidates, Conv2dShape};
-    use common::kernel_cases::{conv_case_flags, Conv2dCase};
+    use cobevmoe::ops::conv2d::candidates;
+    use common::kernel_cases::{conv2d_shape, conv_case_flags, Conv2dCase};
     let ctx = forced("conv2d", kernel);
     let mut r = rng(130);
     for &(images, ci, co, (h, w), (stride, add), (in_blocked, out_blocked)) in cases {
-        let shape = Conv2dShape {
-            images,
-            in_channels: ci,
-            out_channels: co,
-            in_height: h,
-            in_width: w,
-            kernel: 3,
-            stride,
-            padding: 1,
-        };
+        let shape = conv2d_shape(images, (ci, co), (h, w), (3, stride, 1));
         // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
         for packed in [false, true] {
             let flags = conv_case_flags(add, (in_blocked, out_blocked), packed);
@@ -490,43 +481,14 @@ fn each_gemm_reads_b_from_the_buffer_or_its_texel_copy() {
 }
 
 /// The implicit-GEMM conv2d reading its weights from the buffer (the texel twin is the rule's
-/// and runs in `tests/kernels.rs`), forced: 1x1, 3x3 and 7x7 kernels, strides 1 and 2, both
-/// layouts, f32 and packed f16 weights, against the CPU reference.
+/// and runs in `tests/kernels.rs`), forced, over the kernel cases of conv2d: every kernel size,
+/// stride and padding, both layouts, f32 and packed f16 weights, against the CPU reference.
 #[test]
 fn the_implicit_gemm_conv_reads_its_weights_from_the_buffer_too() {
-    use cobevmoe::ops::conv2d::Conv2dShape;
-    use common::kernel_cases::{conv_case_flags, Conv2dCase};
     let ctx = forced("conv2d", "conv2d_subgroup");
     if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
         eprintln!("no subgroups here: conv2d_subgroup is not a candidate");
         return;
     }
-    let mut r = rng(131);
-    for (images, ci, co, (h, w), (k, stride, padding), add, blocked) in [
-        (1, 8, 12, (9, 11), (3, 1, 1), true, (true, true)),
-        (2, 4, 8, (12, 10), (7, 2, 3), false, (false, true)),
-        (3, 8, 12, (5, 5), (1, 2, 0), false, (true, true)),
-        (1, 12, 40, (6, 7), (3, 1, 1), true, (false, false)),
-    ] {
-        let shape = Conv2dShape {
-            images,
-            in_channels: ci,
-            out_channels: co,
-            in_height: h,
-            in_width: w,
-            kernel: k,
-            stride,
-            padding,
-        };
-        for packed in [false, true] {
-            let flags = conv_case_flags(add, blocked, packed);
-            let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
-            let step = case.step(&ctx).unwrap();
-            assert_eq!(step.kernel, "conv2d_subgroup");
-            let mut s = cobevmoe::gpu::Schedule::new();
-            s.push(step);
-            s.run(&ctx).unwrap();
-            case.check(&ctx, "conv2d_subgroup");
-        }
-    }
+    common::kernel_cases::conv2d_cases(&ctx, Some("conv2d_subgroup"));
 }

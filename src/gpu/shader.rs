@@ -221,6 +221,24 @@ impl ShaderSource {
     pub fn by_name(name: &str) -> Option<&'static ShaderSource> {
         Self::ALL.iter().find(|s| s.name == name)
     }
+
+    /// Whether this kernel reads its read-only operands from texel copies (`gpu/texels.rs`):
+    /// the twins named `{kernel}_texels` (and their own variants, `_texels_r16`).
+    pub fn reads_texels(&self) -> bool {
+        self.name.contains("_texels")
+    }
+
+    /// The twin of kernel `name` that reads from texel copies, if it has one.
+    pub fn texel_twin(name: &str) -> Option<&'static ShaderSource> {
+        Self::ALL
+            .iter()
+            .find(|s| s.name.strip_suffix("_texels") == Some(name))
+    }
+
+    /// Whether both are the same file (variants of one kernel under names of their own).
+    pub fn same_file(&self, other: &ShaderSource) -> bool {
+        self.text == other.text
+    }
 }
 
 /// What a specialised shader declares for its callers: the fields of its `struct Params`

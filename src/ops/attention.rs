@@ -1,6 +1,6 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
-use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
 use super::texels::{static_texels, texels_of};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
@@ -97,18 +97,13 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx).filter(|&sg| shape.dim_head / 4 <= sg as usize) {
         let tokens = shape.agents * shape.height * shape.width;
-        if ctx.texels_fit(tokens * 3 * shape.channels() / 4)
-            && ctx.texels_fit(shape.table_rows() * shape.heads)
-        {
-            list.push(Candidate::subgroup(
-                ShaderSource::ATTENTION_SUBGROUP_TEXELS.name,
-                sg,
-            ));
-        }
-        list.push(Candidate::subgroup(
-            ShaderSource::ATTENTION_SUBGROUP.name,
-            sg,
-        ));
+        let fit = ctx.texels_fit(tokens * 3 * shape.channels() / 4)
+            && ctx.texels_fit(shape.table_rows() * shape.heads);
+        push_with_texel_twin(
+            &mut list,
+            Candidate::subgroup(ShaderSource::ATTENTION_SUBGROUP.name, sg),
+            fit,
+        );
     }
     list.push(Candidate::portable(ShaderSource::ATTENTION.name));
     list
@@ -195,7 +190,7 @@ fn attention_step(
     (out, key_slots): (&Tensor, &Tensor),
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
-    let texels = kernel.kernel == ShaderSource::ATTENTION_SUBGROUP_TEXELS.name;
+    let texels = kernel.reads_texels();
     // The texel copies: qkv's and the mask's refreshed by the step's prelude each frame (the
     // frame writes them), the bias table's (a weight) written once, now.
     let copies = if texels {
@@ -224,15 +219,10 @@ fn attention_step(
     ];
     if let Some(sg) = kernel.subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
-        let source = if texels {
-            ShaderSource::ATTENTION_SUBGROUP_TEXELS
-        } else {
-            ShaderSource::ATTENTION_SUBGROUP
-        };
         let step = Step::build_bound(
             ctx,
             label,
-            &source,
+            kernel.source(),
             &Defines::new()
                 .set("TEXELS", texels)
                 .set("DH4", dh4)

@@ -2,7 +2,7 @@
 //! sets in one dispatch, padded as the config says) and the decoder and heads (fixed weights,
 //! BatchNorm folded; a conv of an x2-upsampled map as four sub-pixel 2x2 convs of the map).
 
-use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
 use super::texels::{static_texels, texels_of};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
@@ -236,8 +236,7 @@ pub fn conv3x3(
             };
             // The texel kernels' copy of the weights: written now, or by the step's prelude
             // each frame where a frame writes the weights.
-            let texels = kernel.kernel.ends_with("_texels");
-            let copy = if !texels {
+            let copy = if !kernel.reads_texels() {
                 None
             } else if flags.per_frame_weights {
                 let (t, step) = texels_of(ctx, label, weights, TexelFormat::Vec4)?;
@@ -281,7 +280,7 @@ fn conv3x3_step(
     params: &Params,
     bindings: &[(&str, Binding)],
 ) -> Result<Step> {
-    let texels = kernel.kernel.ends_with("_texels");
+    let texels = kernel.reads_texels();
     // The cells a kernel walks: the output map, or with an upsampled input the input-sized grid
     // of each output parity (four of them).
     let (grid_h, grid_w, parities) = if flags.upsample {
@@ -291,7 +290,7 @@ fn conv3x3_step(
     };
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
-        let strips = kernel.kernel.starts_with(ShaderSource::CONV3X3_ROWS.name);
+        let strips = kernel.source().same_file(&ShaderSource::CONV3X3_ROWS);
         if strips {
             // Eight output channels and two vec4s of the row per lane (one when upsampling),
             // for every map: few pipelines (the cold start compiles each, seconds on
@@ -311,11 +310,7 @@ fn conv3x3_step(
             return Step::build_bound(
                 ctx,
                 label,
-                if texels {
-                    &ShaderSource::CONV3X3_ROWS_TEXELS
-                } else {
-                    &ShaderSource::CONV3X3_ROWS
-                },
+                kernel.source(),
                 &Defines::new()
                     .set("W_TEXELS", texels)
                     .set("SG", sg)
@@ -353,11 +348,7 @@ fn conv3x3_step(
             return Step::build_bound(
                 ctx,
                 label,
-                if texels {
-                    &ShaderSource::CONV3X3_SUBGROUP_TEXELS
-                } else {
-                    &ShaderSource::CONV3X3_SUBGROUP
-                },
+                kernel.source(),
                 &Defines::new()
                     .set("W_TEXELS", texels)
                     .set("SG", sg)
@@ -487,24 +478,14 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
         // 128 -> 64 at 64 x 64 in 21.5 against 29.0 (`examples/compile_time ab`, Zen 5 EPYC,
         // Mesa 25) and compiled in three quarters of the time.
         let taps = if flags.upsample { 16 } else { 9 };
-        let fits = ctx.texels_fit(shape.sets * taps * shape.in_channels * shape.out_channels / 4);
-        let mut push = |twin: &'static str, kernel: &'static str| {
-            if fits {
-                list.push(Candidate::subgroup(twin, sg));
-            }
-            list.push(Candidate::subgroup(kernel, sg));
-        };
+        let fit = ctx.texels_fit(shape.sets * taps * shape.in_channels * shape.out_channels / 4);
         if strips {
-            push(
-                ShaderSource::CONV3X3_ROWS_TEXELS.name,
-                ShaderSource::CONV3X3_ROWS.name,
-            );
+            let rows = Candidate::subgroup(ShaderSource::CONV3X3_ROWS.name, sg);
+            push_with_texel_twin(&mut list, rows, fit);
         }
         if shape.in_channels.is_multiple_of(4) {
-            push(
-                ShaderSource::CONV3X3_SUBGROUP_TEXELS.name,
-                ShaderSource::CONV3X3_SUBGROUP.name,
-            );
+            let gemm = Candidate::subgroup(ShaderSource::CONV3X3_SUBGROUP.name, sg);
+            push_with_texel_twin(&mut list, gemm, fit);
         }
     }
     list.push(Candidate::portable(ShaderSource::CONV3X3.name));

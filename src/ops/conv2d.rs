@@ -2,7 +2,7 @@
 //! the camera encoder's ResNet and FAX convs, any square kernel, stride and zero padding, over a
 //! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
 
-use super::kernels::{choose_measured, subgroup_size, Candidate};
+use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
 use super::texels::static_texels;
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, Layout, ShaderSource, Step, Tensor, TexelFormat};
@@ -149,22 +149,12 @@ pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) ->
         // load on lavapipe where a storage load is a branch per lane and component).
         let words = shape.kernel * shape.kernel * shape.in_channels * shape.out_channels
             / if flags.packed { 2 } else { 1 };
-        let fits = ctx.texels_fit(words / if flags.packed { 2 } else { 4 });
-        let mut push = |twin: &'static str, kernel: &'static str| {
-            if fits {
-                list.push(Candidate::subgroup(twin, sg));
-            }
-            list.push(Candidate::subgroup(kernel, sg));
-        };
-        push(
-            ShaderSource::CONV2D_SUBGROUP_TEXELS.name,
-            ShaderSource::CONV2D_SUBGROUP.name,
-        );
+        let fit = ctx.texels_fit(words / if flags.packed { 2 } else { 4 });
+        let gemm = Candidate::subgroup(ShaderSource::CONV2D_SUBGROUP.name, sg);
+        push_with_texel_twin(&mut list, gemm, fit);
         if winograd_applies(shape, flags) {
-            push(
-                ShaderSource::CONV2D_WINOGRAD_TEXELS.name,
-                ShaderSource::CONV2D_WINOGRAD.name,
-            );
+            let winograd = Candidate::subgroup(ShaderSource::CONV2D_WINOGRAD.name, sg);
+            push_with_texel_twin(&mut list, winograd, fit);
         }
     }
     list.push(Candidate::portable(ShaderSource::CONV2D.name));
@@ -271,7 +261,7 @@ pub fn conv2d(
             } else {
                 TexelFormat::Vec4
             };
-            let copy = if kernel.kernel.ends_with("_texels") {
+            let copy = if kernel.reads_texels() {
                 Some(static_texels(ctx, label, weights_tensor, format)?)
             } else {
                 None
@@ -304,11 +294,8 @@ fn conv2d_step(
 ) -> Result<Step> {
     let c4 = shape.out_channels / 4;
     let (oh, ow) = shape.out_size();
-    let texels = kernel.kernel.ends_with("_texels");
-    if kernel
-        .kernel
-        .starts_with(ShaderSource::CONV2D_WINOGRAD.name)
-    {
+    let texels = kernel.reads_texels();
+    if kernel.source().same_file(&ShaderSource::CONV2D_WINOGRAD) {
         return winograd_step(ctx, label, kernel, shape, flags, params, bindings);
     }
     if let Some(sg) = kernel.subgroup {
@@ -321,11 +308,7 @@ fn conv2d_step(
         return Step::build_bound(
             ctx,
             label,
-            if texels {
-                &ShaderSource::CONV2D_SUBGROUP_TEXELS
-            } else {
-                &ShaderSource::CONV2D_SUBGROUP
-            },
+            kernel.source(),
             &Defines::new()
                 .set("W_TEXELS", texels)
                 .set("SG", sg)
@@ -375,7 +358,7 @@ fn winograd_step(
     params: &Params,
     bindings: &[(&str, Binding)],
 ) -> Result<Step> {
-    let texels = kernel.kernel.ends_with("_texels");
+    let texels = kernel.reads_texels();
     let sg = kernel
         .subgroup
         .expect("the Winograd kernel is a subgroup candidate") as usize;
@@ -389,11 +372,7 @@ fn winograd_step(
     Step::build_bound(
         ctx,
         label,
-        if texels {
-            &ShaderSource::CONV2D_WINOGRAD_TEXELS
-        } else {
-            &ShaderSource::CONV2D_WINOGRAD
-        },
+        kernel.source(),
         &Defines::new()
             .set("W_TEXELS", texels)
             .set("SG", sg)

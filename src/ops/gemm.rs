@@ -3,6 +3,8 @@
 use super::kernels::{choose, choose_measured, subgroup_size, Candidate, WeightStorage};
 use super::texels::static_texels;
 use crate::error::Result;
+use std::sync::Arc;
+
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat, Texels};
 
 /// The activation applied after the bias.
@@ -83,9 +85,10 @@ pub struct GemmWeight {
     pub k: usize,
     pub n: usize,
     pub f16: bool,
-    /// The texel copy the `_texels` kernels read B from, made at their first build; `None`
-    /// where B is not static (maps a frame writes: [`GemmWeight::maps`]).
-    texels: Option<std::sync::OnceLock<std::sync::Arc<Texels>>>,
+    /// B as a tensor where it is static (a weight matrix): its texel copy, which the `_texels`
+    /// kernels read, is made at their first build and kept with it (`Tensor::texel_copy`);
+    /// `None` for maps a frame writes ([`GemmWeight::maps`]).
+    static_b: Option<Tensor>,
 }
 
 impl GemmWeight {
@@ -144,17 +147,18 @@ impl GemmWeight {
             k,
             n,
             f16: false,
-            texels: None,
+            static_b: None,
         }
     }
 
     fn f32_kn(ctx: &GpuContext, label: &str, kn: &[f32], k: usize, n: usize) -> Self {
+        let buffer = ctx.storage_from(label, kn);
         GemmWeight {
-            buffer: ctx.storage_from(label, kn),
+            static_b: Some(Tensor::over(label, buffer.clone(), &[kn.len()])),
+            buffer,
             k,
             n,
             f16: false,
-            texels: Some(Default::default()),
         }
     }
 
@@ -163,12 +167,14 @@ impl GemmWeight {
             let wide = crate::tensor::TensorData::F16(kn.to_vec()).to_f32();
             return Self::f32_kn(ctx, label, &wide, k, n);
         }
+        let buffer = ctx.storage_from(label, kn);
         GemmWeight {
-            buffer: ctx.storage_from(label, kn),
+            // f16 pairs: a word two values.
+            static_b: Some(Tensor::over(label, buffer.clone(), &[kn.len() / 2])),
+            buffer,
             k,
             n,
             f16: true,
-            texels: Some(Default::default()),
         }
     }
 }
@@ -176,26 +182,21 @@ impl GemmWeight {
 impl GemmWeight {
     /// Whether B is static, so that the `_texels` kernels can read it from a copy.
     pub fn static_b(&self) -> bool {
-        self.texels.is_some()
+        self.static_b.is_some()
     }
 
     /// B's texel copy (f16 pairs as u32 texels, f32 as vec4 ones), made and written at the
     /// first call; `None` where B is not static.
-    fn texels(&self, ctx: &GpuContext, label: &str) -> Result<Option<&std::sync::Arc<Texels>>> {
-        let Some(cell) = &self.texels else {
-            return Ok(None);
+    fn texels(&self, ctx: &GpuContext, label: &str) -> Result<Option<Arc<Texels>>> {
+        let format = if self.f16 {
+            TexelFormat::Vec4U32
+        } else {
+            TexelFormat::Vec4
         };
-        if cell.get().is_none() {
-            let words = (self.buffer.size() / 4) as usize;
-            let format = if self.f16 {
-                TexelFormat::Vec4U32
-            } else {
-                TexelFormat::Vec4
-            };
-            let b = Tensor::over(label, self.buffer.clone(), &[words]);
-            let _ = cell.set(static_texels(ctx, label, &b, format)?);
-        }
-        Ok(cell.get())
+        self.static_b
+            .as_ref()
+            .map(|b| static_texels(ctx, label, b, format))
+            .transpose()
     }
 }
 
@@ -252,20 +253,14 @@ pub fn candidates(
     // fits: on lavapipe the B loads then compile into one call each (the packed kernel 13 %
     // faster to compile) and ran 15-22 % faster (`examples/compile_time ab`, Zen 5 EPYC, Mesa
     // 25: 4096 x 2304 x 256 51.3 against 65.8 ms, 5120 x 256 x 128 4.4 against 5.5).
-    let texels = |kernel: &'static str, sg: u32, weights: WeightStorage| {
-        let words = if f16 { k * n / 2 } else { k * n };
-        let twin = match kernel {
-            "gemv_subgroup" => ShaderSource::GEMV_SUBGROUP_TEXELS.name,
-            "gemm_subgroup_packed" => ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS.name,
-            _ => ShaderSource::GEMM_SUBGROUP_TEXELS.name,
-        };
-        // No f16 texels (W = f16 reads vec4<f16>); only the f32 and the packed kernels.
-        let readable = static_b && ctx.texels_fit(words / 4) && (kernel != "gemm_subgroup" || !f16);
-        readable.then(|| Candidate::subgroup(twin, sg).with_weights(weights))
-    };
+    let words = if f16 { k * n / 2 } else { k * n };
+    let fit = static_b && ctx.texels_fit(words / 4);
     if let Some(sg) = subgroup_size(ctx) {
         let mut push = |kernel: &'static str, weights: WeightStorage| {
-            let twin = texels(kernel, sg, weights);
+            let kernel = Candidate::subgroup(kernel, sg).with_weights(weights);
+            // No f16 texels (W = f16 reads vec4<f16>): only the f32 and the packed kernels.
+            let f16_reads = weights == WeightStorage::F32 && f16;
+            let twin = kernel.texel_twin().filter(|_| fit && !f16_reads);
             // Products of many rows first on 16-row tiles of the packed texel kernel: half the
             // register tile compiles in half the time (0.59-0.61 s against 1.25-1.46 alone on
             // lavapipe, Zen 5 EPYC, Mesa 25) and ran 8-10 % slower (SwapFusion's fc1 6.89
@@ -281,7 +276,7 @@ pub fn candidates(
                 );
             }
             list.extend(twin);
-            list.push(Candidate::subgroup(kernel, sg).with_weights(weights));
+            list.push(kernel);
         };
         if f16 && m <= 8 && !indirect && n.is_multiple_of(8) && (k / 4).is_multiple_of(sg as usize)
         {
@@ -448,18 +443,20 @@ pub fn gemm_to(
         } else {
             c
         };
-        let b: Binding = if kernel.kernel.contains("_texels") {
-            match w.texels(ctx, label)? {
-                Some(t) => t.into(),
-                None => {
-                    return Err(crate::error::Error::Kernel(format!(
-                        "{label}: {} reads a static B, and B is a map",
-                        kernel.kernel
-                    )))
-                }
-            }
+        let copy = if kernel.reads_texels() {
+            let Some(t) = w.texels(ctx, label)? else {
+                return Err(crate::error::Error::Kernel(format!(
+                    "{label}: {} reads a static B, and B is a map",
+                    kernel.kernel
+                )));
+            };
+            Some(t)
         } else {
-            (&w.buffer).into()
+            None
+        };
+        let b: Binding = match &copy {
+            Some(t) => t.into(),
+            None => (&w.buffer).into(),
         };
         let bindings = [
             ("a", a.into()),
@@ -471,10 +468,7 @@ pub fn gemm_to(
     };
     // A per-frame grid is computed for the rule's kernel (`kernel_for`), and the GEMV reads
     // weights packed for it alone: those keep the rule.
-    let gemv = |c: &Candidate| {
-        c.kernel == ShaderSource::GEMV_SUBGROUP.name
-            || c.kernel == ShaderSource::GEMV_SUBGROUP_TEXELS.name
-    };
+    let gemv = |c: &Candidate| c.source().same_file(&ShaderSource::GEMV_SUBGROUP);
     let step = if output.indirect.is_some() || gemv(&rule) {
         // A forced GEMV twin (tests of both) where the rule is a GEMV.
         let forced = ctx.tuner().forced("gemm").and_then(|k| {
@@ -514,18 +508,14 @@ fn gemm_step(
     defines: &Defines,
     bindings: &[(&str, Binding)],
 ) -> Result<Step> {
-    let texels = kernel.kernel.contains("_texels");
+    let texels = kernel.reads_texels();
     let defines = &defines.clone().set("B_TEXELS", texels);
-    let step = match (kernel.kernel, kernel.subgroup) {
-        (name, Some(sg)) if name.starts_with(ShaderSource::GEMV_SUBGROUP.name) => {
+    let source = kernel.source();
+    let step = match kernel.subgroup {
+        Some(sg) if source.same_file(&ShaderSource::GEMV_SUBGROUP) => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
             const COLS8: usize = 1;
             let rows = m.next_power_of_two();
-            let source = if texels {
-                &ShaderSource::GEMV_SUBGROUP_TEXELS
-            } else {
-                &ShaderSource::GEMV_SUBGROUP
-            };
             Step::build_bound(
                 ctx,
                 label,
@@ -546,18 +536,9 @@ fn gemm_step(
                 ],
             )?
         }
-        (name, Some(sg)) => {
+        Some(sg) => {
             let rows = rows_of(&kernel, m);
-            let packed = name.starts_with(ShaderSource::GEMM_SUBGROUP_PACKED.name);
-            let source = match (packed, texels) {
-                _ if name == ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16.name => {
-                    &ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16
-                }
-                (true, true) => &ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS,
-                (true, false) => &ShaderSource::GEMM_SUBGROUP_PACKED,
-                (false, true) => &ShaderSource::GEMM_SUBGROUP_TEXELS,
-                (false, false) => &ShaderSource::GEMM_SUBGROUP,
-            };
+            let packed = kernel.weights == WeightStorage::PackedF16;
             let defines = if packed {
                 defines.clone().set("W", "u32").set("ENABLE_F16", "")
             } else {
@@ -578,10 +559,10 @@ fn gemm_step(
                 grid(&kernel, m, m, w.n),
             )?
         }
-        (_, None) => Step::build_bound(
+        None => Step::build_bound(
             ctx,
             label,
-            &ShaderSource::GEMM,
+            source,
             defines,
             params,
             bindings,

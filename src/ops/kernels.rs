@@ -10,7 +10,7 @@
 
 use crate::error::{Error, Result};
 use crate::gpu::tuning::{Choice, Origin, KERNEL_ENV};
-use crate::gpu::{GpuContext, Profile, Step, TuneMode};
+use crate::gpu::{GpuContext, Profile, ShaderSource, Step, TuneMode};
 
 /// How a kernel reads the op's weights.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -55,6 +55,32 @@ impl Candidate {
     pub const fn with_weights(self, weights: WeightStorage) -> Self {
         Candidate { weights, ..self }
     }
+
+    /// The kernel's source: every candidate names one of [`ShaderSource::ALL`].
+    pub fn source(&self) -> &'static ShaderSource {
+        ShaderSource::by_name(self.kernel).expect("a candidate names a kernel of ShaderSource::ALL")
+    }
+
+    /// Whether it reads its read-only operands from texel copies.
+    pub fn reads_texels(&self) -> bool {
+        self.source().reads_texels()
+    }
+
+    /// The same kernel reading from texel copies, if it has such a twin.
+    pub fn texel_twin(self) -> Option<Candidate> {
+        ShaderSource::texel_twin(self.kernel).map(|s| Candidate {
+            kernel: s.name,
+            ..self
+        })
+    }
+}
+
+/// Push `kernel`, first its texel twin where it has one and the copies `fit`: on lavapipe a
+/// texture fetch compiles into one call where a storage load is a branch per lane and
+/// component, so the twins compile faster and mostly run faster (BENCHMARKS.md).
+pub fn push_with_texel_twin(list: &mut Vec<Candidate>, kernel: Candidate, fit: bool) {
+    list.extend(kernel.texel_twin().filter(|_| fit));
+    list.push(kernel);
 }
 
 /// The subgroup size subgroup candidates are compiled for on `ctx`, where they can run.

@@ -57,12 +57,17 @@ pub fn texels_of(
     src: &Tensor,
     format: TexelFormat,
 ) -> Result<(Arc<Texels>, Step)> {
-    let len = src.len() / format.words();
-    let (texels, _) = src.texel_copy(format, len, || {
-        ctx.texels(&format!("texels of {}", src.name()), len, format)
-    })?;
+    let (texels, _) = copy_of(ctx, src, format)?;
     let step = copy_to_texels(ctx, label, src, &texels)?;
     Ok((texels, step))
+}
+
+/// `src`'s texel copy of `format` (all of it), and whether it was made now.
+fn copy_of(ctx: &GpuContext, src: &Tensor, format: TexelFormat) -> Result<(Arc<Texels>, bool)> {
+    let len = src.len() / format.words();
+    src.texel_copy(format, len, || {
+        ctx.texels(&format!("texels of {}", src.name()), len, format)
+    })
 }
 
 /// `src`'s texel copy for a static operand (a weight matrix), written once when it is made (the
@@ -73,10 +78,7 @@ pub fn static_texels(
     src: &Tensor,
     format: TexelFormat,
 ) -> Result<Arc<Texels>> {
-    let len = src.len() / format.words();
-    let (texels, made) = src.texel_copy(format, len, || {
-        ctx.texels(&format!("texels of {}", src.name()), len, format)
-    })?;
+    let (texels, made) = copy_of(ctx, src, format)?;
     // Built either way: a later start's build makes (and runs) the copy where this one found it
     // made by a tuner's trial, so the copy's pipeline counts among those a build runs.
     let copy = copy_to_texels(ctx, label, src, &texels)?;

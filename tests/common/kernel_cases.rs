@@ -1511,7 +1511,32 @@ impl Conv2dCase {
 /// channel-first or channel-blocked on either side; f32 weights and packed f16 ones with a
 /// BatchNorm scale.
 pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ctx) {
-    use cobevmoe::ops::conv2d::Conv2dShape;
+    conv2d_cases(ctx, None);
+}
+
+/// The shape of a conv2d case: images, channels in and out, input size, (kernel, stride,
+/// padding).
+pub fn conv2d_shape(
+    images: usize,
+    (ci, co): (usize, usize),
+    (h, w): (usize, usize),
+    (kernel, stride, padding): (usize, usize, usize),
+) -> cobevmoe::ops::conv2d::Conv2dShape {
+    cobevmoe::ops::conv2d::Conv2dShape {
+        images,
+        in_channels: ci,
+        out_channels: co,
+        in_height: h,
+        in_width: w,
+        kernel,
+        stride,
+        padding,
+    }
+}
+
+/// The conv2d cases on `ctx`, each held to the CPU reference: run by the kernel the profile's
+/// rule picks (`forced` None), or by `forced` on a context that forces it (checked per case).
+pub fn conv2d_cases(ctx: &cobevmoe::GpuContext, forced: Option<&str>) {
     let mut r = rng(120);
     for (images, ci, co, (h, w), (k, s, pad), add, (in_blocked, out_blocked)) in [
         (2, 4, 8, (19, 23), (7, 2, 3), false, (false, false)),
@@ -1526,28 +1551,26 @@ pub fn conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual(ctx: &Ct
         (3, 8, 12, (5, 5), (3, 2, 1), true, (true, true)),
         (3, 8, 40, (4, 4), (3, 1, 1), false, (false, false)),
     ] {
-        let shape = Conv2dShape {
-            images,
-            in_channels: ci,
-            out_channels: co,
-            in_height: h,
-            in_width: w,
-            kernel: k,
-            stride: s,
-            padding: pad,
-        };
+        let shape = conv2d_shape(images, (ci, co), (h, w), (k, s, pad));
         // f32 weights, and f16 weights as packed halves with a BatchNorm scale kept apart.
         for packed in [false, true] {
             let flags = conv_case_flags(add, (in_blocked, out_blocked), packed);
             let case = Conv2dCase::new(ctx, &mut r, shape, flags);
-            run_variant(
-                ctx,
-                case.step(ctx).unwrap(),
-                &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
-                "conv2d_subgroup_texels",
-                "conv2d",
-            );
-            case.check(ctx, "conv2d");
+            let step = case.step(ctx).unwrap();
+            match forced {
+                None => run_variant(
+                    ctx,
+                    step,
+                    &cobevmoe::ops::conv2d::candidates(ctx, &shape, &flags),
+                    "conv2d_subgroup_texels",
+                    "conv2d",
+                ),
+                Some(kernel) => {
+                    assert_eq!(step.kernel, kernel, "{shape:?} {flags:?}");
+                    run(ctx, step);
+                }
+            }
+            case.check(ctx, forced.unwrap_or("conv2d"));
         }
     }
 }
