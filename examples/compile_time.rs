@@ -118,8 +118,11 @@ fn bind(
         .filter(|(binding, _)| views.iter().all(|(v, _)| v != binding))
         .map(|(binding, _)| {
             let uniform = text.contains(&format!("@binding({binding}) var<uniform>"));
-            let buffer = if uniform {
+            // The params at binding 0; any other uniform binding is a 64 KiB table of `fill`.
+            let buffer = if uniform && binding == 0 {
                 ctx.uniform("params", params)
+            } else if uniform {
+                ctx.uniform("table", &[fill; 16384])
             } else {
                 let b = ctx.storage("data", storage_bytes);
                 let words = vec![fill; (storage_bytes / 4) as usize];

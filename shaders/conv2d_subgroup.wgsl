@@ -9,8 +9,8 @@
 // step, and takes the other pixels' values by subgroupShuffle. Maps with fewer vec4 output
 // channels than lanes put SG / CG lane groups on side-by-side pixel tiles. The pixels are the
 // images' maps one after another, so that a tile may span images: a small map (ResNet's
-// layer4, 4 x 4) fills the tile's rows instead of half of them. The finished tile leaves
-// through workgroup memory to an epilogue compiled once (see gemm_subgroup.wgsl).
+// layer4, 4 x 4) fills the tile's rows instead of half of them. The finished tile goes to an
+// epilogue compiled once, read at run-time indices (see gemm_subgroup.wgsl).
 
 const SG: u32 = {{SG}}u;
 const ROWS: u32 = {{ROWS}}u;
@@ -20,8 +20,6 @@ const PER_LANE: u32 = {{PER_LANE}}u; // ROWS / CG
 const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 
 //#include conv2d_common
-
-var<workgroup> staged: array<vec4<f32>, 2u * ROWS * SG>;
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
@@ -99,19 +97,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
         }
     }
-    //#unroll R {{ROWS}}
-    staged[2u * $Ru * SG + lane] = acc[$R][0];
-    staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
-    //#end
+    // The epilogue reads the tile at run-time indices, so it lives in memory (see
+    // gemm_subgroup.wgsl): a gather without branches on lavapipe, and no register allocation
+    // of the whole tile for LLVM.
     let rows_here = select(0u, min(ROWS, pixels - pix0), pix0 < pixels);
     for (var r = 0u; r < rows_here; r++) {
         let image = (pix0 + r) / area;
         let pixel = (pix0 + r) % area;
         if (col0 < c4) {
-            finish(staged[2u * r * SG + lane], col0, pixel, image);
+            finish(acc[r][0], col0, pixel, image);
         }
         if (COLS == 2u && col0 + 1u < c4) {
-            finish(staged[(2u * r + 1u) * SG + lane], col0 + 1u, pixel, image);
+            finish(acc[r][1], col0 + 1u, pixel, image);
         }
     }
 }

@@ -31,10 +31,6 @@ const WPL: u32 = {{WPL}}u;
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;         // [C_in, h, w / 4]
 @group(0) @binding(5) var<storage, read_write> out: array<vec4<f32>>; // [K, C_out, H, W / 4]
 
-// The finished accumulators on their way to the epilogue: PARITIES (4 with UP, else 1) x OCB x
-// STRIPS vec4s per lane.
-var<workgroup> staged: array<vec4<f32>, {{PARITIES}}u * OCB * STRIPS * SG>;
-
 fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {
     var v = v_in;
     if ((p.flags & FLAG_BIAS) != 0u) {
@@ -107,44 +103,48 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 wl[$J] = ld_w(((k * taps + n / OC4) * p.in_channels + i) * c4 + min(o0 / 4u + n % OC4, c4 - 1u));
             }
             //#end
+            // Each accumulator takes all of the channel's taps in one chain, read and written
+            // once: the epilogue indexes the accumulators at run time, so they live in memory.
             if (UP) {
                 // Parity (py, px), tap (ty, tx) reads row py + ty, shift px + tx of s.
                 //#unroll P 4
-                //#unroll T 4
+                //#unroll O {{OC4}}
                 {
-                    //#unroll O {{OC4}}
+                    var wv: array<vec4<f32>, 4>;
+                    //#unroll T 4
+                    wv[$T] = subgroupShuffle(wl[(($P * 4 + $T) * OC4 + $O) / SG], (($P * 4 + $T) * OC4 + $O) % SG);
+                    //#end
+                    //#unroll Q {{STRIPS}}
+                    //#unroll E 4
                     {
-                        let wv = subgroupShuffle(wl[(($P * 4 + $T) * OC4 + $O) / SG], (($P * 4 + $T) * OC4 + $O) % SG);
-                        //#unroll Q {{STRIPS}}
-                        {
-                            let sv = s[(($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)) * {{STRIPS}} + $Q];
-                            acc[$P][$O * 4 + 0][$Q] += sv * wv.x;
-                            acc[$P][$O * 4 + 1][$Q] += sv * wv.y;
-                            acc[$P][$O * 4 + 2][$Q] += sv * wv.z;
-                            acc[$P][$O * 4 + 3][$Q] += sv * wv.w;
-                        }
+                        var a = acc[$P][$O * 4 + $E][$Q];
+                        //#unroll T 4
+                        a += s[(($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)) * {{STRIPS}} + $Q] * wv[$T][$E];
                         //#end
+                        acc[$P][$O * 4 + $E][$Q] = a;
                     }
+                    //#end
                     //#end
                 }
                 //#end
                 //#end
             } else {
-                //#unroll T 9
+                //#unroll O {{OC4}}
                 {
-                    //#unroll O {{OC4}}
+                    var wv: array<vec4<f32>, 9>;
+                    //#unroll T 9
+                    wv[$T] = subgroupShuffle(wl[($T * OC4 + $O) / SG], ($T * OC4 + $O) % SG);
+                    //#end
+                    //#unroll Q {{STRIPS}}
+                    //#unroll E 4
                     {
-                        let wv = subgroupShuffle(wl[($T * OC4 + $O) / SG], ($T * OC4 + $O) % SG);
-                        //#unroll Q {{STRIPS}}
-                        {
-                            let sv = s[$T * {{STRIPS}} + $Q];
-                            acc[0][$O * 4 + 0][$Q] += sv * wv.x;
-                            acc[0][$O * 4 + 1][$Q] += sv * wv.y;
-                            acc[0][$O * 4 + 2][$Q] += sv * wv.z;
-                            acc[0][$O * 4 + 3][$Q] += sv * wv.w;
-                        }
+                        var a = acc[0][$O * 4 + $E][$Q];
+                        //#unroll T 9
+                        a += s[$T * {{STRIPS}} + $Q] * wv[$T][$E];
                         //#end
+                        acc[0][$O * 4 + $E][$Q] = a;
                     }
+                    //#end
                     //#end
                 }
                 //#end
@@ -154,20 +154,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     if (strip_raw >= strips) {
         return;
     }
-    // Out through workgroup memory (each lane its own slots) to an epilogue compiled once, in
-    // loops with run-time trip counts (see gemm_subgroup.wgsl: unrolled, it cost LLVM seconds).
-    //#unroll O {{OCB}}
-    //#unroll Q {{STRIPS}}
-    {
-        staged[($Ou * STRIPS + $Qu) * SG + lane] = acc[0][$O][$Q];
-        if (UP) {
-            //#unroll P 3
-            staged[((($Pu + 1u) * OCB + $Ou) * STRIPS + $Qu) * SG + lane] = acc[$P + 1][$O][$Q];
-            //#end
-        }
-    }
-    //#end
-    //#end
+    // To an epilogue compiled once, in loops with run-time trip counts that index the
+    // accumulators, which then live in memory (see gemm_subgroup.wgsl: a gather without branches
+    // on lavapipe, where the workgroup memory they went through before is a branch per lane).
     let out_w4 = p.width / 4u;
     let oc_here = select(0u, min(OCB, p.out_channels - o0), o0 < p.out_channels);
     for (var oo = 0u; oo < oc_here; oo++) {
@@ -176,8 +165,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         for (var q = 0u; q < STRIPS; q++) {
             if (UP) {
                 for (var y = 0u; y < 2u; y++) {
-                    let v0 = staged[((2u * y * OCB + oo) * STRIPS + q) * SG + lane];
-                    let v1 = staged[(((2u * y + 1u) * OCB + oo) * STRIPS + q) * SG + lane];
+                    let v0 = acc[2u * y][oo][q];
+                    let v1 = acc[2u * y + 1u][oo][q];
                     let a0 = select(vec4<f32>(0.0), finish(v0, o), on);
                     let a1 = select(vec4<f32>(0.0), finish(v1, o), on);
                     let row = (plane + 2u * r + y) * out_w4 + 2u * (cb + q);
@@ -185,7 +174,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     out[row + 1u] = vec4<f32>(a0.z, a1.z, a0.w, a1.w);
                 }
             } else {
-                let v = staged[(oo * STRIPS + q) * SG + lane];
+                let v = acc[0][oo][q];
                 out[(plane + r) * out_w4 + cb + q] = select(vec4<f32>(0.0), finish(v, o), on);
             }
         }

@@ -24,9 +24,6 @@ const COLS: u32 = {{COLS}}u; // vec4 columns per lane: 1 or 2
 @group(0) @binding(1) var<storage, read> x: array<f32>;         // [C_in, h, w]
 @group(0) @binding(5) var<storage, read_write> out: array<f32>; // [K, C_out, H, W]
 
-// The finished tile on its way to the epilogue.
-var<workgroup> staged: array<vec4<f32>, 2u * ROWS * SG>;
-
 fn finish(acc: vec4<f32>, o4: u32, pixel: u32, area: u32, k: u32, on: bool) {
     var v = acc;
     if (on && (p.flags & FLAG_BIAS) != 0u) {
@@ -128,12 +125,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             }
         }
     }
-    // Out through workgroup memory (each lane its own slots) to an epilogue compiled once:
-    // unrolled per register row it took LLVM seconds on lavapipe (see gemm_subgroup.wgsl).
-    //#unroll R {{ROWS}}
-    staged[2u * $Ru * SG + lane] = acc[$R][0];
-    staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
-    //#end
+    // The epilogue reads the tile at run-time indices, so it lives in memory (see
+    // gemm_subgroup.wgsl): a gather without branches on lavapipe, and half the compile of
+    // staging it through workgroup memory (0.62 against 1.16 s at 128 -> 64 channels, Zen 5
+    // EPYC, Mesa 25); a per-register-row epilogue once took LLVM seconds to compile.
     let rows_here = select(0u, min(ROWS, grid_area - pix0), pix0 < grid_area);
     // Rows and the lane's columns in one loop: the epilogue once in the code.
     for (var i = 0u; i < 2u * rows_here; i++) {
@@ -143,7 +138,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             pixel = ((pixel / grid_w) * 2u + py) * p.width + (pixel % grid_w) * 2u + px;
         }
         if (j < COLS && col0 + j < c4) {
-            finish(staged[i * SG + lane], col0 + j, pixel, area, k, on);
+            finish(acc[i / 2u][j], col0 + j, pixel, area, k, on);
         }
     }
 }

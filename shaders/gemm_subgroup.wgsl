@@ -20,9 +20,6 @@ const PER_LANE: u32 = {{PER_LANE}}u; // ceil(ROWS / SG)
 
 //#include gemm_common
 
-// The finished tile on its way to the epilogue (8 KiB at 32 rows and 8 lanes).
-var<workgroup> staged: array<vec4<f32>, 2u * ROWS * SG>;
-
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let n4 = p.n / 4u;
@@ -87,14 +84,13 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
     }
-    // The tile leaves through workgroup memory (each lane its own slots, so no barrier) and the
-    // epilogue runs in a loop: unrolled per register row, its flag branches and per-lane store
-    // loops made LLVM take 4.6 s to compile this kernel on lavapipe (0.5 s this way; the cold
-    // first frame). A run-time trip count keeps the loop rolled.
-    //#unroll R {{ROWS}}
-    staged[2u * $Ru * SG + lane] = acc[$R][0];
-    staged[(2u * $Ru + 1u) * SG + lane] = acc[$R][1];
-    //#end
+    // The epilogue reads the tile at a run-time row index, so the register tile lives in
+    // memory: on lavapipe that is a gather without branches (workgroup memory, as this kernel
+    // staged the tile before, is a branch per lane), and LLVM no longer allocates registers
+    // for 2 * ROWS live vec4s. Measured there (Zen 5 EPYC, Mesa 25, `compile_time`): the
+    // packed kernel's compile 0.83 -> 0.34 s, its run at SwapFusion's fc1 8.3 -> 7.1 ms.
+    // Unrolled per register row instead, the epilogue's flag branches and per-lane stores
+    // took LLVM 4.6 s (the cold first frame compiles every kernel).
     let bias0 = bias_of(cl0);
     let bias1 = bias_of(cl1);
     let rows_here = select(0u, min(ROWS, p.m - row0), row0 < p.m);
@@ -104,7 +100,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let col = col0 + i % 2u;
         let base = (row0 + i / 2u) * p.c_stride4 + p.c_offset4;
         if (col < n4) {
-            c[base + col] = epilogue(staged[i * SG + lane], select(bias0, bias1, i % 2u == 1u), base + col);
+            c[base + col] = epilogue(acc[i / 2u][i % 2u], select(bias0, bias1, i % 2u == 1u), base + col);
         }
     }
 }

@@ -12,9 +12,6 @@ const COLS8: u32 = {{COLS8}}u; // vec4<u32> (8 columns) per lane
 
 //#include gemm_common
 
-// The finished tile on its way to the epilogue.
-var<workgroup> staged: array<vec4<f32>, 2u * ROWS * COLS8 * SG>;
-
 fn widen(u: u32) -> vec2<f32> {
     return unpack2x16float(u);
 }
@@ -73,23 +70,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
         }
     }
-    // Out through workgroup memory (each lane its own slots) to an epilogue compiled once (see
-    // gemm_subgroup.wgsl).
-    //#unroll R {{ROWS}}
-    //#unroll C {{COLS8}}
-    staged[((2u * $Ru * COLS8) + 2u * $Cu) * SG + lane] = acc[$R][2 * $C];
-    staged[((2u * $Ru * COLS8) + 2u * $Cu + 1u) * SG + lane] = acc[$R][2 * $C + 1];
-    //#end
-    //#end
+    // The epilogue reads the tile at run-time indices (see gemm_subgroup.wgsl: the tile then
+    // lives in memory, a gather without branches on lavapipe).
     let rows_here = select(0u, min(ROWS, p.m - row0), row0 < p.m);
     for (var r = 0u; r < rows_here; r++) {
         let base = (row0 + r) * p.c_stride4 + p.c_offset4;
         for (var col = 0u; col < COLS8; col++) {
             if (col0 + col < n8) {
                 let c0 = 2u * (col0 + col);
-                let slot = 2u * (r * COLS8 + col) * SG + lane;
-                c[base + c0] = epilogue(staged[slot], bias_of(c0), base + c0);
-                c[base + c0 + 1u] = epilogue(staged[slot + SG], bias_of(c0 + 1u), base + c0 + 1u);
+                c[base + c0] = epilogue(acc[r][2u * col], bias_of(c0), base + c0);
+                c[base + c0 + 1u] = epilogue(acc[r][2u * col + 1u], bias_of(c0 + 1u), base + c0 + 1u);
             }
         }
     }

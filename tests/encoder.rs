@@ -65,9 +65,16 @@ fn tiny_encoder_with_f16_weights_matches_reference() {
 fn a_frame_is_one_schedule_reused() {
     let cfg = config(32, 16, 3, 1, 4, 32, 64);
     let weights = Weights::from_bytes(&random_model(&cfg, 400, Storage::F32)).unwrap();
-    // A context of its own: other tests compile pipelines on the shared one meanwhile.
-    let ctx =
-        std::sync::Arc::new(cobevmoe::GpuContext::new(cobevmoe::AdapterChoice::Auto).unwrap());
+    // A context of its own: other tests compile pipelines on the shared one meanwhile. It
+    // chooses kernels by rule: the dispatch count below is the rule's kernels' (a measured
+    // choice of a buffer kernel instead of a texel-copy one changes it).
+    let ctx = std::sync::Arc::new(
+        cobevmoe::GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+            tuning: Some(cobevmoe::gpu::TuningOptions::rule()),
+            ..Default::default()
+        })
+        .unwrap(),
+    );
     let mut engine = Engine::new(ctx.clone(), &weights).unwrap();
     // Counted by what the engine asks for: the thread making the last run's remembered
     // pipelines (another test's, maybe) may still be adding to what is made.

@@ -25,8 +25,10 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// within 5 %; 3: within 15 %, else the rule's kernel within 15 %, close calls timed over more
 /// rounds, only pipelines frames run counted as made; 4: choices settled onto fewer pipelines,
 /// and the implicit-GEMM and Winograd convs' tiles spanning images, which changes their
-/// times at small maps; 5: the attention's and the GEMMs' texel-copy candidates).
-pub const TUNER_REVISION: u32 = 5;
+/// times at small maps; 5: the attention's and the GEMMs' texel-copy candidates; 6: the
+/// register tiles read at run-time indices by the epilogues instead of staged through workgroup
+/// memory, which changes run times).
+pub const TUNER_REVISION: u32 = 6;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 

@@ -320,8 +320,7 @@ fn conv3x3_step(
                     .set("STRIPS", strips_per_lane)
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
-                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
-                    .set("PARITIES", if flags.upsample { 4 } else { 1 }),
+                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
                 params,
                 bindings,
                 [
