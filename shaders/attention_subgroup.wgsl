@@ -76,6 +76,22 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     let key_agents = min(p.agents, key_slots[0]);
     for (var lk = 0u; lk < key_agents; lk++) {
         let slot_base = lk * p.height * p.width;
+        // BIAS_SHUFFLE: the tile is QPL whole window rows of one agent (query j in row
+        // w1q0 + j), so the two bias loads query j needs against key row w1k depend on
+        // j - w1k alone: the WS + QPL - 1 pairs are loaded once per key agent, entry
+        // j - w1k + WS - 1, instead of QPL pairs per key row.
+        var blo: array<f32, WS + QPL - 1u>;
+        var bhi: array<f32, WS + QPL - 1u>;
+        if (BIAS_SHUFFLE) {
+            let rel_k0 = i32(lk) * span * span;
+            for (var e = 0u; e < WS + QPL - 1u; e++) {
+                // A (j, w1k) pair with j - w1k = e - (WS - 1).
+                let j = max(i32(e) - i32(WS) + 1, 0);
+                let rel = rel_q[j] - rel_k0 - (j - i32(e) + i32(WS) - 1) * span;
+                blo[e] = ld_table(u32(clamp(rel - iws + 1, 0, top)) * p.heads + head);
+                bhi[e] = ld_table(u32(clamp(rel + 1, 0, top)) * p.heads + head);
+            }
+        }
         for (var w1k = 0u; w1k < ws; w1k++) {
             let row_base = slot_base + (r0 + w1k * dr) * p.width + c0;
             let rel_k1 = i32(lk) * span * span + i32(w1k) * span;
@@ -83,8 +99,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var hi: array<f32, QPL>;
             if (BIAS_SHUFFLE) {
                 //#unroll J {{QPL}}
-                lo[$J] = ld_table(u32(clamp(rel_q[$J] - rel_k1 - iws + 1, 0, top)) * p.heads + head);
-                hi[$J] = ld_table(u32(clamp(rel_q[$J] - rel_k1 + 1, 0, top)) * p.heads + head);
+                lo[$J] = blo[$Ju + WS - 1u - w1k];
+                hi[$J] = bhi[$Ju + WS - 1u - w1k];
                 //#end
             }
 
@@ -92,10 +108,17 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             var live: array<bool, WS>;
             var any_live = false;
             var s: array<array<f32, WS>, QPL>;
+            // The row's mask in one load, lane w2 taking key w2's, where the row fits the
+            // subgroup: a load costs per lane on lavapipe even when every lane reads one address.
+            let mask_mine = ld_mask(row_base + min(lane, WS - 1u) * dc);
             //#unroll K {{WS}}
             {
                 let row_k = row_base + $Ku * dc;
-                live[$K] = ld_mask(row_k) != 0.0;
+                if (WS <= SG) {
+                    live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
+                } else {
+                    live[$K] = ld_mask(row_k) != 0.0;
+                }
                 if (live[$K]) {
                     any_live = true;
                     let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);

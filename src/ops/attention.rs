@@ -229,9 +229,12 @@ fn attention_step(
                 .set("SG", sg)
                 .set("QPL", QUERIES_PER_LANE)
                 .set("WS", shape.window)
+                // Lane i's query in column i of its window row, and each tile QPL whole
+                // window rows of one agent (the kernel loads the bias once per key agent).
                 .set(
                     "BIAS_SHUFFLE",
                     shape.window == sg as usize
+                        && shape.window.is_multiple_of(QUERIES_PER_LANE)
                         && shape
                             .tokens_per_group()
                             .is_multiple_of(QUERIES_PER_LANE * sg as usize),
