@@ -336,14 +336,13 @@ fn conv3x3_step(
             // groups on side-by-side pixel tiles.
             let c4 = shape.out_channels / 4;
             let (cols, cg) = subgroup_columns(c4, sg);
-            // 32 vec4 accumulators a lane: 16 output pixels x 2 columns, or 32 x 1. 64 pixels
-            // ran ~10 % faster on lavapipe, but its unrolled tile (512 live floats a lane) took
-            // LLVM 21 s to compile against 5.4 s at 32 (0.6 s since the epilogue is staged), and
-            // the cold first frame holds every compile. Two columns at 16 pixels against 32
-            // (interleaved, Zen 5 EPYC, Mesa 25): the decoder's and CoMoE's convs within -11 to
-            // +3 % (75.7 against 76.6 ms summed), the compile 0.78 against 1.60 s; one column at
-            // 16 ran 10 % slower, so it keeps 32.
-            let rows = if cols == 2 { 16 } else { 32 };
+            // 32 output pixels a tile, 64 vec4 accumulators a lane at two columns: the tile
+            // lives in memory (the epilogue indexes it), so its size no longer drives LLVM's
+            // register allocation. Two columns at 32 pixels against 16 (`compile_time ab`,
+            // Zen 5 EPYC, Mesa 25): 128 -> 64 at 64 x 64 0-16 % faster, upsampled 128 at
+            // 64 x 64 10 %, 128 at 32 x 32 7 %, for 0.93 against 0.47 s of compile; 64 pixels
+            // ran 13 % faster than 16 but took 2.7 s.
+            let rows = 32;
             return Step::build_bound(
                 ctx,
                 label,
