@@ -18,6 +18,9 @@ const OCB: u32 = {{OCB}}u; // output channels per lane, a multiple of 4
 const OC4: u32 = {{OC4}}u; // OCB / 4
 const UP: bool = {{UP}};
 const STRIPS: u32 = {{STRIPS}}u; // vec4s of the row per lane
+// The subgroup's lanes hold consecutive strips of one row (the row's strips a multiple of SG):
+// each lane's neighbouring vec4s come from the lanes beside it by subgroupShuffle.
+const HALO: bool = {{HALO}};
 // One accumulator set per output parity (only the first is used without UPSAMPLE).
 const PAR: u32 = 4u;
 // The weights one input channel needs, NW = taps x OC4 vec4s, are loaded spread over the
@@ -72,14 +75,29 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     let base = (i * grid_h + u32(rr)) * grid_w4 + cb;
                     // raw[j]: vec4 column cb - 1 + j of the row.
                     var raw: array<vec4<f32>, STRIPS + 2u>;
-                    if (cb > 0u) {
-                        raw[0] = x[base - 1u];
-                    }
                     //#unroll Q {{STRIPS}}
                     raw[$Q + 1] = x[base + $Qu];
                     //#end
-                    if (cb + STRIPS < grid_w4) {
-                        raw[STRIPS + 1u] = x[base + STRIPS];
+                    if (HALO) {
+                        // The neighbours' vec4s from the lanes beside (one row across the
+                        // workgroup): two loads of the subgroup's edge lanes, not two per lane.
+                        let left = subgroupShuffle(raw[STRIPS], max(lane, 1u) - 1u);
+                        let right = subgroupShuffle(raw[1], min(lane + 1u, SG - 1u));
+                        raw[0] = select(left, vec4<f32>(0.0), lane == 0u);
+                        raw[STRIPS + 1u] = select(right, vec4<f32>(0.0), lane == SG - 1u);
+                        if (lane == 0u && cb > 0u) {
+                            raw[0] = x[base - 1u];
+                        }
+                        if (lane == SG - 1u && cb + STRIPS < grid_w4) {
+                            raw[STRIPS + 1u] = x[base + STRIPS];
+                        }
+                    } else {
+                        if (cb > 0u) {
+                            raw[0] = x[base - 1u];
+                        }
+                        if (cb + STRIPS < grid_w4) {
+                            raw[STRIPS + 1u] = x[base + STRIPS];
+                        }
                     }
                     //#unroll Q {{STRIPS}}
                     {

@@ -320,7 +320,8 @@ fn conv3x3_step(
                     .set("STRIPS", strips_per_lane)
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
-                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg)),
+                    .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
+                    .set("HALO", (grid_w / (4 * strips_per_lane)).is_multiple_of(sg)),
                 params,
                 bindings,
                 [

@@ -841,6 +841,12 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         (8, 20, true, 6, 32, ROWS),
         (12, 8, false, 5, 16, ROWS),
         (6, 5, false, 7, 24, ROWS),
+        // Rows of strips a multiple of the subgroup (8 on lavapipe, 32 at 256 wide): the
+        // strips' neighbouring vec4s come from the lanes beside them; 128 wide, two
+        // workgroups a row.
+        (8, 12, false, 5, 128, ROWS),
+        (6, 8, true, 6, 64, ROWS),
+        (4, 8, false, 3, 256, ROWS),
     ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
