@@ -392,9 +392,9 @@ impl GpuContext {
             Some(size) if software => Profile::SoftwareSubgroup { size },
             _ => Profile::Portable,
         };
-        // Choices hold for this adapter, driver, feature set and engine version only.
+        // Choices hold for this adapter, driver, feature set, engine version and kernels only.
         let identity = format!(
-            "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {} | tuner {}",
+            "{} | {:?} | {} {} | vendor {:#x} device {:#x} | features {:?} | subgroup {:?} | cobevmoe {} | tuner {} | kernels {:016x}",
             info.name,
             info.backend,
             info.driver,
@@ -404,7 +404,8 @@ impl GpuContext {
             features,
             fixed_subgroup,
             env!("CARGO_PKG_VERSION"),
-            super::tuning::TUNER_REVISION
+            super::tuning::TUNER_REVISION,
+            ShaderSource::fingerprint()
         );
         let tuner = Tuner::new(tuning, identity);
         let pipeline_cache = pipeline_cache_file

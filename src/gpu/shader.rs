@@ -37,6 +37,17 @@ macro_rules! shader {
     };
 }
 
+/// FNV-1a over (name, text) pairs, each part ended by a zero byte.
+fn fingerprint_of<'a>(texts: impl Iterator<Item = (&'a str, &'a str)>) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    for (name, text) in texts {
+        for b in name.bytes().chain([0]).chain(text.bytes()).chain([0]) {
+            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        }
+    }
+    h
+}
+
 /// Files other shaders include with `//#include NAME`.
 const INCLUDES: &[(&str, &str)] = &[
     (
@@ -216,6 +227,18 @@ impl ShaderSource {
         Self::PILLAR_SCATTER,
         Self::PIXEL_SHUFFLE,
     ];
+
+    /// A fingerprint of every kernel's text and every included file (FNV-1a, stable across
+    /// builds of the same sources): part of a choice file's identity, so that choices measured
+    /// on other kernels are measured again.
+    pub fn fingerprint() -> u64 {
+        fingerprint_of(
+            Self::ALL
+                .iter()
+                .map(|s| (s.name, s.text))
+                .chain(INCLUDES.iter().copied()),
+        )
+    }
 
     /// The kernel of this name, if there is one.
     pub fn by_name(name: &str) -> Option<&'static ShaderSource> {
@@ -590,6 +613,26 @@ mod tests {
             "const A: u32 = 4u; var<private> x: f32;"
         );
         assert_eq!(d.key(&SRC), "probe;A=4;T=f32");
+    }
+
+    #[test]
+    fn the_kernels_fingerprint_follows_every_byte() {
+        let a = [("gemm", "x = 1;"), ("common", "y")];
+        let b = [("gemm", "x = 2;"), ("common", "y")];
+        let moved = [("gemm", "x = 1"), ("common", ";y")];
+        let of = |t: &[(&'static str, &'static str)]| fingerprint_of(t.iter().copied());
+        assert_eq!(of(&a), of(&a));
+        assert_ne!(of(&a), of(&b));
+        assert_ne!(of(&a), of(&moved));
+        assert_eq!(
+            ShaderSource::fingerprint(),
+            fingerprint_of(
+                ShaderSource::ALL
+                    .iter()
+                    .map(|s| (s.name, s.text))
+                    .chain(INCLUDES.iter().copied())
+            )
+        );
     }
 
     #[test]
