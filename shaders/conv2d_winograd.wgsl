@@ -12,8 +12,8 @@
 // other lanes take the patches by
 // subgroupShuffle, a register move on lavapipe, where every storage load is a per-lane loop:
 // loads, not multiplies, decide there, and a patch is 16 loads for 4 pixels where the direct
-// kernel reads 9 per pixel. The finished tiles leave through workgroup memory to an epilogue
-// compiled once.
+// kernel reads 9 per pixel. The finished tiles go to an epilogue compiled once, read at
+// run-time indices.
 
 const SG: u32 = {{SG}}u;
 const TILES: u32 = {{TILES}}u; // tiles per lane group
@@ -23,7 +23,6 @@ const PER_LANE: u32 = {{PER_LANE}}u; // ceil(TILES / CG): patches each lane tran
 
 //#include conv2d_common
 
-var<workgroup> staged: array<vec4<f32>, 4u * TILES * SG>;
 
 // Four input channels at (r, c) of the image at x0, zero outside the map.
 fn pixel(x0: u32, r: i32, c: i32, i: u32, in_area: u32) -> vec4<f32> {
@@ -130,30 +129,33 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         //#end
         //#end
     }
-    // A^T m A: the tile's four outputs, rows then columns.
-    //#unroll R {{TILES}}
-    {
-        var q: array<vec4<f32>, 8>;
-        //#unroll B 4
-        q[$B] = acc[$B][$R] + acc[4 + $B][$R] + acc[8 + $B][$R];
-        q[4 + $B] = acc[4 + $B][$R] - acc[8 + $B][$R] - acc[12 + $B][$R];
-        //#end
-        //#unroll A 2
-        staged[(4u * $Ru + 2u * $Au) * SG + lane] = q[$A * 4] + q[$A * 4 + 1] + q[$A * 4 + 2];
-        staged[(4u * $Ru + 2u * $Au + 1u) * SG + lane] = q[$A * 4 + 1] - q[$A * 4 + 2] - q[$A * 4 + 3];
-        //#end
-    }
-    //#end
     if (col >= c4) {
         return;
     }
-    for (var k = 0u; k < 4u * TILES; k++) {
-        let f = tile0 + k / 4u;
+    // A^T m A per tile, in a loop with a run-time trip count: the products are then read at
+    // run-time indices and live in memory (see gemm_subgroup.wgsl). Measured on lavapipe (Zen 5
+    // EPYC, Mesa 25, `compile_time`): the compile 13.8 -> 6.0 s at 16 tiles, the run within
+    // 0-4 % of the tile staged through workgroup memory.
+    let tiles_here = select(0u, min(TILES, all_tiles - tile0), tile0 < all_tiles);
+    for (var rr = 0u; rr < tiles_here; rr++) {
+        var q: array<vec4<f32>, 8>;
+        for (var b = 0u; b < 4u; b++) {
+            q[b] = acc[b][rr] + acc[4u + b][rr] + acc[8u + b][rr];
+            q[4u + b] = acc[4u + b][rr] - acc[8u + b][rr] - acc[12u + b][rr];
+        }
+        var o: array<vec4<f32>, 4>;
+        o[0] = q[0] + q[1] + q[2];
+        o[1] = q[1] - q[2] - q[3];
+        o[2] = q[4] + q[5] + q[6];
+        o[3] = q[5] - q[6] - q[7];
+        let f = tile0 + rr;
         let t = f % n_tiles;
-        let r = (t / tiles_w) * 2u + (k / 2u) % 2u;
-        let c = (t % tiles_w) * 2u + k % 2u;
-        if (f < all_tiles && r < p.out_height && c < p.out_width) {
-            finish(staged[k * SG + lane], col, r * p.out_width + c, f / n_tiles);
+        for (var k = 0u; k < 4u; k++) {
+            let r = (t / tiles_w) * 2u + k / 2u;
+            let c = (t % tiles_w) * 2u + k % 2u;
+            if (r < p.out_height && c < p.out_width) {
+                finish(o[k], col, r * p.out_width + c, f / n_tiles);
+            }
         }
     }
 }

@@ -124,11 +124,6 @@ impl std::fmt::Display for Profile {
     }
 }
 
-/// Workgroup memory the software-subgroup kernels stage their finished register tile through
-/// (the epilogue runs once, not once per unrolled row): 2 x 32 rows of vec4s per lane, and no
-/// more in any of them.
-const SUBGROUP_STAGING_BYTES_PER_LANE: u32 = 2 * 32 * 16;
-
 /// The largest pipeline-cache file read back (drivers write a few MiB).
 const PIPELINE_CACHE_MAX: u64 = 256 << 20;
 
@@ -380,14 +375,10 @@ impl GpuContext {
         let (lo, hi) = (info.subgroup_min_size, info.subgroup_max_size);
         let software = info.device_type == wgpu::DeviceType::Cpu;
         // The subgroup kernels are compiled for one subgroup size: they can run where the
-        // adapter has a single fixed size they tile (4 to 32, dividing 32) and the workgroup
-        // memory their staged tiles need.
-        let fixed_subgroup = (features.contains(wgpu::Features::SUBGROUP)
-            && lo == hi
-            && lo >= 4
-            && 32 % lo == 0
-            && limits.max_compute_workgroup_storage_size >= SUBGROUP_STAGING_BYTES_PER_LANE * lo)
-            .then_some(lo);
+        // adapter has a single fixed size they tile (4 to 32, dividing 32).
+        let fixed_subgroup =
+            (features.contains(wgpu::Features::SUBGROUP) && lo == hi && lo >= 4 && 32 % lo == 0)
+                .then_some(lo);
         let profile = match fixed_subgroup {
             Some(size) if software => Profile::SoftwareSubgroup { size },
             _ => Profile::Portable,

@@ -173,8 +173,8 @@ pub fn winograd_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
 
 /// Output tiles (2x2 pixels each) per lane group of the Winograd kernel on subgroups of `sg`:
 /// sixteen (on lavapipe eight ran 1.1x slower at ResNet's layer 1 and 2.3x at layer 3: the
-/// weights' transform, once per step, is shared by fewer tiles), fewer where the staged outputs (4 x tiles x sg vec4s) would pass WebGPU's default
-/// 16 KiB of workgroup memory.
+/// weights' transform, once per step, is shared by fewer tiles), fewer on wider subgroups
+/// (a GPU's 32 or 64 lanes: the lane's 16 x tiles accumulators are registers there).
 fn winograd_tiles(sg: usize) -> usize {
     (256 / sg).clamp(1, 16)
 }
