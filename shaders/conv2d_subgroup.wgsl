@@ -5,7 +5,7 @@
 //
 // The structure of conv3x3_subgroup.wgsl: a workgroup is one subgroup of SG lanes and owns
 // ROWS output pixels x 4 * COLS * CG output channels; each lane keeps ROWS pixels
-// x 4 * COLS channels in registers, loads four input channels of its share of the pixels per
+// x 4 * COLS channels (a tile the epilogue reads at run-time indices), loads four input channels of its share of the pixels per
 // step, and takes the other pixels' values by subgroupShuffle. Maps with fewer vec4 output
 // channels than lanes put SG / CG lane groups on side-by-side pixel tiles. The pixels are the
 // images' maps one after another, so that a tile may span images: a small map (ResNet's

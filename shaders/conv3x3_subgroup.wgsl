@@ -5,11 +5,12 @@
 // With UPSAMPLE (a conv of the nearest x2 upsampled input) a workgroup takes one output parity
 // and the 2x2 taps of ops::conv::subpixel_layout on the input itself: 4 taps instead of 9.
 //
-// A workgroup is one subgroup of SG lanes and owns ROWS (16 or 32) output pixels x 4 * COLS * SG
-// output channels; each lane keeps ROWS pixels x 4 * COLS channels in registers (COLS = 2, or 1 for maps
-// with few channels, where wider tiles would leave lanes idle), loads four input channels of its share
-// of the pixels per step, and takes the other pixels' values by subgroupShuffle (the structure
-// of gemm_subgroup.wgsl). Register loops are unrolled so every index is a constant.
+// A workgroup is one subgroup of SG lanes and owns ROWS (32) output pixels x 4 * COLS * SG
+// output channels; each lane keeps a tile of ROWS pixels x 4 * COLS channels (COLS = 2, or 1 for
+// maps with few channels, where wider tiles would leave lanes idle), loads four input channels of
+// its share of the pixels per step, and takes the other pixels' values by subgroupShuffle (the
+// structure of gemm_subgroup.wgsl). Loops over the tile are unrolled so every index in them is
+// a constant; the epilogue's are not, so the tile lives in memory (see gemm_subgroup.wgsl).
 
 const SG: u32 = {{SG}}u;
 const ROWS: u32 = {{ROWS}}u;

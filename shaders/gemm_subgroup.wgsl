@@ -2,7 +2,7 @@
 // subgroup shuffles are register moves (lavapipe: every storage load is a per-lane loop there).
 //
 // A workgroup is one subgroup of SG lanes and owns a ROWS x (8 * SG)-column tile of C. Each
-// lane keeps ROWS rows x 8 columns in registers. Per four steps of K, a lane loads ROWS / SG
+// lane keeps ROWS rows x 8 columns (in memory: the epilogue indexes them at run time). Per four steps of K, a lane loads ROWS / SG
 // vec4s of A (its share of the tile's rows) and 8 vec4s of B (its columns); every lane then takes
 // each row's A values from the lane that loaded them with subgroupShuffle. With ROWS = 32 and SG = 8,
 // 256 vec4 FMAs per 12 vec4s loaded; a product with few rows (the CoMoE kernel generator, a matrix-vector product)

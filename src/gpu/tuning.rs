@@ -27,7 +27,8 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// and the implicit-GEMM and Winograd convs' tiles spanning images, which changes their
 /// times at small maps; 5: the attention's and the GEMMs' texel-copy candidates; 6: the
 /// register tiles read at run-time indices by the epilogues instead of staged through workgroup
-/// memory, which changes run times).
+/// memory). Since 6 a change of the kernels' text alone needs no bump: the choice file's
+/// identity holds their fingerprint (`ShaderSource::fingerprint`).
 pub const TUNER_REVISION: u32 = 6;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
