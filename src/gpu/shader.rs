@@ -37,15 +37,17 @@ macro_rules! shader {
     };
 }
 
-/// FNV-1a over (name, text) pairs, each part ended by a zero byte.
+/// FNV-1a ([`crate::tensor_file::fnv1a64`]) over (name, text) pairs, each part ended by a
+/// zero byte.
 fn fingerprint_of<'a>(texts: impl Iterator<Item = (&'a str, &'a str)>) -> u64 {
-    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut bytes = Vec::new();
     for (name, text) in texts {
-        for b in name.bytes().chain([0]).chain(text.bytes()).chain([0]) {
-            h = (h ^ b as u64).wrapping_mul(0x0000_0100_0000_01b3);
+        for part in [name, text] {
+            bytes.extend_from_slice(part.as_bytes());
+            bytes.push(0);
         }
     }
-    h
+    crate::tensor_file::fnv1a64(&bytes)
 }
 
 /// Files other shaders include with `//#include NAME`.
