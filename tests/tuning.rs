@@ -145,6 +145,39 @@ fn a_measured_choice_is_remembered_and_the_next_start_measures_nothing() {
 }
 
 #[test]
+fn a_choice_made_among_fewer_kernels_than_listed_now_is_measured_again() {
+    let dir = temp("fewer");
+    let first = context(TuningOptions::measure(Some(dir.clone())));
+    let kernel = conv_on(&first).unwrap();
+    if first.tuner().used()[0].2 != Origin::Measured {
+        return; // one candidate of its family on this adapter: nothing is measured
+    }
+    first.tuner().save().unwrap();
+    let path = first.tuner().path().unwrap().to_path_buf();
+    drop(first);
+    // As a file written before a candidate was listed for the shape: one of the others'
+    // times taken out.
+    let mut file: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    let choices = file["choices"].as_object_mut().unwrap();
+    let (_, choice) = choices.iter_mut().next().unwrap();
+    let micros = choice["micros"].as_object_mut().unwrap();
+    let other = micros.keys().find(|k| *k != kernel).unwrap().clone();
+    micros.remove(&other);
+    std::fs::write(&path, serde_json::to_string(&file).unwrap()).unwrap();
+
+    let second = context(TuningOptions::measure(Some(dir.clone())));
+    conv_on(&second).unwrap();
+    assert_eq!(second.tuner().measured(), 1, "{:?}", second.tuner().used());
+    let remembered = second.tuner().remembered();
+    assert!(
+        remembered[0].1.micros.contains_key(&other),
+        "{remembered:?}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn a_corrupt_choice_file_is_ignored_once_and_rewritten() {
     let dir = temp("corrupt");
     let probe = context(TuningOptions::measure(Some(dir.clone())));

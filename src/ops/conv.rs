@@ -270,6 +270,22 @@ pub fn conv3x3(
     })
 }
 
+/// vec4s of a grid row one lane of the row-strip kernel takes: two where the row has a multiple
+/// of 8 cells and the input is not upsampled, else one.
+fn row_strips(grid_w: usize, upsample: bool) -> usize {
+    if grid_w.is_multiple_of(8) && !upsample {
+        2
+    } else {
+        1
+    }
+}
+
+/// Whether a grid row's strips are a multiple of the subgroup, so that the row-strip kernel's
+/// lanes take their strips' edge vec4s from each other (`HALO`).
+fn shared_edges(grid_w: usize, upsample: bool, sg: usize) -> bool {
+    (grid_w / (4 * row_strips(grid_w, upsample))).is_multiple_of(sg)
+}
+
 /// The step of one conv3x3 kernel (a candidate of [`candidates`]).
 fn conv3x3_step(
     ctx: &GpuContext,
@@ -301,11 +317,7 @@ fn conv3x3_step(
             // faster than one on the decoder's maps (Mesa 25, the Zen 5 EPYC) but took LLVM
             // 1.8 s to compile against 0.7.
             let ocb = shape.out_channels.min(8);
-            let strips_per_lane = if grid_w.is_multiple_of(8) && !flags.upsample {
-                2
-            } else {
-                1
-            };
+            let strips_per_lane = row_strips(grid_w, flags.upsample);
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
             return Step::build_bound(
                 ctx,
@@ -321,7 +333,7 @@ fn conv3x3_step(
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
                     .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
-                    .set("HALO", (grid_w / (4 * strips_per_lane)).is_multiple_of(sg)),
+                    .set("HALO", shared_edges(grid_w, flags.upsample, sg)),
                 params,
                 bindings,
                 [
@@ -458,8 +470,8 @@ pub fn subpixel_layout(
 /// Row strips where each loaded input value serves every tap: maps with few channels for their
 /// size (the decoder's last stages, the heads) and convs of upsampled maps, zero padding and
 /// no residual (measured on lavapipe: 1.2-2.2x the implicit GEMM on those, 1.1x at 128
-/// channels upsampled, slower at 128 channels otherwise); the implicit GEMM where C_in is a
-/// multiple of 4; the direct kernel.
+/// channels upsampled), and wider maps whose rows' strips share their edges; the implicit GEMM
+/// where C_in is a multiple of 4; the direct kernel.
 pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx) {
@@ -468,10 +480,14 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
         } else {
             shape.width
         };
+        // Wider maps too where the strips share their edges: 128 -> 64 at 64 x 64 ran 12.2
+        // against 13.3 ms on the implicit GEMM (`compile_time ab`, Zen 5 EPYC, Mesa 25).
         let strips = !flags.residual
             && flags.padding == PaddingMode::Zeros
             && grid_w.is_multiple_of(4)
-            && (flags.upsample || (shape.in_channels <= 64 && shape.out_channels <= 64));
+            && (flags.upsample
+                || (shape.in_channels <= 64 && shape.out_channels <= 64)
+                || shared_edges(grid_w, false, sg as usize));
         // Each first with the weights from their texel copy where it fits: on lavapipe the
         // implicit GEMM then ran the decoder's 128 -> 128 at 32 x 32 in 10.3 against 15.0 ms and
         // 128 -> 64 at 64 x 64 in 21.5 against 29.0 (`examples/compile_time ab`, Zen 5 EPYC,

@@ -145,10 +145,17 @@ pub fn choose_measured(
         return build(rule, false);
     }
     let candidates = &family;
+    // A remembered choice holds while it was made among every kernel listed now: a candidate
+    // added since (a build that lists more for the shape) is measured against it.
     if let Some(choice) = tuner.cached(&key) {
+        let among_all = candidates
+            .iter()
+            .all(|c| choice.micros.contains_key(c.kernel));
         if let Some(c) = candidates.iter().find(|c| c.kernel == choice.kernel) {
-            tuner.note(&key, c.kernel, Origin::Cached);
-            return build(*c, false);
+            if among_all {
+                tuner.note(&key, c.kernel, Origin::Cached);
+                return build(*c, false);
+            }
         }
     }
     // Every candidate built (compiling it: lavapipe does at the first dispatch) and timed in

@@ -845,6 +845,7 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         // strips' neighbouring vec4s come from the lanes beside them; 128 wide, two
         // workgroups a row.
         (8, 12, false, 5, 128, ROWS),
+        (72, 12, false, 3, 64, ROWS),
         (6, 8, true, 6, 64, ROWS),
         (4, 8, false, 3, 256, ROWS),
     ] {
