@@ -27,9 +27,10 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// and the implicit-GEMM and Winograd convs' tiles spanning images, which changes their
 /// times at small maps; 5: the attention's and the GEMMs' texel-copy candidates; 6: the
 /// register tiles read at run-time indices by the epilogues instead of staged through workgroup
-/// memory). Since 6 a change of the kernels' text alone needs no bump: the choice file's
-/// identity holds their fingerprint (`ShaderSource::fingerprint`).
-pub const TUNER_REVISION: u32 = 6;
+/// memory; since then a change of the kernels' text alone needs no bump: the choice file's
+/// identity holds their fingerprint, `ShaderSource::fingerprint`); 7: settled shapes move onto
+/// the fastest of the pipelines kept).
+pub const TUNER_REVISION: u32 = 7;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 
@@ -174,6 +175,9 @@ pub struct Settling {
 /// GEMM shape of five measured 15 % ahead on the unpacked kernel (its others 15-19 % behind)
 /// cost every later cold start the unpacked kernel's compile. Returns the indices moved.
 ///
+/// Then every movable shape goes onto the fastest of the pipelines kept (its op's and the
+/// pinned ones), which saves and adds no compile.
+///
 /// `pinned` are pipelines something else of the build runs as well (an op the rule or a
 /// remembered choice put there): never emptied, but shapes may move onto them.
 pub fn fewer_pipelines(
@@ -248,6 +252,33 @@ pub fn fewer_pipelines(
                     }
                 }
                 _ => break,
+            }
+        }
+        // Then each shape onto the fastest of the pipelines kept: no compile saved or added
+        // (a shape measured before a faster kernel's pipeline came into use took the one
+        // there was).
+        let kept: std::collections::BTreeSet<String> = members
+            .iter()
+            .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
+            .chain(pinned.iter().cloned())
+            .collect();
+        for &i in &members {
+            let c = &entries[i].choice;
+            if !entries[i].movable {
+                continue;
+            }
+            let now = c.micros.get(&c.kernel).copied().unwrap_or(f64::INFINITY);
+            let fastest = c
+                .micros
+                .iter()
+                .filter(|(k, _)| c.pipelines.get(*k).is_some_and(|q| kept.contains(q)))
+                .min_by(|a, b| a.1.total_cmp(b.1));
+            if let Some((k, &us)) = fastest {
+                if us < now {
+                    let k = k.clone();
+                    entries[i].choice.kernel = k;
+                    moved.push(i);
+                }
             }
         }
     }
@@ -878,6 +909,36 @@ mod tests {
         let pinned = ["U".to_string()].into();
         assert!(fewer_pipelines(&mut e, &pinned, 0.15).is_empty());
         assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![0, 1]);
+    }
+
+    #[test]
+    fn a_shape_moves_onto_the_fastest_pipeline_kept() {
+        let none = std::collections::BTreeSet::new();
+        // Both pipelines stay (each the fastest by far somewhere); the third shape took U,
+        // measured before P was in use, and moves to P, which is faster there.
+        let mut e: Vec<Settling> = [
+            timed("p", 100.0, 200.0),
+            timed("u", 300.0, 100.0),
+            timed("u", 100.0, 120.0),
+        ]
+        .into_iter()
+        .enumerate()
+        .map(|(i, c)| settling(&format!("gemm {i}"), c, true))
+        .collect();
+        assert_eq!(fewer_pipelines(&mut e, &none, 0.0), vec![2]);
+        assert_eq!(e[2].choice.kernel, "p");
+        // A remembered choice stays where it is; a pinned pipeline counts as kept.
+        let mut e = vec![
+            settling("gemm a", timed("u", 100.0, 120.0), false),
+            settling("gemm b", timed("u", 100.0, 120.0), true),
+        ];
+        assert!(fewer_pipelines(&mut e, &none, 0.0).is_empty());
+        let pinned = ["P".to_string()].into();
+        assert_eq!(fewer_pipelines(&mut e, &pinned, 0.0), vec![1]);
+        assert_eq!(
+            (e[0].choice.kernel.as_str(), e[1].choice.kernel.as_str()),
+            ("u", "p")
+        );
     }
 
     #[test]
