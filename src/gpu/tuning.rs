@@ -798,6 +798,15 @@ mod tests {
         }
     }
 
+    /// Shapes `op 0`, `op 1`, ... of `op`, each measured this run.
+    fn movable(op: &str, choices: impl IntoIterator<Item = Choice>) -> Vec<Settling> {
+        choices
+            .into_iter()
+            .enumerate()
+            .map(|(i, c)| settling(&format!("{op} {i}"), c, true))
+            .collect()
+    }
+
     #[test]
     fn a_pipeline_that_saves_little_is_left_for_those_kept() {
         let none = std::collections::BTreeSet::new();
@@ -897,15 +906,14 @@ mod tests {
         // A pipeline another op runs too is never emptied (its shapes stay), and others may
         // move onto it: ResNet's layer4 convs had left the implicit GEMM that its stride-2
         // conv (no other candidate) runs anyway.
-        let mut e: Vec<Settling> = [
-            timed("u", 165.0, 143.0),
-            timed("u", 165.0, 143.0),
-            timed("p", 50.0, 120.0),
-        ]
-        .into_iter()
-        .enumerate()
-        .map(|(i, c)| settling(&format!("conv2d {i}"), c, true))
-        .collect();
+        let mut e = movable(
+            "conv2d",
+            [
+                timed("u", 165.0, 143.0),
+                timed("u", 165.0, 143.0),
+                timed("p", 50.0, 120.0),
+            ],
+        );
         let pinned = ["U".to_string()].into();
         assert!(fewer_pipelines(&mut e, &pinned, 0.15).is_empty());
         assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![0, 1]);
@@ -916,15 +924,14 @@ mod tests {
         let none = std::collections::BTreeSet::new();
         // Both pipelines stay (each the fastest by far somewhere); the third shape took U,
         // measured before P was in use, and moves to P, which is faster there.
-        let mut e: Vec<Settling> = [
-            timed("p", 100.0, 200.0),
-            timed("u", 300.0, 100.0),
-            timed("u", 100.0, 120.0),
-        ]
-        .into_iter()
-        .enumerate()
-        .map(|(i, c)| settling(&format!("gemm {i}"), c, true))
-        .collect();
+        let mut e = movable(
+            "gemm",
+            [
+                timed("p", 100.0, 200.0),
+                timed("u", 300.0, 100.0),
+                timed("u", 100.0, 120.0),
+            ],
+        );
         assert_eq!(fewer_pipelines(&mut e, &none, 0.0), vec![2]);
         assert_eq!(e[2].choice.kernel, "p");
         // A remembered choice stays where it is; a pinned pipeline counts as kept.
