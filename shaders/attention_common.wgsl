@@ -19,22 +19,22 @@ struct Params {
 }
 
 @group(0) @binding(0) var<uniform> p: Params;
-// TEXELS: the three read-only operands come from texel copies (gpu/texels.rs), read with one
-// texture fetch each where lavapipe compiles a storage load into a branch per lane and component.
+// TEXELS: qkv and the bias table come from texel copies (gpu/texels.rs), read with one texture
+// fetch each where lavapipe compiles a storage load into a branch per lane and component. The
+// mask stays a buffer: the subgroup kernel loads it once per key row, and its copy would be
+// refreshed for every attention of a frame that writes it once.
+@group(0) @binding(2) var<storage, read> mask: array<f32>;
+fn ld_mask(i: u32) -> f32 { return mask[i]; }
 //#if {{TEXELS}}
 //#include texels_common
 @group(0) @binding(1) var qkv: texture_2d<f32>;
-@group(0) @binding(2) var mask: texture_2d<f32>;
 @group(0) @binding(3) var table: texture_2d<f32>;
 fn ld_qkv(i: u32) -> vec4<f32> { return textureLoad(qkv, texel_at(i), 0); }
-fn ld_mask(i: u32) -> f32 { return textureLoad(mask, texel_at(i), 0).x; }
 fn ld_table(i: u32) -> f32 { return textureLoad(table, texel_at(i), 0).x; }
 //#else
 @group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
-@group(0) @binding(2) var<storage, read> mask: array<f32>;
 @group(0) @binding(3) var<storage, read> table: array<f32>;
 fn ld_qkv(i: u32) -> vec4<f32> { return qkv[i]; }
-fn ld_mask(i: u32) -> f32 { return mask[i]; }
 fn ld_table(i: u32) -> f32 { return table[i]; }
 //#endif
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;

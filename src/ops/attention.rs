@@ -88,8 +88,8 @@ crate::kernel_params! {
 }
 
 /// The kernels that can run `shape`'s attention on `ctx`: a subgroup of queries sharing each
-/// key's loads (where a head's vec4s fit the lanes), first reading qkv, the mask and the bias
-/// table from texel copies made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
+/// key's loads (where a head's vec4s fit the lanes), first reading qkv and the bias table from
+/// texel copies, qkv's made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
 /// the kernel compiled in 0.81-0.84 s against 1.82-1.84 s and ran a 5-agent window layer in
 /// 27.1 against 30.1 ms, `examples/compile_time`), then from the buffers; and a query per
 /// invocation.
@@ -191,19 +191,18 @@ fn attention_step(
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
     let texels = kernel.reads_texels();
-    // The texel copies: qkv's and the mask's refreshed by the step's prelude each frame (the
-    // frame writes them), the bias table's (a weight) written once, now.
+    // The texel copies: qkv's refreshed by the step's prelude each frame (the frame writes it),
+    // the bias table's (a weight) written once, now; the mask is read from its buffer.
     let copies = if texels {
         Some((
             texels_of(ctx, label, qkv, TexelFormat::Vec4)?,
-            texels_of(ctx, label, mask, TexelFormat::Scalar)?,
             static_texels(ctx, label, table, TexelFormat::Scalar)?,
         ))
     } else {
         None
     };
     let read: [Binding; 3] = match &copies {
-        Some(((q, _), (m, _), t)) => [q.into(), m.into(), t.into()],
+        Some(((q, _), t)) => [q.into(), mask.buffer().into(), t.into()],
         None => [
             qkv.buffer().into(),
             mask.buffer().into(),
@@ -250,7 +249,7 @@ fn attention_step(
             ],
         )?;
         return Ok(match copies {
-            Some(((_, q), (_, m), _)) => step.after(vec![q, m]),
+            Some(((_, q), _)) => step.after(vec![q]),
             None => step,
         });
     }
