@@ -151,11 +151,10 @@ pub fn choose_measured(
         let among_all = candidates
             .iter()
             .all(|c| choice.micros.contains_key(c.kernel));
-        if let Some(c) = candidates.iter().find(|c| c.kernel == choice.kernel) {
-            if among_all {
-                tuner.note(&key, c.kernel, Origin::Cached);
-                return build(*c, false);
-            }
+        let kept = candidates.iter().find(|c| c.kernel == choice.kernel);
+        if let Some(c) = kept.filter(|_| among_all) {
+            tuner.note(&key, c.kernel, Origin::Cached);
+            return build(*c, false);
         }
     }
     // Every candidate built (compiling it: lavapipe does at the first dispatch) and timed in
