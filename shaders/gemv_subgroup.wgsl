@@ -1,13 +1,12 @@
 // C[M, N] = A[M, K] B[K, N] + epilogue for products with few rows (M <= 8: the CoMoE kernel
-// generator, 1 x 128 x 147456) and f16 weights, on adapters where loads are expensive and
-// subgroup shuffles cheap (lavapipe). Such a product is bound by its weight loads: B is read
-// as packed pairs of halves, 8 columns per vec4<u32> load, twice what vec4<f16> gives, and
-// widened with unpack2x16float (no SHADER_F16 needed). A is read once per SG vec4s of K,
-// spread over the lanes, and passed round by subgroupShuffle.
+// generator, 1 x 128 x 147456), one row a workgroup, and f16 weights, on adapters where loads
+// are expensive and subgroup shuffles cheap (lavapipe). Such a product is bound by its weight
+// loads: B is read as packed pairs of halves, 8 columns per vec4<u32> load, twice what
+// vec4<f16> gives, and widened with unpack2x16float (no SHADER_F16 needed). A is read once per
+// SG vec4s of K, spread over the lanes, and passed round by subgroupShuffle.
 // K / 4 is a multiple of SG and N a multiple of 8. Same epilogue flags as gemm.wgsl.
 
 const SG: u32 = {{SG}}u;
-const ROWS: u32 = {{ROWS}}u; // M rounded up to a power of two, at most 8
 const COLS8: u32 = {{COLS8}}u; // vec4<u32> (8 columns) per lane
 
 //#include gemm_common
@@ -20,23 +19,17 @@ fn widen(u: u32) -> vec2<f32> {
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let n8 = p.n / 8u;
     let k4 = p.k / 4u;
-    let row0 = wg.y * ROWS;
+    let row = wg.y;
     let col0 = (wg.x * SG + lane) * COLS8;
     // Lanes past the edge clamp their loads and skip their stores, but keep shuffling.
     var cl: array<u32, COLS8>;
     //#unroll C {{COLS8}}
     cl[$C] = min(col0 + $Cu, n8 - 1u);
     //#end
-    var my_row: array<u32, ROWS>;
-    //#unroll R {{ROWS}}
-    my_row[$R] = min(row0 + $Ru, p.m - 1u) * k4;
-    //#end
-    var acc: array<array<vec4<f32>, 2 * COLS8>, ROWS>;
+    let my_row = row * k4;
+    var acc: array<vec4<f32>, 2 * COLS8>;
     for (var kb = 0u; kb < k4; kb += SG) {
-        var mine: array<vec4<f32>, ROWS>;
-        //#unroll R {{ROWS}}
-        mine[$R] = a[my_row[$R] + kb + lane];
-        //#end
+        let mine = a[my_row + kb + lane];
         // A rolled loop over the lanes' A values (its trip count is SG, as K / 4 is a multiple
         // of SG, but not a constant: NIR would unroll it): unrolled, its 4 * COLS8 * SG weight
         // loads took LLVM seconds to compile on lavapipe (Mesa 24.1 on: each lane-varying
@@ -59,28 +52,21 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 let hi2 = vec4<f32>(widen(u2.z), widen(u2.w));
                 let lo3 = vec4<f32>(widen(u3.x), widen(u3.y));
                 let hi3 = vec4<f32>(widen(u3.z), widen(u3.w));
-                //#unroll R {{ROWS}}
-                {
-                    let av = subgroupShuffle(mine[$R], l);
-                    acc[$R][2 * $C] += av.x * lo0 + av.y * lo1 + av.z * lo2 + av.w * lo3;
-                    acc[$R][2 * $C + 1] += av.x * hi0 + av.y * hi1 + av.z * hi2 + av.w * hi3;
-                }
-                //#end
+                let av = subgroupShuffle(mine, l);
+                acc[2 * $C] += av.x * lo0 + av.y * lo1 + av.z * lo2 + av.w * lo3;
+                acc[2 * $C + 1] += av.x * hi0 + av.y * hi1 + av.z * hi2 + av.w * hi3;
             }
             //#end
         }
     }
     // The epilogue reads the tile at run-time indices (see gemm_subgroup.wgsl: the tile then
     // lives in memory, a gather without branches on lavapipe).
-    let rows_here = select(0u, min(ROWS, p.m - row0), row0 < p.m);
-    for (var r = 0u; r < rows_here; r++) {
-        let base = (row0 + r) * p.c_stride4 + p.c_offset4;
-        for (var col = 0u; col < COLS8; col++) {
-            if (col0 + col < n8) {
-                let c0 = 2u * (col0 + col);
-                c[base + c0] = epilogue(acc[r][2u * col], bias_of(c0), base + c0);
-                c[base + c0 + 1u] = epilogue(acc[r][2u * col + 1u], bias_of(c0 + 1u), base + c0 + 1u);
-            }
+    let base = row * p.c_stride4 + p.c_offset4;
+    for (var col = 0u; col < COLS8; col++) {
+        if (col0 + col < n8) {
+            let c0 = 2u * (col0 + col);
+            c[base + c0] = epilogue(acc[2u * col], bias_of(c0), base + c0);
+            c[base + c0 + 1u] = epilogue(acc[2u * col + 1u], bias_of(c0 + 1u), base + c0 + 1u);
         }
     }
 }

@@ -525,3 +525,68 @@ fn the_implicit_gemm_conv_reads_its_weights_from_the_buffer_too() {
     }
     common::kernel_cases::conv2d_cases(&ctx, Some("conv2d_subgroup"));
 }
+
+/// A product over a per-frame number of rows (SwapFusion's k, v projection: only the live
+/// slots' keys) is measured like any other, over all its rows; the grid computed for the
+/// kernel it chose then covers the rows a frame asks for, against the CPU reference.
+#[test]
+fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_the_choice() {
+    use cobevmoe::ops::gemm::{gemm_ref, gemm_to_kernel, grid, Activation, Epilogue};
+    use cobevmoe::ops::gemm::{GemmOutput, GemmWeight};
+    let ctx = context(TuningOptions::measure(None));
+    if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
+        eprintln!("no subgroups here: the portable GEMM is the only candidate");
+        return;
+    }
+    // More than 128 rows: the 16- and 32-row packed kernels are both candidates.
+    let (m, k, n, live) = (320, 32, 16, 200);
+    let mut r = rng(23);
+    let a = uniform(&mut r, m * k, 1.0);
+    let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_bits())
+        .collect();
+    let w_t: Vec<f32> = bits
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
+    let (ba, bc) = (upload(&ctx, "a", &a), zeros(&ctx, "c", m * n));
+    let args = ctx.indirect_args("grid");
+    let output = GemmOutput {
+        columns: None,
+        indirect: Some(&args),
+    };
+    let (step, kernel) = gemm_to_kernel(
+        &ctx,
+        "kv",
+        &ba,
+        (&weight, None),
+        &bc,
+        Epilogue::NONE,
+        output,
+    )
+    .unwrap();
+    let used = ctx.tuner().used();
+    assert!(
+        used.iter()
+            .any(|(key, k, origin)| key.starts_with("gemm m 320 ")
+                && k == kernel.kernel
+                && *origin == Origin::Measured),
+        "the per-frame product was not measured: {used:?}"
+    );
+    let cells = grid(&kernel, m, live, n);
+    ctx.queue
+        .write_buffer(&args, 0, bytemuck::cast_slice(&cells));
+    let mut s = cobevmoe::gpu::Schedule::new();
+    s.push(step);
+    s.run(&ctx).unwrap();
+    let got = ctx.read_f32(bc.buffer(), m * n).unwrap();
+    let want = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
+    assert_close(
+        &format!("the first {live} rows of {m} ({})", kernel.kernel),
+        &got[..live * n],
+        &want[..live * n],
+        1e-4,
+    );
+}

@@ -15,7 +15,7 @@ use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
 use crate::ops::conv2d::{
     conv2d, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags, Conv2dShape,
 };
-use crate::ops::gemm::{gemm, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
+use crate::ops::gemm::{gemm, gemm_to_kernel, Activation, Epilogue, GemmOutput, GemmWeight};
 use crate::tensor::{Matrix, TensorData};
 
 /// torch's LayerNorm and BatchNorm epsilon, which every released model keeps.
@@ -77,22 +77,34 @@ impl Linear {
         }
     }
 
-    /// This layer zero-padded to `rows` outputs and `cols` inputs (f32): the kernels need
+    /// This layer zero-padded to `rows` outputs and `cols` inputs (in its own dtype): the kernels need
     /// multiples of 4, and zero rows and columns change nothing (a padded unit's output is its
     /// zero bias, and it meets zero weights downstream).
     pub fn padded(&self, rows: usize, cols: usize) -> Linear {
         let (out, inp) = (self.out_dim(), self.in_dim());
-        let v = self.weight.to_f32();
-        let mut w = vec![0.0; rows * cols];
-        for r in 0..out {
-            w[r * cols..r * cols + inp].copy_from_slice(&v[r * inp..(r + 1) * inp]);
+        // Zeros are exact in f16: f16 weights stay f16 (the few-row GEMV reads only those; f32
+        // ones ran the subgroup GEMM, one pipeline more for a cold start to compile).
+        fn pad<T: Copy + Default>(
+            v: &[T],
+            (out, inp): (usize, usize),
+            (rows, cols): (usize, usize),
+        ) -> Vec<T> {
+            let mut w = vec![T::default(); rows * cols];
+            for r in 0..out {
+                w[r * cols..r * cols + inp].copy_from_slice(&v[r * inp..(r + 1) * inp]);
+            }
+            w
         }
+        let data = match &self.weight.data {
+            TensorData::F16(bits) => TensorData::F16(pad(bits, (out, inp), (rows, cols))),
+            _ => TensorData::F32(pad(&self.weight.to_f32(), (out, inp), (rows, cols))),
+        };
         Linear {
             name: self.name.clone(),
             weight: Matrix {
                 out_dim: rows,
                 in_dim: cols,
-                data: TensorData::F32(w),
+                data,
             },
             bias: self.bias.as_ref().map(|b| {
                 let mut b = b.clone();
@@ -163,11 +175,24 @@ impl LinearGpu {
         epilogue: Epilogue,
         output: GemmOutput,
     ) -> Result<Step> {
+        self.forward_to_kernel(ctx, x, out, epilogue, output)
+            .map(|(step, _)| step)
+    }
+
+    /// [`LinearGpu::forward_to`], and the kernel it runs (a per-frame grid is that kernel's).
+    pub fn forward_to_kernel(
+        &self,
+        ctx: &GpuContext,
+        x: &Tensor,
+        out: &Tensor,
+        epilogue: Epilogue,
+        output: GemmOutput,
+    ) -> Result<(Step, crate::ops::kernels::Candidate)> {
         let epilogue = Epilogue {
             bias: self.bias.is_some(),
             ..epilogue
         };
-        gemm_to(
+        gemm_to_kernel(
             ctx,
             &self.name,
             x,

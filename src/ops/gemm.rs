@@ -1,6 +1,6 @@
 //! Linear layers as a register-tiled GEMM with a fused epilogue (`shaders/gemm.wgsl`).
 
-use super::kernels::{choose, choose_measured, subgroup_size, Candidate, WeightStorage};
+use super::kernels::{choose, choose_measured_kernel, subgroup_size, Candidate, WeightStorage};
 use super::texels::static_texels;
 use crate::error::Result;
 use std::sync::Arc;
@@ -373,11 +373,25 @@ pub fn gemm_to(
     ctx: &GpuContext,
     label: &str,
     a: &Tensor,
-    (w, bias): (&GemmWeight, Option<&Tensor>),
+    weights: (&GemmWeight, Option<&Tensor>),
     c: &Tensor,
     epilogue: Epilogue,
     output: GemmOutput,
 ) -> Result<Step> {
+    gemm_to_kernel(ctx, label, a, weights, c, epilogue, output).map(|(step, _)| step)
+}
+
+/// [`gemm_to`], and the kernel it runs: a per-frame grid ([`GemmOutput::indirect`]) is that
+/// kernel's ([`grid`]).
+pub fn gemm_to_kernel(
+    ctx: &GpuContext,
+    label: &str,
+    a: &Tensor,
+    (w, bias): (&GemmWeight, Option<&Tensor>),
+    c: &Tensor,
+    epilogue: Epilogue,
+    output: GemmOutput,
+) -> Result<(Step, Candidate)> {
     let (stride, offset) = output.columns.unwrap_or((w.n, 0));
     if w.k == 0 || !a.len().is_multiple_of(w.k) {
         return Err(crate::error::Error::Kernel(format!(
@@ -466,34 +480,39 @@ pub fn gemm_to(
         ];
         gemm_step(ctx, label, kernel, m, w, &params, &defines, &bindings)
     };
-    // A per-frame grid is computed for the rule's kernel (`kernel_for`), and the GEMV reads
-    // weights packed for it alone: those keep the rule.
+    // The GEMV reads weights packed for it alone: it keeps the rule. A product over a
+    // per-frame number of rows is measured over all of them (the trial's grid is the full
+    // one), and its grid is then computed for the kernel chosen.
     let gemv = |c: &Candidate| c.source().same_file(&ShaderSource::GEMV_SUBGROUP);
-    let step = if output.indirect.is_some() || gemv(&rule) {
+    let indirect = output.indirect.is_some();
+    let (step, kernel) = if gemv(&rule) {
         // A forced GEMV twin (tests of both) where the rule is a GEMV.
         let forced = ctx.tuner().forced("gemm").and_then(|k| {
             candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), false)
                 .into_iter()
-                .find(|c| c.kernel == k && gemv(c) && gemv(&rule))
+                .find(|c| c.kernel == k && gemv(c))
         });
-        build(forced.unwrap_or(rule), false)?
+        let kernel = forced.unwrap_or(rule);
+        (build(kernel, false)?, kernel)
     } else {
-        let readable: Vec<Candidate> = candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), false)
-            .into_iter()
-            .filter(|c| !gemv(c))
-            .collect();
+        let readable: Vec<Candidate> =
+            candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), indirect)
+                .into_iter()
+                .filter(|c| !gemv(c))
+                .collect();
         let key = format!(
             "m {m} k {} n {} f16 {} stride {stride} {epilogue:?}",
             w.k, w.n, w.f16
         );
-        choose_measured(ctx, "gemm", &key, &readable, build)?
+        choose_measured_kernel(ctx, "gemm", &key, &readable, build)?
     };
     // Counted at the built rows: a per-frame grid may compute fewer.
     let step = step.with_flops(2 * (m * w.k * w.n) as u64);
-    Ok(match output.indirect {
+    let step = match output.indirect {
         Some(args) => step.indirect(args),
         None => step,
-    })
+    };
+    Ok((step, kernel))
 }
 
 /// The step of one GEMM kernel (a candidate of [`candidates`]).
@@ -515,7 +534,10 @@ fn gemm_step(
         Some(sg) if source.same_file(&ShaderSource::GEMV_SUBGROUP) => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
             const COLS8: usize = 1;
-            let rows = m.next_power_of_two();
+            // One row a workgroup (m of them): one pipeline for every few-row product. A
+            // tile of m rounded up to a power of two made CoMoE's 5-row products a second
+            // pipeline, 0.65 s of a cold start's compile, for no faster a stage (17.5-17.9 ms
+            // either way, Zen 5 EPYC, Mesa 25).
             Step::build_bound(
                 ctx,
                 label,
@@ -525,15 +547,10 @@ fn gemm_step(
                     .set("W", "u32")
                     .set("ENABLE_F16", "")
                     .set("SG", sg)
-                    .set("ROWS", rows)
                     .set("COLS8", COLS8),
                 params,
                 bindings,
-                [
-                    (w.n / 8).div_ceil(COLS8 * sg as usize) as u32,
-                    m.div_ceil(rows) as u32,
-                    1,
-                ],
+                [(w.n / 8).div_ceil(COLS8 * sg as usize) as u32, m as u32, 1],
             )?
         }
         Some(sg) => {

@@ -115,8 +115,20 @@ pub fn choose_measured(
     op: &str,
     key: &str,
     candidates: &[Candidate],
-    mut build: impl FnMut(Candidate, bool) -> Result<Step>,
+    build: impl FnMut(Candidate, bool) -> Result<Step>,
 ) -> Result<Step> {
+    choose_measured_kernel(ctx, op, key, candidates, build).map(|(step, _)| step)
+}
+
+/// [`choose_measured`], and the kernel it chose (for what a frame computes around its
+/// dispatch: the per-frame grid of the k, v projections).
+pub fn choose_measured_kernel(
+    ctx: &GpuContext,
+    op: &str,
+    key: &str,
+    candidates: &[Candidate],
+    mut build: impl FnMut(Candidate, bool) -> Result<Step>,
+) -> Result<(Step, Candidate)> {
     let tuner = ctx.tuner();
     let key = format!("{op} {key}");
     if let Some(kernel) = tuner.forced(op) {
@@ -128,7 +140,7 @@ pub fn choose_measured(
             )));
         };
         tuner.note(&key, c.kernel, Origin::Forced);
-        return build(*c, false);
+        return Ok((build(*c, false)?, *c));
     }
     // Measured among the profile's family: on lavapipe the portable kernels are 4-10x slower
     // than the subgroup ones at every shape the kernel tests and benches ran, and timing one
@@ -142,7 +154,7 @@ pub fn choose_measured(
         .collect();
     if tuner.mode() == TuneMode::Rule || family.len() < 2 {
         tuner.note(&key, rule.kernel, Origin::Rule);
-        return build(rule, false);
+        return Ok((build(rule, false)?, rule));
     }
     let candidates = &family;
     // A remembered choice holds while it was made among every kernel listed now: a candidate
@@ -154,7 +166,7 @@ pub fn choose_measured(
         let kept = candidates.iter().find(|c| c.kernel == choice.kernel);
         if let Some(c) = kept.filter(|_| among_all) {
             tuner.note(&key, c.kernel, Origin::Cached);
-            return build(*c, false);
+            return Ok((build(*c, false)?, *c));
         }
     }
     // Every candidate built (compiling it: lavapipe does at the first dispatch) and timed in
@@ -252,7 +264,7 @@ pub fn choose_measured(
         },
     );
     tuner.note(&key, winner.kernel, Origin::Measured);
-    build(winner, false)
+    Ok((build(winner, false)?, winner))
 }
 
 /// Rounds of timing each candidate gets, the first of one dispatch (its fastest kept).

@@ -81,7 +81,6 @@ impl AttentionGpu {
         (mask, key_slots): (&Tensor, &Tensor),
     ) -> Result<Candidate> {
         let c = self.shape.channels();
-        let rows = t.x.len() / c;
         // normed = LN(x)
         s.push(self.norm.forward(ctx, &t.x, &t.normed)?);
         // qkv = to_qkv(normed): q for every row, k and v for the rows of live slots
@@ -97,11 +96,10 @@ impl AttentionGpu {
             columns: Some((3 * c, c)),
             indirect: Some(&t.kv_grid),
         };
-        let kv_kernel = gemm::kernel_for(ctx, rows, &self.to_kv.weight, &kv_columns);
-        s.push(
+        let (kv, kv_kernel) =
             self.to_kv
-                .forward_to(ctx, &t.normed, &t.qkv, Epilogue::NONE, kv_columns)?,
-        );
+                .forward_to_kernel(ctx, &t.normed, &t.qkv, Epilogue::NONE, kv_columns)?;
+        s.push(kv);
         // attended = softmax(q k^T / sqrt(d) + bias) v
         s.push(attention(
             ctx,
@@ -189,7 +187,16 @@ impl SwapFusionGpu {
             ] {
                 let kernel =
                     AttentionGpu::new(ctx, a, shape).record(ctx, &mut s, &t, (mask, key_slots))?;
-                debug_assert!(kv_kernel.is_none_or(|k| k == kernel));
+                // One grid for every k, v projection: they run one kernel (one shape, one
+                // choice).
+                if kv_kernel.is_some_and(|k| k != kernel) {
+                    return Err(crate::error::Error::Kernel(format!(
+                        "{}: the k, v projections run {} and {}, and share one grid",
+                        a.name,
+                        kv_kernel.map_or("", |k: Candidate| k.kernel),
+                        kernel.kernel
+                    )));
+                }
                 kv_kernel = Some(kernel);
                 FeedForwardGpu::new(ctx, f).record(ctx, &mut s, &t)?;
             }
