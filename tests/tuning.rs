@@ -10,7 +10,7 @@ use cobevmoe::gpu::tuning::Origin;
 use cobevmoe::gpu::{ContextOptions, Step, TuningOptions};
 use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape};
 use cobevmoe::GpuContext;
-use common::{assert_close, rng, uniform, upload, zeros};
+use common::{assert_close, rng, uniform, uniform_f16, upload, zeros};
 
 fn context(tuning: TuningOptions) -> GpuContext {
     GpuContext::with_options(ContextOptions {
@@ -542,14 +542,7 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
     let (m, k, n, live) = (320, 32, 16, 200);
     let mut r = rng(23);
     let a = uniform(&mut r, m * k, 1.0);
-    let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
-        .iter()
-        .map(|&v| half::f16::from_f32(v).to_bits())
-        .collect();
-    let w_t: Vec<f32> = bits
-        .iter()
-        .map(|&b| half::f16::from_bits(b).to_f32())
-        .collect();
+    let (bits, w_t) = uniform_f16(&mut r, n * k, 1.0);
     let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
     let (ba, bc) = (upload(&ctx, "a", &a), zeros(&ctx, "c", m * n));
     let args = ctx.indirect_args("grid");
@@ -615,14 +608,7 @@ fn each_gemm_writes_c_texel_copy_in_place_of_c() {
         let mut r = rng(29);
         let a = uniform(&mut r, m * k, 1.0);
         let bias = uniform(&mut r, n, 1.0);
-        let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
-            .iter()
-            .map(|&v| half::f16::from_f32(v).to_bits())
-            .collect();
-        let w_t: Vec<f32> = bits
-            .iter()
-            .map(|&b| half::f16::from_bits(b).to_f32())
-            .collect();
+        let (bits, w_t) = uniform_f16(&mut r, n * k, 1.0);
         let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
         let (ba, bb, bc) = (
             upload(&ctx, "a", &a),

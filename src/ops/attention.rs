@@ -212,6 +212,7 @@ pub fn attention_with(
 }
 
 /// The step of one attention kernel (a candidate of [`candidates`]).
+#[allow(clippy::too_many_arguments)]
 fn attention_step(
     ctx: &GpuContext,
     label: &str,

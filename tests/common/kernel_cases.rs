@@ -3,7 +3,7 @@
 //! [`kernel_tests!`] makes one `#[test]` of each for a binary: `tests/kernels.rs` (the adapter's
 //! best features) and `tests/kernels_fallback.rs` (f16 and subgroups switched off).
 
-use super::{assert_close, rng, uniform, upload, zeros};
+use super::{assert_close, rng, uniform, uniform_f16, upload, zeros};
 use cobevmoe::gpu::Schedule;
 use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
 use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
@@ -694,14 +694,7 @@ pub fn f16_weights_fall_back_to_f32_without_shader_f16(_ctx: &Ctx) {
     let mut r = rng(60);
     let (m, k, n) = (19, 16, 24);
     let a = uniform(&mut r, m * k, 1.0);
-    let bits: Vec<u16> = uniform(&mut r, n * k, 1.0)
-        .iter()
-        .map(|&v| half::f16::from_f32(v).to_bits())
-        .collect();
-    let w_t: Vec<f32> = bits
-        .iter()
-        .map(|&b| half::f16::from_bits(b).to_f32())
-        .collect();
+    let (bits, w_t) = uniform_f16(&mut r, n * k, 1.0);
     let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
     assert!(!weight.f16);
     let (ba, bc) = (upload(&ctx, "a", &a), zeros(&ctx, "c", m * n));

@@ -128,6 +128,19 @@ pub fn uniform(rng: &mut SmallRng, n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-scale..scale)).collect()
 }
 
+/// `n` uniform values rounded to f16: their bits, and the values the GPU reads from them.
+pub fn uniform_f16(rng: &mut SmallRng, n: usize, scale: f32) -> (Vec<u16>, Vec<f32>) {
+    let bits: Vec<u16> = uniform(rng, n, scale)
+        .iter()
+        .map(|&v| half::f16::from_f32(v).to_bits())
+        .collect();
+    let values = bits
+        .iter()
+        .map(|&b| half::f16::from_bits(b).to_f32())
+        .collect();
+    (bits, values)
+}
+
 /// A features scene of the tiny model (`tests/golden/tiny.safetensors`: 32 channels, 16 x 16)
 /// with `agents` at random poses in range, but for a fifth one far away (dropped).
 pub fn tiny_scene(r: &mut SmallRng, agents: usize) -> cobevmoe::Scene {
