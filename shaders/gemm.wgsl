@@ -54,7 +54,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
                 break;
             }
             let idx = row * p.c_stride4 + p.c_offset4 + col;
-            store_c(idx, epilogue(acc[i][h], bias_of(col), idx));
+            c[idx] = epilogue(acc[i][h], bias_of(col), idx);
         }
     }
 }

@@ -26,17 +26,13 @@ const FLAG_SIGMOID: u32 = 16u;
 const FLAG_ACCUMULATE_FIRST: u32 = 32u;
 // the bias is per row of C (a 1x1 conv's output channel), not per column
 const FLAG_ROW_BIAS: u32 = 64u;
-// C goes to C's texel copy (`c_texels`) instead of C: the one reader of SwapFusion's qkv, the
-// attention reading texels, then needs no copy made each frame. Never with the flags that
-// read C.
-const FLAG_TEXELS: u32 = 128u;
 
 @group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> a: array<vec4<f32>>;
 // B_TEXELS: B (a weight matrix, static) from its texel copy (gpu/texels.rs), read with one
 // texture fetch where lavapipe compiles a storage load into a branch per lane and component.
-//#include texels_common
 //#if {{B_TEXELS}}
+//#include texels_common
 @group(0) @binding(2) var b: texture_2d<{{W}}>;
 fn ld_b(i: u32) -> vec4<{{W}}> { return textureLoad(b, texel_at(i), 0); }
 //#else
@@ -45,18 +41,6 @@ fn ld_b(i: u32) -> vec4<{{W}}> { return b[i]; }
 //#endif
 @group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(4) var<storage, read_write> c: array<vec4<f32>>;
-@group(0) @binding(5) var c_texels: texture_storage_2d<rgba32float, write>;
-
-// Output vec4 `idx` of C, to C or (FLAG_TEXELS) its texel copy. A flag and not a define: one
-// pipeline for both (a cold start compiles each), and lavapipe skips the branch not taken
-// where no lane takes it.
-fn store_c(idx: u32, v: vec4<f32>) {
-    if ((p.flags & FLAG_TEXELS) != 0u) {
-        textureStore(c_texels, texel_at(idx), v);
-    } else {
-        c[idx] = v;
-    }
-}
 
 // erf by Abramowitz & Stegun 7.1.26 (|error| < 1.5e-7): WGSL has no erf builtin.
 fn erf_approx(x: vec4<f32>) -> vec4<f32> {

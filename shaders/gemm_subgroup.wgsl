@@ -100,7 +100,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let col = col0 + i % 2u;
         let base = (row0 + i / 2u) * p.c_stride4 + p.c_offset4;
         if (col < n4) {
-            store_c(base + col, epilogue(acc[i / 2u][i % 2u], select(bias0, bias1, i % 2u == 1u), base + col));
+            c[base + col] = epilogue(acc[i / 2u][i % 2u], select(bias0, bias1, i % 2u == 1u), base + col);
         }
     }
 }

@@ -65,8 +65,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     for (var col = 0u; col < COLS8; col++) {
         if (col0 + col < n8) {
             let c0 = 2u * (col0 + col);
-            store_c(base + c0, epilogue(acc[2u * col], bias_of(c0), base + c0));
-            store_c(base + c0 + 1u, epilogue(acc[2u * col + 1u], bias_of(c0 + 1u), base + c0 + 1u));
+            c[base + c0] = epilogue(acc[2u * col], bias_of(c0), base + c0);
+            c[base + c0 + 1u] = epilogue(acc[2u * col + 1u], bias_of(c0 + 1u), base + c0 + 1u);
         }
     }
 }

@@ -95,9 +95,18 @@ fn a_frame_is_one_schedule_reused() {
     );
     // Warp (it writes SwapFusion's token-major input too) and ROI mask; per block 2 x (norm, q,
     // kv, attention, out) + 2 x (norm, fc1, fc2); head: 4; decoder: 2 convs per stage (1 stage),
-    // the heads conv, one softmax-argmax. Where the rule's attention reads qkv's texel copy
-    // (subgroups the fast path), the projections write that copy: no copy dispatch.
-    assert_eq!(engine.dispatches_per_frame(), 2 + 16 + 4 + 2 + 1 + 1);
+    // the heads conv, one softmax-argmax. Where subgroups are the fast path, the rule's
+    // attention reads qkv from a texel copy its prelude makes (the bias table's is made at
+    // build; the mask is read from its buffer).
+    let copies = if cobevmoe::ops::kernels::subgroup_size(&ctx).is_some() {
+        2
+    } else {
+        0
+    };
+    assert_eq!(
+        engine.dispatches_per_frame(),
+        2 + 16 + copies + 4 + 2 + 1 + 1
+    );
 }
 
 #[test]

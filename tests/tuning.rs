@@ -549,7 +549,6 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
     let output = GemmOutput {
         columns: None,
         indirect: Some(&args),
-        texels: None,
     };
     let (step, kernel) = gemm_to_kernel(
         &ctx,
@@ -583,79 +582,4 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
         &want[..live * n],
         1e-4,
     );
-}
-
-/// Every GEMM candidate can write C's texel copy instead of C (SwapFusion's q, k, v
-/// projections for the attention that reads the copy), forced in turn against the CPU
-/// reference; an epilogue that reads C is refused that output.
-#[test]
-fn each_gemm_writes_c_texel_copy_in_place_of_c() {
-    use cobevmoe::gpu::TexelFormat;
-    use cobevmoe::ops::gemm::{gemm_ref, gemm_to, Activation, Epilogue, GemmOutput, GemmWeight};
-    let cases: [(&str, (usize, usize, usize)); 5] = [
-        ("gemm_subgroup", (37, 16, 24)),
-        ("gemm_subgroup_packed", (150, 32, 16)),
-        ("gemm_subgroup_packed_texels", (150, 32, 16)),
-        ("gemm_subgroup_packed_texels_r16", (150, 32, 16)),
-        ("gemv_subgroup_texels", (5, 32, 16)),
-    ];
-    for (kernel, (m, k, n)) in cases {
-        let ctx = forced("gemm", kernel);
-        if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() || !ctx.has_f16() {
-            eprintln!("no subgroups or no SHADER_F16 here: {kernel} is not a candidate");
-            continue;
-        }
-        let mut r = rng(29);
-        let a = uniform(&mut r, m * k, 1.0);
-        let bias = uniform(&mut r, n, 1.0);
-        let (bits, w_t) = uniform_f16(&mut r, n * k, 1.0);
-        let weight = GemmWeight::from_torch_f16(&ctx, "w", &bits, n, k);
-        let (ba, bb, bc) = (
-            upload(&ctx, "a", &a),
-            upload(&ctx, "bias", &bias),
-            zeros(&ctx, "c", m * n),
-        );
-        let texels = ctx
-            .texels("c texels", m * n / 4, TexelFormat::Vec4)
-            .unwrap();
-        let output = GemmOutput {
-            columns: None,
-            indirect: None,
-            texels: Some(&texels),
-        };
-        let epilogue = Epilogue {
-            bias: true,
-            activation: Activation::Gelu,
-            ..Epilogue::NONE
-        };
-        let step = gemm_to(&ctx, "c", &ba, (&weight, Some(&bb)), &bc, epilogue, output).unwrap();
-        assert_eq!(step.kernel, kernel);
-        let mut s = cobevmoe::gpu::Schedule::new();
-        s.push(step);
-        s.run(&ctx).unwrap();
-        let want = gemm_ref(&a, &w_t, Some(&bias), m, k, n, Activation::Gelu, None);
-        let got = ctx.read_texels(&texels).unwrap();
-        assert_close(
-            &format!("{kernel} {m}x{k}x{n} into texels"),
-            &got[..m * n],
-            &want,
-            1e-4,
-        );
-        assert!(
-            ctx.read_f32(bc.buffer(), m * n)
-                .unwrap()
-                .iter()
-                .all(|&v| v == 0.0),
-            "{kernel} wrote C as well as its texel copy"
-        );
-        let accumulate = Epilogue {
-            accumulate: true,
-            ..Epilogue::NONE
-        };
-        let refused = gemm_to(&ctx, "c", &ba, (&weight, None), &bc, accumulate, output);
-        assert!(
-            refused.is_err(),
-            "an epilogue reading C wrote its texel copy"
-        );
-    }
 }

@@ -182,8 +182,6 @@ pub struct GpuContext {
     wait_limit: Mutex<Option<std::time::Duration>>,
     /// One word bound where a kernel's optional input is switched off (a bias not read).
     unused: std::sync::OnceLock<wgpu::Buffer>,
-    /// One texel bound where a kernel that may write a texel copy writes its buffer instead.
-    unused_texels: std::sync::OnceLock<wgpu::TextureView>,
     /// Time spent creating pipelines (compiling shaders), in nanoseconds.
     compile_nanos: std::sync::atomic::AtomicU64,
     /// Kernel choices among candidates: measured once per shape, remembered on disk.
@@ -442,7 +440,6 @@ impl GpuContext {
             uncaptured,
             wait_limit: Mutex::new(options.wait_limit),
             unused: std::sync::OnceLock::new(),
-            unused_texels: std::sync::OnceLock::new(),
             compile_nanos: std::sync::atomic::AtomicU64::new(0),
         })
     }
@@ -495,28 +492,6 @@ impl GpuContext {
     /// shared word, so that no op is handed an unrelated buffer as a stand-in.
     pub fn unused(&self) -> &wgpu::Buffer {
         self.unused.get_or_init(|| self.storage("unused", 16))
-    }
-
-    /// The storage texture (one vec4 texel) bound where a kernel that may write a texel copy
-    /// writes its buffer instead (`Binding::View`).
-    pub fn unused_texels(&self) -> &wgpu::TextureView {
-        self.unused_texels.get_or_init(|| {
-            let texture = self.device.create_texture(&wgpu::TextureDescriptor {
-                label: Some("unused texels"),
-                size: wgpu::Extent3d {
-                    width: 1,
-                    height: 1,
-                    depth_or_array_layers: 1,
-                },
-                mip_level_count: 1,
-                sample_count: 1,
-                dimension: wgpu::TextureDimension::D2,
-                format: wgpu::TextureFormat::Rgba32Float,
-                usage: wgpu::TextureUsages::STORAGE_BINDING,
-                view_formats: &[],
-            });
-            texture.create_view(&Default::default())
-        })
     }
 
     /// The adapter's name, backend and kind, for logs and the CLI.

@@ -56,8 +56,6 @@ macro_rules! kernel_params {
 pub enum Binding<'a> {
     Buffer(&'a wgpu::Buffer),
     Texels(&'a super::texels::Texels),
-    /// A texture view that is no texel copy (`GpuContext::unused_texels`).
-    View(&'a wgpu::TextureView),
 }
 
 impl<'a> From<&'a wgpu::Buffer> for Binding<'a> {
@@ -83,7 +81,6 @@ impl Binding<'_> {
         match self {
             Binding::Buffer(b) => b.as_entire_binding(),
             Binding::Texels(t) => wgpu::BindingResource::TextureView(t.view()),
-            Binding::View(v) => wgpu::BindingResource::TextureView(v),
         }
     }
 }

@@ -1,7 +1,7 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
-use super::kernels::{choose_measured_kernel, push_with_texel_twin, subgroup_size, Candidate};
-use super::texels::{static_texels, texel_copy, texels_of};
+use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
+use super::texels::{static_texels, texels_of};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
@@ -118,35 +118,10 @@ pub fn attention(
     ctx: &GpuContext,
     label: &str,
     shape: &AttentionShape,
-    inputs: (&Tensor, &Tensor, &Tensor),
-    table: &Tensor,
-    out: &Tensor,
-) -> Result<Step> {
-    attention_with(ctx, label, shape, inputs, table, out, QkvTexels::Refreshed)
-        .map(|(step, _)| step)
-}
-
-/// Who writes qkv's texel copy, for a kernel that reads it.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum QkvTexels {
-    /// The attention's step refreshes it from the buffer first (a copy a frame).
-    Refreshed,
-    /// The caller's producers write it (their `GemmOutput::texels`): no copy.
-    WrittenByCaller,
-}
-
-/// [`attention`], and what the kernel chosen reads: `Some(copy)` where it reads qkv's texel
-/// copy, which with [`QkvTexels::WrittenByCaller`] the caller must write each frame (the
-/// candidates are timed as they will run: without the copy then).
-pub fn attention_with(
-    ctx: &GpuContext,
-    label: &str,
-    shape: &AttentionShape,
     (qkv, mask, key_slots): (&Tensor, &Tensor, &Tensor),
     table: &Tensor,
     out: &Tensor,
-    writer: QkvTexels,
-) -> Result<(Step, Option<std::sync::Arc<crate::gpu::Texels>>)> {
+) -> Result<Step> {
     let tokens = shape.agents * shape.height * shape.width;
     qkv.expect_len(label, "qkv", tokens * 3 * shape.channels())?;
     mask.expect_len(label, "mask", tokens)?;
@@ -168,7 +143,7 @@ pub fn attention_with(
     };
     // Timed with every key live (the frame writes the mask and the key slots; zero at load).
     let trial = std::cell::OnceCell::new();
-    let (step, kernel) = choose_measured_kernel(
+    choose_measured(
         ctx,
         "attention",
         &format!("{shape:?}"),
@@ -197,22 +172,14 @@ pub fn attention_with(
                 &params,
                 (qkv, mask, table),
                 (out, key_slots),
-                writer,
             )
         },
-    )?;
-    let copy = if kernel.reads_texels() {
-        Some(texel_copy(ctx, qkv, TexelFormat::Vec4)?)
-    } else {
-        None
-    };
+    )
     // Scores and weighted values, every query against its group's keys (all slots live).
-    let flops = 4 * tokens * shape.tokens_per_group() * shape.channels();
-    Ok((step.with_flops(flops as u64), copy))
+    .map(|s| s.with_flops((4 * tokens * shape.tokens_per_group() * shape.channels()) as u64))
 }
 
 /// The step of one attention kernel (a candidate of [`candidates`]).
-#[allow(clippy::too_many_arguments)]
 fn attention_step(
     ctx: &GpuContext,
     label: &str,
@@ -221,7 +188,6 @@ fn attention_step(
     params: &Params,
     (qkv, mask, table): (&Tensor, &Tensor, &Tensor),
     (out, key_slots): (&Tensor, &Tensor),
-    writer: QkvTexels,
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
     let texels = kernel.reads_texels();
@@ -283,8 +249,8 @@ fn attention_step(
             ],
         )?;
         return Ok(match copies {
-            Some(((_, q), _)) if writer == QkvTexels::Refreshed => step.after(vec![q]),
-            _ => step,
+            Some(((_, q), _)) => step.after(vec![q]),
+            None => step,
         });
     }
     Step::build_bound(

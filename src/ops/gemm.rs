@@ -31,7 +31,7 @@ impl Activation {
 
 /// The flag bits of `shaders/gemm_common.wgsl`, under its names (a unit test holds this table
 /// to the shader's `const` lines).
-pub const FLAGS: [(&str, u32); 8] = [
+pub const FLAGS: [(&str, u32); 7] = [
     ("FLAG_BIAS", 1),
     ("FLAG_GELU", 2),
     ("FLAG_ACCUMULATE", 4),
@@ -39,7 +39,6 @@ pub const FLAGS: [(&str, u32); 8] = [
     ("FLAG_SIGMOID", 16),
     ("FLAG_ACCUMULATE_FIRST", 32),
     ("FLAG_ROW_BIAS", 64),
-    ("FLAG_TEXELS", 128),
 ];
 
 /// What happens to `A B` before it is stored.
@@ -233,9 +232,6 @@ pub struct GemmOutput<'a> {
     /// A grid written per frame (see [`grid`]), so that a frame computes only the first
     /// rows it needs (the keys of the slots that hold agents); `None`: all `m` rows.
     pub indirect: Option<&'a wgpu::Buffer>,
-    /// C's texel copy (vec4 texels, C's layout), written instead of C: for a C whose readers
-    /// read the copy alone, which then needs no refresh. Not with an epilogue that reads C.
-    pub texels: Option<&'a Texels>,
 }
 
 /// The kernels that can compute an `m x k x n` product with weights stored f16 (`f16`) or
@@ -436,26 +432,11 @@ pub fn gemm_to_kernel(
             w.n, w.k
         )));
     }
-    if let Some(t) = output.texels {
-        if epilogue.accumulate || epilogue.accumulate_first {
-            return Err(crate::error::Error::Kernel(format!(
-                "{label}: an epilogue that reads C cannot write C's texel copy instead"
-            )));
-        }
-        if t.format() != TexelFormat::Vec4 || t.len() < m * stride / 4 {
-            return Err(crate::error::Error::Kernel(format!(
-                "{label}: C [{m}, {stride}] does not fit texels of {} {:?}",
-                t.len(),
-                t.format()
-            )));
-        }
-    }
-    let texel_flag = super::FlagTable(&FLAGS).bit(output.texels.is_some(), "FLAG_TEXELS");
     let params = Params {
         m: m as u32,
         n: w.n as u32,
         k: w.k as u32,
-        flags: epilogue.flags() | texel_flag,
+        flags: epilogue.flags(),
         c_stride4: (stride / 4) as u32,
         c_offset4: (offset / 4) as u32,
         _pad: [0; 2],
@@ -491,18 +472,11 @@ pub fn gemm_to_kernel(
             Some(t) => t.into(),
             None => (&w.buffer).into(),
         };
-        // A trial writes the real texel copy: no epilogue that writes one reads C, and the
-        // frame writes the copy before anything reads it.
-        let c_texels = match output.texels {
-            Some(t) => t.into(),
-            None => Binding::View(ctx.unused_texels()),
-        };
         let bindings = [
             ("a", a.into()),
             ("b", b),
             ("bias", bias.into()),
             ("c", c.into()),
-            ("c_texels", c_texels),
         ];
         gemm_step(ctx, label, kernel, m, w, &params, &defines, &bindings)
     };

@@ -62,12 +62,6 @@ pub fn texels_of(
     Ok((texels, step))
 }
 
-/// `src`'s texel copy of `format` (made at build, one per buffer, format and length), for a
-/// producer that writes it instead of `src` (a GEMM's `GemmOutput::texels`).
-pub fn texel_copy(ctx: &GpuContext, src: &Tensor, format: TexelFormat) -> Result<Arc<Texels>> {
-    copy_of(ctx, src, format).map(|(texels, _)| texels)
-}
-
 /// `src`'s texel copy of `format` (all of it), and whether it was made now.
 fn copy_of(ctx: &GpuContext, src: &Tensor, format: TexelFormat) -> Result<(Arc<Texels>, bool)> {
     let len = src.len() / format.words();

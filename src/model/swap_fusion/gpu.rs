@@ -6,7 +6,7 @@ use crate::gpu::{GpuContext, Schedule, Step, Tensor};
 use crate::model::layers::{LayerNormGpu, LinearGpu};
 use crate::model::ModelConfig;
 use crate::ops::agent_mean::agent_mean;
-use crate::ops::attention::{attention_with, AttentionShape, Partition, QkvTexels};
+use crate::ops::attention::{attention, AttentionShape, Partition};
 use crate::ops::gemm::{self, Activation, Epilogue, GemmOutput};
 use crate::ops::kernels::Candidate;
 use crate::ops::transpose::transpose;
@@ -81,26 +81,12 @@ impl AttentionGpu {
         (mask, key_slots): (&Tensor, &Tensor),
     ) -> Result<Candidate> {
         let c = self.shape.channels();
-        // The attention first (its steps run after the projections'): where its kernel reads
-        // qkv's texel copy, the projections write that copy instead of qkv, and no copy is
-        // made each frame.
-        let (attend, copy) = attention_with(
-            ctx,
-            &format!("{}.fn.attend", self.name),
-            &self.shape,
-            (&t.qkv, mask, key_slots),
-            &self.table,
-            &t.attended,
-            QkvTexels::WrittenByCaller,
-        )?;
-        let texels = copy.as_deref();
         // normed = LN(x)
         s.push(self.norm.forward(ctx, &t.x, &t.normed)?);
         // qkv = to_qkv(normed): q for every row, k and v for the rows of live slots
         let q_columns = GemmOutput {
             columns: Some((3 * c, 0)),
             indirect: None,
-            texels,
         };
         s.push(
             self.to_q
@@ -109,14 +95,20 @@ impl AttentionGpu {
         let kv_columns = GemmOutput {
             columns: Some((3 * c, c)),
             indirect: Some(&t.kv_grid),
-            texels,
         };
         let (kv, kv_kernel) =
             self.to_kv
                 .forward_to_kernel(ctx, &t.normed, &t.qkv, Epilogue::NONE, kv_columns)?;
         s.push(kv);
         // attended = softmax(q k^T / sqrt(d) + bias) v
-        s.push(attend);
+        s.push(attention(
+            ctx,
+            &format!("{}.fn.attend", self.name),
+            &self.shape,
+            (&t.qkv, mask, key_slots),
+            &self.table,
+            &t.attended,
+        )?);
         // x = x + to_out(attended)
         let residual = Epilogue {
             accumulate: true,

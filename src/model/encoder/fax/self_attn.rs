@@ -6,8 +6,8 @@ use crate::gpu::{GpuContext, Schedule, Tensor};
 use crate::model::layers::{Linear, LinearGpu};
 use crate::model::weights::Vb;
 use crate::model::FaxConfig;
-use crate::ops::attention::{attention_with, AttentionShape, Partition, QkvTexels};
-use crate::ops::gemm::{Epilogue, GemmOutput};
+use crate::ops::attention::{attention, AttentionShape, Partition};
+use crate::ops::gemm::Epilogue;
 use crate::ops::transpose::transpose;
 
 pub(super) struct SelfAttention {
@@ -81,29 +81,19 @@ impl SelfAttentionGpu {
             (1, d, cells),
         )?);
         let qkv = ctx.tensor("fax.self_attn.qkv", &[cells, 3 * d]);
+        s.push(self.to_qkv.forward(ctx, &tokens, &qkv, Epilogue::NONE)?);
         // Every cell is live, and the one group holds the keys.
         let mask = ctx.tensor_from("fax.self_attn.mask", &[cells], &vec![1.0f32; cells]);
         let slots = ctx.tensor_from("fax.self_attn.slots", &[1], &[1u32]);
         let attended = ctx.tensor("fax.self_attn.attended", &[cells, d]);
-        // The attention first: where it reads qkv's texel copy, to_qkv writes that copy.
-        let (attend, copy) = attention_with(
+        s.push(attention(
             ctx,
             "fax.self_attn.attend",
             &self.shape,
             (&qkv, &mask, &slots),
             &self.table,
             &attended,
-            QkvTexels::WrittenByCaller,
-        )?;
-        let into_copy = GemmOutput {
-            texels: copy.as_deref(),
-            ..GemmOutput::default()
-        };
-        s.push(
-            self.to_qkv
-                .forward_to(ctx, &tokens, &qkv, Epilogue::NONE, into_copy)?,
-        );
-        s.push(attend);
+        )?);
         s.push(
             self.to_out
                 .forward(ctx, &attended, &tokens, Epilogue::NONE)?,
