@@ -77,9 +77,9 @@ impl Linear {
         }
     }
 
-    /// This layer zero-padded to `rows` outputs and `cols` inputs (in its own dtype): the kernels need
-    /// multiples of 4, and zero rows and columns change nothing (a padded unit's output is its
-    /// zero bias, and it meets zero weights downstream).
+    /// This layer zero-padded to `rows` outputs and `cols` inputs, in its own dtype: the kernels
+    /// need multiples of 4, and zero rows and columns change nothing (a padded unit's output is
+    /// its zero bias, and it meets zero weights downstream).
     pub fn padded(&self, rows: usize, cols: usize) -> Linear {
         let (out, inp) = (self.out_dim(), self.in_dim());
         // Zeros are exact in f16: f16 weights stay f16 (the few-row GEMV reads only those; f32

@@ -294,8 +294,9 @@ pub fn candidates(
     list
 }
 
-/// The kernel a product of `m` rows against `w` runs: what [`gemm_to`] builds, and what a
-/// per-frame grid ([`grid`]) must be computed for.
+/// The rule's kernel for a product of `m` rows against `w`: what [`gemm_to`] builds where the
+/// context does not measure (a per-frame grid is computed for the kernel built, which
+/// [`gemm_to_kernel`] returns).
 pub fn kernel_for(ctx: &GpuContext, m: usize, w: &GemmWeight, output: &GemmOutput) -> Candidate {
     choose(
         ctx,

@@ -215,7 +215,7 @@ pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
 pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The k, v projection of SwapFusion: columns 8..24 of a 32-wide C, accumulate epilogue,
     // only the first `needed` of 80 rows (an indirect grid); everything else of C stays as it was.
-    use cobevmoe::ops::gemm::{gemm_to, grid as gemm_grid, kernel_for, GemmOutput};
+    use cobevmoe::ops::gemm::{gemm_to_kernel, grid as gemm_grid, GemmOutput};
     let mut r = rng(9);
     let (m, k, n, stride, offset) = (80, 12, 16, 32, 8);
     let a = uniform(&mut r, m * k, 1.0);
@@ -234,10 +234,10 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
         columns: Some((stride, offset)),
         indirect: Some(&grid),
     };
-    // The grid is the kernel's that gemm_to builds: asked of the op, not recomputed.
-    let kernel = kernel_for(ctx, m, &weight, &output);
+    // The grid is the kernel's that the op built: asked of it, not recomputed.
     let mut s = cobevmoe::gpu::Schedule::new();
-    let step = gemm_to(ctx, "gemm", &ba, (&weight, None), &bc, residual, output).unwrap();
+    let (step, kernel) =
+        gemm_to_kernel(ctx, "gemm", &ba, (&weight, None), &bc, residual, output).unwrap();
     assert_eq!(step.kernel, kernel.kernel);
     s.push(step);
     for needed in [m, 37, 32] {
