@@ -29,8 +29,9 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// register tiles read at run-time indices by the epilogues instead of staged through workgroup
 /// memory; since then a change of the kernels' text alone needs no bump: the choice file's
 /// identity holds their fingerprint, `ShaderSource::fingerprint`); 7: settled shapes move onto
-/// the fastest of the pipelines kept).
-pub const TUNER_REVISION: u32 = 7;
+/// the fastest of the pipelines kept; 8: settling counts a shape once for every step that runs
+/// it).
+pub const TUNER_REVISION: u32 = 8;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 
@@ -165,11 +166,14 @@ pub struct Settling {
     pub key: String,
     pub choice: Choice,
     pub movable: bool,
+    /// Steps of the build that run this shape (ResNet's layer3 runs one conv shape eleven
+    /// times a camera): its time counts that often in the op's time and in a move's cost.
+    pub steps: usize,
 }
 
 /// Moves measured choices of one op onto fewer pipelines where that costs little: while a
-/// pipeline's shapes can all run, at most `within` of the op's measured time slower in all
-/// (summed over its shapes, added up over the moves), on pipelines the op keeps anyway, they
+/// pipeline's shapes can all run, at most `within` of the op's measured time a frame slower in
+/// all (summed over its steps, added up over the moves), on pipelines the op keeps anyway, they
 /// move there, the cheapest move first. A pipeline is a second or more of a cold start on
 /// lavapipe, where a shape's candidates are often within the host's noise of each other: one
 /// GEMM shape of five measured 15 % ahead on the unpacked kernel (its others 15-19 % behind)
@@ -192,7 +196,10 @@ pub fn fewer_pipelines(
         let members: Vec<usize> = (0..entries.len())
             .filter(|&i| op(&entries[i]) == name)
             .collect();
-        let time = |e: &Settling| e.choice.micros.get(&e.choice.kernel).copied();
+        let time = |e: &Settling| {
+            let us = e.choice.micros.get(&e.choice.kernel).copied()?;
+            Some(us * e.steps.max(1) as f64)
+        };
         let Some(base) = members
             .iter()
             .map(|&i| time(&entries[i]))
@@ -236,7 +243,7 @@ pub fn fewer_pipelines(
                         moves.clear();
                         break;
                     };
-                    added += us - now;
+                    added += (us - now) * entries[i].steps.max(1) as f64;
                     moves.push((i, k.clone()));
                 }
                 if !moves.is_empty() && best.as_ref().is_none_or(|b| added < b.0) {
@@ -495,9 +502,18 @@ impl Tuner {
                     key: key.clone(),
                     choice,
                     movable,
+                    steps: 0,
                 })
             })
             .collect();
+        // A note a step: a shape that several steps run (SwapFusion's three layers, ResNet's
+        // blocks) is noted for each.
+        for e in &mut entries {
+            e.steps = s.used[since.min(s.used.len())..]
+                .iter()
+                .filter(|(key, ..)| *key == e.key)
+                .count();
+        }
         // The steps this build's movable choices put on each pipeline: one a note (a shape
         // that several steps run, as SwapFusion's three layers do, is noted for each).
         let mut chosen: BTreeMap<&str, usize> = BTreeMap::new();
@@ -795,6 +811,7 @@ mod tests {
             key: key.into(),
             choice,
             movable,
+            steps: 1,
         }
     }
 
@@ -920,6 +937,20 @@ mod tests {
     }
 
     #[test]
+    fn a_move_costs_its_shape_once_for_every_step_that_runs_it() {
+        let none = std::collections::BTreeSet::new();
+        // Emptying U moves the first shape from 10 to 13 us: 3 of 30 us measured, within 15 %
+        // counted once, but that shape is ten steps of the frame (ResNet's blocks): 30 of 120.
+        let shapes = || movable("conv2d", [timed("u", 13.0, 10.0), timed("p", 20.0, 40.0)]);
+        let mut once = shapes();
+        assert_eq!(fewer_pipelines(&mut once, &none, 0.15), vec![0]);
+        let mut counted = shapes();
+        counted[0].steps = 10;
+        assert!(fewer_pipelines(&mut counted, &none, 0.15).is_empty());
+        assert_eq!(counted[0].choice.kernel, "u");
+    }
+
+    #[test]
     fn a_shape_moves_onto_the_fastest_pipeline_kept() {
         let none = std::collections::BTreeSet::new();
         // Both pipelines stay (each the fastest by far somewhere); the third shape took U,
@@ -1010,6 +1041,29 @@ mod tests {
         assert!(t.settle(0, &uses, 0.15));
         assert_eq!(t.cached("gemm b").unwrap().kernel, "u");
         assert_eq!(t.cached("gemm a").unwrap().kernel, "u");
+    }
+
+    #[test]
+    fn settling_counts_a_shape_for_every_step_noted() {
+        // One shape noted for ten steps (ResNet's blocks): moving it costs ten times its
+        // difference, past 15 %; noted for one step, the same move is within.
+        let run = |steps: usize| {
+            let t = Tuner::new(TuningOptions::measure(None), "lvp 25".into());
+            t.record("conv2d a", timed("u", 13.0, 10.0));
+            t.record("conv2d b", timed("p", 20.0, 40.0));
+            t.note("conv2d a", "u", Origin::Measured);
+            for _ in 1..steps {
+                t.note("conv2d a", "u", Origin::Cached);
+            }
+            t.note("conv2d b", "p", Origin::Measured);
+            let uses = [("U".to_string(), steps), ("P".to_string(), 1)].into();
+            (
+                t.settle(0, &uses, 0.15),
+                t.cached("conv2d a").unwrap().kernel,
+            )
+        };
+        assert_eq!(run(1), (true, "p".to_string()));
+        assert_eq!(run(10), (false, "u".to_string()));
     }
 
     #[test]
