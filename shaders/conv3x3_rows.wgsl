@@ -85,19 +85,12 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                         let right = subgroupShuffle(raw[1], min(lane + 1u, SG - 1u));
                         raw[0] = select(left, vec4<f32>(0.0), lane == 0u);
                         raw[STRIPS + 1u] = select(right, vec4<f32>(0.0), lane == SG - 1u);
-                        if (lane == 0u && cb > 0u) {
-                            raw[0] = x[base - 1u];
-                        }
-                        if (lane == SG - 1u && cb + STRIPS < grid_w4) {
-                            raw[STRIPS + 1u] = x[base + STRIPS];
-                        }
-                    } else {
-                        if (cb > 0u) {
-                            raw[0] = x[base - 1u];
-                        }
-                        if (cb + STRIPS < grid_w4) {
-                            raw[STRIPS + 1u] = x[base + STRIPS];
-                        }
+                    }
+                    if ((!HALO || lane == 0u) && cb > 0u) {
+                        raw[0] = x[base - 1u];
+                    }
+                    if ((!HALO || lane == SG - 1u) && cb + STRIPS < grid_w4) {
+                        raw[STRIPS + 1u] = x[base + STRIPS];
                     }
                     //#unroll Q {{STRIPS}}
                     {

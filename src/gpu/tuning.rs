@@ -171,6 +171,26 @@ pub struct Settling {
     pub steps: usize,
 }
 
+impl Settling {
+    /// How often this shape's time counts (at least once).
+    fn weight(&self) -> f64 {
+        self.steps.max(1) as f64
+    }
+
+    /// The pipelines `members` run now, with `pinned`.
+    fn kept(
+        entries: &[Settling],
+        members: &[usize],
+        pinned: &std::collections::BTreeSet<String>,
+    ) -> std::collections::BTreeSet<String> {
+        members
+            .iter()
+            .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
+            .chain(pinned.iter().cloned())
+            .collect()
+    }
+}
+
 /// Moves measured choices of one op onto fewer pipelines where that costs little: while a
 /// pipeline's shapes can all run, at most `within` of the op's measured time a frame slower in
 /// all (summed over its steps, added up over the moves), on pipelines the op keeps anyway, they
@@ -196,10 +216,7 @@ pub fn fewer_pipelines(
         let members: Vec<usize> = (0..entries.len())
             .filter(|&i| op(&entries[i]) == name)
             .collect();
-        let time = |e: &Settling| {
-            let us = e.choice.micros.get(&e.choice.kernel).copied()?;
-            Some(us * e.steps.max(1) as f64)
-        };
+        let time = |e: &Settling| Some(e.choice.micros.get(&e.choice.kernel)? * e.weight());
         let Some(base) = members
             .iter()
             .map(|&i| time(&entries[i]))
@@ -209,14 +226,10 @@ pub fn fewer_pipelines(
         };
         let mut spent = 0.0;
         loop {
-            let mine: std::collections::BTreeSet<String> = members
-                .iter()
-                .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
-                .collect();
-            let kept: std::collections::BTreeSet<String> = mine.union(pinned).cloned().collect();
+            let kept = Settling::kept(entries, &members, pinned);
             // The cheapest pipeline to empty: (added time, its shapes' new kernels).
             let mut best: Option<(f64, Vec<(usize, String)>)> = None;
-            for p in mine.difference(pinned) {
+            for p in kept.difference(pinned) {
                 let users: Vec<usize> = members
                     .iter()
                     .copied()
@@ -243,7 +256,7 @@ pub fn fewer_pipelines(
                         moves.clear();
                         break;
                     };
-                    added += (us - now) * entries[i].steps.max(1) as f64;
+                    added += (us - now) * entries[i].weight();
                     moves.push((i, k.clone()));
                 }
                 if !moves.is_empty() && best.as_ref().is_none_or(|b| added < b.0) {
@@ -264,11 +277,7 @@ pub fn fewer_pipelines(
         // Then each shape onto the fastest of the pipelines kept: no compile saved or added
         // (a shape measured before a faster kernel's pipeline came into use took the one
         // there was).
-        let kept: std::collections::BTreeSet<String> = members
-            .iter()
-            .filter_map(|&i| entries[i].choice.pipeline().map(str::to_string))
-            .chain(pinned.iter().cloned())
-            .collect();
+        let kept = Settling::kept(entries, &members, pinned);
         for &i in &members {
             let c = &entries[i].choice;
             if !entries[i].movable {
@@ -491,36 +500,32 @@ impl Tuner {
         within: f64,
     ) -> bool {
         let mut s = self.lock();
+        let notes = &s.used[since.min(s.used.len())..];
+        // A note a step: a shape that several steps run (SwapFusion's three layers, ResNet's
+        // blocks) is noted for each.
+        let mut steps: BTreeMap<&str, usize> = BTreeMap::new();
+        for (key, ..) in notes {
+            *steps.entry(key).or_default() += 1;
+        }
         let mut seen = std::collections::BTreeSet::new();
-        let mut entries: Vec<Settling> = s.used[since.min(s.used.len())..]
+        let mut entries: Vec<Settling> = notes
             .iter()
             .filter(|(key, ..)| seen.insert(key.clone()))
             .filter_map(|(key, _, origin)| {
-                let choice = s.choices.get(key)?.clone();
-                let movable = *origin == Origin::Measured;
                 Some(Settling {
                     key: key.clone(),
-                    choice,
-                    movable,
-                    steps: 0,
+                    choice: s.choices.get(key)?.clone(),
+                    movable: *origin == Origin::Measured,
+                    steps: steps[key.as_str()],
                 })
             })
             .collect();
-        // A note a step: a shape that several steps run (SwapFusion's three layers, ResNet's
-        // blocks) is noted for each.
-        for e in &mut entries {
-            e.steps = s.used[since.min(s.used.len())..]
-                .iter()
-                .filter(|(key, ..)| *key == e.key)
-                .count();
-        }
-        // The steps this build's movable choices put on each pipeline: one a note (a shape
-        // that several steps run, as SwapFusion's three layers do, is noted for each).
+        drop(steps);
+        // The steps this build's movable choices put on each pipeline.
         let mut chosen: BTreeMap<&str, usize> = BTreeMap::new();
-        for (key, ..) in &s.used[since.min(s.used.len())..] {
-            let movable = entries.iter().find(|e| &e.key == key && e.movable);
-            if let Some(p) = movable.and_then(|e| e.choice.pipeline()) {
-                *chosen.entry(p).or_default() += 1;
+        for e in entries.iter().filter(|e| e.movable) {
+            if let Some(p) = e.choice.pipeline() {
+                *chosen.entry(p).or_default() += e.steps;
             }
         }
         let pinned = uses

@@ -294,21 +294,6 @@ pub fn candidates(
     list
 }
 
-/// The rule's kernel for a product of `m` rows against `w`: what [`gemm_to`] builds where the
-/// context does not measure (a per-frame grid is computed for the kernel built, which
-/// [`gemm_to_kernel`] returns).
-pub fn kernel_for(ctx: &GpuContext, m: usize, w: &GemmWeight, output: &GemmOutput) -> Candidate {
-    choose(
-        ctx,
-        &candidates(
-            ctx,
-            (m, w.k, w.n),
-            (w.f16, w.static_b()),
-            output.indirect.is_some(),
-        ),
-    )
-}
-
 /// The workgroup grid of `kernel` that computes the first `m` rows of a product built for
 /// `built_m` rows and `n` columns: what an indirect [`GemmOutput`] holds for a frame.
 pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] {
@@ -449,7 +434,9 @@ pub fn gemm_to_kernel(
     } else {
         Defines::new().set("W", "f32").set("ENABLE_F16", "")
     };
-    let rule = kernel_for(ctx, m, w, &output);
+    let indirect = output.indirect.is_some();
+    let listed = |indirect: bool| candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), indirect);
+    let rule = choose(ctx, &listed(indirect));
     // Trials write a scratch C: an accumulating epilogue reads C, and C may be another step's.
     let trial_c = std::cell::OnceCell::new();
     let build = |kernel: Candidate, trial: bool| -> Result<Step> {
@@ -485,22 +472,16 @@ pub fn gemm_to_kernel(
     // per-frame number of rows is measured over all of them (the trial's grid is the full
     // one), and its grid is then computed for the kernel chosen.
     let gemv = |c: &Candidate| c.source().same_file(&ShaderSource::GEMV_SUBGROUP);
-    let indirect = output.indirect.is_some();
     let (step, kernel) = if gemv(&rule) {
         // A forced GEMV twin (tests of both) where the rule is a GEMV.
-        let forced = ctx.tuner().forced("gemm").and_then(|k| {
-            candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), false)
-                .into_iter()
-                .find(|c| c.kernel == k && gemv(c))
-        });
+        let forced = ctx
+            .tuner()
+            .forced("gemm")
+            .and_then(|k| listed(false).into_iter().find(|c| c.kernel == k && gemv(c)));
         let kernel = forced.unwrap_or(rule);
         (build(kernel, false)?, kernel)
     } else {
-        let readable: Vec<Candidate> =
-            candidates(ctx, (m, w.k, w.n), (w.f16, w.static_b()), indirect)
-                .into_iter()
-                .filter(|c| !gemv(c))
-                .collect();
+        let readable: Vec<Candidate> = listed(indirect).into_iter().filter(|c| !gemv(c)).collect();
         let key = format!(
             "m {m} k {} n {} f16 {} stride {stride} {epilogue:?}",
             w.k, w.n, w.f16

@@ -189,12 +189,10 @@ impl SwapFusionGpu {
                     AttentionGpu::new(ctx, a, shape).record(ctx, &mut s, &t, (mask, key_slots))?;
                 // One grid for every k, v projection: they run one kernel (one shape, one
                 // choice).
-                if kv_kernel.is_some_and(|k| k != kernel) {
+                if let Some(other) = kv_kernel.filter(|k: &Candidate| *k != kernel) {
                     return Err(crate::error::Error::Kernel(format!(
                         "{}: the k, v projections run {} and {}, and share one grid",
-                        a.name,
-                        kv_kernel.map_or("", |k: Candidate| k.kernel),
-                        kernel.kernel
+                        a.name, other.kernel, kernel.kernel
                     )));
                 }
                 kv_kernel = Some(kernel);
