@@ -23,9 +23,14 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     }
     // Clamp the loads of a ragged edge; the stores below skip what lies outside C.
     let col1 = min(col0 + 1u, n4 - 1u);
+    // A batch of products along the grid's z: A, B and C each hold the batch's matrices one
+    // after another (z is 0 for a single product).
+    let a0 = gid.z * p.m * k4;
+    let b0 = gid.z * p.k * n4;
+    let c0 = gid.z * p.m * p.c_stride4;
     var rows: array<u32, 4>;
     for (var i = 0u; i < ROWS; i++) {
-        rows[i] = min(row0 + i, p.m - 1u) * k4;
+        rows[i] = a0 + min(row0 + i, p.m - 1u) * k4;
     }
     var acc: array<array<vec4<f32>, 2>, 4>;
     for (var kk = 0u; kk < k4; kk++) {
@@ -34,7 +39,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             av[i] = a[rows[i] + kk];
         }
         for (var j = 0u; j < 4u; j++) {
-            let krow = (kk * 4u + j) * n4;
+            let krow = b0 + (kk * 4u + j) * n4;
             let b0 = vec4<f32>(ld_b(krow + col0));
             let b1 = vec4<f32>(ld_b(krow + col1));
             for (var i = 0u; i < ROWS; i++) {
@@ -53,7 +58,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
             if (col >= n4) {
                 break;
             }
-            let idx = row * p.c_stride4 + p.c_offset4 + col;
+            let idx = c0 + row * p.c_stride4 + p.c_offset4 + col;
             c[idx] = epilogue(acc[i][h], bias_of(col), idx);
         }
     }

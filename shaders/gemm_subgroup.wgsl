@@ -32,9 +32,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     // PACKED: B is [K, N / 8] vec4<u32> (N a multiple of 8).
     let n8 = p.n / 8u;
     let c8 = min(wg.x * SG + lane, max(n8, 1u) - 1u);
+    // A batch of products along the grid's z (Winograd's element-wise products): A, B and C
+    // each hold the batch's matrices one after another. z is 0 for a single product.
+    let a0 = wg.z * p.m * k4;
+    let b0 = wg.z * p.k * select(n4, n8, {{PACKED}});
+    let c0 = wg.z * p.m * p.c_stride4;
     var my_rows: array<u32, PER_LANE>;
     //#unroll J {{PER_LANE}}
-    my_rows[$J] = min(row0 + lane + $Ju * SG, p.m - 1u) * k4;
+    my_rows[$J] = a0 + min(row0 + lane + $Ju * SG, p.m - 1u) * k4;
     //#end
     var acc: array<array<vec4<f32>, 2>, ROWS>;
     for (var kk = 0u; kk < k4; kk++) {
@@ -45,7 +50,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
 //#if {{PACKED}}
         // The lane's 8 columns of a row of K are one vec4<u32> of f16 pairs: 4 loads where
         // two vec4s of f32 or f16 take 8 (a load is a per-lane loop on lavapipe).
-        let k0 = kk * 4u * n8;
+        let k0 = b0 + kk * 4u * n8;
         let u0 = ld_b(k0 + c8);
         let u1 = ld_b(k0 + n8 + c8);
         let u2 = ld_b(k0 + 2u * n8 + c8);
@@ -59,7 +64,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         let b03 = vec4<f32>(unpack2x16float(u3.x), unpack2x16float(u3.y));
         let b13 = vec4<f32>(unpack2x16float(u3.z), unpack2x16float(u3.w));
 //#else
-        let k0 = kk * 4u * n4;
+        let k0 = b0 + kk * 4u * n4;
         let b00 = vec4<f32>(ld_b(k0 + cl0));
         let b01 = vec4<f32>(ld_b(k0 + n4 + cl0));
         let b02 = vec4<f32>(ld_b(k0 + 2u * n4 + cl0));
@@ -98,7 +103,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     // (a fifth less to compile on lavapipe, the same speed).
     for (var i = 0u; i < 2u * rows_here; i++) {
         let col = col0 + i % 2u;
-        let base = (row0 + i / 2u) * p.c_stride4 + p.c_offset4;
+        let base = c0 + (row0 + i / 2u) * p.c_stride4 + p.c_offset4;
         if (col < n4) {
             c[base + col] = epilogue(acc[i / 2u][i % 2u], select(bias0, bias1, i % 2u == 1u), base + col);
         }

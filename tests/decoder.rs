@@ -80,6 +80,63 @@ fn full_size_golden_end_to_end() {
     check(&mut engine, "full_agents_3", 1e-3);
 }
 
+/// The decoder's and heads' plain 3x3 convs by Winograd's F(2x2, 3x3) and F(4x4, 3x3), forced
+/// (the measured choice may keep either where it wins), against the PyTorch goldens at their
+/// tolerances: the tiny model's scenes, and the full-size model at F(4x4) (128 channels, the
+/// larger f32 error). The other conv3x3 problems run the first kernel after it that they list.
+#[test]
+fn winograd_decoder_convs_match_the_goldens() {
+    use cobevmoe::gpu::tuning::Origin;
+    use cobevmoe::gpu::{ContextOptions, TuningOptions};
+    let forced = |tile: &str| {
+        let force = [
+            tile,
+            "conv3x3_rows_texels",
+            "conv3x3_subgroup_texels",
+            "conv3x3",
+        ]
+        .map(|k| ("conv3x3".to_string(), k.to_string()))
+        .to_vec();
+        let ctx = cobevmoe::GpuContext::with_options(ContextOptions {
+            tuning: Some(TuningOptions {
+                force,
+                ..TuningOptions::rule()
+            }),
+            compile_helpers: Some(0),
+            ..Default::default()
+        })
+        .unwrap();
+        std::sync::Arc::new(ctx)
+    };
+    let ran = |ctx: &cobevmoe::GpuContext, tile: &str| {
+        let n = ctx
+            .tuner()
+            .used()
+            .iter()
+            .filter(|(_, k, o)| k == tile && *o == Origin::Forced)
+            .count();
+        assert!(n >= 1, "{tile} ran no conv");
+        n
+    };
+    for tile in ["conv3x3_winograd", "conv3x3_winograd_f4"] {
+        let ctx = forced(tile);
+        let mut engine = Engine::new(
+            ctx.clone(),
+            &Weights::open(golden("tiny.safetensors")).unwrap(),
+        )
+        .unwrap();
+        eprintln!("{tile}: {} tiny convs", ran(&ctx, tile));
+        for case in common::TINY_CASES {
+            check(&mut engine, case, 1e-4);
+        }
+    }
+    let ctx = forced("conv3x3_winograd_f4");
+    let mut engine = Engine::load(ctx.clone(), repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
+    // The full-size decoder's three plain convs and the heads' conv.
+    assert_eq!(ran(&ctx, "conv3x3_winograd_f4"), 4);
+    check(&mut engine, "full_agents_3", 1e-3);
+}
+
 #[test]
 fn iou_scores_as_cobevt() {
     let truth = [0u8, 1, 1, 0, 2, 2];

@@ -583,3 +583,100 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
         1e-4,
     );
 }
+
+/// The Winograd conv3x3 candidates (`ops::winograd`: F(2x2, 3x3) and F(4x4, 3x3), the decoder's
+/// and heads' convs), forced in turn on channel-first maps: sides that are not multiples of the
+/// tile (ragged edge tiles), a map smaller than one tile, output channels padded to fours, bias
+/// with and without ReLU, a weight set that is off (zeros); held to the CPU reference. An
+/// upsampled input, or weights only on the GPU, do not list them, and forcing them there is
+/// refused by name.
+#[test]
+fn each_winograd_conv3x3_matches_the_reference() {
+    use cobevmoe::ops::conv::{candidates_with, conv3x3_host};
+    for kernel in ["conv3x3_winograd", "conv3x3_winograd_f4"] {
+        let ctx = forced("conv3x3", kernel);
+        let mut r = rng(140);
+        // (in, out, height, width, relu, on)
+        for (ci, co, h, w, relu, on) in [
+            (8, 8, 8, 16, true, true),
+            (4, 5, 7, 5, false, true),
+            (12, 36, 10, 13, true, true),
+            (16, 8, 3, 2, true, true),
+            (8, 12, 6, 6, true, false),
+        ] {
+            let x = uniform(&mut r, ci * h * w, 1.0);
+            let torch_w = uniform(&mut r, co * ci * 9, 0.4);
+            let bias = uniform(&mut r, co, 0.5);
+            let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co, false);
+            let padded = kb.len();
+            let shape = ConvShape {
+                sets: 1,
+                in_channels: ci,
+                out_channels: padded,
+                height: h,
+                width: w,
+            };
+            let flags = ConvFlags {
+                bias: true,
+                relu,
+                ..Default::default()
+            };
+            assert!(candidates_with(&ctx, &shape, flags, true)
+                .iter()
+                .any(|c| c.kernel == kernel));
+            let (bx, bw, bb) = (
+                upload(&ctx, "x", &x),
+                upload(&ctx, "w", &kw),
+                upload(&ctx, "b", &kb),
+            );
+            let enabled = upload(&ctx, "enabled", &[on as u32 as f32]);
+            let out = upload(&ctx, "out", &vec![7.0f32; padded * h * w]);
+            let step = conv3x3_host(
+                &ctx,
+                "conv",
+                (shape, flags),
+                &bx,
+                (&bw, &enabled, Some(&bb)),
+                Some(&kw),
+                &out,
+            )
+            .unwrap();
+            assert_eq!(step.kernel, kernel);
+            assert_eq!(
+                step.dispatches(),
+                3,
+                "input transform, products, output transform"
+            );
+            let mut s = cobevmoe::gpu::Schedule::new();
+            s.push(step);
+            s.run(&ctx).unwrap();
+            let got = ctx.read_f32(out.buffer(), padded * h * w).unwrap();
+            let want = if on {
+                conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags)
+            } else {
+                vec![0.0; co * h * w]
+            };
+            assert_close(
+                &format!("{kernel} {ci}->{co} at {h}x{w}"),
+                &got[..co * h * w],
+                &want,
+                1e-4,
+            );
+            assert!(
+                got[co * h * w..].iter().all(|&v| v == 0.0),
+                "padding channels are zero"
+            );
+        }
+        // Not candidates: an upsampled input; weights the host does not hold.
+        let (shape, _) = shape();
+        let up = ConvFlags {
+            upsample: true,
+            ..Default::default()
+        };
+        assert!(!candidates_with(&ctx, &shape, up, true)
+            .iter()
+            .any(|c| c.kernel == kernel));
+        let m = conv_on(&ctx).expect_err("refused").to_string();
+        assert!(m.contains(kernel), "{m}");
+    }
+}

@@ -166,6 +166,13 @@ impl ShaderSource {
         shader!("conv2d_subgroup_texels", "conv2d_subgroup");
     pub const CONV2D_WINOGRAD_TEXELS: ShaderSource =
         shader!("conv2d_winograd_texels", "conv2d_winograd");
+    /// Winograd's input transform (a prelude of the Winograd conv3x3 candidates).
+    pub const WINOGRAD_INPUT: ShaderSource = shader!("winograd_input");
+    /// The Winograd conv3x3 candidates, named by their last step (the output transform):
+    /// F(2x2, 3x3), and F(4x4, 3x3) with `F4 = true`.
+    pub const CONV3X3_WINOGRAD: ShaderSource = shader!("conv3x3_winograd");
+    pub const CONV3X3_WINOGRAD_F4: ShaderSource =
+        shader!("conv3x3_winograd_f4", "conv3x3_winograd");
     pub const MAX_POOL: ShaderSource = shader!("max_pool");
     pub const IMAGE_PREP: ShaderSource = shader!("image_prep");
     pub const BN_RELU: ShaderSource = shader!("bn_relu");
@@ -217,6 +224,9 @@ impl ShaderSource {
         Self::CONV2D_WINOGRAD,
         Self::CONV2D_SUBGROUP_TEXELS,
         Self::CONV2D_WINOGRAD_TEXELS,
+        Self::WINOGRAD_INPUT,
+        Self::CONV3X3_WINOGRAD,
+        Self::CONV3X3_WINOGRAD_F4,
         Self::MAX_POOL,
         Self::IMAGE_PREP,
         Self::BN_RELU,
@@ -586,6 +596,7 @@ mod tests {
             ShaderSource::ATTENTION_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_ROWS_TEXELS,
+            ShaderSource::CONV3X3_WINOGRAD_F4,
             ShaderSource::CONV2D_SUBGROUP_TEXELS,
             ShaderSource::CONV2D_WINOGRAD_TEXELS,
         ] {

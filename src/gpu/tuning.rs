@@ -30,8 +30,8 @@ pub const TUNE_CACHE_ENV: &str = "COBEVMOE_TUNE_CACHE";
 /// memory; since then a change of the kernels' text alone needs no bump: the choice file's
 /// identity holds their fingerprint, `ShaderSource::fingerprint`); 7: settled shapes move onto
 /// the fastest of the pipelines kept; 8: settling counts a shape once for every step that runs
-/// it).
-pub const TUNER_REVISION: u32 = 8;
+/// it; 9: no settling move makes a shape half again slower, `NOT_NOISE`).
+pub const TUNER_REVISION: u32 = 9;
 /// Forced kernels: `op=kernel[,op=kernel...]` (op names as `--info` lists them).
 pub const KERNEL_ENV: &str = "COBEVMOE_KERNEL";
 
@@ -116,7 +116,7 @@ impl TuningOptions {
     }
 }
 
-/// `op=kernel[,op=kernel...]`.
+/// `op=kernel[,op=kernel...]` (an op named again: the kernels its problems try in turn).
 pub fn parse_force(text: &str) -> Result<Vec<(String, String)>, String> {
     text.split(',')
         .map(str::trim)
@@ -191,6 +191,9 @@ impl Settling {
     }
 }
 
+/// How much slower than a shape's own kernel a move may make it ([`fewer_pipelines`]).
+pub const NOT_NOISE: f64 = 1.3;
+
 /// Moves measured choices of one op onto fewer pipelines where that costs little: while a
 /// pipeline's shapes can all run, at most `within` of the op's measured time a frame slower in
 /// all (summed over its steps, added up over the moves), on pipelines the op keeps anyway, they
@@ -198,6 +201,12 @@ impl Settling {
 /// lavapipe, where a shape's candidates are often within the host's noise of each other: one
 /// GEMM shape of five measured 15 % ahead on the unpacked kernel (its others 15-19 % behind)
 /// cost every later cold start the unpacked kernel's compile. Returns the indices moved.
+///
+/// No shape moves onto a kernel [`NOT_NOISE`] times as slow as its own or slower: that is no
+/// longer the host's noise (single shapes of a first start moved 20-30 %) but a kernel that
+/// wins there (the decoder's 128 -> 128 and 128 -> 64 convs by Winograd's F(4x4), measured
+/// 1.46-2.2x faster than their direct kernels in first starts, 8-9 ms of a 3-agent frame
+/// together), where the budget of a large op (conv3x3's nine shapes) would spend itself on it.
 ///
 /// Then every movable shape goes onto the fastest of the pipelines kept (its op's and the
 /// pinned ones), which saves and adds no compile.
@@ -252,7 +261,7 @@ pub fn fewer_pipelines(
                                 .is_some_and(|q| q != p && kept.contains(q))
                         })
                         .min_by(|a, b| a.1.total_cmp(b.1));
-                    let Some((k, us)) = alternative else {
+                    let Some((k, us)) = alternative.filter(|(_, us)| **us < now * NOT_NOISE) else {
                         moves.clear();
                         break;
                     };
@@ -426,13 +435,17 @@ impl Tuner {
         self.path.as_deref()
     }
 
-    /// The kernel forced for `op`, if any.
-    pub fn forced(&self, op: &str) -> Option<&str> {
+    /// The kernels forced for `op`, in the order given (empty where none is): a problem runs
+    /// the first of them it can (`ops::kernels::choose_measured`), so that one op's shapes
+    /// that differ in what they can run are all forced (the decoder's plain convs onto
+    /// Winograd, its upsampled ones onto row strips).
+    pub fn forced(&self, op: &str) -> Vec<&str> {
         self.options
             .force
             .iter()
-            .find(|(o, _)| o == op)
+            .filter(|(o, _)| o == op)
             .map(|(_, k)| k.as_str())
+            .collect()
     }
 
     /// The remembered choice for `key`.
@@ -875,7 +888,7 @@ mod tests {
     fn moves_add_up_against_the_ops_time_and_need_a_pipeline_kept() {
         let none = std::collections::BTreeSet::new();
         // Three pipelines A, B, C at three shapes; emptying C costs 10 of 300 (the third shape
-        // onto B), then B 35 more (the second and third onto A): at 5 % only C goes, at 20 %
+        // onto B), then B 30 more (the second and third onto A): at 5 % only C goes, at 15 %
         // both.
         let c = |kernel: &str, a: f64, b: f64, cc: f64| Choice {
             kernel: kernel.into(),
@@ -889,7 +902,7 @@ mod tests {
         };
         let shapes = [
             c("a", 100.0, 200.0, 300.0),
-            c("b", 130.0, 100.0, 300.0),
+            c("b", 125.0, 100.0, 300.0),
             c("c", 115.0, 110.0, 100.0),
         ];
         let run = |within: f64| {
@@ -944,15 +957,37 @@ mod tests {
     #[test]
     fn a_move_costs_its_shape_once_for_every_step_that_runs_it() {
         let none = std::collections::BTreeSet::new();
-        // Emptying U moves the first shape from 10 to 13 us: 3 of 30 us measured, within 15 %
-        // counted once, but that shape is ten steps of the frame (ResNet's blocks): 30 of 120.
-        let shapes = || movable("conv2d", [timed("u", 13.0, 10.0), timed("p", 20.0, 40.0)]);
+        // Emptying U moves the first shape from 10 to 12 us: 2 of 30 us measured, within 15 %
+        // counted once, but that shape is ten steps of the frame (ResNet's blocks): 20 of 120.
+        let shapes = || movable("conv2d", [timed("u", 12.0, 10.0), timed("p", 20.0, 40.0)]);
         let mut once = shapes();
         assert_eq!(fewer_pipelines(&mut once, &none, 0.15), vec![0]);
         let mut counted = shapes();
         counted[0].steps = 10;
         assert!(fewer_pipelines(&mut counted, &none, 0.15).is_empty());
         assert_eq!(counted[0].choice.kernel, "u");
+    }
+
+    #[test]
+    fn no_shape_moves_onto_a_kernel_far_slower_than_its_own() {
+        let none = std::collections::BTreeSet::new();
+        // Emptying U (as the decoder's Winograd conv) costs 2.0 of 97 us, within the op's 15 %,
+        // but makes its shape 1.3x slower: it stays. 1.2x slower, it moves.
+        let shapes = |w: f64| {
+            movable(
+                "conv3x3",
+                [
+                    timed("u", w * 1.3, w),
+                    timed("p", 40.0, 80.0),
+                    timed("p", 50.0, 90.0),
+                ],
+            )
+        };
+        let mut e = shapes(6.8);
+        assert!(fewer_pipelines(&mut e, &none, 0.15).is_empty());
+        assert_eq!(e[0].choice.kernel, "u");
+        let mut e = movable("conv3x3", [timed("u", 8.16, 6.8), timed("p", 40.0, 80.0)]);
+        assert_eq!(fewer_pipelines(&mut e, &none, 0.15), vec![0]);
     }
 
     #[test]
@@ -1054,7 +1089,7 @@ mod tests {
         // difference, past 15 %; noted for one step, the same move is within.
         let run = |steps: usize| {
             let t = Tuner::new(TuningOptions::measure(None), "lvp 25".into());
-            t.record("conv2d a", timed("u", 13.0, 10.0));
+            t.record("conv2d a", timed("u", 12.0, 10.0));
             t.record("conv2d b", timed("p", 20.0, 40.0));
             t.note("conv2d a", "u", Origin::Measured);
             for _ in 1..steps {

@@ -11,7 +11,7 @@
 use super::weights::Vb;
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step, Tensor};
-use crate::ops::conv::{conv3x3, conv_weights_for_kernel, ConvFlags, ConvShape};
+use crate::ops::conv::{conv3x3_host, conv_weights_for_kernel, ConvFlags, ConvShape};
 use crate::ops::conv2d::{
     conv2d, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags, Conv2dShape,
 };
@@ -581,6 +581,8 @@ impl Conv2d {
             out_channels: self.out_channels.next_multiple_of(4),
             upsample,
             weight: ctx.tensor_from(&format!("{}.weight", self.name), &[weights.len()], &weights),
+            // The Winograd candidates transform the plain layout (ops::winograd).
+            host: (!upsample).then_some(weights),
             bias: self
                 .bias
                 .is_some()
@@ -711,6 +713,9 @@ pub struct Conv3x3Gpu {
     pub upsample: bool,
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// The weights as `weight` holds them, kept on the host where the Winograd candidates can
+    /// run the conv (not upsampled).
+    host: Option<Vec<f32>>,
     /// The one weight set, always on.
     enabled: Tensor,
 }
@@ -726,23 +731,25 @@ impl Conv3x3Gpu {
         out: &Tensor,
         relu: bool,
     ) -> Result<Step> {
-        conv3x3(
+        let shape = ConvShape {
+            sets: 1,
+            in_channels: self.in_channels,
+            out_channels: self.out_channels,
+            height,
+            width,
+        };
+        let flags = ConvFlags {
+            relu,
+            upsample: self.upsample,
+            ..ConvFlags::default()
+        };
+        conv3x3_host(
             ctx,
             &self.name,
-            ConvShape {
-                sets: 1,
-                in_channels: self.in_channels,
-                out_channels: self.out_channels,
-                height,
-                width,
-            },
-            ConvFlags {
-                relu,
-                upsample: self.upsample,
-                ..ConvFlags::default()
-            },
+            (shape, flags),
             x,
             (&self.weight, &self.enabled, self.bias.as_ref()),
+            self.host.as_deref(),
             out,
         )
     }

@@ -4,6 +4,7 @@
 
 use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
 use super::texels::{static_texels, texels_of};
+use super::winograd::{self, conv3x3_winograd, Tile};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
@@ -170,7 +171,22 @@ pub fn conv3x3(
     shape: ConvShape,
     flags: ConvFlags,
     x: &Tensor,
+    weights: (&Tensor, &Tensor, Option<&Tensor>),
+    out: &Tensor,
+) -> Result<Step> {
+    conv3x3_host(ctx, label, (shape, flags), x, weights, None, out)
+}
+
+/// [`conv3x3`] with the weights also on the host (`host`, the same values in the same layout,
+/// for static weights): the Winograd candidates (`ops::winograd`) transform them at build and
+/// are measured beside the direct kernels where they apply.
+pub fn conv3x3_host(
+    ctx: &GpuContext,
+    label: &str,
+    (shape, flags): (ConvShape, ConvFlags),
+    x: &Tensor,
     (weights, enabled, bias): (&Tensor, &Tensor, Option<&Tensor>),
+    host: Option<&[f32]>,
     out: &Tensor,
 ) -> Result<Step> {
     let flags = ConvFlags {
@@ -198,6 +214,10 @@ pub fn conv3x3(
         "out",
         shape.sets * shape.out_channels * shape.height * shape.width,
     )?;
+    if let Some(host) = host {
+        weights.expect_len(label, "host weights", host.len())?;
+    }
+    let (x_tensor, enabled_tensor, bias_tensor, out_tensor) = (x, enabled, bias, out);
     let (x, enabled, out) = (x.buffer(), enabled.buffer(), out.buffer());
     let bias = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.out_channels.is_multiple_of(4)
@@ -225,15 +245,31 @@ pub fn conv3x3(
         ctx,
         "conv3x3",
         &format!("{shape:?} {flags:?}"),
-        &candidates(ctx, &shape, flags),
+        &candidates_with(ctx, &shape, flags, host.is_some()),
         |kernel, trial| {
-            let enabled = if trial {
+            let enabled_buffer = if trial {
                 trial_enabled.get_or_init(|| {
                     ctx.storage_from("conv3x3: every set on", &vec![1.0f32; shape.sets])
                 })
             } else {
                 enabled
             };
+            if let (Some(tile), Some(host)) = (Tile::of(kernel.kernel), host) {
+                // Trials with every set on, as the direct kernels' (the tensor over the
+                // trial buffer).
+                let on = Tensor::over("conv3x3: every set on", enabled_buffer.clone(), &[1]);
+                let enabled = if trial { &on } else { enabled_tensor };
+                return conv3x3_winograd(
+                    ctx,
+                    label,
+                    tile,
+                    (shape, flags),
+                    x_tensor,
+                    (host, enabled, bias_tensor),
+                    out_tensor,
+                );
+            }
+            let enabled = enabled_buffer;
             // The texel kernels' copy of the weights: written now, or by the step's prelude
             // each frame where a frame writes the weights.
             let copy = if !kernel.reads_texels() {
@@ -473,7 +509,21 @@ pub fn subpixel_layout(
 /// channels upsampled), and wider maps whose rows' strips share their edges; the implicit GEMM
 /// where C_in is a multiple of 4; the direct kernel.
 pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<Candidate> {
+    candidates_with(ctx, shape, flags, false)
+}
+
+/// [`candidates`], and where the weights are on the host (`host`, static) and
+/// [`winograd::applies`], the Winograd convs F(2x2, 3x3) and F(4x4, 3x3) after the direct
+/// kernels of their family (so the rule keeps those): on subgroups where the GEMMs run there.
+pub fn candidates_with(
+    ctx: &GpuContext,
+    shape: &ConvShape,
+    flags: ConvFlags,
+    host: bool,
+) -> Vec<Candidate> {
     let mut list = Vec::new();
+    let winograd = host && winograd::applies(shape, flags);
+    let tiles = [Tile::F2, Tile::F4];
     if let Some(sg) = subgroup_size(ctx) {
         let grid_w = if flags.upsample {
             shape.width / 2
@@ -502,8 +552,14 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
             let gemm = Candidate::subgroup(ShaderSource::CONV3X3_SUBGROUP.name, sg);
             push_with_texel_twin(&mut list, gemm, fit);
         }
+        if winograd {
+            list.extend(tiles.map(|t| Candidate::subgroup(t.source().name, sg)));
+        }
     }
     list.push(Candidate::portable(ShaderSource::CONV3X3.name));
+    if winograd && subgroup_size(ctx).is_none() {
+        list.extend(tiles.map(|t| Candidate::portable(t.source().name)));
+    }
     list
 }
 

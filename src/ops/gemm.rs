@@ -85,6 +85,8 @@ pub struct GemmWeight {
     pub k: usize,
     pub n: usize,
     pub f16: bool,
+    /// Matrices of [K, N] one after another (1 but for [`GemmWeight::batched`]).
+    pub batch: usize,
     /// B as a tensor where it is static (a weight matrix): its texel copy, which the `_texels`
     /// kernels read, is made at their first build and kept with it (`Tensor::texel_copy`);
     /// `None` for maps a frame writes ([`GemmWeight::maps`]).
@@ -147,6 +149,7 @@ impl GemmWeight {
             k,
             n,
             f16: false,
+            batch: 1,
             static_b: None,
         }
     }
@@ -159,6 +162,28 @@ impl GemmWeight {
             k,
             n,
             f16: false,
+            batch: 1,
+        }
+    }
+
+    /// `batch` f32 matrices [K, N] one after another, as [`gemm_batched`] reads them (static:
+    /// the texel kernels read their copy).
+    pub fn batched(
+        ctx: &GpuContext,
+        label: &str,
+        kn: &[f32],
+        batch: usize,
+        k: usize,
+        n: usize,
+    ) -> Self {
+        assert_eq!(
+            kn.len(),
+            batch * k * n,
+            "{label}: {batch} matrices of {k} x {n}"
+        );
+        GemmWeight {
+            batch,
+            ..Self::f32_kn(ctx, label, kn, k, n)
         }
     }
 
@@ -175,6 +200,7 @@ impl GemmWeight {
             k,
             n,
             f16: true,
+            batch: 1,
         }
     }
 }
@@ -388,6 +414,12 @@ pub fn gemm_to_kernel(
         )));
     }
     let m = a.len() / w.k;
+    if w.batch != 1 {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: B holds {} matrices: a batch runs gemm_batched",
+            w.batch
+        )));
+    }
     c.expect_len(label, "C", m * stride)?;
     if epilogue.bias != bias.is_some() {
         return Err(crate::error::Error::Kernel(format!(
@@ -445,28 +477,15 @@ pub fn gemm_to_kernel(
         } else {
             c
         };
-        let copy = if kernel.reads_texels() {
-            let Some(t) = w.texels(ctx, label)? else {
-                return Err(crate::error::Error::Kernel(format!(
-                    "{label}: {} reads a static B, and B is a map",
-                    kernel.kernel
-                )));
-            };
-            Some(t)
-        } else {
-            None
-        };
-        let b: Binding = match &copy {
-            Some(t) => t.into(),
-            None => (&w.buffer).into(),
-        };
-        let bindings = [
-            ("a", a.into()),
-            ("b", b),
-            ("bias", bias.into()),
-            ("c", c.into()),
-        ];
-        gemm_step(ctx, label, kernel, m, w, &params, &defines, &bindings)
+        kernel_step(
+            ctx,
+            label,
+            kernel,
+            (a, w, bias, c),
+            (m, 1),
+            &params,
+            &defines,
+        )
     };
     // The GEMV reads weights packed for it alone: it keeps the rule. A product over a
     // per-frame number of rows is measured over all of them (the trial's grid is the full
@@ -477,7 +496,8 @@ pub fn gemm_to_kernel(
         let forced = ctx
             .tuner()
             .forced("gemm")
-            .and_then(|k| listed(false).into_iter().find(|c| c.kernel == k && gemv(c)));
+            .into_iter()
+            .find_map(|k| listed(false).into_iter().find(|c| c.kernel == k && gemv(c)));
         let kernel = forced.unwrap_or(rule);
         (build(kernel, false)?, kernel)
     } else {
@@ -497,13 +517,125 @@ pub fn gemm_to_kernel(
     Ok((step, kernel))
 }
 
-/// The step of one GEMM kernel (a candidate of [`candidates`]).
+/// The step of `kernel` (a candidate of [`candidates`]) computing `batch` products of `m` rows
+/// each over A, B (its texel copy where the kernel reads one) and C.
+fn kernel_step(
+    ctx: &GpuContext,
+    label: &str,
+    kernel: Candidate,
+    (a, w, bias, c): (&wgpu::Buffer, &GemmWeight, &wgpu::Buffer, &wgpu::Buffer),
+    (m, batch): (usize, usize),
+    params: &Params,
+    defines: &Defines,
+) -> Result<Step> {
+    let copy = if kernel.reads_texels() {
+        let Some(t) = w.texels(ctx, label)? else {
+            return Err(crate::error::Error::Kernel(format!(
+                "{label}: {} reads a static B, and B is a map",
+                kernel.kernel
+            )));
+        };
+        Some(t)
+    } else {
+        None
+    };
+    let b: Binding = match &copy {
+        Some(t) => t.into(),
+        None => (&w.buffer).into(),
+    };
+    let bindings = [
+        ("a", a.into()),
+        ("b", b),
+        ("bias", bias.into()),
+        ("c", c.into()),
+    ];
+    gemm_step(
+        ctx,
+        label,
+        kernel,
+        (m, batch),
+        w,
+        params,
+        defines,
+        &bindings,
+    )
+}
+
+/// `batch` products at once, C[i] = A[i] B[i] for i < `batch` (the grid's z), no epilogue:
+/// `a` [batch, m, k], `w` holding [batch, k, n] (see [`GemmWeight::batched`]), `c` [batch, m,
+/// n], on `kernel` (a subgroup GEMM or the portable one, as [`batched_kernel`] picks; not the
+/// GEMV). Winograd's element-wise products (ops::winograd).
+pub fn gemm_batched(
+    ctx: &GpuContext,
+    label: &str,
+    (a, w, c): (&Tensor, &GemmWeight, &Tensor),
+    batch: usize,
+    kernel: Candidate,
+) -> Result<Step> {
+    let (k, n) = (w.k, w.n);
+    if batch == 0 || k == 0 || !a.len().is_multiple_of(batch * k) {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: A `{}` {:?} is not {batch} products of rows of {k}",
+            a.name(),
+            a.shape()
+        )));
+    }
+    let m = a.len() / (batch * k);
+    c.expect_len(label, "C", batch * m * n)?;
+    if !k.is_multiple_of(4) || !n.is_multiple_of(4) || w.batch != batch {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: {batch} products of {m}x{k}x{n} with B holding {} (sizes multiples of 4)",
+            w.batch
+        )));
+    }
+    if kernel.source().same_file(&ShaderSource::GEMV_SUBGROUP) || w.f16 {
+        return Err(crate::error::Error::Kernel(format!(
+            "{label}: batched products run the f32 GEMMs, not {}",
+            kernel.kernel
+        )));
+    }
+    let params = Params {
+        m: m as u32,
+        n: n as u32,
+        k: k as u32,
+        flags: Epilogue::NONE.flags(),
+        c_stride4: (n / 4) as u32,
+        c_offset4: 0,
+        _pad: [0; 2],
+    };
+    let defines = Defines::new().set("W", "f32").set("ENABLE_F16", "");
+    let buffers = (a.buffer(), w, ctx.unused(), c.buffer());
+    Ok(
+        kernel_step(ctx, label, kernel, buffers, (m, batch), &params, &defines)?
+            .with_flops(2 * (batch * m * k * n) as u64),
+    )
+}
+
+/// The kernel [`gemm_batched`] runs on `ctx`: the f32 subgroup GEMM reading B from its buffer,
+/// on 16-row tiles, where subgroups are the fast path, else the portable GEMM. That pipeline is
+/// the FusionModule's (its 128-row f32 products), so the Winograd convs add no GEMM compile to
+/// a cold start; at the decoder's shapes (36 products of 256 x 128 x 64, lavapipe on the Zen 5
+/// EPYC, `examples/compile_time ab`) it ran within the host's noise of the texel twin on 32-row
+/// tiles (4.8 against 4.1 ms, then 3.5 against 5.4 for the texel twin on 16 rows).
+pub fn batched_kernel(ctx: &GpuContext) -> Candidate {
+    let portable = Candidate::portable(ShaderSource::GEMM.name);
+    match subgroup_size(ctx) {
+        Some(sg) => {
+            let f32_gemm = Candidate::subgroup(ShaderSource::GEMM_SUBGROUP.name, sg)
+                .with_weights(WeightStorage::F32);
+            choose(ctx, &[f32_gemm, portable])
+        }
+        None => portable,
+    }
+}
+
+/// The step of one GEMM kernel over `batch` products of `m` rows (the grid's z).
 #[allow(clippy::too_many_arguments)]
 fn gemm_step(
     ctx: &GpuContext,
     label: &str,
     kernel: Candidate,
-    m: usize,
+    (m, batch): (usize, usize),
     w: &GemmWeight,
     params: &Params,
     defines: &Defines,
@@ -512,6 +644,7 @@ fn gemm_step(
     let texels = kernel.reads_texels();
     let defines = &defines.clone().set("B_TEXELS", texels);
     let source = kernel.source();
+    let batched = |[x, y, _]: [u32; 3]| [x, y, batch as u32];
     let step = match kernel.subgroup {
         Some(sg) if source.same_file(&ShaderSource::GEMV_SUBGROUP) => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
@@ -536,7 +669,8 @@ fn gemm_step(
             )?
         }
         Some(sg) => {
-            let rows = rows_of(&kernel, m);
+            // A batch on 16-row tiles (see [`batched_kernel`]).
+            let rows = if batch > 1 { 16 } else { rows_of(&kernel, m) };
             let packed = kernel.weights == WeightStorage::PackedF16;
             let defines = if packed {
                 defines.clone().set("W", "u32").set("ENABLE_F16", "")
@@ -555,7 +689,11 @@ fn gemm_step(
                 &defines,
                 params,
                 bindings,
-                grid(&kernel, m, m, w.n),
+                [
+                    (w.n / 4).div_ceil(2 * sg as usize) as u32,
+                    m.div_ceil(rows) as u32,
+                    batch as u32,
+                ],
             )?
         }
         None => Step::build_bound(
@@ -565,7 +703,7 @@ fn gemm_step(
             defines,
             params,
             bindings,
-            grid(&kernel, m, m, w.n),
+            batched(grid(&kernel, m, m, w.n)),
         )?,
     };
     Ok(step)

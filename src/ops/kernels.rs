@@ -102,7 +102,8 @@ pub fn choose(ctx: &GpuContext, candidates: &[Candidate]) -> Candidate {
 
 /// The step an op runs for the problem `key` (the op's name and its shape), built by
 /// `build(candidate, trial)` for the kernel chosen among `candidates`:
-/// * a kernel forced for `op` (`COBEVMOE_KERNEL`), which must be one of the candidates;
+/// * a kernel forced for `op` (`COBEVMOE_KERNEL`): the first of those forced that is one of
+///   the candidates (none is an error);
 /// * with the context measuring, the remembered choice for `key`, or else every candidate
 ///   built with `trial` true (bindings whose per-frame contents make the kernel do its full
 ///   work: enabled sets, live keys) and timed at this shape, the fastest kept and remembered;
@@ -131,11 +132,14 @@ pub fn choose_measured_kernel(
 ) -> Result<(Step, Candidate)> {
     let tuner = ctx.tuner();
     let key = format!("{op} {key}");
-    if let Some(kernel) = tuner.forced(op) {
-        let Some(c) = candidates.iter().find(|c| c.kernel == kernel) else {
+    let forced = tuner.forced(op);
+    if !forced.is_empty() {
+        let listed = |k: &&str| candidates.iter().find(|c| c.kernel == *k);
+        let Some(c) = forced.iter().find_map(listed) else {
             let names: Vec<&str> = candidates.iter().map(|c| c.kernel).collect();
             return Err(Error::Input(format!(
-                "{KERNEL_ENV} forces {op}={kernel}, but {key} can run only {}",
+                "{KERNEL_ENV} forces {op}={}, but {key} can run only {}",
+                forced.join(" or "),
                 names.join(", ")
             )));
         };

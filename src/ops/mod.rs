@@ -17,6 +17,7 @@ pub mod segmentation;
 pub mod texels;
 pub mod transpose;
 pub mod warp;
+pub mod winograd;
 
 /// A kernel family's flag bits, by the names its shared WGSL file gives them (each family's
 /// table is held to those `const` lines by a unit test).

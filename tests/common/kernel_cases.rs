@@ -212,6 +212,50 @@ pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
     check_gemm(ctx, 12, 24, 72, Epilogue::NONE, false, 8);
 }
 
+/// A batch of products in one dispatch (`gemm_batched`, Winograd's element-wise products):
+/// each against the CPU reference of its own A and B, ragged row tiles, on the f32 subgroup GEMM
+/// (the portable one where subgroups are not the fast path).
+pub fn batched_gemm_matches_reference_for_each_product(ctx: &Ctx) {
+    use cobevmoe::ops::gemm::{batched_kernel, gemm_batched};
+    let mut r = rng(12);
+    for (batch, m, k, n) in [(3, 150, 20, 24), (16, 37, 8, 36), (2, 5, 12, 8)] {
+        let a = uniform(&mut r, batch * m * k, 1.0);
+        let b = uniform(&mut r, batch * k * n, 1.0); // [batch, K, N]
+        let (ba, bc) = (
+            upload(ctx, "a", &a),
+            upload(ctx, "c", &vec![5.0f32; batch * m * n]),
+        );
+        let w = GemmWeight::batched(ctx, "b", &b, batch, k, n);
+        let kernel = batched_kernel(ctx);
+        let step = gemm_batched(ctx, "batched", (&ba, &w, &bc), batch, kernel).unwrap();
+        assert_eq!(step.kernel, kernel.kernel);
+        let mut s = Schedule::new();
+        s.push(step);
+        s.run(ctx).unwrap();
+        let got = ctx.read_f32(bc.buffer(), batch * m * n).unwrap();
+        for i in 0..batch {
+            // gemm_ref takes PyTorch's (out, in) layout.
+            let bt = cobevmoe::ops::gemm::transpose_host(&b[i * k * n..(i + 1) * k * n], k, n);
+            let want = gemm_ref(
+                &a[i * m * k..(i + 1) * m * k],
+                &bt,
+                None,
+                m,
+                k,
+                n,
+                Activation::None,
+                None,
+            );
+            assert_close(
+                &format!("product {i} of {batch} ({m}x{k}x{n}, {})", kernel.kernel),
+                &got[i * m * n..(i + 1) * m * n],
+                &want,
+                1e-4,
+            );
+        }
+    }
+}
+
 pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
     // The k, v projection of SwapFusion: columns 8..24 of a 32-wide C, accumulate epilogue,
     // only the first `needed` of 80 rows (an indirect grid); everything else of C stays as it was.
@@ -1360,7 +1404,7 @@ pub fn steps_are_checked_against_their_shaders_parameters_and_bindings(ctx: &Ctx
 #[macro_export]
 macro_rules! kernel_tests {
     ($ctx:path) => {
-        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, texel_copies_hold_every_element_in_every_format, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
+        $crate::kernel_tests!(@each $ctx; layer_norm_matches_reference, gemm_plain_and_ragged_edges, batched_gemm_matches_reference_for_each_product, gemm_into_a_column_range_over_a_per_frame_number_of_rows, gemm_bias_gelu_and_residual_epilogues, gemm_relu_and_sigmoid_epilogues_with_single_rows, gemm_with_f16_weights, attention_with_windows_as_wide_as_a_subgroup, window_attention_with_masked_keys_for_1_to_5_agents, grid_attention_with_masked_keys_for_1_to_5_agents, masked_keys_change_nothing_when_their_values_change, texel_copies_hold_every_element_in_every_format, agent_mean_matches_reference, transpose_matches_reference, pipelines_are_cached, an_unknown_adapter_is_a_clear_error, f16_weights_fall_back_to_f32_without_shader_f16, warp_and_roi_mask_match_reference_on_random_transforms, decoder_conv_with_bias_relu_upsample_and_padded_outputs, spatial_mean_matches_reference_at_an_offset, both_poolings_match_reference_and_skip_padded_slots, per_slot_linear_layers_match_reference_in_one_dispatch, masked_gate_matches_reference_for_1_to_5_real_agents_and_any_fill, gated_sum_matches_reference_with_scale_and_residual, fusion_weights_scale_each_map_block_and_keep_only_used_slots, one_by_one_conv_as_a_gemm_over_maps_with_a_partial_product_first, dynamic_conv_matches_reference_for_every_expert_and_padding_mode, padding_modes_read_where_torch_pad_does, segmentation_softmax_and_argmax_match_reference, a_read_plan_returns_each_buffer_by_its_handle, steps_are_checked_against_their_shaders_parameters_and_bindings, conv2d_any_kernel_stride_and_padding_with_bias_relu_and_residual, max_pool_matches_reference_at_the_edges, image_prep_normalises_and_resizes_as_the_reference, bn_relu_and_pixel_unshuffle_match_reference, camera_embeddings_match_reference_in_both_layouts, bev_query_projections_match_layer_norm_then_linear, cross_view_attention_matches_reference_for_windows_and_grids, ops_refuse_tensors_of_the_wrong_size_by_name, pillar_features_and_scatter_match_reference, pixel_shuffle_into_a_channel_range_matches_reference);
     };
     (@each $ctx:path; $($case:ident),*) => {
         $(

@@ -1,0 +1,119 @@
+// A 3x3 conv by Winograd's minimal filtering (ops::winograd), its last step and the kernel the
+// conv3x3 candidates name: `conv3x3_winograd` F(2x2, 3x3), `conv3x3_winograd_f4` F(4x4, 3x3).
+// The output transform (the inverse of winograd_input.wgsl's tiles): the
+// E = N * N element-wise products m [E, tiles, C / 4] (vec4s, four output channels each; the
+// batched GEMM of ops::winograd wrote them) give tile t's T x T output cells as A^T m A
+// (T = {{T}}, N = T + 2), then the conv's epilogue: the bias, ReLU; a weight set that is off
+// writes zeros (as the direct kernels do). out [C, H, W] channel-first. An invocation is one
+// tile and four channels.
+
+const T: u32 = {{T}}u;
+const N: u32 = T + 2u;
+const E: u32 = N * N;
+
+struct Params {
+    channels: u32,
+    height: u32,
+    width: u32,
+    tiles_w: u32,
+    tiles: u32,
+    // E and T * T, passed so that the loops over them keep a run-time trip count (see
+    // winograd_input.wgsl)
+    products: u32,
+    cells: u32,
+    // FLAG_* bits below
+    flags: u32,
+}
+
+const FLAG_BIAS: u32 = 1u;
+const FLAG_RELU: u32 = 2u;
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
+@group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
+@group(0) @binding(3) var<storage, read> enabled: array<f32>;
+@group(0) @binding(4) var<storage, read_write> out: array<f32>;
+
+// A^T applied to one line of the products (a column, then a row): N values -> T.
+fn at(d: array<vec4<f32>, N>) -> array<vec4<f32>, T> {
+    var r: array<vec4<f32>, T>;
+//#if {{F4}}
+    let s12 = d[1] + d[2];
+    let d12 = d[1] - d[2];
+    let s34 = d[3] + d[4];
+    let d34 = d[3] - d[4];
+    r[0] = d[0] + s12 + s34;
+    r[1] = d12 + 2.0 * d34;
+    r[2] = s12 + 4.0 * s34;
+    r[3] = d12 + 8.0 * d34 + d[5];
+//#else
+    r[0] = d[0] + d[1] + d[2];
+    r[1] = d[1] - d[2] - d[3];
+//#endif
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let c4n = p.channels / 4u;
+    let i = gid.x + gid.y * nwg.x * 64u; // ops::grid_1d
+    if (i >= p.tiles * c4n) {
+        return;
+    }
+    let c4 = i % c4n;
+    let t = i / c4n;
+    let stride = p.tiles * c4n;
+
+    var d: array<vec4<f32>, E>;
+    for (var k = 0u; k < p.products; k++) {
+        d[k] = m[k * stride + t * c4n + c4];
+    }
+    // A^T m, column by column (T x N), then (A^T m) A, row by row (T x T).
+    var u: array<vec4<f32>, T * N>;
+    for (var b = 0u; b < N; b++) {
+        var line: array<vec4<f32>, N>;
+        for (var a = 0u; a < N; a++) {
+            line[a] = d[a * N + b];
+        }
+        let r = at(line);
+        for (var a = 0u; a < T; a++) {
+            u[a * N + b] = r[a];
+        }
+    }
+    var o: array<vec4<f32>, T * T>;
+    for (var a = 0u; a < T; a++) {
+        var line: array<vec4<f32>, N>;
+        for (var b = 0u; b < N; b++) {
+            line[b] = u[a * N + b];
+        }
+        let r = at(line);
+        for (var b = 0u; b < T; b++) {
+            o[a * T + b] = r[b];
+        }
+    }
+
+    let on = enabled[0] != 0.0;
+    var b4 = vec4<f32>(0.0);
+    if ((p.flags & FLAG_BIAS) != 0u) {
+        b4 = bias[c4];
+    }
+    let area = p.height * p.width;
+    let base = 4u * c4 * area;
+    let row0 = (t / p.tiles_w) * T;
+    let col0 = (t % p.tiles_w) * T;
+    for (var k = 0u; k < p.cells; k++) {
+        let r = row0 + k / T;
+        let c = col0 + k % T;
+        if (r < p.height && c < p.width) {
+            var value = select(vec4<f32>(0.0), o[k] + b4, on);
+            if ((p.flags & FLAG_RELU) != 0u) {
+                value = max(value, vec4<f32>(0.0));
+            }
+            let s = base + r * p.width + c;
+            out[s] = value.x;
+            out[s + area] = value.y;
+            out[s + 2u * area] = value.z;
+            out[s + 3u * area] = value.w;
+        }
+    }
+}

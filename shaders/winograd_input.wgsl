@@ -1,0 +1,104 @@
+// Winograd's input transform for a 3x3 conv, stride 1, one cell of zero padding, over a
+// channel-first map x [C, H, W]: the output is cut into tiles of T x T cells (T = {{T}}: the
+// candidates F(2x2, 3x3) and F(4x4, 3x3)); tile t reads its N x N input patch d (N = T + 2,
+// starting one cell up and left of the tile) and writes B^T d B, whose element e is row t of
+// the e-th of the E = N * N products (ops::winograd): v [E, tiles, C / 4] vec4s, four input
+// channels a vec4, so that each product's A is [tiles, C] row-major. An invocation is one tile
+// and four channels; the transform is additions and small constant multiples only.
+
+const T: u32 = {{T}}u;
+const N: u32 = T + 2u;
+const E: u32 = N * N;
+
+struct Params {
+    channels: u32,
+    height: u32,
+    width: u32,
+    tiles_w: u32,
+    tiles: u32,
+    // E, passed so that the loops over the patch keep a run-time trip count
+    products: u32,
+    _pad0: u32,
+    _pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
+@group(0) @binding(1) var<storage, read> x: array<f32>;
+@group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
+
+// B^T applied to one line of the patch (a column, then a row): d -> B^T d.
+fn bt(d: array<vec4<f32>, N>) -> array<vec4<f32>, N> {
+    var r: array<vec4<f32>, N>;
+//#if {{F4}}
+    r[0] = 4.0 * d[0] - 5.0 * d[2] + d[4];
+    r[1] = d[3] + d[4] - 4.0 * (d[1] + d[2]);
+    r[2] = d[4] - d[3] + 4.0 * (d[1] - d[2]);
+    r[3] = d[4] - d[2] + 2.0 * (d[3] - d[1]);
+    r[4] = d[4] - d[2] + 2.0 * (d[1] - d[3]);
+    r[5] = 4.0 * d[1] - 5.0 * d[3] + d[5];
+//#else
+    r[0] = d[0] - d[2];
+    r[1] = d[1] + d[2];
+    r[2] = d[2] - d[1];
+    r[3] = d[1] - d[3];
+//#endif
+    return r;
+}
+
+@compute @workgroup_size(64)
+fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
+    let c4n = p.channels / 4u;
+    let i = gid.x + gid.y * nwg.x * 64u; // ops::grid_1d
+    if (i >= p.tiles * c4n) {
+        return;
+    }
+    let c4 = i % c4n;
+    let t = i / c4n;
+    let top = i32((t / p.tiles_w) * T) - 1;
+    let left = i32((t % p.tiles_w) * T) - 1;
+    let area = p.height * p.width;
+    let base = 4u * c4 * area;
+
+    // The loads and the stores in loops of a run-time trip count (`p.products` = E): NIR unrolls
+    // constant ones, and on lavapipe every storage access of a lane-varying address compiles
+    // into a branch per lane, LLVM's time growing faster than their count. The arrays they
+    // index at run time live in memory; the transform between them has constant indices.
+    var d: array<vec4<f32>, E>;
+    for (var k = 0u; k < p.products; k++) {
+        let r = top + i32(k / N);
+        let c = left + i32(k % N);
+        var value = vec4<f32>(0.0);
+        if (r >= 0 && r < i32(p.height) && c >= 0 && c < i32(p.width)) {
+            let s = base + u32(r) * p.width + u32(c);
+            value = vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
+        }
+        d[k] = value;
+    }
+    // B^T d, column by column, then (B^T d) B, row by row.
+    var u: array<vec4<f32>, E>;
+    for (var b = 0u; b < N; b++) {
+        var line: array<vec4<f32>, N>;
+        for (var a = 0u; a < N; a++) {
+            line[a] = d[a * N + b];
+        }
+        let r = bt(line);
+        for (var a = 0u; a < N; a++) {
+            u[a * N + b] = r[a];
+        }
+    }
+    var w: array<vec4<f32>, E>;
+    for (var a = 0u; a < N; a++) {
+        var line: array<vec4<f32>, N>;
+        for (var b = 0u; b < N; b++) {
+            line[b] = u[a * N + b];
+        }
+        let r = bt(line);
+        for (var b = 0u; b < N; b++) {
+            w[a * N + b] = r[b];
+        }
+    }
+    let stride = p.tiles * c4n;
+    for (var k = 0u; k < p.products; k++) {
+        v[k * stride + t * c4n + c4] = w[k];
+    }
+}

@@ -1,0 +1,442 @@
+//! 3x3 convolutions (stride 1, one cell of zero padding) by Winograd's minimal filtering
+//! F(T x T, 3 x 3) over channel-first maps: a tile of T x T output cells is
+//! `A^T [ (G g G^T) . (B^T d B) ] A` over its (T + 2)^2 input patch d, and the element-wise
+//! products, summed over input channels, are E = (T + 2)^2 GEMMs [tiles, C_in] x [C_in, C_out].
+//! Three steps: the input transform (`winograd_input.wgsl`), the E products as one batched GEMM
+//! ([`gemm::gemm_batched`], the weights transformed once at build), the output transform with the
+//! conv's epilogue (`conv3x3_winograd.wgsl`). F(2x2) multiplies 2.25x less than the direct
+//! sum, F(4x4) 4x less, for larger transforms and a larger f32 error (its points 0, +-1, +-2
+//! and constants up to 1/24; held to the CPU reference by the kernel tests).
+//!
+//! Candidates of `ops::conv::conv3x3` for the decoder's and heads' convs (static weights,
+//! zero padding, no upsampling, one weight set); the tuner measures them against the direct
+//! kernels.
+
+use super::conv::{ConvFlags, ConvShape, PaddingMode};
+use super::gemm::{self, GemmWeight};
+use super::kernels::Candidate;
+use crate::error::{Error, Result};
+use crate::gpu::{Defines, GpuContext, ShaderSource, Step, Tensor};
+
+/// Which minimal filtering: output tiles of 2 x 2 or 4 x 4 cells.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tile {
+    F2,
+    F4,
+}
+
+/// G of F(2x2, 3x3) (4 x 3) and of F(4x4, 3x3) (6 x 3), Lavin and Gray's.
+const G2: [[f64; 3]; 4] = [
+    [1.0, 0.0, 0.0],
+    [0.5, 0.5, 0.5],
+    [0.5, -0.5, 0.5],
+    [0.0, 0.0, 1.0],
+];
+const G4: [[f64; 3]; 6] = [
+    [0.25, 0.0, 0.0],
+    [-1.0 / 6.0, -1.0 / 6.0, -1.0 / 6.0],
+    [-1.0 / 6.0, 1.0 / 6.0, -1.0 / 6.0],
+    [1.0 / 24.0, 1.0 / 12.0, 1.0 / 6.0],
+    [1.0 / 24.0, -1.0 / 12.0, 1.0 / 6.0],
+    [0.0, 0.0, 1.0],
+];
+/// B^T (N x N) and A^T (T x N), as the shaders write them out.
+const BT2: [[f64; 4]; 4] = [
+    [1.0, 0.0, -1.0, 0.0],
+    [0.0, 1.0, 1.0, 0.0],
+    [0.0, -1.0, 1.0, 0.0],
+    [0.0, 1.0, 0.0, -1.0],
+];
+const AT2: [[f64; 4]; 2] = [[1.0, 1.0, 1.0, 0.0], [0.0, 1.0, -1.0, -1.0]];
+const BT4: [[f64; 6]; 6] = [
+    [4.0, 0.0, -5.0, 0.0, 1.0, 0.0],
+    [0.0, -4.0, -4.0, 1.0, 1.0, 0.0],
+    [0.0, 4.0, -4.0, -1.0, 1.0, 0.0],
+    [0.0, -2.0, -1.0, 2.0, 1.0, 0.0],
+    [0.0, 2.0, -1.0, -2.0, 1.0, 0.0],
+    [0.0, 4.0, 0.0, -5.0, 0.0, 1.0],
+];
+const AT4: [[f64; 6]; 4] = [
+    [1.0, 1.0, 1.0, 1.0, 1.0, 0.0],
+    [0.0, 1.0, -1.0, 2.0, -2.0, 0.0],
+    [0.0, 1.0, 1.0, 4.0, 4.0, 0.0],
+    [0.0, 1.0, -1.0, 8.0, -8.0, 1.0],
+];
+
+impl Tile {
+    /// The tile of candidate `kernel`, if it is a Winograd one.
+    pub fn of(kernel: &str) -> Option<Tile> {
+        if kernel == ShaderSource::CONV3X3_WINOGRAD.name {
+            Some(Tile::F2)
+        } else if kernel == ShaderSource::CONV3X3_WINOGRAD_F4.name {
+            Some(Tile::F4)
+        } else {
+            None
+        }
+    }
+
+    /// The candidate's kernel (its last step's shader).
+    pub fn source(self) -> &'static ShaderSource {
+        match self {
+            Tile::F2 => &ShaderSource::CONV3X3_WINOGRAD,
+            Tile::F4 => &ShaderSource::CONV3X3_WINOGRAD_F4,
+        }
+    }
+
+    /// Output cells along a tile's side (T).
+    pub fn cells(self) -> usize {
+        match self {
+            Tile::F2 => 2,
+            Tile::F4 => 4,
+        }
+    }
+
+    /// Input cells along a patch's side (N = T + 2).
+    pub fn side(self) -> usize {
+        self.cells() + 2
+    }
+
+    /// Element-wise products per tile (E = N * N): the batch of the GEMM.
+    pub fn products(self) -> usize {
+        self.side() * self.side()
+    }
+
+    fn g(self, a: usize, k: usize) -> f64 {
+        match self {
+            Tile::F2 => G2[a][k],
+            Tile::F4 => G4[a][k],
+        }
+    }
+
+    fn bt(self, a: usize, k: usize) -> f64 {
+        match self {
+            Tile::F2 => BT2[a][k],
+            Tile::F4 => BT4[a][k],
+        }
+    }
+
+    fn at(self, a: usize, k: usize) -> f64 {
+        match self {
+            Tile::F2 => AT2[a][k],
+            Tile::F4 => AT4[a][k],
+        }
+    }
+
+    /// Tiles along (rows, columns) of an output map of `height` x `width`.
+    pub fn grid(self, height: usize, width: usize) -> (usize, usize) {
+        (height.div_ceil(self.cells()), width.div_ceil(self.cells()))
+    }
+}
+
+/// U = G g G^T for every (input, output) channel pair of weights in the 3x3 kernels' layout
+/// ([`super::conv::kernel_layout`]: [ky, kx, in, out]), as the batched GEMM reads B:
+/// [E, in, out], computed in f64 and rounded once.
+pub fn transform_weights(
+    tile: Tile,
+    w: &[f32],
+    in_channels: usize,
+    out_channels: usize,
+) -> Vec<f32> {
+    let (n, pair) = (tile.side(), in_channels * out_channels);
+    assert_eq!(
+        w.len(),
+        9 * pair,
+        "3x3 weights of {in_channels} -> {out_channels}"
+    );
+    let mut u = vec![0.0f32; n * n * pair];
+    for j in 0..pair {
+        let g = |ky: usize, kx: usize| w[(ky * 3 + kx) * pair + j] as f64;
+        // G g, then (G g) G^T.
+        let gg: Vec<[f64; 3]> = (0..n)
+            .map(|a| std::array::from_fn(|kx| (0..3).map(|ky| tile.g(a, ky) * g(ky, kx)).sum()))
+            .collect();
+        for a in 0..n {
+            for b in 0..n {
+                let v: f64 = (0..3).map(|kx| gg[a][kx] * tile.g(b, kx)).sum();
+                u[(a * n + b) * pair + j] = v as f32;
+            }
+        }
+    }
+    u
+}
+
+/// CPU reference of the algorithm itself (f64, the transforms as matrices): the conv of
+/// `x` [C_in, H, W] with `w` [C_out, C_in, 3, 3] (PyTorch's layout), zero padding, no bias.
+/// Equal to the direct sum up to rounding: the unit test holds the transforms' constants to it.
+pub fn winograd_ref(
+    tile: Tile,
+    x: &[f32],
+    w: &[f32],
+    (in_channels, out_channels): (usize, usize),
+    (height, width): (usize, usize),
+) -> Vec<f32> {
+    let (t, n) = (tile.cells(), tile.side());
+    let (tiles_h, tiles_w) = tile.grid(height, width);
+    let mut out = vec![0.0f32; out_channels * height * width];
+    let sandwich = |m: &dyn Fn(usize, usize) -> f64, rows: usize, d: &[f64], k: usize| {
+        // M d M^T for M (rows x k), d (k x k)
+        let mut r = vec![0.0f64; rows * rows];
+        for a in 0..rows {
+            for b in 0..rows {
+                r[a * rows + b] = (0..k)
+                    .flat_map(|i| (0..k).map(move |j| (i, j)))
+                    .map(|(i, j)| m(a, i) * d[i * k + j] * m(b, j))
+                    .sum();
+            }
+        }
+        r
+    };
+    for ty in 0..tiles_h {
+        for tx in 0..tiles_w {
+            // The transformed patches of every input channel.
+            let v: Vec<Vec<f64>> = (0..in_channels)
+                .map(|i| {
+                    let d: Vec<f64> = (0..n * n)
+                        .map(|k| {
+                            let r = (ty * t + k / n) as isize - 1;
+                            let c = (tx * t + k % n) as isize - 1;
+                            let inside = (0..height as isize).contains(&r)
+                                && (0..width as isize).contains(&c);
+                            if inside {
+                                x[(i * height + r as usize) * width + c as usize] as f64
+                            } else {
+                                0.0
+                            }
+                        })
+                        .collect();
+                    sandwich(&|a, k| tile.bt(a, k), n, &d, n)
+                })
+                .collect();
+            for o in 0..out_channels {
+                let mut m = vec![0.0f64; n * n];
+                for (i, vi) in v.iter().enumerate() {
+                    let g: Vec<f64> = (0..9)
+                        .map(|k| w[(o * in_channels + i) * 9 + k] as f64)
+                        .collect();
+                    let u = sandwich(&|a, k| tile.g(a, k), n, &g, 3);
+                    for e in 0..n * n {
+                        m[e] += u[e] * vi[e];
+                    }
+                }
+                let y = sandwich(&|a, k| tile.at(a, k), t, &m, n);
+                for (k, v) in y.iter().enumerate() {
+                    let (r, c) = (ty * t + k / t, tx * t + k % t);
+                    if r < height && c < width {
+                        out[(o * height + r) * width + c] = *v as f32;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Whether the Winograd candidates can run a conv of `shape` with `flags`: one static weight
+/// set, zero padding, no upsampling, no residual, input channels a multiple of 4.
+pub fn applies(shape: &ConvShape, flags: ConvFlags) -> bool {
+    shape.sets == 1
+        && !flags.upsample
+        && !flags.residual
+        && !flags.per_frame_weights
+        && flags.padding == PaddingMode::Zeros
+        && shape.in_channels.is_multiple_of(4)
+}
+
+crate::kernel_params! {
+    /// `conv3x3_winograd.wgsl`'s parameters.
+    struct Params {
+        channels: u32,
+        height: u32,
+        width: u32,
+        tiles_w: u32,
+        tiles: u32,
+        products: u32,
+        cells: u32,
+        flags: u32,
+    }
+}
+
+crate::kernel_params! {
+    /// `winograd_input.wgsl`'s parameters.
+    struct InputParams {
+        channels: u32,
+        height: u32,
+        width: u32,
+        tiles_w: u32,
+        tiles: u32,
+        products: u32,
+        _pad0: u32,
+        _pad1: u32,
+    }
+}
+
+/// The flag bits of `conv3x3_winograd.wgsl` (a unit test holds them to its `const` lines).
+pub const FLAGS: [(&str, u32); 2] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2)];
+
+/// Invocations per workgroup of both transforms.
+const WORKGROUP: usize = 64;
+
+/// The step of the Winograd conv `tile` for `shape` (see [`applies`]): `out` [C_out, H, W] =
+/// conv of `x` [C_in, H, W] with `host` (the weights in the 3x3 kernels' layout, C_out padded
+/// to 4s), the bias where given, ReLU per `flags`; a set `enabled` says is off writes zeros.
+/// The transforms and the products are one step (the input transform and the GEMM its
+/// prelude), their scratch made here and kept by the step's bind groups.
+#[allow(clippy::too_many_arguments)]
+pub fn conv3x3_winograd(
+    ctx: &GpuContext,
+    label: &str,
+    tile: Tile,
+    (shape, flags): (ConvShape, ConvFlags),
+    x: &Tensor,
+    (host, enabled, bias): (&[f32], &Tensor, Option<&Tensor>),
+    out: &Tensor,
+) -> Result<Step> {
+    if !applies(&shape, flags) {
+        return Err(Error::Kernel(format!(
+            "{label}: Winograd takes no conv {shape:?} {flags:?}"
+        )));
+    }
+    let (cin, cout) = (shape.in_channels, shape.out_channels);
+    let (th, tw) = tile.grid(shape.height, shape.width);
+    let tiles = th * tw;
+    let e = tile.products();
+    let v = ctx.tensor(&format!("{label}: winograd V"), &[e, tiles, cin]);
+    let m = ctx.tensor(&format!("{label}: winograd M"), &[e, tiles, cout]);
+    let u = GemmWeight::batched(
+        ctx,
+        &format!("{label}: winograd U"),
+        &transform_weights(tile, host, cin, cout),
+        e,
+        cin,
+        cout,
+    );
+    let f4 = tile == Tile::F4;
+    let defines = Defines::new().set("T", tile.cells()).set("F4", f4);
+    let geometry = |channels: usize| Params {
+        channels: channels as u32,
+        height: shape.height as u32,
+        width: shape.width as u32,
+        tiles_w: tw as u32,
+        tiles: tiles as u32,
+        products: e as u32,
+        cells: (tile.cells() * tile.cells()) as u32,
+        flags: 0,
+    };
+    let g = geometry(cin);
+    let input = Step::build_bound(
+        ctx,
+        format!("{label}: winograd input"),
+        &ShaderSource::WINOGRAD_INPUT,
+        &defines,
+        &InputParams {
+            channels: g.channels,
+            height: g.height,
+            width: g.width,
+            tiles_w: g.tiles_w,
+            tiles: g.tiles,
+            products: g.products,
+            _pad0: 0,
+            _pad1: 0,
+        },
+        &[("x", x.buffer().into()), ("v", v.buffer().into())],
+        super::grid_1d(tiles * cin / 4, WORKGROUP),
+    )?;
+    let kernel: Candidate = gemm::batched_kernel(ctx);
+    let products = gemm::gemm_batched(
+        ctx,
+        &format!("{label}: winograd products"),
+        (&v, &u, &m),
+        e,
+        kernel,
+    )?
+    // Counted once, as the direct conv's, by the op (ops::conv).
+    .with_flops(0);
+    let t = super::FlagTable(&FLAGS);
+    let params = Params {
+        flags: t.bit(bias.is_some(), "FLAG_BIAS") | t.bit(flags.relu, "FLAG_RELU"),
+        ..geometry(cout)
+    };
+    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
+    let output = Step::build_bound(
+        ctx,
+        label,
+        tile.source(),
+        &defines,
+        &params,
+        &[
+            ("m", m.buffer().into()),
+            ("bias", bias.into()),
+            ("enabled", enabled.buffer().into()),
+            ("out", out.buffer().into()),
+        ],
+        super::grid_1d(tiles * cout / 4, WORKGROUP),
+    )?;
+    Ok(output.after(vec![input, products]))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_flag_table_is_the_shaders() {
+        super::super::conv::assert_flags_are_the_shaders(
+            include_str!("../../shaders/conv3x3_winograd.wgsl"),
+            &FLAGS,
+        );
+    }
+
+    /// The transforms' constants: F(2x2) and F(4x4) against the direct sum, on maps whose
+    /// sides are not multiples of the tile (ragged edge tiles).
+    #[test]
+    fn both_tiles_compute_the_direct_convolution() {
+        let (cin, cout, h, w) = (3, 2, 7, 5);
+        let mut seed = 7u32;
+        let mut rand = || {
+            seed = seed.wrapping_mul(1664525).wrapping_add(1013904223);
+            (seed >> 8) as f32 / (1u32 << 24) as f32 - 0.5
+        };
+        let x: Vec<f32> = (0..cin * h * w).map(|_| rand()).collect();
+        let wt: Vec<f32> = (0..cout * cin * 9).map(|_| rand()).collect();
+        let direct = super::super::conv::conv3x3_ref(
+            &x,
+            &wt,
+            None,
+            &[1.0],
+            cin,
+            cout,
+            h,
+            w,
+            ConvFlags::default(),
+        );
+        for tile in [Tile::F2, Tile::F4] {
+            let ours = winograd_ref(tile, &x, &wt, (cin, cout), (h, w));
+            let worst = ours
+                .iter()
+                .zip(&direct)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(worst < 1e-5, "{tile:?}: {worst} off the direct sum");
+        }
+    }
+
+    /// The weight transform in the kernels' layout is the reference's G g G^T.
+    #[test]
+    fn the_weight_transform_reads_the_kernel_layout() {
+        let (cin, cout) = (2, 4);
+        let torch: Vec<f32> = (0..cout * cin * 9)
+            .map(|i| (i as f32 * 0.37).sin())
+            .collect();
+        let layout = super::super::conv::kernel_layout(cin, cout, cout);
+        let kernel: Vec<f32> = layout.iter().map(|i| torch[i.unwrap()]).collect();
+        let u = transform_weights(Tile::F4, &kernel, cin, cout);
+        // (o, i) = (3, 1), element (a, b) = (2, 5): sum G[2][ky] g[ky][kx] G[5][kx].
+        let (o, i, a, b) = (3, 1, 2, 5);
+        let want: f64 = (0..3)
+            .flat_map(|ky| (0..3).map(move |kx| (ky, kx)))
+            .map(|(ky, kx)| G4[a][ky] * torch[(o * cin + i) * 9 + ky * 3 + kx] as f64 * G4[b][kx])
+            .sum();
+        let got = u[(a * 6 + b) * cin * cout + i * cout + o];
+        assert!((got as f64 - want).abs() < 1e-6, "{got} against {want}");
+    }
+}
