@@ -117,6 +117,8 @@ impl ShaderSource {
     pub const LAYER_NORM: ShaderSource = shader!("layer_norm");
     pub const GEMM: ShaderSource = shader!("gemm");
     pub const GEMM_SUBGROUP: ShaderSource = shader!("gemm_subgroup");
+    /// The GPU tier's GEMM: tiles staged through workgroup memory.
+    pub const GEMM_TILED: ShaderSource = shader!("gemm_tiled");
     /// The same file with `PACKED = true`: B read as f16 pairs in u32 words.
     pub const GEMM_SUBGROUP_PACKED: ShaderSource = shader!("gemm_subgroup_packed", "gemm_subgroup");
     /// The subgroup GEMMs and the GEMV with `B_TEXELS = true`: B (a weight matrix) read from its
@@ -191,6 +193,7 @@ impl ShaderSource {
         Self::LAYER_NORM,
         Self::GEMM,
         Self::GEMM_SUBGROUP,
+        Self::GEMM_TILED,
         Self::GEMM_SUBGROUP_PACKED,
         Self::GEMM_SUBGROUP_TEXELS,
         Self::GEMM_SUBGROUP_PACKED_TEXELS,

@@ -267,7 +267,10 @@ pub struct GemmOutput<'a> {
 /// multiple of 8: half the weight loads; on lavapipe over AVX2 every storage load is a
 /// per-lane branch, measured 1.2-1.5x faster than f32 weights at SwapFusion's shapes, `cargo
 /// bench --bench engine -- --gemm-candidates`), the same GEMM with f32 weights (widened at load;
-/// `vec4<f16>` loads were no faster), the portable GEMM.
+/// `vec4<f16>` loads were no faster); then the portable family: the GPU tier's GEMM staging
+/// 64 x 64 tiles through workgroup memory (`gemm_tiled`, the rule where subgroups are not the
+/// fast path; measured against the next where the context measures), the register-blocked
+/// GEMM that needs nothing (`gemm`).
 pub fn candidates(
     ctx: &GpuContext,
     (m, k, n): (usize, usize, usize),
@@ -316,6 +319,9 @@ pub fn candidates(
         }
         push(ShaderSource::GEMM_SUBGROUP.name, WeightStorage::F32);
     }
+    // The portable family: the workgroup-memory tiles first (a GPU's fast path), then the
+    // register-blocked kernel.
+    list.push(Candidate::portable(ShaderSource::GEMM_TILED.name));
     list.push(Candidate::portable(ShaderSource::GEMM.name));
     list
 }
@@ -323,20 +329,29 @@ pub fn candidates(
 /// The workgroup grid of `kernel` that computes the first `m` rows of a product built for
 /// `built_m` rows and `n` columns: what an indirect [`GemmOutput`] holds for a frame.
 pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] {
+    let columns = match kernel.subgroup {
+        // One subgroup per workgroup, 8 * SG columns.
+        Some(sg) => (n / 4).div_ceil(2 * sg as usize),
+        // 64 columns a workgroup.
+        None if kernel.kernel == ShaderSource::GEMM_TILED.name => (n / 4).div_ceil(16),
+        // Each invocation 8 columns; workgroups of 8 x 8 invocations.
+        None => (n / 4).div_ceil(2).div_ceil(8),
+    };
+    [
+        columns as u32,
+        m.div_ceil(tile_rows(kernel, built_m)) as u32,
+        1,
+    ]
+}
+
+/// Rows of C one workgroup of `kernel` computes in a product built for `built_m` rows: a
+/// per-frame grid computes its rows in whole tiles of these.
+pub fn tile_rows(kernel: &Candidate, built_m: usize) -> usize {
     match kernel.subgroup {
-        // One subgroup per workgroup, 64 rows x 8 * SG columns each, or fewer rows for a
-        // product with fewer than 64.
-        Some(sg) => [
-            (n / 4).div_ceil(2 * sg as usize) as u32,
-            m.div_ceil(rows_of(kernel, built_m)) as u32,
-            1,
-        ],
-        // Each invocation: 4 rows x 8 columns; workgroups of 8 x 8 invocations.
-        None => [
-            (n / 4).div_ceil(2).div_ceil(8) as u32,
-            m.div_ceil(4).div_ceil(8) as u32,
-            1,
-        ],
+        Some(_) => rows_of(kernel, built_m),
+        None if kernel.kernel == ShaderSource::GEMM_TILED.name => 64,
+        // 4 rows an invocation, 8 invocations down a workgroup.
+        None => 32,
     }
 }
 
@@ -612,13 +627,14 @@ pub fn gemm_batched(
 }
 
 /// The kernel [`gemm_batched`] runs on `ctx`: the f32 subgroup GEMM reading B from its buffer,
-/// on 16-row tiles, where subgroups are the fast path, else the portable GEMM. That pipeline is
-/// the FusionModule's (its 128-row f32 products), so the Winograd convs add no GEMM compile to
+/// on 16-row tiles, where subgroups are the fast path, else the GPU tier's tiled GEMM. That
+/// pipeline is
+/// lavapipe's FusionModule's (its 128-row f32 products), so the Winograd convs add no GEMM compile to
 /// a cold start; at the decoder's shapes (36 products of 256 x 128 x 64, lavapipe on the Zen 5
 /// EPYC, `examples/compile_time ab`) it ran within the host's noise of the texel twin on 32-row
 /// tiles (4.8 against 4.1 ms, then 3.5 against 5.4 for the texel twin on 16 rows).
 pub fn batched_kernel(ctx: &GpuContext) -> Candidate {
-    let portable = Candidate::portable(ShaderSource::GEMM.name);
+    let portable = Candidate::portable(ShaderSource::GEMM_TILED.name);
     match subgroup_size(ctx) {
         Some(sg) => {
             let f32_gemm = Candidate::subgroup(ShaderSource::GEMM_SUBGROUP.name, sg)

@@ -292,9 +292,10 @@ pub fn gemm_into_a_column_range_over_a_per_frame_number_of_rows(ctx: &Ctx) {
         s.run(ctx).unwrap();
         let got = ctx.read_f32(bc.buffer(), m * stride).unwrap();
         let product = gemm_ref(&a, &w_t, None, m, k, n, Activation::None, None);
-        // Rows past `needed` may be computed too (whole tiles of 32 rows), never columns of
-        // another range.
-        let tile_end = needed.next_multiple_of(32).min(m);
+        // Rows past `needed` may be computed too (whole tiles of the kernel's rows), never
+        // columns of another range.
+        let tile = cobevmoe::ops::gemm::tile_rows(&kernel, m);
+        let tile_end = needed.next_multiple_of(tile).min(m);
         for row in 0..m {
             for col in 0..stride {
                 let before = c0[row * stride + col];
