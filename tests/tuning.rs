@@ -438,16 +438,23 @@ fn each_f16_gemm_candidate_matches_the_reference() {
     }
 }
 
-/// Each subgroup attention candidate forced in turn (the tuner may keep either): reading qkv,
-/// the mask and the bias table from texel copies or from the buffers, for windows and grids,
-/// masked keys, windows as wide as a subgroup (the shuffled bias); the step says which ran.
+/// Each attention candidate forced in turn (the tuner may keep any of its family): the subgroup
+/// kernel reading qkv, the mask and the bias table from texel copies or from the buffers, the
+/// GPU tier's key / value tiles through workgroup memory, a query per invocation; for windows
+/// and grids, masked keys, windows as wide as a subgroup (the shuffled bias); the step says
+/// which ran.
 #[test]
-fn each_subgroup_attention_candidate_matches_the_reference() {
+fn each_attention_candidate_matches_the_reference() {
     use cobevmoe::ops::attention::{AttentionShape, Partition};
     use common::kernel_cases::attention_case;
-    for kernel in ["attention_subgroup_texels", "attention_subgroup"] {
+    for kernel in [
+        "attention_subgroup_texels",
+        "attention_subgroup",
+        "attention_tiled",
+        "attention",
+    ] {
         let ctx = forced("attention", kernel);
-        if cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
+        if kernel.contains("subgroup") && cobevmoe::ops::kernels::subgroup_size(&ctx).is_none() {
             eprintln!("no subgroups here: {kernel} is not a candidate");
             continue;
         }
@@ -456,6 +463,9 @@ fn each_subgroup_attention_candidate_matches_the_reference() {
             (Partition::Grid, (5, 8, 4, 8), 5, 71),
             (Partition::Window, (3, 16, 8, 16), 2, 72),
             (Partition::Grid, (3, 16, 8, 16), 1, 73),
+            // SwapFusion's head width (dim_head 32: key tiles of 32 on the tiled kernel, a
+            // ragged last one at 3 x 16 keys).
+            (Partition::Window, (3, 8, 4, 32), 3, 74),
         ] {
             let shape = AttentionShape {
                 agents,

@@ -133,6 +133,8 @@ impl ShaderSource {
         shader!("gemm_subgroup_packed_texels_r16", "gemm_subgroup");
     pub const ATTENTION: ShaderSource = shader!("attention");
     pub const ATTENTION_SUBGROUP: ShaderSource = shader!("attention_subgroup");
+    /// The GPU tier's attention: key / value tiles through workgroup memory.
+    pub const ATTENTION_TILED: ShaderSource = shader!("attention_tiled");
     /// The same file with `TEXELS = true`: qkv, the mask and the bias table read from texel
     /// copies (`gpu/texels.rs`).
     pub const ATTENTION_SUBGROUP_TEXELS: ShaderSource =
@@ -201,6 +203,7 @@ impl ShaderSource {
         Self::GEMM_SUBGROUP_PACKED_TEXELS_R16,
         Self::ATTENTION,
         Self::ATTENTION_SUBGROUP,
+        Self::ATTENTION_TILED,
         Self::ATTENTION_SUBGROUP_TEXELS,
         Self::TO_TEXELS,
         Self::AGENT_MEAN,

@@ -92,7 +92,8 @@ crate::kernel_params! {
 /// texel copies, qkv's made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
 /// the kernel compiled in 0.81-0.84 s against 1.82-1.84 s and ran a 5-agent window layer in
 /// 27.1 against 30.1 ms, `examples/compile_time`), then from the buffers; and a query per
-/// invocation.
+/// invocation, first streaming key / value tiles through workgroup memory (GPUs), then reading
+/// every key from global memory.
 pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx).filter(|&sg| shape.dim_head / 4 <= sg as usize) {
@@ -104,6 +105,12 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
             Candidate::subgroup(ShaderSource::ATTENTION_SUBGROUP.name, sg),
             fit,
         );
+    }
+    // The portable family: key / value tiles through workgroup memory (the GPU tier, the rule
+    // where subgroups are not the fast path), then every key from global memory.
+    let dh4 = shape.dim_head / 4;
+    if shape.dim_head.is_multiple_of(4) && dh4 > 0 && 256 % dh4 == 0 {
+        list.push(Candidate::portable(ShaderSource::ATTENTION_TILED.name));
     }
     list.push(Candidate::portable(ShaderSource::ATTENTION.name));
     list
@@ -253,10 +260,12 @@ fn attention_step(
             None => step,
         });
     }
+    // A query per invocation, 64 a workgroup (the tiled kernel's a workgroup's share of one
+    // tile stream).
     Step::build_bound(
         ctx,
         label,
-        &ShaderSource::ATTENTION,
+        kernel.source(),
         &Defines::new().set("TEXELS", false).set("DH4", dh4),
         params,
         &bindings,
