@@ -536,6 +536,17 @@ fn the_implicit_gemm_conv_reads_its_weights_from_the_buffer_too() {
     common::kernel_cases::conv2d_cases(&ctx, Some("conv2d_subgroup"));
 }
 
+/// The portable convs, forced in turn: the GPU tier's implicit GEMM through workgroup memory
+/// and the direct kernel, over the kernel cases of conv2d (every kernel size, stride and
+/// padding, both layouts, f32 and packed f16 weights), against the CPU reference.
+#[test]
+fn each_portable_conv_matches_the_reference() {
+    for kernel in ["conv2d_tiled", "conv2d"] {
+        let ctx = forced("conv2d", kernel);
+        common::kernel_cases::conv2d_cases(&ctx, Some(kernel));
+    }
+}
+
 /// A product over a per-frame number of rows (SwapFusion's k, v projection: only the live
 /// slots' keys) is measured like any other, over all its rows; the grid computed for the
 /// kernel it chose then covers the rows a frame asks for, against the CPU reference.

@@ -163,6 +163,8 @@ impl ShaderSource {
     pub const FUSION_WEIGHTS: ShaderSource = shader!("fusion_weights");
     pub const CONV2D: ShaderSource = shader!("conv2d");
     pub const CONV2D_SUBGROUP: ShaderSource = shader!("conv2d_subgroup");
+    /// The GPU tier's implicit-GEMM conv: tiles through workgroup memory.
+    pub const CONV2D_TILED: ShaderSource = shader!("conv2d_tiled");
     pub const CONV2D_WINOGRAD: ShaderSource = shader!("conv2d_winograd");
     /// The subgroup conv2d kernels with `W_TEXELS = true`: the weights read from their texel
     /// copy.
@@ -227,6 +229,7 @@ impl ShaderSource {
         Self::FUSION_WEIGHTS,
         Self::CONV2D,
         Self::CONV2D_SUBGROUP,
+        Self::CONV2D_TILED,
         Self::CONV2D_WINOGRAD,
         Self::CONV2D_SUBGROUP_TEXELS,
         Self::CONV2D_WINOGRAD_TEXELS,

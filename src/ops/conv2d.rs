@@ -141,7 +141,8 @@ crate::kernel_params! {
 /// The kernels that can run `shape` on `ctx` (maps laid out as `flags` says): the implicit GEMM
 /// over subgroups; Winograd's F(2x2, 3x3) over subgroups for ResNet's convs (3x3, stride 1,
 /// padding 1, channel-blocked maps), which only measurement picks (the rule keeps the implicit
-/// GEMM); and the direct kernel (any shape the op accepts).
+/// GEMM); then the GPU tier's implicit GEMM through workgroup memory and the direct kernel (any
+/// shape the op accepts).
 pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) -> Vec<Candidate> {
     let mut list = Vec::new();
     if let Some(sg) = subgroup_size(ctx) {
@@ -157,6 +158,9 @@ pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) ->
             push_with_texel_twin(&mut list, winograd, fit);
         }
     }
+    // The portable family: the GPU tier's implicit GEMM staging tiles through workgroup
+    // memory (the rule where subgroups are not the fast path), then the direct kernel.
+    list.push(Candidate::portable(ShaderSource::CONV2D_TILED.name));
     list.push(Candidate::portable(ShaderSource::CONV2D.name));
     list
 }
@@ -325,6 +329,26 @@ fn conv2d_step(
             [
                 c4.div_ceil(cols * cg) as u32,
                 (shape.images * oh * ow).div_ceil(ROWS * (sg / cg)) as u32,
+                1,
+            ],
+        );
+    }
+    if kernel.kernel == ShaderSource::CONV2D_TILED.name {
+        // 64 pixels (the images' maps as one run) x 64 output channels a workgroup.
+        return Step::build_bound(
+            ctx,
+            label,
+            kernel.source(),
+            &Defines::new()
+                .set("W_TEXELS", false)
+                .set("IN_BLOCKED", flags.in_blocked)
+                .set("OUT_BLOCKED", flags.out_blocked)
+                .set("PACKED", flags.packed),
+            params,
+            bindings,
+            [
+                c4.div_ceil(16) as u32,
+                (shape.images * oh * ow).div_ceil(64) as u32,
                 1,
             ],
         );
