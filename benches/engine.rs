@@ -678,7 +678,15 @@ fn main() {
         let table_b = ctx.tensor("table", &[shape.table_rows(), shape.heads]);
         let slots = ctx.tensor_from("key_slots", &[1], &[real as u32]);
         let s = time_kernel(&ctx, reps, rounds, &|| {
-            attention(&ctx, "a", &shape, (&qkv, &mask, &slots), &table_b, &att_out).unwrap()
+            attention(
+                &ctx,
+                "a",
+                &shape,
+                (&qkv, &mask, &slots),
+                (&table_b, None),
+                &att_out,
+            )
+            .unwrap()
         });
         let keys = (real * shape.window * shape.window) as f64;
         let flops = (shape.heads * rows) as f64 * keys * shape.dim_head as f64 * 4.0;

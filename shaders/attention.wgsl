@@ -28,7 +28,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
 
     var q: array<vec4<f32>, DH4>;
     for (var d = 0u; d < DH4; d++) {
-        q[d] = ld_qkv(row_q * stride + head * DH4 + d) * p.scale;
+        q[d] = ld_q(row_q * stride + head * DH4 + d) * p.scale;
     }
     let lq = i32(tq / area);
     let w1q = i32((tq % area) / ws);

@@ -25,16 +25,22 @@ struct Params {
 // refreshed for every attention of a frame that writes it once.
 @group(0) @binding(2) var<storage, read> mask: array<f32>;
 fn ld_mask(i: u32) -> f32 { return mask[i]; }
+// The copy holds k and v of the slots with keys only (ops::attention: a window of each row,
+// those rows, refreshed each frame), so the queries come from the buffer (`ld_q`: a lane loads
+// its own once).
 //#if {{TEXELS}}
 //#include texels_common
 @group(0) @binding(1) var qkv: texture_2d<f32>;
 @group(0) @binding(3) var table: texture_2d<f32>;
+@group(0) @binding(6) var<storage, read> queries: array<vec4<f32>>;
 fn ld_qkv(i: u32) -> vec4<f32> { return textureLoad(qkv, texel_at(i), 0); }
+fn ld_q(i: u32) -> vec4<f32> { return queries[i]; }
 fn ld_table(i: u32) -> f32 { return textureLoad(table, texel_at(i), 0).x; }
 //#else
 @group(0) @binding(1) var<storage, read> qkv: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> table: array<f32>;
 fn ld_qkv(i: u32) -> vec4<f32> { return qkv[i]; }
+fn ld_q(i: u32) -> vec4<f32> { return qkv[i]; }
 fn ld_table(i: u32) -> f32 { return table[i]; }
 //#endif
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;

@@ -56,7 +56,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     for (var j = 0u; j < p.queries_per_lane; j++) {
         let qbase = row_q[j] * stride + head * DH4;
         for (var d = 0u; d < dh4; d++) {
-            q[j][d] = ld_qkv(qbase + d) * p.scale;
+            q[j][d] = ld_q(qbase + d) * p.scale;
         }
     }
 

@@ -37,7 +37,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
     let row_q = token_row(group, tq);
     var q: array<vec4<f32>, DH4>;
     for (var d = 0u; d < DH4; d++) {
-        q[d] = ld_qkv(row_q * stride + head * DH4 + d) * p.scale;
+        q[d] = ld_q(row_q * stride + head * DH4 + d) * p.scale;
     }
     let lq = i32(tq / area);
     let w1q = i32((tq % area) / ws);

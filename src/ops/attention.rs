@@ -1,7 +1,7 @@
 //! Window and grid attention of SwapFusion (`shaders/attention.wgsl`).
 
 use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
-use super::texels::{static_texels, texels_of};
+use super::texels::{static_texels, window_grid, window_texels_of, Window};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, TexelFormat};
 
@@ -121,12 +121,16 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
 /// `key_slots` holds one u32, written per frame: keys live only in slots `0..key_slots[0]` (the
 /// mask is zero beyond, as for padded slots), so the key loops stop there - exact, and on
 /// lavapipe a masked key costs nearly what a live one does.
+///
+/// `key_rows`, where given: a grid written per frame ([`key_rows_grid`]) for the texel kernels'
+/// copy of qkv, so that it refreshes only the rows of the slots with keys (their k and v: the
+/// queries come from the buffer); without it the copy takes every row.
 pub fn attention(
     ctx: &GpuContext,
     label: &str,
     shape: &AttentionShape,
     (qkv, mask, key_slots): (&Tensor, &Tensor, &Tensor),
-    table: &Tensor,
+    (table, key_rows): (&Tensor, Option<&wgpu::Buffer>),
     out: &Tensor,
 ) -> Result<Step> {
     let tokens = shape.agents * shape.height * shape.width;
@@ -171,6 +175,8 @@ pub fn attention(
             } else {
                 (mask, key_slots)
             };
+            // Trials refresh every row (the full grid), as a frame with every slot live.
+            let key_rows = key_rows.filter(|_| !timing);
             attention_step(
                 ctx,
                 label,
@@ -178,7 +184,7 @@ pub fn attention(
                 shape,
                 &params,
                 (qkv, mask, table),
-                (out, key_slots),
+                (out, key_slots, key_rows),
             )
         },
     )
@@ -194,15 +200,22 @@ fn attention_step(
     shape: &AttentionShape,
     params: &Params,
     (qkv, mask, table): (&Tensor, &Tensor, &Tensor),
-    (out, key_slots): (&Tensor, &Tensor),
+    (out, key_slots, key_rows): (&Tensor, &Tensor, Option<&wgpu::Buffer>),
 ) -> Result<Step> {
     let dh4 = shape.dim_head / 4;
     let texels = kernel.reads_texels();
-    // The texel copies: qkv's refreshed by the step's prelude each frame (the frame writes it),
-    // the bias table's (a weight) written once, now; the mask is read from its buffer.
+    // The texel copies: qkv's k and v refreshed by the step's prelude each frame (the frame
+    // writes them; the rows of the slots with keys where a per-frame grid says which), the bias
+    // table's (a weight) written once, now; the mask and the queries are read from buffers.
     let copies = if texels {
+        let (copy, refresh) =
+            window_texels_of(ctx, label, qkv, TexelFormat::Vec4, kv_window(shape))?;
+        let refresh = match key_rows {
+            Some(grid) => refresh.indirect(grid),
+            None => refresh,
+        };
         Some((
-            texels_of(ctx, label, qkv, TexelFormat::Vec4)?,
+            (copy, refresh),
             static_texels(ctx, label, table, TexelFormat::Scalar)?,
         ))
     } else {
@@ -216,13 +229,16 @@ fn attention_step(
             table.buffer().into(),
         ],
     };
-    let bindings = [
+    let mut bindings = vec![
         ("qkv", read[0]),
         ("mask", read[1]),
         ("table", read[2]),
         ("out", out.buffer().into()),
         ("key_slots", key_slots.buffer().into()),
     ];
+    if texels {
+        bindings.push(("queries", qkv.buffer().into()));
+    }
     if let Some(sg) = kernel.subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
         let step = Step::build_bound(
@@ -275,6 +291,21 @@ fn attention_step(
             shape.groups() as u32,
         ],
     )
+}
+
+/// The part of qkv's rows the texel kernels read from the copy: k and v ([M, 3C] in vec4s).
+fn kv_window(shape: &AttentionShape) -> Window {
+    let c4 = shape.channels() / 4;
+    Window {
+        stride: 3 * c4,
+        offset: c4,
+        columns: 2 * c4,
+    }
+}
+
+/// The grid of the copy's refresh over the rows of the first `slots` slots (see [`attention`]).
+pub fn key_rows_grid(shape: &AttentionShape, slots: usize) -> [u32; 3] {
+    window_grid(&kv_window(shape), slots * shape.height * shape.width)
 }
 
 /// CPU reference, literally as the official module: gather a group, form the full score matrix

@@ -9,8 +9,25 @@ use crate::gpu::{Binding, Defines, GpuContext, ShaderSource, Step, Tensor, Texel
 crate::kernel_params! {
     struct Params {
         len: u32,
-        _pad: [u32; 3],
+        columns: u32,
+        src_stride: u32,
+        offset: u32,
     }
+}
+
+/// Which part of the array a copy writes: each row's `columns` elements from `offset`, of rows
+/// `stride` elements long (the grid's rows: a per-frame number where the step's grid is
+/// indirect, see [`window_grid`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    pub stride: usize,
+    pub offset: usize,
+    pub columns: usize,
+}
+
+/// The grid of a windowed copy over the first `rows` rows.
+pub fn window_grid(window: &Window, rows: usize) -> [u32; 3] {
+    [window.columns.div_ceil(64) as u32, rows as u32, 1]
 }
 
 /// A step writing `src` (all of it, [`TexelFormat::words`] 4-byte words a texel) into `dst`,
@@ -27,9 +44,59 @@ pub fn copy_to_texels(ctx: &GpuContext, label: &str, src: &Tensor, dst: &Texels)
             dst.len()
         )));
     }
+    copy_step(ctx, label, src, dst, len, None)
+}
+
+/// A step writing `window` of every row of `src` into its texel copy `dst` (texel i of the
+/// copy is still element i: the rows outside, and the columns outside the window, are not
+/// written).
+pub fn copy_window_to_texels(
+    ctx: &GpuContext,
+    label: &str,
+    src: &Tensor,
+    dst: &Texels,
+    window: Window,
+) -> Result<Step> {
+    let words = dst.format().words();
+    let len = src.len() / words;
+    if len != dst.len()
+        || window.stride == 0
+        || !len.is_multiple_of(window.stride)
+        || window.offset + window.columns > window.stride
+        || window.columns == 0
+    {
+        return Err(Error::Kernel(format!(
+            "{label}: {window:?} of `{}` {:?} in a copy of {} texels",
+            src.name(),
+            src.shape(),
+            dst.len()
+        )));
+    }
+    copy_step(ctx, label, src, dst, len, Some(window))
+}
+
+fn copy_step(
+    ctx: &GpuContext,
+    label: &str,
+    src: &Tensor,
+    dst: &Texels,
+    len: usize,
+    window: Option<Window>,
+) -> Result<Step> {
+    let w = window.unwrap_or(Window {
+        stride: 0,
+        offset: 0,
+        columns: 0,
+    });
     let params = Params {
         len: len as u32,
-        _pad: [0; 3],
+        columns: w.columns as u32,
+        src_stride: w.stride as u32,
+        offset: w.offset as u32,
+    };
+    let grid = match window {
+        Some(w) => window_grid(&w, len / w.stride),
+        None => super::grid_1d(len, 64),
     };
     Step::build_bound(
         ctx,
@@ -44,7 +111,7 @@ pub fn copy_to_texels(ctx: &GpuContext, label: &str, src: &Tensor, dst: &Texels)
         },
         &params,
         &[("src", Binding::Buffer(src.buffer())), ("dst", dst.into())],
-        super::grid_1d(len, 64),
+        grid,
     )
 }
 
@@ -59,6 +126,19 @@ pub fn texels_of(
 ) -> Result<(Arc<Texels>, Step)> {
     let (texels, _) = copy_of(ctx, src, format)?;
     let step = copy_to_texels(ctx, label, src, &texels)?;
+    Ok((texels, step))
+}
+
+/// [`texels_of`] refreshing only `window` of each row.
+pub fn window_texels_of(
+    ctx: &GpuContext,
+    label: &str,
+    src: &Tensor,
+    format: TexelFormat,
+    window: Window,
+) -> Result<(Arc<Texels>, Step)> {
+    let (texels, _) = copy_of(ctx, src, format)?;
+    let step = copy_window_to_texels(ctx, label, src, &texels, window)?;
     Ok((texels, step))
 }
 

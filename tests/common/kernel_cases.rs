@@ -462,7 +462,7 @@ pub fn attention_case(
         "attention",
         &shape,
         (&bq, &bm, &all_slots),
-        &table_t,
+        (&table_t, None),
         &bo,
     )
     .unwrap();
@@ -482,8 +482,16 @@ pub fn attention_case(
     }
     let got = ctx.read_f32(bo.buffer(), rows * c).unwrap();
     let want = attention_ref(&shape, &qkv, &mask, &table);
-    // Stopping the key loops after the real slots (all of the rest is masked) changes nothing.
+    // Stopping the key loops after the real slots (all of the rest is masked) changes nothing,
+    // nor does refreshing the texel kernels' copy for those slots' rows alone (a per-frame
+    // grid; qkv uploaded again, so that its copy is a new one: the other rows' queries must
+    // come from the buffer).
     let real_slots = upload(ctx, "key_slots", &[real as u32]);
+    let bq2 = upload(ctx, "qkv again", &qkv);
+    let key_rows = ctx.indirect_args("key rows");
+    let grid = cobevmoe::ops::attention::key_rows_grid(&shape, real);
+    ctx.queue
+        .write_buffer(&key_rows, 0, bytemuck::cast_slice(&grid));
     let bo2 = zeros(ctx, "out", rows * c);
     run(
         ctx,
@@ -491,8 +499,8 @@ pub fn attention_case(
             ctx,
             "attention",
             &shape,
-            (&bq, &bm, &real_slots),
-            &table_t,
+            (&bq2, &bm, &real_slots),
+            (&table_t, Some(&key_rows)),
             &bo2,
         )
         .unwrap(),
@@ -571,7 +579,7 @@ pub fn masked_keys_change_nothing_when_their_values_change(ctx: &Ctx) {
                 "attention",
                 &shape,
                 (&bq, &bm, &slots),
-                &bt.view(&[shape.table_rows(), shape.heads]).unwrap(),
+                (&bt.view(&[shape.table_rows(), shape.heads]).unwrap(), None),
                 &bo,
             )
             .unwrap(),

@@ -21,6 +21,9 @@ pub struct SwapFusionGpu {
     /// the attention kernels, and by the engine's warp) and the grid of the k, v projections.
     key_slots: Tensor,
     kv_grid: wgpu::Buffer,
+    key_rows: wgpu::Buffer,
+    /// The window attention's shape (the grid attention's rows are the same).
+    attention: AttentionShape,
     tokens: Tensor,
     rows: usize,
     hw: usize,
@@ -38,6 +41,9 @@ struct Scratch {
     hidden: Tensor,
     /// The k, v projections' grid, written per frame.
     kv_grid: wgpu::Buffer,
+    /// The grid of the attention's refresh of qkv's texel copy (the live slots' rows), written
+    /// per frame.
+    key_rows: wgpu::Buffer,
 }
 
 /// `PreNormResidual(Attention)`: `x = x + to_out(attention(to_qkv(LN(x))))` over window or
@@ -106,7 +112,7 @@ impl AttentionGpu {
             &format!("{}.fn.attend", self.name),
             &self.shape,
             (&t.qkv, mask, key_slots),
-            &self.table,
+            (&self.table, Some(&t.key_rows)),
             &t.attended,
         )?);
         // x = x + to_out(attended)
@@ -174,6 +180,7 @@ impl SwapFusionGpu {
             attended: ctx.tensor("fusion_net.attended", &[rows, c]),
             hidden: ctx.tensor("fusion_net.hidden", &[rows, hidden]),
             kv_grid: ctx.indirect_args("fusion_net.kv_grid"),
+            key_rows: ctx.indirect_args("fusion_net.key_rows"),
         };
         let mut s = Schedule::new();
         let mut kv_kernel = None;
@@ -221,6 +228,8 @@ impl SwapFusionGpu {
             schedule: s,
             key_slots: key_slots.clone(),
             kv_grid: t.kv_grid,
+            key_rows: t.key_rows,
+            attention: window,
             tokens: t.x,
             rows,
             hw,
@@ -236,8 +245,8 @@ impl SwapFusionGpu {
         &self.tokens
     }
 
-    /// Keys live in slots `0..slots` this frame: writes `key_slots`, and the grid of the k, v
-    /// projections so that they cover just those slots' rows.
+    /// Keys live in slots `0..slots` this frame: writes `key_slots`, and the grids of the k, v
+    /// projections and of the attention's texel copy so that they cover just those slots' rows.
     pub fn set_key_slots(&self, ctx: &GpuContext, slots: usize) {
         let slots = slots.clamp(1, self.rows / self.hw);
         ctx.queue.write_buffer(
@@ -253,6 +262,9 @@ impl SwapFusionGpu {
         );
         ctx.queue
             .write_buffer(&self.kv_grid, 0, bytemuck::cast_slice(&grid));
+        let rows = crate::ops::attention::key_rows_grid(&self.attention, slots);
+        ctx.queue
+            .write_buffer(&self.key_rows, 0, bytemuck::cast_slice(&rows));
     }
 }
 

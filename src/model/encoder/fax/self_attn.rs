@@ -91,7 +91,7 @@ impl SelfAttentionGpu {
             "fax.self_attn.attend",
             &self.shape,
             (&qkv, &mask, &slots),
-            &self.table,
+            (&self.table, None),
             &attended,
         )?);
         s.push(
