@@ -7,28 +7,11 @@
 // writes zeros (as the direct kernels do). out [C, H, W] channel-first. An invocation is one
 // tile and four channels.
 
-const T: u32 = {{T}}u;
-const N: u32 = T + 2u;
-const E: u32 = N * N;
-
-struct Params {
-    channels: u32,
-    height: u32,
-    width: u32,
-    tiles_w: u32,
-    tiles: u32,
-    // E and T * T, passed so that the loops over them keep a run-time trip count (see
-    // winograd_input.wgsl)
-    products: u32,
-    cells: u32,
-    // FLAG_* bits below
-    flags: u32,
-}
+//#include winograd_common
 
 const FLAG_BIAS: u32 = 1u;
 const FLAG_RELU: u32 = 2u;
 
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;

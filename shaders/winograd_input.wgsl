@@ -6,23 +6,8 @@
 // channels a vec4, so that each product's A is [tiles, C] row-major. An invocation is one tile
 // and four channels; the transform is additions and small constant multiples only.
 
-const T: u32 = {{T}}u;
-const N: u32 = T + 2u;
-const E: u32 = N * N;
+//#include winograd_common
 
-struct Params {
-    channels: u32,
-    height: u32,
-    width: u32,
-    tiles_w: u32,
-    tiles: u32,
-    // E, passed so that the loops over the patch keep a run-time trip count
-    products: u32,
-    _pad0: u32,
-    _pad1: u32,
-}
-
-@group(0) @binding(0) var<uniform> p: Params;
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
@@ -59,10 +44,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let area = p.height * p.width;
     let base = 4u * c4 * area;
 
-    // The loads and the stores in loops of a run-time trip count (`p.products` = E): NIR unrolls
-    // constant ones, and on lavapipe every storage access of a lane-varying address compiles
-    // into a branch per lane, LLVM's time growing faster than their count. The arrays they
-    // index at run time live in memory; the transform between them has constant indices.
+    // The loads and the stores in loops of a run-time trip count (`p.products` = E, see
+    // winograd_common.wgsl); the arrays they index at run time live in memory, the transform
+    // between them has constant indices.
     var d: array<vec4<f32>, E>;
     for (var k = 0u; k < p.products; k++) {
         let r = top + i32(k / N);

@@ -85,6 +85,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/sttf_common.wgsl"),
     ),
     (
+        "winograd_common",
+        include_str!("../../shaders/winograd_common.wgsl"),
+    ),
+    (
         "texels_common",
         include_str!("../../shaders/texels_common.wgsl"),
     ),

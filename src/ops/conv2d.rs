@@ -333,30 +333,25 @@ fn conv2d_step(
             ],
         );
     }
-    if kernel.kernel == ShaderSource::CONV2D_TILED.name {
-        // 64 pixels (the images' maps as one run) x 64 output channels a workgroup.
-        return Step::build_bound(
-            ctx,
-            label,
-            kernel.source(),
-            &Defines::new()
-                .set("W_TEXELS", false)
-                .set("IN_BLOCKED", flags.in_blocked)
-                .set("OUT_BLOCKED", flags.out_blocked)
-                .set("PACKED", flags.packed),
-            params,
-            bindings,
-            [
-                c4.div_ceil(16) as u32,
-                (shape.images * oh * ow).div_ceil(64) as u32,
-                1,
-            ],
-        );
-    }
+    // The portable family: the GPU tier's tiles (64 pixels, the images' maps as one run, x 64
+    // output channels a workgroup), or an invocation per (pixel, vec4 of channels, image).
+    let grid = if kernel.kernel == ShaderSource::CONV2D_TILED.name {
+        [
+            c4.div_ceil(16) as u32,
+            (shape.images * oh * ow).div_ceil(64) as u32,
+            1,
+        ]
+    } else {
+        [
+            (oh * ow).div_ceil(64) as u32,
+            c4 as u32,
+            shape.images as u32,
+        ]
+    };
     Step::build_bound(
         ctx,
         label,
-        &ShaderSource::CONV2D,
+        kernel.source(),
         &Defines::new()
             .set("W_TEXELS", false)
             .set("IN_BLOCKED", flags.in_blocked)
@@ -364,11 +359,7 @@ fn conv2d_step(
             .set("PACKED", flags.packed),
         params,
         bindings,
-        [
-            (oh * ow).div_ceil(64) as u32,
-            c4 as u32,
-            shape.images as u32,
-        ],
+        grid,
     )
 }
 

@@ -243,7 +243,7 @@ pub fn applies(shape: &ConvShape, flags: ConvFlags) -> bool {
 }
 
 crate::kernel_params! {
-    /// `conv3x3_winograd.wgsl`'s parameters.
+    /// Both transforms' parameters (`winograd_common.wgsl`).
     struct Params {
         channels: u32,
         height: u32,
@@ -253,20 +253,6 @@ crate::kernel_params! {
         products: u32,
         cells: u32,
         flags: u32,
-    }
-}
-
-crate::kernel_params! {
-    /// `winograd_input.wgsl`'s parameters.
-    struct InputParams {
-        channels: u32,
-        height: u32,
-        width: u32,
-        tiles_w: u32,
-        tiles: u32,
-        products: u32,
-        _pad0: u32,
-        _pad1: u32,
     }
 }
 
@@ -281,7 +267,6 @@ const WORKGROUP: usize = 64;
 /// to 4s), the bias where given, ReLU per `flags`; a set `enabled` says is off writes zeros.
 /// The transforms and the products are one step (the input transform and the GEMM its
 /// prelude), their scratch made here and kept by the step's bind groups.
-#[allow(clippy::too_many_arguments)]
 pub fn conv3x3_winograd(
     ctx: &GpuContext,
     label: &str,
@@ -322,22 +307,12 @@ pub fn conv3x3_winograd(
         cells: (tile.cells() * tile.cells()) as u32,
         flags: 0,
     };
-    let g = geometry(cin);
     let input = Step::build_bound(
         ctx,
         format!("{label}: winograd input"),
         &ShaderSource::WINOGRAD_INPUT,
         &defines,
-        &InputParams {
-            channels: g.channels,
-            height: g.height,
-            width: g.width,
-            tiles_w: g.tiles_w,
-            tiles: g.tiles,
-            products: g.products,
-            _pad0: 0,
-            _pad1: 0,
-        },
+        &geometry(cin),
         &[("x", x.buffer().into()), ("v", v.buffer().into())],
         super::grid_1d(tiles * cin / 4, WORKGROUP),
     )?;

@@ -1,0 +1,25 @@
+// What winograd_input.wgsl and conv3x3_winograd.wgsl share (pulled in with
+// `//#include winograd_common`): the tile (T = {{T}} output cells a side, F(2x2, 3x3) or
+// F(4x4, 3x3)), its patch (N = T + 2 input cells a side), the E = N * N element-wise products,
+// and the parameters.
+
+const T: u32 = {{T}}u;
+const N: u32 = T + 2u;
+const E: u32 = N * N;
+
+struct Params {
+    channels: u32, // the map's the step reads (input) or writes (output)
+    height: u32,
+    width: u32,
+    tiles_w: u32,
+    tiles: u32,
+    // E and T * T, passed so that the loops over them keep a run-time trip count: NIR unrolls
+    // constant ones, and on lavapipe every storage access of a lane-varying address compiles
+    // into a branch per lane, LLVM's time growing faster than their count
+    products: u32,
+    cells: u32,
+    // FLAG_* bits of conv3x3_winograd.wgsl (0 for the input transform)
+    flags: u32,
+}
+
+@group(0) @binding(0) var<uniform> p: Params;
