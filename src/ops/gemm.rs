@@ -576,7 +576,7 @@ fn kernel_step(
     )
 }
 
-/// `batch` products at once, C[i] = A[i] B[i] for i < `batch` (the grid's z), no epilogue:
+/// `batch` products at once, `C[i] = A[i] B[i]` for `i < batch` (the grid's z), no epilogue:
 /// `a` [batch, m, k], `w` holding [batch, k, n] (see [`GemmWeight::batched`]), `c` [batch, m,
 /// n], on `kernel` (a subgroup GEMM or the portable one, as [`batched_kernel`] picks; not the
 /// GEMV). Winograd's element-wise products (ops::winograd).
