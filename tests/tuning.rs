@@ -705,10 +705,10 @@ fn each_winograd_conv3x3_matches_the_reference() {
 /// The portable family, forced in turn on this adapter: the GPU tier's GEMM staging 64 x 64
 /// tiles through workgroup memory and the register-blocked GEMM, at ragged shapes (M, K and N
 /// off their tiles, a K of one step), with f32 and f16 weights and every epilogue, and (the
-/// tiled one) a batch of products; against the CPU reference, the step saying which ran.
+/// tiled one) batches of products; against the CPU reference, the step saying which ran.
 #[test]
 fn each_portable_gemm_matches_the_reference() {
-    use cobevmoe::ops::gemm::{gemm_batched, Activation, Epilogue, GemmWeight};
+    use cobevmoe::ops::gemm::{Activation, Epilogue};
     use common::kernel_cases::gemm_case;
     let gelu = Epilogue {
         bias: true,
@@ -737,37 +737,10 @@ fn each_portable_gemm_matches_the_reference() {
             assert_eq!(ran, kernel, "{m}x{k}x{n}");
         }
     }
-    // A batch of three products on the tiled kernel.
+    // Batches of products on the tiled kernel.
     let ctx = forced("gemm", "gemm_tiled");
-    let (batch, m, k, n) = (3, 70, 20, 72);
-    let mut r = rng(92);
-    let a = uniform(&mut r, batch * m * k, 1.0);
-    let b = uniform(&mut r, batch * k * n, 1.0);
-    let (ba, bc) = (upload(&ctx, "a", &a), zeros(&ctx, "c", batch * m * n));
-    let w = GemmWeight::batched(&ctx, "b", &b, batch, k, n);
-    let kernel = cobevmoe::ops::kernels::Candidate::portable("gemm_tiled");
-    let step = gemm_batched(&ctx, "batched", (&ba, &w, &bc), batch, kernel).unwrap();
-    let mut s = cobevmoe::gpu::Schedule::new();
-    s.push(step);
-    s.run(&ctx).unwrap();
-    let got = ctx.read_f32(bc.buffer(), batch * m * n).unwrap();
-    for i in 0..batch {
-        let bt = cobevmoe::ops::gemm::transpose_host(&b[i * k * n..(i + 1) * k * n], k, n);
-        let want = cobevmoe::ops::gemm::gemm_ref(
-            &a[i * m * k..(i + 1) * m * k],
-            &bt,
-            None,
-            m,
-            k,
-            n,
-            Activation::None,
-            None,
-        );
-        assert_close(
-            &format!("gemm_tiled product {i} of {batch}"),
-            &got[i * m * n..(i + 1) * m * n],
-            &want,
-            1e-4,
-        );
-    }
+    common::kernel_cases::batched_gemm_cases(
+        &ctx,
+        cobevmoe::ops::kernels::Candidate::portable("gemm_tiled"),
+    );
 }

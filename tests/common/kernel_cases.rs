@@ -216,9 +216,19 @@ pub fn gemm_plain_and_ragged_edges(ctx: &Ctx) {
 /// each against the CPU reference of its own A and B, ragged row tiles, on the f32 subgroup GEMM
 /// (the portable one where subgroups are not the fast path).
 pub fn batched_gemm_matches_reference_for_each_product(ctx: &Ctx) {
-    use cobevmoe::ops::gemm::{batched_kernel, gemm_batched};
+    batched_gemm_cases(ctx, cobevmoe::ops::gemm::batched_kernel(ctx));
+}
+
+/// [`batched_gemm_matches_reference_for_each_product`]'s cases on `kernel`.
+pub fn batched_gemm_cases(ctx: &cobevmoe::GpuContext, kernel: cobevmoe::ops::kernels::Candidate) {
+    use cobevmoe::ops::gemm::gemm_batched;
     let mut r = rng(12);
-    for (batch, m, k, n) in [(3, 150, 20, 24), (16, 37, 8, 36), (2, 5, 12, 8)] {
+    for (batch, m, k, n) in [
+        (3, 150, 20, 24),
+        (16, 37, 8, 36),
+        (2, 5, 12, 8),
+        (3, 70, 20, 72),
+    ] {
         let a = uniform(&mut r, batch * m * k, 1.0);
         let b = uniform(&mut r, batch * k * n, 1.0); // [batch, K, N]
         let (ba, bc) = (
@@ -226,7 +236,6 @@ pub fn batched_gemm_matches_reference_for_each_product(ctx: &Ctx) {
             upload(ctx, "c", &vec![5.0f32; batch * m * n]),
         );
         let w = GemmWeight::batched(ctx, "b", &b, batch, k, n);
-        let kernel = batched_kernel(ctx);
         let step = gemm_batched(ctx, "batched", (&ba, &w, &bc), batch, kernel).unwrap();
         assert_eq!(step.kernel, kernel.kernel);
         let mut s = Schedule::new();
