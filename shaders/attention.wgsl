@@ -26,10 +26,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>) {
     let stride = 3u * c4;
     let row_q = token_row(group, tq);
 
-    var q: array<vec4<f32>, DH4>;
-    for (var d = 0u; d < DH4; d++) {
-        q[d] = ld_q(row_q * stride + head * DH4 + d) * p.scale;
-    }
+    let q = scaled_query(row_q, head);
     let lq = i32(tq / area);
     let w1q = i32((tq % area) / ws);
     let w2q = i32(tq % ws);

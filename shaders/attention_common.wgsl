@@ -1,5 +1,6 @@
-// The parameters, bindings and token addressing shared by attention.wgsl and
-// attention_subgroup.wgsl (pulled in with `//#include attention_common`).
+// The parameters, bindings, query loads and token addressing shared by attention.wgsl,
+// attention_tiled.wgsl and attention_subgroup.wgsl (pulled in with `//#include
+// attention_common`; each defines DH4 first).
 
 struct Params {
     agents: u32,
@@ -46,6 +47,17 @@ fn ld_table(i: u32) -> f32 { return table[i]; }
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
 // Keys live only in slots 0 .. key_slots[0] (written per frame; the mask is zero beyond).
 @group(0) @binding(5) var<storage, read> key_slots: array<u32>;
+
+// The query at map row `row_q`, head `head`, scaled: for the kernels with a query per
+// invocation (the subgroup kernel loads its QPL queries in rolled loops of its own).
+fn scaled_query(row_q: u32, head: u32) -> array<vec4<f32>, DH4> {
+    let base = row_q * 3u * (p.channels / 4u) + head * DH4;
+    var q: array<vec4<f32>, DH4>;
+    for (var d = 0u; d < DH4; d++) {
+        q[d] = ld_q(base + d) * p.scale;
+    }
+    return q;
+}
 
 // Row of token t of group g in the [L*H*W] token-major map.
 fn token_row(g: u32, t: u32) -> u32 {

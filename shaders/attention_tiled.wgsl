@@ -35,10 +35,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(local_invocation_id) lid:
     let tq_raw = wg.x * Q + lid.x;
     let tq = min(tq_raw, tokens - 1u);
     let row_q = token_row(group, tq);
-    var q: array<vec4<f32>, DH4>;
-    for (var d = 0u; d < DH4; d++) {
-        q[d] = ld_q(row_q * stride + head * DH4 + d) * p.scale;
-    }
+    let q = scaled_query(row_q, head);
     let lq = i32(tq / area);
     let w1q = i32((tq % area) / ws);
     let w2q = i32(tq % ws);

@@ -276,8 +276,8 @@ fn attention_step(
             None => step,
         });
     }
-    // A query per invocation, 64 a workgroup (the tiled kernel's a workgroup's share of one
-    // tile stream).
+    // A query per invocation, 64 a workgroup (the tiled kernel's workgroup shares each tile of
+    // keys).
     Step::build_bound(
         ctx,
         label,

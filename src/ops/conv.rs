@@ -217,9 +217,7 @@ pub fn conv3x3_host(
     if let Some(host) = host {
         weights.expect_len(label, "host weights", host.len())?;
     }
-    let (x_tensor, enabled_tensor, bias_tensor, out_tensor) = (x, enabled, bias, out);
-    let (x, enabled, out) = (x.buffer(), enabled.buffer(), out.buffer());
-    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
+    let bias_buffer = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.out_channels.is_multiple_of(4)
         || (flags.upsample && (!shape.height.is_multiple_of(2) || !shape.width.is_multiple_of(2)))
         || (flags.upsample && flags.padding != PaddingMode::Zeros)
@@ -247,29 +245,28 @@ pub fn conv3x3_host(
         &format!("{shape:?} {flags:?}"),
         &candidates_with(ctx, &shape, flags, host.is_some()),
         |kernel, trial| {
-            let enabled_buffer = if trial {
+            let enabled = if trial {
                 trial_enabled.get_or_init(|| {
-                    ctx.storage_from("conv3x3: every set on", &vec![1.0f32; shape.sets])
+                    ctx.tensor_from(
+                        "conv3x3: every set on",
+                        &[shape.sets],
+                        &vec![1.0f32; shape.sets],
+                    )
                 })
             } else {
                 enabled
             };
             if let (Some(tile), Some(host)) = (Tile::of(kernel.kernel), host) {
-                // Trials with every set on, as the direct kernels' (the tensor over the
-                // trial buffer).
-                let on = Tensor::over("conv3x3: every set on", enabled_buffer.clone(), &[1]);
-                let enabled = if trial { &on } else { enabled_tensor };
                 return conv3x3_winograd(
                     ctx,
                     label,
                     tile,
                     (shape, flags),
-                    x_tensor,
-                    (host, enabled, bias_tensor),
-                    out_tensor,
+                    x,
+                    (host, enabled, bias),
+                    out,
                 );
             }
-            let enabled = enabled_buffer;
             // The texel kernels' copy of the weights: written now, or by the step's prelude
             // each frame where a frame writes the weights.
             let copy = if !kernel.reads_texels() {
@@ -285,11 +282,11 @@ pub fn conv3x3_host(
                 None => weights.buffer().into(),
             };
             let bindings = [
-                ("x", x.into()),
+                ("x", x.buffer().into()),
                 ("weights", w),
-                ("enabled", enabled.into()),
-                ("bias", bias.into()),
-                ("out", out.into()),
+                ("enabled", enabled.buffer().into()),
+                ("bias", bias_buffer.into()),
+                ("out", out.buffer().into()),
             ];
             let step = conv3x3_step(ctx, label, kernel, shape, flags, &params, &bindings)?;
             Ok(match copy {

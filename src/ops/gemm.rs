@@ -329,6 +329,16 @@ pub fn candidates(
 /// The workgroup grid of `kernel` that computes the first `m` rows of a product built for
 /// `built_m` rows and `n` columns: what an indirect [`GemmOutput`] holds for a frame.
 pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] {
+    batch_grid(kernel, (built_m, 1), m, n)
+}
+
+/// [`grid`] for `batch` products along z, each of `built_m` rows.
+fn batch_grid(
+    kernel: &Candidate,
+    (built_m, batch): (usize, usize),
+    m: usize,
+    n: usize,
+) -> [u32; 3] {
     let columns = match kernel.subgroup {
         // One subgroup per workgroup, 8 * SG columns.
         Some(sg) => (n / 4).div_ceil(2 * sg as usize),
@@ -339,15 +349,22 @@ pub fn grid(kernel: &Candidate, built_m: usize, m: usize, n: usize) -> [u32; 3] 
     };
     [
         columns as u32,
-        m.div_ceil(tile_rows(kernel, built_m)) as u32,
-        1,
+        m.div_ceil(batch_rows(kernel, built_m, batch)) as u32,
+        batch as u32,
     ]
 }
 
 /// Rows of C one workgroup of `kernel` computes in a product built for `built_m` rows: a
 /// per-frame grid computes its rows in whole tiles of these.
 pub fn tile_rows(kernel: &Candidate, built_m: usize) -> usize {
+    batch_rows(kernel, built_m, 1)
+}
+
+/// [`tile_rows`] in a batch of `batch` products: a batch runs the subgroup GEMM on 16-row
+/// tiles (see [`batched_kernel`]).
+fn batch_rows(kernel: &Candidate, built_m: usize, batch: usize) -> usize {
     match kernel.subgroup {
+        Some(_) if batch > 1 => 16,
         Some(_) => rows_of(kernel, built_m),
         None if kernel.kernel == ShaderSource::GEMM_TILED.name => 64,
         // 4 rows an invocation, 8 invocations down a workgroup.
@@ -628,9 +645,8 @@ pub fn gemm_batched(
 
 /// The kernel [`gemm_batched`] runs on `ctx`: the f32 subgroup GEMM reading B from its buffer,
 /// on 16-row tiles, where subgroups are the fast path, else the GPU tier's tiled GEMM. That
-/// pipeline is
-/// lavapipe's FusionModule's (its 128-row f32 products), so the Winograd convs add no GEMM compile to
-/// a cold start; at the decoder's shapes (36 products of 256 x 128 x 64, lavapipe on the Zen 5
+/// pipeline is the FusionModule's on lavapipe (its 128-row f32 products), so the Winograd convs
+/// add no GEMM compile to a cold start; at the decoder's shapes (36 products of 256 x 128 x 64, lavapipe on the Zen 5
 /// EPYC, `examples/compile_time ab`) it ran within the host's noise of the texel twin on 32-row
 /// tiles (4.8 against 4.1 ms, then 3.5 against 5.4 for the texel twin on 16 rows).
 pub fn batched_kernel(ctx: &GpuContext) -> Candidate {
@@ -660,7 +676,7 @@ fn gemm_step(
     let texels = kernel.reads_texels();
     let defines = &defines.clone().set("B_TEXELS", texels);
     let source = kernel.source();
-    let batched = |[x, y, _]: [u32; 3]| [x, y, batch as u32];
+    let grid = batch_grid(&kernel, (m, batch), m, w.n);
     let step = match kernel.subgroup {
         Some(sg) if source.same_file(&ShaderSource::GEMV_SUBGROUP) => {
             // One packed vec4 (8 columns) per lane: measured 6 ms against 10 with two.
@@ -685,8 +701,7 @@ fn gemm_step(
             )?
         }
         Some(sg) => {
-            // A batch on 16-row tiles (see [`batched_kernel`]).
-            let rows = if batch > 1 { 16 } else { rows_of(&kernel, m) };
+            let rows = batch_rows(&kernel, m, batch);
             let packed = kernel.weights == WeightStorage::PackedF16;
             let defines = if packed {
                 defines.clone().set("W", "u32").set("ENABLE_F16", "")
@@ -698,29 +713,9 @@ fn gemm_step(
                 .set("SG", sg)
                 .set("ROWS", rows)
                 .set("PER_LANE", rows.div_ceil(sg as usize));
-            Step::build_bound(
-                ctx,
-                label,
-                source,
-                &defines,
-                params,
-                bindings,
-                [
-                    (w.n / 4).div_ceil(2 * sg as usize) as u32,
-                    m.div_ceil(rows) as u32,
-                    batch as u32,
-                ],
-            )?
+            Step::build_bound(ctx, label, source, &defines, params, bindings, grid)?
         }
-        None => Step::build_bound(
-            ctx,
-            label,
-            source,
-            defines,
-            params,
-            bindings,
-            batched(grid(&kernel, m, m, w.n)),
-        )?,
+        None => Step::build_bound(ctx, label, source, defines, params, bindings, grid)?,
     };
     Ok(step)
 }
