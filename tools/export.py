@@ -1,6 +1,9 @@
 """Export seeded random weights for a config as a safetensors model file.
 
-  tools/.venv/bin/python tools/export.py {tiny,tiny_static,full} SEED OUT.safetensors [--f16]
+  tools/.venv/bin/python tools/export.py {tiny,tiny_static,full,camera} SEED OUT.safetensors [--f16]
+
+`camera` is the shipped default model's architecture (128 x 128 cameras, ResNet34 and FAX, then
+the full fusion path): tools/device/run.sh times it where the shipped file would not travel.
 
 `tools/regenerate.py` uses the same functions for the shipped files; this is for making more.
 """
@@ -11,10 +14,10 @@ import sys
 import torch
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from reference.config import FULL, TINY, TINY_STATIC  # noqa: E402
+from reference.config import FULL, TINY, TINY_STATIC, TRAIN_CAMERA  # noqa: E402
 from reference.weights import save_model, seeded_model  # noqa: E402
 
-CONFIGS = {"tiny": TINY, "tiny_static": TINY_STATIC, "full": FULL}
+CONFIGS = {"tiny": TINY, "tiny_static": TINY_STATIC, "full": FULL, "camera": TRAIN_CAMERA}
 
 
 def main(argv=None):
