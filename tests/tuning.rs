@@ -439,7 +439,8 @@ fn each_f16_gemm_candidate_matches_the_reference() {
 }
 
 /// Each attention candidate forced in turn (the tuner may keep any of its family): the subgroup
-/// kernel reading qkv, the mask and the bias table from texel copies or from the buffers, the
+/// kernel reading qkv, the mask and the bias table from texel copies (8 or 4 queries a lane) or
+/// from the buffers, the
 /// GPU tier's key / value tiles through workgroup memory, a query per invocation; for windows
 /// and grids, masked keys, windows as wide as a subgroup (the shuffled bias); the step says
 /// which ran.
@@ -448,6 +449,7 @@ fn each_attention_candidate_matches_the_reference() {
     use cobevmoe::ops::attention::{AttentionShape, Partition};
     use common::kernel_cases::attention_case;
     for kernel in [
+        "attention_subgroup_texels_q8",
         "attention_subgroup_texels",
         "attention_subgroup",
         "attention_tiled",

@@ -143,6 +143,11 @@ impl ShaderSource {
     /// copies (`gpu/texels.rs`).
     pub const ATTENTION_SUBGROUP_TEXELS: ShaderSource =
         shader!("attention_subgroup_texels", "attention_subgroup");
+    /// The texel kernel with 8 queries a lane (`QPL`) where the others take 4: each key's loads
+    /// and shuffles serve twice the queries, for three times the compile (a candidate of its
+    /// own).
+    pub const ATTENTION_SUBGROUP_TEXELS_Q8: ShaderSource =
+        shader!("attention_subgroup_texels_q8", "attention_subgroup");
     pub const TO_TEXELS: ShaderSource = shader!("to_texels");
     pub const AGENT_MEAN: ShaderSource = shader!("agent_mean");
     pub const TRANSPOSE: ShaderSource = shader!("transpose");
@@ -211,6 +216,7 @@ impl ShaderSource {
         Self::ATTENTION_SUBGROUP,
         Self::ATTENTION_TILED,
         Self::ATTENTION_SUBGROUP_TEXELS,
+        Self::ATTENTION_SUBGROUP_TEXELS_Q8,
         Self::TO_TEXELS,
         Self::AGENT_MEAN,
         Self::TRANSPOSE,
@@ -607,6 +613,7 @@ mod tests {
             ShaderSource::GEMV_SUBGROUP_TEXELS,
             ShaderSource::GEMM_SUBGROUP_PACKED_TEXELS_R16,
             ShaderSource::ATTENTION_SUBGROUP_TEXELS,
+            ShaderSource::ATTENTION_SUBGROUP_TEXELS_Q8,
             ShaderSource::CONV3X3_SUBGROUP_TEXELS,
             ShaderSource::CONV3X3_ROWS_TEXELS,
             ShaderSource::CONV3X3_WINOGRAD_F4,

@@ -67,8 +67,15 @@ impl AttentionShape {
     }
 }
 
-/// Queries each lane of the subgroup kernel carries, sharing every key's loads and shuffles.
-const QUERIES_PER_LANE: usize = 4;
+/// Queries each lane of a subgroup kernel carries, sharing every key's loads and shuffles: 8 in
+/// `attention_subgroup_texels_q8`, 4 in the others.
+fn queries_per_lane(kernel: &Candidate) -> usize {
+    if kernel.kernel == ShaderSource::ATTENTION_SUBGROUP_TEXELS_Q8.name {
+        8
+    } else {
+        4
+    }
+}
 
 crate::kernel_params! {
     struct Params {
@@ -89,7 +96,7 @@ crate::kernel_params! {
 
 /// The kernels that can run `shape`'s attention on `ctx`: a subgroup of queries sharing each
 /// key's loads (where a head's vec4s fit the lanes), first reading qkv and the bias table from
-/// texel copies, qkv's made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
+/// texel copies with 8 queries a lane, then with 4, qkv's copy made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
 /// the kernel compiled in 0.81-0.84 s against 1.82-1.84 s and ran a 5-agent window layer in
 /// 27.1 against 30.1 ms, `examples/compile_time`), then from the buffers; and a query per
 /// invocation, first streaming key / value tiles through workgroup memory (GPUs), then reading
@@ -100,6 +107,15 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
         let tokens = shape.agents * shape.height * shape.width;
         let fit = ctx.texels_fit(tokens * 3 * shape.channels() / 4)
             && ctx.texels_fit(shape.table_rows() * shape.heads);
+        // 8 queries a lane first: at SwapFusion's window layer 14.5 against 19.9 ms, its grid
+        // layer 14.9 against 17.2 (5 agents, Zen 5 EPYC, Mesa 25, `compile_time ab`), for a
+        // compile of 2.4 s against 0.8.
+        if fit {
+            list.push(Candidate::subgroup(
+                ShaderSource::ATTENTION_SUBGROUP_TEXELS_Q8.name,
+                sg,
+            ));
+        }
         push_with_texel_twin(
             &mut list,
             Candidate::subgroup(ShaderSource::ATTENTION_SUBGROUP.name, sg),
@@ -148,7 +164,7 @@ pub fn attention(
         channels: shape.channels() as u32,
         grid_mode: (shape.partition == Partition::Grid) as u32,
         scale: (shape.dim_head as f32).powf(-0.5),
-        queries_per_lane: QUERIES_PER_LANE as u32,
+        queries_per_lane: 0, // the kernel's (attention_step)
         table_rows: shape.table_rows() as u32,
         _pad: [0; 2],
     };
@@ -241,6 +257,11 @@ fn attention_step(
     }
     if let Some(sg) = kernel.subgroup {
         // One subgroup of queries per workgroup, sharing every key's loads.
+        let qpl = queries_per_lane(&kernel);
+        let params = Params {
+            queries_per_lane: qpl as u32,
+            ..*params
+        };
         let step = Step::build_bound(
             ctx,
             label,
@@ -249,24 +270,20 @@ fn attention_step(
                 .set("TEXELS", texels)
                 .set("DH4", dh4)
                 .set("SG", sg)
-                .set("QPL", QUERIES_PER_LANE)
+                .set("QPL", qpl)
                 .set("WS", shape.window)
                 // Lane i's query in column i of its window row, and each tile QPL whole
                 // window rows of one agent (the kernel loads the bias once per key agent).
                 .set(
                     "BIAS_SHUFFLE",
                     shape.window == sg as usize
-                        && shape.window.is_multiple_of(QUERIES_PER_LANE)
-                        && shape
-                            .tokens_per_group()
-                            .is_multiple_of(QUERIES_PER_LANE * sg as usize),
+                        && shape.window.is_multiple_of(qpl)
+                        && shape.tokens_per_group().is_multiple_of(qpl * sg as usize),
                 ),
-            params,
+            &params,
             &bindings,
             [
-                shape
-                    .tokens_per_group()
-                    .div_ceil(QUERIES_PER_LANE * sg as usize) as u32,
+                shape.tokens_per_group().div_ceil(qpl * sg as usize) as u32,
                 shape.heads as u32,
                 shape.groups() as u32,
             ],
