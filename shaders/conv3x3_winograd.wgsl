@@ -3,19 +3,21 @@
 // The output transform (the inverse of winograd_input.wgsl's tiles): the
 // E = N * N element-wise products m [E, tiles, C / 4] (vec4s, four output channels each; the
 // batched GEMM of ops::winograd wrote them) give tile t's T x T output cells as A^T m A
-// (T = {{T}}, N = T + 2), then the conv's epilogue: the bias, ReLU; a weight set that is off
-// writes zeros (as the direct kernels do). out [C, H, W] channel-first. An invocation is one
-// tile and four channels.
+// (T = {{T}}, N = T + 2), then the conv's epilogue: the bias, ReLU, the input map added
+// (residual); a weight set that is off writes zeros, or the input (as the direct kernels do).
+// out [C, H, W] channel-first. An invocation is one tile and four channels.
 
 //#include winograd_common
 
 const FLAG_BIAS: u32 = 1u;
 const FLAG_RELU: u32 = 2u;
+const FLAG_RESIDUAL: u32 = 4u;
 
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
+@group(0) @binding(5) var<storage, read> x: array<f32>; // the conv's input [C, H, W] (residual)
 
 // A^T applied to one line of the products (a column, then a row): N values -> T.
 fn at(d: array<vec4<f32>, N>) -> array<vec4<f32>, T> {
@@ -93,6 +95,9 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
                 value = max(value, vec4<f32>(0.0));
             }
             let s = base + r * p.width + c;
+            if ((p.flags & FLAG_RESIDUAL) != 0u) {
+                value += vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
+            }
             out[s] = value.x;
             out[s + area] = value.y;
             out[s + 2u * area] = value.z;

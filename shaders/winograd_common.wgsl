@@ -18,7 +18,7 @@ struct Params {
     // into a branch per lane, LLVM's time growing faster than their count
     products: u32,
     cells: u32,
-    // FLAG_* bits of conv3x3_winograd.wgsl (0 for the input transform)
+    // FLAG_* bits of conv3x3_winograd.wgsl; the input transform's: the padding mode
     flags: u32,
 }
 

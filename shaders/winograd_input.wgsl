@@ -1,4 +1,5 @@
-// Winograd's input transform for a 3x3 conv, stride 1, one cell of zero padding, over a
+// Winograd's input transform for a 3x3 conv, stride 1, one cell of padding (`p.flags`: 0
+// zeros, 1 reflect, 2 replicate, 3 circular, as conv3x3_common.wgsl's bits), over a
 // channel-first map x [C, H, W]: the output is cut into tiles of T x T cells (T = {{T}}: the
 // candidates F(2x2, 3x3) and F(4x4, 3x3)); tile t reads its N x N input patch d (N = T + 2,
 // starting one cell up and left of the tile) and writes B^T d B, whose element e is row t of
@@ -10,6 +11,29 @@
 
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
+
+// Where padded index `i` of an axis of length `n` reads, or -1 for a zero. Cells further out
+// than the one of padding (ragged edge tiles) feed only outputs beyond the map: any cell of
+// the map will do there.
+fn padded(i: i32, n: i32) -> i32 {
+    if (i >= 0 && i < n) {
+        return i;
+    }
+    switch (p.flags & 3u) {
+        case 1u: {
+            return clamp(select(2 * (n - 1) - i, -i, i < 0), 0, n - 1);
+        }
+        case 2u: {
+            return clamp(i, 0, n - 1);
+        }
+        case 3u: {
+            return clamp(select(i - n, i + n, i < 0), 0, n - 1);
+        }
+        default: {
+            return -1;
+        }
+    }
+}
 
 // B^T applied to one line of the patch (a column, then a row): d -> B^T d.
 fn bt(d: array<vec4<f32>, N>) -> array<vec4<f32>, N> {
@@ -49,10 +73,10 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     // between them has constant indices.
     var d: array<vec4<f32>, E>;
     for (var k = 0u; k < p.products; k++) {
-        let r = top + i32(k / N);
-        let c = left + i32(k % N);
+        let r = padded(top + i32(k / N), i32(p.height));
+        let c = padded(left + i32(k % N), i32(p.width));
         var value = vec4<f32>(0.0);
-        if (r >= 0 && r < i32(p.height) && c >= 0 && c < i32(p.width)) {
+        if (r >= 0 && c >= 0) {
             let s = base + u32(r) * p.width + u32(c);
             value = vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
         }

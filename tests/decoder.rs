@@ -80,10 +80,11 @@ fn full_size_golden_end_to_end() {
     check(&mut engine, "full_agents_3", 1e-3);
 }
 
-/// The decoder's and heads' plain 3x3 convs by Winograd's F(2x2, 3x3) and F(4x4, 3x3), forced
-/// (the measured choice may keep either where it wins), against the PyTorch goldens at their
-/// tolerances: the tiny model's scenes, and the full-size model at F(4x4) (128 channels, the
-/// larger f32 error). The other conv3x3 problems run the first kernel after it that they list.
+/// The decoder's and heads' plain 3x3 convs and CoMoE's conv of the generated kernel by
+/// Winograd's F(2x2, 3x3) and F(4x4, 3x3), forced (the measured choice may keep either where it
+/// wins), against the PyTorch goldens at their tolerances: the tiny model's scenes, and the
+/// full-size model at F(4x4) (128 channels, the larger f32 error). The other conv3x3 problems
+/// run the first kernel after it that they list.
 #[test]
 fn winograd_decoder_convs_match_the_goldens() {
     use cobevmoe::gpu::tuning::Origin;
@@ -132,8 +133,9 @@ fn winograd_decoder_convs_match_the_goldens() {
     }
     let ctx = forced("conv3x3_winograd_f4");
     let mut engine = Engine::load(ctx.clone(), repo("weights/cobevmoe-opv2v.safetensors")).unwrap();
-    // The full-size decoder's three plain convs and the heads' conv.
-    assert_eq!(ran(&ctx, "conv3x3_winograd_f4"), 4);
+    // The full-size decoder's three plain convs, the heads' conv and CoMoE's conv of the
+    // generated kernel (its weights transformed each frame, reflect padding, the residual).
+    assert_eq!(ran(&ctx, "conv3x3_winograd_f4"), 5);
     check(&mut engine, "full_agents_3", 1e-3);
 }
 

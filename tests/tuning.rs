@@ -610,12 +610,13 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
 /// The Winograd conv3x3 candidates (`ops::winograd`: F(2x2, 3x3) and F(4x4, 3x3), the decoder's
 /// and heads' convs), forced in turn on channel-first maps: sides that are not multiples of the
 /// tile (ragged edge tiles), a map smaller than one tile, output channels padded to fours, bias
-/// with and without ReLU, a weight set that is off (zeros); held to the CPU reference. An
-/// upsampled input, or weights only on the GPU, do not list them, and forcing them there is
-/// refused by name.
+/// with and without ReLU, a weight set that is off (zeros); weights a frame writes (CoMoE's
+/// generated kernel, transformed on the GPU) with every padding mode and the residual; held to
+/// the CPU reference. An upsampled input, or static weights only on the GPU, do not list them,
+/// and forcing them there is refused by name.
 #[test]
 fn each_winograd_conv3x3_matches_the_reference() {
-    use cobevmoe::ops::conv::{candidates_with, conv3x3_host};
+    use cobevmoe::ops::conv::{candidates_with, conv3x3_host, PaddingMode};
     for kernel in ["conv3x3_winograd", "conv3x3_winograd_f4"] {
         let ctx = forced("conv3x3", kernel);
         let mut r = rng(140);
@@ -690,7 +691,70 @@ fn each_winograd_conv3x3_matches_the_reference() {
                 "padding channels are zero"
             );
         }
-        // Not candidates: an upsampled input; weights the host does not hold.
+        // Weights a frame writes (transformed on the GPU each frame: CoMoE's generated kernel),
+        // every padding mode, the residual (the input added), a ragged edge.
+        for (ci, h, w, padding, residual, seed) in [
+            (8, 8, 8, PaddingMode::Reflect, true, 141),
+            (12, 7, 10, PaddingMode::Reflect, false, 142),
+            (8, 6, 9, PaddingMode::Replicate, true, 143),
+            (4, 5, 6, PaddingMode::Circular, true, 144),
+            (8, 9, 5, PaddingMode::Zeros, true, 145),
+        ] {
+            let mut r = rng(seed);
+            let x = uniform(&mut r, ci * h * w, 1.0);
+            let torch_w = uniform(&mut r, ci * ci * 9, 0.4);
+            let (kw, _) = conv_weights_for_kernel(&torch_w, &vec![0.0; ci], ci, ci, false);
+            let shape = ConvShape {
+                sets: 1,
+                in_channels: ci,
+                out_channels: ci,
+                height: h,
+                width: w,
+            };
+            let flags = ConvFlags {
+                residual,
+                padding,
+                per_frame_weights: true,
+                ..Default::default()
+            };
+            assert!(candidates_with(&ctx, &shape, flags, false)
+                .iter()
+                .any(|c| c.kernel == kernel));
+            let (bx, enabled) = (upload(&ctx, "x", &x), upload(&ctx, "enabled", &[1.0f32]));
+            // Written after the build, as a frame writes them.
+            let bw = zeros(&ctx, "w", kw.len());
+            let out = upload(&ctx, "out", &vec![7.0f32; ci * h * w]);
+            let step = conv3x3_host(
+                &ctx,
+                "conv",
+                (shape, flags),
+                &bx,
+                (&bw, &enabled, None),
+                None,
+                &out,
+            )
+            .unwrap();
+            assert_eq!(step.kernel, kernel);
+            assert_eq!(
+                step.dispatches(),
+                4,
+                "weight transform, input transform, products, output transform"
+            );
+            ctx.queue
+                .write_buffer(bw.buffer(), 0, bytemuck::cast_slice(&kw));
+            let mut s = cobevmoe::gpu::Schedule::new();
+            s.push(step);
+            s.run(&ctx).unwrap();
+            let got = ctx.read_f32(out.buffer(), ci * h * w).unwrap();
+            let want = conv3x3_ref(&x, &torch_w, None, &[1.0], ci, ci, h, w, flags);
+            assert_close(
+                &format!("{kernel} {ci}->{ci} at {h}x{w}, {padding:?}, residual {residual}, weights per frame"),
+                &got,
+                &want,
+                1e-4,
+            );
+        }
+        // Not candidates: an upsampled input; static weights the host does not hold.
         let (shape, _) = shape();
         let up = ConvFlags {
             upsample: true,
@@ -744,5 +808,43 @@ fn each_portable_gemm_matches_the_reference() {
     common::kernel_cases::batched_gemm_cases(
         &ctx,
         cobevmoe::ops::kernels::Candidate::portable("gemm_tiled"),
+    );
+}
+
+/// Steps built as optional (the diagnostics' per-expert CoMoE path, `GpuContext::as_optional`)
+/// make their pipelines but are not the frame's: a pipeline only they ask for is neither
+/// remembered for the next start nor compiled ahead; the same kernel asked for by a frame's step
+/// is.
+#[test]
+fn optional_steps_are_neither_remembered_nor_compiled_ahead() {
+    let ctx = context(TuningOptions::rule());
+    let (shape, flags) = shape();
+    let (ci, co, h, w) = (
+        shape.in_channels,
+        shape.out_channels,
+        shape.height,
+        shape.width,
+    );
+    let (x, weights) = (zeros(&ctx, "x", ci * h * w), zeros(&ctx, "w", 9 * ci * co));
+    let (enabled, out) = (zeros(&ctx, "enabled", 1), zeros(&ctx, "out", co * h * w));
+    let build = || {
+        conv3x3(
+            &ctx,
+            "conv",
+            shape,
+            flags,
+            &x,
+            (&weights, &enabled, None),
+            &out,
+        )
+    };
+    let optional = ctx.as_optional(build).unwrap();
+    let key = ctx.pipeline_key(&optional).expect("a pipeline");
+    assert!(!ctx.runs_pipeline(&key), "{key}: optional, yet a frame's");
+    let framed = build().unwrap();
+    assert_eq!(ctx.pipeline_key(&framed).as_deref(), Some(key.as_str()));
+    assert!(
+        ctx.runs_pipeline(&key),
+        "{key}: a frame's step asked for it"
     );
 }

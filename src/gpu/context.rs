@@ -869,6 +869,15 @@ impl GpuContext {
         }
     }
 
+    /// Build steps that only some frames run (the diagnostics' per-expert CoMoE path): their
+    /// pipelines are made, but unless a frame's own steps ask for them too, they are neither
+    /// remembered for the next start nor compiled ahead; the first frame that runs them
+    /// compiles them. On lavapipe the per-expert conv's kernel alone compiled in 1.7-2.0 s of
+    /// every cold start that never ran it (Zen 5 EPYC, Mesa 25).
+    pub fn as_optional<T>(&self, build: impl FnOnce() -> T) -> T {
+        self.as_trial(build)
+    }
+
     /// Run `build` as a tuner's trial: the pipelines it asks for that nothing else asks for are
     /// measured, not run by frames, so they are neither remembered for the next start nor
     /// compiled ahead.

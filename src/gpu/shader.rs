@@ -183,6 +183,9 @@ impl ShaderSource {
         shader!("conv2d_winograd_texels", "conv2d_winograd");
     /// Winograd's input transform (a prelude of the Winograd conv3x3 candidates).
     pub const WINOGRAD_INPUT: ShaderSource = shader!("winograd_input");
+    /// Winograd's weight transform for weights a frame writes (static ones are transformed on
+    /// the host).
+    pub const WINOGRAD_WEIGHTS: ShaderSource = shader!("winograd_weights");
     /// The Winograd conv3x3 candidates, named by their last step (the output transform):
     /// F(2x2, 3x3), and F(4x4, 3x3) with `F4 = true`.
     pub const CONV3X3_WINOGRAD: ShaderSource = shader!("conv3x3_winograd");
@@ -244,6 +247,7 @@ impl ShaderSource {
         Self::CONV2D_SUBGROUP_TEXELS,
         Self::CONV2D_WINOGRAD_TEXELS,
         Self::WINOGRAD_INPUT,
+        Self::WINOGRAD_WEIGHTS,
         Self::CONV3X3_WINOGRAD,
         Self::CONV3X3_WINOGRAD_F4,
         Self::MAX_POOL,

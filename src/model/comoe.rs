@@ -369,34 +369,38 @@ impl ComoeGpu {
             &f_res,
         )?);
 
-        // Per-expert path: every W_k, every E_k in one dispatch, then the gated sum.
-        let mut per_expert = Schedule::new();
-        per_expert.push(gemm(
-            ctx,
-            "comoe.generate",
-            &latents,
-            &generator,
-            Some(&gen_bias),
-            &kernels_all,
-            BIAS,
-        )?);
-        per_expert.push(conv3x3(
-            ctx,
-            "comoe.experts",
-            conv(l),
-            expert_conv,
-            f_c,
-            (&kernels_all, &ones, None),
-            &experts,
-        )?);
-        per_expert.push(gated_sum(
-            ctx,
-            "comoe.gated_sum",
-            (&gate_out, &experts),
-            m.use_residual.then_some(f_c),
-            &f_res,
-            scale,
-        )?);
+        // Per-expert path: every W_k, every E_k in one dispatch, then the gated sum. Only
+        // diagnostics frames run it: a cold start does not compile it ahead.
+        let per_expert = ctx.as_optional(|| -> Result<Schedule> {
+            let mut s = Schedule::new();
+            s.push(gemm(
+                ctx,
+                "comoe.generate",
+                &latents,
+                &generator,
+                Some(&gen_bias),
+                &kernels_all,
+                BIAS,
+            )?);
+            s.push(conv3x3(
+                ctx,
+                "comoe.experts",
+                conv(l),
+                expert_conv,
+                f_c,
+                (&kernels_all, &ones, None),
+                &experts,
+            )?);
+            s.push(gated_sum(
+                ctx,
+                "comoe.gated_sum",
+                (&gate_out, &experts),
+                m.use_residual.then_some(f_c),
+                &f_res,
+                scale,
+            )?);
+            Ok(s)
+        })?;
 
         // FusionModule: squeeze-excitation over [X_0 .. X_{L-1}, F_res], this frame's conv
         // weights (v folded in), then the conv as two products into `fused`.

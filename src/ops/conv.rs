@@ -27,7 +27,7 @@ pub enum PaddingMode {
 
 impl PaddingMode {
     /// The value of the kernels' flag bits 4-5 (`padded_index` in `conv3x3_common.wgsl`).
-    fn code(self) -> u32 {
+    pub(crate) fn code(self) -> u32 {
         match self {
             PaddingMode::Zeros => 0,
             PaddingMode::Reflect => 1,
@@ -178,8 +178,9 @@ pub fn conv3x3(
 }
 
 /// [`conv3x3`] with the weights also on the host (`host`, the same values in the same layout,
-/// for static weights): the Winograd candidates (`ops::winograd`) transform them at build and
-/// are measured beside the direct kernels where they apply.
+/// for static weights): the Winograd candidates (`ops::winograd`) transform them at build (a
+/// frame's weights, on the GPU each frame) and are measured beside the direct kernels where
+/// they apply.
 pub fn conv3x3_host(
     ctx: &GpuContext,
     label: &str,
@@ -256,14 +257,14 @@ pub fn conv3x3_host(
             } else {
                 enabled
             };
-            if let (Some(tile), Some(host)) = (Tile::of(kernel.kernel), host) {
+            if let Some(tile) = Tile::of(kernel.kernel) {
                 return conv3x3_winograd(
                     ctx,
                     label,
                     tile,
                     (shape, flags),
                     x,
-                    (host, enabled, bias),
+                    (weights, host, enabled, bias),
                     out,
                 );
             }
@@ -509,9 +510,10 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
     candidates_with(ctx, shape, flags, false)
 }
 
-/// [`candidates`], and where the weights are on the host (`host`, static) and
-/// [`winograd::applies`], the Winograd convs F(2x2, 3x3) and F(4x4, 3x3) after the direct
-/// kernels of their family (so the rule keeps those): on subgroups where the GEMMs run there.
+/// [`candidates`], and where [`winograd::applies`] and the weights are on the host (`host`,
+/// static) or written per frame (transformed on the GPU), the Winograd convs F(2x2, 3x3) and
+/// F(4x4, 3x3) after the direct kernels of their family (so the rule keeps those): on
+/// subgroups where the GEMMs run there.
 pub fn candidates_with(
     ctx: &GpuContext,
     shape: &ConvShape,
@@ -519,7 +521,7 @@ pub fn candidates_with(
     host: bool,
 ) -> Vec<Candidate> {
     let mut list = Vec::new();
-    let winograd = host && winograd::applies(shape, flags);
+    let winograd = (host || flags.per_frame_weights) && winograd::applies(shape, flags);
     let tiles = [Tile::F2, Tile::F4];
     if let Some(sg) = subgroup_size(ctx) {
         let grid_w = if flags.upsample {

@@ -154,6 +154,15 @@ impl GemmWeight {
         }
     }
 
+    /// `batch` matrices [K, N] of f32 one after another in `buffer`, written per frame (Winograd's
+    /// transformed weights where a frame writes the conv's weights).
+    pub fn batched_maps(buffer: &wgpu::Buffer, batch: usize, k: usize, n: usize) -> Self {
+        GemmWeight {
+            batch,
+            ..Self::maps(buffer, k, n)
+        }
+    }
+
     fn f32_kn(ctx: &GpuContext, label: &str, kn: &[f32], k: usize, n: usize) -> Self {
         let buffer = ctx.storage_from(label, kn);
         GemmWeight {

@@ -1,18 +1,19 @@
-//! 3x3 convolutions (stride 1, one cell of zero padding) by Winograd's minimal filtering
+//! 3x3 convolutions (stride 1, one cell of padding of any mode) by Winograd's minimal filtering
 //! F(T x T, 3 x 3) over channel-first maps: a tile of T x T output cells is
 //! `A^T [ (G g G^T) . (B^T d B) ] A` over its (T + 2)^2 input patch d, and the element-wise
 //! products, summed over input channels, are E = (T + 2)^2 GEMMs [tiles, C_in] x [C_in, C_out].
 //! Three steps: the input transform (`winograd_input.wgsl`), the E products as one batched GEMM
-//! ([`gemm::gemm_batched`], the weights transformed once at build), the output transform with the
-//! conv's epilogue (`conv3x3_winograd.wgsl`). F(2x2) multiplies 2.25x less than the direct
+//! ([`gemm::gemm_batched`], static weights transformed once at build, weights a frame writes by
+//! `winograd_weights.wgsl` in the step's prelude), the output transform with the conv's
+//! epilogue (`conv3x3_winograd.wgsl`). F(2x2) multiplies 2.25x less than the direct
 //! sum, F(4x4) 4x less, for larger transforms and a larger f32 error (its points 0, +-1, +-2
 //! and constants up to 1/24; held to the CPU reference by the kernel tests).
 //!
-//! Candidates of `ops::conv::conv3x3` for the decoder's and heads' convs (static weights,
-//! zero padding, no upsampling, one weight set); the tuner measures them against the direct
-//! kernels.
+//! Candidates of `ops::conv::conv3x3` for the decoder's and heads' convs (static weights) and
+//! CoMoE's conv of the generated kernel (weights a frame writes, reflect padding, the residual):
+//! one weight set, no upsampling; the tuner measures them against the direct kernels.
 
-use super::conv::{ConvFlags, ConvShape, PaddingMode};
+use super::conv::{ConvFlags, ConvShape};
 use super::gemm::{self, GemmWeight};
 use super::kernels::Candidate;
 use crate::error::{Error, Result};
@@ -231,15 +232,11 @@ pub fn winograd_ref(
     out
 }
 
-/// Whether the Winograd candidates can run a conv of `shape` with `flags`: one static weight
-/// set, zero padding, no upsampling, no residual, input channels a multiple of 4.
+/// Whether the Winograd candidates can run a conv of `shape` with `flags`: one weight set, no
+/// upsampling, input channels a multiple of 4 (any padding mode, the residual, weights static
+/// or written per frame).
 pub fn applies(shape: &ConvShape, flags: ConvFlags) -> bool {
-    shape.sets == 1
-        && !flags.upsample
-        && !flags.residual
-        && !flags.per_frame_weights
-        && flags.padding == PaddingMode::Zeros
-        && shape.in_channels.is_multiple_of(4)
+    shape.sets == 1 && !flags.upsample && shape.in_channels.is_multiple_of(4)
 }
 
 crate::kernel_params! {
@@ -257,15 +254,26 @@ crate::kernel_params! {
 }
 
 /// The flag bits of `conv3x3_winograd.wgsl` (a unit test holds them to its `const` lines).
-pub const FLAGS: [(&str, u32); 2] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2)];
+pub const FLAGS: [(&str, u32); 3] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2), ("FLAG_RESIDUAL", 4)];
+
+crate::kernel_params! {
+    /// The weight transform's parameters (`winograd_weights.wgsl`).
+    struct WeightParams {
+        pairs: u32,
+        side: u32,
+        _pad: [u32; 2],
+    }
+}
 
 /// Invocations per workgroup of both transforms.
 const WORKGROUP: usize = 64;
 
 /// The step of the Winograd conv `tile` for `shape` (see [`applies`]): `out` [C_out, H, W] =
-/// conv of `x` [C_in, H, W] with `host` (the weights in the 3x3 kernels' layout, C_out padded
-/// to 4s), the bias where given, ReLU per `flags`; a set `enabled` says is off writes zeros.
-/// The transforms and the products are one step (the input transform and the GEMM its
+/// conv of `x` [C_in, H, W] (padded per `flags`) with the weights (in the 3x3 kernels' layout,
+/// C_out padded to 4s: `host`'s copy where they are static, else `weights` as the frame writes
+/// them), the bias where given, ReLU and the residual per `flags`; a set `enabled` says is off
+/// writes zeros (or the input, with the residual). The transforms and the products are one
+/// step (the weight transform of a frame's weights, the input transform and the GEMM its
 /// prelude), their scratch made here and kept by the step's bind groups.
 pub fn conv3x3_winograd(
     ctx: &GpuContext,
@@ -273,12 +281,17 @@ pub fn conv3x3_winograd(
     tile: Tile,
     (shape, flags): (ConvShape, ConvFlags),
     x: &Tensor,
-    (host, enabled, bias): (&[f32], &Tensor, Option<&Tensor>),
+    (weights, host, enabled, bias): (&Tensor, Option<&[f32]>, &Tensor, Option<&Tensor>),
     out: &Tensor,
 ) -> Result<Step> {
-    if !applies(&shape, flags) {
+    if !applies(&shape, flags) || (host.is_none() && !flags.per_frame_weights) {
         return Err(Error::Kernel(format!(
-            "{label}: Winograd takes no conv {shape:?} {flags:?}"
+            "{label}: Winograd takes no conv {shape:?} {flags:?}{}",
+            if host.is_none() {
+                " without the weights on the host"
+            } else {
+                ""
+            }
         )));
     }
     let (cin, cout) = (shape.in_channels, shape.out_channels);
@@ -287,16 +300,39 @@ pub fn conv3x3_winograd(
     let e = tile.products();
     let v = ctx.tensor(&format!("{label}: winograd V"), &[e, tiles, cin]);
     let m = ctx.tensor(&format!("{label}: winograd M"), &[e, tiles, cout]);
-    let u = GemmWeight::batched(
-        ctx,
-        &format!("{label}: winograd U"),
-        &transform_weights(tile, host, cin, cout),
-        e,
-        cin,
-        cout,
-    );
     let f4 = tile == Tile::F4;
     let defines = Defines::new().set("T", tile.cells()).set("F4", f4);
+    // U: transformed now where the host holds the weights, else by a step before the input
+    // transform each frame (after the frame has written them).
+    let mut prelude = Vec::new();
+    let u = match host {
+        Some(host) => GemmWeight::batched(
+            ctx,
+            &format!("{label}: winograd U"),
+            &transform_weights(tile, host, cin, cout),
+            e,
+            cin,
+            cout,
+        ),
+        None => {
+            let u = ctx.tensor(&format!("{label}: winograd U"), &[e, cin, cout]);
+            let pairs = cin * cout / 4;
+            prelude.push(Step::build_bound(
+                ctx,
+                format!("{label}: winograd weights"),
+                &ShaderSource::WINOGRAD_WEIGHTS,
+                &defines,
+                &WeightParams {
+                    pairs: pairs as u32,
+                    side: tile.side() as u32,
+                    _pad: [0; 2],
+                },
+                &[("g", weights.buffer().into()), ("u", u.buffer().into())],
+                super::grid_1d(pairs, WORKGROUP),
+            )?);
+            GemmWeight::batched_maps(u.buffer(), e, cin, cout)
+        }
+    };
     let geometry = |channels: usize| Params {
         channels: channels as u32,
         height: shape.height as u32,
@@ -307,12 +343,17 @@ pub fn conv3x3_winograd(
         cells: (tile.cells() * tile.cells()) as u32,
         flags: 0,
     };
+    // The input transform's flags: the padding mode (its code in conv3x3_common.wgsl's bits).
+    let padding = flags.padding.code();
     let input = Step::build_bound(
         ctx,
         format!("{label}: winograd input"),
         &ShaderSource::WINOGRAD_INPUT,
         &defines,
-        &geometry(cin),
+        &Params {
+            flags: padding,
+            ..geometry(cin)
+        },
         &[("x", x.buffer().into()), ("v", v.buffer().into())],
         super::grid_1d(tiles * cin / 4, WORKGROUP),
     )?;
@@ -328,7 +369,9 @@ pub fn conv3x3_winograd(
     .with_flops(0);
     let t = super::FlagTable(&FLAGS);
     let params = Params {
-        flags: t.bit(bias.is_some(), "FLAG_BIAS") | t.bit(flags.relu, "FLAG_RELU"),
+        flags: t.bit(bias.is_some(), "FLAG_BIAS")
+            | t.bit(flags.relu, "FLAG_RELU")
+            | t.bit(flags.residual, "FLAG_RESIDUAL"),
         ..geometry(cout)
     };
     let bias = bias.map_or(ctx.unused(), |b| b.buffer());
@@ -343,10 +386,12 @@ pub fn conv3x3_winograd(
             ("bias", bias.into()),
             ("enabled", enabled.buffer().into()),
             ("out", out.buffer().into()),
+            ("x", x.buffer().into()),
         ],
         super::grid_1d(tiles * cout / 4, WORKGROUP),
     )?;
-    Ok(output.after(vec![input, products]))
+    prelude.extend([input, products]);
+    Ok(output.after(prelude))
 }
 
 #[cfg(test)]
