@@ -607,6 +607,49 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
     );
 }
 
+/// One Winograd conv `kernel` (forced on `ctx`) of `shape` with `flags` built by
+/// `conv3x3_host` (the host's copy of the weights `kw` where `host`, else none), the weights
+/// written after the build as a frame writes them, run once: its output.
+fn winograd_run(
+    ctx: &GpuContext,
+    kernel: &str,
+    (shape, flags): (ConvShape, ConvFlags),
+    x: &[f32],
+    (kw, host, bias, on): (&[f32], bool, Option<&[f32]>, bool),
+) -> Vec<f32> {
+    use cobevmoe::ops::conv::{candidates_with, conv3x3_host};
+    assert!(candidates_with(ctx, &shape, flags, host)
+        .iter()
+        .any(|c| c.kernel == kernel));
+    let len = shape.out_channels * shape.height * shape.width;
+    let (bx, bw) = (upload(ctx, "x", x), zeros(ctx, "w", kw.len()));
+    let bb = bias.map(|b| upload(ctx, "b", b));
+    let enabled = upload(ctx, "enabled", &[on as u32 as f32]);
+    let out = upload(ctx, "out", &vec![7.0f32; len]);
+    let step = conv3x3_host(
+        ctx,
+        "conv",
+        (shape, flags),
+        &bx,
+        (&bw, &enabled, bb.as_ref()),
+        host.then_some(kw),
+        &out,
+    )
+    .unwrap();
+    assert_eq!(step.kernel, kernel);
+    assert_eq!(
+        step.dispatches(),
+        if host { 3 } else { 4 },
+        "(a frame's weight transform,) input transform, products, output transform"
+    );
+    ctx.queue
+        .write_buffer(bw.buffer(), 0, bytemuck::cast_slice(kw));
+    let mut s = cobevmoe::gpu::Schedule::new();
+    s.push(step);
+    s.run(ctx).unwrap();
+    ctx.read_f32(out.buffer(), len).unwrap()
+}
+
 /// The Winograd conv3x3 candidates (`ops::winograd`: F(2x2, 3x3) and F(4x4, 3x3), the decoder's
 /// and heads' convs), forced in turn on channel-first maps: sides that are not multiples of the
 /// tile (ragged edge tiles), a map smaller than one tile, output channels padded to fours, bias
@@ -616,7 +659,7 @@ fn a_product_over_a_per_frame_number_of_rows_is_measured_and_its_grid_follows_th
 /// and forcing them there is refused by name.
 #[test]
 fn each_winograd_conv3x3_matches_the_reference() {
-    use cobevmoe::ops::conv::{candidates_with, conv3x3_host, PaddingMode};
+    use cobevmoe::ops::conv::{candidates_with, PaddingMode};
     for kernel in ["conv3x3_winograd", "conv3x3_winograd_f4"] {
         let ctx = forced("conv3x3", kernel);
         let mut r = rng(140);
@@ -632,11 +675,10 @@ fn each_winograd_conv3x3_matches_the_reference() {
             let torch_w = uniform(&mut r, co * ci * 9, 0.4);
             let bias = uniform(&mut r, co, 0.5);
             let (kw, kb) = conv_weights_for_kernel(&torch_w, &bias, ci, co, false);
-            let padded = kb.len();
             let shape = ConvShape {
                 sets: 1,
                 in_channels: ci,
-                out_channels: padded,
+                out_channels: kb.len(),
                 height: h,
                 width: w,
             };
@@ -645,36 +687,7 @@ fn each_winograd_conv3x3_matches_the_reference() {
                 relu,
                 ..Default::default()
             };
-            assert!(candidates_with(&ctx, &shape, flags, true)
-                .iter()
-                .any(|c| c.kernel == kernel));
-            let (bx, bw, bb) = (
-                upload(&ctx, "x", &x),
-                upload(&ctx, "w", &kw),
-                upload(&ctx, "b", &kb),
-            );
-            let enabled = upload(&ctx, "enabled", &[on as u32 as f32]);
-            let out = upload(&ctx, "out", &vec![7.0f32; padded * h * w]);
-            let step = conv3x3_host(
-                &ctx,
-                "conv",
-                (shape, flags),
-                &bx,
-                (&bw, &enabled, Some(&bb)),
-                Some(&kw),
-                &out,
-            )
-            .unwrap();
-            assert_eq!(step.kernel, kernel);
-            assert_eq!(
-                step.dispatches(),
-                3,
-                "input transform, products, output transform"
-            );
-            let mut s = cobevmoe::gpu::Schedule::new();
-            s.push(step);
-            s.run(&ctx).unwrap();
-            let got = ctx.read_f32(out.buffer(), padded * h * w).unwrap();
+            let got = winograd_run(&ctx, kernel, (shape, flags), &x, (&kw, true, Some(&kb), on));
             let want = if on {
                 conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags)
             } else {
@@ -717,35 +730,7 @@ fn each_winograd_conv3x3_matches_the_reference() {
                 per_frame_weights: true,
                 ..Default::default()
             };
-            assert!(candidates_with(&ctx, &shape, flags, false)
-                .iter()
-                .any(|c| c.kernel == kernel));
-            let (bx, enabled) = (upload(&ctx, "x", &x), upload(&ctx, "enabled", &[1.0f32]));
-            // Written after the build, as a frame writes them.
-            let bw = zeros(&ctx, "w", kw.len());
-            let out = upload(&ctx, "out", &vec![7.0f32; ci * h * w]);
-            let step = conv3x3_host(
-                &ctx,
-                "conv",
-                (shape, flags),
-                &bx,
-                (&bw, &enabled, None),
-                None,
-                &out,
-            )
-            .unwrap();
-            assert_eq!(step.kernel, kernel);
-            assert_eq!(
-                step.dispatches(),
-                4,
-                "weight transform, input transform, products, output transform"
-            );
-            ctx.queue
-                .write_buffer(bw.buffer(), 0, bytemuck::cast_slice(&kw));
-            let mut s = cobevmoe::gpu::Schedule::new();
-            s.push(step);
-            s.run(&ctx).unwrap();
-            let got = ctx.read_f32(out.buffer(), ci * h * w).unwrap();
+            let got = winograd_run(&ctx, kernel, (shape, flags), &x, (&kw, false, None, true));
             let want = conv3x3_ref(&x, &torch_w, None, &[1.0], ci, ci, h, w, flags);
             assert_close(
                 &format!("{kernel} {ci}->{ci} at {h}x{w}, {padding:?}, residual {residual}, weights per frame"),
@@ -819,14 +804,13 @@ fn each_portable_gemm_matches_the_reference() {
 fn optional_steps_are_neither_remembered_nor_compiled_ahead() {
     let ctx = context(TuningOptions::rule());
     let (shape, flags) = shape();
-    let (ci, co, h, w) = (
-        shape.in_channels,
-        shape.out_channels,
-        shape.height,
-        shape.width,
+    let area = shape.height * shape.width;
+    let x = zeros(&ctx, "x", shape.in_channels * area);
+    let weights = zeros(&ctx, "w", 9 * shape.in_channels * shape.out_channels);
+    let (enabled, out) = (
+        zeros(&ctx, "enabled", 1),
+        zeros(&ctx, "out", shape.out_channels * area),
     );
-    let (x, weights) = (zeros(&ctx, "x", ci * h * w), zeros(&ctx, "w", 9 * ci * co));
-    let (enabled, out) = (zeros(&ctx, "enabled", 1), zeros(&ctx, "out", co * h * w));
     let build = || {
         conv3x3(
             &ctx,
