@@ -107,10 +107,12 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
         let tokens = shape.agents * shape.height * shape.width;
         let fit = ctx.texels_fit(tokens * 3 * shape.channels() / 4)
             && ctx.texels_fit(shape.table_rows() * shape.heads);
-        // 8 queries a lane first: at SwapFusion's window layer 14.5 against 19.9 ms, its grid
-        // layer 14.9 against 17.2 (5 agents, Zen 5 EPYC, Mesa 25, `compile_time ab`), for a
-        // compile of 2.4 s against 0.8.
-        if fit {
+        // 8 queries a lane first, where a window row fits the lanes: at SwapFusion's window
+        // layer 14.5 against 19.9 ms, its grid layer 14.9 against 17.2 (5 agents, Zen 5 EPYC,
+        // Mesa 25, `compile_time ab`), for a compile of 2.4 s against 0.8. The kernel unrolls a
+        // window row's keys for every query: with FAX's 32-wide windows it compiled in 38 s
+        // against 10.
+        if fit && shape.window <= sg as usize {
             list.push(Candidate::subgroup(
                 ShaderSource::ATTENTION_SUBGROUP_TEXELS_Q8.name,
                 sg,
