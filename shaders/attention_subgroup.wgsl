@@ -6,13 +6,15 @@
 // is the same for every lane, so each key's k and v are loaded once per subgroup - lane d loads
 // vec4 d of them (d < dim_head / 4 <= SG) - and every lane takes the pieces by subgroupShuffle:
 // two vec4 loads per key per lane instead of 2 * dim_head / 4, shared by the lane's QPL queries.
-// Keys go a key row (WS keys: one window row of one agent) at a time: all the row's scores
-// first, then one rescale of the running sums per row instead of one per key.
+// Keys go a block of a key row at a time (KB keys of one window row of one agent; the whole row
+// where it fits the lanes): all the block's scores first, then one rescale of the running sums
+// per block instead of one per key.
 
 const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
 const SG: u32 = {{SG}}u;
 const QPL: u32 = {{QPL}}u; // queries per lane
 const WS: u32 = {{WS}}u; // the window side, p.window
+const KB: u32 = {{KB}}u; // keys a block: the window side, at most SG
 // When the window is SG wide and the tiles hold whole rows of queries, lane i's query sits in
 // column i of its window row, so the bias a key needs in each lane is one of 2 ws - 1 values
 // along a table row: two loads per key row, then shuffles, instead of one gather per key.
@@ -104,101 +106,107 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 //#end
             }
 
-            // The row's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
-            var live: array<bool, WS>;
-            var any_live = false;
-            var s: array<array<f32, WS>, QPL>;
-            // The row's mask in one load, lane w2 taking key w2's, where the row fits the
-            // subgroup: a load costs per lane on lavapipe even when every lane reads one address.
-            let mask_mine = ld_mask(row_base + min(lane, WS - 1u) * dc);
-            //#unroll K {{WS}}
-            {
-                let row_k = row_base + $Ku * dc;
-                if (WS <= SG) {
-                    live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
-                } else {
-                    live[$K] = ld_mask(row_k) != 0.0;
+            // The row in blocks of KB keys (all of it where it fits the lanes): the code
+            // unrolls a block's keys for every query, so a wider row would multiply the
+            // compile (FAX's 32-wide windows: 10 s for the whole row, Zen 5 EPYC, Mesa 25).
+            for (var kb = 0u; kb < ws; kb += KB) {
+            let blk = row_base + kb * dc;
+                // The row's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
+                var live: array<bool, KB>;
+                var any_live = false;
+                var s: array<array<f32, KB>, QPL>;
+                // The row's mask in one load, lane w2 taking key w2's, where the row fits the
+                // subgroup: a load costs per lane on lavapipe even when every lane reads one address.
+                let mask_mine = ld_mask(blk + min(lane, KB - 1u) * dc);
+                //#unroll K {{KB}}
+                {
+                    let row_k = blk + $Ku * dc;
+                    if (KB <= SG) {
+                        live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
+                    } else {
+                        live[$K] = ld_mask(row_k) != 0.0;
+                    }
+                    if (live[$K]) {
+                        any_live = true;
+                        let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
+                        var kd: array<vec4<f32>, DH4>;
+                        //#unroll D {{DH4}}
+                        kd[$D] = subgroupShuffle(kpiece, $Du);
+                        //#end
+                        //#unroll J {{QPL}}
+                        {
+                            var e: f32;
+                            if (BIAS_SHUFFLE) {
+                                let off = i32(lane) - i32(kb) - $K;
+                                let from_lo = subgroupShuffle(lo[$J], u32(clamp(off + iws - 1, 0, iws - 1)));
+                                let from_hi = subgroupShuffle(hi[$J], u32(clamp(off - 1, 0, iws - 1)));
+                                e = select(from_hi, from_lo, off <= 0);
+                            } else {
+                                e = ld_table(u32(rel_q[$J] - rel_k1 - i32(kb) - $K) * p.heads + head);
+                            }
+                            //#unroll D {{DH4}}
+                            e += dot(q[$J][$D], kd[$D]);
+                            //#end
+                            s[$J][$K] = e;
+                        }
+                        //#end
+                    }
                 }
-                if (live[$K]) {
-                    any_live = true;
-                    let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
-                    var kd: array<vec4<f32>, DH4>;
+                //#end
+                if (!any_live) {
+                    continue;
+                }
+
+                // One rescale per row: new running max, weights of the row's keys, running sums.
+                var wt: array<array<f32, KB>, QPL>;
+                //#unroll J {{QPL}}
+                {
+                    var m = run_max[$J];
+                    //#unroll K {{KB}}
+                    if (live[$K]) {
+                        m = max(m, s[$J][$K]);
+                    }
+                    //#end
+                    let correction = exp(run_max[$J] - m);
+                    var sum = run_sum[$J] * correction;
+                    //#unroll K {{KB}}
+                    wt[$J][$K] = select(0.0, exp(s[$J][$K] - m), live[$K]);
+                    sum += wt[$J][$K];
+                    //#end
+                    run_sum[$J] = sum;
+                    run_max[$J] = m;
                     //#unroll D {{DH4}}
-                    kd[$D] = subgroupShuffle(kpiece, $Du);
+                    acc[$J][$D] *= correction;
+                    //#end
+                }
+                //#end
+
+                // acc_j += sum over the row's live keys of wt[j][w2] v_w2, dimension piece by piece so
+                // that each accumulator takes the whole row's keys in one chain.
+                var vp: array<vec4<f32>, KB>;
+                //#unroll K {{KB}}
+                if (live[$K]) {
+                    vp[$K] = ld_qkv((blk + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece);
+                }
+                //#end
+                //#unroll D {{DH4}}
+                {
+                    var vd: array<vec4<f32>, KB>;
+                    //#unroll K {{KB}}
+                    vd[$K] = subgroupShuffle(vp[$K], $Du);
                     //#end
                     //#unroll J {{QPL}}
                     {
-                        var e: f32;
-                        if (BIAS_SHUFFLE) {
-                            let off = i32(lane) - $K;
-                            let from_lo = subgroupShuffle(lo[$J], u32(clamp(off + iws - 1, 0, iws - 1)));
-                            let from_hi = subgroupShuffle(hi[$J], u32(clamp(off - 1, 0, iws - 1)));
-                            e = select(from_hi, from_lo, off <= 0);
-                        } else {
-                            e = ld_table(u32(rel_q[$J] - rel_k1 - $K) * p.heads + head);
-                        }
-                        //#unroll D {{DH4}}
-                        e += dot(q[$J][$D], kd[$D]);
+                        var a = acc[$J][$D];
+                        //#unroll K {{KB}}
+                        a += wt[$J][$K] * vd[$K];
                         //#end
-                        s[$J][$K] = e;
+                        acc[$J][$D] = a;
                     }
                     //#end
                 }
-            }
-            //#end
-            if (!any_live) {
-                continue;
-            }
-
-            // One rescale per row: new running max, weights of the row's keys, running sums.
-            var wt: array<array<f32, WS>, QPL>;
-            //#unroll J {{QPL}}
-            {
-                var m = run_max[$J];
-                //#unroll K {{WS}}
-                if (live[$K]) {
-                    m = max(m, s[$J][$K]);
-                }
-                //#end
-                let correction = exp(run_max[$J] - m);
-                var sum = run_sum[$J] * correction;
-                //#unroll K {{WS}}
-                wt[$J][$K] = select(0.0, exp(s[$J][$K] - m), live[$K]);
-                sum += wt[$J][$K];
-                //#end
-                run_sum[$J] = sum;
-                run_max[$J] = m;
-                //#unroll D {{DH4}}
-                acc[$J][$D] *= correction;
                 //#end
             }
-            //#end
-
-            // acc_j += sum over the row's live keys of wt[j][w2] v_w2, dimension piece by piece so
-            // that each accumulator takes the whole row's keys in one chain.
-            var vp: array<vec4<f32>, WS>;
-            //#unroll K {{WS}}
-            if (live[$K]) {
-                vp[$K] = ld_qkv((row_base + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece);
-            }
-            //#end
-            //#unroll D {{DH4}}
-            {
-                var vd: array<vec4<f32>, WS>;
-                //#unroll K {{WS}}
-                vd[$K] = subgroupShuffle(vp[$K], $Du);
-                //#end
-                //#unroll J {{QPL}}
-                {
-                    var a = acc[$J][$D];
-                    //#unroll K {{WS}}
-                    a += wt[$J][$K] * vd[$K];
-                    //#end
-                    acc[$J][$D] = a;
-                }
-                //#end
-            }
-            //#end
         }
     }
     for (var j = 0u; j < p.queries_per_lane; j++) {

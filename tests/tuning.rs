@@ -468,6 +468,10 @@ fn each_attention_candidate_matches_the_reference() {
             // SwapFusion's head width (dim_head 32: key tiles of 32 on the tiled kernel, a
             // ragged last one at 3 x 16 keys).
             (Partition::Window, (3, 8, 4, 32), 3, 74),
+            // Windows wider than the lanes (FAX's self-attention: the subgroup kernels take a
+            // row's keys in blocks), an odd number of blocks a row.
+            (Partition::Window, (1, 24, 24, 8), 1, 75),
+            (Partition::Grid, (2, 16, 16, 8), 2, 76),
         ] {
             let shape = AttentionShape {
                 agents,

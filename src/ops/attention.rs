@@ -67,6 +67,17 @@ impl AttentionShape {
     }
 }
 
+/// Keys a block of the subgroup kernel's key rows: the largest divisor of the window side
+/// `ws` that is at most the subgroup's `sg` lanes. The kernel unrolls a block's keys for every
+/// query: with FAX's 32-wide windows unrolled whole, 4 queries a lane compiled in 10 s and 8
+/// in 38, in blocks of 8 keys in 0.9 and 2.6, at the same speed (Zen 5 EPYC, Mesa 25).
+fn key_block(ws: usize, sg: usize) -> usize {
+    (1..=ws.min(sg))
+        .rev()
+        .find(|d| ws.is_multiple_of(*d))
+        .unwrap_or(1)
+}
+
 /// Queries each lane of a subgroup kernel carries, sharing every key's loads and shuffles: 8 in
 /// `attention_subgroup_texels_q8`, 4 in the others.
 fn queries_per_lane(kernel: &Candidate) -> usize {
@@ -107,12 +118,11 @@ pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
         let tokens = shape.agents * shape.height * shape.width;
         let fit = ctx.texels_fit(tokens * 3 * shape.channels() / 4)
             && ctx.texels_fit(shape.table_rows() * shape.heads);
-        // 8 queries a lane first, where a window row fits the lanes: at SwapFusion's window
-        // layer 14.5 against 19.9 ms, its grid layer 14.9 against 17.2 (5 agents, Zen 5 EPYC,
-        // Mesa 25, `compile_time ab`), for a compile of 2.4 s against 0.8. The kernel unrolls a
-        // window row's keys for every query: with FAX's 32-wide windows it compiled in 38 s
-        // against 10.
-        if fit && shape.window <= sg as usize {
+        // 8 queries a lane first: at SwapFusion's window layer 14.5 against 19.9 ms, its grid
+        // layer 14.9 against 17.2 (5 agents), FAX's self-attention (32-wide windows) 19.5
+        // against 22.8 (Zen 5 EPYC, Mesa 25, `compile_time ab`), for a compile of 2.6-2.7 s
+        // against 0.8-0.9.
+        if fit {
             list.push(Candidate::subgroup(
                 ShaderSource::ATTENTION_SUBGROUP_TEXELS_Q8.name,
                 sg,
@@ -274,6 +284,7 @@ fn attention_step(
                 .set("SG", sg)
                 .set("QPL", qpl)
                 .set("WS", shape.window)
+                .set("KB", key_block(shape.window, sg as usize))
                 // Lane i's query in column i of its window row, and each tile QPL whole
                 // window rows of one agent (the kernel loads the bias once per key agent).
                 .set(
