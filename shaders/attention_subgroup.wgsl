@@ -110,22 +110,18 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             // unrolls a block's keys for every query, so a wider row would multiply the
             // compile (FAX's 32-wide windows: 10 s for the whole row, Zen 5 EPYC, Mesa 25).
             for (var kb = 0u; kb < ws; kb += KB) {
-            let blk = row_base + kb * dc;
-                // The row's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
+                let blk = row_base + kb * dc;
+                // The block's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
                 var live: array<bool, KB>;
                 var any_live = false;
                 var s: array<array<f32, KB>, QPL>;
-                // The row's mask in one load, lane w2 taking key w2's, where the row fits the
-                // subgroup: a load costs per lane on lavapipe even when every lane reads one address.
+                // The block's mask in one load (KB <= SG), lane w2 taking key w2's: a load costs
+                // per lane on lavapipe even when every lane reads one address.
                 let mask_mine = ld_mask(blk + min(lane, KB - 1u) * dc);
                 //#unroll K {{KB}}
                 {
                     let row_k = blk + $Ku * dc;
-                    if (KB <= SG) {
-                        live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
-                    } else {
-                        live[$K] = ld_mask(row_k) != 0.0;
-                    }
+                    live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
                     if (live[$K]) {
                         any_live = true;
                         let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
@@ -157,7 +153,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     continue;
                 }
 
-                // One rescale per row: new running max, weights of the row's keys, running sums.
+                // One rescale per block: new running max, weights of its keys, running sums.
                 var wt: array<array<f32, KB>, QPL>;
                 //#unroll J {{QPL}}
                 {
@@ -181,8 +177,8 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 }
                 //#end
 
-                // acc_j += sum over the row's live keys of wt[j][w2] v_w2, dimension piece by piece so
-                // that each accumulator takes the whole row's keys in one chain.
+                // acc_j += sum over the block's live keys of wt[j][w2] v_w2, dimension piece by
+                // piece so that each accumulator takes the whole block's keys in one chain.
                 var vp: array<vec4<f32>, KB>;
                 //#unroll K {{KB}}
                 if (live[$K]) {

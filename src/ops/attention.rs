@@ -107,9 +107,10 @@ crate::kernel_params! {
 
 /// The kernels that can run `shape`'s attention on `ctx`: a subgroup of queries sharing each
 /// key's loads (where a head's vec4s fit the lanes), first reading qkv and the bias table from
-/// texel copies with 8 queries a lane, then with 4, qkv's copy made each frame (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25,
-/// the kernel compiled in 0.81-0.84 s against 1.82-1.84 s and ran a 5-agent window layer in
-/// 27.1 against 30.1 ms, `examples/compile_time`), then from the buffers; and a query per
+/// texel copies with 8 queries a lane, then with 4, qkv's copy made each frame
+/// (`gpu/texels.rs`: on lavapipe, Zen 5 EPYC, Mesa 25, the kernel compiled in 0.81-0.84 s
+/// against 1.82-1.84 s and ran a 5-agent window layer in 27.1 against 30.1 ms,
+/// `examples/compile_time`), then from the buffers; and a query per
 /// invocation, first streaming key / value tiles through workgroup memory (GPUs), then reading
 /// every key from global memory.
 pub fn candidates(ctx: &GpuContext, shape: &AttentionShape) -> Vec<Candidate> {
