@@ -37,25 +37,9 @@ fn ld_w(i: u32) -> vec4<f32> { return weights[i]; }
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;       // [K]
 @group(0) @binding(4) var<storage, read> bias: array<vec4<f32>>;    // [C_out/4]
 
-// Where padded index `i` of an axis of length `n` reads, as torch's F.pad names the modes
-// (reflect: index -1 is 1; replicate: clamped; circular: wrapped), or -1 for a zero (mode 0).
-// One cell of padding on each side (n >= 2 for reflect).
+//#include padding_common
+// Where padded index `i` of an axis reads under this conv's padding mode (flag bits
+// PADDING_SHIFT..), or -1 for a zero.
 fn padded_index(i: i32, n: i32) -> i32 {
-    if (i >= 0 && i < n) {
-        return i;
-    }
-    switch ((p.flags >> PADDING_SHIFT) & 3u) {
-        case 1u: {
-            return select(2 * (n - 1) - i, -i, i < 0);
-        }
-        case 2u: {
-            return clamp(i, 0, n - 1);
-        }
-        case 3u: {
-            return select(i - n, i + n, i < 0);
-        }
-        default: {
-            return -1;
-        }
-    }
+    return pad_index(i, n, (p.flags >> PADDING_SHIFT) & 3u);
 }

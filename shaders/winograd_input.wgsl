@@ -12,27 +12,13 @@
 @group(0) @binding(1) var<storage, read> x: array<f32>;
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
-// Where padded index `i` of an axis of length `n` reads, or -1 for a zero. Cells further out
-// than the one of padding (ragged edge tiles) feed only outputs beyond the map: any cell of
-// the map will do there.
+//#include padding_common
+// Where padded index `i` of an axis of length `n` reads (the padding mode in `p.flags`), or -1
+// for a zero. Cells further out than the one of padding (ragged edge tiles) feed only outputs
+// beyond the map: any cell of the map will do there, and a negative one reads a zero.
 fn padded(i: i32, n: i32) -> i32 {
-    if (i >= 0 && i < n) {
-        return i;
-    }
-    switch (p.flags & 3u) {
-        case 1u: {
-            return clamp(select(2 * (n - 1) - i, -i, i < 0), 0, n - 1);
-        }
-        case 2u: {
-            return clamp(i, 0, n - 1);
-        }
-        case 3u: {
-            return clamp(select(i - n, i + n, i < 0), 0, n - 1);
-        }
-        default: {
-            return -1;
-        }
-    }
+    let j = pad_index(i, n, p.flags & 3u);
+    return select(-1, min(j, n - 1), j >= 0);
 }
 
 // B^T applied to one line of the patch (a column, then a row): d -> B^T d.

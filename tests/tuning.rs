@@ -10,7 +10,7 @@ use cobevmoe::gpu::tuning::Origin;
 use cobevmoe::gpu::{ContextOptions, Step, TuningOptions};
 use cobevmoe::ops::conv::{conv3x3, conv3x3_ref, conv_weights_for_kernel, ConvFlags, ConvShape};
 use cobevmoe::GpuContext;
-use common::{assert_close, rng, uniform, uniform_f16, upload, zeros};
+use common::{assert_close, assert_close_padded, rng, uniform, uniform_f16, upload, zeros};
 
 fn context(tuning: TuningOptions) -> GpuContext {
     GpuContext::with_options(ContextOptions {
@@ -697,15 +697,11 @@ fn each_winograd_conv3x3_matches_the_reference() {
             } else {
                 vec![0.0; co * h * w]
             };
-            assert_close(
+            assert_close_padded(
                 &format!("{kernel} {ci}->{co} at {h}x{w}"),
-                &got[..co * h * w],
+                &got,
                 &want,
                 1e-4,
-            );
-            assert!(
-                got[co * h * w..].iter().all(|&v| v == 0.0),
-                "padding channels are zero"
             );
         }
         // Weights a frame writes (transformed on the GPU each frame: CoMoE's generated kernel),

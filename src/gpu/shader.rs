@@ -65,6 +65,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/conv3x3_common.wgsl"),
     ),
     (
+        "padding_common",
+        include_str!("../../shaders/padding_common.wgsl"),
+    ),
+    (
         "cross_attention_common",
         include_str!("../../shaders/cross_attention_common.wgsl"),
     ),

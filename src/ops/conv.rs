@@ -510,10 +510,9 @@ pub fn candidates(ctx: &GpuContext, shape: &ConvShape, flags: ConvFlags) -> Vec<
     candidates_with(ctx, shape, flags, false)
 }
 
-/// [`candidates`], and where [`winograd::applies`] and the weights are on the host (`host`,
-/// static) or written per frame (transformed on the GPU), the Winograd convs F(2x2, 3x3) and
-/// F(4x4, 3x3) after the direct kernels of their family (so the rule keeps those): on
-/// subgroups where the GEMMs run there.
+/// [`candidates`], and where [`winograd::applies`] (the weights on the host where `host`), the
+/// Winograd convs F(2x2, 3x3) and F(4x4, 3x3) after the direct kernels of their family (so the
+/// rule keeps those): on subgroups where the GEMMs run there.
 pub fn candidates_with(
     ctx: &GpuContext,
     shape: &ConvShape,
@@ -521,7 +520,7 @@ pub fn candidates_with(
     host: bool,
 ) -> Vec<Candidate> {
     let mut list = Vec::new();
-    let winograd = (host || flags.per_frame_weights) && winograd::applies(shape, flags);
+    let winograd = winograd::applies(shape, flags, host);
     let tiles = [Tile::F2, Tile::F4];
     if let Some(sg) = subgroup_size(ctx) {
         let grid_w = if flags.upsample {

@@ -232,11 +232,15 @@ pub fn winograd_ref(
     out
 }
 
-/// Whether the Winograd candidates can run a conv of `shape` with `flags`: one weight set, no
-/// upsampling, input channels a multiple of 4 (any padding mode, the residual, weights static
-/// or written per frame).
-pub fn applies(shape: &ConvShape, flags: ConvFlags) -> bool {
-    shape.sets == 1 && !flags.upsample && shape.in_channels.is_multiple_of(4)
+/// Whether the Winograd candidates can run a conv of `shape` with `flags`, the weights on the
+/// host where `host_weights`: one weight set, no upsampling, input channels a multiple of 4,
+/// and weights they can transform (static ones on the host, or any a frame writes, on the GPU);
+/// any padding mode, the residual.
+pub fn applies(shape: &ConvShape, flags: ConvFlags, host_weights: bool) -> bool {
+    (host_weights || flags.per_frame_weights)
+        && shape.sets == 1
+        && !flags.upsample
+        && shape.in_channels.is_multiple_of(4)
 }
 
 crate::kernel_params! {
@@ -284,14 +288,10 @@ pub fn conv3x3_winograd(
     (weights, host, enabled, bias): (&Tensor, Option<&[f32]>, &Tensor, Option<&Tensor>),
     out: &Tensor,
 ) -> Result<Step> {
-    if !applies(&shape, flags) || (host.is_none() && !flags.per_frame_weights) {
+    if !applies(&shape, flags, host.is_some()) {
         return Err(Error::Kernel(format!(
-            "{label}: Winograd takes no conv {shape:?} {flags:?}{}",
-            if host.is_none() {
-                " without the weights on the host"
-            } else {
-                ""
-            }
+            "{label}: Winograd takes no conv {shape:?} {flags:?} (weights on the host: {})",
+            host.is_some()
         )));
     }
     let (cin, cout) = (shape.in_channels, shape.out_channels);

@@ -3,7 +3,7 @@
 //! [`kernel_tests!`] makes one `#[test]` of each for a binary: `tests/kernels.rs` (the adapter's
 //! best features) and `tests/kernels_fallback.rs` (f16 and subgroups switched off).
 
-use super::{assert_close, rng, uniform, uniform_f16, upload, zeros};
+use super::{assert_close, assert_close_padded, rng, uniform, uniform_f16, upload, zeros};
 use cobevmoe::gpu::Schedule;
 use cobevmoe::ops::agent_mean::{agent_mean, agent_mean_ref};
 use cobevmoe::ops::attention::{attention, attention_ref, AttentionShape, Partition};
@@ -948,16 +948,7 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         );
         let got = ctx.read_f32(bo.buffer(), padded * h * w).unwrap();
         let want = conv3x3_ref(&x, &torch_w, Some(&bias), &[1.0], ci, co, h, w, flags);
-        assert_close(
-            &format!("conv upsample={upsample}"),
-            &got[..co * h * w],
-            &want,
-            1e-4,
-        );
-        assert!(
-            got[co * h * w..].iter().all(|&v| v == 0.0),
-            "padding channels stay zero"
-        );
+        assert_close_padded(&format!("conv upsample={upsample}"), &got, &want, 1e-4);
     }
 }
 

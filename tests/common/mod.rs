@@ -191,6 +191,16 @@ pub fn assert_close(what: &str, got: &[f32], want: &[f32], tol: f32) {
     );
 }
 
+/// [`assert_close`] over `want`'s length, the values beyond it (channels padded to a multiple
+/// of 4 in `got`) exactly zero.
+pub fn assert_close_padded(what: &str, got: &[f32], want: &[f32], tol: f32) {
+    assert_close(what, &got[..want.len()], want, tol);
+    assert!(
+        got[want.len()..].iter().all(|&v| v == 0.0),
+        "{what}: padding channels are zero"
+    );
+}
+
 pub fn config(
     c: usize,
     hw: usize,
