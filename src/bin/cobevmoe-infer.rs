@@ -398,6 +398,20 @@ fn with_progress<T>(work: impl FnOnce() -> T) -> T {
     })
 }
 
+/// The thread opening the adapter while the inputs are checked, waited for however `run` ends:
+/// a process that exits while lavapipe's LLVM is being loaded aborts ("LLVM ERROR:
+/// inconsistency in registered CommandLine options", seen once in the suite on a bad input)
+/// instead of ending with the input's exit status.
+struct Opening(Option<std::thread::JoinHandle<Result<Arc<GpuContext>, Failure>>>);
+
+impl Drop for Opening {
+    fn drop(&mut self) {
+        if let Some(thread) = self.0.take() {
+            let _ = thread.join();
+        }
+    }
+}
+
 fn run(args: &Args) -> Result<u8, Failure> {
     if let Some(dir) = &args.eval {
         return evaluate(args, dir);
@@ -417,14 +431,14 @@ fn run(args: &Args) -> Result<u8, Failure> {
     // A run opens the adapter while it reads the weights and scenes, and where the adapter
     // compiles at first use its helpers start on the pipelines the last run asked for (about
     // 0.2 s earlier than the engine's build would start them; a cold start is compile-bound).
-    let opening = (!args.info && !args.check).then(|| {
+    let mut opening = Opening((!args.info && !args.check).then(|| {
         let (adapter, wait) = (args.adapter.clone(), args.wait_limit);
         std::thread::spawn(move || {
             let ctx = open_context_for(&adapter, wait)?;
             ctx.compile_remembered_ahead();
             Ok::<_, Failure>(ctx)
         })
-    });
+    }));
     let path = weights_for(args, lidar_scenes(args)?);
     check_output_names(args, &path)?;
     let weights = Weights::open(&path).map_err(bad_input)?;
@@ -448,7 +462,7 @@ fn run(args: &Args) -> Result<u8, Failure> {
     if !args.info && !args.check {
         prepare_out(&args.out)?;
     }
-    let ctx = match opening {
+    let ctx = match opening.0.take() {
         Some(thread) => thread.join().map_err(|_| Failure {
             status: 1,
             message: "opening the adapter failed".into(),
