@@ -1,6 +1,6 @@
 // Window / grid attention of SwapFusion for adapters where subgroup shuffles are cheap and loads
-// are not (lavapipe). Same contract as attention.wgsl: online softmax, masked keys skipped,
-// the 3-D relative-position bias from the table.
+// are not (lavapipe). Same contract as attention.wgsl: online softmax, masked keys weighted zero
+// (and skipped a block of keys at a time), the 3-D relative-position bias from the table.
 //
 // A workgroup is one subgroup: SG * QPL queries of one (group, head), QPL per lane. The key loop
 // is the same for every lane, so each key's k and v are loaded once per subgroup - lane d loads
@@ -111,19 +111,28 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             // compile (FAX's 32-wide windows: 10 s for the whole row, Zen 5 EPYC, Mesa 25).
             for (var kb = 0u; kb < ws; kb += KB) {
                 let blk = row_base + kb * dc;
-                // The block's scores: s[j][w2] = q_j . k_w2 + bias, for its live keys.
+                // The block's mask in one load (KB <= SG), lane w2 taking key w2's: a load costs
+                // per lane on lavapipe even when every lane reads one address. A block without
+                // a live key is skipped whole.
+                let mask_mine = ld_mask(blk + min(lane, KB - 1u) * dc);
                 var live: array<bool, KB>;
                 var any_live = false;
+                //#unroll K {{KB}}
+                live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
+                any_live = any_live || live[$K];
+                //#end
+                if (!any_live) {
+                    continue;
+                }
+                // The block's scores: s[j][w2] = q_j . k_w2 + bias, for every key of the block
+                // (a masked one's weight is zeroed below). Behind a branch per key, as the
+                // masked keys of a partly live block once were skipped, the 8-query kernel took
+                // LLVM twice as long (4.1-5.2 s against 2.4-2.7, Zen 5 EPYC, Mesa 25).
                 var s: array<array<f32, KB>, QPL>;
-                // The block's mask in one load (KB <= SG), lane w2 taking key w2's: a load costs
-                // per lane on lavapipe even when every lane reads one address.
-                let mask_mine = ld_mask(blk + min(lane, KB - 1u) * dc);
                 //#unroll K {{KB}}
                 {
                     let row_k = blk + $Ku * dc;
-                    live[$K] = subgroupShuffle(mask_mine, $Ku) != 0.0;
-                    if (live[$K]) {
-                        any_live = true;
+                    {
                         let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
                         var kd: array<vec4<f32>, DH4>;
                         //#unroll D {{DH4}}
@@ -149,9 +158,6 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     }
                 }
                 //#end
-                if (!any_live) {
-                    continue;
-                }
 
                 // One rescale per block: new running max, weights of its keys, running sums.
                 var wt: array<array<f32, KB>, QPL>;
@@ -159,9 +165,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 {
                     var m = run_max[$J];
                     //#unroll K {{KB}}
-                    if (live[$K]) {
-                        m = max(m, s[$J][$K]);
-                    }
+                    m = select(m, max(m, s[$J][$K]), live[$K]);
                     //#end
                     let correction = exp(run_max[$J] - m);
                     var sum = run_sum[$J] * correction;
@@ -181,9 +185,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 // piece so that each accumulator takes the whole block's keys in one chain.
                 var vp: array<vec4<f32>, KB>;
                 //#unroll K {{KB}}
-                if (live[$K]) {
-                    vp[$K] = ld_qkv((blk + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece);
-                }
+                vp[$K] = ld_qkv((blk + $Ku * dc) * stride + 2u * c4 + head * DH4 + piece);
                 //#end
                 //#unroll D {{DH4}}
                 {
