@@ -68,11 +68,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             // s[(3 * row + shift) * STRIPS + q]: vec4 q of the strip moved by (row - 1, shift - 1),
             // zero outside the map.
             var s: array<vec4<f32>, 9 * STRIPS>;
+            // A row above or below the map is loaded from the nearest one and zeroed: a branch
+            // around these loads took LLVM ~40 % more time (Zen 5 EPYC, Mesa 25) for no speed.
             //#unroll Y 3
             {
                 let rr = i32(r) + $Y - 1;
-                if (rr >= 0 && rr < i32(grid_h)) {
-                    let base = (i * grid_h + u32(rr)) * grid_w4 + cb;
+                let inside = rr >= 0 && rr < i32(grid_h);
+                {
+                    let base = (i * grid_h + u32(clamp(rr, 0, i32(grid_h) - 1))) * grid_w4 + cb;
                     // raw[j]: vec4 column cb - 1 + j of the row.
                     var raw: array<vec4<f32>, STRIPS + 2u>;
                     //#unroll Q {{STRIPS}}
@@ -94,9 +97,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     }
                     //#unroll Q {{STRIPS}}
                     {
-                        let prev = raw[$Q];
-                        let cur = raw[$Q + 1];
-                        let next = raw[$Q + 2];
+                        let prev = select(vec4<f32>(0.0), raw[$Q], inside);
+                        let cur = select(vec4<f32>(0.0), raw[$Q + 1], inside);
+                        let next = select(vec4<f32>(0.0), raw[$Q + 2], inside);
                         s[($Y * 3 + 0) * {{STRIPS}} + $Q] = vec4<f32>(prev.w, cur.xyz);
                         s[($Y * 3 + 1) * {{STRIPS}} + $Q] = cur;
                         s[($Y * 3 + 2) * {{STRIPS}} + $Q] = vec4<f32>(cur.yzw, next.x);
