@@ -18,8 +18,9 @@ struct Params {
     // 0: window partition of the keys, 1: grid partition
     grid: u32,
     scale: f32,
-    _pad0: u32,
-    _pad1: u32,
+    // cross_attention_subgroup's QPL and DH4, as run-time trip counts (NIR unrolls constant ones)
+    queries_per_lane: u32,
+    dim4: u32,
 }
 
 @group(0) @binding(0) var<uniform> p: Params;

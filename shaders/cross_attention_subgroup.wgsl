@@ -42,16 +42,19 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         cell[$J] = y * p.bev_width + x;
     }
     //#end
-    // Query t: cell t / QC, camera t % QC.
+    // Query t: cell t / QC, camera t % QC. The queries' loads in a rolled loop (run-time trip
+    // counts: NIR unrolls constant ones), as attention_subgroup.wgsl's: on lavapipe each storage
+    // access of a lane-varying address is a branch per lane and component, and unrolled these
+    // QPL * DH4 took LLVM 4.5 s of the kernel's 7-8 s (CPL 4; Zen 5 EPYC, Mesa 25). The
+    // outputs' stores stay unrolled: rolled, the accumulators move to memory and the kernel
+    // ran 5-10 % slower.
     var qv: array<array<vec4<f32>, DH4>, QPL>;
-    //#unroll T 4
-    {
-        let base = ((agent * QC + $Tu % QC) * cells + cell[$Tu / QC]) * row4 + head * DH4;
-        //#unroll D {{DH4}}
-        qv[$T][$D] = q[base + $Du] * p.scale;
-        //#end
+    for (var t = 0u; t < p.queries_per_lane; t++) {
+        let base = ((agent * QC + t % QC) * cells + cell[t / QC]) * row4 + head * DH4;
+        for (var d = 0u; d < p.dim4; d++) {
+            qv[t][d] = q[base + d] * p.scale;
+        }
     }
-    //#end
 
     // The paired key window (or grid cell).
     let kwin_w = p.feat_width / p.k_win_w;

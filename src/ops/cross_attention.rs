@@ -88,8 +88,9 @@ crate::kernel_params! {
         k_win_w: u32,
         grid: u32,
         scale: f32,
-        _pad0: u32,
-        _pad1: u32,
+        // cross_attention_subgroup.wgsl's QPL and DH4, as run-time trip counts
+        queries_per_lane: u32,
+        dim4: u32,
     }
 }
 
@@ -140,8 +141,8 @@ pub fn cross_attention(
         k_win_w: s.k_win.1 as u32,
         grid: s.grid as u32,
         scale: (s.dim_head as f32).powf(-0.5),
-        _pad0: 0,
-        _pad1: 0,
+        queries_per_lane: 4,
+        dim4: (s.dim_head / 4) as u32,
     };
     let dh4 = s.dim_head / 4;
     choose_measured(
