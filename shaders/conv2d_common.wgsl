@@ -20,7 +20,8 @@ struct Params {
     padding: u32,
     // FLAG_* bits below
     flags: u32,
-    _pad0: u32,
+    // conv2d_winograd's input patch side (4), a run-time trip count (NIR unrolls constant ones)
+    patch_side: u32,
 }
 
 // The flag bits, defined here once (ops::conv2d::FLAGS must agree: a test reads these lines).

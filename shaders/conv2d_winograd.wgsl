@@ -74,12 +74,16 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         var mine: array<array<vec4<f32>, 16>, PER_LANE>;
         //#unroll J {{PER_LANE}}
         {
+            // The patch's loads in a rolled loop (a run-time trip count: NIR unrolls constant
+            // ones): unrolled, their per-lane branches took LLVM half of the kernel's compile
+            // (3.4 -> 1.7 s channel-blocked, 5.4 -> 2.3 s channel-first, and 10-20 % faster;
+            // Zen 5 EPYC, Mesa 25, `compile_time`).
             var d: array<vec4<f32>, 16>;
-            //#unroll A 4
-            //#unroll B 4
-            d[$A * 4 + $B] = pixel(x0[$J], top[$J] + $A, left[$J] + $B, i, in_area);
-            //#end
-            //#end
+            for (var a = 0u; a < p.patch_side; a++) {
+                for (var b = 0u; b < p.patch_side; b++) {
+                    d[a * 4u + b] = pixel(x0[$J], top[$J] + i32(a), left[$J] + i32(b), i, in_area);
+                }
+            }
             var t: array<vec4<f32>, 16>;
             //#unroll B 4
             t[$B] = d[$B] - d[8 + $B];

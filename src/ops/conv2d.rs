@@ -134,7 +134,8 @@ crate::kernel_params! {
         stride: u32,
         padding: u32,
         flags: u32,
-        _pad: u32,
+        // conv2d_winograd.wgsl's input patch side (4), a run-time trip count
+        patch_side: u32,
     }
 }
 
@@ -251,7 +252,7 @@ pub fn conv2d(
         stride: shape.stride as u32,
         padding: shape.padding as u32,
         flags: flags.bits(),
-        _pad: 0,
+        patch_side: 4,
     };
     choose_measured(
         ctx,
