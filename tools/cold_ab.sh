@@ -10,7 +10,7 @@ D=target/cold_ab/$T
 rm -rf "$D"
 mkdir -p "$D"
 declare -A BIN=([old]=$2 [new]=$3)
-SCENE=samples/three_cars.scene.bin
+SCENE=${SCENE:-samples/three_cars.scene.bin} # SCENE=samples/world_cameras.scene.bin for the camera sample
 for s in old new; do
   MESA_SHADER_CACHE_DIR=$D/mc-first-$s COBEVMOE_TUNE_CACHE=$D/tune-$s "${BIN[$s]}" "$SCENE" --out "$D/o" >/dev/null 2>&1
 done

@@ -304,20 +304,30 @@ pub fn conv3x3_host(
     })
 }
 
-/// vec4s of a grid row one lane of the row-strip kernel takes: two where the row has a multiple
-/// of 8 cells and the input is not upsampled, else one.
-fn row_strips(grid_w: usize, upsample: bool) -> usize {
-    if grid_w.is_multiple_of(8) && !upsample {
-        2
+/// Output channels and vec4s of a grid row one lane of the row-strip kernel takes: where the
+/// map's channels allow, 32 channels (16 upsampled) and one vec4, so that each loaded input
+/// value serves that many channels' taps; else at most 8, and two vec4s where the row has a
+/// multiple of 8 cells and the input is not upsampled, one otherwise. Measured on lavapipe
+/// (`compile_time ab`, Zen 5 EPYC, Mesa 25): 64 -> 32 at 128 x 128 ran 27 % faster on 32
+/// channels than on 8 (12.0 against 16.5 ms; compile 0.4-0.7 s against 0.7), the decoder's
+/// upsampled convs 3-14 % faster on 16 (compile 0.9 s against 0.7) and 15-20 % on 32, whose
+/// compile (1.3-1.7 s) cost the features sample's cold start more than its frames gained.
+fn row_layout(out_channels: usize, grid_w: usize, upsample: bool) -> (usize, usize) {
+    if upsample && out_channels.is_multiple_of(16) {
+        (16, 1)
+    } else if !upsample && out_channels.is_multiple_of(32) {
+        (32, 1)
+    } else if grid_w.is_multiple_of(8) && !upsample {
+        (out_channels.min(8), 2)
     } else {
-        1
+        (out_channels.min(8), 1)
     }
 }
 
-/// Whether a grid row's strips are a multiple of the subgroup, so that the row-strip kernel's
-/// lanes take their strips' edge vec4s from each other (`HALO`).
-fn shared_edges(grid_w: usize, upsample: bool, sg: usize) -> bool {
-    (grid_w / (4 * row_strips(grid_w, upsample))).is_multiple_of(sg)
+/// Whether a grid row's strips of `strips` vec4s are a multiple of the subgroup, so that the
+/// row-strip kernel's lanes take their strips' edge vec4s from each other (`HALO`).
+fn shared_edges(grid_w: usize, strips: usize, sg: usize) -> bool {
+    (grid_w / (4 * strips)).is_multiple_of(sg)
 }
 
 /// The step of one conv3x3 kernel (a candidate of [`candidates`]).
@@ -342,16 +352,11 @@ fn conv3x3_step(
         let sg = sg as usize;
         let strips = kernel.source().same_file(&ShaderSource::CONV3X3_ROWS);
         if strips {
-            // Eight output channels and two vec4s of the row per lane (one when upsampling),
-            // for every map: few pipelines (the cold start compiles each, seconds on
-            // lavapipe). Measured there: 16 channels ran the upsampled layers ~15 % faster but
-            // took LLVM 3.4 s to compile against 0.9 (4 parities x 16 channels x 2 vec4s is 512
-            // live floats a lane); 32 channels and one vec4 ran 64->32 at 128x128 in 15 ms
-            // against 21 and is one more pipeline (0.6 s). Upsampling, two vec4s ran 1-9 %
-            // faster than one on the decoder's maps (Mesa 25, the Zen 5 EPYC) but took LLVM
-            // 1.8 s to compile against 0.7.
-            let ocb = shape.out_channels.min(8);
-            let strips_per_lane = row_strips(grid_w, flags.upsample);
+            // Few layouts, so few pipelines (the cold start compiles each, a second or less on
+            // lavapipe since the row loads lost their branch): see `row_layout`. Upsampling,
+            // two vec4s ran 1-9 % faster than one on the decoder's maps (Mesa 25, the Zen 5
+            // EPYC) but took LLVM 1.8 s to compile against 0.7.
+            let (ocb, strips_per_lane) = row_layout(shape.out_channels, grid_w, flags.upsample);
             let weights_per_channel = if flags.upsample { 16 } else { 9 } * ocb / 4;
             return Step::build_bound(
                 ctx,
@@ -367,7 +372,7 @@ fn conv3x3_step(
                     .set("NW", weights_per_channel)
                     .set("WPL", weights_per_channel.div_ceil(sg))
                     .set("WPL_MAX", (16 * ocb / 4).div_ceil(sg))
-                    .set("HALO", shared_edges(grid_w, flags.upsample, sg)),
+                    .set("HALO", shared_edges(grid_w, strips_per_lane, sg)),
                 params,
                 bindings,
                 [
@@ -535,7 +540,11 @@ pub fn candidates_with(
             && grid_w.is_multiple_of(4)
             && (flags.upsample
                 || (shape.in_channels <= 64 && shape.out_channels <= 64)
-                || shared_edges(grid_w, false, sg as usize));
+                || shared_edges(
+                    grid_w,
+                    row_layout(shape.out_channels, grid_w, false).1,
+                    sg as usize,
+                ));
         // Each first with the weights from their texel copy where it fits: on lavapipe the
         // implicit GEMM then ran the decoder's 128 -> 128 at 32 x 32 in 10.3 against 15.0 ms and
         // 128 -> 64 at 64 x 64 in 21.5 against 29.0 (`examples/compile_time ab`, Zen 5 EPYC,

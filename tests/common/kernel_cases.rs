@@ -903,6 +903,12 @@ pub fn decoder_conv_with_bias_relu_upsample_and_padded_outputs(ctx: &Ctx) {
         (72, 12, false, 3, 64, ROWS),
         (6, 8, true, 6, 64, ROWS),
         (4, 8, false, 3, 256, ROWS),
+        // Multiples of 32 out: 32 channels (16 upsampled) and one vec4 a lane, with and without
+        // the lanes' shared edges.
+        (8, 32, false, 6, 16, ROWS),
+        (6, 64, true, 8, 16, ROWS),
+        (4, 32, false, 4, 128, ROWS),
+        (5, 32, true, 4, 64, ROWS),
     ] {
         let (ih, iw) = if upsample { (h / 2, w / 2) } else { (h, w) };
         let x = uniform(&mut r, ci * ih * iw, 1.0);
