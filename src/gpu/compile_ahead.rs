@@ -10,7 +10,8 @@
 //! compiles first (as the last cold start measured them): the frame then compiles nothing.
 //! Racing the frame instead (helpers from the back, the frame from the front) wasted a
 //! kernel's compile where they met, both compiling it. A helper stops at two pipelines in a
-//! row that the cache already holds (it was warm). Without Mesa's cache
+//! row that the cache already holds (it was warm); where it may be, its first two are the
+//! cheapest of the queue, so that a warm start parses little. Without Mesa's cache
 //! (`MESA_SHADER_CACHE_DISABLE`) there is nothing to share and no helper starts.
 
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -195,8 +196,11 @@ fn helper(
         .map(|_| zeros(&device, wgpu::BufferUsages::STORAGE, 1 << 16))
         .collect();
     let mut hits = 0;
+    let mut probes = 0;
     loop {
-        let Some(record) = queue.lock().ok().and_then(|mut q| q.pop_front()) else {
+        let probe = until_hit && probes < HITS_TO_STOP;
+        probes += 1;
+        let Some(record) = queue.lock().ok().and_then(|mut q| next(&mut q, probe)) else {
             return;
         };
         let Some(source) = ShaderSource::by_name(&record.shader) else {
@@ -226,6 +230,22 @@ fn helper(
         if let Ok(mut costs) = progress.costs.lock() {
             costs.push((key, first_dispatch.as_secs_f64() * 1e3));
         }
+    }
+}
+
+/// The next pipeline a helper takes from `queue` (longest compile first): from the front, or
+/// the cheapest, from the back, for a `probe` of whether the cache is warm (a helper's first
+/// tries where it may be): a hit there costs a few ms of parsing, where the longest kernel's
+/// front end alone (naga and NIR, before the cache is asked) took 0.2-0.3 s of a warm start,
+/// and on a cold cache the cheap ones are compiled all the same.
+fn next(
+    queue: &mut std::collections::VecDeque<PipelineRecord>,
+    probe: bool,
+) -> Option<PipelineRecord> {
+    if probe {
+        queue.pop_back()
+    } else {
+        queue.pop_front()
     }
 }
 
@@ -321,7 +341,7 @@ fn compile(
 
 #[cfg(test)]
 mod tests {
-    use super::{longest_first, wait, PipelineRecord};
+    use super::{longest_first, next, wait, PipelineRecord};
     use std::time::{Duration, Instant};
 
     #[test]
@@ -364,5 +384,26 @@ mod tests {
         let mut list = vec![a.clone(), b.clone(), c.clone(), d.clone()];
         longest_first(&mut list, &costs);
         assert_eq!(list, [c, d, a, b]);
+    }
+
+    #[test]
+    fn a_helper_probes_the_cache_with_the_cheapest_then_takes_the_longest() {
+        let costs: std::collections::BTreeMap<String, f64> =
+            [("a", 2000.0), ("b", 900.0), ("c", 40.0), ("d", 30.0)]
+                .into_iter()
+                .map(|(s, ms)| (record(s, "1").key(), ms))
+                .collect();
+        let mut list: Vec<_> = ["c", "a", "d", "b"]
+            .iter()
+            .map(|s| record(s, "1"))
+            .collect();
+        longest_first(&mut list, &costs);
+        let mut queue = std::collections::VecDeque::from(list);
+        let order: Vec<String> = [true, true, false, false]
+            .into_iter()
+            .filter_map(|probe| next(&mut queue, probe))
+            .map(|r| r.shader)
+            .collect();
+        assert_eq!(order, ["d", "c", "a", "b"]);
     }
 }
