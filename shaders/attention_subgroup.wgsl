@@ -22,6 +22,89 @@ const BIAS_SHUFFLE: bool = {{BIAS_SHUFFLE}};
 
 //#include attention_common
 
+// The block's unrolled work is in functions of their own, called with constant arguments
+// and inlined back by NIR (the same code): naga's WGSL front end types a function's
+// expressions in time quadratic in their number, and this kernel's main held 15,000.
+
+// The bias of one key (column offset `off` from lane's query in its window row) for each of
+// the lane's queries: from the key row's two table values a query by shuffles, or loaded
+// (`rel_k`: the key's part of the table index).
+fn key_bias(lo: ptr<function, array<f32, QPL>>, hi: ptr<function, array<f32, QPL>>, off: i32,
+            rel_q: ptr<function, array<i32, QPL>>, rel_k: i32, head: u32) -> array<f32, QPL> {
+    let iws = i32(WS);
+    var e: array<f32, QPL>;
+    //#unroll J {{QPL}}
+    {
+//#if {{BIAS_SHUFFLE}}
+        let from_lo = subgroupShuffle((*lo)[$J], u32(clamp(off + iws - 1, 0, iws - 1)));
+        let from_hi = subgroupShuffle((*hi)[$J], u32(clamp(off - 1, 0, iws - 1)));
+        e[$J] = select(from_hi, from_lo, off <= 0);
+//#else
+        e[$J] = ld_table(u32((*rel_q)[$J] - rel_k) * p.heads + head);
+//#endif
+    }
+    //#end
+    return e;
+}
+
+// One key's scores against the lane's queries: bias plus q_j . k (k piece by piece in kd).
+fn key_scores(q: ptr<function, array<array<vec4<f32>, DH4>, QPL>>,
+              kd: ptr<function, array<vec4<f32>, DH4>>,
+              bias: ptr<function, array<f32, QPL>>) -> array<f32, QPL> {
+    var s: array<f32, QPL>;
+    //#unroll J {{QPL}}
+    {
+        var e = (*bias)[$J];
+        //#unroll D {{DH4}}
+        e += dot((*q)[$J][$D], (*kd)[$D]);
+        //#end
+        s[$J] = e;
+    }
+    //#end
+    return s;
+}
+
+// Query j's rescale for a block: its new running max over the live keys, their weights (a
+// masked key's zero), the running sum and the accumulator corrected. (Pointers to whole
+// variables only: naga 30's SPIR-V writer fails on a pointer argument to an element.)
+fn rescale(s: ptr<function, array<array<f32, KB>, QPL>>, live: ptr<function, array<bool, KB>>,
+           run_max: ptr<function, array<f32, QPL>>, run_sum: ptr<function, array<f32, QPL>>,
+           acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, j: u32) -> array<f32, KB> {
+    var m = (*run_max)[j];
+    //#unroll K {{KB}}
+    m = select(m, max(m, (*s)[j][$K]), (*live)[$K]);
+    //#end
+    let correction = exp((*run_max)[j] - m);
+    var sum = (*run_sum)[j] * correction;
+    var wt: array<f32, KB>;
+    //#unroll K {{KB}}
+    wt[$K] = select(0.0, exp((*s)[j][$K] - m), (*live)[$K]);
+    sum += wt[$K];
+    //#end
+    (*run_sum)[j] = sum;
+    (*run_max)[j] = m;
+    //#unroll D {{DH4}}
+    (*acc)[j][$D] *= correction;
+    //#end
+    return wt;
+}
+
+// Dimension piece d of every query's accumulator takes the block's keys' values (vd: piece d
+// of each key's v), weighted.
+fn weigh_values(acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, d: u32,
+                wt: ptr<function, array<array<f32, KB>, QPL>>,
+                vd: ptr<function, array<vec4<f32>, KB>>) {
+    //#unroll J {{QPL}}
+    {
+        var a = (*acc)[$J][d];
+        //#unroll K {{KB}}
+        a += (*wt)[$J][$K] * (*vd)[$K];
+        //#end
+        (*acc)[$J][d] = a;
+    }
+    //#end
+}
+
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let ws = WS;
@@ -132,53 +215,23 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 //#unroll K {{KB}}
                 {
                     let row_k = blk + $Ku * dc;
-                    {
-                        let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
-                        var kd: array<vec4<f32>, DH4>;
-                        //#unroll D {{DH4}}
-                        kd[$D] = subgroupShuffle(kpiece, $Du);
-                        //#end
-                        //#unroll J {{QPL}}
-                        {
-                            var e: f32;
-                            if (BIAS_SHUFFLE) {
-                                let off = i32(lane) - i32(kb) - $K;
-                                let from_lo = subgroupShuffle(lo[$J], u32(clamp(off + iws - 1, 0, iws - 1)));
-                                let from_hi = subgroupShuffle(hi[$J], u32(clamp(off - 1, 0, iws - 1)));
-                                e = select(from_hi, from_lo, off <= 0);
-                            } else {
-                                e = ld_table(u32(rel_q[$J] - rel_k1 - i32(kb) - $K) * p.heads + head);
-                            }
-                            //#unroll D {{DH4}}
-                            e += dot(q[$J][$D], kd[$D]);
-                            //#end
-                            s[$J][$K] = e;
-                        }
-                        //#end
-                    }
+                    let kpiece = ld_qkv(row_k * stride + c4 + head * DH4 + piece);
+                    var kd: array<vec4<f32>, DH4>;
+                    //#unroll D {{DH4}}
+                    kd[$D] = subgroupShuffle(kpiece, $Du);
+                    //#end
+                    var e = key_bias(&lo, &hi, i32(lane) - i32(kb) - $K, &rel_q, rel_k1 + i32(kb) + $K, head);
+                    let sk = key_scores(&q, &kd, &e);
+                    //#unroll J {{QPL}}
+                    s[$J][$K] = sk[$J];
+                    //#end
                 }
                 //#end
 
                 // One rescale per block: new running max, weights of its keys, running sums.
                 var wt: array<array<f32, KB>, QPL>;
                 //#unroll J {{QPL}}
-                {
-                    var m = run_max[$J];
-                    //#unroll K {{KB}}
-                    m = select(m, max(m, s[$J][$K]), live[$K]);
-                    //#end
-                    let correction = exp(run_max[$J] - m);
-                    var sum = run_sum[$J] * correction;
-                    //#unroll K {{KB}}
-                    wt[$J][$K] = select(0.0, exp(s[$J][$K] - m), live[$K]);
-                    sum += wt[$J][$K];
-                    //#end
-                    run_sum[$J] = sum;
-                    run_max[$J] = m;
-                    //#unroll D {{DH4}}
-                    acc[$J][$D] *= correction;
-                    //#end
-                }
+                wt[$J] = rescale(&s, &live, &run_max, &run_sum, &acc, $Ju);
                 //#end
 
                 // acc_j += sum over the block's live keys of wt[j][w2] v_w2, dimension piece by
@@ -193,15 +246,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     //#unroll K {{KB}}
                     vd[$K] = subgroupShuffle(vp[$K], $Du);
                     //#end
-                    //#unroll J {{QPL}}
-                    {
-                        var a = acc[$J][$D];
-                        //#unroll K {{KB}}
-                        a += wt[$J][$K] * vd[$K];
-                        //#end
-                        acc[$J][$D] = a;
-                    }
-                    //#end
+                    weigh_values(&acc, $Du, &wt, &vd);
                 }
                 //#end
             }

@@ -119,7 +119,10 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
             // Each accumulator takes all of the channel's taps in one chain, read and written
             // once: the epilogue indexes the accumulators at run time, so they live in memory.
-            if (UP) {
+            // (A text-level branch: naga's front end, quadratic in a function's expressions,
+            // took 158 ms over both unrolled bodies of the 32-channel kernel where NIR drops
+            // the one not taken anyway.)
+//#if {{UP}}
                 // Parity (py, px), tap (ty, tx) reads row py + ty, shift px + tx of s.
                 //#unroll P 4
                 //#unroll O {{OC4}}
@@ -142,7 +145,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                 }
                 //#end
                 //#end
-            } else {
+//#else
                 //#unroll O {{OC4}}
                 {
                     var wv: array<vec4<f32>, 9>;
@@ -162,7 +165,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
                     //#end
                 }
                 //#end
-            }
+//#endif
         }
     }
     if (strip_raw >= strips) {
