@@ -15,6 +15,10 @@
 //! times two variants of one kernel (same bindings) dispatched alternately in one process, every
 //! storage buffer 32 MiB of 1.0f32 and the params as given (`fX` an f32): on a shared, noisy host
 //! only an interleaved run tells a 10 % change. Prints each one's minimum and median in ms.
+//!
+//! `compile_time front CHOICES.json` times naga's WGSL front end on every pipeline a kernel-choice
+//! file remembers (each is parsed by wgpu once per device that makes it): its time grows with
+//! the square of a function's expressions, so unrolled text in one function is what to look for.
 
 use std::time::Instant;
 
@@ -39,9 +43,10 @@ fn main() -> anyhow::Result<()> {
             Ok(())
         }
         Some("ab") if args.len() >= 3 => ab(&args[1..]),
+        Some("front") if args.len() == 2 => front(&args[1]),
         Some(path) => time(path),
         None => anyhow::bail!(
-            "usage: compile_time FILE.wgsl | emit NAME [NAME=VALUE ...] | ab A.wgsl B.wgsl --params LIST --grid X,Y,Z [--rounds N]"
+            "usage: compile_time FILE.wgsl | emit NAME [NAME=VALUE ...] | ab A.wgsl B.wgsl --params LIST --grid X,Y,Z [--rounds N] | front CHOICES.json"
         ),
     }
 }
@@ -167,6 +172,56 @@ fn dispatch(
     }
     ctx.submit_and_wait("dispatch", encoder)?;
     Ok(t.elapsed())
+}
+
+/// naga's parse of each pipeline a choice file lists, slowest first.
+fn front(path: &str) -> anyhow::Result<()> {
+    let file: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path)?)?;
+    let list = file["pipelines"]
+        .as_array()
+        .ok_or_else(|| anyhow::anyhow!("{path} lists no pipelines"))?;
+    let mut rows = Vec::new();
+    for record in list {
+        let name = record["shader"].as_str().unwrap_or_default();
+        let Some(source) = S::by_name(name) else {
+            continue;
+        };
+        let mut defines = Defines::new();
+        if let Some(values) = record["defines"].as_object() {
+            for (k, v) in values {
+                defines = defines.set(k, v.as_str().unwrap_or_default());
+            }
+        }
+        let text = defines.apply(source).map_err(anyhow::Error::msg)?;
+        let started = Instant::now();
+        let module = wgpu::naga::front::wgsl::parse_str(&text)
+            .map_err(|e| anyhow::anyhow!("{name}: {}", e.emit_to_string(&text)))?;
+        let ms = started.elapsed().as_secs_f64() * 1e3;
+        let largest = module
+            .functions
+            .iter()
+            .map(|(_, f)| f.expressions.len())
+            .chain(
+                module
+                    .entry_points
+                    .iter()
+                    .map(|e| e.function.expressions.len()),
+            )
+            .max()
+            .unwrap_or(0);
+        rows.push((ms, largest, text.lines().count(), name.to_string()));
+    }
+    rows.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let total: f64 = rows.iter().map(|r| r.0).sum();
+    println!(
+        "{:>9} {:>22} {:>6}  shader",
+        "parse ms", "largest function exprs", "lines"
+    );
+    for (ms, largest, lines, name) in rows {
+        println!("{ms:9.2} {largest:22} {lines:6}  {name}");
+    }
+    println!("{total:9.2} in all");
+    Ok(())
 }
 
 fn time(path: &str) -> anyhow::Result<()> {
