@@ -38,6 +38,21 @@ fn pixel(x0: u32, r: i32, c: i32, i: u32, in_area: u32) -> vec4<f32> {
 //#endif
 }
 
+// Tile r's 16 element-wise products take this channel step: the transformed patch from the
+// lane that made it, times the transformed weights of the four input channels. A function
+// called with a constant r (NIR inlines it back) so that main stays short for naga, whose
+// WGSL front end is quadratic in a function's expressions (main unrolled all 16 tiles: 70 ms).
+fn products(acc: ptr<function, array<array<vec4<f32>, TILES>, 16>>,
+            mine: ptr<function, array<array<vec4<f32>, 16>, PER_LANE>>,
+            u: ptr<function, array<array<vec4<f32>, 16>, 4>>, r: u32, group: u32) {
+    //#unroll E 16
+    {
+        let v = subgroupShuffle((*mine)[r / CG][$E], group * CG + r % CG);
+        (*acc)[$E][r] += v.x * (*u)[0][$E] + v.y * (*u)[1][$E] + v.z * (*u)[2][$E] + v.w * (*u)[3][$E];
+    }
+    //#end
+}
+
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let area = p.out_height * p.out_width;
@@ -125,12 +140,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
         }
         //#end
         //#unroll R {{TILES}}
-        //#unroll E 16
-        {
-            let v = subgroupShuffle(mine[$Ru / CG][$E], group * CG + $Ru % CG);
-            acc[$E][$R] += v.x * u[0][$E] + v.y * u[1][$E] + v.z * u[2][$E] + v.w * u[3][$E];
-        }
-        //#end
+        products(&acc, &mine, &u, $Ru, group);
         //#end
     }
     if (col >= c4) {

@@ -17,6 +17,42 @@ const KR: u32 = 8u;
 
 //#include cross_attention_common
 
+// The key's and the value's work for the lane's queries is in functions called with constant
+// arguments, which NIR inlines back: naga's WGSL front end is quadratic in a function's
+// expressions, and unrolled in main this kernel's took 30 ms to parse.
+
+// One key's scores against the lane's queries (kd: the key, dimension piece by piece).
+fn key_scores(qv: ptr<function, array<array<vec4<f32>, DH4>, QPL>>,
+              kd: ptr<function, array<vec4<f32>, DH4>>) -> array<f32, QPL> {
+    var s: array<f32, QPL>;
+    //#unroll T 4
+    {
+        var e = 0.0;
+        //#unroll D {{DH4}}
+        e += dot((*qv)[$T][$D], (*kd)[$D]);
+        //#end
+        s[$T] = e;
+    }
+    //#end
+    return s;
+}
+
+// Dimension piece d of every query's accumulator takes the keys' values (vd: piece d of each
+// key's v), weighted.
+fn weigh_values(acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, d: u32,
+                wt: ptr<function, array<array<f32, KR>, QPL>>,
+                vd: ptr<function, array<vec4<f32>, KR>>) {
+    //#unroll T 4
+    {
+        var a = (*acc)[$T][d];
+        //#unroll K 8
+        a += (*wt)[$T][$K] * (*vd)[$K];
+        //#end
+        (*acc)[$T][d] = a;
+    }
+    //#end
+}
+
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let cells = p.bev_height * p.bev_width;
@@ -94,14 +130,9 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#unroll D {{DH4}}
             kd[$D] = subgroupShuffle(kpiece, $Du);
             //#end
+            let sk = key_scores(&qv, &kd);
             //#unroll T 4
-            {
-                var e = 0.0;
-                //#unroll D {{DH4}}
-                e += dot(qv[$T][$D], kd[$D]);
-                //#end
-                s[$T][$K] = select(-3.0e38, e, ok[$K]);
-            }
+            s[$T][$K] = select(-3.0e38, sk[$T], ok[$K]);
             //#end
         }
         //#end
@@ -135,15 +166,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#unroll K 8
             vd[$K] = subgroupShuffle(vp[$K], $Du);
             //#end
-            //#unroll T 4
-            {
-                var a = acc[$T][$D];
-                //#unroll K 8
-                a += wt[$T][$K] * vd[$K];
-                //#end
-                acc[$T][$D] = a;
-            }
-            //#end
+            weigh_values(&acc, $Du, &wt, &vd);
         }
         //#end
     }
