@@ -45,6 +45,52 @@ fn finish(v_in: vec4<f32>, o: u32) -> vec4<f32> {
     return v;
 }
 
+// The taps of one input channel for output channels 4 o .. 4 o + 3 (and parity `par` where
+// upsampled): functions called with constant arguments, which NIR inlines back, so that main
+// stays short for naga (its WGSL front end is quadratic in a function's expressions).
+//#if {{UP}}
+// Parity (py, px), tap (ty, tx) reads row py + ty, shift px + tx of s.
+fn parity_taps(acc: ptr<function, array<array<array<vec4<f32>, STRIPS>, OCB>, PAR>>,
+               s: ptr<function, array<vec4<f32>, 9 * STRIPS>>,
+               wl: ptr<function, array<vec4<f32>, {{WPL_MAX}}>>, par: u32, o: u32) {
+    var wv: array<vec4<f32>, 4>;
+    //#unroll T 4
+    wv[$T] = subgroupShuffle((*wl)[((par * 4u + $Tu) * OC4 + o) / SG], ((par * 4u + $Tu) * OC4 + o) % SG);
+    //#end
+    //#unroll Q {{STRIPS}}
+    //#unroll E 4
+    {
+        var a = (*acc)[par][o * 4u + $Eu][$Q];
+        //#unroll T 4
+        a += (*s)[((par / 2u + $Tu / 2u) * 3u + (par % 2u + $Tu % 2u)) * STRIPS + $Qu] * wv[$T][$E];
+        //#end
+        (*acc)[par][o * 4u + $Eu][$Q] = a;
+    }
+    //#end
+    //#end
+}
+//#else
+fn plain_taps(acc: ptr<function, array<array<array<vec4<f32>, STRIPS>, OCB>, PAR>>,
+              s: ptr<function, array<vec4<f32>, 9 * STRIPS>>,
+              wl: ptr<function, array<vec4<f32>, {{WPL_MAX}}>>, o: u32) {
+    var wv: array<vec4<f32>, 9>;
+    //#unroll T 9
+    wv[$T] = subgroupShuffle((*wl)[($Tu * OC4 + o) / SG], ($Tu * OC4 + o) % SG);
+    //#end
+    //#unroll Q {{STRIPS}}
+    //#unroll E 4
+    {
+        var a = (*acc)[0][o * 4u + $Eu][$Q];
+        //#unroll T 9
+        a += (*s)[$T * {{STRIPS}} + $Q] * wv[$T][$E];
+        //#end
+        (*acc)[0][o * 4u + $Eu][$Q] = a;
+    }
+    //#end
+    //#end
+}
+//#endif
+
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
     let shift = select(0u, 1u, UP);
@@ -123,47 +169,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             // took 158 ms over both unrolled bodies of the 32-channel kernel where NIR drops
             // the one not taken anyway.)
 //#if {{UP}}
-                // Parity (py, px), tap (ty, tx) reads row py + ty, shift px + tx of s.
                 //#unroll P 4
                 //#unroll O {{OC4}}
-                {
-                    var wv: array<vec4<f32>, 4>;
-                    //#unroll T 4
-                    wv[$T] = subgroupShuffle(wl[(($P * 4 + $T) * OC4 + $O) / SG], (($P * 4 + $T) * OC4 + $O) % SG);
-                    //#end
-                    //#unroll Q {{STRIPS}}
-                    //#unroll E 4
-                    {
-                        var a = acc[$P][$O * 4 + $E][$Q];
-                        //#unroll T 4
-                        a += s[(($P / 2 + $T / 2) * 3 + ($P % 2 + $T % 2)) * {{STRIPS}} + $Q] * wv[$T][$E];
-                        //#end
-                        acc[$P][$O * 4 + $E][$Q] = a;
-                    }
-                    //#end
-                    //#end
-                }
+                parity_taps(&acc, &s, &wl, $Pu, $Ou);
                 //#end
                 //#end
 //#else
                 //#unroll O {{OC4}}
-                {
-                    var wv: array<vec4<f32>, 9>;
-                    //#unroll T 9
-                    wv[$T] = subgroupShuffle(wl[($T * OC4 + $O) / SG], ($T * OC4 + $O) % SG);
-                    //#end
-                    //#unroll Q {{STRIPS}}
-                    //#unroll E 4
-                    {
-                        var a = acc[0][$O * 4 + $E][$Q];
-                        //#unroll T 9
-                        a += s[$T * {{STRIPS}} + $Q] * wv[$T][$E];
-                        //#end
-                        acc[0][$O * 4 + $E][$Q] = a;
-                    }
-                    //#end
-                    //#end
-                }
+                plain_taps(&acc, &s, &wl, $Ou);
                 //#end
 //#endif
         }
