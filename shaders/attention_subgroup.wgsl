@@ -21,10 +21,9 @@ const KB: u32 = {{KB}}u; // keys a block: the window side, at most SG
 const BIAS_SHUFFLE: bool = {{BIAS_SHUFFLE}};
 
 //#include attention_common
+//#include attention_block_common
 
-// The block's unrolled work is in functions of their own, called with constant arguments
-// and inlined back by NIR (the same code): naga's WGSL front end types a function's
-// expressions in time quadratic in their number, and this kernel's main held 15,000.
+// The block's other unrolled work is in functions too, as attention_block_common.wgsl's.
 
 // The bias of one key (column offset `off` from lane's query in its window row) for each of
 // the lane's queries: from the key row's two table values a query by shuffles, or loaded
@@ -47,26 +46,8 @@ fn key_bias(lo: ptr<function, array<f32, QPL>>, hi: ptr<function, array<f32, QPL
     return e;
 }
 
-// One key's scores against the lane's queries: bias plus q_j . k (k piece by piece in kd).
-fn key_scores(q: ptr<function, array<array<vec4<f32>, DH4>, QPL>>,
-              kd: ptr<function, array<vec4<f32>, DH4>>,
-              bias: ptr<function, array<f32, QPL>>) -> array<f32, QPL> {
-    var s: array<f32, QPL>;
-    //#unroll J {{QPL}}
-    {
-        var e = (*bias)[$J];
-        //#unroll D {{DH4}}
-        e += dot((*q)[$J][$D], (*kd)[$D]);
-        //#end
-        s[$J] = e;
-    }
-    //#end
-    return s;
-}
-
 // Query j's rescale for a block: its new running max over the live keys, their weights (a
-// masked key's zero), the running sum and the accumulator corrected. (Pointers to whole
-// variables only: naga 30's SPIR-V writer fails on a pointer argument to an element.)
+// masked key's zero), the running sum and the accumulator corrected.
 fn rescale(s: ptr<function, array<array<f32, KB>, QPL>>, live: ptr<function, array<bool, KB>>,
            run_max: ptr<function, array<f32, QPL>>, run_sum: ptr<function, array<f32, QPL>>,
            acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, j: u32) -> array<f32, KB> {
@@ -87,22 +68,6 @@ fn rescale(s: ptr<function, array<array<f32, KB>, QPL>>, live: ptr<function, arr
     (*acc)[j][$D] *= correction;
     //#end
     return wt;
-}
-
-// Dimension piece d of every query's accumulator takes the block's keys' values (vd: piece d
-// of each key's v), weighted.
-fn weigh_values(acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, d: u32,
-                wt: ptr<function, array<array<f32, KB>, QPL>>,
-                vd: ptr<function, array<vec4<f32>, KB>>) {
-    //#unroll J {{QPL}}
-    {
-        var a = (*acc)[$J][d];
-        //#unroll K {{KB}}
-        a += (*wt)[$J][$K] * (*vd)[$K];
-        //#end
-        (*acc)[$J][d] = a;
-    }
-    //#end
 }
 
 @compute @workgroup_size(SG)

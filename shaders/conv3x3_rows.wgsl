@@ -82,7 +82,7 @@ fn plain_taps(acc: ptr<function, array<array<array<vec4<f32>, STRIPS>, OCB>, PAR
     {
         var a = (*acc)[0][o * 4u + $Eu][$Q];
         //#unroll T 9
-        a += (*s)[$T * {{STRIPS}} + $Q] * wv[$T][$E];
+        a += (*s)[$Tu * STRIPS + $Qu] * wv[$T][$E];
         //#end
         (*acc)[0][o * 4u + $Eu][$Q] = a;
     }
@@ -120,38 +120,36 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             {
                 let rr = i32(r) + $Y - 1;
                 let inside = rr >= 0 && rr < i32(grid_h);
-                {
-                    let base = (i * grid_h + u32(clamp(rr, 0, i32(grid_h) - 1))) * grid_w4 + cb;
-                    // raw[j]: vec4 column cb - 1 + j of the row.
-                    var raw: array<vec4<f32>, STRIPS + 2u>;
-                    //#unroll Q {{STRIPS}}
-                    raw[$Q + 1] = x[base + $Qu];
-                    //#end
-                    if (HALO) {
-                        // The neighbours' vec4s from the lanes beside (one row across the
-                        // workgroup): two loads of the subgroup's edge lanes, not two per lane.
-                        let left = subgroupShuffle(raw[STRIPS], max(lane, 1u) - 1u);
-                        let right = subgroupShuffle(raw[1], min(lane + 1u, SG - 1u));
-                        raw[0] = select(left, vec4<f32>(0.0), lane == 0u);
-                        raw[STRIPS + 1u] = select(right, vec4<f32>(0.0), lane == SG - 1u);
-                    }
-                    if ((!HALO || lane == 0u) && cb > 0u) {
-                        raw[0] = x[base - 1u];
-                    }
-                    if ((!HALO || lane == SG - 1u) && cb + STRIPS < grid_w4) {
-                        raw[STRIPS + 1u] = x[base + STRIPS];
-                    }
-                    //#unroll Q {{STRIPS}}
-                    {
-                        let prev = select(vec4<f32>(0.0), raw[$Q], inside);
-                        let cur = select(vec4<f32>(0.0), raw[$Q + 1], inside);
-                        let next = select(vec4<f32>(0.0), raw[$Q + 2], inside);
-                        s[($Y * 3 + 0) * {{STRIPS}} + $Q] = vec4<f32>(prev.w, cur.xyz);
-                        s[($Y * 3 + 1) * {{STRIPS}} + $Q] = cur;
-                        s[($Y * 3 + 2) * {{STRIPS}} + $Q] = vec4<f32>(cur.yzw, next.x);
-                    }
-                    //#end
+                let base = (i * grid_h + u32(clamp(rr, 0, i32(grid_h) - 1))) * grid_w4 + cb;
+                // raw[j]: vec4 column cb - 1 + j of the row.
+                var raw: array<vec4<f32>, STRIPS + 2u>;
+                //#unroll Q {{STRIPS}}
+                raw[$Q + 1] = x[base + $Qu];
+                //#end
+                if (HALO) {
+                    // The neighbours' vec4s from the lanes beside (one row across the
+                    // workgroup): two loads of the subgroup's edge lanes, not two per lane.
+                    let left = subgroupShuffle(raw[STRIPS], max(lane, 1u) - 1u);
+                    let right = subgroupShuffle(raw[1], min(lane + 1u, SG - 1u));
+                    raw[0] = select(left, vec4<f32>(0.0), lane == 0u);
+                    raw[STRIPS + 1u] = select(right, vec4<f32>(0.0), lane == SG - 1u);
                 }
+                if ((!HALO || lane == 0u) && cb > 0u) {
+                    raw[0] = x[base - 1u];
+                }
+                if ((!HALO || lane == SG - 1u) && cb + STRIPS < grid_w4) {
+                    raw[STRIPS + 1u] = x[base + STRIPS];
+                }
+                //#unroll Q {{STRIPS}}
+                {
+                    let prev = select(vec4<f32>(0.0), raw[$Q], inside);
+                    let cur = select(vec4<f32>(0.0), raw[$Q + 1], inside);
+                    let next = select(vec4<f32>(0.0), raw[$Q + 2], inside);
+                    s[($Y * 3 + 0) * {{STRIPS}} + $Q] = vec4<f32>(prev.w, cur.xyz);
+                    s[($Y * 3 + 1) * {{STRIPS}} + $Q] = cur;
+                    s[($Y * 3 + 2) * {{STRIPS}} + $Q] = vec4<f32>(cur.yzw, next.x);
+                }
+                //#end
             }
             //#end
             // This lane's share of the channel's weights: entry n = tap * OC4 + o4.
@@ -165,9 +163,7 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
             // Each accumulator takes all of the channel's taps in one chain, read and written
             // once: the epilogue indexes the accumulators at run time, so they live in memory.
-            // (A text-level branch: naga's front end, quadratic in a function's expressions,
-            // took 158 ms over both unrolled bodies of the 32-channel kernel where NIR drops
-            // the one not taken anyway.)
+            // (A text-level branch: naga parses only the taps this pipeline runs.)
 //#if {{UP}}
                 //#unroll P 4
                 //#unroll O {{OC4}}

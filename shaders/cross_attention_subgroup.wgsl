@@ -6,52 +6,18 @@
 // key's k and v are loaded once per subgroup, lane d loading vec4 d (d < DH4 <= SG), and taken
 // by every lane with subgroupShuffle. A lane's QPL rows are QPL / QC BEV cells times the QC
 // query cameras of each (QC = q_cams: 1, 2 or 4), so the mean over cameras stays in the lane.
-// Keys go KR at a time: their scores first, then one rescale of the running sums.
+// Keys go KB at a time: their scores first, then one rescale of the running sums.
 
 const SG: u32 = {{SG}}u;
 const DH4: u32 = {{DH4}}u; // dim_head / 4, at most SG
-const QPL: u32 = 4u;
+const QPL: u32 = {{QPL}}u; // query rows a lane (ops::cross_attention)
 const QC: u32 = {{QC}}u; // query cameras per cell
 const CPL: u32 = QPL / QC; // cells per lane
-const KR: u32 = 8u;
+const KB: u32 = {{KB}}u; // keys a block
 
 //#include cross_attention_common
 
-// The key's and the value's work for the lane's queries is in functions called with constant
-// arguments, which NIR inlines back: naga's WGSL front end is quadratic in a function's
-// expressions, and unrolled in main this kernel's took 30 ms to parse.
-
-// One key's scores against the lane's queries (kd: the key, dimension piece by piece).
-fn key_scores(qv: ptr<function, array<array<vec4<f32>, DH4>, QPL>>,
-              kd: ptr<function, array<vec4<f32>, DH4>>) -> array<f32, QPL> {
-    var s: array<f32, QPL>;
-    //#unroll T 4
-    {
-        var e = 0.0;
-        //#unroll D {{DH4}}
-        e += dot((*qv)[$T][$D], (*kd)[$D]);
-        //#end
-        s[$T] = e;
-    }
-    //#end
-    return s;
-}
-
-// Dimension piece d of every query's accumulator takes the keys' values (vd: piece d of each
-// key's v), weighted.
-fn weigh_values(acc: ptr<function, array<array<vec4<f32>, DH4>, QPL>>, d: u32,
-                wt: ptr<function, array<array<f32, KR>, QPL>>,
-                vd: ptr<function, array<vec4<f32>, KR>>) {
-    //#unroll T 4
-    {
-        var a = (*acc)[$T][d];
-        //#unroll K 8
-        a += (*wt)[$T][$K] * (*vd)[$K];
-        //#end
-        (*acc)[$T][d] = a;
-    }
-    //#end
-}
+//#include attention_block_common
 
 @compute @workgroup_size(SG)
 fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) lane: u32) {
@@ -104,13 +70,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
     var run_max: array<f32, QPL>;
     var run_sum: array<f32, QPL>;
     var acc: array<array<vec4<f32>, DH4>, QPL>;
-    //#unroll T 4
+    var no_bias: array<f32, QPL>; // zeros: FAX's attention has no position bias
+    //#unroll T {{QPL}}
     run_max[$T] = -3.0e38;
     //#end
-    for (var k0 = 0u; k0 < total; k0 += KR) {
-        var rows: array<u32, KR>;
-        var ok: array<bool, KR>;
-        //#unroll K 8
+    for (var k0 = 0u; k0 < total; k0 += KB) {
+        var rows: array<u32, KB>;
+        var ok: array<bool, KB>;
+        //#unroll K {{KB}}
         {
             let key = min(k0 + $Ku, total - 1u);
             ok[$K] = k0 + $Ku < total;
@@ -122,30 +89,30 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             rows[$K] = ((agent * p.k_cams + cam) * feat_area + r * p.feat_width + col) * row4 + head * DH4;
         }
         //#end
-        var s: array<array<f32, KR>, QPL>;
-        //#unroll K 8
+        var s: array<array<f32, KB>, QPL>;
+        //#unroll K {{KB}}
         {
             let kpiece = k[rows[$K] + piece];
             var kd: array<vec4<f32>, DH4>;
             //#unroll D {{DH4}}
             kd[$D] = subgroupShuffle(kpiece, $Du);
             //#end
-            let sk = key_scores(&qv, &kd);
-            //#unroll T 4
+            let sk = key_scores(&qv, &kd, &no_bias);
+            //#unroll T {{QPL}}
             s[$T][$K] = select(-3.0e38, sk[$T], ok[$K]);
             //#end
         }
         //#end
-        var wt: array<array<f32, KR>, QPL>;
-        //#unroll T 4
+        var wt: array<array<f32, KB>, QPL>;
+        //#unroll T {{QPL}}
         {
             var m = run_max[$T];
-            //#unroll K 8
+            //#unroll K {{KB}}
             m = max(m, s[$T][$K]);
             //#end
             let correction = exp(run_max[$T] - m);
             var sum = run_sum[$T] * correction;
-            //#unroll K 8
+            //#unroll K {{KB}}
             wt[$T][$K] = select(0.0, exp(s[$T][$K] - m), ok[$K]);
             sum += wt[$T][$K];
             //#end
@@ -156,14 +123,14 @@ fn main(@builtin(workgroup_id) wg: vec3<u32>, @builtin(subgroup_invocation_id) l
             //#end
         }
         //#end
-        var vp: array<vec4<f32>, KR>;
-        //#unroll K 8
+        var vp: array<vec4<f32>, KB>;
+        //#unroll K {{KB}}
         vp[$K] = v[rows[$K] + piece];
         //#end
         //#unroll D {{DH4}}
         {
-            var vd: array<vec4<f32>, KR>;
-            //#unroll K 8
+            var vd: array<vec4<f32>, KB>;
+            //#unroll K {{KB}}
             vd[$K] = subgroupShuffle(vp[$K], $Du);
             //#end
             weigh_values(&acc, $Du, &wt, &vd);

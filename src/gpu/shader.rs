@@ -57,6 +57,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/attention_common.wgsl"),
     ),
     (
+        "attention_block_common",
+        include_str!("../../shaders/attention_block_common.wgsl"),
+    ),
+    (
         "gemm_common",
         include_str!("../../shaders/gemm_common.wgsl"),
     ),

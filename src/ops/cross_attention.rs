@@ -72,6 +72,11 @@ impl CrossShape {
     }
 }
 
+/// Query rows a lane of the subgroup kernel takes (its QPL; whole cells, so `q_cams` divides
+/// it), and keys it scores a block (KB).
+const QUERIES_PER_LANE: usize = 4;
+const KEYS_PER_BLOCK: usize = 8;
+
 crate::kernel_params! {
     struct Params {
         agents: u32,
@@ -95,12 +100,12 @@ crate::kernel_params! {
 }
 
 /// The kernels that can run `s` on `ctx`: each key loaded once per subgroup (where a head's
-/// vec4s fit the lanes and a lane's 4 query rows hold whole cells), and the portable one.
+/// vec4s fit the lanes and a lane's query rows hold whole cells), and the portable one.
 pub fn candidates(ctx: &GpuContext, s: CrossShape) -> Vec<Candidate> {
     let mut list = Vec::new();
-    if let Some(sg) = subgroup_size(ctx)
-        .filter(|&sg| s.dim_head / 4 <= sg as usize && matches!(s.q_cams, 1 | 2 | 4))
-    {
+    if let Some(sg) = subgroup_size(ctx).filter(|&sg| {
+        s.dim_head / 4 <= sg as usize && s.q_cams > 0 && QUERIES_PER_LANE.is_multiple_of(s.q_cams)
+    }) {
         list.push(Candidate::subgroup(
             ShaderSource::CROSS_ATTENTION_SUBGROUP.name,
             sg,
@@ -141,7 +146,7 @@ pub fn cross_attention(
         k_win_w: s.k_win.1 as u32,
         grid: s.grid as u32,
         scale: (s.dim_head as f32).powf(-0.5),
-        queries_per_lane: 4,
+        queries_per_lane: QUERIES_PER_LANE as u32,
         dim4: (s.dim_head / 4) as u32,
     };
     let dh4 = s.dim_head / 4;
@@ -152,8 +157,8 @@ pub fn cross_attention(
         &candidates(ctx, s),
         |kernel, _trial| {
             if let Some(sg) = kernel.subgroup {
-                // QPL = 4 query rows a lane: 4 / q_cams cells with all their cameras.
-                let cells_per_group = sg as usize * 4 / s.q_cams;
+                // QUERIES_PER_LANE query rows a lane: that / q_cams cells with all their cameras.
+                let cells_per_group = sg as usize * QUERIES_PER_LANE / s.q_cams;
                 let per_window = s.q_win.0 * s.q_win.1;
                 let windows = (s.bev.0 / s.q_win.0) * (s.bev.1 / s.q_win.1);
                 return Step::build(
@@ -163,8 +168,10 @@ pub fn cross_attention(
                     &Defines::new()
                         .set("SG", sg)
                         .set("DH4", dh4)
+                        .set("QPL", QUERIES_PER_LANE)
+                        .set("KB", KEYS_PER_BLOCK)
                         .set("QC", s.q_cams)
-                        .set("CPL", 4 / s.q_cams),
+                        .set("CPL", QUERIES_PER_LANE / s.q_cams),
                     &params,
                     &[("q", q), ("k", k), ("v", v), ("out", out)],
                     [
