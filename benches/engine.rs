@@ -388,6 +388,14 @@ fn main() {
                 runs.len()
             );
             stage_rates(&runs, &ctx.adapter_description());
+            slowest_dispatches(
+                &runs,
+                "encoder",
+                std::env::var("TOP")
+                    .ok()
+                    .and_then(|v| v.parse().ok())
+                    .unwrap_or(40),
+            );
         }
         return;
     }
@@ -1073,6 +1081,27 @@ fn software_peak_gflops(adapter: &str) -> Option<(f64, String)> {
 /// Per stage of a profiled frame: GPU time (the sum of its dispatches, median over runs),
 /// counted GFLOP, GFLOP/s, the share of the adapter's peak, and the kernels that ran with
 /// their share of the stage's time.
+/// The `n` slowest dispatches of `stage` (median over the runs), with their GFLOP/s: where a
+/// stage's time goes, dispatch by dispatch.
+fn slowest_dispatches(runs: &[Vec<cobevmoe::DispatchTime>], stage: &str, n: usize) {
+    let first = &runs[0];
+    let mut rows: Vec<(usize, f64)> = (0..first.len())
+        .filter(|&i| first[i].stage == stage)
+        .map(|i| {
+            let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
+            t.sort_by(f64::total_cmp);
+            (i, t[t.len() / 2])
+        })
+        .collect();
+    rows.sort_by(|a, b| b.1.total_cmp(&a.1));
+    println!("\nthe {n} slowest dispatches of {stage} (ms, GFLOP/s):");
+    for &(i, ms) in rows.iter().take(n) {
+        let d = &first[i];
+        let rate = d.flops as f64 / (ms / 1e3) / 1e9;
+        println!("  {:<60} {:<28} {ms:>8.2} {rate:>7.1}", d.label, d.kernel);
+    }
+}
+
 fn stage_rates(runs: &[Vec<cobevmoe::DispatchTime>], adapter: &str) {
     let first = &runs[0];
     let median = |i: usize| {

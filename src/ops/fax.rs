@@ -377,7 +377,7 @@ crate::kernel_params! {
         pixels: u32,
         dim4: u32,
         inner4: u32,
-        base_div: u32,
+        bases: u32,
         eps: f32,
         pcam_at: u32,
         _pad0: u32,
@@ -423,7 +423,7 @@ pub fn bev_query_proj(
         pixels: pixels as u32,
         dim4: (dim / 4) as u32,
         inner4: (inner / 4) as u32,
-        base_div: base_div as u32,
+        bases: bases as u32,
         eps,
         pcam_at: (pcam_at / 4) as u32,
         _pad0: 0,
@@ -432,7 +432,7 @@ pub fn bev_query_proj(
         ctx,
         label,
         &ShaderSource::BEV_QUERY_PROJ,
-        &Defines::new(),
+        &Defines::new().set("GPB", base_div),
         &params,
         &[
             ("table", table.buffer()),
@@ -444,7 +444,7 @@ pub fn bev_query_proj(
             ("affine", affine.buffer()),
             ("out", out.buffer()),
         ],
-        super::grid_1d(groups * pixels, 64),
+        super::grid_1d(bases * pixels, 64),
     )?;
     // The sums over the width and the output's affine combination.
     Ok(step.with_flops((groups * pixels * (10 * dim + 6 * inner)) as u64))
