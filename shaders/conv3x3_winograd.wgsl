@@ -1,23 +1,30 @@
 // A 3x3 conv by Winograd's minimal filtering (ops::winograd), its last step and the kernel the
-// conv3x3 candidates name: `conv3x3_winograd` F(2x2, 3x3), `conv3x3_winograd_f4` F(4x4, 3x3).
-// The output transform (the inverse of winograd_input.wgsl's tiles): the
-// E = N * N element-wise products m [E, tiles, C / 4] (vec4s, four output channels each; the
-// batched GEMM of ops::winograd wrote them) give tile t's T x T output cells as A^T m A
-// (T = {{T}}, N = T + 2), then the conv's epilogue: the bias, ReLU, the input map added
-// (residual); a weight set that is off writes zeros, or the input (as the direct kernels do).
-// out [C, H, W] channel-first. An invocation is one tile and four channels.
+// conv3x3 and conv2d candidates name: `conv3x3_winograd` F(2x2, 3x3), `conv3x3_winograd_f4`
+// F(4x4, 3x3). The output transform (the inverse of winograd_input.wgsl's tiles): the
+// E = N * N element-wise products m [E, images * tiles, C / 4] (vec4s, four output channels
+// each; the batched GEMM of ops::winograd wrote them) give tile t's T x T output cells as
+// A^T m A (T = {{T}}, N = T + 2), then the conv's epilogue: the bias, what `out` held (ADD, a
+// ResNet block's residual), ReLU, the input map added (RESIDUAL, CoMoE's); a weight set that is
+// off writes zeros, or the input (as the direct kernels do). out [images, C, H, W], channel-first
+// or channel-blocked (BLOCKED) as the input. An invocation is one tile and four channels.
 
 //#include winograd_common
 
 const FLAG_BIAS: u32 = 1u;
 const FLAG_RELU: u32 = 2u;
 const FLAG_RESIDUAL: u32 = 4u;
+const FLAG_ADD: u32 = 8u;
 
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;
+//#if {{BLOCKED}}
+@group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
+@group(0) @binding(5) var<storage, read> x: array<vec4<f32>>; // the conv's input (residual)
+//#else
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
-@group(0) @binding(5) var<storage, read> x: array<f32>; // the conv's input [C, H, W] (residual)
+@group(0) @binding(5) var<storage, read> x: array<f32>; // the conv's input (residual)
+//#endif
 
 // A^T applied to one line of the products (a column, then a row): N values -> T.
 fn at(d: array<vec4<f32>, N>) -> array<vec4<f32>, T> {
@@ -42,16 +49,18 @@ fn at(d: array<vec4<f32>, N>) -> array<vec4<f32>, T> {
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let c4n = p.channels / 4u;
     let i = gid.x + gid.y * nwg.x * 64u; // ops::grid_1d
-    if (i >= p.tiles * c4n) {
+    let runs = p.images * p.tiles; // every image's tiles
+    if (i >= runs * c4n) {
         return;
     }
     let c4 = i % c4n;
-    let t = i / c4n;
-    let stride = p.tiles * c4n;
+    let tile = i / c4n; // in the run
+    let t = tile % p.tiles; // in its image
+    let stride = runs * c4n;
 
     var d: array<vec4<f32>, E>;
     for (var k = 0u; k < p.products; k++) {
-        d[k] = m[k * stride + t * c4n + c4];
+        d[k] = m[k * stride + tile * c4n + c4];
     }
     // A^T m, column by column (T x N), then (A^T m) A, row by row (T x T).
     var u: array<vec4<f32>, T * N>;
@@ -83,7 +92,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         b4 = bias[c4];
     }
     let area = p.height * p.width;
-    let base = 4u * c4 * area;
+    // Where channel 4 c4 of the tile's image starts (in vec4s where blocked).
+    let base = select(4u * ((tile / p.tiles) * c4n + c4) * area, ((tile / p.tiles) * c4n + c4) * area, BLOCKED);
     let row0 = (t / p.tiles_w) * T;
     let col0 = (t % p.tiles_w) * T;
     for (var k = 0u; k < p.cells; k++) {
@@ -91,10 +101,25 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         let c = col0 + k % T;
         if (r < p.height && c < p.width) {
             var value = select(vec4<f32>(0.0), o[k] + b4, on);
+            let s = base + r * p.width + c;
+//#if {{BLOCKED}}
+            if ((p.flags & FLAG_ADD) != 0u) {
+                value += out[s];
+            }
             if ((p.flags & FLAG_RELU) != 0u) {
                 value = max(value, vec4<f32>(0.0));
             }
-            let s = base + r * p.width + c;
+            if ((p.flags & FLAG_RESIDUAL) != 0u) {
+                value += x[s];
+            }
+            out[s] = value;
+//#else
+            if ((p.flags & FLAG_ADD) != 0u) {
+                value += vec4<f32>(out[s], out[s + area], out[s + 2u * area], out[s + 3u * area]);
+            }
+            if ((p.flags & FLAG_RELU) != 0u) {
+                value = max(value, vec4<f32>(0.0));
+            }
             if ((p.flags & FLAG_RESIDUAL) != 0u) {
                 value += vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
             }
@@ -102,6 +127,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             out[s + area] = value.y;
             out[s + 2u * area] = value.z;
             out[s + 3u * area] = value.w;
+//#endif
         }
     }
 }

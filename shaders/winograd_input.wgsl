@@ -1,15 +1,20 @@
 // Winograd's input transform for a 3x3 conv, stride 1, one cell of padding (`p.flags`: 0
-// zeros, 1 reflect, 2 replicate, 3 circular, as conv3x3_common.wgsl's bits), over a
-// channel-first map x [C, H, W]: the output is cut into tiles of T x T cells (T = {{T}}: the
-// candidates F(2x2, 3x3) and F(4x4, 3x3)); tile t reads its N x N input patch d (N = T + 2,
-// starting one cell up and left of the tile) and writes B^T d B, whose element e is row t of
-// the e-th of the E = N * N products (ops::winograd): v [E, tiles, C / 4] vec4s, four input
-// channels a vec4, so that each product's A is [tiles, C] row-major. An invocation is one tile
+// zeros, 1 reflect, 2 replicate, 3 circular, as conv3x3_common.wgsl's bits), over a batch of
+// maps x [images, C, H, W] (channel-first, or channel-blocked: BLOCKED): each map is cut into
+// tiles of T x T output cells (T = {{T}}: the candidates F(2x2, 3x3) and F(4x4, 3x3)), the
+// images' tiles one run; tile t reads its N x N input patch d (N = T + 2, starting one cell up
+// and left of the tile) and writes B^T d B, whose element e is row t of the e-th of the
+// E = N * N products (ops::winograd): v [E, images * tiles, C / 4] vec4s, four input channels a
+// vec4, so that each product's A is [images * tiles, C] row-major. An invocation is one tile
 // and four channels; the transform is additions and small constant multiples only.
 
 //#include winograd_common
 
+//#if {{BLOCKED}}
+@group(0) @binding(1) var<storage, read> x: array<vec4<f32>>;
+//#else
 @group(0) @binding(1) var<storage, read> x: array<f32>;
+//#endif
 @group(0) @binding(2) var<storage, read_write> v: array<vec4<f32>>;
 
 //#include padding_common
@@ -44,15 +49,18 @@ fn bt(d: array<vec4<f32>, N>) -> array<vec4<f32>, N> {
 fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) nwg: vec3<u32>) {
     let c4n = p.channels / 4u;
     let i = gid.x + gid.y * nwg.x * 64u; // ops::grid_1d
-    if (i >= p.tiles * c4n) {
+    let runs = p.images * p.tiles; // every image's tiles
+    if (i >= runs * c4n) {
         return;
     }
     let c4 = i % c4n;
-    let t = i / c4n;
+    let tile = i / c4n; // in the run
+    let t = tile % p.tiles; // in its image
     let top = i32((t / p.tiles_w) * T) - 1;
     let left = i32((t % p.tiles_w) * T) - 1;
     let area = p.height * p.width;
-    let base = 4u * c4 * area;
+    // Where channel 4 c4 of the tile's image starts (in vec4s where blocked).
+    let base = select(4u * ((tile / p.tiles) * c4n + c4) * area, ((tile / p.tiles) * c4n + c4) * area, BLOCKED);
 
     // The loads and the stores in loops of a run-time trip count (`p.products` = E, see
     // winograd_common.wgsl); the arrays they index at run time live in memory, the transform
@@ -64,7 +72,11 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         var value = vec4<f32>(0.0);
         if (r >= 0 && c >= 0) {
             let s = base + u32(r) * p.width + u32(c);
+//#if {{BLOCKED}}
+            value = x[s];
+//#else
             value = vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
+//#endif
         }
         d[k] = value;
     }
@@ -91,8 +103,8 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
             w[a * N + b] = r[b];
         }
     }
-    let stride = p.tiles * c4n;
+    let stride = runs * c4n;
     for (var k = 0u; k < p.products; k++) {
-        v[k * stride + t * c4n + c4] = w[k];
+        v[k * stride + tile * c4n + c4] = w[k];
     }
 }

@@ -73,6 +73,45 @@ fn the_trained_default_model_matches_pytorch_on_the_camera_sample() {
     check_scene(&mut engine, &sample, "world_camera", 1e-4);
 }
 
+/// The camera encoder's 3x3 stride-1 convs by Winograd's transforms around a batched GEMM
+/// (`ops::winograd`: ResNet's layers 1 and 2 on channel-blocked maps, FAX's on channel-first
+/// ones), forced at F(4x4, 3x3), the larger f32 error (the measured choice keeps it where it
+/// wins): the trained default model on the camera sample against the PyTorch reference at the
+/// goldens' tolerance. The convs it does not list (strides, 1x1 and 7x7, 256 channels and more)
+/// run the rule's kernel.
+#[test]
+fn the_trained_model_matches_pytorch_with_winograd_f4_convs() {
+    use cobevmoe::gpu::tuning::Origin;
+    use cobevmoe::gpu::{ContextOptions, TuningOptions};
+    let tile = "conv3x3_winograd_f4";
+    let ctx = std::sync::Arc::new(
+        cobevmoe::GpuContext::with_options(ContextOptions {
+            tuning: Some(TuningOptions {
+                // The first of these a conv lists.
+                force: [tile, "conv2d_subgroup_texels", "conv2d_tiled", "conv2d"]
+                    .map(|k| ("conv2d".to_string(), k.to_string()))
+                    .to_vec(),
+                ..TuningOptions::rule()
+            }),
+            compile_helpers: Some(0),
+            ..Default::default()
+        })
+        .unwrap(),
+    );
+    let mut engine = Engine::load(ctx.clone(), cobevmoe::DEFAULT_MODEL).unwrap();
+    let sample = Scene::open(cobevmoe::SAMPLE_CAMERA_SCENE).unwrap();
+    check_scene(&mut engine, &sample, "world_camera", 1e-4);
+    let ran = ctx
+        .tuner()
+        .used()
+        .iter()
+        .filter(|(_, k, o)| k == tile && *o == Origin::Forced)
+        .count();
+    // ResNet's 13 stride-1 convs of layers 1 and 2, FAX's 3x3 convs of its BEV maps.
+    assert!(ran >= 13, "{tile} ran {ran} convs");
+    eprintln!("{tile}: {ran} convs");
+}
+
 /// The camera encoder is a stage like the others: a camera frame's GPU time, dispatch count
 /// and per-dispatch profile include it, once per kept agent; a features frame's do not.
 #[test]

@@ -413,6 +413,78 @@ fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
     }
 }
 
+/// The camera encoder's 3x3 stride-1 convs by Winograd's transforms around a batched GEMM
+/// (`ops::winograd`, F(2x2, 3x3) and F(4x4, 3x3): conv2d candidates where the layer keeps its
+/// weights on the host), forced in turn on channel-blocked maps (ResNet's) and channel-first
+/// ones (FAX's): several images whose tiles are one run of the products' rows, sides that are
+/// not multiples of the tile, a map smaller than a tile, f32 weights and packed f16 ones with a
+/// BatchNorm scale (applied to the host's copy), bias, what the output held (ResNet's
+/// identity) and ReLU; held to the CPU reference. Without the host's weights, with mixed
+/// layouts, stride 2 or more than 128 channels they are not listed, and forcing them is
+/// refused by name.
+#[test]
+fn the_transform_and_gemm_winograd_convs_match_the_reference() {
+    use cobevmoe::ops::conv2d::{candidates, candidates_with};
+    use common::kernel_cases::{conv2d_shape, conv_case_flags, Conv2dCase};
+    for kernel in ["conv3x3_winograd", "conv3x3_winograd_f4"] {
+        let ctx = forced("conv2d", kernel);
+        let mut r = rng(150);
+        for (images, ci, co, (h, w), add, blocked) in [
+            (3, 8, 12, (9, 11), true, true),
+            (2, 16, 8, (8, 8), false, true),
+            (4, 8, 16, (3, 2), true, true),
+            (1, 12, 20, (10, 7), false, false),
+            (2, 8, 8, (6, 9), true, false),
+        ] {
+            let shape = conv2d_shape(images, (ci, co), (h, w), (3, 1, 1));
+            for packed in [false, true] {
+                let flags = conv_case_flags(add, (blocked, blocked), packed);
+                assert!(candidates_with(&ctx, &shape, &flags, true)
+                    .iter()
+                    .any(|c| c.kernel == kernel));
+                assert!(!candidates(&ctx, &shape, &flags)
+                    .iter()
+                    .any(|c| c.kernel == kernel));
+                let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+                let step = case.step_host(&ctx).unwrap();
+                assert_eq!(step.kernel, kernel);
+                assert_eq!(
+                    step.dispatches(),
+                    3,
+                    "input transform, products, output transform"
+                );
+                let mut s = cobevmoe::gpu::Schedule::new();
+                s.push(step);
+                s.run(&ctx).unwrap();
+                case.check(&ctx, kernel);
+            }
+        }
+        // Not candidates: mixed layouts, stride 2, more than 128 channels, no host weights.
+        for (shape, layout) in [
+            (conv2d_shape(1, (8, 8), (6, 6), (3, 1, 1)), (true, false)),
+            (conv2d_shape(1, (8, 8), (6, 6), (3, 2, 1)), (true, true)),
+            (conv2d_shape(1, (132, 8), (4, 4), (3, 1, 1)), (true, true)),
+        ] {
+            let flags = conv_case_flags(false, layout, false);
+            assert!(!candidates_with(&ctx, &shape, &flags, true)
+                .iter()
+                .any(|c| c.kernel == kernel));
+            let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+            let m = case.step_host(&ctx).err().expect("refused").to_string();
+            assert!(m.contains(kernel), "{m}");
+        }
+        let shape = conv2d_shape(1, (8, 8), (6, 6), (3, 1, 1));
+        let case = Conv2dCase::new(
+            &ctx,
+            &mut r,
+            shape,
+            conv_case_flags(false, (true, true), false),
+        );
+        let m = case.step(&ctx).err().expect("refused").to_string();
+        assert!(m.contains(kernel), "{m}");
+    }
+}
+
 /// Each GEMM candidate that reads f16 weights, forced in turn (the tuner may keep either):
 /// the subgroup GEMM reading them as vec4<f16>, the one reading them as packed pairs from the
 /// buffer and from its texel copy, at ragged shapes, held to the CPU reference; the step says

@@ -13,7 +13,8 @@ use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step, Tensor};
 use crate::ops::conv::{conv3x3_host, conv_weights_for_kernel, ConvFlags, ConvShape};
 use crate::ops::conv2d::{
-    conv2d, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags, Conv2dShape,
+    conv2d_host, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags,
+    Conv2dShape,
 };
 use crate::ops::gemm::{gemm, gemm_to_kernel, Activation, Epilogue, GemmOutput, GemmWeight};
 use crate::tensor::{Matrix, TensorData};
@@ -524,6 +525,20 @@ impl Conv2d {
             Some(s) => Some([self.bias_or_zeros(), s.clone()].concat()),
             None => self.bias.clone(),
         };
+        // Where the layouts allow (checked per call), the Winograd candidates' weights.
+        let host = ((self.kernel, self.stride, self.padding) == (3, 1, 1)
+            && self.padded_in() <= 128
+            && self.out_channels <= 128)
+            .then(|| {
+                conv2d_weights(
+                    &self.folded_weight(),
+                    self.out_channels,
+                    self.in_channels,
+                    self.kernel,
+                    self.padded_in(),
+                    self.out_channels,
+                )
+            });
         Conv2dGpu {
             name: self.name.clone(),
             geometry: self.shape(0, (0, 0)),
@@ -531,6 +546,7 @@ impl Conv2d {
             bias: bias.map(|b| ctx.tensor_from(&format!("{}.bias", self.name), &[b.len()], &b)),
             packed,
             scale: scale.is_some(),
+            host,
         }
     }
 
@@ -604,6 +620,10 @@ pub struct Conv2dGpu {
     pub packed: bool,
     /// The bias tensor holds the kept BatchNorm scale too (`Conv2dFlags::scale`).
     pub scale: bool,
+    /// The weights the conv multiplies by (f32, the kept scale applied) in the kernels' layout,
+    /// on the host for the Winograd candidates that transform them at build
+    /// (`ops::conv2d::winograd_gemm_applies`: 3x3, stride 1, at most 128 channels).
+    host: Option<Vec<f32>>,
 }
 
 impl Conv2dGpu {
@@ -622,13 +642,13 @@ impl Conv2dGpu {
             scale: self.scale,
             ..flags
         };
-        conv2d(
+        conv2d_host(
             ctx,
             &self.name,
-            self.shape(images, hw),
-            flags,
+            (self.shape(images, hw), flags),
             x,
             (&self.weight, self.bias.as_ref()),
+            self.host.as_deref(),
             out,
         )
     }

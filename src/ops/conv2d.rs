@@ -1,9 +1,12 @@
 //! General 2-D convolutions and max-pooling (`shaders/conv2d*.wgsl`, `shaders/max_pool.wgsl`):
 //! the camera encoder's ResNet and FAX convs, any square kernel, stride and zero padding, over a
-//! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`).
+//! batch of images with one weight set (BatchNorm folded in at load, `fold_batch_norm`); 3x3
+//! stride-1 ones also by `ops::winograd` where the layer keeps its weights on the host.
 
+use super::conv::PaddingMode;
 use super::kernels::{choose_measured, push_with_texel_twin, subgroup_size, Candidate};
 use super::texels::static_texels;
+use super::winograd::{winograd_conv, Tile, WinogradConv, WinogradWeights};
 use crate::error::Result;
 use crate::gpu::{Binding, Defines, GpuContext, Layout, ShaderSource, Step, Tensor, TexelFormat};
 
@@ -145,7 +148,21 @@ crate::kernel_params! {
 /// GEMM); then the GPU tier's implicit GEMM through workgroup memory and the direct kernel (any
 /// shape the op accepts).
 pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) -> Vec<Candidate> {
+    candidates_with(ctx, shape, flags, false)
+}
+
+/// [`candidates`], and where [`winograd_gemm_applies`] (the weights on the host where `host`),
+/// Winograd's F(2x2, 3x3) and F(4x4, 3x3) as transforms around a batched GEMM (`ops::winograd`,
+/// the decoder's), after the direct kernels of their family: only measurement picks them.
+pub fn candidates_with(
+    ctx: &GpuContext,
+    shape: &Conv2dShape,
+    flags: &Conv2dFlags,
+    host: bool,
+) -> Vec<Candidate> {
     let mut list = Vec::new();
+    let gemm_winograd = host && winograd_gemm_applies(shape, flags);
+    let tiles = [Tile::F2, Tile::F4];
     if let Some(sg) = subgroup_size(ctx) {
         // Each first with the weights from their texel copy where it fits (one texture fetch a
         // load on lavapipe where a storage load is a branch per lane and component).
@@ -158,12 +175,29 @@ pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) ->
             let winograd = Candidate::subgroup(ShaderSource::CONV2D_WINOGRAD.name, sg);
             push_with_texel_twin(&mut list, winograd, fit);
         }
+        if gemm_winograd {
+            list.extend(tiles.map(|t| Candidate::subgroup(t.source().name, sg)));
+        }
     }
     // The portable family: the GPU tier's implicit GEMM staging tiles through workgroup
     // memory (the rule where subgroups are not the fast path), then the direct kernel.
     list.push(Candidate::portable(ShaderSource::CONV2D_TILED.name));
     list.push(Candidate::portable(ShaderSource::CONV2D.name));
+    if gemm_winograd && subgroup_size(ctx).is_none() {
+        list.extend(tiles.map(|t| Candidate::portable(t.source().name)));
+    }
     list
+}
+
+/// Whether the transform-and-GEMM Winograd convs can run `shape`: 3x3, stride 1, one cell of
+/// zero padding, both maps in one layout (ResNet's blocked ones or FAX's channel-first ones),
+/// at most 128 channels each way: F(4x4)'s transformed weights are 4x the conv's in f32 (9.4 MB
+/// a conv at 256 channels, where ResNet's maps are 8 x 8 and its products 16 rows).
+pub fn winograd_gemm_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
+    (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
+        && flags.in_blocked == flags.out_blocked
+        && shape.in_channels <= 128
+        && shape.out_channels <= 128
 }
 
 /// Whether `conv2d_winograd.wgsl` is a candidate for `shape`: 3x3, stride 1, one cell of zero
@@ -196,6 +230,22 @@ pub fn conv2d(
     (weights, bias): (&Tensor, Option<&Tensor>),
     out: &Tensor,
 ) -> Result<Step> {
+    conv2d_host(ctx, label, (shape, flags), x, (weights, bias), None, out)
+}
+
+/// [`conv2d`] with the weights also on the host (`host`: f32 in the layout of
+/// [`conv2d_weights`], the BatchNorm scale applied where `flags.scale`: what the conv multiplies
+/// by), for the Winograd candidates that transform them at build ([`candidates_with`]).
+pub fn conv2d_host(
+    ctx: &GpuContext,
+    label: &str,
+    (shape, flags): (Conv2dShape, Conv2dFlags),
+    x: &Tensor,
+    (weights, bias): (&Tensor, Option<&Tensor>),
+    host: Option<&[f32]>,
+    out: &Tensor,
+) -> Result<Step> {
+    let (x_tensor, out_tensor, bias_tensor) = (x, out, bias);
     let flags = Conv2dFlags {
         bias: bias.is_some(),
         in_blocked: x.layout() == Layout::ChannelBlocked,
@@ -254,12 +304,54 @@ pub fn conv2d(
         flags: flags.bits(),
         patch_side: 4,
     };
+    if let Some(host) = host {
+        let k2 = shape.kernel * shape.kernel;
+        if host.len() != k2 * shape.in_channels * shape.out_channels {
+            return Err(crate::error::Error::Kernel(format!(
+                "{label}: {} host weights for {shape:?}",
+                host.len()
+            )));
+        }
+    }
     choose_measured(
         ctx,
         "conv2d",
         &format!("{shape:?} {flags:?}"),
-        &candidates(ctx, &shape, &flags),
+        &candidates_with(ctx, &shape, &flags, host.is_some()),
         |kernel, _trial| {
+            if let (Some(tile), Some(host)) = (Tile::of(kernel.kernel), host) {
+                let conv = WinogradConv {
+                    images: shape.images,
+                    in_channels: shape.in_channels,
+                    out_channels: shape.out_channels,
+                    height: shape.in_height,
+                    width: shape.in_width,
+                    blocked: flags.in_blocked,
+                    padding: PaddingMode::Zeros,
+                    relu: flags.relu,
+                    residual: false,
+                    add: flags.add,
+                };
+                if !winograd_gemm_applies(&shape, &flags) {
+                    return Err(crate::error::Error::Kernel(format!(
+                        "{label}: {} takes no conv {shape:?} {flags:?}",
+                        kernel.kernel
+                    )));
+                }
+                // The one weight set, always on (the output transform's `enabled`).
+                let on = ctx.tensor_from(&format!("{label}: on"), &[1], &[1.0f32]);
+                // The bias tensor's first C_out values are the bias (a kept scale follows it,
+                // and is in `host` already).
+                return winograd_conv(
+                    ctx,
+                    label,
+                    tile,
+                    conv,
+                    x_tensor,
+                    (WinogradWeights::Host(host), &on, bias_tensor),
+                    out_tensor,
+                );
+            }
             // The texel kernels read the weights' copy, made (and written) at the first built.
             let format = if flags.packed {
                 TexelFormat::Vec2U32

@@ -11,9 +11,13 @@
 //!
 //! Candidates of `ops::conv::conv3x3` for the decoder's and heads' convs (static weights) and
 //! CoMoE's conv of the generated kernel (weights a frame writes, reflect padding, the residual):
-//! one weight set, no upsampling; the tuner measures them against the direct kernels.
+//! one weight set, no upsampling; and of `ops::conv2d` for the camera encoder's 3x3 stride-1
+//! convs (a batch of images, ResNet's channel-blocked maps or FAX's channel-first ones, what the
+//! output held added before ReLU: [`winograd_conv`]). The tuner measures them against the direct
+//! kernels: on lavapipe (Zen 5 EPYC, Mesa 25) F(4x4) won ResNet's layers 1 and 2 and FAX's
+//! 128-channel convs (3.8-4.3 against 5.5 ms at 128 channels, 16 x 16, 4 images).
 
-use super::conv::{ConvFlags, ConvShape};
+use super::conv::{ConvFlags, ConvShape, PaddingMode};
 use super::gemm::{self, GemmWeight};
 use super::kernels::Candidate;
 use crate::error::{Error, Result};
@@ -254,11 +258,38 @@ crate::kernel_params! {
         products: u32,
         cells: u32,
         flags: u32,
+        images: u32,
+        _pad: [u32; 3],
     }
 }
 
 /// The flag bits of `conv3x3_winograd.wgsl` (a unit test holds them to its `const` lines).
-pub const FLAGS: [(&str, u32); 3] = [("FLAG_BIAS", 1), ("FLAG_RELU", 2), ("FLAG_RESIDUAL", 4)];
+pub const FLAGS: [(&str, u32); 4] = [
+    ("FLAG_BIAS", 1),
+    ("FLAG_RELU", 2),
+    ("FLAG_RESIDUAL", 4),
+    ("FLAG_ADD", 8),
+];
+
+/// A 3x3 conv (stride 1, one cell of padding) as the Winograd steps run it: a batch of maps,
+/// their layout, and what follows the product (the bias is added where one is given).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct WinogradConv {
+    pub images: usize,
+    pub in_channels: usize,
+    /// A multiple of 4.
+    pub out_channels: usize,
+    pub height: usize,
+    pub width: usize,
+    /// Both maps channel-blocked ([images, C / 4, H, W] vec4s), else channel-first.
+    pub blocked: bool,
+    pub padding: PaddingMode,
+    pub relu: bool,
+    /// The input map added after the activation (CoMoE's F_res = F_c + conv(F_c)).
+    pub residual: bool,
+    /// What the output buffer holds added before the activation (a ResNet block's identity).
+    pub add: bool,
+}
 
 crate::kernel_params! {
     /// The weight transform's parameters (`winograd_weights.wgsl`).
@@ -276,9 +307,7 @@ const WORKGROUP: usize = 64;
 /// conv of `x` [C_in, H, W] (padded per `flags`) with the weights (in the 3x3 kernels' layout,
 /// C_out padded to 4s: `host`'s copy where they are static, else `weights` as the frame writes
 /// them), the bias where given, ReLU and the residual per `flags`; a set `enabled` says is off
-/// writes zeros (or the input, with the residual). The transforms and the products are one
-/// step (the weight transform of a frame's weights, the input transform and the GEMM its
-/// prelude), their scratch made here and kept by the step's bind groups.
+/// writes zeros (or the input, with the residual).
 pub fn conv3x3_winograd(
     ctx: &GpuContext,
     label: &str,
@@ -294,27 +323,89 @@ pub fn conv3x3_winograd(
             host.is_some()
         )));
     }
-    let (cin, cout) = (shape.in_channels, shape.out_channels);
-    let (th, tw) = tile.grid(shape.height, shape.width);
+    let conv = WinogradConv {
+        images: 1,
+        in_channels: shape.in_channels,
+        out_channels: shape.out_channels,
+        height: shape.height,
+        width: shape.width,
+        blocked: false,
+        padding: flags.padding,
+        relu: flags.relu,
+        residual: flags.residual,
+        add: false,
+    };
+    let weights = match host {
+        Some(host) => WinogradWeights::Host(host),
+        None => WinogradWeights::PerFrame(weights),
+    };
+    winograd_conv(ctx, label, tile, conv, x, (weights, enabled, bias), out)
+}
+
+/// Where a Winograd conv's weights come from (the 3x3 kernels' layout, [ky, kx, in, out]).
+#[derive(Clone, Copy)]
+pub enum WinogradWeights<'a> {
+    /// Static, on the host: transformed at build.
+    Host(&'a [f32]),
+    /// Written by each frame: transformed on the GPU before the products, each frame.
+    PerFrame(&'a Tensor),
+}
+
+/// The steps of the Winograd conv `tile` of `conv`: the transforms and the products are one
+/// step (the weight transform of a frame's weights, the input transform and the GEMM its
+/// prelude), their scratch made here and kept by the step's bind groups. `enabled` [1] (a set
+/// that is off writes zeros, or the input with the residual), `bias` [C_out] where given.
+pub fn winograd_conv(
+    ctx: &GpuContext,
+    label: &str,
+    tile: Tile,
+    conv: WinogradConv,
+    x: &Tensor,
+    (weights, enabled, bias): (WinogradWeights, &Tensor, Option<&Tensor>),
+    out: &Tensor,
+) -> Result<Step> {
+    let (cin, cout) = (conv.in_channels, conv.out_channels);
+    if !cin.is_multiple_of(4) || !cout.is_multiple_of(4) || conv.images == 0 {
+        return Err(Error::Kernel(format!(
+            "{label}: Winograd takes no conv {conv:?} (channels multiples of 4)"
+        )));
+    }
+    let area = conv.height * conv.width;
+    x.expect_len(label, "x", conv.images * cin * area)?;
+    out.expect_len(label, "out", conv.images * cout * area)?;
+    let (th, tw) = tile.grid(conv.height, conv.width);
     let tiles = th * tw;
+    let rows = conv.images * tiles;
     let e = tile.products();
-    let v = ctx.tensor(&format!("{label}: winograd V"), &[e, tiles, cin]);
-    let m = ctx.tensor(&format!("{label}: winograd M"), &[e, tiles, cout]);
+    let v = ctx.tensor(&format!("{label}: winograd V"), &[e, rows, cin]);
+    let m = ctx.tensor(&format!("{label}: winograd M"), &[e, rows, cout]);
     let f4 = tile == Tile::F4;
-    let defines = Defines::new().set("T", tile.cells()).set("F4", f4);
+    let defines = Defines::new()
+        .set("T", tile.cells())
+        .set("F4", f4)
+        .set("BLOCKED", conv.blocked);
     // U: transformed now where the host holds the weights, else by a step before the input
     // transform each frame (after the frame has written them).
     let mut prelude = Vec::new();
-    let u = match host {
-        Some(host) => GemmWeight::batched(
-            ctx,
-            &format!("{label}: winograd U"),
-            &transform_weights(tile, host, cin, cout),
-            e,
-            cin,
-            cout,
-        ),
-        None => {
+    let u = match weights {
+        WinogradWeights::Host(host) => {
+            if host.len() != 9 * cin * cout {
+                return Err(Error::Kernel(format!(
+                    "{label}: {} host weights for a 3x3 conv of {cin} -> {cout}",
+                    host.len()
+                )));
+            }
+            GemmWeight::batched(
+                ctx,
+                &format!("{label}: winograd U"),
+                &transform_weights(tile, host, cin, cout),
+                e,
+                cin,
+                cout,
+            )
+        }
+        WinogradWeights::PerFrame(weights) => {
+            weights.expect_len(label, "weights", 9 * cin * cout)?;
             let u = ctx.tensor(&format!("{label}: winograd U"), &[e, cin, cout]);
             let pairs = cin * cout / 4;
             prelude.push(Step::build_bound(
@@ -335,16 +426,18 @@ pub fn conv3x3_winograd(
     };
     let geometry = |channels: usize| Params {
         channels: channels as u32,
-        height: shape.height as u32,
-        width: shape.width as u32,
+        height: conv.height as u32,
+        width: conv.width as u32,
         tiles_w: tw as u32,
         tiles: tiles as u32,
         products: e as u32,
         cells: (tile.cells() * tile.cells()) as u32,
         flags: 0,
+        images: conv.images as u32,
+        _pad: [0; 3],
     };
     // The input transform's flags: the padding mode (its code in conv3x3_common.wgsl's bits).
-    let padding = flags.padding.code();
+    let padding = conv.padding.code();
     let input = Step::build_bound(
         ctx,
         format!("{label}: winograd input"),
@@ -355,7 +448,7 @@ pub fn conv3x3_winograd(
             ..geometry(cin)
         },
         &[("x", x.buffer().into()), ("v", v.buffer().into())],
-        super::grid_1d(tiles * cin / 4, WORKGROUP),
+        super::grid_1d(rows * cin / 4, WORKGROUP),
     )?;
     let kernel: Candidate = gemm::batched_kernel(ctx);
     let products = gemm::gemm_batched(
@@ -365,13 +458,14 @@ pub fn conv3x3_winograd(
         e,
         kernel,
     )?
-    // Counted once, as the direct conv's, by the op (ops::conv).
+    // Counted once, as the direct conv's, by the op (ops::conv, ops::conv2d).
     .with_flops(0);
     let t = super::FlagTable(&FLAGS);
     let params = Params {
         flags: t.bit(bias.is_some(), "FLAG_BIAS")
-            | t.bit(flags.relu, "FLAG_RELU")
-            | t.bit(flags.residual, "FLAG_RESIDUAL"),
+            | t.bit(conv.relu, "FLAG_RELU")
+            | t.bit(conv.residual, "FLAG_RESIDUAL")
+            | t.bit(conv.add, "FLAG_ADD"),
         ..geometry(cout)
     };
     let bias = bias.map_or(ctx.unused(), |b| b.buffer());
@@ -388,7 +482,7 @@ pub fn conv3x3_winograd(
             ("out", out.buffer().into()),
             ("x", x.buffer().into()),
         ],
-        super::grid_1d(tiles * cout / 4, WORKGROUP),
+        super::grid_1d(rows * cout / 4, WORKGROUP),
     )?;
     prelude.extend([input, products]);
     Ok(output.after(prelude))

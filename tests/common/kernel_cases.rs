@@ -1540,6 +1540,28 @@ impl Conv2dCase {
         cobevmoe::ops::conv2d::conv2d(ctx, "conv2d", self.shape, self.flags, x, (w, bias), out)
     }
 
+    /// The step of `conv2d_host` for this case: the weights also on the host, as the layer
+    /// keeps them for the Winograd candidates (f32, the scale applied where `flags.scale`).
+    pub fn step_host(&self, ctx: &cobevmoe::GpuContext) -> cobevmoe::Result<cobevmoe::gpu::Step> {
+        use cobevmoe::ops::conv2d::{conv2d_host, conv2d_weights};
+        let (s, f) = (self.shape, self.flags);
+        let (ci, co, k) = (s.in_channels, s.out_channels, s.kernel);
+        let per = ci * k * k;
+        let multiplied: Vec<f32> = self
+            .torch_w
+            .iter()
+            .enumerate()
+            .map(|(i, &w)| match f.scale {
+                true => (w as f64 * self.bias[co + i / per] as f64) as f32,
+                false => w,
+            })
+            .collect();
+        let host = conv2d_weights(&multiplied, co, ci, k, ci, co);
+        let [x, w, b, out] = &self.tensors;
+        let bias = f.bias.then_some(b);
+        conv2d_host(ctx, "conv2d", (s, f), x, (w, bias), Some(&host), out)
+    }
+
     /// What the step wrote, after it ran, against the CPU reference.
     pub fn check(&self, ctx: &cobevmoe::GpuContext, what: &str) {
         use cobevmoe::ops::conv2d::{conv2d_ref, from_blocked};
