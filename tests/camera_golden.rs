@@ -74,10 +74,10 @@ fn the_trained_default_model_matches_pytorch_on_the_camera_sample() {
 }
 
 /// The camera encoder's 3x3 stride-1 convs by Winograd's transforms around a batched GEMM
-/// (`ops::winograd`: ResNet's layers 1 and 2 on channel-blocked maps, FAX's on channel-first
+/// (`ops::winograd`: ResNet's layers 1 to 3 on channel-blocked maps, FAX's on channel-first
 /// ones), forced at F(4x4, 3x3), the larger f32 error (the measured choice keeps it where it
 /// wins): the trained default model on the camera sample against the PyTorch reference at the
-/// goldens' tolerance. The convs it does not list (strides, 1x1 and 7x7, 256 channels and more)
+/// goldens' tolerance. The convs it does not list (strides, 1x1 and 7x7, 512 channels)
 /// run the rule's kernel.
 #[test]
 fn the_trained_model_matches_pytorch_with_winograd_f4_convs() {
@@ -107,8 +107,8 @@ fn the_trained_model_matches_pytorch_with_winograd_f4_convs() {
         .iter()
         .filter(|(_, k, o)| k == tile && *o == Origin::Forced)
         .count();
-    // ResNet's 13 stride-1 convs of layers 1 and 2, FAX's 3x3 convs of its BEV maps.
-    assert!(ran >= 13, "{tile} ran {ran} convs");
+    // ResNet's 24 stride-1 convs of layers 1 to 3, FAX's 3x3 convs of its BEV maps.
+    assert!(ran >= 24, "{tile} ran {ran} convs");
     eprintln!("{tile}: {ran} convs");
 }
 

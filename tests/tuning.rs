@@ -420,7 +420,7 @@ fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
 /// not multiples of the tile, a map smaller than a tile, f32 weights and packed f16 ones with a
 /// BatchNorm scale (applied to the host's copy), bias, what the output held (ResNet's
 /// identity) and ReLU; held to the CPU reference. Without the host's weights, with mixed
-/// layouts, stride 2 or more than 128 channels they are not listed, and forcing them is
+/// layouts, stride 2 or more than 256 channels they are not listed, and forcing them is
 /// refused by name.
 #[test]
 fn the_transform_and_gemm_winograd_convs_match_the_reference() {
@@ -459,11 +459,11 @@ fn the_transform_and_gemm_winograd_convs_match_the_reference() {
                 case.check(&ctx, kernel);
             }
         }
-        // Not candidates: mixed layouts, stride 2, more than 128 channels, no host weights.
+        // Not candidates: mixed layouts, stride 2, more than 256 channels, no host weights.
         for (shape, layout) in [
             (conv2d_shape(1, (8, 8), (6, 6), (3, 1, 1)), (true, false)),
             (conv2d_shape(1, (8, 8), (6, 6), (3, 2, 1)), (true, true)),
-            (conv2d_shape(1, (132, 8), (4, 4), (3, 1, 1)), (true, true)),
+            (conv2d_shape(1, (260, 8), (4, 4), (3, 1, 1)), (true, true)),
         ] {
             let flags = conv_case_flags(false, layout, false);
             assert!(!candidates_with(&ctx, &shape, &flags, true)

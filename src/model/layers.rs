@@ -527,8 +527,8 @@ impl Conv2d {
         };
         // Where the layouts allow (checked per call), the Winograd candidates' weights.
         let host = ((self.kernel, self.stride, self.padding) == (3, 1, 1)
-            && self.padded_in() <= 128
-            && self.out_channels <= 128)
+            && self.padded_in() <= 256
+            && self.out_channels <= 256)
             .then(|| {
                 conv2d_weights(
                     &self.folded_weight(),
@@ -622,7 +622,7 @@ pub struct Conv2dGpu {
     pub scale: bool,
     /// The weights the conv multiplies by (f32, the kept scale applied) in the kernels' layout,
     /// on the host for the Winograd candidates that transform them at build
-    /// (`ops::conv2d::winograd_gemm_applies`: 3x3, stride 1, at most 128 channels).
+    /// (`ops::conv2d::winograd_gemm_applies`: 3x3, stride 1, at most 256 channels).
     host: Option<Vec<f32>>,
 }
 

@@ -191,13 +191,16 @@ pub fn candidates_with(
 
 /// Whether the transform-and-GEMM Winograd convs can run `shape`: 3x3, stride 1, one cell of
 /// zero padding, both maps in one layout (ResNet's blocked ones or FAX's channel-first ones),
-/// at most 128 channels each way: F(4x4)'s transformed weights are 4x the conv's in f32 (9.4 MB
-/// a conv at 256 channels, where ResNet's maps are 8 x 8 and its products 16 rows).
+/// at most 256 channels each way. Their transformed weights are f32 and 4x (F(4x4)) or 1.8x
+/// (F(2x2)) the conv's: ResNet's layer3 at F(4x4) holds 9.4 MB a conv (11 convs; 2.3 against
+/// 4.7-5.3 ms each on lavapipe, Zen 5 EPYC, Mesa 25), its layer4 at F(2x2) would hold 16.8 MB
+/// a conv for 3.3 against 4.1 ms: the camera sample's peak memory grew 0.85 -> 0.89 GB at 128
+/// channels, 1.10 GB at 256, 1.37 GB at 512 (`/usr/bin/time`), the encoder 4 %, 8 %, 8 % faster.
 pub fn winograd_gemm_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
     (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
         && flags.in_blocked == flags.out_blocked
-        && shape.in_channels <= 128
-        && shape.out_channels <= 128
+        && shape.in_channels <= 256
+        && shape.out_channels <= 256
 }
 
 /// Whether `conv2d_winograd.wgsl` is a candidate for `shape`: 3x3, stride 1, one cell of zero

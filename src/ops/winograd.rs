@@ -14,8 +14,9 @@
 //! one weight set, no upsampling; and of `ops::conv2d` for the camera encoder's 3x3 stride-1
 //! convs (a batch of images, ResNet's channel-blocked maps or FAX's channel-first ones, what the
 //! output held added before ReLU: [`winograd_conv`]). The tuner measures them against the direct
-//! kernels: on lavapipe (Zen 5 EPYC, Mesa 25) F(4x4) won ResNet's layers 1 and 2 and FAX's
-//! 128-channel convs (3.8-4.3 against 5.5 ms at 128 channels, 16 x 16, 4 images).
+//! kernels: on lavapipe (Zen 5 EPYC, Mesa 25) F(4x4) won ResNet's layers 1 to 3 and FAX's
+//! 128-channel convs (3.8-4.3 against 5.5 ms at 128 channels, 16 x 16, 4 images; 2.3 against
+//! 4.7-5.3 at 256, 8 x 8).
 
 use super::conv::{ConvFlags, ConvShape, PaddingMode};
 use super::gemm::{self, GemmWeight};
