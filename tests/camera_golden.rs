@@ -81,32 +81,16 @@ fn the_trained_default_model_matches_pytorch_on_the_camera_sample() {
 /// run the rule's kernel.
 #[test]
 fn the_trained_model_matches_pytorch_with_winograd_f4_convs() {
-    use cobevmoe::gpu::tuning::Origin;
-    use cobevmoe::gpu::{ContextOptions, TuningOptions};
     let tile = "conv3x3_winograd_f4";
-    let ctx = std::sync::Arc::new(
-        cobevmoe::GpuContext::with_options(ContextOptions {
-            tuning: Some(TuningOptions {
-                // The first of these a conv lists.
-                force: [tile, "conv2d_subgroup_texels", "conv2d_tiled", "conv2d"]
-                    .map(|k| ("conv2d".to_string(), k.to_string()))
-                    .to_vec(),
-                ..TuningOptions::rule()
-            }),
-            compile_helpers: Some(0),
-            ..Default::default()
-        })
-        .unwrap(),
+    // The first of these a conv lists.
+    let ctx = common::forced_ctx(
+        "conv2d",
+        &[tile, "conv2d_subgroup_texels", "conv2d_tiled", "conv2d"],
     );
     let mut engine = Engine::load(ctx.clone(), cobevmoe::DEFAULT_MODEL).unwrap();
     let sample = Scene::open(cobevmoe::SAMPLE_CAMERA_SCENE).unwrap();
     check_scene(&mut engine, &sample, "world_camera", 1e-4);
-    let ran = ctx
-        .tuner()
-        .used()
-        .iter()
-        .filter(|(_, k, o)| k == tile && *o == Origin::Forced)
-        .count();
+    let ran = common::forced_runs(&ctx, tile);
     // ResNet's 24 stride-1 convs of layers 1 to 3, FAX's 3x3 convs of its BEV maps.
     assert!(ran >= 24, "{tile} ran {ran} convs");
     eprintln!("{tile}: {ran} convs");

@@ -87,35 +87,19 @@ fn full_size_golden_end_to_end() {
 /// run the first kernel after it that they list.
 #[test]
 fn winograd_decoder_convs_match_the_goldens() {
-    use cobevmoe::gpu::tuning::Origin;
-    use cobevmoe::gpu::{ContextOptions, TuningOptions};
     let forced = |tile: &str| {
-        let force = [
-            tile,
-            "conv3x3_rows_texels",
-            "conv3x3_subgroup_texels",
+        common::forced_ctx(
             "conv3x3",
-        ]
-        .map(|k| ("conv3x3".to_string(), k.to_string()))
-        .to_vec();
-        let ctx = cobevmoe::GpuContext::with_options(ContextOptions {
-            tuning: Some(TuningOptions {
-                force,
-                ..TuningOptions::rule()
-            }),
-            compile_helpers: Some(0),
-            ..Default::default()
-        })
-        .unwrap();
-        std::sync::Arc::new(ctx)
+            &[
+                tile,
+                "conv3x3_rows_texels",
+                "conv3x3_subgroup_texels",
+                "conv3x3",
+            ],
+        )
     };
     let ran = |ctx: &cobevmoe::GpuContext, tile: &str| {
-        let n = ctx
-            .tuner()
-            .used()
-            .iter()
-            .filter(|(_, k, o)| k == tile && *o == Origin::Forced)
-            .count();
+        let n = common::forced_runs(ctx, tile);
         assert!(n >= 1, "{tile} ran no conv");
         n
     };

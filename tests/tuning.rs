@@ -421,7 +421,7 @@ fn winograd_cases_of(kernel: &str, cases: &[WinogradCase]) {
 /// BatchNorm scale (applied to the host's copy), bias, what the output held (ResNet's
 /// identity) and ReLU; held to the CPU reference. Without the host's weights, with mixed
 /// layouts, stride 2 or more than 256 channels they are not listed, and forcing them is
-/// refused by name.
+/// refused by name. Without subgroups F(4x4) runs on the portable GEMM.
 #[test]
 fn the_transform_and_gemm_winograd_convs_match_the_reference() {
     use cobevmoe::ops::conv2d::{candidates, candidates_with};
@@ -482,6 +482,28 @@ fn the_transform_and_gemm_winograd_convs_match_the_reference() {
         );
         let m = case.step(&ctx).err().expect("refused").to_string();
         assert!(m.contains(kernel), "{m}");
+    }
+    // Without subgroups: the portable family's candidates (the tiled GEMM for the products).
+    let ctx = GpuContext::with_options(ContextOptions {
+        allow_subgroups: false,
+        tuning: Some(TuningOptions {
+            force: vec![("conv2d".into(), "conv3x3_winograd_f4".into())],
+            ..TuningOptions::measure(None)
+        }),
+        ..Default::default()
+    })
+    .unwrap();
+    let mut r = rng(151);
+    for (images, blocked) in [(2, true), (1, false)] {
+        let shape = conv2d_shape(images, (8, 12), (9, 7), (3, 1, 1));
+        let flags = conv_case_flags(true, (blocked, blocked), true);
+        let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+        let step = case.step_host(&ctx).unwrap();
+        assert_eq!(step.kernel, "conv3x3_winograd_f4");
+        let mut s = cobevmoe::gpu::Schedule::new();
+        s.push(step);
+        s.run(&ctx).unwrap();
+        case.check(&ctx, "conv3x3_winograd_f4 without subgroups");
     }
 }
 

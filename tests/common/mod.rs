@@ -103,6 +103,34 @@ pub fn ctx() -> Arc<GpuContext> {
     .clone()
 }
 
+/// A context of its own whose `op` runs the first of `kernels` a problem lists (the rule's
+/// choice otherwise), without compile-ahead helpers.
+pub fn forced_ctx(op: &str, kernels: &[&str]) -> Arc<GpuContext> {
+    let force = kernels
+        .iter()
+        .map(|k| (op.to_string(), k.to_string()))
+        .collect();
+    let ctx = GpuContext::with_options(cobevmoe::gpu::ContextOptions {
+        tuning: Some(cobevmoe::gpu::TuningOptions {
+            force,
+            ..cobevmoe::gpu::TuningOptions::rule()
+        }),
+        compile_helpers: Some(0),
+        ..Default::default()
+    })
+    .expect("a GPU adapter (install mesa-vulkan-drivers)");
+    Arc::new(ctx)
+}
+
+/// How many problems of `ctx` ran `kernel` because it was forced.
+pub fn forced_runs(ctx: &GpuContext, kernel: &str) -> usize {
+    ctx.tuner()
+        .used()
+        .iter()
+        .filter(|(_, k, o)| k == kernel && *o == cobevmoe::gpu::tuning::Origin::Forced)
+        .count()
+}
+
 /// A context with SHADER_F16 and subgroups switched off, for the fallback paths.
 pub fn fallback_ctx() -> Arc<GpuContext> {
     static CTX: OnceLock<Arc<GpuContext>> = OnceLock::new();
