@@ -525,19 +525,19 @@ impl Conv2d {
             Some(s) => Some([self.bias_or_zeros(), s.clone()].concat()),
             None => self.bias.clone(),
         };
-        // Where the layouts allow (checked per call), the Winograd candidates' weights.
+        // Where the layouts allow (checked per call), the Winograd candidates' weights: the
+        // laid-out ones times the kept scale (output channels run fastest), as
+        // `folded_weight` makes them.
         let host = ((self.kernel, self.stride, self.padding) == (3, 1, 1)
             && self.padded_in() <= 256
             && self.out_channels <= 256)
-            .then(|| {
-                conv2d_weights(
-                    &self.folded_weight(),
-                    self.out_channels,
-                    self.in_channels,
-                    self.kernel,
-                    self.padded_in(),
-                    self.out_channels,
-                )
+            .then(|| match &self.scale {
+                Some(scale) if packed => laid
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &v)| (v as f64 * scale[k % self.out_channels] as f64) as f32)
+                    .collect(),
+                _ => laid.clone(),
             });
         Conv2dGpu {
             name: self.name.clone(),

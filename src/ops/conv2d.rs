@@ -517,10 +517,17 @@ pub fn conv2d_weights(
     assert_eq!(w.len(), out_channels * in_channels * kernel * kernel);
     let taps = kernel * kernel;
     let mut laid = vec![0.0f32; taps * in_padded * out_padded];
-    for o in 0..out_channels {
+    // A transpose, in blocks of output channels so that the writes of a (tap, input) row run
+    // together (one output channel at a time wrote a value a cache line: 0.2 s for ResNet34).
+    const BLOCK: usize = 16;
+    for o0 in (0..out_channels).step_by(BLOCK) {
+        let block = o0..(o0 + BLOCK).min(out_channels);
         for i in 0..in_channels {
             for t in 0..taps {
-                laid[(t * in_padded + i) * out_padded + o] = w[(o * in_channels + i) * taps + t];
+                let row = (t * in_padded + i) * out_padded;
+                for o in block.clone() {
+                    laid[row + o] = w[(o * in_channels + i) * taps + t];
+                }
             }
         }
     }

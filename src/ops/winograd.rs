@@ -136,7 +136,10 @@ impl Tile {
 
 /// U = G g G^T for every (input, output) channel pair of weights in the 3x3 kernels' layout
 /// ([`super::conv::kernel_layout`]: [ky, kx, in, out]), as the batched GEMM reads B:
-/// [E, in, out], computed in f64 and rounded once.
+/// [E, in, out], computed in f64 and rounded once. Element (a, b) of U is the sum over the taps
+/// of G[a][ky] G[b][kx] g[ky][kx]: a plane of U is nine weighted planes of the weights, made
+/// plane by plane on the host's cores (ResNet's layer3 at F(4x4): 36 planes of 65,536 pairs, at
+/// every build of the camera encoder).
 pub fn transform_weights(
     tile: Tile,
     w: &[f32],
@@ -150,19 +153,32 @@ pub fn transform_weights(
         "3x3 weights of {in_channels} -> {out_channels}"
     );
     let mut u = vec![0.0f32; n * n * pair];
-    for j in 0..pair {
-        let g = |ky: usize, kx: usize| w[(ky * 3 + kx) * pair + j] as f64;
-        // G g, then (G g) G^T.
-        let gg: Vec<[f64; 3]> = (0..n)
-            .map(|a| std::array::from_fn(|kx| (0..3).map(|ky| tile.g(a, ky) * g(ky, kx)).sum()))
-            .collect();
-        for a in 0..n {
-            for b in 0..n {
-                let v: f64 = (0..3).map(|kx| gg[a][kx] * tile.g(b, kx)).sum();
-                u[(a * n + b) * pair + j] = v as f32;
-            }
-        }
+    if pair == 0 {
+        return u;
     }
+    let plane = |e: usize, out: &mut [f32]| {
+        let (a, b) = (e / n, e % n);
+        let coef: [f64; 9] = std::array::from_fn(|t| tile.g(a, t / 3) * tile.g(b, t % 3));
+        for (j, o) in out.iter_mut().enumerate() {
+            let mut v = 0.0f64;
+            for (t, c) in coef.iter().enumerate() {
+                v += c * w[t * pair + j] as f64;
+            }
+            *o = v as f32;
+        }
+    };
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    let per = (n * n).div_ceil(threads);
+    std::thread::scope(|scope| {
+        for (k, chunk) in u.chunks_mut(per * pair).enumerate() {
+            let plane = &plane;
+            scope.spawn(move || {
+                for (p, out) in chunk.chunks_mut(pair).enumerate() {
+                    plane(k * per + p, out);
+                }
+            });
+        }
+    });
     u
 }
 
