@@ -507,6 +507,56 @@ fn the_transform_and_gemm_winograd_convs_match_the_reference() {
     }
 }
 
+/// 1x1 convs of channel-first maps as row strips (`conv2d_pointwise`, FAX's bottlenecks and
+/// projections; a conv2d candidate only measurement picks), reading the weights from the buffer
+/// and from their texel copy, forced in turn: several images, output channels fewer than a
+/// lane's 32, between blocks and past two, f32 weights and packed f16 ones with a scale, bias,
+/// what the output held and ReLU; held to the CPU reference. Blocked maps, areas that are no
+/// multiple of 4 and strides do not list it, and forcing it there is refused by name.
+#[test]
+fn the_pointwise_conv_matches_the_reference() {
+    use cobevmoe::ops::conv2d::candidates;
+    use common::kernel_cases::{conv2d_shape, conv_case_flags, Conv2dCase};
+    for kernel in ["conv2d_pointwise", "conv2d_pointwise_texels"] {
+        let ctx = forced("conv2d", kernel);
+        let mut r = rng(160);
+        for (images, ci, co, (h, w), add) in [
+            (1, 8, 36, (6, 6), true),
+            (2, 12, 20, (4, 5), false),
+            (3, 4, 72, (3, 4), true),
+            (1, 32, 128, (8, 8), true),
+        ] {
+            let shape = conv2d_shape(images, (ci, co), (h, w), (1, 1, 0));
+            for packed in [false, true] {
+                let flags = conv_case_flags(add, (false, false), packed);
+                assert!(candidates(&ctx, &shape, &flags)
+                    .iter()
+                    .any(|c| c.kernel == kernel));
+                let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+                let step = case.step(&ctx).unwrap();
+                assert_eq!(step.kernel, kernel);
+                let mut s = cobevmoe::gpu::Schedule::new();
+                s.push(step);
+                s.run(&ctx).unwrap();
+                case.check(&ctx, kernel);
+            }
+        }
+        for (shape, layout) in [
+            (conv2d_shape(1, (8, 8), (4, 4), (1, 1, 0)), (true, true)),
+            (conv2d_shape(1, (8, 8), (3, 3), (1, 1, 0)), (false, false)),
+            (conv2d_shape(1, (8, 8), (8, 8), (1, 2, 0)), (false, false)),
+        ] {
+            let flags = conv_case_flags(false, layout, false);
+            assert!(!candidates(&ctx, &shape, &flags)
+                .iter()
+                .any(|c| c.kernel == kernel));
+            let case = Conv2dCase::new(&ctx, &mut r, shape, flags);
+            let m = case.step(&ctx).err().expect("refused").to_string();
+            assert!(m.contains(kernel), "{m}");
+        }
+    }
+}
+
 /// Each GEMM candidate that reads f16 weights, forced in turn (the tuner may keep either):
 /// the subgroup GEMM reading them as vec4<f16>, the one reading them as packed pairs from the
 /// buffer and from its texel copy, at ragged shapes, held to the CPU reference; the step says

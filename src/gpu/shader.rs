@@ -183,6 +183,10 @@ impl ShaderSource {
     /// The GPU tier's implicit-GEMM conv: tiles through workgroup memory.
     pub const CONV2D_TILED: ShaderSource = shader!("conv2d_tiled");
     pub const CONV2D_WINOGRAD: ShaderSource = shader!("conv2d_winograd");
+    /// 1x1 convs of channel-first maps as row strips.
+    pub const CONV2D_POINTWISE: ShaderSource = shader!("conv2d_pointwise");
+    pub const CONV2D_POINTWISE_TEXELS: ShaderSource =
+        shader!("conv2d_pointwise_texels", "conv2d_pointwise");
     /// The subgroup conv2d kernels with `W_TEXELS = true`: the weights read from their texel
     /// copy.
     pub const CONV2D_SUBGROUP_TEXELS: ShaderSource =
@@ -254,6 +258,8 @@ impl ShaderSource {
         Self::CONV2D_WINOGRAD,
         Self::CONV2D_SUBGROUP_TEXELS,
         Self::CONV2D_WINOGRAD_TEXELS,
+        Self::CONV2D_POINTWISE,
+        Self::CONV2D_POINTWISE_TEXELS,
         Self::WINOGRAD_INPUT,
         Self::WINOGRAD_WEIGHTS,
         Self::CONV3X3_WINOGRAD,

@@ -16,7 +16,7 @@ use crate::ops::conv2d::{
     conv2d_host, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags,
     Conv2dShape,
 };
-use crate::ops::gemm::{gemm, gemm_to_kernel, Activation, Epilogue, GemmOutput, GemmWeight};
+use crate::ops::gemm::{gemm_to_kernel, Epilogue, GemmOutput, GemmWeight};
 use crate::tensor::{Matrix, TensorData};
 
 /// torch's LayerNorm and BatchNorm epsilon, which every released model keeps.
@@ -550,31 +550,6 @@ impl Conv2d {
         }
     }
 
-    /// Upload a 1x1, stride-1, unpadded conv as a GEMM over one channel-first map
-    /// (`C [out, area] = W [out, in] X [in, area]`, bias per row), the BatchNorm folded in.
-    pub fn upload_1x1(&self, ctx: &GpuContext) -> Result<Conv1x1Gpu> {
-        if self.kernel != 1 || self.stride != 1 || self.padding != 0 {
-            return Err(Error::Config(format!(
-                "{}: a {}x{} conv with stride {} and padding {} where a 1x1 is expected",
-                self.name, self.kernel, self.kernel, self.stride, self.padding
-            )));
-        }
-        // The GEMM takes any number of rows; a per-row bias is read in fours.
-        let mut bias = self.bias_or_zeros();
-        bias.resize(self.out_channels.next_multiple_of(4), 0.0);
-        Ok(Conv1x1Gpu {
-            name: self.name.clone(),
-            in_channels: self.in_channels,
-            out_channels: self.out_channels,
-            weight: ctx.tensor_from(
-                &format!("{}.weight", self.name),
-                &[self.out_channels, self.in_channels],
-                &self.folded_weight(),
-            ),
-            bias: ctx.tensor_from(&format!("{}.bias", self.name), &[bias.len()], &bias),
-        })
-    }
-
     /// Upload for the 3x3 kernels (`ops::conv::conv3x3`): output channels padded to fours,
     /// laid out for an upsampled input (four sub-pixel 2x2 convs) or a plain one.
     pub fn upload_3x3(&self, ctx: &GpuContext, upsample: bool) -> Result<Conv3x3Gpu> {
@@ -666,61 +641,6 @@ impl Conv2dGpu {
     /// The output size for inputs of `hw`.
     pub fn out_size(&self, hw: (usize, usize)) -> (usize, usize) {
         self.shape(1, hw).out_size()
-    }
-}
-
-/// A 1x1 conv on the GPU as a GEMM over one channel-first map: the map is the GEMM's B as it
-/// lies (`GemmWeight::maps`), so the subgroup GEMM runs it, far faster on lavapipe than the
-/// implicit-GEMM conv over four channels a step.
-pub struct Conv1x1Gpu {
-    pub name: String,
-    pub in_channels: usize,
-    pub out_channels: usize,
-    /// [out, in], f32, the BatchNorm folded in.
-    pub weight: Tensor,
-    /// [out rounded up to 4].
-    pub bias: Tensor,
-}
-
-impl Conv1x1Gpu {
-    /// `out` [C_out, area] = conv of `x` [C_in, area] (dense) + bias, then ReLU (`relu`), or
-    /// with `add` ReLU(conv + bias + out): the residual already in `out`.
-    pub fn forward(
-        &self,
-        ctx: &GpuContext,
-        area: usize,
-        (x, out): (&Tensor, &Tensor),
-        (relu, add): (bool, bool),
-    ) -> Result<Step> {
-        for (what, t) in [("x", x), ("out", out)] {
-            if t.layout() != crate::gpu::Layout::Dense {
-                return Err(Error::Kernel(format!(
-                    "{}: the 1x1 conv as a GEMM needs a channel-first {what}",
-                    self.name
-                )));
-            }
-        }
-        x.expect_len(&self.name, "x", self.in_channels * area)?;
-        out.expect_len(&self.name, "out", self.out_channels * area)?;
-        gemm(
-            ctx,
-            &self.name,
-            &self.weight,
-            &GemmWeight::maps(x.buffer(), self.in_channels, area),
-            Some(&self.bias),
-            out,
-            Epilogue {
-                bias: true,
-                row_bias: true,
-                activation: if relu {
-                    Activation::Relu
-                } else {
-                    Activation::None
-                },
-                accumulate_first: add,
-                ..Epilogue::NONE
-            },
-        )
     }
 }
 

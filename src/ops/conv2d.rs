@@ -178,6 +178,10 @@ pub fn candidates_with(
         if gemm_winograd {
             list.extend(tiles.map(|t| Candidate::subgroup(t.source().name, sg)));
         }
+        if pointwise_applies(shape, flags, sg as usize) {
+            let rows = Candidate::subgroup(ShaderSource::CONV2D_POINTWISE.name, sg);
+            push_with_texel_twin(&mut list, rows, fit);
+        }
     }
     // The portable family: the GPU tier's implicit GEMM staging tiles through workgroup
     // memory (the rule where subgroups are not the fast path), then the direct kernel.
@@ -187,6 +191,23 @@ pub fn candidates_with(
         list.extend(tiles.map(|t| Candidate::portable(t.source().name)));
     }
     list
+}
+
+/// Output vec4s a lane of `conv2d_pointwise.wgsl` takes (32 channels, fewer where the conv
+/// has fewer or the subgroup is narrower).
+fn pointwise_vec4s(out_channels: usize, sg: usize) -> usize {
+    (out_channels / 4).clamp(1, 8).min(sg)
+}
+
+/// Whether `conv2d_pointwise.wgsl` can run `shape` on subgroups of `sg`: 1x1, stride 1, no
+/// padding, both maps channel-first, the images' areas multiples of 4 (a lane's vec4 of pixels
+/// stays in one image).
+pub fn pointwise_applies(shape: &Conv2dShape, flags: &Conv2dFlags, sg: usize) -> bool {
+    (shape.kernel, shape.stride, shape.padding) == (1, 1, 0)
+        && !flags.in_blocked
+        && !flags.out_blocked
+        && (shape.in_height * shape.in_width).is_multiple_of(4)
+        && sg >= 1
 }
 
 /// Whether the transform-and-GEMM Winograd convs can run `shape`: 3x3, stride 1, one cell of
@@ -397,6 +418,32 @@ fn conv2d_step(
     let texels = kernel.reads_texels();
     if kernel.source().same_file(&ShaderSource::CONV2D_WINOGRAD) {
         return winograd_step(ctx, label, kernel, shape, flags, params, bindings);
+    }
+    if kernel.source().same_file(&ShaderSource::CONV2D_POINTWISE) {
+        let sg = kernel
+            .subgroup
+            .expect("the pointwise kernel is a subgroup candidate") as usize;
+        if !pointwise_applies(&shape, &flags, sg) {
+            return Err(crate::error::Error::Kernel(format!(
+                "{label}: {} takes no conv {shape:?} {flags:?}",
+                kernel.kernel
+            )));
+        }
+        let oc4 = pointwise_vec4s(shape.out_channels, sg);
+        let strips = shape.images * oh * ow / 4;
+        return Step::build_bound(
+            ctx,
+            label,
+            kernel.source(),
+            &Defines::new()
+                .set("W_TEXELS", texels)
+                .set("SG", sg)
+                .set("OC4", oc4)
+                .set("PACKED", flags.packed),
+            params,
+            bindings,
+            [strips.div_ceil(sg) as u32, c4.div_ceil(oc4) as u32, 1],
+        );
     }
     if let Some(sg) = kernel.subgroup {
         let sg = sg as usize;
@@ -725,6 +772,10 @@ mod tests {
     fn the_flag_table_is_the_shaders() {
         super::super::conv::assert_flags_are_the_shaders(
             include_str!("../../shaders/conv2d_common.wgsl"),
+            &super::FLAGS,
+        );
+        super::super::conv::assert_flags_are_the_shaders(
+            include_str!("../../shaders/conv2d_pointwise.wgsl"),
             &super::FLAGS,
         );
     }

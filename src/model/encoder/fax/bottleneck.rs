@@ -4,7 +4,7 @@
 
 use crate::error::Result;
 use crate::gpu::{GpuContext, Schedule, Tensor};
-use crate::model::layers::{BatchNorm, Conv1x1Gpu, Conv2d, Conv2dGpu};
+use crate::model::layers::{BatchNorm, Conv2d, Conv2dGpu};
 use crate::model::weights::Vb;
 use crate::ops::conv2d::Conv2dFlags;
 use crate::ops::fax::pixel_unshuffle;
@@ -32,10 +32,10 @@ impl Bottleneck {
 }
 
 pub(super) struct BottleneckGpu {
-    /// conv1 and conv3 (1x1) as GEMMs over the map, conv2 (3x3) by the conv kernels.
-    reduce: Conv1x1Gpu,
+    /// All three by the conv kernels (the 1x1s' candidates: the implicit GEMM and row strips).
+    reduce: Conv2dGpu,
     conv2: Conv2dGpu,
-    expand: Conv1x1Gpu,
+    expand: Conv2dGpu,
     bev: (usize, usize),
     mid: [Tensor; 2],
 }
@@ -51,9 +51,9 @@ impl BottleneckGpu {
         let c = b.conv1.out_channels;
         let mid = |k: usize| ctx.tensor(&format!("fax.layers.{i}.{j}.out{k}"), &[c, bev.0, bev.1]);
         Ok(BottleneckGpu {
-            reduce: b.conv1.upload_1x1(ctx)?,
+            reduce: b.conv1.upload(ctx),
             conv2: b.conv2.upload(ctx),
-            expand: b.conv3.upload_1x1(ctx)?,
+            expand: b.conv3.upload(ctx),
             bev,
             mid: [mid(1), mid(2)],
         })
@@ -62,18 +62,18 @@ impl BottleneckGpu {
     /// `x = ReLU(bn3(conv3(ReLU(bn2(conv2(ReLU(bn1(conv1(x)))))))) + x)`, in place.
     pub(super) fn record(&self, ctx: &GpuContext, s: &mut Schedule, x: &Tensor) -> Result<()> {
         let one = (1, self.bev);
-        let area = self.bev.0 * self.bev.1;
         s.push(
             self.reduce
-                .forward(ctx, area, (x, &self.mid[0]), (true, false))?,
+                .forward(ctx, one, x, &self.mid[0], Conv2dFlags::RELU)?,
         );
         s.push(
             self.conv2
                 .forward(ctx, one, &self.mid[0], &self.mid[1], Conv2dFlags::RELU)?,
         );
+        // The identity is x itself: the conv adds what its output holds.
         s.push(
             self.expand
-                .forward(ctx, area, (&self.mid[1], x), (true, true))?,
+                .forward(ctx, one, &self.mid[1], x, Conv2dFlags::ADD_RELU)?,
         );
         Ok(())
     }
