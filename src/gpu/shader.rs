@@ -637,6 +637,7 @@ mod tests {
             ShaderSource::CONV3X3_WINOGRAD_F4,
             ShaderSource::CONV2D_SUBGROUP_TEXELS,
             ShaderSource::CONV2D_WINOGRAD_TEXELS,
+            ShaderSource::CONV2D_POINTWISE_TEXELS,
         ] {
             files.push(twin.name.to_string());
         }
