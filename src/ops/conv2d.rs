@@ -143,10 +143,11 @@ crate::kernel_params! {
 }
 
 /// The kernels that can run `shape` on `ctx` (maps laid out as `flags` says): the implicit GEMM
-/// over subgroups; Winograd's F(2x2, 3x3) over subgroups for ResNet's convs (3x3, stride 1,
-/// padding 1, channel-blocked maps), which only measurement picks (the rule keeps the implicit
-/// GEMM); then the GPU tier's implicit GEMM through workgroup memory and the direct kernel (any
-/// shape the op accepts).
+/// over subgroups; Winograd's F(2x2, 3x3) in one kernel over subgroups for 3x3 stride-1 convs
+/// ([`winograd_applies`]) and 1x1 convs of channel-first maps as row strips
+/// ([`pointwise_applies`]), which only measurement picks (the rule keeps the implicit GEMM);
+/// then the GPU tier's implicit GEMM through workgroup memory and the direct kernel (any shape
+/// the op accepts).
 pub fn candidates(ctx: &GpuContext, shape: &Conv2dShape, flags: &Conv2dFlags) -> Vec<Candidate> {
     candidates_with(ctx, shape, flags, false)
 }
@@ -178,7 +179,7 @@ pub fn candidates_with(
         if gemm_winograd {
             list.extend(tiles.map(|t| Candidate::subgroup(t.source().name, sg)));
         }
-        if pointwise_applies(shape, flags, sg as usize) {
+        if pointwise_applies(shape, flags) {
             let rows = Candidate::subgroup(ShaderSource::CONV2D_POINTWISE.name, sg);
             push_with_texel_twin(&mut list, rows, fit);
         }
@@ -199,15 +200,14 @@ fn pointwise_vec4s(out_channels: usize, sg: usize) -> usize {
     (out_channels / 4).clamp(1, 8).min(sg)
 }
 
-/// Whether `conv2d_pointwise.wgsl` can run `shape` on subgroups of `sg`: 1x1, stride 1, no
+/// Whether `conv2d_pointwise.wgsl` can run `shape`: 1x1, stride 1, no
 /// padding, both maps channel-first, the images' areas multiples of 4 (a lane's vec4 of pixels
 /// stays in one image).
-pub fn pointwise_applies(shape: &Conv2dShape, flags: &Conv2dFlags, sg: usize) -> bool {
+pub fn pointwise_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
     (shape.kernel, shape.stride, shape.padding) == (1, 1, 0)
         && !flags.in_blocked
         && !flags.out_blocked
         && (shape.in_height * shape.in_width).is_multiple_of(4)
-        && sg >= 1
 }
 
 /// Whether the transform-and-GEMM Winograd convs can run `shape`: 3x3, stride 1, one cell of
@@ -423,7 +423,7 @@ fn conv2d_step(
         let sg = kernel
             .subgroup
             .expect("the pointwise kernel is a subgroup candidate") as usize;
-        if !pointwise_applies(&shape, &flags, sg) {
+        if !pointwise_applies(&shape, &flags) {
             return Err(crate::error::Error::Kernel(format!(
                 "{label}: {} takes no conv {shape:?} {flags:?}",
                 kernel.kernel
