@@ -137,7 +137,7 @@ impl Tile {
 /// U = G g G^T for every (input, output) channel pair of weights in the 3x3 kernels' layout
 /// ([`super::conv::kernel_layout`]: [ky, kx, in, out]), as the batched GEMM reads B:
 /// [E, in, out], computed in f64 and rounded once. Element (a, b) of U is the sum over the taps
-/// of G[a][ky] G[b][kx] g[ky][kx]: a plane of U is nine weighted planes of the weights, made
+/// of `G[a][ky] G[b][kx] g[ky][kx]`: a plane of U is nine weighted planes of the weights, made
 /// plane by plane on the host's cores (ResNet's layer3 at F(4x4): 36 planes of 65,536 pairs, at
 /// every build of the camera encoder).
 pub fn transform_weights(
@@ -370,8 +370,8 @@ pub enum WinogradWeights<'a> {
 
 /// The steps of the Winograd conv `tile` of `conv`: the transforms and the products are one
 /// step (the weight transform of a frame's weights, the input transform and the GEMM its
-/// prelude), their scratch made here and kept by the step's bind groups. `enabled` [1] (a set
-/// that is off writes zeros, or the input with the residual), `bias` [C_out] where given.
+/// prelude), their scratch made here and kept by the step's bind groups. `enabled` `[1]` (a set
+/// that is off writes zeros, or the input with the residual), `bias` `[C_out]` where given.
 pub fn winograd_conv(
     ctx: &GpuContext,
     label: &str,
