@@ -186,6 +186,9 @@ pub struct GpuContext {
     compile_nanos: std::sync::atomic::AtomicU64,
     /// Kernel choices among candidates: measured once per shape, remembered on disk.
     tuner: Tuner,
+    /// Scratch shared by the steps that use it within their own dispatches only (see
+    /// [`GpuContext::scratch`]): per kind, the largest buffer asked for so far.
+    pub(super) scratch: Mutex<std::collections::HashMap<&'static str, super::Tensor>>,
     /// The driver's pipeline cache and its file, where the adapter has one and a cache folder
     /// is set (what it holds is the driver's business: lavapipe keeps nothing in it).
     pipeline_cache: Option<(wgpu::PipelineCache, std::path::PathBuf)>,
@@ -428,6 +431,7 @@ impl GpuContext {
             early_helpers: Mutex::new(None),
             pipeline_cache,
             tuner,
+            scratch: Mutex::new(Default::default()),
             device,
             queue,
             info,

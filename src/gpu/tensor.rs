@@ -164,6 +164,25 @@ impl GpuContext {
         Tensor::over(label, self.storage(label, 4 * n as u64), shape)
     }
 
+    /// Scratch of `shape` that one step writes and reads within its own dispatches and that
+    /// holds nothing between them (Winograd's transformed tiles and their products): every
+    /// request of a `kind` shares one buffer, the largest asked for so far (a larger request
+    /// makes a new one; the steps built before keep theirs). Steps run one after another on
+    /// the one queue, each dispatch ordered after the last by wgpu's barriers, so a step's
+    /// scratch is never another's at the same time: ResNet's and FAX's 34 Winograd convs of the
+    /// camera sample hold one pair of buffers instead of 34 (about 70 MB; at 512 x 512 cameras
+    /// about 0.9 GB).
+    pub fn scratch(&self, kind: &'static str, shape: &[usize]) -> Tensor {
+        let n: usize = shape.iter().product();
+        let mut pool = self.scratch.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(view) = pool.get(kind).and_then(|t| t.view(shape).ok()) {
+            return view;
+        }
+        let t = self.tensor(kind, &[n.max(1)]);
+        pool.insert(kind, t.clone());
+        t.view(shape).unwrap_or(t)
+    }
+
     /// A tensor of `shape` holding `data` (f32 or u32 values, exactly `shape`'s count).
     pub fn tensor_from<T: bytemuck::Pod>(
         &self,

@@ -394,8 +394,9 @@ pub fn winograd_conv(
     let tiles = th * tw;
     let rows = conv.images * tiles;
     let e = tile.products();
-    let v = ctx.tensor(&format!("{label}: winograd V"), &[e, rows, cin]);
-    let m = ctx.tensor(&format!("{label}: winograd M"), &[e, rows, cout]);
+    // Scratch within this step's dispatches, shared with every other Winograd conv.
+    let v = ctx.scratch("winograd V", &[e, rows, cin]);
+    let m = ctx.scratch("winograd M", &[e, rows, cout]);
     let f4 = tile == Tile::F4;
     let defines = Defines::new()
         .set("T", tile.cells())
