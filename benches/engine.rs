@@ -234,7 +234,9 @@ fn encoder_stages(ctx: &GpuContext, weights: &Weights, rounds: usize) {
             Some(t) => t.1 += best,
             None => totals.push((name, best)),
         }
-        if s.label.starts_with("encoder.encoder.") && s.kernel.starts_with("conv2d") {
+        // ResNet's convs, whichever kernel runs them (the Winograd convs' kernels are named
+        // by their last step, `conv3x3_winograd*`, and time their transforms with it).
+        if s.label.starts_with("encoder.encoder.") && s.kernel.starts_with("conv") {
             conv_secs += best;
         }
     }
