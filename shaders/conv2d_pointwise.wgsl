@@ -14,60 +14,9 @@ const SG: u32 = {{SG}}u;
 const OC4: u32 = {{OC4}}u; // output vec4s per lane, at most SG
 const OCB: u32 = 4u * OC4;
 
-struct Params {
-    images: u32,
-    in_channels: u32,
-    out_channels: u32,
-    in_height: u32,
-    in_width: u32,
-    out_height: u32,
-    out_width: u32,
-    kernel: u32,
-    stride: u32,
-    padding: u32,
-    flags: u32,
-    patch_side: u32,
-}
-
-// conv2d_common.wgsl's flag bits (ops::conv2d::FLAGS).
-const FLAG_BIAS: u32 = 1u;
-const FLAG_RELU: u32 = 2u;
-const FLAG_ADD: u32 = 4u;
-const FLAG_SCALE: u32 = 8u;
-
-@group(0) @binding(0) var<uniform> p: Params;
+//#include conv2d_params_common
 @group(0) @binding(1) var<storage, read> x: array<vec4<f32>>; // [images, C_in, area / 4]
-// weights [C_in, C_out / 4] (a 1x1 kernel's [k, k, C_in, C_out / 4]), PACKED four f16s in a
-// vec2<u32>; W_TEXELS from their texel copy (one texture fetch a load on lavapipe).
-//#if {{W_TEXELS}}
-//#include texels_common
-//#if {{PACKED}}
-@group(0) @binding(2) var weights: texture_2d<u32>;
-fn weight_bits(i: u32) -> vec2<u32> { return textureLoad(weights, texel_at(i), 0).xy; }
-//#else
-@group(0) @binding(2) var weights: texture_2d<f32>;
-fn weight_f32(i: u32) -> vec4<f32> { return textureLoad(weights, texel_at(i), 0); }
-//#endif
-//#else
-//#if {{PACKED}}
-@group(0) @binding(2) var<storage, read> weights: array<vec2<u32>>;
-fn weight_bits(i: u32) -> vec2<u32> { return weights[i]; }
-//#else
-@group(0) @binding(2) var<storage, read> weights: array<vec4<f32>>;
-fn weight_f32(i: u32) -> vec4<f32> { return weights[i]; }
-//#endif
-//#endif
-@group(0) @binding(3) var<storage, read> bias: array<vec4<f32>>; // [C_out / 4], then the scale
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>; // [images, C_out, area / 4]
-
-fn weight4(i: u32) -> vec4<f32> {
-//#if {{PACKED}}
-    let w = weight_bits(i);
-    return vec4<f32>(unpack2x16float(w.x), unpack2x16float(w.y));
-//#else
-    return weight_f32(i);
-//#endif
-}
 
 // The taps of one input channel for output channels 4 o .. 4 o + 3: called with constant
 // arguments, which NIR inlines back (naga's front end is quadratic in a function's length).

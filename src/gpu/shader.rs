@@ -81,6 +81,10 @@ const INCLUDES: &[(&str, &str)] = &[
         include_str!("../../shaders/conv2d_common.wgsl"),
     ),
     (
+        "conv2d_params_common",
+        include_str!("../../shaders/conv2d_params_common.wgsl"),
+    ),
+    (
         "layer_norm_common",
         include_str!("../../shaders/layer_norm_common.wgsl"),
     ),

@@ -106,7 +106,7 @@ pub fn from_blocked(x: &[f32], n: usize, c: usize, area: usize) -> Vec<f32> {
     out
 }
 
-/// The flag bits of `shaders/conv2d_common.wgsl` (a unit test holds this table to its lines).
+/// The flag bits of `shaders/conv2d_params_common.wgsl` (a unit test holds this table to its lines).
 pub const FLAGS: [(&str, u32); 4] = [
     ("FLAG_BIAS", 1),
     ("FLAG_RELU", 2),
@@ -771,11 +771,7 @@ mod tests {
     #[test]
     fn the_flag_table_is_the_shaders() {
         super::super::conv::assert_flags_are_the_shaders(
-            include_str!("../../shaders/conv2d_common.wgsl"),
-            &super::FLAGS,
-        );
-        super::super::conv::assert_flags_are_the_shaders(
-            include_str!("../../shaders/conv2d_pointwise.wgsl"),
+            include_str!("../../shaders/conv2d_params_common.wgsl"),
             &super::FLAGS,
         );
     }
