@@ -1089,11 +1089,7 @@ fn slowest_dispatches(runs: &[Vec<cobevmoe::DispatchTime>], stage: &str, n: usiz
     let first = &runs[0];
     let mut rows: Vec<(usize, f64)> = (0..first.len())
         .filter(|&i| first[i].stage == stage)
-        .map(|i| {
-            let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
-            t.sort_by(f64::total_cmp);
-            (i, t[t.len() / 2])
-        })
+        .map(|i| (i, median_ms(runs, i)))
         .collect();
     rows.sort_by(|a, b| b.1.total_cmp(&a.1));
     println!("\nthe {n} slowest dispatches of {stage} (ms, GFLOP/s):");
@@ -1104,13 +1100,16 @@ fn slowest_dispatches(runs: &[Vec<cobevmoe::DispatchTime>], stage: &str, n: usiz
     }
 }
 
+/// Dispatch `i`'s median time over the profiles `runs`.
+fn median_ms(runs: &[Vec<cobevmoe::DispatchTime>], i: usize) -> f64 {
+    let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
+    t.sort_by(f64::total_cmp);
+    t[t.len() / 2]
+}
+
 fn stage_rates(runs: &[Vec<cobevmoe::DispatchTime>], adapter: &str) {
     let first = &runs[0];
-    let median = |i: usize| {
-        let mut t: Vec<f64> = runs.iter().map(|r| r[i].ms).collect();
-        t.sort_by(f64::total_cmp);
-        t[t.len() / 2]
-    };
+    let median = |i: usize| median_ms(runs, i);
     let peak = software_peak_gflops(adapter);
     match &peak {
         Some((p, how)) => println!("\npeak: {p:.0} GFLOP/s ({how})"),

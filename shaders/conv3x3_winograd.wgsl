@@ -18,12 +18,29 @@ const FLAG_ADD: u32 = 8u;
 @group(0) @binding(1) var<storage, read> m: array<vec4<f32>>;
 @group(0) @binding(2) var<storage, read> bias: array<vec4<f32>>;
 @group(0) @binding(3) var<storage, read> enabled: array<f32>;
+// Four channels of one cell of `out` and of the conv's input `x` (the residual) at `s`
+// (map_start's), as one vec4 where BLOCKED, else from four planes `area` apart.
 //#if {{BLOCKED}}
 @group(0) @binding(4) var<storage, read_write> out: array<vec4<f32>>;
-@group(0) @binding(5) var<storage, read> x: array<vec4<f32>>; // the conv's input (residual)
+@group(0) @binding(5) var<storage, read> x: array<vec4<f32>>;
+fn load_out(s: u32, area: u32) -> vec4<f32> { return out[s]; }
+fn load_x(s: u32, area: u32) -> vec4<f32> { return x[s]; }
+fn store_out(s: u32, area: u32, v: vec4<f32>) { out[s] = v; }
 //#else
 @group(0) @binding(4) var<storage, read_write> out: array<f32>;
-@group(0) @binding(5) var<storage, read> x: array<f32>; // the conv's input (residual)
+@group(0) @binding(5) var<storage, read> x: array<f32>;
+fn load_out(s: u32, area: u32) -> vec4<f32> {
+    return vec4<f32>(out[s], out[s + area], out[s + 2u * area], out[s + 3u * area]);
+}
+fn load_x(s: u32, area: u32) -> vec4<f32> {
+    return vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
+}
+fn store_out(s: u32, area: u32, v: vec4<f32>) {
+    out[s] = v.x;
+    out[s + area] = v.y;
+    out[s + 2u * area] = v.z;
+    out[s + 3u * area] = v.w;
+}
 //#endif
 
 // A^T applied to one line of the products (a column, then a row): N values -> T.
@@ -92,8 +109,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         b4 = bias[c4];
     }
     let area = p.height * p.width;
-    // Where channel 4 c4 of the tile's image starts (in vec4s where blocked).
-    let base = select(4u * ((tile / p.tiles) * c4n + c4) * area, ((tile / p.tiles) * c4n + c4) * area, BLOCKED);
+    let base = map_start(tile, c4, c4n);
     let row0 = (t / p.tiles_w) * T;
     let col0 = (t % p.tiles_w) * T;
     for (var k = 0u; k < p.cells; k++) {
@@ -102,32 +118,16 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
         if (r < p.height && c < p.width) {
             var value = select(vec4<f32>(0.0), o[k] + b4, on);
             let s = base + r * p.width + c;
-//#if {{BLOCKED}}
             if ((p.flags & FLAG_ADD) != 0u) {
-                value += out[s];
+                value += load_out(s, area);
             }
             if ((p.flags & FLAG_RELU) != 0u) {
                 value = max(value, vec4<f32>(0.0));
             }
             if ((p.flags & FLAG_RESIDUAL) != 0u) {
-                value += x[s];
+                value += load_x(s, area);
             }
-            out[s] = value;
-//#else
-            if ((p.flags & FLAG_ADD) != 0u) {
-                value += vec4<f32>(out[s], out[s + area], out[s + 2u * area], out[s + 3u * area]);
-            }
-            if ((p.flags & FLAG_RELU) != 0u) {
-                value = max(value, vec4<f32>(0.0));
-            }
-            if ((p.flags & FLAG_RESIDUAL) != 0u) {
-                value += vec4<f32>(x[s], x[s + area], x[s + 2u * area], x[s + 3u * area]);
-            }
-            out[s] = value.x;
-            out[s + area] = value.y;
-            out[s + 2u * area] = value.z;
-            out[s + 3u * area] = value.w;
-//#endif
+            store_out(s, area, value);
         }
     }
 }

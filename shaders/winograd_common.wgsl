@@ -31,4 +31,12 @@ struct Params {
 // else channel-first ([images, C, H, W] floats).
 const BLOCKED: bool = {{BLOCKED}};
 
+// Where channels 4 c4 .. 4 c4 + 3 of the image of `tile` (in the run of every image's tiles)
+// start in a map of c4n vec4 channels: in vec4s where BLOCKED, else in floats (the first of the
+// four planes).
+fn map_start(tile: u32, c4: u32, c4n: u32) -> u32 {
+    let block = (tile / p.tiles) * c4n + c4;
+    return select(4u * block, block, BLOCKED) * p.height * p.width;
+}
+
 @group(0) @binding(0) var<uniform> p: Params;

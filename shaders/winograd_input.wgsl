@@ -59,8 +59,7 @@ fn main(@builtin(global_invocation_id) gid: vec3<u32>, @builtin(num_workgroups) 
     let top = i32((t / p.tiles_w) * T) - 1;
     let left = i32((t % p.tiles_w) * T) - 1;
     let area = p.height * p.width;
-    // Where channel 4 c4 of the tile's image starts (in vec4s where blocked).
-    let base = select(4u * ((tile / p.tiles) * c4n + c4) * area, ((tile / p.tiles) * c4n + c4) * area, BLOCKED);
+    let base = map_start(tile, c4, c4n);
 
     // The loads and the stores in loops of a run-time trip count (`p.products` = E, see
     // winograd_common.wgsl); the arrays they index at run time live in memory, the transform

@@ -13,8 +13,8 @@ use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step, Tensor};
 use crate::ops::conv::{conv3x3_host, conv_weights_for_kernel, ConvFlags, ConvShape};
 use crate::ops::conv2d::{
-    conv2d_host, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights, Conv2dFlags,
-    Conv2dShape,
+    conv2d_host, conv2d_ref, conv2d_weights, exact_in_f16, pack_f16_weights,
+    winograd_gemm_geometry, Conv2dFlags, Conv2dShape,
 };
 use crate::ops::gemm::{gemm_to_kernel, Epilogue, GemmOutput, GemmWeight};
 use crate::tensor::{Matrix, TensorData};
@@ -528,20 +528,18 @@ impl Conv2d {
         // Where the layouts allow (checked per call), the Winograd candidates' weights: the
         // laid-out ones times the kept scale (output channels run fastest), as
         // `folded_weight` makes them.
-        let host = ((self.kernel, self.stride, self.padding) == (3, 1, 1)
-            && self.padded_in() <= 256
-            && self.out_channels <= 256)
-            .then(|| match &self.scale {
-                Some(scale) if packed => laid
-                    .iter()
-                    .enumerate()
-                    .map(|(k, &v)| (v as f64 * scale[k % self.out_channels] as f64) as f32)
-                    .collect(),
-                _ => laid.clone(),
-            });
+        let geometry = self.shape(0, (0, 0));
+        let host = winograd_gemm_geometry(&geometry).then(|| match &self.scale {
+            Some(scale) if packed => laid
+                .iter()
+                .enumerate()
+                .map(|(k, &v)| (v as f64 * scale[k % self.out_channels] as f64) as f32)
+                .collect(),
+            _ => laid.clone(),
+        });
         Conv2dGpu {
             name: self.name.clone(),
-            geometry: self.shape(0, (0, 0)),
+            geometry,
             weight,
             bias: bias.map(|b| ctx.tensor_from(&format!("{}.bias", self.name), &[b.len()], &b)),
             packed,
@@ -597,7 +595,7 @@ pub struct Conv2dGpu {
     pub scale: bool,
     /// The weights the conv multiplies by (f32, the kept scale applied) in the kernels' layout,
     /// on the host for the Winograd candidates that transform them at build
-    /// (`ops::conv2d::winograd_gemm_applies`: 3x3, stride 1, at most 256 channels).
+    /// (`ops::conv2d::winograd_gemm_geometry`: 3x3, stride 1, at most 256 channels).
     host: Option<Vec<f32>>,
 }
 

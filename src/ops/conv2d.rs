@@ -218,8 +218,13 @@ pub fn pointwise_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
 /// a conv for 3.3 against 4.1 ms: the camera sample's peak memory grew 0.85 -> 0.89 GB at 128
 /// channels, 1.10 GB at 256, 1.37 GB at 512 (`/usr/bin/time`), the encoder 4 %, 8 %, 8 % faster.
 pub fn winograd_gemm_applies(shape: &Conv2dShape, flags: &Conv2dFlags) -> bool {
+    winograd_gemm_geometry(shape) && flags.in_blocked == flags.out_blocked
+}
+
+/// The kernel, stride, padding and channels [`winograd_gemm_applies`] asks of a conv (what a
+/// layer checks before it keeps its weights on the host for them).
+pub fn winograd_gemm_geometry(shape: &Conv2dShape) -> bool {
     (shape.kernel, shape.stride, shape.padding) == (3, 1, 1)
-        && flags.in_blocked == flags.out_blocked
         && shape.in_channels <= 256
         && shape.out_channels <= 256
 }
@@ -269,7 +274,6 @@ pub fn conv2d_host(
     host: Option<&[f32]>,
     out: &Tensor,
 ) -> Result<Step> {
-    let (x_tensor, out_tensor, bias_tensor) = (x, out, bias);
     let flags = Conv2dFlags {
         bias: bias.is_some(),
         in_blocked: x.layout() == Layout::ChannelBlocked,
@@ -299,9 +303,7 @@ pub fn conv2d_host(
         b.expect_len(label, "bias (and scale)", rows * shape.out_channels)?;
     }
     out.expect_len(label, "out", shape.out_len())?;
-    let weights_tensor = weights;
-    let (x, weights, out) = (x.buffer(), weights.buffer(), out.buffer());
-    let bias = bias.map_or(ctx.unused(), |b| b.buffer());
+    let bias_buffer = bias.map_or(ctx.unused(), |b| b.buffer());
     if !shape.in_channels.is_multiple_of(4)
         || !shape.out_channels.is_multiple_of(4)
         || shape.kernel == 0
@@ -328,53 +330,15 @@ pub fn conv2d_host(
         flags: flags.bits(),
         patch_side: 4,
     };
-    if let Some(host) = host {
-        let k2 = shape.kernel * shape.kernel;
-        if host.len() != k2 * shape.in_channels * shape.out_channels {
-            return Err(crate::error::Error::Kernel(format!(
-                "{label}: {} host weights for {shape:?}",
-                host.len()
-            )));
-        }
-    }
     choose_measured(
         ctx,
         "conv2d",
         &format!("{shape:?} {flags:?}"),
         &candidates_with(ctx, &shape, &flags, host.is_some()),
         |kernel, _trial| {
+            // Listed only where the host holds the weights (`candidates_with`).
             if let (Some(tile), Some(host)) = (Tile::of(kernel.kernel), host) {
-                let conv = WinogradConv {
-                    images: shape.images,
-                    in_channels: shape.in_channels,
-                    out_channels: shape.out_channels,
-                    height: shape.in_height,
-                    width: shape.in_width,
-                    blocked: flags.in_blocked,
-                    padding: PaddingMode::Zeros,
-                    relu: flags.relu,
-                    residual: false,
-                    add: flags.add,
-                };
-                if !winograd_gemm_applies(&shape, &flags) {
-                    return Err(crate::error::Error::Kernel(format!(
-                        "{label}: {} takes no conv {shape:?} {flags:?}",
-                        kernel.kernel
-                    )));
-                }
-                // The one weight set, always on (the output transform's `enabled`).
-                let on = ctx.tensor_from(&format!("{label}: on"), &[1], &[1.0f32]);
-                // The bias tensor's first C_out values are the bias (a kept scale follows it,
-                // and is in `host` already).
-                return winograd_conv(
-                    ctx,
-                    label,
-                    tile,
-                    conv,
-                    x_tensor,
-                    (WinogradWeights::Host(host), &on, bias_tensor),
-                    out_tensor,
-                );
+                return winograd_gemm_step(ctx, label, tile, (shape, flags), x, (host, bias), out);
             }
             // The texel kernels read the weights' copy, made (and written) at the first built.
             let format = if flags.packed {
@@ -383,24 +347,54 @@ pub fn conv2d_host(
                 TexelFormat::Vec4
             };
             let copy = if kernel.reads_texels() {
-                Some(static_texels(ctx, label, weights_tensor, format)?)
+                Some(static_texels(ctx, label, weights, format)?)
             } else {
                 None
             };
             let w: Binding = match &copy {
                 Some(t) => t.into(),
-                None => weights.into(),
+                None => weights.buffer().into(),
             };
             let bindings = [
-                ("x", x.into()),
+                ("x", x.buffer().into()),
                 ("weights", w),
-                ("bias", bias.into()),
-                ("out", out.into()),
+                ("bias", bias_buffer.into()),
+                ("out", out.buffer().into()),
             ];
             conv2d_step(ctx, label, kernel, shape, flags, &params, &bindings)
         },
     )
     .map(|s| s.with_flops(2 * shape.macs() as u64))
+}
+
+/// The Winograd conv `tile` by transforms around a batched GEMM (`ops::winograd`) for `shape`
+/// (see [`winograd_gemm_applies`]), from the host's copy of the weights (the scale applied):
+/// the bias tensor's first C_out values are the bias, a kept scale after them unread.
+fn winograd_gemm_step(
+    ctx: &GpuContext,
+    label: &str,
+    tile: Tile,
+    (shape, flags): (Conv2dShape, Conv2dFlags),
+    x: &Tensor,
+    (host, bias): (&[f32], Option<&Tensor>),
+    out: &Tensor,
+) -> Result<Step> {
+    let conv = WinogradConv {
+        images: shape.images,
+        in_channels: shape.in_channels,
+        out_channels: shape.out_channels,
+        height: shape.in_height,
+        width: shape.in_width,
+        blocked: flags.in_blocked,
+        padding: PaddingMode::Zeros,
+        relu: flags.relu,
+        residual: false,
+        add: flags.add,
+    };
+    // The one weight set, always on (the output transform's `enabled`).
+    let on = ctx.tensor_from(&format!("{label}: on"), &[1], &[1.0f32]);
+    let weights = WinogradWeights::Host(host);
+    winograd_conv(ctx, label, tile, conv, x, (weights, &on, bias), out)
 }
 
 /// The step of one conv2d kernel (a candidate of [`candidates`]).
@@ -420,15 +414,10 @@ fn conv2d_step(
         return winograd_step(ctx, label, kernel, shape, flags, params, bindings);
     }
     if kernel.source().same_file(&ShaderSource::CONV2D_POINTWISE) {
+        // Listed only where `pointwise_applies`.
         let sg = kernel
             .subgroup
             .expect("the pointwise kernel is a subgroup candidate") as usize;
-        if !pointwise_applies(&shape, &flags) {
-            return Err(crate::error::Error::Kernel(format!(
-                "{label}: {} takes no conv {shape:?} {flags:?}",
-                kernel.kernel
-            )));
-        }
         let oc4 = pointwise_vec4s(shape.out_channels, sg);
         let strips = shape.images * oh * ow / 4;
         return Step::build_bound(

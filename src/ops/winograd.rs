@@ -370,7 +370,8 @@ pub enum WinogradWeights<'a> {
 
 /// The steps of the Winograd conv `tile` of `conv`: the transforms and the products are one
 /// step (the weight transform of a frame's weights, the input transform and the GEMM its
-/// prelude), their scratch made here and kept by the step's bind groups. `enabled` `[1]` (a set
+/// prelude), their scratch shared with every other Winograd conv (`GpuContext::scratch`: the
+/// tiles and products live only within the step's dispatches). `enabled` `[1]` (a set
 /// that is off writes zeros, or the input with the residual), `bias` `[C_out]` where given.
 pub fn winograd_conv(
     ctx: &GpuContext,
@@ -394,7 +395,6 @@ pub fn winograd_conv(
     let tiles = th * tw;
     let rows = conv.images * tiles;
     let e = tile.products();
-    // Scratch within this step's dispatches, shared with every other Winograd conv.
     let v = ctx.scratch("winograd V", &[e, rows, cin]);
     let m = ctx.scratch("winograd M", &[e, rows, cout]);
     let f4 = tile == Tile::F4;
